@@ -1,0 +1,41 @@
+# IDC stack: two commands do everything on a fresh machine.
+#   make demo   creates .venv if needed, installs the pinned dependencies, runs the main job
+#   make test   same set-up, then the whole test suite
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PYTHON ?= $(shell command -v python3.11 || command -v python3.12 || echo python3)
+STAMP := $(VENV)/.installed
+DEMO_OUT ?= demo_out
+PYTEST_ARGS ?=
+
+# DDS stays on this host, on a domain of our own.
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export ROS_DOMAIN_ID ?= 73
+export PYTHONDONTWRITEBYTECODE := 1
+export MPLBACKEND := Agg
+
+.PHONY: demo test venv bench clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt idc_planning/setup.py idc_control/setup.py idc_bridge/setup.py idc_training/pyproject.toml
+	@if [ ! -x $(PY) ]; then \
+	  $(PYTHON) -c 'import sys; assert sys.version_info[:2] in ((3, 11), (3, 12)), "need Python 3.11 or 3.12, got " + sys.version' && \
+	  $(PYTHON) -m venv $(VENV); fi
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation \
+	  -e idc_planning -e idc_control -e idc_bridge -e idc_training
+	@touch $@
+
+demo: $(STAMP)
+	$(PY) -m idc_planning show --task all --png $(DEMO_OUT)/candidates.png
+
+test: $(STAMP)
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+bench: $(STAMP)
+	$(PY) -m idc_planning bench --json $(DEMO_OUT)/bench_paths.json
+
+clean:
+	rm -rf $(VENV) $(DEMO_OUT) build install log .pytest_cache

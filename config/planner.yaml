@@ -1,0 +1,15 @@
+# ROS parameters of the planner node: ros2 run idc_planning planner --ros-args --params-file config/planner.yaml
+planner:
+  ros__parameters:
+    scenario_file: scenarios/crossroad.yaml  # path, or relative to the installed config folder
+    task: left                # initial task; switch at run time on /idc/task
+    mode: pregenerated        # pregenerated (map only) | realtime (Bezier starts at the ego pose)
+    point_spacing_m: 0.1      # distance between path points [m]
+    lead_in_m: 40.0           # straight segment before the entry stop line [m]
+    lead_out_m: 40.0          # straight segment after the exit line [m]
+    replan_period_s: 0.5      # realtime mode only [s]
+    speed:
+      default_mps: 8.0        # expected speed, the authors' constant [m/s]
+      entry_mps: -1.0         # per-region overrides; negative = use default_mps
+      junction_mps: -1.0
+      exit_mps: -1.0

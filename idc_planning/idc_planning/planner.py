@@ -1,0 +1,178 @@
+"""Static path planning (seed paper Algorithm 1): cubic Bezier candidate paths from the road topology.
+
+One candidate per exit lane of the task, all from the task's entry lane: a straight lead-in along the
+entry lane, a cubic Bezier through the junction from the entry stop line to the exit lane, and a straight
+lead-out along the exit lane. Two modes, as in the paper:
+
+* ``pregenerated``: the paths depend on the map only and are computed once.
+* ``realtime``: the Bezier starts at the ego pose and is replanned as the ego moves.
+
+Points are equally spaced in arc length; the heading is the Bezier's analytic tangent (the paper takes
+finite differences of the points, which this equals to O(spacing^2) but without the lag of a one-sided
+difference). Expected speed per point comes from :class:`SpeedProfile`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from .path import Path
+from .scenario import Scenario
+from .settings import setting
+
+Mode = Literal["pregenerated", "realtime"]
+
+
+@dataclass(frozen=True)
+class SpeedProfile:
+    """Expected speed per road region [m/s]; a region left at ``None`` uses ``default_mps``."""
+
+    default_mps: float = setting(8.0, ge=0.0, le=30.0, doc="expected speed everywhere not overridden [m/s]")
+    entry_mps: float | None = setting(None, ge=0.0, le=30.0, doc="on the entry lane, before the stop line [m/s]")
+    junction_mps: float | None = setting(None, ge=0.0, le=30.0, doc="inside the junction [m/s]")
+    exit_mps: float | None = setting(None, ge=0.0, le=30.0, doc="on the exit lane [m/s]")
+
+    def speeds(self) -> tuple[float, float, float]:
+        d = self.default_mps
+        return tuple(d if v is None else v for v in (self.entry_mps, self.junction_mps, self.exit_mps))
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """How candidate paths are built."""
+
+    mode: Mode = setting("pregenerated", doc="pregenerated (map only) or realtime (start at the ego pose)")
+    point_spacing_m: float = setting(0.1, gt=0.005, le=2.0, doc="distance between path points [m]")
+    lead_in_m: float = setting(40.0, ge=0.0, le=500.0, doc="straight segment before the entry stop line [m]")
+    lead_out_m: float = setting(40.0, ge=0.0, le=500.0, doc="straight segment after the exit line [m]")
+    speed: SpeedProfile = setting(SpeedProfile())
+
+
+def bezier(control: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cubic Bezier through 4 control points (4, 2) at parameters ``t`` (M,).
+
+    Returns points (M, 2), first derivative (M, 2) and second derivative (M, 2) with respect to t.
+    """
+    p0, p1, p2, p3 = control
+    t = np.asarray(t, dtype=float)[:, None]
+    u = 1.0 - t
+    pts = u**3 * p0 + 3 * t * u**2 * p1 + 3 * t**2 * u * p2 + t**3 * p3
+    d1 = 3 * u**2 * (p1 - p0) + 6 * u * t * (p2 - p1) + 3 * t**2 * (p3 - p2)
+    d2 = 6 * u * (p2 - 2 * p1 + p0) + 6 * t * (p3 - 2 * p2 + p1)
+    return pts, d1, d2
+
+
+def _compose(
+    path_id: str,
+    start: np.ndarray,
+    d_in: np.ndarray,
+    lead_in: float,
+    control: np.ndarray,
+    d_out: np.ndarray,
+    lead_out: float,
+    settings: PlannerSettings,
+) -> Path:
+    """Lead-in line ending at ``start``, Bezier ``control``, lead-out line: sampled evenly in arc length."""
+    t_fine = np.linspace(0.0, 1.0, 4001)
+    pts, _, _ = bezier(control, t_fine)
+    s_fine = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    l_bez = float(s_fine[-1])
+    total = lead_in + l_bez + lead_out
+    n = max(2, int(round(total / settings.point_spacing_m)) + 1)
+    s = np.linspace(0.0, total, n)
+    xy = np.empty((n, 2))
+    heading = np.empty(n)
+    region = np.empty(n, dtype=int)
+
+    m_in = s < lead_in
+    xy[m_in] = start + d_in * (s[m_in] - lead_in)[:, None]
+    heading[m_in] = math.atan2(d_in[1], d_in[0])
+    region[m_in] = 0
+
+    m_bez = (s >= lead_in) & (s <= lead_in + l_bez)
+    t = np.interp(s[m_bez] - lead_in, s_fine, t_fine)
+    p, d1, _ = bezier(control, t)
+    xy[m_bez] = p
+    heading[m_bez] = np.arctan2(d1[:, 1], d1[:, 0])
+    region[m_bez] = 1
+
+    m_out = s > lead_in + l_bez
+    xy[m_out] = control[3] + d_out * (s[m_out] - lead_in - l_bez)[:, None]
+    heading[m_out] = math.atan2(d_out[1], d_out[0])
+    region[m_out] = 2
+
+    speed = np.asarray(settings.speed.speeds())[region]
+    return Path(path_id, xy, heading, speed)
+
+
+def candidate_id(task: str, exit_lane: str) -> str:
+    return f"{task}:{exit_lane}"
+
+
+def pregenerated_paths(scenario: Scenario, task: str, settings: PlannerSettings = PlannerSettings()) -> list[Path]:
+    """The task's candidate paths from the map alone, one per exit lane, in the task's exit-lane order."""
+    spec = scenario.task(task)
+    entry = scenario.lanes[spec.entry_lane]
+    e = spec.control_distance_m
+    paths = []
+    for exit_id in spec.exit_lanes:
+        exit_lane = scenario.lanes[exit_id]
+        p0, p3 = entry.end, exit_lane.start
+        control = np.stack([p0, p0 + e * entry.direction, p3 - e * exit_lane.direction, p3])
+        paths.append(
+            _compose(candidate_id(task, exit_id), p0, entry.direction, settings.lead_in_m, control,
+                     exit_lane.direction, settings.lead_out_m, settings)
+        )
+    return paths
+
+
+def realtime_paths(
+    scenario: Scenario, task: str, x: float, y: float, yaw: float, settings: PlannerSettings = PlannerSettings()
+) -> list[Path]:
+    """Candidate paths that start at the ego pose ``(x, y)`` [m], ``yaw`` [rad].
+
+    The first control point lies along the ego heading, as far as the ego is from the stop line plus the
+    task's control distance (scaled down once the ego is inside the junction), so that the path follows
+    the ego's lane up to the junction and turns from there.
+    """
+    spec = scenario.task(task)
+    entry = scenario.lanes[spec.entry_lane]
+    ego = np.array([x, y], dtype=float)
+    heading = np.array([math.cos(yaw), math.sin(yaw)])
+    to_stop = float(np.dot(entry.end - ego, entry.direction))
+    e = spec.control_distance_m
+    paths = []
+    for exit_id in spec.exit_lanes:
+        exit_lane = scenario.lanes[exit_id]
+        p3 = exit_lane.start
+        static_chord = float(np.linalg.norm(p3 - entry.end))
+        chord = float(np.linalg.norm(p3 - ego))
+        scale = min(1.0, chord / static_chord) if static_chord > 0 else 1.0
+        e_in = max(to_stop, 0.0) + e * scale
+        e_out = e * scale
+        if chord < 1e-3:
+            raise ValueError(f"ego is at the end of the junction path of {exit_id}; nothing to plan")
+        control = np.stack([ego, ego + e_in * heading, p3 - e_out * exit_lane.direction, p3])
+        paths.append(
+            _compose(candidate_id(task, exit_id), ego, heading, 0.0, control, exit_lane.direction,
+                     settings.lead_out_m, settings)
+        )
+    return paths
+
+
+def plan(
+    scenario: Scenario,
+    task: str,
+    settings: PlannerSettings = PlannerSettings(),
+    ego_pose: tuple[float, float, float] | None = None,
+) -> list[Path]:
+    """Candidate paths in the configured mode; ``realtime`` needs ``ego_pose = (x, y, yaw)``."""
+    if settings.mode == "pregenerated":
+        return pregenerated_paths(scenario, task, settings)
+    if ego_pose is None:
+        raise ValueError("realtime planning needs the ego pose")
+    return realtime_paths(scenario, task, *ego_pose, settings)
