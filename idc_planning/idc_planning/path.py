@@ -46,6 +46,7 @@ class PathArrays:
     heading: Any  # (K, N) unwrapped heading [rad]
     speed: Any  # (K, N) expected speed [m/s]
     n_points: Any  # (K,) number of real points of each path
+    table: Any  # (K, N-1, 10) per segment: x, y, dir_x, dir_y, length, s, heading, heading_next, speed, speed_next
 
     def to(self, convert) -> "PathArrays":
         """Apply ``convert`` (e.g. ``lambda a: torch.as_tensor(a, device=d)``) to every array."""
@@ -73,20 +74,38 @@ def project(points: Any, segment: Any, arrays: PathArrays, path_index: Any = Non
     xp = _xp(points)
     if path_index is None:
         path_index = segment * 0
-    p0 = arrays.xy[path_index, segment]
-    d = arrays.seg_dir[path_index, segment]
-    length = arrays.seg_len[path_index, segment]
-    rel = points - p0
+    row = arrays.table[path_index, segment]  # one gather for everything the projection needs
+    d = row[..., 2:4]
+    length = row[..., 4]
+    rel = points - row[..., 0:2]
     along = (rel * d).sum(-1)
     lateral = d[..., 0] * rel[..., 1] - d[..., 1] * rel[..., 0]
     t = xp.clip(along / length, 0.0, 1.0)
-    foot = p0 + d * (t * length)[..., None]
-    h0 = arrays.heading[path_index, segment]
-    h1 = arrays.heading[path_index, segment + 1]
-    v0 = arrays.speed[path_index, segment]
-    v1 = arrays.speed[path_index, segment + 1]
-    s = arrays.s[path_index, segment] + t * length
-    return PathQuery(segment, foot, s, lateral, wrap_angle(h0 + t * (h1 - h0)), v0 + t * (v1 - v0))
+    foot = row[..., 0:2] + d * (t * length)[..., None]
+    heading = row[..., 6] + t * (row[..., 7] - row[..., 6])
+    speed = row[..., 8] + t * (row[..., 9] - row[..., 8])
+    return PathQuery(segment, foot, row[..., 5] + t * length, lateral, wrap_angle(heading), speed)
+
+
+def advance_segment(points: Any, segment: Any, arrays: PathArrays, path_index: Any = None,
+                    iterations: int = 2, max_step: int = 50) -> Any:
+    """Segment nearest to ``points`` found by walking from ``segment`` along the path.
+
+    Each iteration moves by the number of segment lengths the point lies ahead of (or behind) the
+    current segment's start, so a position that moved a few metres since ``segment`` is found with two
+    gathers instead of a window search: the rollout's per-step path update.
+    """
+    xp = _xp(points)
+    if path_index is None:
+        path_index = segment * 0
+    n_seg = arrays.table.shape[-2]
+    for _ in range(iterations):
+        row = arrays.table[path_index, segment]
+        along = ((points - row[..., 0:2]) * row[..., 2:4]).sum(-1) / row[..., 4]
+        step = xp.clip(xp.floor(along), -max_step, max_step)
+        step = step.astype(segment.dtype) if xp is np else step.to(segment.dtype)
+        segment = xp.clip(segment + step, 0, n_seg - 1)
+    return segment
 
 
 def nearest_in_window(points: Any, previous: Any, arrays: PathArrays, window: int, path_index: Any = None) -> Any:
@@ -103,10 +122,14 @@ def nearest_in_window(points: Any, previous: Any, arrays: PathArrays, window: in
     else:
         offsets = xp.arange(-window, window + 1, device=points.device)
     idx = xp.clip(previous[:, None] + offsets[None, :], 0, n_seg - 1)
-    mid = arrays.xy[path_index[:, None], idx] + 0.5 * arrays.seg_dir[path_index[:, None], idx] * arrays.seg_len[
-        path_index[:, None], idx
-    ][..., None]
-    d2 = ((mid - points[:, None, :]) ** 2).sum(-1)
+    # distance to each segment of the window (foot clamped to the segment), not to its midpoint: the
+    # segment with the nearest midpoint is not always the one with the nearest foot
+    k = path_index[:, None]
+    rel = points[:, None, :] - arrays.xy[k, idx]
+    d = arrays.seg_dir[k, idx]
+    along = (rel * d).sum(-1)
+    along = xp.minimum(xp.maximum(along, 0.0 * along), arrays.seg_len[k, idx])
+    d2 = ((rel - d * along[..., None]) ** 2).sum(-1)
     best = d2.argmin(-1)
     return idx[xp.arange(idx.shape[0]) if xp is np else xp.arange(idx.shape[0], device=points.device), best]
 
@@ -129,7 +152,10 @@ def stack_paths(paths: Sequence["Path"]) -> PathArrays:
         fields["heading"].append(np.concatenate([p.heading_unwrapped, np.full(extra, p.heading_unwrapped[-1])]))
         fields["speed"].append(np.concatenate([p.speed, np.full(extra, p.speed[-1])]))
     out = {k: np.stack(v) for k, v in fields.items()}
-    return PathArrays(**out, n_points=np.array([p.n for p in paths]))
+    h, v = out["heading"], out["speed"]
+    table = np.concatenate([out["xy"][:, :-1], out["seg_dir"], out["seg_len"][..., None], out["s"][:, :-1, None],
+                            h[:, :-1, None], h[:, 1:, None], v[:, :-1, None], v[:, 1:, None]], axis=-1)
+    return PathArrays(**out, n_points=np.array([p.n for p in paths]), table=table)
 
 
 class Path:
@@ -192,16 +218,21 @@ class Path:
     def nearest_segment(self, points: np.ndarray) -> np.ndarray:
         """Index (B,) of the segment nearest to each of ``points`` (B, 2).
 
-        The nearest vertex ``i`` (k-d tree) borders segments ``i-1`` and ``i``; the point's side of the
-        vertex along segment ``i`` picks one (exact for paths whose heading turns less than 90 degrees
-        per point).
+        The nearest vertex ``v`` (k-d tree) borders segments ``v-1`` and ``v``. Where both feet are
+        inside their segments (the inner side of the corner at ``v``), the corner's angle bisector
+        separates the points closer to segment ``v`` from those closer to ``v-1``; it is the line through
+        ``v`` normal to ``d[v-1] + d[v]``. Elsewhere both give the same (the one whose foot is not clamped,
+        or the vertex itself). Exact where the closest point of the polyline lies on a segment next to the
+        nearest vertex, as it does for smooth, densely sampled paths and points within their radius of
+        curvature.
         """
         if self._tree is None:
             self._tree = cKDTree(self.xy)
-        _, i = self._tree.query(points)
-        i = np.minimum(i, self.n - 2)
-        ahead = ((points - self.xy[i]) * self.seg_dir[i]).sum(-1) >= 0.0
-        return np.where(ahead | (i == 0), i, i - 1)
+        _, v = self._tree.query(points)
+        after = np.minimum(v, self.n - 2)  # segment starting at v (at the last point: the last segment)
+        before = np.maximum(v - 1, 0)  # segment ending at v (at the first point: the first segment)
+        side = ((points - self.xy[v]) * (self.seg_dir[before] + self.seg_dir[after])).sum(-1)
+        return np.where(side >= 0.0, after, before)
 
     def query(self, points: np.ndarray) -> PathQuery:
         """Project ``points`` (B, 2) (or a single (2,) point) onto the path."""

@@ -1,0 +1,72 @@
+"""SUMO tools: ``python -m idc_bridge.sumo_cli build|run --scenario FILE``.
+
+``build`` generates (or finds in the cache) the SUMO files of a scenario and prints the cache folder.
+``run`` simulates the scenario's traffic for ``--seconds`` and prints the vehicle count and the step time;
+``--gui`` opens sumo-gui (through TraCI) to watch it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from idc_planning.resources import DEFAULT_SCENARIO, resolve_config
+from idc_planning.scenario import load_scenario
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m idc_bridge.sumo_cli", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    for name in ("build", "run"):
+        s = sub.add_parser(name)
+        s.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario YAML (path or name)")
+        s.add_argument("--cache-dir", default=None, help="SUMO file cache root (default: $IDC_CACHE_DIR or "
+                       "<repo>/cache/sumo)")
+        s.add_argument("--flow-scale", type=float, default=1.0, help="factor on every traffic flow")
+    b = sub.choices["build"]
+    b.add_argument("--force", action="store_true", help="rebuild even if cached")
+    r = sub.choices["run"]
+    r.add_argument("--seconds", type=float, default=60.0, help="simulated time [s]")
+    r.add_argument("--step-length", type=float, default=0.1, help="SUMO step [s]")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--gui", action="store_true", help="watch in sumo-gui (TraCI backend)")
+    r.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    scenario = load_scenario(resolve_config(args.scenario))
+    if args.cmd == "build":
+        from .sumo_net import build_network
+
+        files = build_network(scenario, args.cache_dir, flow_scale=args.flow_scale, force=args.force)
+        print(files.folder)
+        return 0
+    from .sumo_sim import SumoSim
+
+    with SumoSim(scenario, step_length=args.step_length, seed=args.seed, use_gui=args.gui,
+                 backend=args.backend, cache_dir=args.cache_dir, flow_scale=args.flow_scale) as sim:
+        n_steps = 0
+        t_step = t_read = 0.0
+        n_veh = 0
+        while sim.time < args.seconds - 1e-9:
+            t0 = time.perf_counter()
+            sim.step()
+            t1 = time.perf_counter()
+            n_veh = len(sim.vehicles())
+            t_read += time.perf_counter() - t1
+            t_step += t1 - t0
+            n_steps += 1
+        kinds: dict[str, int] = {}
+        for e in sim.events:
+            kinds[e.kind] = kinds.get(e.kind, 0) + 1
+        print(f"scenario {scenario.name}: t = {sim.time:.1f} s, {n_veh} vehicles, "
+              f"step {1e3 * t_step / max(n_steps, 1):.3f} ms + read {1e3 * t_read / max(n_steps, 1):.3f} ms "
+              f"({sim.backend}), events {kinds or 'none'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,560 @@
+"""SUMO co-simulation around the ego (functional core: no ROS).
+
+:class:`SumoSim` runs the network of :mod:`idc_bridge.sumo_net` with libsumo (in-process, fast; default) or
+TraCI (a separate ``sumo``/``sumo-gui`` process, so a user can watch). The ego is a SUMO vehicle of vType
+``ego`` that SUMO never drives: it is moved every step with ``moveToXY(keepRoute=2)`` and its speed set with
+``setSpeed``, with speed and lane-change checks off, so SUMO's vehicles react to it.
+
+Conventions: SUMO reports the front bumper and a navigation angle (degrees, 0 = north, clockwise); the map
+frame uses the vehicle centre and a heading (radians CCW from +x, wrapped to (-pi, pi]). :func:`sumo_to_map`
+and :func:`map_to_sumo` are the only conversion between the two.
+
+libsumo is a process-wide singleton: only ONE libsumo :class:`SumoSim` can be open per process. Starting a
+second raises :class:`SumoSimError`. Parallel simulations need one process each (e.g. a
+``multiprocessing`` pool with the ``spawn`` or ``forkserver`` start method; do not ``fork`` a process that has
+a simulation open), or ``backend='traci'``, which allows several instances per process.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time as _time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from idc_planning.scenario import LIGHT_CODE, Scenario, wrap_angle
+
+from . import sumo_net
+
+EGO_ID = "ego"
+
+try:  # constants are identical for libsumo and traci
+    import traci.constants as tc
+except ImportError:  # pragma: no cover - traci ships with the sumo wheels
+    tc = None
+
+_LIBSUMO_OWNER: "SumoSim | None" = None
+
+#: SUMO signal characters -> light code (0 red / 1 yellow / 2 green).
+SIGNAL_CHAR_CODE = {"G": 2, "g": 2, "O": 2, "y": 1, "Y": 1, "u": 1, "o": 1, "r": 0, "R": 0, "s": 0}
+
+
+class SumoSimError(RuntimeError):
+    """SUMO could not be started or a second libsumo instance was requested."""
+
+
+# ------------------------------------------------------------------------------------- conversion
+
+
+def sumo_to_map(x_front, y_front, angle_deg, length):
+    """SUMO front bumper + navigation angle [deg, 0 = north, clockwise] -> centre x, y and heading [rad].
+
+    Vectorized: all arguments broadcast (floats or numpy arrays). Heading is wrapped to (-pi, pi].
+    """
+    heading = wrap_angle(np.pi / 2 - np.radians(angle_deg))
+    half = 0.5 * np.asarray(length, dtype=float)
+    return x_front - half * np.cos(heading), y_front - half * np.sin(heading), heading
+
+
+def map_to_sumo(x, y, heading, length):
+    """Centre x, y and heading [rad, CCW from +x] -> SUMO front bumper x, y and navigation angle [deg, 0..360)."""
+    half = 0.5 * np.asarray(length, dtype=float)
+    xf = x + half * np.cos(heading)
+    yf = y + half * np.sin(heading)
+    angle = np.mod(90.0 - np.degrees(heading), 360.0)
+    return xf, yf, angle
+
+
+# ---------------------------------------------------------------------------------------- geometry
+
+
+def rectangles_overlap(x0, y0, h0, l0, w0, x, y, h, l, w, tol: float = 1e-9) -> np.ndarray:
+    """Separating-axis test of one rectangle (centre x0, y0, heading h0, length l0, width w0) against many.
+
+    Returns a boolean mask over the arrays ``x, y, h, l, w``; touching rectangles (gap <= ``tol``) count as
+    overlapping.
+    """
+    x, y, h, l, w = (np.atleast_1d(np.asarray(a, dtype=float)) for a in (x, y, h, l, w))
+    x, y, h, l, w = np.broadcast_arrays(x, y, h, l, w)
+    d = np.stack([x - x0, y - y0], axis=-1)  # (n, 2)
+    u0 = np.array([math.cos(h0), math.sin(h0)])
+    v0 = np.array([-u0[1], u0[0]])
+    u1 = np.stack([np.cos(h), np.sin(h)], axis=-1)  # (n, 2)
+    v1 = np.stack([-u1[:, 1], u1[:, 0]], axis=-1)
+    ok = np.ones(x.shape, dtype=bool)
+    for axis in (np.broadcast_to(u0, u1.shape), np.broadcast_to(v0, u1.shape), u1, v1):
+        dist = np.abs(np.sum(d * axis, axis=-1))
+        r0 = 0.5 * l0 * np.abs(axis @ u0) + 0.5 * w0 * np.abs(axis @ v0)
+        r1 = 0.5 * l * np.abs(np.sum(u1 * axis, axis=-1)) + 0.5 * w * np.abs(np.sum(v1 * axis, axis=-1))
+        ok &= dist <= r0 + r1 + tol
+    return ok
+
+
+# ------------------------------------------------------------------------------------------ data
+
+
+@dataclass(frozen=True)
+class SimEvent:
+    """Something that went wrong or was notable during a step; recorded, never raised."""
+
+    #: teleport | collision | ego_removed | ego_place_failed | ego_add_failed | ego_off_road | subscribe_failed
+    #: | step_error
+    kind: str
+    vehicle_id: str | None
+    time: float
+    message: str = ""
+
+
+@dataclass
+class Vehicles:
+    """Struct of arrays of the surrounding vehicles (map frame, vehicle centre)."""
+
+    ids: list[str]
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    route: np.ndarray  # int: scenario.routes[code].index; -1 if unknown
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @classmethod
+    def empty(cls) -> "Vehicles":
+        z = np.zeros(0)
+        return cls([], z, z, z, z, z, z, np.zeros(0, dtype=int))
+
+
+class EgoCollisions(NamedTuple):
+    indices: np.ndarray  # indices into the Vehicles arrays whose footprint overlaps the ego's
+    sumo_collision: bool  # SUMO reported a collision of the ego in the last step
+    sumo_teleports: tuple[str, ...]  # vehicles SUMO started teleporting in the last step
+
+
+@dataclass
+class _EgoState:
+    route_code: str
+    length: float
+    width: float
+    present: bool = False  # known to SUMO (added, pending or in the network, and not removed)
+    inserted: bool = False  # in the network (departed)
+    off_road: bool = False
+    pose: tuple[float, float, float, float] | None = None
+
+
+# ------------------------------------------------------------------------------------------- sim
+
+
+class SumoSim:
+    """A SUMO simulation of a scenario with the ego moved from outside.
+
+    Args:
+        scenario: the intersection; the SUMO files are generated or taken from the cache.
+        step_length: SUMO step [s].
+        seed: SUMO random seed (the run is deterministic for a given seed).
+        use_gui: start ``sumo-gui`` (implies ``backend='traci'``).
+        backend: ``libsumo`` (in-process, one per process) or ``traci``.
+        cache_dir: root of the SUMO file cache (see :func:`idc_bridge.sumo_net.build_network`).
+        flow_scale: factor on every traffic flow.
+        lane_change_model, depart_speed: passed to :func:`~idc_bridge.sumo_net.build_network`.
+        lateral_resolution: enables SUMO's sublane model with this resolution [m] (None: off).
+        time_to_teleport: SUMO ``--time-to-teleport`` [s] (negative: never).
+        check_junction_collisions: SUMO ``--collision.check-junctions`` (off by default: SUMO's check inside
+            the junction reports vehicles on crossing internal lanes that do not touch).
+        extra_args: further SUMO command-line arguments.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        step_length: float = 0.1,
+        seed: int = 0,
+        use_gui: bool = False,
+        backend: str = "libsumo",
+        cache_dir: str | Path | None = None,
+        flow_scale: float = 1.0,
+        lane_change_model: str | None = None,
+        depart_speed: str | None = None,
+        lateral_resolution: float | None = None,
+        time_to_teleport: float = 300.0,
+        check_junction_collisions: bool = False,
+        extra_args: tuple[str, ...] = (),
+    ) -> None:
+        if backend not in ("libsumo", "traci"):
+            raise ValueError(f"backend must be 'libsumo' or 'traci', got {backend!r}")
+        if use_gui:
+            backend = "traci"
+        self.scenario = scenario
+        self.step_length = float(step_length)
+        self.backend = backend
+        self.events: list[SimEvent] = []
+        self.files = sumo_net.build_network(scenario, cache_dir, flow_scale=flow_scale,
+                                            lane_change_model=lane_change_model, depart_speed=depart_speed)
+        self._closed = True
+        self._api = None
+        self._label = None
+        self._meta: dict[str, tuple[int, float, float]] = {}  # vid -> (route index, length, width)
+        self._route_index = {code: r.index for code, r in scenario.routes.items()}
+        self._ego: _EgoState | None = None
+        self._vehicles_cache: Vehicles | None = None
+        self._colliding: set[str] = set()
+        self._teleports: tuple[str, ...] = ()
+        self.time = 0.0
+
+        global _LIBSUMO_OWNER
+        cmd = self._command(use_gui, seed, lateral_resolution, time_to_teleport, check_junction_collisions,
+                            extra_args)
+        if backend == "libsumo":
+            import libsumo
+
+            if _LIBSUMO_OWNER is not None and _LIBSUMO_OWNER._owner_pid == os.getpid():
+                raise SumoSimError(
+                    "a libsumo SumoSim is already open in this process (libsumo is a singleton): close it "
+                    "first, run each simulation in its own process (multiprocessing 'spawn'), or use "
+                    "backend='traci'"
+                )
+            try:
+                if libsumo.simulation.isLoaded():
+                    raise SumoSimError("libsumo already has a simulation loaded in this process (opened outside "
+                                       "SumoSim or inherited through fork); use a 'spawn' worker process")
+            except AttributeError:  # pragma: no cover - very old libsumo
+                pass
+            try:
+                libsumo.start(cmd)
+            except Exception as exc:
+                raise SumoSimError(f"libsumo could not start SUMO: {exc}") from exc
+            self._api = libsumo
+            self._exc = (libsumo.TraCIException,)
+            self._owner_pid = os.getpid()
+            _LIBSUMO_OWNER = self
+        else:
+            import traci
+
+            self._label = f"idc-{os.getpid()}-{id(self)}"
+            try:
+                traci.start(cmd, label=self._label)
+            except Exception as exc:
+                raise SumoSimError(f"traci could not start SUMO: {exc}") from exc
+            self._api = traci.getConnection(self._label)
+            self._exc = (traci.exceptions.TraCIException,)
+            self._owner_pid = os.getpid()
+        self._closed = False
+        self._vars = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED)
+        self._tls_init()
+
+    # ---------------------------------------------------------------------------------- start/stop
+
+    def _command(self, use_gui, seed, lateral_resolution, time_to_teleport, check_junction_collisions,
+                 extra_args) -> list[str]:
+        import sumolib
+
+        binary = sumolib.checkBinary("sumo-gui" if use_gui else "sumo")
+        cmd = [
+            binary,
+            "-n", str(self.files.net),
+            "-r", str(self.files.routes),
+            "-a", str(sumo_net.tls_file(self.files, self.scenario, self.step_length)),
+            "--step-length", f"{self.step_length}",
+            "--seed", str(int(seed)),
+            "--collision.action", "warn",
+            "--collision.check-junctions", "true" if check_junction_collisions else "false",
+            "--collision.mingap-factor", "0",
+            "--time-to-teleport", f"{time_to_teleport}",
+            "--no-step-log", "true",
+            "--no-warnings", "true",
+            "--duration-log.disable", "true",
+            "--xml-validation", "never",
+        ]
+        if lateral_resolution is not None:
+            cmd += ["--lateral-resolution", f"{lateral_resolution}"]
+        if use_gui:
+            cmd += ["--start", "--quit-on-end", "--delay", "100"]
+        return cmd + list(extra_args)
+
+    def close(self) -> None:
+        """Stop SUMO; idempotent."""
+        global _LIBSUMO_OWNER
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._api.close()
+        except Exception:  # noqa: BLE001 - closing a dead connection is fine
+            pass
+        if self.backend == "libsumo" and _LIBSUMO_OWNER is self:
+            _LIBSUMO_OWNER = None
+
+    def __enter__(self) -> "SumoSim":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _event(self, kind: str, vid: str | None, message: str = "") -> None:
+        self.events.append(SimEvent(kind, vid, self.time, message))
+
+    # ---------------------------------------------------------------------------------------- step
+
+    def step(self) -> float:
+        """Advance one step; returns the simulation time [s]. Never raises for vehicle-level problems."""
+        if self._closed:
+            raise SumoSimError("simulation is closed")
+        api = self._api
+        try:
+            api.simulationStep()
+        except self._exc as exc:
+            self._event("step_error", None, str(exc))
+        self.time = api.simulation.getTime()
+        self._vehicles_cache = None
+        sim = api.simulation
+        for vid in sim.getDepartedIDList():
+            try:
+                if vid == EGO_ID:
+                    api.vehicle.subscribe(vid, self._vars + (tc.VAR_LANE_ID,))
+                    if self._ego is not None:
+                        self._ego.present = self._ego.inserted = True
+                    continue
+                api.vehicle.subscribe(vid, self._vars)
+                route = self._route_index.get(api.vehicle.getRouteID(vid), -1)
+                self._meta[vid] = (route, api.vehicle.getLength(vid), api.vehicle.getWidth(vid))
+            except self._exc as exc:
+                self._event("subscribe_failed", vid, str(exc))
+        for vid in sim.getArrivedIDList():
+            self._meta.pop(vid, None)
+        self._teleports = tuple(sim.getStartingTeleportIDList())
+        for vid in self._teleports:
+            self._event("teleport", vid, "SUMO started a teleport")
+        ego = self._ego
+        if ego is not None and ego.inserted:
+            res = api.vehicle.getSubscriptionResults(EGO_ID)
+            if not res:  # arrived, removed, or teleporting
+                ego.present = ego.inserted = False
+                self._event("ego_removed", EGO_ID, "SUMO removed the ego; re-added on the next move_ego")
+            lane = res.get(tc.VAR_LANE_ID) if res else None
+            # on no lane outside the junction box (inside it, a pose between internal lanes is normal)
+            off = lane == "" and ego.pose is not None and not bool(
+                self.scenario.in_junction(np.array(ego.pose[:2])))
+            if off and not ego.off_road:
+                self._event("ego_off_road", EGO_ID, f"the ego at {ego.pose} is on no SUMO lane")
+            ego.off_road = off
+        colliding = sim.getCollidingVehiclesIDList()
+        self._colliding = set(colliding)
+        for vid in colliding:
+            self._event("collision", vid, "SUMO reported a collision")
+        return self.time
+
+    def warm_up(self, seconds: float) -> float:
+        """Run ``seconds`` of simulation time (e.g. to fill the roads before adding the ego)."""
+        end = self.time + seconds - 1e-9
+        while self.time < end:
+            self.step()
+        return self.time
+
+    # ----------------------------------------------------------------------------------------- ego
+
+    def add_ego(self, x: float, y: float, heading: float, speed: float, route_code: str, *,
+                length: float | None = None, width: float | None = None) -> bool:
+        """Insert the ego (centre x, y [m], heading [rad], speed [m/s]) on ``route_code``; placed on the next step.
+
+        Returns False (and records an event) if SUMO refused it.
+        """
+        if route_code not in self.scenario.routes:
+            raise KeyError(f"unknown route {route_code!r}; expected one of {sorted(self.scenario.routes)}")
+        v = self.scenario.spec.traffic.vehicle
+        self._ego = _EgoState(route_code, float(length or v.length_m), float(width or v.width_m))
+        return self._add_ego(x, y, heading, speed)
+
+    def _add_ego(self, x, y, heading, speed) -> bool:
+        api, ego = self._api, self._ego
+        try:
+            if EGO_ID in api.vehicle.getIDList():
+                api.vehicle.remove(EGO_ID)
+        except self._exc:
+            pass
+        try:
+            api.vehicle.add(EGO_ID, ego.route_code, typeID=sumo_net.EGO_TYPE, depart="now",
+                            departLane="best", departPos="base",
+                            departSpeed=f"{max(0.0, float(speed)):.4f}")
+            api.vehicle.setSpeedMode(EGO_ID, 0)
+            api.vehicle.setLaneChangeMode(EGO_ID, 0)
+            api.vehicle.setLength(EGO_ID, ego.length)
+            api.vehicle.setWidth(EGO_ID, ego.width)
+        except self._exc as exc:
+            self._event("ego_add_failed", EGO_ID, str(exc))
+            return False
+        ego.present, ego.inserted, ego.off_road = True, False, False
+        return self._place(x, y, heading, speed)
+
+    def move_ego(self, x: float, y: float, heading: float, speed: float) -> bool:
+        """Move the ego (centre, heading [rad], speed [m/s]) for the next step; re-adds it if SUMO removed it.
+
+        Returns False (and records an event) if SUMO could not place it.
+        """
+        if self._ego is None:
+            raise SumoSimError("no ego: call add_ego first")
+        if not self._ego.present:
+            return self._add_ego(x, y, heading, speed)
+        return self._place(x, y, heading, speed)
+
+    def _place(self, x, y, heading, speed) -> bool:
+        api, ego = self._api, self._ego
+        xf, yf, angle = map_to_sumo(float(x), float(y), float(heading), ego.length)
+        try:
+            api.vehicle.moveToXY(EGO_ID, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=2)
+            v = max(0.0, float(speed))
+            api.vehicle.setSpeed(EGO_ID, v)
+            if ego.inserted:
+                api.vehicle.setPreviousSpeed(EGO_ID, v)  # the speed others see now (moveToXY jumps keep the old)
+        except self._exc as exc:
+            self._event("ego_place_failed", EGO_ID, f"moveToXY({x:.2f}, {y:.2f}): {exc}")
+            # a vehicle that failed its insertion placement stays pending: remove it, re-add next time
+            try:
+                if EGO_ID not in api.vehicle.getIDList():
+                    api.vehicle.remove(EGO_ID)
+                    ego.present = ego.inserted = False
+            except self._exc:
+                ego.present = ego.inserted = False
+            return False
+        ego.pose = (float(x), float(y), float(heading), float(speed))
+        return True
+
+    def remove_ego(self) -> None:
+        if self._ego is None:
+            return
+        try:
+            api = self._api
+            api.vehicle.remove(EGO_ID)
+        except self._exc:
+            pass
+        self._ego = None
+
+    def ego_pose(self) -> tuple[float, float, float, float] | None:
+        """The ego as SUMO has it now: centre x, y [m], heading [rad], speed [m/s]; None if not in the network."""
+        if self._ego is None:
+            return None
+        r = self._api.vehicle.getSubscriptionResults(EGO_ID)
+        if not r:
+            return None
+        (xf, yf), ang, spd = r[tc.VAR_POSITION], r[tc.VAR_ANGLE], r[tc.VAR_SPEED]
+        x, y, h = sumo_to_map(xf, yf, ang, self._ego.length)
+        return float(x), float(y), float(h), float(spd)
+
+    # ------------------------------------------------------------------------------------ vehicles
+
+    def vehicles(self) -> Vehicles:
+        """All vehicles except the ego, as of the last step (cached per step)."""
+        if self._vehicles_cache is not None:
+            return self._vehicles_cache
+        res = self._api.vehicle.getAllSubscriptionResults()
+        ids = [k for k in res if k != EGO_ID and k in self._meta]
+        if not ids:
+            self._vehicles_cache = Vehicles.empty()
+            return self._vehicles_cache
+        P, A, S = tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED
+        meta = self._meta
+        rows = np.array([(*res[k][P], res[k][A], res[k][S], *meta[k]) for k in ids], dtype=float)
+        length = rows[:, 5]
+        x, y, h = sumo_to_map(rows[:, 0], rows[:, 1], rows[:, 2], length)
+        self._vehicles_cache = Vehicles(ids, x, y, h, rows[:, 3], length, rows[:, 6].copy(),
+                                        rows[:, 4].astype(int))
+        return self._vehicles_cache
+
+    def ego_collisions(self, ego_x: float, ego_y: float, ego_heading: float, ego_length: float,
+                       ego_width: float, vehicles: Vehicles | None = None) -> EgoCollisions:
+        """Vehicles whose footprint overlaps the ego's rectangle, plus what SUMO reported in the last step."""
+        veh = self.vehicles() if vehicles is None else vehicles
+        if len(veh):
+            mask = rectangles_overlap(ego_x, ego_y, ego_heading, ego_length, ego_width,
+                                      veh.x, veh.y, veh.heading, veh.length, veh.width)
+            idx = np.flatnonzero(mask)
+        else:
+            idx = np.zeros(0, dtype=int)
+        return EgoCollisions(idx, EGO_ID in self._colliding, self._teleports)
+
+    # ------------------------------------------------------------------------------- traffic light
+
+    def _tls_init(self) -> None:
+        api = self._api
+        links = api.trafficlight.getControlledLinks(sumo_net.JUNCTION_ID)
+        self._group_links: dict[str, list[int]] = {g.id: [] for g in self.scenario.spec.signals.groups}
+        for idx, conns in enumerate(links):
+            if not conns:
+                continue
+            in_lane, out_lane, _via = conns[0]
+            lk = {"index": idx, "from": in_lane.rpartition("_")[0], "to": out_lane.rpartition("_")[0]}
+            _frm, _mov, group = sumo_net.link_movement(self.scenario, lk)
+            self._group_links[group].append(idx)
+        prog = api.trafficlight.getProgram(sumo_net.JUNCTION_ID)
+        logic = next(lg for lg in api.trafficlight.getAllProgramLogics(sumo_net.JUNCTION_ID)
+                     if lg.programID == prog)
+        self._phases = [(float(p.duration), p.state) for p in logic.phases]
+
+    def _group_code(self, state: str, group: str) -> int:
+        idx = self._group_links[group]
+        if not idx:
+            return -1
+        return SIGNAL_CHAR_CODE.get(state[idx[0]], 0)
+
+    def traffic_lights(self) -> dict[str, tuple[int, float]]:
+        """Signal group id -> (0 red / 1 yellow / 2 green, seconds to the group's next change; inf if never).
+
+        Read from SUMO's traffic light (state string, phase and next switch) through the link -> group table.
+        """
+        api = self._api
+        tl = sumo_net.JUNCTION_ID
+        state = api.trafficlight.getRedYellowGreenState(tl)
+        phase = api.trafficlight.getPhase(tl)
+        now = api.simulation.getTime()
+        # the program leads the plan by one step (sumo_net.tls_file): the state read now changes one step
+        # after SUMO's next switch
+        remaining = max(0.0, api.trafficlight.getNextSwitch(tl) - now) + self.step_length
+        n = len(self._phases)
+        out = {}
+        for g in self._group_links:
+            code = self._group_code(state, g)
+            t = remaining
+            for k in range(1, n + 1):
+                if self._group_code(self._phases[(phase + k) % n][1], g) != code:
+                    break
+                t += self._phases[(phase + k) % n][0]
+            else:
+                t = math.inf
+            out[g] = (code, t)
+        return out
+
+    # ----------------------------------------------------------------------------------------- misc
+
+    def light_codes_expected(self, time_s: float) -> dict[str, int]:
+        """The scenario's plan at ``time_s`` as light codes (for checks against :meth:`traffic_lights`)."""
+        return {g: LIGHT_CODE[s] for g, s in self.scenario.signal_state(time_s).items()}
+
+
+def benchmark(sim: SumoSim, steps: int = 200) -> dict[str, float]:
+    """Mean wall time per ``step()`` and per ``vehicles()`` [ms] over ``steps`` steps."""
+    t_step = t_read = 0.0
+    n_veh = 0
+    for _ in range(steps):
+        t0 = _time.perf_counter()
+        sim.step()
+        t1 = _time.perf_counter()
+        n_veh += len(sim.vehicles())
+        t_read += _time.perf_counter() - t1
+        t_step += t1 - t0
+    return {"step_ms": 1e3 * t_step / steps, "read_ms": 1e3 * t_read / steps, "vehicles": n_veh / steps}

@@ -1,0 +1,103 @@
+"""Safety constraints and their penalty (seed paper eq. 1 and 11): vehicles, road edges, red light.
+
+Every vehicle is two circles on its heading axis. The vehicle constraint keeps every ego circle at least
+``veh_safe_distance_m`` (centre to centre) from every circle of every slot; the red light acts through the
+virtual stopped vehicles in the slots. The road constraint keeps both ego circles at least
+``road_margin_m`` inside the edges of the entry carriageway (upstream of the stop line) and of the exit
+carriageway (past the exit line). The penalty is the sum of squared violations.
+
+Defaults and why: circles at +-1.4 m on a 4.8 x 2.0 m car cover its body with radius ~1.7 m. The
+authors trained with a 3.5 m centre distance and checked 2.5 m as the real limit; 3.5 m keeps a margin
+for prediction error and is the default for training (``veh_safe_distance_m``), 2.5 m for
+``collision_distance_m``. The road margin of 1.0 m keeps the circle centres a half car width inside.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from idc_planning.path import _xp
+from idc_planning.scenario import Scenario
+from idc_planning.settings import setting
+
+
+@dataclass(frozen=True)
+class ConstraintSettings:
+    circle_offset_m: float = setting(1.4, ge=0.0, doc="circle centres at +- this along the heading [m]")
+    veh_safe_distance_m: float = setting(3.5, gt=0.0, doc="required circle centre distance [m]")
+    collision_distance_m: float = setting(2.5, gt=0.0, doc="centre distance counted as a collision [m]")
+    road_margin_m: float = setting(1.0, ge=0.0, doc="circle centre distance kept from road edges [m]")
+    eps: float = setting(1e-4, gt=0.0, doc="sqrt(d^2 + eps) keeps gradients finite at d = 0 [m^2]")
+
+
+@dataclass(frozen=True)
+class RoadBounds:
+    """Entry and exit carriageway of a task: outward arm directions, stop distances, widths."""
+
+    entry_dir: tuple[float, float]
+    entry_stop: float
+    entry_width: float
+    exit_dir: tuple[float, float]
+    exit_stop: float
+    exit_width: float
+
+    @classmethod
+    def for_task(cls, scenario: Scenario, task: str) -> "RoadBounds":
+        route = scenario.task_route(task)
+        a, b = scenario.arms[route.from_arm], scenario.arms[route.to_arm]
+        da = (math.cos(math.radians(a.direction_deg)), math.sin(math.radians(a.direction_deg)))
+        db = (math.cos(math.radians(b.direction_deg)), math.sin(math.radians(b.direction_deg)))
+        return cls(da, a.stop_line_m, sum(ln.width_m for ln in a.lanes_in),
+                   db, b.stop_line_m, sum(ln.width_m for ln in b.lanes_out))
+
+
+def circles(xy: Any, phi: Any, offset: float):
+    """Front and rear circle centres (..., 2, 2) of vehicles at ``xy`` (..., 2) with heading ``phi``."""
+    xp = _xp(xy)
+    d = xp.stack([xp.cos(phi), xp.sin(phi)], -1) * offset
+    return xp.stack([xy + d, xy - d], -2)
+
+
+def vehicle_distances(ego: Any, others: Any, s: ConstraintSettings) -> Any:
+    """Centre distances (..., M, 4) between the 2 ego circles and the 2 circles of each of M slots."""
+    xp = _xp(ego)
+    ce = circles(ego[..., :2], ego[..., 4], s.circle_offset_m)  # (..., 2, 2)
+    co = circles(others[..., :2], others[..., 3], s.circle_offset_m)  # (..., M, 2, 2)
+    diff = ce[..., None, :, None, :] - co[..., :, None, :, :]  # (..., M, 2, 2, 2)
+    d2 = (diff**2).sum(-1)
+    return xp.sqrt(d2 + s.eps).reshape(*d2.shape[:-2], 4)
+
+
+def road_violation(ego: Any, road: RoadBounds, s: ConstraintSettings) -> Any:
+    """Per ego circle (..., 2): how far [m] it is inside the margin to an edge (0 = no violation)."""
+    xp = _xp(ego)
+    c = circles(ego[..., :2], ego[..., 4], s.circle_offset_m)  # (..., 2, 2)
+    out = []
+    for d, stop, width, sign in ((road.entry_dir, road.entry_stop, road.entry_width, 1.0),
+                                 (road.exit_dir, road.exit_stop, road.exit_width, -1.0)):
+        along = c[..., 0] * d[0] + c[..., 1] * d[1]
+        # lateral coordinate from the median: inbound lanes to the right of the inbound direction (-d).
+        lateral = sign * (c[..., 0] * (-d[1]) + c[..., 1] * d[0])
+        low = xp.clip(s.road_margin_m - lateral, 0.0, None)
+        high = xp.clip(lateral - (width - s.road_margin_m), 0.0, None)
+        on_arm = along > stop
+        out.append(xp.where(on_arm, low + high, low * 0.0))
+    return out[0] + out[1]
+
+
+def penalty(ego: Any, others: Any, road: RoadBounds, s: ConstraintSettings):
+    """Squared-violation penalties (vehicle, road), each (...,); numpy or torch."""
+    xp = _xp(ego)
+    dist = vehicle_distances(ego, others, s)
+    veh = (xp.clip(s.veh_safe_distance_m - dist, 0.0, None) ** 2).sum((-1, -2))
+    rv = road_violation(ego, road, s)
+    return veh, (rv**2).sum(-1)
+
+
+def collided(ego: np.ndarray, others: np.ndarray, s: ConstraintSettings) -> Any:
+    """Whether any circle pair is closer than ``collision_distance_m`` (...,)."""
+    return (vehicle_distances(ego, others, s) < s.collision_distance_m).any(-1).any(-1)

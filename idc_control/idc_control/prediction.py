@@ -1,0 +1,24 @@
+"""Prediction model F_pred of the surrounding vehicles (seed paper eq. 4, Table II).
+
+Constant speed and constant turn rate; the turn rate is ``v * curvature`` inside the junction box and
+zero outside, with the curvature of each slot's route from the scenario geometry
+(:meth:`Scenario.turn_radius_m`: on the paper's crossroad v/26.875 for left and -v/15.625 for right
+turners). Numpy or torch.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from idc_planning.path import _xp
+from idc_planning.scenario import Scenario
+
+
+def predict_step(others: Any, curvature: Any, scenario: Scenario, dt: float = 0.1) -> Any:
+    """Advance vehicle slots ``others`` (..., M, 4) = [x, y, v, phi] by ``dt`` [s]."""
+    xp = _xp(others)
+    x, y, v, phi = (others[..., i] for i in range(4))
+    jx, jy = scenario.spec.junction.x_range_m, scenario.spec.junction.y_range_m
+    inside = (x >= jx[0]) & (x <= jx[1]) & (y >= jy[0]) & (y <= jy[1])
+    omega = xp.where(inside, v * curvature, v * 0.0)
+    return xp.stack([x + dt * v * xp.cos(phi), y + dt * v * xp.sin(phi), v, phi + dt * omega], -1)

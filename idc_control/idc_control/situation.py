@@ -1,0 +1,289 @@
+"""The situation of the ego at one instant, and the observation the networks see (seed paper Sec. V.B.2).
+
+A *situation* is what training rolls forward through the models and what the tracker builds from its
+inputs: the ego state, a fixed number of surrounding-vehicle slots (the task's interested groups, then
+the red-light virtual vehicles), each slot's turn curvature inside the junction, and the reference path.
+
+* :func:`build_situation` (numpy) turns raw inputs -- all vehicles around, the light states -- into slots:
+  per interested group, the vehicles of that route inside its relevant area, nearest to the ego first,
+  padded with stationary placeholders outside the relevant area; plus virtual stopped vehicles on the
+  stop line while the ego's light is red (or yellow and the ego can still stop).
+* :func:`encode` (numpy or torch, batched) turns a situation into the scaled observation
+  ``s = [ego, others, ref, preview]``, laid out as :class:`ObservationLayout` names it.
+
+The tracker and training both call these two functions; nothing else builds an observation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from idc_planning.path import PathArrays, _xp, nearest_in_window, project
+from idc_planning.scenario import Scenario, wrap_angle
+from idc_planning.settings import setting
+
+from .vehicle import VehicleParams
+
+OTHER_FIELDS = ("x", "y", "v", "phi")
+
+
+@dataclass(frozen=True)
+class EncoderSettings:
+    """How surrounding vehicles are chosen and how the observation is scaled."""
+
+    relevant_before_m: float = setting(40.0, gt=0.0, doc="vehicles further upstream of their stop line are ignored [m]")
+    relevant_after_m: float = setting(20.0, gt=0.0, doc="vehicles further past their exit line are ignored [m]")
+    placeholder_gap_m: float = setting(30.0, gt=0.0, doc="placeholders sit this far beyond the relevant area [m]")
+    red_light_vehicles: int = setting(2, ge=0, le=4, doc="virtual stopped vehicles on the stop line while red")
+    yellow_decel_mps2: float = setting(3.0, gt=0.0, doc="yellow counts as red if the ego can stop at this decel [m/s^2]")
+    preview_m: tuple[float, ...] = setting((5.0, 10.0, 20.0), doc="path heading preview distances ahead [m]")
+    # Scales (the authors' code): ego [v_lon, v_lat, omega, x, y, phi]; phi scales in 1/rad here.
+    ego_scale: tuple[float, float, float, float, float, float] = setting(
+        (0.2, 1.0, 2.0, 1 / 30, 1 / 30, 180 / math.pi / 180), doc="ego scale [v_lon, v_lat, omega, x, y, phi]")
+    other_scale: tuple[float, float, float, float] = setting(
+        (1 / 30, 1 / 30, 0.2, 180 / math.pi / 180), doc="vehicle slot scale [x, y, v, phi]")
+    ref_scale: tuple[float, float, float] = setting(
+        (1.0, 180 / math.pi / 15, 0.2), doc="ref scale [delta_p, delta_phi, delta_v]")
+    preview_scale: float = setting(1.0, gt=0.0, doc="scale of preview heading differences [1/rad]")
+
+
+@dataclass(frozen=True)
+class SlotInfo:
+    """What each vehicle slot stands for."""
+
+    route: tuple[str, ...]  # route code per slot ('red' for a virtual vehicle)
+    curvature: np.ndarray  # (M,) turn curvature inside the junction [1/m], signed (left positive)
+    placeholder_xy: np.ndarray  # (M, 2) where an empty slot sits [m]
+    placeholder_phi: np.ndarray  # (M,) its heading [rad]
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Names and scales of every observation entry."""
+
+    names: tuple[str, ...]
+    scale: np.ndarray
+    n_slots: int
+
+    @property
+    def dim(self) -> int:
+        return len(self.names)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+class TaskContext:
+    """Everything :func:`build_situation` and :func:`encode` need to know about a scenario task."""
+
+    def __init__(self, scenario: Scenario, task: str, settings: EncoderSettings = EncoderSettings(),
+                 vehicle: VehicleParams = VehicleParams()) -> None:
+        self.scenario = scenario
+        self.task = task
+        self.settings = settings
+        self.vehicle = vehicle
+        spec = scenario.task(task)
+        self.spec = spec
+        self.route = scenario.task_route(task)
+        self.entry_lane = scenario.lanes[spec.entry_lane]
+        self.entry_arm = scenario.arms[self.entry_lane.arm]
+        self.signal_group = scenario.signal_group_of(self.entry_arm.id, self.route.movement)
+        routes, curv, ph_xy, ph_phi = [], [], [], []
+        for grp in spec.interested:
+            r = scenario.routes[grp.route]
+            radius = scenario.turn_radius_m(grp.route)
+            k = 0.0 if math.isinf(radius) else (1.0 if r.movement == "left" else -1.0) / radius
+            lane = scenario.lanes[r.entry_lanes[0]]
+            back = settings.relevant_before_m + settings.placeholder_gap_m
+            for _ in range(grp.count):
+                routes.append(grp.route)
+                curv.append(k)
+                ph_xy.append(lane.end - lane.direction * back)
+                ph_phi.append(lane.heading)
+        # Red-light slots: on the ego's entry lane and its neighbour; inactive = far up the entry arm.
+        arm_lanes = [scenario.lanes[f"{self.entry_arm.id}_in_{i}"] for i in range(len(self.entry_arm.lanes_in))]
+        i0 = self.entry_lane.index
+        order = [i0] + [j for j in (i0 + 1, i0 - 1) if 0 <= j < len(arm_lanes)]
+        self.red_lanes = [arm_lanes[order[j % len(order)]] for j in range(settings.red_light_vehicles)]
+        for lane in self.red_lanes:
+            routes.append("red")
+            curv.append(0.0)
+            ph_xy.append(lane.start)
+            ph_phi.append(lane.heading)
+        self.slots = SlotInfo(tuple(routes), np.array(curv), np.array(ph_xy).reshape(-1, 2), np.array(ph_phi))
+        self.n_interested = len(routes) - settings.red_light_vehicles
+        self.layout = self._layout()
+
+    def _layout(self) -> ObservationLayout:
+        s = self.settings
+        names = [f"ego.{n}" for n in ("v_lon", "v_lat", "omega", "x", "y", "phi")]
+        scale = list(s.ego_scale)
+        counters: dict[str, int] = {}
+        for r in self.slots.route:
+            j = counters.get(r, 0)
+            counters[r] = j + 1
+            names += [f"{r}{j}.{f}" for f in OTHER_FIELDS]
+            scale += list(s.other_scale)
+        names += ["ref.delta_p", "ref.delta_phi", "ref.delta_v"]
+        scale += list(s.ref_scale)
+        names += [f"preview.{d:g}m" for d in s.preview_m]
+        scale += [s.preview_scale] * len(s.preview_m)
+        return ObservationLayout(tuple(names), np.asarray(scale), len(self.slots.route))
+
+    def describe(self) -> dict:
+        """Plain description stored in checkpoints (the train/serve contract)."""
+        return {"names": list(self.layout.names), "scale": self.layout.scale.tolist(),
+                "slots": list(self.slots.route), "scenario": self.scenario.name,
+                "geometry_hash": self.scenario.geometry_hash, "task": self.task}
+
+
+@dataclass(frozen=True)
+class VehicleArrays:
+    """Surrounding vehicles, struct of arrays (N,): centre position [m], heading [rad], speed [m/s]."""
+
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    route: np.ndarray  # int route index (scenario.routes[code].index); -1 unknown
+    length: np.ndarray | None = None
+    width: np.ndarray | None = None
+
+    @classmethod
+    def empty(cls) -> "VehicleArrays":
+        z = np.zeros(0)
+        return cls(z, z, z, z, np.zeros(0, dtype=int))
+
+
+@dataclass
+class Situation:
+    """Batched (or single) situation. Leading dims ``...`` are the batch."""
+
+    ego: Any  # (..., 6)
+    others: Any  # (..., M, 4) [x, y, v, phi]
+    curvature: Any  # (..., M) turn curvature inside the junction [1/m]
+    path_index: Any  # (...,) int candidate index
+    segment: Any  # (...,) int nearest segment on that path
+
+
+def _red_active(ctx: TaskContext, ego: np.ndarray, light: str) -> bool:
+    d_out = ctx.entry_lane.direction * -1.0
+    ahead_of_stop = float(np.dot(ego[:2], d_out)) - ctx.entry_arm.stop_line_m  # > 0: upstream of stop line
+    front_gap = ahead_of_stop - 0.5 * ctx.vehicle.length
+    if front_gap < -0.5:
+        return False  # already entered
+    if light == "red":
+        return True
+    if light == "yellow":
+        v = max(float(ego[2]), 0.0)
+        return front_gap >= v * v / (2.0 * ctx.settings.yellow_decel_mps2)
+    return False
+
+
+def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
+                    lights: Mapping[str, str], paths: PathArrays, path_index: int = 0,
+                    segment: int | None = None) -> Situation:
+    """Fill the slots from raw inputs (numpy, one instant). ``lights``: signal group -> red/yellow/green.
+
+    A missing light state for the ego's group counts as red (the safe reading).
+    """
+    sc, s = ctx.scenario, ctx.settings
+    ego = np.asarray(ego, dtype=float)
+    others = np.zeros((ctx.layout.n_slots, 4))
+    others[:, :2] = ctx.slots.placeholder_xy
+    others[:, 3] = ctx.slots.placeholder_phi
+    pos = np.stack([vehicles.x, vehicles.y], axis=-1) if len(vehicles.x) else np.zeros((0, 2))
+    dist_ego = np.hypot(pos[:, 0] - ego[0], pos[:, 1] - ego[1]) if len(pos) else np.zeros(0)
+    slot = 0
+    for grp in ctx.spec.interested:
+        r = sc.routes[grp.route]
+        a_in, a_out = sc.arms[r.from_arm], sc.arms[r.to_arm]
+        d_in = np.array([math.cos(math.radians(a_in.direction_deg)), math.sin(math.radians(a_in.direction_deg))])
+        d_out = np.array([math.cos(math.radians(a_out.direction_deg)), math.sin(math.radians(a_out.direction_deg))])
+        if len(pos):
+            before = pos @ d_in - a_in.stop_line_m
+            after = pos @ d_out - a_out.stop_line_m
+            ok = (vehicles.route == r.index) & (before <= s.relevant_before_m) & (after <= s.relevant_after_m)
+            idx = np.flatnonzero(ok)
+            idx = idx[np.argsort(dist_ego[idx], kind="stable")][: grp.count]
+        else:
+            idx = np.zeros(0, dtype=int)
+        n = len(idx)
+        others[slot:slot + n, 0] = vehicles.x[idx]
+        others[slot:slot + n, 1] = vehicles.y[idx]
+        others[slot:slot + n, 2] = vehicles.speed[idx]
+        others[slot:slot + n, 3] = vehicles.heading[idx]
+        slot += grp.count
+    if ctx.red_lanes and _red_active(ctx, ego, lights.get(ctx.signal_group, "red")):
+        for j, lane in enumerate(ctx.red_lanes):
+            c = lane.end + lane.direction * (0.5 * ctx.vehicle.length)
+            others[slot + j] = (c[0], c[1], 0.0, lane.heading)
+    seg = np.asarray([segment]) if segment is not None else None
+    pi = np.asarray([path_index])
+    if seg is None:
+        seg = nearest_in_window(ego[None, :2], np.zeros(1, dtype=int), paths, window=int(paths.seg_len.shape[-1]),
+                                path_index=pi)
+    return Situation(ego, others, ctx.slots.curvature.copy(), pi[0], np.asarray(seg).reshape(())[()])
+
+
+def _gather_heading_ahead(arrays: PathArrays, path_index: Any, segment: Any, distance: float) -> Any:
+    xp = _xp(arrays.s)
+    ds = arrays.s[path_index, 1] - arrays.s[path_index, 0]
+    n = arrays.s.shape[-1]
+    if xp is np:
+        ahead = np.clip(segment + np.round(distance / ds).astype(int), 0, n - 1)
+    else:
+        ahead = xp.clamp(segment + xp.round(distance / ds).long(), 0, n - 1)
+    return arrays.heading[path_index, ahead]
+
+
+def ref_errors(ego: Any, arrays: PathArrays, path_index: Any, segment: Any):
+    """Path query at the ego position: (delta_p, delta_phi, delta_v, query). Batched, numpy or torch."""
+    q = project(ego[..., :2], segment, arrays, path_index)
+    delta_p = q.lateral_error
+    delta_phi = wrap_angle(ego[..., 4] - q.heading)
+    delta_v = ego[..., 2] - q.speed
+    return delta_p, delta_phi, delta_v, q
+
+
+def encode(ctx: TaskContext, sit: Situation, arrays: PathArrays, ref: tuple | None = None) -> Any:
+    """Scaled observation (..., D) of a (batched) situation; numpy or torch, differentiable in torch.
+
+    ``ref`` may pass the :func:`ref_errors` of ``sit`` when the caller has them already.
+    """
+    xp = _xp(sit.ego)
+    ego = sit.ego
+    dp, dphi, dv, _ = ref if ref is not None else ref_errors(ego, arrays, sit.path_index, sit.segment)
+    ego_feat = xp.stack([ego[..., 2], ego[..., 3], ego[..., 5], ego[..., 0], ego[..., 1], ego[..., 4]], -1)
+    batch_shape = ego.shape[:-1]
+    others = sit.others.reshape(*batch_shape, -1)
+    preview = [wrap_angle(_gather_heading_ahead(arrays, sit.path_index, sit.segment, d) - ego[..., 4])
+               for d in ctx.settings.preview_m]
+    parts = [ego_feat, others, xp.stack([dp, dphi, dv] + preview, -1)]
+    obs = xp.concatenate(parts, -1) if xp is np else xp.cat(parts, -1)
+    return obs * (ctx.layout.scale if xp is np else _as_tensor(ctx.layout.scale, obs))
+
+
+_TENSORS: dict = {}
+
+
+def _as_tensor(a: np.ndarray, like: Any) -> Any:
+    """``a`` as a tensor of ``like``'s dtype and device, converted once and cached."""
+    key = (id(a), like.dtype, like.device)
+    t = _TENSORS.get(key)
+    if t is None:
+        import torch
+
+        t = _TENSORS[key] = torch.as_tensor(a, dtype=like.dtype, device=like.device)
+    return t
+
+
+def stack_situations(sits: Sequence[Situation]) -> Situation:
+    """Batch of single situations (numpy)."""
+    return Situation(np.stack([s.ego for s in sits]), np.stack([s.others for s in sits]),
+                     np.stack([s.curvature for s in sits]), np.array([s.path_index for s in sits]),
+                     np.array([s.segment for s in sits]))

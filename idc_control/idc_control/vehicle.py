@@ -1,0 +1,107 @@
+"""Ego vehicle model F_ego (seed paper eq. 3, Table I) and the action scaling of the networks.
+
+State ``x = [p_x, p_y, v_lon, v_lat, phi, omega]`` (map frame, CG; m, m, m/s, m/s, rad, rad/s), control
+``u = [delta, a]`` (front-wheel angle [rad], acceleration [m/s^2]). The dynamic bicycle model with linear
+tyres is discretized in the semi-implicit form of Ge et al., which stays stable down to standstill: the
+lateral velocity and yaw rate are solved implicitly, so ``v_lon = 0`` needs no special case.
+
+:func:`ego_step` is written once with operations numpy arrays and torch tensors share, so the tracker
+and the simulated car (numpy, one state) and training (torch, batches, differentiable) evaluate the same
+expression.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from idc_planning.settings import setting
+
+STATE_NAMES = ("p_x", "p_y", "v_lon", "v_lat", "phi", "omega")
+CONTROL_NAMES = ("delta", "a")
+
+
+def _xp(a: Any):
+    if type(a).__module__.startswith("torch"):
+        import torch
+
+        return torch
+    return np
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Ego parameters (paper Table I) and actuator limits."""
+
+    k_f: float = setting(-155495.0, lt=0.0, doc="front axle cornering stiffness [N/rad]")
+    k_r: float = setting(-155495.0, lt=0.0, doc="rear axle cornering stiffness [N/rad]")
+    l_f: float = setting(1.19, gt=0.0, doc="CG to front axle [m]")
+    l_r: float = setting(1.46, gt=0.0, doc="CG to rear axle [m]")
+    mass: float = setting(1520.0, gt=0.0, doc="mass [kg]")
+    i_z: float = setting(2640.0, gt=0.0, doc="yaw moment of inertia [kg m^2]")
+    length: float = setting(4.8, gt=0.0, doc="body length [m]")
+    width: float = setting(2.0, gt=0.0, doc="body width [m]")
+    delta_max: float = setting(0.4, gt=0.0, le=0.8, doc="front-wheel angle limit [rad]")
+    a_min: float = setting(-3.0, lt=0.0, doc="strongest commanded deceleration [m/s^2]")
+    a_max: float = setting(1.5, gt=0.0, doc="strongest commanded acceleration [m/s^2]")
+
+    @property
+    def wheelbase(self) -> float:
+        return self.l_f + self.l_r
+
+
+def ego_step(x: Any, u: Any, p: VehicleParams, dt: float = 0.1) -> Any:
+    """One step of F_ego (eq. 3) for states ``x`` (..., 6) and controls ``u`` (..., 2); numpy or torch."""
+    xp = _xp(x)
+    px, py, v, vy, phi, w = (x[..., i] for i in range(6))
+    delta, a = u[..., 0], u[..., 1]
+    cos, sin = xp.cos(phi), xp.sin(phi)
+    m, iz, kf, kr, lf, lr = p.mass, p.i_z, p.k_f, p.k_r, p.l_f, p.l_r
+    px1 = px + dt * (v * cos - vy * sin)
+    py1 = py + dt * (v * sin + vy * cos)
+    v1 = v + dt * (a + vy * w)
+    vy1 = (m * v * vy + dt * ((lf * kf - lr * kr) * w - kf * delta * v - m * v * v * w)) / (m * v - dt * (kf + kr))
+    phi1 = phi + dt * w
+    w1 = (-iz * w * v - dt * ((lf * kf - lr * kr) * vy - lf * kf * delta * v)) / (
+        dt * (lf * lf * kf + lr * lr * kr) - iz * v
+    )
+    return xp.stack([px1, py1, v1, vy1, phi1, w1], -1)
+
+
+@dataclass(frozen=True)
+class ActionScaling:
+    """Network output ``n`` in [-1, 1]^2 <-> physical control ``u = scale * n + offset``.
+
+    Defaults follow the authors' code: delta = 0.4 n1 [rad], a = 2.25 n2 - 0.75 (so -3 .. 1.5 m/s^2).
+    """
+
+    scale: tuple[float, float] = (0.4, 2.25)
+    offset: tuple[float, float] = (0.0, -0.75)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_scale", np.asarray(self.scale, dtype=float))
+        object.__setattr__(self, "_offset", np.asarray(self.offset, dtype=float))
+
+    @classmethod
+    def from_vehicle(cls, p: VehicleParams) -> "ActionScaling":
+        return cls((p.delta_max, 0.5 * (p.a_max - p.a_min)), (0.0, 0.5 * (p.a_max + p.a_min)))
+
+    def to_physical(self, n: Any) -> Any:
+        if _xp(n) is np:
+            return n * self._scale + self._offset
+        from .situation import _as_tensor
+
+        return n * _as_tensor(self._scale, n) + _as_tensor(self._offset, n)
+
+    def to_normalized(self, u: Any) -> Any:
+        return (np.asarray(u) - np.asarray(self.offset)) / np.asarray(self.scale)
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.asarray(self.offset) - np.asarray(self.scale)
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.asarray(self.offset) + np.asarray(self.scale)

@@ -1,0 +1,102 @@
+"""``python -m idc_training``: train actor and critic with GEP, and plot training curves."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from idc_planning.resources import DEFAULT_SCENARIO, resolve_config
+from idc_planning.settings import SettingsError, load_yaml
+
+
+def cmd_train(args) -> int:
+    from idc_planning.scenario import load_scenario
+
+    from .config import make_config
+    from .train import train
+
+    overrides = {}
+    if args.config:
+        overrides.update(load_yaml(args.config) or {})
+    if args.iterations is not None:
+        overrides["iterations"] = args.iterations
+    cfg = make_config(args.preset, overrides)
+    scenario = load_scenario(resolve_config(args.scenario))
+    scenario.task(args.task)
+    summary = train(scenario, args.task, cfg, Path(args.out), seed=args.seed, device=args.device,
+                    resume=args.resume, max_wall_s=args.max_minutes * 60 if args.max_minutes else None)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from .plots import plot_training
+
+    for p in plot_training(Path(args.dir)):
+        print(f"wrote {p}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from idc_planning.scenario import load_scenario
+
+    from .bench import time_env, time_iterations
+
+    scenario = load_scenario(resolve_config(args.scenario))
+    result = {}
+    for compile_ in ((False, True) if args.compile == "both" else (args.compile == "on",)):
+        r = time_iterations(scenario, args.task, args.batch, args.horizon, args.iterations, compile_, args.device)
+        result["compiled" if compile_ else "eager"] = r
+        print(json.dumps(r))
+    if args.env_steps:
+        result["env"] = time_env(scenario, args.task, args.env_steps)
+        print(json.dumps(result["env"]))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m idc_training",
+                                     description="Offline training of the IDC actor and critic (GEP).")
+    sub = parser.add_subparsers(dest="command", required=True)
+    tr = sub.add_parser("train", help="train a task's actor and critic")
+    tr.add_argument("--task", required=True, help="task name of the scenario (left, straight, right)")
+    tr.add_argument("--preset", choices=("quick", "paper"), default="quick",
+                    help="quick: ~1 h on 2 CPU cores; paper: Table III (default: %(default)s)")
+    tr.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario YAML (default: %(default)s)")
+    tr.add_argument("--out", required=True, help="run folder (checkpoints, logs, TensorBoard)")
+    tr.add_argument("--iterations", type=int, help="override the preset's iteration count")
+    tr.add_argument("--config", help="YAML file of TrainConfig overrides (validated)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 (default: %(default)s)")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    tr.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this much wall time")
+    tr.set_defaults(func=cmd_train)
+    be = sub.add_parser("bench", help="time GEP iterations and sampling-environment steps")
+    be.add_argument("--task", default="left")
+    be.add_argument("--scenario", default=DEFAULT_SCENARIO)
+    be.add_argument("--batch", type=int, default=1024)
+    be.add_argument("--horizon", type=int, default=25)
+    be.add_argument("--iterations", type=int, default=10, help="timed iterations (default: %(default)s)")
+    be.add_argument("--compile", choices=("on", "off", "both"), default="both")
+    be.add_argument("--env-steps", type=int, default=2000, help="timed environment steps (0: skip)")
+    be.add_argument("--device", default="cpu")
+    be.add_argument("--json", help="also write the numbers as JSON here")
+    be.set_defaults(func=cmd_bench)
+    pl = sub.add_parser("plot", help="draw training curves and evaluation rates of a run folder to PNG")
+    pl.add_argument("dir", help="run folder")
+    pl.set_defaults(func=cmd_plot)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (SettingsError, FileNotFoundError, KeyError, ValueError) as exc:
+        print(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}", file=sys.stderr)
+        return 2

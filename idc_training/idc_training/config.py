@@ -1,0 +1,85 @@
+"""Training configuration: typed, validated, with the ``paper`` and ``quick`` presets.
+
+``paper`` is Table III exactly. ``quick`` is for a 2-core CPU and about an hour per task:
+
+* rho starts at 10 and is amplified by 1.5 every 1,000 iterations up to 300 (the paper's rho = 1 for the
+  first 10,000 iterations leaves the policy colliding after an hour's worth of iterations: the probe saw
+  33% collisions with it against 23% with rho = 10);
+* horizon T = 30 (3 s): stopping from 8 m/s at -3 m/s^2 takes 2.7 s, so T = 25 cannot see the end of a stop;
+* batch 512: half the cost per iteration of 1024 for little extra gradient noise at this learning rate;
+* learning rates as Table III, decayed linearly over the run; gradients clipped to norm 10 (the authors').
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Literal
+
+from idc_control.constraints import ConstraintSettings
+from idc_control.situation import EncoderSettings
+from idc_planning.settings import from_mapping, setting
+
+Preset = Literal["quick", "paper"]
+
+
+@dataclass(frozen=True)
+class EnvSettings:
+    """Sampling environment (SUMO) settings."""
+
+    warm_up_s: float = setting(60.0, ge=0.0, doc="traffic warm-up before the first episode [s]")
+    max_episode_steps: int = setting(300, ge=10, doc="episode length limit [steps of 0.1 s]")
+    start_before_stop_m: tuple[float, float] = setting((5.0, 35.0), doc="ego start distance before the stop line [m]")
+    start_speed_mps: tuple[float, float] = setting((0.0, 8.0), doc="ego start speed range [m/s]")
+    start_lateral_m: float = setting(0.5, ge=0.0, doc="max lateral start offset from the path [m]")
+    start_heading_rad: float = setting(0.1, ge=0.0, doc="max start heading error [rad]")
+    flow_scale: float = setting(1.0, gt=0.0, le=3.0, doc="multiplies the scenario's flows")
+    exploration_noise: float = setting(0.1, ge=0.0, le=1.0, doc="Gaussian noise on normalized actions while sampling")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    preset: str = setting("quick", doc="preset this configuration started from")
+    iterations: int = setting(20000, ge=1, doc="optimizer iterations")
+    batch_size: int = setting(512, ge=8, doc="states per iteration")
+    horizon: int = setting(30, ge=1, le=200, doc="model rollout length T [steps of 0.1 s]")
+    rho_init: float = setting(10.0, gt=0.0, doc="initial penalty factor")
+    rho_amplifier: float = setting(1.5, ge=1.0, doc="penalty amplifier c")
+    rho_interval: int = setting(1000, ge=1, doc="amplify rho every m iterations")
+    rho_max: float = setting(300.0, gt=0.0, doc="upper bound on rho")
+    actor_lr: tuple[float, float] = setting((3e-4, 1e-5), doc="actor learning rate start, end (linear)")
+    critic_lr: tuple[float, float] = setting((8e-4, 1e-5), doc="critic learning rate start, end (linear)")
+    grad_clip: float = setting(10.0, gt=0.0, doc="gradient norm clip")
+    hidden: tuple[int, ...] = setting((256, 256), doc="hidden layer sizes")
+    buffer_size: int = setting(500000, ge=1000, doc="replay buffer capacity [states]")
+    env_steps_per_iteration: int = setting(4, ge=0, doc="environment steps sampled per iteration")
+    initial_env_steps: int = setting(4000, ge=0, doc="states sampled before the first update")
+    critic_includes_penalty: bool = setting(False, doc="critic target = cost + rho * penalty (paper: cost only)")
+    cost_preset: Literal["authors", "paper"] = setting("authors", doc="stage-cost weights")
+    eval_every: int = setting(2000, ge=1, doc="closed-loop evaluation every this many iterations")
+    eval_episodes: int = setting(10, ge=0, doc="episodes per evaluation")
+    checkpoint_every_s: float = setting(180.0, gt=0.0, doc="checkpoint period [s wall time]")
+    threads: int = setting(2, ge=1, doc="torch intra-op threads")
+    compile: bool = setting(True, doc="torch.compile the model step (about 40 s once; 2x faster iterations)")
+    env: EnvSettings = setting(EnvSettings())
+    encoder: EncoderSettings = setting(EncoderSettings())
+    constraints: ConstraintSettings = setting(ConstraintSettings())
+
+
+PRESETS = {
+    "quick": TrainConfig(),
+    "paper": TrainConfig(preset="paper", iterations=200000, batch_size=1024, horizon=25, rho_init=1.0,
+                         rho_amplifier=1.1, rho_interval=10000, rho_max=1e9, env_steps_per_iteration=10),
+}
+
+
+def make_config(preset: Preset, overrides: dict | None = None) -> TrainConfig:
+    """The preset with ``overrides`` (validated like a YAML file)."""
+    from idc_planning.settings import to_mapping
+
+    base = to_mapping(PRESETS[preset])
+    for k, v in (overrides or {}).items():
+        base[k] = v
+    return from_mapping(TrainConfig, base, source=f"preset {preset}")
+
+
+__all__ = ["EnvSettings", "TrainConfig", "PRESETS", "make_config", "replace"]

@@ -1,0 +1,172 @@
+"""Sampling environment: SUMO traffic (libsumo) around an ego driven by the current policy through F_ego.
+
+An episode draws a candidate path and an initial ego state on the lead-in, places the ego into running
+traffic (never overlapping another vehicle), then steps: observe (the shared :func:`build_situation`),
+act, integrate the ego model, move the ego in SUMO so that traffic reacts, step SUMO. Episodes end on
+collision, leaving the road, entering on red, passing the junction, or the step limit. The same loop,
+without exploration noise, is the closed-loop evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Callable, Sequence
+
+import numpy as np
+
+from idc_bridge.sumo_sim import SumoSim
+from idc_control.constraints import ConstraintSettings, RoadBounds, collided, road_violation
+from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation, encode, _red_active
+from idc_control.vehicle import ActionScaling, ego_step
+from idc_planning.path import Path, stack_paths
+from idc_planning.scenario import LIGHT_CODE
+
+from .config import EnvSettings
+
+CODE_LIGHT = {v: k for k, v in LIGHT_CODE.items()}
+Outcome = str  # passed | collision | off_road | red_light | timeout
+
+
+@dataclass
+class EpisodeResult:
+    outcome: Outcome
+    steps: int
+    path_index: int
+    time_to_pass_s: float | None
+
+
+class SamplingEnv:
+    def __init__(self, ctx: TaskContext, paths: Sequence[Path], settings: EnvSettings = EnvSettings(),
+                 constraints: ConstraintSettings = ConstraintSettings(), seed: int = 0,
+                 cache_dir: str | None = None) -> None:
+        self.ctx, self.paths, self.settings = ctx, list(paths), settings
+        self.collision = constraints
+        # Start states keep a 4 m circle distance to everyone: no start inside a conflict.
+        self.start_clearance = replace(constraints, collision_distance_m=4.0)
+        # Off road: a circle centre beyond the road edge.
+        self.off_road = replace(constraints, road_margin_m=0.0)
+        self.arrays = stack_paths(self.paths)
+        self.rng = np.random.default_rng(seed)
+        self.scaling = ActionScaling.from_vehicle(ctx.vehicle)
+        self.road = RoadBounds.for_task(ctx.scenario, ctx.task)
+        self.sim = SumoSim(ctx.scenario, seed=seed, cache_dir=cache_dir, flow_scale=settings.flow_scale)
+        self.sim.warm_up(settings.warm_up_s)
+        exit_lane = ctx.scenario.lanes[ctx.spec.exit_lanes[0]]
+        self._exit_dir = exit_lane.direction
+        self._exit_stop = ctx.scenario.arms[exit_lane.arm].stop_line_m
+        self.ego: np.ndarray | None = None
+        self.steps = 0
+        self.path_index = 0
+        self.total_steps = 0
+
+    # ------------------------------------------------------------------ episode
+    def _vehicles(self) -> VehicleArrays:
+        v = self.sim.vehicles()
+        return VehicleArrays(v.x, v.y, v.heading, v.speed, v.route, v.length, v.width)
+
+    def _lights(self) -> dict[str, str]:
+        return {g: CODE_LIGHT[int(code)] for g, (code, _) in self.sim.traffic_lights().items()}
+
+    def reset(self) -> None:
+        s, ctx = self.settings, self.ctx
+        entry = ctx.entry_lane
+        for _ in range(50):
+            k = int(self.rng.integers(len(self.paths)))
+            path = self.paths[k]
+            # arc length of the stop line on this path = lead-in length: its first point is lead_in before.
+            stop_s = float(np.dot(entry.end - path.xy[0], entry.direction))
+            dist = self.rng.uniform(*s.start_before_stop_m)
+            xy, heading, _ = path.at_arc_length(np.array([max(stop_s - dist, 0.0)]))
+            n_left = np.array([-math.sin(heading[0]), math.cos(heading[0])])
+            pos = xy[0] + n_left * self.rng.uniform(-s.start_lateral_m, s.start_lateral_m)
+            phi = heading[0] + self.rng.uniform(-s.start_heading_rad, s.start_heading_rad)
+            v = self.rng.uniform(*s.start_speed_mps)
+            ego = np.array([pos[0], pos[1], v, 0.0, phi, 0.0])
+            veh = self._vehicles()
+            if len(veh.x):
+                others = np.stack([veh.x, veh.y, veh.speed, veh.heading], -1)
+                near = np.hypot(veh.x - pos[0], veh.y - pos[1]) < 12.0
+                if collided(ego, others[near], self.start_clearance):
+                    self.sim.step()
+                    continue
+            self.ego, self.path_index, self.steps = ego, k, 0
+            self.sim.add_ego(pos[0], pos[1], phi, v, ctx.route.code)
+            self._red_before = False
+            return
+        raise RuntimeError("could not place the ego without overlap in 50 tries")
+
+    def observe(self) -> Situation:
+        return build_situation(self.ctx, self.ego, self._vehicles(), self._lights(), self.arrays, self.path_index)
+
+    def step(self, action: np.ndarray) -> Outcome | None:
+        """Apply a normalized action; returns the outcome if the episode ended."""
+        ctx = self.ctx
+        lights = self._lights()
+        red_before = _red_active(ctx, self.ego, lights.get(ctx.signal_group, "red")) and lights.get(
+            ctx.signal_group) == "red"
+        u = self.scaling.to_physical(np.clip(action, -1.0, 1.0))
+        self.ego = ego_step(self.ego, u, ctx.vehicle)
+        self.sim.move_ego(self.ego[0], self.ego[1], self.ego[4], self.ego[2])
+        self.sim.step()
+        self.steps += 1
+        self.total_steps += 1
+        veh = self._vehicles()
+        if len(veh.x):
+            others = np.stack([veh.x, veh.y, veh.speed, veh.heading], -1)
+            if collided(self.ego, others, self.collision):
+                return "collision"
+        if (road_violation(self.ego, self.road, self.off_road) > 0).any():
+            return "off_road"
+        entered = not _red_active(ctx, self.ego, "red")
+        if red_before and entered:
+            return "red_light"
+        if float(np.dot(self.ego[:2], self._exit_dir)) - self._exit_stop > 10.0:
+            return "passed"
+        if self.steps >= self.settings.max_episode_steps:
+            return "timeout"
+        return None
+
+    def end_episode(self) -> None:
+        self.sim.remove_ego()
+        self.ego = None
+
+    def run(self, policy: Callable[[np.ndarray], np.ndarray], n_steps: int | None = None,
+            n_episodes: int | None = None, noise: float = 0.0, record: Callable[[Situation], None] | None = None
+            ) -> list[EpisodeResult]:
+        """Drive ``n_steps`` steps (continuing the current episode) or ``n_episodes`` whole episodes."""
+        results: list[EpisodeResult] = []
+        done_steps = 0
+        while True:
+            if n_steps is not None and done_steps >= n_steps:
+                return results
+            if n_episodes is not None and len(results) >= n_episodes:
+                return results
+            if self.ego is None:
+                self.reset()
+            sit = self.observe()
+            if record is not None:
+                record(sit)
+            obs = encode(self.ctx, sit, self.arrays)
+            a = policy(obs)
+            if noise > 0:
+                a = a + self.rng.normal(0.0, noise, size=2)
+            outcome = self.step(a)
+            done_steps += 1
+            if outcome is not None:
+                results.append(EpisodeResult(outcome, self.steps, self.path_index,
+                                             self.steps * 0.1 if outcome == "passed" else None))
+                self.end_episode()
+
+    def close(self) -> None:
+        self.sim.close()
+
+
+def summarize(results: Sequence[EpisodeResult]) -> dict[str, float]:
+    n = max(len(results), 1)
+    count = lambda k: sum(r.outcome == k for r in results)  # noqa: E731
+    passed = [r.time_to_pass_s for r in results if r.outcome == "passed"]
+    return {"episodes": len(results), "success_rate": count("passed") / n, "collision_rate": count("collision") / n,
+            "off_road_rate": count("off_road") / n, "red_light_rate": count("red_light") / n,
+            "timeout_rate": count("timeout") / n,
+            "time_to_pass_mean_s": float(np.mean(passed)) if passed else float("nan")}

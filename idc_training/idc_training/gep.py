@@ -1,0 +1,131 @@
+"""GEP, the generalized exterior point method (seed paper Algorithm 2): model-based actor-critic updates.
+
+From a batch of buffer situations, the actor is rolled T steps through the system model; the actor
+minimises ``J_actor + rho * J_penalty``, the critic is regressed on the same rollout's cost, and rho is
+amplified by c every m iterations. Runs on any torch device.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from idc_control.cost import CostWeights
+from idc_control.model import SystemModel
+from idc_control.networks import Actor, Critic, NumpyMLP
+from idc_control.situation import Situation, TaskContext, encode
+from idc_planning.path import Path, stack_paths
+
+from .config import TrainConfig
+
+
+def _linear(start: float, end: float, total: int):
+    return lambda it: (start + (end - start) * min(it, total) / total) / start
+
+
+class GEPLearner:
+    def __init__(self, ctx: TaskContext, paths: Sequence[Path], cfg: TrainConfig, device: str = "cpu",
+                 seed: int = 0) -> None:
+        torch.manual_seed(seed)
+        self.ctx, self.cfg, self.device = ctx, cfg, torch.device(device)
+        arrays = stack_paths(paths)
+        self.arrays = arrays.to(lambda a: torch.as_tensor(a, device=self.device,
+                                                          dtype=torch.float32 if a.dtype.kind == "f" else torch.long))
+        self.model = SystemModel(ctx, self.arrays, weights=CostWeights.preset(cfg.cost_preset),
+                                 constraints=cfg.constraints)
+        self.actor = Actor(ctx.layout.dim, cfg.hidden).to(self.device)
+        self.critic = Critic(ctx.layout.dim, cfg.hidden).to(self.device)
+        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr[0], betas=(0.9, 0.999))
+        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr[0], betas=(0.9, 0.999))
+        self.sched_actor = torch.optim.lr_scheduler.LambdaLR(self.opt_actor, _linear(*cfg.actor_lr, cfg.iterations))
+        self.sched_critic = torch.optim.lr_scheduler.LambdaLR(self.opt_critic, _linear(*cfg.critic_lr, cfg.iterations))
+        self.rho = cfg.rho_init
+        self.iteration = 0
+        self._compiled = None
+
+    def to_torch(self, s: Situation) -> Situation:
+        f = lambda a: torch.as_tensor(np.asarray(a, np.float32), device=self.device)  # noqa: E731
+        i = lambda a: torch.as_tensor(np.asarray(a, np.int64), device=self.device)  # noqa: E731
+        return Situation(f(s.ego), f(s.others), f(s.curvature), i(s.path_index), i(s.segment))
+
+    def _pre(self, ego, others, curvature, path_index, segment):
+        """Observation and path errors of a step (tensors in, tensors out: torch.compile friendly)."""
+        sit = Situation(ego, others, curvature, path_index, segment)
+        ref = self.model.ref(sit)
+        return encode(self.ctx, sit, self.arrays, ref), ref[0], ref[1], ref[2]
+
+    def _post(self, ego, others, curvature, path_index, segment, u, dp, dphi, dv):
+        """Stage cost, penalty and the next state of a step."""
+        sit = Situation(ego, others, curvature, path_index, segment)
+        t = self.model.terms(sit, u, (dp, dphi, dv, None))
+        nxt = self.model.step(sit, u)
+        return t.cost, t.veh_penalty + t.road_penalty, nxt.ego, nxt.others, nxt.segment
+
+    def rollout(self, sit: Situation):
+        """(obs0, J_cost (B,), J_penalty (B,)) of rolling the actor ``horizon`` steps from ``sit``."""
+        if self._compiled is None:
+            if self.cfg.compile:
+                self._compiled = (torch.compile(self._pre, dynamic=False), torch.compile(self._post, dynamic=False))
+            else:
+                self._compiled = (self._pre, self._post)
+        pre, post = self._compiled
+        ego, others, curv, pi, seg = sit.ego, sit.others, sit.curvature, sit.path_index, sit.segment
+        j_cost = j_pen = obs0 = None
+        for _ in range(self.cfg.horizon):
+            obs, dp, dphi, dv = pre(ego, others, curv, pi, seg)
+            u = self.model.scaling.to_physical(self.actor(obs))
+            cost, pen, ego, others, seg = post(ego, others, curv, pi, seg, u, dp, dphi, dv)
+            if obs0 is None:
+                obs0, j_cost, j_pen = obs, cost, pen
+            else:
+                j_cost, j_pen = j_cost + cost, j_pen + pen
+        return obs0, j_cost, j_pen
+
+    def update(self, batch: Situation) -> dict[str, float]:
+        """One GEP iteration on a numpy batch; returns the losses."""
+        cfg = self.cfg
+        if self.iteration > 0 and self.iteration % cfg.rho_interval == 0:
+            self.rho = min(self.rho * cfg.rho_amplifier, cfg.rho_max)
+        sit = self.to_torch(batch)
+        obs0, j_cost, j_pen = self.rollout(sit)
+        j_actor = j_cost.mean()
+        j_penalty = j_pen.mean()
+        loss = j_actor + self.rho * j_penalty
+        self.opt_actor.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip)
+        self.opt_actor.step()
+        self.sched_actor.step()
+
+        target = (j_cost + (self.rho * j_pen if cfg.critic_includes_penalty else 0.0)).detach()
+        value = self.critic(obs0.detach())
+        j_critic = ((value - target) ** 2).mean()
+        self.opt_critic.zero_grad(set_to_none=True)
+        j_critic.backward()
+        torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip)
+        self.opt_critic.step()
+        self.sched_critic.step()
+        self.iteration += 1
+        return {"J_actor": j_actor.item(), "J_penalty": j_penalty.item(), "J_critic": j_critic.item(),
+                "rho": float(self.rho), "grad_norm": float(grad_norm),
+                "lr_actor": self.opt_actor.param_groups[0]["lr"]}
+
+    def numpy_actor(self) -> NumpyMLP:
+        return NumpyMLP(self.actor.net, "tanh")
+
+    def state_dict(self) -> dict:
+        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "opt_actor": self.opt_actor.state_dict(), "opt_critic": self.opt_critic.state_dict(),
+                "sched_actor": self.sched_actor.state_dict(), "sched_critic": self.sched_critic.state_dict(),
+                "rho": self.rho, "iteration": self.iteration}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.actor.load_state_dict(d["actor"])
+        self.critic.load_state_dict(d["critic"])
+        self.opt_actor.load_state_dict(d["opt_actor"])
+        self.opt_critic.load_state_dict(d["opt_critic"])
+        self.sched_actor.load_state_dict(d["sched_actor"])
+        self.sched_critic.load_state_dict(d["sched_critic"])
+        self.rho, self.iteration = d["rho"], d["iteration"]

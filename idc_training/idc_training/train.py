@@ -1,0 +1,156 @@
+"""The training run: sampling + GEP updates, progress bar, TensorBoard, evaluation, checkpoints, resume.
+
+Run folder layout::
+
+    DIR/config.yaml        the validated TrainConfig
+    DIR/model.pt           latest policy checkpoint (train/serve contract; what the tracker loads)
+    DIR/state.pt           everything needed to resume exactly (optimizers, rho, buffer, RNG states)
+    DIR/metrics.jsonl      one line per logged iteration; DIR/eval.jsonl per evaluation
+    DIR/summary.json       final numbers
+    DIR/tb/                TensorBoard scalars
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from idc_control.checkpoint import contract, save_checkpoint
+from idc_control.situation import TaskContext
+from idc_planning.planner import pregenerated_paths
+from idc_planning.scenario import Scenario
+from idc_planning.settings import to_mapping
+
+from .buffer import SituationBuffer
+from .config import TrainConfig
+from .env import SamplingEnv, summarize
+from .gep import GEPLearner
+
+
+def _meta(ctx: TaskContext, learner: GEPLearner, cfg: TrainConfig, wall_s: float) -> dict:
+    meta = contract(ctx, cfg.hidden, learner.model.scaling)
+    meta.update({"training": to_mapping(cfg), "iteration": learner.iteration, "rho": learner.rho,
+                 "wall_time_s": wall_s})
+    return meta
+
+
+def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: int = 0, device: str = "cpu",
+          resume: bool = False, progress: bool = True, max_wall_s: float | None = None) -> dict:
+    """Train (or resume) a task's actor and critic into ``out``; returns the summary."""
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.threads)
+    ctx = TaskContext(scenario, task, cfg.encoder)
+    paths = pregenerated_paths(scenario, task)
+    learner = GEPLearner(ctx, paths, cfg, device, seed)
+    buffer = SituationBuffer(cfg.buffer_size, ctx.layout.n_slots)
+    rng = np.random.default_rng(seed)
+    wall_before = 0.0
+    state_path = out / "state.pt"
+    if resume:
+        if not state_path.exists():
+            raise FileNotFoundError(f"{state_path}: nothing to resume")
+        st = torch.load(state_path, map_location=device, weights_only=False)
+        if st["task"] != task or st["geometry_hash"] != scenario.geometry_hash:
+            raise ValueError(f"{state_path}: run is for task {st['task']} / geometry {st['geometry_hash']}")
+        learner.load_state_dict(st["learner"])
+        buffer.load_state_dict(st["buffer"])
+        rng.bit_generator.state = st["rng"]
+        torch.set_rng_state(st["torch_rng"])
+        wall_before = st["wall_time_s"]
+    (out / "config.yaml").write_text(yaml.safe_dump(to_mapping(cfg), sort_keys=False))
+
+    env = SamplingEnv(ctx, paths, cfg.env, cfg.constraints, seed=seed + 1000 * learner.iteration)
+    writer = SummaryWriter(str(out / "tb"))
+    t_start = time.perf_counter()
+    last_ckpt = t_start
+    metrics_f = (out / "metrics.jsonl").open("a")
+    eval_f = (out / "eval.jsonl").open("a")
+    sample_episodes: list = []
+
+    def policy_fn():
+        a = learner.numpy_actor()
+        return lambda obs: a(obs)
+
+    def checkpoint() -> None:
+        wall = wall_before + time.perf_counter() - t_start
+        save_checkpoint(out / "model.pt", learner.actor, learner.critic, _meta(ctx, learner, cfg, wall))
+        torch.save({"learner": learner.state_dict(), "buffer": buffer.state_dict(), "rng": rng.bit_generator.state,
+                    "torch_rng": torch.get_rng_state(), "wall_time_s": wall, "task": task,
+                    "geometry_hash": scenario.geometry_hash}, state_path.with_suffix(".tmp"))
+        state_path.with_suffix(".tmp").replace(state_path)
+
+    def evaluate() -> dict:
+        res = env.run(policy_fn(), n_episodes=cfg.eval_episodes)
+        summ = summarize(res)
+        summ["iteration"] = learner.iteration
+        summ["wall_s"] = wall_before + time.perf_counter() - t_start
+        eval_f.write(json.dumps(summ) + "\n")
+        eval_f.flush()
+        for k in ("success_rate", "collision_rate", "off_road_rate", "red_light_rate", "timeout_rate"):
+            writer.add_scalar(f"eval/{k}", summ[k], learner.iteration)
+        return summ
+
+    if buffer.size < cfg.initial_env_steps:
+        env.run(policy_fn(), n_steps=cfg.initial_env_steps - buffer.size, noise=cfg.env.exploration_noise,
+                record=buffer.add)
+    last_eval: dict = {}
+    bar = tqdm(total=cfg.iterations, initial=learner.iteration, disable=not progress, dynamic_ncols=True,
+               desc=f"GEP {task}")
+    env_time = opt_time = 0.0
+    try:
+        while learner.iteration < cfg.iterations:
+            if max_wall_s is not None and time.perf_counter() - t_start > max_wall_s:
+                break
+            t0 = time.perf_counter()
+            if cfg.env_steps_per_iteration:
+                actor_np = learner.numpy_actor() if learner.iteration % 50 == 0 or not sample_episodes else actor_np
+                sample_episodes += env.run(actor_np, n_steps=cfg.env_steps_per_iteration,
+                                           noise=cfg.env.exploration_noise, record=buffer.add)
+            t1 = time.perf_counter()
+            m = learner.update(buffer.sample(cfg.batch_size, rng))
+            t2 = time.perf_counter()
+            env_time += t1 - t0
+            opt_time += t2 - t1
+            it = learner.iteration
+            if it % 20 == 0:
+                m.update({"iteration": it, "env_steps": env.total_steps, "wall_s": wall_before + t2 - t_start,
+                          "opt_s_per_it": opt_time / 20, "env_s_per_it": env_time / 20})
+                env_time = opt_time = 0.0
+                metrics_f.write(json.dumps(m) + "\n")
+                for k in ("J_actor", "J_penalty", "J_critic", "rho", "grad_norm", "lr_actor", "opt_s_per_it"):
+                    writer.add_scalar(f"train/{k}", m[k], it)
+                bar.set_postfix(J_a=f"{m['J_actor']:.3g}", J_p=f"{m['J_penalty']:.3g}", J_c=f"{m['J_critic']:.3g}",
+                                rho=f"{m['rho']:.3g}")
+            bar.update(1)
+            if cfg.eval_episodes and it % cfg.eval_every == 0:
+                last_eval = evaluate()
+                bar.write(f"iteration {it}: eval {json.dumps({k: round(v, 3) for k, v in last_eval.items()})}")
+            if time.perf_counter() - last_ckpt > cfg.checkpoint_every_s:
+                checkpoint()
+                last_ckpt = time.perf_counter()
+    finally:
+        bar.close()
+        checkpoint()
+    if cfg.eval_episodes and (not last_eval or last_eval.get("iteration") != learner.iteration):
+        last_eval = evaluate()
+    wall = wall_before + time.perf_counter() - t_start
+    summary = {"task": task, "scenario": scenario.name, "iterations": learner.iteration, "wall_time_s": wall,
+               "env_steps": env.total_steps, "final": _last_metrics(out), "evaluation": last_eval}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    env.close()
+    writer.close()
+    metrics_f.close()
+    eval_f.close()
+    return summary
+
+
+def _last_metrics(out: Path) -> dict:
+    lines = (out / "metrics.jsonl").read_text().splitlines() if (out / "metrics.jsonl").exists() else []
+    return json.loads(lines[-1]) if lines else {}

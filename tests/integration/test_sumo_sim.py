@@ -1,0 +1,246 @@
+"""SUMO co-simulation: traffic lights, flows, ego placement, collisions, robustness (libsumo, one at a time).
+
+libsumo is a process-wide singleton: every test gets its simulation from the ``make_sim`` fixture, which
+closes it after the test, and no test opens two at once.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import time
+
+import numpy as np
+import pytest
+
+from idc_bridge.sumo_sim import EGO_ID, SumoSim, SumoSimError, benchmark
+from idc_planning.scenario import LIGHT_CODE, scenario_from_mapping
+from idc_planning.settings import load_yaml
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("sumo_cache")
+
+
+@pytest.fixture
+def make_sim(cache):
+    sims: list[SumoSim] = []
+
+    def make(scenario, **kw):
+        kw.setdefault("cache_dir", cache)
+        sim = SumoSim(scenario, **kw)
+        sims.append(sim)
+        return sim
+
+    yield make
+    for s in sims:
+        s.close()
+
+
+def _point_segment_distance(p, a, b):
+    d = b - a
+    t = np.clip(np.dot(p - a, d) / np.dot(d, d), 0.0, 1.0)
+    return float(np.linalg.norm(p - (a + t * d)))
+
+
+def _check_lights_over_cycle(sim, scenario):
+    while sim.time < scenario.cycle_s + 1.0:
+        t = sim.step()
+        tl = sim.traffic_lights()
+        expected = scenario.signal_state(t)
+        assert set(tl) == set(expected)
+        for g, (code, remaining) in tl.items():
+            assert code == LIGHT_CODE[expected[g]], (t, g)
+            if math.isfinite(remaining):
+                assert scenario.signal_state(t + remaining - 0.05)[g] == expected[g], (t, g, remaining)
+                assert scenario.signal_state(t + remaining + 0.05)[g] != expected[g], (t, g, remaining)
+            else:
+                assert all(scenario.signal_state(t + k)[g] == expected[g] for k in range(int(scenario.cycle_s)))
+
+
+@pytest.mark.parametrize("name", ["crossroad", "testroad"])
+def test_traffic_lights_follow_plan(make_sim, scenarios, name):
+    sc = scenarios[name]
+    _check_lights_over_cycle(make_sim(sc, flow_scale=0.0), sc)
+
+
+def test_traffic_lights_respect_offset(make_sim, repo_root):
+    data = load_yaml(repo_root / "config" / "scenarios" / "testroad.yaml")
+    data["signals"]["offset_s"] = 7.3
+    sc = scenario_from_mapping(data, "testroad+offset")
+    _check_lights_over_cycle(make_sim(sc, flow_scale=0.0), sc)
+
+
+@pytest.mark.parametrize("name", ["crossroad", "testroad"])
+def test_flows_produce_every_route_from_its_entry_arm(make_sim, scenarios, name):
+    sc = scenarios[name]
+    sim = make_sim(sc, seed=3)
+    first_seen: dict[str, tuple[int, np.ndarray]] = {}
+    while sim.time < 150.0:
+        sim.step()
+        v = sim.vehicles()
+        for i, vid in enumerate(v.ids):
+            if vid not in first_seen:
+                first_seen[vid] = (int(v.route[i]), np.array([v.x[i], v.y[i]]))
+    by_index = {r.index: r for r in sc.routes.values()}
+    seen_routes = {r for r, _ in first_seen.values()}
+    assert seen_routes == set(by_index), f"missing routes {set(by_index) - seen_routes}"
+    for vid, (ridx, p) in first_seen.items():
+        route = by_index[ridx]
+        # the vehicle appeared on one of its route's entry lanes
+        d = min(_point_segment_distance(p, sc.lanes[ln].start, sc.lanes[ln].end) for ln in route.entry_lanes)
+        assert d < 0.5, (vid, route.code, p)
+    v = sim.vehicles()
+    assert np.all((v.heading > -math.pi) & (v.heading <= math.pi))
+    assert np.all(v.length == sc.spec.traffic.vehicle.length_m)
+    assert np.all(v.width == sc.spec.traffic.vehicle.width_m)
+
+
+def test_step_and_read_time(make_sim, scenarios, capsys):
+    sim = make_sim(scenarios["crossroad"])
+    sim.warm_up(100.0)
+    stats = benchmark(sim, 300)
+    with capsys.disabled():
+        print(f"\nSUMO crossroad: {stats['vehicles']:.0f} vehicles, step {stats['step_ms']:.3f} ms, "
+              f"read {stats['read_ms']:.3f} ms")
+    assert stats["vehicles"] > 80
+    assert stats["step_ms"] + stats["read_ms"] < 10.0
+
+
+POSES = [
+    (5.625, -60.0, math.pi / 2, 5.0),  # south entry lane
+    (5.625, -26.0, math.pi / 2, 6.0),  # before the stop line
+    (3.0, -10.0, 1.9, 7.0),  # inside the junction, turning
+    (0.0, 0.0, math.pi * 3 / 4, 7.0),  # junction centre
+    (-12.0, 4.0, 2.9, 6.0),  # inside the junction, heading west-north-west
+    (-40.0, 5.625, math.pi, 8.0),  # west exit lane (heading +pi)
+    (-40.0, 5.625, -math.pi + 1e-4, 8.0),
+]
+
+
+def test_ego_placement_reads_back(make_sim, scenarios):
+    sc = scenarios["crossroad"]
+    sim = make_sim(sc)
+    sim.warm_up(5.0)
+    assert sim.add_ego(*POSES[0], route_code="dl")
+    for pose in POSES:
+        assert sim.move_ego(*pose)
+        sim.step()
+        got = sim.ego_pose()
+        assert got is not None, pose
+        assert got[0] == pytest.approx(pose[0], abs=0.01) and got[1] == pytest.approx(pose[1], abs=0.01)
+        assert abs(math.remainder(got[2] - pose[2], 2 * math.pi)) < 1e-3, (pose, got)
+        assert got[3] == pytest.approx(pose[3], abs=1e-6)
+        assert EGO_ID not in sim.vehicles().ids
+    assert not [e for e in sim.events if e.kind.startswith("ego")]
+    sim.remove_ego()
+    sim.step()
+    assert sim.ego_pose() is None
+
+
+def test_ego_far_off_road_does_not_raise(make_sim, scenarios):
+    sim = make_sim(scenarios["crossroad"])
+    sim.add_ego(5.625, -60.0, math.pi / 2, 5.0, "du")
+    sim.step()
+    sim.move_ego(5000.0, 5000.0, 0.0, 1.0)
+    sim.step()
+    sim.step()
+    assert any(e.kind in ("ego_off_road", "ego_place_failed", "ego_removed") for e in sim.events)
+    # back on the road: placement works again
+    sim.move_ego(5.625, -50.0, math.pi / 2, 5.0)
+    sim.step()
+    got = sim.ego_pose()
+    assert got is not None and got[1] == pytest.approx(-50.0, abs=0.01)
+
+
+def test_ego_re_added_after_sumo_removed_it(make_sim, scenarios):
+    sc = scenarios["crossroad"]
+    sim = make_sim(sc, flow_scale=0.0)
+    sim.add_ego(5.625, -60.0, math.pi / 2, 5.0, "du")
+    sim.step()
+    sim._api.vehicle.remove(EGO_ID)  # as if SUMO had removed it
+    sim.step()
+    assert any(e.kind == "ego_removed" for e in sim.events)
+    assert sim.ego_pose() is None
+    assert sim.move_ego(5.625, -40.0, math.pi / 2, 5.0)
+    sim.step()
+    got = sim.ego_pose()
+    assert got is not None and got[1] == pytest.approx(-40.0, abs=0.01)
+
+
+def test_ego_collisions_with_sumo_vehicles(make_sim, scenarios):
+    sc = scenarios["crossroad"]
+    sim = make_sim(sc)
+    sim.warm_up(30.0)
+    v = sim.vehicles()
+    assert len(v) > 0
+    k = 0
+    target = v.ids[k]
+    res = sim.ego_collisions(v.x[k] + 1.0, v.y[k], v.heading[k], 4.8, 2.0, v)
+    assert k in res.indices.tolist()
+    res = sim.ego_collisions(1e4, 1e4, 0.0, 4.8, 2.0, v)
+    assert res.indices.size == 0 and not res.sumo_collision
+    # put the ego on top of a SUMO vehicle: our check and SUMO's both report it
+    sim.add_ego(v.x[k], v.y[k], v.heading[k], 0.0, "du")
+    sim.step()
+    v = sim.vehicles()
+    x, y, h, _ = sim.ego_pose()
+    res = sim.ego_collisions(x, y, h, 4.8, 2.0)
+    if target in v.ids:
+        assert v.ids.index(target) in res.indices.tolist()
+    assert res.indices.size > 0
+    assert res.sumo_collision or any(e.kind == "collision" for e in sim.events)
+
+
+def test_second_libsumo_instance_raises(make_sim, scenarios):
+    sim = make_sim(scenarios["crossroad"], flow_scale=0.0)
+    with pytest.raises(SumoSimError, match="singleton"):
+        SumoSim(scenarios["crossroad"], cache_dir=sim.files.folder.parent, flow_scale=0.0)
+    sim.step()  # the first one is unaffected
+    sim.close()
+    with make_sim(scenarios["crossroad"], flow_scale=0.0) as again:  # after close, a new one may start
+        again.step()
+
+
+def test_deterministic_for_seed(make_sim, scenarios):
+    sc = scenarios["testroad"]
+    runs = []
+    for _ in range(2):
+        with make_sim(sc, seed=7) as sim:
+            sim.warm_up(40.0)
+            v = sim.vehicles()
+            runs.append((len(v), np.round(np.sort(v.x), 6).tolist()))
+    assert runs[0] == runs[1]
+
+
+def _worker(args):
+    path, cache, seconds = args
+    from idc_bridge.sumo_sim import SumoSim
+    from idc_planning.scenario import load_scenario
+
+    with SumoSim(load_scenario(path), cache_dir=cache) as sim:
+        sim.warm_up(seconds)
+        return len(sim.vehicles())
+
+
+def test_worker_processes_each_own_a_sim(repo_root, cache):
+    path = repo_root / "config" / "scenarios" / "crossroad.yaml"
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(2) as pool:
+        counts = pool.map(_worker, [(path, cache, 20.0), (path, cache, 30.0)])
+    assert all(c > 0 for c in counts)
+
+
+def test_traci_backend(make_sim, scenarios):
+    sc = scenarios["crossroad"]
+    t0 = time.perf_counter()
+    sim = make_sim(sc, backend="traci")
+    sim.warm_up(10.0)
+    assert sim.backend == "traci"
+    assert len(sim.vehicles()) > 0
+    assert sim.traffic_lights()["ns"][0] == LIGHT_CODE[sc.signal_state(sim.time)["ns"]]
+    sim.add_ego(5.625, -40.0, math.pi / 2, 5.0, "du")
+    sim.step()
+    assert sim.ego_pose()[1] == pytest.approx(-40.0, abs=0.01)
+    assert time.perf_counter() - t0 < 60

@@ -1,0 +1,59 @@
+"""Constraint values for constructed cases: touching circles, a car on the road edge, finite gradients."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from idc_control.constraints import ConstraintSettings, RoadBounds, penalty, road_violation, vehicle_distances
+from idc_planning.resources import resolve_config
+from idc_planning.scenario import load_scenario
+
+S = ConstraintSettings(eps=1e-12)
+
+
+@pytest.fixture(scope="module")
+def road():
+    return RoadBounds.for_task(load_scenario(resolve_config("crossroad")), "left")
+
+
+def test_vehicle_in_line_distances():
+    ego = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # heading east, circles at x = +-1.4
+    other = np.array([[10.0, 0.0, 0.0, 0.0]])  # circles at x = 8.6, 11.4
+    d = vehicle_distances(ego, other, S)
+    np.testing.assert_allclose(sorted(d[0]), [7.2, 10.0, 10.0, 12.8], atol=1e-6)
+
+
+def test_touching_circles_have_zero_penalty_and_closer_is_squared(road):
+    ego = np.array([0.0, 0.0, 0.0, 0.0, math.pi / 2, 0.0])  # inside the junction: no road term
+    # side by side, circles exactly at the safe distance: no violation
+    touching = np.array([[3.5, 0.0, 0.0, math.pi / 2]])
+    veh, rd = penalty(ego, touching, road, S)
+    assert veh == pytest.approx(0.0, abs=1e-9) and rd == 0.0
+    closer = np.array([[3.0, 0.0, 0.0, math.pi / 2]])  # two pairs at 3.0, two at sqrt(9 + 2.8^2)
+    veh, _ = penalty(ego, closer, road, S)
+    assert veh == pytest.approx(2 * 0.5**2, rel=1e-6)
+
+
+def test_car_on_the_road_edge(road):
+    # South arm inbound lanes span x in [0, 11.25]; a car 30 m before the stop line with its centre on
+    # x = 0.5 has both circle centres 0.5 m from the median, 0.5 m inside the 1.0 m margin.
+    ego = np.array([0.5, -55.0, 5.0, 0.0, math.pi / 2, 0.0])
+    np.testing.assert_allclose(road_violation(ego, road, S), [0.5, 0.5])
+    _, rd = penalty(ego, np.zeros((0, 4)), road, S)
+    assert rd == pytest.approx(0.5)
+    centred = ego.copy()
+    centred[0] = 1.875
+    assert penalty(centred, np.zeros((0, 4)), road, S)[1] == 0.0
+    # on the west exit (outbound lanes y in [0, 11.25]); 1.2 m beyond the kerb-side edge
+    exit_ = np.array([-60.0, 11.25 - 1.0 + 1.2, 5.0, 0.0, math.pi, 0.0])
+    np.testing.assert_allclose(road_violation(exit_, road, S), [1.2, 1.2])
+
+
+def test_gradient_finite_at_zero_distance(road):
+    ego = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.3, 0.0]], requires_grad=True)
+    same = torch.tensor([[[0.0, 0.0, 0.0, 0.3]]])
+    veh, _ = penalty(ego, same, road, ConstraintSettings())
+    veh.sum().backward()
+    assert torch.isfinite(ego.grad).all()

@@ -1,0 +1,111 @@
+"""Observation encoder: slot selection, ordering, padding, red-light vehicles, layout, numpy == torch."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from idc_control.situation import TaskContext, VehicleArrays, build_situation, encode
+from idc_planning.path import stack_paths
+from idc_planning.planner import pregenerated_paths
+from idc_planning.resources import resolve_config
+from idc_planning.scenario import load_scenario
+
+
+@pytest.fixture(scope="module")
+def crossroad():
+    return load_scenario(resolve_config("crossroad"))
+
+
+def _ctx(sc, task="left"):
+    ctx = TaskContext(sc, task)
+    return ctx, stack_paths(pregenerated_paths(sc, task))
+
+
+def _vehicles(sc, rows):
+    """rows: (route_code, x, y, heading, speed)."""
+    if not rows:
+        return VehicleArrays.empty()
+    r = np.array([sc.routes[c].index for c, *_ in rows])
+    a = np.array([row[1:] for row in rows], dtype=float)
+    return VehicleArrays(a[:, 0], a[:, 1], a[:, 2], a[:, 3], r)
+
+
+def test_layout_names_every_slot(crossroad):
+    ctx, _ = _ctx(crossroad)
+    names = ctx.layout.names
+    assert len(names) == ctx.layout.dim == 6 + 4 * (8 + 2) + 3 + 3
+    assert names[:6] == ("ego.v_lon", "ego.v_lat", "ego.omega", "ego.x", "ego.y", "ego.phi")
+    assert names[6:10] == ("dl0.x", "dl0.y", "dl0.v", "dl0.phi")
+    assert "ud1.phi" in names and "red1.x" in names and names[-6] == "ref.delta_p"
+    for task, n_veh in (("straight", 9), ("right", 5)):
+        c, _ = _ctx(crossroad, task)
+        assert c.n_interested == n_veh
+
+
+def test_selection_orders_filters_and_pads(crossroad):
+    ctx, arrays = _ctx(crossroad)
+    ego = np.array([1.875, -40.0, 5.0, 0.0, math.pi / 2, 0.0])
+    veh = _vehicles(crossroad, [
+        ("ud", -5.625, 10.0, -math.pi / 2, 6.0),  # opposing straight, 50.5 m from the ego
+        ("ud", -5.625, 30.0, -math.pi / 2, 6.0),  # further
+        ("ud", -5.625, 5.0, -math.pi / 2, 6.0),  # nearest ud
+        ("ud", -5.625, 90.0, -math.pi / 2, 6.0),  # 65 m upstream of its stop line: not relevant
+        ("ud", -5.625, -60.0, -math.pi / 2, 6.0),  # 35 m past its exit line: not relevant
+        ("rl", 10.0, 5.625, math.pi, 5.0),  # a route the left task does not watch
+        ("dl", 1.875, -30.0, math.pi / 2, 4.0),  # leader on the ego's lane
+    ])
+    sit = build_situation(ctx, ego, veh, {"ns": "green"}, arrays, 0)
+    slots = dict(zip(range(10), ctx.slots.route))
+    assert slots[4] == "ud" and slots[5] == "ud"
+    np.testing.assert_allclose(sit.others[4], [-5.625, 5.0, 6.0, -math.pi / 2])
+    np.testing.assert_allclose(sit.others[5], [-5.625, 10.0, 6.0, -math.pi / 2])
+    np.testing.assert_allclose(sit.others[0], [1.875, -30.0, 4.0, math.pi / 2])
+    # empty dl1, du, ul and both red-light slots hold stationary placeholders outside the relevant area
+    for j in (1, 2, 3, 6, 7, 8, 9):
+        assert sit.others[j, 2] == 0.0
+        np.testing.assert_allclose(sit.others[j, :2], ctx.slots.placeholder_xy[j])
+    lane = crossroad.lanes["south_in_1"]  # du placeholder: 70 m upstream of the south stop line
+    np.testing.assert_allclose(ctx.slots.placeholder_xy[2], [lane.end[0], -25.0 - 70.0])
+
+
+def test_red_light_virtual_vehicles(crossroad):
+    ctx, arrays = _ctx(crossroad)
+    ego = np.array([1.875, -40.0, 5.0, 0.0, math.pi / 2, 0.0])
+    red = build_situation(ctx, ego, VehicleArrays.empty(), {"ns": "red"}, arrays, 0)
+    np.testing.assert_allclose(red.others[8], [1.875, -22.6, 0.0, math.pi / 2])
+    np.testing.assert_allclose(red.others[9], [5.625, -22.6, 0.0, math.pi / 2])
+    green = build_situation(ctx, ego, VehicleArrays.empty(), {"ns": "green"}, arrays, 0)
+    np.testing.assert_allclose(green.others[8:, :2], ctx.slots.placeholder_xy[8:])
+    missing = build_situation(ctx, ego, VehicleArrays.empty(), {}, arrays, 0)
+    np.testing.assert_allclose(missing.others[8:], red.others[8:])  # unknown light = red
+    # yellow: a wall only while the ego can still stop at 3 m/s^2 (12.6 m front gap, 5 m/s needs 4.2 m)
+    yellow = build_situation(ctx, ego, VehicleArrays.empty(), {"ns": "yellow"}, arrays, 0)
+    np.testing.assert_allclose(yellow.others[8:], red.others[8:])
+    fast = ego.copy()
+    fast[1], fast[2] = -30.0, 8.0  # 2.6 m front gap, 10.7 m needed
+    yellow_fast = build_situation(ctx, fast, VehicleArrays.empty(), {"ns": "yellow"}, arrays, 0)
+    np.testing.assert_allclose(yellow_fast.others[8:, :2], ctx.slots.placeholder_xy[8:])
+    inside = ego.copy()
+    inside[1] = -20.0  # already past the stop line: no wall behind the ego
+    red_inside = build_situation(ctx, inside, VehicleArrays.empty(), {"ns": "red"}, arrays, 0)
+    np.testing.assert_allclose(red_inside.others[8:, :2], ctx.slots.placeholder_xy[8:])
+
+
+def test_observation_numpy_equals_torch_and_ref_errors(crossroad):
+    ctx, arrays = _ctx(crossroad)
+    ego = np.array([1.875 + 0.5, -40.0, 5.0, 0.1, math.pi / 2 + 0.05, 0.02])
+    sit = build_situation(ctx, ego, VehicleArrays.empty(), {"ns": "red"}, arrays, 1)
+    obs = encode(ctx, sit, arrays)
+    raw = obs / ctx.layout.scale
+    assert raw[ctx.layout.index("ref.delta_p")] == pytest.approx(-0.5)  # right of the path
+    assert raw[ctx.layout.index("ref.delta_phi")] == pytest.approx(0.05)
+    assert raw[ctx.layout.index("ref.delta_v")] == pytest.approx(-3.0)
+    t = lambda a, dt=torch.float64: torch.as_tensor(a, dtype=dt)  # noqa: E731
+    from idc_control.situation import Situation
+
+    tarr = arrays.to(lambda a: torch.as_tensor(a, dtype=torch.float64 if a.dtype.kind == "f" else torch.long))
+    tsit = Situation(t(sit.ego[None]), t(sit.others[None]), t(sit.curvature[None]),
+                     torch.tensor([int(sit.path_index)]), torch.tensor([int(sit.segment)]))
+    np.testing.assert_allclose(encode(ctx, tsit, tarr).numpy()[0], obs, atol=1e-9)
