@@ -26,6 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from idc_control.situation import VehicleArrays
 from idc_planning.scenario import LIGHT_CODE, Scenario, wrap_angle
 
 from . import sumo_net
@@ -109,26 +110,11 @@ class SimEvent:
     message: str = ""
 
 
-@dataclass
-class Vehicles:
-    """Struct of arrays of the surrounding vehicles (map frame, vehicle centre)."""
+#: Surrounding vehicles as a struct of arrays: the observation encoder's own type (one definition).
+Vehicles = VehicleArrays
 
-    ids: list[str]
-    x: np.ndarray
-    y: np.ndarray
-    heading: np.ndarray
-    speed: np.ndarray
-    length: np.ndarray
-    width: np.ndarray
-    route: np.ndarray  # int: scenario.routes[code].index; -1 if unknown
-
-    def __len__(self) -> int:
-        return len(self.ids)
-
-    @classmethod
-    def empty(cls) -> "Vehicles":
-        z = np.zeros(0)
-        return cls([], z, z, z, z, z, z, np.zeros(0, dtype=int))
+#: Events kept in :attr:`SumoSim.events` (older ones are dropped in long runs).
+MAX_EVENTS = 10000
 
 
 class EgoCollisions(NamedTuple):
@@ -309,6 +295,8 @@ class SumoSim:
 
     def _event(self, kind: str, vid: str | None, message: str = "") -> None:
         self.events.append(SimEvent(kind, vid, self.time, message))
+        if len(self.events) > 2 * MAX_EVENTS:  # a long run keeps the newest events only
+            del self.events[:MAX_EVENTS]
 
     # ---------------------------------------------------------------------------------------- step
 
@@ -385,6 +373,7 @@ class SumoSim:
         api, ego = self._api, self._ego
         try:
             if EGO_ID in api.vehicle.getIDList():
+                api.vehicle.unsubscribe(EGO_ID)
                 api.vehicle.remove(EGO_ID)
         except self._exc:
             pass
@@ -438,12 +427,25 @@ class SumoSim:
     def remove_ego(self) -> None:
         if self._ego is None:
             return
-        try:
-            api = self._api
-            api.vehicle.remove(EGO_ID)
-        except self._exc:
-            pass
+        api = self._api
+        # Unsubscribe first: a subscription of a removed vehicle makes every later simulationStep fail.
+        for call in (api.vehicle.unsubscribe, api.vehicle.remove):
+            try:
+                call(EGO_ID)
+            except self._exc:
+                pass
         self._ego = None
+
+    def remove_vehicles(self, ids) -> None:
+        """Take SUMO vehicles out of the simulation (e.g. where the ego is to be placed)."""
+        for vid in ids:
+            for call in (self._api.vehicle.unsubscribe, self._api.vehicle.remove):
+                try:
+                    call(vid)
+                except self._exc:
+                    pass
+            self._meta.pop(vid, None)
+        self._vehicles_cache = None
 
     def ego_pose(self) -> tuple[float, float, float, float] | None:
         """The ego as SUMO has it now: centre x, y [m], heading [rad], speed [m/s]; None if not in the network."""
@@ -472,8 +474,8 @@ class SumoSim:
         rows = np.array([(*res[k][P], res[k][A], res[k][S], *meta[k]) for k in ids], dtype=float)
         length = rows[:, 5]
         x, y, h = sumo_to_map(rows[:, 0], rows[:, 1], rows[:, 2], length)
-        self._vehicles_cache = Vehicles(ids, x, y, h, rows[:, 3], length, rows[:, 6].copy(),
-                                        rows[:, 4].astype(int))
+        self._vehicles_cache = Vehicles(x=x, y=y, heading=h, speed=rows[:, 3], route=rows[:, 4].astype(int),
+                                        length=length, width=rows[:, 6].copy(), ids=ids)
         return self._vehicles_cache
 
     def ego_collisions(self, ego_x: float, ego_y: float, ego_heading: float, ego_length: float,

@@ -150,13 +150,17 @@ class VehicleArrays:
     heading: np.ndarray
     speed: np.ndarray
     route: np.ndarray  # int route index (scenario.routes[code].index); -1 unknown
-    length: np.ndarray | None = None
-    width: np.ndarray | None = None
+    length: np.ndarray | None = None  # [m]
+    width: np.ndarray | None = None  # [m]
+    ids: list[str] | tuple[str, ...] = ()
+
+    def __len__(self) -> int:
+        return len(self.x)
 
     @classmethod
     def empty(cls) -> "VehicleArrays":
         z = np.zeros(0)
-        return cls(z, z, z, z, np.zeros(0, dtype=int))
+        return cls(z, z, z, z, np.zeros(0, dtype=int), z, z, [])
 
 
 @dataclass

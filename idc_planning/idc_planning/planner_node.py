@@ -95,7 +95,7 @@ def main(args: list[str] | None = None) -> int:
     rclpy.init(args=args)
     try:
         node = PlannerNode()
-    except (SettingsError, FileNotFoundError, KeyError, ValueError) as exc:
+    except (SettingsError, FileNotFoundError, KeyError, ValueError, rclpy.exceptions.ParameterException) as exc:
         print(f"planner: cannot start: {exc.args[0] if isinstance(exc, KeyError) else exc}", file=sys.stderr)
         rclpy.try_shutdown()
         return 1

@@ -42,13 +42,17 @@ def declare_settings(node, cls: type, prefix: str = "", defaults: dict | None = 
     defaults = defaults or {}
     for name, tp, info in _leaves(cls):
         d = ParameterDescriptor(description=info.get("doc") or name)
-        base = [a for a in typing.get_args(tp) if a is not type(None)] or [tp]
+        # unwrap ``X | None`` only: the args of a Literal are its values, not types
+        base = [a for a in typing.get_args(tp) if a is not type(None)] if type(None) in typing.get_args(tp) else [tp]
         if type(None) in typing.get_args(tp):
             d.description += f" (negative = not set)"
         if typing.get_origin(base[0]) is Literal:
             d.additional_constraints = f"one of {list(typing.get_args(base[0]))}"
-        lo = info.get("ge", info.get("gt"))
-        hi = info.get("le", info.get("lt"))
+        # ROS ranges are inclusive; an exclusive bound (gt/lt) is used where there is no inclusive one
+        # (from_mapping still rejects the bound itself). The metadata always holds all four keys, so
+        # ``info.get("ge", info.get("gt"))`` would never fall back.
+        lo = info["ge"] if info.get("ge") is not None else info.get("gt")
+        hi = info["le"] if info.get("le") is not None else info.get("lt")
         if base[0] is float and lo is not None and hi is not None and type(None) not in typing.get_args(tp):
             d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
         if base[0] is int and lo is not None and hi is not None:

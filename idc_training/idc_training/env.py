@@ -16,7 +16,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from idc_bridge.sumo_sim import SumoSim
-from idc_control.constraints import ConstraintSettings, RoadBounds, collided, road_violation
+from idc_control.constraints import ConstraintSettings, RoadBounds, collided, road_violation, vehicle_distances
 from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation, encode, _red_active
 from idc_control.vehicle import ActionScaling, ego_step
 from idc_planning.path import Path, stack_paths
@@ -62,8 +62,7 @@ class SamplingEnv:
 
     # ------------------------------------------------------------------ episode
     def _vehicles(self) -> VehicleArrays:
-        v = self.sim.vehicles()
-        return VehicleArrays(v.x, v.y, v.heading, v.speed, v.route, v.length, v.width)
+        return self.sim.vehicles()
 
     def _lights(self) -> dict[str, str]:
         return {g: CODE_LIGHT[int(code)] for g, (code, _) in self.sim.traffic_lights().items()}
@@ -71,7 +70,7 @@ class SamplingEnv:
     def reset(self) -> None:
         s, ctx = self.settings, self.ctx
         entry = ctx.entry_lane
-        for _ in range(50):
+        for attempt in range(20):
             k = int(self.rng.integers(len(self.paths)))
             path = self.paths[k]
             # arc length of the stop line on this path = lead-in length: its first point is lead_in before.
@@ -83,18 +82,24 @@ class SamplingEnv:
             phi = heading[0] + self.rng.uniform(-s.start_heading_rad, s.start_heading_rad)
             v = self.rng.uniform(*s.start_speed_mps)
             ego = np.array([pos[0], pos[1], v, 0.0, phi, 0.0])
-            veh = self._vehicles()
-            if len(veh.x):
-                others = np.stack([veh.x, veh.y, veh.speed, veh.heading], -1)
-                near = np.hypot(veh.x - pos[0], veh.y - pos[1]) < 12.0
-                if collided(ego, others[near], self.start_clearance):
-                    self.sim.step()
-                    continue
-            self.ego, self.path_index, self.steps = ego, k, 0
-            self.sim.add_ego(pos[0], pos[1], phi, v, ctx.route.code)
-            self._red_before = False
-            return
-        raise RuntimeError("could not place the ego without overlap in 50 tries")
+            blocking = self._blocking(ego)
+            if not blocking:
+                break
+        if blocking:
+            # A queue fills the whole start area (the unprotected left lane often does at 800 veh/h): the
+            # ego takes the place of the vehicles it would overlap, so no episode starts in a collision.
+            self.sim.remove_vehicles(blocking)
+        self.ego, self.path_index, self.steps = ego, k, 0
+        self.sim.add_ego(ego[0], ego[1], ego[4], ego[2], ctx.route.code)
+
+    def _blocking(self, ego: np.ndarray) -> list[str]:
+        veh = self._vehicles()
+        if not len(veh):
+            return []
+        others = np.stack([veh.x, veh.y, veh.speed, veh.heading], -1)
+        clearance = self.start_clearance
+        hit = (vehicle_distances(ego, others, clearance) < clearance.collision_distance_m).any(-1)
+        return [veh.ids[i] for i in np.flatnonzero(hit)]
 
     def observe(self) -> Situation:
         return build_situation(self.ctx, self.ego, self._vehicles(), self._lights(), self.arrays, self.path_index)
@@ -169,4 +174,4 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, float]:
     return {"episodes": len(results), "success_rate": count("passed") / n, "collision_rate": count("collision") / n,
             "off_road_rate": count("off_road") / n, "red_light_rate": count("red_light") / n,
             "timeout_rate": count("timeout") / n,
-            "time_to_pass_mean_s": float(np.mean(passed)) if passed else float("nan")}
+            "time_to_pass_mean_s": float(np.mean(passed)) if passed else None}

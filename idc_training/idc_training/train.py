@@ -89,6 +89,7 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
     def evaluate() -> dict:
         res = env.run(policy_fn(), n_episodes=cfg.eval_episodes)
         summ = summarize(res)
+        summ["outcomes"] = [r.outcome for r in res]
         summ["iteration"] = learner.iteration
         summ["wall_s"] = wall_before + time.perf_counter() - t_start
         eval_f.write(json.dumps(summ) + "\n")
@@ -131,7 +132,8 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
             bar.update(1)
             if cfg.eval_episodes and it % cfg.eval_every == 0:
                 last_eval = evaluate()
-                bar.write(f"iteration {it}: eval {json.dumps({k: round(v, 3) for k, v in last_eval.items()})}")
+                bar.write(f"iteration {it}: eval " + json.dumps(
+                    {k: round(v, 3) for k, v in last_eval.items() if isinstance(v, float)}))
             if time.perf_counter() - last_ckpt > cfg.checkpoint_every_s:
                 checkpoint()
                 last_ckpt = time.perf_counter()
@@ -141,12 +143,12 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
     if cfg.eval_episodes and (not last_eval or last_eval.get("iteration") != learner.iteration):
         last_eval = evaluate()
     wall = wall_before + time.perf_counter() - t_start
+    metrics_f.close()
     summary = {"task": task, "scenario": scenario.name, "iterations": learner.iteration, "wall_time_s": wall,
                "env_steps": env.total_steps, "final": _last_metrics(out), "evaluation": last_eval}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     env.close()
     writer.close()
-    metrics_f.close()
     eval_f.close()
     return summary
 

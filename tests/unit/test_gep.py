@@ -1,0 +1,93 @@
+"""GEP learner: penalty falls on a fixed batch; checkpoints round-trip; a mismatched checkpoint is refused."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from idc_control.checkpoint import CheckpointError, contract, load_policy, save_checkpoint
+from idc_control.situation import Situation, TaskContext, encode
+from idc_planning.planner import pregenerated_paths
+from idc_planning.resources import resolve_config
+from idc_planning.scenario import load_scenario
+from idc_training.config import make_config
+from idc_training.gep import GEPLearner
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario(resolve_config("crossroad"))
+
+
+def _leader_batch(ctx, learner, n=64):
+    """Ego at 7 m/s on the lead-in, a stopped car 12 m ahead on its lane: it must brake."""
+    arr = learner.arrays
+    seg = np.full(n, 150)
+    k = np.arange(n) % arr.xy.shape[0]
+    ego = np.zeros((n, 6), np.float32)
+    ego[:, :2] = arr.xy.numpy()[k, seg]
+    ego[:, 2] = 7.0
+    ego[:, 4] = math.pi / 2
+    others = np.tile(ctx.slots.placeholder_xy[None], (n, 1, 1))
+    others = np.concatenate([others, np.zeros((n, ctx.layout.n_slots, 2))], -1).astype(np.float32)
+    others[:, :, 3] = ctx.slots.placeholder_phi
+    others[:, 0, :2] = ego[:, :2] + np.array([0.0, 12.0])
+    others[:, 0, 3] = math.pi / 2
+    return Situation(ego, others, np.tile(ctx.slots.curvature, (n, 1)).astype(np.float32), k, seg)
+
+
+def test_short_gep_run_lowers_penalty_on_a_fixed_batch(scenario):
+    torch.set_num_threads(1)
+    cfg = make_config("quick", {"batch_size": 64, "horizon": 20, "compile": False, "rho_init": 10.0})
+    ctx = TaskContext(scenario, "left", cfg.encoder)
+    learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=0)
+    batch = _leader_batch(ctx, learner)
+    first = learner.update(batch)
+    for _ in range(60):
+        last = learner.update(batch)
+    assert first["J_penalty"] > 1.0  # the untrained actor runs into the stopped car
+    assert last["J_penalty"] < 0.3 * first["J_penalty"]
+    assert learner.iteration == 61 and np.isfinite(last["J_critic"])
+
+
+def test_rho_is_amplified_every_m_iterations(scenario):
+    cfg = make_config("quick", {"batch_size": 8, "horizon": 2, "compile": False, "rho_init": 2.0,
+                                "rho_amplifier": 1.5, "rho_interval": 3, "rho_max": 4.0})
+    ctx = TaskContext(scenario, "left", cfg.encoder)
+    learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg)
+    batch = _leader_batch(ctx, learner, 8)
+    rhos = [learner.update(batch)["rho"] for _ in range(8)]
+    assert rhos == [2.0, 2.0, 2.0, 3.0, 3.0, 3.0, 4.0, 4.0]  # amplified at 3 and 6, capped at rho_max
+
+
+def test_checkpoint_round_trip_and_refusal(scenario, tmp_path):
+    cfg = make_config("quick", {"compile": False})
+    ctx = TaskContext(scenario, "left", cfg.encoder)
+    learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg)
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, learner.actor, learner.critic, contract(ctx, cfg.hidden, learner.model.scaling))
+    policy = load_policy(path, ctx)
+    batch = _leader_batch(ctx, learner, 4)
+    obs = encode(ctx, learner.to_torch(batch), learner.arrays)
+    with torch.no_grad():
+        torch.testing.assert_close(policy.actor(obs), learner.actor(obs))
+        np.testing.assert_allclose(policy.actor_np(obs.numpy().astype(np.float64)), learner.actor(obs).numpy(),
+                                   atol=1e-5)
+        np.testing.assert_allclose(policy.critic_np(obs.numpy().astype(np.float64)), learner.critic(obs).numpy(),
+                                   rtol=1e-4, atol=1e-5)
+    with pytest.raises(CheckpointError, match="trained for task 'left'.*runs task 'right'"):
+        load_policy(path, TaskContext(scenario, "right", cfg.encoder))
+    other = load_scenario(resolve_config("testroad"))
+    with pytest.raises(CheckpointError, match="scenario 'crossroad'.*'testroad'"):
+        load_policy(path, TaskContext(other, "left", cfg.encoder))
+    from dataclasses import replace
+
+    with pytest.raises(CheckpointError, match="observation layout differs"):
+        load_policy(path, TaskContext(scenario, "left", replace(cfg.encoder, preview_m=(5.0,))))
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="unreadable"):
+        load_policy(junk, ctx)
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_policy(tmp_path / "missing.pt", ctx)
