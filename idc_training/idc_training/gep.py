@@ -95,6 +95,7 @@ class GEPLearner:
         loss = j_actor + self.rho * j_penalty
         self.opt_actor.zero_grad(set_to_none=True)
         loss.backward()
+        self._all_reduce(self.actor)
         grad_norm = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip)
         self.opt_actor.step()
         self.sched_actor.step()
@@ -104,6 +105,7 @@ class GEPLearner:
         j_critic = ((value - target) ** 2).mean()
         self.opt_critic.zero_grad(set_to_none=True)
         j_critic.backward()
+        self._all_reduce(self.critic)
         torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip)
         self.opt_critic.step()
         self.sched_critic.step()
@@ -111,6 +113,31 @@ class GEPLearner:
         return {"J_actor": j_actor.item(), "J_penalty": j_penalty.item(), "J_critic": j_critic.item(),
                 "rho": float(self.rho), "grad_norm": float(grad_norm),
                 "lr_actor": self.opt_actor.param_groups[0]["lr"]}
+
+    def _all_reduce(self, module: torch.nn.Module) -> None:
+        """Average gradients over the data-parallel group (torch.distributed), if one is running."""
+        if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+            return
+        world = torch.distributed.get_world_size()
+        grads = [p.grad for p in module.parameters() if p.grad is not None]
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        torch.distributed.all_reduce(flat)
+        flat /= world
+        offset = 0
+        for g in grads:
+            n = g.numel()
+            g.copy_(flat[offset:offset + n].view_as(g))
+            offset += n
+
+    def broadcast_parameters(self) -> None:
+        """Start every data-parallel learner from rank 0's weights."""
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            for module in (self.actor, self.critic):
+                for p in module.parameters():
+                    torch.distributed.broadcast(p.data, 0)
+
+    def parameter_checksum(self) -> float:
+        return float(sum(p.detach().double().sum() for p in self.actor.parameters()))
 
     def numpy_actor(self) -> NumpyMLP:
         return NumpyMLP(self.actor.net, "tanh")

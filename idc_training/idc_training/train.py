@@ -43,12 +43,25 @@ def _meta(ctx: TaskContext, learner: GEPLearner, cfg: TrainConfig, wall_s: float
 
 def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: int = 0, device: str = "cpu",
           resume: bool = False, progress: bool = True, max_wall_s: float | None = None) -> dict:
-    """Train (or resume) a task's actor and critic into ``out``; returns the summary."""
+    """Train (or resume) a task's actor and critic into ``out``; returns the summary.
+
+    Under ``torchrun --nproc-per-node N`` every process samples its own SUMO environment (seeded by rank)
+    into its own buffer and the gradients are averaged over the group (gloo on CPU, nccl on CUDA); rank 0
+    alone writes checkpoints, logs and TensorBoard.
+    """
+    rank, world = _init_distributed(device)
+    if device == "cuda" and world > 1:
+        import os
+
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+    seed = seed + 7919 * rank
+    progress = progress and rank == 0
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     ctx = TaskContext(scenario, task, cfg.encoder)
     paths = pregenerated_paths(scenario, task)
     learner = GEPLearner(ctx, paths, cfg, device, seed)
+    learner.broadcast_parameters()
     buffer = SituationBuffer(cfg.buffer_size, ctx.layout.n_slots)
     rng = np.random.default_rng(seed)
     wall_before = 0.0
@@ -64,14 +77,15 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
         rng.bit_generator.state = st["rng"]
         torch.set_rng_state(st["torch_rng"])
         wall_before = st["wall_time_s"]
-    (out / "config.yaml").write_text(yaml.safe_dump(to_mapping(cfg), sort_keys=False))
+    if rank == 0:
+        (out / "config.yaml").write_text(yaml.safe_dump(to_mapping(cfg), sort_keys=False))
 
     env = SamplingEnv(ctx, paths, cfg.env, cfg.constraints, seed=seed + 1000 * learner.iteration)
-    writer = SummaryWriter(str(out / "tb"))
+    writer = SummaryWriter(str(out / "tb")) if rank == 0 else _NullWriter()
     t_start = time.perf_counter()
     last_ckpt = t_start
-    metrics_f = (out / "metrics.jsonl").open("a")
-    eval_f = (out / "eval.jsonl").open("a")
+    metrics_f = (out / "metrics.jsonl").open("a") if rank == 0 else _NullFile()
+    eval_f = (out / "eval.jsonl").open("a") if rank == 0 else _NullFile()
     sample_episodes: list = []
 
     def policy_fn():
@@ -79,6 +93,8 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
         return lambda obs: a(obs)
 
     def checkpoint() -> None:
+        if rank != 0:
+            return
         wall = wall_before + time.perf_counter() - t_start
         save_checkpoint(out / "model.pt", learner.actor, learner.critic, _meta(ctx, learner, cfg, wall))
         torch.save({"learner": learner.state_dict(), "buffer": buffer.state_dict(), "rng": rng.bit_generator.state,
@@ -107,7 +123,7 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
     env_time = opt_time = 0.0
     try:
         while learner.iteration < cfg.iterations:
-            if max_wall_s is not None and time.perf_counter() - t_start > max_wall_s:
+            if _stop_requested(max_wall_s is not None and time.perf_counter() - t_start > max_wall_s, world):
                 break
             t0 = time.perf_counter()
             if cfg.env_steps_per_iteration:
@@ -130,27 +146,72 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
                 bar.set_postfix(J_a=f"{m['J_actor']:.3g}", J_p=f"{m['J_penalty']:.3g}", J_c=f"{m['J_critic']:.3g}",
                                 rho=f"{m['rho']:.3g}")
             bar.update(1)
-            if cfg.eval_episodes and it % cfg.eval_every == 0:
+            if cfg.eval_episodes and it % cfg.eval_every == 0 and rank == 0:
                 last_eval = evaluate()
                 bar.write(f"iteration {it}: eval " + json.dumps(
                     {k: round(v, 3) for k, v in last_eval.items() if isinstance(v, float)}))
-            if time.perf_counter() - last_ckpt > cfg.checkpoint_every_s:
+            if rank == 0 and time.perf_counter() - last_ckpt > cfg.checkpoint_every_s:
                 checkpoint()
                 last_ckpt = time.perf_counter()
     finally:
         bar.close()
         checkpoint()
-    if cfg.eval_episodes and (not last_eval or last_eval.get("iteration") != learner.iteration):
+    if rank == 0 and cfg.eval_episodes and (not last_eval or last_eval.get("iteration") != learner.iteration):
         last_eval = evaluate()
     wall = wall_before + time.perf_counter() - t_start
     metrics_f.close()
     summary = {"task": task, "scenario": scenario.name, "iterations": learner.iteration, "wall_time_s": wall,
                "env_steps": env.total_steps, "final": _last_metrics(out), "evaluation": last_eval}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    summary["world_size"] = world
+    summary["actor_checksum"] = learner.parameter_checksum()
+    if rank == 0:
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    else:
+        (out / f"rank{rank}.json").write_text(json.dumps(summary, indent=2))
     env.close()
     writer.close()
     eval_f.close()
     return summary
+
+
+def _init_distributed(device: str) -> tuple[int, int]:
+    """(rank, world size); joins the torchrun group when WORLD_SIZE > 1."""
+    import os
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    if not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return torch.distributed.get_rank(), world
+
+
+def _stop_requested(local: bool, world: int) -> bool:
+    """Every rank stops at the same iteration: any rank's wish to stop is shared."""
+    if world <= 1:
+        return local
+    flag = torch.tensor([1.0 if local else 0.0])
+    torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+    return bool(flag.item() > 0)
+
+
+class _NullWriter:
+    def add_scalar(self, *a, **k) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class _NullFile:
+    def write(self, *_a) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def _last_metrics(out: Path) -> dict:
