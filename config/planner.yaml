@@ -7,6 +7,7 @@ planner:
     point_spacing_m: 0.1      # distance between path points [m]
     lead_in_m: 40.0           # straight segment before the entry stop line [m]
     lead_out_m: 40.0          # straight segment after the exit line [m]
+    join_distance_m: 10.0     # realtime mode: the Bezier from the ego joins the candidate this far ahead [m]
     replan_period_s: 0.5      # realtime mode only [s]
     speed:
       default_mps: 8.0        # expected speed, the authors' constant [m/s]

@@ -49,6 +49,7 @@ class PlannerSettings:
     point_spacing_m: float = setting(0.1, gt=0.005, le=2.0, doc="distance between path points [m]")
     lead_in_m: float = setting(40.0, ge=0.0, le=500.0, doc="straight segment before the entry stop line [m]")
     lead_out_m: float = setting(40.0, ge=0.0, le=500.0, doc="straight segment after the exit line [m]")
+    join_distance_m: float = setting(10.0, gt=0.5, le=100.0, doc="realtime: join the candidate this far ahead [m]")
     speed: SpeedProfile = setting(SpeedProfile())
 
 
@@ -135,32 +136,40 @@ def realtime_paths(
 ) -> list[Path]:
     """Candidate paths that start at the ego pose ``(x, y)`` [m], ``yaw`` [rad].
 
-    The first control point lies along the ego heading, as far as the ego is from the stop line plus the
-    task's control distance (scaled down once the ego is inside the junction), so that the path follows
-    the ego's lane up to the junction and turns from there.
+    Each joins its pregenerated candidate ``join_distance_m`` ahead of the ego's projection with a cubic
+    Bezier tangent to the ego heading at the start and to the candidate at the join, then follows the
+    candidate. An ego on a candidate gets that candidate back; one beside it gets a smooth way onto it
+    instead of a chord across the lanes.
     """
-    spec = scenario.task(task)
-    entry = scenario.lanes[spec.entry_lane]
-    ego = np.array([x, y], dtype=float)
+    ego = np.array([[x, y]], dtype=float)
     heading = np.array([math.cos(yaw), math.sin(yaw)])
-    to_stop = float(np.dot(entry.end - ego, entry.direction))
-    e = spec.control_distance_m
     paths = []
-    for exit_id in spec.exit_lanes:
-        exit_lane = scenario.lanes[exit_id]
-        p3 = exit_lane.start
-        static_chord = float(np.linalg.norm(p3 - entry.end))
-        chord = float(np.linalg.norm(p3 - ego))
-        scale = min(1.0, chord / static_chord) if static_chord > 0 else 1.0
-        e_in = max(to_stop, 0.0) + e * scale
-        e_out = e * scale
-        if chord < 1e-3:
-            raise ValueError(f"ego is at the end of the junction path of {exit_id}; nothing to plan")
-        control = np.stack([ego, ego + e_in * heading, p3 - e_out * exit_lane.direction, p3])
-        paths.append(
-            _compose(candidate_id(task, exit_id), ego, heading, 0.0, control, exit_lane.direction,
-                     settings.lead_out_m, settings)
-        )
+    for base in pregenerated_paths(scenario, task, settings):
+        q = base.query(ego[0])
+        s_join = min(float(q.s) + settings.join_distance_m, base.length)
+        p_join, h_join, _ = base.at_arc_length(np.array([s_join]))
+        p_join, h_join = p_join[0], float(h_join[0])
+        chord = float(np.linalg.norm(p_join - ego[0]))
+        if chord < 2.0 * settings.point_spacing_m:
+            raise ValueError(f"ego is at the end of candidate {base.id}; nothing to plan")
+        e = chord / 3.0
+        control = np.stack([ego[0], ego[0] + e * heading,
+                            p_join - e * np.array([math.cos(h_join), math.sin(h_join)]), p_join])
+        t_fine = np.linspace(0.0, 1.0, 2001)
+        pts, _, _ = bezier(control, t_fine)
+        s_fine = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        n_bez = max(2, int(round(s_fine[-1] / settings.point_spacing_m)))
+        t = np.interp(np.linspace(0.0, s_fine[-1], n_bez + 1)[:-1], s_fine, t_fine)
+        xy_bez, d1, _ = bezier(control, t)
+        h_bez = np.arctan2(d1[:, 1], d1[:, 0])
+        _, _, v_bez = base.at_arc_length(np.linspace(float(q.s), s_join, n_bez + 1)[:-1])
+        rest = base.s >= s_join
+        xy = np.vstack([xy_bez, p_join[None], base.xy[rest][base.s[rest] > s_join + 1e-6]])
+        hd = np.concatenate([h_bez, [h_join], base.heading[rest][base.s[rest] > s_join + 1e-6]])
+        sp = np.concatenate([v_bez, base.at_arc_length(np.array([s_join]))[2],
+                             base.speed[rest][base.s[rest] > s_join + 1e-6]])
+        joined = Path(base.id, xy, hd, sp)
+        paths.append(joined.resample(max(2, int(round(joined.length / settings.point_spacing_m)) + 1)))
     return paths
 
 

@@ -263,8 +263,6 @@ def test_realtime_heading_is_wrapped_and_needs_a_pose(crossroad):
         plan(crossroad, "left", PlannerSettings(mode="realtime"))
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: realtime mode cuts across lanes before the stop line "
-                   "(one Bezier from the ego pose to the exit lane); see report")
 @pytest.mark.parametrize("name, task", [("crossroad", "left"), ("crossroad", "right"), ("testroad", "right")])
 def test_realtime_path_of_a_centred_ego_keeps_its_lane_and_is_drivable(scenarios, name, task):
     """An ego on its entry lane centreline, aligned, 30 m before the stop line: the realtime candidates must
