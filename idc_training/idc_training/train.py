@@ -141,6 +141,7 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
                           "opt_s_per_it": opt_time / 20, "env_s_per_it": env_time / 20})
                 env_time = opt_time = 0.0
                 metrics_f.write(json.dumps(m) + "\n")
+                metrics_f.flush()
                 for k in ("J_actor", "J_penalty", "J_critic", "rho", "grad_norm", "lr_actor", "opt_s_per_it"):
                     writer.add_scalar(f"train/{k}", m[k], it)
                 bar.set_postfix(J_a=f"{m['J_actor']:.3g}", J_p=f"{m['J_penalty']:.3g}", J_c=f"{m['J_critic']:.3g}",

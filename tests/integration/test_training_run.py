@@ -1,0 +1,96 @@
+"""Training runs end to end with real SUMO: episodes, resume, checkpoint contract, torchrun data parallel."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from idc_control.checkpoint import load_policy
+from idc_control.situation import TaskContext
+from idc_planning.planner import pregenerated_paths
+from idc_planning.resources import resolve_config
+from idc_planning.scenario import load_scenario
+from idc_training.config import EnvSettings, make_config
+from idc_training.env import SamplingEnv, summarize
+from idc_training.train import train
+
+TINY = {"batch_size": 32, "horizon": 5, "compile": False, "initial_env_steps": 100, "eval_every": 10,
+        "eval_episodes": 1, "threads": 1, "checkpoint_every_s": 1000.0, "env": {"warm_up_s": 10.0}}
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario(resolve_config("crossroad"))
+
+
+def test_sampling_episodes_start_clear_and_end_with_an_outcome(scenario, tmp_path):
+    ctx = TaskContext(scenario, "left")
+    paths = pregenerated_paths(scenario, "left")
+    env = SamplingEnv(ctx, paths, EnvSettings(warm_up_s=60.0), seed=3, cache_dir=str(tmp_path))
+    try:
+        starts = []
+        env.reset()
+        for _ in range(5):
+            sit = env.observe()
+            veh = env.sim.vehicles()
+            d = np.hypot(veh.x - env.ego[0], veh.y - env.ego[1])
+            starts.append(d.min() if len(d) else np.inf)
+            env.end_episode()
+            env.reset()
+        assert min(starts) > 2.5  # nobody starts overlapping the ego
+        assert sit.others.shape == (ctx.layout.n_slots, 4)
+        brake = lambda obs: np.array([0.0, -1.0])  # noqa: E731  full braking: never passes, never hits
+        res = env.run(brake, n_episodes=1)
+        assert res[0].outcome in {"timeout", "collision"}
+        go = lambda obs: np.array([0.0, 1.0])  # noqa: E731  full throttle straight: leaves the lane or hits
+        res = env.run(go, n_episodes=3)
+        assert all(r.outcome in {"collision", "off_road", "red_light", "passed"} for r in res)
+        s = summarize(res)
+        assert s["episodes"] == 3 and abs(sum(s[k] for k in s if k.endswith("_rate") and k != "success_rate")
+                                           + s["success_rate"] - 1.0) < 1e-9
+    finally:
+        env.close()
+
+
+def test_train_then_resume_continues_the_same_run(scenario, tmp_path):
+    cfg = make_config("quick", {**TINY, "iterations": 20})
+    first = train(scenario, "left", cfg, tmp_path, seed=1, progress=False)
+    assert first["iterations"] == 20
+    state = torch.load(tmp_path / "state.pt", weights_only=False)
+    saved_actor = {k: v.clone() for k, v in state["learner"]["actor"].items()}
+    assert state["learner"]["iteration"] == 20 and state["buffer"]["size"] >= 100
+    policy = load_policy(tmp_path / "model.pt", TaskContext(scenario, "left", cfg.encoder))
+    for k, v in policy.actor.state_dict().items():
+        torch.testing.assert_close(v, saved_actor[k])
+
+    cfg2 = make_config("quick", {**TINY, "iterations": 40})
+    second = train(scenario, "left", cfg2, tmp_path, seed=1, resume=True, progress=False)
+    assert second["iterations"] == 40
+    its = [json.loads(x)["iteration"] for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert its == [20, 40]  # logged every 20 iterations, continuing the count
+    st2 = torch.load(tmp_path / "state.pt", weights_only=False)
+    assert st2["buffer"]["size"] > state["buffer"]["size"]  # the buffer was restored and grown
+    assert st2["learner"]["sched_actor"]["last_epoch"] == 40  # learning-rate decay continued
+    assert (tmp_path / "tb").is_dir() and (tmp_path / "eval.jsonl").read_text().count("\n") >= 4
+    with pytest.raises(ValueError, match="task left"):
+        train(scenario, "right", cfg2, tmp_path, resume=True, progress=False)
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_keep_identical_weights(tmp_path):
+    torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text(json.dumps({**TINY, "eval_episodes": 0}))
+    env = dict(os.environ, IDC_CACHE_DIR=str(tmp_path / "cache"))
+    r = subprocess.run([torchrun, "--nproc-per-node", "2", "--master-port", "29517", "-m", "idc_training", "train",
+                        "--task", "left", "--out", str(tmp_path / "run"), "--iterations", "10", "--config", str(cfg)],
+                       capture_output=True, text=True, timeout=240, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rank0 = json.loads((tmp_path / "run" / "summary.json").read_text())
+    rank1 = json.loads((tmp_path / "run" / "rank1.json").read_text())
+    assert rank0["world_size"] == 2 and rank0["iterations"] == rank1["iterations"] == 10
+    assert rank0["actor_checksum"] == pytest.approx(rank1["actor_checksum"], rel=0, abs=1e-9)
