@@ -68,9 +68,7 @@ def save_checkpoint(path: str | Path, actor: Actor, critic: Critic, meta: dict, 
     tmp.replace(path)  # atomic: a stopped run never leaves half a checkpoint
 
 
-def load_policy(path: str | Path, ctx: TaskContext) -> Policy:
-    """Load and validate a checkpoint for ``ctx``; raises :class:`CheckpointError` with the reason."""
-    path = Path(path)
+def _read(path: Path) -> dict:
     try:
         data = torch.load(path, map_location="cpu", weights_only=False)
     except FileNotFoundError:
@@ -79,6 +77,18 @@ def load_policy(path: str | Path, ctx: TaskContext) -> Policy:
         raise CheckpointError(f"{path}: unreadable checkpoint ({exc})") from exc
     if not isinstance(data, dict) or "meta" not in data:
         raise CheckpointError(f"{path}: not an IDC checkpoint")
+    return data
+
+
+def read_meta(path: str | Path) -> dict:
+    """The checkpoint's metadata (contract and training config) without building networks."""
+    return _read(Path(path))["meta"]
+
+
+def load_policy(path: str | Path, ctx: TaskContext) -> Policy:
+    """Load and validate a checkpoint for ``ctx``; raises :class:`CheckpointError` with the reason."""
+    path = Path(path)
+    data = _read(path)
     meta = data["meta"]
     check_contract(meta, ctx, str(path))
     hidden = tuple(meta["hidden"])

@@ -52,22 +52,25 @@ class VehicleParams:
         return self.l_f + self.l_r
 
 
+def ego_step_terms(px, py, v, vy, phi, w, delta, a, p: VehicleParams, dt: float, cos, sin) -> tuple:
+    """F_ego (eq. 3) on the state's components; ``cos``/``sin`` of the caller's algebra (numpy, torch, casadi)."""
+    m, iz, kf, kr, lf, lr = p.mass, p.i_z, p.k_f, p.k_r, p.l_f, p.l_r
+    c, s = cos(phi), sin(phi)
+    return (
+        px + dt * (v * c - vy * s),
+        py + dt * (v * s + vy * c),
+        v + dt * (a + vy * w),
+        (m * v * vy + dt * ((lf * kf - lr * kr) * w - kf * delta * v - m * v * v * w)) / (m * v - dt * (kf + kr)),
+        phi + dt * w,
+        (-iz * w * v - dt * ((lf * kf - lr * kr) * vy - lf * kf * delta * v)) / (dt * (lf * lf * kf + lr * lr * kr) - iz * v),
+    )
+
+
 def ego_step(x: Any, u: Any, p: VehicleParams, dt: float = 0.1) -> Any:
     """One step of F_ego (eq. 3) for states ``x`` (..., 6) and controls ``u`` (..., 2); numpy or torch."""
     xp = _xp(x)
-    px, py, v, vy, phi, w = (x[..., i] for i in range(6))
-    delta, a = u[..., 0], u[..., 1]
-    cos, sin = xp.cos(phi), xp.sin(phi)
-    m, iz, kf, kr, lf, lr = p.mass, p.i_z, p.k_f, p.k_r, p.l_f, p.l_r
-    px1 = px + dt * (v * cos - vy * sin)
-    py1 = py + dt * (v * sin + vy * cos)
-    v1 = v + dt * (a + vy * w)
-    vy1 = (m * v * vy + dt * ((lf * kf - lr * kr) * w - kf * delta * v - m * v * v * w)) / (m * v - dt * (kf + kr))
-    phi1 = phi + dt * w
-    w1 = (-iz * w * v - dt * ((lf * kf - lr * kr) * vy - lf * kf * delta * v)) / (
-        dt * (lf * lf * kf + lr * lr * kr) - iz * v
-    )
-    return xp.stack([px1, py1, v1, vy1, phi1, w1], -1)
+    terms = ego_step_terms(*(x[..., i] for i in range(6)), u[..., 0], u[..., 1], p, dt, xp.cos, xp.sin)
+    return xp.stack(terms, -1)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,29 @@
+# ROS parameters of the tracker node:
+#   ros2 run idc_control tracker --ros-args --params-file config/tracker.yaml
+tracker:
+  ros__parameters:
+    scenario_file: scenarios/crossroad.yaml
+    task: left                     # initial task; switched on /idc/task (checkpoint and candidates follow)
+    models_dir: models             # relative to the config folder; one checkpoint per task
+    checkpoint_pattern: "{task}.pt"
+    rate_hz: 10.0                  # control rate [Hz]
+    ego_timeout_s: 0.3             # inputs older than these are stale -> controlled stop [s]
+    vehicles_timeout_s: 0.5
+    lights_timeout_s: 1.0
+    max_speed_mps: 25.0            # ego speeds beyond this are out of the envelope [m/s]
+    hysteresis: 0.1                # switch path only if its critic value is lower by this much
+    shield_enabled: true
+    shield:
+      steps: 5                     # n_ss (paper Table III)
+      distance_m: 3.0              # circle centre distance enforced (training 3.5, collision 2.5) [m]
+      road_margin_m: 0.5           # circle centres kept inside the road edges [m]
+      max_iterations: 3            # re-linearizations before the emergency stop
+      pair_radius_m: 12.0
+      max_vehicle_rows: 48
+      fd_step: 0.0001
+    constraints:
+      circle_offset_m: 1.4
+      veh_safe_distance_m: 3.5
+      collision_distance_m: 2.5
+      road_margin_m: 1.0
+      eps: 0.0001

@@ -1,0 +1,242 @@
+"""Multi-step safety shield (seed paper eq. 13-14) as a QP solved with OSQP.
+
+Given the policy's action ``u*``, find the control sequence ``U = [u_0 .. u_{n-1}]`` nearest to ``u*``
+held over the horizon, such that the next ``n = steps`` predicted ego states (F_ego) keep the vehicle
+and road constraints against the others' predicted states (F_pred); the red light acts through the
+virtual vehicles in the slots. ``u_0`` is applied.
+
+* If holding ``u*`` is already safe (checked on the nonlinear model), ``u*`` is returned untouched.
+* Otherwise the constraints are linearized about the predicted trajectory (sensitivities by finite
+  differences of the batched model), the QP is solved (warm-started, fixed sparsity, only the most
+  critical vehicle pairs as rows), the result is checked on the nonlinear model, and the linearization is
+  repeated about the new trajectory up to ``max_iterations`` times.
+* If that fails, or the QP is infeasible: a controlled stop (strongest braking, steering held), flagged.
+
+Actuator bounds hold in every case.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from idc_planning.settings import setting
+
+from .constraints import ConstraintSettings, RoadBounds
+from .prediction import predict_step
+from .vehicle import VehicleParams, ego_step, ego_step_terms
+
+Status = Literal["pass", "corrected", "fallback"]
+
+
+@dataclass(frozen=True)
+class ShieldSettings:
+    steps: int = setting(5, ge=1, le=30, doc="n_ss: predicted steps that must be safe")
+    distance_m: float = setting(3.0, gt=0.0, doc="circle centre distance the shield enforces [m]")
+    road_margin_m: float = setting(0.5, ge=0.0, doc="circle centres kept this far inside road edges [m]")
+    max_iterations: int = setting(3, ge=1, le=10, doc="re-linearizations before falling back")
+    pair_radius_m: float = setting(12.0, gt=0.0, doc="vehicle circle pairs closer than this become QP rows [m]")
+    max_vehicle_rows: int = setting(48, ge=4, doc="most critical vehicle rows kept in the QP")
+    fd_step: float = setting(1e-4, gt=0.0, doc="finite-difference step on the controls")
+
+
+@dataclass
+class ShieldResult:
+    u: np.ndarray  # (2,) command [rad, m/s^2]
+    status: Status
+    iterations: int
+    u_seq: np.ndarray  # (n, 2) the shield's control sequence
+    horizon: np.ndarray  # (n+1, 6) predicted ego states under u_seq
+    min_distance_m: float  # smallest predicted circle distance under u_seq
+
+
+class SafetyShield:
+    def __init__(self, vehicle: VehicleParams, road: RoadBounds, constraints: ConstraintSettings = ConstraintSettings(),
+                 settings: ShieldSettings = ShieldSettings(), dt: float = 0.1) -> None:
+        self.p, self.road, self.c, self.s, self.dt = vehicle, road, constraints, settings, dt
+        n = settings.steps
+        self.n_u = 2 * n
+        self.lo = np.tile([-vehicle.delta_max, vehicle.a_min], n)
+        self.hi = np.tile([vehicle.delta_max, vehicle.a_max], n)
+        # Steering and acceleration compared in units of their ranges.
+        w = np.tile([1.0 / vehicle.delta_max**2, 4.0 / (vehicle.a_max - vehicle.a_min) ** 2], n)
+        self._w = w
+        self.n_road = 2 * 2 * n  # per step: 2 circles x (entry-or-exit lateral row, spare)
+        self.n_rows = self.n_u + settings.max_vehicle_rows + self.n_road
+        a = np.zeros((self.n_rows, self.n_u))
+        a[: self.n_u] = np.eye(self.n_u)
+        a[self.n_u:] = 1.0  # dense pattern, values replaced every solve
+        self._pattern = sp.csc_matrix(a)
+        self._qp = osqp.OSQP()
+        self._qp.setup(sp.csc_matrix(np.diag(2.0 * w)), np.zeros(self.n_u), self._pattern,
+                       np.full(self.n_rows, -np.inf), np.full(self.n_rows, np.inf), verbose=False,
+                       warm_starting=True, polishing=False, eps_abs=1e-6, eps_rel=1e-6, max_iter=4000)
+        self._last_x: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ model pieces
+
+    def rollout(self, x0: np.ndarray, u_seq: np.ndarray) -> np.ndarray:
+        """Predicted ego states (n+1, 6) for controls (n, 2), scalar math (fast for one state)."""
+        out = np.empty((len(u_seq) + 1, 6))
+        out[0] = x0
+        x = tuple(float(v) for v in x0)
+        for k, (d, a) in enumerate(u_seq):
+            x = ego_step_terms(*x, float(d), float(a), self.p, self.dt, math.cos, math.sin)
+            out[k + 1] = x
+        return out
+
+    def predict_others(self, others: np.ndarray, curvature: np.ndarray, scenario) -> np.ndarray:
+        """Others' slots (n+1, M, 4) over the horizon (F_pred)."""
+        out = np.empty((self.s.steps + 1,) + others.shape)
+        out[0] = others
+        for k in range(self.s.steps):
+            out[k + 1] = predict_step(out[k], curvature, scenario, self.dt)
+        return out
+
+    def _circle_geometry(self, states: np.ndarray):
+        """Ego circle centres (..., 2, 2), their sign (2,) and the heading derivative (..., 2, 2)."""
+        o = self.c.circle_offset_m
+        sgn = np.array([1.0, -1.0])
+        cph, sph = np.cos(states[..., 4]), np.sin(states[..., 4])
+        head = np.stack([cph, sph], -1)[..., None, :]
+        dhead = np.stack([-sph, cph], -1)[..., None, :]
+        centre = states[..., None, :2] + sgn[:, None] * o * head
+        return centre, sgn[:, None] * o * dhead
+
+    def _vehicle_terms(self, states: np.ndarray, others_pred: np.ndarray):
+        """Distances (n, M, 2, 2) of ego circles (steps 1..n) to other circles and their (px, py, phi) gradient."""
+        ce, dce = self._circle_geometry(states[1:])  # (n, 2, 2)
+        oc = np.stack([np.cos(others_pred[1:, :, 3]), np.sin(others_pred[1:, :, 3])], -1)
+        co = others_pred[1:, :, None, :2] + np.array([1.0, -1.0])[:, None] * self.c.circle_offset_m * oc[:, :, None, :]
+        diff = ce[:, None, :, None, :] - co[:, :, None, :, :]  # (n, M, 2e, 2o, 2)
+        dist = np.sqrt((diff**2).sum(-1) + 1e-12)
+        unit = diff / dist[..., None]
+        g_phi = (unit * dce[:, None, :, None, :]).sum(-1)
+        return dist, unit, g_phi
+
+    def _road_terms(self, states: np.ndarray):
+        """Lateral coordinate (n, 2 circles), its gradient, and the bounds, per step on entry or exit arm."""
+        ce, dce = self._circle_geometry(states[1:])
+        r, m = self.road, self.s.road_margin_m
+        lat = np.zeros(ce.shape[:2])
+        grad_p = np.zeros(ce.shape)
+        grad_phi = np.zeros(ce.shape[:2])
+        lo = np.full(ce.shape[:2], -np.inf)
+        hi = np.full(ce.shape[:2], np.inf)
+        for d, stop, width, sign in ((r.entry_dir, r.entry_stop, r.entry_width, 1.0),
+                                     (r.exit_dir, r.exit_stop, r.exit_width, -1.0)):
+            normal = sign * np.array([-d[1], d[0]])
+            on = ce[..., 0] * d[0] + ce[..., 1] * d[1] > stop
+            lat = np.where(on, ce @ normal, lat)
+            grad_p = np.where(on[..., None], normal, grad_p)
+            grad_phi = np.where(on, dce @ normal, grad_phi)
+            lo = np.where(on, m, lo)
+            hi = np.where(on, width - m, hi)
+        return lat, grad_p, grad_phi, lo, hi
+
+    def is_safe(self, states: np.ndarray, others_pred: np.ndarray) -> tuple[bool, float]:
+        dist = self._vehicle_terms(states, others_pred)[0] if others_pred.shape[1] else np.full(1, np.inf)
+        lat, _, _, lo, hi = self._road_terms(states)
+        ok_road = bool(np.all((lat >= lo - 1e-9) & (lat <= hi + 1e-9)))
+        dmin = float(dist.min())
+        return ok_road and dmin >= self.s.distance_m - 1e-9, dmin
+
+    def _sensitivities(self, x0: np.ndarray, u_seq: np.ndarray) -> np.ndarray:
+        """d state_k / d U (n, 6, 2n) by forward differences of one batched rollout."""
+        n, h = self.s.steps, self.s.fd_step
+        U = np.tile(u_seq.reshape(1, -1), (self.n_u + 1, 1))
+        U[1:] += h * np.eye(self.n_u)
+        x = np.tile(x0, (self.n_u + 1, 1))
+        states = []
+        for k in range(n):
+            x = ego_step(x, U[:, 2 * k: 2 * k + 2], self.p, self.dt)
+            states.append(x)
+        X = np.stack(states)  # (n, 2n+1, 6)
+        return np.transpose((X[:, 1:] - X[:, :1]) / h, (0, 2, 1))
+
+    # ------------------------------------------------------------------ the shield
+
+    def solve(self, x0: np.ndarray, u_policy: np.ndarray, others_pred: np.ndarray,
+              delta_hold: float | None = None) -> ShieldResult:
+        """The safe command for ego state ``x0`` given the policy's ``u_policy`` and the others' prediction."""
+        n = self.s.steps
+        u_ref = np.clip(np.asarray(u_policy, dtype=float), self.lo[:2], self.hi[:2])
+        U = np.tile(u_ref, (n, 1))
+        X = self.rollout(x0, U)
+        safe, dmin = self.is_safe(X, others_pred)
+        if safe:
+            return ShieldResult(u_ref, "pass", 0, U, X, dmin)
+        q = -2.0 * self._w * U.reshape(-1)
+        for it in range(1, self.s.max_iterations + 1):
+            ok, U_new = self._qp_step(x0, U, X, others_pred, q)
+            if not ok:
+                break
+            U = U_new
+            X = self.rollout(x0, U)
+            safe, dmin = self.is_safe(X, others_pred)
+            if safe:
+                return ShieldResult(U[0].copy(), "corrected", it, U, X, dmin)
+        return self._fallback(x0, others_pred, delta_hold if delta_hold is not None else u_ref[0], it)
+
+    def _qp_step(self, x0, U, X, others_pred, q) -> tuple[bool, np.ndarray]:
+        n, D = self.s.steps, self.s.distance_m
+        S = self._sensitivities(x0, U)  # (n, 6, 2n)
+        u_bar = U.reshape(-1)
+        A = np.zeros((self.n_rows, self.n_u))
+        lo = np.full(self.n_rows, -np.inf)
+        hi = np.full(self.n_rows, np.inf)
+        A[: self.n_u] = np.eye(self.n_u)
+        lo[: self.n_u], hi[: self.n_u] = self.lo, self.hi
+        row = self.n_u
+        if others_pred.shape[1]:
+            dist, unit, g_phi = self._vehicle_terms(X, others_pred)
+            flat = dist.reshape(n, -1)
+            order = np.argsort(dist.reshape(-1))
+            order = order[dist.reshape(-1)[order] < self.s.pair_radius_m][: self.s.max_vehicle_rows]
+            k_idx = order // flat.shape[1]
+            rest = np.unravel_index(order % flat.shape[1], dist.shape[1:])
+            g = np.zeros((len(order), 6))
+            g[:, 0:2] = unit[(k_idx,) + rest]
+            g[:, 4] = g_phi[(k_idx,) + rest]
+            G = np.einsum("rs,rsu->ru", g, S[k_idx])
+            r = len(order)
+            A[row:row + r] = G
+            lo[row:row + r] = D - dist[(k_idx,) + rest] + G @ u_bar
+        row = self.n_u + self.s.max_vehicle_rows
+        lat, grad_p, grad_phi, rlo, rhi = self._road_terms(X)
+        g = np.zeros((n, 2, 6))
+        g[..., 0:2] = grad_p
+        g[..., 4] = grad_phi
+        G = np.einsum("kcs,ksu->kcu", g, S).reshape(-1, self.n_u)
+        base = (lat.reshape(-1) - G @ u_bar)
+        finite = np.isfinite(rlo.reshape(-1))
+        A[row:row + 2 * n] = np.where(finite[:, None], G, 0.0)
+        lo[row:row + 2 * n] = np.where(finite, rlo.reshape(-1) - base, -np.inf)
+        hi[row:row + 2 * n] = np.where(finite, rhi.reshape(-1) - base, np.inf)
+        self._qp.update(q=q, l=lo, u=hi, Ax=_csc_values(A, self._pattern))
+        if self._last_x is not None:
+            self._qp.warm_start(x=self._last_x)
+        res = self._qp.solve()
+        if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
+            return False, U
+        x = np.clip(res.x, self.lo, self.hi)
+        self._last_x = x
+        self.last_qp = (A, lo, hi, x)
+        return True, x.reshape(n, 2)
+
+    def _fallback(self, x0, others_pred, delta_hold: float, iterations: int) -> ShieldResult:
+        u = np.array([float(np.clip(delta_hold, -self.p.delta_max, self.p.delta_max)), self.p.a_min])
+        U = np.tile(u, (self.s.steps, 1))
+        X = self.rollout(x0, U)
+        return ShieldResult(u, "fallback", iterations, U, X, self.is_safe(X, others_pred)[1])
+
+
+def _csc_values(a: np.ndarray, pattern: sp.csc_matrix) -> np.ndarray:
+    """Entries of dense ``a`` in the CSC data order of ``pattern`` (OSQP's ``Ax`` update)."""
+    cols = np.repeat(np.arange(pattern.shape[1]), np.diff(pattern.indptr))
+    return a[pattern.indices, cols]

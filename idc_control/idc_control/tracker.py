@@ -1,0 +1,170 @@
+"""The tracker core (seed paper Algorithm 3): select a path with the critic, act with the actor, shield.
+
+:meth:`Tracker.step` is the whole 10 Hz computation on plain numpy inputs; the ROS node only converts
+messages and calls it. Every candidate's observation is built by the training encoder
+(:func:`build_situation` + :func:`encode`), the critic values them in one batch, the lowest value wins
+(with a switching hysteresis), the actor acts on it and the QP shield makes the action safe. The
+:class:`Decision` carries what a person needs to understand the command.
+
+Invalid input (a non-finite ego state, no candidates) gives the controlled stop: strongest braking with
+the last steering command held. Output is always finite and inside the actuator limits.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from idc_planning.path import Path, PathArrays, advance_segment, stack_paths
+from idc_planning.settings import from_mapping, setting
+
+from .checkpoint import Policy, load_policy, read_meta
+from .constraints import ConstraintSettings, RoadBounds
+from .shield import SafetyShield, ShieldResult, ShieldSettings
+from .situation import EncoderSettings, Situation, TaskContext, VehicleArrays, build_situation, encode
+from .vehicle import ActionScaling
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    hysteresis: float = setting(0.1, ge=0.0, doc="switch path only if its value is lower by this much")
+    shield_enabled: bool = setting(True, doc="pass the actor's action through the QP shield")
+    shield: ShieldSettings = setting(ShieldSettings())
+    constraints: ConstraintSettings = setting(ConstraintSettings())
+
+
+@dataclass
+class Decision:
+    """One cycle's result: the command and why."""
+
+    command: np.ndarray  # (2,) [front-wheel angle rad, acceleration m/s^2], safe, finite, within limits
+    raw_action: np.ndarray  # (2,) the actor's action (physical)
+    values: np.ndarray  # (K,) critic value of every candidate
+    chosen: int  # index of the selected candidate (-1 if none)
+    chosen_id: str
+    switched: bool
+    shield_status: str  # pass | corrected | fallback | disabled | stop
+    horizon: np.ndarray  # (n+1, 6) predicted ego states under the command sequence
+    command_horizon: np.ndarray  # (n, 2)
+    compute_s: float
+    stop_reason: str | None = None
+    timings: dict = field(default_factory=dict)
+
+
+def encoder_settings_of(meta: dict, source: str = "checkpoint") -> EncoderSettings:
+    """The encoder settings a policy was trained with (from its checkpoint's training config)."""
+    enc = meta.get("training", {}).get("encoder")
+    return EncoderSettings() if enc is None else from_mapping(EncoderSettings, enc, source=f"{source}: encoder")
+
+
+def load_tracker(checkpoint, scenario, task: str, settings: TrackerSettings = TrackerSettings()) -> "Tracker":
+    """A tracker for ``task`` of ``scenario`` from a checkpoint; refuses (CheckpointError) a mismatch."""
+    meta = read_meta(checkpoint)
+    ctx = TaskContext(scenario, task, encoder_settings_of(meta, str(checkpoint)))
+    return Tracker(ctx, load_policy(checkpoint, ctx), settings)
+
+
+class Tracker:
+    def __init__(self, ctx: TaskContext, policy: Policy, settings: TrackerSettings = TrackerSettings()) -> None:
+        self.ctx, self.policy, self.settings = ctx, policy, settings
+        self.scaling = ActionScaling(tuple(policy.meta["action_scale"]), tuple(policy.meta["action_offset"]))
+        self.shield = SafetyShield(ctx.vehicle, RoadBounds.for_task(ctx.scenario, ctx.task), settings.constraints,
+                                   settings.shield)
+        self.paths: list[Path] = []
+        self.arrays: PathArrays | None = None
+        self.segments: np.ndarray | None = None
+        self.chosen = -1
+        self.last_command = np.array([0.0, ctx.vehicle.a_min])
+
+    def set_candidates(self, paths: Sequence[Path]) -> None:
+        """New candidate paths (e.g. from ``/idc/candidate_paths``); resets the path selection."""
+        self.paths = list(paths)
+        self.arrays = stack_paths(self.paths) if self.paths else None
+        self.segments = None
+        self.chosen = -1
+
+    def stop(self, ego: np.ndarray | None, reason: str, t0: float | None = None) -> Decision:
+        """The controlled stop: strongest braking, steering held at the last command."""
+        p = self.ctx.vehicle
+        delta = float(np.clip(self.last_command[0], -p.delta_max, p.delta_max)) if np.isfinite(
+            self.last_command[0]) else 0.0
+        u = np.array([delta, p.a_min])
+        n = self.settings.shield.steps
+        horizon = np.zeros((n + 1, 6))
+        if ego is not None and np.all(np.isfinite(ego)):
+            horizon = self.shield.rollout(np.asarray(ego, float), np.tile(u, (n, 1)))
+        self.last_command = u
+        k = len(self.paths)
+        return Decision(u, u.copy(), np.full(k, np.nan), self.chosen, self._id(self.chosen), False, "stop", horizon,
+                        np.tile(u, (n, 1)), time.perf_counter() - t0 if t0 else 0.0, reason)
+
+    def _id(self, i: int) -> str:
+        return self.paths[i].id if 0 <= i < len(self.paths) else ""
+
+    def _segments(self, ego_xy: np.ndarray) -> np.ndarray:
+        k = len(self.paths)
+        if self.segments is None:
+            self.segments = np.array([int(p.nearest_segment(ego_xy[None])[0]) for p in self.paths])
+        else:
+            self.segments = advance_segment(np.tile(ego_xy, (k, 1)), self.segments, self.arrays, np.arange(k),
+                                            iterations=3, max_step=400)
+        return self.segments
+
+    def step(self, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str]) -> Decision:
+        """One control cycle. ``ego`` = [p_x, p_y, v_lon, v_lat, phi, omega] (map frame, SI)."""
+        t0 = time.perf_counter()
+        ego = np.asarray(ego, dtype=float)
+        if ego.shape != (6,) or not np.all(np.isfinite(ego)):
+            return self.stop(None, f"ego state invalid: {ego.tolist()}", t0)
+        if not self.paths:
+            return self.stop(ego, "no candidate paths", t0)
+        vehicles = _finite_vehicles(vehicles)
+        t = {}
+        k = len(self.paths)
+        seg = self._segments(ego[:2])
+        base = build_situation(self.ctx, ego, vehicles, lights, self.arrays, 0, int(seg[0]))
+        sit = Situation(np.tile(ego, (k, 1)), np.tile(base.others, (k, 1, 1)), np.tile(base.curvature, (k, 1)),
+                        np.arange(k), seg)
+        obs = encode(self.ctx, sit, self.arrays)
+        t["observe_s"] = time.perf_counter() - t0
+        values = self.policy.critic_np(obs)
+        best = int(np.argmin(values))
+        switched = False
+        if self.chosen < 0 or self.chosen >= k:
+            self.chosen = best
+        elif best != self.chosen and values[best] < values[self.chosen] - self.settings.hysteresis:
+            self.chosen, switched = best, True
+        raw = self.scaling.to_physical(self.policy.actor_np(obs[self.chosen]))
+        t["networks_s"] = time.perf_counter() - t0 - t["observe_s"]
+        if not np.all(np.isfinite(raw)) or not np.all(np.isfinite(values)):
+            return self.stop(ego, "network output non-finite", t0)
+        if self.settings.shield_enabled:
+            others_pred = self.shield.predict_others(base.others, base.curvature, self.ctx.scenario)
+            res: ShieldResult = self.shield.solve(ego, raw, others_pred, delta_hold=float(self.last_command[0]))
+            cmd, status, horizon, u_seq = res.u, res.status, res.horizon, res.u_seq
+        else:
+            cmd = np.clip(raw, self.shield.lo[:2], self.shield.hi[:2])
+            u_seq = np.tile(cmd, (self.settings.shield.steps, 1))
+            horizon, status = self.shield.rollout(ego, u_seq), "disabled"
+        t["shield_s"] = time.perf_counter() - t0 - t["observe_s"] - t["networks_s"]
+        cmd = np.clip(cmd, self.shield.lo[:2], self.shield.hi[:2])
+        if not np.all(np.isfinite(cmd)):
+            return self.stop(ego, "shield output non-finite", t0)
+        self.last_command = cmd
+        return Decision(cmd, raw, values, self.chosen, self._id(self.chosen), switched, status, horizon, u_seq,
+                        time.perf_counter() - t0, None, t)
+
+
+def _finite_vehicles(v: VehicleArrays) -> VehicleArrays:
+    """Drop vehicles with a non-finite field (a broken track must not poison the observation)."""
+    if not len(v.x):
+        return v
+    ok = np.isfinite(v.x) & np.isfinite(v.y) & np.isfinite(v.heading) & np.isfinite(v.speed)
+    if ok.all():
+        return v
+    pick = lambda a: None if a is None else np.asarray(a)[ok]  # noqa: E731
+    return VehicleArrays(v.x[ok], v.y[ok], v.heading[ok], v.speed[ok], np.asarray(v.route)[ok], pick(v.length),
+                         pick(v.width), [i for i, o in zip(v.ids, ok) if o] if len(v.ids) else ())

@@ -1,0 +1,261 @@
+"""ROS 2 node ``tracker``: the 10 Hz IDC lower layer (critic selection, actor, QP shield).
+
+Subscribes ``idc/ego_state``, ``idc/surrounding_vehicles``, ``idc/traffic_lights``, ``idc/candidate_paths``
+and ``idc/task``; message handlers only cache. A timer at ``rate_hz`` takes the latest inputs and runs
+:meth:`Tracker.step`; stale, missing or invalid input gives the controlled stop and an ERROR diagnostic.
+Publishes ``idc/control_cmd``, ``idc/selected_path``, ``idc/tracker/markers`` and ``/diagnostics``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+import traceback
+from pathlib import Path as FsPath
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point
+from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState, PointCloud2
+from std_msgs.msg import ColorRGBA, String
+from trajectory_msgs.msg import JointTrajectory, MultiDOFJointTrajectory
+from visualization_msgs.msg import Marker, MarkerArray
+
+from idc_planning.path_msgs import decode_candidates
+from idc_planning.resources import DEFAULT_SCENARIO, config_dir, resolve_config
+from idc_planning.ros_params import declare_settings, read_settings
+from idc_planning.scenario import load_scenario
+from idc_planning.settings import SettingsError
+
+from .checkpoint import CheckpointError
+from .msgs import decode_ego_state, decode_lights, decode_vehicles, encode_command, encode_path
+from .situation import VehicleArrays
+from .tracker import Decision, TrackerSettings, load_tracker
+
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def _range(lo: float, hi: float, doc: str) -> ParameterDescriptor:
+    return ParameterDescriptor(description=doc, floating_point_range=[
+        FloatingPointRange(from_value=lo, to_value=hi, step=0.0)])
+
+
+class TrackerNode(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__("tracker", **kwargs)
+        d = self.declare_parameter
+        d("scenario_file", DEFAULT_SCENARIO, ParameterDescriptor(description="scenario YAML (path or name)"))
+        d("task", "left", ParameterDescriptor(description="initial task; switched on idc/task"))
+        d("models_dir", "models", ParameterDescriptor(description="folder of checkpoints (relative: to config/)"))
+        d("checkpoint_pattern", "{task}.pt", ParameterDescriptor(description="checkpoint file name per task"))
+        d("rate_hz", 10.0, _range(1.0, 50.0, "control rate [Hz]"))
+        d("ego_timeout_s", 0.3, _range(0.01, 5.0, "ego state older than this is stale [s]"))
+        d("vehicles_timeout_s", 0.5, _range(0.01, 5.0, "surrounding vehicles older than this are stale [s]"))
+        d("lights_timeout_s", 1.0, _range(0.01, 10.0, "traffic lights older than this are stale [s]"))
+        d("max_speed_mps", 25.0, _range(1.0, 60.0, "ego speeds beyond this are out of the envelope [m/s]"))
+        declare_settings(self, TrackerSettings)
+        self.settings = read_settings(self, TrackerSettings)
+        self.scenario = load_scenario(resolve_config(self.get_parameter("scenario_file").value))
+        self.rate = self.get_parameter("rate_hz").value
+        self.timeouts = {k: self.get_parameter(f"{k}_timeout_s").value for k in ("ego", "vehicles", "lights")}
+        self.max_speed = self.get_parameter("max_speed_mps").value
+        self.tracker = self._load(self.get_parameter("task").value)  # raises: the node refuses to start
+        self.task = self.tracker.ctx.task
+        self.inputs: dict[str, tuple[float, object]] = {}
+        self.stats = {"cycles": 0, "missed_deadlines": 0, "stops": 0, "shield_corrected": 0, "shield_fallback": 0}
+        self.last_decision: Decision | None = None
+        self._last_selected = None
+
+        self.pub_cmd = self.create_publisher(JointTrajectory, "idc/control_cmd", STATE)
+        self.pub_sel = self.create_publisher(PathMsg, "idc/selected_path", STATE)
+        self.pub_markers = self.create_publisher(MarkerArray, "idc/tracker/markers", 1)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(Odometry, "idc/ego_state", lambda m: self._cache("ego", m), STATE)
+        self.create_subscription(PointCloud2, "idc/surrounding_vehicles", lambda m: self._cache("vehicles", m), STATE)
+        self.create_subscription(JointState, "idc/traffic_lights", lambda m: self._cache("lights", m), STATE)
+        self.create_subscription(MultiDOFJointTrajectory, "idc/candidate_paths", self._on_paths, LATCHED)
+        self.create_subscription(String, "idc/task", self._on_task, LATCHED)
+        self.period = 1.0 / self.rate
+        self._last_tick: float | None = None
+        self.create_timer(self.period, self._tick)
+        self.get_logger().info(f"tracker: scenario {self.scenario.name}, task {self.task}, {self.rate:g} Hz")
+
+    # ------------------------------------------------------------------ inputs (handlers only cache)
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _cache(self, key: str, msg) -> None:
+        self.inputs[key] = (self._now(), msg)
+
+    def _load(self, task: str):
+        folder = FsPath(self.get_parameter("models_dir").value)
+        if not folder.is_absolute():
+            folder = config_dir() / folder
+        ckpt = folder / self.get_parameter("checkpoint_pattern").value.format(task=task)
+        self.scenario.task(task)
+        return load_tracker(ckpt, self.scenario, task, self.settings)
+
+    def _on_task(self, msg: String) -> None:
+        task = msg.data.strip()
+        if task == self.task:
+            return
+        try:
+            tracker = self._load(task)
+        except (CheckpointError, KeyError, SettingsError) as exc:
+            self.get_logger().error(f"task {task!r} refused, keeping {self.task!r}: {exc}")
+            return
+        tracker.last_command = self.tracker.last_command
+        self.tracker, self.task = tracker, task
+        self.inputs.pop("paths", None)  # wait for this task's candidates
+        self.get_logger().info(f"task switched to {task}")
+
+    def _on_paths(self, msg: MultiDOFJointTrajectory) -> None:
+        try:
+            paths = decode_candidates(msg)
+        except ValueError as exc:
+            self.get_logger().error(f"candidate paths rejected: {exc}")
+            return
+        if not all(p.id.startswith(f"{self.task}:") for p in paths):
+            return  # candidates of another task (the planner has not switched yet)
+        self.tracker.set_candidates(paths)
+        self.inputs["paths"] = (self._now(), paths)
+
+    # ------------------------------------------------------------------ the 10 Hz cycle
+
+    def _inputs(self, now: float):
+        """(ego, vehicles, lights, ages, problem) from the cache."""
+        ages = {k: now - self.inputs[k][0] for k in ("ego", "vehicles", "lights") if k in self.inputs}
+        for k in ("ego", "vehicles", "lights"):
+            if k not in self.inputs:
+                return None, None, None, ages, f"no {k} received yet"
+            if ages[k] > self.timeouts[k]:
+                return None, None, None, ages, f"{k} stale ({ages[k]:.3f} s > {self.timeouts[k]:.3f} s)"
+        if "paths" not in self.inputs:
+            return None, None, None, ages, f"no candidate paths for task {self.task}"
+        ego = decode_ego_state(self.inputs["ego"][1])
+        if not np.all(np.isfinite(ego)):
+            return ego, None, None, ages, "ego state not finite"
+        if not (-1.0 <= ego[2] <= self.max_speed) or abs(ego[5]) > 3.0 or abs(ego[3]) > 10.0:
+            return ego, None, None, ages, f"ego state out of envelope (v={ego[2]:.2f}, omega={ego[5]:.2f})"
+        vehicles = decode_vehicles(self.inputs["vehicles"][1])
+        lights = decode_lights(self.inputs["lights"][1])
+        return ego, vehicles, lights, ages, None
+
+    def _tick(self) -> None:
+        t0 = time.perf_counter()
+        now = self._now()
+        jitter = None if self._last_tick is None else (now - self._last_tick) - self.period
+        self._last_tick = now
+        try:
+            ego, vehicles, lights, ages, problem = self._inputs(now)
+            if problem is not None:
+                decision = self.tracker.stop(ego if ego is not None and np.all(np.isfinite(ego)) else None, problem)
+            else:
+                decision = self.tracker.step(ego, vehicles if vehicles is not None else VehicleArrays.empty(), lights)
+        except Exception as exc:  # noqa: BLE001 - the timer must never die; the car gets the stop
+            self.get_logger().error(f"tracker cycle failed: {exc}\n{traceback.format_exc()}")
+            ages = {}
+            decision = self.tracker.stop(None, f"internal error: {exc}")
+        stamp = self.get_clock().now().to_msg()
+        self.pub_cmd.publish(encode_command(_safe_sequence(decision, self.tracker), stamp))
+        compute = time.perf_counter() - t0
+        self._account(decision, compute)
+        self._publish_selected(decision, stamp)
+        self._publish_markers(decision, stamp)
+        self._publish_diagnostics(decision, ages, compute, jitter, stamp)
+        self.last_decision = decision
+
+    def _account(self, d: Decision, compute: float) -> None:
+        s = self.stats
+        s["cycles"] += 1
+        s["missed_deadlines"] += compute > self.period
+        s["stops"] += d.shield_status == "stop"
+        s["shield_corrected"] += d.shield_status == "corrected"
+        s["shield_fallback"] += d.shield_status == "fallback"
+
+    def _publish_selected(self, d: Decision, stamp) -> None:
+        if d.chosen < 0 or d.chosen >= len(self.tracker.paths):
+            return
+        p = self.tracker.paths[d.chosen]
+        if self._last_selected != p.id or self.stats["cycles"] % 10 == 0:
+            self.pub_sel.publish(encode_path(p.xy, p.heading, stamp))
+            self._last_selected = p.id
+
+    def _publish_markers(self, d: Decision, stamp) -> None:
+        m = Marker()
+        m.header.frame_id, m.header.stamp = "map", stamp
+        m.ns, m.id, m.type, m.action = "shield_horizon", 0, Marker.LINE_STRIP, Marker.ADD
+        m.pose.orientation.w = 1.0
+        m.scale.x = 0.4
+        color = {"pass": (0.1, 0.8, 0.1), "corrected": (1.0, 0.6, 0.0)}.get(d.shield_status, (0.9, 0.1, 0.1))
+        m.color = ColorRGBA(r=color[0], g=color[1], b=color[2], a=1.0)
+        m.points = [Point(x=float(x), y=float(y), z=0.2) for x, y in d.horizon[:, :2] if math.isfinite(x + y)]
+        self.pub_markers.publish(MarkerArray(markers=[m]))
+
+    def _publish_diagnostics(self, d: Decision, ages: dict, compute: float, jitter, stamp) -> None:
+        st = DiagnosticStatus()
+        st.name = f"{self.get_name()}: tracker"
+        st.hardware_id = "idc"
+        if d.shield_status == "stop":
+            st.level, st.message = DiagnosticStatus.ERROR, f"controlled stop: {d.stop_reason}"
+        elif d.shield_status == "fallback":
+            st.level, st.message = DiagnosticStatus.WARN, "shield found no safe action: emergency braking"
+        else:
+            st.level, st.message = DiagnosticStatus.OK, f"tracking {d.chosen_id}"
+        kv = {"task": self.task, "selected": d.chosen_id, "values": " ".join(f"{v:.4g}" for v in d.values),
+              "shield": d.shield_status, "command": f"{d.command[0]:.4f} rad, {d.command[1]:.3f} m/s^2",
+              "raw_action": f"{d.raw_action[0]:.4f} rad, {d.raw_action[1]:.3f} m/s^2",
+              "compute_ms": f"{compute * 1e3:.3f}", "jitter_ms": "" if jitter is None else f"{jitter * 1e3:.3f}"}
+        kv.update({f"age_{k}_s": f"{v:.3f}" for k, v in ages.items()})
+        kv.update({k: str(v) for k, v in self.stats.items()})
+        st.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
+        self.pub_diag.publish(DiagnosticArray(header=_header(stamp), status=[st]))
+
+
+def _header(stamp):
+    from std_msgs.msg import Header
+
+    return Header(stamp=stamp)
+
+
+def _safe_sequence(d: Decision, tracker) -> np.ndarray:
+    """The command sequence to publish: finite and inside the actuator limits, whatever happened."""
+    seq = np.asarray(d.command_horizon, dtype=float).reshape(-1, 2)
+    seq[0] = d.command
+    lo, hi = tracker.shield.lo[:2], tracker.shield.hi[:2]
+    bad = ~np.isfinite(seq)
+    if bad.any():
+        seq[bad] = np.broadcast_to(np.array([0.0, lo[1]]), seq.shape)[bad]
+    return np.clip(seq, lo, hi)
+
+
+def main(args: list[str] | None = None) -> int:
+    rclpy.init(args=args)
+    try:
+        node = TrackerNode()
+    except (SettingsError, CheckpointError, FileNotFoundError, KeyError, ValueError,
+            rclpy.exceptions.ParameterException) as exc:
+        print(f"tracker: cannot start: {exc.args[0] if isinstance(exc, KeyError) else exc}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 1
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
