@@ -10,7 +10,10 @@ tracker:
     ego_timeout_s: 0.3             # inputs older than these are stale -> controlled stop [s]
     vehicles_timeout_s: 0.5
     lights_timeout_s: 1.0
-    max_speed_mps: 25.0            # ego speeds beyond this are out of the envelope [m/s]
+    max_speed_mps: 25.0            # inputs outside this envelope -> controlled stop [m/s]
+    max_lateral_speed_mps: 5.0     # [m/s]
+    max_yaw_rate_rps: 2.0          # [rad/s]
+    max_distance_m: 2000.0         # from the junction centre [m]
     hysteresis: 0.1                # switch path only if its critic value is lower by this much
     shield_enabled: true
     shield:

@@ -24,17 +24,20 @@ Design choices
   dynamics as equality constraints (sparse, well conditioned, and a feasible path guess is easy).
 * **Path reference: an arc-length decision variable per step.** The closest point of eq. (1) is not
   smooth in the state, so every step ``i`` gets a variable ``s_i``; the reference point
-  ``r(s_i) = (x(s_i), y(s_i))`` and the path heading ``h(s_i)`` and expected speed ``v_ref(s_i)`` come
-  from linear interpolation of the path's points (exactly the polyline :func:`idc_planning.path.project`
-  projects onto, and its linearly interpolated heading and speed). The equality constraint
+  ``r(s_i) = (x(s_i), y(s_i))`` and the path heading ``h(s_i)`` (unwrapped) come from casadi interpolants
+  on the path's arc length, the expected speed ``v_ref(s_i)`` from linear interpolation (it is piecewise
+  constant per region). Default ``path_interpolation = "bspline"``: a C2 cubic spline through the dense
+  path points (0.1 m apart), which departs from the polyline that :func:`idc_planning.path.project`
+  uses by O(spacing^2 * curvature) ~ 1e-5 m; ``"linear"`` is the polyline itself, but its kinks at every
+  point make Ipopt's dual infeasibility jitter near the optimum (observed: max_iter hit in a junction
+  state that the spline solves in 15 iterations). The equality constraint
   ``t(h(s_i)) . (p_i - r(s_i)) = 0`` makes ``r(s_i)`` the foot of the perpendicular from the ego, and the
   errors are ``delta_p = n(h) . (p_i - r)`` (positive = left, ``n = (-sin h, cos h)``),
-  ``delta_phi = phi_i - h(s_i)`` and ``delta_v = v_i - v_ref(s_i)``: continuous in ``s_i`` (using the
-  interpolated heading's normal instead of the segment direction) and equal to
-  :func:`~idc_control.situation.ref_errors` up to O(spacing * curvature * |delta_p|). ``s_i`` is bounded to a
-  window ahead of the ego's projection (what the ego can reach in the horizon), which keeps the foot the
-  local one. The heading is unwrapped along the path and the ego yaw is shifted by the multiple of 2 pi
-  that puts the initial heading error in (-pi, pi], so no wrap is needed inside the OCP.
+  ``delta_phi = phi_i - h(s_i)`` and ``delta_v = v_i - v_ref(s_i)``: smooth in ``s_i`` and equal to
+  :func:`~idc_control.situation.ref_errors` on the solution to ~1e-5 (tested at 1e-4). ``s_i`` is bounded
+  to a window from ``window_margin_m`` behind the ego's projection to what the ego can reach in the
+  horizon, which keeps the foot the local one. The ego yaw is shifted by the multiple of 2 pi that puts
+  the initial heading error in (-pi, pi], so no wrap is needed inside the OCP.
 * **Others precomputed.** F_pred does not depend on the ego's controls: the slots are rolled numerically
   with :func:`~idc_control.prediction.predict_step`, and their circle centres enter as parameters.
 * **Road region fixed by the initial guess.** :func:`~idc_control.constraints.road_violation` applies the
@@ -58,7 +61,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Literal, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
@@ -85,6 +88,7 @@ class MPCSettings:
     constr_viol_tol: float = setting(1e-8, gt=0.0, le=1.0, doc="Ipopt constr_viol_tol (dynamics, path foot)")
     print_level: int = setting(0, ge=0, le=12, doc="Ipopt print_level")
     warm_start: bool = setting(True, doc="start from the previous solution of the candidate, shifted one step")
+    cold_retry: bool = setting(True, doc="if a warm-started solve fails, solve again from the path-following guess")
     soft_constraints: bool = setting(True, doc="vehicle and road constraints with penalized slacks (else hard)")
     slack_weight: float = setting(1e4, gt=0.0, doc="penalty per metre of slack, linear and squared [1/m, 1/m^2]")
     slack_tolerance_m: float = setting(1e-3, gt=0.0, doc="slack above this counts as a used slack [m]")
@@ -92,6 +96,10 @@ class MPCSettings:
     road_constraints: bool = setting(True, doc="keep the ego circles inside the entry and exit carriageways")
     road_region_updates: int = setting(1, ge=0, le=5, doc="re-solves when the road regions of the solution differ")
     window_margin_m: float = setting(5.0, ge=0.0, doc="arc-length window of s_i around the reachable range [m]")
+    path_interpolation: Literal["bspline", "linear"] = setting(
+        "bspline", doc="path x, y, heading over arc length: C2 cubic spline through the points, or the polyline")
+    acceptable_tol: float = setting(1e-4, gt=0.0, doc="Ipopt acceptable_tol (accepted after acceptable_iter)")
+    acceptable_iter: int = setting(10, ge=0, doc="Ipopt acceptable_iter (0 disables acceptable termination)")
 
 
 @dataclass
@@ -131,9 +139,10 @@ class _CandidateProblem:
         n = int(arrays.n_points.max())  # padded points continue the last segment straight
         s_grid = np.asarray(arrays.s[k, :n], dtype=float)
         self.s_max = float(s_grid[-1])
-        f_x = ca.interpolant(f"px{k}", "linear", [s_grid], np.asarray(arrays.xy[k, :n, 0], float))
-        f_y = ca.interpolant(f"py{k}", "linear", [s_grid], np.asarray(arrays.xy[k, :n, 1], float))
-        f_h = ca.interpolant(f"ph{k}", "linear", [s_grid], np.asarray(arrays.heading[k, :n], float))
+        kind = st.path_interpolation
+        f_x = ca.interpolant(f"px{k}", kind, [s_grid], np.asarray(arrays.xy[k, :n, 0], float))
+        f_y = ca.interpolant(f"py{k}", kind, [s_grid], np.asarray(arrays.xy[k, :n, 1], float))
+        f_h = ca.interpolant(f"ph{k}", kind, [s_grid], np.asarray(arrays.heading[k, :n], float))
         f_v = ca.interpolant(f"pv{k}", "linear", [s_grid], np.asarray(arrays.speed[k, :n], float))
         self._interp = (f_x, f_y, f_h, f_v)
         self.path_xy = np.asarray(arrays.xy[k, :n], float)
@@ -212,7 +221,8 @@ class _CandidateProblem:
         self.np_ = p.numel()
         self.lbg, self.ubg = np.array(lbg, float), np.array(ubg, float)
         opts = {"ipopt.max_iter": st.max_iter, "ipopt.tol": st.tolerance, "ipopt.constr_viol_tol": st.constr_viol_tol,
-                "ipopt.print_level": st.print_level, "print_time": False, "ipopt.sb": "yes"}
+                "ipopt.print_level": st.print_level,
+                "ipopt.acceptable_tol": st.acceptable_tol, "ipopt.acceptable_iter": st.acceptable_iter, "print_time": False, "ipopt.sb": "yes"}
         self.solver = ca.nlpsol(f"mpc{k}", "ipopt", {"x": z, "p": p, "f": J, "g": ca.vertcat(*g)}, opts)
         self.f_track = ca.Function(f"jt{k}", [z, p], [J_track])
         # variable bounds that do not change
@@ -342,25 +352,28 @@ class MPCController:
         o = pb.nx + pb.nu
         lbx[o:o + pb.ns], ubx[o:o + pb.ns] = s_lo, s_hi
 
+        starts = ["cold"]
         if st.warm_start and pb.prev_z is not None:
-            guess = self._warm_guess(pb, x0)
-        else:
-            guess = self._cold_guess(pb, x0, s0, dphi0)
-        z0 = pb.join(*guess)
-        z0[o:o + pb.ns] = np.clip(z0[o:o + pb.ns], s_lo, s_hi)
-        flags = self._road_flags(guess[0])
+            starts = ["warm", "cold"] if st.cold_retry else ["warm"]
         t0 = time.perf_counter()
         iters = 0
-        for attempt in range(st.road_region_updates + 1):
-            p = np.concatenate([x0, [dp0, dphi0, dv0], [phi_off], oc.T.ravel(), flags.T.ravel()])
-            sol = pb.solver(x0=z0, p=p, lbx=lbx, ubx=ubx, lbg=pb.lbg, ubg=pb.ubg)
-            stats = pb.solver.stats()
-            iters += int(stats.get("iter_count", 0))
-            z = np.asarray(sol["x"]).ravel()
-            new_flags = self._road_flags(pb.split(z)[0])
-            if not st.road_constraints or np.array_equal(new_flags, flags):
+        for start in starts:
+            guess = self._warm_guess(pb, x0) if start == "warm" else self._cold_guess(pb, x0, s0, dphi0)
+            z0 = pb.join(*guess)
+            z0[o:o + pb.ns] = np.clip(z0[o:o + pb.ns], s_lo, s_hi)
+            flags = self._road_flags(guess[0])
+            for _ in range(st.road_region_updates + 1):
+                p = np.concatenate([x0, [dp0, dphi0, dv0], [phi_off], oc.T.ravel(), flags.T.ravel()])
+                sol = pb.solver(x0=z0, p=p, lbx=lbx, ubx=ubx, lbg=pb.lbg, ubg=pb.ubg)
+                stats = pb.solver.stats()
+                iters += int(stats.get("iter_count", 0))
+                z = np.asarray(sol["x"]).ravel()
+                new_flags = self._road_flags(pb.split(z)[0])
+                if not st.road_constraints or np.array_equal(new_flags, flags):
+                    break
+                flags, z0 = new_flags, z
+            if stats.get("success", False):
                 break
-            flags, z0 = new_flags, z
         solve_time = time.perf_counter() - t0
         X, U, S, SV, SR = pb.split(z)
         success = bool(stats.get("success", False))

@@ -32,6 +32,10 @@ from .vehicle import ActionScaling
 class TrackerSettings:
     hysteresis: float = setting(0.1, ge=0.0, doc="switch path only if its value is lower by this much")
     shield_enabled: bool = setting(True, doc="pass the actor's action through the QP shield")
+    max_speed_mps: float = setting(25.0, gt=0.0, doc="ego speeds beyond this are out of the envelope [m/s]")
+    max_lateral_speed_mps: float = setting(5.0, gt=0.0, doc="|v_lat| beyond this is out of the envelope [m/s]")
+    max_yaw_rate_rps: float = setting(2.0, gt=0.0, doc="|omega| beyond this is out of the envelope [rad/s]")
+    max_distance_m: float = setting(2000.0, gt=0.0, doc="positions this far from the junction are invalid [m]")
     shield: ShieldSettings = setting(ShieldSettings())
     constraints: ConstraintSettings = setting(ConstraintSettings())
 
@@ -94,12 +98,25 @@ class Tracker:
         u = np.array([delta, p.a_min])
         n = self.settings.shield.steps
         horizon = np.zeros((n + 1, 6))
-        if ego is not None and np.all(np.isfinite(ego)):
+        if ego is not None and self.envelope_problem(np.asarray(ego, float)) is None:
             horizon = self.shield.rollout(np.asarray(ego, float), np.tile(u, (n, 1)))
         self.last_command = u
         k = len(self.paths)
         return Decision(u, u.copy(), np.full(k, np.nan), self.chosen, self._id(self.chosen), False, "stop", horizon,
                         np.tile(u, (n, 1)), time.perf_counter() - t0 if t0 else 0.0, reason)
+
+    def envelope_problem(self, ego: np.ndarray) -> str | None:
+        """Why ``ego`` is outside the envelope the models are valid in, or None."""
+        s = self.settings
+        if not np.all(np.isfinite(ego)):
+            return f"ego state invalid: {ego.tolist()}"
+        if abs(ego[0]) > s.max_distance_m or abs(ego[1]) > s.max_distance_m:
+            return f"ego position out of envelope ({ego[0]:.1f}, {ego[1]:.1f}) m"
+        if not -1.0 <= ego[2] <= s.max_speed_mps:
+            return f"ego speed out of envelope ({ego[2]:.2f} m/s)"
+        if abs(ego[3]) > s.max_lateral_speed_mps or abs(ego[5]) > s.max_yaw_rate_rps:
+            return f"ego lateral motion out of envelope (v_lat {ego[3]:.2f} m/s, omega {ego[5]:.2f} rad/s)"
+        return None
 
     def _id(self, i: int) -> str:
         return self.paths[i].id if 0 <= i < len(self.paths) else ""
@@ -119,9 +136,12 @@ class Tracker:
         ego = np.asarray(ego, dtype=float)
         if ego.shape != (6,) or not np.all(np.isfinite(ego)):
             return self.stop(None, f"ego state invalid: {ego.tolist()}", t0)
+        problem = self.envelope_problem(ego)
+        if problem is not None:
+            return self.stop(None, problem, t0)
         if not self.paths:
             return self.stop(ego, "no candidate paths", t0)
-        vehicles = _finite_vehicles(vehicles)
+        vehicles = _valid_vehicles(vehicles, self.settings.max_distance_m)
         t = {}
         k = len(self.paths)
         seg = self._segments(ego[:2])
@@ -158,11 +178,13 @@ class Tracker:
                         time.perf_counter() - t0, None, t)
 
 
-def _finite_vehicles(v: VehicleArrays) -> VehicleArrays:
-    """Drop vehicles with a non-finite field (a broken track must not poison the observation)."""
+def _valid_vehicles(v: VehicleArrays, max_distance: float) -> VehicleArrays:
+    """Drop vehicles with a non-finite or absurd field (a broken track must not poison the observation)."""
     if not len(v.x):
         return v
     ok = np.isfinite(v.x) & np.isfinite(v.y) & np.isfinite(v.heading) & np.isfinite(v.speed)
+    with np.errstate(invalid="ignore"):
+        ok &= (np.abs(v.x) <= max_distance) & (np.abs(v.y) <= max_distance) & (np.abs(v.speed) <= 100.0)
     if ok.all():
         return v
     pick = lambda a: None if a is None else np.asarray(a)[ok]  # noqa: E731

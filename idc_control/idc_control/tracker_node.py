@@ -60,13 +60,11 @@ class TrackerNode(Node):
         d("ego_timeout_s", 0.3, _range(0.01, 5.0, "ego state older than this is stale [s]"))
         d("vehicles_timeout_s", 0.5, _range(0.01, 5.0, "surrounding vehicles older than this are stale [s]"))
         d("lights_timeout_s", 1.0, _range(0.01, 10.0, "traffic lights older than this are stale [s]"))
-        d("max_speed_mps", 25.0, _range(1.0, 60.0, "ego speeds beyond this are out of the envelope [m/s]"))
         declare_settings(self, TrackerSettings)
         self.settings = read_settings(self, TrackerSettings)
         self.scenario = load_scenario(resolve_config(self.get_parameter("scenario_file").value))
         self.rate = self.get_parameter("rate_hz").value
         self.timeouts = {k: self.get_parameter(f"{k}_timeout_s").value for k in ("ego", "vehicles", "lights")}
-        self.max_speed = self.get_parameter("max_speed_mps").value
         self.tracker = self._load(self.get_parameter("task").value)  # raises: the node refuses to start
         self.task = self.tracker.ctx.task
         self.inputs: dict[str, tuple[float, object]] = {}
@@ -142,30 +140,29 @@ class TrackerNode(Node):
         if "paths" not in self.inputs:
             return None, None, None, ages, f"no candidate paths for task {self.task}"
         ego = decode_ego_state(self.inputs["ego"][1])
-        if not np.all(np.isfinite(ego)):
-            return ego, None, None, ages, "ego state not finite"
-        if not (-1.0 <= ego[2] <= self.max_speed) or abs(ego[5]) > 3.0 or abs(ego[3]) > 10.0:
-            return ego, None, None, ages, f"ego state out of envelope (v={ego[2]:.2f}, omega={ego[5]:.2f})"
+        problem = self.tracker.envelope_problem(ego)
+        if problem is not None:
+            return None, None, None, ages, problem
         vehicles = decode_vehicles(self.inputs["vehicles"][1])
         lights = decode_lights(self.inputs["lights"][1])
         return ego, vehicles, lights, ages, None
 
     def _tick(self) -> None:
         t0 = time.perf_counter()
+        stamp = self.get_clock().now().to_msg()  # the command's stamp: when this cycle started
         now = self._now()
         jitter = None if self._last_tick is None else (now - self._last_tick) - self.period
         self._last_tick = now
         try:
             ego, vehicles, lights, ages, problem = self._inputs(now)
             if problem is not None:
-                decision = self.tracker.stop(ego if ego is not None and np.all(np.isfinite(ego)) else None, problem)
+                decision = self.tracker.stop(ego, problem)
             else:
                 decision = self.tracker.step(ego, vehicles if vehicles is not None else VehicleArrays.empty(), lights)
         except Exception as exc:  # noqa: BLE001 - the timer must never die; the car gets the stop
             self.get_logger().error(f"tracker cycle failed: {exc}\n{traceback.format_exc()}")
             ages = {}
             decision = self.tracker.stop(None, f"internal error: {exc}")
-        stamp = self.get_clock().now().to_msg()
         self.pub_cmd.publish(encode_command(_safe_sequence(decision, self.tracker), stamp))
         compute = time.perf_counter() - t0
         self._account(decision, compute)

@@ -165,3 +165,30 @@ def test_slack_reports_an_unavoidable_violation(ctx, paths, crossroad):
     assert res.u0[1] == pytest.approx(ctx.vehicle.a_min, abs=0.05)  # full braking (or swerving) still
     far = mpc.solve(build_situation(ctx, ego, VehicleArrays.empty(), GREEN, mpc.arrays, path_index=0))
     assert far.success and not far.slack_used
+
+
+def test_hard_constraints_give_the_soft_optimum_when_feasible(ctx, paths, crossroad):
+    leader = _vehicles(crossroad, [("dl", 1.875, -36.0, math.pi / 2, 0.0)])  # constraint active in the horizon
+    ego = np.array([1.875, -55.0, 8.0, 0.0, math.pi / 2, 0.0])
+    out = []
+    for soft in (True, False):
+        mpc = MPCController(ctx, paths[:1], settings=MPCSettings(soft_constraints=soft, warm_start=False))
+        out.append(mpc.solve(build_situation(ctx, ego, leader, GREEN, mpc.arrays, path_index=0)))
+    assert all(r.success and not r.slack_used for r in out)
+    assert out[1].max_slack_m == 0.0
+    np.testing.assert_allclose(out[0].u_seq, out[1].u_seq, atol=5e-3)
+    assert out[0].cost == pytest.approx(out[1].cost, rel=1e-4) and out[0].cost > 1.0
+
+
+def test_polyline_reference_option(ctx, paths):
+    """path_interpolation='linear' (the exact polyline of ref_errors) solves the same OCP."""
+    base = _on_path(paths[0], 50.0, 6.0)
+    ego = base + np.array([0.0, 0.0, 0.0, 0.0, 0.03, 0.0])
+    out = []
+    for kind in ("bspline", "linear"):
+        mpc = MPCController(ctx, paths[:1], settings=MPCSettings(path_interpolation=kind))
+        out.append(mpc.solve(build_situation(ctx, ego, VehicleArrays.empty(), GREEN, mpc.arrays, path_index=0)))
+    assert all(r.success for r in out)
+    dp, dphi, dv, _ = trajectory_ref_errors(out[1].x_seq[:-1], mpc.arrays, 0)
+    np.testing.assert_allclose(out[1].ref, np.stack([dp, dphi, dv], -1), atol=1e-4)
+    assert out[0].cost == pytest.approx(out[1].cost, rel=1e-3)

@@ -1,0 +1,236 @@
+"""``python -m idc_control.bench``: how fast the tracker decides, against an Ipopt MPC, and through ROS.
+
+1. Realistic states: the tracker drives the ego through SUMO traffic (libsumo, the scenario's flows and
+   signal plan) and every cycle's inputs (ego, vehicles, lights) are recorded.
+2. Tracker compute per cycle on those states (observations of every candidate, critic, actor, shield),
+   one core (BLAS limited to one thread), p50/p95/p99/max.
+3. The same decisions by the MPC solving the paper's OCP per candidate with Ipopt, on M of the states.
+4. Through ROS on this host: the tracker node's command latency (tick start -> command received by
+   another node, plus the ego-state transport publish -> receive) and the 10 Hz timer's period jitter.
+
+The SUMO part imports ``idc_bridge`` at run time: a tool, not a library dependency of idc_control.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path as FsPath  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from idc_planning.planner import pregenerated_paths  # noqa: E402
+from idc_planning.resources import DEFAULT_SCENARIO, config_dir, resolve_config  # noqa: E402
+from idc_planning.scenario import LIGHT_CODE, load_scenario  # noqa: E402
+
+from .constraints import ConstraintSettings, collided  # noqa: E402
+from .tracker import Tracker, load_tracker  # noqa: E402
+from .vehicle import ego_step  # noqa: E402
+
+CODE_LIGHT = {v: k for k, v in LIGHT_CODE.items()}
+
+
+def _pct(a, qs=(50, 95, 99)) -> list[float]:
+    a = np.asarray(a) * 1e3
+    return [float(np.percentile(a, q)) for q in qs]
+
+
+def record_states(tracker: Tracker, n: int, seed: int = 0, progress: bool = True) -> list[tuple]:
+    """(ego, vehicles, lights) of ``n`` cycles with the tracker driving the ego in SUMO."""
+    from tqdm import tqdm
+
+    from idc_bridge.sumo_sim import SumoSim
+
+    sc, ctx = tracker.ctx.scenario, tracker.ctx
+    rng = np.random.default_rng(seed)
+    entry = ctx.entry_lane
+    states = []
+    cons = ConstraintSettings()
+    with SumoSim(sc, seed=seed) as sim:
+        sim.warm_up(60.0)
+
+        def start():
+            d = rng.uniform(5.0, 35.0)
+            xy = entry.end - entry.direction * d
+            ego = np.array([xy[0], xy[1], rng.uniform(0, 8), 0.0, entry.heading, 0.0])
+            v = sim.vehicles()
+            if len(v):
+                hit = np.hypot(v.x - ego[0], v.y - ego[1]) < 6.0
+                sim.remove_vehicles([v.ids[i] for i in np.flatnonzero(hit)])
+            sim.add_ego(ego[0], ego[1], ego[4], ego[2], ctx.route.code)
+            tracker.set_candidates(tracker.paths)
+            return ego
+
+        ego = start()
+        steps = 0
+        for _ in tqdm(range(n), desc="recording states", disable=not progress):
+            v = sim.vehicles()
+            lights = {g: CODE_LIGHT[int(c)] for g, (c, _) in sim.traffic_lights().items()}
+            states.append((ego.copy(), v, lights))
+            d = tracker.step(ego, v, lights)
+            ego = ego_step(ego, d.command, ctx.vehicle)
+            sim.move_ego(ego[0], ego[1], ego[4], ego[2])
+            sim.step()
+            steps += 1
+            others = np.stack([v.x, v.y, v.speed, v.heading], -1) if len(v) else np.zeros((0, 4))
+            exit_lane = sc.lanes[ctx.spec.exit_lanes[0]]
+            passed = float(np.dot(ego[:2], exit_lane.direction)) - sc.arms[exit_lane.arm].stop_line_m > 10
+            if passed or steps > 400 or (len(others) and collided(ego, others, cons)):
+                sim.remove_ego()
+                ego = start()
+                steps = 0
+    return states
+
+
+def time_tracker(tracker: Tracker, states: list[tuple]) -> dict:
+    tracker.set_candidates(tracker.paths)
+    times, shield = [], {}
+    for ego, v, lights in states:
+        t = time.perf_counter()
+        d = tracker.step(ego, v, lights)
+        times.append(time.perf_counter() - t)
+        shield[d.shield_status] = shield.get(d.shield_status, 0) + 1
+    p50, p95, p99 = _pct(times)
+    return {"tracker_ms_p50": p50, "tracker_ms_p95": p95, "tracker_ms_p99": p99,
+            "tracker_ms_max": float(np.max(times) * 1e3), "shield_status_counts": shield, "states": len(states)}
+
+
+def time_mpc(tracker: Tracker, states: list[tuple], m: int) -> dict:
+    from .mpc import MPCController
+
+    mpc = MPCController(tracker.ctx, tracker.paths, constraints=tracker.settings.constraints)
+    idx = np.linspace(0, len(states) - 1, m).astype(int)
+    times, agree = [], 0
+    tracker.set_candidates(tracker.paths)
+    for i in idx:
+        ego, v, lights = states[i]
+        t = time.perf_counter()
+        dec = mpc.decide(ego, v, lights)
+        times.append(time.perf_counter() - t)
+        agree += int(dec.chosen == tracker.step(ego, v, lights).chosen)
+    p50, p99 = _pct(times, (50, 99))
+    return {"mpc_ms_p50": p50, "mpc_ms_p99": p99, "mpc_states": int(m), "same_path_fraction": agree / max(m, 1)}
+
+
+def time_ros(scenario_file: str, task: str, seconds: float = 8.0) -> dict:
+    """Command latency and timer jitter of the real tracker node over DDS on this host."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState, PointCloud2
+    from trajectory_msgs.msg import JointTrajectory
+
+    from idc_planning.planner_node import PlannerNode
+
+    from .msgs import encode_ego_state, encode_lights, encode_vehicles
+    from .situation import VehicleArrays
+    from .tracker_node import TrackerNode
+
+    qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    ns = f"/bench{os.getpid()}"
+    params = [rclpy.parameter.Parameter("scenario_file", value=scenario_file),
+              rclpy.parameter.Parameter("task", value=task)]
+    planner = PlannerNode(context=ctx, namespace=ns, parameter_overrides=params)
+    tracker = TrackerNode(context=ctx, namespace=ns, parameter_overrides=params)
+    io = rclpy.create_node("bench_io", context=ctx, namespace=ns)
+    lat_cmd, lat_ego, jitter = [], [], []
+    clock = io.get_clock()
+
+    def on_cmd(m):
+        now = clock.now().nanoseconds
+        lat_cmd.append((now - (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)) * 1e-9)
+
+    def on_ego(m):
+        now = clock.now().nanoseconds
+        lat_ego.append((now - (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)) * 1e-9)
+
+    def on_diag(m):
+        for st in m.status:
+            if st.name.endswith("tracker"):
+                kv = {x.key: x.value for x in st.values}
+                if kv.get("jitter_ms"):
+                    jitter.append(float(kv["jitter_ms"]) * 1e-3)
+
+    io.create_subscription(JointTrajectory, "idc/control_cmd", on_cmd, qos)
+    io.create_subscription(Odometry, "idc/ego_state", on_ego, qos)
+    io.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+    pub_ego = io.create_publisher(Odometry, "idc/ego_state", qos)
+    pub_veh = io.create_publisher(PointCloud2, "idc/surrounding_vehicles", qos)
+    pub_light = io.create_publisher(JointState, "idc/traffic_lights", qos)
+    ex = MultiThreadedExecutor(context=ctx, num_threads=3)
+    for n in (planner, tracker, io):
+        ex.add_node(n)
+    th = threading.Thread(target=ex.spin, daemon=True)
+    th.start()
+    sc = tracker.scenario
+    entry = sc.lanes[sc.task(task).entry_lane]
+    ego = np.array([*(entry.end - 30 * entry.direction), 0.0, 0.0, entry.heading, 0.0])
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        stamp = clock.now().to_msg()
+        pub_ego.publish(encode_ego_state(ego, stamp))
+        pub_veh.publish(encode_vehicles(VehicleArrays.empty(), stamp))
+        pub_light.publish(encode_lights({g.id: (2, math.inf) for g in sc.spec.signals.groups}, stamp))
+        time.sleep(0.02)
+    ex.shutdown()
+    for n in (planner, tracker, io):
+        n.destroy_node()
+    rclpy.shutdown(context=ctx)
+    lat_cmd, lat_ego = lat_cmd[5:], lat_ego[5:]  # skip discovery
+    c99 = _pct(lat_cmd, (99,))[0] if lat_cmd else math.nan
+    e99 = _pct(lat_ego, (99,))[0] if lat_ego else math.nan
+    return {"ros_latency_ms_p99": c99 + e99, "ros_command_latency_ms_p99": c99, "ros_ego_transport_ms_p99": e99,
+            "timer_jitter_ms_p99": _pct(np.abs(jitter), (99,))[0] if jitter else math.nan,
+            "ros_commands": len(lat_cmd)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m idc_control.bench", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenario", default=DEFAULT_SCENARIO)
+    ap.add_argument("--task", default="left")
+    ap.add_argument("--checkpoint", help="default: config/models/<task>.pt")
+    ap.add_argument("--states", type=int, default=10000, help="recorded SUMO states timed (default: %(default)s)")
+    ap.add_argument("--mpc-states", type=int, default=300, help="states also solved by the MPC (0: skip)")
+    ap.add_argument("--ros-seconds", type=float, default=8.0, help="ROS latency/jitter run length (0: skip)")
+    ap.add_argument("--json", help="write the numbers here")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    scenario = load_scenario(resolve_config(args.scenario))
+    ckpt = args.checkpoint or config_dir() / "models" / f"{args.task}.pt"
+    tracker = load_tracker(ckpt, scenario, args.task)
+    tracker.set_candidates(pregenerated_paths(scenario, args.task))
+    states = record_states(tracker, args.states)
+    out = time_tracker(tracker, states)
+    print(json.dumps(out))
+    if args.mpc_states:
+        out.update(time_mpc(tracker, states, args.mpc_states))
+        out["mpc_over_tracker_p50"] = out["mpc_ms_p50"] / out["tracker_ms_p50"]
+        print(json.dumps({k: out[k] for k in ("mpc_ms_p50", "mpc_ms_p99", "mpc_over_tracker_p50",
+                                               "same_path_fraction")}))
+    if args.ros_seconds:
+        out.update(time_ros(str(resolve_config(args.scenario)), args.task, args.ros_seconds))
+    out["goals"] = {"tracker_ms_p99": 0.5, "mpc_over_tracker_p50": 100, "ros_latency_ms_p99": 2.0,
+                    "timer_jitter_ms_p99": 1.0}
+    print(json.dumps(out, indent=2))
+    if args.json:
+        FsPath(args.json).parent.mkdir(parents=True, exist_ok=True)
+        FsPath(args.json).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

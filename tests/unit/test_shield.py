@@ -1,0 +1,111 @@
+"""Property tests of the QP shield and fuzzed tracker inputs (hypothesis)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from idc_control.checkpoint import Policy
+from idc_control.constraints import RoadBounds
+from idc_control.networks import Actor, Critic, NumpyMLP
+from idc_control.shield import SafetyShield
+from idc_control.situation import TaskContext, VehicleArrays
+from idc_control.tracker import Tracker
+from idc_control.vehicle import ActionScaling, VehicleParams
+from idc_planning.planner import pregenerated_paths
+from idc_planning.resources import resolve_config
+from idc_planning.scenario import load_scenario
+
+SC = load_scenario(resolve_config("crossroad"))
+P = VehicleParams()
+SHIELD = SafetyShield(P, RoadBounds.for_task(SC, "left"))
+FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+ego_st = st.tuples(st.floats(0.5, 3.5), st.floats(-60, -30), st.floats(0.0, 9.0),
+                   st.floats(math.pi / 2 - 0.15, math.pi / 2 + 0.15))
+other_st = st.tuples(st.floats(-8, 8), st.floats(3, 25), st.floats(0, 8), st.floats(-math.pi, math.pi))
+action_st = st.tuples(st.floats(-1.0, 1.0), st.floats(-4.0, 3.0))
+
+
+def _scene(ego, others):
+    x0 = np.array([ego[0], ego[1], ego[2], 0.0, ego[3], 0.0])
+    o = np.array([[ego[0] + dx, ego[1] + dy, v, phi] for dx, dy, v, phi in others]).reshape(-1, 4)
+    return x0, SHIELD.predict_others(o, np.zeros(len(o)), SC)
+
+
+@FAST
+@given(ego_st, st.lists(other_st, max_size=4), action_st)
+def test_output_within_bounds_and_finite(ego, others, action):
+    x0, pred = _scene(ego, others)
+    r = SHIELD.solve(x0, np.array(action), pred)
+    assert np.all(np.isfinite(r.u))
+    assert -P.delta_max - 1e-9 <= r.u[0] <= P.delta_max + 1e-9 and P.a_min - 1e-9 <= r.u[1] <= P.a_max + 1e-9
+    assert np.all(r.u_seq[:, 0] <= P.delta_max + 1e-9) and np.all(r.u_seq[:, 1] >= P.a_min - 1e-9)
+
+
+@FAST
+@given(ego_st, action_st)
+def test_policy_action_kept_when_already_safe(ego, action):
+    x0, pred = _scene(ego, [(0.0, 60.0, 0.0, 0.0)])  # one car far away
+    u = np.clip(np.array(action), [-P.delta_max, P.a_min], [P.delta_max, P.a_max])
+    r = SHIELD.solve(x0, np.array(action), pred)
+    if SHIELD.is_safe(SHIELD.rollout(x0, np.tile(u, (SHIELD.s.steps, 1))), pred)[0]:
+        assert r.status == "pass"
+        np.testing.assert_array_equal(r.u, u)
+
+
+@FAST
+@given(ego_st, st.lists(other_st, min_size=1, max_size=3), action_st)
+def test_corrections_satisfy_linearized_constraints_and_infeasible_gives_the_stop(ego, others, action):
+    x0, pred = _scene(ego, others)
+    r = SHIELD.solve(x0, np.array(action), pred)
+    if r.status == "corrected":
+        a, lo, hi, x = SHIELD.last_qp
+        v = a @ x
+        assert np.all(v >= lo - 1e-4) and np.all(v <= hi + 1e-4)
+        assert SHIELD.is_safe(r.horizon, pred)[0]  # and the nonlinear check passed
+    elif r.status == "fallback":
+        assert r.u[1] == P.a_min  # strongest braking, steering held
+        assert r.u[0] == pytest.approx(np.clip(action[0], -P.delta_max, P.delta_max))
+
+
+def test_a_stopped_car_ahead_makes_the_shield_brake():
+    x0 = np.array([1.875, -45, 8.0, 0, math.pi / 2, 0])
+    pred = SHIELD.predict_others(np.array([[1.875, -35.5, 0.0, math.pi / 2]]), np.zeros(1), SC)
+    r = SHIELD.solve(x0, np.array([0.0, 1.5]), pred)
+    assert r.status == "corrected" and r.u[1] < -2.0 and r.min_distance_m >= SHIELD.s.distance_m - 1e-6
+    pred_close = SHIELD.predict_others(np.array([[1.875, -38.0, 0.0, math.pi / 2]]), np.zeros(1), SC)
+    r = SHIELD.solve(x0, np.array([0.05, 1.5]), pred_close)  # too close to stop in time: emergency braking
+    assert r.status == "fallback" and r.u[1] == P.a_min and r.u[0] == pytest.approx(0.05)
+
+
+@pytest.fixture(scope="module")
+def tracker():
+    ctx = TaskContext(SC, "left")
+    torch.manual_seed(0)
+    actor, critic = Actor(ctx.layout.dim, (32, 32)), Critic(ctx.layout.dim, (32, 32))
+    s = ActionScaling.from_vehicle(P)
+    meta = {"action_scale": list(s.scale), "action_offset": list(s.offset)}
+    tr = Tracker(ctx, Policy(actor, critic, NumpyMLP(actor.net, "tanh"), NumpyMLP(critic.net, "softplus"), meta))
+    tr.set_candidates(pregenerated_paths(SC, "left"))
+    return tr
+
+
+anyfloat = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(anyfloat, min_size=6, max_size=6),
+       st.lists(st.tuples(anyfloat, anyfloat, anyfloat, anyfloat, st.integers(-5, 20)), max_size=6),
+       st.dictionaries(st.sampled_from(["ns", "ew", "right", "bogus"]), st.sampled_from(["red", "yellow", "green", "?"])))
+def test_fuzzed_inputs_never_raise_and_give_finite_bounded_commands(tracker, ego, vehicles, lights):
+    v = VehicleArrays(*(np.array([row[i] for row in vehicles], dtype=float) for i in range(4)),
+                      np.array([row[4] for row in vehicles], dtype=int)) if vehicles else VehicleArrays.empty()
+    d = tracker.step(np.array(ego), v, lights)
+    assert np.all(np.isfinite(d.command))
+    assert abs(d.command[0]) <= P.delta_max and P.a_min <= d.command[1] <= P.a_max
+    if tracker.envelope_problem(np.array(ego)) is not None:
+        assert d.shield_status == "stop" and d.command[1] == P.a_min and "ego" in d.stop_reason
