@@ -72,11 +72,20 @@ class SafetyShield:
         a[: self.n_u] = np.eye(self.n_u)
         a[self.n_u:] = 1.0  # dense pattern, values replaced every solve
         self._pattern = sp.csc_matrix(a)
-        self._qp = osqp.OSQP()
-        self._qp.setup(sp.csc_matrix(np.diag(2.0 * w)), np.zeros(self.n_u), self._pattern,
-                       np.full(self.n_rows, -np.inf), np.full(self.n_rows, np.inf), verbose=False,
-                       warm_starting=True, polishing=False, eps_abs=1e-6, eps_rel=1e-6, max_iter=4000)
-        self._last_x: np.ndarray | None = None
+        self._P = sp.csc_matrix(np.diag(2.0 * w))
+        self._qp: osqp.OSQP | None = None
+
+    def _new_qp(self) -> osqp.OSQP:
+        """A freshly set-up OSQP problem with the fixed sparsity pattern.
+
+        Each shield call starts from a fresh setup (about 0.1 ms for this size): OSQP's adapted step size
+        and duals from another cycle's constraint set can cost it thousands of iterations.
+        """
+        qp = osqp.OSQP()
+        qp.setup(self._P, np.zeros(self.n_u), self._pattern, np.full(self.n_rows, -np.inf),
+                 np.full(self.n_rows, np.inf), verbose=False, warm_starting=True, polishing=False,
+                 eps_abs=1e-6, eps_rel=1e-6, max_iter=4000)
+        return qp
 
     # ------------------------------------------------------------------ model pieces
 
@@ -172,6 +181,10 @@ class SafetyShield:
         if safe:
             return ShieldResult(u_ref, "pass", 0, U, X, dmin)
         q = -2.0 * self._w * U.reshape(-1)
+        # Warm start from the policy's sequence; re-linearizations within this cycle then start from the
+        # previous QP's solution.
+        self._qp = self._new_qp()
+        self._qp.warm_start(x=U.reshape(-1), y=np.zeros(self.n_rows))
         for it in range(1, self.s.max_iterations + 1):
             ok, U_new = self._qp_step(x0, U, X, others_pred, q)
             if not ok:
@@ -219,13 +232,10 @@ class SafetyShield:
         lo[row:row + 2 * n] = np.where(finite, rlo.reshape(-1) - base, -np.inf)
         hi[row:row + 2 * n] = np.where(finite, rhi.reshape(-1) - base, np.inf)
         self._qp.update(q=q, l=lo, u=hi, Ax=_csc_values(A, self._pattern))
-        if self._last_x is not None:
-            self._qp.warm_start(x=self._last_x)
         res = self._qp.solve()
         if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
             return False, U
         x = np.clip(res.x, self.lo, self.hi)
-        self._last_x = x
         self.last_qp = (A, lo, hi, x)
         return True, x.reshape(n, 2)
 
