@@ -4,12 +4,14 @@ Every vehicle is two circles on its heading axis. The vehicle constraint keeps e
 ``veh_safe_distance_m`` (centre to centre) from every circle of every slot; the red light acts through the
 virtual stopped vehicles in the slots. The road constraint keeps both ego circles at least
 ``road_margin_m`` inside the edges of the entry carriageway (upstream of the stop line) and of the exit
-carriageway (past the exit line). The penalty is the sum of squared violations.
+carriageway (past the exit line); on the approach the "road" is the ego's entry lane (see
+:class:`RoadBounds`). The penalty is the sum of squared violations.
 
 Defaults and why: circles at +-1.4 m on a 4.8 x 2.0 m car cover its body with radius ~1.7 m. The
 authors trained with a 3.5 m centre distance and checked 2.5 m as the real limit; 3.5 m keeps a margin
 for prediction error and is the default for training (``veh_safe_distance_m``), 2.5 m for
-``collision_distance_m``. The road margin of 1.0 m keeps the circle centres a half car width inside.
+``collision_distance_m``. The road margin of 1.0 m keeps the circle centres a half car width inside (on a 3.75 m entry
+lane that leaves +-0.875 m around the lane centre).
 """
 
 from __future__ import annotations
@@ -36,23 +38,37 @@ class ConstraintSettings:
 
 @dataclass(frozen=True)
 class RoadBounds:
-    """Entry and exit carriageway of a task: outward arm directions, stop distances, widths."""
+    """Where the ego may drive on the approach and on the exit of a task.
+
+    Each arm is given by its outward direction, its stop (or exit) line distance from the centre and the
+    allowed range of the lateral coordinate ``lat`` measured from the median (inbound lanes: to the right
+    of the inbound direction; outbound lanes: to the right of the outbound direction). On the approach the
+    ego keeps to its entry lane (no lane change into the queue beside it); on the exit the whole outbound
+    carriageway is open, since the candidates end in different lanes.
+    """
 
     entry_dir: tuple[float, float]
     entry_stop: float
-    entry_width: float
+    entry_range: tuple[float, float]
     exit_dir: tuple[float, float]
     exit_stop: float
-    exit_width: float
+    exit_range: tuple[float, float]
 
     @classmethod
     def for_task(cls, scenario: Scenario, task: str) -> "RoadBounds":
         route = scenario.task_route(task)
         a, b = scenario.arms[route.from_arm], scenario.arms[route.to_arm]
+        lane = scenario.lanes[scenario.task(task).entry_lane]
         da = (math.cos(math.radians(a.direction_deg)), math.sin(math.radians(a.direction_deg)))
         db = (math.cos(math.radians(b.direction_deg)), math.sin(math.radians(b.direction_deg)))
-        return cls(da, a.stop_line_m, sum(ln.width_m for ln in a.lanes_in),
-                   db, b.stop_line_m, sum(ln.width_m for ln in b.lanes_out))
+        half = 0.5 * lane.width_m
+        return cls(da, a.stop_line_m, (lane.offset_m - half, lane.offset_m + half),
+                   db, b.stop_line_m, (0.0, sum(ln.width_m for ln in b.lanes_out)))
+
+    def arms(self):
+        """(outward direction, line distance, lateral range, sign of the lateral axis) of entry and exit."""
+        return ((self.entry_dir, self.entry_stop, self.entry_range, 1.0),
+                (self.exit_dir, self.exit_stop, self.exit_range, -1.0))
 
 
 def circles(xy: Any, phi: Any, offset: float):
@@ -77,13 +93,12 @@ def road_violation(ego: Any, road: RoadBounds, s: ConstraintSettings) -> Any:
     xp = _xp(ego)
     c = circles(ego[..., :2], ego[..., 4], s.circle_offset_m)  # (..., 2, 2)
     out = []
-    for d, stop, width, sign in ((road.entry_dir, road.entry_stop, road.entry_width, 1.0),
-                                 (road.exit_dir, road.exit_stop, road.exit_width, -1.0)):
+    for d, stop, (lo, hi), sign in road.arms():
         along = c[..., 0] * d[0] + c[..., 1] * d[1]
         # lateral coordinate from the median: inbound lanes to the right of the inbound direction (-d).
         lateral = sign * (c[..., 0] * (-d[1]) + c[..., 1] * d[0])
-        low = xp.clip(s.road_margin_m - lateral, 0.0, None)
-        high = xp.clip(lateral - (width - s.road_margin_m), 0.0, None)
+        low = xp.clip(lo + s.road_margin_m - lateral, 0.0, None)
+        high = xp.clip(lateral - (hi - s.road_margin_m), 0.0, None)
         on_arm = along > stop
         out.append(xp.where(on_arm, low + high, low * 0.0))
     return out[0] + out[1]

@@ -189,8 +189,7 @@ class _CandidateProblem:
                   + w.w_omega * xi[5] ** 2)
         # constraints on x_1..x_T
         off, D, mg = cons.circle_offset_m, cons.veh_safe_distance_m, cons.road_margin_m
-        arms = ((road.entry_dir, road.entry_stop, road.entry_width, 1.0),
-                (road.exit_dir, road.exit_stop, road.exit_width, -1.0))
+        arms = road.arms()
         for i in range(T):
             xi = X[:, i]
             c, s_ = ca.cos(xi[4]), ca.sin(xi[4])
@@ -204,12 +203,12 @@ class _CandidateProblem:
                         lbg.append(D)
                         ubg.append(ca.inf)
             if st.road_constraints:
-                for arm, (d, _, width, sign) in enumerate(arms):
+                for arm, (d, _, (low, high), sign) in enumerate(arms):
                     for a in range(2):
                         lat = sign * (-ego_c[a][0] * d[1] + ego_c[a][1] * d[0])
                         flag = RF[2 * arm + a, i]
-                        g.append(flag * (mg - lat) - SR[i])
-                        g.append(flag * (lat - (width - mg)) - SR[i])
+                        g.append(flag * (low + mg - lat) - SR[i])
+                        g.append(flag * (lat - (high - mg)) - SR[i])
                         lbg += [-ca.inf, -ca.inf]
                         ubg += [0.0, 0.0]
         J_track = J

@@ -96,6 +96,7 @@ class SafetyShield:
         x = tuple(float(v) for v in x0)
         for k, (d, a) in enumerate(u_seq):
             x = ego_step_terms(*x, float(d), float(a), self.p, self.dt, math.cos, math.sin)
+            x = (x[0], x[1], max(x[2], 0.0), x[3], x[4], x[5])  # brakes stop the car, as in ego_step
             out[k + 1] = x
         return out
 
@@ -137,15 +138,14 @@ class SafetyShield:
         grad_phi = np.zeros(ce.shape[:2])
         lo = np.full(ce.shape[:2], -np.inf)
         hi = np.full(ce.shape[:2], np.inf)
-        for d, stop, width, sign in ((r.entry_dir, r.entry_stop, r.entry_width, 1.0),
-                                     (r.exit_dir, r.exit_stop, r.exit_width, -1.0)):
+        for d, stop, (low, high), sign in r.arms():
             normal = sign * np.array([-d[1], d[0]])
             on = ce[..., 0] * d[0] + ce[..., 1] * d[1] > stop
             lat = np.where(on, ce @ normal, lat)
             grad_p = np.where(on[..., None], normal, grad_p)
             grad_phi = np.where(on, dce @ normal, grad_phi)
-            lo = np.where(on, m, lo)
-            hi = np.where(on, width - m, hi)
+            lo = np.where(on, low + m, lo)
+            hi = np.where(on, high - m, hi)
         return lat, grad_p, grad_phi, lo, hi
 
     def is_safe(self, states: np.ndarray, others_pred: np.ndarray) -> tuple[bool, float]:

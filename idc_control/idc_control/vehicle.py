@@ -66,10 +66,16 @@ def ego_step_terms(px, py, v, vy, phi, w, delta, a, p: VehicleParams, dt: float,
     )
 
 
-def ego_step(x: Any, u: Any, p: VehicleParams, dt: float = 0.1) -> Any:
-    """One step of F_ego (eq. 3) for states ``x`` (..., 6) and controls ``u`` (..., 2); numpy or torch."""
+def ego_step(x: Any, u: Any, p: VehicleParams, dt: float = 0.1, reverse: bool = False) -> Any:
+    """One step of F_ego (eq. 3) for states ``x`` (..., 6) and controls ``u`` (..., 2); numpy or torch.
+
+    Unless ``reverse``, the longitudinal speed is kept >= 0: a brake command stops the car, it does not
+    drive it backwards (eq. 3 itself would; the policy must not learn to reverse out of a conflict).
+    """
     xp = _xp(x)
-    terms = ego_step_terms(*(x[..., i] for i in range(6)), u[..., 0], u[..., 1], p, dt, xp.cos, xp.sin)
+    terms = list(ego_step_terms(*(x[..., i] for i in range(6)), u[..., 0], u[..., 1], p, dt, xp.cos, xp.sin))
+    if not reverse:
+        terms[2] = xp.clip(terms[2], 0.0, None)
     return xp.stack(terms, -1)
 
 

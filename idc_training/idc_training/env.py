@@ -18,6 +18,7 @@ import numpy as np
 from idc_bridge.sumo_sim import SumoSim
 from idc_control.constraints import ConstraintSettings, RoadBounds, collided, road_violation, vehicle_distances
 from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation, encode, _red_active
+from idc_control.prediction import predict_step
 from idc_control.vehicle import ActionScaling, ego_step
 from idc_planning.path import Path, stack_paths
 from idc_planning.scenario import LIGHT_CODE
@@ -82,6 +83,7 @@ class SamplingEnv:
             phi = heading[0] + self.rng.uniform(-s.start_heading_rad, s.start_heading_rad)
             v = self.rng.uniform(*s.start_speed_mps)
             ego = np.array([pos[0], pos[1], v, 0.0, phi, 0.0])
+            ego[2] = self._stoppable_speed(ego)
             blocking = self._blocking(ego)
             if not blocking:
                 break
@@ -91,6 +93,30 @@ class SamplingEnv:
             self.sim.remove_vehicles(blocking)
         self.ego, self.path_index, self.steps = ego, k, 0
         self.sim.add_ego(ego[0], ego[1], ego[4], ego[2], ctx.route.code)
+
+    def _stoppable_speed(self, ego: np.ndarray) -> float:
+        """The start speed, lowered until full braking avoids every vehicle ahead (no doomed starts)."""
+        veh = self._vehicles()
+        if not len(veh):
+            return float(ego[2])
+        others = np.stack([veh.x, veh.y, veh.speed, veh.heading], -1)
+        fwd = np.array([math.cos(ego[4]), math.sin(ego[4])])
+        ahead = ((others[:, :2] - ego[:2]) @ fwd > 0) & (np.hypot(*(others[:, :2] - ego[:2]).T) < 40.0)
+        others = others[ahead]
+        curvature = np.zeros(len(others))
+        brake = np.array([0.0, self.ctx.vehicle.a_min])
+        for v0 in (ego[2], 0.5 * ego[2], 0.25 * ego[2], 0.0):
+            x, o, ok = ego.copy(), others.copy(), True
+            x[2] = v0
+            for _ in range(30):
+                x = ego_step(x, brake, self.ctx.vehicle)
+                o = predict_step(o, curvature, self.ctx.scenario)
+                if len(o) and collided(x, o, self.collision):
+                    ok = False
+                    break
+            if ok:
+                return float(v0)
+        return 0.0
 
     def _blocking(self, ego: np.ndarray) -> list[str]:
         veh = self._vehicles()

@@ -37,7 +37,7 @@ def test_touching_circles_have_zero_penalty_and_closer_is_squared(road):
 
 
 def test_car_on_the_road_edge(road):
-    # South arm inbound lanes span x in [0, 11.25]; a car 30 m before the stop line with its centre on
+    # The left-turn entry lane spans x in [0, 3.75]; a car 30 m before the stop line with its centre on
     # x = 0.5 has both circle centres 0.5 m from the median, 0.5 m inside the 1.0 m margin.
     ego = np.array([0.5, -55.0, 5.0, 0.0, math.pi / 2, 0.0])
     np.testing.assert_allclose(road_violation(ego, road, S), [0.5, 0.5])
@@ -46,6 +46,11 @@ def test_car_on_the_road_edge(road):
     centred = ego.copy()
     centred[0] = 1.875
     assert penalty(centred, np.zeros((0, 4)), road, S)[1] == 0.0
+    # on the approach the ego keeps to its entry lane (x in [0, 3.75]): in the straight lane beside it,
+    # its circle centres are 5.625 - (3.75 - 1.0) = 2.875 m past the allowed band
+    beside = ego.copy()
+    beside[0] = 5.625
+    np.testing.assert_allclose(road_violation(beside, road, S), [2.875, 2.875])
     # on the west exit (outbound lanes y in [0, 11.25]); 1.2 m beyond the kerb-side edge
     exit_ = np.array([-60.0, 11.25 - 1.0 + 1.2, 5.0, 0.0, math.pi, 0.0])
     np.testing.assert_allclose(road_violation(exit_, road, S), [1.2, 1.2])

@@ -92,3 +92,11 @@ def test_prediction_turn_rates_reproduce_table_ii():
     outside = others.copy()
     outside[:, 1] = -60.0
     assert np.allclose(predict_step(outside, curv, sc)[:, 3], outside[:, 3])  # no turning before the junction
+
+
+def test_brakes_stop_the_car_instead_of_reversing():
+    x = np.array([0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
+    assert ego_step(x, np.array([0.0, -3.0]), P)[2] == 0.0
+    assert ego_step(x, np.array([0.0, -3.0]), P, reverse=True)[2] == pytest.approx(-0.2)
+    t = ego_step(torch.tensor(x), torch.tensor([0.0, -3.0]), P)
+    assert float(t[2]) == 0.0
