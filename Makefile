@@ -28,8 +28,10 @@ $(STAMP): requirements.txt idc_planning/setup.py idc_control/setup.py idc_bridge
 	  -e idc_planning -e idc_control -e idc_bridge -e idc_training
 	@touch $@
 
+# The main job on the embedded default: candidate paths of every task, then one closed-loop left turn of
+# the tracker (critic, actor, QP shield) in SUMO traffic: summary.json, plots and an animation.
 demo: $(STAMP)
-	$(PY) -m idc_planning show --task all --png $(DEMO_OUT)/candidates.png
+	$(PY) -m idc_training demo --task left --out $(DEMO_OUT)
 
 test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)

@@ -59,6 +59,42 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_demo(args) -> int:
+    from idc_control.tracker import load_tracker
+    from idc_planning.planner import pregenerated_paths
+    from idc_planning.plotting import render_candidates
+    from idc_planning.resources import config_dir
+    from idc_planning.scenario import load_scenario
+
+    from .config import EnvSettings
+    from .env import SamplingEnv
+    from .episode import run_episode
+    from .report import animate_episode, plot_episode
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scenario = load_scenario(resolve_config(args.scenario))
+    paths = {t: pregenerated_paths(scenario, t) for t in scenario.task_names}
+    print(f"wrote {render_candidates(scenario, paths, out / 'candidates.png')}")
+    ckpt = Path(args.checkpoint) if args.checkpoint else config_dir() / "models" / f"{args.task}.pt"
+    tracker = load_tracker(ckpt, scenario, args.task)
+    env = SamplingEnv(tracker.ctx, paths[args.task], EnvSettings(warm_up_s=args.warm_up), seed=args.seed)
+    try:
+        log = run_episode(env, tracker, record_vehicles=True)
+    finally:
+        env.close()
+    summary = log.summary()
+    summary.update({"scenario": scenario.name, "checkpoint": str(ckpt), "seed": args.seed})
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    log.save(out / "episode.json")
+    print(f"wrote {plot_episode(log, out / 'episode.png')}")
+    if not args.no_animation:
+        print(f"wrote {animate_episode(log, scenario, paths[args.task], out / 'episode.gif')}")
+    print(json.dumps(summary, indent=2))
+    print(f"wrote {out / 'summary.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m idc_training",
                                      description="Offline training of the IDC actor and critic (GEP).")
@@ -87,6 +123,15 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--device", default="cpu")
     be.add_argument("--json", help="also write the numbers as JSON here")
     be.set_defaults(func=cmd_bench)
+    de = sub.add_parser("demo", help="one closed-loop episode of the tracker in SUMO: summary, plots, GIF")
+    de.add_argument("--task", default="left")
+    de.add_argument("--scenario", default=DEFAULT_SCENARIO)
+    de.add_argument("--checkpoint", help="default: config/models/<task>.pt")
+    de.add_argument("--seed", type=int, default=7, help="SUMO and start-state seed (default: %(default)s)")
+    de.add_argument("--warm-up", type=float, default=60.0, help="traffic warm-up [s] (default: %(default)s)")
+    de.add_argument("--out", default="demo_out", help="output folder (default: %(default)s)")
+    de.add_argument("--no-animation", action="store_true", help="skip the GIF")
+    de.set_defaults(func=cmd_demo)
     pl = sub.add_parser("plot", help="draw training curves and evaluation rates of a run folder to PNG")
     pl.add_argument("dir", help="run folder")
     pl.set_defaults(func=cmd_plot)
