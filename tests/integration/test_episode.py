@@ -1,0 +1,45 @@
+"""A closed-loop tracker episode in SUMO reaches an outcome and its pictures are drawn."""
+
+import numpy as np
+import torch
+
+from idc_control.checkpoint import Policy
+from idc_control.networks import Actor, Critic, NumpyMLP
+from idc_control.situation import TaskContext
+from idc_control.tracker import Tracker
+from idc_control.vehicle import ActionScaling, VehicleParams
+from idc_planning.planner import pregenerated_paths
+from idc_planning.resources import resolve_config
+from idc_planning.scenario import load_scenario
+from idc_training.config import EnvSettings
+from idc_training.env import SamplingEnv
+from idc_training.episode import run_episode
+from idc_training.report import animate_episode, plot_episode
+
+
+def test_tracker_episode_in_sumo_with_plots(tmp_path):
+    sc = load_scenario(resolve_config("crossroad"))
+    ctx = TaskContext(sc, "right")
+    torch.manual_seed(0)
+    actor, critic = Actor(ctx.layout.dim, (32, 32)), Critic(ctx.layout.dim, (32, 32))
+    s = ActionScaling.from_vehicle(VehicleParams())
+    policy = Policy(actor, critic, NumpyMLP(actor.net, "tanh"), NumpyMLP(critic.net, "softplus"),
+                    {"action_scale": list(s.scale), "action_offset": list(s.offset)})
+    tracker = Tracker(ctx, policy)
+    paths = pregenerated_paths(sc, "right")
+    env = SamplingEnv(ctx, paths, EnvSettings(warm_up_s=20.0, max_episode_steps=60), seed=2,
+                      cache_dir=str(tmp_path / "cache"))
+    try:
+        log = run_episode(env, tracker, record_vehicles=True)
+    finally:
+        env.close()
+    assert log.outcome in {"passed", "collision", "off_road", "red_light", "timeout"}
+    assert len(log.t) == log.steps and 1 <= log.steps <= 60
+    cmd = np.asarray(log.command)
+    assert np.all(np.isfinite(cmd)) and np.all(np.abs(cmd[:, 0]) <= 0.4) and np.all(cmd[:, 1] >= -3.0)
+    summ = log.summary()
+    for k in ("passed", "time_to_pass_s", "collisions", "red_light_violations", "tracker_ms_p99", "comfort_index"):
+        assert k in summ
+    assert plot_episode(log, tmp_path / "e.png").stat().st_size > 10_000
+    log.t, log.ego = log.t[:6], log.ego[:6]  # a short animation is enough to test the drawing
+    assert animate_episode(log, sc, paths, tmp_path / "e.gif").stat().st_size > 1_000
