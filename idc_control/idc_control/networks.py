@@ -51,17 +51,19 @@ class NumpyMLP:
     """The same MLP evaluated with numpy (no autograd, no torch dispatch): for the 10 Hz loop."""
 
     def __init__(self, seq: nn.Sequential, head: str) -> None:
-        self.layers = [(m.weight.detach().cpu().numpy().astype(np.float64).T.copy(),
-                        m.bias.detach().cpu().numpy().astype(np.float64).copy())
+        self.layers = [(np.ascontiguousarray(m.weight.detach().cpu().numpy().astype(np.float32).T),
+                        m.bias.detach().cpu().numpy().astype(np.float32).copy())
                        for m in seq if isinstance(m, nn.Linear)]
         self.head = head
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Float32 inference (as the networks were trained); returns float64."""
+        x = np.asarray(x, dtype=np.float32)
         for w, b in self.layers[:-1]:
             x = x @ w + b
             x = np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
         w, b = self.layers[-1]
         x = x @ w + b
         if self.head == "tanh":
-            return np.tanh(x)
-        return np.logaddexp(0.0, x)[..., 0]
+            return np.tanh(x).astype(np.float64)
+        return np.logaddexp(0.0, x)[..., 0].astype(np.float64)

@@ -108,6 +108,22 @@ class SafetyShield:
             out[k + 1] = predict_step(out[k], curvature, scenario, self.dt)
         return out
 
+    def predict_others_fast(self, others: np.ndarray, curvature: np.ndarray, scenario) -> np.ndarray:
+        """:meth:`predict_others` for the 10 Hz loop: the same F_pred, written out on columns."""
+        n, dt = self.s.steps, self.dt
+        jx, jy = scenario.spec.junction.x_range_m, scenario.spec.junction.y_range_m
+        out = np.empty((n + 1,) + others.shape)
+        out[0] = others
+        x, y, v, phi = (others[:, i].copy() for i in range(4))
+        turn = v * curvature * dt
+        for k in range(1, n + 1):
+            inside = (x >= jx[0]) & (x <= jx[1]) & (y >= jy[0]) & (y <= jy[1])
+            x += dt * v * np.cos(phi)
+            y += dt * v * np.sin(phi)
+            phi = phi + np.where(inside, turn, 0.0)
+            out[k, :, 0], out[k, :, 1], out[k, :, 2], out[k, :, 3] = x, y, v, phi
+        return out
+
     def _circle_geometry(self, states: np.ndarray):
         """Ego circle centres (..., 2, 2), their sign (2,) and the heading derivative (..., 2, 2)."""
         o = self.c.circle_offset_m
@@ -149,11 +165,27 @@ class SafetyShield:
         return lat, grad_p, grad_phi, lo, hi
 
     def is_safe(self, states: np.ndarray, others_pred: np.ndarray) -> tuple[bool, float]:
-        dist = self._vehicle_terms(states, others_pred)[0] if others_pred.shape[1] else np.full(1, np.inf)
-        lat, _, _, lo, hi = self._road_terms(states)
-        ok_road = bool(np.all((lat >= lo - 1e-9) & (lat <= hi + 1e-9)))
-        dmin = float(dist.min())
-        return ok_road and dmin >= self.s.distance_m - 1e-9, dmin
+        """Whether ``states`` (n+1, 6) keep every constraint at steps 1..n; and the smallest circle distance."""
+        o = self.c.circle_offset_m
+        ph = states[1:, 4]
+        head = np.stack([np.cos(ph), np.sin(ph)], -1) * o  # (n, 2)
+        ce = states[1:, None, :2] + np.array([1.0, -1.0])[:, None] * head[:, None, :]  # (n, 2, 2)
+        dmin = math.inf
+        if others_pred.shape[1]:
+            oph = others_pred[1:, :, 3]
+            oh = np.stack([np.cos(oph), np.sin(oph)], -1) * o
+            co = np.concatenate([others_pred[1:, :, :2] + oh, others_pred[1:, :, :2] - oh], 1)  # (n, 2M, 2)
+            diff = ce[:, :, None, :] - co[:, None, :, :]
+            dmin = float(np.sqrt((diff * diff).sum(-1).min()))
+        if dmin < self.s.distance_m - 1e-9:
+            return False, dmin
+        m = self.s.road_margin_m
+        for d, stop, (low, high), sign in self.road.arms():
+            along = ce[..., 0] * d[0] + ce[..., 1] * d[1]
+            lat = sign * (ce[..., 1] * d[0] - ce[..., 0] * d[1])
+            if np.any((along > stop) & ((lat < low + m - 1e-9) | (lat > high - m + 1e-9))):
+                return False, dmin
+        return True, dmin
 
     def _sensitivities(self, x0: np.ndarray, u_seq: np.ndarray) -> np.ndarray:
         """d state_k / d U (n, 6, 2n) by forward differences of one batched rollout."""

@@ -127,7 +127,7 @@ class Tracker:
             self.segments = np.array([int(p.nearest_segment(ego_xy[None])[0]) for p in self.paths])
         else:
             self.segments = advance_segment(np.tile(ego_xy, (k, 1)), self.segments, self.arrays, np.arange(k),
-                                            iterations=3, max_step=400)
+                                            iterations=2, max_step=400)
         return self.segments
 
     def step(self, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str]) -> Decision:
@@ -162,7 +162,7 @@ class Tracker:
         if not np.all(np.isfinite(raw)) or not np.all(np.isfinite(values)):
             return self.stop(ego, "network output non-finite", t0)
         if self.settings.shield_enabled:
-            others_pred = self.shield.predict_others(base.others, base.curvature, self.ctx.scenario)
+            others_pred = self.shield.predict_others_fast(base.others, base.curvature, self.ctx.scenario)
             res: ShieldResult = self.shield.solve(ego, raw, others_pred, delta_hold=float(self.last_command[0]))
             cmd, status, horizon, u_seq = res.u, res.status, res.horizon, res.u_seq
         else:

@@ -72,6 +72,14 @@ def test_corrections_satisfy_linearized_constraints_and_infeasible_gives_the_sto
         assert r.u[0] == pytest.approx(np.clip(action[0], -P.delta_max, P.delta_max))
 
 
+def test_fast_prediction_equals_f_pred():
+    rng = np.random.default_rng(0)
+    others = np.c_[rng.uniform(-40, 40, (20, 2)), rng.uniform(0, 8, 20), rng.uniform(-3, 3, 20)]
+    curv = rng.choice([0.0, 1 / 26.875, -1 / 15.625], 20)
+    np.testing.assert_allclose(SHIELD.predict_others_fast(others, curv, SC), SHIELD.predict_others(others, curv, SC),
+                               atol=1e-12)
+
+
 def test_a_stopped_car_ahead_makes_the_shield_brake():
     x0 = np.array([1.875, -45, 8.0, 0, math.pi / 2, 0])
     pred = SHIELD.predict_others(np.array([[1.875, -35.5, 0.0, math.pi / 2]]), np.zeros(1), SC)
