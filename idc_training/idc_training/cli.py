@@ -95,6 +95,25 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_evaluate(args) -> int:
+    from idc_planning.scenario import load_scenario
+
+    from .evaluate import evaluate
+
+    scenario = load_scenario(resolve_config(args.scenario))
+    tasks = scenario.task_names if args.task == "all" else (args.task,)
+    for t in tasks:
+        scenario.task(t)
+    flow = scenario.spec.traffic.veh_per_hour_per_lane
+    summary = evaluate(args.scenario, tasks, args.controller, args.episodes, args.seed, Path(args.out),
+                       workers=args.workers, checkpoint=args.checkpoint,
+                       flow_scale=(args.flow / flow) if args.flow is not None and flow > 0 else 1.0,
+                       noise_level=args.noise_level)
+    print((Path(args.out) / "table.md").read_text())
+    print(f"wrote {Path(args.out) / 'summary.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m idc_training",
                                      description="Offline training of the IDC actor and critic (GEP).")
@@ -132,6 +151,18 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--out", default="demo_out", help="output folder (default: %(default)s)")
     de.add_argument("--no-animation", action="store_true", help="skip the GIF")
     de.set_defaults(func=cmd_demo)
+    ev = sub.add_parser("evaluate", help="closed-loop episodes in SUMO; Table IV metrics to summary.json")
+    ev.add_argument("--task", default="all", help="a task of the scenario, or all (default)")
+    ev.add_argument("--controller", choices=("idc", "mpc"), default="idc")
+    ev.add_argument("--episodes", type=int, default=100, help="episodes per task (default: %(default)s)")
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--flow", type=float, help="veh/h per lane (default: the scenario's)")
+    ev.add_argument("--noise-level", type=int, default=0, help="Table V observation noise level 0..6")
+    ev.add_argument("--scenario", default=DEFAULT_SCENARIO)
+    ev.add_argument("--checkpoint", help="IDC checkpoint (default: config/models/<task>.pt)")
+    ev.add_argument("--workers", type=int, default=1, help="worker processes, one SUMO each")
+    ev.add_argument("--out", required=True, help="output folder")
+    ev.set_defaults(func=cmd_evaluate)
     pl = sub.add_parser("plot", help="draw training curves and evaluation rates of a run folder to PNG")
     pl.add_argument("dir", help="run folder")
     pl.set_defaults(func=cmd_plot)

@@ -43,3 +43,24 @@ def test_tracker_episode_in_sumo_with_plots(tmp_path):
     assert plot_episode(log, tmp_path / "e.png").stat().st_size > 10_000
     log.t, log.ego = log.t[:6], log.ego[:6]  # a short animation is enough to test the drawing
     assert animate_episode(log, sc, paths, tmp_path / "e.gif").stat().st_size > 1_000
+
+
+def test_evaluate_runs_episodes_in_worker_processes(tmp_path, monkeypatch):
+    import json
+
+    from idc_control.checkpoint import contract, save_checkpoint
+    from idc_training.evaluate import evaluate
+
+    sc = load_scenario(resolve_config("crossroad"))
+    ctx = TaskContext(sc, "right")
+    torch.manual_seed(1)
+    ckpt = tmp_path / "right.pt"
+    save_checkpoint(ckpt, Actor(ctx.layout.dim, (32, 32)), Critic(ctx.layout.dim, (32, 32)),
+                    contract(ctx, (32, 32), ActionScaling.from_vehicle(VehicleParams())))
+    monkeypatch.setenv("IDC_CACHE_DIR", str(tmp_path / "cache"))
+    s = evaluate("crossroad", ["right"], "idc", episodes=2, seed=3, out=tmp_path / "ev", workers=2,
+                 checkpoint=str(ckpt), max_steps=25, progress=False, noise_level=3)
+    assert s["per_task"]["right"]["episodes"] == 2 and s["overall"]["episodes"] == 2
+    lines = (tmp_path / "ev" / "episodes.jsonl").read_text().splitlines()
+    assert sorted(json.loads(x)["episode"] for x in lines) == [0, 1]
+    assert (tmp_path / "ev" / "table.md").read_text().startswith("| metric | right | overall |")

@@ -1,0 +1,84 @@
+# ROS parameters of the car-side interface (stub for the later nodes; each section is built with
+# idc_planning.settings.from_mapping into the dataclass named in its comment, so every key is validated):
+#   ros2 run idc_bridge bridge --ros-args --params-file config/bridge.yaml
+bridge:
+  ros__parameters:
+    can:                               # idc_bridge.can_interface.CanBusSettings
+      interface: socketcan             # python-can interface (socketcan on the car, virtual in tests)
+      channel: can0                    # socketcan device (any name for virtual)
+      bitrate: 500000                  # [bit/s]; socketcan takes it from `ip link set can0 type can bitrate ...`
+      receive_timeout_s: 0.05          # blocking recv timeout of the receive loop [s]
+      send_timeout_s: 0.01             # send timeout per frame [s]
+      reopen_backoff_s: 0.05           # first wait before reopening a failed bus [s] (doubles per failure)
+      reopen_backoff_max_s: 2.0        # longest wait between reopen attempts [s]
+    mapping:                           # idc_bridge.can_interface.CanMapping: "MESSAGE.Signal" of each quantity
+      dbc_file: vehicle.dbc            # absolute, or relative to the config folder
+      speed: VEHICLE_STATE.Speed                            # longitudinal speed, + forward
+      yaw_rate: VEHICLE_STATE.YawRate                       # + counter-clockwise
+      steering_wheel_angle: VEHICLE_STATE.SteeringWheelAngle  # + left
+      latitude: RTK_POSITION.Latitude                       # antenna WGS-84 [deg]
+      longitude: RTK_POSITION.Longitude                     # antenna WGS-84 [deg]
+      altitude: RTK_HEADING.Altitude                        # antenna ellipsoidal height [m]; "" = origin height
+      heading: RTK_HEADING.Heading                          # GNSS heading [deg], 0 = north, clockwise
+      fix_quality: RTK_HEADING.FixQuality                   # NMEA GGA code; "" = not provided
+      cmd_front_wheel_angle: CONTROL_CMD.FrontWheelAngle    # steering request
+      cmd_acceleration: CONTROL_CMD.Acceleration            # [m/s^2]
+      cmd_enable: CONTROL_CMD.Enable                        # "" = not provided
+      cmd_brake_request: CONTROL_CMD.BrakeRequest           # "" = not provided
+      heartbeat_state: HEARTBEAT.State                      # "" = no heartbeat
+      counters: [CONTROL_CMD.Counter, HEARTBEAT.Counter, VEHICLE_STATE.Counter, RTK_HEADING.Counter]
+      checksums: [CONTROL_CMD.Checksum, HEARTBEAT.Checksum, VEHICLE_STATE.Checksum, RTK_HEADING.Checksum]
+      checksum_algorithm: crc8_j1850   # crc8_j1850 (poly 0x1D, init/xor-out 0xFF) | sum_xor | none
+      max_counter_delta: 2             # largest accepted counter step (2 = one lost frame tolerated)
+      timeout_factor: 5.0              # message invalid after this many cycle times without a good frame
+      default_cycle_time_s: 0.1        # for messages without GenMsgCycleTime in the DBC [s]
+      speed_unit: km/h                 # m/s | km/h
+      yaw_rate_unit: deg/s             # rad/s | deg/s
+      steering_wheel_angle_unit: deg   # rad | deg
+      cmd_angle_unit: rad              # rad | deg
+      cmd_angle_is_steering_wheel: false  # true: the car takes a steering-WHEEL angle request
+      steering_ratio: 15.0             # steering-wheel angle / front-wheel angle [-]
+    fusion:                            # idc_bridge.fusion.FusionSettings
+      lever_arm: {forward_m: 0.0, left_m: 0.0}  # GNSS antenna relative to the CG, vehicle frame [m]
+      accepted_fix_quality: [4]        # 4 = RTK fixed (add 5 for RTK float)
+      lateral_velocity_model: steady_state  # steady_state (yaw rate) | kinematic (steering) | zero
+      extrapolate: true                # dead-reckon the RTK pose to the current time
+      max_extrapolation_s: 0.25        # [s]
+    gate:                              # idc_bridge.command_gate.GateSettings
+      max_front_wheel_angle_rad: 0.4   # [rad]
+      max_angle_rate_rps: 0.5          # front-wheel angle rate [rad/s]
+      a_min_mps2: -3.0                 # [m/s^2]
+      a_max_mps2: 1.5                  # [m/s^2]
+      max_jerk_mps3: 5.0               # [m/s^3]
+      command_timeout_s: 0.3           # no /idc/control_cmd for this long -> brake request [s]
+      brake_decel_mps2: 2.0            # deceleration of that stop [m/s^2]
+      max_step_s: 0.1                  # largest time step the rate limits use [s]
+      start_disengaged: true           # engage only on a false -> true edge of /idc/engage after start
+      latch_stop: true                 # after a stop, stay stopped until disengaged and engaged again
+
+# The simulated car on a (virtual) CAN bus; it uses the same `mapping` as the bridge.
+vehicle_sim:
+  ros__parameters:
+    can:                               # idc_bridge.can_interface.CanBusSettings
+      interface: virtual
+      channel: idc_sim
+      bitrate: 500000
+      receive_timeout_s: 0.05
+      send_timeout_s: 0.01
+      reopen_backoff_s: 0.05
+      reopen_backoff_max_s: 2.0
+    sim:                               # idc_bridge.vehicle_sim.SimSettings
+      substep_s: 0.01                  # ego_step integration step and loop tick [s]
+      max_step_s: 0.5                  # longest interval one step integrates after a stall [s]
+      steering_time_constant_s: 0.0    # first-order actuator lag, 0 = off [s]
+      accel_time_constant_s: 0.0       # [s]
+      disabled_mode: coast             # Enable = 0 or no valid command: coast | hold (brake to standstill)
+      hold_decel_mps2: 2.0             # [m/s^2]
+      lever_arm: {forward_m: 0.0, left_m: 0.0}  # antenna relative to the CG [m]
+      fix_quality: 4                   # fix quality code sent
+      speed_noise_mps: 0.0             # Gaussian sensor noise std, 0 = off
+      yaw_rate_noise_rps: 0.0
+      steering_noise_rad: 0.0
+      position_noise_m: 0.0
+      heading_noise_rad: 0.0
+      seed: 0

@@ -1,0 +1,204 @@
+"""Closed-loop evaluation in SUMO: episodes per task and controller, metrics of the paper's Table IV.
+
+``python -m idc_training evaluate --task left --controller idc --episodes 100 --workers 2 --out DIR``
+
+Each worker process owns one SUMO (libsumo is one per process) and runs whole episodes with the same
+core code as the nodes (:func:`episode.run_episode`). Metrics per task and overall:
+
+* ``success_rate`` (passed the junction), ``collisions``, ``red_light_violations``,
+  ``failures`` (a decision took longer than 1 s, the paper's failure definition),
+* ``time_to_pass_mean_s`` / ``_std_s`` over passed episodes,
+* ``comfort_index`` = 1.4 sqrt(mean(a_x^2) + mean(a_y^2)) over all steps (REFERENCE.md),
+* ``compute_ms_p50``, ``compute_ms_upper_quantile`` (the 75 % quantile: the paper's box-plot upper
+  quartile), ``compute_ms_std``, ``compute_ms_max``, ``shield_rate`` (cycles the shield changed the action).
+
+``--noise-level L`` (0..6) adds the paper's Table V Gaussian noise to what the controller observes: the
+ego position (std as delta_p) and heading (std as delta_phi), and the other vehicles' position, speed
+and heading.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+# Table V: std per noise level 0..6.
+NOISE_P = (0.0, 0.017, 0.033, 0.051, 0.068, 0.085, 0.102)  # delta_p [m]
+NOISE_PHI_DEG = NOISE_P  # delta_phi [deg], same numbers
+NOISE_OTHER_XYV = tuple(0.05 * i for i in range(7))  # other vehicles p_x, p_y [m], v_lon [m/s]
+NOISE_OTHER_PHI_DEG = tuple(1.4 * i for i in range(7))  # [deg]
+
+
+@dataclass(frozen=True)
+class EvalJob:
+    scenario: str
+    task: str
+    controller: str
+    checkpoint: str | None
+    episodes: list
+    seed: int
+    flow_scale: float
+    noise_level: int
+    max_steps: int
+
+
+class NoisyInputs:
+    """Wraps a controller so it sees its inputs with Table V noise."""
+
+    def __init__(self, controller, level: int, seed: int) -> None:
+        self.c, self.level, self.rng = controller, level, np.random.default_rng(seed)
+
+    def __getattr__(self, name):
+        return getattr(self.c, name)
+
+    def step(self, ego, vehicles, lights):
+        if self.level == 0:
+            return self.c.step(ego, vehicles, lights)
+        from idc_control.situation import VehicleArrays
+
+        L, r = self.level, self.rng
+        e = np.array(ego, float)
+        e[:2] += r.normal(0.0, NOISE_P[L], 2)
+        e[4] += math.radians(r.normal(0.0, NOISE_PHI_DEG[L]))
+        n = len(vehicles.x)
+        v = VehicleArrays(vehicles.x + r.normal(0, NOISE_OTHER_XYV[L], n), vehicles.y + r.normal(0, NOISE_OTHER_XYV[L], n),
+                          vehicles.heading + np.radians(r.normal(0, NOISE_OTHER_PHI_DEG[L], n)),
+                          vehicles.speed + r.normal(0, NOISE_OTHER_XYV[L], n), vehicles.route, vehicles.length,
+                          vehicles.width, vehicles.ids)
+        return self.c.step(e, v, lights)
+
+
+def make_controller(kind: str, scenario, task: str, checkpoint: str | None):
+    from idc_control.tracker import load_tracker
+    from idc_planning.resources import config_dir
+
+    if kind == "idc":
+        ckpt = checkpoint or str(config_dir() / "models" / f"{task}.pt")
+        return load_tracker(ckpt, scenario, task)
+    if kind == "mpc":
+        from .baselines import MPCTracker
+
+        return MPCTracker(scenario, task)
+    raise ValueError(f"unknown controller {kind!r}; expected idc or mpc")
+
+
+def _worker(job: EvalJob) -> list[dict]:
+    from idc_planning.planner import pregenerated_paths
+    from idc_planning.resources import resolve_config
+    from idc_planning.scenario import load_scenario
+
+    from .config import EnvSettings
+    from .env import SamplingEnv
+    from .episode import run_episode
+
+    scenario = load_scenario(resolve_config(job.scenario))
+    controller = NoisyInputs(make_controller(job.controller, scenario, job.task, job.checkpoint),
+                             job.noise_level, job.seed)
+    paths = pregenerated_paths(scenario, job.task)
+    env = SamplingEnv(controller.ctx, paths, EnvSettings(warm_up_s=60.0, flow_scale=job.flow_scale,
+                                                         max_episode_steps=job.max_steps), seed=job.seed)
+    out = []
+    try:
+        for ep in job.episodes:
+            log = run_episode(env, controller)
+            rec = log.summary()
+            a = np.asarray(log.command)
+            ego = np.asarray(log.ego)
+            rec.update({"episode": ep, "controller": job.controller, "noise_level": job.noise_level,
+                        "compute_ms": log.compute_ms, "a_lon": a[:, 1].tolist(),
+                        "a_lat": (ego[:, 2] * ego[:, 5]).tolist(), "v_lat": ego[:, 3].tolist(),
+                        "yaw_rate": ego[:, 5].tolist(), "steering": a[:, 0].tolist(), "shield": log.shield})
+            out.append(rec)
+    finally:
+        env.close()
+    return out
+
+
+def aggregate(records: Sequence[dict]) -> dict:
+    """Table IV metrics over episode records."""
+    n = len(records)
+    if n == 0:
+        return {"episodes": 0}
+    ms = np.concatenate([np.asarray(r["compute_ms"]) for r in records])
+    passed = [r["time_to_pass_s"] for r in records if r["passed"]]
+    a_lon = np.concatenate([np.asarray(r["a_lon"]) for r in records])
+    a_lat = np.concatenate([np.asarray(r["a_lat"]) for r in records])
+    shield = [s for r in records for s in r["shield"]]
+    return {
+        "episodes": n,
+        "success_rate": sum(r["passed"] for r in records) / n,
+        "collisions": sum(r["collisions"] for r in records),
+        "red_light_violations": sum(r["red_light_violations"] for r in records),
+        "failures": int(sum(np.any(np.asarray(r["compute_ms"]) > 1000.0) for r in records)),
+        "outcomes": {k: sum(r["outcome"] == k for r in records) for k in sorted({r["outcome"] for r in records})},
+        "time_to_pass_mean_s": float(np.mean(passed)) if passed else None,
+        "time_to_pass_std_s": float(np.std(passed)) if passed else None,
+        "comfort_index": float(1.4 * math.sqrt(np.mean(a_lon**2) + np.mean(a_lat**2))),
+        "compute_ms_p50": float(np.percentile(ms, 50)),
+        "compute_ms_upper_quantile": float(np.percentile(ms, 75)),
+        "compute_ms_p99": float(np.percentile(ms, 99)),
+        "compute_ms_std": float(np.std(ms)),
+        "compute_ms_max": float(np.max(ms)),
+        "shield_rate": float(np.mean([s not in ("pass", "disabled") for s in shield])) if shield else 0.0,
+    }
+
+
+def markdown_table(summary: dict) -> str:
+    rows = [("compute time upper quantile [ms]", "compute_ms_upper_quantile", "{:.2f}"),
+            ("compute time std [ms]", "compute_ms_std", "{:.2f}"), ("comfort index", "comfort_index", "{:.2f}"),
+            ("time to pass [s]", "time_to_pass_mean_s", "{:.2f}"), ("collisions", "collisions", "{}"),
+            ("failures (decision > 1 s)", "failures", "{}"), ("red-light violations", "red_light_violations", "{}"),
+            ("success rate", "success_rate", "{:.2f}"), ("episodes", "episodes", "{}")]
+    cols = list(summary["per_task"]) + ["overall"]
+    data = {**summary["per_task"], "overall": summary["overall"]}
+    lines = ["| metric | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for label, key, fmt in rows:
+        cells = []
+        for c in cols:
+            v = data[c].get(key)
+            if key == "time_to_pass_mean_s" and v is not None and data[c].get("time_to_pass_std_s") is not None:
+                cells.append(f"{v:.2f} +- {data[c]['time_to_pass_std_s']:.2f}")
+            else:
+                cells.append("-" if v is None else fmt.format(v))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int, seed: int, out: Path,
+             workers: int = 1, checkpoint: str | None = None, flow_scale: float = 1.0, noise_level: int = 0,
+             max_steps: int = 400, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    if not 0 <= noise_level <= 6:
+        raise ValueError(f"--noise-level must be 0..6, got {noise_level}")
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = []
+    for ti, task in enumerate(tasks):
+        for w in range(workers):
+            eps = list(range(w, episodes, workers))
+            if eps:
+                jobs.append(EvalJob(scenario, task, controller, checkpoint, eps, seed * 1000 + 97 * ti + w,
+                                    flow_scale, noise_level, max_steps))
+    records: list[dict] = []
+    ctx = mp.get_context("spawn")  # libsumo: one simulation per fresh process
+    with ctx.Pool(min(workers, len(jobs))) as pool, tqdm(total=episodes * len(tasks), disable=not progress,
+                                                        desc=f"evaluate {controller}") as bar:
+        for recs in pool.imap_unordered(_worker, jobs):
+            records.extend(recs)
+            bar.update(len(recs))
+    with (out / "episodes.jsonl").open("w") as f:
+        for r in sorted(records, key=lambda r: (r["task"], r["episode"])):
+            f.write(json.dumps(r) + "\n")
+    summary = {"controller": controller, "scenario": scenario, "seed": seed, "flow_scale": flow_scale,
+               "noise_level": noise_level,
+               "per_task": {t: aggregate([r for r in records if r["task"] == t]) for t in tasks},
+               "overall": aggregate(records)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out / "table.md").write_text(markdown_table(summary))
+    return summary
