@@ -99,8 +99,10 @@ class CanMapping:
     checksum_algorithm: Literal["crc8_j1850", "sum_xor", "none"] = setting(
         "crc8_j1850", doc="crc8_j1850 (poly 0x1D, init/xor-out 0xFF) or sum_xor (byte sum XOR 0xFF)")
     max_counter_delta: int = setting(2, ge=1, le=8, doc="largest accepted counter step (2 = one lost frame)")
-    timeout_factor: float = setting(5.0, ge=1.5, le=50.0, doc="invalid after this many cycle times without a good frame")
-    default_cycle_time_s: float = setting(0.1, gt=0.0, le=10.0, doc="cycle time of a message without GenMsgCycleTime [s]")
+    timeout_factor: float = setting(5.0, ge=1.5, le=50.0,
+                                    doc="invalid after this many cycle times without a good frame")
+    default_cycle_time_s: float = setting(0.1, gt=0.0, le=10.0,
+                                          doc="cycle time of a message without GenMsgCycleTime [s]")
     # units and geometry at the CAN edge
     speed_unit: Literal["m/s", "km/h"] = setting("km/h", doc="unit of the speed signal")
     yaw_rate_unit: Literal["rad/s", "deg/s"] = setting("deg/s", doc="unit of the yaw-rate signal")

@@ -86,7 +86,7 @@ class CommandGate:
         self._target: tuple[float, float] | None = None
         self._cmd_time: float | None = None
         self._armed = not settings.start_disengaged  # an engage edge was seen (or not required)
-        self._prev_engaged = False
+        self._prev_engaged = settings.start_disengaged  # a True at start is not an edge
         self._stopping = False
         self._fault = ""
         self.last: GateOutput | None = None
@@ -132,7 +132,7 @@ class CommandGate:
             if measured_delta is not None and _finite(measured_delta):
                 self._delta = _clip(float(measured_delta), -s.max_front_wheel_angle_rad, s.max_front_wheel_angle_rad)
             self._a = 0.0
-            reason = "disengaged" if self._armed or engaged else "waiting for an engage edge"
+            reason = "waiting for an engage edge" if engaged else "disengaged"
             return self._out(False, False, reason, "DISENGAGED")
 
         if not self._stopping:

@@ -94,7 +94,8 @@ _SOURCES = ("speed", "yaw_rate", "steering_wheel_angle", "latitude", "longitude"
 
 
 def ego_from_snapshot(snap: CanSnapshot, origin: GeodeticOrigin, steering_ratio: float,
-                      params: VehicleParams = VehicleParams(), settings: FusionSettings = FusionSettings()) -> EgoEstimate:
+                      params: VehicleParams = VehicleParams(),
+                      settings: FusionSettings = FusionSettings()) -> EgoEstimate:
     """Fuse the receiver's latest values into the ego state (pure function of its arguments)."""
     reasons: list[str] = []
     seen: set[str] = set()

@@ -15,7 +15,6 @@ import traceback
 from pathlib import Path as FsPath
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point
 from nav_msgs.msg import Odometry
@@ -33,6 +32,7 @@ from idc_planning.resources import DEFAULT_SCENARIO, config_dir, resolve_config
 from idc_planning.ros_params import declare_settings, read_settings
 from idc_planning.scenario import load_scenario
 from idc_planning.settings import SettingsError
+from idc_planning.spin_node import run_node
 
 from .checkpoint import CheckpointError
 from .msgs import decode_ego_state, decode_lights, decode_vehicles, encode_command, encode_path
@@ -236,22 +236,7 @@ def _safe_sequence(d: Decision, tracker) -> np.ndarray:
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
-    try:
-        node = TrackerNode()
-    except (SettingsError, CheckpointError, FileNotFoundError, KeyError, ValueError,
-            rclpy.exceptions.ParameterException) as exc:
-        print(f"tracker: cannot start: {exc.args[0] if isinstance(exc, KeyError) else exc}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 1
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(TrackerNode, "tracker", args, refused=(CheckpointError,))
 
 
 if __name__ == "__main__":

@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import sys
 
-import rclpy
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.node import Node
@@ -24,7 +23,7 @@ from .planner import PlannerSettings, plan
 from .resources import DEFAULT_SCENARIO, resolve_config
 from .ros_params import declare_settings, read_settings
 from .scenario import load_scenario
-from .settings import SettingsError
+from .spin_node import run_node
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
@@ -92,21 +91,7 @@ class PlannerNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
-    try:
-        node = PlannerNode()
-    except (SettingsError, FileNotFoundError, KeyError, ValueError, rclpy.exceptions.ParameterException) as exc:
-        print(f"planner: cannot start: {exc.args[0] if isinstance(exc, KeyError) else exc}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 1
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(PlannerNode, "planner", args, refused=())
 
 
 if __name__ == "__main__":

@@ -45,7 +45,7 @@ def declare_settings(node, cls: type, prefix: str = "", defaults: dict | None = 
         # unwrap ``X | None`` only: the args of a Literal are its values, not types
         base = [a for a in typing.get_args(tp) if a is not type(None)] if type(None) in typing.get_args(tp) else [tp]
         if type(None) in typing.get_args(tp):
-            d.description += f" (negative = not set)"
+            d.description += " (negative = not set)"
         if typing.get_origin(base[0]) is Literal:
             d.additional_constraints = f"one of {list(typing.get_args(base[0]))}"
         # ROS ranges are inclusive; an exclusive bound (gt/lt) is used where there is no inclusive one

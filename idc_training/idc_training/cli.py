@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 from idc_planning.resources import DEFAULT_SCENARIO, resolve_config
-from idc_planning.settings import SettingsError, load_yaml
+from idc_planning.cli import run_cli
+from idc_planning.settings import load_yaml
 
 
 def cmd_train(args) -> int:
@@ -105,7 +105,7 @@ def cmd_evaluate(args) -> int:
     for t in tasks:
         scenario.task(t)
     flow = scenario.spec.traffic.veh_per_hour_per_lane
-    summary = evaluate(args.scenario, tasks, args.controller, args.episodes, args.seed, Path(args.out),
+    evaluate(args.scenario, tasks, args.controller, args.episodes, args.seed, Path(args.out),
                        workers=args.workers, checkpoint=args.checkpoint,
                        flow_scale=(args.flow / flow) if args.flow is not None and flow > 0 else 1.0,
                        noise_level=args.noise_level)
@@ -170,9 +170,4 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except (SettingsError, FileNotFoundError, KeyError, ValueError) as exc:
-        print(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}", file=sys.stderr)
-        return 2
+    return run_cli(build_parser(), argv)

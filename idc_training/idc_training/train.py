@@ -121,13 +121,15 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
     bar = tqdm(total=cfg.iterations, initial=learner.iteration, disable=not progress, dynamic_ncols=True,
                desc=f"GEP {task}")
     env_time = opt_time = 0.0
+    actor_np = None
     try:
         while learner.iteration < cfg.iterations:
             if _stop_requested(max_wall_s is not None and time.perf_counter() - t_start > max_wall_s, world):
                 break
             t0 = time.perf_counter()
             if cfg.env_steps_per_iteration:
-                actor_np = learner.numpy_actor() if learner.iteration % 50 == 0 or not sample_episodes else actor_np
+                if actor_np is None or learner.iteration % 50 == 0:  # refresh the sampling policy
+                    actor_np = learner.numpy_actor()
                 sample_episodes += env.run(actor_np, n_steps=cfg.env_steps_per_iteration,
                                            noise=cfg.env.exploration_noise, record=buffer.add)
             t1 = time.perf_counter()

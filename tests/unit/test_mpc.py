@@ -11,7 +11,7 @@ from idc_control.cost import CostWeights, stage_cost
 from idc_control.mpc import MPCController, MPCSettings, trajectory_ref_errors
 from idc_control.situation import TaskContext, VehicleArrays, build_situation
 from idc_control.vehicle import ego_step
-from idc_planning.path import stack_paths
+
 from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
 from idc_planning.scenario import load_scenario

@@ -1,0 +1,137 @@
+"""Ego-state fusion and the simulated car's core (deterministic, no threads, no bus)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from idc_bridge.can_interface import CanMapping, FrameTracker, VehicleCanCodec
+from idc_bridge.fusion import EgoFusion, FusionSettings, ego_from_snapshot, lateral_velocity
+from idc_bridge.geodesy import LeverArm
+from idc_bridge.vehicle_sim import CarCommand, SimSettings, SimulatedCar
+from idc_control.vehicle import VehicleParams, ego_step
+from idc_planning.scenario import GeodeticOrigin
+
+ORIGIN = GeodeticOrigin(latitude_deg=31.137, longitude_deg=120.585, altitude_m=0.0)
+P = VehicleParams()
+
+
+@pytest.mark.parametrize("v", [2.0, 8.0, 15.0])
+def test_steady_state_lateral_velocity_matches_ego_model(v):
+    x = np.array([0.0, 0.0, v, 0.0, 0.0, 0.0])
+    for _ in range(3000):
+        x = ego_step(x, np.array([0.03, 0.0]), P, dt=0.01)
+        x[2] = v  # hold the speed (the model's vy*omega term would change it)
+    est = lateral_velocity(v, x[5], 0.03, P, "steady_state")
+    assert est == pytest.approx(x[3], rel=1e-6, abs=1e-9)
+    if v == 2.0:  # at low speed: close to the kinematic estimate
+        assert lateral_velocity(v, x[5], 0.03, P, "kinematic") == pytest.approx(x[3], rel=0.05)
+    assert lateral_velocity(v, x[5], 0.03, P, "zero") == 0.0
+
+
+def _drive(car, tracker, cmd_codec, t0, t1, cmd, dt=0.01):
+    t = t0
+    while t < t1 - 1e-9:
+        car.receive(cmd_codec.encode_control(*cmd), t)
+        for f in car.frames(t):  # the state at t
+            tracker.handle(f, t)
+        car.step(dt, car.command(t))
+        t = round(t + dt, 9)
+    return t
+
+
+def test_fused_state_through_codec_and_lever_arm():
+    arm = LeverArm(forward_m=1.2, left_m=-0.3)
+    codec = VehicleCanCodec()
+    car = SimulatedCar(codec, ORIGIN, P, SimSettings(lever_arm=arm), state=np.array([5.0, -3.0, 0, 0, 0.7, 0]))
+    tr = FrameTracker(VehicleCanCodec(), codec.vehicle_messages)
+    t = _drive(car, tr, VehicleCanCodec(), 0.0, 2.0, (0.05, 1.0, True, False))
+    fusion = EgoFusion(ORIGIN, codec.mapping.steering_ratio, P, FusionSettings(lever_arm=arm))
+    est = fusion.update(tr.snapshot(t))
+    assert est.valid, est.reason
+    assert est.front_wheel_angle == pytest.approx(0.05, abs=2e-4)
+    np.testing.assert_allclose(est.state[[0, 1, 4]], car.state[[0, 1, 4]], atol=0.03)
+    np.testing.assert_allclose(est.state[[2, 5]], car.state[[2, 5]], atol=0.03)  # last frame 20 ms old
+    # a wrong lever arm in the fusion shows up as a pose error of its size
+    wrong = ego_from_snapshot(tr.snapshot(t), ORIGIN, 15.0, P, FusionSettings())
+    assert math.hypot(*(wrong.state[:2] - est.state[:2])) == pytest.approx(math.hypot(1.2, 0.3), abs=0.01)
+
+
+def test_fusion_invalid_reasons():
+    codec = VehicleCanCodec()
+    tr = FrameTracker(codec, codec.vehicle_messages)
+    est = ego_from_snapshot(tr.snapshot(0.0), ORIGIN, 15.0)
+    assert not est.valid and "never received" in est.reason and np.isnan(est.state).all()
+    car = SimulatedCar(VehicleCanCodec(), ORIGIN, settings=SimSettings(fix_quality=5))
+    t = _drive(car, tr, VehicleCanCodec(), 0.0, 0.2, (0.0, 0.0, True, False))
+    est = ego_from_snapshot(tr.snapshot(t), ORIGIN, 15.0)
+    assert not est.valid and "fix quality 5 not accepted" in est.reason
+    assert ego_from_snapshot(tr.snapshot(t), ORIGIN, 15.0, settings=FusionSettings(accepted_fix_quality=(4, 5))).valid
+    est = ego_from_snapshot(tr.snapshot(t + 0.2), ORIGIN, 15.0, settings=FusionSettings(accepted_fix_quality=(5,)))
+    assert not est.valid and "VEHICLE_STATE: timeout" in est.reason and "RTK_POSITION" not in est.reason
+
+
+def test_extrapolation_to_now():
+    codec = VehicleCanCodec()
+    car = SimulatedCar(codec, ORIGIN, state=np.array([0.0, 0.0, 10.0, 0.0, math.pi / 2, 0.0]))
+    tr = FrameTracker(VehicleCanCodec(), codec.vehicle_messages)
+    t = _drive(car, tr, VehicleCanCodec(), 0.0, 0.04, (0.0, 0.0, True, False))  # frames at t = 0 only for RTK
+    snap = tr.snapshot(0.1)
+    on = ego_from_snapshot(snap, ORIGIN, 15.0, settings=FusionSettings(accepted_fix_quality=(4,)))
+    off = ego_from_snapshot(snap, ORIGIN, 15.0, settings=FusionSettings(extrapolate=False))
+    assert off.stamp == 0.0 and off.state[1] == pytest.approx(0.0, abs=0.02)
+    assert on.stamp == pytest.approx(0.1) and on.state[1] == pytest.approx(1.0, abs=0.02)  # 10 m/s north x 0.1 s
+    assert t == pytest.approx(0.04)
+
+
+# ------------------------------------------------------------------------------------- simulated car
+
+
+def test_sim_frames_at_dbc_rates():
+    car = SimulatedCar(VehicleCanCodec(), ORIGIN)
+    ids = []
+    for k in range(100):
+        ids += [f.arbitration_id for f in car.frames(k * 0.01)]
+    assert ids.count(0x200) == 50 and ids.count(0x300) == 20 and ids.count(0x301) == 20
+
+
+def test_sim_disabled_modes_brake_request_and_lag():
+    x0 = np.array([0.0, 0.0, 5.0, 0.0, 0.0, 0.0])
+    coast = SimulatedCar(VehicleCanCodec(), ORIGIN, state=x0)
+    coast.step(1.0, None)
+    assert coast.state[2] == pytest.approx(5.0)
+    hold = SimulatedCar(VehicleCanCodec(), ORIGIN, settings=SimSettings(disabled_mode="hold"), state=x0)
+    hold.step(0.5, CarCommand(0.0, 1.0, enable=False))
+    hold.step(0.5, CarCommand(0.0, 1.0, enable=False))
+    assert hold.state[2] == pytest.approx(3.0)
+    assert hold.step(5.0, None)[2] == pytest.approx(2.0)  # max_step_s caps one call at 0.5 s
+    for _ in range(4):
+        hold.step(0.5, None)
+    assert hold.state[2] == 0.0  # stops and holds, does not reverse
+    brake = SimulatedCar(VehicleCanCodec(), ORIGIN, state=x0)
+    brake.step(0.5, CarCommand(0.0, 1.0, True, brake_request=True))
+    assert brake.state[2] == pytest.approx(5.0)
+    lag = SimulatedCar(VehicleCanCodec(), ORIGIN, settings=SimSettings(steering_time_constant_s=0.2,
+                                                                        accel_time_constant_s=0.5))
+    lag.step(0.2, CarCommand(0.2, 1.0))
+    assert lag.delta == pytest.approx(0.2 * (1 - math.exp(-1.0)), rel=1e-6)
+    assert lag.a == pytest.approx(1.0 * (1 - math.exp(-0.4)), rel=1e-6)
+
+
+def test_sim_ignores_bad_and_stale_commands():
+    codec, ctl = VehicleCanCodec(), VehicleCanCodec()
+    car = SimulatedCar(codec, ORIGIN)
+    car.receive(ctl.encode_control(0.1, 1.0, True), 0.0)
+    assert car.command(0.05) == CarCommand(pytest.approx(0.1), pytest.approx(1.0), True, False)
+    assert car.command(0.2) is None  # 5 x 20 ms without a frame
+    bad = ctl.encode_control(0.1, 1.0, True)
+    bad.data[1] ^= 0xFF
+    car.receive(bad, 0.21)
+    assert car.command(0.21) is None
+    mapping = CanMapping(timeout_factor=2.0)
+    car2 = SimulatedCar(VehicleCanCodec(mapping), ORIGIN)
+    car2.receive(VehicleCanCodec(mapping).encode_control(0.0, 1.0, False), 0.0)
+    assert car2.command(0.03) == CarCommand(0.0, pytest.approx(1.0), False, False)
+    assert car2.command(0.05) is None
