@@ -27,7 +27,7 @@ class EnvSettings:
     """Sampling environment (SUMO) settings."""
 
     warm_up_s: float = setting(60.0, ge=0.0, doc="traffic warm-up before the first episode [s]")
-    max_episode_steps: int = setting(300, ge=10, doc="episode length limit [steps of 0.1 s]")
+    max_episode_steps: int = setting(600, ge=10, doc="episode length limit [steps of 0.1 s]: one signal cycle")
     start_before_stop_m: tuple[float, float] = setting((5.0, 35.0), doc="ego start distance before the stop line [m]")
     start_speed_mps: tuple[float, float] = setting((0.0, 8.0), doc="ego start speed range [m/s]")
     start_lateral_m: float = setting(0.5, ge=0.0, doc="max lateral start offset from the path [m]")

@@ -172,7 +172,7 @@ def markdown_table(summary: dict) -> str:
 
 def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int, seed: int, out: Path,
              workers: int = 1, checkpoint: str | None = None, flow_scale: float = 1.0, noise_level: int = 0,
-             max_steps: int = 400, progress: bool = True) -> dict:
+             max_steps: int = 600, progress: bool = True) -> dict:
     from tqdm import tqdm
 
     if not 0 <= noise_level <= 6:

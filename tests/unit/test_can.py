@@ -174,8 +174,8 @@ def test_malformed_frames_are_counted_never_raised(codec):
     snap = tr.snapshot(0.0)
     for msg in ("VEHICLE_STATE", "RTK_POSITION", "RTK_HEADING"):
         assert not snap.validity[msg].valid
-    assert "DLC 5, expected 8" in snap.validity["VEHICLE_STATE"].reason or "checksum" in snap.validity[
-        "VEHICLE_STATE"].reason
+    assert "checksum" in snap.validity["VEHICLE_STATE"].reason  # the latest bad frame: the garbage
+    assert snap.stats["VEHICLE_STATE.dlc"] == 1 and snap.stats["VEHICLE_STATE.checksum"] == 1
     assert "outside" in snap.validity["RTK_POSITION"].reason
     assert "DLC 0" in snap.validity["RTK_HEADING"].reason
     assert snap.stats["unknown_id"] == 2 and snap.stats["malformed"] == 2
