@@ -16,8 +16,9 @@ from typing import Callable, Sequence
 import numpy as np
 
 from idc_bridge.sumo_sim import SumoSim
-from idc_control.constraints import ConstraintSettings, RoadBounds, collided, road_violation, vehicle_distances
-from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation, encode, _red_active
+from idc_control.constraints import ConstraintSettings, collided, vehicle_distances
+from idc_control.outcome import EpisodeJudge
+from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation, encode
 from idc_control.prediction import predict_step
 from idc_control.vehicle import ActionScaling, ego_step
 from idc_planning.path import Path, stack_paths
@@ -45,17 +46,12 @@ class SamplingEnv:
         self.collision = constraints
         # Start states keep a 4 m circle distance to everyone: no start inside a conflict.
         self.start_clearance = replace(constraints, collision_distance_m=4.0)
-        # Off road: a circle centre beyond the road edge.
-        self.off_road = replace(constraints, road_margin_m=0.0)
+        self.judge = EpisodeJudge(ctx, constraints)
         self.arrays = stack_paths(self.paths)
         self.rng = np.random.default_rng(seed)
         self.scaling = ActionScaling.from_vehicle(ctx.vehicle)
-        self.road = RoadBounds.for_task(ctx.scenario, ctx.task)
         self.sim = SumoSim(ctx.scenario, seed=seed, cache_dir=cache_dir, flow_scale=settings.flow_scale)
         self.sim.warm_up(settings.warm_up_s)
-        exit_lane = ctx.scenario.lanes[ctx.spec.exit_lanes[0]]
-        self._exit_dir = exit_lane.direction
-        self._exit_stop = ctx.scenario.arms[exit_lane.arm].stop_line_m
         self.ego: np.ndarray | None = None
         self.steps = 0
         self.path_index = 0
@@ -132,31 +128,17 @@ class SamplingEnv:
 
     def step(self, action: np.ndarray) -> Outcome | None:
         """Apply a normalized action; returns the outcome if the episode ended."""
-        ctx = self.ctx
-        lights = self._lights()
-        red_before = _red_active(ctx, self.ego, lights.get(ctx.signal_group, "red")) and lights.get(
-            ctx.signal_group) == "red"
+        red_before = self.judge.red_wall(self.ego, self._lights())
         u = self.scaling.to_physical(np.clip(action, -1.0, 1.0))
-        self.ego = ego_step(self.ego, u, ctx.vehicle)
+        self.ego = ego_step(self.ego, u, self.ctx.vehicle)
         self.sim.move_ego(self.ego[0], self.ego[1], self.ego[4], self.ego[2])
         self.sim.step()
         self.steps += 1
         self.total_steps += 1
-        veh = self._vehicles()
-        if len(veh.x):
-            others = np.stack([veh.x, veh.y, veh.speed, veh.heading], -1)
-            if collided(self.ego, others, self.collision):
-                return "collision"
-        if (road_violation(self.ego, self.road, self.off_road) > 0).any():
-            return "off_road"
-        entered = not _red_active(ctx, self.ego, "red")
-        if red_before and entered:
-            return "red_light"
-        if float(np.dot(self.ego[:2], self._exit_dir)) - self._exit_stop > 10.0:
-            return "passed"
-        if self.steps >= self.settings.max_episode_steps:
+        outcome = self.judge.judge(self.ego, self._vehicles(), red_before)
+        if outcome is None and self.steps >= self.settings.max_episode_steps:
             return "timeout"
-        return None
+        return outcome
 
     def end_episode(self) -> None:
         self.sim.remove_ego()

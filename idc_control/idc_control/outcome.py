@@ -1,0 +1,50 @@
+"""How an episode ends: collision, leaving the road, entering on red, or passing the junction.
+
+One judge for the training environment, the evaluation and the bridge's co-simulation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Mapping
+
+import numpy as np
+
+from .constraints import ConstraintSettings, RoadBounds, collided, road_violation
+from .situation import TaskContext, VehicleArrays, _red_active
+
+OUTCOMES = ("passed", "collision", "off_road", "red_light", "timeout")
+
+
+class EpisodeJudge:
+    """Checks one step of an episode. ``collision`` uses the constraint set's collision distance (2.5 m
+    between circle centres), ``off_road`` a circle centre beyond the allowed band, ``red_light`` an ego
+    that crossed its stop line while its light was red, ``passed`` the ego 10 m beyond the exit line."""
+
+    def __init__(self, ctx: TaskContext, constraints: ConstraintSettings = ConstraintSettings(),
+                 passed_after_m: float = 10.0) -> None:
+        self.ctx, self.collision = ctx, constraints
+        self.off_road = replace(constraints, road_margin_m=0.0)
+        self.road = RoadBounds.for_task(ctx.scenario, ctx.task)
+        exit_lane = ctx.scenario.lanes[ctx.spec.exit_lanes[0]]
+        self.exit_dir = exit_lane.direction
+        self.exit_stop = ctx.scenario.arms[exit_lane.arm].stop_line_m
+        self.passed_after_m = passed_after_m
+
+    def red_wall(self, ego: np.ndarray, lights: Mapping[str, str]) -> bool:
+        """Whether the ego is before its stop line while its light is red (call before the step)."""
+        return lights.get(self.ctx.signal_group) == "red" and _red_active(self.ctx, ego, "red")
+
+    def judge(self, ego: np.ndarray, vehicles: VehicleArrays, red_before: bool) -> str | None:
+        """The outcome after a step to ``ego``, or None while the episode goes on."""
+        if len(vehicles.x):
+            others = np.stack([vehicles.x, vehicles.y, vehicles.speed, vehicles.heading], -1)
+            if collided(ego, others, self.collision):
+                return "collision"
+        if (road_violation(ego, self.road, self.off_road) > 0).any():
+            return "off_road"
+        if red_before and not _red_active(self.ctx, ego, "red"):
+            return "red_light"
+        if float(np.dot(ego[:2], self.exit_dir)) - self.exit_stop > self.passed_after_m:
+            return "passed"
+        return None
