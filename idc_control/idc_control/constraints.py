@@ -116,3 +116,13 @@ def penalty(ego: Any, others: Any, road: RoadBounds, s: ConstraintSettings):
 def collided(ego: np.ndarray, others: np.ndarray, s: ConstraintSettings) -> Any:
     """Whether any circle pair is closer than ``collision_distance_m`` (...,)."""
     return (vehicle_distances(ego, others, s) < s.collision_distance_m).any(-1).any(-1)
+
+
+def overlapping(ego: np.ndarray, x: np.ndarray, y: np.ndarray, heading: np.ndarray, distance_m: float,
+                s: ConstraintSettings = ConstraintSettings()) -> np.ndarray:
+    """Indices of vehicles (centre x, y [m], heading [rad]) with a circle closer than ``distance_m`` to one of
+    the ego's: where the ego cannot be placed (start states, re-insertion into traffic)."""
+    if not len(x):
+        return np.zeros(0, dtype=int)
+    others = np.stack([x, y, np.zeros_like(x), heading], -1)
+    return np.flatnonzero((vehicle_distances(ego, others, s) < distance_m).any(-1))

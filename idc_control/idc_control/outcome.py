@@ -48,3 +48,31 @@ class EpisodeJudge:
         if float(np.dot(ego[:2], self.exit_dir)) - self.exit_stop > self.passed_after_m:
             return "passed"
         return None
+
+
+def unavoidable_ahead(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext,
+                      constraints: ConstraintSettings = ConstraintSettings(), steps: int = 30,
+                      look_ahead_m: float = 40.0) -> np.ndarray:
+    """Indices of vehicles ahead of the ego that it would hit even braking fully from now on (their motion
+    predicted with F_pred): a start state with any of them is doomed."""
+    from .prediction import predict_step
+    from .vehicle import ego_step
+
+    if not len(vehicles.x):
+        return np.zeros(0, dtype=int)
+    others = np.stack([vehicles.x, vehicles.y, vehicles.speed, vehicles.heading], -1)
+    fwd = np.array([np.cos(ego[4]), np.sin(ego[4])])
+    rel = others[:, :2] - ego[:2]
+    cand = np.flatnonzero((rel @ fwd > 0) & (np.hypot(rel[:, 0], rel[:, 1]) < look_ahead_m))
+    if not len(cand):
+        return cand
+    o, x = others[cand], np.asarray(ego, float).copy()
+    brake = np.array([0.0, ctx.vehicle.a_min])
+    hit = np.zeros(len(cand), dtype=bool)
+    for _ in range(steps):
+        x = ego_step(x, brake, ctx.vehicle)
+        o = predict_step(o, np.zeros(len(o)), ctx.scenario)
+        from .constraints import vehicle_distances
+
+        hit |= (vehicle_distances(x, o, constraints) < constraints.collision_distance_m).any(-1)
+    return cand[hit]

@@ -69,7 +69,7 @@ def cmd_demo(args) -> int:
     from .config import EnvSettings
     from .env import SamplingEnv
     from .episode import run_episode
-    from .report import animate_episode, plot_episode
+    from idc_bridge.report import animate_episode, plot_episode
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

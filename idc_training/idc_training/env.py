@@ -10,16 +10,15 @@ without exploration noise, is the closed-loop evaluation.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
 
 from idc_bridge.sumo_sim import SumoSim
-from idc_control.constraints import ConstraintSettings, collided, vehicle_distances
-from idc_control.outcome import EpisodeJudge
+from idc_control.constraints import ConstraintSettings, overlapping
+from idc_control.outcome import EpisodeJudge, unavoidable_ahead
 from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation, encode
-from idc_control.prediction import predict_step
 from idc_control.vehicle import ActionScaling, ego_step
 from idc_planning.path import Path, stack_paths
 from idc_planning.scenario import LIGHT_CODE
@@ -27,6 +26,8 @@ from idc_planning.scenario import LIGHT_CODE
 from .config import EnvSettings
 
 CODE_LIGHT = {v: k for k, v in LIGHT_CODE.items()}
+#: Start states keep this circle distance to everyone: no episode starts inside a conflict [m].
+START_CLEARANCE_M = 4.0
 Outcome = str  # passed | collision | off_road | red_light | timeout
 
 
@@ -44,8 +45,6 @@ class SamplingEnv:
                  cache_dir: str | None = None) -> None:
         self.ctx, self.paths, self.settings = ctx, list(paths), settings
         self.collision = constraints
-        # Start states keep a 4 m circle distance to everyone: no start inside a conflict.
-        self.start_clearance = replace(constraints, collision_distance_m=4.0)
         self.judge = EpisodeJudge(ctx, constraints)
         self.arrays = stack_paths(self.paths)
         self.rng = np.random.default_rng(seed)
@@ -93,35 +92,17 @@ class SamplingEnv:
     def _stoppable_speed(self, ego: np.ndarray) -> float:
         """The start speed, lowered until full braking avoids every vehicle ahead (no doomed starts)."""
         veh = self._vehicles()
-        if not len(veh):
-            return float(ego[2])
-        others = np.stack([veh.x, veh.y, veh.speed, veh.heading], -1)
-        fwd = np.array([math.cos(ego[4]), math.sin(ego[4])])
-        ahead = ((others[:, :2] - ego[:2]) @ fwd > 0) & (np.hypot(*(others[:, :2] - ego[:2]).T) < 40.0)
-        others = others[ahead]
-        curvature = np.zeros(len(others))
-        brake = np.array([0.0, self.ctx.vehicle.a_min])
         for v0 in (ego[2], 0.5 * ego[2], 0.25 * ego[2], 0.0):
-            x, o, ok = ego.copy(), others.copy(), True
+            x = ego.copy()
             x[2] = v0
-            for _ in range(30):
-                x = ego_step(x, brake, self.ctx.vehicle)
-                o = predict_step(o, curvature, self.ctx.scenario)
-                if len(o) and collided(x, o, self.collision):
-                    ok = False
-                    break
-            if ok:
+            if not len(unavoidable_ahead(x, veh, self.ctx, self.collision)):
                 return float(v0)
         return 0.0
 
     def _blocking(self, ego: np.ndarray) -> list[str]:
         veh = self._vehicles()
-        if not len(veh):
-            return []
-        others = np.stack([veh.x, veh.y, veh.speed, veh.heading], -1)
-        clearance = self.start_clearance
-        hit = (vehicle_distances(ego, others, clearance) < clearance.collision_distance_m).any(-1)
-        return [veh.ids[i] for i in np.flatnonzero(hit)]
+        hit = overlapping(ego, veh.x, veh.y, veh.heading, START_CLEARANCE_M, self.collision)
+        return [veh.ids[i] for i in hit]
 
     def observe(self) -> Situation:
         return build_situation(self.ctx, self.ego, self._vehicles(), self._lights(), self.arrays, self.path_index)

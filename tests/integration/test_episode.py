@@ -14,7 +14,7 @@ from idc_planning.scenario import load_scenario
 from idc_training.config import EnvSettings
 from idc_training.env import SamplingEnv
 from idc_training.episode import run_episode
-from idc_training.report import animate_episode, plot_episode
+from idc_bridge.report import animate_episode, plot_episode
 
 
 def test_tracker_episode_in_sumo_with_plots(tmp_path):

@@ -18,7 +18,7 @@ from idc_planning.path import Path as RefPath  # noqa: E402
 from idc_planning.plotting import draw_paths, draw_scenario  # noqa: E402
 from idc_planning.scenario import Scenario  # noqa: E402
 
-from .episode import EpisodeLog  # noqa: E402
+from .episode_log import EpisodeLog  # noqa: E402
 
 SHIELD_LEVEL = {"pass": 0, "disabled": 0, "corrected": 1, "fallback": 2, "stop": 3}
 

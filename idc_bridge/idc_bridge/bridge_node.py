@@ -1,0 +1,257 @@
+"""ROS 2 node ``bridge``: ego state from CAN + RTK, traffic and lights from SUMO, commands back over CAN.
+
+Simulation mode (``mode: simulation``, the one implemented so far) runs in lock-step, faster than real
+time, and publishes ``/clock`` (the other nodes use ``use_sim_time``). One step of ``step_length_s``:
+
+1. publish ``idc/ego_state`` (fused from the CAN frames of the car), ``idc/surrounding_vehicles`` and
+   ``idc/traffic_lights`` (SUMO) stamped t, then ``/clock`` = t;
+2. wait (wall clock, ``command_wait_s``) for the tracker's ``idc/control_cmd`` stamped t;
+3. pass it through the command gate onto the CAN bus (CONTROL_CMD + HEARTBEAT);
+4. the car (``vehicle_sim``) integrates one step per CONTROL_CMD frame and answers with its state and
+   RTK frames; the bridge fuses them into the ego state at t + step;
+5. move the ego in SUMO to that state, step SUMO, judge the step (collision, off road, red light,
+   passed) and publish the episode status on ``idc/episode`` (std_msgs/String, JSON, latched).
+
+Without a command in time the gate's stale-command brake takes over; the loop never blocks forever.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState, PointCloud2
+from std_msgs.msg import Bool, String
+from trajectory_msgs.msg import JointTrajectory
+
+from idc_control.constraints import overlapping
+from idc_control.msgs import decode_command, encode_ego_state, encode_lights, encode_vehicles
+from idc_control.outcome import EpisodeJudge, unavoidable_ahead
+from idc_control.situation import TaskContext
+from idc_planning.resources import DEFAULT_SCENARIO, resolve_config
+from idc_planning.ros_params import declare_settings, read_settings
+from idc_planning.scenario import LIGHT_CODE, load_scenario
+from idc_planning.spin_node import run_node
+
+from .can_interface import CanBusSettings, CanMapping, FrameTracker, VehicleCanCodec, create_bus
+from .command_gate import CommandGate, GateSettings
+from .fusion import EgoFusion, FusionSettings
+from .sumo_sim import SumoSim
+
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+CODE_LIGHT = {v: k for k, v in LIGHT_CODE.items()}
+
+
+def _stamp(t_ns: int) -> Time:
+    return Time(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
+
+
+class BridgeNode(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__("bridge", **kwargs)
+        d = self.declare_parameter
+        d("scenario_file", DEFAULT_SCENARIO, ParameterDescriptor(description="scenario YAML (path or name)"))
+        d("task", "left", ParameterDescriptor(description="ego task (its route in SUMO)"))
+        d("mode", "simulation", ParameterDescriptor(description="simulation (lock-step, /clock)",
+                                                     additional_constraints="simulation"))
+        d("step_length_s", 0.1, ParameterDescriptor(description="simulation step [s]"))
+        d("sumo_seed", 0, ParameterDescriptor(description="SUMO random seed"))
+        d("sumo_backend", "libsumo", ParameterDescriptor(description="libsumo (in-process) or traci (sumo-gui)"))
+        d("sumo_gui", False, ParameterDescriptor(description="watch in sumo-gui (traci backend)"))
+        d("warm_up_s", 60.0, ParameterDescriptor(description="traffic warm-up before the ego enters [s]"))
+        d("max_steps", 600, ParameterDescriptor(description="episode limit [steps]"))
+        d("command_wait_s", 2.0, ParameterDescriptor(description="wall time to wait for a command [s]"))
+        d("frame_wait_s", 2.0, ParameterDescriptor(description="wall time to wait for the car's frames [s]"))
+        d("engage_at_start", True, ParameterDescriptor(description="simulation: command gate engaged at start"))
+        for prefix, cls in (("can.", CanBusSettings), ("mapping.", CanMapping), ("fusion.", FusionSettings),
+                            ("gate.", GateSettings)):
+            declare_settings(self, cls, prefix)
+        p = lambda n: self.get_parameter(n).value  # noqa: E731
+        if p("mode") != "simulation":
+            raise ValueError(f"mode {p('mode')!r} is not implemented; expected 'simulation'")
+        self.can_settings = read_settings(self, CanBusSettings, "can.")
+        mapping = read_settings(self, CanMapping, "mapping.")
+        self.fusion_settings = read_settings(self, FusionSettings, "fusion.")
+        self.gate = CommandGate(read_settings(self, GateSettings, "gate."))
+        self.scenario = load_scenario(resolve_config(p("scenario_file")))
+        self.ctx = TaskContext(self.scenario, p("task"))
+        self.judge = EpisodeJudge(self.ctx)
+        self.codec = VehicleCanCodec(mapping, resolve_config(mapping.dbc_file))
+        self.fusion = EgoFusion(self.scenario.spec.geodetic_origin, mapping.steering_ratio, self.ctx.vehicle,
+                                self.fusion_settings)
+        self.frames = FrameTracker(self.codec, self.codec.vehicle_messages)
+        self.bus = create_bus(self.can_settings)
+        self.sim = SumoSim(self.scenario, seed=p("sumo_seed"), backend=p("sumo_backend"), use_gui=p("sumo_gui"),
+                           step_length=p("step_length_s"))
+        self.dt_ns = int(round(p("step_length_s") * 1e9))
+        self.engaged = bool(p("engage_at_start"))
+        self._cmd: tuple[int, np.ndarray] | None = None
+        self._cmd_event = threading.Event()
+        self._stop = threading.Event()
+
+        self.pub_clock = self.create_publisher(Clock, "/clock", 10)
+        self.pub_ego = self.create_publisher(Odometry, "idc/ego_state", STATE)
+        self.pub_veh = self.create_publisher(PointCloud2, "idc/surrounding_vehicles", STATE)
+        self.pub_lights = self.create_publisher(JointState, "idc/traffic_lights", STATE)
+        self.pub_episode = self.create_publisher(String, "idc/episode", LATCHED)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(JointTrajectory, "idc/control_cmd", self._on_cmd, STATE)
+        self.create_subscription(Bool, "idc/engage", self._on_engage, LATCHED)
+        self.result: dict | None = None
+        self._thread = threading.Thread(target=self._run_guarded, daemon=True, name="bridge-lockstep")
+        self._thread.start()
+
+    # ------------------------------------------------------------------ callbacks (cache only)
+
+    def _on_cmd(self, msg: JointTrajectory) -> None:
+        try:
+            seq = decode_command(msg)
+        except ValueError as exc:
+            self.get_logger().error(f"command rejected: {exc}")
+            return
+        self._cmd = (msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, seq[0])
+        self._cmd_event.set()
+
+    def _on_engage(self, msg: Bool) -> None:
+        self.engaged = bool(msg.data)
+
+    # ------------------------------------------------------------------ the lock-step loop
+
+    def _send(self, frames) -> None:
+        for f in frames:
+            if f is not None:
+                self.bus.send(f)
+
+    def _await_frames(self, t: float) -> bool:
+        """Feed the car's frames (stamped ``t``) until each vehicle message arrived once."""
+        missing = set(self.codec.vehicle_messages)
+        ids = {self.codec.db.get_message_by_name(m).frame_id: m for m in missing}
+        deadline = time.monotonic() + self.get_parameter("frame_wait_s").value
+        while missing and time.monotonic() < deadline and not self._stop.is_set():
+            f = self.bus.recv(timeout=0.05)
+            if f is None:
+                continue
+            self.frames.handle(f, t)
+            missing.discard(ids.get(f.arbitration_id))
+        return not missing
+
+    def _publish_inputs(self, t_ns: int, ego, valid: bool) -> None:
+        stamp = _stamp(t_ns)
+        if valid:
+            self.pub_ego.publish(encode_ego_state(ego, stamp))
+        self.pub_veh.publish(encode_vehicles(self.sim.vehicles(), stamp))
+        self.pub_lights.publish(encode_lights(self.sim.traffic_lights(), stamp))
+
+    def _lights(self) -> dict[str, str]:
+        return {g: CODE_LIGHT[int(c)] for g, (c, _) in self.sim.traffic_lights().items()}
+
+    def _run_guarded(self) -> None:
+        try:
+            self._run()
+        except Exception as exc:  # noqa: BLE001 - report, never hang the launcher
+            self.get_logger().error(f"bridge loop failed: {exc!r}")
+            self._finish({"outcome": "error", "error": repr(exc)})
+
+    def _run(self) -> None:
+        p = lambda n: self.get_parameter(n).value  # noqa: E731
+        self.sim.warm_up(p("warm_up_s"))
+        t_ns = 0
+        self._send([self.codec.encode_heartbeat(1)])  # the car answers with its state frames
+        if not self._await_frames(0.0):
+            raise RuntimeError("no frames from the car (is vehicle_sim on the same CAN channel?)")
+        est = self.fusion.update(self.frames.snapshot(0.0))
+        ego = est.state
+        if not est.valid:
+            raise RuntimeError(f"initial ego state invalid: {est.reason}")
+        veh = self.sim.vehicles()
+        # The ego enters where traffic is: SUMO vehicles it would overlap, or hit even braking fully, make room.
+        clear = set(overlapping(ego, veh.x, veh.y, veh.heading, 4.0)) | set(unavoidable_ahead(ego, veh, self.ctx))
+        self.sim.remove_vehicles([veh.ids[i] for i in sorted(clear)])
+        self.sim.add_ego(ego[0], ego[1], ego[4], ego[2], self.ctx.route.code)
+        self.sim.step()
+        steps, engaged_once = 0, False
+        while not self._stop.is_set():
+            t = t_ns * 1e-9
+            self._publish_inputs(t_ns, ego, est.valid)
+            time.sleep(0.002)  # inputs before the clock tick that makes the tracker use them
+            self._cmd_event.clear()
+            self.pub_clock.publish(Clock(clock=_stamp(t_ns)))
+            cmd = self._wait_command(t_ns, p("command_wait_s"))
+            engaged = self.engaged
+            if not engaged_once and engaged:  # the gate engages on a rising edge
+                self.gate.update(t, None, False)
+                engaged_once = True
+            out = self.gate.update(t, None if cmd is None else (float(cmd[0]), float(cmd[1])), engaged)
+            self._send([self.codec.encode_control(out.delta, out.a, out.enable, out.brake_request),
+                        self.codec.encode_heartbeat(out.state_code)])
+            red_before = self.judge.red_wall(ego, self._lights())
+            t_ns += self.dt_ns
+            if not self._await_frames(t_ns * 1e-9):
+                raise RuntimeError("the car stopped answering")
+            est = self.fusion.update(self.frames.snapshot(t_ns * 1e-9))
+            if est.valid:
+                ego = est.state
+                self.sim.move_ego(ego[0], ego[1], ego[4], ego[2])
+            self.sim.step()
+            steps += 1
+            outcome = self.judge.judge(ego, self.sim.vehicles(), red_before)
+            if outcome is None and steps >= p("max_steps"):
+                outcome = "timeout"
+            self._diagnostics(t_ns, est, out, cmd is not None)
+            if outcome is not None:
+                self._finish({"outcome": outcome, "steps": steps, "time_s": steps * self.dt_ns * 1e-9,
+                              "sumo_events": len(self.sim.events)})
+                return
+
+    def _wait_command(self, t_ns: int, wait_s: float):
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline and not self._stop.is_set():
+            c = self._cmd
+            if c is not None and c[0] >= t_ns:
+                return c[1]
+            self._cmd_event.wait(timeout=0.01)
+            self._cmd_event.clear()
+        return None
+
+    def _diagnostics(self, t_ns: int, est, out, got_cmd: bool) -> None:
+        st = DiagnosticStatus(name=f"{self.get_name()}: bridge", hardware_id="idc")
+        st.level = DiagnosticStatus.OK if est.valid and got_cmd else DiagnosticStatus.WARN
+        st.message = "ok" if est.valid and got_cmd else (est.reason if not est.valid else "no command in time")
+        kv = {"gate": out.reason, "gate_state": out.state, "ego_valid": str(est.valid),
+              "sumo_events": str(len(self.sim.events)), "sim_time_s": f"{t_ns * 1e-9:.1f}"}
+        st.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
+        self.pub_diag.publish(DiagnosticArray(status=[st]))
+
+    def _finish(self, result: dict) -> None:
+        self.result = result
+        self.pub_episode.publish(String(data=json.dumps(result)))
+        self.get_logger().info(f"episode finished: {result}")
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        try:
+            self.sim.close()
+        finally:
+            self.bus.shutdown()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(BridgeNode, "bridge", args)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
