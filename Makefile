@@ -28,10 +28,11 @@ $(STAMP): requirements.txt idc_planning/setup.py idc_control/setup.py idc_bridge
 	  -e idc_planning -e idc_control -e idc_bridge -e idc_training
 	@touch $@
 
-# The main job on the embedded default: candidate paths of every task, then one closed-loop left turn of
-# the tracker (critic, actor, QP shield) in SUMO traffic: summary.json, plots and an animation.
+# The main job on the embedded default: planner, tracker, bridge (SUMO + CAN) and vehicle_sim as ROS 2
+# nodes drive one left turn through SUMO traffic, faster than real time: summary.json, plots, animation.
 demo: $(STAMP)
-	$(PY) -m idc_training demo --task left --out $(DEMO_OUT)
+	$(PY) -m idc_planning show --task all --png $(DEMO_OUT)/candidates.png
+	$(PY) -m idc_bridge.closed_loop --task left --out $(DEMO_OUT)
 
 test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)

@@ -7,6 +7,7 @@ PACKAGE = "idc_bridge"
 data_files = [
     ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
     (f"share/{PACKAGE}", ["package.xml"]),
+    (f"share/{PACKAGE}/launch", ["launch/idc_car.launch.py"]),
 ]
 
 setup(
@@ -22,7 +23,8 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            
+            "bridge = idc_bridge.bridge_node:main",
+            "vehicle_sim = idc_bridge.vehicle_sim_node:main",
         ],
     },
 )

@@ -68,6 +68,12 @@ def test_ros2_run_layout(install):
     assert (site / "idc_planning" / "planner_node.py").is_file()
     for pkg in ("idc_control", "idc_bridge"):
         assert (install / pkg / "share" / pkg / "package.xml").is_file()
+    for pkg, exe in (("idc_control", "tracker"), ("idc_bridge", "bridge"), ("idc_bridge", "vehicle_sim")):
+        path = install / pkg / "lib" / pkg / exe
+        assert path.is_file() and os.access(path, os.X_OK), f"ros2 run {pkg} {exe} would not find {path}"
+    assert (install / "idc_bridge" / "share" / "idc_bridge" / "launch" / "idc_car.launch.py").is_file()
+    for rel in ("tracker.yaml", "bridge.yaml", "vehicle.dbc", "models/left.pt"):
+        assert (config / rel).is_file(), rel
         assert (install / pkg / "share" / "ament_index" / "resource_index" / "packages" / pkg).is_file()
 
 

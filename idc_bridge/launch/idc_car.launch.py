@@ -1,0 +1,31 @@
+"""Launch the IDC stack on the car (ROS 2 Jazzy install with `launch_ros`).
+
+    ros2 launch idc_bridge idc_car.launch.py task:=left
+
+Starts planner, tracker and bridge with the parameter files installed under share/idc_planning/config.
+The bridge talks to the car over SocketCAN (``can0`` by default, see config/bridge.yaml); the command
+gate starts disengaged: engage with ``ros2 topic pub --once /idc/engage std_msgs/msg/Bool "{data: true}"``.
+"""
+
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+
+def generate_launch_description():
+    config = os.path.join(get_package_share_directory("idc_planning"), "config")
+    task = LaunchConfiguration("task")
+    common = {"task": task}
+    return LaunchDescription([
+        DeclareLaunchArgument("task", default_value="left", description="left, straight or right"),
+        Node(package="idc_planning", executable="planner", name="planner",
+             parameters=[os.path.join(config, "planner.yaml"), common]),
+        Node(package="idc_control", executable="tracker", name="tracker",
+             parameters=[os.path.join(config, "tracker.yaml"), common]),
+        Node(package="idc_bridge", executable="bridge", name="bridge",
+             parameters=[os.path.join(config, "bridge.yaml"), common]),
+    ])
