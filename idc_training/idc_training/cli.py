@@ -26,7 +26,8 @@ def cmd_train(args) -> int:
     scenario = load_scenario(resolve_config(args.scenario))
     scenario.task(args.task)
     summary = train(scenario, args.task, cfg, Path(args.out), seed=args.seed, device=args.device,
-                    resume=args.resume, max_wall_s=args.max_minutes * 60 if args.max_minutes else None)
+                    resume=args.resume, max_wall_s=args.max_minutes * 60 if args.max_minutes else None,
+                    init_from=Path(args.init_from) if args.init_from else None)
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -130,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 (default: %(default)s)")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
     tr.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this much wall time")
+    tr.add_argument("--init-from", help="continue training a checkpoint (e.g. config/models/left.pt) with a "
+                                        "fresh buffer: weights, rho and iteration count carry over")
     tr.set_defaults(func=cmd_train)
     be = sub.add_parser("bench", help="time GEP iterations and sampling-environment steps")
     be.add_argument("--task", default="left")

@@ -42,7 +42,8 @@ def _meta(ctx: TaskContext, learner: GEPLearner, cfg: TrainConfig, wall_s: float
 
 
 def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: int = 0, device: str = "cpu",
-          resume: bool = False, progress: bool = True, max_wall_s: float | None = None) -> dict:
+          resume: bool = False, progress: bool = True, max_wall_s: float | None = None,
+          init_from: Path | None = None) -> dict:
     """Train (or resume) a task's actor and critic into ``out``; returns the summary.
 
     Under ``torchrun --nproc-per-node N`` every process samples its own SUMO environment (seeded by rank)
@@ -77,6 +78,19 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
         rng.bit_generator.state = st["rng"]
         torch.set_rng_state(st["torch_rng"])
         wall_before = st["wall_time_s"]
+    elif init_from is not None:
+        # Continue from a shipped checkpoint (weights, rho, iteration; a fresh buffer and optimizer state).
+        from idc_control.checkpoint import load_policy
+
+        policy = load_policy(init_from, ctx)
+        learner.actor.load_state_dict(policy.actor.state_dict())
+        learner.critic.load_state_dict(policy.critic.state_dict())
+        learner.rho = float(policy.meta.get("rho", learner.rho))
+        learner.iteration = int(policy.meta.get("iteration", 0))
+        for sched in (learner.sched_actor, learner.sched_critic):
+            sched.last_epoch = learner.iteration - 1  # step() below sets it to the iteration and its lr
+            sched.step()
+        wall_before = float(policy.meta.get("wall_time_s", 0.0))
     if rank == 0:
         (out / "config.yaml").write_text(yaml.safe_dump(to_mapping(cfg), sort_keys=False))
 

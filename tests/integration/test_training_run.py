@@ -94,3 +94,13 @@ def test_torchrun_two_processes_keep_identical_weights(tmp_path):
     rank1 = json.loads((tmp_path / "run" / "rank1.json").read_text())
     assert rank0["world_size"] == 2 and rank0["iterations"] == rank1["iterations"] == 10
     assert rank0["actor_checksum"] == pytest.approx(rank1["actor_checksum"], rel=0, abs=1e-9)
+
+
+def test_training_continues_from_a_shipped_checkpoint(scenario, tmp_path):
+    cfg = make_config("quick", {**TINY, "iterations": 10, "eval_episodes": 0})
+    train(scenario, "left", cfg, tmp_path / "a", seed=1, progress=False)
+    cfg2 = make_config("quick", {**TINY, "iterations": 20, "eval_episodes": 0})
+    s = train(scenario, "left", cfg2, tmp_path / "b", seed=2, progress=False, init_from=tmp_path / "a" / "model.pt")
+    assert s["iterations"] == 20  # 10 carried over + 10 new
+    st = torch.load(tmp_path / "b" / "state.pt", weights_only=False)
+    assert st["learner"]["iteration"] == 20 and st["learner"]["sched_actor"]["last_epoch"] == 20
