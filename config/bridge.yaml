@@ -3,6 +3,19 @@
 #   ros2 run idc_bridge bridge --ros-args --params-file config/bridge.yaml
 bridge:
   ros__parameters:
+    scenario_file: scenarios/crossroad.yaml  # the intersection SUMO simulates around the car
+    task: left                         # the ego's route in SUMO
+    mode: car                          # car: wall clock, real CAN | simulation: lock-step with vehicle_sim, /clock
+    step_length_s: 0.1                 # SUMO step and ego-state publishing period [s]
+    gate_rate_hz: 50.0                 # car mode: command gate / CONTROL_CMD send rate [Hz]
+    sumo_seed: 0
+    sumo_backend: libsumo              # libsumo (in-process) | traci (needed for sumo-gui)
+    sumo_gui: false                    # watch the traffic in sumo-gui
+    warm_up_s: 60.0                    # traffic warm-up before the ego enters [s]
+    max_steps: 600                     # simulation mode: episode limit [steps]
+    command_wait_s: 2.0                # simulation mode: wall time to wait for the tracker's command [s]
+    frame_wait_s: 2.0                  # simulation mode: wall time to wait for the car's frames [s]
+    engage_at_start: true              # simulation mode only; on the car the gate waits for /idc/engage
     can:                               # idc_bridge.can_interface.CanBusSettings
       interface: socketcan             # python-can interface (socketcan on the car, virtual in tests)
       channel: can0                    # socketcan device (any name for virtual)

@@ -1,7 +1,12 @@
 """ROS 2 node ``bridge``: ego state from CAN + RTK, traffic and lights from SUMO, commands back over CAN.
 
-Simulation mode (``mode: simulation``, the one implemented so far) runs in lock-step, faster than real
-time, and publishes ``/clock`` (the other nodes use ``use_sim_time``). One step of ``step_length_s``:
+Car mode (``mode: car``): wall clock. A receive thread decodes the car's CAN frames; every
+``step_length_s`` the fused ego state is published, the ego moved in SUMO, SUMO stepped and its vehicles and
+lights published; at ``gate_rate_hz`` the latest new command goes through the gate onto CAN (the gate
+brakes when commands stop). The gate starts disengaged: ``idc/engage`` engages it.
+
+Simulation mode (``mode: simulation``) runs in lock-step, faster than real time, and publishes ``/clock``
+(the other nodes use ``use_sim_time``). One step of ``step_length_s``:
 
 1. publish ``idc/ego_state`` (fused from the CAN frames of the car), ``idc/surrounding_vehicles`` and
    ``idc/traffic_lights`` (SUMO) stamped t, then ``/clock`` = t;
@@ -62,8 +67,10 @@ class BridgeNode(Node):
         d = self.declare_parameter
         d("scenario_file", DEFAULT_SCENARIO, ParameterDescriptor(description="scenario YAML (path or name)"))
         d("task", "left", ParameterDescriptor(description="ego task (its route in SUMO)"))
-        d("mode", "simulation", ParameterDescriptor(description="simulation (lock-step, /clock)",
-                                                     additional_constraints="simulation"))
+        d("mode", "simulation", ParameterDescriptor(
+            description="simulation: lock-step with vehicle_sim, publishes /clock; car: wall clock, real CAN",
+            additional_constraints="one of ['simulation', 'car']"))
+        d("gate_rate_hz", 50.0, ParameterDescriptor(description="car mode: command gate / CAN send rate [Hz]"))
         d("step_length_s", 0.1, ParameterDescriptor(description="simulation step [s]"))
         d("sumo_seed", 0, ParameterDescriptor(description="SUMO random seed"))
         d("sumo_backend", "libsumo", ParameterDescriptor(description="libsumo (in-process) or traci (sumo-gui)"))
@@ -77,8 +84,9 @@ class BridgeNode(Node):
                             ("gate.", GateSettings)):
             declare_settings(self, cls, prefix)
         p = lambda n: self.get_parameter(n).value  # noqa: E731
-        if p("mode") != "simulation":
-            raise ValueError(f"mode {p('mode')!r} is not implemented; expected 'simulation'")
+        self.mode = p("mode")
+        if self.mode not in ("simulation", "car"):
+            raise ValueError(f"parameter mode: expected 'simulation' or 'car', got {self.mode!r}")
         self.can_settings = read_settings(self, CanBusSettings, "can.")
         mapping = read_settings(self, CanMapping, "mapping.")
         self.fusion_settings = read_settings(self, FusionSettings, "fusion.")
@@ -90,11 +98,11 @@ class BridgeNode(Node):
         self.fusion = EgoFusion(self.scenario.spec.geodetic_origin, mapping.steering_ratio, self.ctx.vehicle,
                                 self.fusion_settings)
         self.frames = FrameTracker(self.codec, self.codec.vehicle_messages)
-        self.bus = create_bus(self.can_settings)
+        self.bus = create_bus(self.can_settings)  # car mode: the sending side; the receiver has its own
         self.sim = SumoSim(self.scenario, seed=p("sumo_seed"), backend=p("sumo_backend"), use_gui=p("sumo_gui"),
                            step_length=p("step_length_s"))
         self.dt_ns = int(round(p("step_length_s") * 1e9))
-        self.engaged = bool(p("engage_at_start"))
+        self.engaged = bool(p("engage_at_start")) and self.mode == "simulation"
         self._cmd: tuple[int, np.ndarray] | None = None
         self._cmd_event = threading.Event()
         self._stop = threading.Event()
@@ -109,7 +117,54 @@ class BridgeNode(Node):
         self.create_subscription(Bool, "idc/engage", self._on_engage, LATCHED)
         self.result: dict | None = None
         self._thread = threading.Thread(target=self._run_guarded, daemon=True, name="bridge-lockstep")
-        self._thread.start()
+        if self.mode == "simulation":
+            self._thread.start()
+        else:
+            self._start_car_mode()
+
+    # ------------------------------------------------------------------ car mode (wall clock)
+
+    def _start_car_mode(self) -> None:
+        """Wall-clock stepping: CAN receive thread, 10 Hz SUMO + publishing, ``gate_rate_hz`` gate + CAN send."""
+        from .can_interface import CanReceiver
+
+        self.receiver = CanReceiver(self.can_settings, self.codec)
+        self.receiver.start()
+        self._new_cmd: np.ndarray | None = None
+        self._ego_in_sumo = False
+        self.sim.warm_up(self.get_parameter("warm_up_s").value)
+        self.create_timer(self.dt_ns * 1e-9, self._car_tick)
+        self.create_timer(1.0 / self.get_parameter("gate_rate_hz").value, self._gate_tick)
+
+    def _car_tick(self) -> None:
+        try:
+            now = time.monotonic()
+            est = self.fusion.update(self.receiver.snapshot(now))
+            stamp = self.get_clock().now().to_msg()
+            if est.valid:
+                ego = est.state
+                self.pub_ego.publish(encode_ego_state(ego, stamp))
+                if not self._ego_in_sumo:
+                    self._ego_in_sumo = self.sim.add_ego(ego[0], ego[1], ego[4], ego[2], self.ctx.route.code)
+                else:
+                    self.sim.move_ego(ego[0], ego[1], ego[4], ego[2])
+            self.sim.step()
+            self.pub_veh.publish(encode_vehicles(self.sim.vehicles(), stamp))
+            self.pub_lights.publish(encode_lights(self.sim.traffic_lights(), stamp))
+            if est.valid and self.gate.last is not None:
+                self._diagnostics(self.get_clock().now().nanoseconds, est, self.gate.last, True)
+        except Exception as exc:  # noqa: BLE001 - the bridge keeps running; the gate brakes on stale input
+            self.get_logger().error(f"bridge cycle failed: {exc!r}")
+
+    def _gate_tick(self) -> None:
+        cmd, self._new_cmd = self._new_cmd, None
+        out = self.gate.update(time.monotonic(), None if cmd is None else (float(cmd[0]), float(cmd[1])),
+                               self.engaged)
+        try:
+            self._send([self.codec.encode_control(out.delta, out.a, out.enable, out.brake_request),
+                        self.codec.encode_heartbeat(out.state_code)])
+        except Exception as exc:  # noqa: BLE001 - a failed send is reported; the car's own timeout brakes
+            self.get_logger().error(f"CAN send failed: {exc!r}", throttle_duration_sec=1.0)
 
     # ------------------------------------------------------------------ callbacks (cache only)
 
@@ -120,6 +175,7 @@ class BridgeNode(Node):
             self.get_logger().error(f"command rejected: {exc}")
             return
         self._cmd = (msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, seq[0])
+        self._new_cmd = seq[0]
         self._cmd_event.set()
 
     def _on_engage(self, msg: Bool) -> None:
@@ -239,7 +295,10 @@ class BridgeNode(Node):
 
     def destroy_node(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=5)
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+        if getattr(self, "receiver", None) is not None:
+            self.receiver.stop()
         try:
             self.sim.close()
         finally:

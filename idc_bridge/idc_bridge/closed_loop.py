@@ -167,7 +167,8 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
         spin.start()
         time.sleep(1.0)  # discovery and the latched candidate paths before the loop starts
         bridge = BridgeNode(context=ctx, namespace=ns, parameter_overrides=_params(
-            "bridge.yaml", "bridge", {**common, **can, "sumo_seed": seed, "max_steps": max_steps}))
+            "bridge.yaml", "bridge", {**common, **can, "mode": "simulation", "sumo_seed": seed,
+                                      "max_steps": max_steps}))
         nodes.append(bridge)
         ex.add_node(bridge)
         t0 = time.monotonic()

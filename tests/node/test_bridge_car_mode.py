@@ -1,0 +1,82 @@
+"""The bridge in car mode with real rclpy and a wall-clock simulated car on a virtual CAN bus."""
+
+import math
+import threading
+import time
+import uuid
+
+import numpy as np
+import pytest
+import rclpy
+from nav_msgs.msg import Odometry
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState, PointCloud2
+from std_msgs.msg import Bool
+from trajectory_msgs.msg import JointTrajectory
+
+from idc_bridge.can_interface import CanBusSettings, CanMapping
+from idc_bridge.vehicle_sim import VehicleSimRunner
+from idc_control.msgs import decode_ego_state, encode_command
+from idc_planning.resources import resolve_config
+from idc_planning.scenario import load_scenario
+
+pytestmark = pytest.mark.ros
+STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def test_car_mode_engage_drive_and_brake_when_commands_stop(tmp_path, monkeypatch):
+    from idc_bridge.bridge_node import BridgeNode
+
+    monkeypatch.setenv("IDC_CACHE_DIR", str(tmp_path / "cache"))
+    sc = load_scenario(resolve_config("crossroad"))
+    channel = f"car_{uuid.uuid4().hex[:8]}"
+    lane = sc.lanes["south_in_0"]
+    x0 = np.array([*(lane.end - 40 * lane.direction), 0.0, 0.0, lane.heading, 0.0])
+    car = VehicleSimRunner(CanBusSettings(interface="virtual", channel=channel), CanMapping(), sc, initial_state=x0)
+    car.start()
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    ns = f"/b{uuid.uuid4().hex[:8]}"
+    bridge = BridgeNode(context=ctx, namespace=ns, parameter_overrides=[
+        rclpy.parameter.Parameter("mode", value="car"), rclpy.parameter.Parameter("warm_up_s", value=5.0),
+        rclpy.parameter.Parameter("can.interface", value="virtual"),
+        rclpy.parameter.Parameter("can.channel", value=channel)])
+    io = rclpy.create_node("io", context=ctx, namespace=ns)
+    ego_msgs, veh_msgs, light_msgs = [], [], []
+    io.create_subscription(Odometry, "idc/ego_state", lambda m: ego_msgs.append((time.monotonic(), m)), STATE)
+    io.create_subscription(PointCloud2, "idc/surrounding_vehicles", lambda m: veh_msgs.append(m), STATE)
+    io.create_subscription(JointState, "idc/traffic_lights", lambda m: light_msgs.append(m), STATE)
+    cmd_pub = io.create_publisher(JointTrajectory, "idc/control_cmd", STATE)
+    engage = io.create_publisher(Bool, "idc/engage", LATCHED)
+    ex = MultiThreadedExecutor(context=ctx)
+    ex.add_node(bridge)
+    ex.add_node(io)
+    th = threading.Thread(target=ex.spin, daemon=True)
+    th.start()
+    try:
+        time.sleep(1.0)
+        assert ego_msgs and veh_msgs and light_msgs
+        np.testing.assert_allclose(decode_ego_state(ego_msgs[-1][1])[:2], x0[:2], atol=0.05)  # RTK -> map frame
+        # disengaged: commands do not move the car
+        for _ in range(10):
+            cmd_pub.publish(encode_command(np.array([[0.0, 1.0]])))
+            time.sleep(0.1)
+        assert car.state()[2] < 0.05
+        engage.publish(Bool(data=False))
+        time.sleep(0.2)
+        engage.publish(Bool(data=True))
+        for _ in range(20):
+            cmd_pub.publish(encode_command(np.array([[0.0, 1.0]])))
+            time.sleep(0.1)
+        v_driving = decode_ego_state(ego_msgs[-1][1])[2]
+        assert v_driving > 0.8  # about 1 m/s^2 for 2 s, after the jerk-limited start
+        time.sleep(1.5)  # commands stopped: the gate's brake request after 0.3 s stops the car
+        assert car.state()[2] < v_driving - 0.5
+    finally:
+        ex.shutdown()
+        bridge.destroy_node()
+        io.destroy_node()
+        rclpy.shutdown(context=ctx)
+        car.stop()
