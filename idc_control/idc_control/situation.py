@@ -117,6 +117,7 @@ class TaskContext:
         self.slots = SlotInfo(tuple(routes), np.array(curv), np.array(ph_xy).reshape(-1, 2), np.array(ph_phi))
         self.n_interested = len(routes) - settings.red_light_vehicles
         self.layout = self._layout()
+        self.route_table = _RouteTable.build(scenario, spec.interested)
 
     def _layout(self) -> ObservationLayout:
         s = self.settings
@@ -139,6 +140,35 @@ class TaskContext:
         return {"names": list(self.layout.names), "scale": self.layout.scale.tolist(),
                 "slots": list(self.slots.route), "scenario": self.scenario.name,
                 "geometry_hash": self.scenario.geometry_hash, "task": self.task}
+
+
+@dataclass(frozen=True)
+class _RouteTable:
+    """Per scenario route index: relevant-area geometry and the interested group it fills (-1: none)."""
+
+    d_in: np.ndarray  # (R, 2) outward direction of the entry arm
+    stop_in: np.ndarray  # (R,) its stop-line distance [m]
+    d_out: np.ndarray  # (R, 2) outward direction of the exit arm
+    stop_out: np.ndarray  # (R,)
+    group: np.ndarray  # (R,) interested group index or -1
+    count: np.ndarray  # (G,) slots per group
+    offset: np.ndarray  # (G,) first slot of each group
+
+    @classmethod
+    def build(cls, sc: Scenario, interested) -> "_RouteTable":
+        n = len(sc.routes)
+        d_in, stop_in, d_out, stop_out = np.zeros((n, 2)), np.zeros(n), np.zeros((n, 2)), np.zeros(n)
+        for r in sc.routes.values():
+            a, b = sc.arms[r.from_arm], sc.arms[r.to_arm]
+            d_in[r.index] = (math.cos(math.radians(a.direction_deg)), math.sin(math.radians(a.direction_deg)))
+            d_out[r.index] = (math.cos(math.radians(b.direction_deg)), math.sin(math.radians(b.direction_deg)))
+            stop_in[r.index], stop_out[r.index] = a.stop_line_m, b.stop_line_m
+        group = np.full(n, -1)
+        for gi, grp in enumerate(interested):
+            group[sc.routes[grp.route].index] = gi
+        count = np.array([grp.count for grp in interested], dtype=int)
+        offset = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(int)
+        return cls(d_in, stop_in, d_out, stop_out, group, count, offset)
 
 
 @dataclass(frozen=True)
@@ -195,33 +225,34 @@ def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
 
     A missing light state for the ego's group counts as red (the safe reading).
     """
-    sc, s = ctx.scenario, ctx.settings
+    s = ctx.settings
     ego = np.asarray(ego, dtype=float)
     others = np.zeros((ctx.layout.n_slots, 4))
     others[:, :2] = ctx.slots.placeholder_xy
     others[:, 3] = ctx.slots.placeholder_phi
-    pos = np.stack([vehicles.x, vehicles.y], axis=-1) if len(vehicles.x) else np.zeros((0, 2))
-    dist_ego = np.hypot(pos[:, 0] - ego[0], pos[:, 1] - ego[1]) if len(pos) else np.zeros(0)
-    slot = 0
-    for grp in ctx.spec.interested:
-        r = sc.routes[grp.route]
-        a_in, a_out = sc.arms[r.from_arm], sc.arms[r.to_arm]
-        d_in = np.array([math.cos(math.radians(a_in.direction_deg)), math.sin(math.radians(a_in.direction_deg))])
-        d_out = np.array([math.cos(math.radians(a_out.direction_deg)), math.sin(math.radians(a_out.direction_deg))])
-        if len(pos):
-            before = pos @ d_in - a_in.stop_line_m
-            after = pos @ d_out - a_out.stop_line_m
-            ok = (vehicles.route == r.index) & (before <= s.relevant_before_m) & (after <= s.relevant_after_m)
-            idx = np.flatnonzero(ok)
-            idx = idx[np.argsort(dist_ego[idx], kind="stable")][: grp.count]
-        else:
-            idx = np.zeros(0, dtype=int)
-        n = len(idx)
-        others[slot:slot + n, 0] = vehicles.x[idx]
-        others[slot:slot + n, 1] = vehicles.y[idx]
-        others[slot:slot + n, 2] = vehicles.speed[idx]
-        others[slot:slot + n, 3] = vehicles.heading[idx]
-        slot += grp.count
+    if len(vehicles.x):
+        rt = ctx.route_table
+        route = np.asarray(vehicles.route, dtype=int)
+        known = (route >= 0) & (route < len(rt.group))
+        r = np.where(known, route, 0)
+        x, y = np.asarray(vehicles.x, float), np.asarray(vehicles.y, float)
+        before = x * rt.d_in[r, 0] + y * rt.d_in[r, 1] - rt.stop_in[r]
+        after = x * rt.d_out[r, 0] + y * rt.d_out[r, 1] - rt.stop_out[r]
+        group = np.where(known, rt.group[r], -1)
+        keep = np.flatnonzero((group >= 0) & (before <= s.relevant_before_m) & (after <= s.relevant_after_m))
+        if len(keep):
+            g = group[keep]
+            dist = np.hypot(x[keep] - ego[0], y[keep] - ego[1])
+            order = np.lexsort((dist, g))  # by group, nearest to the ego first
+            keep, g = keep[order], g[order]
+            rank = np.arange(len(g)) - np.searchsorted(g, g)  # position within its group
+            take = rank < rt.count[g]
+            slots = rt.offset[g[take]] + rank[take]
+            sel = keep[take]
+            others[slots, 0], others[slots, 1] = x[sel], y[sel]
+            others[slots, 2] = np.asarray(vehicles.speed, float)[sel]
+            others[slots, 3] = np.asarray(vehicles.heading, float)[sel]
+    slot = ctx.n_interested
     if ctx.red_lanes and _red_active(ctx, ego, lights.get(ctx.signal_group, "red")):
         for j, lane in enumerate(ctx.red_lanes):
             c = lane.end + lane.direction * (0.5 * ctx.vehicle.length)

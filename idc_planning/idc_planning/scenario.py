@@ -432,6 +432,9 @@ def _validate(spec: ScenarioSpec, source: str) -> Scenario:
                 scenario.route_of_lanes(task.entry_lane, ex)
             except KeyError:
                 fail(f"{key}.exit_lanes", f"{ex} is not reachable from {task.entry_lane} by its movements")
+        seen_routes = [g.route for g in task.interested]
+        if len(set(seen_routes)) != len(seen_routes):
+            fail(f"{key}.interested", f"each route may appear once, got {seen_routes}")
         for gi, grp in enumerate(task.interested):
             if grp.route not in scenario.routes:
                 fail(f"{key}.interested[{gi}].route", f"unknown route {grp.route!r}; expected one of {sorted(scenario.routes)}")
