@@ -17,18 +17,11 @@ from typing import Any
 
 import numpy as np
 
+from idc_planning.path import _xp
 from idc_planning.settings import setting
 
 STATE_NAMES = ("p_x", "p_y", "v_lon", "v_lat", "phi", "omega")
 CONTROL_NAMES = ("delta", "a")
-
-
-def _xp(a: Any):
-    if type(a).__module__.startswith("torch"):
-        import torch
-
-        return torch
-    return np
 
 
 @dataclass(frozen=True)
