@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from idc_planning.path import _xp
+from idc_planning.path import array_module
 from idc_planning.scenario import Scenario
 from idc_planning.settings import setting
 
@@ -73,14 +73,14 @@ class RoadBounds:
 
 def circles(xy: Any, phi: Any, offset: float):
     """Front and rear circle centres (..., 2, 2) of vehicles at ``xy`` (..., 2) with heading ``phi``."""
-    xp = _xp(xy)
+    xp = array_module(xy)
     d = xp.stack([xp.cos(phi), xp.sin(phi)], -1) * offset
     return xp.stack([xy + d, xy - d], -2)
 
 
 def vehicle_distances(ego: Any, others: Any, s: ConstraintSettings) -> Any:
     """Centre distances (..., M, 4) between the 2 ego circles and the 2 circles of each of M slots."""
-    xp = _xp(ego)
+    xp = array_module(ego)
     ce = circles(ego[..., :2], ego[..., 4], s.circle_offset_m)  # (..., 2, 2)
     co = circles(others[..., :2], others[..., 3], s.circle_offset_m)  # (..., M, 2, 2)
     diff = ce[..., None, :, None, :] - co[..., :, None, :, :]  # (..., M, 2, 2, 2)
@@ -90,7 +90,7 @@ def vehicle_distances(ego: Any, others: Any, s: ConstraintSettings) -> Any:
 
 def road_violation(ego: Any, road: RoadBounds, s: ConstraintSettings) -> Any:
     """Per ego circle (..., 2): how far [m] it is inside the margin to an edge (0 = no violation)."""
-    xp = _xp(ego)
+    xp = array_module(ego)
     c = circles(ego[..., :2], ego[..., 4], s.circle_offset_m)  # (..., 2, 2)
     out = []
     for d, stop, (lo, hi), sign in road.arms():
@@ -106,7 +106,7 @@ def road_violation(ego: Any, road: RoadBounds, s: ConstraintSettings) -> Any:
 
 def penalty(ego: Any, others: Any, road: RoadBounds, s: ConstraintSettings):
     """Squared-violation penalties (vehicle, road), each (...,); numpy or torch."""
-    xp = _xp(ego)
+    xp = array_module(ego)
     dist = vehicle_distances(ego, others, s)
     veh = (xp.clip(s.veh_safe_distance_m - dist, 0.0, None) ** 2).sum((-1, -2))
     rv = road_violation(ego, road, s)

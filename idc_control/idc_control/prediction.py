@@ -10,13 +10,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from idc_planning.path import _xp
+from idc_planning.path import array_module
 from idc_planning.scenario import Scenario
 
 
 def predict_step(others: Any, curvature: Any, scenario: Scenario, dt: float = 0.1) -> Any:
     """Advance vehicle slots ``others`` (..., M, 4) = [x, y, v, phi] by ``dt`` [s]."""
-    xp = _xp(others)
+    xp = array_module(others)
     x, y, v, phi = (others[..., i] for i in range(4))
     jx, jy = scenario.spec.junction.x_range_m, scenario.spec.junction.y_range_m
     inside = (x >= jx[0]) & (x <= jx[1]) & (y >= jy[0]) & (y <= jy[1])

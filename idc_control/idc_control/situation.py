@@ -22,7 +22,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from idc_planning.path import PathArrays, _xp, nearest_in_window, project
+from idc_planning.path import PathArrays, array_module, nearest_in_window, project
 from idc_planning.scenario import Scenario, wrap_angle
 from idc_planning.settings import setting
 
@@ -266,7 +266,7 @@ def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
 
 
 def _gather_heading_ahead(arrays: PathArrays, path_index: Any, segment: Any, distance: float) -> Any:
-    xp = _xp(arrays.s)
+    xp = array_module(arrays.s)
     ds = arrays.s[path_index, 1] - arrays.s[path_index, 0]
     n = arrays.s.shape[-1]
     if xp is np:
@@ -290,7 +290,7 @@ def encode(ctx: TaskContext, sit: Situation, arrays: PathArrays, ref: tuple | No
 
     ``ref`` may pass the :func:`ref_errors` of ``sit`` when the caller has them already.
     """
-    xp = _xp(sit.ego)
+    xp = array_module(sit.ego)
     ego = sit.ego
     dp, dphi, dv, _ = ref if ref is not None else ref_errors(ego, arrays, sit.path_index, sit.segment)
     ego_feat = xp.stack([ego[..., 2], ego[..., 3], ego[..., 5], ego[..., 0], ego[..., 1], ego[..., 4]], -1)

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from idc_planning.path import _xp
+from idc_planning.path import array_module
 from idc_planning.settings import setting
 
 STATE_NAMES = ("p_x", "p_y", "v_lon", "v_lat", "phi", "omega")
@@ -65,7 +65,7 @@ def ego_step(x: Any, u: Any, p: VehicleParams, dt: float = 0.1, reverse: bool = 
     Unless ``reverse``, the longitudinal speed is kept >= 0: a brake command stops the car, it does not
     drive it backwards (eq. 3 itself would; the policy must not learn to reverse out of a conflict).
     """
-    xp = _xp(x)
+    xp = array_module(x)
     terms = list(ego_step_terms(*(x[..., i] for i in range(6)), u[..., 0], u[..., 1], p, dt, xp.cos, xp.sin))
     if not reverse:
         terms[2] = xp.clip(terms[2], 0.0, None)
@@ -91,7 +91,7 @@ class ActionScaling:
         return cls((p.delta_max, 0.5 * (p.a_max - p.a_min)), (0.0, 0.5 * (p.a_max + p.a_min)))
 
     def to_physical(self, n: Any) -> Any:
-        if _xp(n) is np:
+        if array_module(n) is np:
             return n * self._scale + self._offset
         from .situation import _as_tensor
 

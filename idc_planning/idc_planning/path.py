@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 from .scenario import wrap_angle
 
 
-def _xp(a: Any):
+def array_module(a: Any):
     """numpy or torch, whichever ``a`` belongs to (torch is imported only if the caller uses it)."""
     if type(a).__module__.startswith("torch"):
         import torch
@@ -71,7 +71,7 @@ def project(points: Any, segment: Any, arrays: PathArrays, path_index: Any = Non
     The foot is clamped to the segment; the lateral error is measured to the segment's line, so beyond
     the path ends it is the offset from the extended first/last segment.
     """
-    xp = _xp(points)
+    xp = array_module(points)
     if path_index is None:
         path_index = segment * 0
     row = arrays.table[path_index, segment]  # one gather for everything the projection needs
@@ -95,7 +95,7 @@ def advance_segment(points: Any, segment: Any, arrays: PathArrays, path_index: A
     current segment's start, so a position that moved a few metres since ``segment`` is found with two
     gathers instead of a window search: the rollout's per-step path update.
     """
-    xp = _xp(points)
+    xp = array_module(points)
     if path_index is None:
         path_index = segment * 0
     n_seg = arrays.table.shape[-2]
@@ -113,7 +113,7 @@ def nearest_in_window(points: Any, previous: Any, arrays: PathArrays, window: in
 
     For rollouts, where the position moves a little each step: O(B * window) instead of O(B * N).
     """
-    xp = _xp(points)
+    xp = array_module(points)
     if path_index is None:
         path_index = previous * 0
     n_seg = arrays.seg_len.shape[-1]
