@@ -11,7 +11,7 @@ from typing import Mapping
 import numpy as np
 
 from .constraints import ConstraintSettings, RoadBounds, collided, road_violation
-from .situation import TaskContext, VehicleArrays, _red_active
+from .situation import TaskContext, VehicleArrays, red_wall_active
 
 OUTCOMES = ("passed", "collision", "off_road", "red_light", "timeout")
 
@@ -33,7 +33,7 @@ class EpisodeJudge:
 
     def red_wall(self, ego: np.ndarray, lights: Mapping[str, str]) -> bool:
         """Whether the ego is before its stop line while its light is red (call before the step)."""
-        return lights.get(self.ctx.signal_group) == "red" and _red_active(self.ctx, ego, "red")
+        return lights.get(self.ctx.signal_group) == "red" and red_wall_active(self.ctx, ego, "red")
 
     def judge(self, ego: np.ndarray, vehicles: VehicleArrays, red_before: bool) -> str | None:
         """The outcome after a step to ``ego``, or None while the episode goes on."""
@@ -43,7 +43,7 @@ class EpisodeJudge:
                 return "collision"
         if (road_violation(ego, self.road, self.off_road) > 0).any():
             return "off_road"
-        if red_before and not _red_active(self.ctx, ego, "red"):
+        if red_before and not red_wall_active(self.ctx, ego, "red"):
             return "red_light"
         if float(np.dot(ego[:2], self.exit_dir)) - self.exit_stop > self.passed_after_m:
             return "passed"

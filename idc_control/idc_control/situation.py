@@ -204,7 +204,7 @@ class Situation:
     segment: Any  # (...,) int nearest segment on that path
 
 
-def _red_active(ctx: TaskContext, ego: np.ndarray, light: str) -> bool:
+def red_wall_active(ctx: TaskContext, ego: np.ndarray, light: str) -> bool:
     d_out = ctx.entry_lane.direction * -1.0
     ahead_of_stop = float(np.dot(ego[:2], d_out)) - ctx.entry_arm.stop_line_m  # > 0: upstream of stop line
     front_gap = ahead_of_stop - 0.5 * ctx.vehicle.length
@@ -253,7 +253,7 @@ def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
             others[slots, 2] = np.asarray(vehicles.speed, float)[sel]
             others[slots, 3] = np.asarray(vehicles.heading, float)[sel]
     slot = ctx.n_interested
-    if ctx.red_lanes and _red_active(ctx, ego, lights.get(ctx.signal_group, "red")):
+    if ctx.red_lanes and red_wall_active(ctx, ego, lights.get(ctx.signal_group, "red")):
         for j, lane in enumerate(ctx.red_lanes):
             c = lane.end + lane.direction * (0.5 * ctx.vehicle.length)
             others[slot + j] = (c[0], c[1], 0.0, lane.heading)
