@@ -32,6 +32,7 @@ from .prediction import predict_step
 from .vehicle import VehicleParams, ego_step, ego_step_terms
 
 Status = Literal["pass", "corrected", "fallback"]
+RHO0 = 0.1  # OSQP's default initial step size
 
 
 @dataclass(frozen=True)
@@ -73,19 +74,17 @@ class SafetyShield:
         a[self.n_u:] = 1.0  # dense pattern, values replaced every solve
         self._pattern = sp.csc_matrix(a)
         self._P = sp.csc_matrix(np.diag(2.0 * w))
-        self._qp: osqp.OSQP | None = None
+        # One OSQP problem with a fixed sparsity pattern, set up once; every cycle updates its data.
+        self._qp = osqp.OSQP()
+        self._qp.setup(self._P, np.zeros(self.n_u), self._pattern, np.full(self.n_rows, -np.inf),
+                       np.full(self.n_rows, np.inf), verbose=False, warm_starting=True, polishing=False,
+                       eps_abs=1e-5, eps_rel=1e-5, max_iter=4000, rho=RHO0)
 
-    def _new_qp(self) -> osqp.OSQP:
-        """A freshly set-up OSQP problem with the fixed sparsity pattern.
-
-        Each shield call starts from a fresh setup (about 0.1 ms for this size): OSQP's adapted step size
-        and duals from another cycle's constraint set can cost it thousands of iterations.
-        """
-        qp = osqp.OSQP()
-        qp.setup(self._P, np.zeros(self.n_u), self._pattern, np.full(self.n_rows, -np.inf),
-                 np.full(self.n_rows, np.inf), verbose=False, warm_starting=True, polishing=False,
-                 eps_abs=1e-6, eps_rel=1e-6, max_iter=4000)
-        return qp
+    def _reset_qp(self, x0: np.ndarray) -> None:
+        """Start a cycle's QPs afresh: OSQP's step size adapted to, and duals of, another cycle's constraint
+        set can cost it thousands of iterations (seen), so rho and the duals are reset, the primal is warm."""
+        self._qp.update_settings(rho=RHO0)
+        self._qp.warm_start(x=x0, y=np.zeros(self.n_rows))
 
     # ------------------------------------------------------------------ model pieces
 
@@ -215,8 +214,7 @@ class SafetyShield:
         q = -2.0 * self._w * U.reshape(-1)
         # Warm start from the policy's sequence; re-linearizations within this cycle then start from the
         # previous QP's solution.
-        self._qp = self._new_qp()
-        self._qp.warm_start(x=U.reshape(-1), y=np.zeros(self.n_rows))
+        self._reset_qp(U.reshape(-1))
         for it in range(1, self.s.max_iterations + 1):
             ok, U_new = self._qp_step(x0, U, X, others_pred, q)
             if not ok:
