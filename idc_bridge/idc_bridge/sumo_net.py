@@ -50,7 +50,7 @@ from idc_planning.scenario import Scenario
 from idc_planning.settings import to_mapping
 
 #: Bump when the generated files change in a way that invalidates old caches.
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 #: SUMO id of the junction node and of its traffic light.
 JUNCTION_ID = "C"
 TLS_PROGRAM_ID = "idc"
@@ -457,7 +457,8 @@ def _write_routes(scenario: Scenario, path: Path, *, flow_scale: float, lane_cha
     ET.SubElement(root, "vType", id=CAR_TYPE, vClass="passenger", carFollowModel="Krauss",
                   laneChangeModel=lane_change_model, sigma=f"{v.sigma}", tau=f"{v.tau_s}",
                   minGap=f"{v.min_gap_m}", accel=f"{v.accel_mps2}", decel=f"{v.decel_mps2}",
-                  maxSpeed=f"{v.max_speed_mps}", length=f"{v.length_m}", width=f"{v.width_m}")
+                  maxSpeed=f"{v.max_speed_mps}", length=f"{v.length_m}", width=f"{v.width_m}",
+                  jmIgnoreJunctionFoeProb=f"{v.junction_foe_ignore_prob}")
     ET.SubElement(root, "vType", id=EGO_TYPE, vClass="passenger", carFollowModel="Krauss",
                   laneChangeModel=lane_change_model, sigma="0", maxSpeed="50", accel="10", decel="10",
                   emergencyDecel="12", length=f"{v.length_m}", width=f"{v.width_m}", color="1,0,0")

@@ -102,6 +102,10 @@ class VehicleTypeSpec:
     sigma: float = setting(0.5, ge=0.0, le=1.0, doc="Krauss driver imperfection")
     tau_s: float = setting(1.0, gt=0.0, doc="desired time headway [s]")
     min_gap_m: float = setting(2.5, ge=0.0, doc="standstill gap [m]")
+    # SUMO's left-turners waiting inside the junction otherwise deadlock against foes stopped at red
+    # (measured on the crossroad: 1 of 40 left-turners per 3 min got through; 9 with this at 1.0).
+    junction_foe_ignore_prob: float = setting(
+        1.0, ge=0.0, le=1.0, doc="SUMO jmIgnoreJunctionFoeProb: vehicles inside the junction clear it")
 
 
 @dataclass(frozen=True)
