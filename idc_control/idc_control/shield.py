@@ -163,21 +163,43 @@ class SafetyShield:
             hi = np.where(on, high - m, hi)
         return lat, grad_p, grad_phi, lo, hi
 
+    def _distances(self, states: np.ndarray, others: np.ndarray) -> np.ndarray:
+        """Circle centre distances (n, M, 2 ego, 2 other) between ``states`` (n, 6) and slots (n, M, 4)."""
+        o = self.c.circle_offset_m
+        sgn = np.array([1.0, -1.0])[:, None]
+        eh = np.stack([np.cos(states[:, 4]), np.sin(states[:, 4])], -1) * o
+        ce = states[:, None, :2] + sgn * eh[:, None, :]  # (n, 2, 2)
+        oh = np.stack([np.cos(others[..., 3]), np.sin(others[..., 3])], -1) * o
+        co = others[:, :, None, :2] + sgn * oh[:, :, None, :]  # (n, M, 2, 2)
+        diff = ce[:, None, :, None, :] - co[:, :, None, :, :]
+        return np.sqrt((diff * diff).sum(-1))
+
+    def _set_limits(self, x0: np.ndarray, others_now: np.ndarray) -> None:
+        """Required distance per circle pair: ``distance_m``, or the current distance if closer already.
+
+        A stopped ego cannot back away from a car that stopped close to it; demanding the full distance
+        would make every cycle infeasible. The shield demands "no closer than now" for such pairs instead.
+        """
+        if not others_now.shape[0]:
+            self._limit = np.zeros((0, 2, 2))
+            return
+        d_now = self._distances(np.asarray(x0, float)[None], others_now[None])[0]
+        self._limit = np.minimum(self.s.distance_m, d_now - 1e-3)
+
     def is_safe(self, states: np.ndarray, others_pred: np.ndarray) -> tuple[bool, float]:
         """Whether ``states`` (n+1, 6) keep every constraint at steps 1..n; and the smallest circle distance."""
-        o = self.c.circle_offset_m
-        ph = states[1:, 4]
-        head = np.stack([np.cos(ph), np.sin(ph)], -1) * o  # (n, 2)
-        ce = states[1:, None, :2] + np.array([1.0, -1.0])[:, None] * head[:, None, :]  # (n, 2, 2)
         dmin = math.inf
         if others_pred.shape[1]:
-            oph = others_pred[1:, :, 3]
-            oh = np.stack([np.cos(oph), np.sin(oph)], -1) * o
-            co = np.concatenate([others_pred[1:, :, :2] + oh, others_pred[1:, :, :2] - oh], 1)  # (n, 2M, 2)
-            diff = ce[:, :, None, :] - co[:, None, :, :]
-            dmin = float(np.sqrt((diff * diff).sum(-1).min()))
-        if dmin < self.s.distance_m - 1e-9:
-            return False, dmin
+            dist = self._distances(states[1:], others_pred[1:])
+            dmin = float(dist.min())
+            limit = getattr(self, "_limit", None)
+            if limit is None or limit.shape != dist.shape[1:]:
+                limit = np.full(dist.shape[1:], self.s.distance_m)
+            if np.any(dist < limit - 1e-9):
+                return False, dmin
+        o = self.c.circle_offset_m
+        head = np.stack([np.cos(states[1:, 4]), np.sin(states[1:, 4])], -1) * o
+        ce = states[1:, None, :2] + np.array([1.0, -1.0])[:, None] * head[:, None, :]
         m = self.s.road_margin_m
         for d, stop, (low, high), sign in self.road.arms():
             along = ce[..., 0] * d[0] + ce[..., 1] * d[1]
@@ -206,6 +228,7 @@ class SafetyShield:
         """The safe command for ego state ``x0`` given the policy's ``u_policy`` and the others' prediction."""
         n = self.s.steps
         u_ref = np.clip(np.asarray(u_policy, dtype=float), self.lo[:2], self.hi[:2])
+        self._set_limits(x0, others_pred[0])
         U = np.tile(u_ref, (n, 1))
         X = self.rollout(x0, U)
         safe, dmin = self.is_safe(X, others_pred)
@@ -227,7 +250,7 @@ class SafetyShield:
         return self._fallback(x0, others_pred, delta_hold if delta_hold is not None else u_ref[0], it)
 
     def _qp_step(self, x0, U, X, others_pred, q) -> tuple[bool, np.ndarray]:
-        n, D = self.s.steps, self.s.distance_m
+        n = self.s.steps
         S = self._sensitivities(x0, U)  # (n, 6, 2n)
         u_bar = U.reshape(-1)
         A = np.zeros((self.n_rows, self.n_u))
@@ -249,7 +272,7 @@ class SafetyShield:
             G = np.einsum("rs,rsu->ru", g, S[k_idx])
             r = len(order)
             A[row:row + r] = G
-            lo[row:row + r] = D - dist[(k_idx,) + rest] + G @ u_bar
+            lo[row:row + r] = self._limit[rest] - dist[(k_idx,) + rest] + G @ u_bar
         row = self.n_u + self.s.max_vehicle_rows
         lat, grad_p, grad_phi, rlo, rhi = self._road_terms(X)
         g = np.zeros((n, 2, 6))

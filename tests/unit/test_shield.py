@@ -117,3 +117,13 @@ def test_fuzzed_inputs_never_raise_and_give_finite_bounded_commands(tracker, ego
     assert abs(d.command[0]) <= P.delta_max and P.a_min <= d.command[1] <= P.a_max
     if tracker.envelope_problem(np.array(ego)) is not None:
         assert d.shield_status == "stop" and d.command[1] == P.a_min and "ego" in d.stop_reason
+
+
+def test_a_car_stopped_close_ahead_does_not_lock_the_shield_in_emergency_braking():
+    # queued: ego at standstill with the leader's rear 1 m ahead (circle distance 3.0 - 1.0 = 2.0 m < 3 m)
+    x0 = np.array([1.875, -45, 0.0, 0, math.pi / 2, 0])
+    pred = SHIELD.predict_others(np.array([[1.875, -39.2, 0.0, math.pi / 2]]), np.zeros(1), SC)
+    hold = SHIELD.solve(x0, np.array([0.0, -1.0]), pred)
+    assert hold.status == "pass"  # staying put keeps the distance: allowed
+    creep = SHIELD.solve(x0, np.array([0.0, 1.5]), pred)
+    assert creep.status in ("corrected", "fallback") and creep.u[1] <= 0.0  # closing in is not
