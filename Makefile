@@ -37,8 +37,12 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
 
+# Speed goals are measured here, never by timed tests: path queries, GEP iterations and environment
+# steps, tracker cycle vs Ipopt MPC vs ROS latency/jitter. Numbers are printed and written as JSON.
 bench: $(STAMP)
 	$(PY) -m idc_planning bench --json $(DEMO_OUT)/bench_paths.json
+	$(PY) -m idc_training bench --json $(DEMO_OUT)/bench_training.json
+	$(PY) -m idc_control.bench --json $(DEMO_OUT)/bench_tracker.json
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) build install log .pytest_cache
