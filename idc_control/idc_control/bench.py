@@ -122,80 +122,83 @@ def time_mpc(tracker: Tracker, states: list[tuple], m: int) -> dict:
     return {"mpc_ms_p50": p50, "mpc_ms_p99": p99, "mpc_states": int(m), "same_path_fraction": agree / max(m, 1)}
 
 
-def time_ros(scenario_file: str, task: str, seconds: float = 8.0) -> dict:
-    """Command latency and timer jitter of the real tracker node over DDS on this host."""
+def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float = 0.1) -> dict:
+    """Command latency and timer jitter of the real tracker node over DDS on this host.
+
+    planner and tracker run as their own processes (as on the car); this process plays the bridge:
+    it publishes ego state, vehicles and lights every ``period`` and listens to commands and diagnostics.
+    Latency = command receive time - the command's stamp (the tracker cycle's start) + the ego state's
+    own transport time (publish -> receive, measured on a loopback subscription).
+    """
+    import subprocess
+
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState, PointCloud2
     from trajectory_msgs.msg import JointTrajectory
 
-    from idc_planning.planner_node import PlannerNode
-
     from .msgs import encode_ego_state, encode_lights, encode_vehicles
     from .situation import VehicleArrays
-    from .tracker_node import TrackerNode
 
     qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+    ns = f"/bench{os.getpid()}"
+    args = ["--ros-args", "-r", f"__ns:={ns}", "-p", f"scenario_file:={scenario_file}", "-p", f"task:={task}"]
+    procs = [subprocess.Popen([sys.executable, "-m", mod, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+             for mod in ("idc_planning.planner_node", "idc_control.tracker_node")]
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
-    ns = f"/bench{os.getpid()}"
-    params = [rclpy.parameter.Parameter("scenario_file", value=scenario_file),
-              rclpy.parameter.Parameter("task", value=task)]
-    planner = PlannerNode(context=ctx, namespace=ns, parameter_overrides=params)
-    tracker = TrackerNode(context=ctx, namespace=ns, parameter_overrides=params)
     io = rclpy.create_node("bench_io", context=ctx, namespace=ns)
     lat_cmd, lat_ego, jitter = [], [], []
     clock = io.get_clock()
 
-    def on_cmd(m):
-        now = clock.now().nanoseconds
-        lat_cmd.append((now - (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)) * 1e-9)
-
-    def on_ego(m):
-        now = clock.now().nanoseconds
-        lat_ego.append((now - (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)) * 1e-9)
+    def age(m) -> float:
+        return (clock.now().nanoseconds - (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)) * 1e-9
 
     def on_diag(m):
         for st in m.status:
             if st.name.endswith("tracker"):
                 kv = {x.key: x.value for x in st.values}
-                if kv.get("jitter_ms"):
+                if kv.get("jitter_ms") and kv.get("shield") != "stop":
                     jitter.append(float(kv["jitter_ms"]) * 1e-3)
 
-    io.create_subscription(JointTrajectory, "idc/control_cmd", on_cmd, qos)
-    io.create_subscription(Odometry, "idc/ego_state", on_ego, qos)
+    io.create_subscription(JointTrajectory, "idc/control_cmd", lambda m: lat_cmd.append(age(m)), qos)
+    io.create_subscription(Odometry, "idc/ego_state", lambda m: lat_ego.append(age(m)), qos)
     io.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
     pub_ego = io.create_publisher(Odometry, "idc/ego_state", qos)
     pub_veh = io.create_publisher(PointCloud2, "idc/surrounding_vehicles", qos)
     pub_light = io.create_publisher(JointState, "idc/traffic_lights", qos)
-    ex = MultiThreadedExecutor(context=ctx, num_threads=3)
-    for n in (planner, tracker, io):
-        ex.add_node(n)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(io)
     th = threading.Thread(target=ex.spin, daemon=True)
     th.start()
-    sc = tracker.scenario
+    sc = load_scenario(resolve_config(scenario_file))
     entry = sc.lanes[sc.task(task).entry_lane]
     ego = np.array([*(entry.end - 30 * entry.direction), 0.0, 0.0, entry.heading, 0.0])
-    t_end = time.monotonic() + seconds
-    while time.monotonic() < t_end:
+    t_start = time.monotonic()
+    warm = 3.0  # process start, discovery and the latched candidates
+    while time.monotonic() < t_start + warm + seconds:
+        if time.monotonic() < t_start + warm:
+            lat_cmd.clear(), lat_ego.clear(), jitter.clear()
         stamp = clock.now().to_msg()
         pub_ego.publish(encode_ego_state(ego, stamp))
         pub_veh.publish(encode_vehicles(VehicleArrays.empty(), stamp))
         pub_light.publish(encode_lights({g.id: (2, math.inf) for g in sc.spec.signals.groups}, stamp))
-        time.sleep(0.02)
+        time.sleep(period)
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        p.wait(timeout=10)
     ex.shutdown()
-    for n in (planner, tracker, io):
-        n.destroy_node()
-    rclpy.shutdown(context=ctx)
-    lat_cmd, lat_ego = lat_cmd[5:], lat_ego[5:]  # skip discovery
+    io.destroy_node()
+    rclpy.try_shutdown(context=ctx)
     c99 = _pct(lat_cmd, (99,))[0] if lat_cmd else math.nan
     e99 = _pct(lat_ego, (99,))[0] if lat_ego else math.nan
     return {"ros_latency_ms_p99": c99 + e99, "ros_command_latency_ms_p99": c99, "ros_ego_transport_ms_p99": e99,
             "timer_jitter_ms_p99": _pct(np.abs(jitter), (99,))[0] if jitter else math.nan,
-            "ros_commands": len(lat_cmd)}
+            "ros_commands": len(lat_cmd), "ros_seconds": seconds}
 
 
 def main(argv: list[str] | None = None) -> int:

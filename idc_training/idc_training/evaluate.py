@@ -75,17 +75,17 @@ class NoisyInputs:
 
 
 def make_controller(kind: str, scenario, task: str, checkpoint: str | None):
-    from idc_control.tracker import load_tracker
+    from idc_control.tracker import TrackerSettings, load_tracker
     from idc_planning.resources import config_dir
 
-    if kind == "idc":
+    if kind in ("idc", "idc-noshield"):
         ckpt = checkpoint or str(config_dir() / "models" / f"{task}.pt")
-        return load_tracker(ckpt, scenario, task)
+        return load_tracker(ckpt, scenario, task, TrackerSettings(shield_enabled=kind == "idc"))
     if kind == "mpc":
         from .baselines import MPCTracker
 
         return MPCTracker(scenario, task)
-    raise ValueError(f"unknown controller {kind!r}; expected idc or mpc")
+    raise ValueError(f"unknown controller {kind!r}; expected idc, idc-noshield or mpc")
 
 
 def _worker(job: EvalJob) -> list[dict]:
