@@ -41,6 +41,9 @@ class EncoderSettings:
     red_light_vehicles: int = setting(2, ge=0, le=4, doc="virtual stopped vehicles on the stop line while red")
     yellow_decel_mps2: float = setting(3.0, gt=0.0, doc="yellow counts as red if the ego can stop at this decel [m/s^2]")
     preview_m: tuple[float, ...] = setting((5.0, 10.0, 20.0), doc="path heading preview distances ahead [m]")
+    own_route_leaders_only: bool = setting(
+        False, doc="slots of the ego's own route take only vehicles ahead of it (a follower's constant-speed "
+                   "prediction would otherwise push the policy to accelerate away from it)")
     # Scales (the authors' code): ego [v_lon, v_lat, omega, x, y, phi]; phi scales in 1/rad here.
     ego_scale: tuple[float, float, float, float, float, float] = setting(
         (0.2, 1.0, 2.0, 1 / 30, 1 / 30, 180 / math.pi / 180), doc="ego scale [v_lon, v_lat, omega, x, y, phi]")
@@ -239,7 +242,11 @@ def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
         before = x * rt.d_in[r, 0] + y * rt.d_in[r, 1] - rt.stop_in[r]
         after = x * rt.d_out[r, 0] + y * rt.d_out[r, 1] - rt.stop_out[r]
         group = np.where(known, rt.group[r], -1)
-        keep = np.flatnonzero((group >= 0) & (before <= s.relevant_before_m) & (after <= s.relevant_after_m))
+        ok = (group >= 0) & (before <= s.relevant_before_m) & (after <= s.relevant_after_m)
+        if s.own_route_leaders_only:
+            ahead = (x - ego[0]) * math.cos(ego[4]) + (y - ego[1]) * math.sin(ego[4]) > 0.0
+            ok &= ahead | (route != ctx.route.index)
+        keep = np.flatnonzero(ok)
         if len(keep):
             g = group[keep]
             dist = np.hypot(x[keep] - ego[0], y[keep] - ego[1])

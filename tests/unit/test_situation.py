@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from idc_control.situation import TaskContext, VehicleArrays, build_situation, encode
+from idc_control.situation import EncoderSettings, TaskContext, VehicleArrays, build_situation, encode
 from idc_planning.path import stack_paths
 from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
@@ -109,3 +109,18 @@ def test_observation_numpy_equals_torch_and_ref_errors(crossroad):
     tsit = Situation(t(sit.ego[None]), t(sit.others[None]), t(sit.curvature[None]),
                      torch.tensor([int(sit.path_index)]), torch.tensor([int(sit.segment)]))
     np.testing.assert_allclose(encode(ctx, tsit, tarr).numpy()[0], obs, atol=1e-9)
+
+
+def test_own_route_slots_can_take_leaders_only(crossroad):
+    from dataclasses import replace as dc_replace
+
+    ctx, arrays = _ctx(crossroad)
+    lead_ctx = TaskContext(crossroad, "left", dc_replace(EncoderSettings(), own_route_leaders_only=True))
+    ego = np.array([1.875, -40.0, 5.0, 0.0, math.pi / 2, 0.0])
+    veh = _vehicles(crossroad, [("dl", 1.875, -46.0, math.pi / 2, 6.0),  # follower, 6 m behind
+                                ("dl", 1.875, -30.0, math.pi / 2, 4.0)])  # leader, 10 m ahead
+    both = build_situation(ctx, ego, veh, {"ns": "green"}, arrays, 0)
+    np.testing.assert_allclose(both.others[0, :2], [1.875, -46.0])  # nearest first: the follower
+    leaders = build_situation(lead_ctx, ego, veh, {"ns": "green"}, arrays, 0)
+    np.testing.assert_allclose(leaders.others[0, :2], [1.875, -30.0])
+    np.testing.assert_allclose(leaders.others[1, :2], lead_ctx.slots.placeholder_xy[1])
