@@ -285,7 +285,7 @@ class SafetyShield:
         lo[row:row + 2 * n] = np.where(finite, rlo.reshape(-1) - base, -np.inf)
         hi[row:row + 2 * n] = np.where(finite, rhi.reshape(-1) - base, np.inf)
         self._qp.update(q=q, l=lo, u=hi, Ax=_csc_values(A, self._pattern))
-        res = self._qp.solve()
+        res = self._qp.solve(raise_error=False)  # a failed solve is a fallback, not an exception
         if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
             return False, U
         x = np.clip(res.x, self.lo, self.hi)
