@@ -125,7 +125,7 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
         start_before_stop_m: float = 25.0, start_speed_mps: float = 5.0, animation: bool = True,
         timeout_s: float = 600.0, max_steps: int = 600) -> dict:
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
 
     from idc_control.situation import TaskContext
     from idc_control.tracker_node import TrackerNode
@@ -160,22 +160,30 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
         nodes.append(VehicleSimNode(context=ctx, namespace=ns, parameter_overrides=_params(
             "bridge.yaml", "vehicle_sim", {**common, **can, "start_before_stop_m": start_before_stop_m,
                                            "start_speed_mps": start_speed_mps})))
-        ex = MultiThreadedExecutor(context=ctx, num_threads=4)
+        # One single-threaded executor per node, each in its own thread: rclpy's MultiThreadedExecutor over
+        # all nodes was the loop's bottleneck (its scheduling, not DDS).
+        executors = []
+
+        def spin(node) -> None:
+            ex = SingleThreadedExecutor(context=ctx)
+            ex.add_node(node)
+            executors.append(ex)
+            threading.Thread(target=ex.spin, daemon=True).start()
+
         for n in nodes:
-            ex.add_node(n)
-        spin = threading.Thread(target=ex.spin, daemon=True)
-        spin.start()
+            spin(n)
         time.sleep(1.0)  # discovery and the latched candidate paths before the loop starts
         bridge = BridgeNode(context=ctx, namespace=ns, parameter_overrides=_params(
             "bridge.yaml", "bridge", {**common, **can, "mode": "simulation", "sumo_seed": seed,
                                       "max_steps": max_steps}))
         nodes.append(bridge)
-        ex.add_node(bridge)
+        spin(bridge)
         t0 = time.monotonic()
         finished = recorder.done.wait(timeout=timeout_s)
         wall = time.monotonic() - t0
         time.sleep(0.3)
-        ex.shutdown()
+        for ex in executors:
+            ex.shutdown()
     finally:
         for n in nodes:
             n.destroy_node()
