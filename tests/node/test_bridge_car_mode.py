@@ -42,7 +42,9 @@ def test_car_mode_engage_drive_and_brake_when_commands_stop(tmp_path, monkeypatc
     bridge = BridgeNode(context=ctx, namespace=ns, parameter_overrides=[
         rclpy.parameter.Parameter("mode", value="car"), rclpy.parameter.Parameter("warm_up_s", value=5.0),
         rclpy.parameter.Parameter("can.interface", value="virtual"),
-        rclpy.parameter.Parameter("can.channel", value=channel)])
+        rclpy.parameter.Parameter("can.channel", value=channel),
+        # generous: this test process runs the bridge, the car and the "tracker" under one GIL
+        rclpy.parameter.Parameter("gate.command_timeout_s", value=1.0)])
     io = rclpy.create_node("io", context=ctx, namespace=ns)
     ego_msgs, veh_msgs, light_msgs = [], [], []
     io.create_subscription(Odometry, "idc/ego_state", lambda m: ego_msgs.append((time.monotonic(), m)), STATE)
@@ -59,21 +61,36 @@ def test_car_mode_engage_drive_and_brake_when_commands_stop(tmp_path, monkeypatc
         time.sleep(1.0)
         assert ego_msgs and veh_msgs and light_msgs
         np.testing.assert_allclose(decode_ego_state(ego_msgs[-1][1])[:2], x0[:2], atol=0.05)  # RTK -> map frame
-        # disengaged: commands do not move the car
-        for _ in range(10):
-            cmd_pub.publish(encode_command(np.array([[0.0, 1.0]])))
-            time.sleep(0.1)
-        assert car.state()[2] < 0.05
-        engage.publish(Bool(data=False))
-        time.sleep(0.2)
+        # the tracker publishes at 10 Hz all along, as on the car
+        sending = threading.Event()
+        sending.set()
+
+        def tracker():
+            while sending.is_set():
+                cmd_pub.publish(encode_command(np.array([[0.0, 1.0]])))
+                time.sleep(0.1)
+
+        tracker_thread = threading.Thread(target=tracker, daemon=True)
+        tracker_thread.start()
+        time.sleep(1.0)
+        assert car.state()[2] < 0.05  # disengaged: commands do not move the car
         engage.publish(Bool(data=True))
-        for _ in range(20):
-            cmd_pub.publish(encode_command(np.array([[0.0, 1.0]])))
-            time.sleep(0.1)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and not (bridge.gate.last and bridge.gate.last.enable):
+            time.sleep(0.05)
+        assert bridge.gate.last.enable, (bridge.engaged, bridge.gate.last)
+        time.sleep(2.0)
         v_driving = decode_ego_state(ego_msgs[-1][1])[2]
-        assert v_driving > 0.8  # about 1 m/s^2 for 2 s, after the jerk-limited start
-        time.sleep(1.5)  # commands stopped: the gate's brake request after 0.3 s stops the car
-        assert car.state()[2] < v_driving - 0.5
+        assert v_driving > 0.8, bridge.gate.last  # about 1 m/s^2 after the jerk-limited start
+        sending.clear()
+        tracker_thread.join()
+        v_peak = car.state()[2]
+        # commands stopped: after the timeout the gate requests braking, ramped at the jerk limit to -2 m/s^2
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and car.state()[2] > v_peak - 0.8:
+            time.sleep(0.1)
+        assert car.state()[2] <= v_peak - 0.8, bridge.gate.last
+        assert bridge.gate.last.brake_request
     finally:
         ex.shutdown()
         bridge.destroy_node()
