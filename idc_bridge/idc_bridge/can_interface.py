@@ -305,10 +305,6 @@ class VehicleCanCodec:
         ct = self.db.get_message_by_name(message).cycle_time
         return ct / 1000.0 if ct else self.mapping.default_cycle_time_s
 
-    def has_counter(self, message: str) -> bool:
-        e = self._e2e.get(message)
-        return bool(e and e.counter)
-
     def counter_modulus(self, message: str) -> int:
         e = self._e2e.get(message)
         return e.counter_modulus if e else 0

@@ -493,16 +493,3 @@ def lane_shapes(net_file: Path) -> dict[str, np.ndarray]:
         for ln in e.iter("lane"):
             out[ln.get("id")] = np.array([[float(c) for c in p.split(",")[:2]] for p in ln.get("shape").split()])
     return out
-
-
-def shape_errors(scenario: Scenario, net_file: Path) -> dict[str, float]:
-    """Scenario lane id -> max distance [m] of the SUMO lane's shape end points from the scenario centreline."""
-    shapes = lane_shapes(net_file)
-    errs = {}
-    for lane_id, lane in scenario.lanes.items():
-        shp = shapes.get(sumo_lane_id(scenario, lane_id))
-        if shp is None:
-            errs[lane_id] = math.inf
-            continue
-        errs[lane_id] = float(max(np.linalg.norm(shp[0] - lane.start), np.linalg.norm(shp[-1] - lane.end)))
-    return errs

@@ -27,7 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from idc_control.situation import VehicleArrays
-from idc_planning.scenario import LIGHT_CODE, Scenario, wrap_angle
+from idc_planning.scenario import Scenario, wrap_angle
 
 from . import sumo_net
 
@@ -542,11 +542,6 @@ class SumoSim:
         return out
 
     # ----------------------------------------------------------------------------------------- misc
-
-    def light_codes_expected(self, time_s: float) -> dict[str, int]:
-        """The scenario's plan at ``time_s`` as light codes (for checks against :meth:`traffic_lights`)."""
-        return {g: LIGHT_CODE[s] for g, s in self.scenario.signal_state(time_s).items()}
-
 
 def benchmark(sim: SumoSim, steps: int = 200) -> dict[str, float]:
     """Mean wall time per ``step()`` and per ``vehicles()`` [ms] over ``steps`` steps."""

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -322,10 +322,3 @@ def _as_tensor(a: np.ndarray, like: Any) -> Any:
 
         t = _TENSORS[key] = torch.as_tensor(a, dtype=like.dtype, device=like.device)
     return t
-
-
-def stack_situations(sits: Sequence[Situation]) -> Situation:
-    """Batch of single situations (numpy)."""
-    return Situation(np.stack([s.ego for s in sits]), np.stack([s.others for s in sits]),
-                     np.stack([s.curvature for s in sits]), np.array([s.path_index for s in sits]),
-                     np.array([s.segment for s in sits]))

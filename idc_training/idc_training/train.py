@@ -100,7 +100,7 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
     last_ckpt = t_start
     metrics_f = (out / "metrics.jsonl").open("a") if rank == 0 else _NullFile()
     eval_f = (out / "eval.jsonl").open("a") if rank == 0 else _NullFile()
-    sample_episodes: list = []
+    episodes_done = 0
 
     def policy_fn():
         a = learner.numpy_actor()
@@ -144,8 +144,8 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
             if cfg.env_steps_per_iteration:
                 if actor_np is None or learner.iteration % 50 == 0:  # refresh the sampling policy
                     actor_np = learner.numpy_actor()
-                sample_episodes += env.run(actor_np, n_steps=cfg.env_steps_per_iteration,
-                                           noise=cfg.env.exploration_noise, record=buffer.add)
+                episodes_done += len(env.run(actor_np, n_steps=cfg.env_steps_per_iteration,
+                                           noise=cfg.env.exploration_noise, record=buffer.add))
             t1 = time.perf_counter()
             m = learner.update(buffer.sample(cfg.batch_size, rng))
             t2 = time.perf_counter()
@@ -153,7 +153,8 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
             opt_time += t2 - t1
             it = learner.iteration
             if it % 20 == 0:
-                m.update({"iteration": it, "env_steps": env.total_steps, "wall_s": wall_before + t2 - t_start,
+                m.update({"iteration": it, "env_steps": env.total_steps, "sampled_episodes": episodes_done,
+                          "wall_s": wall_before + t2 - t_start,
                           "opt_s_per_it": opt_time / 20, "env_s_per_it": env_time / 20})
                 env_time = opt_time = 0.0
                 metrics_f.write(json.dumps(m) + "\n")

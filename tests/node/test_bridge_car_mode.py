@@ -1,6 +1,5 @@
 """The bridge in car mode with real rclpy and a wall-clock simulated car on a virtual CAN bus."""
 
-import math
 import threading
 import time
 import uuid
