@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import String
@@ -58,17 +58,23 @@ def graph(models):
         rclpy.parameter.Parameter("models_dir", value=str(models)),
         rclpy.parameter.Parameter("ego_timeout_s", value=0.3)])
     io = rclpy.create_node("test_io", context=ctx, namespace=ns)
-    ex = MultiThreadedExecutor(context=ctx)
+    # one executor per node, as separate processes would have (rclpy's MultiThreadedExecutor over all
+    # nodes delivers in bursts with pauses of up to a second: seen)
+    executors, threads = [], []
     for n in (planner, tracker, io):
+        ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(n)
-    th = threading.Thread(target=ex.spin, daemon=True)
-    th.start()
+        executors.append(ex)
+        threads.append(threading.Thread(target=ex.spin, daemon=True))
+        threads[-1].start()
     yield ns, tracker, io
-    ex.shutdown()
+    for ex in executors:
+        ex.shutdown()
     for n in (planner, tracker, io):
         n.destroy_node()
     rclpy.shutdown(context=ctx)
-    th.join(timeout=5)
+    for th in threads:
+        th.join(timeout=5)
 
 
 class Feeder:
@@ -107,9 +113,13 @@ def test_commands_at_10hz_then_stop_on_stale_ego(graph):
     diags = _collect(io, "/diagnostics", DiagnosticArray, 10)
     feed = Feeder(io)
     try:
-        time.sleep(2.5)
-        # the tracker runs on real inputs now (not the startup stop)
-        assert any(d.status[0].level == DiagnosticStatus.OK for _, d in diags[-5:]), [d.status[0].message for _, d in diags[-5:]]
+        # wait for steady state: the tracker runs on real inputs (not the startup stop); first-time imports
+        # and the first candidate decode stall a fresh process for up to about a second
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and not any(d.status[0].level == DiagnosticStatus.OK for _, d in diags[-3:]):
+            time.sleep(0.1)
+        assert any(d.status[0].level == DiagnosticStatus.OK for _, d in diags[-3:]), [d.status[0].message for _, d in diags[-5:]]
+        time.sleep(2.0)
         t_cut = time.monotonic()
         window = [t for t, _ in cmds if t_cut - 1.5 <= t <= t_cut]
         assert 13 <= len(window) <= 17  # 10 Hz over 1.5 s
