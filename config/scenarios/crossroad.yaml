@@ -40,7 +40,12 @@ signals:
 
 traffic:
   veh_per_hour_per_lane: 800.0
-  route_overrides: {}
+  # Unprotected left turns against 800 veh/h of opposing straight traffic: SUMO passes about 180 veh/h
+  # per left lane (15 per 5 min with 800 on them: `python -m idc_bridge.sumo_cli run --seconds 360
+  # --throughput`). At 800 veh/h their queue grows without bound and a left-turning ego waits at its tail
+  # for minutes, so no controller could show the paper's 7.86 s time to pass. The left turns run at
+  # 150 veh/h (0.83 of that capacity; the same command shows them keeping up).
+  route_overrides: {dl: 150.0, rd: 150.0, ur: 150.0, lu: 150.0}
   vehicle: {length_m: 4.8, width_m: 2.0, max_speed_mps: 8.0, accel_mps2: 2.6, decel_mps2: 4.5,
             sigma: 0.5, tau_s: 1.0, min_gap_m: 2.5}
 

@@ -2,7 +2,9 @@
 
 ``build`` generates (or finds in the cache) the SUMO files of a scenario and prints the cache folder.
 ``run`` simulates the scenario's traffic for ``--seconds`` and prints the vehicle count and the step time;
-``--gui`` opens sumo-gui (through TraCI) to watch it.
+``--gui`` opens sumo-gui (through TraCI) to watch it; ``--throughput`` also prints, per route, the flow
+that left the network after ``--warm-up`` seconds against the demand [veh/h] (a route whose throughput
+stays below its demand is oversaturated: its queue grows without bound).
 """
 
 from __future__ import annotations
@@ -32,6 +34,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--gui", action="store_true", help="watch in sumo-gui (TraCI backend)")
     r.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo")
+    r.add_argument("--throughput", action="store_true", help="print per-route throughput against demand")
+    r.add_argument("--warm-up", type=float, default=60.0, help="throughput counts start after this [s]")
     return p
 
 
@@ -51,12 +55,21 @@ def main(argv: list[str] | None = None) -> int:
         n_steps = 0
         t_step = t_read = 0.0
         n_veh = 0
+        present: dict[str, int] = {}
+        left = [0] * len(scenario.routes)
         while sim.time < args.seconds - 1e-9:
             t0 = time.perf_counter()
             sim.step()
             t1 = time.perf_counter()
-            n_veh = len(sim.vehicles())
+            veh = sim.vehicles()
+            n_veh = len(veh)
             t_read += time.perf_counter() - t1
+            if args.throughput:
+                now = dict(zip(veh.ids, (int(r) for r in veh.route)))
+                if sim.time > args.warm_up:
+                    for vid in present.keys() - now.keys():
+                        left[present[vid]] += 1
+                present = now
             t_step += t1 - t0
             n_steps += 1
         kinds: dict[str, int] = {}
@@ -65,6 +78,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"scenario {scenario.name}: t = {sim.time:.1f} s, {n_veh} vehicles, "
               f"step {1e3 * t_step / max(n_steps, 1):.3f} ms + read {1e3 * t_read / max(n_steps, 1):.3f} ms "
               f"({sim.backend}), events {kinds or 'none'}")
+        if args.throughput:
+            hours = max(args.seconds - args.warm_up, 1e-9) / 3600.0
+            traffic = scenario.spec.traffic
+            for code, route in scenario.routes.items():
+                demand = (traffic.route_overrides.get(code, traffic.veh_per_hour_per_lane) * args.flow_scale
+                          * len(route.entry_lanes))
+                print(f"route {code}: {left[route.index] / hours:7.1f} veh/h out, demand {demand:7.1f} veh/h")
     return 0
 
 
