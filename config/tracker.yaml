@@ -19,11 +19,13 @@ tracker:
     shield:
       steps: 5                     # n_ss (paper Table III)
       distance_m: 3.0              # circle centre distance enforced (training 3.5, collision 2.5) [m]
-      road_margin_m: 0.5           # circle centres kept inside the road edges [m]
+      road_margin_m: 1.0           # circle centres kept inside the road edges [m] (as in training)
       max_iterations: 3            # re-linearizations before the emergency stop
       pair_radius_m: 12.0
       max_vehicle_rows: 48
       fd_step: 0.0001
+      all_vehicles: true           # check every real vehicle nearby, not only the networks' slots
+      observe_radius_m: 30.0       # [m]
     constraints:
       circle_offset_m: 1.4
       veh_safe_distance_m: 3.5

@@ -39,11 +39,17 @@ RHO0 = 0.1  # OSQP's default initial step size
 class ShieldSettings:
     steps: int = setting(5, ge=1, le=30, doc="n_ss: predicted steps that must be safe")
     distance_m: float = setting(3.0, gt=0.0, doc="circle centre distance the shield enforces [m]")
-    road_margin_m: float = setting(0.5, ge=0.0, doc="circle centres kept this far inside road edges [m]")
+    road_margin_m: float = setting(
+        1.0, ge=0.0, doc="circle centres kept this far inside road edges [m]: 1.0 as in training keeps a car "
+                         "that drifts in its lane 2.9 m (circle centres) from one at the next lane's centre")
     max_iterations: int = setting(3, ge=1, le=10, doc="re-linearizations before falling back")
     pair_radius_m: float = setting(12.0, gt=0.0, doc="vehicle circle pairs closer than this become QP rows [m]")
     max_vehicle_rows: int = setting(48, ge=4, doc="most critical vehicle rows kept in the QP")
     fd_step: float = setting(1e-4, gt=0.0, doc="finite-difference step on the controls")
+    all_vehicles: bool = setting(
+        True, doc="check every real vehicle within observe_radius_m (not only the task's interested slots): "
+                  "the networks see a fixed selection, the safety layer must not")
+    observe_radius_m: float = setting(30.0, gt=0.0, doc="vehicles within this distance are checked [m]")
 
 
 @dataclass

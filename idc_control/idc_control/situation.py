@@ -80,6 +80,14 @@ class ObservationLayout:
         return self.names.index(name)
 
 
+def route_curvature(scenario: Scenario, code: str) -> float:
+    """Signed turn curvature of route ``code`` inside the junction [1/m] (left positive, straight 0)."""
+    radius = scenario.turn_radius_m(code)
+    if math.isinf(radius):
+        return 0.0
+    return (1.0 if scenario.routes[code].movement == "left" else -1.0) / radius
+
+
 class TaskContext:
     """Everything :func:`build_situation` and :func:`encode` need to know about a scenario task."""
 
@@ -95,11 +103,14 @@ class TaskContext:
         self.entry_lane = scenario.lanes[spec.entry_lane]
         self.entry_arm = scenario.arms[self.entry_lane.arm]
         self.signal_group = scenario.signal_group_of(self.entry_arm.id, self.route.movement)
+        #: turn curvature inside the junction of every scenario route, by route index [1/m]
+        self.route_curvature = np.zeros(len(scenario.routes))
+        for code, r in scenario.routes.items():
+            self.route_curvature[r.index] = route_curvature(scenario, code)
         routes, curv, ph_xy, ph_phi = [], [], [], []
         for grp in spec.interested:
             r = scenario.routes[grp.route]
-            radius = scenario.turn_radius_m(grp.route)
-            k = 0.0 if math.isinf(radius) else (1.0 if r.movement == "left" else -1.0) / radius
+            k = self.route_curvature[r.index]
             lane = scenario.lanes[r.entry_lanes[0]]
             back = settings.relevant_before_m + settings.placeholder_gap_m
             for _ in range(grp.count):
@@ -270,6 +281,34 @@ def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
         seg = nearest_in_window(ego[None, :2], np.zeros(1, dtype=int), paths, window=int(paths.seg_len.shape[-1]),
                                 path_index=pi)
     return Situation(ego, others, ctx.slots.curvature.copy(), pi[0], np.asarray(seg).reshape(())[()])
+
+
+def nearby_vehicles(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, radius_m: float,
+                    follower_cone_rad: float = math.pi / 4, follower_lateral_m: float = 1.5
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Every real vehicle within ``radius_m`` [m] of the ego as slots (M, 4) = [x, y, v, phi] and their
+    turn curvature (M,) [1/m]: what the safety shield checks, whatever the task's interested groups are.
+
+    Followers (behind the ego's centre, within ``follower_lateral_m`` of its axis and heading within
+    ``follower_cone_rad`` of it) are left out: a constant-speed prediction of a follower runs into any
+    braking ego, and keeping clear of the car ahead is the follower's duty. Cars passing in the next lane
+    stay in. Vehicles of unknown route get curvature 0 (straight on).
+    """
+    if not len(vehicles.x):
+        return np.zeros((0, 4)), np.zeros(0)
+    x, y = np.asarray(vehicles.x, float), np.asarray(vehicles.y, float)
+    heading = np.asarray(vehicles.heading, float)
+    dx, dy = x - ego[0], y - ego[1]
+    c, s = math.cos(ego[4]), math.sin(ego[4])
+    behind = (dx * c + dy * s < 0.0) & (np.abs(dy * c - dx * s) < follower_lateral_m)
+    same_way = np.cos(heading - ego[4]) > math.cos(follower_cone_rad)
+    near = (dx * dx + dy * dy <= radius_m * radius_m) & ~(behind & same_way)
+    idx = np.flatnonzero(near)
+    route = np.asarray(vehicles.route, dtype=int)[idx]
+    known = (route >= 0) & (route < len(ctx.route_curvature))
+    curv = np.where(known, ctx.route_curvature[np.where(known, route, 0)], 0.0)
+    others = np.stack([x[idx], y[idx], np.asarray(vehicles.speed, float)[idx], heading[idx]], -1)
+    return others, curv
 
 
 def _gather_heading_ahead(arrays: PathArrays, path_index: Any, segment: Any, distance: float) -> Any:

@@ -24,7 +24,8 @@ from idc_planning.settings import from_mapping, setting
 from .checkpoint import Policy, load_policy, read_meta
 from .constraints import ConstraintSettings, RoadBounds
 from .shield import SafetyShield, ShieldResult, ShieldSettings
-from .situation import EncoderSettings, Situation, TaskContext, VehicleArrays, build_situation, encode
+from .situation import (EncoderSettings, Situation, TaskContext, VehicleArrays, build_situation, encode,
+                        nearby_vehicles)
 from .vehicle import ActionScaling
 
 
@@ -118,6 +119,15 @@ class Tracker:
             return f"ego lateral motion out of envelope (v_lat {ego[3]:.2f} m/s, omega {ego[5]:.2f} rad/s)"
         return None
 
+    def _shield_vehicles(self, ego: np.ndarray, vehicles: VehicleArrays, base: Situation):
+        """Slots (M, 4) and curvatures (M,) the shield checks: the red-light virtual vehicles and either every
+        nearby real vehicle (``ShieldSettings.all_vehicles``) or the networks' interested slots."""
+        s, n = self.settings.shield, self.ctx.n_interested
+        if not s.all_vehicles:
+            return base.others, base.curvature
+        near, curv = nearby_vehicles(self.ctx, ego, vehicles, s.observe_radius_m)
+        return np.concatenate([near, base.others[n:]]), np.concatenate([curv, base.curvature[n:]])
+
     def _id(self, i: int) -> str:
         return self.paths[i].id if 0 <= i < len(self.paths) else ""
 
@@ -162,7 +172,8 @@ class Tracker:
         if not np.all(np.isfinite(raw)) or not np.all(np.isfinite(values)):
             return self.stop(ego, "network output non-finite", t0)
         if self.settings.shield_enabled:
-            others_pred = self.shield.predict_others_fast(base.others, base.curvature, self.ctx.scenario)
+            others, curvature = self._shield_vehicles(ego, vehicles, base)
+            others_pred = self.shield.predict_others_fast(others, curvature, self.ctx.scenario)
             res: ShieldResult = self.shield.solve(ego, raw, others_pred, delta_hold=float(self.last_command[0]))
             cmd, status, horizon, u_seq = res.u, res.status, res.horizon, res.u_seq
         else:

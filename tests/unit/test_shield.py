@@ -11,9 +11,9 @@ from hypothesis import strategies as st
 from idc_control.checkpoint import Policy
 from idc_control.constraints import RoadBounds
 from idc_control.networks import Actor, Critic, NumpyMLP
-from idc_control.shield import SafetyShield
+from idc_control.shield import SafetyShield, ShieldSettings
 from idc_control.situation import TaskContext, VehicleArrays
-from idc_control.tracker import Tracker
+from idc_control.tracker import Tracker, TrackerSettings
 from idc_control.vehicle import ActionScaling, VehicleParams
 from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
@@ -127,3 +127,34 @@ def test_a_car_stopped_close_ahead_does_not_lock_the_shield_in_emergency_braking
     assert hold.status == "pass"  # staying put keeps the distance: allowed
     creep = SHIELD.solve(x0, np.array([0.0, 1.5]), pred)
     assert creep.status in ("corrected", "fallback") and creep.u[1] <= 0.0  # closing in is not
+
+
+def test_nearby_vehicles_keep_crossing_traffic_and_drop_followers():
+    from idc_control.situation import nearby_vehicles
+
+    ctx = TaskContext(SC, "left")
+    ego = np.array([1.875, -30.0, 6.0, 0.0, math.pi / 2, 0.0])
+    r = {code: route.index for code, route in SC.routes.items()}
+    # follower on our lane, a crossing car ahead-right, a car far away, an oncoming left-turner, a car
+    # passing in the next lane from behind (kept)
+    v = VehicleArrays(np.array([1.875, 10.0, 1.875, -1.875, 5.625]), np.array([-38.0, -20.0, 80.0, -10.0, -36.0]),
+                      np.array([math.pi / 2, math.pi, math.pi / 2, -math.pi / 2, math.pi / 2]),
+                      np.array([6.0, 8.0, 8.0, 5.0, 8.0]), np.array([r["dl"], r["rl"], r["dl"], r["ur"], r["du"]]))
+    others, curv = nearby_vehicles(ctx, ego, v, 30.0)
+    assert others.shape == (3, 4)
+    np.testing.assert_allclose(others[:, 0], [10.0, -1.875, 5.625])  # follower and far car left out
+    assert curv[0] == 0.0 and curv[1] == pytest.approx(1.0 / SC.turn_radius_m("ur"))  # rl straight, ur left
+
+
+def test_the_shield_brakes_for_a_car_outside_the_interested_groups(tracker):
+    # east-west traffic is not among the left task's interested routes, yet it is about to cross ahead
+    ego = np.array([1.875, -20.0, 8.0, 0.0, math.pi / 2, 0.0])
+    rl = SC.routes["rl"].index
+    v = VehicleArrays(np.array([6.0]), np.array([-13.0]), np.array([math.pi]), np.array([8.0]), np.array([rl]))
+    tracker.set_candidates(tracker.paths)
+    d = tracker.step(ego, v, {"ns": "green", "ew": "green", "right": "green"})
+    assert d.shield_status in ("corrected", "fallback") and d.command[1] < 0.0
+    blind = Tracker(tracker.ctx, tracker.policy, TrackerSettings(shield=ShieldSettings(all_vehicles=False)))
+    blind.set_candidates(tracker.paths)
+    raw = blind.step(ego, v, {"ns": "green", "ew": "green", "right": "green"})
+    assert raw.shield_status == "pass"  # the networks' slots alone do not see it
