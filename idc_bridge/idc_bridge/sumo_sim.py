@@ -9,6 +9,11 @@ Conventions: SUMO reports the front bumper and a navigation angle (degrees, 0 = 
 frame uses the vehicle centre and a heading (radians CCW from +x, wrapped to (-pi, pi]). :func:`sumo_to_map`
 and :func:`map_to_sumo` are the only conversion between the two.
 
+Several egos (the distributed control of :mod:`idc_training.multi_ego`): every ego method takes an
+``ego_id`` (default :data:`EGO_ID`, so single-ego callers are unchanged); :meth:`SumoSim.vehicles` for one ego
+reports the others at the pose last given to :meth:`~SumoSim.add_ego` / :meth:`~SumoSim.move_ego` (where SUMO
+places them in the next step), with their route index, so each ego sees the others like any vehicle.
+
 libsumo is a process-wide singleton: only ONE libsumo :class:`SumoSim` can be open per process. Starting a
 second raises :class:`SumoSimError`. Parallel simulations need one process each (e.g. a
 ``multiprocessing`` pool with the ``spawn`` or ``forkserver`` start method; do not ``fork`` a process that has
@@ -126,6 +131,7 @@ class EgoCollisions(NamedTuple):
 @dataclass
 class _EgoState:
     route_code: str
+    route_index: int
     length: float
     width: float
     present: bool = False  # known to SUMO (added, pending or in the network, and not removed)
@@ -188,7 +194,7 @@ class SumoSim:
         self._label = None
         self._meta: dict[str, tuple[int, float, float]] = {}  # vid -> (route index, length, width)
         self._route_index = {code: r.index for code, r in scenario.routes.items()}
-        self._ego: _EgoState | None = None
+        self._egos: dict[str, _EgoState] = {}
         self._vehicles_cache: Vehicles | None = None
         self._colliding: set[str] = set()
         self._teleports: tuple[str, ...] = ()
@@ -314,10 +320,10 @@ class SumoSim:
         sim = api.simulation
         for vid in sim.getDepartedIDList():
             try:
-                if vid == EGO_ID:
+                if vid in self._egos or vid == EGO_ID:
                     api.vehicle.subscribe(vid, self._vars + (tc.VAR_LANE_ID,))
-                    if self._ego is not None:
-                        self._ego.present = self._ego.inserted = True
+                    if vid in self._egos:
+                        self._egos[vid].present = self._egos[vid].inserted = True
                     continue
                 api.vehicle.subscribe(vid, self._vars)
                 route = self._route_index.get(api.vehicle.getRouteID(vid), -1)
@@ -329,18 +335,19 @@ class SumoSim:
         self._teleports = tuple(sim.getStartingTeleportIDList())
         for vid in self._teleports:
             self._event("teleport", vid, "SUMO started a teleport")
-        ego = self._ego
-        if ego is not None and ego.inserted:
-            res = api.vehicle.getSubscriptionResults(EGO_ID)
+        for eid, ego in self._egos.items():
+            if not ego.inserted:
+                continue
+            res = api.vehicle.getSubscriptionResults(eid)
             if not res:  # arrived, removed, or teleporting
                 ego.present = ego.inserted = False
-                self._event("ego_removed", EGO_ID, "SUMO removed the ego; re-added on the next move_ego")
+                self._event("ego_removed", eid, "SUMO removed the ego; re-added on the next move_ego")
             lane = res.get(tc.VAR_LANE_ID) if res else None
             # on no lane outside the junction box (inside it, a pose between internal lanes is normal)
             off = lane == "" and ego.pose is not None and not bool(
                 self.scenario.in_junction(np.array(ego.pose[:2])))
             if off and not ego.off_road:
-                self._event("ego_off_road", EGO_ID, f"the ego at {ego.pose} is on no SUMO lane")
+                self._event("ego_off_road", eid, f"the ego at {ego.pose} is on no SUMO lane")
             ego.off_road = off
         colliding = sim.getCollidingVehiclesIDList()
         self._colliding = set(colliding)
@@ -358,65 +365,71 @@ class SumoSim:
     # ----------------------------------------------------------------------------------------- ego
 
     def add_ego(self, x: float, y: float, heading: float, speed: float, route_code: str, *,
-                length: float | None = None, width: float | None = None) -> bool:
+                length: float | None = None, width: float | None = None, ego_id: str = EGO_ID) -> bool:
         """Insert the ego (centre x, y [m], heading [rad], speed [m/s]) on ``route_code``; placed on the next step.
 
-        Returns False (and records an event) if SUMO refused it.
+        ``ego_id`` names one of several egos (default: the single ego). Returns False (and records an event)
+        if SUMO refused it.
         """
         if route_code not in self.scenario.routes:
             raise KeyError(f"unknown route {route_code!r}; expected one of {sorted(self.scenario.routes)}")
         v = self.scenario.spec.traffic.vehicle
-        self._ego = _EgoState(route_code, float(length or v.length_m), float(width or v.width_m))
-        return self._add_ego(x, y, heading, speed)
+        self._egos[ego_id] = _EgoState(route_code, self._route_index[route_code], float(length or v.length_m),
+                                       float(width or v.width_m))
+        return self._add_ego(x, y, heading, speed, ego_id)
 
-    def _add_ego(self, x, y, heading, speed) -> bool:
-        api, ego = self._api, self._ego
+    def _ego_state(self, ego_id: str) -> _EgoState:
         try:
-            if EGO_ID in api.vehicle.getIDList():
-                api.vehicle.unsubscribe(EGO_ID)
-                api.vehicle.remove(EGO_ID)
+            return self._egos[ego_id]
+        except KeyError:
+            raise SumoSimError(f"no ego {ego_id!r}: call add_ego first") from None
+
+    def _add_ego(self, x, y, heading, speed, ego_id) -> bool:
+        api, ego = self._api, self._egos[ego_id]
+        try:
+            if ego_id in api.vehicle.getIDList():
+                api.vehicle.unsubscribe(ego_id)
+                api.vehicle.remove(ego_id)
         except self._exc:
             pass
         try:
-            api.vehicle.add(EGO_ID, ego.route_code, typeID=sumo_net.EGO_TYPE, depart="now",
+            api.vehicle.add(ego_id, ego.route_code, typeID=sumo_net.EGO_TYPE, depart="now",
                             departLane="best", departPos="base",
                             departSpeed=f"{max(0.0, float(speed)):.4f}")
-            api.vehicle.setSpeedMode(EGO_ID, 0)
-            api.vehicle.setLaneChangeMode(EGO_ID, 0)
-            api.vehicle.setLength(EGO_ID, ego.length)
-            api.vehicle.setWidth(EGO_ID, ego.width)
+            api.vehicle.setSpeedMode(ego_id, 0)
+            api.vehicle.setLaneChangeMode(ego_id, 0)
+            api.vehicle.setLength(ego_id, ego.length)
+            api.vehicle.setWidth(ego_id, ego.width)
         except self._exc as exc:
-            self._event("ego_add_failed", EGO_ID, str(exc))
+            self._event("ego_add_failed", ego_id, str(exc))
             return False
         ego.present, ego.inserted, ego.off_road = True, False, False
-        return self._place(x, y, heading, speed)
+        return self._place(x, y, heading, speed, ego_id)
 
-    def move_ego(self, x: float, y: float, heading: float, speed: float) -> bool:
+    def move_ego(self, x: float, y: float, heading: float, speed: float, ego_id: str = EGO_ID) -> bool:
         """Move the ego (centre, heading [rad], speed [m/s]) for the next step; re-adds it if SUMO removed it.
 
         Returns False (and records an event) if SUMO could not place it.
         """
-        if self._ego is None:
-            raise SumoSimError("no ego: call add_ego first")
-        if not self._ego.present:
-            return self._add_ego(x, y, heading, speed)
-        return self._place(x, y, heading, speed)
+        if not self._ego_state(ego_id).present:
+            return self._add_ego(x, y, heading, speed, ego_id)
+        return self._place(x, y, heading, speed, ego_id)
 
-    def _place(self, x, y, heading, speed) -> bool:
-        api, ego = self._api, self._ego
+    def _place(self, x, y, heading, speed, ego_id) -> bool:
+        api, ego = self._api, self._egos[ego_id]
         xf, yf, angle = map_to_sumo(float(x), float(y), float(heading), ego.length)
         try:
-            api.vehicle.moveToXY(EGO_ID, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=2)
+            api.vehicle.moveToXY(ego_id, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=2)
             v = max(0.0, float(speed))
-            api.vehicle.setSpeed(EGO_ID, v)
+            api.vehicle.setSpeed(ego_id, v)
             if ego.inserted:
-                api.vehicle.setPreviousSpeed(EGO_ID, v)  # the speed others see now (moveToXY jumps keep the old)
+                api.vehicle.setPreviousSpeed(ego_id, v)  # the speed others see now (moveToXY jumps keep the old)
         except self._exc as exc:
-            self._event("ego_place_failed", EGO_ID, f"moveToXY({x:.2f}, {y:.2f}): {exc}")
+            self._event("ego_place_failed", ego_id, f"moveToXY({x:.2f}, {y:.2f}): {exc}")
             # a vehicle that failed its insertion placement stays pending: remove it, re-add next time
             try:
-                if EGO_ID not in api.vehicle.getIDList():
-                    api.vehicle.remove(EGO_ID)
+                if ego_id not in api.vehicle.getIDList():
+                    api.vehicle.remove(ego_id)
                     ego.present = ego.inserted = False
             except self._exc:
                 ego.present = ego.inserted = False
@@ -424,21 +437,23 @@ class SumoSim:
         ego.pose = (float(x), float(y), float(heading), float(speed))
         return True
 
-    def remove_ego(self) -> None:
-        if self._ego is None:
+    def remove_ego(self, ego_id: str = EGO_ID) -> None:
+        if self._egos.pop(ego_id, None) is None:
             return
         api = self._api
         # Unsubscribe first: a subscription of a removed vehicle makes every later simulationStep fail.
         for call in (api.vehicle.unsubscribe, api.vehicle.remove):
             try:
-                call(EGO_ID)
+                call(ego_id)
             except self._exc:
                 pass
-        self._ego = None
 
     def remove_vehicles(self, ids) -> None:
-        """Take SUMO vehicles out of the simulation (e.g. where the ego is to be placed)."""
+        """Take SUMO vehicles out of the simulation (e.g. where the ego is to be placed); egos are kept
+        (:meth:`remove_ego` removes those)."""
         for vid in ids:
+            if vid in self._egos:
+                continue
             for call in (self._api.vehicle.unsubscribe, self._api.vehicle.remove):
                 try:
                     call(vid)
@@ -447,25 +462,45 @@ class SumoSim:
             self._meta.pop(vid, None)
         self._vehicles_cache = None
 
-    def ego_pose(self) -> tuple[float, float, float, float] | None:
+    def ego_pose(self, ego_id: str = EGO_ID) -> tuple[float, float, float, float] | None:
         """The ego as SUMO has it now: centre x, y [m], heading [rad], speed [m/s]; None if not in the network."""
-        if self._ego is None:
+        ego = self._egos.get(ego_id)
+        if ego is None:
             return None
-        r = self._api.vehicle.getSubscriptionResults(EGO_ID)
+        r = self._api.vehicle.getSubscriptionResults(ego_id)
         if not r:
             return None
         (xf, yf), ang, spd = r[tc.VAR_POSITION], r[tc.VAR_ANGLE], r[tc.VAR_SPEED]
-        x, y, h = sumo_to_map(xf, yf, ang, self._ego.length)
+        x, y, h = sumo_to_map(xf, yf, ang, ego.length)
         return float(x), float(y), float(h), float(spd)
+
+    @property
+    def ego_ids(self) -> tuple[str, ...]:
+        """The egos added and not removed."""
+        return tuple(self._egos)
 
     # ------------------------------------------------------------------------------------ vehicles
 
-    def vehicles(self) -> Vehicles:
-        """All vehicles except the ego, as of the last step (cached per step)."""
+    def vehicles(self, ego_id: str = EGO_ID) -> Vehicles:
+        """All vehicles except the ego ``ego_id``, as of the last step: the traffic (cached per step), then the
+        other egos at the pose last given to add_ego/move_ego, with their route index."""
+        traffic = self._traffic()
+        others = [(k, e) for k, e in self._egos.items() if k != ego_id and e.pose is not None]
+        if not others:
+            return traffic
+        rows = np.array([(*e.pose, e.route_index, e.length, e.width) for _, e in others], dtype=float)
+        cat = lambda a, b: np.concatenate([a, b])  # noqa: E731
+        return Vehicles(x=cat(traffic.x, rows[:, 0]), y=cat(traffic.y, rows[:, 1]),
+                        heading=cat(traffic.heading, rows[:, 2]), speed=cat(traffic.speed, rows[:, 3]),
+                        route=cat(traffic.route, rows[:, 4].astype(int)), length=cat(traffic.length, rows[:, 5]),
+                        width=cat(traffic.width, rows[:, 6]), ids=[*traffic.ids, *(k for k, _ in others)])
+
+    def _traffic(self) -> Vehicles:
+        """The SUMO-driven vehicles as of the last step (cached per step)."""
         if self._vehicles_cache is not None:
             return self._vehicles_cache
         res = self._api.vehicle.getAllSubscriptionResults()
-        ids = [k for k in res if k != EGO_ID and k in self._meta]
+        ids = [k for k in res if k in self._meta]
         if not ids:
             self._vehicles_cache = Vehicles.empty()
             return self._vehicles_cache
@@ -479,16 +514,16 @@ class SumoSim:
         return self._vehicles_cache
 
     def ego_collisions(self, ego_x: float, ego_y: float, ego_heading: float, ego_length: float,
-                       ego_width: float, vehicles: Vehicles | None = None) -> EgoCollisions:
+                       ego_width: float, vehicles: Vehicles | None = None, ego_id: str = EGO_ID) -> EgoCollisions:
         """Vehicles whose footprint overlaps the ego's rectangle, plus what SUMO reported in the last step."""
-        veh = self.vehicles() if vehicles is None else vehicles
+        veh = self.vehicles(ego_id) if vehicles is None else vehicles
         if len(veh):
             mask = rectangles_overlap(ego_x, ego_y, ego_heading, ego_length, ego_width,
                                       veh.x, veh.y, veh.heading, veh.length, veh.width)
             idx = np.flatnonzero(mask)
         else:
             idx = np.zeros(0, dtype=int)
-        return EgoCollisions(idx, EGO_ID in self._colliding, self._teleports)
+        return EgoCollisions(idx, ego_id in self._colliding, self._teleports)
 
     # ------------------------------------------------------------------------------- traffic light
 

@@ -115,6 +115,21 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_exp3(args) -> int:
+    from dataclasses import replace
+
+    from .config import EnvSettings
+    from .multi_ego import MultiEgoSettings, run_multi_ego
+
+    env = EnvSettings(warm_up_s=args.warm_up, max_episode_steps=args.max_steps, flow_scale=args.flow_scale)
+    settings = replace(MultiEgoSettings(), env=env, plot_episode=args.plot_episode)
+    egos = [e.strip() for e in args.egos.split(",") if e.strip()] if args.egos else None
+    summary = run_multi_ego(args.scenario, egos, args.episodes, args.seed, Path(args.out), settings)
+    print(json.dumps({k: v for k, v in summary.items() if k != "settings"}, indent=2))
+    print(f"wrote {Path(args.out) / 'summary.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m idc_training",
                                      description="Offline training of the IDC actor and critic (GEP).")
@@ -170,6 +185,19 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="draw training curves and evaluation rates of a run folder to PNG")
     pl.add_argument("dir", help="run folder")
     pl.set_defaults(func=cmd_plot)
+    x3 = sub.add_parser("exp3", help="paper Exp. 3, distributed control: several egos with their own trackers "
+                                     "in one SUMO; collisions, success, time to pass to summary.json")
+    x3.add_argument("--episodes", type=int, default=10, help="episodes, all egos at once (default: %(default)s)")
+    x3.add_argument("--seed", type=int, default=0)
+    x3.add_argument("--egos", help="comma-separated '<arm>.<task>' (default: south.left,south.straight,"
+                                   "south.right,north.left,north.straight,west.right)")
+    x3.add_argument("--warm-up", type=float, default=60.0, help="traffic warm-up [s] (default: %(default)s)")
+    x3.add_argument("--max-steps", type=int, default=600, help="steps of 0.1 s per episode (default: %(default)s)")
+    x3.add_argument("--flow-scale", type=float, default=1.0, help="factor on the scenario's flows")
+    x3.add_argument("--plot-episode", type=int, default=0, help="episode drawn to trajectories.png")
+    x3.add_argument("--scenario", default=DEFAULT_SCENARIO)
+    x3.add_argument("--out", required=True, help="output folder")
+    x3.set_defaults(func=cmd_exp3)
     return parser
 
 

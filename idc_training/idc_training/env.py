@@ -42,15 +42,18 @@ class EpisodeResult:
 class SamplingEnv:
     def __init__(self, ctx: TaskContext, paths: Sequence[Path], settings: EnvSettings = EnvSettings(),
                  constraints: ConstraintSettings = ConstraintSettings(), seed: int = 0,
-                 cache_dir: str | None = None) -> None:
+                 cache_dir: str | None = None, sim: SumoSim | None = None) -> None:
         self.ctx, self.paths, self.settings = ctx, list(paths), settings
         self.collision = constraints
         self.judge = EpisodeJudge(ctx, constraints)
         self.arrays = stack_paths(self.paths)
         self.rng = np.random.default_rng(seed)
         self.scaling = ActionScaling.from_vehicle(ctx.vehicle)
-        self.sim = SumoSim(ctx.scenario, seed=seed, cache_dir=cache_dir, flow_scale=settings.flow_scale)
-        self.sim.warm_up(settings.warm_up_s)
+        if sim is None:
+            self.sim = SumoSim(ctx.scenario, seed=seed, cache_dir=cache_dir, flow_scale=settings.flow_scale)
+            self.sim.warm_up(settings.warm_up_s)
+        else:  # shared with other egos, seen in this task's frame (multi_ego); started by its owner
+            self.sim = sim
         self.ego: np.ndarray | None = None
         self.steps = 0
         self.path_index = 0

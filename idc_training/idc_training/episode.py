@@ -10,9 +10,22 @@ from __future__ import annotations
 import numpy as np
 
 from idc_bridge.episode_log import EpisodeLog
-from idc_control.tracker import Tracker
+from idc_control.tracker import Decision, Tracker
 
 from .env import CODE_LIGHT, SamplingEnv
+
+
+def record_decision(log: EpisodeLog, t: float, ego: np.ndarray, d: Decision, light: str) -> None:
+    """Append one control cycle to ``log``: time [s], ego state, the tracker's decision, the ego's light."""
+    log.t.append(t)
+    log.ego.append(np.asarray(ego).tolist())
+    log.command.append(d.command.tolist())
+    log.raw_action.append(d.raw_action.tolist())
+    log.chosen.append(d.chosen)
+    log.values.append(np.asarray(d.values).tolist())
+    log.shield.append(d.shield_status)
+    log.compute_ms.append(d.compute_s * 1e3)
+    log.light.append(light)
 
 
 def run_episode(env: SamplingEnv, tracker: Tracker, record_vehicles: bool = False) -> EpisodeLog:
@@ -24,15 +37,7 @@ def run_episode(env: SamplingEnv, tracker: Tracker, record_vehicles: bool = Fals
         veh = env.sim.vehicles()
         lights = {g: CODE_LIGHT[int(c)] for g, (c, _) in env.sim.traffic_lights().items()}
         d = tracker.step(env.ego, veh, lights)
-        log.t.append(env.steps * 0.1)
-        log.ego.append(env.ego.tolist())
-        log.command.append(d.command.tolist())
-        log.raw_action.append(d.raw_action.tolist())
-        log.chosen.append(d.chosen)
-        log.values.append(np.asarray(d.values).tolist())
-        log.shield.append(d.shield_status)
-        log.compute_ms.append(d.compute_s * 1e3)
-        log.light.append(lights.get(env.ctx.signal_group, "red"))
+        record_decision(log, env.steps * 0.1, env.ego, d, lights.get(env.ctx.signal_group, "red"))
         if record_vehicles:
             log.vehicles.append(np.stack([veh.x, veh.y, veh.heading], -1) if len(veh) else np.zeros((0, 3)))
         outcome = env.step(env.scaling.to_normalized(d.command))
