@@ -15,7 +15,7 @@ export ROS_DOMAIN_ID ?= 73
 export PYTHONDONTWRITEBYTECODE := 1
 export MPLBACKEND := Agg
 
-.PHONY: demo test venv bench clean
+.PHONY: demo test venv bench results clean
 
 venv: $(STAMP)
 
@@ -43,6 +43,26 @@ bench: $(STAMP)
 	$(PY) -m idc_planning bench --json $(DEMO_OUT)/bench_paths.json
 	$(PY) -m idc_training bench --json $(DEMO_OUT)/bench_training.json
 	$(PY) -m idc_control.bench --json $(DEMO_OUT)/bench_tracker.json
+
+# The paper's experiments into $(DEMO_OUT)/results/, then docs/RESULTS.md (+ docs/results/*.png) from them:
+# Exp. 1 IDC vs MPC on one episode, Exp. 2 Table IV per controller, robustness to Table V noise levels.
+# An exp3/ there (multi-ego experiment) is reported too. Counts: e.g. make results RESULTS_EPISODES=10
+RESULTS_EPISODES ?= 100
+RESULTS_MPC_EPISODES ?= 10
+RESULTS_NOISE_EPISODES ?= 20
+RESULTS_WORKERS ?= 2
+RESULTS_CONTROLLERS ?= idc,mpc,rule
+RESULTS_SEED ?= 0
+RESULTS_DIR := $(DEMO_OUT)/results
+EXPERIMENT := $(PY) -m idc_training experiment
+results: $(STAMP)
+	$(EXPERIMENT) exp1 --task left --seed $(RESULTS_SEED) --out $(RESULTS_DIR)/exp1
+	$(EXPERIMENT) exp2 --episodes $(RESULTS_EPISODES) --mpc-episodes $(RESULTS_MPC_EPISODES) \
+	  --controllers $(RESULTS_CONTROLLERS) --tasks left,straight,right --seed $(RESULTS_SEED) \
+	  --workers $(RESULTS_WORKERS) --out $(RESULTS_DIR)/exp2
+	$(EXPERIMENT) noise --task left --episodes $(RESULTS_NOISE_EPISODES) --levels 0-6 --seed $(RESULTS_SEED) \
+	  --workers $(RESULTS_WORKERS) --out $(RESULTS_DIR)/noise
+	$(EXPERIMENT) report --results $(RESULTS_DIR) --out docs/RESULTS.md
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) build install log .pytest_cache

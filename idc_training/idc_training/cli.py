@@ -198,6 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
     x3.add_argument("--scenario", default=DEFAULT_SCENARIO)
     x3.add_argument("--out", required=True, help="output folder")
     x3.set_defaults(func=cmd_exp3)
+    from .experiments import add_experiment_parser
+
+    add_experiment_parser(sub)
     return parser
 
 

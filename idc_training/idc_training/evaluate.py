@@ -113,7 +113,8 @@ def _worker(job: EvalJob) -> list[dict]:
             rec.update({"episode": ep, "controller": job.controller, "noise_level": job.noise_level,
                         "compute_ms": log.compute_ms, "a_lon": a[:, 1].tolist(),
                         "a_lat": (ego[:, 2] * ego[:, 5]).tolist(), "v_lat": ego[:, 3].tolist(),
-                        "yaw_rate": ego[:, 5].tolist(), "steering": a[:, 0].tolist(), "shield": log.shield})
+                        "yaw_rate": ego[:, 5].tolist(), "steering": a[:, 0].tolist(), "shield": log.shield,
+                        "chosen": log.chosen, "start": log.ego[0]})
             out.append(rec)
     finally:
         env.close()
@@ -149,24 +150,29 @@ def aggregate(records: Sequence[dict]) -> dict:
     }
 
 
+# Table IV rows: label, aggregate() key, format.
+TABLE_ROWS = (("compute time upper quantile [ms]", "compute_ms_upper_quantile", "{:.2f}"),
+              ("compute time std [ms]", "compute_ms_std", "{:.2f}"), ("comfort index", "comfort_index", "{:.2f}"),
+              ("time to pass [s]", "time_to_pass_mean_s", "{:.2f}"), ("collisions", "collisions", "{}"),
+              ("failures (decision > 1 s)", "failures", "{}"),
+              ("red-light violations", "red_light_violations", "{}"),
+              ("success rate", "success_rate", "{:.2f}"), ("episodes", "episodes", "{}"))
+
+
+def format_metric(metrics: dict, key: str, fmt: str) -> str:
+    """One table cell of aggregate() metrics: '-' when missing, time to pass as mean +- std."""
+    v = metrics.get(key)
+    if key == "time_to_pass_mean_s" and v is not None and metrics.get("time_to_pass_std_s") is not None:
+        return f"{v:.2f} +- {metrics['time_to_pass_std_s']:.2f}"
+    return "-" if v is None else fmt.format(v)
+
+
 def markdown_table(summary: dict) -> str:
-    rows = [("compute time upper quantile [ms]", "compute_ms_upper_quantile", "{:.2f}"),
-            ("compute time std [ms]", "compute_ms_std", "{:.2f}"), ("comfort index", "comfort_index", "{:.2f}"),
-            ("time to pass [s]", "time_to_pass_mean_s", "{:.2f}"), ("collisions", "collisions", "{}"),
-            ("failures (decision > 1 s)", "failures", "{}"), ("red-light violations", "red_light_violations", "{}"),
-            ("success rate", "success_rate", "{:.2f}"), ("episodes", "episodes", "{}")]
     cols = list(summary["per_task"]) + ["overall"]
     data = {**summary["per_task"], "overall": summary["overall"]}
     lines = ["| metric | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
-    for label, key, fmt in rows:
-        cells = []
-        for c in cols:
-            v = data[c].get(key)
-            if key == "time_to_pass_mean_s" and v is not None and data[c].get("time_to_pass_std_s") is not None:
-                cells.append(f"{v:.2f} +- {data[c]['time_to_pass_std_s']:.2f}")
-            else:
-                cells.append("-" if v is None else fmt.format(v))
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    for label, key, fmt in TABLE_ROWS:
+        lines.append(f"| {label} | " + " | ".join(format_metric(data[c], key, fmt) for c in cols) + " |")
     return "\n".join(lines) + "\n"
 
 
