@@ -32,3 +32,4 @@ tracker:
       collision_distance_m: 2.5
       road_margin_m: 1.0
       eps: 0.0001
+      speed_limit_mps: 9.0         # [m/s] (training penalty only)

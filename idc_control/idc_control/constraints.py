@@ -2,7 +2,8 @@
 
 Every vehicle is two circles on its heading axis. The vehicle constraint keeps every ego circle at least
 ``veh_safe_distance_m`` (centre to centre) from every circle of every slot; the red light acts through the
-virtual stopped vehicles in the slots. The road constraint keeps both ego circles at least
+virtual stopped vehicles in the slots; a speed limit (``speed_limit_mps``) counts with the road. The road
+constraint keeps both ego circles at least
 ``road_margin_m`` inside the edges of the entry carriageway (upstream of the stop line) and of the exit
 carriageway (past the exit line); on the approach the "road" is the ego's entry lane (see
 :class:`RoadBounds`). The penalty is the sum of squared violations.
@@ -34,6 +35,10 @@ class ConstraintSettings:
     collision_distance_m: float = setting(2.5, gt=0.0, doc="centre distance counted as a collision [m]")
     road_margin_m: float = setting(1.0, ge=0.0, doc="circle centre distance kept from road edges [m]")
     eps: float = setting(1e-4, gt=0.0, doc="sqrt(d^2 + eps) keeps gradients finite at d = 0 [m^2]")
+    speed_limit_mps: float = setting(
+        9.0, gt=0.0, doc="ego speeds above this are a rule violation, penalized with the road edges [m/s]; "
+                         "without it the left-turn policy learned to rush the junction at 11 m/s (path 8 m/s) "
+                         "to clear it before the constant-speed predictions of oncoming traffic arrive")
 
 
 @dataclass(frozen=True)
@@ -105,12 +110,13 @@ def road_violation(ego: Any, road: RoadBounds, s: ConstraintSettings) -> Any:
 
 
 def penalty(ego: Any, others: Any, road: RoadBounds, s: ConstraintSettings):
-    """Squared-violation penalties (vehicle, road), each (...,); numpy or torch."""
+    """Squared-violation penalties (vehicle, road and speed limit), each (...,); numpy or torch."""
     xp = array_module(ego)
     dist = vehicle_distances(ego, others, s)
     veh = (xp.clip(s.veh_safe_distance_m - dist, 0.0, None) ** 2).sum((-1, -2))
     rv = road_violation(ego, road, s)
-    return veh, (rv**2).sum(-1)
+    over = xp.clip(ego[..., 2] - s.speed_limit_mps, 0.0, None)
+    return veh, (rv**2).sum(-1) + over**2
 
 
 def collided(ego: np.ndarray, others: np.ndarray, s: ConstraintSettings) -> Any:

@@ -62,3 +62,14 @@ def test_gradient_finite_at_zero_distance(road):
     veh, _ = penalty(ego, same, road, ConstraintSettings())
     veh.sum().backward()
     assert torch.isfinite(ego.grad).all()
+
+
+def test_speeding_is_penalized_with_the_road_and_only_above_the_limit(road):
+    far = np.array([[0.0, 80.0, 0.0, 0.0]])
+    s = ConstraintSettings(speed_limit_mps=9.0)
+    at_limit = np.array([1.875, -40.0, 9.0, 0.0, math.pi / 2, 0.0])  # centred in its lane
+    over = at_limit.copy()
+    over[2] = 11.0
+    assert penalty(at_limit, far, road, s)[1] == pytest.approx(0.0)
+    assert penalty(over, far, road, s)[1] == pytest.approx(4.0)  # (11 - 9)^2
+    assert penalty(over, far, road, s)[0] == pytest.approx(0.0)  # not a vehicle violation
