@@ -45,11 +45,13 @@ bench: $(STAMP)
 	$(PY) -m idc_control.bench --json $(DEMO_OUT)/bench_tracker.json
 
 # The paper's experiments into $(DEMO_OUT)/results/, then docs/RESULTS.md (+ docs/results/*.png) from them:
-# Exp. 1 IDC vs MPC on one episode, Exp. 2 Table IV per controller, robustness to Table V noise levels.
-# An exp3/ there (multi-ego experiment) is reported too. Counts: e.g. make results RESULTS_EPISODES=10
+# Exp. 1 IDC vs MPC on one episode, Exp. 2 Table IV per controller, robustness to Table V noise levels,
+# Exp. 3 distributed control (one trained ego per route in the same traffic). Counts: e.g.
+# make results RESULTS_EPISODES=10
 RESULTS_EPISODES ?= 100
 RESULTS_MPC_EPISODES ?= 10
 RESULTS_NOISE_EPISODES ?= 20
+RESULTS_EXP3_EPISODES ?= 20
 RESULTS_WORKERS ?= 2
 RESULTS_CONTROLLERS ?= idc,mpc,rule
 RESULTS_SEED ?= 0
@@ -62,6 +64,7 @@ results: $(STAMP)
 	  --workers $(RESULTS_WORKERS) --out $(RESULTS_DIR)/exp2
 	$(EXPERIMENT) noise --task left --episodes $(RESULTS_NOISE_EPISODES) --levels 0-6 --seed $(RESULTS_SEED) \
 	  --workers $(RESULTS_WORKERS) --out $(RESULTS_DIR)/noise
+	$(PY) -m idc_training exp3 --episodes $(RESULTS_EXP3_EPISODES) --seed $(RESULTS_SEED) --out $(RESULTS_DIR)/exp3
 	$(EXPERIMENT) report --results $(RESULTS_DIR) --out docs/RESULTS.md
 
 clean:
