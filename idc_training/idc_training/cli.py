@@ -171,8 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
     de.set_defaults(func=cmd_demo)
     ev = sub.add_parser("evaluate", help="closed-loop episodes in SUMO; Table IV metrics to summary.json")
     ev.add_argument("--task", default="all", help="a task of the scenario, or all (default)")
-    ev.add_argument("--controller", choices=("idc", "idc-noshield", "mpc"), default="idc",
-                    help="idc (critic + actor + QP shield), idc-noshield (the networks alone), mpc (Ipopt)")
+    ev.add_argument("--controller", choices=("idc", "idc-noshield", "mpc", "rule"), default="idc",
+                    help="idc (critic + actor + QP shield), idc-noshield (the networks alone), mpc (Ipopt), "
+                         "rule (speed-profile search + PID tracking)")
     ev.add_argument("--episodes", type=int, default=100, help="episodes per task (default: %(default)s)")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--flow", type=float, help="veh/h per lane (default: the scenario's)")

@@ -85,7 +85,11 @@ def make_controller(kind: str, scenario, task: str, checkpoint: str | None):
         from .baselines import MPCTracker
 
         return MPCTracker(scenario, task)
-    raise ValueError(f"unknown controller {kind!r}; expected idc, idc-noshield or mpc")
+    if kind == "rule":
+        from .rule_based import RuleBasedController
+
+        return RuleBasedController(scenario, task)
+    raise ValueError(f"unknown controller {kind!r}; expected idc, idc-noshield, mpc or rule")
 
 
 def _worker(job: EvalJob) -> list[dict]:
