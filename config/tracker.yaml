@@ -15,6 +15,9 @@ tracker:
     max_yaw_rate_rps: 2.0          # [rad/s]
     max_distance_m: 2000.0         # from the junction centre [m]
     hysteresis: 0.1                # switch path only if its critic value is lower by this much
+    max_steering_rate_rps: 0.0     # front-wheel angle rate the shield keeps [rad/s]; 0 = none. The present
+                                   # policies need fast steering: at 0.5 rad/s (the gate's) the right turn
+                                   # went off the road in 11 of 20 episodes
     shield_enabled: true
     shield:
       steps: 5                     # n_ss (paper Table III)

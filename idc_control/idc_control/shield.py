@@ -230,10 +230,15 @@ class SafetyShield:
     # ------------------------------------------------------------------ the shield
 
     def solve(self, x0: np.ndarray, u_policy: np.ndarray, others_pred: np.ndarray,
-              delta_hold: float | None = None) -> ShieldResult:
-        """The safe command for ego state ``x0`` given the policy's ``u_policy`` and the others' prediction."""
+              delta_hold: float | None = None, delta_rate: float | None = None) -> ShieldResult:
+        """The safe command for ego state ``x0`` given the policy's ``u_policy`` and the others' prediction.
+
+        ``delta_rate`` [rad per step], with ``delta_hold`` the present front-wheel angle, bounds how far the
+        steering of every step of the sequence may move from the previous one (a steering actuator's rate).
+        """
         n = self.s.steps
-        u_ref = np.clip(np.asarray(u_policy, dtype=float), self.lo[:2], self.hi[:2])
+        self._bounds(delta_hold, delta_rate)
+        u_ref = np.clip(np.asarray(u_policy, dtype=float), self._lo[:2], self._hi[:2])
         self._set_limits(x0, others_pred[0])
         U = np.tile(u_ref, (n, 1))
         X = self.rollout(x0, U)
@@ -255,6 +260,16 @@ class SafetyShield:
                 return ShieldResult(U[0].copy(), "corrected", it, U, X, dmin)
         return self._fallback(x0, others_pred, delta_hold if delta_hold is not None else u_ref[0], it)
 
+    def _bounds(self, delta_hold: float | None, delta_rate: float | None) -> None:
+        """Per-cycle control bounds: the actuator limits, narrowed by the steering rate around ``delta_hold``
+        (step k may reach ``delta_hold +- (k + 1) * delta_rate``)."""
+        self._lo, self._hi = self.lo.copy(), self.hi.copy()
+        if delta_rate is None or delta_hold is None or not math.isfinite(delta_hold):
+            return
+        reach = delta_rate * np.arange(1, self.s.steps + 1)
+        self._lo[0::2] = np.clip(delta_hold - reach, self.lo[0::2], self.hi[0::2])
+        self._hi[0::2] = np.clip(delta_hold + reach, self.lo[0::2], self.hi[0::2])
+
     def _qp_step(self, x0, U, X, others_pred, q) -> tuple[bool, np.ndarray]:
         n = self.s.steps
         S = self._sensitivities(x0, U)  # (n, 6, 2n)
@@ -263,7 +278,7 @@ class SafetyShield:
         lo = np.full(self.n_rows, -np.inf)
         hi = np.full(self.n_rows, np.inf)
         A[: self.n_u] = np.eye(self.n_u)
-        lo[: self.n_u], hi[: self.n_u] = self.lo, self.hi
+        lo[: self.n_u], hi[: self.n_u] = self._lo, self._hi
         row = self.n_u
         if others_pred.shape[1]:
             dist, unit, g_phi = self._vehicle_terms(X, others_pred)
@@ -294,7 +309,7 @@ class SafetyShield:
         res = self._qp.solve(raise_error=False)  # a failed solve is a fallback, not an exception
         if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
             return False, U
-        x = np.clip(res.x, self.lo, self.hi)
+        x = np.clip(res.x, self._lo, self._hi)
         self.last_qp = (A, lo, hi, x)
         return True, x.reshape(n, 2)
 

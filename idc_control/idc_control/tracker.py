@@ -37,6 +37,9 @@ class TrackerSettings:
     max_lateral_speed_mps: float = setting(5.0, gt=0.0, doc="|v_lat| beyond this is out of the envelope [m/s]")
     max_yaw_rate_rps: float = setting(2.0, gt=0.0, doc="|omega| beyond this is out of the envelope [rad/s]")
     max_distance_m: float = setting(2000.0, gt=0.0, doc="positions this far from the junction are invalid [m]")
+    max_steering_rate_rps: float = setting(
+        0.0, ge=0.0, doc="front-wheel angle rate the command keeps [rad/s] (0: none); the car's command gate "
+                         "limits it anyway, and a shield that knows it predicts what the car will do")
     shield: ShieldSettings = setting(ShieldSettings())
     constraints: ConstraintSettings = setting(ConstraintSettings())
 
@@ -174,7 +177,9 @@ class Tracker:
         if self.settings.shield_enabled:
             others, curvature = self._shield_vehicles(ego, vehicles, base)
             others_pred = self.shield.predict_others_fast(others, curvature, self.ctx.scenario)
-            res: ShieldResult = self.shield.solve(ego, raw, others_pred, delta_hold=float(self.last_command[0]))
+            rate = self.settings.max_steering_rate_rps * self.shield.dt or None
+            res: ShieldResult = self.shield.solve(ego, raw, others_pred, delta_hold=float(self.last_command[0]),
+                                                  delta_rate=rate)
             cmd, status, horizon, u_seq = res.u, res.status, res.horizon, res.u_seq
         else:
             cmd = np.clip(raw, self.shield.lo[:2], self.shield.hi[:2])

@@ -158,3 +158,13 @@ def test_the_shield_brakes_for_a_car_outside_the_interested_groups(tracker):
     blind.set_candidates(tracker.paths)
     raw = blind.step(ego, v, {"ns": "green", "ew": "green", "right": "green"})
     assert raw.shield_status == "pass"  # the networks' slots alone do not see it
+
+
+@FAST
+@given(ego_st, st.lists(other_st, max_size=4), action_st, st.floats(-0.3, 0.3), st.floats(0.01, 0.1))
+def test_steering_rate_bound_holds_for_every_step_of_the_sequence(ego, others, action, hold, rate):
+    x0, pred = _scene(ego, others)
+    r = SHIELD.solve(x0, np.array(action), pred, delta_hold=hold, delta_rate=rate)
+    reach = rate * np.arange(1, SHIELD.s.steps + 1)  # step k may be (k + 1) rate steps from the present angle
+    assert np.all(np.abs(r.u_seq[:, 0] - hold) <= reach + 1e-6)
+    assert abs(r.u[0] - hold) <= rate + 1e-6
