@@ -52,6 +52,8 @@ RESULTS_EPISODES ?= 100
 RESULTS_MPC_EPISODES ?= 10
 RESULTS_NOISE_EPISODES ?= 20
 RESULTS_EXP3_EPISODES ?= 20
+# The noise study needs a policy that passes at level 0: the right turn does, the left turn does not yet.
+RESULTS_NOISE_TASK ?= right
 RESULTS_WORKERS ?= 2
 RESULTS_CONTROLLERS ?= idc,mpc,rule
 RESULTS_SEED ?= 0
@@ -62,7 +64,7 @@ results: $(STAMP)
 	$(EXPERIMENT) exp2 --episodes $(RESULTS_EPISODES) --mpc-episodes $(RESULTS_MPC_EPISODES) \
 	  --controllers $(RESULTS_CONTROLLERS) --tasks left,straight,right --seed $(RESULTS_SEED) \
 	  --workers $(RESULTS_WORKERS) --out $(RESULTS_DIR)/exp2
-	$(EXPERIMENT) noise --task left --episodes $(RESULTS_NOISE_EPISODES) --levels 0-6 --seed $(RESULTS_SEED) \
+	$(EXPERIMENT) noise --task $(RESULTS_NOISE_TASK) --episodes $(RESULTS_NOISE_EPISODES) --levels 0-6 --seed $(RESULTS_SEED) \
 	  --workers $(RESULTS_WORKERS) --out $(RESULTS_DIR)/noise
 	$(PY) -m idc_training exp3 --episodes $(RESULTS_EXP3_EPISODES) --seed $(RESULTS_SEED) --out $(RESULTS_DIR)/exp3
 	$(EXPERIMENT) report --results $(RESULTS_DIR) --out docs/RESULTS.md
