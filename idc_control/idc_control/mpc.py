@@ -72,7 +72,7 @@ from idc_planning.settings import setting
 
 from .constraints import ConstraintSettings, RoadBounds, circles
 from .cost import CostWeights
-from .prediction import predict_step
+from .prediction import predict_horizon
 from .situation import Situation, TaskContext, VehicleArrays, build_situation, ref_errors
 from .vehicle import VehicleParams, ego_step, ego_step_terms
 
@@ -289,10 +289,8 @@ class MPCController:
 
     def predict_others(self, sit: Situation) -> np.ndarray:
         """Slots rolled with F_pred: (T+1, M, 4), index 0 = now."""
-        out = [np.asarray(sit.others, float)]
-        for _ in range(self.settings.horizon):
-            out.append(predict_step(out[-1], np.asarray(sit.curvature, float), self.ctx.scenario, self.settings.dt))
-        return np.stack(out)
+        return predict_horizon(np.asarray(sit.others, float), np.asarray(sit.curvature, float), self.ctx.scenario,
+                               self.settings.horizon, self.settings.dt)
 
     def _road_flags(self, X: np.ndarray) -> np.ndarray:
         """(4, T) 0/1: (entry front, entry rear, exit front, exit rear) circle of x_1..x_T on that arm."""

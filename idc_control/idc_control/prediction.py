@@ -22,3 +22,12 @@ def predict_step(others: Any, curvature: Any, scenario: Scenario, dt: float = 0.
     inside = (x >= jx[0]) & (x <= jx[1]) & (y >= jy[0]) & (y <= jy[1])
     omega = xp.where(inside, v * curvature, v * 0.0)
     return xp.stack([x + dt * v * xp.cos(phi), y + dt * v * xp.sin(phi), v, phi + dt * omega], -1)
+
+
+def predict_horizon(others: Any, curvature: Any, scenario: Scenario, steps: int, dt: float = 0.1) -> Any:
+    """Slots ``others`` (..., M, 4) rolled ``steps`` times with F_pred: (steps + 1, ..., M, 4), index 0 = now."""
+    xp = array_module(others)
+    out = [others]
+    for _ in range(steps):
+        out.append(predict_step(out[-1], curvature, scenario, dt))
+    return xp.stack(out)

@@ -28,7 +28,7 @@ import scipy.sparse as sp
 from idc_planning.settings import setting
 
 from .constraints import ConstraintSettings, RoadBounds
-from .prediction import predict_step
+from .prediction import predict_horizon
 from .vehicle import VehicleParams, ego_step, ego_step_terms
 
 Status = Literal["pass", "corrected", "fallback"]
@@ -107,11 +107,7 @@ class SafetyShield:
 
     def predict_others(self, others: np.ndarray, curvature: np.ndarray, scenario) -> np.ndarray:
         """Others' slots (n+1, M, 4) over the horizon (F_pred)."""
-        out = np.empty((self.s.steps + 1,) + others.shape)
-        out[0] = others
-        for k in range(self.s.steps):
-            out[k + 1] = predict_step(out[k], curvature, scenario, self.dt)
-        return out
+        return predict_horizon(np.asarray(others, float), curvature, scenario, self.s.steps, self.dt)
 
     def predict_others_fast(self, others: np.ndarray, curvature: np.ndarray, scenario) -> np.ndarray:
         """:meth:`predict_others` for the 10 Hz loop: the same F_pred, written out on columns."""
@@ -263,9 +259,10 @@ class SafetyShield:
     def _bounds(self, delta_hold: float | None, delta_rate: float | None) -> None:
         """Per-cycle control bounds: the actuator limits, narrowed by the steering rate around ``delta_hold``
         (step k may reach ``delta_hold +- (k + 1) * delta_rate``)."""
-        self._lo, self._hi = self.lo.copy(), self.hi.copy()
         if delta_rate is None or delta_hold is None or not math.isfinite(delta_hold):
+            self._lo, self._hi = self.lo, self.hi  # read only
             return
+        self._lo, self._hi = self.lo.copy(), self.hi.copy()
         reach = delta_rate * np.arange(1, self.s.steps + 1)
         self._lo[0::2] = np.clip(delta_hold - reach, self.lo[0::2], self.hi[0::2])
         self._hi[0::2] = np.clip(delta_hold + reach, self.lo[0::2], self.hi[0::2])

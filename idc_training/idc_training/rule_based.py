@@ -9,7 +9,7 @@ Every 0.1 s cycle, :meth:`RuleBasedController.step`
    Each profile puts the ego on the path at the profile's arc length (the present lateral offset decays with
    ``offset_decay_s``) and is checked, all profiles, paths and time steps at once (numpy), against the
    slots of :func:`build_situation` -- the interested vehicles, predicted with F_pred
-   (:func:`predict_step`), and the red-light virtual vehicles, which make the stop-line rule for red
+   (:func:`~idc_control.prediction.predict_horizon`), and the red-light virtual vehicles, which make the stop-line rule for red
    (and for yellow where the ego can still stop). A profile is collision-free when no circle pair
    (:func:`vehicle_distances`) comes closer than ``safe_distance_m`` during the horizon, where it stops
    braking at ``terminal_decel_mps2`` after the horizon, nor where it stops braking from its first step
@@ -47,7 +47,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from idc_control.constraints import ConstraintSettings, vehicle_distances
-from idc_control.prediction import predict_step
+from idc_control.prediction import predict_horizon
 from idc_control.situation import EncoderSettings, TaskContext, VehicleArrays, build_situation, ref_errors
 from idc_control.tracker import Decision, _valid_vehicles
 from idc_control.vehicle import ego_step
@@ -185,14 +185,6 @@ def arc_lengths(speed: np.ndarray, s0: np.ndarray, dt: float) -> np.ndarray:
     return s0[:, None, None] + np.concatenate([np.zeros(speed.shape[:-1] + (1,)), np.cumsum(ds, -1)], -1)
 
 
-def predict_slots(others: np.ndarray, curvature: np.ndarray, scenario, steps: int, dt: float) -> np.ndarray:
-    """The slots (n+1, M, 4) over the horizon with F_pred, index 0 = now."""
-    out = [others]
-    for _ in range(steps):
-        out.append(predict_step(out[-1], curvature, scenario, dt))
-    return np.stack(out)
-
-
 def stop_points(others: np.ndarray, decel: float) -> np.ndarray:
     """Where the slots ``others`` (M, 4) come to rest braking at ``decel`` [m/s^2] from now, straight on."""
     out = others.copy()
@@ -292,7 +284,7 @@ class RuleBasedController:
         dp, _, _, q = ref_errors(np.tile(ego, (len(k_all), 1)), self.arrays, k_all, seg)
         vehicles = self.relevant(ego, _valid_vehicles(vehicles, s.max_distance_m))
         sit = build_situation(self.ctx, ego, vehicles, lights, self.arrays, 0, int(seg[0]))
-        others = predict_slots(sit.others, sit.curvature, self.ctx.scenario, s.steps, s.dt_s)
+        others = predict_horizon(sit.others, sit.curvature, self.ctx.scenario, s.steps, s.dt_s)
         others = others[:, self.within_reach(ego, others)]
         plan = self.search(ego, dp, q.s, self.speed_limits(q.s, q.speed), others)
         j = pick_profile(plan, self.entry_gate(plan, q.s), self.a_ref, s.steps, s.dt_s, s.comfort_weight)
