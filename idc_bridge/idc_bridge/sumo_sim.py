@@ -2,8 +2,11 @@
 
 :class:`SumoSim` runs the network of :mod:`idc_bridge.sumo_net` with libsumo (in-process, fast; default) or
 TraCI (a separate ``sumo``/``sumo-gui`` process, so a user can watch). The ego is a SUMO vehicle of vType
-``ego`` that SUMO never drives: it is moved every step with ``moveToXY(keepRoute=2)`` and its speed set with
-``setSpeed``, with speed and lane-change checks off, so SUMO's vehicles react to it.
+``ego`` that SUMO never drives: it is moved every step with ``moveToXY(keepRoute=3)`` (the exact pose, mapped
+onto the lanes of its own route) and its speed set with ``setSpeed``, with speed and lane-change checks off, so
+SUMO's vehicles react to it. Mapping to the route matters inside the junction: with ``keepRoute=2`` an ego a
+metre off its connection was mapped onto whichever internal lane was nearest (a crossing one, or one of the
+opposite direction), and the followers on its own route no longer saw it and drove into it when it stopped.
 
 Conventions: SUMO reports the front bumper and a navigation angle (degrees, 0 = north, clockwise); the map
 frame uses the vehicle centre and a heading (radians CCW from +x, wrapped to (-pi, pi]). :func:`sumo_to_map`
@@ -37,6 +40,8 @@ from idc_planning.scenario import Scenario, wrap_angle
 from . import sumo_net
 
 EGO_ID = "ego"
+#: moveToXY mode of the ego: bit 0 = map onto its own route's lanes, bit 1 = exact pose (see module docstring).
+KEEP_ROUTE = 3
 
 try:  # constants are identical for libsumo and traci
     import traci.constants as tc
@@ -419,7 +424,7 @@ class SumoSim:
         api, ego = self._api, self._egos[ego_id]
         xf, yf, angle = map_to_sumo(float(x), float(y), float(heading), ego.length)
         try:
-            api.vehicle.moveToXY(ego_id, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=2)
+            api.vehicle.moveToXY(ego_id, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=KEEP_ROUTE)
             v = max(0.0, float(speed))
             api.vehicle.setSpeed(ego_id, v)
             if ego.inserted:

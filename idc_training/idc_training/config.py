@@ -32,6 +32,11 @@ class EnvSettings:
     start_speed_mps: tuple[float, float] = setting((0.0, 8.0), doc="ego start speed range [m/s]")
     start_lateral_m: float = setting(0.5, ge=0.0, doc="max lateral start offset from the path [m]")
     start_heading_rad: float = setting(0.1, ge=0.0, doc="max start heading error [rad]")
+    start_in_junction_fraction: float = setting(
+        0.0, ge=0.0, le=1.0,
+        doc="share of episodes that start on the path inside the junction (between stop and exit line) while "
+            "the ego's light is green; the others start before the stop line. Training uses 0.25: a policy that "
+            "still waits at the stop line otherwise never sees the states of finishing a turn. Evaluation: 0")
     flow_scale: float = setting(1.0, gt=0.0, le=3.0, doc="multiplies the scenario's flows")
     exploration_noise: float = setting(0.1, ge=0.0, le=1.0, doc="Gaussian noise on normalized actions while sampling")
 
@@ -60,7 +65,7 @@ class TrainConfig:
     checkpoint_every_s: float = setting(180.0, gt=0.0, doc="checkpoint period [s wall time]")
     threads: int = setting(2, ge=1, doc="torch intra-op threads")
     compile: bool = setting(True, doc="torch.compile the model step (about 40 s once; 2x faster iterations)")
-    env: EnvSettings = setting(EnvSettings())
+    env: EnvSettings = setting(EnvSettings(start_in_junction_fraction=0.25))
     encoder: EncoderSettings = setting(EncoderSettings())
     constraints: ConstraintSettings = setting(ConstraintSettings())
 

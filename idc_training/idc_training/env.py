@@ -1,6 +1,7 @@
 """Sampling environment: SUMO traffic (libsumo) around an ego driven by the current policy through F_ego.
 
-An episode draws a candidate path and an initial ego state on the lead-in, places the ego into running
+An episode draws a candidate path and an initial ego state on the lead-in (a configurable share, while the
+ego's light is green, inside the junction instead), places the ego into running
 traffic (never overlapping another vehicle), then steps: observe (the shared :func:`build_situation`),
 act, integrate the ego model, move the ego in SUMO so that traffic reacts, step SUMO. Episodes end on
 collision, leaving the road, entering on red, passing the junction, or the step limit. The same loop,
@@ -69,13 +70,20 @@ class SamplingEnv:
     def reset(self) -> None:
         s, ctx = self.settings, self.ctx
         entry = ctx.entry_lane
+        in_junction = (s.start_in_junction_fraction > 0.0 and self.rng.random() < s.start_in_junction_fraction
+                       and self._lights().get(ctx.signal_group) == "green")
         for attempt in range(20):
             k = int(self.rng.integers(len(self.paths)))
             path = self.paths[k]
             # arc length of the stop line on this path = lead-in length: its first point is lead_in before.
             stop_s = float(np.dot(entry.end - path.xy[0], entry.direction))
-            dist = self.rng.uniform(*s.start_before_stop_m)
-            xy, heading, _ = path.at_arc_length(np.array([max(stop_s - dist, 0.0)]))
+            if in_junction:  # anywhere between the stop line and this path's exit line
+                exit_start = ctx.scenario.lanes[ctx.spec.exit_lanes[k]].start
+                exit_s = float(path.s[np.argmin(np.hypot(*(path.xy - exit_start).T))])
+                start_s = self.rng.uniform(stop_s, max(exit_s, stop_s))
+            else:
+                start_s = max(stop_s - self.rng.uniform(*s.start_before_stop_m), 0.0)
+            xy, heading, _ = path.at_arc_length(np.array([start_s]))
             n_left = np.array([-math.sin(heading[0]), math.cos(heading[0])])
             pos = xy[0] + n_left * self.rng.uniform(-s.start_lateral_m, s.start_lateral_m)
             phi = heading[0] + self.rng.uniform(-s.start_heading_rad, s.start_heading_rad)

@@ -56,6 +56,31 @@ def test_sampling_episodes_start_clear_and_end_with_an_outcome(scenario, tmp_pat
         env.close()
 
 
+def test_junction_starts_lie_between_stop_and_exit_line_on_green(scenario, tmp_path):
+    ctx = TaskContext(scenario, "left")
+    paths = pregenerated_paths(scenario, "left")
+    env = SamplingEnv(ctx, paths, EnvSettings(warm_up_s=10.0, start_in_junction_fraction=1.0), seed=4,
+                      cache_dir=str(tmp_path))
+    try:
+        inside = before = 0
+        for _ in range(12):
+            green = env._lights().get(ctx.signal_group) == "green"
+            env.reset()
+            if green:
+                assert scenario.in_junction(env.ego[:2]), env.ego
+                inside += 1
+            else:  # red or yellow: a start in the box would face crossing traffic with its green
+                assert not scenario.in_junction(env.ego[:2])
+                before += 1
+            veh = env.sim.vehicles()
+            assert not len(veh) or np.hypot(veh.x - env.ego[0], veh.y - env.ego[1]).min() > 2.5
+            env.end_episode()
+            env.sim.warm_up(3.0)
+        assert inside > 0
+    finally:
+        env.close()
+
+
 def test_train_then_resume_continues_the_same_run(scenario, tmp_path):
     cfg = make_config("quick", {**TINY, "iterations": 20})
     first = train(scenario, "left", cfg, tmp_path, seed=1, progress=False)
