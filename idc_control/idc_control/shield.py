@@ -7,7 +7,7 @@ virtual vehicles in the slots. ``u_0`` is applied.
 
 * If holding ``u*`` is already safe (checked on the nonlinear model), ``u*`` is returned untouched.
 * Otherwise the constraints are linearized about the predicted trajectory (sensitivities by finite
-  differences of the batched model), the QP is solved (warm-started, fixed sparsity, only the most
+  differences of the compiled model, :mod:`idc_control.shield_kernels`), the QP is solved (warm-started, fixed sparsity, only the most
   critical vehicle pairs as rows), the result is checked on the nonlinear model, and the linearization is
   repeated about the new trajectory up to ``max_iterations`` times.
 * If that fails, or the QP is infeasible: a controlled stop (strongest braking, steering held), flagged.
@@ -27,9 +27,10 @@ import scipy.sparse as sp
 
 from idc_planning.settings import setting
 
+from . import shield_kernels as kernels
 from .constraints import ConstraintSettings, RoadBounds
 from .prediction import predict_horizon
-from .vehicle import VehicleParams, ego_step, ego_step_terms
+from .vehicle import VehicleParams
 
 Status = Literal["pass", "corrected", "fallback"]
 RHO0 = 0.1  # OSQP's default initial step size
@@ -80,6 +81,16 @@ class SafetyShield:
         a[self.n_u:] = 1.0  # dense pattern, values replaced every solve
         self._pattern = sp.csc_matrix(a)
         self._P = sp.csc_matrix(np.diag(2.0 * w))
+        self._ax_rows = self._pattern.indices  # OSQP's Ax: the dense matrix's entries in CSC order
+        self._ax_cols = np.repeat(np.arange(self._pattern.shape[1]), np.diff(self._pattern.indptr))
+        self._A = np.zeros((self.n_rows, self.n_u))
+        self._lo_rows = np.empty(self.n_rows)
+        self._hi_rows = np.empty(self.n_rows)
+        self._model = kernels.ModelParams.of(vehicle)
+        kernels.warm_up()
+        arms = road.arms()
+        self._road = (np.array([a[0] for a in arms], float), np.array([a[1] for a in arms], float),
+                      np.array([a[2] for a in arms], float), np.array([a[3] for a in arms], float))
         # One OSQP problem with a fixed sparsity pattern, set up once; every cycle updates its data.
         self._qp = osqp.OSQP()
         self._qp.setup(self._P, np.zeros(self.n_u), self._pattern, np.full(self.n_rows, -np.inf),
@@ -95,14 +106,10 @@ class SafetyShield:
     # ------------------------------------------------------------------ model pieces
 
     def rollout(self, x0: np.ndarray, u_seq: np.ndarray) -> np.ndarray:
-        """Predicted ego states (n+1, 6) for controls (n, 2), scalar math (fast for one state)."""
+        """Predicted ego states (n+1, 6) for controls (n, 2) (F_ego, speeds kept >= 0 as in ``ego_step``)."""
+        u_seq = np.ascontiguousarray(u_seq, dtype=float)
         out = np.empty((len(u_seq) + 1, 6))
-        out[0] = x0
-        x = tuple(float(v) for v in x0)
-        for k, (d, a) in enumerate(u_seq):
-            x = ego_step_terms(*x, float(d), float(a), self.p, self.dt, math.cos, math.sin)
-            x = (x[0], x[1], max(x[2], 0.0), x[3], x[4], x[5])  # brakes stop the car, as in ego_step
-            out[k + 1] = x
+        kernels.rollout(np.ascontiguousarray(x0, dtype=float), u_seq, self._model, self.dt, out)
         return out
 
     def predict_others(self, others: np.ndarray, curvature: np.ndarray, scenario) -> np.ndarray:
@@ -125,103 +132,29 @@ class SafetyShield:
             out[k, :, 0], out[k, :, 1], out[k, :, 2], out[k, :, 3] = x, y, v, phi
         return out
 
-    def _circle_geometry(self, states: np.ndarray):
-        """Ego circle centres (..., 2, 2), their sign (2,) and the heading derivative (..., 2, 2)."""
-        o = self.c.circle_offset_m
-        sgn = np.array([1.0, -1.0])
-        cph, sph = np.cos(states[..., 4]), np.sin(states[..., 4])
-        head = np.stack([cph, sph], -1)[..., None, :]
-        dhead = np.stack([-sph, cph], -1)[..., None, :]
-        centre = states[..., None, :2] + sgn[:, None] * o * head
-        return centre, sgn[:, None] * o * dhead
-
-    def _vehicle_terms(self, states: np.ndarray, others_pred: np.ndarray):
-        """Distances (n, M, 2, 2) of ego circles (steps 1..n) to other circles and their (px, py, phi) gradient."""
-        ce, dce = self._circle_geometry(states[1:])  # (n, 2, 2)
-        oc = np.stack([np.cos(others_pred[1:, :, 3]), np.sin(others_pred[1:, :, 3])], -1)
-        co = others_pred[1:, :, None, :2] + np.array([1.0, -1.0])[:, None] * self.c.circle_offset_m * oc[:, :, None, :]
-        diff = ce[:, None, :, None, :] - co[:, :, None, :, :]  # (n, M, 2e, 2o, 2)
-        dist = np.sqrt((diff**2).sum(-1) + 1e-12)
-        unit = diff / dist[..., None]
-        g_phi = (unit * dce[:, None, :, None, :]).sum(-1)
-        return dist, unit, g_phi
-
-    def _road_terms(self, states: np.ndarray):
-        """Lateral coordinate (n, 2 circles), its gradient, and the bounds, per step on entry or exit arm."""
-        ce, dce = self._circle_geometry(states[1:])
-        r, m = self.road, self.s.road_margin_m
-        lat = np.zeros(ce.shape[:2])
-        grad_p = np.zeros(ce.shape)
-        grad_phi = np.zeros(ce.shape[:2])
-        lo = np.full(ce.shape[:2], -np.inf)
-        hi = np.full(ce.shape[:2], np.inf)
-        for d, stop, (low, high), sign in r.arms():
-            normal = sign * np.array([-d[1], d[0]])
-            on = ce[..., 0] * d[0] + ce[..., 1] * d[1] > stop
-            lat = np.where(on, ce @ normal, lat)
-            grad_p = np.where(on[..., None], normal, grad_p)
-            grad_phi = np.where(on, dce @ normal, grad_phi)
-            lo = np.where(on, low + m, lo)
-            hi = np.where(on, high - m, hi)
-        return lat, grad_p, grad_phi, lo, hi
-
-    def _distances(self, states: np.ndarray, others: np.ndarray) -> np.ndarray:
-        """Circle centre distances (n, M, 2 ego, 2 other) between ``states`` (n, 6) and slots (n, M, 4)."""
-        o = self.c.circle_offset_m
-        sgn = np.array([1.0, -1.0])[:, None]
-        eh = np.stack([np.cos(states[:, 4]), np.sin(states[:, 4])], -1) * o
-        ce = states[:, None, :2] + sgn * eh[:, None, :]  # (n, 2, 2)
-        oh = np.stack([np.cos(others[..., 3]), np.sin(others[..., 3])], -1) * o
-        co = others[:, :, None, :2] + sgn * oh[:, :, None, :]  # (n, M, 2, 2)
-        diff = ce[:, None, :, None, :] - co[:, :, None, :, :]
-        return np.sqrt((diff * diff).sum(-1))
-
     def _set_limits(self, x0: np.ndarray, others_now: np.ndarray) -> None:
         """Required distance per circle pair: ``distance_m``, or the current distance if closer already.
 
         A stopped ego cannot back away from a car that stopped close to it; demanding the full distance
         would make every cycle infeasible. The shield demands "no closer than now" for such pairs instead.
         """
-        if not others_now.shape[0]:
-            self._limit = np.zeros((0, 2, 2))
-            return
-        d_now = self._distances(np.asarray(x0, float)[None], others_now[None])[0]
-        self._limit = np.minimum(self.s.distance_m, d_now - 1e-3)
+        self._limit = np.empty((others_now.shape[0], 2, 2))
+        kernels.required_distances(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(others_now),
+                                   self.s.distance_m, self.c.circle_offset_m, self._limit)
 
     def is_safe(self, states: np.ndarray, others_pred: np.ndarray) -> tuple[bool, float]:
-        """Whether ``states`` (n+1, 6) keep every constraint at steps 1..n; and the smallest circle distance."""
-        dmin = math.inf
-        if others_pred.shape[1]:
-            dist = self._distances(states[1:], others_pred[1:])
-            dmin = float(dist.min())
-            limit = getattr(self, "_limit", None)
-            if limit is None or limit.shape != dist.shape[1:]:
-                limit = np.full(dist.shape[1:], self.s.distance_m)
-            if np.any(dist < limit - 1e-9):
-                return False, dmin
-        o = self.c.circle_offset_m
-        head = np.stack([np.cos(states[1:, 4]), np.sin(states[1:, 4])], -1) * o
-        ce = states[1:, None, :2] + np.array([1.0, -1.0])[:, None] * head[:, None, :]
-        m = self.s.road_margin_m
-        for d, stop, (low, high), sign in self.road.arms():
-            along = ce[..., 0] * d[0] + ce[..., 1] * d[1]
-            lat = sign * (ce[..., 1] * d[0] - ce[..., 0] * d[1])
-            if np.any((along > stop) & ((lat < low + m - 1e-9) | (lat > high - m + 1e-9))):
-                return False, dmin
-        return True, dmin
+        """Whether ``states`` (n+1, 6) keep every constraint at steps 1..n; and the smallest circle distance.
 
-    def _sensitivities(self, x0: np.ndarray, u_seq: np.ndarray) -> np.ndarray:
-        """d state_k / d U (n, 6, 2n) by forward differences of one batched rollout."""
-        n, h = self.s.steps, self.s.fd_step
-        U = np.tile(u_seq.reshape(1, -1), (self.n_u + 1, 1))
-        U[1:] += h * np.eye(self.n_u)
-        x = np.tile(x0, (self.n_u + 1, 1))
-        states = []
-        for k in range(n):
-            x = ego_step(x, U[:, 2 * k: 2 * k + 2], self.p, self.dt)
-            states.append(x)
-        X = np.stack(states)  # (n, 2n+1, 6)
-        return np.transpose((X[:, 1:] - X[:, :1]) / h, (0, 2, 1))
+        The vehicle limits are those of the last :meth:`solve` (``distance_m`` if it saw other slots)."""
+        others_pred = np.ascontiguousarray(others_pred, dtype=float)
+        m = others_pred.shape[1]
+        limit = getattr(self, "_limit", None)
+        if limit is None or limit.shape[0] != m:
+            limit = np.full((m, 2, 2), self.s.distance_m)
+        safe, dmin = kernels.is_safe(np.ascontiguousarray(states, dtype=float), others_pred, limit,
+                                     self.c.circle_offset_m, *self._road, self.s.road_margin_m,
+                                     np.empty((m, 2, 2)))
+        return bool(safe), float(dmin)
 
     # ------------------------------------------------------------------ the shield
 
@@ -269,45 +202,17 @@ class SafetyShield:
 
     def _qp_step(self, x0, U, X, others_pred, q) -> tuple[bool, np.ndarray]:
         n = self.s.steps
-        S = self._sensitivities(x0, U)  # (n, 6, 2n)
-        u_bar = U.reshape(-1)
-        A = np.zeros((self.n_rows, self.n_u))
-        lo = np.full(self.n_rows, -np.inf)
-        hi = np.full(self.n_rows, np.inf)
-        A[: self.n_u] = np.eye(self.n_u)
-        lo[: self.n_u], hi[: self.n_u] = self._lo, self._hi
-        row = self.n_u
-        if others_pred.shape[1]:
-            dist, unit, g_phi = self._vehicle_terms(X, others_pred)
-            flat = dist.reshape(n, -1)
-            order = np.argsort(dist.reshape(-1))
-            order = order[dist.reshape(-1)[order] < self.s.pair_radius_m][: self.s.max_vehicle_rows]
-            k_idx = order // flat.shape[1]
-            rest = np.unravel_index(order % flat.shape[1], dist.shape[1:])
-            g = np.zeros((len(order), 6))
-            g[:, 0:2] = unit[(k_idx,) + rest]
-            g[:, 4] = g_phi[(k_idx,) + rest]
-            G = np.einsum("rs,rsu->ru", g, S[k_idx])
-            r = len(order)
-            A[row:row + r] = G
-            lo[row:row + r] = self._limit[rest] - dist[(k_idx,) + rest] + G @ u_bar
-        row = self.n_u + self.s.max_vehicle_rows
-        lat, grad_p, grad_phi, rlo, rhi = self._road_terms(X)
-        g = np.zeros((n, 2, 6))
-        g[..., 0:2] = grad_p
-        g[..., 4] = grad_phi
-        G = np.einsum("kcs,ksu->kcu", g, S).reshape(-1, self.n_u)
-        base = (lat.reshape(-1) - G @ u_bar)
-        finite = np.isfinite(rlo.reshape(-1))
-        A[row:row + 2 * n] = np.where(finite[:, None], G, 0.0)
-        lo[row:row + 2 * n] = np.where(finite, rlo.reshape(-1) - base, -np.inf)
-        hi[row:row + 2 * n] = np.where(finite, rhi.reshape(-1) - base, np.inf)
-        self._qp.update(q=q, l=lo, u=hi, Ax=_csc_values(A, self._pattern))
+        A, lo, hi = self._A, self._lo_rows, self._hi_rows
+        kernels.linearize(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(U), X,
+                          np.ascontiguousarray(others_pred, dtype=float), self._limit, self._model, self.dt,
+                          self.s.fd_step, self.c.circle_offset_m, self.s.pair_radius_m, self.s.max_vehicle_rows,
+                          *self._road, self.s.road_margin_m, self._lo, self._hi, A, lo, hi)
+        self._qp.update(q=q, l=lo, u=hi, Ax=A[self._ax_rows, self._ax_cols])
         res = self._qp.solve(raise_error=False)  # a failed solve is a fallback, not an exception
         if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
             return False, U
         x = np.clip(res.x, self._lo, self._hi)
-        self.last_qp = (A, lo, hi, x)
+        self.last_qp = (A.copy(), lo.copy(), hi.copy(), x)
         return True, x.reshape(n, 2)
 
     def _fallback(self, x0, others_pred, delta_hold: float, iterations: int) -> ShieldResult:
@@ -316,8 +221,3 @@ class SafetyShield:
         X = self.rollout(x0, U)
         return ShieldResult(u, "fallback", iterations, U, X, self.is_safe(X, others_pred)[1])
 
-
-def _csc_values(a: np.ndarray, pattern: sp.csc_matrix) -> np.ndarray:
-    """Entries of dense ``a`` in the CSC data order of ``pattern`` (OSQP's ``Ax`` update)."""
-    cols = np.repeat(np.arange(pattern.shape[1]), np.diff(pattern.indptr))
-    return a[pattern.indices, cols]

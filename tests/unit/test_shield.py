@@ -168,3 +168,34 @@ def test_steering_rate_bound_holds_for_every_step_of_the_sequence(ego, others, a
     reach = rate * np.arange(1, SHIELD.s.steps + 1)  # step k may be (k + 1) rate steps from the present angle
     assert np.all(np.abs(r.u_seq[:, 0] - hold) <= reach + 1e-6)
     assert abs(r.u[0] - hold) <= rate + 1e-6
+
+
+@FAST
+@given(ego_st, st.lists(st.tuples(st.floats(-0.4, 0.4), st.floats(-3.0, 1.5)), min_size=5, max_size=5))
+def test_compiled_rollout_equals_ego_step(ego, controls):
+    from idc_control.vehicle import ego_step
+
+    x = np.array([ego[0], ego[1], ego[2], 0.0, ego[3], 0.0])
+    u = np.array(controls)
+    got = SHIELD.rollout(x, u)
+    for k in range(len(u)):
+        x = ego_step(x, u[k], P)
+        np.testing.assert_allclose(got[k + 1], x, rtol=0, atol=1e-10)
+
+
+@FAST
+@given(ego_st, st.lists(other_st, min_size=1, max_size=4), action_st)
+def test_compiled_safety_check_agrees_with_the_constraint_functions(ego, others, action):
+    from idc_control.constraints import ConstraintSettings, road_violation, vehicle_distances
+
+    x0, pred = _scene(ego, others)
+    u = np.clip(np.array(action), [-P.delta_max, P.a_min], [P.delta_max, P.a_max])
+    states = SHIELD.rollout(x0, np.tile(u, (SHIELD.s.steps, 1)))
+    SHIELD._limit = np.full((pred.shape[1], 2, 2), SHIELD.s.distance_m)
+    safe, dmin = SHIELD.is_safe(states, pred)
+    cs = ConstraintSettings(road_margin_m=SHIELD.s.road_margin_m, eps=1e-300)
+    d = np.stack([vehicle_distances(states[k], pred[k], cs) for k in range(1, len(states))])
+    road = np.stack([road_violation(states[k], SHIELD.road, cs) for k in range(1, len(states))])
+    assert dmin == pytest.approx(float(d.min()), abs=1e-9)
+    expected = bool((d >= SHIELD.s.distance_m - 1e-9).all() and (road <= 1e-9).all())
+    assert safe == expected

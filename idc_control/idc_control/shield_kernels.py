@@ -1,0 +1,238 @@
+"""Compiled (numba) inner loops of the safety shield: horizon roll-out, the nonlinear safety check and the
+linearization that fills the QP, for one ego state at 10 Hz.
+
+The shield's numpy version of these loops was ~150 small array operations per cycle (1-3 ms on the car's
+class of CPU, most of it call overhead); compiled they take microseconds. The ego model is not written
+again: :func:`idc_control.vehicle.ego_step_terms` itself is compiled here, with scalar ``cos``/``sin``.
+
+Conventions (as in :mod:`idc_control.shield`): states (n+1, 6) ``[p_x, p_y, v_lon, v_lat, phi, omega]``,
+controls (n, 2) ``[delta, a]``, others' predicted slots (n+1, M, 4) ``[p_x, p_y, v, phi]``, every vehicle two
+circles at +- ``offset`` [m] on its heading axis. Road arms as arrays: outward directions (2, 2), line
+distances (2,), lateral ranges (2, 2) and lateral-axis signs (2,) of entry and exit (``RoadBounds.arms()``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numba as nb
+import numpy as np
+
+from .vehicle import VehicleParams, ego_step_terms
+
+
+class ModelParams(NamedTuple):
+    """The parameters :func:`ego_step_terms` reads, in a form numba compiles."""
+
+    mass: float
+    i_z: float
+    k_f: float
+    k_r: float
+    l_f: float
+    l_r: float
+
+    @classmethod
+    def of(cls, p: VehicleParams) -> "ModelParams":
+        return cls(p.mass, p.i_z, p.k_f, p.k_r, p.l_f, p.l_r)
+
+
+@nb.njit(cache=True)
+def _cos(x):
+    return math.cos(x)
+
+
+@nb.njit(cache=True)
+def _sin(x):
+    return math.sin(x)
+
+
+_terms = nb.njit(cache=True)(ego_step_terms)
+
+
+@nb.njit(cache=True)
+def rollout(x0, u_seq, p, dt, out):
+    """Ego states (n+1, 6) into ``out`` under controls ``u_seq`` (n, 2); speeds kept >= 0 (as ``ego_step``)."""
+    px, py, v, vy, phi, w = x0[0], x0[1], x0[2], x0[3], x0[4], x0[5]
+    out[0, 0], out[0, 1], out[0, 2], out[0, 3], out[0, 4], out[0, 5] = px, py, v, vy, phi, w
+    for k in range(u_seq.shape[0]):
+        px, py, v, vy, phi, w = _terms(px, py, v, vy, phi, w, u_seq[k, 0], u_seq[k, 1], p, dt, _cos, _sin)
+        if v < 0.0:
+            v = 0.0
+        out[k + 1, 0], out[k + 1, 1], out[k + 1, 2] = px, py, v
+        out[k + 1, 3], out[k + 1, 4], out[k + 1, 5] = vy, phi, w
+
+
+@nb.njit(cache=True)
+def pair_distances(x, others, offset, out):
+    """Circle centre distances (M, 2 ego, 2 other) into ``out`` between one ego state ``x`` and slots (M, 4)."""
+    ce, se = math.cos(x[4]) * offset, math.sin(x[4]) * offset
+    for m in range(others.shape[0]):
+        co, so = math.cos(others[m, 3]) * offset, math.sin(others[m, 3]) * offset
+        for i in range(2):
+            sx = 1.0 - 2.0 * i
+            ex, ey = x[0] + sx * ce, x[1] + sx * se
+            for j in range(2):
+                sy = 1.0 - 2.0 * j
+                dx, dy = ex - (others[m, 0] + sy * co), ey - (others[m, 1] + sy * so)
+                out[m, i, j] = math.sqrt(dx * dx + dy * dy)
+
+
+@nb.njit(cache=True)
+def required_distances(x0, others_now, distance, offset, out):
+    """Per circle pair: ``distance``, or the present distance (less 1 mm) where the pair is closer already."""
+    pair_distances(x0, others_now, offset, out)
+    for m in range(out.shape[0]):
+        for i in range(2):
+            for j in range(2):
+                out[m, i, j] = min(distance, out[m, i, j] - 1e-3)
+
+
+@nb.njit(cache=True)
+def is_safe(states, others_pred, limit, offset, dirs, stops, ranges, signs, margin, work):
+    """(safe, smallest circle distance) of ``states`` (n+1, 6) at steps 1..n; ``work`` is (M, 2, 2) scratch."""
+    dmin = math.inf
+    safe = True
+    n = states.shape[0] - 1
+    for k in range(1, n + 1):
+        pair_distances(states[k], others_pred[k], offset, work)
+        for m in range(work.shape[0]):
+            for i in range(2):
+                for j in range(2):
+                    d = work[m, i, j]
+                    if d < dmin:
+                        dmin = d
+                    if d < limit[m, i, j] - 1e-9:
+                        safe = False
+    if not safe:
+        return False, dmin
+    for k in range(1, n + 1):
+        c, s = math.cos(states[k, 4]) * offset, math.sin(states[k, 4]) * offset
+        for i in range(2):
+            sx = 1.0 - 2.0 * i
+            cx, cy = states[k, 0] + sx * c, states[k, 1] + sx * s
+            for a in range(2):
+                along = cx * dirs[a, 0] + cy * dirs[a, 1]
+                lat = signs[a] * (cy * dirs[a, 0] - cx * dirs[a, 1])
+                if along > stops[a] and (lat < ranges[a, 0] + margin - 1e-9 or lat > ranges[a, 1] - margin + 1e-9):
+                    return False, dmin
+    return True, dmin
+
+
+@nb.njit(cache=True)
+def linearize(x0, u_seq, states, others_pred, limit, p, dt, fd_step, offset, pair_radius, max_vehicle_rows,
+              dirs, stops, ranges, signs, margin, u_lo, u_hi, A, lo, hi):
+    """Fill the QP ``lo <= A U <= hi`` linearized about ``states`` (the roll-out of ``u_seq``).
+
+    Rows: the 2n control bounds, then the ``max_vehicle_rows`` closest circle pairs (closer than
+    ``pair_radius``) over the horizon as ``d + grad d . (U - U_bar) >= limit``, then per step and ego circle
+    the lateral road coordinate within the arm's range less ``margin``; unused rows are free. Sensitivities
+    d state / d U by forward differences of the compiled roll-out (step ``fd_step``).
+    """
+    n = u_seq.shape[0]
+    n_u = 2 * n
+    M = others_pred.shape[1]
+    A[:, :] = 0.0
+    lo[:] = -math.inf
+    hi[:] = math.inf
+    for r in range(n_u):
+        A[r, r] = 1.0
+        lo[r], hi[r] = u_lo[r], u_hi[r]
+    # S[k, s, j] = d state_{k+1}[s] / d U_j
+    S = np.zeros((n, 6, n_u))
+    pert = np.empty((n + 1, 6))
+    up = u_seq.copy()
+    for j in range(n_u):
+        kk, cc = j // 2, j % 2
+        up[kk, cc] += fd_step
+        rollout(x0, up, p, dt, pert)
+        up[kk, cc] = u_seq[kk, cc]
+        for k in range(n):
+            for s in range(6):
+                S[k, s, j] = (pert[k + 1, s] - states[k + 1, s]) / fd_step
+    u_bar = u_seq.ravel()
+    # vehicle rows: every circle pair of every step, the closest first
+    n_pairs = n * M * 4
+    dist = np.empty(n_pairs)
+    gx = np.empty(n_pairs)
+    gy = np.empty(n_pairs)
+    gphi = np.empty(n_pairs)
+    for k in range(n):
+        x = states[k + 1]
+        ce, se = math.cos(x[4]) * offset, math.sin(x[4]) * offset
+        for m in range(M):
+            o = others_pred[k + 1, m]
+            co, so = math.cos(o[3]) * offset, math.sin(o[3]) * offset
+            for i in range(2):
+                sx = 1.0 - 2.0 * i
+                ex, ey = x[0] + sx * ce, x[1] + sx * se
+                for jj in range(2):
+                    sy = 1.0 - 2.0 * jj
+                    dx, dy = ex - (o[0] + sy * co), ey - (o[1] + sy * so)
+                    d = math.sqrt(dx * dx + dy * dy + 1e-12)
+                    q = ((k * M + m) * 2 + i) * 2 + jj
+                    dist[q], gx[q], gy[q] = d, dx / d, dy / d
+                    # d centre / d phi = sx * offset * (-sin, cos)
+                    gphi[q] = gx[q] * (-sx * se) + gy[q] * (sx * ce)
+    order = np.argsort(dist)
+    row = n_u
+    for t in range(min(n_pairs, max_vehicle_rows)):
+        q = order[t]
+        if dist[q] >= pair_radius:
+            break
+        k = q // (M * 4)
+        rest = q % (M * 4)
+        m, i, jj = rest // 4, (rest // 2) % 2, rest % 2
+        gu = 0.0
+        for j in range(n_u):
+            g = gx[q] * S[k, 0, j] + gy[q] * S[k, 1, j] + gphi[q] * S[k, 4, j]
+            A[row, j] = g
+            gu += g * u_bar[j]
+        lo[row] = limit[m, i, jj] - dist[q] + gu
+        row += 1
+    # road rows
+    row = n_u + max_vehicle_rows
+    for k in range(n):
+        x = states[k + 1]
+        c, s = math.cos(x[4]) * offset, math.sin(x[4]) * offset
+        for i in range(2):
+            sx = 1.0 - 2.0 * i
+            cx, cy = x[0] + sx * c, x[1] + sx * s
+            dcx, dcy = -sx * s, sx * c
+            on = -1
+            lat = npx = npy = 0.0
+            for a in range(2):  # the exit arm wins where both apply, as in the numpy version
+                if cx * dirs[a, 0] + cy * dirs[a, 1] > stops[a]:
+                    on = a
+                    npx, npy = -signs[a] * dirs[a, 1], signs[a] * dirs[a, 0]
+                    lat = cx * npx + cy * npy
+            r = row + 2 * k + i
+            if on < 0:
+                continue
+            g_phi = dcx * npx + dcy * npy
+            gu = 0.0
+            for j in range(n_u):
+                g = npx * S[k, 0, j] + npy * S[k, 1, j] + g_phi * S[k, 4, j]
+                A[r, j] = g
+                gu += g * u_bar[j]
+            base = lat - gu
+            lo[r] = ranges[on, 0] + margin - base
+            hi[r] = ranges[on, 1] - margin - base
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel once, so that no control cycle pays for it."""
+    p = ModelParams.of(VehicleParams())
+    x0 = np.array([0.0, 0.0, 5.0, 0.0, 0.0, 0.0])
+    u = np.zeros((2, 2))
+    states = np.empty((3, 6))
+    rollout(x0, u, p, 0.1, states)
+    others = np.array([[[10.0, 0.0, 1.0, 0.0]]] * 3)
+    limit = np.empty((1, 2, 2))
+    required_distances(x0, others[0], 3.0, 1.4, limit)
+    dirs, stops = np.array([[0.0, -1.0], [1.0, 0.0]]), np.array([25.0, 25.0])
+    ranges, signs = np.array([[0.0, 3.75], [0.0, 11.25]]), np.array([1.0, -1.0])
+    is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))
+    rows = 4 + 4 + 8
+    linearize(x0, u, states, others, limit, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,
+              np.full(4, -1.0), np.full(4, 1.0), np.zeros((rows, 4)), np.empty(rows), np.empty(rows))
