@@ -5,6 +5,7 @@ One judge for the training environment, the evaluation and the bridge's co-simul
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Mapping
 
@@ -48,6 +49,31 @@ class EpisodeJudge:
         if float(np.dot(ego[:2], self.exit_dir)) - self.exit_stop > self.passed_after_m:
             return "passed"
         return None
+
+
+def collision_report(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext,
+                     constraints: ConstraintSettings = ConstraintSettings()) -> dict | None:
+    """Who hit whom, for a collision outcome: the vehicle nearest to the ego (by circle distance) seen from
+    the ego. ``side`` is ``front`` / ``rear`` (the other within a car width of the ego's axis, ahead or
+    behind: the ego drove into it, or it into the ego) or ``left`` / ``right``. None without vehicles."""
+    if not len(vehicles.x):
+        return None
+    from .constraints import vehicle_distances
+
+    others = np.stack([vehicles.x, vehicles.y, vehicles.speed, vehicles.heading], -1)
+    k = int(np.argmin(vehicle_distances(ego, others, constraints).min(-1)))
+    c, s = math.cos(ego[4]), math.sin(ego[4])
+    dx, dy = vehicles.x[k] - ego[0], vehicles.y[k] - ego[1]
+    lon, lat = c * dx + s * dy, -s * dx + c * dy
+    width = ctx.vehicle.width
+    side = ("front" if lon > 0 else "rear") if abs(lat) < width else ("left" if lat > 0 else "right")
+    codes = {r.index: code for code, r in ctx.scenario.routes.items()}
+    return {"other": vehicles.ids[k] if len(vehicles.ids) > k else str(k),
+            "other_route": codes.get(int(vehicles.route[k]), "?"), "side": side,
+            "rel_lon_m": float(lon), "rel_lat_m": float(lat),
+            "rel_heading_rad": float(math.remainder(float(vehicles.heading[k]) - float(ego[4]), 2 * math.pi)),
+            "ego_speed_mps": float(ego[2]), "other_speed_mps": float(vehicles.speed[k]),
+            "ego_in_junction": bool(ctx.scenario.in_junction(np.asarray(ego[:2])))}
 
 
 def unavoidable_ahead(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext,

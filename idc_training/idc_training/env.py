@@ -18,7 +18,7 @@ import numpy as np
 
 from idc_bridge.sumo_sim import SumoSim
 from idc_control.constraints import ConstraintSettings, overlapping
-from idc_control.outcome import EpisodeJudge, unavoidable_ahead
+from idc_control.outcome import EpisodeJudge, collision_report, unavoidable_ahead
 from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation, encode
 from idc_control.vehicle import ActionScaling, ego_step
 from idc_planning.path import Path, stack_paths
@@ -59,6 +59,7 @@ class SamplingEnv:
         self.steps = 0
         self.path_index = 0
         self.total_steps = 0
+        self.last_collision: dict | None = None  # collision_report of the last step, if it was a collision
 
     # ------------------------------------------------------------------ episode
     def _vehicles(self) -> VehicleArrays:
@@ -127,7 +128,10 @@ class SamplingEnv:
         self.sim.step()
         self.steps += 1
         self.total_steps += 1
-        outcome = self.judge.judge(self.ego, self._vehicles(), red_before)
+        vehicles = self._vehicles()
+        outcome = self.judge.judge(self.ego, vehicles, red_before)
+        self.last_collision = (collision_report(self.ego, vehicles, self.ctx, self.collision)
+                               if outcome == "collision" else None)
         if outcome is None and self.steps >= self.settings.max_episode_steps:
             return "timeout"
         return outcome

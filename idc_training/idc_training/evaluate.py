@@ -118,11 +118,22 @@ def _worker(job: EvalJob) -> list[dict]:
                         "compute_ms": log.compute_ms, "a_lon": a[:, 1].tolist(),
                         "a_lat": (ego[:, 2] * ego[:, 5]).tolist(), "v_lat": ego[:, 3].tolist(),
                         "yaw_rate": ego[:, 5].tolist(), "steering": a[:, 0].tolist(), "shield": log.shield,
-                        "chosen": log.chosen, "start": log.ego[0]})
+                        "chosen": log.chosen, "start": log.ego[0],
+                        "collision": env.last_collision if log.outcome == "collision" else None})
             out.append(rec)
     finally:
         env.close()
     return out
+
+
+def _collision_sides(records: Sequence[dict]) -> dict:
+    sides: dict = {}
+    for r in records:
+        c = r.get("collision")
+        if c:
+            key = f"{c['side']}{' in junction' if c['ego_in_junction'] else ''}"
+            sides[key] = sides.get(key, 0) + 1
+    return dict(sorted(sides.items()))
 
 
 def aggregate(records: Sequence[dict]) -> dict:
@@ -142,6 +153,8 @@ def aggregate(records: Sequence[dict]) -> dict:
         "red_light_violations": sum(r["red_light_violations"] for r in records),
         "failures": int(sum(np.any(np.asarray(r["compute_ms"]) > 1000.0) for r in records)),
         "outcomes": {k: sum(r["outcome"] == k for r in records) for k in sorted({r["outcome"] for r in records})},
+        # where the collisions were: "rear" = another vehicle drove into the ego from behind
+        "collision_sides": _collision_sides(records),
         "time_to_pass_mean_s": float(np.mean(passed)) if passed else None,
         "time_to_pass_std_s": float(np.std(passed)) if passed else None,
         "comfort_index": float(1.4 * math.sqrt(np.mean(a_lon**2) + np.mean(a_lat**2))),

@@ -33,3 +33,39 @@ def test_aggregate_by_hand():
     table = markdown_table({"per_task": {"left": s}, "overall": s})
     assert "| time to pass [s] | 7.00 +- 1.00 | 7.00 +- 1.00 |" in table
     assert aggregate([]) == {"episodes": 0}
+
+
+def test_collision_report_says_who_hit_whom():
+    import numpy as np
+
+    from idc_control.outcome import collision_report
+    from idc_control.situation import TaskContext, VehicleArrays
+    from idc_planning.resources import resolve_config
+    from idc_planning.scenario import load_scenario
+
+    sc = load_scenario(resolve_config("crossroad"))
+    ctx = TaskContext(sc, "left")
+    ego = np.array([1.875, -40.0, 3.0, 0.0, math.pi / 2, 0.0])  # heading north, before the junction
+    du = sc.routes["du"].index
+
+    v = VehicleArrays(np.array([1.875, 40.0]), np.array([-45.0, 40.0]), np.array([math.pi / 2] * 2),
+                      np.array([6.0, 0.0]), np.array([du, du]), ids=("follower", "far"))
+    r = collision_report(ego, v, ctx)
+    assert r["other"] == "follower" and r["side"] == "rear" and r["other_route"] == "du"
+    assert r["rel_lon_m"] == pytest.approx(-5.0) and not r["ego_in_junction"]
+    v = VehicleArrays(np.array([2.4, 40.0]), np.array([-36.0, 40.0]), np.array([math.pi / 2] * 2),
+                      np.array([0.0, 0.0]), np.array([du, du]), ids=("leader", "far"))
+    assert collision_report(ego, v, ctx)["side"] == "front"
+    v = VehicleArrays(np.array([-1.0]), np.array([-40.0]), np.array([0.0]), np.array([4.0]), np.array([du]),
+                      ids=("crossing",))
+    r = collision_report(ego, v, ctx)
+    assert r["side"] == "left" and r["rel_lat_m"] == pytest.approx(2.875)
+    assert collision_report(ego, VehicleArrays.empty(), ctx) is None
+
+
+def test_aggregate_counts_collision_sides():
+    recs = [_rec("left", "collision", 30, [1.0], [0.0], [0.0], ["pass"]) for _ in range(3)]
+    recs[0]["collision"] = {"side": "rear", "ego_in_junction": True}
+    recs[1]["collision"] = {"side": "rear", "ego_in_junction": True}
+    recs[2]["collision"] = {"side": "front", "ego_in_junction": False}
+    assert aggregate(recs)["collision_sides"] == {"front": 1, "rear in junction": 2}
