@@ -2,11 +2,9 @@
 
 :class:`SumoSim` runs the network of :mod:`idc_bridge.sumo_net` with libsumo (in-process, fast; default) or
 TraCI (a separate ``sumo``/``sumo-gui`` process, so a user can watch). The ego is a SUMO vehicle of vType
-``ego`` that SUMO never drives: it is moved every step with ``moveToXY(keepRoute=3)`` (the exact pose, mapped
-onto the lanes of its own route) and its speed set with ``setSpeed``, with speed and lane-change checks off, so
-SUMO's vehicles react to it. Mapping to the route matters inside the junction: with ``keepRoute=2`` an ego a
-metre off its connection was mapped onto whichever internal lane was nearest (a crossing one, or one of the
-opposite direction), and the followers on its own route no longer saw it and drove into it when it stopped.
+``ego`` that SUMO never drives: it is moved every step with ``moveToXY(keepRoute=2)`` (the exact pose, mapped
+onto the nearest lane) and its speed set with ``setSpeed``, with speed and lane-change checks off, so SUMO's
+vehicles react to it. See :data:`KEEP_ROUTE` for why not the route-restricted mapping.
 
 Conventions: SUMO reports the front bumper and a navigation angle (degrees, 0 = north, clockwise); the map
 frame uses the vehicle centre and a heading (radians CCW from +x, wrapped to (-pi, pi]). :func:`sumo_to_map`
@@ -40,8 +38,12 @@ from idc_planning.scenario import Scenario, wrap_angle
 from . import sumo_net
 
 EGO_ID = "ego"
-#: moveToXY mode of the ego: bit 0 = map onto its own route's lanes, bit 1 = exact pose (see module docstring).
-KEEP_ROUTE = 3
+#: moveToXY mode of the ego: bit 1 = exact pose; bit 0 would restrict the mapping to the ego's own route. With 3
+#: an ego a metre off its connection in the junction stays on its route (followers stop behind it instead of
+#: pulling up beside it; with 2 SUMO maps it onto the nearest, possibly crossing, internal lane), but the closed
+#: loop got worse: straight, 20 episodes seed 11, 8 passed / 5 collisions / 7 timeouts with 3 against
+#: 16 / 1 / 3 with 2 (right: 18 / 2 / 0 against 18 / 1 / 1). Hence 2.
+KEEP_ROUTE = 2
 
 try:  # constants are identical for libsumo and traci
     import traci.constants as tc

@@ -250,39 +250,3 @@ def test_traci_backend(make_sim, scenarios):
     assert sim.ego_pose()[1] == pytest.approx(-40.0, abs=0.01)
     assert time.perf_counter() - t0 < 60
 
-
-def test_follower_stops_behind_an_ego_off_its_connection(make_sim, scenarios):
-    """An ego that drove into the junction 1.5 m left of its connection and stopped there is still on its
-    route for SUMO: a follower on that route stops behind it instead of driving into it (with keepRoute=2 SUMO
-    mapped the ego onto a crossing internal lane, where the follower did not see it)."""
-    from idc_planning.planner import pregenerated_paths
-
-    sc = scenarios["crossroad"]
-    sim = make_sim(sc, flow_scale=0.0)
-    task = "straight"
-    path = pregenerated_paths(sc, task)[0]
-    route = sc.task_route(task)
-    entry = sc.lanes[sc.task(task).entry_lane]
-    stop_s = float(np.dot(entry.end - path.xy[0], entry.direction))
-    s_path = np.linspace(stop_s - 10.0, stop_s + 15.0, 126)  # 0.2 m per step, then stopped
-    xy, heading, _ = path.at_arc_length(s_path)
-    normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
-    poses = [(*(xy[i] + 1.5 * normal[i]), float(heading[i]), 2.0) for i in range(len(s_path))]
-    assert sc.in_junction(np.array(poses[-1][:2]))
-    assert sim.add_ego(*poses[0], route_code=route.code)
-    sim.step()
-    lane_index = entry.id.rsplit("_", 1)[-1]
-    sim._api.vehicle.add("follower", route.code, depart="now", departLane=lane_index, departPos="30",
-                         departSpeed="5")
-    hit = False
-    for i in range(600):  # 60 s; the lights start with the south arm's green
-        x, y, h, _ = poses[min(i, len(poses) - 1)]
-        sim.move_ego(x, y, h, 2.0 if i < len(poses) - 1 else 0.0)
-        sim.step()
-        v = sim.vehicles()
-        hit |= sim.ego_collisions(x, y, h, 4.8, 2.0, v).indices.size > 0
-    assert "follower" in v.ids, "the follower left the network: it drove through the ego"
-    k = v.ids.index("follower")
-    behind = (v.x[k] - x) * math.cos(h) + (v.y[k] - y) * math.sin(h)  # along the ego's heading [m]
-    # stopped behind it, bumper to bumper at least 1 m (with keepRoute=2 it pulled up beside it, 1.7 m behind)
-    assert not hit and v.speed[k] < 0.1 and -25.0 < behind < -(4.8 + 1.0), (hit, v.speed[k], behind)
