@@ -117,19 +117,12 @@ class SafetyShield:
         return predict_horizon(np.asarray(others, float), curvature, scenario, self.s.steps, self.dt)
 
     def predict_others_fast(self, others: np.ndarray, curvature: np.ndarray, scenario) -> np.ndarray:
-        """:meth:`predict_others` for the 10 Hz loop: the same F_pred, written out on columns."""
-        n, dt = self.s.steps, self.dt
-        jx, jy = scenario.spec.junction.x_range_m, scenario.spec.junction.y_range_m
-        out = np.empty((n + 1,) + others.shape)
-        out[0] = others
-        x, y, v, phi = (others[:, i].copy() for i in range(4))
-        turn = v * curvature * dt
-        for k in range(1, n + 1):
-            inside = (x >= jx[0]) & (x <= jx[1]) & (y >= jy[0]) & (y <= jy[1])
-            x += dt * v * np.cos(phi)
-            y += dt * v * np.sin(phi)
-            phi = phi + np.where(inside, turn, 0.0)
-            out[k, :, 0], out[k, :, 1], out[k, :, 2], out[k, :, 3] = x, y, v, phi
+        """:meth:`predict_others` for the 10 Hz loop: the same F_pred, compiled (tested equal)."""
+        j = scenario.spec.junction
+        out = np.empty((self.s.steps + 1,) + np.shape(others))
+        kernels.predict_others(np.ascontiguousarray(others, dtype=float),
+                               np.ascontiguousarray(curvature, dtype=float), float(j.x_range_m[0]),
+                               float(j.x_range_m[1]), float(j.y_range_m[0]), float(j.y_range_m[1]), self.dt, out)
         return out
 
     def _set_limits(self, x0: np.ndarray, others_now: np.ndarray) -> None:

@@ -64,6 +64,23 @@ def rollout(x0, u_seq, p, dt, out):
 
 
 @nb.njit(cache=True)
+def predict_others(others, curvature, x_lo, x_hi, y_lo, y_hi, dt, out):
+    """F_pred (eq. 4) over ``out.shape[0] - 1`` steps: constant speed, turning at ``v * curvature`` only while
+    inside the junction box [x_lo, x_hi] x [y_lo, y_hi]; slots (M, 4) -> ``out`` (n+1, M, 4)."""
+    for m in range(others.shape[0]):
+        x, y, v, phi = others[m, 0], others[m, 1], others[m, 2], others[m, 3]
+        turn = v * curvature[m] * dt
+        out[0, m, 0], out[0, m, 1], out[0, m, 2], out[0, m, 3] = x, y, v, phi
+        for k in range(1, out.shape[0]):
+            inside = x_lo <= x <= x_hi and y_lo <= y <= y_hi
+            x += dt * v * math.cos(phi)
+            y += dt * v * math.sin(phi)
+            if inside:
+                phi += turn
+            out[k, m, 0], out[k, m, 1], out[k, m, 2], out[k, m, 3] = x, y, v, phi
+
+
+@nb.njit(cache=True)
 def pair_distances(x, others, offset, out):
     """Circle centre distances (M, 2 ego, 2 other) into ``out`` between one ego state ``x`` and slots (M, 4)."""
     ce, se = math.cos(x[4]) * offset, math.sin(x[4]) * offset
@@ -227,6 +244,7 @@ def warm_up() -> None:
     u = np.zeros((2, 2))
     states = np.empty((3, 6))
     rollout(x0, u, p, 0.1, states)
+    predict_others(np.zeros((1, 4)), np.zeros(1), -25.0, 25.0, -25.0, 25.0, 0.1, np.empty((3, 1, 4)))
     others = np.array([[[10.0, 0.0, 1.0, 0.0]]] * 3)
     limit = np.empty((1, 2, 2))
     required_distances(x0, others[0], 3.0, 1.4, limit)
