@@ -28,7 +28,8 @@ program's ``offset`` is chosen so that SUMO's state at simulation time t equals 
 
 Routes (``routes.rou.xml``): one route per scenario route, id = route code (``dl``, ...), so a vehicle's route
 code is ``vehicle.getRouteID``; one flow per route per entry lane, id ``<code>.<lane>`` (ids carry no meaning
-for the consumers); vType ``car`` from ``scenario.spec.traffic.vehicle``; vType ``ego`` for the ego vehicle.
+for the consumers); vTypes ``car`` (straight and right) and ``car_left`` from ``scenario.spec.traffic.vehicle``,
+differing in their jmIgnoreJunctionFoeProb; vType ``ego`` for the ego vehicle.
 """
 
 from __future__ import annotations
@@ -50,12 +51,13 @@ from idc_planning.scenario import Scenario
 from idc_planning.settings import to_mapping
 
 #: Bump when the generated files change in a way that invalidates old caches.
-GENERATOR_VERSION = 4
+GENERATOR_VERSION = 5
 #: SUMO id of the junction node and of its traffic light.
 JUNCTION_ID = "C"
 TLS_PROGRAM_ID = "idc"
 CAR_TYPE = "car"
 EGO_TYPE = "ego"
+LEFT_CAR_TYPE = "car_left"  # left-turning traffic (its own jmIgnoreJunctionFoeProb)
 #: Lane speed limit [m/s]; vehicles are limited by their vType maxSpeed.
 LANE_SPEED_MPS = 13.89
 _RANK = {"straight": 2, "right": 1, "left": 0}
@@ -454,11 +456,13 @@ def _write_routes(scenario: Scenario, path: Path, *, flow_scale: float, lane_cha
                   depart_speed: str) -> None:
     v = scenario.spec.traffic.vehicle
     root = ET.Element("routes")
-    ET.SubElement(root, "vType", id=CAR_TYPE, vClass="passenger", carFollowModel="Krauss",
-                  laneChangeModel=lane_change_model, sigma=f"{v.sigma}", tau=f"{v.tau_s}",
-                  minGap=f"{v.min_gap_m}", accel=f"{v.accel_mps2}", decel=f"{v.decel_mps2}",
-                  maxSpeed=f"{v.max_speed_mps}", length=f"{v.length_m}", width=f"{v.width_m}",
-                  jmIgnoreJunctionFoeProb=f"{v.junction_foe_ignore_prob}")
+    through_p = v.junction_foe_ignore_prob if v.through_foe_ignore_prob is None else v.through_foe_ignore_prob
+    for type_id, p_ignore in ((CAR_TYPE, through_p), (LEFT_CAR_TYPE, v.junction_foe_ignore_prob)):
+        ET.SubElement(root, "vType", id=type_id, vClass="passenger", carFollowModel="Krauss",
+                      laneChangeModel=lane_change_model, sigma=f"{v.sigma}", tau=f"{v.tau_s}",
+                      minGap=f"{v.min_gap_m}", accel=f"{v.accel_mps2}", decel=f"{v.decel_mps2}",
+                      maxSpeed=f"{v.max_speed_mps}", length=f"{v.length_m}", width=f"{v.width_m}",
+                      jmIgnoreJunctionFoeProb=f"{p_ignore}")
     ET.SubElement(root, "vType", id=EGO_TYPE, vClass="passenger", carFollowModel="Krauss",
                   laneChangeModel=lane_change_model, sigma="0", maxSpeed="50", accel="10", decel="10",
                   emergencyDecel="12", length=f"{v.length_m}", width=f"{v.width_m}", color="1,0,0")
@@ -473,7 +477,8 @@ def _write_routes(scenario: Scenario, path: Path, *, flow_scale: float, lane_cha
         for lane_id in r.entry_lanes:
             flows.append((code, lane_id, vph))
     for code, lane_id, vph in flows:
-        ET.SubElement(root, "flow", id=f"{code}.{scenario.lanes[lane_id].index}", type=CAR_TYPE, route=code,
+        kind = LEFT_CAR_TYPE if scenario.routes[code].movement == "left" else CAR_TYPE
+        ET.SubElement(root, "flow", id=f"{code}.{scenario.lanes[lane_id].index}", type=kind, route=code,
                       begin="0", end="1e7", vehsPerHour=f"{vph:.4f}",
                       departLane=str(sumo_lane_index(scenario, lane_id)), departSpeed=depart_speed,
                       departPos="base")

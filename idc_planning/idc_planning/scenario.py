@@ -105,7 +105,14 @@ class VehicleTypeSpec:
     # SUMO's left-turners waiting inside the junction otherwise deadlock against foes stopped at red
     # (measured on the crossroad: 1 of 40 left-turners per 3 min got through; 9 with this at 1.0).
     junction_foe_ignore_prob: float = setting(
-        1.0, ge=0.0, le=1.0, doc="SUMO jmIgnoreJunctionFoeProb: vehicles inside the junction clear it")
+        1.0, ge=0.0, le=1.0, doc="SUMO jmIgnoreJunctionFoeProb of left-turning vehicles: inside the junction "
+                                 "they clear it")
+    through_foe_ignore_prob: float | None = setting(
+        None, ge=0.0, le=1.0,
+        doc="jmIgnoreJunctionFoeProb of straight and right-turning vehicles (None: junction_foe_ignore_prob). "
+            "At 1.0 they also drive into a vehicle still inside the junction when their light turns green - the "
+            "ego clearing the box. Measured at 0.0 (straight, 20 episodes seed 11): 9 passed / 2 collisions / 9 "
+            "timeouts against 16 / 1 / 3, since the through queues then wait for left-turners in the box")
 
 
 @dataclass(frozen=True)

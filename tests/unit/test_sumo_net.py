@@ -112,6 +112,24 @@ def test_routes_and_flows(built, name):
     assert car.get("carFollowModel") == "Krauss"
     assert car.get("laneChangeModel") in ("LC2013", "SL2015")
     assert float(car.get("length")) == v.length_m and float(car.get("maxSpeed")) == v.max_speed_mps
+    # left-turners clear the junction (no deadlock in the box); straight/right use their own probability
+    types = {t.get("id"): float(t.get("jmIgnoreJunctionFoeProb")) for t in root.iter("vType") if t.get("id") != "ego"}
+    through = v.junction_foe_ignore_prob if v.through_foe_ignore_prob is None else v.through_foe_ignore_prob
+    assert types == {sumo_net.CAR_TYPE: through, sumo_net.LEFT_CAR_TYPE: v.junction_foe_ignore_prob}
+    for f in flows:
+        left = sc.routes[f.get("route")].movement == "left"
+        assert f.get("type") == (sumo_net.LEFT_CAR_TYPE if left else sumo_net.CAR_TYPE)
+
+
+def test_through_traffic_gets_its_own_junction_foe_probability(scenarios, tmp_path):
+    from dataclasses import replace
+
+    sc = scenarios["crossroad"]
+    veh = replace(sc.spec.traffic.vehicle, through_foe_ignore_prob=0.0)
+    sc2 = replace(sc, spec=replace(sc.spec, traffic=replace(sc.spec.traffic, vehicle=veh)))
+    root = ET.parse(sumo_net.build_network(sc2, tmp_path).routes).getroot()
+    types = {t.get("id"): float(t.get("jmIgnoreJunctionFoeProb")) for t in root.iter("vType") if t.get("id") != "ego"}
+    assert types == {sumo_net.CAR_TYPE: 0.0, sumo_net.LEFT_CAR_TYPE: 1.0}
 
 
 def test_cache_reuse_and_key(scenarios, tmp_path, monkeypatch):
