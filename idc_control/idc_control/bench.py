@@ -135,10 +135,11 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState, PointCloud2
     from trajectory_msgs.msg import JointTrajectory
+
+    from idc_planning.spin_node import make_executor, spin
 
     from .msgs import encode_ego_state, encode_lights, encode_vehicles
     from .situation import VehicleArrays
@@ -170,9 +171,10 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
     pub_ego = io.create_publisher(Odometry, "idc/ego_state", qos)
     pub_veh = io.create_publisher(PointCloud2, "idc/surrounding_vehicles", qos)
     pub_light = io.create_publisher(JointState, "idc/traffic_lights", qos)
-    ex = SingleThreadedExecutor(context=ctx)
+    ex = make_executor(ctx)
     ex.add_node(io)
-    th = threading.Thread(target=ex.spin, daemon=True)
+    done = threading.Event()
+    th = threading.Thread(target=spin, args=(ex, ctx, done.is_set), daemon=True)
     th.start()
     sc = load_scenario(resolve_config(scenario_file))
     entry = sc.lanes[sc.task(task).entry_lane]
@@ -190,7 +192,13 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
     for p in procs:
         p.terminate()
     for p in procs:
-        p.wait(timeout=10)
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:  # never leave a node behind
+            p.kill()
+            p.wait(timeout=10)
+    done.set()
+    th.join(timeout=5)
     ex.shutdown()
     io.destroy_node()
     rclpy.try_shutdown(context=ctx)

@@ -266,3 +266,25 @@ def test_main_reports_bad_parameters_without_traceback(capsys, arg, expected):
     err = capsys.readouterr().err
     assert rc == 1
     assert err.startswith("planner: cannot start: ") and expected in err, err
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_node_process_stops_cleanly_on_a_signal(sig):
+    """ros2 launch and systemd stop nodes with SIGINT/SIGTERM: the node's spin loop must end, exit code 0."""
+    import signal
+    import subprocess
+    import sys
+
+    ns = f"/sig{uuid.uuid4().hex[:8]}"
+    p = subprocess.Popen([sys.executable, "-m", "idc_planning.planner_node", "--ros-args", "-r", f"__ns:={ns}",
+                          "-p", f"scenario_file:={SCENARIO_FILE}"], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(4.0)  # started and spinning
+        assert p.poll() is None, p.stderr.read()
+        p.send_signal(getattr(signal, sig))
+        assert p.wait(timeout=10) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
