@@ -62,6 +62,26 @@ class Decision:
     timings: dict = field(default_factory=dict)
 
 
+#: Parameters of the tracker node that are not :class:`TrackerSettings` (inputs, rate, timeouts, models).
+NODE_PARAMETERS = ("scenario_file", "task", "models_dir", "checkpoint_pattern", "rate_hz", "ego_timeout_s",
+                   "vehicles_timeout_s", "lights_timeout_s")
+
+
+def load_tracker_settings(path) -> TrackerSettings:
+    """The :class:`TrackerSettings` in a tracker parameter file (``config/tracker.yaml``: the mapping under
+    ``tracker.ros__parameters``, or a bare mapping), validated; the node's own parameters are skipped, any
+    other unknown key is an error naming the file and key. Lets an evaluation run what the car runs."""
+    from idc_planning.settings import load_yaml
+
+    data = load_yaml(path) or {}
+    if isinstance(data, Mapping) and "tracker" in data:
+        data = (data["tracker"] or {}).get("ros__parameters", {})
+    if not isinstance(data, Mapping):
+        return from_mapping(TrackerSettings, data, source=str(path))  # raises: not a mapping
+    return from_mapping(TrackerSettings, {k: v for k, v in data.items() if k not in NODE_PARAMETERS},
+                        source=str(path))
+
+
 def encoder_settings_of(meta: dict, source: str = "checkpoint") -> EncoderSettings:
     """The encoder settings a policy was trained with (from its checkpoint's training config)."""
     enc = meta.get("training", {}).get("encoder")

@@ -105,11 +105,15 @@ def cmd_evaluate(args) -> int:
     tasks = scenario.task_names if args.task == "all" else (args.task,)
     for t in tasks:
         scenario.task(t)
+    if args.tracker_params:  # refuse a bad file here, not in every worker
+        from idc_control.tracker import load_tracker_settings
+
+        load_tracker_settings(args.tracker_params)
     flow = scenario.spec.traffic.veh_per_hour_per_lane
     evaluate(args.scenario, tasks, args.controller, args.episodes, args.seed, Path(args.out),
-                       workers=args.workers, checkpoint=args.checkpoint,
-                       flow_scale=(args.flow / flow) if args.flow is not None and flow > 0 else 1.0,
-                       noise_level=args.noise_level)
+             workers=args.workers, checkpoint=args.checkpoint,
+             flow_scale=(args.flow / flow) if args.flow is not None and flow > 0 else 1.0,
+             noise_level=args.noise_level, tracker_params=args.tracker_params)
     print((Path(args.out) / "table.md").read_text())
     print(f"wrote {Path(args.out) / 'summary.json'}")
     return 0
@@ -181,6 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--scenario", default=DEFAULT_SCENARIO)
     ev.add_argument("--checkpoint", help="IDC checkpoint (default: config/models/<task>.pt)")
     ev.add_argument("--workers", type=int, default=1, help="worker processes, one SUMO each")
+    ev.add_argument("--tracker-params", help="tracker parameter file (e.g. config/tracker.yaml) whose shield, "
+                                             "hysteresis and envelope settings IDC uses (default: built-in)")
     ev.add_argument("--out", required=True, help="output folder")
     ev.set_defaults(func=cmd_evaluate)
     pl = sub.add_parser("plot", help="draw training curves and evaluation rates of a run folder to PNG")

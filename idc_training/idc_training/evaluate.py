@@ -46,6 +46,7 @@ class EvalJob:
     flow_scale: float
     noise_level: int
     max_steps: int
+    tracker_params: str | None = None
 
 
 class NoisyInputs:
@@ -74,13 +75,18 @@ class NoisyInputs:
         return self.c.step(e, v, lights)
 
 
-def make_controller(kind: str, scenario, task: str, checkpoint: str | None):
-    from idc_control.tracker import TrackerSettings, load_tracker
+def make_controller(kind: str, scenario, task: str, checkpoint: str | None, tracker_params: str | None = None):
+    """The controller of ``kind``; IDC with the settings of ``tracker_params`` (a tracker parameter file such
+    as config/tracker.yaml; default: the TrackerSettings defaults), its shield off for ``idc-noshield``."""
+    from dataclasses import replace
+
+    from idc_control.tracker import TrackerSettings, load_tracker, load_tracker_settings
     from idc_planning.resources import config_dir
 
     if kind in ("idc", "idc-noshield"):
         ckpt = checkpoint or str(config_dir() / "models" / f"{task}.pt")
-        return load_tracker(ckpt, scenario, task, TrackerSettings(shield_enabled=kind == "idc"))
+        settings = load_tracker_settings(tracker_params) if tracker_params else TrackerSettings()
+        return load_tracker(ckpt, scenario, task, replace(settings, shield_enabled=kind == "idc"))
     if kind == "mpc":
         from .baselines import MPCTracker
 
@@ -102,7 +108,7 @@ def _worker(job: EvalJob) -> list[dict]:
     from .episode import run_episode
 
     scenario = load_scenario(resolve_config(job.scenario))
-    controller = NoisyInputs(make_controller(job.controller, scenario, job.task, job.checkpoint),
+    controller = NoisyInputs(make_controller(job.controller, scenario, job.task, job.checkpoint, job.tracker_params),
                              job.noise_level, job.seed)
     paths = pregenerated_paths(scenario, job.task)
     env = SamplingEnv(controller.ctx, paths, EnvSettings(warm_up_s=60.0, flow_scale=job.flow_scale,
@@ -195,7 +201,7 @@ def markdown_table(summary: dict) -> str:
 
 def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int, seed: int, out: Path,
              workers: int = 1, checkpoint: str | None = None, flow_scale: float = 1.0, noise_level: int = 0,
-             max_steps: int = 600, progress: bool = True) -> dict:
+             max_steps: int = 600, progress: bool = True, tracker_params: str | None = None) -> dict:
     from tqdm import tqdm
 
     if not 0 <= noise_level <= 6:
@@ -207,7 +213,7 @@ def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int
             eps = list(range(w, episodes, workers))
             if eps:
                 jobs.append(EvalJob(scenario, task, controller, checkpoint, eps, seed * 1000 + 97 * ti + w,
-                                    flow_scale, noise_level, max_steps))
+                                    flow_scale, noise_level, max_steps, tracker_params))
     records: list[dict] = []
     ctx = mp.get_context("spawn")  # libsumo: one simulation per fresh process
     with ctx.Pool(min(workers, len(jobs))) as pool, tqdm(total=episodes * len(tasks), disable=not progress,

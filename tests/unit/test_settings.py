@@ -184,3 +184,18 @@ def test_load_yaml(tmp_path):
         load_yaml(bad)
     assert str(exc.value).startswith(f"{bad}: line ")
     assert "invalid YAML" in str(exc.value)
+
+
+def test_tracker_parameter_file_holds_the_tracker_defaults_and_bad_keys_are_named(tmp_path):
+    from idc_control.tracker import TrackerSettings, load_tracker_settings
+    from idc_planning.resources import config_dir
+    from idc_planning.settings import SettingsError
+
+    # the car's parameter file and the built-in defaults (evaluation, training) describe the same tracker
+    assert load_tracker_settings(config_dir() / "tracker.yaml") == TrackerSettings()
+    f = tmp_path / "t.yaml"
+    f.write_text("tracker:\n  ros__parameters:\n    task: right\n    shield:\n      steps: 10\n")
+    assert load_tracker_settings(f).shield.steps == 10
+    f.write_text("tracker:\n  ros__parameters:\n    shield:\n      stepz: 10\n")
+    with pytest.raises(SettingsError, match=r"t\.yaml.*shield\.stepz.*unknown key"):
+        load_tracker_settings(f)
