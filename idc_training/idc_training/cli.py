@@ -119,6 +119,19 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_imitate(args) -> int:
+    from dataclasses import replace
+
+    from .imitate import ImitationSettings, imitate
+
+    settings = replace(ImitationSettings(), states=args.states, mpc_share=args.mpc_share, epochs=args.epochs)
+    summary = imitate(args.scenario, args.task, Path(args.out), settings, seed=args.seed, workers=args.workers,
+                      policy=args.policy, data_files=tuple(args.data or ()))
+    print(json.dumps(summary, indent=2))
+    print(f"wrote {Path(args.out) / 'model.pt'}")
+    return 0
+
+
 def cmd_exp3(args) -> int:
     from dataclasses import replace
 
@@ -192,6 +205,19 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="draw training curves and evaluation rates of a run folder to PNG")
     pl.add_argument("dir", help="run folder")
     pl.set_defaults(func=cmd_plot)
+    im = sub.add_parser("imitate", help="fit actor and critic to the MPC's decisions in SUMO (a start for GEP: "
+                                        "train --init-from OUT/model.pt)")
+    im.add_argument("--task", required=True, help="task name of the scenario (left, straight, right)")
+    im.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario YAML (default: %(default)s)")
+    im.add_argument("--states", type=int, default=4000, help="MPC-labelled states to collect (default: %(default)s)")
+    im.add_argument("--policy", help="checkpoint that drives (1 - --mpc-share) of the steps (DAgger)")
+    im.add_argument("--mpc-share", type=float, default=1.0, help="share of steps the MPC drives (default: 1)")
+    im.add_argument("--data", action="append", help="data.npz of an earlier round to fit on as well (repeatable)")
+    im.add_argument("--epochs", type=int, default=200, help="passes over the data (default: %(default)s)")
+    im.add_argument("--workers", type=int, default=1, help="worker processes, one SUMO and MPC each")
+    im.add_argument("--seed", type=int, default=0)
+    im.add_argument("--out", required=True, help="output folder (model.pt, data.npz, summary.json)")
+    im.set_defaults(func=cmd_imitate)
     x3 = sub.add_parser("exp3", help="paper Exp. 3, distributed control: several egos with their own trackers "
                                      "in one SUMO; collisions, success, time to pass to summary.json")
     x3.add_argument("--episodes", type=int, default=10, help="episodes, all egos at once (default: %(default)s)")

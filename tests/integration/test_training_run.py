@@ -129,3 +129,22 @@ def test_training_continues_from_a_shipped_checkpoint(scenario, tmp_path):
     assert s["iterations"] == 20  # 10 carried over + 10 new
     st = torch.load(tmp_path / "b" / "state.pt", weights_only=False)
     assert st["learner"]["iteration"] == 20 and st["learner"]["sched_actor"]["last_epoch"] == 20
+
+
+def test_imitation_of_the_mpc_gives_a_checkpoint_the_tracker_runs(scenario, tmp_path):
+    from idc_control.tracker import load_tracker
+    from idc_training.imitate import ImitationSettings, imitate
+
+    s = imitate("crossroad", "left", tmp_path, ImitationSettings(states=8, epochs=2, hidden=(32, 32)), seed=5,
+                progress=False)
+    assert s["states"] == 8
+    data = np.load(tmp_path / "data.npz")
+    ctx = TaskContext(scenario, "left")
+    assert data["obs"].shape == (8, 3, ctx.layout.dim) and data["action"].shape == (8, 2)
+    assert np.all(np.abs(data["action"]) <= 1.0) and set(data["chosen"]) <= {0, 1, 2}
+    tracker = load_tracker(tmp_path / "model.pt", scenario, "left")
+    tracker.set_candidates(pregenerated_paths(scenario, "left"))
+    # a second round fits the earlier data too
+    s2 = imitate("crossroad", "left", tmp_path / "r2", ImitationSettings(states=4, epochs=1, hidden=(32, 32)),
+                 seed=6, policy=str(tmp_path / "model.pt"), data_files=(str(tmp_path / "data.npz"),), progress=False)
+    assert s2["states"] == 12 and s2["new_states"] == 4
