@@ -53,6 +53,14 @@ class CollectJob:
     start_in_junction_fraction: float
 
 
+_COUNTER = None  # states labelled so far, shared with the parent (progress bar)
+
+
+def _init_worker(counter) -> None:
+    global _COUNTER
+    _COUNTER = counter
+
+
 def _collect(job: CollectJob) -> dict:
     """One worker: its own SUMO, the MPC labelling every state (spawned process: libsumo is a singleton)."""
     from idc_control.checkpoint import load_policy
@@ -90,6 +98,9 @@ def _collect(job: CollectJob) -> dict:
             costs.append(d.costs)
             chosen.append(d.chosen)
             action.append(label)
+            if _COUNTER is not None:
+                with _COUNTER.get_lock():
+                    _COUNTER.value += 1
             drive = label if actor is None or rng.random() < job.mpc_share else actor(o[d.chosen])
             outcome = env.step(np.asarray(drive, float))
             if outcome is not None:
@@ -110,13 +121,16 @@ def collect(scenario: str, task: str, states: int, seed: int = 0, workers: int =
     jobs = [CollectJob(scenario, task, n, seed * 1000 + w, policy, mpc_share, start_in_junction_fraction)
             for w, n in enumerate(per) if n]
     t0 = time.perf_counter()
-    with mp.get_context("spawn").Pool(len(jobs)) as pool:
-        parts = []
-        with tqdm(total=len(jobs), desc=f"MPC labels ({states} states, {len(jobs)} workers)",
-                  disable=not progress) as bar:
-            for part in pool.imap_unordered(_collect, jobs):
-                parts.append(part)
-                bar.update(1)
+    ctx = mp.get_context("spawn")
+    counter = ctx.Value("i", 0)
+    with ctx.Pool(len(jobs), initializer=_init_worker, initargs=(counter,)) as pool, \
+            tqdm(total=states, desc=f"MPC labels ({len(jobs)} workers)", unit="state", disable=not progress) as bar:
+        pending = pool.map_async(_collect, jobs)
+        while not pending.ready():
+            pending.wait(1.0)
+            bar.update(counter.value - bar.n)
+        parts = pending.get()
+        bar.update(counter.value - bar.n)
     data = {k: np.concatenate([p[k] for p in parts]) for k in ("obs", "costs", "chosen", "action")}
     data["outcomes"] = [o for p in parts for o in p["outcomes"]]
     data["seconds"] = time.perf_counter() - t0
