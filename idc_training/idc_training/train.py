@@ -136,9 +136,11 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
                desc=f"GEP {task}")
     env_time = opt_time = 0.0
     actor_np = None
+    stop = _StopOnSigterm()
     try:
         while learner.iteration < cfg.iterations:
-            if _stop_requested(max_wall_s is not None and time.perf_counter() - t_start > max_wall_s, world):
+            late = max_wall_s is not None and time.perf_counter() - t_start > max_wall_s
+            if _stop_requested(late or stop.requested, world):
                 break
             t0 = time.perf_counter()
             if cfg.env_steps_per_iteration:
@@ -172,6 +174,7 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
                 checkpoint()
                 last_ckpt = time.perf_counter()
     finally:
+        stop.restore()
         bar.close()
         checkpoint()
     if rank == 0 and cfg.eval_episodes and (not last_eval or last_eval.get("iteration") != learner.iteration):
@@ -202,6 +205,30 @@ def _init_distributed(device: str) -> tuple[int, int]:
     if not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
     return torch.distributed.get_rank(), world
+
+
+class _StopOnSigterm:
+    """SIGTERM (a scheduler, ``kill``, a session ending) asks the loop to stop after this iteration, so the run
+    ends with a checkpoint to ``--resume`` from instead of losing the minutes since the last one."""
+
+    def __init__(self) -> None:
+        import signal
+        import threading
+
+        self.requested = False
+        self._old = None
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGTERM, self._on_term)
+
+    def _on_term(self, signum, frame) -> None:
+        self.requested = True
+
+    def restore(self) -> None:
+        import signal
+
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._old)
+            self._old = None
 
 
 def _stop_requested(local: bool, world: int) -> bool:

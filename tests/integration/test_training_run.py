@@ -148,3 +148,36 @@ def test_imitation_of_the_mpc_gives_a_checkpoint_the_tracker_runs(scenario, tmp_
     s2 = imitate("crossroad", "left", tmp_path / "r2", ImitationSettings(states=4, epochs=1, hidden=(32, 32)),
                  seed=6, policy=str(tmp_path / "model.pt"), data_files=(str(tmp_path / "data.npz"),), progress=False)
     assert s2["states"] == 12 and s2["new_states"] == 4
+
+
+def test_sigterm_stops_training_with_a_checkpoint(tmp_path):
+    """A scheduler's (or a closing session's) SIGTERM ends the run after the current iteration, with a
+    checkpoint that --resume continues: no minutes lost since the last periodic one."""
+    import signal
+    import time
+
+    import yaml
+
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump({**TINY, "eval_episodes": 0}))
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "idc_training", "train", "--task", "left", "--out", str(out),
+                          "--config", str(cfg), "--iterations", "1000000"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and p.poll() is None:
+            metrics = out / "metrics.jsonl"
+            if metrics.exists() and metrics.read_text().count("\n") >= 2:
+                break
+            time.sleep(0.5)
+        assert p.poll() is None, p.stderr.read()
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=120) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    last_logged = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])["iteration"]
+    state = torch.load(out / "state.pt", weights_only=False)
+    assert state["learner"]["iteration"] >= last_logged >= 40
