@@ -180,9 +180,13 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
     entry = sc.lanes[sc.task(task).entry_lane]
     ego = np.array([*(entry.end - 30 * entry.direction), 0.0, 0.0, entry.heading, 0.0])
     t_start = time.monotonic()
-    warm = 3.0  # process start, discovery and the latched candidates
-    while time.monotonic() < t_start + warm + seconds:
-        if time.monotonic() < t_start + warm:
+    # Measure from 1 s after the first command: process start, discovery, the latched candidates and the
+    # tracker's first cycles are not the steady state (a slow node start once put a 32 ms tick into the window).
+    measure_from = math.inf
+    while time.monotonic() < min(measure_from + seconds, t_start + 30.0 + seconds):
+        if measure_from == math.inf and lat_cmd:
+            measure_from = time.monotonic() + 1.0
+        if time.monotonic() < measure_from:
             lat_cmd.clear(), lat_ego.clear(), jitter.clear()
         stamp = clock.now().to_msg()
         pub_ego.publish(encode_ego_state(ego, stamp))

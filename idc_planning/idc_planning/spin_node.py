@@ -15,19 +15,22 @@ from .settings import SettingsError
 
 
 def make_executor(context=None):
-    """The executor the stack's nodes spin in: rclpy's EventsExecutor, which dispatches callbacks from the
-    middleware's events instead of rebuilding a wait set every cycle (measured on this 2-core host, one
-    publish -> receive hop between two processes: p50 2.2 -> 1.1 ms, p99 5.7 -> 3.4 ms against the
-    SingleThreadedExecutor). ``IDC_EXECUTOR=single`` selects the SingleThreadedExecutor."""
+    """The executor the stack's nodes spin in: rclpy's SingleThreadedExecutor, or with ``IDC_EXECUTOR=events``
+    its EventsExecutor (callbacks dispatched from middleware events instead of a wait set rebuilt every cycle).
+
+    Measured on this 2-core host, one publish -> receive hop between two processes: idle, p50 1.39 -> 1.10 ms,
+    p99 2.37 -> 1.90 ms; with a training on one core, p50 2.2 -> 1.1 ms, p99 5.7 -> 3.4 ms. Through the whole
+    tracker (``python -m idc_control.bench``) the difference is within run-to-run noise, and the EventsExecutor
+    is still experimental in rclpy, so the default stays the supported one."""
     import os
 
-    if os.environ.get("IDC_EXECUTOR", "events") == "single":
-        from rclpy.executors import SingleThreadedExecutor
+    if os.environ.get("IDC_EXECUTOR", "single") == "events":
+        from rclpy.experimental import EventsExecutor
 
-        return SingleThreadedExecutor(context=context)
-    from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    from rclpy.executors import SingleThreadedExecutor
 
-    return EventsExecutor(context=context)
+    return SingleThreadedExecutor(context=context)
 
 
 def spin(executor, context=None, stop=None) -> None:
