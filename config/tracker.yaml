@@ -29,6 +29,10 @@ tracker:
       fd_step: 0.0001
       all_vehicles: true           # check every real vehicle nearby, not only the networks' slots
       observe_radius_m: 30.0       # [m]
+      stopping_tail_s: 0.0         # > 0: the horizon's last state must be able to brake to a stop behind
+                                   # leaders in its lane within this long [s]; 0 = the paper's shield. Off:
+                                   # no change for the shipped models, fewer rear-end collisions for a
+                                   # policy that does not brake for queues itself (imitation of the MPC)
     constraints:
       circle_offset_m: 1.4
       veh_safe_distance_m: 3.5

@@ -51,6 +51,12 @@ class ShieldSettings:
         True, doc="check every real vehicle within observe_radius_m (not only the task's interested slots): "
                   "the networks see a fixed selection, the safety layer must not")
     observe_radius_m: float = setting(30.0, gt=0.0, doc="vehicles within this distance are checked [m]")
+    stopping_tail_s: float = setting(
+        0.0, ge=0.0, le=10.0,
+        doc="also require that from the horizon's last state the ego can brake to a stop (strongest braking, "
+            "wheels held) behind every leader ahead in its lane driving on at constant speed, over at most this "
+            "long [s]; 0 = off (the paper's shield). The 5-step horizon alone cannot stop a car that approaches a "
+            "standing queue at speed")
 
 
 @dataclass
@@ -135,18 +141,25 @@ class SafetyShield:
         kernels.required_distances(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(others_now),
                                    self.s.distance_m, self.c.circle_offset_m, self._limit)
 
-    def is_safe(self, states: np.ndarray, others_pred: np.ndarray) -> tuple[bool, float]:
+    def is_safe(self, states: np.ndarray, others_pred: np.ndarray, delta_end: float = 0.0) -> tuple[bool, float]:
         """Whether ``states`` (n+1, 6) keep every constraint at steps 1..n; and the smallest circle distance.
 
-        The vehicle limits are those of the last :meth:`solve` (``distance_m`` if it saw other slots)."""
+        The vehicle limits are those of the last :meth:`solve` (``distance_m`` if it saw other slots). With
+        ``stopping_tail_s``, the ego must also be able to brake to a stop from the last state, the front wheels
+        held at ``delta_end`` [rad]."""
         others_pred = np.ascontiguousarray(others_pred, dtype=float)
         m = others_pred.shape[1]
         limit = getattr(self, "_limit", None)
         if limit is None or limit.shape[0] != m:
             limit = np.full((m, 2, 2), self.s.distance_m)
-        safe, dmin = kernels.is_safe(np.ascontiguousarray(states, dtype=float), others_pred, limit,
-                                     self.c.circle_offset_m, *self._road, self.s.road_margin_m,
-                                     np.empty((m, 2, 2)))
+        states = np.ascontiguousarray(states, dtype=float)
+        safe, dmin = kernels.is_safe(states, others_pred, limit, self.c.circle_offset_m, *self._road,
+                                     self.s.road_margin_m, np.empty((m, 2, 2)))
+        if safe and self.s.stopping_tail_s > 0.0 and m:
+            safe = kernels.stopping_tail_safe(
+                states[-1], float(delta_end), np.ascontiguousarray(others_pred[-1]), limit, self._model, self.dt,
+                self.p.a_min, self.c.circle_offset_m, int(round(self.s.stopping_tail_s / self.dt)),
+                lateral_m=2.0, cos_cone=math.cos(math.pi / 4))
         return bool(safe), float(dmin)
 
     # ------------------------------------------------------------------ the shield
@@ -164,7 +177,7 @@ class SafetyShield:
         self._set_limits(x0, others_pred[0])
         U = np.tile(u_ref, (n, 1))
         X = self.rollout(x0, U)
-        safe, dmin = self.is_safe(X, others_pred)
+        safe, dmin = self.is_safe(X, others_pred, U[-1, 0])
         if safe:
             return ShieldResult(u_ref, "pass", 0, U, X, dmin)
         q = -2.0 * self._w * U.reshape(-1)
@@ -177,7 +190,7 @@ class SafetyShield:
                 break
             U = U_new
             X = self.rollout(x0, U)
-            safe, dmin = self.is_safe(X, others_pred)
+            safe, dmin = self.is_safe(X, others_pred, U[-1, 0])
             if safe:
                 return ShieldResult(U[0].copy(), "corrected", it, U, X, dmin)
         return self._fallback(x0, others_pred, delta_hold if delta_hold is not None else u_ref[0], it)
@@ -212,5 +225,5 @@ class SafetyShield:
         u = np.array([float(np.clip(delta_hold, -self.p.delta_max, self.p.delta_max)), self.p.a_min])
         U = np.tile(u, (self.s.steps, 1))
         X = self.rollout(x0, U)
-        return ShieldResult(u, "fallback", iterations, U, X, self.is_safe(X, others_pred)[1])
+        return ShieldResult(u, "fallback", iterations, U, X, self.is_safe(X, others_pred, u[0])[1])
 

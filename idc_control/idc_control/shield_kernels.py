@@ -137,6 +137,47 @@ def is_safe(states, others_pred, limit, offset, dirs, stops, ranges, signs, marg
 
 
 @nb.njit(cache=True)
+def stopping_tail_safe(x_end, delta, others_end, limit, p, dt, a_brake, offset, max_steps, lateral_m, cos_cone):
+    """Whether the ego can still brake to a stop from ``x_end`` (the horizon's last state; ``a_brake`` [m/s^2],
+    front wheels held at ``delta``) without coming closer than ``limit`` (M, 2, 2) to a leader: a vehicle ahead
+    within ``lateral_m`` of its axis, heading within the cone (``cos_cone``), driving on at constant speed."""
+    c0, s0 = math.cos(x_end[4]), math.sin(x_end[4])
+    m_count = others_end.shape[0]
+    leader = np.zeros(m_count, dtype=np.bool_)
+    any_leader = False
+    for m in range(m_count):
+        dx, dy = others_end[m, 0] - x_end[0], others_end[m, 1] - x_end[1]
+        lon, lat = c0 * dx + s0 * dy, -s0 * dx + c0 * dy
+        if lon > 0.0 and abs(lat) < lateral_m and math.cos(others_end[m, 3] - x_end[4]) > cos_cone:
+            leader[m] = True
+            any_leader = True
+    if not any_leader:
+        return True
+    px, py, v, vy, phi, w = x_end[0], x_end[1], x_end[2], x_end[3], x_end[4], x_end[5]
+    for k in range(1, max_steps + 1):
+        if v <= 0.0:
+            break
+        px, py, v, vy, phi, w = _terms(px, py, v, vy, phi, w, delta, a_brake, p, dt, _cos, _sin)
+        if v < 0.0:
+            v = 0.0
+        ce, se = math.cos(phi) * offset, math.sin(phi) * offset
+        for m in range(m_count):
+            if not leader[m]:
+                continue
+            o = others_end[m]
+            ox, oy = o[0] + k * dt * o[2] * math.cos(o[3]), o[1] + k * dt * o[2] * math.sin(o[3])
+            co, so = math.cos(o[3]) * offset, math.sin(o[3]) * offset
+            for i in range(2):
+                sx = 1.0 - 2.0 * i
+                for j in range(2):
+                    sy = 1.0 - 2.0 * j
+                    dx, dy = px + sx * ce - (ox + sy * co), py + sx * se - (oy + sy * so)
+                    if math.sqrt(dx * dx + dy * dy) < limit[m, i, j] - 1e-9:
+                        return False
+    return True
+
+
+@nb.njit(cache=True)
 def linearize(x0, u_seq, states, others_pred, limit, p, dt, fd_step, offset, pair_radius, max_vehicle_rows,
               dirs, stops, ranges, signs, margin, u_lo, u_hi, A, lo, hi):
     """Fill the QP ``lo <= A U <= hi`` linearized about ``states`` (the roll-out of ``u_seq``).
@@ -251,6 +292,7 @@ def warm_up() -> None:
     dirs, stops = np.array([[0.0, -1.0], [1.0, 0.0]]), np.array([25.0, 25.0])
     ranges, signs = np.array([[0.0, 3.75], [0.0, 11.25]]), np.array([1.0, -1.0])
     is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))
+    stopping_tail_safe(states[-1], 0.0, others[-1], limit, p, 0.1, -3.0, 1.4, 40, 2.0, 0.7)
     rows = 4 + 4 + 8
     linearize(x0, u, states, others, limit, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,
               np.full(4, -1.0), np.full(4, 1.0), np.zeros((rows, 4)), np.empty(rows), np.empty(rows))

@@ -199,3 +199,20 @@ def test_compiled_safety_check_agrees_with_the_constraint_functions(ego, others,
     assert dmin == pytest.approx(float(d.min()), abs=1e-9)
     expected = bool((d >= SHIELD.s.distance_m - 1e-9).all() and (road <= 1e-9).all())
     assert safe == expected
+
+
+def test_stopping_tail_brakes_early_for_a_standing_queue_only_in_the_own_lane():
+    from dataclasses import replace
+
+    tail = SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=replace(ShieldSettings(), stopping_tail_s=4.0))
+    x0 = np.array([1.875, -60.0, 8.0, 0.0, math.pi / 2, 0.0])
+    queue = np.array([[1.875, -40.0, 0.0, math.pi / 2]])  # standing 20 m ahead (centres) in the ego's lane
+    for shield, kept in ((SHIELD, True), (tail, False)):
+        pred = shield.predict_others(queue, np.zeros(1), SC)
+        r = shield.solve(x0, np.array([0.0, 1.5]), pred)
+        # 0.5 s at full throttle keeps 3 m (the paper's shield passes it), but then 8.8 m/s cannot stop in time
+        assert (r.status == "pass") == kept, r.status
+    assert r.u[1] < 0.0
+    next_lane = np.array([[1.875 + 3.75, -40.0, 0.0, math.pi / 2]])  # the same car one lane over: no leader
+    r = tail.solve(x0, np.array([0.0, 1.5]), tail.predict_others(next_lane, np.zeros(1), SC))
+    assert r.status == "pass"
