@@ -44,7 +44,7 @@ from idc_control.outcome import EpisodeJudge, unavoidable_ahead
 from idc_control.situation import TaskContext
 from idc_planning.resources import DEFAULT_SCENARIO, resolve_config
 from idc_planning.ros_params import declare_settings, read_settings
-from idc_planning.scenario import LIGHT_CODE, load_scenario
+from idc_planning.scenario import load_scenario
 from idc_planning.spin_node import run_node
 
 from .can_interface import CanBusSettings, CanMapping, FrameTracker, VehicleCanCodec, create_bus
@@ -54,7 +54,6 @@ from .sumo_sim import SumoSim
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
-CODE_LIGHT = {v: k for k, v in LIGHT_CODE.items()}
 
 
 def _stamp(t_ns: int) -> Time:
@@ -209,7 +208,7 @@ class BridgeNode(Node):
         self.pub_lights.publish(encode_lights(self.sim.traffic_lights(), stamp))
 
     def _lights(self) -> dict[str, str]:
-        return {g: CODE_LIGHT[int(c)] for g, (c, _) in self.sim.traffic_lights().items()}
+        return self.sim.light_states()
 
     def _run_guarded(self) -> None:
         try:

@@ -33,7 +33,7 @@ from typing import NamedTuple
 import numpy as np
 
 from idc_control.situation import VehicleArrays
-from idc_planning.scenario import Scenario, wrap_angle
+from idc_planning.scenario import CODE_LIGHT, Scenario, wrap_angle
 
 from . import sumo_net
 
@@ -556,6 +556,10 @@ class SumoSim:
             return -1
         return SIGNAL_CHAR_CODE.get(state[idx[0]], 0)
 
+    def light_states(self) -> dict[str, str]:
+        """Signal group id -> red / yellow / green now (what the tracker reads from /idc/traffic_lights)."""
+        return light_names(self.traffic_lights())
+
     def traffic_lights(self) -> dict[str, tuple[int, float]]:
         """Signal group id -> (0 red / 1 yellow / 2 green, seconds to the group's next change; inf if never).
 
@@ -584,6 +588,11 @@ class SumoSim:
         return out
 
     # ----------------------------------------------------------------------------------------- misc
+
+def light_names(lights: dict[str, tuple[int, float]]) -> dict[str, str]:
+    """:meth:`SumoSim.traffic_lights` (group -> (code, seconds to change)) as group -> red / yellow / green."""
+    return {g: CODE_LIGHT[int(code)] for g, (code, _) in lights.items()}
+
 
 def benchmark(sim: SumoSim, steps: int = 200) -> dict[str, float]:
     """Mean wall time per ``step()`` and per ``vehicles()`` [ms] over ``steps`` steps."""

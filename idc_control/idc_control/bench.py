@@ -31,13 +31,12 @@ import numpy as np  # noqa: E402
 
 from idc_planning.planner import pregenerated_paths  # noqa: E402
 from idc_planning.resources import DEFAULT_SCENARIO, config_dir, resolve_config  # noqa: E402
-from idc_planning.scenario import LIGHT_CODE, load_scenario  # noqa: E402
+from idc_planning.scenario import load_scenario  # noqa: E402
 
 from .constraints import ConstraintSettings, collided  # noqa: E402
 from .tracker import Tracker, load_tracker  # noqa: E402
 from .vehicle import ego_step  # noqa: E402
 
-CODE_LIGHT = {v: k for k, v in LIGHT_CODE.items()}
 
 
 def _pct(a, qs=(50, 95, 99)) -> list[float]:
@@ -75,7 +74,7 @@ def record_states(tracker: Tracker, n: int, seed: int = 0, progress: bool = True
         steps = 0
         for _ in tqdm(range(n), desc="recording states", disable=not progress):
             v = sim.vehicles()
-            lights = {g: CODE_LIGHT[int(c)] for g, (c, _) in sim.traffic_lights().items()}
+            lights = sim.light_states()
             states.append((ego.copy(), v, lights))
             d = tracker.step(ego, v, lights)
             ego = ego_step(ego, d.command, ctx.vehicle)

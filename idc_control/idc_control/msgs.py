@@ -27,12 +27,11 @@ from sensor_msgs.msg import JointState, PointCloud2, PointField
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from idc_planning.path_msgs import FRAME_ID, quaternion_to_yaw
-from idc_planning.scenario import LIGHT_CODE
+from idc_planning.scenario import CODE_LIGHT
 
 from .situation import VehicleArrays
 
 CMD_JOINTS = ("front_wheel_angle", "acceleration")
-CODE_LIGHT = {v: k for k, v in LIGHT_CODE.items()}
 
 VEHICLE_DTYPE = np.dtype([("id", "<u4"), ("x", "<f8"), ("y", "<f8"), ("heading", "<f8"), ("speed", "<f8"),
                           ("length", "<f4"), ("width", "<f4"), ("route", "<i4")])

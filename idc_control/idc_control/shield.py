@@ -7,9 +7,9 @@ virtual vehicles in the slots. ``u_0`` is applied.
 
 * If holding ``u*`` is already safe (checked on the nonlinear model), ``u*`` is returned untouched.
 * Otherwise the constraints are linearized about the predicted trajectory (sensitivities by finite
-  differences of the compiled model, :mod:`idc_control.shield_kernels`), the QP is solved (warm-started, fixed sparsity, only the most
-  critical vehicle pairs as rows), the result is checked on the nonlinear model, and the linearization is
-  repeated about the new trajectory up to ``max_iterations`` times.
+  differences of the compiled model, :mod:`idc_control.shield_kernels`), the QP is solved (warm-started,
+  fixed sparsity, only the most critical vehicle pairs as rows), the result is checked on the nonlinear
+  model, and the linearization is repeated about the new trajectory up to ``max_iterations`` times.
 * If that fails, or the QP is infeasible: a controlled stop (strongest braking, steering held), flagged.
 
 Actuator bounds hold in every case.
@@ -29,7 +29,6 @@ from idc_planning.settings import setting
 
 from . import shield_kernels as kernels
 from .constraints import ConstraintSettings, RoadBounds
-from .prediction import predict_horizon
 from .vehicle import VehicleParams
 
 Status = Literal["pass", "corrected", "fallback"]
@@ -119,11 +118,8 @@ class SafetyShield:
         return out
 
     def predict_others(self, others: np.ndarray, curvature: np.ndarray, scenario) -> np.ndarray:
-        """Others' slots (n+1, M, 4) over the horizon (F_pred)."""
-        return predict_horizon(np.asarray(others, float), curvature, scenario, self.s.steps, self.dt)
-
-    def predict_others_fast(self, others: np.ndarray, curvature: np.ndarray, scenario) -> np.ndarray:
-        """:meth:`predict_others` for the 10 Hz loop: the same F_pred, compiled (tested equal)."""
+        """Others' slots (n+1, M, 4) over the horizon: F_pred (:func:`~idc_control.prediction.predict_horizon`),
+        compiled for the 10 Hz loop (tested equal)."""
         j = scenario.spec.junction
         out = np.empty((self.s.steps + 1,) + np.shape(others))
         kernels.predict_others(np.ascontiguousarray(others, dtype=float),

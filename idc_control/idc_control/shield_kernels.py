@@ -13,6 +13,7 @@ distances (2,), lateral ranges (2, 2) and lateral-axis signs (2,) of entry and e
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -153,27 +154,25 @@ def stopping_tail_safe(x_end, delta, others_end, limit, p, dt, a_brake, offset, 
             any_leader = True
     if not any_leader:
         return True
-    px, py, v, vy, phi, w = x_end[0], x_end[1], x_end[2], x_end[3], x_end[4], x_end[5]
+    brake = np.empty((max_steps, 2))
+    brake[:, 0], brake[:, 1] = delta, a_brake
+    states = np.empty((max_steps + 1, 6))
+    rollout(x_end, brake, p, dt, states)
+    others_k = others_end.copy()
+    work = np.empty((m_count, 2, 2))
     for k in range(1, max_steps + 1):
-        if v <= 0.0:
-            break
-        px, py, v, vy, phi, w = _terms(px, py, v, vy, phi, w, delta, a_brake, p, dt, _cos, _sin)
-        if v < 0.0:
-            v = 0.0
-        ce, se = math.cos(phi) * offset, math.sin(phi) * offset
+        for m in range(m_count):  # leaders straight on at constant speed
+            others_k[m, 0] = others_end[m, 0] + k * dt * others_end[m, 2] * math.cos(others_end[m, 3])
+            others_k[m, 1] = others_end[m, 1] + k * dt * others_end[m, 2] * math.sin(others_end[m, 3])
+        pair_distances(states[k], others_k, offset, work)
         for m in range(m_count):
-            if not leader[m]:
-                continue
-            o = others_end[m]
-            ox, oy = o[0] + k * dt * o[2] * math.cos(o[3]), o[1] + k * dt * o[2] * math.sin(o[3])
-            co, so = math.cos(o[3]) * offset, math.sin(o[3]) * offset
-            for i in range(2):
-                sx = 1.0 - 2.0 * i
-                for j in range(2):
-                    sy = 1.0 - 2.0 * j
-                    dx, dy = px + sx * ce - (ox + sy * co), py + sx * se - (oy + sy * so)
-                    if math.sqrt(dx * dx + dy * dy) < limit[m, i, j] - 1e-9:
-                        return False
+            if leader[m]:
+                for i in range(2):
+                    for j in range(2):
+                        if work[m, i, j] < limit[m, i, j] - 1e-9:
+                            return False
+        if states[k, 2] <= 0.0:  # stopped: leaders that drive on only get farther
+            break
     return True
 
 
@@ -278,8 +277,10 @@ def linearize(x0, u_seq, states, others_pred, limit, p, dt, fd_step, offset, pai
             hi[r] = ranges[on, 1] - margin - base
 
 
+@functools.cache
 def warm_up() -> None:
-    """Compile (or load from numba's cache) every kernel once, so that no control cycle pays for it."""
+    """Compile (or load from numba's cache) every kernel once per process, so that no control cycle pays
+    for it."""
     p = ModelParams.of(VehicleParams())
     x0 = np.array([0.0, 0.0, 5.0, 0.0, 0.0, 0.0])
     u = np.zeros((2, 2))

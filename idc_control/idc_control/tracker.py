@@ -196,7 +196,7 @@ class Tracker:
             return self.stop(ego, "network output non-finite", t0)
         if self.settings.shield_enabled:
             others, curvature = self._shield_vehicles(ego, vehicles, base)
-            others_pred = self.shield.predict_others_fast(others, curvature, self.ctx.scenario)
+            others_pred = self.shield.predict_others(others, curvature, self.ctx.scenario)
             rate = self.settings.max_steering_rate_rps * self.shield.dt or None
             res: ShieldResult = self.shield.solve(ego, raw, others_pred, delta_hold=float(self.last_command[0]),
                                                   delta_rate=rate)

@@ -29,6 +29,8 @@ Movement = Literal["left", "straight", "right"]
 LightState = Literal["red", "yellow", "green"]
 #: Integer light codes used on ``/idc/traffic_lights`` and in the observation.
 LIGHT_CODE = {"red": 0, "yellow": 1, "green": 2}
+#: Light code -> name (the inverse of :data:`LIGHT_CODE`).
+CODE_LIGHT = {v: k for k, v in LIGHT_CODE.items()}
 
 
 class ScenarioError(SettingsError):

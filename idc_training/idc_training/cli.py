@@ -120,11 +120,12 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_imitate(args) -> int:
-    from dataclasses import replace
+    from idc_planning.settings import from_mapping
 
     from .imitate import ImitationSettings, imitate
 
-    settings = replace(ImitationSettings(), states=args.states, mpc_share=args.mpc_share, epochs=args.epochs)
+    settings = from_mapping(ImitationSettings, {"states": args.states, "mpc_share": args.mpc_share,
+                                                "epochs": args.epochs}, source="imitate options")
     summary = imitate(args.scenario, args.task, Path(args.out), settings, seed=args.seed, workers=args.workers,
                       policy=args.policy, data_files=tuple(args.data or ()))
     print(json.dumps(summary, indent=2))

@@ -22,11 +22,9 @@ from idc_control.outcome import EpisodeJudge, collision_report, unavoidable_ahea
 from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation, encode
 from idc_control.vehicle import ActionScaling, ego_step
 from idc_planning.path import Path, stack_paths
-from idc_planning.scenario import LIGHT_CODE
 
 from .config import EnvSettings
 
-CODE_LIGHT = {v: k for k, v in LIGHT_CODE.items()}
 #: Start states keep this circle distance to everyone: no episode starts inside a conflict [m].
 START_CLEARANCE_M = 4.0
 Outcome = str  # passed | collision | off_road | red_light | timeout
@@ -65,14 +63,11 @@ class SamplingEnv:
     def _vehicles(self) -> VehicleArrays:
         return self.sim.vehicles()
 
-    def _lights(self) -> dict[str, str]:
-        return {g: CODE_LIGHT[int(code)] for g, (code, _) in self.sim.traffic_lights().items()}
-
     def reset(self) -> None:
         s, ctx = self.settings, self.ctx
         entry = ctx.entry_lane
         in_junction = (s.start_in_junction_fraction > 0.0 and self.rng.random() < s.start_in_junction_fraction
-                       and self._lights().get(ctx.signal_group) == "green")
+                       and self.sim.light_states().get(ctx.signal_group) == "green")
         for attempt in range(20):
             k = int(self.rng.integers(len(self.paths)))
             path = self.paths[k]
@@ -80,7 +75,7 @@ class SamplingEnv:
             stop_s = float(np.dot(entry.end - path.xy[0], entry.direction))
             if in_junction:  # anywhere between the stop line and this path's exit line
                 exit_start = ctx.scenario.lanes[ctx.spec.exit_lanes[k]].start
-                exit_s = float(path.s[np.argmin(np.hypot(*(path.xy - exit_start).T))])
+                exit_s = float(path.s[int(path.nearest_segment(exit_start[None])[0])])
                 start_s = self.rng.uniform(stop_s, max(exit_s, stop_s))
             else:
                 start_s = max(stop_s - self.rng.uniform(*s.start_before_stop_m), 0.0)
@@ -117,11 +112,11 @@ class SamplingEnv:
         return [veh.ids[i] for i in hit]
 
     def observe(self) -> Situation:
-        return build_situation(self.ctx, self.ego, self._vehicles(), self._lights(), self.arrays, self.path_index)
+        return build_situation(self.ctx, self.ego, self._vehicles(), self.sim.light_states(), self.arrays, self.path_index)
 
     def step(self, action: np.ndarray) -> Outcome | None:
         """Apply a normalized action; returns the outcome if the episode ended."""
-        red_before = self.judge.red_wall(self.ego, self._lights())
+        red_before = self.judge.red_wall(self.ego, self.sim.light_states())
         u = self.scaling.to_physical(np.clip(action, -1.0, 1.0))
         self.ego = ego_step(self.ego, u, self.ctx.vehicle)
         self.sim.move_ego(self.ego[0], self.ego[1], self.ego[4], self.ego[2])

@@ -12,7 +12,7 @@ import numpy as np
 from idc_bridge.episode_log import EpisodeLog
 from idc_control.tracker import Decision, Tracker
 
-from .env import CODE_LIGHT, SamplingEnv
+from .env import SamplingEnv
 
 
 def record_decision(log: EpisodeLog, t: float, ego: np.ndarray, d: Decision, light: str) -> None:
@@ -35,7 +35,7 @@ def run_episode(env: SamplingEnv, tracker: Tracker, record_vehicles: bool = Fals
     log = EpisodeLog(env.ctx.task, "timeout", 0)
     while True:
         veh = env.sim.vehicles()
-        lights = {g: CODE_LIGHT[int(c)] for g, (c, _) in env.sim.traffic_lights().items()}
+        lights = env.sim.light_states()
         d = tracker.step(env.ego, veh, lights)
         record_decision(log, env.steps * 0.1, env.ego, d, lights.get(env.ctx.signal_group, "red"))
         if record_vehicles:

@@ -71,7 +71,7 @@ def _collect(job: CollectJob) -> dict:
     from idc_planning.scenario import load_scenario
 
     from .config import EnvSettings
-    from .env import CODE_LIGHT, SamplingEnv
+    from .env import SamplingEnv
 
     scenario = load_scenario(resolve_config(job.scenario))
     ctx = TaskContext(scenario, job.task)
@@ -89,7 +89,7 @@ def _collect(job: CollectJob) -> dict:
                 env.reset()
                 mpc.reset()
             veh = env.sim.vehicles()
-            lights = {g: CODE_LIGHT[int(c)] for g, (c, _) in env.sim.traffic_lights().items()}
+            lights = env.sim.light_states()
             d = mpc.decide(env.ego, veh, lights)
             o = np.stack([encode(ctx, build_situation(ctx, env.ego, veh, lights, env.arrays, path_index=k),
                                  env.arrays) for k in range(len(paths))])

@@ -70,7 +70,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from idc_bridge.episode_log import EpisodeLog
-from idc_bridge.sumo_sim import SumoSim
+from idc_bridge.sumo_sim import SumoSim, light_names
 from idc_control.constraints import ConstraintSettings, overlapping
 from idc_control.situation import VehicleArrays
 from idc_control.tracker import Tracker, load_tracker
@@ -79,7 +79,7 @@ from idc_planning.scenario import Scenario, wrap_angle
 from idc_planning.settings import setting
 
 from .config import EnvSettings
-from .env import CODE_LIGHT, SamplingEnv
+from .env import SamplingEnv
 from .episode import record_decision
 
 #: Six egos on three arms, each meeting another that it observes (module docstring).
@@ -271,6 +271,9 @@ class EgoView:
     def traffic_lights(self) -> dict[str, tuple[int, float]]:
         return self.frame.lights_to_task(self.sim.traffic_lights())
 
+    def light_states(self) -> dict[str, str]:
+        return light_names(self.traffic_lights())
+
     def add_ego(self, x: float, y: float, heading: float, speed: float, route_code: str) -> bool:
         xw, yw, hw = self.frame.to_world(x, y, heading)
         return self.sim.add_ego(xw, yw, hw, speed, self.frame.route_to_world[route_code], ego_id=self.ego_id)
@@ -321,7 +324,7 @@ class _Ego:
         self.log, self.partners, self.world = EpisodeLog(self.label, "timeout", 0), [], []
 
     def lights(self) -> dict[str, str]:
-        return {g: CODE_LIGHT[int(c)] for g, (c, _) in self.env.sim.traffic_lights().items()}
+        return self.env.sim.light_states()
 
     def act(self) -> None:
         """Decide on the current instant, integrate F_ego and move the ego in SUMO (SUMO is not stepped)."""

@@ -50,6 +50,7 @@ def _check_lights_over_cycle(sim, scenario):
         tl = sim.traffic_lights()
         expected = scenario.signal_state(t)
         assert set(tl) == set(expected)
+        assert sim.light_states() == expected
         for g, (code, remaining) in tl.items():
             assert code == LIGHT_CODE[expected[g]], (t, g)
             if math.isfinite(remaining):

@@ -64,7 +64,7 @@ def test_junction_starts_lie_between_stop_and_exit_line_on_green(scenario, tmp_p
     try:
         inside = before = 0
         for _ in range(12):
-            green = env._lights().get(ctx.signal_group) == "green"
+            green = env.sim.light_states().get(ctx.signal_group) == "green"
             env.reset()
             if green:
                 assert scenario.in_junction(env.ego[:2]), env.ego

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from idc_control.checkpoint import Policy
 from idc_control.constraints import RoadBounds
 from idc_control.networks import Actor, Critic, NumpyMLP
+from idc_control.prediction import predict_horizon
 from idc_control.shield import SafetyShield, ShieldSettings
 from idc_control.situation import TaskContext, VehicleArrays
 from idc_control.tracker import Tracker, TrackerSettings
@@ -72,11 +73,11 @@ def test_corrections_satisfy_linearized_constraints_and_infeasible_gives_the_sto
         assert r.u[0] == pytest.approx(np.clip(action[0], -P.delta_max, P.delta_max))
 
 
-def test_fast_prediction_equals_f_pred():
+def test_compiled_prediction_equals_f_pred():
     rng = np.random.default_rng(0)
     others = np.c_[rng.uniform(-40, 40, (20, 2)), rng.uniform(0, 8, 20), rng.uniform(-3, 3, 20)]
     curv = rng.choice([0.0, 1 / 26.875, -1 / 15.625], 20)
-    np.testing.assert_allclose(SHIELD.predict_others_fast(others, curv, SC), SHIELD.predict_others(others, curv, SC),
+    np.testing.assert_allclose(SHIELD.predict_others(others, curv, SC), predict_horizon(others, curv, SC, 5, 0.1),
                                atol=1e-12)
 
 
