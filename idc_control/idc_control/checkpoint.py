@@ -80,9 +80,26 @@ def _read(path: Path) -> dict:
     return data
 
 
+def read_checkpoint(path: str | Path) -> dict:
+    """The whole checkpoint dictionary (``meta`` and the weights); :class:`CheckpointError` if unreadable."""
+    return _read(Path(path))
+
+
 def read_meta(path: str | Path) -> dict:
     """The checkpoint's metadata (contract and training config) without building networks."""
     return _read(Path(path))["meta"]
+
+
+def fill_modules(path: str | Path, data: dict, modules: dict[str, torch.nn.Module]) -> None:
+    """Load ``data[key]`` into each module of ``modules`` and set it to eval mode; :class:`CheckpointError`
+    if the weights do not fit the declared networks."""
+    try:
+        for key, module in modules.items():
+            module.load_state_dict(data[key])
+    except (RuntimeError, KeyError) as exc:
+        raise CheckpointError(f"{path}: weights do not fit the declared network ({exc})") from exc
+    for module in modules.values():
+        module.eval()
 
 
 def load_policy(path: str | Path, ctx: TaskContext) -> Policy:
@@ -93,11 +110,5 @@ def load_policy(path: str | Path, ctx: TaskContext) -> Policy:
     check_contract(meta, ctx, str(path))
     hidden = tuple(meta["hidden"])
     actor, critic = Actor(ctx.layout.dim, hidden), Critic(ctx.layout.dim, hidden)
-    try:
-        actor.load_state_dict(data["actor"])
-        critic.load_state_dict(data["critic"])
-    except (RuntimeError, KeyError) as exc:
-        raise CheckpointError(f"{path}: weights do not fit the declared network ({exc})") from exc
-    actor.eval()
-    critic.eval()
+    fill_modules(path, data, {"actor": actor, "critic": critic})
     return Policy(actor, critic, NumpyMLP(actor.net, "tanh"), NumpyMLP(critic.net, "softplus"), meta)

@@ -66,4 +66,6 @@ class NumpyMLP:
         x = x @ w + b
         if self.head == "tanh":
             return np.tanh(x).astype(np.float64)
+        if self.head == "linear":  # a scalar without the softplus (e.g. SAC's Q critics)
+            return x[..., 0].astype(np.float64)
         return np.logaddexp(0.0, x)[..., 0].astype(np.float64)

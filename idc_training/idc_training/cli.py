@@ -32,6 +32,24 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_train_sac(args) -> int:
+    from idc_planning.scenario import load_scenario
+
+    from .sac import make_settings, train_sac
+
+    overrides = dict(load_yaml(args.config) or {}) if args.config else {}
+    if args.steps is not None:
+        overrides["steps"] = args.steps
+    settings = make_settings(overrides, source=args.config or "train-sac options")
+    scenario = load_scenario(resolve_config(args.scenario))
+    scenario.task(args.task)
+    summary = train_sac(scenario, args.task, Path(args.out), settings, seed=args.seed,
+                        max_wall_s=args.minutes * 60 if args.minutes else None)
+    print(json.dumps(summary, indent=2))
+    print(f"wrote {Path(args.out) / 'model.pt'}")
+    return 0
+
+
 def cmd_plot(args) -> int:
     from .plots import plot_training
 
@@ -105,6 +123,11 @@ def cmd_evaluate(args) -> int:
     tasks = scenario.task_names if args.task == "all" else (args.task,)
     for t in tasks:
         scenario.task(t)
+    if args.controller == "sac":  # refuse a missing or mismatched checkpoint here, not in every worker
+        from .evaluate import make_controller
+
+        for t in tasks:
+            make_controller("sac", scenario, t, args.checkpoint)
     if args.tracker_params:  # refuse a bad file here, not in every worker
         from idc_control.tracker import load_tracker_settings
 
@@ -189,20 +212,37 @@ def build_parser() -> argparse.ArgumentParser:
     de.set_defaults(func=cmd_demo)
     ev = sub.add_parser("evaluate", help="closed-loop episodes in SUMO; Table IV metrics to summary.json")
     ev.add_argument("--task", default="all", help="a task of the scenario, or all (default)")
-    ev.add_argument("--controller", choices=("idc", "idc-noshield", "mpc", "rule"), default="idc",
+    ev.add_argument("--controller", choices=("idc", "idc-noshield", "mpc", "rule", "sac"), default="idc",
                     help="idc (critic + actor + QP shield), idc-noshield (the networks alone), mpc (Ipopt), "
-                         "rule (speed-profile search + PID tracking)")
+                         "rule (speed-profile search + PID tracking), sac (model-free RL baseline, no shield)")
     ev.add_argument("--episodes", type=int, default=100, help="episodes per task (default: %(default)s)")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--flow", type=float, help="veh/h per lane (default: the scenario's)")
     ev.add_argument("--noise-level", type=int, default=0, help="Table V observation noise level 0..6")
     ev.add_argument("--scenario", default=DEFAULT_SCENARIO)
-    ev.add_argument("--checkpoint", help="IDC checkpoint (default: config/models/<task>.pt)")
+    ev.add_argument("--checkpoint", help="IDC checkpoint (default: config/models/<task>.pt); for sac a "
+                                         "train-sac model.pt (default: config/models/sac_<task>.pt)")
     ev.add_argument("--workers", type=int, default=1, help="worker processes, one SUMO each")
     ev.add_argument("--tracker-params", help="tracker parameter file (e.g. config/tracker.yaml) whose shield, "
                                              "hysteresis and envelope settings IDC uses (default: built-in)")
     ev.add_argument("--out", required=True, help="output folder")
     ev.set_defaults(func=cmd_evaluate)
+    sa = sub.add_parser(
+        "train-sac", help="train the model-free RL baseline (SAC, sparse reward) of Table IV",
+        description="Soft actor-critic on the IDC observation of the path the ego starts on, in SUMO "
+                    "(SamplingEnv), with the paper's sparse reward: +100 passing the junction, -100 collision, "
+                    "leaving the road or entering on red, 0 otherwise. Writes OUT/model.pt (load it with "
+                    "`evaluate --controller sac --checkpoint OUT/model.pt`), summary.json, metrics.jsonl, "
+                    "episodes.jsonl and TensorBoard scalars in OUT/tb. Ends at --steps, --minutes or SIGTERM, "
+                    "always with a checkpoint.")
+    sa.add_argument("--task", required=True, choices=("left", "straight", "right"), help="task of the scenario")
+    sa.add_argument("--out", required=True, help="run folder")
+    sa.add_argument("--steps", type=int, help="environment steps (default: SACSettings.steps, 1e6)")
+    sa.add_argument("--minutes", type=float, help="stop (with a checkpoint) after this much wall time")
+    sa.add_argument("--seed", type=int, default=0, help="SUMO, start-state and network seed (default: %(default)s)")
+    sa.add_argument("--config", help="YAML file of SACSettings overrides (validated; e.g. step_cost: 0.1)")
+    sa.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario YAML (default: %(default)s)")
+    sa.set_defaults(func=cmd_train_sac)
     pl = sub.add_parser("plot", help="draw training curves and evaluation rates of a run folder to PNG")
     pl.add_argument("dir", help="run folder")
     pl.set_defaults(func=cmd_plot)

@@ -95,7 +95,11 @@ def make_controller(kind: str, scenario, task: str, checkpoint: str | None, trac
         from .rule_based import RuleBasedController
 
         return RuleBasedController(scenario, task)
-    raise ValueError(f"unknown controller {kind!r}; expected idc, idc-noshield, mpc or rule")
+    if kind == "sac":
+        from .sac import SACController
+
+        return SACController(checkpoint or str(config_dir() / "models" / f"sac_{task}.pt"), scenario, task)
+    raise ValueError(f"unknown controller {kind!r}; expected idc, idc-noshield, mpc, rule or sac")
 
 
 def _worker(job: EvalJob) -> list[dict]:

@@ -522,7 +522,7 @@ def add_experiment_parser(sub) -> None:
     e2.add_argument("--mpc-episodes", type=_int_at_least(1), default=10,
                     help="episodes per task for mpc, which takes ~0.1-0.5 s a step (default: %(default)s)")
     e2.add_argument("--controllers", default="idc,mpc,rule",
-                    help="comma-separated: idc, idc-noshield, mpc, rule (default: %(default)s)")
+                    help="comma-separated: idc, idc-noshield, mpc, rule, sac (default: %(default)s)")
     e2.add_argument("--tasks", default="left,straight,right", help="comma-separated (default: %(default)s)")
     no = es.add_parser("noise", help="robustness: IDC at observation-noise levels 0..6 (Table V, Fig. 9)",
                        description="IDC episodes at each Table V noise level with the same seeds; box plots of "
