@@ -46,8 +46,14 @@ traffic:
   # for minutes, so no controller could show the paper's 7.86 s time to pass. The left turns run at
   # 150 veh/h (0.83 of that capacity; the same command shows them keeping up).
   route_overrides: {dl: 150.0, rd: 150.0, ur: 150.0, lu: 150.0}
+  # Straight and right-turning traffic waits at its green for a vehicle still inside the junction (the ego
+  # clearing the box, as drivers must), but not for SUMO's own left-turners waiting in the box (they would
+  # deadlock the through queues). Measured with the shipped models (evaluate --episodes 20 --workers 1,
+  # seeds 11-13): straight 55 passed / 5 collisions against 50 / 10 when through traffic drove into the box;
+  # per-route throughput unchanged (sumo_cli run --seconds 960 --warm-up 360 --throughput: 780-804 veh/h).
   vehicle: {length_m: 4.8, width_m: 2.0, max_speed_mps: 8.0, accel_mps2: 2.6, decel_mps2: 4.5,
-            sigma: 0.5, tau_s: 1.0, min_gap_m: 2.5}
+            sigma: 0.5, tau_s: 1.0, min_gap_m: 2.5,
+            through_foe_ignore_prob: 0.0, through_ignores_left_turners: true}
 
 # Ego tasks: all start on the south arm. Interested vehicle groups in observation order, with the
 # authors' counts (obs dims 41 / 45 / 29).

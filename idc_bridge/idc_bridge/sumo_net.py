@@ -51,7 +51,7 @@ from idc_planning.scenario import Scenario
 from idc_planning.settings import to_mapping
 
 #: Bump when the generated files change in a way that invalidates old caches.
-GENERATOR_VERSION = 5
+GENERATOR_VERSION = 6
 #: SUMO id of the junction node and of its traffic light.
 JUNCTION_ID = "C"
 TLS_PROGRAM_ID = "idc"
@@ -478,10 +478,13 @@ def _write_routes(scenario: Scenario, path: Path, *, flow_scale: float, lane_cha
             flows.append((code, lane_id, vph))
     for code, lane_id, vph in flows:
         kind = LEFT_CAR_TYPE if scenario.routes[code].movement == "left" else CAR_TYPE
-        ET.SubElement(root, "flow", id=f"{code}.{scenario.lanes[lane_id].index}", type=kind, route=code,
-                      begin="0", end="1e7", vehsPerHour=f"{vph:.4f}",
-                      departLane=str(sumo_lane_index(scenario, lane_id)), departSpeed=depart_speed,
-                      departPos="base")
+        flow = ET.SubElement(root, "flow", id=f"{code}.{scenario.lanes[lane_id].index}", type=kind, route=code,
+                             begin="0", end="1e7", vehsPerHour=f"{vph:.4f}",
+                             departLane=str(sumo_lane_index(scenario, lane_id)), departSpeed=depart_speed,
+                             departPos="base")
+        if kind == CAR_TYPE and v.through_ignores_left_turners:
+            # a vehicle parameter (SUMO reads it per vehicle, not per vType): the flow passes it to each vehicle
+            ET.SubElement(flow, "param", key="junctionModel.ignoreTypes", value=LEFT_CAR_TYPE)
     _write(root, path)
 
 

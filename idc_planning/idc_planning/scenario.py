@@ -113,8 +113,14 @@ class VehicleTypeSpec:
         None, ge=0.0, le=1.0,
         doc="jmIgnoreJunctionFoeProb of straight and right-turning vehicles (None: junction_foe_ignore_prob). "
             "At 1.0 they also drive into a vehicle still inside the junction when their light turns green - the "
-            "ego clearing the box. Measured at 0.0 (straight, 20 episodes seed 11): 9 passed / 2 collisions / 9 "
-            "timeouts against 16 / 1 / 3, since the through queues then wait for left-turners in the box")
+            "ego clearing the box. At 0.0 alone (straight, 20 episodes seed 11): 9 passed / 2 collisions / 9 "
+            "timeouts against 16 / 1 / 3, since the through queues then wait for left-turners in the box: use it "
+            "with through_ignores_left_turners (the crossroad does)")
+    through_ignores_left_turners: bool = setting(
+        False,
+        doc="straight and right-turning vehicles ignore SUMO's left-turners at the junction (SUMO "
+            "junctionModel.ignoreTypes): with through_foe_ignore_prob 0 they then still wait for the ego and for "
+            "each other inside the junction, but not for left-turners waiting in the box")
 
 
 @dataclass(frozen=True)

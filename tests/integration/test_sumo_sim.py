@@ -251,3 +251,37 @@ def test_traci_backend(make_sim, scenarios):
     assert sim.ego_pose()[1] == pytest.approx(-40.0, abs=0.01)
     assert time.perf_counter() - t0 < 60
 
+
+
+def _closest_crossing_approach(sim, seconds: float) -> float:
+    """Smallest centre distance [m] of an eastbound through vehicle to the ego standing on their crossing point."""
+    best = math.inf
+    eastbound = sim.scenario.routes["lr"].index
+    while sim.time < seconds:
+        sim.move_ego(5.625, -5.625, math.pi / 2, 0.0)
+        sim.step()
+        veh = sim.vehicles()
+        ew = veh.route == eastbound
+        if ew.any():
+            best = min(best, float(np.hypot(veh.x[ew] - 5.625, veh.y[ew] + 5.625).min()))
+    return best
+
+
+@pytest.mark.parametrize("yields", [True, False])
+def test_through_traffic_waits_for_the_ego_inside_the_junction(make_sim, scenarios, yields):
+    """With ``through_foe_ignore_prob`` 0 (the crossroad's default) straight traffic at its green stops for an
+    ego still standing in the box on its path; at 1 it drives into it (SUMO's jmIgnoreJunctionFoeProb)."""
+    from dataclasses import replace
+
+    sc = scenarios["crossroad"]
+    veh = replace(sc.spec.traffic.vehicle, through_foe_ignore_prob=0.0 if yields else 1.0,
+                  through_ignores_left_turners=True)
+    sc = replace(sc, spec=replace(sc.spec, traffic=replace(sc.spec.traffic, vehicle=veh)))
+    sim = make_sim(sc)
+    sim.warm_up(20.0)  # N-S green: the ego (on the south-north through path) is in the box legally
+    assert sim.add_ego(5.625, -5.625, math.pi / 2, 0.0, "du")
+    closest = _closest_crossing_approach(sim, 58.0)  # on through the E-W green (30-55 s)
+    if yields:
+        assert closest > 5.0, closest
+    else:
+        assert closest < 2.5, closest

@@ -214,3 +214,17 @@ def test_rectangles_symmetric(x, y, h, h0):
     a = rectangles_overlap(0.0, 0.0, h0, 4.8, 2.0, [x], [y], [h], [4.5], [1.8])[0]
     b = rectangles_overlap(x, y, h, 4.5, 1.8, [0.0], [0.0], [h0], [4.8], [2.0])[0]
     assert a == b
+
+
+def test_through_traffic_can_ignore_left_turners(scenarios, tmp_path):
+    """The crossroad's through flows carry SUMO's junctionModel.ignoreTypes = the left-turners' vType; left flows
+    do not (they keep yielding to oncoming traffic)."""
+    sc = scenarios["crossroad"]
+    assert sc.spec.traffic.vehicle.through_ignores_left_turners
+    root = ET.parse(sumo_net.build_network(sc, tmp_path).routes).getroot()
+    for f in root.iter("flow"):
+        params = {p.get("key"): p.get("value") for p in f.iter("param")}
+        if f.get("type") == sumo_net.CAR_TYPE:
+            assert params == {"junctionModel.ignoreTypes": sumo_net.LEFT_CAR_TYPE}
+        else:
+            assert params == {}
