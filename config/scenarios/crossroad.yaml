@@ -63,6 +63,9 @@ tasks:
     exit_lanes: [west_out_0, west_out_1, west_out_2]
     control_distance_m: 16.667
     interested: [{route: dl, count: 2}, {route: du, count: 2}, {route: ud, count: 2}, {route: ul, count: 2}]
+    # gives way to oncoming straight traffic inside the junction (a virtual stopped vehicle before the
+    # conflict zone while the gap is too short: idc_control.situation.yield_wall)
+    yield_to: [ud]
   straight:
     entry_lane: south_in_1
     exit_lanes: [north_out_0, north_out_1, north_out_2]

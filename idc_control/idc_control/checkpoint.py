@@ -29,16 +29,25 @@ def contract(ctx: TaskContext, hidden: tuple[int, ...], scaling) -> dict[str, An
             "action_scale": list(scaling.scale), "action_offset": list(scaling.offset)}
 
 
-def check_contract(meta: dict, ctx: TaskContext, source: str) -> None:
-    """Raise :class:`CheckpointError` naming what differs between ``meta`` and ``ctx``."""
+def check_contract(meta: dict, ctx: TaskContext, source: str, same_geometry: bool = True) -> None:
+    """Raise :class:`CheckpointError` naming what differs between ``meta`` and ``ctx``.
+
+    ``same_geometry=False`` accepts another scenario geometry hash (the layout and scaling must still match):
+    only for initialising a training run from weights trained on an earlier version of the scenario.
+    """
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{source}: not an IDC checkpoint (format {meta.get('format')!r}, expected {FORMAT!r})")
     obs = meta["observation"]
     want = ctx.describe()
     for key, label in (("scenario", "scenario"), ("geometry_hash", "scenario geometry hash"), ("task", "task")):
-        if obs[key] != want[key]:
+        if obs[key] != want[key] and (same_geometry or key != "geometry_hash"):
             raise CheckpointError(
                 f"{source}: trained for {label} {obs[key]!r}, but this tracker runs {label} {want[key]!r}")
+    walls = obs.get("yield_walls", [])  # checkpoints from before yield walls: none
+    if walls != want["yield_walls"] and same_geometry:
+        raise CheckpointError(
+            f"{source}: trained with yield walls for {walls or 'no route'}, but this tracker shows them for "
+            f"{want['yield_walls'] or 'no route'} (scenario tasks.{ctx.task}.yield_to, encoder yield_wall)")
     if obs["names"] != want["names"]:
         diff = next((i for i, (a, b) in enumerate(zip(obs["names"], want["names"])) if a != b),
                     min(len(obs["names"]), len(want["names"])))
@@ -102,12 +111,13 @@ def fill_modules(path: str | Path, data: dict, modules: dict[str, torch.nn.Modul
         module.eval()
 
 
-def load_policy(path: str | Path, ctx: TaskContext) -> Policy:
-    """Load and validate a checkpoint for ``ctx``; raises :class:`CheckpointError` with the reason."""
+def load_policy(path: str | Path, ctx: TaskContext, same_geometry: bool = True) -> Policy:
+    """Load and validate a checkpoint for ``ctx``; raises :class:`CheckpointError` with the reason.
+    ``same_geometry``: see :func:`check_contract`."""
     path = Path(path)
     data = _read(path)
     meta = data["meta"]
-    check_contract(meta, ctx, str(path))
+    check_contract(meta, ctx, str(path), same_geometry)
     hidden = tuple(meta["hidden"])
     actor, critic = Actor(ctx.layout.dim, hidden), Critic(ctx.layout.dim, hidden)
     fill_modules(path, data, {"actor": actor, "critic": critic})

@@ -52,6 +52,18 @@ class EncoderSettings:
     ref_scale: tuple[float, float, float] = setting(
         (1.0, 180 / math.pi / 15, 0.2), doc="ref scale [delta_p, delta_phi, delta_v]")
     preview_scale: float = setting(1.0, gt=0.0, doc="scale of preview heading differences [1/rad]")
+    # Giving way inside the junction (tasks with ``yield_to``, see :func:`yield_wall`).
+    yield_wall: bool = setting(True, doc="a virtual stopped vehicle before the conflict zone with priority traffic "
+                                         "while the gap is too short (in the first red-light slot)")
+    yield_clearance_m: float = setting(
+        4.5, gt=0.0, doc="half-width of the conflict strip around a priority route's centreline that the ego's "
+                         "centre must not enter without a gap: half a car width 1.0 + half the ego's length 2.4 + "
+                         "1.1 margin [m]")
+    yield_gap_s: float = setting(1.0, ge=0.0, doc="a priority vehicle must arrive this long after the ego has "
+                                                  "cleared the strip [s]")
+    yield_accel_mps2: float = setting(1.5, gt=0.0, doc="ego acceleration assumed for clearing the strip [m/s^2]")
+    yield_view_m: float = setting(30.0, gt=0.0, doc="the wall is shown only within this distance (along the "
+                                                    "path) of the strip, so that it does not flicker far ahead [m]")
 
 
 @dataclass(frozen=True)
@@ -153,7 +165,13 @@ class TaskContext:
         """Plain description stored in checkpoints (the train/serve contract)."""
         return {"names": list(self.layout.names), "scale": self.layout.scale.tolist(),
                 "slots": list(self.slots.route), "scenario": self.scenario.name,
-                "geometry_hash": self.scenario.geometry_hash, "task": self.task}
+                "geometry_hash": self.scenario.geometry_hash, "task": self.task,
+                "yield_walls": self.yield_walls}
+
+    @property
+    def yield_walls(self) -> list[str]:
+        """Priority routes whose yield wall this observation shows (empty: none)."""
+        return list(self.spec.yield_to) if self.settings.yield_wall else []
 
 
 @dataclass(frozen=True)
@@ -218,6 +236,110 @@ class Situation:
     segment: Any  # (...,) int nearest segment on that path
 
 
+@dataclass(frozen=True)
+class YieldZone:
+    """Where candidate path 0 of a task crosses the lane strip of a priority route (straight, so its centreline
+    is the line through its entry lane's stop-line point along its direction)."""
+
+    route_index: int
+    signal_group: str
+    origin: np.ndarray  # (2,) the priority route's stop-line point [m]
+    direction: np.ndarray  # (2,) its travel direction
+    cross_along: float  # the crossing, as a distance along ``direction`` from ``origin`` [m]
+    s_in: float  # arc length on path 0 where the ego's centre enters the strip [m]
+    s_out: float  # ... and leaves it [m]
+    wall: np.ndarray  # (4,) the virtual stopped vehicle [x, y, v = 0, phi] that holds the ego before s_in
+
+
+def yield_zones(ctx: TaskContext, paths: PathArrays) -> list[YieldZone]:
+    """The task's :class:`YieldZone` per ``yield_to`` route on path 0 of ``paths`` (numpy), cached per arrays."""
+    key = id(paths.xy)
+    cache = ctx.__dict__.setdefault("_yield_zones", {})
+    if key in cache:
+        return cache[key][1]
+    zones = []
+    n = int(paths.n_points[0])
+    xy, s_arc, heading = np.asarray(paths.xy[0, :n]), np.asarray(paths.s[0, :n]), np.asarray(paths.heading[0, :n])
+    for code in ctx.spec.yield_to:
+        r = ctx.scenario.routes[code]
+        lane = ctx.scenario.lanes[r.entry_lanes[0]]
+        d = lane.direction
+        rel = xy - lane.end
+        lateral = np.abs(rel[:, 0] * -d[1] + rel[:, 1] * d[0])
+        inside = np.flatnonzero(lateral < ctx.settings.yield_clearance_m)
+        if not len(inside):
+            continue
+        i_in, i_out = int(inside[0]), int(inside[-1])
+        i_cross = int(inside[np.argmin(lateral[inside])])
+        # the wall's centre ahead of s_in by the circle-constraint stand-off, so that the ego's centre stops at s_in
+        stand_off = 2.0 * 1.4 + 3.5
+        i_wall = int(np.searchsorted(s_arc, s_arc[i_in] + stand_off).clip(0, n - 1))
+        wall = np.array([xy[i_wall, 0], xy[i_wall, 1], 0.0, wrap_angle(heading[i_wall])])
+        zones.append(YieldZone(r.index, ctx.scenario.signal_group_of(r.from_arm, r.movement), lane.end.copy(),
+                               d.copy(), float(rel[i_cross] @ d), float(s_arc[i_in]), float(s_arc[i_out]), wall))
+    cache[key] = (paths.xy, zones)  # keeps the arrays alive so that their id stays theirs
+    return zones
+
+
+def time_to_cover(distance: float, v0: float, accel: float, v_max: float) -> float:
+    """Time [s] to cover ``distance`` [m] from speed ``v0`` [m/s] accelerating at ``accel`` [m/s^2] up to
+    ``v_max`` [m/s] (inf if it never gets there)."""
+    if distance <= 0.0:
+        return 0.0
+    v0 = max(v0, 0.0)
+    if accel <= 0.0 or v0 >= v_max:
+        return distance / v0 if v0 > 1e-3 else math.inf
+    t1 = (v_max - v0) / accel
+    d1 = v0 * t1 + 0.5 * accel * t1 * t1
+    if distance <= d1:
+        return (-v0 + math.sqrt(v0 * v0 + 2.0 * accel * distance)) / accel
+    return t1 + (distance - d1) / v_max
+
+
+def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str],
+               paths: PathArrays) -> np.ndarray | None:
+    """The virtual stopped vehicle (4,) that holds the ego before a priority route's conflict strip, or None.
+
+    Gap acceptance against constant-acceleration arrivals: the ego (from its speed, at ``yield_accel_mps2`` up to
+    the path speed) must have left the strip ``yield_gap_s`` before any priority vehicle reaches it (from its
+    speed; accelerating at the traffic's accel while its light is green). A priority vehicle that has passed the
+    crossing, or that stands before its stop line at red or yellow and can stop there, is no threat. Once the
+    ego cannot stop before the strip any more (at ``yellow_decel_mps2``) or its centre is in it, it is
+    committed: no wall (it must not stop inside the strip).
+    """
+    s = ctx.settings
+    if not (s.yield_wall and ctx.spec.yield_to):
+        return None
+    zones = yield_zones(ctx, paths)
+    if not zones:
+        return None
+    n = int(paths.n_points[0])
+    xy0 = np.asarray(paths.xy[0, :n])
+    s_ego = float(np.asarray(paths.s[0, :n])[np.argmin(((xy0 - ego[:2]) ** 2).sum(-1))])
+    v = max(float(ego[2]), 0.0)
+    traffic = ctx.scenario.spec.traffic.vehicle
+    route = np.asarray(vehicles.route, int) if len(vehicles.x) else np.zeros(0, int)
+    for z in zones:
+        room = z.s_in - s_ego
+        if room < 0.3 or room > s.yield_view_m or v * v / (2.0 * s.yellow_decel_mps2) > room:
+            continue
+        t_clear = time_to_cover(z.s_out - s_ego, v, s.yield_accel_mps2, float(np.asarray(paths.speed)[0].max()))
+        green = lights.get(z.signal_group, "red") == "green"
+        for i in np.flatnonzero(route == z.route_index):
+            along = (vehicles.x[i] - z.origin[0]) * z.direction[0] + (vehicles.y[i] - z.origin[1]) * z.direction[1]
+            to_cross = z.cross_along - along
+            if to_cross < -s.yield_clearance_m:
+                continue  # past the crossing
+            vi = max(float(vehicles.speed[i]), 0.0)
+            if along < 0.0 and not green and vi * vi / (2.0 * traffic.decel_mps2) < -along:
+                continue  # will stop at its stop line
+            t_arrive = time_to_cover(to_cross - s.yield_clearance_m, vi, traffic.accel_mps2 if green else 0.0,
+                                     traffic.max_speed_mps)
+            if t_arrive < t_clear + s.yield_gap_s:
+                return z.wall
+    return None
+
+
 def red_wall_active(ctx: TaskContext, ego: np.ndarray, light: str) -> bool:
     d_out = ctx.entry_lane.direction * -1.0
     ahead_of_stop = float(np.dot(ego[:2], d_out)) - ctx.entry_arm.stop_line_m  # > 0: upstream of stop line
@@ -275,6 +397,10 @@ def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
         for j, lane in enumerate(ctx.red_lanes):
             c = lane.end + lane.direction * (0.5 * ctx.vehicle.length)
             others[slot + j] = (c[0], c[1], 0.0, lane.heading)
+    elif ctx.red_lanes:
+        wall = yield_wall(ctx, ego, vehicles, lights, paths)
+        if wall is not None:
+            others[slot] = wall
     seg = np.asarray([segment]) if segment is not None else None
     pi = np.asarray([path_index])
     if seg is None:

@@ -144,6 +144,9 @@ class TaskSpec:
     exit_lanes: tuple[str, ...] = setting(doc="lane ids '<arm>_out_<i>', one candidate path each")
     control_distance_m: float = setting(gt=0.0, doc="Bezier control point distance e from the box edge [m]")
     interested: tuple[InterestGroupSpec, ...] = setting(doc="interested vehicle groups in observation order")
+    yield_to: tuple[str, ...] = setting(
+        (), doc="straight routes with priority the ego gives way to inside the junction (an unprotected left turn: "
+                "the oncoming straight route); see idc_control.situation.yield_wall")
 
 
 @dataclass(frozen=True)
@@ -356,6 +359,8 @@ class Scenario:
         """SHA-256 (16 hex) over the geometry and task definitions: checkpoints must match it."""
         payload = to_mapping(self.spec)
         payload = {k: payload[k] for k in ("arms", "junction", "tasks")}
+        for task in payload["tasks"].values():  # a traffic rule, like the signal plan: checked separately
+            task.pop("yield_to", None)
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
     def in_junction(self, xy: np.ndarray) -> np.ndarray:
@@ -457,6 +462,11 @@ def _validate(spec: ScenarioSpec, source: str) -> Scenario:
         for gi, grp in enumerate(task.interested):
             if grp.route not in scenario.routes:
                 fail(f"{key}.interested[{gi}].route", f"unknown route {grp.route!r}; expected one of {sorted(scenario.routes)}")
+        for yi, code in enumerate(task.yield_to):
+            r = scenario.routes.get(code)
+            if r is None or r.movement != "straight":
+                straight = sorted(c for c, v in scenario.routes.items() if v.movement == "straight")
+                fail(f"{key}.yield_to[{yi}]", f"expected a straight route, one of {straight}; got {code!r}")
     return scenario
 
 

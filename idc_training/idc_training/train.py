@@ -82,7 +82,8 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
         # Continue from a shipped checkpoint (weights, rho, iteration; a fresh buffer and optimizer state).
         from idc_control.checkpoint import load_policy
 
-        policy = load_policy(init_from, ctx)
+        # the scenario may have changed since (e.g. a task gained yield_to): weights only need the same layout
+        policy = load_policy(init_from, ctx, same_geometry=False)
         learner.actor.load_state_dict(policy.actor.state_dict())
         learner.critic.load_state_dict(policy.critic.state_dict())
         learner.rho = float(policy.meta.get("rho", learner.rho))

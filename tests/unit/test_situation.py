@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from idc_control.situation import EncoderSettings, TaskContext, VehicleArrays, build_situation, encode
+from idc_control.situation import EncoderSettings, TaskContext, VehicleArrays, build_situation, encode, yield_zones
 from idc_planning.path import stack_paths
 from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
@@ -45,7 +45,8 @@ def test_layout_names_every_slot(crossroad):
 
 
 def test_selection_orders_filters_and_pads(crossroad):
-    ctx, arrays = _ctx(crossroad)
+    _, arrays = _ctx(crossroad)
+    ctx = TaskContext(crossroad, "left", EncoderSettings(yield_wall=False))  # red slots: placeholders here
     ego = np.array([1.875, -40.0, 5.0, 0.0, math.pi / 2, 0.0])
     veh = _vehicles(crossroad, [
         ("ud", -5.625, 10.0, -math.pi / 2, 6.0),  # opposing straight, 50.5 m from the ego
@@ -124,3 +125,78 @@ def test_own_route_slots_can_take_leaders_only(crossroad):
     leaders = build_situation(lead_ctx, ego, veh, {"ns": "green"}, arrays, 0)
     np.testing.assert_allclose(leaders.others[0, :2], [1.875, -30.0])
     np.testing.assert_allclose(leaders.others[1, :2], lead_ctx.slots.placeholder_xy[1])
+
+
+# ----------------------------------------------------------------------------- giving way (yield wall)
+
+def _at_path(arrays, s_arc, speed=0.0):
+    """Ego state on candidate path 0 at arc length ``s_arc`` [m]."""
+    n = int(arrays.n_points[0])
+    i = int(np.searchsorted(arrays.s[0, :n], s_arc))
+    return np.array([arrays.xy[0, i, 0], arrays.xy[0, i, 1], speed, 0.0, arrays.heading[0, i], 0.0])
+
+
+def test_time_to_cover_hand_values():
+    from idc_control.situation import time_to_cover
+
+    assert time_to_cover(0.0, 3.0, 1.0, 8.0) == 0.0
+    assert time_to_cover(8.0, 0.0, 1.0, 8.0) == pytest.approx(4.0)  # 8 = a t^2 / 2
+    assert time_to_cover(40.0, 0.0, 2.0, 8.0) == pytest.approx(4.0 + 24.0 / 8.0)  # 16 m accelerating, 24 m at 8
+    assert time_to_cover(10.0, 5.0, 0.0, 8.0) == pytest.approx(2.0)
+    assert time_to_cover(10.0, 0.0, 0.0, 8.0) == math.inf
+
+
+def test_yield_zone_of_the_left_turn(crossroad):
+    from idc_control.situation import yield_zones
+
+    ctx, arrays = _ctx(crossroad)
+    (z,) = yield_zones(ctx, arrays)
+    assert z.route_index == crossroad.routes["ud"].index and z.signal_group == "ns"
+    assert z.s_in < z.s_out
+    stop = _at_path(arrays, z.s_in)
+    # the ego's centre stops outside the strip around the oncoming lane's centreline (x = -5.625), inside the box
+    assert abs(stop[0] + 5.625) >= ctx.settings.yield_clearance_m - 0.5
+    assert -25.0 < stop[1] < 0.0
+    assert yield_zones(*_ctx(crossroad, "straight")) == []
+
+
+@pytest.mark.parametrize("case, wall", [
+    ("oncoming close", True),
+    ("oncoming far", False),
+    ("oncoming passed", False),
+    ("oncoming waits at red", False),
+    ("no traffic", False),
+])
+def test_yield_wall_gap_acceptance(crossroad, case, wall):
+    ctx, arrays = _ctx(crossroad)
+    (z,) = yield_zones(ctx, arrays)
+    ego = _at_path(arrays, z.s_in - 8.0, 0.0)  # waiting in the box, 8 m before the strip
+    rows, light = {
+        "oncoming close": ([("ud", -5.625, 10.0, -math.pi / 2, 8.0)], "green"),  # 15 m to the strip
+        "oncoming far": ([("ud", -5.625, 60.0, -math.pi / 2, 8.0)], "green"),  # 8 s away
+        "oncoming passed": ([("ud", -5.625, -15.0, -math.pi / 2, 8.0)], "green"),
+        "oncoming waits at red": ([("ud", -5.625, 27.4, -math.pi / 2, 0.0)], "red"),
+        "no traffic": ([], "green"),
+    }[case]
+    sit = build_situation(ctx, ego, _vehicles(crossroad, rows), {"ns": light}, arrays, 0)
+    red0 = sit.others[ctx.n_interested]
+    if wall:
+        np.testing.assert_allclose(red0, z.wall)
+        assert red0[2] == 0.0
+    else:
+        np.testing.assert_allclose(red0[:2], ctx.slots.placeholder_xy[ctx.n_interested])
+
+
+def test_yield_wall_not_shown_to_a_committed_ego(crossroad):
+    ctx, arrays = _ctx(crossroad)
+    (z,) = yield_zones(ctx, arrays)
+    threat = _vehicles(crossroad, [("ud", -5.625, 10.0, -math.pi / 2, 8.0)])
+    lights = {"ns": "green"}
+    for ego in (_at_path(arrays, z.s_in + 1.0, 2.0),  # centre in the strip
+                _at_path(arrays, z.s_in - 4.0, 6.0),  # 6 m/s needs 6 m to stop at 3 m/s^2: cannot stop before it
+                _at_path(arrays, z.s_in - 45.0, 8.0)):  # far upstream (beyond yield_view_m)
+        sit = build_situation(ctx, ego, threat, lights, arrays, 0)
+        np.testing.assert_allclose(sit.others[ctx.n_interested, :2], ctx.slots.placeholder_xy[ctx.n_interested])
+    ctx_off = TaskContext(crossroad, "left", EncoderSettings(yield_wall=False))
+    sit = build_situation(ctx_off, _at_path(arrays, z.s_in - 8.0), threat, lights, arrays, 0)
+    np.testing.assert_allclose(sit.others[ctx.n_interested, :2], ctx.slots.placeholder_xy[ctx.n_interested])
