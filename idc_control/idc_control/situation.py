@@ -7,7 +7,12 @@ the red-light virtual vehicles), each slot's turn curvature inside the junction,
 * :func:`build_situation` (numpy) turns raw inputs -- all vehicles around, the light states -- into slots:
   per interested group, the vehicles of that route inside its relevant area, nearest to the ego first,
   padded with stationary placeholders outside the relevant area; plus virtual stopped vehicles on the
-  stop line while the ego's light is red (or yellow and the ego can still stop).
+  stop line while the ego's light is red (or yellow and the ego can still stop). At green, a task with
+  ``yield_to`` routes (the unprotected left turn) gets a *yield wall* in the first red-light slot: a virtual
+  stopped vehicle just before the strip of the oncoming lane while the gap to oncoming traffic is too short
+  (:func:`yield_wall`). It is the paper's red-light device applied to the give-way rule: the networks learn to
+  stop for it like for any stopped car, the shield enforces it like any vehicle, and when the gap opens the
+  wall goes and the policy drives through at its own pace instead of creeping into the oncoming lane.
 * :func:`encode` (numpy or torch, batched) turns a situation into the scaled observation
   ``s = [ego, others, ref, preview]``, laid out as :class:`ObservationLayout` names it.
 

@@ -85,6 +85,12 @@ def test_checkpoint_round_trip_and_refusal(scenario, tmp_path):
 
     with pytest.raises(CheckpointError, match="observation layout differs"):
         load_policy(path, TaskContext(scenario, "left", replace(cfg.encoder, preview_m=(5.0,))))
+    # a policy trained with the left turn's yield wall is refused where the wall is off, and the other way round;
+    # a training run may still start from its weights (train --init-from)
+    no_walls = TaskContext(scenario, "left", replace(cfg.encoder, yield_wall=False))
+    with pytest.raises(CheckpointError, match=r"yield walls for \['ud'\].*for no route"):
+        load_policy(path, no_walls)
+    assert load_policy(path, no_walls, same_geometry=False).meta["observation"]["yield_walls"] == ["ud"]
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="unreadable"):

@@ -314,3 +314,15 @@ def test_unknown_task_message(crossroad):
 def test_wrap_angle(a, expected):
     assert wrap_angle(a) == pytest.approx(expected, abs=1e-12)
     assert -math.pi < wrap_angle(a) <= math.pi
+
+
+def test_yield_to_must_name_a_straight_route(repo_root, tmp_path):
+    from idc_planning.scenario import ScenarioError, load_scenario
+    from idc_planning.settings import SettingsError
+
+    text = (repo_root / "config" / "scenarios" / "crossroad.yaml").read_text()
+    assert "yield_to: [ud]" in text
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(text.replace("yield_to: [ud]", "yield_to: [ul]"))
+    with pytest.raises((ScenarioError, SettingsError), match=r"tasks\.left\.yield_to\[0\].*straight route.*'ul'"):
+        load_scenario(bad)
