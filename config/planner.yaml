@@ -14,3 +14,5 @@ planner:
       entry_mps: -1.0         # per-region overrides; negative = use default_mps
       junction_mps: -1.0
       exit_mps: -1.0
+      max_lateral_accel_mps2: 2.0  # curves: expected speed <= sqrt(this / curvature); negative = off [m/s^2]
+      ramp_accel_mps2: 1.0    # ... reached with v dv/ds <= this before and after the curve [m/s^2]

@@ -253,6 +253,7 @@ class YieldZone:
     cross_along: float  # the crossing, as a distance along ``direction`` from ``origin`` [m]
     s_in: float  # arc length on path 0 where the ego's centre enters the strip [m]
     s_out: float  # ... and leaves it [m]
+    v_max: float  # the path's lowest expected speed in the strip: the ego crosses no faster [m/s]
     wall: np.ndarray  # (4,) the virtual stopped vehicle [x, y, v = 0, phi] that holds the ego before s_in
 
 
@@ -280,8 +281,10 @@ def yield_zones(ctx: TaskContext, paths: PathArrays) -> list[YieldZone]:
         stand_off = 2.0 * 1.4 + 3.5
         i_wall = int(np.searchsorted(s_arc, s_arc[i_in] + stand_off).clip(0, n - 1))
         wall = np.array([xy[i_wall, 0], xy[i_wall, 1], 0.0, wrap_angle(heading[i_wall])])
+        v_max = float(np.asarray(paths.speed[0, i_in:i_out + 1]).min())
         zones.append(YieldZone(r.index, ctx.scenario.signal_group_of(r.from_arm, r.movement), lane.end.copy(),
-                               d.copy(), float(rel[i_cross] @ d), float(s_arc[i_in]), float(s_arc[i_out]), wall))
+                               d.copy(), float(rel[i_cross] @ d), float(s_arc[i_in]), float(s_arc[i_out]), v_max,
+                               wall))
     cache[key] = (paths.xy, zones)  # keeps the arrays alive so that their id stays theirs
     return zones
 
@@ -328,7 +331,7 @@ def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, light
         room = z.s_in - s_ego
         if room < 0.3 or room > s.yield_view_m or v * v / (2.0 * s.yellow_decel_mps2) > room:
             continue
-        t_clear = time_to_cover(z.s_out - s_ego, v, s.yield_accel_mps2, float(np.asarray(paths.speed)[0].max()))
+        t_clear = time_to_cover(z.s_out - s_ego, v, s.yield_accel_mps2, max(z.v_max, 1.0))
         green = lights.get(z.signal_group, "red") == "green"
         for i in np.flatnonzero(route == z.route_index):
             along = (vehicles.x[i] - z.origin[0]) * z.direction[0] + (vehicles.y[i] - z.origin[1]) * z.direction[1]

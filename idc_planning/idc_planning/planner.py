@@ -35,10 +35,32 @@ class SpeedProfile:
     entry_mps: float | None = setting(None, ge=0.0, le=30.0, doc="on the entry lane, before the stop line [m/s]")
     junction_mps: float | None = setting(None, ge=0.0, le=30.0, doc="inside the junction [m/s]")
     exit_mps: float | None = setting(None, ge=0.0, le=30.0, doc="on the exit lane [m/s]")
+    max_lateral_accel_mps2: float | None = setting(
+        2.0, gt=0.0, le=10.0,
+        doc="curves: the expected speed is at most sqrt(this / curvature) [m/s^2], None = off. At the authors' "
+            "constant 8 m/s the right turn (curvature 0.092 1/m) asks for 5.9 m/s^2 and the left for 2.9 m/s^2: "
+            "the right-turn policy's comfort index was 3.5 against the paper's 1.84")
+    ramp_accel_mps2: float = setting(1.0, gt=0.0, le=10.0,
+                                     doc="the expected speed changes along the path at most this fast, "
+                                         "v dv/ds <= this [m/s^2]: slowing down before a curve, back up after it")
 
     def speeds(self) -> tuple[float, float, float]:
         d = self.default_mps
         return tuple(d if v is None else v for v in (self.entry_mps, self.junction_mps, self.exit_mps))
+
+    def shape(self, s: np.ndarray, speed: np.ndarray, curvature: np.ndarray) -> np.ndarray:
+        """Region speeds (N,) [m/s] at arc lengths ``s`` (N,) [m], limited in curves of ``curvature`` (N,) [1/m]:
+        the curve limit sqrt(a_lat / curvature) is ramped at ``ramp_accel_mps2`` (a forward and a backward pass
+        on v^2) before it caps the region speeds, which keep their own steps."""
+        if self.max_lateral_accel_mps2 is None:
+            return speed
+        cap = np.sqrt(self.max_lateral_accel_mps2 / np.maximum(np.abs(curvature), 1e-9))
+        v2, ds = np.minimum(cap, 100.0) ** 2, np.diff(s)
+        for i in range(1, len(v2)):  # accelerate out of a curve
+            v2[i] = min(v2[i], v2[i - 1] + 2.0 * self.ramp_accel_mps2 * ds[i - 1])
+        for i in range(len(v2) - 2, -1, -1):  # brake into it
+            v2[i] = min(v2[i], v2[i + 1] + 2.0 * self.ramp_accel_mps2 * ds[i])
+        return np.minimum(speed, np.sqrt(v2))
 
 
 @dataclass(frozen=True)
@@ -96,17 +118,19 @@ def _compose(
 
     m_bez = (s >= lead_in) & (s <= lead_in + l_bez)
     t = np.interp(s[m_bez] - lead_in, s_fine, t_fine)
-    p, d1, _ = bezier(control, t)
+    p, d1, d2 = bezier(control, t)
     xy[m_bez] = p
     heading[m_bez] = np.arctan2(d1[:, 1], d1[:, 0])
     region[m_bez] = 1
+    curvature = np.zeros(n)
+    curvature[m_bez] = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(np.linalg.norm(d1, axis=1), 1e-9) ** 3
 
     m_out = s > lead_in + l_bez
     xy[m_out] = control[3] + d_out * (s[m_out] - lead_in - l_bez)[:, None]
     heading[m_out] = math.atan2(d_out[1], d_out[0])
     region[m_out] = 2
 
-    speed = np.asarray(settings.speed.speeds())[region]
+    speed = settings.speed.shape(s, np.asarray(settings.speed.speeds())[region], curvature)
     return Path(path_id, xy, heading, speed)
 
 

@@ -291,7 +291,7 @@ def test_speed_per_region(scenarios, name):
         return (xy[:, 0] > jx[0] + margin) & (xy[:, 0] < jx[1] - margin) & (xy[:, 1] > jy[0] + margin) & (
             xy[:, 1] < jy[1] - margin)
 
-    settings = PlannerSettings(speed=SpeedProfile(junction_mps=5.0))
+    settings = PlannerSettings(speed=SpeedProfile(junction_mps=5.0, max_lateral_accel_mps2=None))
     for task in sc.task_names:
         for p in pregenerated_paths(sc, task, settings):
             inside = strictly(p.xy, 1e-6)
@@ -304,7 +304,7 @@ def test_speed_per_region(scenarios, name):
             mid = p.xy[k + int(inside.sum()) // 2]
             assert p.expected_speed(mid + 0.3) == pytest.approx(5.0)
     # entry and exit overrides; default everywhere else
-    sp = PlannerSettings(speed=SpeedProfile(default_mps=7.0, entry_mps=3.0, exit_mps=10.0))
+    sp = PlannerSettings(speed=SpeedProfile(default_mps=7.0, entry_mps=3.0, exit_mps=10.0, max_lateral_accel_mps2=None))
     p = pregenerated_paths(sc, "straight", sp)[0]
     entry = sc.lanes[sc.task("straight").entry_lane]
     along_entry, _ = lane_frame(entry, p.xy)
@@ -312,6 +312,22 @@ def test_speed_per_region(scenarios, name):
     np.testing.assert_array_equal(p.speed[along_entry < entry.length_m - 1e-6], 3.0)
     np.testing.assert_array_equal(p.speed[strictly(p.xy, 1e-6)], 7.0)
     np.testing.assert_array_equal(p.speed[-int(30 / sp.point_spacing_m):], 10.0)
+
+
+@pytest.mark.parametrize("task", ["left", "straight", "right"])
+def test_curves_limit_the_expected_speed(scenarios, task):
+    """v^2 * curvature <= max_lateral_accel_mps2 along every candidate, reached with v dv/ds <= ramp_accel_mps2;
+    where the path is straight the region speed stays."""
+    sc, sp = scenarios["crossroad"], SpeedProfile()
+    for p in pregenerated_paths(sc, task):
+        h = np.unwrap(p.heading)
+        curvature = np.abs(np.gradient(h, p.s))
+        assert (p.speed**2 * curvature).max() <= sp.max_lateral_accel_mps2 * 1.02
+        assert np.abs(np.diff(p.speed**2) / np.diff(p.s)).max() <= 2.0 * sp.ramp_accel_mps2 * 1.001
+        assert p.speed[0] == p.speed[-1] == sp.default_mps
+    slowest = min(p.speed.min() for p in pregenerated_paths(sc, task))
+    expected = {"left": (6.0, 7.5), "straight": (8.0, 8.0), "right": (4.0, 5.5)}[task]  # 5.9 m/s^2 at 8 m/s
+    assert expected[0] <= slowest <= expected[1]
 
 
 def test_speed_profile_defaults():
