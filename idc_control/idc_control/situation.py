@@ -283,8 +283,12 @@ def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
     return Situation(ego, others, ctx.slots.curvature.copy(), pi[0], np.asarray(seg).reshape(())[()])
 
 
+FOLLOWER_CONE_RAD = math.pi / 4  # nearby_vehicles: heading cone of a follower [rad]
+FOLLOWER_LATERAL_M = 1.5  # nearby_vehicles: lateral reach of a follower from the ego's axis [m]
+
+
 def nearby_vehicles(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, radius_m: float,
-                    follower_cone_rad: float = math.pi / 4, follower_lateral_m: float = 1.5
+                    follower_cone_rad: float = FOLLOWER_CONE_RAD, follower_lateral_m: float = FOLLOWER_LATERAL_M
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Every real vehicle within ``radius_m`` [m] of the ego as slots (M, 4) = [x, y, v, phi] and their
     turn curvature (M,) [1/m]: what the safety shield checks, whatever the task's interested groups are.

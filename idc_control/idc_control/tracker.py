@@ -1,8 +1,10 @@
 """The tracker core (seed paper Algorithm 3): select a path with the critic, act with the actor, shield.
 
 :meth:`Tracker.step` is the whole 10 Hz computation on plain numpy inputs; the ROS node only converts
-messages and calls it. Every candidate's observation is built by the training encoder
-(:func:`build_situation` + :func:`encode`), the critic values them in one batch, the lowest value wins
+messages and calls it. Every candidate's observation is the training encoder's
+(:func:`~idc_control.situation.build_situation` + :func:`~idc_control.situation.encode`), computed in one
+compiled call (:class:`~idc_control.observation_kernels.CandidateObserver`, tested equal), the critic values
+them in one batch, the lowest value wins
 (with a switching hysteresis), the actor acts on it and the QP shield makes the action safe. The
 :class:`Decision` carries what a person needs to understand the command.
 
@@ -12,20 +14,21 @@ the last steering command held. Output is always finite and inside the actuator 
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
 
-from idc_planning.path import Path, PathArrays, advance_segment, stack_paths
+from idc_planning.path import Path, PathArrays, stack_paths
 from idc_planning.settings import from_mapping, setting
 
+from . import observation_kernels as obs_kernels
 from .checkpoint import Policy, load_policy, read_meta
 from .constraints import ConstraintSettings, RoadBounds
 from .shield import SafetyShield, ShieldResult, ShieldSettings
-from .situation import (EncoderSettings, Situation, TaskContext, VehicleArrays, build_situation, encode,
-                        nearby_vehicles)
+from .situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext, VehicleArrays
 from .vehicle import ActionScaling
 
 
@@ -103,6 +106,7 @@ class Tracker:
                                    settings.shield)
         self.paths: list[Path] = []
         self.arrays: PathArrays | None = None
+        self.observer: obs_kernels.CandidateObserver | None = None
         self.segments: np.ndarray | None = None
         self.chosen = -1
         self.last_command = np.array([0.0, ctx.vehicle.a_min])
@@ -111,6 +115,7 @@ class Tracker:
         """New candidate paths (e.g. from ``/idc/candidate_paths``); resets the path selection."""
         self.paths = list(paths)
         self.arrays = stack_paths(self.paths) if self.paths else None
+        self.observer = obs_kernels.CandidateObserver(self.ctx, self.arrays) if self.paths else None
         self.segments = None
         self.chosen = -1
 
@@ -142,31 +147,37 @@ class Tracker:
             return f"ego lateral motion out of envelope (v_lat {ego[3]:.2f} m/s, omega {ego[5]:.2f} rad/s)"
         return None
 
-    def _shield_vehicles(self, ego: np.ndarray, vehicles: VehicleArrays, base: Situation):
-        """Slots (M, 4) and curvatures (M,) the shield checks: the red-light virtual vehicles and either every
-        nearby real vehicle (``ShieldSettings.all_vehicles``) or the networks' interested slots."""
-        s, n = self.settings.shield, self.ctx.n_interested
+    def _shield_vehicles(self, ego: np.ndarray, fields: tuple) -> tuple[np.ndarray, np.ndarray]:
+        """Slots (M, 4) and curvatures (M,) [1/m] the shield checks: the red-light virtual vehicles and either
+        every nearby real vehicle (``ShieldSettings.all_vehicles``, as
+        :func:`~idc_control.situation.nearby_vehicles` selects them) or the networks' interested slots (of
+        the last observation)."""
+        s, n, obs = self.settings.shield, self.ctx.n_interested, self.observer
         if not s.all_vehicles:
-            return base.others, base.curvature
-        near, curv = nearby_vehicles(self.ctx, ego, vehicles, s.observe_radius_m)
-        return np.concatenate([near, base.others[n:]]), np.concatenate([curv, base.curvature[n:]])
+            return obs.slots, obs.curvature
+        n_red = obs.slots.shape[0] - n
+        others, curv = np.empty((len(fields[0]) + n_red, 4)), np.empty(len(fields[0]) + n_red)
+        m = obs_kernels.nearby_slots(ego, *fields, self.ctx.route_curvature, s.observe_radius_m,
+                                     FOLLOWER_LATERAL_M, math.cos(FOLLOWER_CONE_RAD), others, curv)
+        others[m:m + n_red], curv[m:m + n_red] = obs.slots[n:], obs.curvature[n:]
+        return others[:m + n_red], curv[:m + n_red]
 
     def _id(self, i: int) -> str:
         return self.paths[i].id if 0 <= i < len(self.paths) else ""
 
     def _segments(self, ego_xy: np.ndarray) -> np.ndarray:
-        k = len(self.paths)
+        """Nearest segment (K,) int64 of every candidate: a k-d tree search first, then walked along."""
         if self.segments is None:
-            self.segments = np.array([int(p.nearest_segment(ego_xy[None])[0]) for p in self.paths])
-        else:
-            self.segments = advance_segment(np.tile(ego_xy, (k, 1)), self.segments, self.arrays, np.arange(k),
-                                            iterations=2, max_step=400)
+            self.segments = np.array([int(p.nearest_segment(ego_xy[None])[0]) for p in self.paths], dtype=np.int64)
+        else:  # advance_segment(..., iterations=2, max_step=400) of every path, compiled
+            obs_kernels.advance_segments(float(ego_xy[0]), float(ego_xy[1]), self.segments, self.observer.table,
+                                         2, 400)
         return self.segments
 
     def step(self, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str]) -> Decision:
         """One control cycle. ``ego`` = [p_x, p_y, v_lon, v_lat, phi, omega] (map frame, SI)."""
         t0 = time.perf_counter()
-        ego = np.asarray(ego, dtype=float)
+        ego = np.ascontiguousarray(ego, dtype=float)
         if ego.shape != (6,) or not np.all(np.isfinite(ego)):
             return self.stop(None, f"ego state invalid: {ego.tolist()}", t0)
         problem = self.envelope_problem(ego)
@@ -174,14 +185,14 @@ class Tracker:
             return self.stop(None, problem, t0)
         if not self.paths:
             return self.stop(ego, "no candidate paths", t0)
-        vehicles = _valid_vehicles(vehicles, self.settings.max_distance_m)
+        fields = obs_kernels.vehicle_fields(vehicles)
+        if not obs_kernels.all_valid(*fields[:4], float(self.settings.max_distance_m)):
+            vehicles = _valid_vehicles(vehicles, self.settings.max_distance_m)
+            fields = obs_kernels.vehicle_fields(vehicles)
         t = {}
         k = len(self.paths)
         seg = self._segments(ego[:2])
-        base = build_situation(self.ctx, ego, vehicles, lights, self.arrays, 0, int(seg[0]))
-        sit = Situation(np.tile(ego, (k, 1)), np.tile(base.others, (k, 1, 1)), np.tile(base.curvature, (k, 1)),
-                        np.arange(k), seg)
-        obs = encode(self.ctx, sit, self.arrays)
+        obs = self.observer(ego, fields, lights, seg)
         t["observe_s"] = time.perf_counter() - t0
         values = self.policy.critic_np(obs)
         best = int(np.argmin(values))
@@ -195,7 +206,7 @@ class Tracker:
         if not np.all(np.isfinite(raw)) or not np.all(np.isfinite(values)):
             return self.stop(ego, "network output non-finite", t0)
         if self.settings.shield_enabled:
-            others, curvature = self._shield_vehicles(ego, vehicles, base)
+            others, curvature = self._shield_vehicles(ego, fields)
             others_pred = self.shield.predict_others(others, curvature, self.ctx.scenario)
             rate = self.settings.max_steering_rate_rps * self.shield.dt or None
             res: ShieldResult = self.shield.solve(ego, raw, others_pred, delta_hold=float(self.last_command[0]),
