@@ -1,9 +1,12 @@
 """``python -m idc_control.bench``: how fast the tracker decides, against an Ipopt MPC, and through ROS.
 
 1. Realistic states: the tracker drives the ego through SUMO traffic (libsumo, the scenario's flows and
-   signal plan) and every cycle's inputs (ego, vehicles, lights) are recorded.
+   signal plan) and every cycle's inputs (ego, vehicles, lights) are recorded (``--states-file``: kept in,
+   or read back from, a file, so that two versions of the tracker are timed on the same states; the closed
+   loop diverges at the first command that differs in the last digit).
 2. Tracker compute per cycle on those states (observations of every candidate, critic, actor, shield),
-   one core (BLAS limited to one thread), p50/p95/p99/max.
+   one core (BLAS limited to one thread), p50/p95/p99/max of the wall time and of the thread's CPU time (on
+   a shared host the wall time's tail is the scheduler's, the CPU time's is the tracker's).
 3. The same decisions by the MPC solving the paper's OCP per candidate with Ipopt, on M of the states.
 4. Through ROS on this host: the tracker node's command latency (tick start -> command received by
    another node, plus the ego-state transport publish -> receive) and the 10 Hz timer's period jitter.
@@ -22,6 +25,7 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
+import pickle  # noqa: E402
 import sys  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
@@ -91,17 +95,37 @@ def record_states(tracker: Tracker, n: int, seed: int = 0, progress: bool = True
     return states
 
 
+def recorded_states(tracker: Tracker, n: int, path: str | None) -> list[tuple]:
+    """:func:`record_states` of ``n`` cycles, or the states kept in ``path`` (a pickle this function wrote;
+    written when it does not exist yet). Only read files of your own: unpickling runs code."""
+    if path and FsPath(path).exists():
+        states = pickle.loads(FsPath(path).read_bytes())
+        if len(states) < n:
+            raise SystemExit(f"{path}: {len(states)} states recorded, {n} asked for")
+        return states[:n]
+    states = record_states(tracker, n)
+    if path:
+        FsPath(path).parent.mkdir(parents=True, exist_ok=True)
+        FsPath(path).write_bytes(pickle.dumps(states))
+    return states
+
+
 def time_tracker(tracker: Tracker, states: list[tuple]) -> dict:
+    """Per-cycle wall and thread CPU time [ms] of :meth:`Tracker.step` and the shield's decision counts."""
     tracker.set_candidates(tracker.paths)
-    times, shield = [], {}
+    times, cpu, shield = [], [], {}
     for ego, v, lights in states:
-        t = time.perf_counter()
+        c, t = time.thread_time(), time.perf_counter()
         d = tracker.step(ego, v, lights)
         times.append(time.perf_counter() - t)
+        cpu.append(time.thread_time() - c)
         shield[d.shield_status] = shield.get(d.shield_status, 0) + 1
     p50, p95, p99 = _pct(times)
+    c50, c95, c99 = _pct(cpu)
     return {"tracker_ms_p50": p50, "tracker_ms_p95": p95, "tracker_ms_p99": p99,
-            "tracker_ms_max": float(np.max(times) * 1e3), "shield_status_counts": shield, "states": len(states)}
+            "tracker_ms_max": float(np.max(times) * 1e3), "tracker_cpu_ms_p50": c50, "tracker_cpu_ms_p95": c95,
+            "tracker_cpu_ms_p99": c99, "tracker_cpu_ms_max": float(np.max(cpu) * 1e3),
+            "shield_status_counts": shield, "states": len(states)}
 
 
 def time_mpc(tracker: Tracker, states: list[tuple], m: int) -> dict:
@@ -218,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--task", default="left")
     ap.add_argument("--checkpoint", help="default: config/models/<task>.pt")
     ap.add_argument("--states", type=int, default=10000, help="recorded SUMO states timed (default: %(default)s)")
+    ap.add_argument("--states-file", help="keep the recorded states in this file, or time the states it holds")
     ap.add_argument("--mpc-states", type=int, default=300, help="states also solved by the MPC (0: skip)")
     ap.add_argument("--ros-seconds", type=float, default=8.0, help="ROS latency/jitter run length (0: skip)")
     ap.add_argument("--json", help="write the numbers here")
@@ -227,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     ckpt = args.checkpoint or config_dir() / "models" / f"{args.task}.pt"
     tracker = load_tracker(ckpt, scenario, args.task)
     tracker.set_candidates(pregenerated_paths(scenario, args.task))
-    states = record_states(tracker, args.states)
+    states = recorded_states(tracker, args.states, args.states_file)
     out = time_tracker(tracker, states)
     print(json.dumps(out))
     if args.mpc_states:

@@ -47,6 +47,12 @@ class Critic(nn.Module):
         return nn.functional.softplus(self.net(obs)).squeeze(-1)
 
 
+def elu_(x: np.ndarray) -> np.ndarray:
+    """ELU in place (float32): ``x`` where positive, else ``expm1(x)``; as ``max(x, expm1(min(x, 0)))``, the
+    same numbers with two array passes fewer (``expm1(x) >= x``, and rounding keeps the order)."""
+    return np.maximum(x, np.expm1(np.minimum(x, 0.0)), out=x)
+
+
 class NumpyMLP:
     """The same MLP evaluated with numpy (no autograd, no torch dispatch): for the 10 Hz loop."""
 
@@ -60,8 +66,9 @@ class NumpyMLP:
         """Float32 inference (as the networks were trained); returns float64."""
         x = np.asarray(x, dtype=np.float32)
         for w, b in self.layers[:-1]:
-            x = x @ w + b
-            x = np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
+            x = x @ w
+            x += b
+            elu_(x)
         w, b = self.layers[-1]
         x = x @ w + b
         if self.head == "tanh":

@@ -120,6 +120,7 @@ class SafetyShield:
         would make every cycle infeasible. The shield demands "no closer than now" for such pairs instead.
         """
         self._limit = np.empty((others_now.shape[0], 2, 2))
+        self._work = np.empty((others_now.shape[0], 2, 2))  # scratch of the safety check
         kernels.required_distances(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(others_now),
                                    self.s.distance_m, self.c.circle_offset_m, self._limit)
 
@@ -137,12 +138,26 @@ class SafetyShield:
         states = np.ascontiguousarray(states, dtype=float)
         safe, dmin = kernels.is_safe(states, others_pred, limit, self.c.circle_offset_m, *self._road,
                                      self.s.road_margin_m, np.empty((m, 2, 2)))
-        if safe and self.s.stopping_tail_s > 0.0 and m:
+        return self._tail_safe(safe, states, delta_end, others_pred, limit), float(dmin)
+
+    def _tail_safe(self, safe: bool, states: np.ndarray, delta_end: float, others_pred: np.ndarray,
+                   limit: np.ndarray) -> bool:
+        """``safe`` and, with ``stopping_tail_s``, the stop from the last of ``states`` behind the leaders."""
+        if safe and self.s.stopping_tail_s > 0.0 and others_pred.shape[1]:
             safe = kernels.stopping_tail_safe(
                 states[-1], float(delta_end), np.ascontiguousarray(others_pred[-1]), limit, self._model, self.dt,
                 self.p.a_min, self.c.circle_offset_m, int(round(self.s.stopping_tail_s / self.dt)),
                 lateral_m=2.0, cos_cone=math.cos(math.pi / 4))
-        return bool(safe), float(dmin)
+        return bool(safe)
+
+    def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray) -> tuple[np.ndarray, bool, float]:
+        """Roll-out (n+1, 6) of ``U`` (n, 2) from ``x0`` and :meth:`is_safe` of it (limits of this solve), in
+        one compiled call: (states, safe, smallest circle distance [m])."""
+        X = np.empty((U.shape[0] + 1, 6))
+        safe, dmin = kernels.rollout_is_safe(x0, U, others_pred, self._limit, self._model, self.dt,
+                                             self.c.circle_offset_m, *self._road, self.s.road_margin_m,
+                                             self._work, X)
+        return X, self._tail_safe(safe, X, U[-1, 0], others_pred, self._limit), float(dmin)
 
     # ------------------------------------------------------------------ the shield
 
@@ -154,12 +169,14 @@ class SafetyShield:
         steering of every step of the sequence may move from the previous one (a steering actuator's rate).
         """
         n = self.s.steps
+        x0 = np.ascontiguousarray(x0, dtype=float)
+        others_pred = np.ascontiguousarray(others_pred, dtype=float)
         self._bounds(delta_hold, delta_rate)
         u_ref = np.clip(np.asarray(u_policy, dtype=float), self._lo[:2], self._hi[:2])
         self._set_limits(x0, others_pred[0])
-        U = np.tile(u_ref, (n, 1))
-        X = self.rollout(x0, U)
-        safe, dmin = self.is_safe(X, others_pred, U[-1, 0])
+        U = np.empty((n, 2))
+        U[:] = u_ref
+        X, safe, dmin = self._check(x0, U, others_pred)
         if safe:
             return ShieldResult(u_ref, "pass", 0, U, X, dmin)
         q = -2.0 * self._w * U.reshape(-1)  # nearest to the policy's action held over the horizon
@@ -168,8 +185,7 @@ class SafetyShield:
             if not ok:
                 break
             U = U_new
-            X = self.rollout(x0, U)
-            safe, dmin = self.is_safe(X, others_pred, U[-1, 0])
+            X, safe, dmin = self._check(x0, U, others_pred)
             if safe:
                 return ShieldResult(U[0].copy(), "corrected", it, U, X, dmin)
         return self._fallback(x0, others_pred, delta_hold if delta_hold is not None else u_ref[0], it)
@@ -190,8 +206,7 @@ class SafetyShield:
         """Linearize about the roll-out ``X`` (n+1, 6) of ``U`` (n, 2) and solve the QP: (solved, new U)."""
         n = self.s.steps
         A, lo, hi = self._A, self._lo_rows, self._hi_rows
-        kernels.linearize(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(U), X,
-                          np.ascontiguousarray(others_pred, dtype=float), self._limit, self._model, self.dt,
+        kernels.linearize(x0, U, X, others_pred, self._limit, self._model, self.dt,
                           self.s.fd_step, self.c.circle_offset_m, self.s.pair_radius_m, self.s.max_vehicle_rows,
                           *self._road, self.s.road_margin_m, self._lo, self._hi, A, lo, hi)
         status, _ = dense_qp.solve(self._hess, q, A, lo, hi, self._x, QP_MAX_CHANGES)
@@ -203,7 +218,8 @@ class SafetyShield:
 
     def _fallback(self, x0, others_pred, delta_hold: float, iterations: int) -> ShieldResult:
         u = np.array([float(np.clip(delta_hold, -self.p.delta_max, self.p.delta_max)), self.p.a_min])
-        U = np.tile(u, (self.s.steps, 1))
-        X = self.rollout(x0, U)
-        return ShieldResult(u, "fallback", iterations, U, X, self.is_safe(X, others_pred, u[0])[1])
+        U = np.empty((self.s.steps, 2))
+        U[:] = u
+        X, _, dmin = self._check(x0, U, others_pred)
+        return ShieldResult(u, "fallback", iterations, U, X, dmin)
 

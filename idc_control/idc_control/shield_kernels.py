@@ -138,6 +138,13 @@ def is_safe(states, others_pred, limit, offset, dirs, stops, ranges, signs, marg
 
 
 @nb.njit(cache=True)
+def rollout_is_safe(x0, u_seq, others_pred, limit, p, dt, offset, dirs, stops, ranges, signs, margin, work, states):
+    """:func:`rollout` of ``u_seq`` into ``states`` (n+1, 6), then :func:`is_safe` of it: (safe, dmin)."""
+    rollout(x0, u_seq, p, dt, states)
+    return is_safe(states, others_pred, limit, offset, dirs, stops, ranges, signs, margin, work)
+
+
+@nb.njit(cache=True)
 def stopping_tail_safe(x_end, delta, others_end, limit, p, dt, a_brake, offset, max_steps, lateral_m, cos_cone):
     """Whether the ego can still brake to a stop from ``x_end`` (the horizon's last state; ``a_brake`` [m/s^2],
     front wheels held at ``delta``) without coming closer than ``limit`` (M, 2, 2) to a leader: a vehicle ahead
@@ -293,6 +300,7 @@ def warm_up() -> None:
     dirs, stops = np.array([[0.0, -1.0], [1.0, 0.0]]), np.array([25.0, 25.0])
     ranges, signs = np.array([[0.0, 3.75], [0.0, 11.25]]), np.array([1.0, -1.0])
     is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))
+    rollout_is_safe(x0, u, others, limit, p, 0.1, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)), states)
     stopping_tail_safe(states[-1], 0.0, others[-1], limit, p, 0.1, -3.0, 1.4, 40, 2.0, 0.7)
     rows = 4 + 4 + 8
     linearize(x0, u, states, others, limit, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,

@@ -137,7 +137,7 @@ class Tracker:
     def envelope_problem(self, ego: np.ndarray) -> str | None:
         """Why ``ego`` is outside the envelope the models are valid in, or None."""
         s = self.settings
-        if not np.all(np.isfinite(ego)):
+        if not np.isfinite(ego).all():
             return f"ego state invalid: {ego.tolist()}"
         if abs(ego[0]) > s.max_distance_m or abs(ego[1]) > s.max_distance_m:
             return f"ego position out of envelope ({ego[0]:.1f}, {ego[1]:.1f}) m"
@@ -178,7 +178,7 @@ class Tracker:
         """One control cycle. ``ego`` = [p_x, p_y, v_lon, v_lat, phi, omega] (map frame, SI)."""
         t0 = time.perf_counter()
         ego = np.ascontiguousarray(ego, dtype=float)
-        if ego.shape != (6,) or not np.all(np.isfinite(ego)):
+        if ego.shape != (6,) or not np.isfinite(ego).all():
             return self.stop(None, f"ego state invalid: {ego.tolist()}", t0)
         problem = self.envelope_problem(ego)
         if problem is not None:
@@ -203,7 +203,7 @@ class Tracker:
             self.chosen, switched = best, True
         raw = self.scaling.to_physical(self.policy.actor_np(obs[self.chosen]))
         t["networks_s"] = time.perf_counter() - t0 - t["observe_s"]
-        if not np.all(np.isfinite(raw)) or not np.all(np.isfinite(values)):
+        if not (np.isfinite(raw).all() and np.isfinite(values).all()):
             return self.stop(ego, "network output non-finite", t0)
         if self.settings.shield_enabled:
             others, curvature = self._shield_vehicles(ego, fields)
@@ -218,7 +218,7 @@ class Tracker:
             horizon, status = self.shield.rollout(ego, u_seq), "disabled"
         t["shield_s"] = time.perf_counter() - t0 - t["observe_s"] - t["networks_s"]
         cmd = np.clip(cmd, self.shield.lo[:2], self.shield.hi[:2])
-        if not np.all(np.isfinite(cmd)):
+        if not np.isfinite(cmd).all():
             return self.stop(ego, "shield output non-finite", t0)
         self.last_command = cmd
         return Decision(cmd, raw, values, self.chosen, self._id(self.chosen), switched, status, horizon, u_seq,
