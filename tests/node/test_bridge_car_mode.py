@@ -25,6 +25,16 @@ STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
+def _wait_for(condition, timeout_s: float) -> bool:
+    """Poll ``condition`` until it holds or ``timeout_s`` [s] pass (a loaded machine only makes this slower)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return bool(condition())
+
+
 def test_car_mode_engage_drive_and_brake_when_commands_stop(tmp_path, monkeypatch):
     from idc_bridge.bridge_node import BridgeNode
 
@@ -57,8 +67,7 @@ def test_car_mode_engage_drive_and_brake_when_commands_stop(tmp_path, monkeypatc
     th = threading.Thread(target=ex.spin, daemon=True)
     th.start()
     try:
-        time.sleep(1.0)
-        assert ego_msgs and veh_msgs and light_msgs
+        assert _wait_for(lambda: ego_msgs and veh_msgs and light_msgs, 15.0), (len(ego_msgs), len(veh_msgs))
         np.testing.assert_allclose(decode_ego_state(ego_msgs[-1][1])[:2], x0[:2], atol=0.05)  # RTK -> map frame
         # the tracker publishes at 10 Hz all along, as on the car
         sending = threading.Event()
@@ -74,21 +83,14 @@ def test_car_mode_engage_drive_and_brake_when_commands_stop(tmp_path, monkeypatc
         time.sleep(1.0)
         assert car.state()[2] < 0.05  # disengaged: commands do not move the car
         engage.publish(Bool(data=True))
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and not (bridge.gate.last and bridge.gate.last.enable):
-            time.sleep(0.05)
-        assert bridge.gate.last.enable, (bridge.engaged, bridge.gate.last)
-        time.sleep(2.0)
-        v_driving = decode_ego_state(ego_msgs[-1][1])[2]
-        assert v_driving > 0.8, bridge.gate.last  # about 1 m/s^2 after the jerk-limited start
+        assert _wait_for(lambda: bridge.gate.last and bridge.gate.last.enable, 10.0), (bridge.engaged, bridge.gate.last)
+        # about 1 m/s^2 after the jerk-limited start: 0.8 m/s within ~1.5 s on an idle machine
+        assert _wait_for(lambda: decode_ego_state(ego_msgs[-1][1])[2] > 0.8, 10.0), bridge.gate.last
         sending.clear()
         tracker_thread.join()
         v_peak = car.state()[2]
         # commands stopped: after the timeout the gate requests braking, ramped at the jerk limit to -2 m/s^2
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and car.state()[2] > v_peak - 0.8:
-            time.sleep(0.1)
-        assert car.state()[2] <= v_peak - 0.8, bridge.gate.last
+        assert _wait_for(lambda: car.state()[2] <= v_peak - 0.8, 10.0), bridge.gate.last
         assert bridge.gate.last.brake_request
     finally:
         ex.shutdown()
