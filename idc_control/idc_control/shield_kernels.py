@@ -191,7 +191,8 @@ def linearize(x0, u_seq, states, others_pred, limit, p, dt, fd_step, offset, pai
     Rows: the 2n control bounds, then the ``max_vehicle_rows`` closest circle pairs (closer than
     ``pair_radius``) over the horizon as ``d + grad d . (U - U_bar) >= limit``, then per step and ego circle
     the lateral road coordinate within the arm's range less ``margin``; unused rows are free. Sensitivities
-    d state / d U by forward differences of the compiled roll-out (step ``fd_step``).
+    d state / d U by forward differences of the compiled roll-out (step ``fd_step``); ``states`` must be the
+    roll-out of ``u_seq`` from ``x0`` (a perturbation of step k is rolled out from ``states[k]``).
     """
     n = u_seq.shape[0]
     n_u = 2 * n
@@ -209,9 +210,10 @@ def linearize(x0, u_seq, states, others_pred, limit, p, dt, fd_step, offset, pai
     for j in range(n_u):
         kk, cc = j // 2, j % 2
         up[kk, cc] += fd_step
-        rollout(x0, up, p, dt, pert)
+        # U_j acts from step kk on: roll out from states[kk] (the same numbers a roll-out from x0 gives)
+        rollout(states[kk], up[kk:], p, dt, pert[kk:])
         up[kk, cc] = u_seq[kk, cc]
-        for k in range(n):
+        for k in range(kk, n):
             for s in range(6):
                 S[k, s, j] = (pert[k + 1, s] - states[k + 1, s]) / fd_step
     u_bar = u_seq.ravel()
