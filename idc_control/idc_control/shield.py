@@ -1,4 +1,4 @@
-"""Multi-step safety shield (seed paper eq. 13-14) as a QP solved with OSQP.
+"""Multi-step safety shield (seed paper eq. 13-14) as a QP, solved exactly (:mod:`idc_control.dense_qp`).
 
 Given the policy's action ``u*``, find the control sequence ``U = [u_0 .. u_{n-1}]`` nearest to ``u*``
 held over the horizon, such that the next ``n = steps`` predicted ego states (F_ego) keep the vehicle
@@ -7,9 +7,11 @@ virtual vehicles in the slots. ``u_0`` is applied.
 
 * If holding ``u*`` is already safe (checked on the nonlinear model), ``u*`` is returned untouched.
 * Otherwise the constraints are linearized about the predicted trajectory (sensitivities by finite
-  differences of the compiled model, :mod:`idc_control.shield_kernels`), the QP is solved (warm-started,
-  fixed sparsity, only the most critical vehicle pairs as rows), the result is checked on the nonlinear
-  model, and the linearization is repeated about the new trajectory up to ``max_iterations`` times.
+  differences of the compiled model, :mod:`idc_control.shield_kernels`), the QP (only the most critical
+  vehicle pairs as rows) is solved by a dense dual active-set method (exact optimum or a proof of
+  infeasibility in microseconds; OSQP, used before, needed up to its 4000-iteration limit, milliseconds),
+  the result is checked on the nonlinear model, and the linearization is repeated about the new trajectory
+  up to ``max_iterations`` times.
 * If that fails, or the QP is infeasible: a controlled stop (strongest braking, steering held), flagged.
 
 Actuator bounds hold in every case.
@@ -22,17 +24,18 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 from idc_planning.settings import setting
 
+from . import dense_qp
 from . import shield_kernels as kernels
 from .constraints import ConstraintSettings, RoadBounds
 from .vehicle import VehicleParams
 
 Status = Literal["pass", "corrected", "fallback"]
-RHO0 = 0.1  # OSQP's default initial step size
+QP_MAX_CHANGES = 200  # active-set changes before a QP counts as failed (the recorded states need <= 16)
+TAIL_LATERAL_M = 2.0  # stopping tail: a leader is within this of the ego's axis [m]
+TAIL_CONE_RAD = math.pi / 4  # ... and heads within this of the ego's heading [rad]
 
 
 @dataclass(frozen=True)
@@ -81,32 +84,17 @@ class SafetyShield:
         self._w = w
         self.n_road = 2 * 2 * n  # per step: 2 circles x (entry-or-exit lateral row, spare)
         self.n_rows = self.n_u + settings.max_vehicle_rows + self.n_road
-        a = np.zeros((self.n_rows, self.n_u))
-        a[: self.n_u] = np.eye(self.n_u)
-        a[self.n_u:] = 1.0  # dense pattern, values replaced every solve
-        self._pattern = sp.csc_matrix(a)
-        self._P = sp.csc_matrix(np.diag(2.0 * w))
-        self._ax_rows = self._pattern.indices  # OSQP's Ax: the dense matrix's entries in CSC order
-        self._ax_cols = np.repeat(np.arange(self._pattern.shape[1]), np.diff(self._pattern.indptr))
         self._A = np.zeros((self.n_rows, self.n_u))
         self._lo_rows = np.empty(self.n_rows)
         self._hi_rows = np.empty(self.n_rows)
+        self._x = np.empty(self.n_u)
+        self._tail_steps = int(round(settings.stopping_tail_s / dt))  # 0: no stopping tail
         self._model = kernels.ModelParams.of(vehicle)
         kernels.warm_up()
+        dense_qp.warm_up()
         arms = road.arms()
         self._road = (np.array([a[0] for a in arms], float), np.array([a[1] for a in arms], float),
                       np.array([a[2] for a in arms], float), np.array([a[3] for a in arms], float))
-        # One OSQP problem with a fixed sparsity pattern, set up once; every cycle updates its data.
-        self._qp = osqp.OSQP()
-        self._qp.setup(self._P, np.zeros(self.n_u), self._pattern, np.full(self.n_rows, -np.inf),
-                       np.full(self.n_rows, np.inf), verbose=False, warm_starting=True, polishing=False,
-                       eps_abs=1e-5, eps_rel=1e-5, max_iter=4000, rho=RHO0)
-
-    def _reset_qp(self, x0: np.ndarray) -> None:
-        """Start a cycle's QPs afresh: OSQP's step size adapted to, and duals of, another cycle's constraint
-        set can cost it thousands of iterations (seen), so rho and the duals are reset, the primal is warm."""
-        self._qp.update_settings(rho=RHO0)
-        self._qp.warm_start(x=x0, y=np.zeros(self.n_rows))
 
     # ------------------------------------------------------------------ model pieces
 
@@ -127,16 +115,6 @@ class SafetyShield:
                                float(j.x_range_m[1]), float(j.y_range_m[0]), float(j.y_range_m[1]), self.dt, out)
         return out
 
-    def _set_limits(self, x0: np.ndarray, others_now: np.ndarray) -> None:
-        """Required distance per circle pair: ``distance_m``, or the current distance if closer already.
-
-        A stopped ego cannot back away from a car that stopped close to it; demanding the full distance
-        would make every cycle infeasible. The shield demands "no closer than now" for such pairs instead.
-        """
-        self._limit = np.empty((others_now.shape[0], 2, 2))
-        kernels.required_distances(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(others_now),
-                                   self.s.distance_m, self.c.circle_offset_m, self._limit)
-
     def is_safe(self, states: np.ndarray, others_pred: np.ndarray, delta_end: float = 0.0) -> tuple[bool, float]:
         """Whether ``states`` (n+1, 6) keep every constraint at steps 1..n; and the smallest circle distance.
 
@@ -151,12 +129,25 @@ class SafetyShield:
         states = np.ascontiguousarray(states, dtype=float)
         safe, dmin = kernels.is_safe(states, others_pred, limit, self.c.circle_offset_m, *self._road,
                                      self.s.road_margin_m, np.empty((m, 2, 2)))
-        if safe and self.s.stopping_tail_s > 0.0 and m:
+        return self._tail_safe(safe, states, delta_end, others_pred, limit), float(dmin)
+
+    def _tail_safe(self, safe: bool, states: np.ndarray, delta_end: float, others_pred: np.ndarray,
+                   limit: np.ndarray) -> bool:
+        """``safe`` and, with ``stopping_tail_s``, the stop from the last of ``states`` behind the leaders."""
+        if safe and self.s.stopping_tail_s > 0.0 and others_pred.shape[1]:
             safe = kernels.stopping_tail_safe(
                 states[-1], float(delta_end), np.ascontiguousarray(others_pred[-1]), limit, self._model, self.dt,
-                self.p.a_min, self.c.circle_offset_m, int(round(self.s.stopping_tail_s / self.dt)),
-                lateral_m=2.0, cos_cone=math.cos(math.pi / 4))
-        return bool(safe), float(dmin)
+                self.p.a_min, self.c.circle_offset_m, self._tail_steps, TAIL_LATERAL_M, math.cos(TAIL_CONE_RAD))
+        return bool(safe)
+
+    def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray) -> tuple[np.ndarray, bool, float]:
+        """Roll-out (n+1, 6) of ``U`` (n, 2) from ``x0`` and :meth:`is_safe` of it (limits of this solve), in
+        one compiled call: (states, safe, smallest circle distance [m])."""
+        X = np.empty((U.shape[0] + 1, 6))
+        safe, dmin = kernels.rollout_is_safe(x0, U, others_pred, self._limit, self._model, self.dt,
+                                             self.c.circle_offset_m, *self._road, self.s.road_margin_m,
+                                             self._work, X)
+        return X, self._tail_safe(safe, X, U[-1, 0], others_pred, self._limit), float(dmin)
 
     # ------------------------------------------------------------------ the shield
 
@@ -167,28 +158,24 @@ class SafetyShield:
         ``delta_rate`` [rad per step], with ``delta_hold`` the present front-wheel angle, bounds how far the
         steering of every step of the sequence may move from the previous one (a steering actuator's rate).
         """
-        n = self.s.steps
+        n, m = self.s.steps, np.shape(others_pred)[1]
+        x0 = np.ascontiguousarray(x0, dtype=float)
+        others_pred = np.ascontiguousarray(others_pred, dtype=float)
         self._bounds(delta_hold, delta_rate)
         u_ref = np.clip(np.asarray(u_policy, dtype=float), self._lo[:2], self._hi[:2])
-        self._set_limits(x0, others_pred[0])
-        U = np.tile(u_ref, (n, 1))
-        X = self.rollout(x0, U)
-        safe, dmin = self.is_safe(X, others_pred, U[-1, 0])
-        if safe:
-            return ShieldResult(u_ref, "pass", 0, U, X, dmin)
-        q = -2.0 * self._w * U.reshape(-1)
-        # Warm start from the policy's sequence; re-linearizations within this cycle then start from the
-        # previous QP's solution.
-        self._reset_qp(U.reshape(-1))
-        for it in range(1, self.s.max_iterations + 1):
-            ok, U_new = self._qp_step(x0, U, X, others_pred, q)
-            if not ok:
-                break
-            U = U_new
-            X = self.rollout(x0, U)
-            safe, dmin = self.is_safe(X, others_pred, U[-1, 0])
-            if safe:
-                return ShieldResult(U[0].copy(), "corrected", it, U, X, dmin)
+        self._limit, self._work = np.empty((m, 2, 2)), np.empty((m, 2, 2))
+        U, X = np.empty((n, 2)), np.empty((n + 1, 6))
+        A, lo, hi = self._A, self._lo_rows, self._hi_rows
+        code, it, dmin = kernels.shield_solve(
+            x0, u_ref, others_pred, self.s.distance_m, self._model, self.dt, self.s.fd_step, self.c.circle_offset_m,
+            self.s.pair_radius_m, self.s.max_vehicle_rows, *self._road, self.s.road_margin_m, self._lo, self._hi,
+            self._w, self.s.max_iterations, QP_MAX_CHANGES, self.p.a_min, self._tail_steps, TAIL_LATERAL_M,
+            math.cos(TAIL_CONE_RAD), self._limit, self._work, A, lo, hi, self._x, U, X)
+        if code == kernels.PASS:
+            return ShieldResult(u_ref, "pass", 0, U, X, float(dmin))
+        if code == kernels.CORRECTED:
+            self.last_qp = (A.copy(), lo.copy(), hi.copy(), U.reshape(-1).copy())
+            return ShieldResult(U[0].copy(), "corrected", it, U, X, float(dmin))
         return self._fallback(x0, others_pred, delta_hold if delta_hold is not None else u_ref[0], it)
 
     def _bounds(self, delta_hold: float | None, delta_rate: float | None) -> None:
@@ -202,24 +189,10 @@ class SafetyShield:
         self._lo[0::2] = np.clip(delta_hold - reach, self.lo[0::2], self.hi[0::2])
         self._hi[0::2] = np.clip(delta_hold + reach, self.lo[0::2], self.hi[0::2])
 
-    def _qp_step(self, x0, U, X, others_pred, q) -> tuple[bool, np.ndarray]:
-        n = self.s.steps
-        A, lo, hi = self._A, self._lo_rows, self._hi_rows
-        kernels.linearize(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(U), X,
-                          np.ascontiguousarray(others_pred, dtype=float), self._limit, self._model, self.dt,
-                          self.s.fd_step, self.c.circle_offset_m, self.s.pair_radius_m, self.s.max_vehicle_rows,
-                          *self._road, self.s.road_margin_m, self._lo, self._hi, A, lo, hi)
-        self._qp.update(q=q, l=lo, u=hi, Ax=A[self._ax_rows, self._ax_cols])
-        res = self._qp.solve(raise_error=False)  # a failed solve is a fallback, not an exception
-        if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
-            return False, U
-        x = np.clip(res.x, self._lo, self._hi)
-        self.last_qp = (A.copy(), lo.copy(), hi.copy(), x)
-        return True, x.reshape(n, 2)
-
     def _fallback(self, x0, others_pred, delta_hold: float, iterations: int) -> ShieldResult:
         u = np.array([float(np.clip(delta_hold, -self.p.delta_max, self.p.delta_max)), self.p.a_min])
-        U = np.tile(u, (self.s.steps, 1))
-        X = self.rollout(x0, U)
-        return ShieldResult(u, "fallback", iterations, U, X, self.is_safe(X, others_pred, u[0])[1])
+        U = np.empty((self.s.steps, 2))
+        U[:] = u
+        X, _, dmin = self._check(x0, U, others_pred)
+        return ShieldResult(u, "fallback", iterations, U, X, dmin)
 
