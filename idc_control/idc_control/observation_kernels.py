@@ -26,7 +26,7 @@ import numpy as np
 
 from idc_planning.path import PathArrays
 
-from .situation import TaskContext, VehicleArrays
+from .situation import TaskContext, VehicleArrays, yield_wall
 
 #: light state of the ego's signal group -> code the kernel reads (anything else: no red-light vehicles)
 LIGHT_CODE = {"red": 0, "yellow": 1}
@@ -214,6 +214,8 @@ class CandidateObserver:
         self._wall = (_f(ctx.entry_lane.direction * -1.0), float(ctx.entry_arm.stop_line_m),
                       0.5 * float(ctx.vehicle.length), float(s.yellow_decel_mps2))
         self._preview, self._scale = _f(s.preview_m), _f(ctx.layout.scale)
+        self._arrays = arrays
+        self._yields = bool(ctx.yield_walls) and bool(ctx.red_lanes)  # see situation.yield_wall (not compiled)
         self.slots = np.empty((m, 4))  # the last call's slots
         self.curvature = slots.curvature.copy()  # (M,) per slot [1/m], fixed
 
@@ -226,8 +228,13 @@ class CandidateObserver:
                  ) -> np.ndarray:
         """Observations (K, D) of ``ego`` (6,) float64 with vehicles ``fields`` (:func:`vehicle_fields`) on
         every candidate k at its nearest ``segment[k]`` (int64); the slots are left in :attr:`slots`."""
-        fill_slots(ego, *fields, *self._route, *self._area, self._placeholder, self._red,
-                   self.red_active(ego, lights), self.slots)
+        red = self.red_active(ego, lights)
+        fill_slots(ego, *fields, *self._route, *self._area, self._placeholder, self._red, red, self.slots)
+        if self._yields and not red:
+            x, y, speed, heading, route = fields
+            wall = yield_wall(self.ctx, ego, VehicleArrays(x, y, heading, speed, route), lights, self._arrays)
+            if wall is not None:
+                self.slots[self.ctx.n_interested] = wall
         out = np.empty((self.table.shape[0], self._scale.shape[0]))
         encode_candidates(ego, self.slots, self.table, self._heading, self._s, segment, self._preview,
                           self._scale, out)
