@@ -26,7 +26,7 @@ import numpy as np
 
 from idc_planning.path import PathArrays
 
-from .situation import TaskContext, VehicleArrays, yield_wall
+from .situation import TaskContext, VehicleArrays, place_yield_wall, yield_wall
 
 #: light state of the ego's signal group -> code the kernel reads (anything else: no red-light vehicles)
 LIGHT_CODE = {"red": 0, "yellow": 1}
@@ -215,7 +215,8 @@ class CandidateObserver:
                       0.5 * float(ctx.vehicle.length), float(s.yellow_decel_mps2))
         self._preview, self._scale = _f(s.preview_m), _f(ctx.layout.scale)
         self._arrays = arrays
-        self._yields = bool(ctx.yield_walls) and bool(ctx.red_lanes)  # see situation.yield_wall (not compiled)
+        self._yields = bool(ctx.yield_walls)  # see situation.yield_wall (not compiled)
+        self.wall: np.ndarray | None = None  # the last call's yield wall (4,), if any
         self.slots = np.empty((m, 4))  # the last call's slots
         self.curvature = slots.curvature.copy()  # (M,) per slot [1/m], fixed
 
@@ -229,12 +230,15 @@ class CandidateObserver:
         """Observations (K, D) of ``ego`` (6,) float64 with vehicles ``fields`` (:func:`vehicle_fields`) on
         every candidate k at its nearest ``segment[k]`` (int64); the slots are left in :attr:`slots`."""
         red = self.red_active(ego, lights)
+        self.wall = None
         fill_slots(ego, *fields, *self._route, *self._area, self._placeholder, self._red, red, self.slots)
         if self._yields and not red:
             x, y, speed, heading, route = fields
-            wall = yield_wall(self.ctx, ego, VehicleArrays(x, y, heading, speed, route), lights, self._arrays)
-            if wall is not None:
-                self.slots[self.ctx.n_interested] = wall
+            self.wall = yield_wall(self.ctx, ego, VehicleArrays(x, y, heading, speed, route), lights, self._arrays)
+            if self.wall is not None:
+                place_yield_wall(self.ctx, ego, self.slots, self.wall)
+        else:
+            self.wall = None
         out = np.empty((self.table.shape[0], self._scale.shape[0]))
         encode_candidates(ego, self.slots, self.table, self._heading, self._s, segment, self._preview,
                           self._scale, out)

@@ -59,7 +59,7 @@ class EncoderSettings:
     preview_scale: float = setting(1.0, gt=0.0, doc="scale of preview heading differences [1/rad]")
     # Giving way inside the junction (tasks with ``yield_to``, see :func:`yield_wall`).
     yield_wall: bool = setting(True, doc="a virtual stopped vehicle before the conflict zone with priority traffic "
-                                         "while the gap is too short (in the first red-light slot)")
+                                         "while the gap is too short (among the own route's slots)")
     yield_clearance_m: float = setting(
         4.5, gt=0.0, doc="half-width of the conflict strip around a priority route's centreline that the ego's "
                          "centre must not enter without a gap: half a car width 1.0 + half the ego's length 2.4 + "
@@ -348,6 +348,25 @@ def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, light
     return None
 
 
+def place_yield_wall(ctx: TaskContext, ego: np.ndarray, others: np.ndarray, wall: np.ndarray) -> None:
+    """Put the yield ``wall`` (4,) into ``others`` (M, 4) in place: as a stopped vehicle of the ego's own route
+    (its group's slots stay ordered nearest first; the farthest drops out), so that the networks meet it as the
+    stopped leader they know; in the first red-light slot if the task does not watch its own route."""
+    rt = ctx.route_table
+    g = int(rt.group[ctx.route.index])
+    if g < 0:
+        if ctx.red_lanes:
+            others[ctx.n_interested] = wall
+        return
+    lo, n = int(rt.offset[g]), int(rt.count[g])
+    block = others[lo:lo + n]
+    dist = np.hypot(block[:, 0] - ego[0], block[:, 1] - ego[1])
+    k = int(np.searchsorted(dist, math.hypot(wall[0] - ego[0], wall[1] - ego[1])))
+    if k < n:
+        block[k + 1:] = block[k:n - 1].copy()
+        block[k] = wall
+
+
 def red_wall_active(ctx: TaskContext, ego: np.ndarray, light: str) -> bool:
     d_out = ctx.entry_lane.direction * -1.0
     ahead_of_stop = float(np.dot(ego[:2], d_out)) - ctx.entry_arm.stop_line_m  # > 0: upstream of stop line
@@ -405,10 +424,10 @@ def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
         for j, lane in enumerate(ctx.red_lanes):
             c = lane.end + lane.direction * (0.5 * ctx.vehicle.length)
             others[slot + j] = (c[0], c[1], 0.0, lane.heading)
-    elif ctx.red_lanes:
+    else:
         wall = yield_wall(ctx, ego, vehicles, lights, paths)
         if wall is not None:
-            others[slot] = wall
+            place_yield_wall(ctx, ego, others, wall)
     seg = np.asarray([segment]) if segment is not None else None
     pi = np.asarray([path_index])
     if seg is None:

@@ -160,6 +160,8 @@ class Tracker:
         m = obs_kernels.nearby_slots(ego, *fields, self.ctx.route_curvature, s.observe_radius_m,
                                      FOLLOWER_LATERAL_M, math.cos(FOLLOWER_CONE_RAD), others, curv)
         others[m:m + n_red], curv[m:m + n_red] = obs.slots[n:], obs.curvature[n:]
+        if obs.wall is not None:  # the yield wall: a virtual vehicle the shield keeps clear of like a real one
+            return np.vstack([others[:m + n_red], obs.wall]), np.append(curv[:m + n_red], 0.0)
         return others[:m + n_red], curv[:m + n_red]
 
     def _id(self, i: int) -> str:

@@ -147,3 +147,23 @@ def test_compiled_observation_equals_the_encoder_on_recorded_sumo_states():
         n_vehicles += len(vehicles)
         assert_observation_equal(setup, ego, vehicles, lights, _segments(tracker.paths, ego))
     assert n_vehicles > 300 * 20  # real traffic, not empty roads
+
+
+def test_compiled_observation_shows_the_yield_wall_like_the_encoder():
+    """The left turn waiting in the box with oncoming traffic close: the wall is among the own-route slots of
+    both, and the observer keeps it for the shield (``observer.wall``)."""
+    from idc_control.situation import yield_zones
+
+    setup = SETUPS[("left", False)]
+    ctx, paths, arrays, observer = setup
+    (z,) = yield_zones(ctx, arrays)
+    n = int(arrays.n_points[0])
+    i = int(np.searchsorted(arrays.s[0, :n], z.s_in - 8.0))
+    ego = np.array([arrays.xy[0, i, 0], arrays.xy[0, i, 1], 0.0, 0.0, arrays.heading[0, i], 0.0])
+    threat = VehicleArrays(np.array([-5.625]), np.array([10.0]), np.array([-math.pi / 2]), np.array([8.0]),
+                           np.array([SC.routes["ud"].index], dtype=np.int64))
+    assert_observation_equal(setup, ego, threat, {"ns": "green"}, _segments(paths, ego))
+    np.testing.assert_allclose(observer.wall, z.wall)
+    np.testing.assert_allclose(observer.slots[0], z.wall)
+    observer(ego, ok.vehicle_fields(VehicleArrays.empty()), {"ns": "green"}, _segments(paths, ego))
+    assert observer.wall is None

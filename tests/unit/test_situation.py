@@ -179,12 +179,30 @@ def test_yield_wall_gap_acceptance(crossroad, case, wall):
         "no traffic": ([], "green"),
     }[case]
     sit = build_situation(ctx, ego, _vehicles(crossroad, rows), {"ns": light}, arrays, 0)
-    red0 = sit.others[ctx.n_interested]
-    if wall:
-        np.testing.assert_allclose(red0, z.wall)
-        assert red0[2] == 0.0
-    else:
-        np.testing.assert_allclose(red0[:2], ctx.slots.placeholder_xy[ctx.n_interested])
+    if wall:  # the nearest slot of the ego's own route (dl): a stopped leader
+        np.testing.assert_allclose(sit.others[0], z.wall)
+        assert sit.others[0, 2] == 0.0
+    assert not _has_wall(sit, z) if not wall else _has_wall(sit, z)
+
+
+def _has_wall(sit, z):
+    return bool(np.all(np.isclose(sit.others, z.wall), axis=-1).any())
+
+
+def test_yield_wall_takes_its_place_among_the_own_route_leaders(crossroad):
+    ctx, arrays = _ctx(crossroad)
+    (z,) = yield_zones(ctx, arrays)
+    ego = _at_path(arrays, z.s_in - 20.0, 0.0)
+    threat = ("ud", -5.625, 10.0, -math.pi / 2, 8.0)
+    near_leader = ("dl", *_at_path(arrays, z.s_in - 12.0)[[0, 1, 4]], 0.0)  # 8 m ahead: nearer than the wall
+    far_leader = ("dl", *_at_path(arrays, z.s_in + 14.0)[[0, 1, 4]], 0.0)  # beyond the wall
+    lights = {"ns": "green"}
+    sit = build_situation(ctx, ego, _vehicles(crossroad, [threat, near_leader]), lights, arrays, 0)
+    np.testing.assert_allclose(sit.others[0, :2], near_leader[1:3])
+    np.testing.assert_allclose(sit.others[1], z.wall)
+    sit = build_situation(ctx, ego, _vehicles(crossroad, [threat, far_leader]), lights, arrays, 0)
+    np.testing.assert_allclose(sit.others[0], z.wall)
+    np.testing.assert_allclose(sit.others[1, :2], far_leader[1:3])
 
 
 def test_yield_wall_not_shown_to_a_committed_ego(crossroad):
@@ -195,8 +213,7 @@ def test_yield_wall_not_shown_to_a_committed_ego(crossroad):
     for ego in (_at_path(arrays, z.s_in + 1.0, 2.0),  # centre in the strip
                 _at_path(arrays, z.s_in - 4.0, 6.0),  # 6 m/s needs 6 m to stop at 3 m/s^2: cannot stop before it
                 _at_path(arrays, z.s_in - 45.0, 8.0)):  # far upstream (beyond yield_view_m)
-        sit = build_situation(ctx, ego, threat, lights, arrays, 0)
-        np.testing.assert_allclose(sit.others[ctx.n_interested, :2], ctx.slots.placeholder_xy[ctx.n_interested])
+        assert not _has_wall(build_situation(ctx, ego, threat, lights, arrays, 0), z)
+    assert _has_wall(build_situation(ctx, _at_path(arrays, z.s_in - 8.0), threat, lights, arrays, 0), z)
     ctx_off = TaskContext(crossroad, "left", EncoderSettings(yield_wall=False))
-    sit = build_situation(ctx_off, _at_path(arrays, z.s_in - 8.0), threat, lights, arrays, 0)
-    np.testing.assert_allclose(sit.others[ctx.n_interested, :2], ctx.slots.placeholder_xy[ctx.n_interested])
+    assert not _has_wall(build_situation(ctx_off, _at_path(arrays, z.s_in - 8.0), threat, lights, arrays, 0), z)
