@@ -86,9 +86,12 @@ def load_tracker_settings(path) -> TrackerSettings:
 
 
 def encoder_settings_of(meta: dict, source: str = "checkpoint") -> EncoderSettings:
-    """The encoder settings a policy was trained with (from its checkpoint's training config)."""
-    enc = meta.get("training", {}).get("encoder")
-    return EncoderSettings() if enc is None else from_mapping(EncoderSettings, enc, source=f"{source}: encoder")
+    """The encoder settings a policy was trained with (from its checkpoint's training config). A checkpoint from
+    before yield walls (its observation names none) was trained without them: ``yield_wall`` off."""
+    enc = dict(meta.get("training", {}).get("encoder") or {})
+    if "yield_walls" not in meta.get("observation", {}):
+        enc["yield_wall"] = False
+    return from_mapping(EncoderSettings, enc, source=f"{source}: encoder")
 
 
 def load_tracker(checkpoint, scenario, task: str, settings: TrackerSettings = TrackerSettings()) -> "Tracker":

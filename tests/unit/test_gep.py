@@ -91,6 +91,15 @@ def test_checkpoint_round_trip_and_refusal(scenario, tmp_path):
     with pytest.raises(CheckpointError, match=r"yield walls for \['ud'\].*for no route"):
         load_policy(path, no_walls)
     assert load_policy(path, no_walls, same_geometry=False).meta["observation"]["yield_walls"] == ["ud"]
+    # a checkpoint from before yield walls runs without them (what it was trained with)
+    from idc_control.tracker import load_tracker
+
+    meta = contract(ctx, cfg.hidden, learner.model.scaling)
+    meta["observation"].pop("yield_walls")
+    old = tmp_path / "before_walls.pt"
+    save_checkpoint(old, learner.actor, learner.critic, meta)
+    assert load_tracker(old, scenario, "left").ctx.yield_walls == []
+    assert load_tracker(path, scenario, "left").ctx.yield_walls == ["ud"]
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="unreadable"):
