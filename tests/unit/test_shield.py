@@ -217,3 +217,40 @@ def test_stopping_tail_brakes_early_for_a_standing_queue_only_in_the_own_lane():
     next_lane = np.array([[1.875 + 3.75, -40.0, 0.0, math.pi / 2]])  # the same car one lane over: no leader
     r = tail.solve(x0, np.array([0.0, 1.5]), tail.predict_others(next_lane, np.zeros(1), SC))
     assert r.status == "pass"
+
+
+TAIL = SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=ShieldSettings(stopping_tail_s=3.0))
+
+
+@FAST
+@given(ego_st, st.lists(other_st, min_size=1, max_size=4), action_st, st.booleans())
+def test_compiled_decision_loop_is_the_loop_of_its_public_pieces(ego, others, action, with_tail):
+    """shield_solve (one compiled call) decides as the loop: hold u*, is_safe; else up to max_iterations
+    linearize, dense QP, clip, roll out, is_safe; else the fallback."""
+    from idc_control import dense_qp
+    from idc_control import shield_kernels as kernels
+
+    sh = TAIL if with_tail else SHIELD
+    x0, pred = _scene(ego, others)
+    r = sh.solve(x0, np.array(action), pred)  # also leaves the limits of this solve for is_safe
+    n = sh.s.steps
+    U = np.tile(np.clip(np.array(action), sh.lo[:2], sh.hi[:2]), (n, 1))
+    X = sh.rollout(x0, U)
+    status, it = ("pass", 0) if sh.is_safe(X, pred, U[-1, 0])[0] else ("fallback", 0)
+    q, A = -2.0 * sh._w * U.reshape(-1), np.zeros((sh.n_rows, sh.n_u))
+    lo, hi, x = np.empty(sh.n_rows), np.empty(sh.n_rows), np.empty(sh.n_u)
+    while status == "fallback" and it < sh.s.max_iterations:
+        it += 1
+        kernels.linearize(x0, U, X, pred, sh._limit, sh._model, sh.dt, sh.s.fd_step, sh.c.circle_offset_m,
+                          sh.s.pair_radius_m, sh.s.max_vehicle_rows, *sh._road, sh.s.road_margin_m, sh.lo, sh.hi,
+                          A, lo, hi)
+        if dense_qp.solve(2.0 * sh._w, q, A, lo, hi, x, 200)[0] != dense_qp.SOLVED:
+            break
+        U = np.clip(x, sh.lo, sh.hi).reshape(n, 2)
+        X = sh.rollout(x0, U)
+        if sh.is_safe(X, pred, U[-1, 0])[0]:
+            status = "corrected"
+    assert (r.status, r.iterations) == (status, it)
+    if status != "fallback":
+        np.testing.assert_array_equal(r.u_seq, U)
+        np.testing.assert_array_equal(r.horizon, X)
