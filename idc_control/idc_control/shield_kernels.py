@@ -243,16 +243,12 @@ def linearize(x0, u_seq, states, others_pred, limit, p, dt, fd_step, offset, pai
                     dist[q], gx[q], gy[q] = d, dx / d, dy / d
                     # d centre / d phi = sx * offset * (-sin, cos)
                     gphi[q] = gx[q] * (-sx * se) + gy[q] * (sx * ce)
-    near = np.empty(n_pairs, dtype=np.int64)  # only pairs closer than pair_radius can become rows
-    n_near = 0
-    for q in range(n_pairs):
-        if dist[q] < pair_radius:
-            near[n_near] = q
-            n_near += 1
-    order = np.argsort(dist[near[:n_near]])
+    order = np.argsort(dist)
     row = n_u
-    for t in range(min(n_near, max_vehicle_rows)):
-        q = near[order[t]]
+    for t in range(min(n_pairs, max_vehicle_rows)):
+        q = order[t]
+        if dist[q] >= pair_radius:
+            break
         k = q // (M * 4)
         rest = q % (M * 4)
         m, i, jj = rest // 4, (rest // 2) % 2, rest % 2
