@@ -34,8 +34,6 @@ from .vehicle import VehicleParams
 
 Status = Literal["pass", "corrected", "fallback"]
 QP_MAX_CHANGES = 200  # active-set changes before a QP counts as failed (the recorded states need <= 16)
-TAIL_LATERAL_M = 2.0  # stopping tail: a leader is within this of the ego's axis [m]
-TAIL_CONE_RAD = math.pi / 4  # ... and heads within this of the ego's heading [rad]
 
 
 @dataclass(frozen=True)
@@ -82,13 +80,13 @@ class SafetyShield:
         # Steering and acceleration compared in units of their ranges.
         w = np.tile([1.0 / vehicle.delta_max**2, 4.0 / (vehicle.a_max - vehicle.a_min) ** 2], n)
         self._w = w
+        self._hess = 2.0 * w  # the QP's diagonal Hessian
         self.n_road = 2 * 2 * n  # per step: 2 circles x (entry-or-exit lateral row, spare)
         self.n_rows = self.n_u + settings.max_vehicle_rows + self.n_road
         self._A = np.zeros((self.n_rows, self.n_u))
         self._lo_rows = np.empty(self.n_rows)
         self._hi_rows = np.empty(self.n_rows)
         self._x = np.empty(self.n_u)
-        self._tail_steps = int(round(settings.stopping_tail_s / dt))  # 0: no stopping tail
         self._model = kernels.ModelParams.of(vehicle)
         kernels.warm_up()
         dense_qp.warm_up()
@@ -115,6 +113,17 @@ class SafetyShield:
                                float(j.x_range_m[1]), float(j.y_range_m[0]), float(j.y_range_m[1]), self.dt, out)
         return out
 
+    def _set_limits(self, x0: np.ndarray, others_now: np.ndarray) -> None:
+        """Required distance per circle pair: ``distance_m``, or the current distance if closer already.
+
+        A stopped ego cannot back away from a car that stopped close to it; demanding the full distance
+        would make every cycle infeasible. The shield demands "no closer than now" for such pairs instead.
+        """
+        self._limit = np.empty((others_now.shape[0], 2, 2))
+        self._work = np.empty((others_now.shape[0], 2, 2))  # scratch of the safety check
+        kernels.required_distances(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(others_now),
+                                   self.s.distance_m, self.c.circle_offset_m, self._limit)
+
     def is_safe(self, states: np.ndarray, others_pred: np.ndarray, delta_end: float = 0.0) -> tuple[bool, float]:
         """Whether ``states`` (n+1, 6) keep every constraint at steps 1..n; and the smallest circle distance.
 
@@ -137,7 +146,8 @@ class SafetyShield:
         if safe and self.s.stopping_tail_s > 0.0 and others_pred.shape[1]:
             safe = kernels.stopping_tail_safe(
                 states[-1], float(delta_end), np.ascontiguousarray(others_pred[-1]), limit, self._model, self.dt,
-                self.p.a_min, self.c.circle_offset_m, self._tail_steps, TAIL_LATERAL_M, math.cos(TAIL_CONE_RAD))
+                self.p.a_min, self.c.circle_offset_m, int(round(self.s.stopping_tail_s / self.dt)),
+                lateral_m=2.0, cos_cone=math.cos(math.pi / 4))
         return bool(safe)
 
     def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray) -> tuple[np.ndarray, bool, float]:
@@ -158,24 +168,26 @@ class SafetyShield:
         ``delta_rate`` [rad per step], with ``delta_hold`` the present front-wheel angle, bounds how far the
         steering of every step of the sequence may move from the previous one (a steering actuator's rate).
         """
-        n, m = self.s.steps, np.shape(others_pred)[1]
+        n = self.s.steps
         x0 = np.ascontiguousarray(x0, dtype=float)
         others_pred = np.ascontiguousarray(others_pred, dtype=float)
         self._bounds(delta_hold, delta_rate)
         u_ref = np.clip(np.asarray(u_policy, dtype=float), self._lo[:2], self._hi[:2])
-        self._limit, self._work = np.empty((m, 2, 2)), np.empty((m, 2, 2))
-        U, X = np.empty((n, 2)), np.empty((n + 1, 6))
-        A, lo, hi = self._A, self._lo_rows, self._hi_rows
-        code, it, dmin = kernels.shield_solve(
-            x0, u_ref, others_pred, self.s.distance_m, self._model, self.dt, self.s.fd_step, self.c.circle_offset_m,
-            self.s.pair_radius_m, self.s.max_vehicle_rows, *self._road, self.s.road_margin_m, self._lo, self._hi,
-            self._w, self.s.max_iterations, QP_MAX_CHANGES, self.p.a_min, self._tail_steps, TAIL_LATERAL_M,
-            math.cos(TAIL_CONE_RAD), self._limit, self._work, A, lo, hi, self._x, U, X)
-        if code == kernels.PASS:
-            return ShieldResult(u_ref, "pass", 0, U, X, float(dmin))
-        if code == kernels.CORRECTED:
-            self.last_qp = (A.copy(), lo.copy(), hi.copy(), U.reshape(-1).copy())
-            return ShieldResult(U[0].copy(), "corrected", it, U, X, float(dmin))
+        self._set_limits(x0, others_pred[0])
+        U = np.empty((n, 2))
+        U[:] = u_ref
+        X, safe, dmin = self._check(x0, U, others_pred)
+        if safe:
+            return ShieldResult(u_ref, "pass", 0, U, X, dmin)
+        q = -2.0 * self._w * U.reshape(-1)  # nearest to the policy's action held over the horizon
+        for it in range(1, self.s.max_iterations + 1):
+            ok, U_new = self._qp_step(x0, U, X, others_pred, q)
+            if not ok:
+                break
+            U = U_new
+            X, safe, dmin = self._check(x0, U, others_pred)
+            if safe:
+                return ShieldResult(U[0].copy(), "corrected", it, U, X, dmin)
         return self._fallback(x0, others_pred, delta_hold if delta_hold is not None else u_ref[0], it)
 
     def _bounds(self, delta_hold: float | None, delta_rate: float | None) -> None:
@@ -188,6 +200,21 @@ class SafetyShield:
         reach = delta_rate * np.arange(1, self.s.steps + 1)
         self._lo[0::2] = np.clip(delta_hold - reach, self.lo[0::2], self.hi[0::2])
         self._hi[0::2] = np.clip(delta_hold + reach, self.lo[0::2], self.hi[0::2])
+
+    def _qp_step(self, x0: np.ndarray, U: np.ndarray, X: np.ndarray, others_pred: np.ndarray, q: np.ndarray
+                 ) -> tuple[bool, np.ndarray]:
+        """Linearize about the roll-out ``X`` (n+1, 6) of ``U`` (n, 2) and solve the QP: (solved, new U)."""
+        n = self.s.steps
+        A, lo, hi = self._A, self._lo_rows, self._hi_rows
+        kernels.linearize(x0, U, X, others_pred, self._limit, self._model, self.dt,
+                          self.s.fd_step, self.c.circle_offset_m, self.s.pair_radius_m, self.s.max_vehicle_rows,
+                          *self._road, self.s.road_margin_m, self._lo, self._hi, A, lo, hi)
+        status, _ = dense_qp.solve(self._hess, q, A, lo, hi, self._x, QP_MAX_CHANGES)
+        if status != dense_qp.SOLVED:  # infeasible (or cycling): a fallback, not an exception
+            return False, U
+        x = np.clip(self._x, self._lo, self._hi)
+        self.last_qp = (A.copy(), lo.copy(), hi.copy(), x)
+        return True, x.reshape(n, 2)
 
     def _fallback(self, x0, others_pred, delta_hold: float, iterations: int) -> ShieldResult:
         u = np.array([float(np.clip(delta_hold, -self.p.delta_max, self.p.delta_max)), self.p.a_min])

@@ -20,10 +20,7 @@ from typing import NamedTuple
 import numba as nb
 import numpy as np
 
-from . import dense_qp
 from .vehicle import VehicleParams, ego_step_terms
-
-PASS, CORRECTED, FALLBACK = 0, 1, 2  # what :func:`shield_solve` decided
 
 
 class ModelParams(NamedTuple):
@@ -289,62 +286,6 @@ def linearize(x0, u_seq, states, others_pred, limit, p, dt, fd_step, offset, pai
             hi[r] = ranges[on, 1] - margin - base
 
 
-@nb.njit(cache=True)
-def _checked(x0, U, others_pred, limit, p, dt, offset, dirs, stops, ranges, signs, margin, work, X, a_brake,
-             tail_steps, tail_lateral, tail_cos):
-    """:func:`rollout_is_safe` of ``U`` into ``X``, and with ``tail_steps`` > 0 :func:`stopping_tail_safe`
-    from its last state (wheels held at ``U[-1, 0]``): (safe, dmin)."""
-    safe, dmin = rollout_is_safe(x0, U, others_pred, limit, p, dt, offset, dirs, stops, ranges, signs, margin,
-                                 work, X)
-    if safe and tail_steps > 0 and others_pred.shape[1] > 0:
-        safe = stopping_tail_safe(X[-1], U[-1, 0], others_pred[-1], limit, p, dt, a_brake, offset, tail_steps,
-                                  tail_lateral, tail_cos)
-    return safe, dmin
-
-
-@nb.njit(cache=True)
-def shield_solve(x0, u_ref, others_pred, distance, p, dt, fd_step, offset, pair_radius, max_vehicle_rows, dirs,
-                 stops, ranges, signs, margin, u_lo, u_hi, w, max_iterations, max_changes, a_brake, tail_steps,
-                 tail_lateral, tail_cos, limit, work, A, lo, hi, x_qp, U, X):
-    """The shield's decision loop (:meth:`idc_control.shield.SafetyShield.solve`) in one call.
-
-    Limits per pair (:func:`required_distances`) into ``limit`` (M, 2, 2); ``u_ref`` (2,) held over the horizon
-    into ``U`` (n, 2) and checked (roll-out into ``X`` (n+1, 6)); if unsafe, up to ``max_iterations`` times:
-    linearize about ``X`` (:func:`linearize` into ``A, lo, hi``), solve the QP nearest to the held ``u_ref``
-    (weights ``w`` (2n,), :func:`idc_control.dense_qp.solve` into ``x_qp``), clip it to ``[u_lo, u_hi]`` into
-    ``U`` and check again. Returns (:data:`PASS` | :data:`CORRECTED` | :data:`FALLBACK`, iterations, the
-    smallest circle distance under ``U`` [m]); on FALLBACK ``U``, ``X`` are the last tried.
-    """
-    required_distances(x0, others_pred[0], distance, offset, limit)
-    n = U.shape[0]
-    for k in range(n):
-        U[k, 0], U[k, 1] = u_ref[0], u_ref[1]
-    safe, dmin = _checked(x0, U, others_pred, limit, p, dt, offset, dirs, stops, ranges, signs, margin, work, X,
-                          a_brake, tail_steps, tail_lateral, tail_cos)
-    if safe:
-        return PASS, 0, dmin
-    n_u = 2 * n
-    q = np.empty(n_u)
-    hess = np.empty(n_u)
-    for j in range(n_u):
-        q[j] = -2.0 * w[j] * U[j // 2, j % 2]  # nearest to the policy's action held over the horizon
-        hess[j] = 2.0 * w[j]
-    it = 0
-    for it in range(1, max_iterations + 1):
-        linearize(x0, U, X, others_pred, limit, p, dt, fd_step, offset, pair_radius, max_vehicle_rows, dirs,
-                  stops, ranges, signs, margin, u_lo, u_hi, A, lo, hi)
-        status, _ = dense_qp.solve(hess, q, A, lo, hi, x_qp, max_changes)
-        if status != dense_qp.SOLVED:  # infeasible (or cycling): the fallback
-            break
-        for j in range(n_u):
-            U[j // 2, j % 2] = min(max(x_qp[j], u_lo[j]), u_hi[j])
-        safe, dmin = _checked(x0, U, others_pred, limit, p, dt, offset, dirs, stops, ranges, signs, margin, work,
-                              X, a_brake, tail_steps, tail_lateral, tail_cos)
-        if safe:
-            return CORRECTED, it, dmin
-    return FALLBACK, it, dmin
-
-
 @functools.cache
 def warm_up() -> None:
     """Compile (or load from numba's cache) every kernel once per process, so that no control cycle pays
@@ -366,7 +307,3 @@ def warm_up() -> None:
     rows = 4 + 4 + 8
     linearize(x0, u, states, others, limit, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,
               np.full(4, -1.0), np.full(4, 1.0), np.zeros((rows, 4)), np.empty(rows), np.empty(rows))
-    shield_solve(x0, np.zeros(2), others, 3.0, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,
-                 np.full(4, -1.0), np.full(4, 1.0), np.ones(4), 3, 200, -3.0, 0, 2.0, 0.7, limit,
-                 np.empty((1, 2, 2)), np.zeros((rows, 4)), np.empty(rows), np.empty(rows), np.empty(4),
-                 np.empty((2, 2)), np.empty((3, 6)))
