@@ -1,4 +1,4 @@
-"""Multi-step safety shield (seed paper eq. 13-14) as a QP, solved exactly (:mod:`idc_control.dense_qp`).
+"""Multi-step safety shield (seed paper eq. 13-14) as a QP solved with OSQP.
 
 Given the policy's action ``u*``, find the control sequence ``U = [u_0 .. u_{n-1}]`` nearest to ``u*``
 held over the horizon, such that the next ``n = steps`` predicted ego states (F_ego) keep the vehicle
@@ -7,11 +7,9 @@ virtual vehicles in the slots. ``u_0`` is applied.
 
 * If holding ``u*`` is already safe (checked on the nonlinear model), ``u*`` is returned untouched.
 * Otherwise the constraints are linearized about the predicted trajectory (sensitivities by finite
-  differences of the compiled model, :mod:`idc_control.shield_kernels`), the QP (only the most critical
-  vehicle pairs as rows) is solved by a dense dual active-set method (exact optimum or a proof of
-  infeasibility in microseconds; OSQP, used before, needed up to its 4000-iteration limit, milliseconds),
-  the result is checked on the nonlinear model, and the linearization is repeated about the new trajectory
-  up to ``max_iterations`` times.
+  differences of the compiled model, :mod:`idc_control.shield_kernels`), the QP is solved (warm-started,
+  fixed sparsity, only the most critical vehicle pairs as rows), the result is checked on the nonlinear
+  model, and the linearization is repeated about the new trajectory up to ``max_iterations`` times.
 * If that fails, or the QP is infeasible: a controlled stop (strongest braking, steering held), flagged.
 
 Actuator bounds hold in every case.
@@ -24,16 +22,17 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+import osqp
+import scipy.sparse as sp
 
 from idc_planning.settings import setting
 
-from . import dense_qp
 from . import shield_kernels as kernels
 from .constraints import ConstraintSettings, RoadBounds
 from .vehicle import VehicleParams
 
 Status = Literal["pass", "corrected", "fallback"]
-QP_MAX_CHANGES = 200  # active-set changes before a QP counts as failed (the recorded states need <= 16)
+RHO0 = 0.1  # OSQP's default initial step size
 
 
 @dataclass(frozen=True)
@@ -80,19 +79,34 @@ class SafetyShield:
         # Steering and acceleration compared in units of their ranges.
         w = np.tile([1.0 / vehicle.delta_max**2, 4.0 / (vehicle.a_max - vehicle.a_min) ** 2], n)
         self._w = w
-        self._hess = 2.0 * w  # the QP's diagonal Hessian
         self.n_road = 2 * 2 * n  # per step: 2 circles x (entry-or-exit lateral row, spare)
         self.n_rows = self.n_u + settings.max_vehicle_rows + self.n_road
+        a = np.zeros((self.n_rows, self.n_u))
+        a[: self.n_u] = np.eye(self.n_u)
+        a[self.n_u:] = 1.0  # dense pattern, values replaced every solve
+        self._pattern = sp.csc_matrix(a)
+        self._P = sp.csc_matrix(np.diag(2.0 * w))
+        self._ax_rows = self._pattern.indices  # OSQP's Ax: the dense matrix's entries in CSC order
+        self._ax_cols = np.repeat(np.arange(self._pattern.shape[1]), np.diff(self._pattern.indptr))
         self._A = np.zeros((self.n_rows, self.n_u))
         self._lo_rows = np.empty(self.n_rows)
         self._hi_rows = np.empty(self.n_rows)
-        self._x = np.empty(self.n_u)
         self._model = kernels.ModelParams.of(vehicle)
         kernels.warm_up()
-        dense_qp.warm_up()
         arms = road.arms()
         self._road = (np.array([a[0] for a in arms], float), np.array([a[1] for a in arms], float),
                       np.array([a[2] for a in arms], float), np.array([a[3] for a in arms], float))
+        # One OSQP problem with a fixed sparsity pattern, set up once; every cycle updates its data.
+        self._qp = osqp.OSQP()
+        self._qp.setup(self._P, np.zeros(self.n_u), self._pattern, np.full(self.n_rows, -np.inf),
+                       np.full(self.n_rows, np.inf), verbose=False, warm_starting=True, polishing=False,
+                       eps_abs=1e-5, eps_rel=1e-5, max_iter=4000, rho=RHO0)
+
+    def _reset_qp(self, x0: np.ndarray) -> None:
+        """Start a cycle's QPs afresh: OSQP's step size adapted to, and duals of, another cycle's constraint
+        set can cost it thousands of iterations (seen), so rho and the duals are reset, the primal is warm."""
+        self._qp.update_settings(rho=RHO0)
+        self._qp.warm_start(x=x0, y=np.zeros(self.n_rows))
 
     # ------------------------------------------------------------------ model pieces
 
@@ -179,7 +193,10 @@ class SafetyShield:
         X, safe, dmin = self._check(x0, U, others_pred)
         if safe:
             return ShieldResult(u_ref, "pass", 0, U, X, dmin)
-        q = -2.0 * self._w * U.reshape(-1)  # nearest to the policy's action held over the horizon
+        q = -2.0 * self._w * U.reshape(-1)
+        # Warm start from the policy's sequence; re-linearizations within this cycle then start from the
+        # previous QP's solution.
+        self._reset_qp(U.reshape(-1))
         for it in range(1, self.s.max_iterations + 1):
             ok, U_new = self._qp_step(x0, U, X, others_pred, q)
             if not ok:
@@ -201,18 +218,17 @@ class SafetyShield:
         self._lo[0::2] = np.clip(delta_hold - reach, self.lo[0::2], self.hi[0::2])
         self._hi[0::2] = np.clip(delta_hold + reach, self.lo[0::2], self.hi[0::2])
 
-    def _qp_step(self, x0: np.ndarray, U: np.ndarray, X: np.ndarray, others_pred: np.ndarray, q: np.ndarray
-                 ) -> tuple[bool, np.ndarray]:
-        """Linearize about the roll-out ``X`` (n+1, 6) of ``U`` (n, 2) and solve the QP: (solved, new U)."""
+    def _qp_step(self, x0, U, X, others_pred, q) -> tuple[bool, np.ndarray]:
         n = self.s.steps
         A, lo, hi = self._A, self._lo_rows, self._hi_rows
         kernels.linearize(x0, U, X, others_pred, self._limit, self._model, self.dt,
                           self.s.fd_step, self.c.circle_offset_m, self.s.pair_radius_m, self.s.max_vehicle_rows,
                           *self._road, self.s.road_margin_m, self._lo, self._hi, A, lo, hi)
-        status, _ = dense_qp.solve(self._hess, q, A, lo, hi, self._x, QP_MAX_CHANGES)
-        if status != dense_qp.SOLVED:  # infeasible (or cycling): a fallback, not an exception
+        self._qp.update(q=q, l=lo, u=hi, Ax=A[self._ax_rows, self._ax_cols])
+        res = self._qp.solve(raise_error=False)  # a failed solve is a fallback, not an exception
+        if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
             return False, U
-        x = np.clip(self._x, self._lo, self._hi)
+        x = np.clip(res.x, self._lo, self._hi)
         self.last_qp = (A.copy(), lo.copy(), hi.copy(), x)
         return True, x.reshape(n, 2)
 
