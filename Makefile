@@ -55,7 +55,7 @@ RESULTS_EXP3_EPISODES ?= 20
 # The noise study needs a policy that passes at level 0: the right turn does, the left turn does not yet.
 RESULTS_NOISE_TASK ?= right
 RESULTS_WORKERS ?= 2
-RESULTS_CONTROLLERS ?= idc,mpc,rule
+RESULTS_CONTROLLERS ?= idc,mpc,rule,sac
 RESULTS_SEED ?= 0
 RESULTS_DIR := $(DEMO_OUT)/results
 EXPERIMENT := $(PY) -m idc_training experiment
