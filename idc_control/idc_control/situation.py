@@ -7,7 +7,12 @@ the red-light virtual vehicles), each slot's turn curvature inside the junction,
 * :func:`build_situation` (numpy) turns raw inputs -- all vehicles around, the light states -- into slots:
   per interested group, the vehicles of that route inside its relevant area, nearest to the ego first,
   padded with stationary placeholders outside the relevant area; plus virtual stopped vehicles on the
-  stop line while the ego's light is red (or yellow and the ego can still stop).
+  stop line while the ego's light is red (or yellow and the ego can still stop). At green, a task with
+  ``yield_to`` routes (the unprotected left turn) gets a *yield wall* in the first red-light slot: a virtual
+  stopped vehicle just before the strip of the oncoming lane while the gap to oncoming traffic is too short
+  (:func:`yield_wall`). It is the paper's red-light device applied to the give-way rule: the networks learn to
+  stop for it like for any stopped car, the shield enforces it like any vehicle, and when the gap opens the
+  wall goes and the policy drives through at its own pace instead of creeping into the oncoming lane.
 * :func:`encode` (numpy or torch, batched) turns a situation into the scaled observation
   ``s = [ego, others, ref, preview]``, laid out as :class:`ObservationLayout` names it.
 
@@ -52,6 +57,18 @@ class EncoderSettings:
     ref_scale: tuple[float, float, float] = setting(
         (1.0, 180 / math.pi / 15, 0.2), doc="ref scale [delta_p, delta_phi, delta_v]")
     preview_scale: float = setting(1.0, gt=0.0, doc="scale of preview heading differences [1/rad]")
+    # Giving way inside the junction (tasks with ``yield_to``, see :func:`yield_wall`).
+    yield_wall: bool = setting(True, doc="a virtual stopped vehicle before the conflict zone with priority traffic "
+                                         "while the gap is too short (among the own route's slots)")
+    yield_clearance_m: float = setting(
+        4.5, gt=0.0, doc="half-width of the conflict strip around a priority route's centreline that the ego's "
+                         "centre must not enter without a gap: half a car width 1.0 + half the ego's length 2.4 + "
+                         "1.1 margin [m]")
+    yield_gap_s: float = setting(1.0, ge=0.0, doc="a priority vehicle must arrive this long after the ego has "
+                                                  "cleared the strip [s]")
+    yield_accel_mps2: float = setting(1.5, gt=0.0, doc="ego acceleration assumed for clearing the strip [m/s^2]")
+    yield_view_m: float = setting(30.0, gt=0.0, doc="the wall is shown only within this distance (along the "
+                                                    "path) of the strip, so that it does not flicker far ahead [m]")
 
 
 @dataclass(frozen=True)
@@ -153,7 +170,13 @@ class TaskContext:
         """Plain description stored in checkpoints (the train/serve contract)."""
         return {"names": list(self.layout.names), "scale": self.layout.scale.tolist(),
                 "slots": list(self.slots.route), "scenario": self.scenario.name,
-                "geometry_hash": self.scenario.geometry_hash, "task": self.task}
+                "geometry_hash": self.scenario.geometry_hash, "task": self.task,
+                "yield_walls": self.yield_walls}
+
+    @property
+    def yield_walls(self) -> list[str]:
+        """Priority routes whose yield wall this observation shows (empty: none)."""
+        return list(self.spec.yield_to) if self.settings.yield_wall else []
 
 
 @dataclass(frozen=True)
@@ -218,6 +241,132 @@ class Situation:
     segment: Any  # (...,) int nearest segment on that path
 
 
+@dataclass(frozen=True)
+class YieldZone:
+    """Where candidate path 0 of a task crosses the lane strip of a priority route (straight, so its centreline
+    is the line through its entry lane's stop-line point along its direction)."""
+
+    route_index: int
+    signal_group: str
+    origin: np.ndarray  # (2,) the priority route's stop-line point [m]
+    direction: np.ndarray  # (2,) its travel direction
+    cross_along: float  # the crossing, as a distance along ``direction`` from ``origin`` [m]
+    s_in: float  # arc length on path 0 where the ego's centre enters the strip [m]
+    s_out: float  # ... and leaves it [m]
+    v_max: float  # the path's lowest expected speed in the strip: the ego crosses no faster [m/s]
+    wall: np.ndarray  # (4,) the virtual stopped vehicle [x, y, v = 0, phi] that holds the ego before s_in
+
+
+def yield_zones(ctx: TaskContext, paths: PathArrays) -> list[YieldZone]:
+    """The task's :class:`YieldZone` per ``yield_to`` route on path 0 of ``paths`` (numpy), cached per arrays."""
+    key = id(paths.xy)
+    cache = ctx.__dict__.setdefault("_yield_zones", {})
+    if key in cache:
+        return cache[key][1]
+    zones = []
+    n = int(paths.n_points[0])
+    xy, s_arc, heading = np.asarray(paths.xy[0, :n]), np.asarray(paths.s[0, :n]), np.asarray(paths.heading[0, :n])
+    for code in ctx.spec.yield_to:
+        r = ctx.scenario.routes[code]
+        lane = ctx.scenario.lanes[r.entry_lanes[0]]
+        d = lane.direction
+        rel = xy - lane.end
+        lateral = np.abs(rel[:, 0] * -d[1] + rel[:, 1] * d[0])
+        inside = np.flatnonzero(lateral < ctx.settings.yield_clearance_m)
+        if not len(inside):
+            continue
+        i_in, i_out = int(inside[0]), int(inside[-1])
+        i_cross = int(inside[np.argmin(lateral[inside])])
+        # the wall's centre ahead of s_in by the circle-constraint stand-off, so that the ego's centre stops at s_in
+        stand_off = 2.0 * 1.4 + 3.5
+        i_wall = int(np.searchsorted(s_arc, s_arc[i_in] + stand_off).clip(0, n - 1))
+        wall = np.array([xy[i_wall, 0], xy[i_wall, 1], 0.0, wrap_angle(heading[i_wall])])
+        v_max = float(np.asarray(paths.speed[0, i_in:i_out + 1]).min())
+        zones.append(YieldZone(r.index, ctx.scenario.signal_group_of(r.from_arm, r.movement), lane.end.copy(),
+                               d.copy(), float(rel[i_cross] @ d), float(s_arc[i_in]), float(s_arc[i_out]), v_max,
+                               wall))
+    cache[key] = (paths.xy, zones)  # keeps the arrays alive so that their id stays theirs
+    return zones
+
+
+def time_to_cover(distance: float, v0: float, accel: float, v_max: float) -> float:
+    """Time [s] to cover ``distance`` [m] from speed ``v0`` [m/s] accelerating at ``accel`` [m/s^2] up to
+    ``v_max`` [m/s] (inf if it never gets there)."""
+    if distance <= 0.0:
+        return 0.0
+    v0 = max(v0, 0.0)
+    if accel <= 0.0 or v0 >= v_max:
+        return distance / v0 if v0 > 1e-3 else math.inf
+    t1 = (v_max - v0) / accel
+    d1 = v0 * t1 + 0.5 * accel * t1 * t1
+    if distance <= d1:
+        return (-v0 + math.sqrt(v0 * v0 + 2.0 * accel * distance)) / accel
+    return t1 + (distance - d1) / v_max
+
+
+def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str],
+               paths: PathArrays) -> np.ndarray | None:
+    """The virtual stopped vehicle (4,) that holds the ego before a priority route's conflict strip, or None.
+
+    Gap acceptance against constant-acceleration arrivals: the ego (from its speed, at ``yield_accel_mps2`` up to
+    the path speed) must have left the strip ``yield_gap_s`` before any priority vehicle reaches it (from its
+    speed; accelerating at the traffic's accel while its light is green). A priority vehicle that has passed the
+    crossing, or that stands before its stop line at red or yellow and can stop there, is no threat. Once the
+    ego cannot stop before the strip any more (at ``yellow_decel_mps2``) or its centre is in it, it is
+    committed: no wall (it must not stop inside the strip).
+    """
+    s = ctx.settings
+    if not (s.yield_wall and ctx.spec.yield_to):
+        return None
+    zones = yield_zones(ctx, paths)
+    if not zones:
+        return None
+    n = int(paths.n_points[0])
+    xy0 = np.asarray(paths.xy[0, :n])
+    s_ego = float(np.asarray(paths.s[0, :n])[np.argmin(((xy0 - ego[:2]) ** 2).sum(-1))])
+    v = max(float(ego[2]), 0.0)
+    traffic = ctx.scenario.spec.traffic.vehicle
+    route = np.asarray(vehicles.route, int) if len(vehicles.x) else np.zeros(0, int)
+    for z in zones:
+        room = z.s_in - s_ego
+        if room < 0.3 or room > s.yield_view_m or v * v / (2.0 * s.yellow_decel_mps2) > room:
+            continue
+        t_clear = time_to_cover(z.s_out - s_ego, v, s.yield_accel_mps2, max(z.v_max, 1.0))
+        green = lights.get(z.signal_group, "red") == "green"
+        for i in np.flatnonzero(route == z.route_index):
+            along = (vehicles.x[i] - z.origin[0]) * z.direction[0] + (vehicles.y[i] - z.origin[1]) * z.direction[1]
+            to_cross = z.cross_along - along
+            if to_cross < -s.yield_clearance_m:
+                continue  # past the crossing
+            vi = max(float(vehicles.speed[i]), 0.0)
+            if along < 0.0 and not green and vi * vi / (2.0 * traffic.decel_mps2) < -along:
+                continue  # will stop at its stop line
+            t_arrive = time_to_cover(to_cross - s.yield_clearance_m, vi, traffic.accel_mps2 if green else 0.0,
+                                     traffic.max_speed_mps)
+            if t_arrive < t_clear + s.yield_gap_s:
+                return z.wall
+    return None
+
+
+def place_yield_wall(ctx: TaskContext, ego: np.ndarray, others: np.ndarray, wall: np.ndarray) -> None:
+    """Put the yield ``wall`` (4,) into ``others`` (M, 4) in place: as a stopped vehicle of the ego's own route
+    (its group's slots stay ordered nearest first; the farthest drops out), so that the networks meet it as the
+    stopped leader they know; in the first red-light slot if the task does not watch its own route."""
+    rt = ctx.route_table
+    g = int(rt.group[ctx.route.index])
+    if g < 0:
+        if ctx.red_lanes:
+            others[ctx.n_interested] = wall
+        return
+    lo, n = int(rt.offset[g]), int(rt.count[g])
+    block = others[lo:lo + n]
+    dist = np.hypot(block[:, 0] - ego[0], block[:, 1] - ego[1])
+    k = int(np.searchsorted(dist, math.hypot(wall[0] - ego[0], wall[1] - ego[1])))
+    if k < n:
+        block[k + 1:] = block[k:n - 1].copy()
+        block[k] = wall
+
+
 def red_wall_active(ctx: TaskContext, ego: np.ndarray, light: str) -> bool:
     d_out = ctx.entry_lane.direction * -1.0
     ahead_of_stop = float(np.dot(ego[:2], d_out)) - ctx.entry_arm.stop_line_m  # > 0: upstream of stop line
@@ -275,6 +424,10 @@ def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
         for j, lane in enumerate(ctx.red_lanes):
             c = lane.end + lane.direction * (0.5 * ctx.vehicle.length)
             others[slot + j] = (c[0], c[1], 0.0, lane.heading)
+    else:
+        wall = yield_wall(ctx, ego, vehicles, lights, paths)
+        if wall is not None:
+            place_yield_wall(ctx, ego, others, wall)
     seg = np.asarray([segment]) if segment is not None else None
     pi = np.asarray([path_index])
     if seg is None:
