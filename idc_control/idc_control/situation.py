@@ -510,11 +510,12 @@ _TENSORS: dict = {}
 
 
 def _as_tensor(a: np.ndarray, like: Any) -> Any:
-    """``a`` as a tensor of ``like``'s dtype and device, converted once and cached."""
+    """``a`` as a tensor of ``like``'s dtype and device, converted once and cached. The cache holds ``a`` itself:
+    an id is only unique while its object lives (a freed array's id was reused by another: wrong shapes)."""
     key = (id(a), like.dtype, like.device)
-    t = _TENSORS.get(key)
-    if t is None:
+    hit = _TENSORS.get(key)
+    if hit is None or hit[0] is not a:
         import torch
 
-        t = _TENSORS[key] = torch.as_tensor(a, dtype=like.dtype, device=like.device)
-    return t
+        hit = _TENSORS[key] = (a, torch.as_tensor(a, dtype=like.dtype, device=like.device))
+    return hit[1]

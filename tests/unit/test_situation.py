@@ -217,3 +217,16 @@ def test_yield_wall_not_shown_to_a_committed_ego(crossroad):
     assert _has_wall(build_situation(ctx, _at_path(arrays, z.s_in - 8.0), threat, lights, arrays, 0), z)
     ctx_off = TaskContext(crossroad, "left", EncoderSettings(yield_wall=False))
     assert not _has_wall(build_situation(ctx_off, _at_path(arrays, z.s_in - 8.0), threat, lights, arrays, 0), z)
+
+
+def test_tensor_cache_survives_a_reused_id():
+    """A cached tensor belongs to its array, not to an id a freed array leaves behind."""
+    from idc_control.situation import _TENSORS, _as_tensor
+
+    like = torch.zeros(1)
+    a = np.arange(3.0)
+    assert _as_tensor(a, like).tolist() == [0.0, 1.0, 2.0]
+    key = (id(a), like.dtype, like.device)
+    b = np.arange(52.0)
+    _TENSORS[(id(b), like.dtype, like.device)] = _TENSORS.pop(key)  # as if b had been given a's id
+    assert _as_tensor(b, like).shape == (52,)
