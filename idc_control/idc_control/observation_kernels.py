@@ -234,7 +234,8 @@ class CandidateObserver:
         fill_slots(ego, *fields, *self._route, *self._area, self._placeholder, self._red, red, self.slots)
         if self._yields and not red:
             x, y, speed, heading, route = fields
-            self.wall = yield_wall(self.ctx, ego, VehicleArrays(x, y, heading, speed, route), lights, self._arrays)
+            self.wall = yield_wall(self.ctx, ego, VehicleArrays(x, y, heading, speed, route), lights, self._arrays,
+                                   int(segment[0]))
             if self.wall is not None:
                 place_yield_wall(self.ctx, ego, self.slots, self.wall)
         else:

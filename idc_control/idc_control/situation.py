@@ -7,12 +7,12 @@ the red-light virtual vehicles), each slot's turn curvature inside the junction,
 * :func:`build_situation` (numpy) turns raw inputs -- all vehicles around, the light states -- into slots:
   per interested group, the vehicles of that route inside its relevant area, nearest to the ego first,
   padded with stationary placeholders outside the relevant area; plus virtual stopped vehicles on the
-  stop line while the ego's light is red (or yellow and the ego can still stop). At green, a task with
-  ``yield_to`` routes (the unprotected left turn) gets a *yield wall* in the first red-light slot: a virtual
-  stopped vehicle just before the strip of the oncoming lane while the gap to oncoming traffic is too short
-  (:func:`yield_wall`). It is the paper's red-light device applied to the give-way rule: the networks learn to
-  stop for it like for any stopped car, the shield enforces it like any vehicle, and when the gap opens the
-  wall goes and the policy drives through at its own pace instead of creeping into the oncoming lane.
+  stop line while the ego's light is red (or yellow and the ego can still stop). Otherwise a task with
+  ``yield_to`` routes (the unprotected left turn) gets a *yield wall*: a virtual stopped vehicle just before the
+  strip of the oncoming lane while the gap to oncoming traffic is too short (:func:`yield_wall`), placed among
+  the slots of the ego's own route like a stopped leader (:func:`place_yield_wall`). It is the paper's
+  red-light device applied to the give-way rule: the networks stop for it as for the car ahead, the shield
+  keeps clear of it like of any vehicle, and when the gap opens the wall goes.
 * :func:`encode` (numpy or torch, batched) turns a situation into the scaled observation
   ``s = [ego, others, ref, preview]``, laid out as :class:`ObservationLayout` names it.
 
@@ -31,6 +31,7 @@ from idc_planning.path import PathArrays, array_module, nearest_in_window, proje
 from idc_planning.scenario import Scenario, wrap_angle
 from idc_planning.settings import setting
 
+from .constraints import ConstraintSettings
 from .vehicle import VehicleParams
 
 OTHER_FIELDS = ("x", "y", "v", "phi")
@@ -278,7 +279,7 @@ def yield_zones(ctx: TaskContext, paths: PathArrays) -> list[YieldZone]:
         i_in, i_out = int(inside[0]), int(inside[-1])
         i_cross = int(inside[np.argmin(lateral[inside])])
         # the wall's centre ahead of s_in by the circle-constraint stand-off, so that the ego's centre stops at s_in
-        stand_off = 2.0 * 1.4 + 3.5
+        stand_off = 2.0 * _CIRCLES.circle_offset_m + _CIRCLES.veh_safe_distance_m
         i_wall = int(np.searchsorted(s_arc, s_arc[i_in] + stand_off).clip(0, n - 1))
         wall = np.array([xy[i_wall, 0], xy[i_wall, 1], 0.0, wrap_angle(heading[i_wall])])
         v_max = float(np.asarray(paths.speed[0, i_in:i_out + 1]).min())
@@ -287,6 +288,9 @@ def yield_zones(ctx: TaskContext, paths: PathArrays) -> list[YieldZone]:
                                wall))
     cache[key] = (paths.xy, zones)  # keeps the arrays alive so that their id stays theirs
     return zones
+
+
+_CIRCLES = ConstraintSettings()  # the vehicle-circle geometry the wall's stand-off follows
 
 
 def time_to_cover(distance: float, v0: float, accel: float, v_max: float) -> float:
@@ -305,7 +309,7 @@ def time_to_cover(distance: float, v0: float, accel: float, v_max: float) -> flo
 
 
 def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str],
-               paths: PathArrays) -> np.ndarray | None:
+               paths: PathArrays, segment0: int | None = None) -> np.ndarray | None:
     """The virtual stopped vehicle (4,) that holds the ego before a priority route's conflict strip, or None.
 
     Gap acceptance against constant-acceleration arrivals: the ego (from its speed, at ``yield_accel_mps2`` up to
@@ -313,7 +317,8 @@ def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, light
     speed; accelerating at the traffic's accel while its light is green). A priority vehicle that has passed the
     crossing, or that stands before its stop line at red or yellow and can stop there, is no threat. Once the
     ego cannot stop before the strip any more (at ``yellow_decel_mps2``) or its centre is in it, it is
-    committed: no wall (it must not stop inside the strip).
+    committed: no wall (it must not stop inside the strip). ``segment0``: the ego's nearest segment on path 0
+    if the caller has it (else it is searched).
     """
     s = ctx.settings
     if not (s.yield_wall and ctx.spec.yield_to):
@@ -321,9 +326,10 @@ def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, light
     zones = yield_zones(ctx, paths)
     if not zones:
         return None
-    n = int(paths.n_points[0])
-    xy0 = np.asarray(paths.xy[0, :n])
-    s_ego = float(np.asarray(paths.s[0, :n])[np.argmin(((xy0 - ego[:2]) ** 2).sum(-1))])
+    if segment0 is None:
+        n = int(paths.n_points[0])
+        segment0 = int(np.argmin(((np.asarray(paths.xy[0, :n]) - ego[:2]) ** 2).sum(-1)))
+    s_ego = float(paths.s[0, segment0])
     v = max(float(ego[2]), 0.0)
     traffic = ctx.scenario.spec.traffic.vehicle
     route = np.asarray(vehicles.route, int) if len(vehicles.x) else np.zeros(0, int)
@@ -425,7 +431,7 @@ def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
             c = lane.end + lane.direction * (0.5 * ctx.vehicle.length)
             others[slot + j] = (c[0], c[1], 0.0, lane.heading)
     else:
-        wall = yield_wall(ctx, ego, vehicles, lights, paths)
+        wall = yield_wall(ctx, ego, vehicles, lights, paths, segment if path_index == 0 else None)
         if wall is not None:
             place_yield_wall(ctx, ego, others, wall)
     seg = np.asarray([segment]) if segment is not None else None
