@@ -106,3 +106,32 @@ def test_checkpoint_round_trip_and_refusal(scenario, tmp_path):
         load_policy(junk, ctx)
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         load_policy(tmp_path / "missing.pt", ctx)
+
+
+def test_tracker_shield_keeps_clear_of_the_yield_wall(scenario, tmp_path):
+    """A left-turn tracker trained with walls, waiting before the oncoming lane with a car coming: the wall is
+    one of the vehicles its shield checks; with the oncoming car gone, it is not."""
+    from idc_control import observation_kernels as ok
+    from idc_control.situation import VehicleArrays, yield_zones
+    from idc_control.tracker import load_tracker
+
+    cfg = make_config("quick", {"compile": False})
+    ctx = TaskContext(scenario, "left", cfg.encoder)
+    learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg)
+    path = tmp_path / "walls.pt"
+    save_checkpoint(path, learner.actor, learner.critic, contract(ctx, cfg.hidden, learner.model.scaling))
+    tracker = load_tracker(path, scenario, "left")
+    tracker.set_candidates(pregenerated_paths(scenario, "left"))
+    (z,) = yield_zones(tracker.ctx, tracker.arrays)
+    n = int(tracker.arrays.n_points[0])
+    i = int(np.searchsorted(tracker.arrays.s[0, :n], z.s_in - 8.0))
+    ego = np.array([*tracker.arrays.xy[0, i], 0.0, 0.0, tracker.arrays.heading[0, i], 0.0])
+    oncoming = VehicleArrays(np.array([-5.625]), np.array([10.0]), np.array([-math.pi / 2]), np.array([8.0]),
+                             np.array([scenario.routes["ud"].index]))
+    lights = {"ns": "green"}
+    tracker.step(ego, oncoming, lights)
+    others, _ = tracker._shield_vehicles(ego, ok.vehicle_fields(oncoming))
+    assert np.all(np.isclose(others, z.wall), axis=-1).any()
+    tracker.step(ego, VehicleArrays.empty(), lights)
+    others, _ = tracker._shield_vehicles(ego, ok.vehicle_fields(VehicleArrays.empty()))
+    assert not np.all(np.isclose(others, z.wall), axis=-1).any()
