@@ -53,7 +53,7 @@ traffic:
   # per-route throughput unchanged (sumo_cli run --seconds 960 --warm-up 360 --throughput: 780-804 veh/h).
   vehicle: {length_m: 4.8, width_m: 2.0, max_speed_mps: 8.0, accel_mps2: 2.6, decel_mps2: 4.5,
             sigma: 0.5, tau_s: 1.0, min_gap_m: 2.5,
-            through_foe_ignore_prob: 0.0, through_ignores_left_turners: true}
+            through_foe_ignore_prob: 0.0, through_ignores_left_turners: true, brake_for_ego: true}
 
 # Ego tasks: all start on the south arm. Interested vehicle groups in observation order, with the
 # authors' counts (obs dims 41 / 45 / 29).

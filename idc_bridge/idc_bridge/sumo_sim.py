@@ -32,7 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from idc_control.situation import VehicleArrays
+from idc_control.situation import VehicleArrays, route_curvature
 from idc_planning.scenario import CODE_LIGHT, Scenario, wrap_angle
 
 from . import sumo_net
@@ -147,6 +147,31 @@ class _EgoState:
     pose: tuple[float, float, float, float] | None = None
 
 
+EGO_WAY_MARGIN_M = 0.3  # ego_in_the_way: lateral margin of a driver's path corridor [m]
+
+
+def ego_in_the_way(pose, ego_length: float, ego_width: float, traffic: Vehicles, curvature: np.ndarray,
+                   decel: float, reaction_s: float, min_gap: float) -> np.ndarray:
+    """Mask (N,) of the traffic vehicles whose driver must brake for the ego at ``pose`` (x, y, heading, speed):
+    the ego's footprint lies ahead of the vehicle within its stopping distance at ``decel`` [m/s^2] plus
+    ``reaction_s`` [s] of driving plus ``min_gap`` [m] (relative to the ego's speed away from it), and reaches into the vehicle's corridor (its half width +
+    the ego's half extent across its heading + :data:`EGO_WAY_MARGIN_M`) around its path, an arc of
+    ``curvature`` (N,) [1/m] (left positive; 0 straight)."""
+    ex, ey, eh = float(pose[0]), float(pose[1]), float(pose[2])
+    c, s = np.cos(traffic.heading), np.sin(traffic.heading)
+    dx, dy = ex - traffic.x, ey - traffic.y
+    lon, lat = c * dx + s * dy, -s * dx + c * dy
+    rel = eh - traffic.heading
+    along_half = 0.5 * (np.abs(np.cos(rel)) * ego_length + np.abs(np.sin(rel)) * ego_width)
+    across_half = 0.5 * (np.abs(np.sin(rel)) * ego_length + np.abs(np.cos(rel)) * ego_width)
+    v = np.maximum(traffic.speed, 0.0)
+    ve = np.maximum(max(float(pose[3]), 0.0) * np.cos(rel), 0.0)  # the ego's speed away from the driver
+    gap = lon - 0.5 * traffic.length - along_half
+    reach = np.maximum(v * v - ve * ve, 0.0) / (2.0 * decel) + np.maximum(v - ve, 0.0) * reaction_s + min_gap
+    off_path = lat - 0.5 * curvature * np.maximum(lon, 0.0) ** 2  # lateral distance from the arc (small angle)
+    return (lon > 0.0) & (gap < reach) & (np.abs(off_path) < 0.5 * traffic.width + across_half + EGO_WAY_MARGIN_M)
+
+
 # ------------------------------------------------------------------------------------------- sim
 
 
@@ -247,6 +272,11 @@ class SumoSim:
         self._closed = False
         self._vars = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED)
         self._tls_init()
+        self._brake_for_ego = bool(scenario.spec.traffic.vehicle.brake_for_ego)
+        self._held: set[str] = set()  # traffic vehicles braking for an ego (their speed set by us)
+        self._route_curvature = np.zeros(len(scenario.routes) + 1)  # by route index; the last: unknown route
+        for code, r in scenario.routes.items():
+            self._route_curvature[r.index] = route_curvature(scenario, code)
 
     # ---------------------------------------------------------------------------------- start/stop
 
@@ -318,6 +348,8 @@ class SumoSim:
         if self._closed:
             raise SumoSimError("simulation is closed")
         api = self._api
+        if self._brake_for_ego:
+            self._hold_for_egos()
         try:
             api.simulationStep()
         except self._exc as exc:
@@ -487,6 +519,37 @@ class SumoSim:
         return tuple(self._egos)
 
     # ------------------------------------------------------------------------------------ vehicles
+
+    def _hold_for_egos(self) -> None:
+        """Brake the traffic vehicles that have an ego in their way (see ``brake_for_ego``), hand the others
+        back to SUMO."""
+        traffic = self._traffic()
+        held: set[str] = set()
+        # inside the junction box only: before and after it the ego is on a lane SUMO knows, and SUMO's own car
+        # following (which may brake harder than decel in an emergency) keeps its followers off it
+        egos = [e for e in self._egos.values()
+                if e.present and e.pose is not None and bool(self.scenario.in_junction(np.array(e.pose[:2])))]
+        if len(traffic) and egos:
+            mask = np.zeros(len(traffic), dtype=bool)
+            v = self.scenario.spec.traffic.vehicle
+            curv = self._route_curvature[np.where(traffic.route >= 0, traffic.route, -1)]
+            curv = np.where(self.scenario.in_junction(np.stack([traffic.x, traffic.y], -1)), curv, 0.0)
+            for e in egos:
+                mask |= ego_in_the_way(e.pose, e.length, e.width, traffic, curv, v.decel_mps2, v.tau_s,
+                                       v.min_gap_m)
+            held = {traffic.ids[i] for i in np.flatnonzero(mask)}
+        api = self._api
+        for vid in held:
+            try:
+                api.vehicle.setSpeed(vid, 0.0)  # SUMO brakes towards it at the vehicle's decel
+            except self._exc as exc:
+                self._event("hold_failed", vid, str(exc))
+        for vid in self._held - held:
+            try:
+                api.vehicle.setSpeed(vid, -1.0)  # SUMO drives it again
+            except self._exc:
+                pass  # arrived or removed meanwhile
+        self._held = held
 
     def vehicles(self, ego_id: str = EGO_ID) -> Vehicles:
         """All vehicles except the ego ``ego_id``, as of the last step: the traffic (cached per step), then the

@@ -56,6 +56,10 @@ class ShieldSettings:
             "wheels held) behind every leader ahead in its lane driving on at constant speed, over at most this "
             "long [s]; 0 = off (the paper's shield). The 5-step horizon alone cannot stop a car that approaches a "
             "standing queue at speed")
+    stopping_tail_standing_mps: float = setting(
+        0.0, ge=0.0, doc="with stopping_tail_s: vehicles ahead slower than this [m/s] are checked too, whatever "
+                         "their heading and lane (a car standing across the path, e.g. waiting in the junction); "
+                         "0 = leaders only")
 
 
 @dataclass
@@ -96,6 +100,7 @@ class SafetyShield:
         arms = road.arms()
         self._road = (np.array([a[0] for a in arms], float), np.array([a[1] for a in arms], float),
                       np.array([a[2] for a in arms], float), np.array([a[3] for a in arms], float))
+        self._margin = self.s.road_margin_m  # this solve's road margin (see _set_limits)
         # One OSQP problem with a fixed sparsity pattern, set up once; every cycle updates its data.
         self._qp = osqp.OSQP()
         self._qp.setup(self._P, np.zeros(self.n_u), self._pattern, np.full(self.n_rows, -np.inf),
@@ -128,20 +133,28 @@ class SafetyShield:
         return out
 
     def _set_limits(self, x0: np.ndarray, others_now: np.ndarray) -> None:
-        """Required distance per circle pair: ``distance_m``, or the current distance if closer already.
+        """Required distance per circle pair: ``distance_m``, or the current distance if closer already; and
+        the road margin: ``road_margin_m``, or less if a circle centre is in the margin already.
 
-        A stopped ego cannot back away from a car that stopped close to it; demanding the full distance
-        would make every cycle infeasible. The shield demands "no closer than now" for such pairs instead.
+        A stopped ego cannot back away from a car that stopped close to it, nor sideways out of the margin;
+        demanding the full distance would make every cycle infeasible (a controlled stop for ever). The shield
+        demands "no closer than now" for such pairs and "no further out than now" at the road edge instead.
         """
         self._limit = np.empty((others_now.shape[0], 2, 2))
         self._work = np.empty((others_now.shape[0], 2, 2))  # scratch of the safety check
-        kernels.required_distances(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(others_now),
-                                   self.s.distance_m, self.c.circle_offset_m, self._limit)
+        x0 = np.ascontiguousarray(x0, dtype=float)
+        kernels.required_distances(x0, np.ascontiguousarray(others_now), self.s.distance_m, self.c.circle_offset_m,
+                                   self._limit)
+        # likewise the road band: a car that stands with a circle centre in the margin cannot move it out
+        # within a step (position does not depend on the command), so "no further out than now"
+        excess = kernels.road_excess(x0, self.c.circle_offset_m, *self._road, self.s.road_margin_m)
+        self._margin = max(self.s.road_margin_m - excess - 1e-6, 0.0) if excess > 0.0 else self.s.road_margin_m
 
     def is_safe(self, states: np.ndarray, others_pred: np.ndarray, delta_end: float = 0.0) -> tuple[bool, float]:
         """Whether ``states`` (n+1, 6) keep every constraint at steps 1..n; and the smallest circle distance.
 
-        The vehicle limits are those of the last :meth:`solve` (``distance_m`` if it saw other slots). With
+        The vehicle limits and the road margin are those of the last :meth:`solve` (``distance_m`` if it saw
+        other slots). With
         ``stopping_tail_s``, the ego must also be able to brake to a stop from the last state, the front wheels
         held at ``delta_end`` [rad]."""
         others_pred = np.ascontiguousarray(others_pred, dtype=float)
@@ -151,7 +164,7 @@ class SafetyShield:
             limit = np.full((m, 2, 2), self.s.distance_m)
         states = np.ascontiguousarray(states, dtype=float)
         safe, dmin = kernels.is_safe(states, others_pred, limit, self.c.circle_offset_m, *self._road,
-                                     self.s.road_margin_m, np.empty((m, 2, 2)))
+                                     self._margin, np.empty((m, 2, 2)))
         return self._tail_safe(safe, states, delta_end, others_pred, limit), float(dmin)
 
     def _tail_safe(self, safe: bool, states: np.ndarray, delta_end: float, others_pred: np.ndarray,
@@ -161,7 +174,7 @@ class SafetyShield:
             safe = kernels.stopping_tail_safe(
                 states[-1], float(delta_end), np.ascontiguousarray(others_pred[-1]), limit, self._model, self.dt,
                 self.p.a_min, self.c.circle_offset_m, int(round(self.s.stopping_tail_s / self.dt)),
-                lateral_m=2.0, cos_cone=math.cos(math.pi / 4))
+                2.0, math.cos(math.pi / 4), self.s.stopping_tail_standing_mps)
         return bool(safe)
 
     def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray) -> tuple[np.ndarray, bool, float]:
@@ -169,9 +182,15 @@ class SafetyShield:
         one compiled call: (states, safe, smallest circle distance [m])."""
         X = np.empty((U.shape[0] + 1, 6))
         safe, dmin = kernels.rollout_is_safe(x0, U, others_pred, self._limit, self._model, self.dt,
-                                             self.c.circle_offset_m, *self._road, self.s.road_margin_m,
+                                             self.c.circle_offset_m, *self._road, self._margin,
                                              self._work, X)
         return X, self._tail_safe(safe, X, U[-1, 0], others_pred, self._limit), float(dmin)
+
+    def _first_step_safe(self, X: np.ndarray, others_pred: np.ndarray) -> bool:
+        """Whether step 1 of the roll-out ``X`` keeps the vehicle and road constraints (limits of this solve)."""
+        safe, _ = kernels.is_safe(X[:2], others_pred[:2], self._limit, self.c.circle_offset_m, *self._road,
+                                  self._margin, self._work)
+        return bool(safe)
 
     # ------------------------------------------------------------------ the shield
 
@@ -193,6 +212,10 @@ class SafetyShield:
         X, safe, dmin = self._check(x0, U, others_pred)
         if safe:
             return ShieldResult(u_ref, "pass", 0, U, X, dmin)
+        if not self._first_step_safe(X, others_pred):
+            # the position and heading one step ahead do not depend on the command (eq. 3 moves them with the
+            # present speeds): no command satisfies step 1, so no QP can be feasible
+            return self._fallback(x0, others_pred, delta_hold if delta_hold is not None else u_ref[0], 0)
         q = -2.0 * self._w * U.reshape(-1)
         # Warm start from the policy's sequence; re-linearizations within this cycle then start from the
         # previous QP's solution.
@@ -223,7 +246,7 @@ class SafetyShield:
         A, lo, hi = self._A, self._lo_rows, self._hi_rows
         kernels.linearize(x0, U, X, others_pred, self._limit, self._model, self.dt,
                           self.s.fd_step, self.c.circle_offset_m, self.s.pair_radius_m, self.s.max_vehicle_rows,
-                          *self._road, self.s.road_margin_m, self._lo, self._hi, A, lo, hi)
+                          *self._road, self._margin, self._lo, self._hi, A, lo, hi)
         self._qp.update(q=q, l=lo, u=hi, Ax=A[self._ax_rows, self._ax_cols])
         res = self._qp.solve(raise_error=False)  # a failed solve is a fallback, not an exception
         if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):

@@ -138,6 +138,23 @@ def is_safe(states, others_pred, limit, offset, dirs, stops, ranges, signs, marg
 
 
 @nb.njit(cache=True)
+def road_excess(x, offset, dirs, stops, ranges, signs, margin):
+    """How far [m] a circle centre of the ego state ``x`` lies outside the road band (``margin`` inside the
+    edges, as :func:`is_safe` checks it); 0 if none does."""
+    excess = 0.0
+    c, s = math.cos(x[4]) * offset, math.sin(x[4]) * offset
+    for i in range(2):
+        sx = 1.0 - 2.0 * i
+        cx, cy = x[0] + sx * c, x[1] + sx * s
+        for a in range(dirs.shape[0]):
+            along = cx * dirs[a, 0] + cy * dirs[a, 1]
+            lat = signs[a] * (cy * dirs[a, 0] - cx * dirs[a, 1])
+            if along > stops[a]:
+                excess = max(excess, ranges[a, 0] + margin - lat, lat - ranges[a, 1] + margin)
+    return excess
+
+
+@nb.njit(cache=True)
 def rollout_is_safe(x0, u_seq, others_pred, limit, p, dt, offset, dirs, stops, ranges, signs, margin, work, states):
     """:func:`rollout` of ``u_seq`` into ``states`` (n+1, 6), then :func:`is_safe` of it: (safe, dmin)."""
     rollout(x0, u_seq, p, dt, states)
@@ -145,10 +162,12 @@ def rollout_is_safe(x0, u_seq, others_pred, limit, p, dt, offset, dirs, stops, r
 
 
 @nb.njit(cache=True)
-def stopping_tail_safe(x_end, delta, others_end, limit, p, dt, a_brake, offset, max_steps, lateral_m, cos_cone):
+def stopping_tail_safe(x_end, delta, others_end, limit, p, dt, a_brake, offset, max_steps, lateral_m, cos_cone,
+                       standing_mps):
     """Whether the ego can still brake to a stop from ``x_end`` (the horizon's last state; ``a_brake`` [m/s^2],
     front wheels held at ``delta``) without coming closer than ``limit`` (M, 2, 2) to a leader: a vehicle ahead
-    within ``lateral_m`` of its axis, heading within the cone (``cos_cone``), driving on at constant speed."""
+    within ``lateral_m`` of its axis, heading within the cone (``cos_cone``), driving on at constant speed; or
+    any vehicle ahead slower than ``standing_mps`` [m/s] (a car standing across the path)."""
     c0, s0 = math.cos(x_end[4]), math.sin(x_end[4])
     m_count = others_end.shape[0]
     leader = np.zeros(m_count, dtype=np.bool_)
@@ -156,7 +175,8 @@ def stopping_tail_safe(x_end, delta, others_end, limit, p, dt, a_brake, offset, 
     for m in range(m_count):
         dx, dy = others_end[m, 0] - x_end[0], others_end[m, 1] - x_end[1]
         lon, lat = c0 * dx + s0 * dy, -s0 * dx + c0 * dy
-        if lon > 0.0 and abs(lat) < lateral_m and math.cos(others_end[m, 3] - x_end[4]) > cos_cone:
+        if lon > 0.0 and ((abs(lat) < lateral_m and math.cos(others_end[m, 3] - x_end[4]) > cos_cone)
+                          or others_end[m, 2] < standing_mps):
             leader[m] = True
             any_leader = True
     if not any_leader:
@@ -303,7 +323,8 @@ def warm_up() -> None:
     ranges, signs = np.array([[0.0, 3.75], [0.0, 11.25]]), np.array([1.0, -1.0])
     is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))
     rollout_is_safe(x0, u, others, limit, p, 0.1, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)), states)
-    stopping_tail_safe(states[-1], 0.0, others[-1], limit, p, 0.1, -3.0, 1.4, 40, 2.0, 0.7)
+    stopping_tail_safe(states[-1], 0.0, others[-1], limit, p, 0.1, -3.0, 1.4, 40, 2.0, 0.7, 0.5)
+    road_excess(x0, 1.4, dirs, stops, ranges, signs, 1.0)
     rows = 4 + 4 + 8
     linearize(x0, u, states, others, limit, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,
               np.full(4, -1.0), np.full(4, 1.0), np.zeros((rows, 4)), np.empty(rows), np.empty(rows))

@@ -116,6 +116,14 @@ class VehicleTypeSpec:
             "ego clearing the box. At 0.0 alone (straight, 20 episodes seed 11): 9 passed / 2 collisions / 9 "
             "timeouts against 16 / 1 / 3, since the through queues then wait for left-turners in the box: use it "
             "with through_ignores_left_turners (the crossroad does)")
+    brake_for_ego: bool = setting(
+        False,
+        doc="SUMO's drivers brake (at decel_mps2) for an ego inside the junction box in their way: ahead within "
+            "their stopping distance + tau_s reaction + min_gap_m, inside their path corridor (turning on their "
+            "route's curvature in the junction). SUMO itself does this only for an ego on a lane it knows; inside "
+            "the junction the ego is often between SUMO's internal lanes, invisible to followers and crossing "
+            "traffic, and SUMO's left-turners ignore vehicles in the junction altogether "
+            "(junction_foe_ignore_prob)")
     through_ignores_left_turners: bool = setting(
         False,
         doc="straight and right-turning vehicles ignore SUMO's left-turners at the junction (SUMO "

@@ -136,7 +136,7 @@ def cmd_evaluate(args) -> int:
     evaluate(args.scenario, tasks, args.controller, args.episodes, args.seed, Path(args.out),
              workers=args.workers, checkpoint=args.checkpoint,
              flow_scale=(args.flow / flow) if args.flow is not None and flow > 0 else 1.0,
-             noise_level=args.noise_level, tracker_params=args.tracker_params)
+             noise_level=args.noise_level, max_steps=args.max_steps, tracker_params=args.tracker_params)
     print((Path(args.out) / "table.md").read_text())
     print(f"wrote {Path(args.out) / 'summary.json'}")
     return 0
@@ -223,6 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--checkpoint", help="IDC checkpoint (default: config/models/<task>.pt); for sac a "
                                          "train-sac model.pt (default: config/models/sac_<task>.pt)")
     ev.add_argument("--workers", type=int, default=1, help="worker processes, one SUMO each")
+    ev.add_argument("--max-steps", type=int, default=600,
+                    help="episode length limit [steps of 0.1 s] (default: %(default)s, one signal cycle)")
     ev.add_argument("--tracker-params", help="tracker parameter file (e.g. config/tracker.yaml) whose shield, "
                                              "hysteresis and envelope settings IDC uses (default: built-in)")
     ev.add_argument("--out", required=True, help="output folder")

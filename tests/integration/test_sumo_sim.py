@@ -253,30 +253,50 @@ def test_traci_backend(make_sim, scenarios):
 
 
 
-def _closest_crossing_approach(sim, seconds: float) -> float:
-    """Smallest centre distance [m] of an eastbound through vehicle to the ego standing on their crossing point."""
+def _closest_crossing_approach(sim, seconds: float, route: str = "lr") -> float:
+    """Smallest centre distance [m] of a vehicle of ``route`` (default the eastbound through traffic) to the ego
+    standing on the south-north through path at (5.625, -5.625), which both cross."""
     best = math.inf
-    eastbound = sim.scenario.routes["lr"].index
+    index = sim.scenario.routes[route].index
     while sim.time < seconds:
         sim.move_ego(5.625, -5.625, math.pi / 2, 0.0)
         sim.step()
         veh = sim.vehicles()
-        ew = veh.route == eastbound
+        ew = veh.route == index
         if ew.any():
             best = min(best, float(np.hypot(veh.x[ew] - 5.625, veh.y[ew] + 5.625).min()))
     return best
 
 
+def _traffic(sc, **vehicle):
+    from dataclasses import replace
+
+    veh = replace(sc.spec.traffic.vehicle, **vehicle)
+    return replace(sc, spec=replace(sc.spec, traffic=replace(sc.spec.traffic, vehicle=veh)))
+
+
+@pytest.mark.parametrize("brake", [True, False])
+def test_left_turners_brake_for_an_ego_in_their_way_with_brake_for_ego(make_sim, scenarios, brake):
+    """SUMO's left-turners ignore vehicles inside the junction (junction_foe_ignore_prob 1, against deadlocks):
+    the westbound ones turning south drive into an ego standing on their arc, unless ``brake_for_ego`` (the
+    crossroad's default) makes their drivers brake for it."""
+    sim = make_sim(_traffic(scenarios["crossroad"], brake_for_ego=brake))
+    sim.warm_up(20.0)
+    assert sim.add_ego(5.625, -5.625, math.pi / 2, 0.0, "du")
+    closest = _closest_crossing_approach(sim, 118.0, route="rd")  # two E-W greens, 150 veh/h turning
+    if brake:
+        assert 3.0 < closest < 12.0, closest  # they came, and stopped short of it
+    else:
+        assert closest < 2.5, closest
+
+
 @pytest.mark.parametrize("yields", [True, False])
 def test_through_traffic_waits_for_the_ego_inside_the_junction(make_sim, scenarios, yields):
     """With ``through_foe_ignore_prob`` 0 (the crossroad's default) straight traffic at its green stops for an
-    ego still standing in the box on its path; at 1 it drives into it (SUMO's jmIgnoreJunctionFoeProb)."""
-    from dataclasses import replace
-
-    sc = scenarios["crossroad"]
-    veh = replace(sc.spec.traffic.vehicle, through_foe_ignore_prob=0.0 if yields else 1.0,
-                  through_ignores_left_turners=True)
-    sc = replace(sc, spec=replace(sc.spec, traffic=replace(sc.spec.traffic, vehicle=veh)))
+    ego still standing in the box on its path; at 1 it drives into it (SUMO's jmIgnoreJunctionFoeProb). SUMO's
+    own junction model alone: ``brake_for_ego`` off."""
+    sc = _traffic(scenarios["crossroad"], through_foe_ignore_prob=0.0 if yields else 1.0,
+                  through_ignores_left_turners=True, brake_for_ego=False)
     sim = make_sim(sc)
     sim.warm_up(20.0)  # N-S green: the ego (on the south-north through path) is in the box legally
     assert sim.add_ego(5.625, -5.625, math.pi / 2, 0.0, "du")

@@ -193,6 +193,7 @@ def test_compiled_safety_check_agrees_with_the_constraint_functions(ego, others,
     u = np.clip(np.array(action), [-P.delta_max, P.a_min], [P.delta_max, P.a_max])
     states = SHIELD.rollout(x0, np.tile(u, (SHIELD.s.steps, 1)))
     SHIELD._limit = np.full((pred.shape[1], 2, 2), SHIELD.s.distance_m)
+    SHIELD._margin = SHIELD.s.road_margin_m
     safe, dmin = SHIELD.is_safe(states, pred)
     cs = ConstraintSettings(road_margin_m=SHIELD.s.road_margin_m, eps=1e-300)
     d = np.stack([vehicle_distances(states[k], pred[k], cs) for k in range(1, len(states))])
@@ -217,3 +218,46 @@ def test_stopping_tail_brakes_early_for_a_standing_queue_only_in_the_own_lane():
     next_lane = np.array([[1.875 + 3.75, -40.0, 0.0, math.pi / 2]])  # the same car one lane over: no leader
     r = tail.solve(x0, np.array([0.0, 1.5]), tail.predict_others(next_lane, np.zeros(1), SC))
     assert r.status == "pass"
+
+
+def test_a_car_closing_in_within_one_step_gives_the_stop_without_a_qp():
+    # position and heading one step ahead do not depend on the command: a car that will be too close by then
+    # makes every command unsafe, and the shield stops without solving a QP that cannot be feasible
+    x0 = np.array([1.875, -40.0, 0.0, 0.0, math.pi / 2, 0.0])
+    oncoming = np.array([[1.875, -34.2, 8.0, -math.pi / 2]])  # circle centres 3.0 m apart now, 2.2 m in 0.1 s
+    pred = SHIELD.predict_others(oncoming, np.zeros(1), SC)
+    r = SHIELD.solve(x0, np.array([0.1, 1.0]), pred, delta_hold=0.05)
+    assert (r.status, r.iterations) == ("fallback", 0)
+    np.testing.assert_allclose(r.u, [0.05, P.a_min])
+
+
+def test_stopping_tail_brakes_early_for_a_car_standing_across_the_path():
+    from dataclasses import replace
+
+    x0 = np.array([1.875, -60.0, 8.0, 0.0, math.pi / 2, 0.0])
+    across = np.array([[1.875, -40.0, 0.0, 0.0]])  # standing across the ego's lane 20 m ahead (not a leader)
+    leaders_only = SafetyShield(P, RoadBounds.for_task(SC, "left"),
+                                settings=replace(ShieldSettings(), stopping_tail_s=4.0))
+    standing = SafetyShield(P, RoadBounds.for_task(SC, "left"),
+                            settings=replace(ShieldSettings(), stopping_tail_s=4.0, stopping_tail_standing_mps=0.5))
+    for shield, kept in ((leaders_only, True), (standing, False)):
+        r = shield.solve(x0, np.array([0.0, 1.5]), shield.predict_others(across, np.zeros(1), SC))
+        assert (r.status == "pass") == kept, r.status
+    assert r.u[1] < 0.0
+    moving = np.array([[1.875, -40.0, 8.0, 0.0]])  # the same car crossing at speed: no standing obstacle
+    r = standing.solve(x0, np.array([0.0, 1.5]), standing.predict_others(moving, np.zeros(1), SC))
+    assert r.status == "pass"
+
+
+def test_a_car_standing_in_the_road_margin_may_drive_on_along_its_lane():
+    # a circle centre 0.2 m into the margin (the outer exit lane of the right turn): no command moves it out
+    # within a step, so the shield demands "no further out than now" instead of stopping for ever
+    shield = SafetyShield(P, RoadBounds.for_task(SC, "right"))
+    x0 = np.array([30.0, -10.45, 0.0, 0.0, 0.0, 0.0])  # east arm, road edge at y = -11.25, margin 1.0
+    r = shield.solve(x0, np.array([0.0, 1.0]), shield.predict_others(np.zeros((0, 4)), np.zeros(0), SC))
+    assert r.status in ("pass", "corrected"), r.status
+    assert r.u[1] > 0.0
+    moving = x0 + np.array([0.0, 0.0, 6.0, 0.0, 0.0, 0.0])  # the same at 6 m/s, steering right: further out
+    drifting = shield.solve(moving, np.array([-0.2, 0.0]), shield.predict_others(np.zeros((0, 4)), np.zeros(0), SC))
+    assert drifting.status == "corrected" and drifting.u[0] > -0.2
+    assert drifting.horizon[1:, 1].min() >= -10.45 - 0.02  # held at the margin it stood in (to linearization)

@@ -228,3 +228,30 @@ def test_through_traffic_can_ignore_left_turners(scenarios, tmp_path):
             assert params == {"junctionModel.ignoreTypes": sumo_net.LEFT_CAR_TYPE}
         else:
             assert params == {}
+
+
+def test_a_driver_brakes_for_an_ego_in_its_corridor_within_its_stopping_reach():
+    import math
+
+    from idc_bridge.sumo_sim import ego_in_the_way
+    from idc_control.situation import VehicleArrays
+
+    # four eastbound drivers at 8 m/s (y = 0) and one in the next lane; decel 4.5, reaction 1 s, gap 2.5:
+    # reach 7.1 + 8 + 2.5 = 17.6 m bumper to ego footprint
+    x = np.array([-30.0, -15.0, 5.0, -15.0, -15.0])
+    y = np.array([0.0, 0.0, 0.0, 3.75, 0.0])
+    n = len(x)
+    traffic = VehicleArrays(x, y, np.zeros(n), np.full(n, 8.0), np.zeros(n, dtype=int), np.full(n, 4.8),
+                            np.full(n, 2.0))
+    standing = (0.0, 0.0, math.pi / 2, 0.0)  # across the lane at the origin
+    got = ego_in_the_way(standing, 4.8, 2.0, traffic, np.zeros(n), 4.5, 1.0, 2.5)
+    # 30 m back: 26.6 m to go, later; 15 m: 11.6 m, brake; ahead of the ego: no; next lane: no
+    assert got.tolist() == [False, True, False, False, True]
+    ahead = (0.0, 0.0, 0.0, 8.0)  # the ego driving away in their lane at their speed: reach min_gap only
+    assert not ego_in_the_way(ahead, 4.8, 2.0, traffic, np.zeros(n), 4.5, 1.0, 2.5)[1]
+    # a driver turning left on a 15 m arc: the ego stands on the arc 10 m on (3.3 m to its left), not ahead
+    turning = VehicleArrays(np.array([-10.0]), np.array([0.0]), np.zeros(1), np.array([5.0]), np.zeros(1, dtype=int),
+                            np.full(1, 4.8), np.full(1, 2.0))
+    on_arc = (0.0, 15.0 - math.sqrt(15.0 ** 2 - 10.0 ** 2), 0.6, 0.0)
+    assert ego_in_the_way(on_arc, 4.8, 2.0, turning, np.array([1 / 15.0]), 4.5, 1.0, 2.5)[0]
+    assert not ego_in_the_way(on_arc, 4.8, 2.0, turning, np.zeros(1), 4.5, 1.0, 2.5)[0]
