@@ -478,8 +478,10 @@ def _write_routes(scenario: Scenario, path: Path, *, flow_scale: float, lane_cha
             flows.append((code, lane_id, vph))
     for code, lane_id, vph in flows:
         kind = LEFT_CAR_TYPE if scenario.routes[code].movement == "left" else CAR_TYPE
+        rate = {"vehsPerHour": f"{vph:.4f}"} if scenario.spec.traffic.arrivals == "regular" else \
+            {"period": f"exp({vph / 3600.0:.6f})"}
         flow = ET.SubElement(root, "flow", id=f"{code}.{scenario.lanes[lane_id].index}", type=kind, route=code,
-                             begin="0", end="1e7", vehsPerHour=f"{vph:.4f}",
+                             begin="0", end="1e7", **rate,
                              departLane=str(sumo_lane_index(scenario, lane_id)), departSpeed=depart_speed,
                              departPos="base")
         if kind == CAR_TYPE and v.through_ignores_left_turners:

@@ -137,6 +137,9 @@ class TrafficSpec:
     route_overrides: dict[str, float] = dataclasses.field(
         default_factory=dict, metadata={"doc": "route code -> flow [veh/h per lane]"}
     )
+    arrivals: Literal["regular", "poisson"] = setting(
+        "regular", doc="departures of each flow: 'regular' = equally spaced (SUMO vehsPerHour), 'poisson' = "
+                       "exponential headways of the same mean (SUMO period=exp(rate)), as random arrivals are")
     vehicle: VehicleTypeSpec = setting(VehicleTypeSpec())
 
 

@@ -305,3 +305,23 @@ def test_through_traffic_waits_for_the_ego_inside_the_junction(make_sim, scenari
         assert closest > 5.0, closest
     else:
         assert closest < 2.5, closest
+
+
+@pytest.mark.parametrize("arrivals", ["regular", "poisson"])
+def test_flow_arrivals_are_equally_spaced_or_random_at_the_same_mean(make_sim, scenarios, arrivals):
+    from dataclasses import replace
+
+    sc = scenarios["crossroad"]
+    sc = replace(sc, spec=replace(sc.spec, traffic=replace(sc.spec.traffic, arrivals=arrivals)))
+    sim = make_sim(sc)
+    first_seen: dict[str, float] = {}
+    while sim.time < 900.0:
+        sim.step()
+        for vid in sim.vehicles().ids:
+            first_seen.setdefault(vid, sim.time)
+    # right-turners at 800 veh/h: always green, no queue back to the insertion point delays them
+    departs = np.sort([t for vid, t in first_seen.items() if vid.startswith("dr.")])
+    headway = np.diff(departs[departs > 60.0])
+    assert headway.mean() == pytest.approx(4.5, rel=0.25)
+    cv = headway.std() / headway.mean()
+    assert (cv < 0.1) if arrivals == "regular" else (cv > 0.6), cv
