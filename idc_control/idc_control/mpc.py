@@ -164,7 +164,7 @@ class _CandidateProblem:
 
         g, lbg, ubg = [], [], []
         J = (w.w_p * ref0[0] ** 2 + w.w_phi * ref0[1] ** 2 + w.w_v * ref0[2] ** 2
-             + w.w_vlat * x0[3] ** 2 + w.w_omega * x0[5] ** 2)
+             + w.w_vlat * x0[3] ** 2 + w.w_omega * x0[5] ** 2 + w.w_alat * (x0[2] * x0[5]) ** 2)
         prev = x0
         for i in range(T):
             nxt = ego_step_terms(*(prev[j] for j in range(6)), U[0, i], U[1, i], vehicle, dt, ca.cos, ca.sin)
@@ -186,7 +186,7 @@ class _CandidateProblem:
             dphi = xi[4] - phi_off - h
             dv = xi[2] - vr
             J += (w.w_p * dp**2 + w.w_v * dv**2 + w.w_vlat * xi[3] ** 2 + w.w_phi * dphi**2
-                  + w.w_omega * xi[5] ** 2)
+                  + w.w_omega * xi[5] ** 2 + w.w_alat * (xi[2] * xi[5]) ** 2)
         # constraints on x_1..x_T
         off, D, mg = cons.circle_offset_m, cons.veh_safe_distance_m, cons.road_margin_m
         arms = road.arms()

@@ -7,6 +7,7 @@ amplified by c every m iterations. Runs on any torch device.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Sequence
 
 import numpy as np
@@ -33,7 +34,7 @@ class GEPLearner:
         arrays = stack_paths(paths)
         self.arrays = arrays.to(lambda a: torch.as_tensor(a, device=self.device,
                                                           dtype=torch.float32 if a.dtype.kind == "f" else torch.long))
-        self.model = SystemModel(ctx, self.arrays, weights=CostWeights.preset(cfg.cost_preset),
+        self.model = SystemModel(ctx, self.arrays, weights=replace(CostWeights.preset(cfg.cost_preset), w_alat=cfg.lateral_accel_weight),
                                  constraints=cfg.constraints)
         self.actor = Actor(ctx.layout.dim, cfg.hidden).to(self.device)
         self.critic = Critic(ctx.layout.dim, cfg.hidden).to(self.device)

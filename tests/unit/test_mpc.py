@@ -192,3 +192,23 @@ def test_polyline_reference_option(ctx, paths):
     dp, dphi, dv, _ = trajectory_ref_errors(out[1].x_seq[:-1], mpc.arrays, 0)
     np.testing.assert_allclose(out[1].ref, np.stack([dp, dphi, dv], -1), atol=1e-4)
     assert out[0].cost == pytest.approx(out[1].cost, rel=1e-3)
+
+
+def test_lateral_acceleration_weight_enters_the_ocp_and_the_stage_cost(ctx, paths):
+    from dataclasses import replace
+
+    # stage cost by hand: v_lon 6 m/s, omega 0.5 rad/s, no errors or controls -> w_omega 0.25 + w_alat 9
+    w = replace(CostWeights(), w_alat=0.1)
+    ego = np.array([0.0, 0.0, 6.0, 0.0, 0.0, 0.5])
+    assert float(stage_cost(ego, np.zeros(2), 0.0, 0.0, 0.0, w)) == pytest.approx(0.02 * 0.25 + 0.1 * 9.0)
+    # the MPC's objective is the same sum, and the weight slows it through the turn
+    mpc_w = MPCController(ctx, paths[1:2], weights=w, settings=MPCSettings(horizon=15))
+    mpc_0 = MPCController(ctx, paths[1:2], settings=MPCSettings(horizon=15))
+    start = _on_path(paths[1], 62.0, 8.0)  # entering the turn at 8 m/s
+    sits = [build_situation(ctx, start, VehicleArrays.empty(), GREEN, m.arrays, path_index=0) for m in (mpc_w, mpc_0)]
+    res_w, res_0 = mpc_w.solve(sits[0]), mpc_0.solve(sits[1])
+    assert res_w.success and res_0.success
+    dp, dphi, dv, _ = trajectory_ref_errors(res_w.x_seq[:15], mpc_w.arrays, 0)
+    assert res_w.tracking_cost == pytest.approx(stage_cost(res_w.x_seq[:15], res_w.u_seq, dp, dphi, dv, w).sum(),
+                                                rel=1e-4)
+    assert res_w.u_seq[:, 1].mean() < res_0.u_seq[:, 1].mean()
