@@ -33,6 +33,9 @@ tracker:
                                    # leaders in its lane within this long [s]; 0 = the paper's shield. Off:
                                    # no change for the shipped models, fewer rear-end collisions for a
                                    # policy that does not brake for queues itself (imitation of the MPC)
+      stopping_tail_standing_mps: 0.0  # with the tail: also brake early for any car ahead slower than this
+                                   # (standing across the path) [m/s]; 0 = leaders only. At 0.5 the left model
+                                   # stood in the box in 9 of 12 episodes (it stands among waiting cars)
     constraints:
       circle_offset_m: 1.4
       veh_safe_distance_m: 3.5
