@@ -19,7 +19,7 @@ import numpy as np
 from idc_bridge.sumo_sim import SumoSim
 from idc_control.constraints import ConstraintSettings, overlapping
 from idc_control.outcome import EpisodeJudge, collision_report, unavoidable_ahead
-from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation, encode
+from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation, encode, red_wall_active
 from idc_control.vehicle import ActionScaling, ego_step
 from idc_planning.path import Path, stack_paths
 
@@ -97,13 +97,21 @@ class SamplingEnv:
         self.sim.add_ego(ego[0], ego[1], ego[4], ego[2], ctx.route.code)
 
     def _stoppable_speed(self, ego: np.ndarray) -> float:
-        """The start speed, lowered until full braking avoids every vehicle ahead (no doomed starts)."""
+        """The start speed, lowered until full braking avoids every vehicle ahead and, while the ego's light is
+        red or yellow, stops it before the stop line (no doomed starts: a start at red 5 m before the line at
+        8 m/s enters on red whatever the controller does)."""
         veh = self._vehicles()
+        light = self.sim.light_states().get(self.ctx.signal_group, "red")
         for v0 in (ego[2], 0.5 * ego[2], 0.25 * ego[2], 0.0):
             x = ego.copy()
             x[2] = v0
-            if not len(unavoidable_ahead(x, veh, self.ctx, self.collision)):
-                return float(v0)
+            if len(unavoidable_ahead(x, veh, self.ctx, self.collision)):
+                continue
+            # before the line (the red wall would stand) but unable to stop at yellow_decel: the light would win
+            if light in ("red", "yellow") and red_wall_active(self.ctx, x, "red") and \
+                    not red_wall_active(self.ctx, x, "yellow"):
+                continue
+            return float(v0)
         return 0.0
 
     def _blocking(self, ego: np.ndarray) -> list[str]:

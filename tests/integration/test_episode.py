@@ -64,3 +64,33 @@ def test_evaluate_runs_episodes_in_worker_processes(tmp_path, monkeypatch):
     lines = (tmp_path / "ev" / "episodes.jsonl").read_text().splitlines()
     assert sorted(json.loads(x)["episode"] for x in lines) == [0, 1]
     assert (tmp_path / "ev" / "table.md").read_text().startswith("| metric | right | overall |")
+
+
+def test_no_episode_starts_doomed_to_enter_on_red(tmp_path):
+    import math
+
+    from idc_control.situation import red_wall_active
+
+    sc = load_scenario(resolve_config("crossroad"))
+    ctx = TaskContext(sc, "straight")
+    env = SamplingEnv(ctx, pregenerated_paths(sc, "straight"), EnvSettings(warm_up_s=0.0, max_episode_steps=60),
+                      seed=3, cache_dir=str(tmp_path / "cache"))
+    try:
+        while env.sim.light_states()[ctx.signal_group] != "red":
+            env.sim.step()
+        lane = ctx.entry_lane
+        centre = lane.end - lane.direction * 8.0  # centre 8 m before the stop line: front bumper 5.6 m
+        fast = np.array([centre[0], centre[1], 8.0, 0.0, lane.heading, 0.0])
+        assert red_wall_active(ctx, fast, "red") and not red_wall_active(ctx, fast, "yellow")
+        v0 = env._stoppable_speed(fast)
+        assert v0 < 8.0 and v0 * v0 / (2 * 3.0) <= 5.6
+        for _ in range(20):  # and every start the env draws at red can stop before the line
+            env.reset()
+            if env.sim.light_states()[ctx.signal_group] == "red" and red_wall_active(ctx, env.ego, "red"):
+                assert red_wall_active(ctx, env.ego, "yellow"), env.ego
+            env.end_episode()
+            for _ in range(13):
+                env.sim.step()
+    finally:
+        env.close()
+    assert math.isfinite(v0)
