@@ -154,9 +154,9 @@ def ego_in_the_way(pose, ego_length: float, ego_width: float, traffic: Vehicles,
                    decel: float, reaction_s: float, min_gap: float) -> np.ndarray:
     """Mask (N,) of the traffic vehicles whose driver must brake for the ego at ``pose`` (x, y, heading, speed):
     the ego's footprint lies ahead of the vehicle within its stopping distance at ``decel`` [m/s^2] plus
-    ``reaction_s`` [s] of driving plus ``min_gap`` [m] (relative to the ego's speed away from it), and reaches into the vehicle's corridor (its half width +
-    the ego's half extent across its heading + :data:`EGO_WAY_MARGIN_M`) around its path, an arc of
-    ``curvature`` (N,) [1/m] (left positive; 0 straight)."""
+    ``reaction_s`` [s] of driving plus ``min_gap`` [m] (relative to the ego's speed away from it), and reaches
+    into the vehicle's corridor (its half width + the ego's half extent across its heading +
+    :data:`EGO_WAY_MARGIN_M`) around its path, an arc of ``curvature`` (N,) [1/m] (left positive; 0 straight)."""
     ex, ey, eh = float(pose[0]), float(pose[1]), float(pose[2])
     c, s = np.cos(traffic.heading), np.sin(traffic.heading)
     dx, dy = ex - traffic.x, ey - traffic.y
@@ -523,13 +523,13 @@ class SumoSim:
     def _hold_for_egos(self) -> None:
         """Brake the traffic vehicles that have an ego in their way (see ``brake_for_ego``), hand the others
         back to SUMO."""
-        traffic = self._traffic()
         held: set[str] = set()
         # inside the junction box only: before and after it the ego is on a lane SUMO knows, and SUMO's own car
         # following (which may brake harder than decel in an emergency) keeps its followers off it
         egos = [e for e in self._egos.values()
                 if e.present and e.pose is not None and bool(self.scenario.in_junction(np.array(e.pose[:2])))]
-        if len(traffic) and egos:
+        traffic = self._traffic() if egos else Vehicles.empty()
+        if len(traffic):
             mask = np.zeros(len(traffic), dtype=bool)
             v = self.scenario.spec.traffic.vehicle
             curv = self._route_curvature[np.where(traffic.route >= 0, traffic.route, -1)]

@@ -33,6 +33,8 @@ from .vehicle import VehicleParams
 
 Status = Literal["pass", "corrected", "fallback"]
 RHO0 = 0.1  # OSQP's default initial step size
+TAIL_LATERAL_M = 2.0  # stopping tail: a leader is within this of the ego's axis [m]
+TAIL_CONE_RAD = math.pi / 4  # ... and heads within this of the ego's heading [rad]
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,7 @@ class SafetyShield:
         self._A = np.zeros((self.n_rows, self.n_u))
         self._lo_rows = np.empty(self.n_rows)
         self._hi_rows = np.empty(self.n_rows)
+        self._tail_steps = int(round(settings.stopping_tail_s / dt))  # 0: no stopping tail
         self._model = kernels.ModelParams.of(vehicle)
         kernels.warm_up()
         arms = road.arms()
@@ -154,9 +157,8 @@ class SafetyShield:
         """Whether ``states`` (n+1, 6) keep every constraint at steps 1..n; and the smallest circle distance.
 
         The vehicle limits and the road margin are those of the last :meth:`solve` (``distance_m`` if it saw
-        other slots). With
-        ``stopping_tail_s``, the ego must also be able to brake to a stop from the last state, the front wheels
-        held at ``delta_end`` [rad]."""
+        other slots). With ``stopping_tail_s``, the ego must also be able to brake to a stop from the last state,
+        the front wheels held at ``delta_end`` [rad]."""
         others_pred = np.ascontiguousarray(others_pred, dtype=float)
         m = others_pred.shape[1]
         limit = getattr(self, "_limit", None)
@@ -170,11 +172,11 @@ class SafetyShield:
     def _tail_safe(self, safe: bool, states: np.ndarray, delta_end: float, others_pred: np.ndarray,
                    limit: np.ndarray) -> bool:
         """``safe`` and, with ``stopping_tail_s``, the stop from the last of ``states`` behind the leaders."""
-        if safe and self.s.stopping_tail_s > 0.0 and others_pred.shape[1]:
+        if safe and self._tail_steps > 0 and others_pred.shape[1]:
             safe = kernels.stopping_tail_safe(
                 states[-1], float(delta_end), np.ascontiguousarray(others_pred[-1]), limit, self._model, self.dt,
-                self.p.a_min, self.c.circle_offset_m, int(round(self.s.stopping_tail_s / self.dt)),
-                2.0, math.cos(math.pi / 4), self.s.stopping_tail_standing_mps)
+                self.p.a_min, self.c.circle_offset_m, self._tail_steps, TAIL_LATERAL_M, math.cos(TAIL_CONE_RAD),
+                self.s.stopping_tail_standing_mps)
         return bool(safe)
 
     def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray) -> tuple[np.ndarray, bool, float]:

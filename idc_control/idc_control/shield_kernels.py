@@ -107,6 +107,23 @@ def required_distances(x0, others_now, distance, offset, out):
 
 
 @nb.njit(cache=True)
+def road_excess(x, offset, dirs, stops, ranges, signs, margin):
+    """How far [m] a circle centre of the ego state ``x`` lies outside the road band (``margin`` inside the
+    edges, as :func:`is_safe` checks it); 0 if none does."""
+    excess = 0.0
+    c, s = math.cos(x[4]) * offset, math.sin(x[4]) * offset
+    for i in range(2):
+        sx = 1.0 - 2.0 * i
+        cx, cy = x[0] + sx * c, x[1] + sx * s
+        for a in range(dirs.shape[0]):
+            along = cx * dirs[a, 0] + cy * dirs[a, 1]
+            lat = signs[a] * (cy * dirs[a, 0] - cx * dirs[a, 1])
+            if along > stops[a]:
+                excess = max(excess, ranges[a, 0] + margin - lat, lat - ranges[a, 1] + margin)
+    return excess
+
+
+@nb.njit(cache=True)
 def is_safe(states, others_pred, limit, offset, dirs, stops, ranges, signs, margin, work):
     """(safe, smallest circle distance) of ``states`` (n+1, 6) at steps 1..n; ``work`` is (M, 2, 2) scratch."""
     dmin = math.inf
@@ -125,33 +142,9 @@ def is_safe(states, others_pred, limit, offset, dirs, stops, ranges, signs, marg
     if not safe:
         return False, dmin
     for k in range(1, n + 1):
-        c, s = math.cos(states[k, 4]) * offset, math.sin(states[k, 4]) * offset
-        for i in range(2):
-            sx = 1.0 - 2.0 * i
-            cx, cy = states[k, 0] + sx * c, states[k, 1] + sx * s
-            for a in range(2):
-                along = cx * dirs[a, 0] + cy * dirs[a, 1]
-                lat = signs[a] * (cy * dirs[a, 0] - cx * dirs[a, 1])
-                if along > stops[a] and (lat < ranges[a, 0] + margin - 1e-9 or lat > ranges[a, 1] - margin + 1e-9):
-                    return False, dmin
+        if road_excess(states[k], offset, dirs, stops, ranges, signs, margin) > 1e-9:
+            return False, dmin
     return True, dmin
-
-
-@nb.njit(cache=True)
-def road_excess(x, offset, dirs, stops, ranges, signs, margin):
-    """How far [m] a circle centre of the ego state ``x`` lies outside the road band (``margin`` inside the
-    edges, as :func:`is_safe` checks it); 0 if none does."""
-    excess = 0.0
-    c, s = math.cos(x[4]) * offset, math.sin(x[4]) * offset
-    for i in range(2):
-        sx = 1.0 - 2.0 * i
-        cx, cy = x[0] + sx * c, x[1] + sx * s
-        for a in range(dirs.shape[0]):
-            along = cx * dirs[a, 0] + cy * dirs[a, 1]
-            lat = signs[a] * (cy * dirs[a, 0] - cx * dirs[a, 1])
-            if along > stops[a]:
-                excess = max(excess, ranges[a, 0] + margin - lat, lat - ranges[a, 1] + margin)
-    return excess
 
 
 @nb.njit(cache=True)

@@ -61,9 +61,9 @@ class TrainConfig:
     critic_includes_penalty: bool = setting(False, doc="critic target = cost + rho * penalty (paper: cost only)")
     cost_preset: Literal["authors", "paper"] = setting("authors", doc="stage-cost weights")
     lateral_accel_weight: float = setting(
-        0.0, ge=0.0, doc="weight of (v_lon omega)^2 added to the preset's stage cost [s^4/m^2] (CostWeights.w_alat): "
-                         "the presets do not weight lateral acceleration, and a policy that keeps 8 m/s through "
-                         "the right turn's 11 m radius (5.8 m/s^2) tracks them best")
+        0.0, ge=0.0, doc="weight of (v_lon omega)^2 added to the preset's stage cost [s^4/m^2] (CostWeights.w_alat; "
+                         "the presets do not weight lateral acceleration). 0.02 continuing the left model: comfort "
+                         "2.2 -> 1.74; continuing the right model: 2.4 -> 2.7 (see config/train_comfort.yaml)")
     eval_every: int = setting(2000, ge=1, doc="closed-loop evaluation every this many iterations")
     eval_episodes: int = setting(10, ge=0, doc="episodes per evaluation")
     checkpoint_every_s: float = setting(180.0, gt=0.0, doc="checkpoint period [s wall time]")

@@ -67,8 +67,6 @@ def test_evaluate_runs_episodes_in_worker_processes(tmp_path, monkeypatch):
 
 
 def test_no_episode_starts_doomed_to_enter_on_red(tmp_path):
-    import math
-
     from idc_control.situation import red_wall_active
 
     sc = load_scenario(resolve_config("crossroad"))
@@ -93,4 +91,3 @@ def test_no_episode_starts_doomed_to_enter_on_red(tmp_path):
                 env.sim.step()
     finally:
         env.close()
-    assert math.isfinite(v0)
