@@ -78,9 +78,12 @@ def collision_report(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext,
 
 def unavoidable_ahead(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext,
                       constraints: ConstraintSettings = ConstraintSettings(), steps: int = 30,
-                      look_ahead_m: float = 40.0) -> np.ndarray:
-    """Indices of vehicles ahead of the ego that it would hit even braking fully from now on (their motion
-    predicted with F_pred): a start state with any of them is doomed."""
+                      look_ahead_m: float = 40.0, leader_decel_mps2: float | None = None) -> np.ndarray:
+    """Indices of vehicles ahead of the ego that it would hit even braking fully from now on: a start state
+    with any of them is doomed. The others move with F_pred twice, keeping their speed and braking at
+    ``leader_decel_mps2`` [m/s^2] (default: the scenario traffic's ``decel_mps2``; 0 = constant speed only):
+    a leader may brake the moment the ego appears behind it, and SUMO's drivers do."""
+    from .constraints import vehicle_distances
     from .prediction import predict_step
     from .vehicle import ego_step
 
@@ -92,13 +95,16 @@ def unavoidable_ahead(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext
     cand = np.flatnonzero((rel @ fwd > 0) & (np.hypot(rel[:, 0], rel[:, 1]) < look_ahead_m))
     if not len(cand):
         return cand
-    o, x = others[cand], np.asarray(ego, float).copy()
+    decel = ctx.scenario.spec.traffic.vehicle.decel_mps2 if leader_decel_mps2 is None else leader_decel_mps2
+    dt = 0.1
+    # (2, n, 4): row 0 keeps its speed, row 1 brakes
+    o, x = np.stack([others[cand], others[cand]]), np.asarray(ego, float).copy()
     brake = np.array([0.0, ctx.vehicle.a_min])
     hit = np.zeros(len(cand), dtype=bool)
     for _ in range(steps):
-        x = ego_step(x, brake, ctx.vehicle)
-        o = predict_step(o, np.zeros(len(o)), ctx.scenario)
-        from .constraints import vehicle_distances
-
-        hit |= (vehicle_distances(x, o, constraints) < constraints.collision_distance_m).any(-1)
+        x = ego_step(x, brake, ctx.vehicle, dt)
+        o = predict_step(o, np.zeros(o.shape[:-1]), ctx.scenario, dt)
+        o[1, :, 2] = np.maximum(o[1, :, 2] - decel * dt, 0.0)
+        for row in o:
+            hit |= (vehicle_distances(x, row, constraints) < constraints.collision_distance_m).any(-1)
     return cand[hit]

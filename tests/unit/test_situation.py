@@ -230,3 +230,19 @@ def test_tensor_cache_survives_a_reused_id():
     b = np.arange(52.0)
     _TENSORS[(id(b), like.dtype, like.device)] = _TENSORS.pop(key)  # as if b had been given a's id
     assert _as_tensor(b, like).shape == (52,)
+
+
+@pytest.mark.parametrize("gap_m, decel, doomed", [
+    (7.5, 0.0, False),   # a leader that keeps its speed: the ego only has to hold its own
+    (7.5, None, True),   # the same leader braking at the traffic's 4.5 m/s^2: 3 m/s^2 of ego braking is too little
+    (20.0, None, False),  # far enough behind even a braking leader
+])
+def test_a_start_behind_a_leader_that_may_brake_is_doomed(crossroad, gap_m, decel, doomed):
+    from idc_control.outcome import unavoidable_ahead
+
+    ctx = TaskContext(crossroad, "straight")
+    ego = np.array([5.625, -60.0, 8.0, 0.0, math.pi / 2, 0.0])
+    ahead = VehicleArrays(np.array([5.625]), np.array([-60.0 + gap_m]), np.array([math.pi / 2]), np.array([8.0]),
+                          np.array([crossroad.routes["du"].index]))
+    hit = unavoidable_ahead(ego, ahead, ctx, leader_decel_mps2=decel)
+    assert (len(hit) == 1) == doomed
