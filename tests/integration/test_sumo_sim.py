@@ -325,3 +325,31 @@ def test_flow_arrivals_are_equally_spaced_or_random_at_the_same_mean(make_sim, s
     assert headway.mean() == pytest.approx(4.5, rel=0.25)
     cv = headway.std() / headway.mean()
     assert (cv < 0.1) if arrivals == "regular" else (cv > 0.6), cv
+
+
+def test_oncoming_traffic_at_800_veh_per_hour_leaves_the_standing_left_turner_no_gap(crossroad, make_sim):
+    """The scenario fact behind the left turn's waiting: in N-S green, the opposing straight lane discharges its
+    queue and then carries 800 veh/h, and the gap test never lets an ego standing at the yield wall go; at a
+    third of the flow it does for a good part of the green (the counter counts real windows)."""
+    from idc_bridge.sumo_cli import GapCounter
+
+    shares = {}
+    for scale in (1.0, 0.3):
+        sim = make_sim(crossroad, seed=3, flow_scale=scale)
+        gaps = GapCounter(crossroad, "left")
+        while sim.time < 60.0 + 180.0:  # 3 signal cycles after a minute's warm-up
+            sim.step()
+            if sim.time > 60.0:
+                gaps.update(sim.vehicles(), sim.light_states())
+        sim.close()
+        assert gaps.green_steps == pytest.approx(3 * 250, abs=20)  # 25 s of N-S green a cycle
+        shares[scale] = gaps.open_steps / gaps.green_steps
+    assert shares[1.0] < 0.02
+    assert shares[0.3] > 0.15
+
+
+def test_gap_counter_refuses_a_task_that_gives_way_to_nobody(crossroad):
+    from idc_bridge.sumo_cli import GapCounter
+
+    with pytest.raises(SystemExit, match="gives way to no route"):
+        GapCounter(crossroad, "straight")
