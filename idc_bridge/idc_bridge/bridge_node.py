@@ -40,7 +40,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from idc_control.constraints import overlapping
 from idc_control.msgs import decode_command, encode_ego_state, encode_lights, encode_vehicles
-from idc_control.outcome import EpisodeJudge, unavoidable_ahead
+from idc_control.outcome import EpisodeJudge, unavoidable_ahead, unavoidable_behind
 from idc_control.situation import TaskContext
 from idc_planning.resources import DEFAULT_SCENARIO, resolve_config
 from idc_planning.ros_params import declare_settings, read_settings
@@ -229,8 +229,10 @@ class BridgeNode(Node):
         if not est.valid:
             raise RuntimeError(f"initial ego state invalid: {est.reason}")
         veh = self.sim.vehicles()
-        # The ego enters where traffic is: SUMO vehicles it would overlap, or hit even braking fully, make room.
-        clear = set(overlapping(ego, veh.x, veh.y, veh.heading, 4.0)) | set(unavoidable_ahead(ego, veh, self.ctx))
+        # The ego enters where traffic is: SUMO vehicles it would overlap, hit even braking fully, or that could not
+        # stop behind it make room.
+        clear = (set(overlapping(ego, veh.x, veh.y, veh.heading, 4.0)) | set(unavoidable_ahead(ego, veh, self.ctx))
+                 | set(unavoidable_behind(ego, veh, self.ctx)))
         self.sim.remove_vehicles([veh.ids[i] for i in sorted(clear)])
         self.sim.add_ego(ego[0], ego[1], ego[4], ego[2], self.ctx.route.code)
         self.sim.step()

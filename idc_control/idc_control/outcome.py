@@ -108,3 +108,39 @@ def unavoidable_ahead(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext
         for row in o:
             hit |= (vehicle_distances(x, row, constraints) < constraints.collision_distance_m).any(-1)
     return cand[hit]
+
+
+def unavoidable_behind(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext,
+                       constraints: ConstraintSettings = ConstraintSettings(), steps: int = 30,
+                       look_back_m: float = 30.0, lateral_m: float = 2.0, decel_mps2: float | None = None,
+                       reaction_steps: int = 1) -> np.ndarray:
+    """Indices of the vehicles behind the ego in its lane (within ``lateral_m`` of its axis, heading within
+    45 deg) that would drive into it although they brake at ``decel_mps2`` [m/s^2] (default: the scenario
+    traffic's decel) after ``reaction_steps`` steps of 0.1 s, the ego keeping its speed: a start state with one
+    of them (a slow ego placed just ahead of a faster car) is doomed from behind."""
+    from .constraints import vehicle_distances
+    from .prediction import predict_step
+    from .vehicle import ego_step
+
+    if not len(vehicles.x):
+        return np.zeros(0, dtype=int)
+    others = np.stack([vehicles.x, vehicles.y, vehicles.speed, vehicles.heading], -1)
+    fwd = np.array([np.cos(ego[4]), np.sin(ego[4])])
+    rel = others[:, :2] - ego[:2]
+    lon, lat = rel @ fwd, rel @ np.array([-fwd[1], fwd[0]])
+    aligned = np.cos(others[:, 3] - ego[4]) > math.cos(math.pi / 4)
+    cand = np.flatnonzero((lon < 0) & (lon > -look_back_m) & (np.abs(lat) < lateral_m) & aligned)
+    if not len(cand):
+        return cand
+    decel = ctx.scenario.spec.traffic.vehicle.decel_mps2 if decel_mps2 is None else decel_mps2
+    dt = 0.1
+    o, x = others[cand].copy(), np.asarray(ego, float).copy()
+    keep = np.zeros(2)
+    hit = np.zeros(len(cand), dtype=bool)
+    for k in range(steps):
+        x = ego_step(x, keep, ctx.vehicle, dt)
+        o = predict_step(o, np.zeros(len(o)), ctx.scenario, dt)
+        if k >= reaction_steps:
+            o[:, 2] = np.maximum(o[:, 2] - decel * dt, 0.0)
+        hit |= (vehicle_distances(x, o, constraints) < constraints.collision_distance_m).any(-1)
+    return cand[hit]

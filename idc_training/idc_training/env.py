@@ -18,7 +18,7 @@ import numpy as np
 
 from idc_bridge.sumo_sim import SumoSim
 from idc_control.constraints import ConstraintSettings, overlapping
-from idc_control.outcome import EpisodeJudge, collision_report, unavoidable_ahead
+from idc_control.outcome import EpisodeJudge, collision_report, unavoidable_ahead, unavoidable_behind
 from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation, encode, red_wall_active
 from idc_control.vehicle import ActionScaling, ego_step
 from idc_planning.path import Path, stack_paths
@@ -91,7 +91,8 @@ class SamplingEnv:
                 break
         if blocking:
             # A queue fills the whole start area (the unprotected left lane often does at 800 veh/h): the
-            # ego takes the place of the vehicles it would overlap, so no episode starts in a collision.
+            # ego takes the place of the vehicles it would overlap (or that could not stop behind it), so no
+            # episode starts in a collision.
             self.sim.remove_vehicles(blocking)
         self.ego, self.path_index, self.steps = ego, k, 0
         self.sim.add_ego(ego[0], ego[1], ego[4], ego[2], ctx.route.code)
@@ -115,8 +116,10 @@ class SamplingEnv:
         return 0.0
 
     def _blocking(self, ego: np.ndarray) -> list[str]:
+        """Vehicles that make ``ego`` an infeasible start: overlapping it, or behind it unable to stop."""
         veh = self._vehicles()
         hit = overlapping(ego, veh.x, veh.y, veh.heading, START_CLEARANCE_M, self.collision)
+        hit = np.union1d(hit, unavoidable_behind(ego, veh, self.ctx, self.collision)).astype(int)
         return [veh.ids[i] for i in hit]
 
     def observe(self) -> Situation:

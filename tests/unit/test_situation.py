@@ -246,3 +246,20 @@ def test_a_start_behind_a_leader_that_may_brake_is_doomed(crossroad, gap_m, dece
                           np.array([crossroad.routes["du"].index]))
     hit = unavoidable_ahead(ego, ahead, ctx, leader_decel_mps2=decel)
     assert (len(hit) == 1) == doomed
+
+
+@pytest.mark.parametrize("gap_m, ego_speed, doomed", [
+    (8.0, 0.6, True),    # a slow ego placed 8 m ahead of a car at 6 m/s: 4 m of braking at 4.5 m/s^2 is too much
+    (8.0, 6.0, False),   # the same gap at the follower's speed
+    (20.0, 0.6, False),  # far enough ahead for it to stop
+])
+def test_a_start_just_ahead_of_a_faster_follower_is_doomed(crossroad, gap_m, ego_speed, doomed):
+    from idc_control.outcome import unavoidable_behind
+
+    ctx = TaskContext(crossroad, "right")
+    ego = np.array([9.375, -40.0, ego_speed, 0.0, math.pi / 2, 0.0])
+    behind = VehicleArrays(np.array([9.375, 5.625]), np.array([-40.0 - gap_m, -40.0 - gap_m]),
+                           np.full(2, math.pi / 2), np.array([6.0, 6.0]),
+                           np.array([crossroad.routes["dr"].index, crossroad.routes["du"].index]))
+    hit = unavoidable_behind(ego, behind, ctx)
+    assert hit.tolist() == ([0] if doomed else [])  # the car in the next lane (index 1) never counts
