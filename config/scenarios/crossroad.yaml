@@ -51,9 +51,14 @@ traffic:
   # deadlock the through queues). Measured with the shipped models (evaluate --episodes 20 --workers 1,
   # seeds 11-13): straight 55 passed / 5 collisions against 50 / 10 when through traffic drove into the box;
   # per-route throughput unchanged (sumo_cli run --seconds 960 --warm-up 360 --throughput: 780-804 veh/h).
+  # brake_for_ego_lookahead_s: drivers also brake for where an ego in the box will be within 1 s (straight on at
+  # its speed), as drivers watch a car creeping into their lane. Left, 100 episodes, seeds 0 / 11: 2 / 4
+  # collisions against 8 / 7 (the ego's left side hit in the box: 0 against 12); straight seed 11: 100 passed
+  # against 98 + 2 timeouts; right seed 11: 97 passed + 3 off the road against 98 + 1 + 1 timeout.
   vehicle: {length_m: 4.8, width_m: 2.0, max_speed_mps: 8.0, accel_mps2: 2.6, decel_mps2: 4.5,
             sigma: 0.5, tau_s: 1.0, min_gap_m: 2.5,
-            through_foe_ignore_prob: 0.0, through_ignores_left_turners: true, brake_for_ego: true}
+            through_foe_ignore_prob: 0.0, through_ignores_left_turners: true, brake_for_ego: true,
+            brake_for_ego_lookahead_s: 1.0}
 
 # Ego tasks: all start on the south arm. Interested vehicle groups in observation order, with the
 # authors' counts (obs dims 41 / 45 / 29).

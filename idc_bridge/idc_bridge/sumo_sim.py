@@ -151,25 +151,33 @@ EGO_WAY_MARGIN_M = 0.3  # ego_in_the_way: lateral margin of a driver's path corr
 
 
 def ego_in_the_way(pose, ego_length: float, ego_width: float, traffic: Vehicles, curvature: np.ndarray,
-                   decel: float, reaction_s: float, min_gap: float) -> np.ndarray:
+                   decel: float, reaction_s: float, min_gap: float, lookahead_s: float = 0.0) -> np.ndarray:
     """Mask (N,) of the traffic vehicles whose driver must brake for the ego at ``pose`` (x, y, heading, speed):
     the ego's footprint lies ahead of the vehicle within its stopping distance at ``decel`` [m/s^2] plus
     ``reaction_s`` [s] of driving plus ``min_gap`` [m] (relative to the ego's speed away from it), and reaches
     into the vehicle's corridor (its half width + the ego's half extent across its heading +
-    :data:`EGO_WAY_MARGIN_M`) around its path, an arc of ``curvature`` (N,) [1/m] (left positive; 0 straight)."""
-    ex, ey, eh = float(pose[0]), float(pose[1]), float(pose[2])
+    :data:`EGO_WAY_MARGIN_M`) around its path, an arc of ``curvature`` (N,) [1/m] (left positive; 0 straight).
+
+    With ``lookahead_s`` > 0 the same holds for the ego's poses straight on at its speed every 0.5 s up to
+    ``lookahead_s`` [s], each vehicle's reach lengthened by the distance it drives meanwhile at its speed."""
+    ex, ey, eh, ev = float(pose[0]), float(pose[1]), float(pose[2]), max(float(pose[3]), 0.0)
     c, s = np.cos(traffic.heading), np.sin(traffic.heading)
-    dx, dy = ex - traffic.x, ey - traffic.y
-    lon, lat = c * dx + s * dy, -s * dx + c * dy
     rel = eh - traffic.heading
     along_half = 0.5 * (np.abs(np.cos(rel)) * ego_length + np.abs(np.sin(rel)) * ego_width)
     across_half = 0.5 * (np.abs(np.sin(rel)) * ego_length + np.abs(np.cos(rel)) * ego_width)
     v = np.maximum(traffic.speed, 0.0)
-    ve = np.maximum(max(float(pose[3]), 0.0) * np.cos(rel), 0.0)  # the ego's speed away from the driver
-    gap = lon - 0.5 * traffic.length - along_half
+    ve = np.maximum(ev * np.cos(rel), 0.0)  # the ego's speed away from the driver
     reach = np.maximum(v * v - ve * ve, 0.0) / (2.0 * decel) + np.maximum(v - ve, 0.0) * reaction_s + min_gap
-    off_path = lat - 0.5 * curvature * np.maximum(lon, 0.0) ** 2  # lateral distance from the arc (small angle)
-    return (lon > 0.0) & (gap < reach) & (np.abs(off_path) < 0.5 * traffic.width + across_half + EGO_WAY_MARGIN_M)
+    corridor = 0.5 * traffic.width + across_half + EGO_WAY_MARGIN_M
+    mask = np.zeros(len(traffic.x), dtype=bool)
+    for t in np.arange(0.0, lookahead_s + 1e-9, 0.5) if ev > 0.0 else (0.0,):
+        dx = ex + ev * t * math.cos(eh) - traffic.x
+        dy = ey + ev * t * math.sin(eh) - traffic.y
+        lon, lat = c * dx + s * dy, -s * dx + c * dy
+        gap = lon - 0.5 * traffic.length - along_half
+        off_path = lat - 0.5 * curvature * np.maximum(lon, 0.0) ** 2  # lateral distance from the arc (small angle)
+        mask |= (lon > 0.0) & (gap < reach + v * t) & (np.abs(off_path) < corridor)
+    return mask
 
 
 # ------------------------------------------------------------------------------------------- sim
@@ -536,7 +544,7 @@ class SumoSim:
             curv = np.where(self.scenario.in_junction(np.stack([traffic.x, traffic.y], -1)), curv, 0.0)
             for e in egos:
                 mask |= ego_in_the_way(e.pose, e.length, e.width, traffic, curv, v.decel_mps2, v.tau_s,
-                                       v.min_gap_m)
+                                       v.min_gap_m, v.brake_for_ego_lookahead_s)
             held = {traffic.ids[i] for i in np.flatnonzero(mask)}
         api = self._api
         for vid in held:

@@ -124,6 +124,11 @@ class VehicleTypeSpec:
             "the junction the ego is often between SUMO's internal lanes, invisible to followers and crossing "
             "traffic, and SUMO's left-turners ignore vehicles in the junction altogether "
             "(junction_foe_ignore_prob)")
+    brake_for_ego_lookahead_s: float = setting(
+        0.0, ge=0.0, le=3.0,
+        doc="with brake_for_ego, drivers also brake for where the ego will be (straight on at its speed) up to "
+            "this far ahead [s, in 0.5 s steps], their own reach lengthened by their travel meanwhile: a car that "
+            "creeps into a lane is seen before it is in it; 0 = the ego's present pose only")
     through_ignores_left_turners: bool = setting(
         False,
         doc="straight and right-turning vehicles ignore SUMO's left-turners at the junction (SUMO "

@@ -255,3 +255,21 @@ def test_a_driver_brakes_for_an_ego_in_its_corridor_within_its_stopping_reach():
     on_arc = (0.0, 15.0 - math.sqrt(15.0 ** 2 - 10.0 ** 2), 0.6, 0.0)
     assert ego_in_the_way(on_arc, 4.8, 2.0, turning, np.array([1 / 15.0]), 4.5, 1.0, 2.5)[0]
     assert not ego_in_the_way(on_arc, 4.8, 2.0, turning, np.zeros(1), 4.5, 1.0, 2.5)[0]
+
+
+def test_with_a_lookahead_a_driver_brakes_for_an_ego_creeping_into_its_lane():
+    import math
+
+    from idc_bridge.sumo_sim import ego_in_the_way
+    from idc_control.situation import VehicleArrays
+
+    # an eastbound driver at 6 m/s, 20 m back; the ego 5 m south of the lane's centre line, heading north
+    traffic = VehicleArrays(np.array([-20.0]), np.array([0.0]), np.zeros(1), np.array([6.0]), np.zeros(1, dtype=int),
+                            np.full(1, 4.8), np.full(1, 2.0))
+    creeping = (0.0, -5.0, math.pi / 2, 2.0)  # 2 m/s: 0.7 m into the corridor (half width 1 + 2.4 + 0.3) in 1 s
+    standing = (0.0, -5.0, math.pi / 2, 0.0)
+    args = (4.8, 2.0, traffic, np.zeros(1), 4.5, 1.0, 2.5)
+    assert not ego_in_the_way(creeping, *args)[0]  # not in its corridor yet
+    assert ego_in_the_way(creeping, *args, lookahead_s=1.0)[0]
+    assert not ego_in_the_way(standing, *args, lookahead_s=1.0)[0]  # a standing ego stays out of the lane
+    assert not ego_in_the_way(creeping, *args, lookahead_s=0.5)[0]  # 1 m on: still outside
