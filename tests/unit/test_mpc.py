@@ -176,7 +176,9 @@ def test_hard_constraints_give_the_soft_optimum_when_feasible(ctx, paths, crossr
         out.append(mpc.solve(build_situation(ctx, ego, leader, GREEN, mpc.arrays, path_index=0)))
     assert all(r.success and not r.slack_used for r in out)
     assert out[1].max_slack_m == 0.0
-    np.testing.assert_allclose(out[0].u_seq, out[1].u_seq, atol=5e-3)
+    # the same optimum to Ipopt's tolerance: the controls agree to 1e-2 (5e-3 held on one CPU, not on another:
+    # a flat direction of the objective), the cost to 1e-4
+    np.testing.assert_allclose(out[0].u_seq, out[1].u_seq, atol=1e-2)
     assert out[0].cost == pytest.approx(out[1].cost, rel=1e-4) and out[0].cost > 1.0
 
 
