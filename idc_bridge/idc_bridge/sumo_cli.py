@@ -55,7 +55,7 @@ class GapCounter:
     def __init__(self, scenario, task: str, speed: float = 0.0) -> None:
         import numpy as np
 
-        from idc_control.situation import TaskContext, yield_zones
+        from idc_control.situation import TaskContext, yield_wall, yield_zones
         from idc_planning.path import stack_paths
         from idc_planning.planner import pregenerated_paths
 
@@ -68,18 +68,17 @@ class GapCounter:
         room = 0.5 + speed * speed / (2.0 * self.ctx.settings.yellow_decel_mps2)
         xy, heading, _ = paths[0].at_arc_length(np.array([self.zone.s_in - room]))
         self.ego = np.array([xy[0, 0], xy[0, 1], speed, 0.0, heading[0], 0.0])
+        self._yield_wall = yield_wall
         self.green_steps = self.open_steps = 0
         self.windows: list[int] = []
         self._run = 0
 
     def update(self, vehicles, lights) -> None:
-        from idc_control.situation import yield_wall
-
         if lights.get(self.zone.signal_group) != "green":
             self._close()
             return
         self.green_steps += 1
-        if yield_wall(self.ctx, self.ego, vehicles, lights, self.arrays) is None:
+        if self._yield_wall(self.ctx, self.ego, vehicles, lights, self.arrays) is None:
             self.open_steps += 1
             self._run += 1
         else:

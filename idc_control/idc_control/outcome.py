@@ -76,6 +76,37 @@ def collision_report(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext,
             "ego_in_junction": bool(ctx.scenario.in_junction(np.asarray(ego[:2])))}
 
 
+def _hit_within(ego: np.ndarray, u: np.ndarray, others: np.ndarray, ctx: TaskContext,
+                constraints: ConstraintSettings, steps: int, decel: np.ndarray, reaction_steps: int) -> np.ndarray:
+    """Mask (n,) of the vehicles (R, n, 4) that come within the collision distance of the ego over ``steps``
+    steps of 0.1 s, the ego under the constant command ``u`` (2,), the vehicles moved with F_pred (no turn),
+    each of the R predictions braking at its ``decel`` (R,) [m/s^2] (0: constant speed) from step
+    ``reaction_steps`` on; a vehicle counts if any of its predictions hits."""
+    from .constraints import vehicle_distances
+    from .prediction import predict_step
+    from .vehicle import ego_step
+
+    dt = 0.1
+    o, x = others.copy(), np.asarray(ego, float).copy()
+    hit = np.zeros(others.shape[1], dtype=bool)
+    for k in range(steps):
+        x = ego_step(x, u, ctx.vehicle, dt)
+        o = predict_step(o, np.zeros(o.shape[:-1]), ctx.scenario, dt)
+        if k >= reaction_steps:
+            o[..., 2] = np.maximum(o[..., 2] - decel[:, None] * dt, 0.0)
+        for row in o:
+            hit |= (vehicle_distances(x, row, constraints) < constraints.collision_distance_m).any(-1)
+    return hit
+
+
+def _ego_frame(ego: np.ndarray, vehicles: VehicleArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vehicle slots (N, 4) = [x, y, v, phi] and their longitudinal and lateral offsets (N,) in the ego frame."""
+    others = np.stack([vehicles.x, vehicles.y, vehicles.speed, vehicles.heading], -1)
+    c, s = math.cos(ego[4]), math.sin(ego[4])
+    dx, dy = others[:, 0] - ego[0], others[:, 1] - ego[1]
+    return others, c * dx + s * dy, -s * dx + c * dy
+
+
 def unavoidable_ahead(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext,
                       constraints: ConstraintSettings = ConstraintSettings(), steps: int = 30,
                       look_ahead_m: float = 40.0, leader_decel_mps2: float | None = None) -> np.ndarray:
@@ -83,30 +114,15 @@ def unavoidable_ahead(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext
     with any of them is doomed. The others move with F_pred twice, keeping their speed and braking at
     ``leader_decel_mps2`` [m/s^2] (default: the scenario traffic's ``decel_mps2``; 0 = constant speed only):
     a leader may brake the moment the ego appears behind it, and SUMO's drivers do."""
-    from .constraints import vehicle_distances
-    from .prediction import predict_step
-    from .vehicle import ego_step
-
     if not len(vehicles.x):
         return np.zeros(0, dtype=int)
-    others = np.stack([vehicles.x, vehicles.y, vehicles.speed, vehicles.heading], -1)
-    fwd = np.array([np.cos(ego[4]), np.sin(ego[4])])
-    rel = others[:, :2] - ego[:2]
-    cand = np.flatnonzero((rel @ fwd > 0) & (np.hypot(rel[:, 0], rel[:, 1]) < look_ahead_m))
+    others, lon, lat = _ego_frame(ego, vehicles)
+    cand = np.flatnonzero((lon > 0) & (np.hypot(lon, lat) < look_ahead_m))
     if not len(cand):
         return cand
     decel = ctx.scenario.spec.traffic.vehicle.decel_mps2 if leader_decel_mps2 is None else leader_decel_mps2
-    dt = 0.1
-    # (2, n, 4): row 0 keeps its speed, row 1 brakes
-    o, x = np.stack([others[cand], others[cand]]), np.asarray(ego, float).copy()
-    brake = np.array([0.0, ctx.vehicle.a_min])
-    hit = np.zeros(len(cand), dtype=bool)
-    for _ in range(steps):
-        x = ego_step(x, brake, ctx.vehicle, dt)
-        o = predict_step(o, np.zeros(o.shape[:-1]), ctx.scenario, dt)
-        o[1, :, 2] = np.maximum(o[1, :, 2] - decel * dt, 0.0)
-        for row in o:
-            hit |= (vehicle_distances(x, row, constraints) < constraints.collision_distance_m).any(-1)
+    hit = _hit_within(ego, np.array([0.0, ctx.vehicle.a_min]), np.stack([others[cand]] * 2), ctx, constraints,
+                      steps, np.array([0.0, decel]), 0)
     return cand[hit]
 
 
@@ -118,29 +134,14 @@ def unavoidable_behind(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContex
     45 deg) that would drive into it although they brake at ``decel_mps2`` [m/s^2] (default: the scenario
     traffic's decel) after ``reaction_steps`` steps of 0.1 s, the ego keeping its speed: a start state with one
     of them (a slow ego placed just ahead of a faster car) is doomed from behind."""
-    from .constraints import vehicle_distances
-    from .prediction import predict_step
-    from .vehicle import ego_step
-
     if not len(vehicles.x):
         return np.zeros(0, dtype=int)
-    others = np.stack([vehicles.x, vehicles.y, vehicles.speed, vehicles.heading], -1)
-    fwd = np.array([np.cos(ego[4]), np.sin(ego[4])])
-    rel = others[:, :2] - ego[:2]
-    lon, lat = rel @ fwd, rel @ np.array([-fwd[1], fwd[0]])
+    others, lon, lat = _ego_frame(ego, vehicles)
     aligned = np.cos(others[:, 3] - ego[4]) > math.cos(math.pi / 4)
     cand = np.flatnonzero((lon < 0) & (lon > -look_back_m) & (np.abs(lat) < lateral_m) & aligned)
     if not len(cand):
         return cand
     decel = ctx.scenario.spec.traffic.vehicle.decel_mps2 if decel_mps2 is None else decel_mps2
-    dt = 0.1
-    o, x = others[cand].copy(), np.asarray(ego, float).copy()
-    keep = np.zeros(2)
-    hit = np.zeros(len(cand), dtype=bool)
-    for k in range(steps):
-        x = ego_step(x, keep, ctx.vehicle, dt)
-        o = predict_step(o, np.zeros(len(o)), ctx.scenario, dt)
-        if k >= reaction_steps:
-            o[:, 2] = np.maximum(o[:, 2] - decel * dt, 0.0)
-        hit |= (vehicle_distances(x, o, constraints) < constraints.collision_distance_m).any(-1)
+    hit = _hit_within(ego, np.zeros(2), others[cand][None], ctx, constraints, steps, np.array([decel]),
+                      reaction_steps)
     return cand[hit]
