@@ -39,21 +39,23 @@ def check_contract(meta: dict, ctx: TaskContext, source: str, same_geometry: boo
         raise CheckpointError(f"{source}: not an IDC checkpoint (format {meta.get('format')!r}, expected {FORMAT!r})")
     obs = meta["observation"]
     want = ctx.describe()
-    for key, label in (("scenario", "scenario"), ("geometry_hash", "scenario geometry hash"), ("task", "task")):
-        if obs[key] != want[key] and (same_geometry or key != "geometry_hash"):
-            raise CheckpointError(
-                f"{source}: trained for {label} {obs[key]!r}, but this tracker runs {label} {want[key]!r}")
-    walls = obs.get("yield_walls", [])  # checkpoints from before yield walls: none
-    if walls != want["yield_walls"] and same_geometry:
-        raise CheckpointError(
-            f"{source}: trained with yield walls for {walls or 'no route'}, but this tracker shows them for "
-            f"{want['yield_walls'] or 'no route'} (scenario tasks.{ctx.task}.yield_to, encoder yield_wall)")
-    if obs["names"] != want["names"]:
+    for key in ("scenario", "task"):
+        if obs[key] != want[key]:
+            raise CheckpointError(f"{source}: trained for {key} {obs[key]!r}, but this tracker runs {key} {want[key]!r}")
+    if obs["names"] != want["names"]:  # before the hash: a changed layout also changes the task's hash
         diff = next((i for i, (a, b) in enumerate(zip(obs["names"], want["names"])) if a != b),
                     min(len(obs["names"]), len(want["names"])))
         raise CheckpointError(
             f"{source}: observation layout differs at entry {diff} (checkpoint has {len(obs['names'])} entries, "
             f"this configuration {len(want['names'])}); retrain or use the matching encoder settings")
+    if obs["geometry_hash"] != want["geometry_hash"] and same_geometry:
+        raise CheckpointError(f"{source}: trained for scenario geometry hash {obs['geometry_hash']!r}, but this "
+                              f"tracker runs scenario geometry hash {want['geometry_hash']!r}")
+    walls = obs.get("yield_walls", [])  # checkpoints from before yield walls: none
+    if walls != want["yield_walls"] and same_geometry:
+        raise CheckpointError(
+            f"{source}: trained with yield walls for {walls or 'no route'}, but this tracker shows them for "
+            f"{want['yield_walls'] or 'no route'} (scenario tasks.{ctx.task}.yield_to, encoder yield_wall)")
     if not np.allclose(obs["scale"], want["scale"]):
         raise CheckpointError(f"{source}: observation scaling differs from this configuration")
 
@@ -122,3 +124,63 @@ def load_policy(path: str | Path, ctx: TaskContext, same_geometry: bool = True) 
     actor, critic = Actor(ctx.layout.dim, hidden), Critic(ctx.layout.dim, hidden)
     fill_modules(path, data, {"actor": actor, "critic": critic})
     return Policy(actor, critic, NumpyMLP(actor.net, "tanh"), NumpyMLP(critic.net, "softplus"), meta)
+
+
+def widen_inputs(state: dict, old_names: list[str], new_names: list[str]) -> dict:
+    """``state`` (a module's state dict) for an observation ``new_names`` that holds every entry of ``old_names``:
+    each input layer (a ``*0.weight`` whose columns start with the observation; trailing columns such as a Q
+    network's action stay last) gets its observation columns moved to their new places by name and zero
+    columns for the new entries, so that the module computes what it did. :class:`CheckpointError` if an
+    entry was lost."""
+    new_index = {n: i for i, n in enumerate(new_names)}
+    lost = [n for n in old_names if n not in new_index]
+    if lost:
+        raise CheckpointError(f"this configuration's observation lacks {lost[:4]} ({len(lost)} entries): "
+                              "only entries may be added to widen a checkpoint")
+    cols = torch.as_tensor([new_index[n] for n in old_names])
+    out, n_old, n_new = dict(state), len(old_names), len(new_names)
+    for key, w in state.items():
+        if not (key == "0.weight" or key.endswith(".0.weight")) or w.dim() != 2 or w.shape[1] < n_old:
+            continue
+        wide = torch.zeros(w.shape[0], n_new + w.shape[1] - n_old, dtype=w.dtype)
+        wide[:, cols] = w[:, :n_old]
+        wide[:, n_new:] = w[:, n_old:]
+        out[key] = wide
+    return out
+
+
+def load_policy_widened(path: str | Path, ctx: TaskContext) -> tuple[Policy, list[str]]:
+    """Load a checkpoint as the start of a training run for ``ctx`` whose observation may have gained entries
+    (e.g. a task that watches one more route); returns the policy and the names of the new entries.
+
+    Every entry of the checkpoint's layout must still be in ``ctx``'s, with the same scale; the input layers
+    are widened by :func:`widen_inputs` (new entries at zero weight), so that the networks compute exactly
+    what they did before until training teaches them the new inputs. Scenario, task and network sizes must
+    match; the geometry hash and yield walls may differ (as for ``load_policy(..., same_geometry=False)``).
+    :class:`CheckpointError` names what does not fit.
+    """
+    path = Path(path)
+    data = _read(path)
+    meta = data["meta"]
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not an IDC checkpoint (format {meta.get('format')!r}, expected {FORMAT!r})")
+    obs, want = meta["observation"], ctx.describe()
+    if obs["names"] == want["names"]:
+        return load_policy(path, ctx, same_geometry=False), []
+    for key in ("scenario", "task"):
+        if obs[key] != want[key]:
+            raise CheckpointError(f"{path}: trained for {key} {obs[key]!r}, but this run is for {want[key]!r}")
+    try:
+        for key in ("actor", "critic"):
+            data[key] = widen_inputs(data[key], obs["names"], want["names"])
+    except CheckpointError as exc:
+        raise CheckpointError(f"{path}: {exc}") from None
+    cols = [want["names"].index(n) for n in obs["names"]]
+    if not np.allclose(np.asarray(obs["scale"]), np.asarray(want["scale"])[cols]):
+        raise CheckpointError(f"{path}: observation scaling differs from this configuration")
+    hidden = tuple(meta["hidden"])
+    actor, critic = Actor(ctx.layout.dim, hidden), Critic(ctx.layout.dim, hidden)
+    fill_modules(path, data, {"actor": actor, "critic": critic})
+    added = [n for n in want["names"] if n not in set(obs["names"])]
+    meta = {**meta, "observation": want, "widened_from": obs["names"]}
+    return Policy(actor, critic, NumpyMLP(actor.net, "tanh"), NumpyMLP(critic.net, "softplus"), meta), added

@@ -89,6 +89,9 @@ class MPCSettings:
     print_level: int = setting(0, ge=0, le=12, doc="Ipopt print_level")
     warm_start: bool = setting(True, doc="start from the previous solution of the candidate, shifted one step")
     cold_retry: bool = setting(True, doc="if a warm-started solve fails, solve again from the path-following guess")
+    brake_retry: bool = setting(True, doc="if the solution needs slack (a violation it cannot avoid), solve again "
+                                          "from full braking along the path and keep the cheaper: the OCP is "
+                                          "non-convex and a start that keeps the speed can end in a worse optimum")
     soft_constraints: bool = setting(True, doc="vehicle and road constraints with penalized slacks (else hard)")
     slack_weight: float = setting(1e4, gt=0.0, doc="penalty per metre of slack, linear and squared [1/m, 1/m^2]")
     slack_tolerance_m: float = setting(1e-3, gt=0.0, doc="slack above this counts as a used slack [m]")
@@ -313,6 +316,19 @@ class MPCController:
         X[:, 0], X[:, 1], X[:, 2], X[:, 4] = px, py, v, phi
         return X, np.zeros((T, 2)), s[:-1], np.zeros((T, pb.M)), np.zeros(T)
 
+    def _brake_guess(self, pb: _CandidateProblem, x0: np.ndarray, s0: float, dphi0: float):
+        """States on the path braking at a_min from the current speed, zero steering, zero slacks."""
+        T, dt = self.settings.horizon, self.settings.dt
+        v = np.maximum(max(float(x0[2]), 0.0) + self.vehicle.a_min * dt * np.arange(1, T + 1), 0.0)
+        s = s0 + np.cumsum(v) * dt
+        px, py, h = pb.path_at(s)
+        phi = h + (float(x0[4]) - dphi0 - pb.path_at(np.array([s0]))[2][0])
+        X = np.zeros((T, 6))
+        X[:, 0], X[:, 1], X[:, 2], X[:, 4] = px, py, v, phi
+        U = np.zeros((T, 2))
+        U[:, 1] = self.vehicle.a_min
+        return X, U, s[:-1], np.zeros((T, pb.M)), np.zeros(T)
+
     def _warm_guess(self, pb: _CandidateProblem, x0: np.ndarray):
         X, U, S, SV, SR = pb.split(pb.prev_z)
         T = self.settings.horizon
@@ -354,8 +370,9 @@ class MPCController:
             starts = ["warm", "cold"] if st.cold_retry else ["warm"]
         t0 = time.perf_counter()
         iters = 0
-        for start in starts:
-            guess = self._warm_guess(pb, x0) if start == "warm" else self._cold_guess(pb, x0, s0, dphi0)
+
+        def run(guess):
+            nonlocal iters
             z0 = pb.join(*guess)
             z0[o:o + pb.ns] = np.clip(z0[o:o + pb.ns], s_lo, s_hi)
             flags = self._road_flags(guess[0])
@@ -369,17 +386,26 @@ class MPCController:
                 if not st.road_constraints or np.array_equal(new_flags, flags):
                     break
                 flags, z0 = new_flags, z
+            _, _, _, SV, SR = pb.split(z)
+            # Ipopt relaxes the slacks' bounds by ~1e-8 (bound_relax_factor): evaluate the penalty on slacks >= 0
+            sl = np.clip(np.concatenate([SV.ravel(), SR]), 0.0, None)
+            tracking = float(pb.f_track(z, p))
+            penalty = float(st.slack_weight * (sl.sum() + (sl**2).sum()))
+            return z, stats, tracking, penalty, float(sl.max(initial=0.0))
+
+        for start in starts:
+            z, stats, tracking, penalty, max_slack = run(
+                self._warm_guess(pb, x0) if start == "warm" else self._cold_guess(pb, x0, s0, dphi0))
             if stats.get("success", False):
                 break
+        if st.brake_retry and stats.get("success", False) and max_slack > st.slack_tolerance_m:
+            alt = run(self._brake_guess(pb, x0, s0, dphi0))
+            if alt[1].get("success", False) and alt[2] + alt[3] < tracking + penalty:
+                z, stats, tracking, penalty, max_slack = alt
         solve_time = time.perf_counter() - t0
         X, U, S, SV, SR = pb.split(z)
         success = bool(stats.get("success", False))
         pb.prev_z = z if success else None
-        max_slack = float(max(SV.max(initial=0.0), SR.max(initial=0.0)))
-        # Ipopt relaxes the slacks' bounds by ~1e-8 (bound_relax_factor): evaluate the penalty on slacks >= 0
-        tracking = float(pb.f_track(z, p))
-        sl = np.clip(np.concatenate([SV.ravel(), SR]), 0.0, None)
-        penalty = float(st.slack_weight * (sl.sum() + (sl**2).sum()))
         rx, ry, h = pb.path_at(S)
         vr = np.interp(np.clip(S, pb.s_grid[0], pb.s_grid[-1]), pb.s_grid, pb.path_v)
         Xc = X[: T - 1]

@@ -171,7 +171,7 @@ class TaskContext:
         """Plain description stored in checkpoints (the train/serve contract)."""
         return {"names": list(self.layout.names), "scale": self.layout.scale.tolist(),
                 "slots": list(self.slots.route), "scenario": self.scenario.name,
-                "geometry_hash": self.scenario.geometry_hash, "task": self.task,
+                "geometry_hash": self.scenario.task_geometry_hash(self.task), "task": self.task,
                 "yield_walls": self.yield_walls}
 
     @property

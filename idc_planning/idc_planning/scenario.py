@@ -379,6 +379,15 @@ class Scenario:
             task.pop("yield_to", None)
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
+    def task_geometry_hash(self, task: str) -> str:
+        """SHA-256 (16 hex) over the geometry and the definition of ``task`` alone (without its ``yield_to``):
+        what a task's checkpoint must match, so that changing one task leaves the others' models valid."""
+        self.task(task)  # a clear error for an unknown task
+        payload = to_mapping(self.spec)
+        payload = {"arms": payload["arms"], "junction": payload["junction"], "task": payload["tasks"][task]}
+        payload["task"].pop("yield_to", None)
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
     def in_junction(self, xy: np.ndarray) -> np.ndarray:
         """Boolean mask of points (..., 2) inside the junction box."""
         jx, jy = self.spec.junction.x_range_m, self.spec.junction.y_range_m

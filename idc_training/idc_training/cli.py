@@ -10,6 +10,8 @@ from idc_planning.resources import DEFAULT_SCENARIO, resolve_config
 from idc_planning.cli import run_cli
 from idc_planning.settings import load_yaml
 
+from .evaluate import EPISODE_STEPS
+
 
 def cmd_train(args) -> int:
     from idc_planning.scenario import load_scenario
@@ -223,8 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--checkpoint", help="IDC checkpoint (default: config/models/<task>.pt); for sac a "
                                          "train-sac model.pt (default: config/models/sac_<task>.pt)")
     ev.add_argument("--workers", type=int, default=1, help="worker processes, one SUMO each")
-    ev.add_argument("--max-steps", type=int, default=600,
-                    help="episode length limit [steps of 0.1 s] (default: %(default)s, one signal cycle)")
+    ev.add_argument("--max-steps", type=int, default=EPISODE_STEPS,
+                    help="episode length limit [steps of 0.1 s] (default: %(default)s, two signal cycles)")
     ev.add_argument("--tracker-params", help="tracker parameter file (e.g. config/tracker.yaml) whose shield, "
                                              "hysteresis and envelope settings IDC uses (default: built-in)")
     ev.add_argument("--out", required=True, help="output folder")
@@ -268,7 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     x3.add_argument("--egos", help="comma-separated '<arm>.<task>' (default: south.left,south.straight,"
                                    "south.right,north.left,north.straight,west.right)")
     x3.add_argument("--warm-up", type=float, default=60.0, help="traffic warm-up [s] (default: %(default)s)")
-    x3.add_argument("--max-steps", type=int, default=600, help="steps of 0.1 s per episode (default: %(default)s)")
+    x3.add_argument("--max-steps", type=int, default=EPISODE_STEPS,
+                    help="steps of 0.1 s per episode (default: %(default)s, two signal cycles)")
     x3.add_argument("--flow-scale", type=float, default=1.0, help="factor on the scenario's flows")
     x3.add_argument("--plot-episode", type=int, default=0, help="episode drawn to trajectories.png")
     x3.add_argument("--scenario", default=DEFAULT_SCENARIO)

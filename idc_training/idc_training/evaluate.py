@@ -7,7 +7,11 @@ core code as the nodes (:func:`episode.run_episode`). Metrics per task and overa
 
 * ``success_rate`` (passed the junction), ``collisions``, ``red_light_violations``,
   ``failures`` (a decision took longer than 1 s, the paper's failure definition),
-* ``time_to_pass_mean_s`` / ``_std_s`` over passed episodes,
+* ``time_to_pass_mean_s`` / ``_std_s`` over passed episodes: from the episode's start to 10 m past the exit line,
+  waiting at red included,
+* ``junction_time_mean_s`` / ``_std_s`` over passed episodes: the time the ego's centre spent inside the junction
+  box, the paper's "time used to pass the intersection" (its 7.86 +- 3.52 s over 100 runs cannot include waiting
+  at red: the signal cycle is 60 s, with 35 s of red for each approach),
 * ``comfort_index`` = 1.4 sqrt(mean(a_x^2) + mean(a_y^2)) over all steps (REFERENCE.md),
 * ``compute_ms_p50``, ``compute_ms_upper_quantile`` (the 75 % quantile: the paper's box-plot upper
   quartile), ``compute_ms_std``, ``compute_ms_max``, ``shield_rate`` (cycles the shield changed the action).
@@ -33,6 +37,9 @@ NOISE_P = (0.0, 0.017, 0.033, 0.051, 0.068, 0.085, 0.102)  # delta_p [m]
 NOISE_PHI_DEG = NOISE_P  # delta_phi [deg], same numbers
 NOISE_OTHER_XYV = tuple(0.05 * i for i in range(7))  # other vehicles p_x, p_y [m], v_lon [m/s]
 NOISE_OTHER_PHI_DEG = tuple(1.4 * i for i in range(7))  # [deg]
+# Episode limit [steps of 0.1 s]: two signal cycles. An ego that starts at red waits up to 35 s for green, and the
+# permissive left turn at 800 veh/h per lane then finds its gap only at the end of green (sumo_cli --yield-gaps).
+EPISODE_STEPS = 1200
 
 
 @dataclass(frozen=True)
@@ -129,6 +136,8 @@ def _worker(job: EvalJob) -> list[dict]:
                         "a_lat": (ego[:, 2] * ego[:, 5]).tolist(), "v_lat": ego[:, 3].tolist(),
                         "yaw_rate": ego[:, 5].tolist(), "steering": a[:, 0].tolist(), "shield": log.shield,
                         "chosen": log.chosen, "start": log.ego[0],
+                        "junction_time_s": float(np.sum(scenario.in_junction(ego[:, :2])) * 0.1) if log.outcome
+                        == "passed" else None,
                         "collision": env.last_collision if log.outcome == "collision" else None})
             out.append(rec)
     finally:
@@ -153,6 +162,7 @@ def aggregate(records: Sequence[dict]) -> dict:
         return {"episodes": 0}
     ms = np.concatenate([np.asarray(r["compute_ms"]) for r in records])
     passed = [r["time_to_pass_s"] for r in records if r["passed"]]
+    in_box = [r["junction_time_s"] for r in records if r["passed"] and r.get("junction_time_s") is not None]
     a_lon = np.concatenate([np.asarray(r["a_lon"]) for r in records])
     a_lat = np.concatenate([np.asarray(r["a_lat"]) for r in records])
     shield = [s for r in records for s in r["shield"]]
@@ -167,6 +177,8 @@ def aggregate(records: Sequence[dict]) -> dict:
         "collision_sides": _collision_sides(records),
         "time_to_pass_mean_s": float(np.mean(passed)) if passed else None,
         "time_to_pass_std_s": float(np.std(passed)) if passed else None,
+        "junction_time_mean_s": float(np.mean(in_box)) if in_box else None,
+        "junction_time_std_s": float(np.std(in_box)) if in_box else None,
         "comfort_index": float(1.4 * math.sqrt(np.mean(a_lon**2) + np.mean(a_lat**2))),
         "compute_ms_p50": float(np.percentile(ms, 50)),
         "compute_ms_upper_quantile": float(np.percentile(ms, 75)),
@@ -180,7 +192,8 @@ def aggregate(records: Sequence[dict]) -> dict:
 # Table IV rows: label, aggregate() key, format.
 TABLE_ROWS = (("compute time upper quantile [ms]", "compute_ms_upper_quantile", "{:.2f}"),
               ("compute time std [ms]", "compute_ms_std", "{:.2f}"), ("comfort index", "comfort_index", "{:.2f}"),
-              ("time to pass [s]", "time_to_pass_mean_s", "{:.2f}"), ("collisions", "collisions", "{}"),
+              ("time to pass [s]", "time_to_pass_mean_s", "{:.2f}"),
+              ("time in the junction [s]", "junction_time_mean_s", "{:.2f}"), ("collisions", "collisions", "{}"),
               ("failures (decision > 1 s)", "failures", "{}"),
               ("red-light violations", "red_light_violations", "{}"),
               ("success rate", "success_rate", "{:.2f}"), ("episodes", "episodes", "{}"))
@@ -189,8 +202,9 @@ TABLE_ROWS = (("compute time upper quantile [ms]", "compute_ms_upper_quantile", 
 def format_metric(metrics: dict, key: str, fmt: str) -> str:
     """One table cell of aggregate() metrics: '-' when missing, time to pass as mean +- std."""
     v = metrics.get(key)
-    if key == "time_to_pass_mean_s" and v is not None and metrics.get("time_to_pass_std_s") is not None:
-        return f"{v:.2f} +- {metrics['time_to_pass_std_s']:.2f}"
+    std = metrics.get(key.replace("_mean_s", "_std_s")) if key.endswith("_mean_s") else None
+    if v is not None and std is not None:
+        return f"{v:.2f} +- {std:.2f}"
     return "-" if v is None else fmt.format(v)
 
 
@@ -205,7 +219,7 @@ def markdown_table(summary: dict) -> str:
 
 def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int, seed: int, out: Path,
              workers: int = 1, checkpoint: str | None = None, flow_scale: float = 1.0, noise_level: int = 0,
-             max_steps: int = 600, progress: bool = True, tracker_params: str | None = None) -> dict:
+             max_steps: int = EPISODE_STEPS, progress: bool = True, tracker_params: str | None = None) -> dict:
     from tqdm import tqdm
 
     if not 0 <= noise_level <= 6:

@@ -39,8 +39,8 @@ import numpy as np  # noqa: E402
 
 from idc_planning.resources import DEFAULT_SCENARIO, resolve_config  # noqa: E402
 
-from .evaluate import (NOISE_OTHER_PHI_DEG, NOISE_OTHER_XYV, NOISE_P, NOISE_PHI_DEG, TABLE_ROWS,  # noqa: E402
-                       aggregate, evaluate, format_metric, make_controller)
+from .evaluate import (EPISODE_STEPS, NOISE_OTHER_PHI_DEG, NOISE_OTHER_XYV, NOISE_P, NOISE_PHI_DEG,  # noqa: E402
+                       TABLE_ROWS, aggregate, evaluate, format_metric, make_controller)
 
 DT = 0.1  # [s] per step
 # Paper Table IV (100 simulated runs), as in REFERENCE.md.
@@ -248,7 +248,7 @@ def comparison_table(summaries: Mapping[str, dict], tasks: Sequence[str], paper:
 
 
 def run_exp2(scenario: str, tasks: Sequence[str], controllers: Sequence[str], episodes: int, mpc_episodes: int,
-             seed: int, out: Path, workers: int = 1, max_steps: int = 600, command: str = "") -> dict:
+             seed: int, out: Path, workers: int = 1, max_steps: int = EPISODE_STEPS, command: str = "") -> dict:
     """evaluate() per controller into ``out/<controller>/``; ``summary.json``, ``table.md`` and
     ``compute_time.png`` (box plots per controller, log scale) in ``out``."""
     sc = _load_scenario(scenario, tasks)
@@ -290,7 +290,7 @@ def noise_table(levels: Mapping[str, dict]) -> str:
 
 
 def run_noise(scenario: str, task: str, episodes: int, levels: Sequence[int], seed: int, out: Path,
-              workers: int = 1, max_steps: int = 600, checkpoint: str | None = None, command: str = "") -> dict:
+              workers: int = 1, max_steps: int = EPISODE_STEPS, checkpoint: str | None = None, command: str = "") -> dict:
     """IDC under Table V noise, one evaluate() per level into ``out/level<L>/`` with the same seed (same
     traffic seeds and starts); ``summary.json``, ``table.md`` and ``noise_boxes.png`` in ``out``."""
     _load_scenario(scenario, [task])
@@ -322,7 +322,8 @@ def _zero(value) -> tuple[bool, str]:
 def goals(exp2: dict | None) -> list[tuple[str, str, str]]:
     """Issue 6 goals against Exp. 2's IDC column: (goal, 'met' / 'not met' / 'not run', detail)."""
     names = ("setting: >= 100 episodes per task at 800 veh/h/lane", "collisions = 0", "red-light violations = 0",
-             "failures (decision > 1 s) = 0", "left turn time to pass <= 7.86 s", "comfort index <= 1.84")
+             "failures (decision > 1 s) = 0", "left turn time to pass (in the junction) <= 7.86 s",
+             "comfort index <= 1.84")
     if not exp2 or "idc" not in exp2.get("summaries", {}):
         return [(n, "not run", "Exp. 2 with idc not run") for n in names]
     s = exp2["summaries"]["idc"]
@@ -336,7 +337,12 @@ def goals(exp2: dict | None) -> list[tuple[str, str, str]]:
                + ("" if min(per_task) >= GOAL_EPISODES else f": {GOAL_EPISODES - min(per_task)} short")),
               _zero(o["collisions"]), _zero(o["red_light_violations"]), _zero(o["failures"])]
     left = s["per_task"].get("left")
-    checks.append(_at_most(left.get("time_to_pass_mean_s"), 7.86, " s") if left else (None, "left not run"))
+    if left:  # the paper's time to pass the intersection is the time in it (see evaluate); ours from the start too
+        ok, detail = _at_most(left.get("junction_time_mean_s"), 7.86, " s")
+        start = left.get("time_to_pass_mean_s")
+        checks.append((ok, detail + (f" (from the start: {start:.2f} s)" if start is not None else "")))
+    else:
+        checks.append((None, "left not run"))
     checks.append(_at_most(o.get("comfort_index"), 1.84))
     return [(n, "not run" if ok is None else "met" if ok else "not met", d) for n, (ok, d) in zip(names, checks)]
 
@@ -495,7 +501,7 @@ def add_experiment_parser(sub) -> None:
     ex.set_defaults(func=cmd_experiment)
     es = ex.add_subparsers(dest="experiment", required=True)
 
-    def common(p, task: bool = True, max_steps: int = 600, episodes: tuple[int, str] | None = None):
+    def common(p, task: bool = True, max_steps: int = EPISODE_STEPS, episodes: tuple[int, str] | None = None):
         p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario YAML or name (default: %(default)s)")
         p.add_argument("--seed", type=int, default=0, help="SUMO and start-state seed (default: %(default)s)")
         p.add_argument("--max-steps", type=_int_at_least(10), default=max_steps,

@@ -71,7 +71,7 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
         if not state_path.exists():
             raise FileNotFoundError(f"{state_path}: nothing to resume")
         st = torch.load(state_path, map_location=device, weights_only=False)
-        if st["task"] != task or st["geometry_hash"] != scenario.geometry_hash:
+        if st["task"] != task or st["geometry_hash"] != scenario.task_geometry_hash(task):
             raise ValueError(f"{state_path}: run is for task {st['task']} / geometry {st['geometry_hash']}")
         learner.load_state_dict(st["learner"])
         buffer.load_state_dict(st["buffer"])
@@ -80,10 +80,13 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
         wall_before = st["wall_time_s"]
     elif init_from is not None:
         # Continue from a shipped checkpoint (weights, rho, iteration; a fresh buffer and optimizer state).
-        from idc_control.checkpoint import load_policy
+        from idc_control.checkpoint import load_policy_widened
 
-        # the scenario may have changed since (e.g. a task gained yield_to): weights only need the same layout
-        policy = load_policy(init_from, ctx, same_geometry=False)
+        # the scenario may have changed since (a task gained yield_to, or watches another route): the new
+        # observation entries start with zero input weights, so the networks begin as they were trained
+        policy, added = load_policy_widened(init_from, ctx)
+        if added and rank == 0:
+            print(f"{init_from}: {len(added)} new observation entries start at zero weight: {', '.join(added)}")
         learner.actor.load_state_dict(policy.actor.state_dict())
         learner.critic.load_state_dict(policy.critic.state_dict())
         learner.rho = float(policy.meta.get("rho", learner.rho))
@@ -114,7 +117,7 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
         save_checkpoint(out / "model.pt", learner.actor, learner.critic, _meta(ctx, learner, cfg, wall))
         torch.save({"learner": learner.state_dict(), "buffer": buffer.state_dict(), "rng": rng.bit_generator.state,
                     "torch_rng": torch.get_rng_state(), "wall_time_s": wall, "task": task,
-                    "geometry_hash": scenario.geometry_hash}, state_path.with_suffix(".tmp"))
+                    "geometry_hash": scenario.task_geometry_hash(task)}, state_path.with_suffix(".tmp"))
         state_path.with_suffix(".tmp").replace(state_path)
 
     def evaluate() -> dict:

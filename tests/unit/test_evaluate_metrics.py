@@ -10,6 +10,7 @@ from idc_training.evaluate import aggregate, markdown_table
 def _rec(task, outcome, steps, compute, a_lon, a_lat, shield):
     passed = outcome == "passed"
     return {"task": task, "outcome": outcome, "passed": passed, "time_to_pass_s": steps * 0.1 if passed else None,
+            "junction_time_s": steps * 0.05 if passed else None,
             "collisions": int(outcome == "collision"), "red_light_violations": int(outcome == "red_light"),
             "compute_ms": compute, "a_lon": a_lon, "a_lat": a_lat, "shield": shield}
 
@@ -26,12 +27,14 @@ def test_aggregate_by_hand():
     assert s["collisions"] == 1 and s["red_light_violations"] == 1
     assert s["failures"] == 1  # one decision took 1.5 s
     assert s["time_to_pass_mean_s"] == pytest.approx(7.0) and s["time_to_pass_std_s"] == pytest.approx(1.0)
+    assert s["junction_time_mean_s"] == pytest.approx(3.5) and s["junction_time_std_s"] == pytest.approx(0.5)
     # a_lon^2 mean over 8 samples = (1 + 1 + 9 + 9) / 8 = 2.5; a_lat^2 mean = 4 / 8 = 0.5
     assert s["comfort_index"] == pytest.approx(1.4 * math.sqrt(3.0))
     assert s["shield_rate"] == pytest.approx(2 / 8)
     assert s["compute_ms_max"] == 1500.0 and s["compute_ms_p50"] == pytest.approx(1.5)
     table = markdown_table({"per_task": {"left": s}, "overall": s})
     assert "| time to pass [s] | 7.00 +- 1.00 | 7.00 +- 1.00 |" in table
+    assert "| time in the junction [s] | 3.50 +- 0.50 | 3.50 +- 0.50 |" in table
     assert aggregate([]) == {"episodes": 0}
 
 

@@ -13,6 +13,7 @@ def _rec(task, outcome, steps, compute, a_lon, a_lat, controller="idc", noise=0)
     passed = outcome == "passed"
     n = len(compute)
     return {"task": task, "outcome": outcome, "passed": passed, "time_to_pass_s": steps * 0.1 if passed else None,
+            "junction_time_s": steps * 0.05 if passed else None,
             "collisions": int(outcome == "collision"), "red_light_violations": int(outcome == "red_light"),
             "steps": steps, "compute_ms": compute, "a_lon": a_lon, "a_lat": a_lat, "shield": ["pass"] * n,
             "v_lat": [0.01 * noise] * n, "yaw_rate": [0.1] * n, "steering": [0.02 * k for k in range(n)],
@@ -81,9 +82,12 @@ def test_report_tables_goals_and_not_run(tmp_path):
     assert g["setting: >= 100 episodes per task at 800 veh/h/lane"] == (
         "not met", "1-2 episodes per task (left, right) at 800 veh/h/lane: 99 short")
     assert g["collisions = 0"][0] == "met" and g["failures (decision > 1 s) = 0"][0] == "met"
-    assert g["left turn time to pass <= 7.86 s"] == ("met", "7.00 s: under by 0.86 s")
+    assert g["left turn time to pass (in the junction) <= 7.86 s"] == (
+        "met", "3.50 s: under by 4.36 s (from the start: 7.00 s)")
     assert g["comfort index <= 1.84"] == ("met", "1.40: under by 0.44")
-    assert "| left turn time to pass <= 7.86 s | met | 7.00 s: under by 0.86 s |" in text
+    assert ("| left turn time to pass (in the junction) <= 7.86 s | met | 3.50 s: under by 4.36 s (from the start: "
+            "7.00 s) |") in text
+    assert "| time in the junction [s] | left | 3.50 +- 0.50 | - |  |  |  |" in text
     assert "**Preliminary run:**" in text
     # Missing experiments: not run; the figure is copied and linked relatively.
     assert text.count("not run") >= 3
@@ -95,7 +99,7 @@ def test_report_tables_goals_and_not_run(tmp_path):
 
 def test_goals_not_met_and_met_setting(tmp_path):
     bad = IDC + [_rec("left", "collision", 20, [1200.0, 1.0], [3.0, 3.0], [3.0, 3.0]),
-                 _rec("left", "passed", 200, [1.0, 1.0], [0.0, 0.0], [0.0, 0.0])]
+                 {**_rec("left", "passed", 200, [1.0, 1.0], [0.0, 0.0], [0.0, 0.0]), "junction_time_s": 20.0}]
     _exp2(tmp_path, idc=bad, per_task=100)
     summary = json.loads((tmp_path / "res" / "exp2" / "summary.json").read_text())
     g = {name: (status, detail) for name, status, detail in goals(summary)}
@@ -103,7 +107,9 @@ def test_goals_not_met_and_met_setting(tmp_path):
     assert g["collisions = 0"] == ("not met", "1: missed by 1")
     assert g["failures (decision > 1 s) = 0"] == ("not met", "1: missed by 1")
     left = (6.0 + 8.0 + 20.0) / 3
-    assert g["left turn time to pass <= 7.86 s"] == ("not met", f"{left:.2f} s: over by {left - 7.86:.2f} s")
+    box = (3.0 + 4.0 + 20.0) / 3
+    assert g["left turn time to pass (in the junction) <= 7.86 s"] == (
+        "not met", f"{box:.2f} s: over by {box - 7.86:.2f} s (from the start: {left:.2f} s)")
     ci = 1.4 * math.sqrt((2 + 2 + 2 + 18 + 0) / 10 + 18 / 10)
     assert g["comfort index <= 1.84"] == ("not met", f"{ci:.2f}: over by {ci - 1.84:.2f}")
     assert all(status == "not run" for _, status, _ in goals(None))

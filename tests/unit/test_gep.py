@@ -135,3 +135,45 @@ def test_tracker_shield_keeps_clear_of_the_yield_wall(scenario, tmp_path):
     tracker.step(ego, VehicleArrays.empty(), lights)
     others, _ = tracker._shield_vehicles(ego, ok.vehicle_fields(VehicleArrays.empty()))
     assert not np.all(np.isclose(others, z.wall), axis=-1).any()
+
+
+def test_a_checkpoint_widens_to_a_layout_with_more_routes(scenario, tmp_path):
+    """train --init-from onto a task that watches one more route: the old entries keep their weights, the new
+    ones start at zero (the networks compute what they did), and a layout that lost entries is refused."""
+    import yaml
+
+    from idc_control.checkpoint import load_policy_widened
+
+    data = yaml.safe_load(resolve_config("crossroad").read_text())
+    groups = data["tasks"]["left"]["interested"]
+    fewer = [g for g in groups if g["route"] != "lu"]
+    assert len(fewer) < len(groups), "the crossroad's left turn watches the E-W left-turners (lu)"
+    data["tasks"]["left"]["interested"] = fewer
+    narrow_yaml = tmp_path / "narrow.yaml"
+    narrow_yaml.write_text(yaml.safe_dump(data))
+    narrow = TaskContext(load_scenario(narrow_yaml), "left")
+    wide = TaskContext(scenario, "left")
+    cfg = make_config("quick", {"batch_size": 16, "compile": False})
+    learner = GEPLearner(narrow, pregenerated_paths(narrow.scenario, "left"), cfg, "cpu", 0)
+    for p in learner.actor.parameters():  # non-trivial weights everywhere
+        torch.nn.init.normal_(p, std=0.1)
+    path = tmp_path / "narrow.pt"
+    save_checkpoint(path, learner.actor, learner.critic, contract(narrow, cfg.hidden, learner.model.scaling))
+
+    policy, added = load_policy_widened(path, wide)
+    assert added == [f"lu{i}.{f}" for i in range(2) for f in ("x", "y", "v", "phi")]
+    rng = np.random.default_rng(0)
+    obs_wide = rng.normal(size=(32, wide.layout.dim))
+    cols = [wide.layout.index(n) for n in narrow.layout.names]
+    with torch.no_grad():
+        before = learner.actor(torch.as_tensor(obs_wide[:, cols], dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(policy.actor_np(obs_wide), before, atol=1e-5)
+    obs_wide[:, [wide.layout.index(n) for n in added]] += 5.0  # the new inputs do not matter yet
+    np.testing.assert_allclose(policy.actor_np(obs_wide), before, atol=1e-5)
+    assert policy.meta["observation"]["names"] == list(wide.layout.names)
+
+    save_checkpoint(tmp_path / "wide.pt", policy.actor, policy.critic, policy.meta)
+    with pytest.raises(CheckpointError, match=r"lacks \['lu0.x'"):
+        load_policy_widened(tmp_path / "wide.pt", narrow)
+    with pytest.raises(CheckpointError, match="observation layout differs"):
+        load_policy(path, wide)  # the tracker still insists on the exact layout

@@ -128,7 +128,16 @@ def test_geometry_hash_follows_geometry_only(tmp_path, crossroad):
     data["traffic"]["veh_per_hour_per_lane"] = 100.0
     assert load_scenario(write(tmp_path, data, "a.yaml")).geometry_hash == crossroad.geometry_hash
     data["tasks"]["left"]["control_distance_m"] = 12.0
-    assert load_scenario(write(tmp_path, data, "b.yaml")).geometry_hash != crossroad.geometry_hash
+    b = load_scenario(write(tmp_path, data, "b.yaml"))
+    assert b.geometry_hash != crossroad.geometry_hash
+    # a task's checkpoints follow its own definition: the others' models stay valid
+    assert b.task_geometry_hash("left") != crossroad.task_geometry_hash("left")
+    assert b.task_geometry_hash("straight") == crossroad.task_geometry_hash("straight")
+    data["tasks"]["left"]["yield_to"] = []  # a traffic rule, checked separately
+    assert load_scenario(write(tmp_path, data, "c.yaml")).task_geometry_hash("left") == b.task_geometry_hash("left")
+    data["arms"][0]["length_m"] = data["arms"][0]["length_m"] + 10.0
+    assert load_scenario(write(tmp_path, data, "d.yaml")).task_geometry_hash("straight") != \
+        crossroad.task_geometry_hash("straight")
 
 
 def test_in_junction(crossroad):

@@ -35,10 +35,11 @@ def _vehicles(sc, rows):
 def test_layout_names_every_slot(crossroad):
     ctx, _ = _ctx(crossroad)
     names = ctx.layout.names
-    assert len(names) == ctx.layout.dim == 6 + 4 * (8 + 2) + 3 + 3
+    assert len(names) == ctx.layout.dim == 6 + 4 * (10 + 2) + 3 + 3  # the authors' 8 vehicles + 2 lu
     assert names[:6] == ("ego.v_lon", "ego.v_lat", "ego.omega", "ego.x", "ego.y", "ego.phi")
     assert names[6:10] == ("dl0.x", "dl0.y", "dl0.v", "dl0.phi")
-    assert "ud1.phi" in names and "red1.x" in names and names[-6] == "ref.delta_p"
+    assert "ud1.phi" in names and "lu1.phi" in names and "red1.x" in names and names[-6] == "ref.delta_p"
+    assert ctx.slots.route[8:] == ("lu", "lu", "red", "red")
     for task, n_veh in (("straight", 9), ("right", 5)):
         c, _ = _ctx(crossroad, task)
         assert c.n_interested == n_veh
@@ -63,8 +64,8 @@ def test_selection_orders_filters_and_pads(crossroad):
     np.testing.assert_allclose(sit.others[4], [-5.625, 5.0, 6.0, -math.pi / 2])
     np.testing.assert_allclose(sit.others[5], [-5.625, 10.0, 6.0, -math.pi / 2])
     np.testing.assert_allclose(sit.others[0], [1.875, -30.0, 4.0, math.pi / 2])
-    # empty dl1, du, ul and both red-light slots hold stationary placeholders outside the relevant area
-    for j in (1, 2, 3, 6, 7, 8, 9):
+    # empty dl1, du, ul, lu and both red-light slots hold stationary placeholders outside the relevant area
+    for j in (1, 2, 3, 6, 7, 8, 9, 10, 11):
         assert sit.others[j, 2] == 0.0
         np.testing.assert_allclose(sit.others[j, :2], ctx.slots.placeholder_xy[j])
     lane = crossroad.lanes["south_in_1"]  # du placeholder: 70 m upstream of the south stop line
@@ -73,25 +74,26 @@ def test_selection_orders_filters_and_pads(crossroad):
 
 def test_red_light_virtual_vehicles(crossroad):
     ctx, arrays = _ctx(crossroad)
+    r = ctx.slots.route.index("red")  # the red-light slots follow the interested groups
     ego = np.array([1.875, -40.0, 5.0, 0.0, math.pi / 2, 0.0])
     red = build_situation(ctx, ego, VehicleArrays.empty(), {"ns": "red"}, arrays, 0)
-    np.testing.assert_allclose(red.others[8], [1.875, -22.6, 0.0, math.pi / 2])
-    np.testing.assert_allclose(red.others[9], [5.625, -22.6, 0.0, math.pi / 2])
+    np.testing.assert_allclose(red.others[r], [1.875, -22.6, 0.0, math.pi / 2])
+    np.testing.assert_allclose(red.others[r + 1], [5.625, -22.6, 0.0, math.pi / 2])
     green = build_situation(ctx, ego, VehicleArrays.empty(), {"ns": "green"}, arrays, 0)
-    np.testing.assert_allclose(green.others[8:, :2], ctx.slots.placeholder_xy[8:])
+    np.testing.assert_allclose(green.others[r:, :2], ctx.slots.placeholder_xy[r:])
     missing = build_situation(ctx, ego, VehicleArrays.empty(), {}, arrays, 0)
-    np.testing.assert_allclose(missing.others[8:], red.others[8:])  # unknown light = red
+    np.testing.assert_allclose(missing.others[r:], red.others[r:])  # unknown light = red
     # yellow: a wall only while the ego can still stop at 3 m/s^2 (12.6 m front gap, 5 m/s needs 4.2 m)
     yellow = build_situation(ctx, ego, VehicleArrays.empty(), {"ns": "yellow"}, arrays, 0)
-    np.testing.assert_allclose(yellow.others[8:], red.others[8:])
+    np.testing.assert_allclose(yellow.others[r:], red.others[r:])
     fast = ego.copy()
     fast[1], fast[2] = -30.0, 8.0  # 2.6 m front gap, 10.7 m needed
     yellow_fast = build_situation(ctx, fast, VehicleArrays.empty(), {"ns": "yellow"}, arrays, 0)
-    np.testing.assert_allclose(yellow_fast.others[8:, :2], ctx.slots.placeholder_xy[8:])
+    np.testing.assert_allclose(yellow_fast.others[r:, :2], ctx.slots.placeholder_xy[r:])
     inside = ego.copy()
     inside[1] = -20.0  # already past the stop line: no wall behind the ego
     red_inside = build_situation(ctx, inside, VehicleArrays.empty(), {"ns": "red"}, arrays, 0)
-    np.testing.assert_allclose(red_inside.others[8:, :2], ctx.slots.placeholder_xy[8:])
+    np.testing.assert_allclose(red_inside.others[r:, :2], ctx.slots.placeholder_xy[r:])
 
 
 def test_observation_numpy_equals_torch_and_ref_errors(crossroad):
