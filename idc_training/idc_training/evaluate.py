@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing as mp
+from queue import Empty
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -109,6 +110,14 @@ def make_controller(kind: str, scenario, task: str, checkpoint: str | None, trac
     raise ValueError(f"unknown controller {kind!r}; expected idc, idc-noshield, mpc, rule or sac")
 
 
+_PROGRESS = None  # a worker process's queue for per-episode outcomes (set by the pool's initializer)
+
+
+def _init_worker(queue) -> None:
+    global _PROGRESS
+    _PROGRESS = queue
+
+
 def _worker(job: EvalJob) -> list[dict]:
     from idc_planning.planner import pregenerated_paths
     from idc_planning.resources import resolve_config
@@ -140,6 +149,8 @@ def _worker(job: EvalJob) -> list[dict]:
                         == "passed" else None,
                         "collision": env.last_collision if log.outcome == "collision" else None})
             out.append(rec)
+            if _PROGRESS is not None:
+                _PROGRESS.put(rec["outcome"])
     finally:
         env.close()
     return out
@@ -234,11 +245,21 @@ def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int
                                     flow_scale, noise_level, max_steps, tracker_params))
     records: list[dict] = []
     ctx = mp.get_context("spawn")  # libsumo: one simulation per fresh process
-    with ctx.Pool(min(workers, len(jobs))) as pool, tqdm(total=episodes * len(tasks), disable=not progress,
-                                                        desc=f"evaluate {controller}") as bar:
-        for recs in pool.imap_unordered(_worker, jobs):
+    queue = ctx.Queue()  # the bar moves per episode, also with one worker
+    outcomes: dict[str, int] = {}
+    with ctx.Pool(min(workers, len(jobs)), initializer=_init_worker, initargs=(queue,)) as pool, \
+            tqdm(total=episodes * len(tasks), disable=not progress, desc=f"evaluate {controller}") as bar:
+        pending = pool.map_async(_worker, jobs)
+        while not pending.ready() or not queue.empty():
+            try:
+                outcome = queue.get(timeout=0.5)
+            except Empty:
+                continue
+            outcomes[outcome] = outcomes.get(outcome, 0) + 1
+            bar.set_postfix(outcomes, refresh=False)
+            bar.update(1)
+        for recs in pending.get():  # re-raises a worker's exception
             records.extend(recs)
-            bar.update(len(recs))
     with (out / "episodes.jsonl").open("w") as f:
         for r in sorted(records, key=lambda r: (r["task"], r["episode"])):
             f.write(json.dumps(r) + "\n")
