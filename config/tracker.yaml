@@ -20,7 +20,11 @@ tracker:
                                    # went off the road in 11 of 20 episodes
     shield_enabled: true
     shield:
-      steps: 5                     # n_ss (paper Table III)
+      steps: 10                    # n_ss: 1 s (paper Table III: 5). Braking from 4 m/s takes 1.3 s; with 0.5 s
+                                   # the left turn drove at 3-4 m/s into E-W left-turners standing in its path.
+                                   # Seed 0, 1200-step episodes, 5 -> 10: left (40) 6 -> 2 collisions, 6 -> 13
+                                   # passed; straight (100) 100 passed both, comfort 1.66 -> 1.74; right (100)
+                                   # 100 passed both, comfort 2.55 -> 2.34
       distance_m: 3.0              # circle centre distance enforced (training 3.5, collision 2.5) [m]
       road_margin_m: 1.0           # circle centres kept inside the road edges [m] (as in training)
       max_iterations: 3            # re-linearizations before the emergency stop

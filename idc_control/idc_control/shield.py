@@ -39,7 +39,10 @@ TAIL_CONE_RAD = math.pi / 4  # ... and heads within this of the ego's heading [r
 
 @dataclass(frozen=True)
 class ShieldSettings:
-    steps: int = setting(5, ge=1, le=30, doc="n_ss: predicted steps that must be safe")
+    steps: int = setting(
+        10, ge=1, le=30, doc="n_ss: predicted steps that must be safe. 10 (1 s), not the paper's 5: braking from 4 "
+                             "m/s takes 1.3 s, and with 0.5 s the left turn drove at 3-4 m/s into E-W left-turners "
+                             "standing in its path, seen too late (left, 40 episodes: 2 collisions against 6)")
     distance_m: float = setting(3.0, gt=0.0, doc="circle centre distance the shield enforces [m]")
     road_margin_m: float = setting(
         1.0, ge=0.0, doc="circle centres kept this far inside road edges [m]: 1.0 as in training keeps a car "

@@ -194,8 +194,8 @@ def test_tracker_parameter_file_holds_the_tracker_defaults_and_bad_keys_are_name
     # the car's parameter file and the built-in defaults (evaluation, training) describe the same tracker
     assert load_tracker_settings(config_dir() / "tracker.yaml") == TrackerSettings()
     f = tmp_path / "t.yaml"
-    f.write_text("tracker:\n  ros__parameters:\n    task: right\n    shield:\n      steps: 10\n")
-    assert load_tracker_settings(f).shield.steps == 10
+    f.write_text("tracker:\n  ros__parameters:\n    task: right\n    shield:\n      steps: 7\n")
+    assert load_tracker_settings(f).shield.steps == 7
     f.write_text("tracker:\n  ros__parameters:\n    shield:\n      stepz: 10\n")
     with pytest.raises(SettingsError, match=r"t\.yaml.*shield\.stepz.*unknown key"):
         load_tracker_settings(f)

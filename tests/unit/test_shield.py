@@ -77,16 +77,19 @@ def test_compiled_prediction_equals_f_pred():
     rng = np.random.default_rng(0)
     others = np.c_[rng.uniform(-40, 40, (20, 2)), rng.uniform(0, 8, 20), rng.uniform(-3, 3, 20)]
     curv = rng.choice([0.0, 1 / 26.875, -1 / 15.625], 20)
-    np.testing.assert_allclose(SHIELD.predict_others(others, curv, SC), predict_horizon(others, curv, SC, 5, 0.1),
+    np.testing.assert_allclose(SHIELD.predict_others(others, curv, SC), predict_horizon(others, curv, SC, SHIELD.s.steps, 0.1),
                                atol=1e-12)
 
 
 def test_a_stopped_car_ahead_makes_the_shield_brake():
     x0 = np.array([1.875, -45, 8.0, 0, math.pi / 2, 0])
-    pred = SHIELD.predict_others(np.array([[1.875, -35.5, 0.0, math.pi / 2]]), np.zeros(1), SC)
+    # centre gap at which braking at 2.5 m/s^2 over the horizon just keeps the circles distance_m apart
+    t = SHIELD.s.steps * 0.1
+    gap = 2 * SHIELD.c.circle_offset_m + SHIELD.s.distance_m + 8.0 * t - 0.5 * 2.5 * t * t
+    pred = SHIELD.predict_others(np.array([[1.875, -45 + gap, 0.0, math.pi / 2]]), np.zeros(1), SC)
     r = SHIELD.solve(x0, np.array([0.0, 1.5]), pred)
     assert r.status == "corrected" and r.u[1] < -2.0 and r.min_distance_m >= SHIELD.s.distance_m - 1e-6
-    pred_close = SHIELD.predict_others(np.array([[1.875, -38.0, 0.0, math.pi / 2]]), np.zeros(1), SC)
+    pred_close = SHIELD.predict_others(np.array([[1.875, -45 + gap - 3.0, 0.0, math.pi / 2]]), np.zeros(1), SC)
     r = SHIELD.solve(x0, np.array([0.05, 1.5]), pred_close)  # too close to stop in time: emergency braking
     assert r.status == "fallback" and r.u[1] == P.a_min and r.u[0] == pytest.approx(0.05)
 
