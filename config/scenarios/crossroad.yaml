@@ -61,7 +61,7 @@ traffic:
             brake_for_ego_lookahead_s: 1.0}
 
 # Ego tasks: all start on the south arm. Interested vehicle groups in observation order, with the
-# authors' counts (obs dims 41 / 45 / 29).
+# authors' counts (their obs dims 41 / 45 / 29) and, for the left turn, lu besides.
 tasks:
   left:
     entry_lane: south_in_0
