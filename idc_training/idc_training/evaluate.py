@@ -26,9 +26,9 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing as mp
-from queue import Empty
 from dataclasses import dataclass
 from pathlib import Path
+from queue import Empty
 from typing import Sequence
 
 import numpy as np
@@ -110,6 +110,11 @@ def make_controller(kind: str, scenario, task: str, checkpoint: str | None, trac
     raise ValueError(f"unknown controller {kind!r}; expected idc, idc-noshield, mpc, rule or sac")
 
 
+def junction_time_s(scenario, ego: np.ndarray, dt: float = 0.1) -> float:
+    """Time [s] the ego's centre spent inside the junction box over the ego states ``ego`` (N, 6), one per ``dt``."""
+    return float(np.count_nonzero(scenario.in_junction(np.asarray(ego)[:, :2])) * dt)
+
+
 _PROGRESS = None  # a worker process's queue for per-episode outcomes (set by the pool's initializer)
 
 
@@ -145,8 +150,7 @@ def _worker(job: EvalJob) -> list[dict]:
                         "a_lat": (ego[:, 2] * ego[:, 5]).tolist(), "v_lat": ego[:, 3].tolist(),
                         "yaw_rate": ego[:, 5].tolist(), "steering": a[:, 0].tolist(), "shield": log.shield,
                         "chosen": log.chosen, "start": log.ego[0],
-                        "junction_time_s": float(np.sum(scenario.in_junction(ego[:, :2])) * 0.1) if log.outcome
-                        == "passed" else None,
+                        "junction_time_s": junction_time_s(scenario, ego) if log.outcome == "passed" else None,
                         "collision": env.last_collision if log.outcome == "collision" else None})
             out.append(rec)
             if _PROGRESS is not None:
@@ -211,7 +215,7 @@ TABLE_ROWS = (("compute time upper quantile [ms]", "compute_ms_upper_quantile", 
 
 
 def format_metric(metrics: dict, key: str, fmt: str) -> str:
-    """One table cell of aggregate() metrics: '-' when missing, time to pass as mean +- std."""
+    """One table cell of aggregate() metrics: '-' when missing, a time (``*_mean_s``) as mean +- std."""
     v = metrics.get(key)
     std = metrics.get(key.replace("_mean_s", "_std_s")) if key.endswith("_mean_s") else None
     if v is not None and std is not None:

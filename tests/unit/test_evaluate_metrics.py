@@ -38,6 +38,19 @@ def test_aggregate_by_hand():
     assert aggregate([]) == {"episodes": 0}
 
 
+def test_junction_time_counts_the_steps_inside_the_box():
+    import numpy as np
+
+    from idc_planning.resources import resolve_config
+    from idc_planning.scenario import load_scenario
+    from idc_training.evaluate import junction_time_s
+
+    sc = load_scenario(resolve_config("crossroad"))  # box +-25 m
+    ego = np.zeros((6, 6))
+    ego[:, 1] = [-40.0, -26.0, -24.0, 0.0, 24.9, 30.0]  # 3 of 6 states inside
+    assert junction_time_s(sc, ego) == pytest.approx(0.3)
+
+
 def test_collision_report_says_who_hit_whom():
     import numpy as np
 
