@@ -50,6 +50,7 @@ bench: $(STAMP)
 # make results RESULTS_EPISODES=10
 RESULTS_EPISODES ?= 100
 RESULTS_MPC_EPISODES ?= 10
+RESULTS_RULE_EPISODES ?= 100
 RESULTS_NOISE_EPISODES ?= 20
 RESULTS_EXP3_EPISODES ?= 20
 # The noise study needs a policy that passes at level 0: the right turn does, the left turn does not yet.
@@ -62,6 +63,7 @@ EXPERIMENT := $(PY) -m idc_training experiment
 results: $(STAMP)
 	$(EXPERIMENT) exp1 --task left --seed $(RESULTS_SEED) --out $(RESULTS_DIR)/exp1
 	$(EXPERIMENT) exp2 --episodes $(RESULTS_EPISODES) --mpc-episodes $(RESULTS_MPC_EPISODES) \
+	  --rule-episodes $(RESULTS_RULE_EPISODES) \
 	  --controllers $(RESULTS_CONTROLLERS) --tasks left,straight,right --seed $(RESULTS_SEED) \
 	  --workers $(RESULTS_WORKERS) --out $(RESULTS_DIR)/exp2
 	$(EXPERIMENT) noise --task $(RESULTS_NOISE_TASK) --episodes $(RESULTS_NOISE_EPISODES) --levels 0-6 --seed $(RESULTS_SEED) \

@@ -248,12 +248,15 @@ def comparison_table(summaries: Mapping[str, dict], tasks: Sequence[str], paper:
 
 
 def run_exp2(scenario: str, tasks: Sequence[str], controllers: Sequence[str], episodes: int, mpc_episodes: int,
-             seed: int, out: Path, workers: int = 1, max_steps: int = EPISODE_STEPS, command: str = "") -> dict:
+             seed: int, out: Path, workers: int = 1, max_steps: int = EPISODE_STEPS, command: str = "",
+             rule_episodes: int | None = None) -> dict:
     """evaluate() per controller into ``out/<controller>/``; ``summary.json``, ``table.md`` and
-    ``compute_time.png`` (box plots per controller, log scale) in ``out``."""
+    ``compute_time.png`` (box plots per controller, log scale) in ``out``. ``mpc_episodes`` and
+    ``rule_episodes`` (default ``episodes``) per task for the slow baselines."""
     sc = _load_scenario(scenario, tasks)
     check_controllers(sc, controllers, tasks[0])
-    counts = {c: mpc_episodes if c == "mpc" else episodes for c in controllers}
+    slow = {"mpc": mpc_episodes, "rule": episodes if rule_episodes is None else rule_episodes}
+    counts = {c: slow.get(c, episodes) for c in controllers}
     summaries = {c: evaluate(scenario, tasks, c, counts[c], seed, out / c, workers=workers, max_steps=max_steps)
                  for c in controllers}
     records = {c: read_records(out / c) for c in controllers}
@@ -480,7 +483,7 @@ def cmd_experiment(args) -> int:
         sc = _load_scenario(args.scenario, ())
         r = run_exp2(args.scenario, parse_names(args.tasks, "--tasks", sc.task_names),
                      parse_names(args.controllers, "--controllers"), args.episodes, args.mpc_episodes, args.seed,
-                     Path(args.out), args.workers, args.max_steps, cmd)
+                     Path(args.out), args.workers, args.max_steps, cmd, args.rule_episodes)
         print((Path(args.out) / "table.md").read_text())
         print(f"wrote {Path(args.out) / 'summary.json'} and {Path(args.out) / r['figure']}")
     elif args.experiment == "noise":
@@ -525,6 +528,9 @@ def add_experiment_parser(sub) -> None:
                                    "paper's Table IV layout with its numbers beside ours, and box plots of the "
                                    "compute time per step (paper Fig. 7).")
     common(e2, task=False, episodes=(100, "per task"))
+    e2.add_argument("--rule-episodes", type=_int_at_least(1),
+                    help="episodes per task for rule, whose left-turn episodes mostly run the full two cycles at "
+                         "~13 s each (default: --episodes)")
     e2.add_argument("--mpc-episodes", type=_int_at_least(1), default=10,
                     help="episodes per task for mpc, which takes ~0.1-0.5 s a step (default: %(default)s)")
     e2.add_argument("--controllers", default="idc,mpc,rule",
