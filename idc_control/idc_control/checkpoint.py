@@ -29,19 +29,27 @@ def contract(ctx: TaskContext, hidden: tuple[int, ...], scaling) -> dict[str, An
             "action_scale": list(scaling.scale), "action_offset": list(scaling.offset)}
 
 
+def _check_identity(meta: dict, want: dict, source: str) -> None:
+    """:class:`CheckpointError` unless ``meta`` is an IDC checkpoint for the scenario and task of ``want``
+    (a :meth:`TaskContext.describe`)."""
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{source}: not an IDC checkpoint (format {meta.get('format')!r}, expected {FORMAT!r})")
+    obs = meta["observation"]
+    for key in ("scenario", "task"):
+        if obs[key] != want[key]:
+            raise CheckpointError(
+                f"{source}: trained for {key} {obs[key]!r}, but this tracker runs {key} {want[key]!r}")
+
+
 def check_contract(meta: dict, ctx: TaskContext, source: str, same_geometry: bool = True) -> None:
     """Raise :class:`CheckpointError` naming what differs between ``meta`` and ``ctx``.
 
     ``same_geometry=False`` accepts another scenario geometry hash (the layout and scaling must still match):
     only for initialising a training run from weights trained on an earlier version of the scenario.
     """
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{source}: not an IDC checkpoint (format {meta.get('format')!r}, expected {FORMAT!r})")
-    obs = meta["observation"]
     want = ctx.describe()
-    for key in ("scenario", "task"):
-        if obs[key] != want[key]:
-            raise CheckpointError(f"{source}: trained for {key} {obs[key]!r}, but this tracker runs {key} {want[key]!r}")
+    _check_identity(meta, want, source)
+    obs = meta["observation"]
     if obs["names"] != want["names"]:  # before the hash: a changed layout also changes the task's hash
         diff = next((i for i, (a, b) in enumerate(zip(obs["names"], want["names"])) if a != b),
                     min(len(obs["names"]), len(want["names"])))
@@ -120,6 +128,11 @@ def load_policy(path: str | Path, ctx: TaskContext, same_geometry: bool = True) 
     data = _read(path)
     meta = data["meta"]
     check_contract(meta, ctx, str(path), same_geometry)
+    return _policy(path, data, meta, ctx)
+
+
+def _policy(path: Path, data: dict, meta: dict, ctx: TaskContext) -> Policy:
+    """Actor and critic of the checked checkpoint ``data`` with numpy mirrors."""
     hidden = tuple(meta["hidden"])
     actor, critic = Actor(ctx.layout.dim, hidden), Critic(ctx.layout.dim, hidden)
     fill_modules(path, data, {"actor": actor, "critic": critic})
@@ -162,25 +175,19 @@ def load_policy_widened(path: str | Path, ctx: TaskContext) -> tuple[Policy, lis
     path = Path(path)
     data = _read(path)
     meta = data["meta"]
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not an IDC checkpoint (format {meta.get('format')!r}, expected {FORMAT!r})")
-    obs, want = meta["observation"], ctx.describe()
-    if obs["names"] == want["names"]:
-        return load_policy(path, ctx, same_geometry=False), []
-    for key in ("scenario", "task"):
-        if obs[key] != want[key]:
-            raise CheckpointError(f"{path}: trained for {key} {obs[key]!r}, but this run is for {want[key]!r}")
-    try:
-        for key in ("actor", "critic"):
-            data[key] = widen_inputs(data[key], obs["names"], want["names"])
-    except CheckpointError as exc:
-        raise CheckpointError(f"{path}: {exc}") from None
-    cols = [want["names"].index(n) for n in obs["names"]]
-    if not np.allclose(np.asarray(obs["scale"]), np.asarray(want["scale"])[cols]):
-        raise CheckpointError(f"{path}: observation scaling differs from this configuration")
-    hidden = tuple(meta["hidden"])
-    actor, critic = Actor(ctx.layout.dim, hidden), Critic(ctx.layout.dim, hidden)
-    fill_modules(path, data, {"actor": actor, "critic": critic})
+    want = ctx.describe()
+    _check_identity(meta, want, str(path))
+    obs = meta["observation"]
     added = [n for n in want["names"] if n not in set(obs["names"])]
-    meta = {**meta, "observation": want, "widened_from": obs["names"]}
-    return Policy(actor, critic, NumpyMLP(actor.net, "tanh"), NumpyMLP(critic.net, "softplus"), meta), added
+    if obs["names"] != want["names"]:
+        try:
+            for key in ("actor", "critic"):
+                data[key] = widen_inputs(data[key], obs["names"], want["names"])
+        except CheckpointError as exc:
+            raise CheckpointError(f"{path}: {exc}") from None
+        scale = np.asarray(want["scale"], float)  # the new entries' scales; the old ones checked below
+        scale[[want["names"].index(n) for n in obs["names"]]] = obs["scale"]
+        meta = {**meta, "observation": {**obs, "names": want["names"], "scale": scale.tolist(),
+                                        "slots": want["slots"]}, "widened_from": obs["names"]}
+    check_contract(meta, ctx, str(path), same_geometry=False)
+    return _policy(path, data, meta, ctx), added

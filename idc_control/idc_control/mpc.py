@@ -61,7 +61,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Literal, Mapping, Sequence
+from typing import Any, Literal, Mapping, NamedTuple, Sequence
 
 import casadi as ca
 import numpy as np
@@ -130,6 +130,17 @@ class MPCDecision:
     costs: np.ndarray  # (K,) optimal cost per candidate (inf where the solve failed)
     u0: np.ndarray  # (2,) control to apply
     results: list[MPCResult] = field(default_factory=list)
+
+
+class _Solve(NamedTuple):
+    """One Ipopt solve of a candidate from one initial guess."""
+
+    z: np.ndarray  # the decision vector
+    stats: dict[str, Any]  # Ipopt's statistics
+    success: bool
+    tracking: float  # the OCP's tracking cost
+    penalty: float  # the slack penalty on slacks >= 0
+    max_slack: float  # [m]
 
 
 class _CandidateProblem:
@@ -391,20 +402,19 @@ class MPCController:
             sl = np.clip(np.concatenate([SV.ravel(), SR]), 0.0, None)
             tracking = float(pb.f_track(z, p))
             penalty = float(st.slack_weight * (sl.sum() + (sl**2).sum()))
-            return z, stats, tracking, penalty, float(sl.max(initial=0.0))
+            return _Solve(z, stats, bool(stats.get("success", False)), tracking, penalty, float(sl.max(initial=0.0)))
 
         for start in starts:
-            z, stats, tracking, penalty, max_slack = run(
-                self._warm_guess(pb, x0) if start == "warm" else self._cold_guess(pb, x0, s0, dphi0))
-            if stats.get("success", False):
+            sv = run(self._warm_guess(pb, x0) if start == "warm" else self._cold_guess(pb, x0, s0, dphi0))
+            if sv.success:
                 break
-        if st.brake_retry and stats.get("success", False) and max_slack > st.slack_tolerance_m:
+        if st.brake_retry and sv.success and sv.max_slack > st.slack_tolerance_m:
             alt = run(self._brake_guess(pb, x0, s0, dphi0))
-            if alt[1].get("success", False) and alt[2] + alt[3] < tracking + penalty:
-                z, stats, tracking, penalty, max_slack = alt
+            if alt.success and alt.tracking + alt.penalty < sv.tracking + sv.penalty:
+                sv = alt
+        z, stats, success, tracking, penalty, max_slack = sv
         solve_time = time.perf_counter() - t0
         X, U, S, SV, SR = pb.split(z)
-        success = bool(stats.get("success", False))
         pb.prev_z = z if success else None
         rx, ry, h = pb.path_at(S)
         vr = np.interp(np.clip(S, pb.s_grid[0], pb.s_grid[-1]), pb.s_grid, pb.path_v)

@@ -372,26 +372,34 @@ class Scenario:
 
     @cached_property
     def geometry_hash(self) -> str:
-        """SHA-256 (16 hex) over the geometry and task definitions: checkpoints must match it."""
-        payload = to_mapping(self.spec)
-        payload = {k: payload[k] for k in ("arms", "junction", "tasks")}
-        for task in payload["tasks"].values():  # a traffic rule, like the signal plan: checked separately
-            task.pop("yield_to", None)
-        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+        """SHA-256 (16 hex) over the geometry and all task definitions (the SUMO files' cache key)."""
+        geometry, tasks = self._hash_parts
+        return _sha16({**geometry, "tasks": tasks})
 
     def task_geometry_hash(self, task: str) -> str:
-        """SHA-256 (16 hex) over the geometry and the definition of ``task`` alone (without its ``yield_to``):
-        what a task's checkpoint must match, so that changing one task leaves the others' models valid."""
+        """SHA-256 (16 hex) over the geometry and the definition of ``task`` alone: what a task's checkpoint must
+        match, so that changing one task leaves the others' models valid."""
         self.task(task)  # a clear error for an unknown task
-        payload = to_mapping(self.spec)
-        payload = {"arms": payload["arms"], "junction": payload["junction"], "task": payload["tasks"][task]}
-        payload["task"].pop("yield_to", None)
-        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+        geometry, tasks = self._hash_parts
+        return _sha16({**geometry, "task": tasks[task]})
+
+    @cached_property
+    def _hash_parts(self) -> tuple[dict, dict]:
+        """(arms and junction, task name -> definition) as the hashes see them: without ``yield_to``, a traffic
+        rule like the signal plan (checked separately)."""
+        m = to_mapping(self.spec)
+        tasks = {name: {k: v for k, v in t.items() if k != "yield_to"} for name, t in m["tasks"].items()}
+        return {"arms": m["arms"], "junction": m["junction"]}, tasks
 
     def in_junction(self, xy: np.ndarray) -> np.ndarray:
         """Boolean mask of points (..., 2) inside the junction box."""
         jx, jy = self.spec.junction.x_range_m, self.spec.junction.y_range_m
         return (xy[..., 0] >= jx[0]) & (xy[..., 0] <= jx[1]) & (xy[..., 1] >= jy[0]) & (xy[..., 1] <= jy[1])
+
+
+def _sha16(payload: dict) -> str:
+    """The first 16 hex digits of the SHA-256 of ``payload`` as sorted JSON."""
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def wrap_angle(a):

@@ -293,7 +293,8 @@ def noise_table(levels: Mapping[str, dict]) -> str:
 
 
 def run_noise(scenario: str, task: str, episodes: int, levels: Sequence[int], seed: int, out: Path,
-              workers: int = 1, max_steps: int = EPISODE_STEPS, checkpoint: str | None = None, command: str = "") -> dict:
+              workers: int = 1, max_steps: int = EPISODE_STEPS, checkpoint: str | None = None,
+              command: str = "") -> dict:
     """IDC under Table V noise, one evaluate() per level into ``out/level<L>/`` with the same seed (same
     traffic seeds and starts); ``summary.json``, ``table.md`` and ``noise_boxes.png`` in ``out``."""
     _load_scenario(scenario, [task])

@@ -77,7 +77,8 @@ def test_compiled_prediction_equals_f_pred():
     rng = np.random.default_rng(0)
     others = np.c_[rng.uniform(-40, 40, (20, 2)), rng.uniform(0, 8, 20), rng.uniform(-3, 3, 20)]
     curv = rng.choice([0.0, 1 / 26.875, -1 / 15.625], 20)
-    np.testing.assert_allclose(SHIELD.predict_others(others, curv, SC), predict_horizon(others, curv, SC, SHIELD.s.steps, 0.1),
+    np.testing.assert_allclose(SHIELD.predict_others(others, curv, SC),
+                               predict_horizon(others, curv, SC, SHIELD.s.steps, 0.1),
                                atol=1e-12)
 
 
