@@ -58,7 +58,7 @@ traffic:
   vehicle: {length_m: 4.8, width_m: 2.0, max_speed_mps: 8.0, accel_mps2: 2.6, decel_mps2: 4.5,
             sigma: 0.5, tau_s: 1.0, min_gap_m: 2.5,
             through_foe_ignore_prob: 0.0, through_ignores_left_turners: true, brake_for_ego: true,
-            brake_for_ego_lookahead_s: 1.0}
+            brake_for_ego_lookahead_s: 1.0, brake_for_ego_path_m: 45.0}
 
 # Ego tasks: all start on the south arm. Interested vehicle groups in observation order, with the
 # authors' counts (their obs dims 41 / 45 / 29) and, for the left turn, lu besides.

@@ -148,10 +148,12 @@ class _EgoState:
 
 
 EGO_WAY_MARGIN_M = 0.3  # ego_in_the_way: lateral margin of a driver's path corridor [m]
+PATH_STEP_M = 2.0  # brake_for_ego_path_m: spacing of the ego's poses ahead [m]
 
 
 def ego_in_the_way(pose, ego_length: float, ego_width: float, traffic: Vehicles, curvature: np.ndarray,
-                   decel: float, reaction_s: float, min_gap: float, lookahead_s: float = 0.0) -> np.ndarray:
+                   decel: float, reaction_s: float, min_gap: float, lookahead_s: float = 0.0,
+                   reach_m: float | None = None) -> np.ndarray:
     """Mask (N,) of the traffic vehicles whose driver must brake for the ego at ``pose`` (x, y, heading, speed):
     the ego's footprint lies ahead of the vehicle within its stopping distance at ``decel`` [m/s^2] plus
     ``reaction_s`` [s] of driving plus ``min_gap`` [m] (relative to the ego's speed away from it), and reaches
@@ -159,7 +161,8 @@ def ego_in_the_way(pose, ego_length: float, ego_width: float, traffic: Vehicles,
     :data:`EGO_WAY_MARGIN_M`) around its path, an arc of ``curvature`` (N,) [1/m] (left positive; 0 straight).
 
     With ``lookahead_s`` > 0 the same holds for the ego's poses straight on at its speed every 0.5 s up to
-    ``lookahead_s`` [s], each vehicle's reach lengthened by the distance it drives meanwhile at its speed."""
+    ``lookahead_s`` [s], each vehicle's reach lengthened by the distance it drives meanwhile at its speed.
+    ``reach_m`` replaces the stopping reach (``math.inf``: anywhere ahead in the corridor)."""
     ex, ey, eh, ev = float(pose[0]), float(pose[1]), float(pose[2]), max(float(pose[3]), 0.0)
     c, s = np.cos(traffic.heading), np.sin(traffic.heading)
     rel = eh - traffic.heading
@@ -167,7 +170,8 @@ def ego_in_the_way(pose, ego_length: float, ego_width: float, traffic: Vehicles,
     across_half = 0.5 * (np.abs(np.sin(rel)) * ego_length + np.abs(np.cos(rel)) * ego_width)
     v = np.maximum(traffic.speed, 0.0)
     ve = np.maximum(ev * np.cos(rel), 0.0)  # the ego's speed away from the driver
-    reach = np.maximum(v * v - ve * ve, 0.0) / (2.0 * decel) + np.maximum(v - ve, 0.0) * reaction_s + min_gap
+    reach = (np.maximum(v * v - ve * ve, 0.0) / (2.0 * decel) + np.maximum(v - ve, 0.0) * reaction_s + min_gap
+             if reach_m is None else reach_m)
     corridor = 0.5 * traffic.width + across_half + EGO_WAY_MARGIN_M
     mask = np.zeros(len(traffic.x), dtype=bool)
     for t in np.arange(0.0, lookahead_s + 1e-9, 0.5) if ev > 0.0 else (0.0,):
@@ -178,6 +182,26 @@ def ego_in_the_way(pose, ego_length: float, ego_width: float, traffic: Vehicles,
         off_path = lat - 0.5 * curvature * np.maximum(lon, 0.0) ** 2  # lateral distance from the arc (small angle)
         mask |= (lon > 0.0) & (gap < reach + v * t) & (np.abs(off_path) < corridor)
     return mask
+
+
+def ego_path_ahead(pose, curvature: float, exit_heading: float, length_m: float, step_m: float = 1.0) -> np.ndarray:
+    """Poses (K, 4: x, y, heading, speed 0) every ``step_m`` [m] up to ``length_m`` ahead of an ego at ``pose``
+    (x, y, heading [rad], ...) that drives on along its route: turning at ``curvature`` [1/m] (left positive) until
+    its heading reaches ``exit_heading`` [rad], then straight on (straight on at once if it is there or past it)."""
+    x0, y0, h0 = float(pose[0]), float(pose[1]), float(pose[2])
+    s = np.arange(step_m, length_m + 1e-9, step_m)
+    turn = math.remainder(exit_heading - h0, 2.0 * math.pi)  # heading change left to the exit [rad]
+    s_turn = turn / curvature if curvature != 0.0 and turn * curvature > 0.0 else 0.0
+    a = np.minimum(s, s_turn)  # arc length driven on the turn
+    h = h0 + curvature * a
+    if curvature != 0.0:
+        x = x0 + (np.sin(h) - math.sin(h0)) / curvature
+        y = y0 - (np.cos(h) - math.cos(h0)) / curvature
+    else:
+        x, y = x0 + a * math.cos(h0), y0 + a * math.sin(h0)
+    straight = s - a
+    x, y = x + straight * np.cos(h), y + straight * np.sin(h)
+    return np.stack([x, y, h, np.zeros_like(s)], -1)
 
 
 # ------------------------------------------------------------------------------------------- sim
@@ -283,8 +307,18 @@ class SumoSim:
         self._brake_for_ego = bool(scenario.spec.traffic.vehicle.brake_for_ego)
         self._held: set[str] = set()  # traffic vehicles braking for an ego (their speed set by us)
         self._route_curvature = np.zeros(len(scenario.routes) + 1)  # by route index; the last: unknown route
+        self._exit_heading = np.zeros(len(scenario.routes) + 1)
+        groups = {}
         for code, r in scenario.routes.items():
             self._route_curvature[r.index] = route_curvature(scenario, code)
+            self._exit_heading[r.index] = scenario.lanes[r.exit_lanes[0]].heading
+            groups[r.index] = scenario.signal_group_of(r.from_arm, r.movement)
+        # [ego route, traffic route]: the traffic's movement is of a crossing phase (see brake_for_ego_path_m)
+        self._crossing = np.zeros((len(scenario.routes) + 1,) * 2, dtype=bool)
+        for i, gi in groups.items():
+            for j, gj in groups.items():
+                self._crossing[i, j] = scenario.crossing_phases(gi, gj)
+        self._held_for_path: set[str] = set()  # held by brake_for_ego_path_m (they stay eligible in the box)
 
     # ---------------------------------------------------------------------------------- start/stop
 
@@ -537,15 +571,38 @@ class SumoSim:
         egos = [e for e in self._egos.values()
                 if e.present and e.pose is not None and bool(self.scenario.in_junction(np.array(e.pose[:2])))]
         traffic = self._traffic() if egos else Vehicles.empty()
+        held_for_path: set[str] = set()
         if len(traffic):
             mask = np.zeros(len(traffic), dtype=bool)
             v = self.scenario.spec.traffic.vehicle
-            curv = self._route_curvature[np.where(traffic.route >= 0, traffic.route, -1)]
-            curv = np.where(self.scenario.in_junction(np.stack([traffic.x, traffic.y], -1)), curv, 0.0)
+            route = np.where(traffic.route >= 0, traffic.route, -1)
+            in_box = self.scenario.in_junction(np.stack([traffic.x, traffic.y], -1))
+            curv = np.where(in_box, self._route_curvature[route], 0.0)
+            args = (traffic, curv, v.decel_mps2, v.tau_s, v.min_gap_m)
+            path_mask = np.zeros(len(traffic), dtype=bool)
+            if v.brake_for_ego_path_m > 0.0:
+                # before the junction, and still able to stop before it (stopping distance + reaction + min gap),
+                # or held for an ego's path already
+                speed = np.maximum(traffic.speed, 0.0)
+                stop_reach = speed * speed / (2.0 * v.decel_mps2) + speed * v.tau_s + v.min_gap_m
+                held_before = np.array([i in self._held_for_path for i in traffic.ids], dtype=bool)
+                waiting = (~in_box & (self._gap_to_junction(traffic) < stop_reach)) | held_before
             for e in egos:
-                mask |= ego_in_the_way(e.pose, e.length, e.width, traffic, curv, v.decel_mps2, v.tau_s,
-                                       v.min_gap_m, v.brake_for_ego_lookahead_s)
-            held = {traffic.ids[i] for i in np.flatnonzero(mask)}
+                mask |= ego_in_the_way(e.pose, e.length, e.width, *args, v.brake_for_ego_lookahead_s)
+                if v.brake_for_ego_path_m <= 0.0:
+                    continue
+                eligible = waiting & self._crossing[e.route_index, route]
+                if eligible.any():
+                    # one held waits until the ego has left the junction: near the exit its path ahead is short,
+                    # and a car released there drove into it (its turn not in the corridor's straight line)
+                    path_mask |= eligible & held_before
+                    ahead = ego_path_ahead(e.pose, self._route_curvature[e.route_index],
+                                           self._exit_heading[e.route_index], v.brake_for_ego_path_m, PATH_STEP_M)
+                    for pose in ahead[self.scenario.in_junction(ahead[:, :2])]:
+                        path_mask |= eligible & ego_in_the_way(pose, e.length, e.width, *args, reach_m=math.inf)
+            held_for_path = {traffic.ids[i] for i in np.flatnonzero(path_mask)}
+            held = {traffic.ids[i] for i in np.flatnonzero(mask | path_mask)}
+        self._held_for_path = held_for_path
         api = self._api
         for vid in held:
             try:
@@ -558,6 +615,14 @@ class SumoSim:
             except self._exc:
                 pass  # arrived or removed meanwhile
         self._held = held
+
+    def _gap_to_junction(self, traffic: Vehicles) -> np.ndarray:
+        """Distance [m] from each vehicle's front bumper to the junction box (0 inside it)."""
+        j = self.scenario.spec.junction
+        fx = traffic.x + 0.5 * traffic.length * np.cos(traffic.heading)
+        fy = traffic.y + 0.5 * traffic.length * np.sin(traffic.heading)
+        return np.maximum.reduce([np.zeros_like(fx), j.x_range_m[0] - fx, fx - j.x_range_m[1],
+                                  j.y_range_m[0] - fy, fy - j.y_range_m[1]])
 
     def vehicles(self, ego_id: str = EGO_ID) -> Vehicles:
         """All vehicles except the ego ``ego_id``, as of the last step: the traffic (cached per step), then the

@@ -124,6 +124,15 @@ class VehicleTypeSpec:
             "the junction the ego is often between SUMO's internal lanes, invisible to followers and crossing "
             "traffic, and SUMO's left-turners ignore vehicles in the junction altogether "
             "(junction_foe_ignore_prob)")
+    brake_for_ego_path_m: float = setting(
+        0.0, ge=0.0, le=100.0,
+        doc="with brake_for_ego, drivers of a crossing phase (never green together with the ego's movement) also "
+            "brake for the ego's path ahead inside the junction, up to this far [m] along its route's arc from "
+            "where it is, standing or not: it entered on its green and is clearing the junction, and the next "
+            "phase waits for it (traffic law). The present-pose rule alone let E-W cars drive up to a left-turning "
+            "ego that had stopped in their lanes and stop nose to nose in its way, and both waited for ever. They "
+            "wait where they were when it began, before the junction; one held already stays held inside it. "
+            "0 = off")
     brake_for_ego_lookahead_s: float = setting(
         0.0, ge=0.0, le=3.0,
         doc="with brake_for_ego, drivers also brake for where the ego will be (straight on at its speed) up to "
@@ -332,6 +341,13 @@ class Scenario:
             if key in g.movements:
                 return g.id
         raise KeyError(key)
+
+    def crossing_phases(self, group_a: str, group_b: str) -> bool:
+        """Whether signal groups ``group_a`` and ``group_b`` are never green in the same phase of the plan: their
+        movements cross, and a vehicle of one still inside the junction when the other turns green is clearing it
+        (the other's drivers wait for it)."""
+        return not any(p.states.get(group_a) == "green" and p.states.get(group_b) == "green"
+                       for p in self.spec.signals.plan)
 
     def signal_state(self, time_s: float) -> dict[str, str]:
         """State of every signal group at simulation time ``time_s`` [s] (plan cycled from ``offset_s``)."""

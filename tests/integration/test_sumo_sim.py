@@ -279,8 +279,9 @@ def _traffic(sc, **vehicle):
 def test_left_turners_brake_for_an_ego_in_their_way_with_brake_for_ego(make_sim, scenarios, brake):
     """SUMO's left-turners ignore vehicles inside the junction (junction_foe_ignore_prob 1, against deadlocks):
     the westbound ones turning south drive into an ego standing on their arc, unless ``brake_for_ego`` (the
-    crossroad's default) makes their drivers brake for it."""
-    sim = make_sim(_traffic(scenarios["crossroad"], brake_for_ego=brake))
+    crossroad's default) makes their drivers brake for it (the present-pose rule alone: without
+    ``brake_for_ego_path_m``, which would keep them at their stop line)."""
+    sim = make_sim(_traffic(scenarios["crossroad"], brake_for_ego=brake, brake_for_ego_path_m=0.0))
     sim.warm_up(20.0)
     assert sim.add_ego(5.625, -5.625, math.pi / 2, 0.0, "du")
     closest = _closest_crossing_approach(sim, 118.0, route="rd")  # two E-W greens, 150 veh/h turning
@@ -288,6 +289,52 @@ def test_left_turners_brake_for_an_ego_in_their_way_with_brake_for_ego(make_sim,
         assert 3.0 < closest < 12.0, closest  # they came, and stopped short of it
     else:
         assert closest < 2.5, closest
+
+
+@pytest.mark.parametrize("path_m", [45.0, 0.0])
+def test_the_next_phase_waits_before_the_junction_for_an_ego_clearing_it(make_sim, scenarios, path_m):
+    """A left-turning ego (dl) still standing in the E-W lanes when E-W turns green: with ``brake_for_ego_path_m``
+    (the crossroad's default) the eastbound cars wait at their stop line, since its path ahead crosses their lanes;
+    without it they drive up to it (the present-pose rule stops them a few metres short, in its way)."""
+    sim = make_sim(_traffic(scenarios["crossroad"], brake_for_ego_path_m=path_m))
+    sim.warm_up(20.0)
+    ego = (-8.0, -4.5, math.radians(140.0))
+    assert sim.add_ego(*ego, 0.0, "dl")
+    best = {"lr": math.inf, "lu": math.inf}
+    while sim.time < 58.0:  # on through the E-W green (30-55 s)
+        sim.move_ego(*ego, 0.0)
+        sim.step()
+        veh = sim.vehicles()
+        for code in best:
+            own = veh.route == sim.scenario.routes[code].index
+            if own.any():
+                best[code] = min(best[code], float(np.hypot(veh.x[own] - ego[0], veh.y[own] - ego[1]).min()))
+    if path_m > 0.0:
+        assert min(best.values()) > 15.0, best  # at the stop line, 19-20 m away
+    else:
+        assert min(best.values()) < 12.0, best
+
+
+def test_the_ego_path_ahead_turns_on_its_route_arc_until_the_exit_heading():
+    from idc_bridge.sumo_sim import ego_path_ahead
+
+    r = 26.875
+    # from the south entry, heading north, turning left about the corner (-25, -25): on the arc, then west
+    p = ego_path_ahead((1.875, -25.0, math.pi / 2, 3.0), 1.0 / r, math.pi, 60.0, 1.0)
+    on_turn = p[:, 2] < math.pi - 1e-9
+    np.testing.assert_allclose(np.hypot(p[on_turn, 0] + 25.0, p[on_turn, 1] + 25.0), r, atol=1e-9)
+    assert p[-1, 2] == pytest.approx(math.pi) and p[-1, 1] == pytest.approx(1.875)  # straight on, west
+    assert p[-1, 0] == pytest.approx(-25.0 - (60.0 - r * math.pi / 2))
+    assert (p[:, 3] == 0.0).all()
+    # already at the exit heading: straight on at once
+    q = ego_path_ahead((-20.0, 1.875, math.pi, 0.0), 1.0 / r, math.pi, 4.0, 2.0)
+    np.testing.assert_allclose(q[:, :3], [[-22.0, 1.875, math.pi], [-24.0, 1.875, math.pi]], atol=1e-12)
+
+
+def test_crossing_phases_are_the_groups_never_green_together(scenarios):
+    sc = scenarios["crossroad"]
+    assert sc.crossing_phases("ns", "ew") and sc.crossing_phases("ew", "ns")
+    assert not sc.crossing_phases("ns", "right") and not sc.crossing_phases("ns", "ns")
 
 
 @pytest.mark.parametrize("yields", [True, False])
