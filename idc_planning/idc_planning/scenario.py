@@ -130,9 +130,9 @@ class VehicleTypeSpec:
             "brake for the ego's path ahead inside the junction, up to this far [m] along its route's arc from "
             "where it is, standing or not: it entered on its green and is clearing the junction, and the next "
             "phase waits for it (traffic law). The present-pose rule alone let E-W cars drive up to a left-turning "
-            "ego that had stopped in their lanes and stop nose to nose in its way, and both waited for ever. They "
-            "wait where they were when it began, before the junction; one held already stays held inside it. "
-            "0 = off")
+            "ego that had stopped in their lanes and stop nose to nose in its way, and both waited for ever. Only "
+            "drivers still before the junction that can stop before it are held; one held waits until the ego "
+            "has left the junction. 0 = off")
     brake_for_ego_lookahead_s: float = setting(
         0.0, ge=0.0, le=3.0,
         doc="with brake_for_ego, drivers also brake for where the ego will be (straight on at its speed) up to "
