@@ -46,9 +46,11 @@ class ShieldSettings:
     distance_m: float = setting(3.0, gt=0.0, doc="circle centre distance the shield enforces [m]")
     standing_distance_m: float = setting(
         2.75, gt=0.0, doc="the same to a vehicle standing (slower than standing_mps) [m]: its prediction is exact, "
-                          "so less of the margin over the collision distance (2.5) is needed; with 3.0 a left-turning "
-                          "ego leaving the junction could not pass a car waiting at the stop line beside its exit "
-                          "lane (its rear circle would pass that car's front one 2.9 m away) and stood there for ever")
+                          "so less of the margin over the collision distance (2.5) is needed. Added for a left-turning "
+                          "ego leaving the junction beside a car waiting at the stop line (its rear circle passes "
+                          "that car's front one ~2.9 m away); once SUMO's held cars waited until the ego left "
+                          "(brake_for_ego_path_m) 3.0 did as well (left, 30 episodes: 23 passed against 22). "
+                          "The session-8 results were measured with 2.75")
     standing_mps: float = setting(0.1, ge=0.0, doc="slots slower than this count as standing [m/s]")
     road_margin_m: float = setting(
         1.0, ge=0.0, doc="circle centres kept this far inside road edges [m]: 1.0 as in training keeps a car "
