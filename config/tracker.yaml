@@ -26,9 +26,6 @@ tracker:
                                    # passed; straight (100) 100 passed both, comfort 1.66 -> 1.74; right (100)
                                    # 100 passed both, comfort 2.55 -> 2.34
       distance_m: 3.0              # circle centre distance enforced (training 3.5, collision 2.5) [m]
-      standing_distance_m: 2.75    # ... to a standing vehicle (exact prediction) [m]. 3.0 measured the same
-                                   # once SUMO's held cars wait for the ego to leave (left, 30: 23 vs 22 passed)
-      standing_mps: 0.1            # slots slower than this are standing [m/s]
       road_margin_m: 1.0           # circle centres kept inside the road edges [m] (as in training)
       max_iterations: 3            # re-linearizations before the emergency stop
       pair_radius_m: 12.0

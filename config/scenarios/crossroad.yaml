@@ -56,8 +56,8 @@ traffic:
   # collisions against 8 / 7 (the ego's left side hit in the box: 0 against 12); straight seed 11: 100 passed
   # against 98 + 2 timeouts; right seed 11: 97 passed + 3 off the road against 98 + 1 + 1 timeout.
   # brake_for_ego_path_m: E-W drivers wait at their stop line while an N-S ego's path ahead in the box crosses
-  # their lanes (it is clearing the junction). Left seed 0, 100 episodes (with the shield's standing distance):
-  # 68 passed / 1 collision against 30 / 5 (59 of the 65 timeouts were ego and E-W cars stuck nose to nose).
+  # their lanes (it is clearing the junction). Left seed 0, 100 episodes: 72 passed / 1 collision against
+  # 30 / 5 (59 of the 65 timeouts were ego and E-W cars stuck nose to nose).
   vehicle: {length_m: 4.8, width_m: 2.0, max_speed_mps: 8.0, accel_mps2: 2.6, decel_mps2: 4.5,
             sigma: 0.5, tau_s: 1.0, min_gap_m: 2.5,
             through_foe_ignore_prob: 0.0, through_ignores_left_turners: true, brake_for_ego: true,

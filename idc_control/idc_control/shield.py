@@ -44,14 +44,6 @@ class ShieldSettings:
                              "m/s takes 1.3 s, and with 0.5 s the left turn drove at 3-4 m/s into E-W left-turners "
                              "standing in its path, seen too late (left, 40 episodes: 2 collisions against 6)")
     distance_m: float = setting(3.0, gt=0.0, doc="circle centre distance the shield enforces [m]")
-    standing_distance_m: float = setting(
-        2.75, gt=0.0, doc="the same to a vehicle standing (slower than standing_mps) [m]: its prediction is exact, "
-                          "so less of the margin over the collision distance (2.5) is needed. Added for a left-turning "
-                          "ego leaving the junction beside a car waiting at the stop line (its rear circle passes "
-                          "that car's front one ~2.9 m away); once SUMO's held cars waited until the ego left "
-                          "(brake_for_ego_path_m) 3.0 did as well (left, 30 episodes: 23 passed against 22). "
-                          "The session-8 results were measured with 2.75")
-    standing_mps: float = setting(0.1, ge=0.0, doc="slots slower than this count as standing [m/s]")
     road_margin_m: float = setting(
         1.0, ge=0.0, doc="circle centres kept this far inside road edges [m]: 1.0 as in training keeps a car "
                          "that drifts in its lane 2.9 m (circle centres) from one at the next lane's centre")
@@ -147,8 +139,7 @@ class SafetyShield:
         return out
 
     def _set_limits(self, x0: np.ndarray, others_now: np.ndarray) -> None:
-        """Required distance per circle pair: ``distance_m`` (``standing_distance_m`` to a standing vehicle), or the
-        current distance if closer already; and
+        """Required distance per circle pair: ``distance_m``, or the current distance if closer already; and
         the road margin: ``road_margin_m``, or less if a circle centre is in the margin already.
 
         A stopped ego cannot back away from a car that stopped close to it, nor sideways out of the margin;
@@ -158,9 +149,8 @@ class SafetyShield:
         self._limit = np.empty((others_now.shape[0], 2, 2))
         self._work = np.empty((others_now.shape[0], 2, 2))  # scratch of the safety check
         x0 = np.ascontiguousarray(x0, dtype=float)
-        kernels.required_distances(x0, np.ascontiguousarray(others_now), self.s.distance_m,
-                                   min(self.s.standing_distance_m, self.s.distance_m), self.s.standing_mps,
-                                   self.c.circle_offset_m, self._limit)
+        kernels.required_distances(x0, np.ascontiguousarray(others_now), self.s.distance_m, self.c.circle_offset_m,
+                                   self._limit)
         # likewise the road band: a car that stands with a circle centre in the margin cannot move it out
         # within a step (position does not depend on the command), so "no further out than now"
         excess = kernels.road_excess(x0, self.c.circle_offset_m, *self._road, self.s.road_margin_m)

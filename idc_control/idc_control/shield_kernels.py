@@ -97,15 +97,13 @@ def pair_distances(x, others, offset, out):
 
 
 @nb.njit(cache=True)
-def required_distances(x0, others_now, distance, standing_distance, standing_mps, offset, out):
-    """Per circle pair: ``distance`` (``standing_distance`` for a slot slower than ``standing_mps``), or the
-    present distance (less 1 mm) where the pair is closer already."""
+def required_distances(x0, others_now, distance, offset, out):
+    """Per circle pair: ``distance``, or the present distance (less 1 mm) where the pair is closer already."""
     pair_distances(x0, others_now, offset, out)
     for m in range(out.shape[0]):
-        d = standing_distance if others_now[m, 2] < standing_mps else distance
         for i in range(2):
             for j in range(2):
-                out[m, i, j] = min(d, out[m, i, j] - 1e-3)
+                out[m, i, j] = min(distance, out[m, i, j] - 1e-3)
 
 
 @nb.njit(cache=True)
@@ -313,7 +311,7 @@ def warm_up() -> None:
     predict_others(np.zeros((1, 4)), np.zeros(1), -25.0, 25.0, -25.0, 25.0, 0.1, np.empty((3, 1, 4)))
     others = np.array([[[10.0, 0.0, 1.0, 0.0]]] * 3)
     limit = np.empty((1, 2, 2))
-    required_distances(x0, others[0], 3.0, 2.75, 0.1, 1.4, limit)
+    required_distances(x0, others[0], 3.0, 1.4, limit)
     dirs, stops = np.array([[0.0, -1.0], [1.0, 0.0]]), np.array([25.0, 25.0])
     ranges, signs = np.array([[0.0, 3.75], [0.0, 11.25]]), np.array([1.0, -1.0])
     is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))

@@ -84,29 +84,15 @@ def test_compiled_prediction_equals_f_pred():
 
 def test_a_stopped_car_ahead_makes_the_shield_brake():
     x0 = np.array([1.875, -45, 8.0, 0, math.pi / 2, 0])
-    # centre gap at which braking at 2.5 m/s^2 over the horizon just keeps the circles standing_distance_m apart
+    # centre gap at which braking at 2.5 m/s^2 over the horizon just keeps the circles distance_m apart
     t = SHIELD.s.steps * 0.1
-    gap = 2 * SHIELD.c.circle_offset_m + SHIELD.s.standing_distance_m + 8.0 * t - 0.5 * 2.5 * t * t
+    gap = 2 * SHIELD.c.circle_offset_m + SHIELD.s.distance_m + 8.0 * t - 0.5 * 2.5 * t * t
     pred = SHIELD.predict_others(np.array([[1.875, -45 + gap, 0.0, math.pi / 2]]), np.zeros(1), SC)
     r = SHIELD.solve(x0, np.array([0.0, 1.5]), pred)
-    assert r.status == "corrected" and r.u[1] < -2.0 and r.min_distance_m >= SHIELD.s.standing_distance_m - 1e-6
+    assert r.status == "corrected" and r.u[1] < -2.0 and r.min_distance_m >= SHIELD.s.distance_m - 1e-6
     pred_close = SHIELD.predict_others(np.array([[1.875, -45 + gap - 3.0, 0.0, math.pi / 2]]), np.zeros(1), SC)
     r = SHIELD.solve(x0, np.array([0.05, 1.5]), pred_close)  # too close to stop in time: emergency braking
     assert r.status == "fallback" and r.u[1] == P.a_min and r.u[0] == pytest.approx(0.05)
-
-
-def test_a_standing_car_may_be_passed_closer_than_a_moving_one():
-    """An ego at 3 m/s overtaking a car in the next lane whose circles are 2.9 m off its own: past a standing car
-    (exact prediction: standing_distance_m 2.75) it drives on; past one creeping at 0.5 m/s (distance_m 3.0,
-    the margin for prediction errors) the shield holds it back."""
-    assert SHIELD.s.standing_distance_m < 2.9 < SHIELD.s.distance_m
-    x0 = np.array([1.875, -45.0, 3.0, 0.0, math.pi / 2, 0.0])
-    for speed, status in ((0.0, "pass"), (0.5, "corrected")):
-        # beside and 2.4 m ahead: the ego's front circle closes on the other's rear one over the horizon
-        other = np.array([[1.875 - 2.9, -45.0 + 2.4 + 2 * SHIELD.c.circle_offset_m, speed, math.pi / 2]])
-        r = SHIELD.solve(x0, np.array([0.0, 0.0]), SHIELD.predict_others(other, np.zeros(1), SC))
-        assert r.status == status, (speed, r.status)
-        assert r.min_distance_m >= (2.9 if speed == 0.0 else 3.0) - 1e-3 or r.status == "corrected"
 
 
 @pytest.fixture(scope="module")
@@ -139,9 +125,9 @@ def test_fuzzed_inputs_never_raise_and_give_finite_bounded_commands(tracker, ego
 
 
 def test_a_car_stopped_close_ahead_does_not_lock_the_shield_in_emergency_braking():
-    # queued: ego at standstill behind a standing leader, circle distance 2.7 m (< standing_distance_m 2.75)
+    # queued: ego at standstill with the leader's rear 1 m ahead (circle distance 3.0 - 1.0 = 2.0 m < 3 m)
     x0 = np.array([1.875, -45, 0.0, 0, math.pi / 2, 0])
-    pred = SHIELD.predict_others(np.array([[1.875, -39.5, 0.0, math.pi / 2]]), np.zeros(1), SC)
+    pred = SHIELD.predict_others(np.array([[1.875, -39.2, 0.0, math.pi / 2]]), np.zeros(1), SC)
     hold = SHIELD.solve(x0, np.array([0.0, -1.0]), pred)
     assert hold.status == "pass"  # staying put keeps the distance: allowed
     creep = SHIELD.solve(x0, np.array([0.0, 1.5]), pred)
