@@ -151,6 +151,14 @@ EGO_WAY_MARGIN_M = 0.3  # ego_in_the_way: lateral margin of a driver's path corr
 PATH_STEP_M = 2.0  # brake_for_ego_path_m: spacing of the ego's poses ahead [m]
 
 
+def driver_reach(speed: np.ndarray, speed_away: np.ndarray | float, decel: float, reaction_s: float,
+                 min_gap: float) -> np.ndarray:
+    """How far ahead [m] a driver at ``speed`` [m/s] must start braking (at ``decel`` [m/s^2], after ``reaction_s``
+    [s]) to stay ``min_gap`` [m] behind something moving away from it at ``speed_away`` [m/s]."""
+    return (np.maximum(speed * speed - speed_away * speed_away, 0.0) / (2.0 * decel)
+            + np.maximum(speed - speed_away, 0.0) * reaction_s + min_gap)
+
+
 def ego_in_the_way(pose, ego_length: float, ego_width: float, traffic: Vehicles, curvature: np.ndarray,
                    decel: float, reaction_s: float, min_gap: float, lookahead_s: float = 0.0,
                    reach_m: float | None = None) -> np.ndarray:
@@ -170,8 +178,7 @@ def ego_in_the_way(pose, ego_length: float, ego_width: float, traffic: Vehicles,
     across_half = 0.5 * (np.abs(np.sin(rel)) * ego_length + np.abs(np.cos(rel)) * ego_width)
     v = np.maximum(traffic.speed, 0.0)
     ve = np.maximum(ev * np.cos(rel), 0.0)  # the ego's speed away from the driver
-    reach = (np.maximum(v * v - ve * ve, 0.0) / (2.0 * decel) + np.maximum(v - ve, 0.0) * reaction_s + min_gap
-             if reach_m is None else reach_m)
+    reach = driver_reach(v, ve, decel, reaction_s, min_gap) if reach_m is None else reach_m
     corridor = 0.5 * traffic.width + across_half + EGO_WAY_MARGIN_M
     mask = np.zeros(len(traffic.x), dtype=bool)
     for t in np.arange(0.0, lookahead_s + 1e-9, 0.5) if ev > 0.0 else (0.0,):
@@ -580,26 +587,17 @@ class SumoSim:
             curv = np.where(in_box, self._route_curvature[route], 0.0)
             args = (traffic, curv, v.decel_mps2, v.tau_s, v.min_gap_m)
             path_mask = np.zeros(len(traffic), dtype=bool)
+            waiting = held_before = np.zeros(len(traffic), dtype=bool)  # read only below
             if v.brake_for_ego_path_m > 0.0:
-                # before the junction, and still able to stop before it (stopping distance + reaction + min gap),
-                # or held for an ego's path already
-                speed = np.maximum(traffic.speed, 0.0)
-                stop_reach = speed * speed / (2.0 * v.decel_mps2) + speed * v.tau_s + v.min_gap_m
+                # before the junction and still able to stop before it, or held for an ego's path already
+                reach = driver_reach(np.maximum(traffic.speed, 0.0), 0.0, v.decel_mps2, v.tau_s, v.min_gap_m)
                 held_before = np.array([i in self._held_for_path for i in traffic.ids], dtype=bool)
-                waiting = (~in_box & (self._gap_to_junction(traffic) < stop_reach)) | held_before
+                waiting = (~in_box & (self._gap_to_junction(traffic) < reach)) | held_before
             for e in egos:
                 mask |= ego_in_the_way(e.pose, e.length, e.width, *args, v.brake_for_ego_lookahead_s)
-                if v.brake_for_ego_path_m <= 0.0:
-                    continue
                 eligible = waiting & self._crossing[e.route_index, route]
                 if eligible.any():
-                    # one held waits until the ego has left the junction: near the exit its path ahead is short,
-                    # and a car released there drove into it (its turn not in the corridor's straight line)
-                    path_mask |= eligible & held_before
-                    ahead = ego_path_ahead(e.pose, self._route_curvature[e.route_index],
-                                           self._exit_heading[e.route_index], v.brake_for_ego_path_m, PATH_STEP_M)
-                    for pose in ahead[self.scenario.in_junction(ahead[:, :2])]:
-                        path_mask |= eligible & ego_in_the_way(pose, e.length, e.width, *args, reach_m=math.inf)
+                    path_mask |= self._held_for_ego_path(e, eligible, held_before, args)
             held_for_path = {traffic.ids[i] for i in np.flatnonzero(path_mask)}
             held = {traffic.ids[i] for i in np.flatnonzero(mask | path_mask)}
         self._held_for_path = held_for_path
@@ -615,6 +613,20 @@ class SumoSim:
             except self._exc:
                 pass  # arrived or removed meanwhile
         self._held = held
+
+    def _held_for_ego_path(self, ego: _EgoState, eligible: np.ndarray, held_before: np.ndarray,
+                           args: tuple) -> np.ndarray:
+        """Mask of the ``eligible`` drivers (a crossing phase, before the junction or held already) that wait for
+        ``ego``'s path ahead in the junction (``brake_for_ego_path_m``); ``args`` as :func:`ego_in_the_way` takes
+        them after the ego's size. One held waits until the ego has left the junction: near the exit its path
+        ahead is short, and a car released there drove into it (its turn is not in the corridor's straight line)."""
+        v = self.scenario.spec.traffic.vehicle
+        out = eligible & held_before
+        ahead = ego_path_ahead(ego.pose, self._route_curvature[ego.route_index], self._exit_heading[ego.route_index],
+                               v.brake_for_ego_path_m, PATH_STEP_M)
+        for pose in ahead[self.scenario.in_junction(ahead[:, :2])]:
+            out |= eligible & ego_in_the_way(pose, ego.length, ego.width, *args, reach_m=math.inf)
+        return out
 
     def _gap_to_junction(self, traffic: Vehicles) -> np.ndarray:
         """Distance [m] from each vehicle's front bumper to the junction box (0 inside it)."""
