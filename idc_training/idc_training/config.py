@@ -37,6 +37,12 @@ class EnvSettings:
         doc="share of episodes that start on the path inside the junction (between stop and exit line) while "
             "the ego's light is green; the others start before the stop line. Training uses 0.25: a policy that "
             "still waits at the stop line otherwise never sees the states of finishing a turn. Evaluation: 0")
+    start_in_junction_lights: tuple[Literal["green", "yellow", "red"], ...] = setting(
+        ("green",),
+        doc="the ego's light states at which an episode may start inside the junction. Adding yellow and red "
+            "gives the states of a permissive left turn that went at the end of its green and is clearing the "
+            "junction while the crossing phase starts: the shipped left model crept through them at 1-2 m/s "
+            "although its own model rollout was cheaper at +1 m/s^2 (session 9)")
     flow_scale: float = setting(1.0, gt=0.0, le=3.0, doc="multiplies the scenario's flows")
     exploration_noise: float = setting(0.1, ge=0.0, le=1.0, doc="Gaussian noise on normalized actions while sampling")
 
@@ -69,6 +75,10 @@ class TrainConfig:
     checkpoint_every_s: float = setting(180.0, gt=0.0, doc="checkpoint period [s wall time]")
     threads: int = setting(2, ge=1, doc="torch intra-op threads")
     compile: bool = setting(True, doc="torch.compile the model step (about 40 s once; 2x faster iterations)")
+    frozen_inputs: tuple[str, ...] = setting(
+        (), doc="observation entries whose input weights (actor and critic) are not trained: layout names "
+                "('lu0.x'), slots ('lu0') or interested routes ('lu'). For continuing a model on new states "
+                "without also learning inputs it had at zero weight")
     env: EnvSettings = setting(EnvSettings(start_in_junction_fraction=0.25))
     encoder: EncoderSettings = setting(EncoderSettings())
     constraints: ConstraintSettings = setting(ConstraintSettings())
@@ -82,13 +92,17 @@ PRESETS = {
 
 
 def make_config(preset: Preset, overrides: dict | None = None) -> TrainConfig:
-    """The preset with ``overrides`` (validated like a YAML file)."""
+    """The preset with ``overrides`` (validated like a YAML file). A nested mapping (``env``, ``encoder``,
+    ``constraints``) overrides only the keys it names; the preset's others stay."""
     from idc_planning.settings import to_mapping
 
-    base = to_mapping(PRESETS[preset])
-    for k, v in (overrides or {}).items():
-        base[k] = v
-    return from_mapping(TrainConfig, base, source=f"preset {preset}")
+    def merged(base: dict, over: dict) -> dict:
+        out = dict(base)
+        for k, v in over.items():
+            out[k] = merged(base[k], v) if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+        return out
+
+    return from_mapping(TrainConfig, merged(to_mapping(PRESETS[preset]), overrides or {}), source=f"preset {preset}")
 
 
 __all__ = ["EnvSettings", "TrainConfig", "PRESETS", "make_config", "replace"]

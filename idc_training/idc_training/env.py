@@ -1,7 +1,7 @@
 """Sampling environment: SUMO traffic (libsumo) around an ego driven by the current policy through F_ego.
 
-An episode draws a candidate path and an initial ego state on the lead-in (a configurable share, while the
-ego's light is green, inside the junction instead), places the ego into running
+An episode draws a candidate path and an initial ego state on the lead-in (a configurable share, at the
+configured states of the ego's light (green by default), inside the junction instead), places the ego into running
 traffic (never overlapping another vehicle), then steps: observe (the shared :func:`build_situation`),
 act, integrate the ego model, move the ego in SUMO so that traffic reacts, step SUMO. Episodes end on
 collision, leaving the road, entering on red, passing the junction, or the step limit. The same loop,
@@ -67,7 +67,7 @@ class SamplingEnv:
         s, ctx = self.settings, self.ctx
         entry = ctx.entry_lane
         in_junction = (s.start_in_junction_fraction > 0.0 and self.rng.random() < s.start_in_junction_fraction
-                       and self.sim.light_states().get(ctx.signal_group) == "green")
+                       and self.sim.light_states().get(ctx.signal_group, "red") in s.start_in_junction_lights)
         for attempt in range(20):
             k = int(self.rng.integers(len(self.paths)))
             path = self.paths[k]

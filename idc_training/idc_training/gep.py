@@ -22,6 +22,21 @@ from idc_planning.path import Path, stack_paths
 from .config import TrainConfig
 
 
+def frozen_columns(names: Sequence[str], frozen: Sequence[str]) -> list[int]:
+    """Indices of the observation entries ``frozen`` names: an entry (``lu0.x``), a slot (``lu0``) or an
+    interested route (``lu``, every slot of it). ``ValueError`` naming an item that matches nothing."""
+    slot = [n.split(".")[0] for n in names]
+    route = [s.rstrip("0123456789") for s in slot]
+    cols: set[int] = set()
+    for item in frozen:
+        hit = [i for i in range(len(names)) if item in (names[i], slot[i], route[i])]
+        if not hit:
+            raise ValueError(f"frozen_inputs: {item!r} names no observation entry, slot or route of this task "
+                             f"(slots: {', '.join(dict.fromkeys(slot))})")
+        cols.update(hit)
+    return sorted(cols)
+
+
 def _linear(start: float, end: float, total: int):
     return lambda it: (start + (end - start) * min(it, total) / total) / start
 
@@ -45,6 +60,8 @@ class GEPLearner:
         self.rho = cfg.rho_init
         self.iteration = 0
         self._compiled = None
+        self.frozen = torch.as_tensor(frozen_columns(ctx.layout.names, cfg.frozen_inputs), dtype=torch.long,
+                                      device=self.device)
 
     def to_torch(self, s: Situation) -> Situation:
         f = lambda a: torch.as_tensor(np.asarray(a, np.float32), device=self.device)  # noqa: E731
@@ -96,6 +113,7 @@ class GEPLearner:
         loss = j_actor + self.rho * j_penalty
         self.opt_actor.zero_grad(set_to_none=True)
         loss.backward()
+        self._freeze_inputs(self.actor)
         self._all_reduce(self.actor)
         grad_norm = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip)
         self.opt_actor.step()
@@ -106,6 +124,7 @@ class GEPLearner:
         j_critic = ((value - target) ** 2).mean()
         self.opt_critic.zero_grad(set_to_none=True)
         j_critic.backward()
+        self._freeze_inputs(self.critic)
         self._all_reduce(self.critic)
         torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip)
         self.opt_critic.step()
@@ -114,6 +133,12 @@ class GEPLearner:
         return {"J_actor": j_actor.item(), "J_penalty": j_penalty.item(), "J_critic": j_critic.item(),
                 "rho": float(self.rho), "grad_norm": float(grad_norm),
                 "lr_actor": self.opt_actor.param_groups[0]["lr"]}
+
+    def _freeze_inputs(self, module: torch.nn.Module) -> None:
+        """No gradient on the input weights of the frozen observation entries (``cfg.frozen_inputs``); Adam
+        then leaves them exactly as they are."""
+        if len(self.frozen):
+            module.net[0].weight.grad[:, self.frozen] = 0.0
 
     def _all_reduce(self, module: torch.nn.Module) -> None:
         """Average gradients over the data-parallel group (torch.distributed), if one is running."""

@@ -81,6 +81,28 @@ def test_junction_starts_lie_between_stop_and_exit_line_on_green(scenario, tmp_p
         env.close()
 
 
+def test_junction_starts_at_yellow_and_red_when_configured(scenario, tmp_path):
+    """The states of a left turn that went at the end of its green: in the box while the crossing phase starts."""
+    ctx = TaskContext(scenario, "left")
+    env = SamplingEnv(ctx, pregenerated_paths(scenario, "left"),
+                      EnvSettings(warm_up_s=10.0, start_in_junction_fraction=1.0,
+                                  start_in_junction_lights=("yellow", "red")), seed=4, cache_dir=str(tmp_path))
+    try:
+        seen = {True: 0, False: 0}
+        for _ in range(12):
+            green = env.sim.light_states().get(ctx.signal_group) == "green"
+            env.reset()
+            assert bool(scenario.in_junction(env.ego[:2])) == (not green), (green, env.ego)
+            seen[green] += 1
+            veh = env.sim.vehicles()
+            assert not len(veh) or np.hypot(veh.x - env.ego[0], veh.y - env.ego[1]).min() > 2.5
+            env.end_episode()
+            env.sim.warm_up(3.0)
+        assert seen[False] > 0
+    finally:
+        env.close()
+
+
 def test_train_then_resume_continues_the_same_run(scenario, tmp_path):
     cfg = make_config("quick", {**TINY, "iterations": 20})
     first = train(scenario, "left", cfg, tmp_path, seed=1, progress=False)

@@ -12,7 +12,7 @@ from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
 from idc_planning.scenario import load_scenario
 from idc_training.config import make_config
-from idc_training.gep import GEPLearner
+from idc_training.gep import GEPLearner, frozen_columns
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +49,41 @@ def test_short_gep_run_lowers_penalty_on_a_fixed_batch(scenario):
     assert first["J_penalty"] > 1.0  # the untrained actor runs into the stopped car
     assert last["J_penalty"] < 0.3 * first["J_penalty"]
     assert learner.iteration == 61 and np.isfinite(last["J_critic"])
+
+
+def test_frozen_inputs_keep_their_weights_while_the_others_learn(scenario):
+    torch.set_num_threads(1)
+    cfg = make_config("quick", {"batch_size": 16, "horizon": 5, "compile": False, "frozen_inputs": ["dl0", "red"]})
+    ctx = TaskContext(scenario, "left", cfg.encoder)
+    learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=0)
+    cols = frozen_columns(ctx.layout.names, cfg.frozen_inputs)
+    names = [ctx.layout.names[i] for i in cols]
+    assert names == [n for n in ctx.layout.names if n.startswith(("dl0.", "red0.", "red1."))] and len(names) == 12
+    before = {m: net.net[0].weight.detach().clone() for m, net in (("actor", learner.actor), ("critic", learner.critic))}
+    batch = _leader_batch(ctx, learner, 16)  # the stopped leader sits in slot dl0: its inputs get gradients
+    for _ in range(3):
+        learner.update(batch)
+    for m, net in (("actor", learner.actor), ("critic", learner.critic)):
+        w = net.net[0].weight.detach()
+        torch.testing.assert_close(w[:, cols], before[m][:, cols], rtol=0, atol=0)
+        free = [i for i in range(len(ctx.layout.names)) if i not in cols]
+        assert (w[:, free] - before[m][:, free]).abs().max() > 1e-6, m
+
+
+def test_frozen_inputs_that_name_nothing_are_refused_by_name(scenario):
+    names = TaskContext(scenario, "left").layout.names
+    assert frozen_columns(names, ["lu0.x"]) == [names.index("lu0.x")]
+    assert frozen_columns(names, []) == []
+    with pytest.raises(ValueError, match="'xu'.*slots: ego, dl0"):
+        frozen_columns(names, ["xu"])
+
+
+def test_a_nested_override_keeps_the_presets_other_keys():
+    cfg = make_config("quick", {"env": {"start_in_junction_lights": ["green", "yellow", "red"]}})
+    assert cfg.env.start_in_junction_lights == ("green", "yellow", "red")
+    assert cfg.env.start_in_junction_fraction == 0.25  # the quick preset's, not EnvSettings' default 0
+    with pytest.raises(ValueError, match="env.start_in_junction_lights"):
+        make_config("quick", {"env": {"start_in_junction_lights": ["blue"]}})
 
 
 def test_rho_is_amplified_every_m_iterations(scenario):
