@@ -6,7 +6,8 @@
    loop diverges at the first command that differs in the last digit).
 2. Tracker compute per cycle on those states (observations of every candidate, critic, actor, shield),
    one core (BLAS limited to one thread), p50/p95/p99/max of the wall time and of the thread's CPU time (on
-   a shared host the wall time's tail is the scheduler's, the CPU time's is the tracker's).
+   a shared host the wall time's tail is the scheduler's, the CPU time's is the tracker's); then the same
+   states with the shield's other QP solver (``osqp_*`` or ``daqp_*`` keys).
 3. The same decisions by the MPC solving the paper's OCP per candidate with Ipopt, on M of the states.
 4. Through ROS on this host: the tracker node's command latency (tick start -> command received by
    another node, plus the ego-state transport publish -> receive) and the 10 Hz timer's period jitter.
@@ -29,6 +30,7 @@ import pickle  # noqa: E402
 import sys  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
 from pathlib import Path as FsPath  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -246,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mpc-states", type=int, default=300, help="states also solved by the MPC (0: skip)")
     ap.add_argument("--ros-seconds", type=float, default=8.0, help="ROS latency/jitter run length (0: skip)")
     ap.add_argument("--json", help="write the numbers here")
+    ap.add_argument("--no-compare-solver", dest="compare_solver", action="store_false",
+                    help="skip timing the same states with the shield's other QP solver (daqp / osqp)")
     args = ap.parse_args(argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     scenario = load_scenario(resolve_config(args.scenario))
@@ -254,7 +258,17 @@ def main(argv: list[str] | None = None) -> int:
     tracker.set_candidates(pregenerated_paths(scenario, args.task))
     states = recorded_states(tracker, args.states, args.states_file)
     out = time_tracker(tracker, states)
+    out["shield_solver"] = tracker.settings.shield.solver
     print(json.dumps(out))
+    if args.compare_solver:
+        other = "osqp" if out["shield_solver"] == "daqp" else "daqp"
+        settings = replace(tracker.settings, shield=replace(tracker.settings.shield, solver=other))
+        alt_tracker = load_tracker(ckpt, scenario, args.task, settings)
+        alt_tracker.set_candidates(tracker.paths)
+        alt = time_tracker(alt_tracker, states)
+        out.update({f"{other}_{k}": alt[k] for k in ("tracker_ms_p50", "tracker_ms_p95", "tracker_ms_p99",
+                                                     "tracker_ms_max", "tracker_cpu_ms_p99", "shield_status_counts")})
+        print(json.dumps({k: v for k, v in out.items() if k.startswith(other)}))
     if args.mpc_states:
         out.update(time_mpc(tracker, states, args.mpc_states))
         out["mpc_over_tracker_p50"] = out["mpc_ms_p50"] / out["tracker_ms_p50"]

@@ -1,4 +1,4 @@
-"""Multi-step safety shield (seed paper eq. 13-14) as a QP solved with OSQP.
+"""Multi-step safety shield (seed paper eq. 13-14) as a QP solved with DAQP or OSQP.
 
 Given the policy's action ``u*``, find the control sequence ``U = [u_0 .. u_{n-1}]`` nearest to ``u*``
 held over the horizon, such that the next ``n = steps`` predicted ego states (F_ego) keep the vehicle
@@ -7,9 +7,12 @@ virtual vehicles in the slots. ``u_0`` is applied.
 
 * If holding ``u*`` is already safe (checked on the nonlinear model), ``u*`` is returned untouched.
 * Otherwise the constraints are linearized about the predicted trajectory (sensitivities by finite
-  differences of the compiled model, :mod:`idc_control.shield_kernels`), the QP is solved (warm-started,
-  fixed sparsity, only the most critical vehicle pairs as rows), the result is checked on the nonlinear
-  model, and the linearization is repeated about the new trajectory up to ``max_iterations`` times.
+  differences of the compiled model, :mod:`idc_control.shield_kernels`), the QP is solved (only the most
+  critical vehicle pairs as rows), the result is checked on the nonlinear model, and the linearization is
+  repeated about the new trajectory up to ``max_iterations`` times.
+* The QP (``solver``) is small and dense (2 n controls, at most ``max_vehicle_rows`` + 4 n rows): DAQP's dual
+  active set solves it exactly in about 25 us; OSQP (ADMM, warm-started, one fixed sparsity pattern) takes
+  about 0.6 ms with its update, and its inexact solutions fail the nonlinear check more often.
 * If that fails, or the QP is infeasible: a controlled stop (strongest braking, steering held), flagged.
 
 Actuator bounds hold in every case.
@@ -21,6 +24,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import daqp
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -33,6 +37,8 @@ from .vehicle import VehicleParams
 
 Status = Literal["pass", "corrected", "fallback"]
 RHO0 = 0.1  # OSQP's default initial step size
+DAQP_INF = 1e30  # DAQP reads bounds at or beyond this as absent
+DAQP_OPTIMAL = 1  # DAQP's exit flag of an optimal solution
 TAIL_LATERAL_M = 2.0  # stopping tail: a leader is within this of the ego's axis [m]
 TAIL_CONE_RAD = math.pi / 4  # ... and heads within this of the ego's heading [rad]
 
@@ -48,6 +54,11 @@ class ShieldSettings:
         1.0, ge=0.0, doc="circle centres kept this far inside road edges [m]: 1.0 as in training keeps a car "
                          "that drifts in its lane 2.9 m (circle centres) from one at the next lane's centre")
     max_iterations: int = setting(3, ge=1, le=10, doc="re-linearizations before falling back")
+    solver: Literal["daqp", "osqp"] = setting(
+        "daqp", doc="QP solver: daqp (dense dual active set, exact, ~25 us a solve here) or osqp (ADMM, ~0.6 ms "
+                    "a solve with its matrix update). Left, 10,000 recorded SUMO states: tracker p99 0.53 ms "
+                    "with daqp, 2.1 ms with osqp; the same 9,281 pass, daqp corrects 355 where osqp corrects "
+                    "325 and falls back 364 times against 394")
     pair_radius_m: float = setting(12.0, gt=0.0, doc="vehicle circle pairs closer than this become QP rows [m]")
     max_vehicle_rows: int = setting(48, ge=4, doc="most critical vehicle rows kept in the QP")
     fd_step: float = setting(1e-4, gt=0.0, doc="finite-difference step on the controls")
@@ -107,17 +118,24 @@ class SafetyShield:
         self._road = (np.array([a[0] for a in arms], float), np.array([a[1] for a in arms], float),
                       np.array([a[2] for a in arms], float), np.array([a[3] for a in arms], float))
         self._margin = self.s.road_margin_m  # this solve's road margin (see _set_limits)
-        # One OSQP problem with a fixed sparsity pattern, set up once; every cycle updates its data.
-        self._qp = osqp.OSQP()
-        self._qp.setup(self._P, np.zeros(self.n_u), self._pattern, np.full(self.n_rows, -np.inf),
-                       np.full(self.n_rows, np.inf), verbose=False, warm_starting=True, polishing=False,
-                       eps_abs=1e-5, eps_rel=1e-5, max_iter=4000, rho=RHO0)
+        self._H = 2.0 * np.diag(w)  # DAQP: dense Hessian; the first n_u rows (identity) are simple bounds
+        self._sense = np.zeros(self.n_rows, dtype=np.int32)
+        self._bu, self._bl = np.empty(self.n_rows), np.empty(self.n_rows)
+        self._qp = None
+        if settings.solver == "osqp":
+            # One OSQP problem with a fixed sparsity pattern, set up once; every cycle updates its data.
+            self._qp = osqp.OSQP()
+            self._qp.setup(self._P, np.zeros(self.n_u), self._pattern, np.full(self.n_rows, -np.inf),
+                           np.full(self.n_rows, np.inf), verbose=False, warm_starting=True, polishing=False,
+                           eps_abs=1e-5, eps_rel=1e-5, max_iter=4000, rho=RHO0)
 
     def _reset_qp(self, x0: np.ndarray) -> None:
         """Start a cycle's QPs afresh: OSQP's step size adapted to, and duals of, another cycle's constraint
-        set can cost it thousands of iterations (seen), so rho and the duals are reset, the primal is warm."""
-        self._qp.update_settings(rho=RHO0)
-        self._qp.warm_start(x=x0, y=np.zeros(self.n_rows))
+        set can cost it thousands of iterations (seen), so rho and the duals are reset, the primal is warm.
+        DAQP starts every solve from an empty working set and needs nothing."""
+        if self._qp is not None:
+            self._qp.update_settings(rho=RHO0)
+            self._qp.warm_start(x=x0, y=np.zeros(self.n_rows))
 
     # ------------------------------------------------------------------ model pieces
 
@@ -252,13 +270,27 @@ class SafetyShield:
         kernels.linearize(x0, U, X, others_pred, self._limit, self._model, self.dt,
                           self.s.fd_step, self.c.circle_offset_m, self.s.pair_radius_m, self.s.max_vehicle_rows,
                           *self._road, self._margin, self._lo, self._hi, A, lo, hi)
-        self._qp.update(q=q, l=lo, u=hi, Ax=A[self._ax_rows, self._ax_cols])
-        res = self._qp.solve(raise_error=False)  # a failed solve is a fallback, not an exception
-        if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
+        x = self._solve_qp(q, A, lo, hi)
+        if x is None:
             return False, U
-        x = np.clip(res.x, self._lo, self._hi)
+        x = np.clip(x, self._lo, self._hi)
         self.last_qp = (A.copy(), lo.copy(), hi.copy(), x)
         return True, x.reshape(n, 2)
+
+    def _solve_qp(self, q: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+        """``argmin 0.5 x'Px + q'x`` subject to ``lo <= A x <= hi`` (rows 0..n_u-1 of ``A``: the identity), or
+        None where the solver found no solution (infeasible, or out of iterations): a fallback, never an
+        exception."""
+        if self._qp is None:
+            np.minimum(hi, DAQP_INF, out=self._bu)
+            np.maximum(lo, -DAQP_INF, out=self._bl)
+            x, _, flag, _ = daqp.solve(self._H, q, A[self.n_u:], self._bu, self._bl, self._sense)
+            return x if flag == DAQP_OPTIMAL else None
+        self._qp.update(q=q, l=lo, u=hi, Ax=A[self._ax_rows, self._ax_cols])
+        res = self._qp.solve(raise_error=False)
+        if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
+            return None
+        return res.x
 
     def _fallback(self, x0, others_pred, delta_hold: float, iterations: int) -> ShieldResult:
         u = np.array([float(np.clip(delta_hold, -self.p.delta_max, self.p.delta_max)), self.p.a_min])

@@ -23,6 +23,10 @@ from idc_planning.scenario import load_scenario
 SC = load_scenario(resolve_config("crossroad"))
 P = VehicleParams()
 SHIELD = SafetyShield(P, RoadBounds.for_task(SC, "left"))
+SOLVERS = ("daqp", "osqp")
+SHIELDS = {name: SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=ShieldSettings(solver=name))
+           for name in SOLVERS}
+each_solver = pytest.mark.parametrize("solver", SOLVERS)
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 ego_st = st.tuples(st.floats(0.5, 3.5), st.floats(-60, -30), st.floats(0.0, 9.0),
@@ -37,37 +41,42 @@ def _scene(ego, others):
     return x0, SHIELD.predict_others(o, np.zeros(len(o)), SC)
 
 
+@each_solver
 @FAST
 @given(ego_st, st.lists(other_st, max_size=4), action_st)
-def test_output_within_bounds_and_finite(ego, others, action):
+def test_output_within_bounds_and_finite(solver, ego, others, action):
     x0, pred = _scene(ego, others)
-    r = SHIELD.solve(x0, np.array(action), pred)
+    r = SHIELDS[solver].solve(x0, np.array(action), pred)
     assert np.all(np.isfinite(r.u))
     assert -P.delta_max - 1e-9 <= r.u[0] <= P.delta_max + 1e-9 and P.a_min - 1e-9 <= r.u[1] <= P.a_max + 1e-9
     assert np.all(r.u_seq[:, 0] <= P.delta_max + 1e-9) and np.all(r.u_seq[:, 1] >= P.a_min - 1e-9)
 
 
+@each_solver
 @FAST
 @given(ego_st, action_st)
-def test_policy_action_kept_when_already_safe(ego, action):
+def test_policy_action_kept_when_already_safe(solver, ego, action):
     x0, pred = _scene(ego, [(0.0, 60.0, 0.0, 0.0)])  # one car far away
     u = np.clip(np.array(action), [-P.delta_max, P.a_min], [P.delta_max, P.a_max])
-    r = SHIELD.solve(x0, np.array(action), pred)
-    if SHIELD.is_safe(SHIELD.rollout(x0, np.tile(u, (SHIELD.s.steps, 1))), pred)[0]:
+    shield = SHIELDS[solver]
+    r = shield.solve(x0, np.array(action), pred)
+    if shield.is_safe(shield.rollout(x0, np.tile(u, (shield.s.steps, 1))), pred)[0]:
         assert r.status == "pass"
         np.testing.assert_array_equal(r.u, u)
 
 
+@each_solver
 @FAST
 @given(ego_st, st.lists(other_st, min_size=1, max_size=3), action_st)
-def test_corrections_satisfy_linearized_constraints_and_infeasible_gives_the_stop(ego, others, action):
+def test_corrections_satisfy_linearized_constraints_and_infeasible_gives_the_stop(solver, ego, others, action):
     x0, pred = _scene(ego, others)
-    r = SHIELD.solve(x0, np.array(action), pred)
+    shield = SHIELDS[solver]
+    r = shield.solve(x0, np.array(action), pred)
     if r.status == "corrected":
-        a, lo, hi, x = SHIELD.last_qp
+        a, lo, hi, x = shield.last_qp
         v = a @ x
         assert np.all(v >= lo - 1e-4) and np.all(v <= hi + 1e-4)
-        assert SHIELD.is_safe(r.horizon, pred)[0]  # and the nonlinear check passed
+        assert shield.is_safe(r.horizon, pred)[0]  # and the nonlinear check passed
     elif r.status == "fallback":
         assert r.u[1] == P.a_min  # strongest braking, steering held
         assert r.u[0] == pytest.approx(np.clip(action[0], -P.delta_max, P.delta_max))
@@ -82,7 +91,9 @@ def test_compiled_prediction_equals_f_pred():
                                atol=1e-12)
 
 
-def test_a_stopped_car_ahead_makes_the_shield_brake():
+@each_solver
+def test_a_stopped_car_ahead_makes_the_shield_brake(solver):
+    SHIELD = SHIELDS[solver]
     x0 = np.array([1.875, -45, 8.0, 0, math.pi / 2, 0])
     # centre gap at which braking at 2.5 m/s^2 over the horizon just keeps the circles distance_m apart
     t = SHIELD.s.steps * 0.1
@@ -93,6 +104,18 @@ def test_a_stopped_car_ahead_makes_the_shield_brake():
     pred_close = SHIELD.predict_others(np.array([[1.875, -45 + gap - 3.0, 0.0, math.pi / 2]]), np.zeros(1), SC)
     r = SHIELD.solve(x0, np.array([0.05, 1.5]), pred_close)  # too close to stop in time: emergency braking
     assert r.status == "fallback" and r.u[1] == P.a_min and r.u[0] == pytest.approx(0.05)
+
+
+def test_both_solvers_find_the_same_correction():
+    # a car standing in the lane ahead: the QP's optimum is unique, DAQP exact, OSQP to its tolerance
+    x0 = np.array([1.875, -45, 8.0, 0, math.pi / 2, 0])
+    t = SHIELD.s.steps * 0.1
+    gap = 2 * SHIELD.c.circle_offset_m + SHIELD.s.distance_m + 8.0 * t - 0.5 * 2.0 * t * t  # 2 m/s^2 is enough
+    pred = SHIELD.predict_others(np.array([[1.875, -45 + gap, 0.0, math.pi / 2]]), np.zeros(1), SC)
+    exact, admm = (SHIELDS[s].solve(x0, np.array([0.0, 1.5]), pred) for s in SOLVERS)
+    assert exact.status == admm.status == "corrected" and exact.iterations == admm.iterations
+    np.testing.assert_allclose(exact.u_seq, admm.u_seq, atol=2e-3)
+    assert exact.min_distance_m >= SHIELD.s.distance_m - 1e-6
 
 
 @pytest.fixture(scope="module")
