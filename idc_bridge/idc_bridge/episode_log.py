@@ -27,6 +27,7 @@ class EpisodeLog:
     compute_ms: list = field(default_factory=list)
     light: list = field(default_factory=list)  # the ego's signal group state
     vehicles: list = field(default_factory=list)  # per step: (x, y, heading) arrays, for the animation
+    queue_ahead: int | None = None  # vehicles of the ego's route ahead of it at the start (situation.queue_ahead)
 
     def summary(self) -> dict:
         ms = np.asarray(self.compute_ms) if self.compute_ms else np.zeros(1)
@@ -40,7 +41,8 @@ class EpisodeLog:
                 "red_light_violations": int(self.outcome == "red_light"),
                 "tracker_ms_p50": float(np.percentile(ms, 50)), "tracker_ms_p99": float(np.percentile(ms, 99)),
                 "shield_rate": float(np.mean([s != "pass" for s in self.shield])) if self.shield else 0.0,
-                "comfort_index": float(1.4 * np.sqrt(np.mean(a**2) + np.mean(a_lat**2))), "steps": self.steps}
+                "comfort_index": float(1.4 * np.sqrt(np.mean(a**2) + np.mean(a_lat**2))), "steps": self.steps,
+                "queue_ahead": self.queue_ahead}
 
     def save(self, path: Path) -> None:
         d = asdict(self)

@@ -474,6 +474,21 @@ def nearby_vehicles(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, 
     return others, curv
 
 
+def queue_ahead(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays) -> int:
+    """How many vehicles of the ego's own route are ahead of it and have not left the junction yet: the queue
+    it waits behind, at its stop line and (an unprotected turn) in the box. Ahead = nearer the stop line along
+    the entry arm than the ego (``ego`` = [p_x, p_y, ...] [m]); left = beyond the exit arm's stop line."""
+    if not len(vehicles.x):
+        return 0
+    rt, i = ctx.route_table, ctx.route.index
+    x, y = np.asarray(vehicles.x, float), np.asarray(vehicles.y, float)
+    before = x * rt.d_in[i, 0] + y * rt.d_in[i, 1]  # outward along the entry arm [m]
+    after = x * rt.d_out[i, 0] + y * rt.d_out[i, 1] - rt.stop_out[i]  # > 0: out of the junction
+    ego_before = float(ego[0] * rt.d_in[i, 0] + ego[1] * rt.d_in[i, 1])
+    own = np.asarray(vehicles.route, dtype=int) == i
+    return int(np.count_nonzero(own & (before < ego_before) & (after <= 0.0)))
+
+
 def _gather_heading_ahead(arrays: PathArrays, path_index: Any, segment: Any, distance: float) -> Any:
     xp = array_module(arrays.s)
     ds = arrays.s[path_index, 1] - arrays.s[path_index, 0]

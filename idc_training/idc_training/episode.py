@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from idc_bridge.episode_log import EpisodeLog
+from idc_control.situation import queue_ahead
 from idc_control.tracker import Decision, Tracker
 
 from .env import SamplingEnv
@@ -36,6 +37,8 @@ def run_episode(env: SamplingEnv, tracker: Tracker, record_vehicles: bool = Fals
     while True:
         veh = env.sim.vehicles()
         lights = env.sim.light_states()
+        if log.queue_ahead is None:
+            log.queue_ahead = queue_ahead(env.ctx, env.ego, veh)
         d = tracker.step(env.ego, veh, lights)
         record_decision(log, env.steps * 0.1, env.ego, d, lights.get(env.ctx.signal_group, "red"))
         if record_vehicles:

@@ -201,7 +201,26 @@ def aggregate(records: Sequence[dict]) -> dict:
         "compute_ms_std": float(np.std(ms)),
         "compute_ms_max": float(np.max(ms)),
         "shield_rate": float(np.mean([s not in ("pass", "disabled") for s in shield])) if shield else 0.0,
+        "outcomes_by_queue_ahead": outcomes_by_queue_ahead(records),
     }
+
+
+QUEUE_BINS = ("0", "1", "2", "3+")  # vehicles of the ego's route ahead of it at the start
+
+
+def outcomes_by_queue_ahead(records: Sequence[dict]) -> dict:
+    """Outcome counts per queue ahead of the ego at its start (``queue_ahead`` of the records, binned as
+    :data:`QUEUE_BINS`): an unprotected left turn whose SUMO predecessors clear 2-3 a signal cycle cannot pass
+    within two cycles behind 3 or more of them, whatever it does. Records without the count are left out."""
+    out: dict = {}
+    for r in records:
+        q = r.get("queue_ahead")
+        if q is None:
+            continue
+        b = QUEUE_BINS[min(int(q), len(QUEUE_BINS) - 1)]
+        out.setdefault(b, {})
+        out[b][r["outcome"]] = out[b].get(r["outcome"], 0) + 1
+    return {b: dict(sorted(out[b].items())) for b in QUEUE_BINS if b in out}
 
 
 # Table IV rows: label, aggregate() key, format.
@@ -211,12 +230,15 @@ TABLE_ROWS = (("compute time upper quantile [ms]", "compute_ms_upper_quantile", 
               ("time in the junction [s]", "junction_time_mean_s", "{:.2f}"), ("collisions", "collisions", "{}"),
               ("failures (decision > 1 s)", "failures", "{}"),
               ("red-light violations", "red_light_violations", "{}"),
-              ("success rate", "success_rate", "{:.2f}"), ("episodes", "episodes", "{}"))
+              ("success rate", "success_rate", "{:.2f}"),
+              ("passed by queue ahead at start", "outcomes_by_queue_ahead", "queue"), ("episodes", "episodes", "{}"))
 
 
 def format_metric(metrics: dict, key: str, fmt: str) -> str:
     """One table cell of aggregate() metrics: '-' when missing, a time (``*_mean_s``) as mean +- std."""
     v = metrics.get(key)
+    if fmt == "queue":  # outcomes_by_queue_ahead as "0: 24/24, 1: 10/10, ..." (passed / episodes per bin)
+        return ", ".join(f"{b}: {c.get('passed', 0)}/{sum(c.values())}" for b, c in v.items()) if v else "-"
     std = metrics.get(key.replace("_mean_s", "_std_s")) if key.endswith("_mean_s") else None
     if v is not None and std is not None:
         return f"{v:.2f} +- {std:.2f}"

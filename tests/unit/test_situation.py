@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from idc_control.situation import EncoderSettings, TaskContext, VehicleArrays, build_situation, encode, yield_zones
+from idc_control.situation import (EncoderSettings, TaskContext, VehicleArrays, build_situation, encode,
+                                   queue_ahead, yield_zones)
 from idc_planning.path import stack_paths
 from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
@@ -127,6 +128,20 @@ def test_own_route_slots_can_take_leaders_only(crossroad):
     leaders = build_situation(lead_ctx, ego, veh, {"ns": "green"}, arrays, 0)
     np.testing.assert_allclose(leaders.others[0, :2], [1.875, -30.0])
     np.testing.assert_allclose(leaders.others[1, :2], lead_ctx.slots.placeholder_xy[1])
+
+
+def test_queue_ahead_counts_own_route_vehicles_ahead_until_they_leave_the_junction(crossroad):
+    ctx, _ = _ctx(crossroad)
+    ego = np.array([1.875, -60.0, 0.0, 0.0, math.pi / 2, 0.0])
+    veh = _vehicles(crossroad, [("dl", 1.875, -53.0, math.pi / 2, 0.0),  # queued ahead in the lane
+                                ("dl", 1.875, -30.0, math.pi / 2, 0.0),  # at the stop line
+                                ("dl", -5.0, 5.0, math.pi, 2.0),  # waiting in the box, turned half-way
+                                ("dl", -40.0, 5.6, math.pi, 8.0),  # out on the west arm: gone
+                                ("dl", 1.875, -70.0, math.pi / 2, 0.0),  # behind the ego
+                                ("du", 5.625, -40.0, math.pi / 2, 0.0),  # next lane, another route
+                                ("ud", -5.625, 10.0, -math.pi / 2, 8.0)])  # oncoming
+    assert queue_ahead(ctx, ego, veh) == 3
+    assert queue_ahead(ctx, ego, VehicleArrays.empty()) == 0
 
 
 # ----------------------------------------------------------------------------- giving way (yield wall)
