@@ -231,10 +231,8 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
     ex.shutdown()
     io.destroy_node()
     rclpy.try_shutdown(context=ctx)
-    c99 = _pct(lat_cmd, (99,))[0] if lat_cmd else math.nan
-    e99 = _pct(lat_ego, (99,))[0] if lat_ego else math.nan
-    c50 = _pct(lat_cmd, (50,))[0] if lat_cmd else math.nan
-    e50 = _pct(lat_ego, (50,))[0] if lat_ego else math.nan
+    c50, c99 = _pct(lat_cmd, (50, 99)) if lat_cmd else (math.nan, math.nan)
+    e50, e99 = _pct(lat_ego, (50, 99)) if lat_ego else (math.nan, math.nan)
     return {"ros_latency_ms_p99": c99 + e99, "ros_command_latency_ms_p99": c99, "ros_ego_transport_ms_p99": e99,
             "ros_command_latency_ms_p50": c50, "ros_ego_transport_ms_p50": e50,
             "timer_jitter_ms_p99": _pct(np.abs(jitter), (99,))[0] if jitter else math.nan,

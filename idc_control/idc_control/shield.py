@@ -56,8 +56,8 @@ class ShieldSettings:
     max_iterations: int = setting(3, ge=1, le=10, doc="re-linearizations before falling back")
     solver: Literal["daqp", "osqp"] = setting(
         "daqp", doc="QP solver: daqp (dense dual active set, exact, ~25 us a solve here) or osqp (ADMM, ~0.6 ms "
-                    "a solve with its matrix update). Left, 10,000 recorded SUMO states: tracker p99 0.53 ms "
-                    "with daqp, 2.1 ms with osqp; the same 9,281 pass, daqp corrects 355 where osqp corrects "
+                    "a solve with its matrix update). Left, 10,000 recorded SUMO states: tracker p99 0.48 ms "
+                    "with daqp, 2.0 ms with osqp; the same 9,281 pass, daqp corrects 355 where osqp corrects "
                     "325 and falls back 364 times against 394")
     pair_radius_m: float = setting(12.0, gt=0.0, doc="vehicle circle pairs closer than this become QP rows [m]")
     max_vehicle_rows: int = setting(48, ge=4, doc="most critical vehicle rows kept in the QP")
@@ -101,14 +101,7 @@ class SafetyShield:
         self._w = w
         self.n_road = 2 * 2 * n  # per step: 2 circles x (entry-or-exit lateral row, spare)
         self.n_rows = self.n_u + settings.max_vehicle_rows + self.n_road
-        a = np.zeros((self.n_rows, self.n_u))
-        a[: self.n_u] = np.eye(self.n_u)
-        a[self.n_u:] = 1.0  # dense pattern, values replaced every solve
-        self._pattern = sp.csc_matrix(a)
-        self._P = sp.csc_matrix(np.diag(2.0 * w))
-        self._ax_rows = self._pattern.indices  # OSQP's Ax: the dense matrix's entries in CSC order
-        self._ax_cols = np.repeat(np.arange(self._pattern.shape[1]), np.diff(self._pattern.indptr))
-        self._A = np.zeros((self.n_rows, self.n_u))
+        self._A = np.zeros((self.n_rows, self.n_u))  # rows 0..n_u-1: the identity (the control bounds)
         self._lo_rows = np.empty(self.n_rows)
         self._hi_rows = np.empty(self.n_rows)
         self._tail_steps = int(round(settings.stopping_tail_s / dt))  # 0: no stopping tail
@@ -118,16 +111,22 @@ class SafetyShield:
         self._road = (np.array([a[0] for a in arms], float), np.array([a[1] for a in arms], float),
                       np.array([a[2] for a in arms], float), np.array([a[3] for a in arms], float))
         self._margin = self.s.road_margin_m  # this solve's road margin (see _set_limits)
-        self._H = 2.0 * np.diag(w)  # DAQP: dense Hessian; the first n_u rows (identity) are simple bounds
-        self._sense = np.zeros(self.n_rows, dtype=np.int32)
-        self._bu, self._bl = np.empty(self.n_rows), np.empty(self.n_rows)
         self._qp = None
-        if settings.solver == "osqp":
-            # One OSQP problem with a fixed sparsity pattern, set up once; every cycle updates its data.
+        if settings.solver == "daqp":  # dense Hessian; the first n_u rows of A (identity) go in as simple bounds
+            self._H = 2.0 * np.diag(w)
+            self._sense = np.zeros(self.n_rows, dtype=np.int32)
+            self._bu, self._bl = np.empty(self.n_rows), np.empty(self.n_rows)
+        else:
+            # One OSQP problem with a fixed (dense) sparsity pattern, set up once; every cycle updates its data.
+            pattern = np.ones((self.n_rows, self.n_u))
+            pattern[: self.n_u] = np.eye(self.n_u)
+            pattern = sp.csc_matrix(pattern)
+            self._ax_rows = pattern.indices  # OSQP's Ax: the dense matrix's entries in CSC order
+            self._ax_cols = np.repeat(np.arange(pattern.shape[1]), np.diff(pattern.indptr))
             self._qp = osqp.OSQP()
-            self._qp.setup(self._P, np.zeros(self.n_u), self._pattern, np.full(self.n_rows, -np.inf),
-                           np.full(self.n_rows, np.inf), verbose=False, warm_starting=True, polishing=False,
-                           eps_abs=1e-5, eps_rel=1e-5, max_iter=4000, rho=RHO0)
+            self._qp.setup(sp.csc_matrix(np.diag(2.0 * w)), np.zeros(self.n_u), pattern,
+                           np.full(self.n_rows, -np.inf), np.full(self.n_rows, np.inf), verbose=False,
+                           warm_starting=True, polishing=False, eps_abs=1e-5, eps_rel=1e-5, max_iter=4000, rho=RHO0)
 
     def _reset_qp(self, x0: np.ndarray) -> None:
         """Start a cycle's QPs afresh: OSQP's step size adapted to, and duals of, another cycle's constraint

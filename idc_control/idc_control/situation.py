@@ -482,11 +482,11 @@ def queue_ahead(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays) -> i
         return 0
     rt, i = ctx.route_table, ctx.route.index
     x, y = np.asarray(vehicles.x, float), np.asarray(vehicles.y, float)
-    before = x * rt.d_in[i, 0] + y * rt.d_in[i, 1]  # outward along the entry arm [m]
-    after = x * rt.d_out[i, 0] + y * rt.d_out[i, 1] - rt.stop_out[i]  # > 0: out of the junction
-    ego_before = float(ego[0] * rt.d_in[i, 0] + ego[1] * rt.d_in[i, 1])
+    outward = x * rt.d_in[i, 0] + y * rt.d_in[i, 1]  # along the entry arm, away from the junction [m]
+    exited = x * rt.d_out[i, 0] + y * rt.d_out[i, 1] > rt.stop_out[i]  # beyond the exit arm's stop line
+    ahead = outward < float(ego[0] * rt.d_in[i, 0] + ego[1] * rt.d_in[i, 1])
     own = np.asarray(vehicles.route, dtype=int) == i
-    return int(np.count_nonzero(own & (before < ego_before) & (after <= 0.0)))
+    return int(np.count_nonzero(own & ahead & ~exited))
 
 
 def _gather_heading_ahead(arrays: PathArrays, path_index: Any, segment: Any, distance: float) -> Any:

@@ -223,7 +223,12 @@ def outcomes_by_queue_ahead(records: Sequence[dict]) -> dict:
     return {b: dict(sorted(out[b].items())) for b in QUEUE_BINS if b in out}
 
 
-# Table IV rows: label, aggregate() key, format.
+def format_queue_outcomes(by_queue: dict) -> str:
+    """:func:`outcomes_by_queue_ahead` as one cell: ``"0: 24/24, 1: 10/10, ..."`` (passed / episodes per bin)."""
+    return ", ".join(f"{b}: {c.get('passed', 0)}/{sum(c.values())}" for b, c in by_queue.items())
+
+
+# Table IV rows: label, aggregate() key, format (a format string, or a function of the value).
 TABLE_ROWS = (("compute time upper quantile [ms]", "compute_ms_upper_quantile", "{:.2f}"),
               ("compute time std [ms]", "compute_ms_std", "{:.2f}"), ("comfort index", "comfort_index", "{:.2f}"),
               ("time to pass [s]", "time_to_pass_mean_s", "{:.2f}"),
@@ -231,14 +236,15 @@ TABLE_ROWS = (("compute time upper quantile [ms]", "compute_ms_upper_quantile", 
               ("failures (decision > 1 s)", "failures", "{}"),
               ("red-light violations", "red_light_violations", "{}"),
               ("success rate", "success_rate", "{:.2f}"),
-              ("passed by queue ahead at start", "outcomes_by_queue_ahead", "queue"), ("episodes", "episodes", "{}"))
+              ("passed by queue ahead at start", "outcomes_by_queue_ahead", format_queue_outcomes), ("episodes", "episodes", "{}"))
 
 
 def format_metric(metrics: dict, key: str, fmt: str) -> str:
-    """One table cell of aggregate() metrics: '-' when missing, a time (``*_mean_s``) as mean +- std."""
+    """One table cell of aggregate() metrics: '-' when missing (or empty), a time (``*_mean_s``) as mean +- std,
+    else ``fmt``: a format string or a function of the value."""
     v = metrics.get(key)
-    if fmt == "queue":  # outcomes_by_queue_ahead as "0: 24/24, 1: 10/10, ..." (passed / episodes per bin)
-        return ", ".join(f"{b}: {c.get('passed', 0)}/{sum(c.values())}" for b, c in v.items()) if v else "-"
+    if callable(fmt):
+        return fmt(v) if v else "-"
     std = metrics.get(key.replace("_mean_s", "_std_s")) if key.endswith("_mean_s") else None
     if v is not None and std is not None:
         return f"{v:.2f} +- {std:.2f}"

@@ -43,9 +43,9 @@ def test_outcomes_by_queue_ahead_bins_the_start_queue():
             for o, q in (("passed", 0), ("passed", 0), ("passed", 2), ("timeout", 2), ("timeout", 3),
                          ("timeout", 7), ("collision", 4))]
     recs.append(_rec("left", "passed", 50, [1.0], [0.0], [0.0], ["pass"]))  # a record without the count
-    assert aggregate(recs)["outcomes_by_queue_ahead"] == {
-        "0": {"passed": 2}, "2": {"passed": 1, "timeout": 1}, "3+": {"collision": 1, "timeout": 2}}
     s = aggregate(recs)
+    assert s["outcomes_by_queue_ahead"] == {
+        "0": {"passed": 2}, "2": {"passed": 1, "timeout": 1}, "3+": {"collision": 1, "timeout": 2}}
     table = markdown_table({"per_task": {"left": s}, "overall": s})
     assert "| passed by queue ahead at start | 0: 2/2, 2: 1/2, 3+: 0/3 | 0: 2/2, 2: 1/2, 3+: 0/3 |" in table
 
