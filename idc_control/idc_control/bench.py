@@ -10,7 +10,9 @@
    states with the shield's other QP solver (``osqp_*`` or ``daqp_*`` keys).
 3. The same decisions by the MPC solving the paper's OCP per candidate with Ipopt, on M of the states.
 4. Through ROS on this host: the tracker node's command latency (tick start -> command received by
-   another node, plus the ego-state transport publish -> receive) and the 10 Hz timer's period jitter.
+   another node, plus the ego-state transport publish -> receive) and the 10 Hz timer's period jitter;
+   then the floor of any rclpy tracker: the round trip of the same ego message through a bare echo node
+   in its own process (two hops, nothing computed), ``ros_echo_round_trip_ms_*``.
 
 The SUMO part imports ``idc_bridge`` at run time: a tool, not a library dependency of idc_control.
 """
@@ -239,6 +241,92 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
             "ros_commands": len(lat_cmd), "ros_seconds": seconds}
 
 
+def _echo_node(namespace: str) -> int:
+    """The echo process of :func:`time_ros_echo`: republishes ``idc/ego_state`` on ``idc/ego_echo`` as it is."""
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from idc_planning.spin_node import make_executor, spin
+
+    rclpy.init()
+    node = rclpy.create_node("bench_echo", namespace=namespace)
+    qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+    pub = node.create_publisher(Odometry, "idc/ego_echo", qos)
+    node.create_subscription(Odometry, "idc/ego_state", pub.publish, qos)
+    ex = make_executor()
+    ex.add_node(node)
+    try:
+        spin(ex)
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def time_ros_echo(seconds: float = 8.0, period: float = 0.1) -> dict:
+    """Round trip [ms] of an ego-state message through a bare rclpy echo node in its own process: the two
+    hops every rclpy tracker pays (bridge -> tracker -> bridge) with nothing computed, same message, QoS and
+    executor as the stack's nodes. Below the tracker's own latency goal only if rclpy can meet it here."""
+    import subprocess
+
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from idc_planning.spin_node import make_executor, spin
+
+    from .msgs import encode_ego_state
+
+    qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+    ns = f"/bench_echo{os.getpid()}"
+    proc = subprocess.Popen([sys.executable, "-m", "idc_control.bench", "--echo-node", ns],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    io = rclpy.create_node("bench_echo_io", context=ctx, namespace=ns)
+    clock = io.get_clock()
+    trips: list[float] = []
+
+    def on_echo(m) -> None:
+        sent = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+        trips.append((clock.now().nanoseconds - sent) * 1e-9)
+
+    io.create_subscription(Odometry, "idc/ego_echo", on_echo, qos)
+    pub = io.create_publisher(Odometry, "idc/ego_state", qos)
+    ex = make_executor(ctx)
+    ex.add_node(io)
+    done = threading.Event()
+    th = threading.Thread(target=spin, args=(ex, ctx, done.is_set), daemon=True)
+    th.start()
+    ego = np.zeros(6)
+    t_start, measure_from = time.monotonic(), math.inf
+    try:
+        while time.monotonic() < min(measure_from + seconds, t_start + 30.0 + seconds):
+            if measure_from == math.inf and trips:
+                measure_from = time.monotonic() + 1.0  # discovery and the first messages are not steady state
+            if time.monotonic() < measure_from:
+                trips.clear()
+            pub.publish(encode_ego_state(ego, clock.now().to_msg()))
+            time.sleep(period)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+        done.set()
+        th.join(timeout=5)
+        ex.shutdown()
+        io.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    p50, p99 = _pct(trips, (50, 99)) if trips else (math.nan, math.nan)
+    return {"ros_echo_round_trip_ms_p50": p50, "ros_echo_round_trip_ms_p99": p99, "ros_echo_messages": len(trips)}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m idc_control.bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenario", default=DEFAULT_SCENARIO)
@@ -251,8 +339,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", help="write the numbers here")
     ap.add_argument("--no-compare-solver", dest="compare_solver", action="store_false",
                     help="skip timing the same states with the shield's other QP solver (daqp / osqp)")
+    ap.add_argument("--echo-node", metavar="NAMESPACE", help=argparse.SUPPRESS)  # the echo process itself
     args = ap.parse_args(argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if args.echo_node:
+        return _echo_node(args.echo_node)
     scenario = load_scenario(resolve_config(args.scenario))
     ckpt = args.checkpoint or config_dir() / "models" / f"{args.task}.pt"
     tracker = load_tracker(ckpt, scenario, args.task)
@@ -277,6 +368,7 @@ def main(argv: list[str] | None = None) -> int:
                                                "same_path_fraction")}))
     if args.ros_seconds:
         out.update(time_ros(str(resolve_config(args.scenario)), args.task, args.ros_seconds))
+        out.update(time_ros_echo(args.ros_seconds))
     out["goals"] = {"tracker_ms_p99": 0.5, "mpc_over_tracker_p50": 100, "ros_latency_ms_p99": 2.0,
                     "timer_jitter_ms_p99": 1.0}
     print(json.dumps(out, indent=2))
