@@ -166,8 +166,6 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
     from sensor_msgs.msg import JointState, PointCloud2
     from trajectory_msgs.msg import JointTrajectory
 
-    from idc_planning.spin_node import make_executor, spin
-
     from .msgs import encode_ego_state, encode_lights, encode_vehicles
     from .situation import VehicleArrays
 
@@ -198,11 +196,7 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
     pub_ego = io.create_publisher(Odometry, "idc/ego_state", qos)
     pub_veh = io.create_publisher(PointCloud2, "idc/surrounding_vehicles", qos)
     pub_light = io.create_publisher(JointState, "idc/traffic_lights", qos)
-    ex = make_executor(ctx)
-    ex.add_node(io)
-    done = threading.Event()
-    th = threading.Thread(target=spin, args=(ex, ctx, done.is_set), daemon=True)
-    th.start()
+    spinner = _spin_in_thread(io)
     sc = load_scenario(resolve_config(scenario_file))
     entry = sc.lanes[sc.task(task).entry_lane]
     ego = np.array([*(entry.end - 30 * entry.direction), 0.0, 0.0, entry.heading, 0.0])
@@ -220,19 +214,7 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
         pub_veh.publish(encode_vehicles(VehicleArrays.empty(), stamp))
         pub_light.publish(encode_lights({g.id: (2, math.inf) for g in sc.spec.signals.groups}, stamp))
         time.sleep(period)
-    for p in procs:
-        p.terminate()
-    for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:  # never leave a node behind
-            p.kill()
-            p.wait(timeout=10)
-    done.set()
-    th.join(timeout=5)
-    ex.shutdown()
-    io.destroy_node()
-    rclpy.try_shutdown(context=ctx)
+    _stop(procs, io, spinner)
     c50, c99 = _pct(lat_cmd, (50, 99)) if lat_cmd else (math.nan, math.nan)
     e50, e99 = _pct(lat_ego, (50, 99)) if lat_ego else (math.nan, math.nan)
     return {"ros_latency_ms_p99": c99 + e99, "ros_command_latency_ms_p99": c99, "ros_ego_transport_ms_p99": e99,
@@ -241,29 +223,57 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
             "ros_commands": len(lat_cmd), "ros_seconds": seconds}
 
 
+def _spin_in_thread(node):
+    """Spin ``node`` (in its own context) on a daemon thread; returns what :func:`_stop` needs."""
+    from idc_planning.spin_node import make_executor, spin
+
+    ex = make_executor(node.context)
+    ex.add_node(node)
+    done = threading.Event()
+    th = threading.Thread(target=spin, args=(ex, node.context, done.is_set), daemon=True)
+    th.start()
+    return ex, done, th
+
+
+def _stop(procs, node, spinner) -> None:
+    """End the benchmark's node processes (never leaving one behind), then its own spinning node."""
+    import subprocess
+
+    import rclpy
+
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=10)
+    ex, done, th = spinner
+    done.set()
+    th.join(timeout=5)
+    ex.shutdown()
+    ctx = node.context
+    node.destroy_node()
+    rclpy.try_shutdown(context=ctx)
+
+
 def _echo_node(namespace: str) -> int:
     """The echo process of :func:`time_ros_echo`: republishes ``idc/ego_state`` on ``idc/ego_echo`` as it is."""
     import rclpy
     from nav_msgs.msg import Odometry
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    from idc_planning.spin_node import make_executor, spin
+    from idc_planning.spin_node import run_node
 
-    rclpy.init()
-    node = rclpy.create_node("bench_echo", namespace=namespace)
-    qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
-    pub = node.create_publisher(Odometry, "idc/ego_echo", qos)
-    node.create_subscription(Odometry, "idc/ego_state", pub.publish, qos)
-    ex = make_executor()
-    ex.add_node(node)
-    try:
-        spin(ex)
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    def make():
+        node = rclpy.create_node("bench_echo", namespace=namespace)
+        qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+        pub = node.create_publisher(Odometry, "idc/ego_echo", qos)
+        node.create_subscription(Odometry, "idc/ego_state", pub.publish, qos)
+        return node
+
+    return run_node(make, "bench_echo", [])
 
 
 def time_ros_echo(seconds: float = 8.0, period: float = 0.1) -> dict:
@@ -275,8 +285,6 @@ def time_ros_echo(seconds: float = 8.0, period: float = 0.1) -> dict:
     import rclpy
     from nav_msgs.msg import Odometry
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-
-    from idc_planning.spin_node import make_executor, spin
 
     from .msgs import encode_ego_state
 
@@ -296,11 +304,7 @@ def time_ros_echo(seconds: float = 8.0, period: float = 0.1) -> dict:
 
     io.create_subscription(Odometry, "idc/ego_echo", on_echo, qos)
     pub = io.create_publisher(Odometry, "idc/ego_state", qos)
-    ex = make_executor(ctx)
-    ex.add_node(io)
-    done = threading.Event()
-    th = threading.Thread(target=spin, args=(ex, ctx, done.is_set), daemon=True)
-    th.start()
+    spinner = _spin_in_thread(io)
     ego = np.zeros(6)
     t_start, measure_from = time.monotonic(), math.inf
     try:
@@ -312,17 +316,7 @@ def time_ros_echo(seconds: float = 8.0, period: float = 0.1) -> dict:
             pub.publish(encode_ego_state(ego, clock.now().to_msg()))
             time.sleep(period)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
-        done.set()
-        th.join(timeout=5)
-        ex.shutdown()
-        io.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+        _stop([proc], io, spinner)
     p50, p99 = _pct(trips, (50, 99)) if trips else (math.nan, math.nan)
     return {"ros_echo_round_trip_ms_p50": p50, "ros_echo_round_trip_ms_p99": p99, "ros_echo_messages": len(trips)}
 
