@@ -9,31 +9,6 @@ import torch
 from torch import nn
 
 
-class _ELUFunction(torch.autograd.Function):
-    """ELU (alpha = 1) from kernels that are fast on CPU: ``(exp(min(x, 0)) - 1) + relu(x)`` forward and
-    ``grad * exp(min(x, 0))`` backward. torch's own ELU kernels run at ~4 ns an element on this host's Zen 3
-    cores (a third of the GEP iteration's non-matmul time); these take half the time for forward + backward.
-    Exact for x > 0 (``exp(0) - 1 == 0``); for x <= 0 within an ulp of 1 of ``expm1``."""
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        e = torch.clamp_max(x, 0.0).exp_()
-        ctx.save_for_backward(e)
-        return e.sub(1.0).add_(torch.relu(x))
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        (e,) = ctx.saved_tensors
-        return grad * e
-
-
-class ELU(nn.Module):
-    """``nn.ELU()`` (alpha = 1) through :class:`_ELUFunction`; no parameters, so checkpoints are unchanged."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return _ELUFunction.apply(x)
-
-
 def mlp(n_in: int, n_out: int, hidden: Sequence[int] = (256, 256), out_gain: float = 1.0) -> nn.Sequential:
     layers: list[nn.Module] = []
     last = n_in
@@ -41,7 +16,7 @@ def mlp(n_in: int, n_out: int, hidden: Sequence[int] = (256, 256), out_gain: flo
         lin = nn.Linear(last, h)
         nn.init.orthogonal_(lin.weight, gain=np.sqrt(2))
         nn.init.zeros_(lin.bias)
-        layers += [lin, ELU()]
+        layers += [lin, nn.ELU()]
         last = h
     out = nn.Linear(last, n_out)
     nn.init.orthogonal_(out.weight, gain=out_gain)
