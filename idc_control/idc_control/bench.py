@@ -169,6 +169,10 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
     from .msgs import encode_ego_state, encode_lights, encode_vehicles
     from .situation import VehicleArrays
 
+    sc = load_scenario(resolve_config(scenario_file))
+    entry = sc.lanes[sc.task(task).entry_lane]
+    ego = np.array([*(entry.end - 30 * entry.direction), 0.0, 0.0, entry.heading, 0.0])
+    light_states = {g.id: (2, math.inf) for g in sc.spec.signals.groups}
     qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
     ns = f"/bench{os.getpid()}"
     args = ["--ros-args", "-r", f"__ns:={ns}", "-p", f"scenario_file:={scenario_file}", "-p", f"task:={task}"]
@@ -197,30 +201,39 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
     pub_veh = io.create_publisher(PointCloud2, "idc/surrounding_vehicles", qos)
     pub_light = io.create_publisher(JointState, "idc/traffic_lights", qos)
     spinner = _spin_in_thread(io)
-    sc = load_scenario(resolve_config(scenario_file))
-    entry = sc.lanes[sc.task(task).entry_lane]
-    ego = np.array([*(entry.end - 30 * entry.direction), 0.0, 0.0, entry.heading, 0.0])
-    t_start = time.monotonic()
-    # Measure from 1 s after the first command: process start, discovery, the latched candidates and the
-    # tracker's first cycles are not the steady state (a slow node start once put a 32 ms tick into the window).
-    measure_from = math.inf
-    while time.monotonic() < min(measure_from + seconds, t_start + 30.0 + seconds):
-        if measure_from == math.inf and lat_cmd:
-            measure_from = time.monotonic() + 1.0
-        if time.monotonic() < measure_from:
-            lat_cmd.clear(), lat_ego.clear(), jitter.clear()
+
+    def publish() -> None:
         stamp = clock.now().to_msg()
         pub_ego.publish(encode_ego_state(ego, stamp))
         pub_veh.publish(encode_vehicles(VehicleArrays.empty(), stamp))
-        pub_light.publish(encode_lights({g.id: (2, math.inf) for g in sc.spec.signals.groups}, stamp))
-        time.sleep(period)
-    _stop(procs, io, spinner)
+        pub_light.publish(encode_lights(light_states, stamp))
+
+    try:
+        _publish_and_measure(publish, lat_cmd, (lat_cmd, lat_ego, jitter), seconds, period)
+    finally:
+        _stop(procs, io, spinner)
     c50, c99 = _pct(lat_cmd, (50, 99)) if lat_cmd else (math.nan, math.nan)
     e50, e99 = _pct(lat_ego, (50, 99)) if lat_ego else (math.nan, math.nan)
     return {"ros_latency_ms_p99": c99 + e99, "ros_command_latency_ms_p99": c99, "ros_ego_transport_ms_p99": e99,
             "ros_command_latency_ms_p50": c50, "ros_ego_transport_ms_p50": e50,
             "timer_jitter_ms_p99": _pct(np.abs(jitter), (99,))[0] if jitter else math.nan,
             "ros_commands": len(lat_cmd), "ros_seconds": seconds}
+
+
+def _publish_and_measure(publish, first: list, samples: tuple[list, ...], seconds: float, period: float) -> None:
+    """Call ``publish`` every ``period`` [s] for ``seconds`` of measurement. The window opens 1 s after
+    ``first`` gets its first sample: process start, discovery, latched inputs and the first cycles are not the
+    steady state (a slow node start once put a 32 ms tick into the window); until then ``samples`` are
+    cleared. Gives up 30 s after the start if nothing arrives."""
+    t_start, measure_from = time.monotonic(), math.inf
+    while time.monotonic() < min(measure_from + seconds, t_start + 30.0 + seconds):
+        if measure_from == math.inf and first:
+            measure_from = time.monotonic() + 1.0
+        if time.monotonic() < measure_from:
+            for sample in samples:
+                sample.clear()
+        publish()
+        time.sleep(period)
 
 
 def _spin_in_thread(node):
@@ -306,15 +319,9 @@ def time_ros_echo(seconds: float = 8.0, period: float = 0.1) -> dict:
     pub = io.create_publisher(Odometry, "idc/ego_state", qos)
     spinner = _spin_in_thread(io)
     ego = np.zeros(6)
-    t_start, measure_from = time.monotonic(), math.inf
     try:
-        while time.monotonic() < min(measure_from + seconds, t_start + 30.0 + seconds):
-            if measure_from == math.inf and trips:
-                measure_from = time.monotonic() + 1.0  # discovery and the first messages are not steady state
-            if time.monotonic() < measure_from:
-                trips.clear()
-            pub.publish(encode_ego_state(ego, clock.now().to_msg()))
-            time.sleep(period)
+        _publish_and_measure(lambda: pub.publish(encode_ego_state(ego, clock.now().to_msg())), trips, (trips,),
+                             seconds, period)
     finally:
         _stop([proc], io, spinner)
     p50, p99 = _pct(trips, (50, 99)) if trips else (math.nan, math.nan)
