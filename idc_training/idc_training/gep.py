@@ -7,6 +7,7 @@ amplified by c every m iterations. Runs on any torch device.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import replace
 from typing import Sequence
 
@@ -62,6 +63,17 @@ class GEPLearner:
         self._compiled = None
         self.frozen = torch.as_tensor(frozen_columns(ctx.layout.names, cfg.frozen_inputs), dtype=torch.long,
                                       device=self.device)
+
+    def continue_at(self, iteration: int) -> None:
+        """Start counting at ``iteration`` (a run initialised from a checkpoint): the learning rates take the
+        schedule's value there. The schedules are stepped before any optimizer step, on purpose, so torch's
+        warning about that order is silenced here."""
+        self.iteration = int(iteration)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler\.step\(\)` before")
+            for sched in (self.sched_actor, self.sched_critic):
+                sched.last_epoch = self.iteration - 1
+                sched.step()  # sets last_epoch to the iteration and the optimizer's lr to the schedule's
 
     def to_torch(self, s: Situation) -> Situation:
         f = lambda a: torch.as_tensor(np.asarray(a, np.float32), device=self.device)  # noqa: E731

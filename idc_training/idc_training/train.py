@@ -90,10 +90,7 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
         learner.actor.load_state_dict(policy.actor.state_dict())
         learner.critic.load_state_dict(policy.critic.state_dict())
         learner.rho = float(policy.meta.get("rho", learner.rho))
-        learner.iteration = int(policy.meta.get("iteration", 0))
-        for sched in (learner.sched_actor, learner.sched_critic):
-            sched.last_epoch = learner.iteration - 1  # step() below sets it to the iteration and its lr
-            sched.step()
+        learner.continue_at(int(policy.meta.get("iteration", 0)))
         wall_before = float(policy.meta.get("wall_time_s", 0.0))
     if rank == 0:
         (out / "config.yaml").write_text(yaml.safe_dump(to_mapping(cfg), sort_keys=False))

@@ -96,6 +96,21 @@ def test_rho_is_amplified_every_m_iterations(scenario):
     assert rhos == [2.0, 2.0, 2.0, 3.0, 3.0, 3.0, 4.0, 4.0]  # amplified at 3 and 6, capped at rho_max
 
 
+def test_a_continued_run_takes_the_schedules_learning_rates_at_its_iteration(scenario, recwarn):
+    cfg = make_config("quick", {"batch_size": 8, "horizon": 2, "compile": False, "iterations": 100,
+                                "actor_lr": [1e-3, 1e-4], "critic_lr": [2e-3, 2e-4]})
+    ctx = TaskContext(scenario, "left", cfg.encoder)
+    learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg)
+    learner.continue_at(40)
+    assert learner.iteration == 40 and learner.sched_actor.last_epoch == 40
+    assert learner.opt_actor.param_groups[0]["lr"] == pytest.approx(1e-3 + 0.4 * (1e-4 - 1e-3))
+    assert learner.opt_critic.param_groups[0]["lr"] == pytest.approx(2e-3 + 0.4 * (2e-4 - 2e-3))
+    assert not [w for w in recwarn if "lr_scheduler" in str(w.message)]
+    learner.update(_leader_batch(ctx, learner, 8))
+    assert learner.iteration == 41
+    assert learner.opt_actor.param_groups[0]["lr"] == pytest.approx(1e-3 + 0.41 * (1e-4 - 1e-3))
+
+
 def test_checkpoint_round_trip_and_refusal(scenario, tmp_path):
     cfg = make_config("quick", {"compile": False})
     ctx = TaskContext(scenario, "left", cfg.encoder)
