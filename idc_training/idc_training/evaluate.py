@@ -260,6 +260,19 @@ def markdown_table(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def episode_split(task_names: Sequence[str], tasks: Sequence[str], episodes: int, seed: int,
+                  workers: int) -> list[tuple[str, list[int], int]]:
+    """The evaluation's jobs as (task, episode numbers, job seed): each task's episodes dealt round-robin to
+    ``workers`` jobs, seeded ``seed * 1000 + 97 * i + w`` with ``i`` the task's index among the scenario's
+    ``task_names`` and ``w`` the worker, so that ``--task right`` runs the episodes of right within ``--task all``.
+    Raises ValueError for a task the scenario does not have."""
+    unknown = [t for t in tasks if t not in task_names]
+    if unknown:
+        raise ValueError(f"unknown task(s) {unknown}; the scenario has {list(task_names)}")
+    return [(task, eps, seed * 1000 + 97 * task_names.index(task) + w)
+            for task in tasks for w in range(workers) if (eps := list(range(w, episodes, workers)))]
+
+
 def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int, seed: int, out: Path,
              workers: int = 1, checkpoint: str | None = None, flow_scale: float = 1.0, noise_level: int = 0,
              max_steps: int = EPISODE_STEPS, progress: bool = True, tracker_params: str | None = None) -> dict:
@@ -268,13 +281,13 @@ def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int
     if not 0 <= noise_level <= 6:
         raise ValueError(f"--noise-level must be 0..6, got {noise_level}")
     out.mkdir(parents=True, exist_ok=True)
-    jobs = []
-    for ti, task in enumerate(tasks):
-        for w in range(workers):
-            eps = list(range(w, episodes, workers))
-            if eps:
-                jobs.append(EvalJob(scenario, task, controller, checkpoint, eps, seed * 1000 + 97 * ti + w,
-                                    flow_scale, noise_level, max_steps, tracker_params))
+    from idc_planning.resources import resolve_config
+    from idc_planning.scenario import load_scenario
+
+    task_names = load_scenario(resolve_config(scenario)).task_names
+    jobs = [EvalJob(scenario, task, controller, checkpoint, eps, job_seed, flow_scale, noise_level, max_steps,
+                    tracker_params)
+            for task, eps, job_seed in episode_split(task_names, tasks, episodes, seed, workers)]
     records: list[dict] = []
     ctx = mp.get_context("spawn")  # libsumo: one simulation per fresh process
     queue = ctx.Queue()  # the bar moves per episode, also with one worker

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from idc_training.evaluate import aggregate, markdown_table
+from idc_training.evaluate import aggregate, episode_split, markdown_table
 
 
 def _rec(task, outcome, steps, compute, a_lon, a_lat, shield):
@@ -97,3 +97,21 @@ def test_aggregate_counts_collision_sides():
     recs[1]["collision"] = {"side": "rear", "ego_in_junction": True}
     recs[2]["collision"] = {"side": "front", "ego_in_junction": False}
     assert aggregate(recs)["collision_sides"] == {"front": 1, "rear in junction": 2}
+
+
+def test_one_task_alone_runs_the_episodes_it_runs_within_all_tasks():
+    names = ("left", "straight", "right")
+    all_jobs = episode_split(names, names, episodes=5, seed=3, workers=2)
+    alone = episode_split(names, ("right",), episodes=5, seed=3, workers=2)
+    assert alone == [j for j in all_jobs if j[0] == "right"]
+    assert alone == [("right", [0, 2, 4], 3000 + 2 * 97), ("right", [1, 3], 3000 + 2 * 97 + 1)]
+    # every episode once, no two jobs share a seed
+    assert sorted(e for t, eps, _ in all_jobs if t == "left" for e in eps) == list(range(5))
+    assert len({s for *_, s in all_jobs}) == len(all_jobs)
+    # fewer episodes than workers: no empty job
+    assert episode_split(names, ("left",), episodes=1, seed=0, workers=2) == [("left", [0], 0)]
+
+
+def test_an_unknown_task_is_refused_by_name():
+    with pytest.raises(ValueError, match=r"unknown task\(s\) \['uturn'\].*'left', 'straight', 'right'"):
+        episode_split(("left", "straight", "right"), ("left", "uturn"), episodes=2, seed=0, workers=1)
