@@ -265,10 +265,7 @@ def episode_split(task_names: Sequence[str], tasks: Sequence[str], episodes: int
     """The evaluation's jobs as (task, episode numbers, job seed): each task's episodes dealt round-robin to
     ``workers`` jobs, seeded ``seed * 1000 + 97 * i + w`` with ``i`` the task's index among the scenario's
     ``task_names`` and ``w`` the worker, so that ``--task right`` runs the episodes of right within ``--task all``.
-    Raises ValueError for a task the scenario does not have."""
-    unknown = [t for t in tasks if t not in task_names]
-    if unknown:
-        raise ValueError(f"unknown task(s) {unknown}; the scenario has {list(task_names)}")
+    ``tasks`` must be among ``task_names`` (:meth:`Scenario.task` refuses others by name)."""
     return [(task, eps, seed * 1000 + 97 * task_names.index(task) + w)
             for task in tasks for w in range(workers) if (eps := list(range(w, episodes, workers)))]
 
@@ -280,14 +277,16 @@ def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int
 
     if not 0 <= noise_level <= 6:
         raise ValueError(f"--noise-level must be 0..6, got {noise_level}")
-    out.mkdir(parents=True, exist_ok=True)
     from idc_planning.resources import resolve_config
     from idc_planning.scenario import load_scenario
 
-    task_names = load_scenario(resolve_config(scenario)).task_names
+    sc = load_scenario(resolve_config(scenario))
+    for task in tasks:
+        sc.task(task)  # an unknown task refused here, naming the file, not in every worker
     jobs = [EvalJob(scenario, task, controller, checkpoint, eps, job_seed, flow_scale, noise_level, max_steps,
                     tracker_params)
-            for task, eps, job_seed in episode_split(task_names, tasks, episodes, seed, workers)]
+            for task, eps, job_seed in episode_split(sc.task_names, tasks, episodes, seed, workers)]
+    out.mkdir(parents=True, exist_ok=True)
     records: list[dict] = []
     ctx = mp.get_context("spawn")  # libsumo: one simulation per fresh process
     queue = ctx.Queue()  # the bar moves per episode, also with one worker

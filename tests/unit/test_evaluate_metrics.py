@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from idc_training.evaluate import aggregate, episode_split, markdown_table
+from idc_training.evaluate import aggregate, episode_split, evaluate, markdown_table
 
 
 def _rec(task, outcome, steps, compute, a_lon, a_lat, shield):
@@ -112,6 +112,8 @@ def test_one_task_alone_runs_the_episodes_it_runs_within_all_tasks():
     assert episode_split(names, ("left",), episodes=1, seed=0, workers=2) == [("left", [0], 0)]
 
 
-def test_an_unknown_task_is_refused_by_name():
-    with pytest.raises(ValueError, match=r"unknown task\(s\) \['uturn'\].*'left', 'straight', 'right'"):
-        episode_split(("left", "straight", "right"), ("left", "uturn"), episodes=2, seed=0, workers=1)
+def test_evaluate_refuses_an_unknown_task_by_name_before_any_worker(tmp_path):
+    out = tmp_path / "ev"
+    with pytest.raises(KeyError, match=r"crossroad.yaml: unknown task 'uturn'; expected one of \['left', 'right', 'straight'\]"):
+        evaluate("scenarios/crossroad.yaml", ("left", "uturn"), "idc", episodes=2, seed=0, out=out)
+    assert not out.exists()  # nothing started, nothing written
