@@ -8,12 +8,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from idc_planning.path import PathArrays, advance_segment
 
 from .constraints import ConstraintSettings, RoadBounds, penalty
 from .cost import CostWeights, stage_cost
-from .prediction import predict_step
-from .situation import Situation, TaskContext, ref_errors
+from .prediction import predict_step, slow_down
+from .situation import Situation, TaskContext, _as_tensor, ref_errors
 from .vehicle import ActionScaling, VehicleParams, ego_step
 
 
@@ -28,7 +30,8 @@ class SystemModel:
     """f(s, u) and the stage terms for one task; ``arrays`` may be numpy or torch (same device as states)."""
 
     def __init__(self, ctx: TaskContext, arrays: PathArrays, *, weights: CostWeights = CostWeights(),
-                 constraints: ConstraintSettings = ConstraintSettings(), dt: float = 0.1) -> None:
+                 constraints: ConstraintSettings = ConstraintSettings(), dt: float = 0.1,
+                 own_route_decel_mps2: float = 0.0) -> None:
         self.ctx = ctx
         self.arrays = arrays
         self.weights = weights
@@ -37,6 +40,10 @@ class SystemModel:
         self.vehicle: VehicleParams = ctx.vehicle
         self.scaling = ActionScaling.from_vehicle(ctx.vehicle)
         self.dt = dt
+        # F_pred's speeds are constant (the paper); > 0 brakes the slots of the ego's own route instead
+        decel = ctx.own_route_slot_mask() * float(own_route_decel_mps2)
+        self._braking = bool(decel.any())
+        self.own_route_decel = decel if isinstance(arrays.xy, np.ndarray) else _as_tensor(decel, arrays.xy)
 
     def ref(self, sit: Situation) -> tuple:
         """Path errors (delta_p, delta_phi, delta_v, query) of ``sit``: pass them to encode and terms."""
@@ -52,5 +59,7 @@ class SystemModel:
         """The next situation after physical control ``u`` (B, 2)."""
         ego = ego_step(sit.ego, u, self.vehicle, self.dt)
         others = predict_step(sit.others, sit.curvature, self.ctx.scenario, self.dt)
+        if self._braking:
+            others = slow_down(others, self.own_route_decel, self.dt)
         seg = advance_segment(ego[..., :2], sit.segment, self.arrays, sit.path_index)
         return Situation(ego, others, sit.curvature, sit.path_index, seg)

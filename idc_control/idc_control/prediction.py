@@ -24,6 +24,15 @@ def predict_step(others: Any, curvature: Any, scenario: Scenario, dt: float = 0.
     return xp.stack([x + dt * v * xp.cos(phi), y + dt * v * xp.sin(phi), v, phi + dt * omega], -1)
 
 
+def slow_down(others: Any, decel: Any, dt: float = 0.1) -> Any:
+    """Slots ``others`` (..., M, 4) with each speed lowered by ``decel`` (M,) [m/s^2] over ``dt`` [s], not below
+    zero: a pessimistic variant of F_pred for vehicles that may brake (``decel`` 0: unchanged). ``decel`` is of
+    the same array module, dtype and device as ``others``."""
+    xp = array_module(others)
+    v = others[..., 2]
+    return xp.stack([others[..., 0], others[..., 1], v - xp.minimum(v, dt * decel), others[..., 3]], -1)
+
+
 def predict_horizon(others: Any, curvature: Any, scenario: Scenario, steps: int, dt: float = 0.1) -> Any:
     """Slots ``others`` (..., M, 4) rolled ``steps`` times with F_pred: (steps + 1, ..., M, 4), index 0 = now."""
     xp = array_module(others)

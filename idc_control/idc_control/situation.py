@@ -174,6 +174,15 @@ class TaskContext:
                 "geometry_hash": self.scenario.task_geometry_hash(self.task), "task": self.task,
                 "yield_walls": self.yield_walls}
 
+    def own_route_slot_mask(self) -> np.ndarray:
+        """(M,) bool: the slots of the ego's own route (its leaders; all False if the task does not watch it)."""
+        mask = np.zeros(self.layout.n_slots, bool)
+        g = int(self.route_table.group[self.route.index])
+        if g >= 0:
+            lo = int(self.route_table.offset[g])
+            mask[lo:lo + int(self.route_table.count[g])] = True
+        return mask
+
     @property
     def yield_walls(self) -> list[str]:
         """Priority routes whose yield wall this observation shows (empty: none)."""

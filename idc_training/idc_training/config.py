@@ -70,6 +70,11 @@ class TrainConfig:
         0.0, ge=0.0, doc="weight of (v_lon omega)^2 added to the preset's stage cost [s^4/m^2] (CostWeights.w_alat; "
                          "the presets do not weight lateral acceleration). 0.02 continuing the left model: comfort "
                          "2.2 -> 1.74; continuing the right model: 2.4 -> 2.7 (see config/train_comfort.yaml)")
+    own_route_decel_mps2: float = setting(
+        0.0, ge=0.0, le=10.0,
+        doc="training rollouts brake the ego's own-route leaders at this rate [m/s^2] instead of F_pred's constant "
+            "speed (0: the paper's model): a SUMO left-turner ahead stops in the box to yield, and a policy that "
+            "never saw a leader brake learns to close up on it")
     eval_every: int = setting(2000, ge=1, doc="closed-loop evaluation every this many iterations")
     eval_episodes: int = setting(10, ge=0, doc="episodes per evaluation")
     checkpoint_every_s: float = setting(180.0, gt=0.0, doc="checkpoint period [s wall time]")

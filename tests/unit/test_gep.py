@@ -51,6 +51,28 @@ def test_short_gep_run_lowers_penalty_on_a_fixed_batch(scenario):
     assert learner.iteration == 61 and np.isfinite(last["J_critic"])
 
 
+def test_braking_leaders_in_the_rollout_penalise_closing_up_on_a_moving_leader(scenario):
+    """A leader 9 m ahead at the ego's 7 m/s: harmless at F_pred's constant speed, a conflict if it may brake
+    (own_route_decel_mps2) -- what a SUMO left-turner stopping in the box to yield does to the ego."""
+    torch.set_num_threads(1)
+    pens = {}
+    for decel in (0.0, 3.0):
+        cfg = make_config("quick", {"batch_size": 16, "horizon": 30, "compile": False,
+                                    "own_route_decel_mps2": decel})
+        ctx = TaskContext(scenario, "left", cfg.encoder)
+        learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=0)
+        batch = _leader_batch(ctx, learner, 16)
+        batch.others[:, 0, 1] -= 3.0  # 9 m ahead
+        batch.others[:, 0, 2] = 7.0  # moving as fast as the ego
+        torch.nn.init.zeros_(learner.actor.net[-1].weight)  # hold speed and steering: no braking by the actor
+        torch.nn.init.zeros_(learner.actor.net[-1].bias)
+        with torch.no_grad():
+            _, _, j_pen = learner.rollout(learner.to_torch(batch))
+        pens[decel] = float(j_pen.mean())
+    assert pens[0.0] < 1e-3  # the constant-speed leader keeps its distance
+    assert pens[3.0] > 1.0  # the braking one is run into
+
+
 def test_frozen_inputs_keep_their_weights_while_the_others_learn(scenario):
     torch.set_num_threads(1)
     cfg = make_config("quick", {"batch_size": 16, "horizon": 5, "compile": False, "frozen_inputs": ["dl0", "red"]})

@@ -94,6 +94,35 @@ def test_prediction_turn_rates_reproduce_table_ii():
     assert np.allclose(predict_step(outside, curv, sc)[:, 3], outside[:, 3])  # no turning before the junction
 
 
+def test_own_route_braking_slows_only_the_egos_own_route_and_never_reverses():
+    from idc_control.model import SystemModel
+    from idc_control.situation import Situation, TaskContext
+    from idc_planning.path import stack_paths
+    from idc_planning.planner import pregenerated_paths
+
+    sc = load_scenario(resolve_config("crossroad"))
+    ctx = TaskContext(sc, "left")
+    own = ctx.own_route_slot_mask()
+    assert [r for r, m in zip(ctx.slots.route, own) if m] == ["dl", "dl"]  # the left turner's own route
+    arrays = stack_paths(pregenerated_paths(sc, "left"))
+    others = np.zeros((2, ctx.layout.n_slots, 4))
+    others[..., 2] = [[5.0] * ctx.layout.n_slots, [0.1] * ctx.layout.n_slots]
+    ego = np.zeros((2, 6))
+    ego[:, :2], ego[:, 2] = arrays.xy[0, 150], 5.0
+    sit = Situation(ego, others, np.tile(ctx.slots.curvature, (2, 1)), np.zeros(2, int), np.full(2, 150))
+    plain = SystemModel(ctx, arrays).step(sit, np.zeros((2, 2))).others
+    braked = SystemModel(ctx, arrays, own_route_decel_mps2=2.5).step(sit, np.zeros((2, 2))).others
+    np.testing.assert_allclose(braked[..., ~own, :], plain[..., ~own, :])  # other routes: F_pred unchanged
+    np.testing.assert_allclose(braked[..., own, :2], plain[..., own, :2])  # this step's move is F_pred's
+    np.testing.assert_allclose(braked[0, own, 2], 5.0 - 0.25)
+    np.testing.assert_allclose(braked[1, own, 2], 0.0)  # stops, does not reverse
+    tarrays = arrays.to(lambda a: torch.as_tensor(a, dtype=torch.float64 if a.dtype.kind == "f" else torch.long))
+    tsit = Situation(*(torch.as_tensor(a) for a in (sit.ego, sit.others, sit.curvature, sit.path_index,
+                                                     sit.segment)))
+    tb = SystemModel(ctx, tarrays, own_route_decel_mps2=2.5).step(tsit, torch.zeros(2, 2, dtype=torch.float64))
+    np.testing.assert_allclose(tb.others.numpy(), braked, atol=1e-12)
+
+
 def test_brakes_stop_the_car_instead_of_reversing():
     x = np.array([0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
     assert ego_step(x, np.array([0.0, -3.0]), P)[2] == 0.0
