@@ -161,13 +161,23 @@ def _worker(job: EvalJob) -> list[dict]:
 
 
 def _collision_sides(records: Sequence[dict]) -> dict:
-    sides: dict = {}
+    """Collisions per side of the ego (``front``, ``left in junction``, ...)."""
+    return _count_collisions(records, lambda c: f"{c['side']}{' in junction' if c['ego_in_junction'] else ''}")
+
+
+def _collision_routes(records: Sequence[dict]) -> dict:
+    """Collisions per route of the other vehicle (``None`` where the report has none)."""
+    return _count_collisions(records, lambda c: str(c.get("other_route")))
+
+
+def _count_collisions(records: Sequence[dict], key) -> dict:
+    counts: dict = {}
     for r in records:
         c = r.get("collision")
         if c:
-            key = f"{c['side']}{' in junction' if c['ego_in_junction'] else ''}"
-            sides[key] = sides.get(key, 0) + 1
-    return dict(sorted(sides.items()))
+            k = key(c)
+            counts[k] = counts.get(k, 0) + 1
+    return dict(sorted(counts.items()))
 
 
 def aggregate(records: Sequence[dict]) -> dict:
@@ -190,6 +200,8 @@ def aggregate(records: Sequence[dict]) -> dict:
         "outcomes": {k: sum(r["outcome"] == k for r in records) for k in sorted({r["outcome"] for r in records})},
         # where the collisions were: "rear" = another vehicle drove into the ego from behind
         "collision_sides": _collision_sides(records),
+        # and with whom: a side alone does not tell an own-route leader from crossing traffic
+        "collision_routes": _collision_routes(records),
         "time_to_pass_mean_s": float(np.mean(passed)) if passed else None,
         "time_to_pass_std_s": float(np.std(passed)) if passed else None,
         "junction_time_mean_s": float(np.mean(in_box)) if in_box else None,

@@ -91,12 +91,13 @@ def test_collision_report_says_who_hit_whom():
     assert collision_report(ego, VehicleArrays.empty(), ctx) is None
 
 
-def test_aggregate_counts_collision_sides():
+def test_aggregate_counts_collisions_by_side_and_by_the_other_vehicles_route():
     recs = [_rec("left", "collision", 30, [1.0], [0.0], [0.0], ["pass"]) for _ in range(3)]
-    recs[0]["collision"] = {"side": "rear", "ego_in_junction": True}
-    recs[1]["collision"] = {"side": "rear", "ego_in_junction": True}
-    recs[2]["collision"] = {"side": "front", "ego_in_junction": False}
+    recs[0]["collision"] = {"side": "rear", "ego_in_junction": True, "other_route": "dl"}
+    recs[1]["collision"] = {"side": "rear", "ego_in_junction": True, "other_route": "rd"}
+    recs[2]["collision"] = {"side": "front", "ego_in_junction": False, "other_route": "rd"}
     assert aggregate(recs)["collision_sides"] == {"front": 1, "rear in junction": 2}
+    assert aggregate(recs)["collision_routes"] == {"dl": 1, "rd": 2}
 
 
 def test_one_task_alone_runs_the_episodes_it_runs_within_all_tasks():
