@@ -41,7 +41,9 @@ class SystemModel:
         self.scaling = ActionScaling.from_vehicle(ctx.vehicle)
         self.dt = dt
         # F_pred's speeds are constant (the paper); > 0 brakes the slots of the ego's own route instead
-        decel = ctx.own_route_slot_mask() * float(own_route_decel_mps2)
+        decel = np.zeros(ctx.layout.n_slots)
+        if ctx.own_route_slots is not None:
+            decel[ctx.own_route_slots] = own_route_decel_mps2
         self._braking = bool(decel.any())
         self.own_route_decel = decel if isinstance(arrays.xy, np.ndarray) else _as_tensor(decel, arrays.xy)
 

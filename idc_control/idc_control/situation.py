@@ -174,14 +174,14 @@ class TaskContext:
                 "geometry_hash": self.scenario.task_geometry_hash(self.task), "task": self.task,
                 "yield_walls": self.yield_walls}
 
-    def own_route_slot_mask(self) -> np.ndarray:
-        """(M,) bool: the slots of the ego's own route (its leaders; all False if the task does not watch it)."""
-        mask = np.zeros(self.layout.n_slots, bool)
+    @property
+    def own_route_slots(self) -> slice | None:
+        """The slots of the ego's own route among the others (None if the task does not watch its own route)."""
         g = int(self.route_table.group[self.route.index])
-        if g >= 0:
-            lo = int(self.route_table.offset[g])
-            mask[lo:lo + int(self.route_table.count[g])] = True
-        return mask
+        if g < 0:
+            return None
+        lo = int(self.route_table.offset[g])
+        return slice(lo, lo + int(self.route_table.count[g]))
 
     @property
     def yield_walls(self) -> list[str]:
@@ -367,14 +367,13 @@ def place_yield_wall(ctx: TaskContext, ego: np.ndarray, others: np.ndarray, wall
     """Put the yield ``wall`` (4,) into ``others`` (M, 4) in place: as a stopped vehicle of the ego's own route
     (its group's slots stay ordered nearest first; the farthest drops out), so that the networks meet it as the
     stopped leader they know; in the first red-light slot if the task does not watch its own route."""
-    rt = ctx.route_table
-    g = int(rt.group[ctx.route.index])
-    if g < 0:
+    own = ctx.own_route_slots
+    if own is None:
         if ctx.red_lanes:
             others[ctx.n_interested] = wall
         return
-    lo, n = int(rt.offset[g]), int(rt.count[g])
-    block = others[lo:lo + n]
+    block = others[own]
+    n = len(block)
     dist = np.hypot(block[:, 0] - ego[0], block[:, 1] - ego[1])
     k = int(np.searchsorted(dist, math.hypot(wall[0] - ego[0], wall[1] - ego[1])))
     if k < n:

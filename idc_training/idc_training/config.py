@@ -72,9 +72,10 @@ class TrainConfig:
                          "2.2 -> 1.74; continuing the right model: 2.4 -> 2.7 (see config/train_comfort.yaml)")
     own_route_decel_mps2: float = setting(
         0.0, ge=0.0, le=10.0,
-        doc="training rollouts brake the ego's own-route leaders at this rate [m/s^2] instead of F_pred's constant "
-            "speed (0: the paper's model): a SUMO left-turner ahead stops in the box to yield, and a policy that "
-            "never saw a leader brake learns to close up on it")
+        doc="training rollouts brake the ego's own-route slots at this rate [m/s^2] down to standstill instead of "
+            "F_pred's constant speed (0: the paper's model), so that the policy keeps the distance a braking leader "
+            "needs. 2.5 continuing session 13's left run: networks-alone collisions with the own route 4 -> 0, with "
+            "oncoming traffic 9 -> 1 (seed 0; left.summary.json, not_shipped_continuation_session14)")
     eval_every: int = setting(2000, ge=1, doc="closed-loop evaluation every this many iterations")
     eval_episodes: int = setting(10, ge=0, doc="episodes per evaluation")
     checkpoint_every_s: float = setting(180.0, gt=0.0, doc="checkpoint period [s wall time]")

@@ -166,8 +166,8 @@ def _collision_sides(records: Sequence[dict]) -> dict:
 
 
 def _collision_routes(records: Sequence[dict]) -> dict:
-    """Collisions per route of the other vehicle (``None`` where the report has none)."""
-    return _count_collisions(records, lambda c: str(c.get("other_route")))
+    """Collisions per route of the other vehicle (``?``: a route the scenario does not know)."""
+    return _count_collisions(records, lambda c: c["other_route"])
 
 
 def _count_collisions(records: Sequence[dict], key) -> dict:

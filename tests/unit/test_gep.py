@@ -53,7 +53,7 @@ def test_short_gep_run_lowers_penalty_on_a_fixed_batch(scenario):
 
 def test_braking_leaders_in_the_rollout_penalise_closing_up_on_a_moving_leader(scenario):
     """A leader 9 m ahead at the ego's 7 m/s: harmless at F_pred's constant speed, a conflict if it may brake
-    (own_route_decel_mps2) -- what a SUMO left-turner stopping in the box to yield does to the ego."""
+    (own_route_decel_mps2)."""
     torch.set_num_threads(1)
     pens = {}
     for decel in (0.0, 3.0):

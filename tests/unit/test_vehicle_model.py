@@ -102,7 +102,8 @@ def test_own_route_braking_slows_only_the_egos_own_route_and_never_reverses():
 
     sc = load_scenario(resolve_config("crossroad"))
     ctx = TaskContext(sc, "left")
-    own = ctx.own_route_slot_mask()
+    own = np.zeros(ctx.layout.n_slots, bool)
+    own[ctx.own_route_slots] = True
     assert [r for r, m in zip(ctx.slots.route, own) if m] == ["dl", "dl"]  # the left turner's own route
     arrays = stack_paths(pregenerated_paths(sc, "left"))
     others = np.zeros((2, ctx.layout.n_slots, 4))
