@@ -70,10 +70,11 @@ tasks:
     entry_lane: south_in_0
     exit_lanes: [west_out_0, west_out_1, west_out_2]
     control_distance_m: 16.667
-    # + the E-W left-turners (lu, not in the authors' list): at E-W green they wait in the box on their arc,
-    # which crosses the ego's at (-15, 0) m, where an ego still clearing the junction meets them
+    # + the E-W left-turners of both directions (lu, rd; not in the authors' list): at E-W green they wait
+    # in the box on arcs that cross the ego's, where an ego still clearing the junction meets them (lu at
+    # (-15, 0) m; rd: 47 of the 48 collisions of session 14's left run without the shield)
     interested: [{route: dl, count: 2}, {route: du, count: 2}, {route: ud, count: 2}, {route: ul, count: 2},
-                 {route: lu, count: 2}]
+                 {route: lu, count: 2}, {route: rd, count: 2}]
     # gives way to oncoming straight traffic inside the junction (a virtual stopped vehicle before the
     # conflict zone while the gap is too short: idc_control.situation.yield_wall)
     yield_to: [ud]

@@ -80,10 +80,15 @@ class Policy:
 
 
 def save_checkpoint(path: str | Path, actor: Actor, critic: Critic, meta: dict, extra: dict | None = None) -> None:
+    write_checkpoint(path, {"meta": meta, "actor": actor.state_dict(), "critic": critic.state_dict(), **(extra or {})})
+
+
+def write_checkpoint(path: str | Path, data: dict) -> None:
+    """Write a whole checkpoint dictionary (``meta`` and state dicts) to ``path`` atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save({"meta": meta, "actor": actor.state_dict(), "critic": critic.state_dict(), **(extra or {})}, tmp)
+    torch.save(data, tmp)
     tmp.replace(path)  # atomic: a stopped run never leaves half a checkpoint
 
 
@@ -162,32 +167,88 @@ def widen_inputs(state: dict, old_names: list[str], new_names: list[str]) -> dic
     return out
 
 
+def _interest_groups(slots: list[str]) -> list[dict]:
+    """The interested groups (``{"route", "count"}`` in order) of a list of slot routes (red-light slots
+    dropped)."""
+    groups: list[dict] = []
+    for route in slots:
+        if route == "red":
+            continue
+        if groups and groups[-1]["route"] == route:
+            groups[-1]["count"] += 1
+        else:
+            groups.append({"route": route, "count": 1})
+    return groups
+
+
+def widen_checkpoint(data: dict, ctx: TaskContext, source: str) -> tuple[dict, list[str]]:
+    """``data`` (a whole checkpoint: ``meta`` and state dicts) for ``ctx``'s observation, which may hold more
+    entries than the checkpoint's (a task that watches one more route); returns it and the added entry names.
+
+    Every state dict's input layers are widened by :func:`widen_inputs` (new entries at zero weight: the
+    networks compute what they did), the metadata gets ``ctx``'s names, slots and the new entries' scales and
+    records the old names in ``widened_from``. Scenario and task must match; the old entries keep their scales
+    (:func:`check_contract` compares them) and the geometry hash is left as it was (see
+    :func:`rehash_widened`). :class:`CheckpointError` names what does not fit.
+    """
+    meta = data["meta"]
+    want = ctx.describe()
+    _check_identity(meta, want, source)
+    obs = meta["observation"]
+    added = [n for n in want["names"] if n not in set(obs["names"])]
+    if obs["names"] == want["names"]:
+        return data, added
+    out = dict(data)
+    try:
+        for key, state in data.items():
+            if key != "meta" and isinstance(state, dict):
+                out[key] = widen_inputs(state, obs["names"], want["names"])
+    except CheckpointError as exc:
+        raise CheckpointError(f"{source}: {exc}") from None
+    scale = np.asarray(want["scale"], float)  # the new entries' scales; the old ones are checked by check_contract
+    scale[[want["names"].index(n) for n in obs["names"]]] = obs["scale"]
+    out["meta"] = {**meta, "observation": {**obs, "names": want["names"], "scale": scale.tolist(),
+                                           "slots": want["slots"]}, "widened_from": obs["names"]}
+    return out, added
+
+
+def rehash_widened(data: dict, ctx: TaskContext, source: str) -> dict:
+    """A checkpoint widened by :func:`widen_checkpoint` bound to ``ctx``'s task geometry hash, so that
+    :func:`load_policy` (the tracker, evaluation) accepts it.
+
+    Only if the checkpoint's own hash is the hash of this scenario's task with the checkpoint's former interested
+    groups: the task has gained watched routes and nothing else changed. Otherwise (another road geometry,
+    another task definition) :class:`CheckpointError`: such weights may only start a training run
+    (``train --init-from``).
+    """
+    meta = data["meta"]
+    obs = meta["observation"]
+    want = ctx.describe()
+    former = meta.get("widened_from")
+    if former is None or obs["geometry_hash"] == want["geometry_hash"]:
+        return data
+    former_slots = [head.rstrip("0123456789") for head, _, field in (n.partition(".") for n in former)
+                    if field == "x" and head[-1:].isdigit()]
+    expected = ctx.scenario.task_geometry_hash(ctx.task, _interest_groups(former_slots))
+    if obs["geometry_hash"] != expected:
+        raise CheckpointError(
+            f"{source}: trained for scenario geometry hash {obs['geometry_hash']!r}, which is not this scenario's "
+            f"task {ctx.task!r} with its former interested groups ({expected!r}): the geometry changed, not only "
+            "the watched routes; retrain, or start a run from it with `train --init-from`")
+    return {**data, "meta": {**meta, "observation": {**obs, "geometry_hash": want["geometry_hash"]}}}
+
+
 def load_policy_widened(path: str | Path, ctx: TaskContext) -> tuple[Policy, list[str]]:
     """Load a checkpoint as the start of a training run for ``ctx`` whose observation may have gained entries
     (e.g. a task that watches one more route); returns the policy and the names of the new entries.
 
     Every entry of the checkpoint's layout must still be in ``ctx``'s, with the same scale; the input layers
-    are widened by :func:`widen_inputs` (new entries at zero weight), so that the networks compute exactly
+    are widened by :func:`widen_checkpoint` (new entries at zero weight), so that the networks compute exactly
     what they did before until training teaches them the new inputs. Scenario, task and network sizes must
     match; the geometry hash and yield walls may differ (as for ``load_policy(..., same_geometry=False)``).
     :class:`CheckpointError` names what does not fit.
     """
     path = Path(path)
-    data = _read(path)
-    meta = data["meta"]
-    want = ctx.describe()
-    _check_identity(meta, want, str(path))
-    obs = meta["observation"]
-    added = [n for n in want["names"] if n not in set(obs["names"])]
-    if obs["names"] != want["names"]:
-        try:
-            for key in ("actor", "critic"):
-                data[key] = widen_inputs(data[key], obs["names"], want["names"])
-        except CheckpointError as exc:
-            raise CheckpointError(f"{path}: {exc}") from None
-        scale = np.asarray(want["scale"], float)  # the new entries' scales; the old ones checked below
-        scale[[want["names"].index(n) for n in obs["names"]]] = obs["scale"]
-        meta = {**meta, "observation": {**obs, "names": want["names"], "scale": scale.tolist(),
-                                        "slots": want["slots"]}, "widened_from": obs["names"]}
-    check_contract(meta, ctx, str(path), same_geometry=False)
-    return _policy(path, data, meta, ctx), added
+    data, added = widen_checkpoint(_read(path), ctx, str(path))
+    check_contract(data["meta"], ctx, str(path), same_geometry=False)
+    return _policy(path, data, data["meta"], ctx), added

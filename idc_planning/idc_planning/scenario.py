@@ -392,12 +392,15 @@ class Scenario:
         geometry, tasks = self._hash_parts
         return _sha16({**geometry, "tasks": tasks})
 
-    def task_geometry_hash(self, task: str) -> str:
+    def task_geometry_hash(self, task: str, interested: list[dict] | None = None) -> str:
         """SHA-256 (16 hex) over the geometry and the definition of ``task`` alone: what a task's checkpoint must
-        match, so that changing one task leaves the others' models valid."""
+        match, so that changing one task leaves the others' models valid. ``interested`` (a list of
+        ``{"route", "count"}``) hashes the task as if it watched those groups instead of its own: how a checkpoint
+        trained before the task gained a watched route is told apart from one of another geometry."""
         self.task(task)  # a clear error for an unknown task
         geometry, tasks = self._hash_parts
-        return _sha16({**geometry, "task": tasks[task]})
+        definition = tasks[task] if interested is None else {**tasks[task], "interested": list(interested)}
+        return _sha16({**geometry, "task": definition})
 
     @cached_property
     def _hash_parts(self) -> tuple[dict, dict]:

@@ -60,6 +60,30 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def cmd_widen(args) -> int:
+    from idc_control.checkpoint import (check_contract, read_checkpoint, rehash_widened, widen_checkpoint,
+                                        write_checkpoint)
+    from idc_control.situation import TaskContext
+    from idc_control.tracker import encoder_settings_of
+    from idc_planning.scenario import load_scenario
+
+    scenario = load_scenario(resolve_config(args.scenario))
+    data = read_checkpoint(args.checkpoint)
+    meta = data["meta"]
+    task = meta["observation"]["task"]
+    ctx = TaskContext(scenario, task, encoder_settings_of(meta, args.checkpoint))
+    data, added = widen_checkpoint(data, ctx, args.checkpoint)
+    if not added:
+        print(f"{args.checkpoint}: already has the observation of task {task!r}; nothing to do")
+        return 0
+    data = rehash_widened(data, ctx, args.checkpoint)
+    check_contract(data["meta"], ctx, args.checkpoint)  # the tracker will load it
+    out = Path(args.out or args.checkpoint)
+    write_checkpoint(out, data)
+    print(f"{out}: task {task!r}, {len(added)} new observation entries at zero weight: {', '.join(added)}")
+    return 0
+
+
 def cmd_bench(args) -> int:
     from idc_planning.scenario import load_scenario
 
@@ -247,6 +271,12 @@ def build_parser() -> argparse.ArgumentParser:
     sa.add_argument("--config", help="YAML file of SACSettings overrides (validated; e.g. step_cost: 0.1)")
     sa.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario YAML (default: %(default)s)")
     sa.set_defaults(func=cmd_train_sac)
+    wi = sub.add_parser("widen", help="fit a trained checkpoint (IDC or SAC) to its task after the scenario gave "
+                                      "the task more watched routes: new inputs at zero weight, same decisions")
+    wi.add_argument("checkpoint", help="checkpoint file (its task is read from it)")
+    wi.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario YAML (default: %(default)s)")
+    wi.add_argument("--out", help="where to write the widened checkpoint (default: replace the input)")
+    wi.set_defaults(func=cmd_widen)
     pl = sub.add_parser("plot", help="draw training curves and evaluation rates of a run folder to PNG")
     pl.add_argument("dir", help="run folder")
     pl.set_defaults(func=cmd_plot)

@@ -249,3 +249,54 @@ def test_a_checkpoint_widens_to_a_layout_with_more_routes(scenario, tmp_path):
         load_policy_widened(tmp_path / "wide.pt", narrow)
     with pytest.raises(CheckpointError, match="observation layout differs"):
         load_policy(path, wide)  # the tracker still insists on the exact layout
+
+
+def _left_without_rd(tmp_path, name: str, **task_changes):
+    """A crossroad whose left turn does not watch the E-W left-turners rd (as before session 15), with
+    ``task_changes`` to the left task's definition, and a checkpoint of random weights trained for it."""
+    import yaml
+
+    data = yaml.safe_load(resolve_config("crossroad").read_text())
+    left = data["tasks"]["left"]
+    left["interested"] = [g for g in left["interested"] if g["route"] != "rd"]
+    assert len(left["interested"]) == 5, "the crossroad's left turn watches rd"
+    left.update(task_changes)
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    ctx = TaskContext(load_scenario(path), "left")
+    cfg = make_config("quick", {"batch_size": 16, "compile": False})
+    learner = GEPLearner(ctx, pregenerated_paths(ctx.scenario, "left"), cfg, "cpu", 0)
+    for p in list(learner.actor.parameters()) + list(learner.critic.parameters()):
+        torch.nn.init.normal_(p, std=0.1)
+    ckpt = tmp_path / f"{name}.pt"
+    save_checkpoint(ckpt, learner.actor, learner.critic, contract(ctx, cfg.hidden, learner.model.scaling))
+    return ctx, learner, ckpt
+
+
+def test_widen_fits_a_checkpoint_to_a_task_that_watches_more_routes_for_the_tracker(scenario, tmp_path, capsys):
+    """``python -m idc_training widen``: a model trained before the left turn watched rd loads in the tracker
+    (exact layout and hash) and decides as before; one whose task geometry changed otherwise is refused."""
+    from idc_training.cli import main
+
+    narrow, learner, ckpt = _left_without_rd(tmp_path, "narrow")
+    wide = TaskContext(scenario, "left")
+    with pytest.raises(CheckpointError, match="observation layout differs"):
+        load_policy(ckpt, wide)
+    assert main(["widen", str(ckpt), "--out", str(tmp_path / "wide.pt")]) == 0
+    assert "rd0.x, rd0.y" in capsys.readouterr().out
+    policy = load_policy(tmp_path / "wide.pt", wide)  # what the tracker does: exact contract
+    assert policy.meta["widened_from"] == list(narrow.layout.names)
+    obs = np.random.default_rng(3).normal(size=(64, wide.layout.dim))
+    cols = [wide.layout.index(n) for n in narrow.layout.names]
+    with torch.no_grad():
+        x = torch.as_tensor(obs[:, cols], dtype=torch.float32)
+        actor_before, critic_before = learner.actor(x).numpy(), learner.critic(x).numpy()
+    np.testing.assert_allclose(policy.actor_np(obs), actor_before, atol=1e-5)
+    np.testing.assert_allclose(policy.critic_np(obs), critic_before, rtol=1e-5, atol=1e-5)
+    assert main(["widen", str(tmp_path / "wide.pt")]) == 0  # a second time: nothing to do, file unchanged
+    assert "nothing to do" in capsys.readouterr().out
+
+    _, _, moved = _left_without_rd(tmp_path, "moved", control_distance_m=12.0)
+    assert main(["widen", str(moved), "--out", str(tmp_path / "moved_wide.pt")]) == 2
+    assert "the geometry changed, not only the watched routes" in capsys.readouterr().err
+    assert not (tmp_path / "moved_wide.pt").exists()

@@ -36,11 +36,12 @@ def _vehicles(sc, rows):
 def test_layout_names_every_slot(crossroad):
     ctx, _ = _ctx(crossroad)
     names = ctx.layout.names
-    assert len(names) == ctx.layout.dim == 6 + 4 * (10 + 2) + 3 + 3  # the authors' 8 vehicles + 2 lu
+    assert len(names) == ctx.layout.dim == 6 + 4 * (12 + 2) + 3 + 3  # the authors' 8 vehicles + 2 lu + 2 rd
     assert names[:6] == ("ego.v_lon", "ego.v_lat", "ego.omega", "ego.x", "ego.y", "ego.phi")
     assert names[6:10] == ("dl0.x", "dl0.y", "dl0.v", "dl0.phi")
-    assert "ud1.phi" in names and "lu1.phi" in names and "red1.x" in names and names[-6] == "ref.delta_p"
-    assert ctx.slots.route[8:] == ("lu", "lu", "red", "red")
+    assert "ud1.phi" in names and "lu1.phi" in names and "rd1.phi" in names and "red1.x" in names
+    assert names[-6] == "ref.delta_p"
+    assert ctx.slots.route[8:] == ("lu", "lu", "rd", "rd", "red", "red")
     for task, n_veh in (("straight", 9), ("right", 5)):
         c, _ = _ctx(crossroad, task)
         assert c.n_interested == n_veh
@@ -65,8 +66,8 @@ def test_selection_orders_filters_and_pads(crossroad):
     np.testing.assert_allclose(sit.others[4], [-5.625, 5.0, 6.0, -math.pi / 2])
     np.testing.assert_allclose(sit.others[5], [-5.625, 10.0, 6.0, -math.pi / 2])
     np.testing.assert_allclose(sit.others[0], [1.875, -30.0, 4.0, math.pi / 2])
-    # empty dl1, du, ul, lu and both red-light slots hold stationary placeholders outside the relevant area
-    for j in (1, 2, 3, 6, 7, 8, 9, 10, 11):
+    # empty dl1, du, ul, lu, rd and both red-light slots hold stationary placeholders outside the relevant area
+    for j in (1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13):
         assert sit.others[j, 2] == 0.0
         np.testing.assert_allclose(sit.others[j, :2], ctx.slots.placeholder_xy[j])
     lane = crossroad.lanes["south_in_1"]  # du placeholder: 70 m upstream of the south stop line
