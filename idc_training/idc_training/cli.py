@@ -10,7 +10,7 @@ from idc_planning.resources import DEFAULT_SCENARIO, resolve_config
 from idc_planning.cli import run_cli
 from idc_planning.settings import load_yaml
 
-from .evaluate import EPISODE_STEPS
+from .evaluate import EPISODE_STEPS, EPISODE_WARM_UP_S
 
 
 def cmd_train(args) -> int:
@@ -162,7 +162,8 @@ def cmd_evaluate(args) -> int:
     evaluate(args.scenario, tasks, args.controller, args.episodes, args.seed, Path(args.out),
              workers=args.workers, checkpoint=args.checkpoint,
              flow_scale=(args.flow / flow) if args.flow is not None and flow > 0 else 1.0,
-             noise_level=args.noise_level, max_steps=args.max_steps, tracker_params=args.tracker_params)
+             noise_level=args.noise_level, max_steps=args.max_steps, tracker_params=args.tracker_params,
+             warm_up_s=args.warm_up)
     print((Path(args.out) / "table.md").read_text())
     print(f"wrote {Path(args.out) / 'summary.json'}")
     return 0
@@ -253,6 +254,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="episode length limit [steps of 0.1 s] (default: %(default)s, two signal cycles)")
     ev.add_argument("--tracker-params", help="tracker parameter file (e.g. config/tracker.yaml) whose shield, "
                                              "hysteresis and envelope settings IDC uses (default: built-in)")
+    ev.add_argument("--warm-up", type=float, default=EPISODE_WARM_UP_S,
+                    help="fresh traffic before each episode runs this long [s] plus a uniform part of one signal "
+                         "cycle (default: %(default)s); the unprotected left lane's queue grows with it (it is "
+                         "oversaturated at 800 veh/h)")
     ev.add_argument("--out", required=True, help="output folder")
     ev.set_defaults(func=cmd_evaluate)
     sa = sub.add_parser(

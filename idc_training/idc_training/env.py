@@ -48,6 +48,7 @@ class SamplingEnv:
         self.arrays = stack_paths(self.paths)
         self.rng = np.random.default_rng(seed)
         self.scaling = ActionScaling.from_vehicle(ctx.vehicle)
+        self._cache_dir, self._owns_sim = cache_dir, sim is None
         if sim is None:
             self.sim = SumoSim(ctx.scenario, seed=seed, cache_dir=cache_dir, flow_scale=settings.flow_scale)
             self.sim.warm_up(settings.warm_up_s)
@@ -60,6 +61,24 @@ class SamplingEnv:
         self.last_collision: dict | None = None  # collision_report of the last step, if it was a collision
 
     # ------------------------------------------------------------------ episode
+    def restart_traffic(self, seed: int, warm_up_s: float, phase_spread_s: float = 0.0) -> float:
+        """Fresh traffic for the next episode: a new SUMO simulation seeded ``seed``, warmed up without the ego
+        for ``warm_up_s`` plus a uniform draw from [0, ``phase_spread_s``) [s] (one signal cycle spreads the
+        start over the plan's phases), and the start-state draws reseeded from ``seed``. The episode that
+        follows then depends on ``seed`` alone, not on the episodes before it or on how a controller drove
+        them: the evaluation's paired episodes. Returns the warm-up [s]."""
+        if self.ego is not None:
+            raise RuntimeError("restart_traffic between episodes only: the ego of this episode is still driving")
+        if not self._owns_sim:
+            raise RuntimeError("this environment shares its SUMO with other egos (multi_ego): its owner restarts it")
+        self.rng = np.random.default_rng(seed)
+        warm = warm_up_s + (self.rng.uniform(0.0, phase_spread_s) if phase_spread_s > 0.0 else 0.0)
+        self.sim.close()
+        self.sim = SumoSim(self.ctx.scenario, seed=seed, cache_dir=self._cache_dir,
+                           flow_scale=self.settings.flow_scale)
+        self.sim.warm_up(warm)
+        return warm
+
     def _vehicles(self) -> VehicleArrays:
         return self.sim.vehicles()
 

@@ -3,7 +3,11 @@
 ``python -m idc_training evaluate --task left --controller idc --episodes 100 --workers 2 --out DIR``
 
 Each worker process owns one SUMO (libsumo is one per process) and runs whole episodes with the same
-core code as the nodes (:func:`episode.run_episode`). Metrics per task and overall:
+core code as the nodes (:func:`episode.run_episode`). Episodes are paired: episode ``k`` of a task starts
+fresh traffic seeded by (``--seed``, task, ``k``) alone (:func:`episode_seed`), warmed up 60 s plus a uniform
+part of a signal cycle, so every controller, checkpoint and ``--workers`` count meets the same traffic and
+start state in it (before session 16 a worker's episodes shared one SUMO, and the queue an episode met
+depended on how the controller had driven the ones before). Metrics per task and overall:
 
 * ``success_rate`` (passed the junction), ``collisions``, ``red_light_violations``,
   ``failures`` (a decision took longer than 1 s, the paper's failure definition),
@@ -41,6 +45,8 @@ NOISE_OTHER_PHI_DEG = tuple(1.4 * i for i in range(7))  # [deg]
 # Episode limit [steps of 0.1 s]: two signal cycles. An ego that starts at red waits up to 35 s for green, and the
 # permissive left turn at 800 veh/h per lane then finds its gap only at the end of green (sumo_cli --yield-gaps).
 EPISODE_STEPS = 1200
+#: Traffic warm-up before each episode [s], plus a uniform part of one signal cycle (the start phase).
+EPISODE_WARM_UP_S = 60.0
 
 
 @dataclass(frozen=True)
@@ -50,11 +56,12 @@ class EvalJob:
     controller: str
     checkpoint: str | None
     episodes: list
-    seed: int
+    seed: int  # the evaluation's --seed; each episode's own: episode_seed
     flow_scale: float
     noise_level: int
     max_steps: int
     tracker_params: str | None = None
+    warm_up_s: float = EPISODE_WARM_UP_S
 
 
 class NoisyInputs:
@@ -62,6 +69,10 @@ class NoisyInputs:
 
     def __init__(self, controller, level: int, seed: int) -> None:
         self.c, self.level, self.rng = controller, level, np.random.default_rng(seed)
+
+    def reseed(self, seed: int) -> None:
+        """Restart the noise sequence (per episode, so that a paired episode gets the same noise)."""
+        self.rng = np.random.default_rng(seed)
 
     def __getattr__(self, name):
         return getattr(self.c, name)
@@ -118,6 +129,16 @@ def junction_time_s(scenario, ego: np.ndarray, dt: float = 0.1) -> float:
 _PROGRESS = None  # a worker process's queue for per-episode outcomes (set by the pool's initializer)
 
 
+def episode_seed(seed: int, task_index: int, episode: int) -> int:
+    """SUMO, start-state and noise seed of episode ``episode`` of the scenario's task number ``task_index`` in an
+    evaluation seeded ``seed``: a function of these three alone (a non-negative 31-bit int), so the episode is
+    the same for every controller and any worker split."""
+    if min(seed, task_index, episode) < 0:
+        raise ValueError(f"episode_seed needs non-negative seed, task index and episode, got {seed}, "
+                         f"{task_index}, {episode}")
+    return int(np.random.SeedSequence([seed, task_index, episode]).generate_state(1)[0] >> 1)
+
+
 def _init_worker(queue) -> None:
     global _PROGRESS
     _PROGRESS = queue
@@ -136,11 +157,15 @@ def _worker(job: EvalJob) -> list[dict]:
     controller = NoisyInputs(make_controller(job.controller, scenario, job.task, job.checkpoint, job.tracker_params),
                              job.noise_level, job.seed)
     paths = pregenerated_paths(scenario, job.task)
-    env = SamplingEnv(controller.ctx, paths, EnvSettings(warm_up_s=60.0, flow_scale=job.flow_scale,
+    env = SamplingEnv(controller.ctx, paths, EnvSettings(warm_up_s=0.0, flow_scale=job.flow_scale,
                                                          max_episode_steps=job.max_steps), seed=job.seed)
+    task_index = scenario.task_names.index(job.task)
     out = []
     try:
         for ep in job.episodes:
+            ep_seed = episode_seed(job.seed, task_index, ep)
+            env.restart_traffic(ep_seed, job.warm_up_s, phase_spread_s=scenario.cycle_s)
+            controller.reseed(ep_seed)
             log = run_episode(env, controller)
             rec = log.summary()
             a = np.asarray(log.command)
@@ -272,32 +297,31 @@ def markdown_table(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def episode_split(task_names: Sequence[str], tasks: Sequence[str], episodes: int, seed: int,
-                  workers: int) -> list[tuple[str, list[int], int]]:
-    """The evaluation's jobs as (task, episode numbers, job seed): each task's episodes dealt round-robin to
-    ``workers`` jobs, seeded ``seed * 1000 + 97 * i + w`` with ``i`` the task's index among the scenario's
-    ``task_names`` and ``w`` the worker, so that ``--task right`` runs the episodes of right within ``--task all``.
-    ``tasks`` must be among ``task_names`` (:meth:`Scenario.task` refuses others by name)."""
-    return [(task, eps, seed * 1000 + 97 * task_names.index(task) + w)
-            for task in tasks for w in range(workers) if (eps := list(range(w, episodes, workers)))]
+def episode_split(tasks: Sequence[str], episodes: int, workers: int) -> list[tuple[str, list[int]]]:
+    """The evaluation's jobs as (task, episode numbers): each task's episodes dealt round-robin to ``workers``
+    jobs, none empty. Which job runs an episode does not change it (:func:`episode_seed`)."""
+    return [(task, eps) for task in tasks for w in range(workers) if (eps := list(range(w, episodes, workers)))]
 
 
 def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int, seed: int, out: Path,
              workers: int = 1, checkpoint: str | None = None, flow_scale: float = 1.0, noise_level: int = 0,
-             max_steps: int = EPISODE_STEPS, progress: bool = True, tracker_params: str | None = None) -> dict:
+             max_steps: int = EPISODE_STEPS, progress: bool = True, tracker_params: str | None = None,
+             warm_up_s: float = EPISODE_WARM_UP_S) -> dict:
     from tqdm import tqdm
 
     if not 0 <= noise_level <= 6:
         raise ValueError(f"--noise-level must be 0..6, got {noise_level}")
+    if not (math.isfinite(warm_up_s) and warm_up_s >= 0.0):
+        raise ValueError(f"--warm-up must be a finite number of seconds >= 0, got {warm_up_s}")
     from idc_planning.resources import resolve_config
     from idc_planning.scenario import load_scenario
 
     sc = load_scenario(resolve_config(scenario))
     for task in tasks:
         sc.task(task)  # an unknown task refused here, naming the file, not in every worker
-    jobs = [EvalJob(scenario, task, controller, checkpoint, eps, job_seed, flow_scale, noise_level, max_steps,
-                    tracker_params)
-            for task, eps, job_seed in episode_split(sc.task_names, tasks, episodes, seed, workers)]
+    jobs = [EvalJob(scenario, task, controller, checkpoint, eps, seed, flow_scale, noise_level, max_steps,
+                    tracker_params, warm_up_s)
+            for task, eps in episode_split(tasks, episodes, workers)]
     out.mkdir(parents=True, exist_ok=True)
     records: list[dict] = []
     ctx = mp.get_context("spawn")  # libsumo: one simulation per fresh process
@@ -320,7 +344,7 @@ def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int
         for r in sorted(records, key=lambda r: (r["task"], r["episode"])):
             f.write(json.dumps(r) + "\n")
     summary = {"controller": controller, "scenario": scenario, "seed": seed, "flow_scale": flow_scale,
-               "noise_level": noise_level,
+               "noise_level": noise_level, "warm_up_s": warm_up_s,
                "per_task": {t: aggregate([r for r in records if r["task"] == t]) for t in tasks},
                "overall": aggregate(records)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -65,6 +65,20 @@ def test_evaluate_runs_episodes_in_worker_processes(tmp_path, monkeypatch):
     assert sorted(json.loads(x)["episode"] for x in lines) == [0, 1]
     assert (tmp_path / "ev" / "table.md").read_text().startswith("| metric | right | overall |")
 
+    # Paired episodes: one worker instead of two, or another controller, meets the same traffic and start in
+    # each episode; with the same controller the episodes are the same, noise included.
+    evaluate("crossroad", ["right"], "idc", episodes=2, seed=3, out=tmp_path / "ev1", workers=1,
+             checkpoint=str(ckpt), max_steps=25, progress=False, noise_level=3)
+    evaluate("crossroad", ["right"], "rule", episodes=2, seed=3, out=tmp_path / "rule", workers=1,
+             max_steps=25, progress=False, noise_level=3)
+    two, one, rule = ([json.loads(x) for x in (tmp_path / d / "episodes.jsonl").read_text().splitlines()]
+                      for d in ("ev", "ev1", "rule"))
+    timing = {"compute_ms", "tracker_ms_p50", "tracker_ms_p99"}
+    assert [{k: v for k, v in r.items() if k not in timing} for r in one] == \
+        [{k: v for k, v in r.items() if k not in timing} for r in two]
+    assert [r["start"] for r in rule] == [r["start"] for r in one]
+    assert one[0]["start"] != one[1]["start"]  # and each episode its own
+
 
 def test_no_episode_starts_doomed_to_enter_on_red(tmp_path):
     from idc_control.situation import red_wall_active

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from idc_training.evaluate import aggregate, episode_split, evaluate, markdown_table
+from idc_training.evaluate import aggregate, episode_seed, episode_split, evaluate, markdown_table
 
 
 def _rec(task, outcome, steps, compute, a_lon, a_lat, shield):
@@ -100,17 +100,15 @@ def test_aggregate_counts_collisions_by_side_and_by_the_other_vehicles_route():
     assert aggregate(recs)["collision_routes"] == {"dl": 1, "rd": 2}
 
 
-def test_one_task_alone_runs_the_episodes_it_runs_within_all_tasks():
-    names = ("left", "straight", "right")
-    all_jobs = episode_split(names, names, episodes=5, seed=3, workers=2)
-    alone = episode_split(names, ("right",), episodes=5, seed=3, workers=2)
-    assert alone == [j for j in all_jobs if j[0] == "right"]
-    assert alone == [("right", [0, 2, 4], 3000 + 2 * 97), ("right", [1, 3], 3000 + 2 * 97 + 1)]
-    # every episode once, no two jobs share a seed
-    assert sorted(e for t, eps, _ in all_jobs if t == "left" for e in eps) == list(range(5))
-    assert len({s for *_, s in all_jobs}) == len(all_jobs)
-    # fewer episodes than workers: no empty job
-    assert episode_split(names, ("left",), episodes=1, seed=0, workers=2) == [("left", [0], 0)]
+def test_episodes_are_dealt_once_to_jobs_and_seeded_by_seed_task_and_number_alone():
+    jobs = episode_split(("left", "right"), episodes=5, workers=2)
+    assert jobs == [("left", [0, 2, 4]), ("left", [1, 3]), ("right", [0, 2, 4]), ("right", [1, 3])]
+    assert episode_split(("left",), episodes=1, workers=2) == [("left", [0])]  # no empty job
+    seeds = {(s, t, k): episode_seed(s, t, k) for s in (0, 1) for t in range(3) for k in range(50)}
+    assert len(set(seeds.values())) == len(seeds)  # every episode its own traffic
+    assert all(0 <= v < 2 ** 31 for v in seeds.values())  # a SUMO --seed
+    with pytest.raises(ValueError, match="non-negative"):
+        episode_seed(0, 0, -1)
 
 
 def test_evaluate_refuses_an_unknown_task_by_name_before_any_worker(tmp_path):
@@ -118,3 +116,11 @@ def test_evaluate_refuses_an_unknown_task_by_name_before_any_worker(tmp_path):
     with pytest.raises(KeyError, match=r"crossroad.yaml: unknown task 'uturn'; expected one of \['left', 'right', 'straight'\]"):
         evaluate("scenarios/crossroad.yaml", ("left", "uturn"), "idc", episodes=2, seed=0, out=out)
     assert not out.exists()  # nothing started, nothing written
+
+
+@pytest.mark.parametrize("warm_up", [float("nan"), -1.0, float("inf")])
+def test_evaluate_refuses_a_bad_warm_up_before_any_worker(tmp_path, warm_up):
+    out = tmp_path / "ev"
+    with pytest.raises(ValueError, match="--warm-up must be a finite number of seconds >= 0"):
+        evaluate("scenarios/crossroad.yaml", ("left",), "idc", episodes=1, seed=0, out=out, warm_up_s=warm_up)
+    assert not out.exists()
