@@ -12,6 +12,35 @@ from pathlib import Path
 import numpy as np
 
 
+def body_accelerations(ego, command, dt: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Longitudinal and lateral acceleration of the car body at each logged step [m/s^2], from the logged
+    states ``ego`` (N x 6: [p_x, p_y, v_lon, v_lat, phi, omega]) and commands ``command`` (N x 2: [delta, a])
+    at the control period ``dt`` [s].
+
+    a_x = dv_lon/dt - v_lat * omega over the step to the next logged state (the last step: its command, the
+    speed kept >= 0 as F_ego keeps it), i.e. the commanded acceleration as far as the car follows it: a brake
+    held at standstill does not accelerate anybody (0 m/s^2, not the -3 commanded). a_y = v_lon * omega.
+    """
+    ego = np.asarray(ego, dtype=float).reshape(-1, 6)
+    a = np.asarray(command, dtype=float).reshape(-1, 2)[:, 1]
+    if len(ego) != len(a):
+        raise ValueError(f"body_accelerations: {len(ego)} states but {len(a)} commands")
+    if not len(ego):
+        return np.zeros(0), np.zeros(0)
+    v, vy, w = ego[:, 2], ego[:, 3], ego[:, 5]
+    v_last = max(v[-1] + dt * (a[-1] + vy[-1] * w[-1]), 0.0)
+    return (np.append(v[1:], v_last) - v) / dt - vy * w, v * w
+
+
+def comfort_index(a_x, a_y) -> float:
+    """The paper's comfort index 1.4 sqrt(mean(a_x^2) + mean(a_y^2)) over all steps (REFERENCE.md), from the
+    body's longitudinal and lateral accelerations [m/s^2] (:func:`body_accelerations`); 0 for no steps."""
+    a_x, a_y = np.asarray(a_x, dtype=float), np.asarray(a_y, dtype=float)
+    if not a_x.size:
+        return 0.0
+    return float(1.4 * np.sqrt(np.mean(a_x ** 2) + np.mean(a_y ** 2)))
+
+
 @dataclass
 class EpisodeLog:
     task: str
@@ -32,16 +61,14 @@ class EpisodeLog:
     def summary(self) -> dict:
         ms = np.asarray(self.compute_ms) if self.compute_ms else np.zeros(1)
         passed = self.outcome == "passed"
-        a = np.asarray(self.command)[:, 1] if self.command else np.zeros(1)
-        ego = np.asarray(self.ego) if self.ego else np.zeros((1, 6))
-        a_lat = ego[:, 2] * ego[:, 5]  # centripetal acceleration v * omega
+        a_x, a_y = body_accelerations(self.ego, self.command)
         return {"task": self.task, "passed": passed, "outcome": self.outcome,
                 "time_to_pass_s": self.steps * 0.1 if passed else None,
                 "collisions": int(self.outcome == "collision"),
                 "red_light_violations": int(self.outcome == "red_light"),
                 "tracker_ms_p50": float(np.percentile(ms, 50)), "tracker_ms_p99": float(np.percentile(ms, 99)),
                 "shield_rate": float(np.mean([s != "pass" for s in self.shield])) if self.shield else 0.0,
-                "comfort_index": float(1.4 * np.sqrt(np.mean(a**2) + np.mean(a_lat**2))), "steps": self.steps,
+                "comfort_index": comfort_index(a_x, a_y), "steps": self.steps,
                 "queue_ahead": self.queue_ahead}
 
     def save(self, path: Path) -> None:

@@ -16,7 +16,9 @@ depended on how the controller had driven the ones before). Metrics per task and
 * ``junction_time_mean_s`` / ``_std_s`` over passed episodes: the time the ego's centre spent inside the junction
   box, the paper's "time used to pass the intersection" (its 7.86 +- 3.52 s over 100 runs cannot include waiting
   at red: the signal cycle is 60 s, with 35 s of red for each approach),
-* ``comfort_index`` = 1.4 sqrt(mean(a_x^2) + mean(a_y^2)) over all steps (REFERENCE.md),
+* ``comfort_index`` = 1.4 sqrt(mean(a_x^2) + mean(a_y^2)) over all steps (REFERENCE.md), of the accelerations
+  the car body has (:func:`idc_bridge.episode_log.body_accelerations`: a brake held at standstill counts 0, not
+  the commanded -3 m/s^2; before session 16 the commanded acceleration counted, ``comfort_index_commanded``),
 * ``compute_ms_p50``, ``compute_ms_upper_quantile`` (the 75 % quantile: the paper's box-plot upper
   quartile), ``compute_ms_std``, ``compute_ms_max``, ``shield_rate`` (cycles the shield changed the action).
 
@@ -36,6 +38,8 @@ from queue import Empty
 from typing import Sequence
 
 import numpy as np
+
+from idc_bridge.episode_log import body_accelerations, comfort_index
 
 # Table V: std per noise level 0..6.
 NOISE_P = (0.0, 0.017, 0.033, 0.051, 0.068, 0.085, 0.102)  # delta_p [m]
@@ -170,9 +174,10 @@ def _worker(job: EvalJob) -> list[dict]:
             rec = log.summary()
             a = np.asarray(log.command)
             ego = np.asarray(log.ego)
+            a_x, a_y = body_accelerations(ego, a)
             rec.update({"episode": ep, "controller": job.controller, "noise_level": job.noise_level,
-                        "compute_ms": log.compute_ms, "a_lon": a[:, 1].tolist(),
-                        "a_lat": (ego[:, 2] * ego[:, 5]).tolist(), "v_lat": ego[:, 3].tolist(),
+                        "compute_ms": log.compute_ms, "a_lon": a[:, 1].tolist(), "a_x": a_x.tolist(),
+                        "a_lat": a_y.tolist(), "v_lat": ego[:, 3].tolist(),
                         "yaw_rate": ego[:, 5].tolist(), "steering": a[:, 0].tolist(), "shield": log.shield,
                         "chosen": log.chosen, "start": log.ego[0],
                         "junction_time_s": junction_time_s(scenario, ego) if log.outcome == "passed" else None,
@@ -213,7 +218,8 @@ def aggregate(records: Sequence[dict]) -> dict:
     ms = np.concatenate([np.asarray(r["compute_ms"]) for r in records])
     passed = [r["time_to_pass_s"] for r in records if r["passed"]]
     in_box = [r["junction_time_s"] for r in records if r["passed"] and r.get("junction_time_s") is not None]
-    a_lon = np.concatenate([np.asarray(r["a_lon"]) for r in records])
+    a_cmd = np.concatenate([np.asarray(r["a_lon"]) for r in records])
+    a_x = np.concatenate([np.asarray(r["a_x"]) for r in records])
     a_lat = np.concatenate([np.asarray(r["a_lat"]) for r in records])
     shield = [s for r in records for s in r["shield"]]
     return {
@@ -231,7 +237,8 @@ def aggregate(records: Sequence[dict]) -> dict:
         "time_to_pass_std_s": float(np.std(passed)) if passed else None,
         "junction_time_mean_s": float(np.mean(in_box)) if in_box else None,
         "junction_time_std_s": float(np.std(in_box)) if in_box else None,
-        "comfort_index": float(1.4 * math.sqrt(np.mean(a_lon**2) + np.mean(a_lat**2))),
+        "comfort_index": comfort_index(a_x, a_lat),
+        "comfort_index_commanded": comfort_index(a_cmd, a_lat),  # the definition before session 16
         "compute_ms_p50": float(np.percentile(ms, 50)),
         "compute_ms_upper_quantile": float(np.percentile(ms, 75)),
         "compute_ms_p99": float(np.percentile(ms, 99)),

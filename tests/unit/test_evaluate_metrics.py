@@ -2,8 +2,10 @@
 
 import math
 
+import numpy as np
 import pytest
 
+from idc_bridge.episode_log import EpisodeLog, body_accelerations, comfort_index
 from idc_training.evaluate import aggregate, episode_seed, episode_split, evaluate, markdown_table
 
 
@@ -12,7 +14,7 @@ def _rec(task, outcome, steps, compute, a_lon, a_lat, shield):
     return {"task": task, "outcome": outcome, "passed": passed, "time_to_pass_s": steps * 0.1 if passed else None,
             "junction_time_s": steps * 0.05 if passed else None,
             "collisions": int(outcome == "collision"), "red_light_violations": int(outcome == "red_light"),
-            "compute_ms": compute, "a_lon": a_lon, "a_lat": a_lat, "shield": shield}
+            "compute_ms": compute, "a_lon": a_lon, "a_x": a_lon, "a_lat": a_lat, "shield": shield}
 
 
 def test_aggregate_by_hand():
@@ -124,3 +126,37 @@ def test_evaluate_refuses_a_bad_warm_up_before_any_worker(tmp_path, warm_up):
     with pytest.raises(ValueError, match="--warm-up must be a finite number of seconds >= 0"):
         evaluate("scenarios/crossroad.yaml", ("left",), "idc", episodes=1, seed=0, out=out, warm_up_s=warm_up)
     assert not out.exists()
+
+
+def _drive(x0, commands):
+    """States F_ego passes through from ``x0`` under ``commands`` (one state per command, as logged)."""
+    from idc_control.vehicle import VehicleParams, ego_step
+
+    x, states = np.asarray(x0, float), []
+    for u in commands:
+        states.append(x)
+        x = ego_step(x, np.asarray(u, float), VehicleParams())
+    return np.array(states), np.asarray(commands, float)
+
+
+def test_body_accelerations_count_what_the_car_does_not_what_is_commanded():
+    # standing with the brake held, then pulling away at +1 m/s^2
+    a_x, a_y = body_accelerations(*_drive(np.zeros(6), [[0.0, -3.0], [0.0, -3.0], [0.0, 1.0], [0.0, 1.0]]))
+    assert a_x == pytest.approx([0.0, 0.0, 1.0, 1.0]) and a_y == pytest.approx([0.0] * 4)
+    # braking at -3 from 0.2 m/s stops within the step: -2 m/s^2, then 0; the last step has no next state
+    a_x, _ = body_accelerations(*_drive([0.0, 0.0, 0.2, 0.0, 0.0, 0.0], [[0.0, -3.0], [0.0, -3.0]]))
+    assert a_x == pytest.approx([-2.0, 0.0])
+    a_x, _ = body_accelerations(np.array([[0.0, 0.0, 0.1, 0.0, 0.0, 0.0]]), np.array([[0.0, -3.0]]))
+    assert a_x == pytest.approx([-1.0])
+    # turning at 5 m/s: a_x is the command (the v_lat * omega part of dv/dt is not the body's), a_y = v omega
+    states, commands = _drive([0.0, 0.0, 5.0, 0.0, 0.0, 0.3], [[0.1, 0.5], [0.1, 0.5], [0.1, 0.5]])
+    a_x, a_y = body_accelerations(states, commands)
+    assert a_x == pytest.approx([0.5, 0.5, 0.5]) and a_y == pytest.approx(states[:, 2] * states[:, 5])
+    assert a_y[0] == pytest.approx(1.5)
+    assert comfort_index(a_x, a_y) == pytest.approx(1.4 * math.sqrt(np.mean(a_x ** 2) + np.mean(a_y ** 2)))
+    assert comfort_index([], []) == 0.0
+    with pytest.raises(ValueError, match="2 states but 1 commands"):
+        body_accelerations(np.zeros((2, 6)), np.zeros((1, 2)))
+    # the episode summary uses the same numbers
+    log = EpisodeLog("left", "timeout", 3, ego=states.tolist(), command=commands.tolist())
+    assert log.summary()["comfort_index"] == pytest.approx(comfort_index(a_x, a_y))

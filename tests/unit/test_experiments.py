@@ -15,7 +15,7 @@ def _rec(task, outcome, steps, compute, a_lon, a_lat, controller="idc", noise=0)
     return {"task": task, "outcome": outcome, "passed": passed, "time_to_pass_s": steps * 0.1 if passed else None,
             "junction_time_s": steps * 0.05 if passed else None,
             "collisions": int(outcome == "collision"), "red_light_violations": int(outcome == "red_light"),
-            "steps": steps, "compute_ms": compute, "a_lon": a_lon, "a_lat": a_lat, "shield": ["pass"] * n,
+            "steps": steps, "compute_ms": compute, "a_lon": a_lon, "a_x": a_lon, "a_lat": a_lat, "shield": ["pass"] * n,
             "v_lat": [0.01 * noise] * n, "yaw_rate": [0.1] * n, "steering": [0.02 * k for k in range(n)],
             "chosen": [0] * n, "start": [1.875, -40.0, 5.0, 0.0, 1.5708, 0.0], "controller": controller,
             "noise_level": noise, "episode": 0}
