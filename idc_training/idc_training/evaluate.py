@@ -275,6 +275,7 @@ def format_queue_outcomes(by_queue: dict) -> str:
 # Table IV rows: label, aggregate() key, format (a format string, or a function of the value).
 TABLE_ROWS = (("compute time upper quantile [ms]", "compute_ms_upper_quantile", "{:.2f}"),
               ("compute time std [ms]", "compute_ms_std", "{:.2f}"), ("comfort index", "comfort_index", "{:.2f}"),
+              ("comfort index of the commanded a (before session 16)", "comfort_index_commanded", "{:.2f}"),
               ("time to pass [s]", "time_to_pass_mean_s", "{:.2f}"),
               ("time in the junction [s]", "junction_time_mean_s", "{:.2f}"), ("collisions", "collisions", "{}"),
               ("failures (decision > 1 s)", "failures", "{}"),
