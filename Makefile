@@ -53,8 +53,8 @@ RESULTS_MPC_EPISODES ?= 10
 RESULTS_RULE_EPISODES ?= 100
 RESULTS_NOISE_EPISODES ?= 20
 RESULTS_EXP3_EPISODES ?= 20
-# The noise study needs a policy that passes at level 0: the right turn does, the left turn does not yet.
-RESULTS_NOISE_TASK ?= right
+# The noise study needs a policy that passes at level 0: since session 16 the left turn (the paper's) does.
+RESULTS_NOISE_TASK ?= left
 RESULTS_WORKERS ?= 2
 RESULTS_CONTROLLERS ?= idc,mpc,rule,sac
 RESULTS_SEED ?= 0
