@@ -347,7 +347,10 @@ def goals(exp2: dict | None) -> list[tuple[str, str, str]]:
         checks.append((ok, detail + (f" (from the start: {start:.2f} s)" if start is not None else "")))
     else:
         checks.append((None, "left not run"))
-    checks.append(_at_most(o.get("comfort_index"), 1.84))
+    ok, detail = _at_most(o.get("comfort_index"), 1.84)
+    if o.get("comfort_index_commanded") is not None:  # the definition before session 16, for comparison
+        detail += f" (of the commanded acceleration: {o['comfort_index_commanded']:.2f})"
+    checks.append((ok, detail))
     return [(n, "not run" if ok is None else "met" if ok else "not met", d) for n, (ok, d) in zip(names, checks)]
 
 

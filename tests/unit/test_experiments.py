@@ -84,7 +84,7 @@ def test_report_tables_goals_and_not_run(tmp_path):
     assert g["collisions = 0"][0] == "met" and g["failures (decision > 1 s) = 0"][0] == "met"
     assert g["left turn time to pass (in the junction) <= 7.86 s"] == (
         "met", "3.50 s: under by 4.36 s (from the start: 7.00 s)")
-    assert g["comfort index <= 1.84"] == ("met", "1.40: under by 0.44")
+    assert g["comfort index <= 1.84"] == ("met", "1.40: under by 0.44 (of the commanded acceleration: 1.40)")
     assert ("| left turn time to pass (in the junction) <= 7.86 s | met | 3.50 s: under by 4.36 s (from the start: "
             "7.00 s) |") in text
     assert "| time in the junction [s] | left | 3.50 +- 0.50 | - |  |  |  |" in text
@@ -111,7 +111,8 @@ def test_goals_not_met_and_met_setting(tmp_path):
     assert g["left turn time to pass (in the junction) <= 7.86 s"] == (
         "not met", f"{box:.2f} s: over by {box - 7.86:.2f} s (from the start: {left:.2f} s)")
     ci = 1.4 * math.sqrt((2 + 2 + 2 + 18 + 0) / 10 + 18 / 10)
-    assert g["comfort index <= 1.84"] == ("not met", f"{ci:.2f}: over by {ci - 1.84:.2f}")
+    assert g["comfort index <= 1.84"] == (
+        "not met", f"{ci:.2f}: over by {ci - 1.84:.2f} (of the commanded acceleration: {ci:.2f})")
     assert all(status == "not run" for _, status, _ in goals(None))
 
 
