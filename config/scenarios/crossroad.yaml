@@ -79,11 +79,14 @@ tasks:
     # conflict zone while the gap is too short: idc_control.situation.yield_wall)
     yield_to: [ud]
   straight:
+    # + the south right-turners beside it (dr, not in the authors' list): 4 of the 8 collisions of the
+    # straight networks alone on session 16's paired episodes were dr cars changing out of the ego's lane past
+    # it at ~8 m/s, which only the shield saw
     entry_lane: south_in_1
     exit_lanes: [north_out_0, north_out_1, north_out_2]
     control_distance_m: 16.667
     interested: [{route: dl, count: 1}, {route: du, count: 2}, {route: ud, count: 2},
-                 {route: ru, count: 2}, {route: ur, count: 2}]
+                 {route: ru, count: 2}, {route: ur, count: 2}, {route: dr, count: 2}]
   right:
     entry_lane: south_in_2
     exit_lanes: [east_out_0, east_out_1, east_out_2]
