@@ -319,6 +319,8 @@ def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int
 
     if not 0 <= noise_level <= 6:
         raise ValueError(f"--noise-level must be 0..6, got {noise_level}")
+    if seed < 0:
+        raise ValueError(f"--seed must be >= 0 (it seeds each episode with the task and episode number), got {seed}")
     if not (math.isfinite(warm_up_s) and warm_up_s >= 0.0):
         raise ValueError(f"--warm-up must be a finite number of seconds >= 0, got {warm_up_s}")
     from idc_planning.resources import resolve_config

@@ -160,3 +160,9 @@ def test_body_accelerations_count_what_the_car_does_not_what_is_commanded():
     # the episode summary uses the same numbers
     log = EpisodeLog("left", "timeout", 3, ego=states.tolist(), command=commands.tolist())
     assert log.summary()["comfort_index"] == pytest.approx(comfort_index(a_x, a_y))
+
+
+def test_evaluate_refuses_a_negative_seed_before_any_worker(tmp_path):
+    with pytest.raises(ValueError, match="--seed must be >= 0"):
+        evaluate("scenarios/crossroad.yaml", ("left",), "idc", episodes=1, seed=-1, out=tmp_path / "ev")
+    assert not (tmp_path / "ev").exists()
