@@ -256,8 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
                                              "hysteresis and envelope settings IDC uses (default: built-in)")
     ev.add_argument("--warm-up", type=float, default=EPISODE_WARM_UP_S,
                     help="fresh traffic before each episode runs this long [s] plus a uniform part of one signal "
-                         "cycle (default: %(default)s); the unprotected left lane's queue grows with it (it is "
-                         "oversaturated at 800 veh/h)")
+                         "cycle (default: %(default)s); the left lane is below capacity (150 veh/h), so a longer one does "
+                         "not lengthen its queue")
     ev.add_argument("--out", required=True, help="output folder")
     ev.set_defaults(func=cmd_evaluate)
     sa = sub.add_parser(
