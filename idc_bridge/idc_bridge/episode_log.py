@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from idc_control.vehicle import VehicleParams, ego_step
+
 
 def body_accelerations(ego, command, dt: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """Longitudinal and lateral acceleration of the car body at each logged step [m/s^2], from the logged
@@ -28,7 +30,8 @@ def body_accelerations(ego, command, dt: float = 0.1) -> tuple[np.ndarray, np.nd
     if not len(ego):
         return np.zeros(0), np.zeros(0)
     v, vy, w = ego[:, 2], ego[:, 3], ego[:, 5]
-    v_last = max(v[-1] + dt * (a[-1] + vy[-1] * w[-1]), 0.0)
+    # F_ego's speed update does not involve the vehicle parameters, so the defaults serve any car.
+    v_last = float(ego_step(ego[-1], np.asarray(command, dtype=float).reshape(-1, 2)[-1], VehicleParams(), dt)[2])
     return (np.append(v[1:], v_last) - v) / dt - vy * w, v * w
 
 

@@ -34,11 +34,14 @@ def synthetic_batch(ctx: TaskContext, learner: GEPLearner, n: int, seed: int = 0
 
 
 def time_iterations(scenario: Scenario, task: str, batch: int, horizon: int, iterations: int, compile: bool,
-                    device: str = "cpu", threads: int = 2) -> dict:
+                    device: str = "cpu", threads: int = 2, compile_steps: int | None = None) -> dict:
     import torch
 
     torch.set_num_threads(threads)
-    cfg = make_config("quick", {"batch_size": batch, "horizon": horizon, "compile": compile})
+    overrides = {"batch_size": batch, "horizon": horizon, "compile": compile}
+    if compile_steps is not None:
+        overrides["compile_steps"] = compile_steps
+    cfg = make_config("quick", overrides)
     ctx = TaskContext(scenario, task, cfg.encoder)
     learner = GEPLearner(ctx, pregenerated_paths(scenario, task), cfg, device)
     sit = synthetic_batch(ctx, learner, batch)
@@ -58,7 +61,8 @@ def time_iterations(scenario: Scenario, task: str, batch: int, horizon: int, ite
         t = time.perf_counter()
         learner.actor(obs).sum().backward()
         mlp.append(time.perf_counter() - t)
-    return {"batch": batch, "horizon": horizon, "compile": compile, "warmup_s": round(warm, 2),
+    return {"batch": batch, "horizon": horizon, "compile": compile,
+            "compile_steps": cfg.compile_steps if compile else None, "warmup_s": round(warm, 2),
             "s_per_iteration_p50": round(float(np.median(samples)), 4),
             "s_per_iteration_min": round(float(np.min(samples)), 4),
             "actor_mlp_fwd_bwd_s_p50": round(float(np.median(mlp)), 4)}

@@ -92,7 +92,8 @@ def cmd_bench(args) -> int:
     scenario = load_scenario(resolve_config(args.scenario))
     result = {}
     for compile_ in ((False, True) if args.compile == "both" else (args.compile == "on",)):
-        r = time_iterations(scenario, args.task, args.batch, args.horizon, args.iterations, compile_, args.device)
+        r = time_iterations(scenario, args.task, args.batch, args.horizon, args.iterations, compile_, args.device,
+                            compile_steps=args.compile_steps)
         result["compiled" if compile_ else "eager"] = r
         print(json.dumps(r))
     if args.env_steps:
@@ -224,6 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--horizon", type=int, default=25)
     be.add_argument("--iterations", type=int, default=10, help="timed iterations (default: %(default)s)")
     be.add_argument("--compile", choices=("on", "off", "both"), default="both")
+    be.add_argument("--compile-steps", type=int, default=None,
+                    help="rollout steps per compiled graph (default: the quick preset's); the first compile of a "
+                         "new length takes minutes, inductor's cache makes later ones ~30 s")
     be.add_argument("--env-steps", type=int, default=2000, help="timed environment steps (0: skip)")
     be.add_argument("--device", default="cpu")
     be.add_argument("--json", help="also write the numbers as JSON here")

@@ -7,7 +7,9 @@
   33% collisions with it against 23% with rho = 10);
 * horizon T = 30 (3 s): stopping from 8 m/s at -3 m/s^2 takes 2.7 s, so T = 25 cannot see the end of a stop;
 * batch 512: half the cost per iteration of 1024 for little extra gradient noise at this learning rate;
-* learning rates as Table III, decayed linearly over the run; gradients clipped to norm 10 (the authors').
+* learning rates as Table III, decayed linearly over the run; gradients clipped to norm 10 (the authors');
+* the rollout is compiled in chunks of 5 steps (``compile_steps``): the first compile takes ~3 minutes, not the
+  whole horizon's ~9, which an hour's run would not earn back. ``paper`` compiles all 25 steps as one graph.
 """
 
 from __future__ import annotations
@@ -80,7 +82,11 @@ class TrainConfig:
     eval_episodes: int = setting(10, ge=0, doc="episodes per evaluation")
     checkpoint_every_s: float = setting(180.0, gt=0.0, doc="checkpoint period [s wall time]")
     threads: int = setting(2, ge=1, doc="torch intra-op threads")
-    compile: bool = setting(True, doc="torch.compile the model step (about 40 s once; 2x faster iterations)")
+    compile: bool = setting(True, doc="torch.compile the rollout in chunks of compile_steps steps (the actor inside)")
+    compile_steps: int = setting(
+        5, ge=1, le=200, doc="rollout steps per compiled graph: longer fuses more and compiles longer (batch 1024, "
+                             "T = 25, 2 cores: 1 step 0.225 s per iteration after 38 s of compiling, 5 steps 0.177 s "
+                             "after 161 s, 25 steps 0.151 s after 541 s; inductor's cache makes later runs ~30 s)")
     frozen_inputs: tuple[str, ...] = setting(
         (), doc="observation entries whose input weights (actor and critic) are not trained: layout names "
                 "('lu0.x'), slots ('lu0') or interested routes ('lu'). For continuing a model on new states "
@@ -93,7 +99,8 @@ class TrainConfig:
 PRESETS = {
     "quick": TrainConfig(),
     "paper": TrainConfig(preset="paper", iterations=200000, batch_size=1024, horizon=25, rho_init=1.0,
-                         rho_amplifier=1.1, rho_interval=10000, rho_max=1e9, env_steps_per_iteration=10),
+                         rho_amplifier=1.1, rho_interval=10000, rho_max=1e9, env_steps_per_iteration=10,
+                         compile_steps=25),
 }
 
 

@@ -81,33 +81,43 @@ class GEPLearner:
         i = lambda a: torch.as_tensor(np.asarray(a, np.int64), device=self.device)  # noqa: E731
         return Situation(f(s.ego), f(s.others), f(s.curvature), i(s.path_index), i(s.segment))
 
-    def _pre(self, ego, others, curvature, path_index, segment):
-        """Observation and path errors of a step (tensors in, tensors out: torch.compile friendly)."""
-        sit = Situation(ego, others, curvature, path_index, segment)
-        ref = self.model.ref(sit)
-        return encode(self.ctx, sit, self.arrays, ref), ref[0], ref[1], ref[2]
-
-    def _post(self, ego, others, curvature, path_index, segment, u, dp, dphi, dv):
-        """Stage cost, penalty and the next state of a step."""
-        sit = Situation(ego, others, curvature, path_index, segment)
-        t = self.model.terms(sit, u, (dp, dphi, dv, None))
-        nxt = self.model.step(sit, u)
-        return t.cost, t.veh_penalty + t.road_penalty, nxt.ego, nxt.others, nxt.segment
+    def _steps(self, n: int, ego, others, curvature, path_index, segment):
+        """Roll the actor ``n`` steps: (obs of the first step, summed stage cost, summed penalty, and the state
+        after the last step). Tensors in, tensors out, the step count a Python int: one torch.compile graph
+        per distinct ``n``."""
+        obs0 = j_cost = j_pen = None
+        for _ in range(n):
+            sit = Situation(ego, others, curvature, path_index, segment)
+            ref = self.model.ref(sit)
+            obs = encode(self.ctx, sit, self.arrays, ref)
+            u = self.model.scaling.to_physical(self.actor(obs))
+            t = self.model.terms(sit, u, ref)
+            nxt = self.model.step(sit, u)
+            ego, others, segment = nxt.ego, nxt.others, nxt.segment
+            pen = t.veh_penalty + t.road_penalty
+            if obs0 is None:
+                obs0, j_cost, j_pen = obs, t.cost, pen
+            else:
+                j_cost, j_pen = j_cost + t.cost, j_pen + pen
+        return obs0, j_cost, j_pen, ego, others, segment
 
     def rollout(self, sit: Situation):
-        """(obs0, J_cost (B,), J_penalty (B,)) of rolling the actor ``horizon`` steps from ``sit``."""
+        """(obs0, J_cost (B,), J_penalty (B,)) of rolling the actor ``horizon`` steps from ``sit``.
+
+        Compiled, the horizon is cut into chunks of ``compile_steps`` steps, each one graph (forward and
+        backward) with the actor inside: longer chunks fuse more of the elementwise model and cost more to
+        compile (batch 1024, T = 25 on 2 Xeon cores: 1 step 0.225 s per iteration after 38 s of compiling,
+        5 steps 0.177 s after 161 s, 25 steps 0.151 s after 541 s; inductor's cache cuts later compiles to
+        about 30 s). Eager runs the same chunks.
+        """
         if self._compiled is None:
-            if self.cfg.compile:
-                self._compiled = (torch.compile(self._pre, dynamic=False), torch.compile(self._post, dynamic=False))
-            else:
-                self._compiled = (self._pre, self._post)
-        pre, post = self._compiled
+            self._compiled = torch.compile(self._steps, dynamic=False) if self.cfg.compile else self._steps
+        chunk = self.cfg.compile_steps
         ego, others, curv, pi, seg = sit.ego, sit.others, sit.curvature, sit.path_index, sit.segment
-        j_cost = j_pen = obs0 = None
-        for _ in range(self.cfg.horizon):
-            obs, dp, dphi, dv = pre(ego, others, curv, pi, seg)
-            u = self.model.scaling.to_physical(self.actor(obs))
-            cost, pen, ego, others, seg = post(ego, others, curv, pi, seg, u, dp, dphi, dv)
+        obs0 = j_cost = j_pen = None
+        for start in range(0, self.cfg.horizon, chunk):
+            n = min(chunk, self.cfg.horizon - start)
+            obs, cost, pen, ego, others, seg = self._compiled(n, ego, others, curv, pi, seg)
             if obs0 is None:
                 obs0, j_cost, j_pen = obs, cost, pen
             else:

@@ -51,6 +51,23 @@ def test_short_gep_run_lowers_penalty_on_a_fixed_batch(scenario):
     assert learner.iteration == 61 and np.isfinite(last["J_critic"])
 
 
+def test_rollout_in_chunks_equals_the_rollout_in_one_piece(scenario):
+    """compile_steps cuts the horizon into graphs; 12 steps as 5 + 5 + 2 must give what 12 in one call give: the
+    first step's observation, the summed cost and penalty to rounding (a chunk boundary that dropped or repeated a step,
+    or restarted the state, would change them)."""
+    torch.set_num_threads(1)
+    out = {}
+    for steps in (5, 12):
+        cfg = make_config("quick", {"batch_size": 16, "horizon": 12, "compile": False, "compile_steps": steps})
+        ctx = TaskContext(scenario, "left", cfg.encoder)
+        learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=0)
+        with torch.no_grad():
+            out[steps] = learner.rollout(learner.to_torch(_leader_batch(ctx, learner, 16)))
+    for a, b in zip(out[5], out[12]):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)  # float32 sums in another order
+    assert float(out[12][2].mean()) > 1.0  # the stopped leader is run into: the penalty term is really summed
+
+
 def test_braking_leaders_in_the_rollout_penalise_closing_up_on_a_moving_leader(scenario):
     """A leader 9 m ahead at the ego's 7 m/s: harmless at F_pred's constant speed, a conflict if it may brake
     (own_route_decel_mps2)."""
