@@ -24,14 +24,15 @@ def body_accelerations(ego, command, dt: float = 0.1) -> tuple[np.ndarray, np.nd
     held at standstill does not accelerate anybody (0 m/s^2, not the -3 commanded). a_y = v_lon * omega.
     """
     ego = np.asarray(ego, dtype=float).reshape(-1, 6)
-    a = np.asarray(command, dtype=float).reshape(-1, 2)[:, 1]
+    u = np.asarray(command, dtype=float).reshape(-1, 2)
+    a = u[:, 1]
     if len(ego) != len(a):
         raise ValueError(f"body_accelerations: {len(ego)} states but {len(a)} commands")
     if not len(ego):
         return np.zeros(0), np.zeros(0)
     v, vy, w = ego[:, 2], ego[:, 3], ego[:, 5]
     # F_ego's speed update does not involve the vehicle parameters, so the defaults serve any car.
-    v_last = float(ego_step(ego[-1], np.asarray(command, dtype=float).reshape(-1, 2)[-1], VehicleParams(), dt)[2])
+    v_last = float(ego_step(ego[-1], u[-1], VehicleParams(), dt)[2])
     return (np.append(v[1:], v_last) - v) / dt - vy * w, v * w
 
 

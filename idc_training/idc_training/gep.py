@@ -104,12 +104,8 @@ class GEPLearner:
     def rollout(self, sit: Situation):
         """(obs0, J_cost (B,), J_penalty (B,)) of rolling the actor ``horizon`` steps from ``sit``.
 
-        Compiled, the horizon is cut into chunks of ``compile_steps`` steps, each one graph (forward and
-        backward) with the actor inside: longer chunks fuse more of the elementwise model and cost more to
-        compile (batch 1024, T = 25 on 2 Xeon cores: 1 step 0.225 s per iteration after 38 s of compiling,
-        5 steps 0.177 s after 161 s, 25 steps 0.151 s after 541 s; inductor's cache cuts later compiles to
-        about 30 s). Eager runs the same chunks.
-        """
+        The horizon is cut into chunks of ``compile_steps`` steps; compiled, each chunk is one graph (forward
+        and backward) with the actor inside (timings: the setting's doc in :class:`TrainConfig`)."""
         if self._compiled is None:
             self._compiled = torch.compile(self._steps, dynamic=False) if self.cfg.compile else self._steps
         chunk = self.cfg.compile_steps
