@@ -42,6 +42,11 @@ tracker:
       stopping_tail_standing_mps: 0.0  # with the tail: also brake early for any car ahead slower than this
                                    # (standing across the path) [m/s]; 0 = leaders only. At 0.5 the left model
                                    # stood in the box in 9 of 12 episodes (it stands among waiting cars)
+    governor:                      # curve speed governor: lowers the actor's acceleration (never raises it)
+      lateral_accel_mps2: 0.0      # where the speed 1 s ahead would ask more than this in the chosen path's
+                                   # curves [m/s^2]; 0 = off (the networks' own speed)
+      decel_mps2: 2.0              # the curve limit is approached braking at most this hard [m/s^2]
+      preview_s: 1.0               # the limit is read this far ahead (at the present speed) [s]
     constraints:
       circle_offset_m: 1.4
       veh_safe_distance_m: 3.5

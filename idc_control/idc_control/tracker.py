@@ -29,6 +29,7 @@ from .checkpoint import Policy, load_policy, read_meta
 from .constraints import ConstraintSettings, RoadBounds
 from .shield import SafetyShield, ShieldResult, ShieldSettings
 from .situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext, VehicleArrays
+from .speed_governor import GovernorSettings, governed_acceleration, speed_ceiling
 from .vehicle import ActionScaling
 
 
@@ -44,6 +45,7 @@ class TrackerSettings:
         0.0, ge=0.0, doc="front-wheel angle rate the command keeps [rad/s] (0: none); the car's command gate "
                          "limits it anyway, and a shield that knows it predicts what the car will do")
     shield: ShieldSettings = setting(ShieldSettings())
+    governor: GovernorSettings = setting(GovernorSettings())
     constraints: ConstraintSettings = setting(ConstraintSettings())
 
 
@@ -63,6 +65,7 @@ class Decision:
     compute_s: float
     stop_reason: str | None = None
     timings: dict = field(default_factory=dict)
+    governed: bool = False  # the curve speed governor lowered the actor's acceleration before the shield
 
 
 #: Parameters of the tracker node that are not :class:`TrackerSettings` (inputs, rate, timeouts, models).
@@ -111,6 +114,7 @@ class Tracker:
         self.arrays: PathArrays | None = None
         self.observer: obs_kernels.CandidateObserver | None = None
         self.segments: np.ndarray | None = None
+        self.ceilings: list[np.ndarray] = []
         self.chosen = -1
         self.last_command = np.array([0.0, ctx.vehicle.a_min])
 
@@ -119,6 +123,8 @@ class Tracker:
         self.paths = list(paths)
         self.arrays = stack_paths(self.paths) if self.paths else None
         self.observer = obs_kernels.CandidateObserver(self.ctx, self.arrays) if self.paths else None
+        governor = self.settings.governor
+        self.ceilings = [speed_ceiling(p, governor) for p in self.paths] if governor.enabled else []
         self.segments = None
         self.chosen = -1
 
@@ -210,15 +216,22 @@ class Tracker:
         t["networks_s"] = time.perf_counter() - t0 - t["observe_s"]
         if not (np.isfinite(raw).all() and np.isfinite(values).all()):
             return self.stop(ego, "network output non-finite", t0)
+        target, governed = raw, False
+        if self.ceilings:
+            path = self.paths[self.chosen]
+            a = governed_acceleration(float(raw[1]), float(ego[2]), float(path.s[seg[self.chosen]]), path.s,
+                                      self.ceilings[self.chosen], self.settings.governor)
+            if a < raw[1]:
+                target, governed = np.array([raw[0], a]), True
         if self.settings.shield_enabled:
             others, curvature = self._shield_vehicles(ego, fields)
             others_pred = self.shield.predict_others(others, curvature, self.ctx.scenario)
             rate = self.settings.max_steering_rate_rps * self.shield.dt or None
-            res: ShieldResult = self.shield.solve(ego, raw, others_pred, delta_hold=float(self.last_command[0]),
+            res: ShieldResult = self.shield.solve(ego, target, others_pred, delta_hold=float(self.last_command[0]),
                                                   delta_rate=rate)
             cmd, status, horizon, u_seq = res.u, res.status, res.horizon, res.u_seq
         else:
-            cmd = np.clip(raw, self.shield.lo[:2], self.shield.hi[:2])
+            cmd = np.clip(target, self.shield.lo[:2], self.shield.hi[:2])
             u_seq = np.tile(cmd, (self.settings.shield.steps, 1))
             horizon, status = self.shield.rollout(ego, u_seq), "disabled"
         t["shield_s"] = time.perf_counter() - t0 - t["observe_s"] - t["networks_s"]
@@ -227,7 +240,7 @@ class Tracker:
             return self.stop(ego, "shield output non-finite", t0)
         self.last_command = cmd
         return Decision(cmd, raw, values, self.chosen, self._id(self.chosen), switched, status, horizon, u_seq,
-                        time.perf_counter() - t0, None, t)
+                        time.perf_counter() - t0, None, t, governed)
 
 
 def _valid_vehicles(v: VehicleArrays, max_distance: float) -> VehicleArrays:

@@ -68,7 +68,8 @@ class TrackerNode(Node):
         self.tracker = self._load(self.get_parameter("task").value)  # raises: the node refuses to start
         self.task = self.tracker.ctx.task
         self.inputs: dict[str, tuple[float, object]] = {}
-        self.stats = {"cycles": 0, "missed_deadlines": 0, "stops": 0, "shield_corrected": 0, "shield_fallback": 0}
+        self.stats = {"cycles": 0, "missed_deadlines": 0, "stops": 0, "shield_corrected": 0, "shield_fallback": 0,
+                      "governed": 0}
         self.last_decision: Decision | None = None
         self._last_selected = None
 
@@ -178,6 +179,7 @@ class TrackerNode(Node):
         s["stops"] += d.shield_status == "stop"
         s["shield_corrected"] += d.shield_status == "corrected"
         s["shield_fallback"] += d.shield_status == "fallback"
+        s["governed"] += d.governed
 
     def _publish_selected(self, d: Decision, stamp) -> None:
         if d.chosen < 0 or d.chosen >= len(self.tracker.paths):
@@ -209,7 +211,7 @@ class TrackerNode(Node):
         else:
             st.level, st.message = DiagnosticStatus.OK, f"tracking {d.chosen_id}"
         kv = {"task": self.task, "selected": d.chosen_id, "values": " ".join(f"{v:.4g}" for v in d.values),
-              "shield": d.shield_status, "command": f"{d.command[0]:.4f} rad, {d.command[1]:.3f} m/s^2",
+              "shield": d.shield_status, "governed": str(d.governed), "command": f"{d.command[0]:.4f} rad, {d.command[1]:.3f} m/s^2",
               "raw_action": f"{d.raw_action[0]:.4f} rad, {d.raw_action[1]:.3f} m/s^2",
               "compute_ms": f"{compute * 1e3:.3f}", "jitter_ms": "" if jitter is None else f"{jitter * 1e3:.3f}"}
         kv.update({f"age_{k}_s": f"{v:.3f}" for k, v in ages.items()})

@@ -27,6 +27,31 @@ from .settings import setting
 Mode = Literal["pregenerated", "realtime"]
 
 
+MAX_SPEED_LIMIT_MPS = 100.0  # a straight (curvature ~0) is limited to this: finite, far above any vehicle's
+
+
+def curve_speed_limit(curvature: np.ndarray, lateral_accel_mps2: float) -> np.ndarray:
+    """The speed (N,) [m/s] at which ``curvature`` (N,) [1/m] asks for ``lateral_accel_mps2``: sqrt(a / |k|),
+    at most :data:`MAX_SPEED_LIMIT_MPS`."""
+    return np.minimum(np.sqrt(lateral_accel_mps2 / np.maximum(np.abs(curvature), 1e-9)), MAX_SPEED_LIMIT_MPS)
+
+
+def ramped_speed_limit(s: np.ndarray, limit: np.ndarray, accel_mps2: float | None,
+                       decel_mps2: float) -> np.ndarray:
+    """The highest speed profile (N,) [m/s] at or below ``limit`` (N,) [m/s] at arc lengths ``s`` (N,) [m,
+    increasing] that changes along the path no faster than ``v dv/ds <= accel_mps2`` (speeding up out of a
+    limit; None: at once) and ``-v dv/ds <= decel_mps2`` (slowing down before one), in two passes on v^2.
+
+    Each pass is a running minimum: v^2(s_i) = min_j (limit_j^2 + 2 a |s_i - s_j|) over the points j behind
+    (accelerating) or ahead (braking), vectorized as ``minimum.accumulate``."""
+    v2 = np.asarray(limit, dtype=float) ** 2
+    s = np.asarray(s, dtype=float)
+    if accel_mps2 is not None:
+        v2 = np.minimum(v2, 2.0 * accel_mps2 * s + np.minimum.accumulate(v2 - 2.0 * accel_mps2 * s))
+    ahead = np.minimum.accumulate((v2 + 2.0 * decel_mps2 * s)[::-1])[::-1]
+    return np.sqrt(np.maximum(np.minimum(v2, ahead - 2.0 * decel_mps2 * s), 0.0))
+
+
 @dataclass(frozen=True)
 class SpeedProfile:
     """Expected speed per road region [m/s]; a region left at ``None`` uses ``default_mps``."""
@@ -54,13 +79,8 @@ class SpeedProfile:
         on v^2) before it caps the region speeds, which keep their own steps."""
         if self.max_lateral_accel_mps2 is None:
             return speed
-        cap = np.sqrt(self.max_lateral_accel_mps2 / np.maximum(np.abs(curvature), 1e-9))
-        v2, ds = np.minimum(cap, 100.0) ** 2, np.diff(s)
-        for i in range(1, len(v2)):  # accelerate out of a curve
-            v2[i] = min(v2[i], v2[i - 1] + 2.0 * self.ramp_accel_mps2 * ds[i - 1])
-        for i in range(len(v2) - 2, -1, -1):  # brake into it
-            v2[i] = min(v2[i], v2[i + 1] + 2.0 * self.ramp_accel_mps2 * ds[i])
-        return np.minimum(speed, np.sqrt(v2))
+        cap = curve_speed_limit(curvature, self.max_lateral_accel_mps2)
+        return np.minimum(speed, ramped_speed_limit(s, cap, self.ramp_accel_mps2, self.ramp_accel_mps2))
 
 
 @dataclass(frozen=True)

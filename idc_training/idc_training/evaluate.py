@@ -100,16 +100,20 @@ class NoisyInputs:
 
 def make_controller(kind: str, scenario, task: str, checkpoint: str | None, tracker_params: str | None = None):
     """The controller of ``kind``; IDC with the settings of ``tracker_params`` (a tracker parameter file such
-    as config/tracker.yaml; default: the TrackerSettings defaults), its shield off for ``idc-noshield``."""
+    as config/tracker.yaml; default: the TrackerSettings defaults); ``idc-noshield`` is the networks alone:
+    shield and curve speed governor off."""
     from dataclasses import replace
 
+    from idc_control.speed_governor import GovernorSettings
     from idc_control.tracker import TrackerSettings, load_tracker, load_tracker_settings
     from idc_planning.resources import config_dir
 
     if kind in ("idc", "idc-noshield"):
         ckpt = checkpoint or str(config_dir() / "models" / f"{task}.pt")
         settings = load_tracker_settings(tracker_params) if tracker_params else TrackerSettings()
-        return load_tracker(ckpt, scenario, task, replace(settings, shield_enabled=kind == "idc"))
+        if kind == "idc-noshield":
+            settings = replace(settings, shield_enabled=False, governor=GovernorSettings())
+        return load_tracker(ckpt, scenario, task, settings)
     if kind == "mpc":
         from .baselines import MPCTracker
 
@@ -177,7 +181,7 @@ def _worker(job: EvalJob) -> list[dict]:
             a_x, a_y = body_accelerations(ego, a)
             rec.update({"episode": ep, "controller": job.controller, "noise_level": job.noise_level,
                         "compute_ms": log.compute_ms, "a_lon": a[:, 1].tolist(), "a_x": a_x.tolist(),
-                        "a_lat": a_y.tolist(), "v_lat": ego[:, 3].tolist(),
+                        "a_lat": a_y.tolist(), "v_lon": ego[:, 2].tolist(), "v_lat": ego[:, 3].tolist(),
                         "yaw_rate": ego[:, 5].tolist(), "steering": a[:, 0].tolist(), "shield": log.shield,
                         "chosen": log.chosen, "start": log.ego[0],
                         "junction_time_s": junction_time_s(scenario, ego) if log.outcome == "passed" else None,

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings as hsettings, strategies as st
 
 from conftest import SCENARIO_NAMES
 from idc_planning.path import Path
@@ -21,6 +22,7 @@ from idc_planning.planner import (
     candidate_id,
     plan,
     pregenerated_paths,
+    ramped_speed_limit,
     realtime_paths,
 )
 from idc_planning.scenario import wrap_angle
@@ -350,3 +352,29 @@ def test_path_rejects_bad_input():
         Path("p", np.concatenate([xy, xy[-1:]]), np.zeros(6), np.ones(6))
     with pytest.raises(ValueError):
         ok.xy[0, 0] = 3.0  # read-only
+
+
+def _ramped_by_steps(s, limit, accel, decel):
+    """The speed ramp as the recurrence it means: forward from the start, then backward from the end."""
+    v2 = np.asarray(limit, float) ** 2
+    for i in range(1, len(v2)):
+        if accel is not None:
+            v2[i] = min(v2[i], v2[i - 1] + 2.0 * accel * (s[i] - s[i - 1]))
+    for i in range(len(v2) - 2, -1, -1):
+        v2[i] = min(v2[i], v2[i + 1] + 2.0 * decel * (s[i + 1] - s[i]))
+    return np.sqrt(v2)
+
+
+@hsettings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.01, 5.0), st.floats(0.0, 30.0)), min_size=1, max_size=60),
+       st.one_of(st.none(), st.floats(0.1, 5.0)), st.floats(0.1, 5.0))
+def test_ramped_speed_limit_is_the_two_pass_recurrence_and_keeps_its_rates(points, accel, decel):
+    ds, limit = map(np.array, zip(*points))
+    s = np.cumsum(ds) - ds[0]
+    v = ramped_speed_limit(s, limit, accel, decel)
+    assert np.allclose(v, _ramped_by_steps(s, limit, accel, decel), rtol=0, atol=1e-6)
+    assert np.all(v <= limit + 1e-9)
+    dv2 = np.diff(v**2)
+    assert np.all(-dv2 <= 2.0 * decel * np.diff(s) + 1e-6)  # brakes into every limit in time
+    if accel is not None:
+        assert np.all(dv2 <= 2.0 * accel * np.diff(s) + 1e-6)

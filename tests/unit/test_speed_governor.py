@@ -1,0 +1,89 @@
+"""Curve speed governor: its ceiling keeps every curve limit, it only ever lowers the actor's acceleration,
+and the tracker applies it to the chosen path before the shield (and not for the networks alone)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from idc_control.checkpoint import Policy
+from idc_control.networks import Actor, Critic, NumpyMLP
+from idc_control.situation import TaskContext, VehicleArrays
+from idc_control.speed_governor import GovernorSettings, governed_acceleration, speed_ceiling
+from idc_control.tracker import Tracker, TrackerSettings
+from idc_control.vehicle import ActionScaling, VehicleParams
+from idc_planning.planner import pregenerated_paths
+from idc_planning.resources import resolve_config
+from idc_planning.scenario import load_scenario
+
+SC = load_scenario(resolve_config("crossroad"))
+LEFT = pregenerated_paths(SC, "left")[0]
+ON = GovernorSettings(lateral_accel_mps2=2.0, decel_mps2=2.0, preview_s=1.0)
+GREEN = {"ns": "green", "ew": "red", "right": "green"}
+
+
+def test_the_ceiling_keeps_every_curve_limit_and_is_reached_braking_gently():
+    v = speed_ceiling(LEFT, ON)
+    limit = np.sqrt(ON.lateral_accel_mps2 / np.maximum(np.abs(LEFT.curvature), 1e-9))
+    assert np.all(v <= limit + 1e-9)
+    assert np.all(-np.diff(v**2) <= 2.0 * ON.decel_mps2 * np.diff(LEFT.s) + 1e-6)
+    kappa = np.abs(LEFT.curvature).max()
+    assert 0.02 < kappa < 0.1  # the left turn's Bezier (radius ~20 m)
+    assert v.min() == pytest.approx(math.sqrt(ON.lateral_accel_mps2 / kappa), rel=1e-3)
+    assert v[0] > 12.0  # 40 m of lead-in before the curve: no limit at the start
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-3.0, 1.5), st.floats(0.0, 15.0), st.floats(0.0, 120.0))
+def test_the_governor_only_lowers_the_command_and_never_brakes_harder_than_its_deceleration(accel, speed, s):
+    ceiling = speed_ceiling(LEFT, ON)
+    a = governed_acceleration(accel, speed, s, LEFT.s, ceiling, ON)
+    assert a <= accel
+    assert a >= min(accel, -ON.decel_mps2)
+    if speed + ON.preview_s * 2.0 <= ceiling.min():  # far below every limit: untouched
+        assert a == accel
+
+
+def _flat_out_tracker(governor: GovernorSettings) -> Tracker:
+    """A tracker whose actor always asks for nearly full acceleration (straight wheels), on one left path."""
+    ctx = TaskContext(SC, "left")
+    torch.manual_seed(0)
+    actor, critic = Actor(ctx.layout.dim, (16, 16)), Critic(ctx.layout.dim, (16, 16))
+    with torch.no_grad():
+        actor.net[-1].weight.zero_()
+        actor.net[-1].bias.copy_(torch.tensor([0.0, 3.0]))
+    s = ActionScaling.from_vehicle(VehicleParams())
+    meta = {"action_scale": list(s.scale), "action_offset": list(s.offset)}
+    tr = Tracker(ctx, Policy(actor, critic, NumpyMLP(actor.net, "tanh"), NumpyMLP(critic.net, "softplus"), meta),
+                 TrackerSettings(shield_enabled=False, governor=governor))
+    tr.set_candidates([LEFT])
+    return tr
+
+
+@pytest.mark.parametrize("speed, governed", [(10.0, True), (3.0, False)])
+def test_the_tracker_slows_down_for_the_curve_of_the_chosen_path(speed, governed):
+    i = int(np.argmax(np.abs(LEFT.curvature)))
+    ego = np.array([LEFT.xy[i, 0], LEFT.xy[i, 1], speed, 0.0, LEFT.heading[i], 0.0])
+    on = _flat_out_tracker(ON).step(ego, VehicleArrays.empty(), GREEN)
+    off = _flat_out_tracker(GovernorSettings()).step(ego, VehicleArrays.empty(), GREEN)
+    assert off.command[1] > 1.0 and not off.governed  # the actor's own command: nearly full throttle
+    assert on.raw_action[1] == pytest.approx(off.raw_action[1])  # the actor is the same, the command is not
+    assert on.governed is governed
+    if governed:  # 10 m/s where the limit is ~6.7 m/s: the governor's deceleration
+        assert on.command[1] == pytest.approx(-ON.decel_mps2)
+    else:
+        assert on.command[1] == pytest.approx(off.command[1])
+
+
+def test_the_networks_alone_run_without_shield_and_governor(tmp_path):
+    from idc_training.evaluate import make_controller
+
+    params = tmp_path / "tracker.yaml"
+    params.write_text("tracker:\n  ros__parameters:\n    task: left\n    governor:\n      lateral_accel_mps2: 2.5\n")
+    idc = make_controller("idc", SC, "left", None, str(params))
+    alone = make_controller("idc-noshield", SC, "left", None, str(params))
+    assert idc.settings.shield_enabled and idc.settings.governor.lateral_accel_mps2 == 2.5
+    assert not alone.settings.shield_enabled and not alone.settings.governor.enabled
