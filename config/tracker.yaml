@@ -42,9 +42,10 @@ tracker:
       stopping_tail_standing_mps: 0.0  # with the tail: also brake early for any car ahead slower than this
                                    # (standing across the path) [m/s]; 0 = leaders only. At 0.5 the left model
                                    # stood in the box in 9 of 12 episodes (it stands among waiting cars)
-    governor:                      # curve speed governor: lowers the actor's acceleration (never raises it)
-      lateral_accel_mps2: 0.0      # where the speed 1 s ahead would ask more than this in the chosen path's
-                                   # curves [m/s^2]; 0 = off (the networks' own speed)
+    governor:                      # lateral acceleration governor: lowers the actor's acceleration where the
+      lateral_accel_mps2: 0.0      # speed 1 s ahead would ask more than this in the chosen path's curves, and
+                                   # holds v^2 tan(delta) / L to it (never below the path's need) [m/s^2]; 0 =
+                                   # off. Left, seed 0, 3.0: comfort 1.599 -> 1.595, same 100 passed
       decel_mps2: 2.0              # the curve limit is approached braking at most this hard [m/s^2]
       preview_s: 1.0               # the limit is read this far ahead (at the present speed) [s]
     constraints:

@@ -1,17 +1,22 @@
-"""Curve speed governor: caps the actor's acceleration so that the ego enters curves no faster than a lateral
-acceleration allows.
+"""Lateral acceleration governor: caps the actor's acceleration so that the ego enters curves no faster than a
+lateral acceleration allows, and its front-wheel angle so that it turns no tighter than that allows.
 
 The planner's expected speed already slows down for curves (:class:`~idc_planning.planner.SpeedProfile`),
 but the actor trades tracking that speed against getting out of the way of crossing traffic and may take a
 curve faster than the reference. The governor is a ceiling, never a floor: it lowers the acceleration
 command where the speed ``preview_s`` ahead would exceed the curve limit sqrt(a_lat / |curvature|) of the
 chosen path (braked into at ``decel_mps2``), and otherwise leaves the actor's command alone. Braking for
-traffic, and the safety shield after it, are untouched. Off (``lateral_accel_mps2 = 0``) by default.
+traffic, and the safety shield after it, are untouched. The steering is held to the steady-state kinematic
+bound v^2 tan(delta) / L <= a_lat, but never below what the chosen path's curvature needs here: the left-turn
+policies' largest lateral accelerations come from turning tighter than the path (yaw rate 0.5-0.75 rad/s at
+6.7 m/s where the path asks 0.3), not from speed. Off (``lateral_accel_mps2 = 0``) by default.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import math
 
 import numpy as np
 
@@ -52,3 +57,12 @@ def governed_acceleration(accel_mps2: float, speed_mps: float, s_m: float, path_
     ahead = s_m + max(speed_mps, 0.0) * settings.preview_s
     cap = (float(np.interp(ahead, path_s, ceiling_mps)) - speed_mps) / settings.preview_s
     return min(accel_mps2, max(cap, -settings.decel_mps2))
+
+
+def governed_steering(delta_rad: float, speed_mps: float, path_curvature: float, wheelbase_m: float,
+                      settings: GovernorSettings) -> float:
+    """The front-wheel angle [rad]: ``delta_rad`` clipped to +-atan(a_lat L / v^2) (``wheelbase_m`` L [m],
+    ``speed_mps`` v [m/s]), a bound never tighter than the angle the path's curvature here [1/m] needs."""
+    need = math.atan(wheelbase_m * abs(path_curvature))
+    bound = max(math.atan(settings.lateral_accel_mps2 * wheelbase_m / max(speed_mps * speed_mps, 1e-6)), need)
+    return min(max(delta_rad, -bound), bound)

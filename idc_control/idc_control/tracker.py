@@ -29,7 +29,7 @@ from .checkpoint import Policy, load_policy, read_meta
 from .constraints import ConstraintSettings, RoadBounds
 from .shield import SafetyShield, ShieldResult, ShieldSettings
 from .situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext, VehicleArrays
-from .speed_governor import GovernorSettings, governed_acceleration, speed_ceiling
+from .speed_governor import GovernorSettings, governed_acceleration, governed_steering, speed_ceiling
 from .vehicle import ActionScaling
 
 
@@ -65,7 +65,7 @@ class Decision:
     compute_s: float
     stop_reason: str | None = None
     timings: dict = field(default_factory=dict)
-    governed: bool = False  # the curve speed governor lowered the actor's acceleration before the shield
+    governed: bool = False  # the lateral acceleration governor changed the actor's action before the shield
 
 
 #: Parameters of the tracker node that are not :class:`TrackerSettings` (inputs, rate, timeouts, models).
@@ -115,6 +115,7 @@ class Tracker:
         self.observer: obs_kernels.CandidateObserver | None = None
         self.segments: np.ndarray | None = None
         self.ceilings: list[np.ndarray] = []
+        self.curvatures: list[np.ndarray] = []
         self.chosen = -1
         self.last_command = np.array([0.0, ctx.vehicle.a_min])
 
@@ -125,6 +126,7 @@ class Tracker:
         self.observer = obs_kernels.CandidateObserver(self.ctx, self.arrays) if self.paths else None
         governor = self.settings.governor
         self.ceilings = [speed_ceiling(p, governor) for p in self.paths] if governor.enabled else []
+        self.curvatures = [p.curvature for p in self.paths]
         self.segments = None
         self.chosen = -1
 
@@ -218,11 +220,13 @@ class Tracker:
             return self.stop(ego, "network output non-finite", t0)
         target, governed = raw, False
         if self.ceilings:
-            path = self.paths[self.chosen]
-            a = governed_acceleration(float(raw[1]), float(ego[2]), float(path.s[seg[self.chosen]]), path.s,
-                                      self.ceilings[self.chosen], self.settings.governor)
-            if a < raw[1]:
-                target, governed = np.array([raw[0], a]), True
+            path, i, gov = self.paths[self.chosen], int(seg[self.chosen]), self.settings.governor
+            a = governed_acceleration(float(raw[1]), float(ego[2]), float(path.s[i]), path.s,
+                                      self.ceilings[self.chosen], gov)
+            delta = governed_steering(float(raw[0]), float(ego[2]), float(self.curvatures[self.chosen][i]),
+                                      self.ctx.vehicle.wheelbase, gov)
+            if a < raw[1] or delta != raw[0]:
+                target, governed = np.array([delta, a]), True
         if self.settings.shield_enabled:
             others, curvature = self._shield_vehicles(ego, fields)
             others_pred = self.shield.predict_others(others, curvature, self.ctx.scenario)

@@ -1,5 +1,6 @@
-"""Curve speed governor: its ceiling keeps every curve limit, it only ever lowers the actor's acceleration,
-and the tracker applies it to the chosen path before the shield (and not for the networks alone)."""
+"""Lateral acceleration governor: its speed ceiling keeps every curve limit, it only ever lowers the actor's
+acceleration, bounds the steering by v^2 tan(delta) / L but never below the path's need, and the tracker applies
+it to the chosen path before the shield (and not for the networks alone)."""
 
 import math
 
@@ -12,7 +13,7 @@ from hypothesis import strategies as st
 from idc_control.checkpoint import Policy
 from idc_control.networks import Actor, Critic, NumpyMLP
 from idc_control.situation import TaskContext, VehicleArrays
-from idc_control.speed_governor import GovernorSettings, governed_acceleration, speed_ceiling
+from idc_control.speed_governor import GovernorSettings, governed_acceleration, governed_steering, speed_ceiling
 from idc_control.tracker import Tracker, TrackerSettings
 from idc_control.vehicle import ActionScaling, VehicleParams
 from idc_planning.planner import pregenerated_paths
@@ -47,14 +48,31 @@ def test_the_governor_only_lowers_the_command_and_never_brakes_harder_than_its_d
         assert a == accel
 
 
-def _flat_out_tracker(governor: GovernorSettings) -> Tracker:
-    """A tracker whose actor always asks for nearly full acceleration (straight wheels), on one left path."""
+WHEELBASE = VehicleParams().wheelbase
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-0.4, 0.4), st.floats(0.0, 15.0), st.floats(-0.1, 0.1))
+def test_the_steering_bound_keeps_the_lateral_acceleration_or_the_path_s_need(delta, speed, kappa):
+    d = governed_steering(delta, speed, kappa, WHEELBASE, ON)
+    assert abs(d) <= abs(delta) and d * delta >= 0.0  # only ever towards straight wheels
+    need = math.atan(WHEELBASE * abs(kappa))
+    if abs(delta) <= need:
+        assert d == delta  # what the path needs is always allowed
+    elif d != delta:  # clipped: to the lateral-acceleration bound, or to the need where that is looser
+        assert speed**2 * math.tan(abs(d)) / WHEELBASE == pytest.approx(ON.lateral_accel_mps2, rel=1e-6) or \
+            abs(d) == pytest.approx(need)
+
+
+def _flat_out_tracker(governor: GovernorSettings, delta_bias: float = 0.0) -> Tracker:
+    """A tracker whose actor always asks for nearly full acceleration (steering tanh(delta_bias) of the full
+    angle), on one left path."""
     ctx = TaskContext(SC, "left")
     torch.manual_seed(0)
     actor, critic = Actor(ctx.layout.dim, (16, 16)), Critic(ctx.layout.dim, (16, 16))
     with torch.no_grad():
         actor.net[-1].weight.zero_()
-        actor.net[-1].bias.copy_(torch.tensor([0.0, 3.0]))
+        actor.net[-1].bias.copy_(torch.tensor([delta_bias, 3.0]))
     s = ActionScaling.from_vehicle(VehicleParams())
     meta = {"action_scale": list(s.scale), "action_offset": list(s.offset)}
     tr = Tracker(ctx, Policy(actor, critic, NumpyMLP(actor.net, "tanh"), NumpyMLP(critic.net, "softplus"), meta),
@@ -87,3 +105,11 @@ def test_the_networks_alone_run_without_shield_and_governor(tmp_path):
     alone = make_controller("idc-noshield", SC, "left", None, str(params))
     assert idc.settings.shield_enabled and idc.settings.governor.lateral_accel_mps2 == 2.5
     assert not alone.settings.shield_enabled and not alone.settings.governor.enabled
+
+
+def test_the_tracker_holds_the_steering_to_the_lateral_acceleration_bound_on_the_straight():
+    ego = np.array([LEFT.xy[50, 0], LEFT.xy[50, 1], 8.0, 0.0, LEFT.heading[50], 0.0])  # the lead-in, 8 m/s
+    on = _flat_out_tracker(ON, delta_bias=3.0).step(ego, VehicleArrays.empty(), GREEN)
+    off = _flat_out_tracker(GovernorSettings(), delta_bias=3.0).step(ego, VehicleArrays.empty(), GREEN)
+    assert off.command[0] > 0.35  # the actor's hard left
+    assert on.governed and on.command[0] == pytest.approx(math.atan(ON.lateral_accel_mps2 * WHEELBASE / 64.0))
