@@ -5,7 +5,8 @@ messages and calls it. Every candidate's observation is the training encoder's
 (:func:`~idc_control.situation.build_situation` + :func:`~idc_control.situation.encode`), computed in one
 compiled call (:class:`~idc_control.observation_kernels.CandidateObserver`, tested equal), the critic values
 them in one batch, the lowest value wins
-(with a switching hysteresis), the actor acts on it and the QP shield makes the action safe. The
+(with a switching hysteresis), the actor acts on it, an optional lateral acceleration governor
+(:mod:`~idc_control.lateral_governor`) may soften the action, and the QP shield makes it safe. The
 :class:`Decision` carries what a person needs to understand the command.
 
 Invalid input (a non-finite ego state, no candidates) gives the controlled stop: strongest braking with
@@ -27,9 +28,9 @@ from idc_planning.settings import from_mapping, setting
 from . import observation_kernels as obs_kernels
 from .checkpoint import Policy, load_policy, read_meta
 from .constraints import ConstraintSettings, RoadBounds
+from .lateral_governor import GovernorSettings, governed_acceleration, governed_steering, speed_ceiling
 from .shield import SafetyShield, ShieldResult, ShieldSettings
 from .situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext, VehicleArrays
-from .speed_governor import GovernorSettings, governed_acceleration, governed_steering, speed_ceiling
 from .vehicle import ActionScaling
 
 
@@ -126,7 +127,7 @@ class Tracker:
         self.observer = obs_kernels.CandidateObserver(self.ctx, self.arrays) if self.paths else None
         governor = self.settings.governor
         self.ceilings = [speed_ceiling(p, governor) for p in self.paths] if governor.enabled else []
-        self.curvatures = [p.curvature for p in self.paths]
+        self.curvatures = [p.curvature for p in self.paths] if governor.enabled else []
         self.segments = None
         self.chosen = -1
 

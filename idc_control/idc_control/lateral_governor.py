@@ -14,9 +14,8 @@ policies' largest lateral accelerations come from turning tighter than the path 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
