@@ -104,7 +104,7 @@ def make_controller(kind: str, scenario, task: str, checkpoint: str | None, trac
     shield and curve speed governor off."""
     from dataclasses import replace
 
-    from idc_control.speed_governor import GovernorSettings
+    from idc_control.lateral_governor import GovernorSettings
     from idc_control.tracker import TrackerSettings, load_tracker, load_tracker_settings
     from idc_planning.resources import config_dir
 
