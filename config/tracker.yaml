@@ -45,7 +45,8 @@ tracker:
     governor:                      # lateral acceleration governor: lowers the actor's acceleration where the
       lateral_accel_mps2: 0.0      # speed 1 s ahead would ask more than this in the chosen path's curves, and
                                    # holds v^2 tan(delta) / L to it (never below the path's need) [m/s^2]; 0 =
-                                   # off. Left, seed 0, 3.0: comfort 1.599 -> 1.595, same 100 passed
+                                   # off. Seed 0, 2.0: comfort right 2.42 -> 2.14, left 1.60 -> 1.56, straight
+                                   # 1.35 -> 1.26 but 1 off road in 100 (see the README)
       decel_mps2: 2.0              # the curve limit is approached braking at most this hard [m/s^2]
       preview_s: 1.0               # the limit is read this far ahead (at the present speed) [s]
     constraints:
