@@ -211,7 +211,8 @@ class TrackerNode(Node):
         else:
             st.level, st.message = DiagnosticStatus.OK, f"tracking {d.chosen_id}"
         kv = {"task": self.task, "selected": d.chosen_id, "values": " ".join(f"{v:.4g}" for v in d.values),
-              "shield": d.shield_status, "governed": str(d.governed), "command": f"{d.command[0]:.4f} rad, {d.command[1]:.3f} m/s^2",
+              "shield": d.shield_status, "governed": str(d.governed),
+              "command": f"{d.command[0]:.4f} rad, {d.command[1]:.3f} m/s^2",
               "raw_action": f"{d.raw_action[0]:.4f} rad, {d.raw_action[1]:.3f} m/s^2",
               "compute_ms": f"{compute * 1e3:.3f}", "jitter_ms": "" if jitter is None else f"{jitter * 1e3:.3f}"}
         kv.update({f"age_{k}_s": f"{v:.3f}" for k, v in ages.items()})

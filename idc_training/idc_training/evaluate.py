@@ -101,7 +101,7 @@ class NoisyInputs:
 def make_controller(kind: str, scenario, task: str, checkpoint: str | None, tracker_params: str | None = None):
     """The controller of ``kind``; IDC with the settings of ``tracker_params`` (a tracker parameter file such
     as config/tracker.yaml; default: the TrackerSettings defaults); ``idc-noshield`` is the networks alone:
-    shield and curve speed governor off."""
+    shield and lateral acceleration governor off."""
     from dataclasses import replace
 
     from idc_control.lateral_governor import GovernorSettings

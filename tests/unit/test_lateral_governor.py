@@ -11,9 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from idc_control.checkpoint import Policy
+from idc_control.lateral_governor import GovernorSettings, governed_acceleration, governed_steering, speed_ceiling
 from idc_control.networks import Actor, Critic, NumpyMLP
 from idc_control.situation import TaskContext, VehicleArrays
-from idc_control.lateral_governor import GovernorSettings, governed_acceleration, governed_steering, speed_ceiling
 from idc_control.tracker import Tracker, TrackerSettings
 from idc_control.vehicle import ActionScaling, VehicleParams
 from idc_planning.planner import pregenerated_paths
