@@ -42,13 +42,20 @@ tracker:
       stopping_tail_standing_mps: 0.0  # with the tail: also brake early for any car ahead slower than this
                                    # (standing across the path) [m/s]; 0 = leaders only. At 0.5 the left model
                                    # stood in the box in 9 of 12 episodes (it stands among waiting cars)
+    stop_steering: hold            # angle of the shield's controlled stop: hold (the last command's) or path
+                                   # (pure pursuit back onto the chosen path, 1 s ahead). Seed 0, path: left
+                                   # unchanged, straight 1 collision in 100 (the stop steered +-0.35 rad
+                                   # between two lanes' paths as the critic switched); hold: 0
     governor:                      # lateral acceleration governor: lowers the actor's acceleration where the
-      lateral_accel_mps2: 0.0      # speed 1 s ahead would ask more than this in the chosen path's curves, and
-                                   # holds v^2 tan(delta) / L to it (never below the path's need) [m/s^2]; 0 =
-                                   # off. Seed 0, 2.0: comfort right 2.42 -> 2.14, left 1.60 -> 1.56, straight
-                                   # 1.35 -> 1.26 but 1 off road in 100 (see the README)
+      lateral_accel_mps2: 2.0      # speed 1 s ahead would ask more than this in the chosen path's curves, and
+                                   # holds v^2 tan(delta) / L to it (never below the pure-pursuit angle that
+                                   # follows the path and steers back onto it) [m/s^2]; 0 = off. Seed 0:
+                                   # comfort right 2.42 -> 2.16, straight 1.35 -> 1.30, all passed (README)
       decel_mps2: 2.0              # the curve limit is approached braking at most this hard [m/s^2]
       preview_s: 1.0               # the limit is read this far ahead (at the present speed) [s]
+      tasks: [straight, right]     # not left: the shipped left model leans on the shield braking it when it
+                                   # steers too hard far out; bounded, it reaches 10 m/s towards queues
+                                   # (seed 11: 1 collision in 100 against 0)
     constraints:
       circle_offset_m: 1.4
       veh_safe_distance_m: 3.5

@@ -13,7 +13,8 @@ virtual vehicles in the slots. ``u_0`` is applied.
 * The QP (``solver``) is small and dense (2 n controls, at most ``max_vehicle_rows`` + 4 n rows): DAQP's dual
   active set solves it exactly in about 25 us; OSQP (ADMM, warm-started, one fixed sparsity pattern) takes
   about 0.6 ms with its update, and its inexact solutions fail the nonlinear check more often.
-* If that fails, or the QP is infeasible: a controlled stop (strongest braking, steering held), flagged.
+* If that fails, or the QP is infeasible: a controlled stop (strongest braking; the steering held, or the angle
+  the caller gives: the tracker's follows the chosen path), flagged.
 
 Actuator bounds hold in every case.
 """
@@ -217,17 +218,24 @@ class SafetyShield:
     # ------------------------------------------------------------------ the shield
 
     def solve(self, x0: np.ndarray, u_policy: np.ndarray, others_pred: np.ndarray,
-              delta_hold: float | None = None, delta_rate: float | None = None) -> ShieldResult:
+              delta_hold: float | None = None, delta_rate: float | None = None,
+              delta_stop: float | None = None) -> ShieldResult:
         """The safe command for ego state ``x0`` given the policy's ``u_policy`` and the others' prediction.
 
         ``delta_rate`` [rad per step], with ``delta_hold`` the present front-wheel angle, bounds how far the
         steering of every step of the sequence may move from the previous one (a steering actuator's rate).
+        ``delta_stop`` [rad] is the front-wheel angle of the controlled stop (e.g. one that follows the path,
+        within the rate of ``delta_hold``); without it the stop holds ``delta_hold`` (else the policy's angle).
         """
         n = self.s.steps
         x0 = np.ascontiguousarray(x0, dtype=float)
         others_pred = np.ascontiguousarray(others_pred, dtype=float)
         self._bounds(delta_hold, delta_rate)
         u_ref = np.clip(np.asarray(u_policy, dtype=float), self._lo[:2], self._hi[:2])
+        if delta_stop is not None and math.isfinite(delta_stop):
+            stop = float(np.clip(delta_stop, self._lo[0], self._hi[0]))
+        else:
+            stop = delta_hold if delta_hold is not None else float(u_ref[0])
         self._set_limits(x0, others_pred[0])
         U = np.empty((n, 2))
         U[:] = u_ref
@@ -237,7 +245,7 @@ class SafetyShield:
         if not self._first_step_safe(X, others_pred):
             # the position and heading one step ahead do not depend on the command (eq. 3 moves them with the
             # present speeds): no command satisfies step 1, so no QP can be feasible
-            return self._fallback(x0, others_pred, delta_hold if delta_hold is not None else u_ref[0], 0)
+            return self._fallback(x0, others_pred, stop, 0)
         q = -2.0 * self._w * U.reshape(-1)
         # Warm start from the policy's sequence; re-linearizations within this cycle then start from the
         # previous QP's solution.
@@ -250,7 +258,7 @@ class SafetyShield:
             X, safe, dmin = self._check(x0, U, others_pred)
             if safe:
                 return ShieldResult(U[0].copy(), "corrected", it, U, X, dmin)
-        return self._fallback(x0, others_pred, delta_hold if delta_hold is not None else u_ref[0], it)
+        return self._fallback(x0, others_pred, stop, it)
 
     def _bounds(self, delta_hold: float | None, delta_rate: float | None) -> None:
         """Per-cycle control bounds: the actuator limits, narrowed by the steering rate around ``delta_hold``
@@ -291,8 +299,8 @@ class SafetyShield:
             return None
         return res.x
 
-    def _fallback(self, x0, others_pred, delta_hold: float, iterations: int) -> ShieldResult:
-        u = np.array([float(np.clip(delta_hold, -self.p.delta_max, self.p.delta_max)), self.p.a_min])
+    def _fallback(self, x0, others_pred, delta: float, iterations: int) -> ShieldResult:
+        u = np.array([float(np.clip(delta, -self.p.delta_max, self.p.delta_max)), self.p.a_min])
         U = np.empty((self.s.steps, 2))
         U[:] = u
         X, _, dmin = self._check(x0, U, others_pred)

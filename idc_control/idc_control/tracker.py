@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Literal, Mapping, Sequence
 
 import numpy as np
 
@@ -28,10 +28,13 @@ from idc_planning.settings import from_mapping, setting
 from . import observation_kernels as obs_kernels
 from .checkpoint import Policy, load_policy, read_meta
 from .constraints import ConstraintSettings, RoadBounds
-from .lateral_governor import GovernorSettings, governed_acceleration, governed_steering, speed_ceiling
+from .lateral_governor import (GovernorSettings, governed_acceleration, governed_steering, path_steering_need,
+                               pursuit_steering, speed_ceiling)
 from .shield import SafetyShield, ShieldResult, ShieldSettings
 from .situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext, VehicleArrays
 from .vehicle import ActionScaling
+
+STOP_LOOKAHEAD_S = 1.0  # the path-keeping controlled stop aims at the path this far ahead [s]
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,11 @@ class TrackerSettings:
     max_steering_rate_rps: float = setting(
         0.0, ge=0.0, doc="front-wheel angle rate the command keeps [rad/s] (0: none); the car's command gate "
                          "limits it anyway, and a shield that knows it predicts what the car will do")
+    stop_steering: Literal["hold", "path"] = setting(
+        "hold", doc="front-wheel angle of the shield's controlled stop: hold (the last command's) or path (a "
+                    "pure-pursuit arc back onto the chosen path, 1 s ahead). Seed 0, 100 episodes each: path "
+                    "left the left turn unchanged and gave the straight 1 collision (0 with hold): its angle "
+                    "jumped +-0.35 rad between two lanes' paths as the critic switched during the stop")
     shield: ShieldSettings = setting(ShieldSettings())
     governor: GovernorSettings = setting(GovernorSettings())
     constraints: ConstraintSettings = setting(ConstraintSettings())
@@ -119,6 +127,8 @@ class Tracker:
         self.curvatures: list[np.ndarray] = []
         self.chosen = -1
         self.last_command = np.array([0.0, ctx.vehicle.a_min])
+        i = ctx.layout.names.index("ref.delta_p")
+        self.ref_slice = slice(i, i + 2)  # delta_p [m], delta_phi [rad] in an observation row
 
     def set_candidates(self, paths: Sequence[Path]) -> None:
         """New candidate paths (e.g. from ``/idc/candidate_paths``); resets the path selection."""
@@ -126,8 +136,9 @@ class Tracker:
         self.arrays = stack_paths(self.paths) if self.paths else None
         self.observer = obs_kernels.CandidateObserver(self.ctx, self.arrays) if self.paths else None
         governor = self.settings.governor
-        self.ceilings = [speed_ceiling(p, governor) for p in self.paths] if governor.enabled else []
-        self.curvatures = [p.curvature for p in self.paths] if governor.enabled else []
+        on = governor.enabled_for(self.ctx.task)
+        self.ceilings = [speed_ceiling(p, governor) for p in self.paths] if on else []
+        self.curvatures = [p.curvature for p in self.paths]
         self.segments = None
         self.chosen = -1
 
@@ -220,20 +231,26 @@ class Tracker:
         if not (np.isfinite(raw).all() and np.isfinite(values).all()):
             return self.stop(ego, "network output non-finite", t0)
         target, governed = raw, False
+        i, wheelbase = int(seg[self.chosen]), self.ctx.vehicle.wheelbase
+        dp, dphi = obs[self.chosen, self.ref_slice] / self.ctx.layout.scale[self.ref_slice]
+        kappa = float(self.curvatures[self.chosen][i])
         if self.ceilings:
-            path, i, gov = self.paths[self.chosen], int(seg[self.chosen]), self.settings.governor
+            path, gov = self.paths[self.chosen], self.settings.governor
             a = governed_acceleration(float(raw[1]), float(ego[2]), float(path.s[i]), path.s,
                                       self.ceilings[self.chosen], gov)
-            delta = governed_steering(float(raw[0]), float(ego[2]), float(self.curvatures[self.chosen][i]),
-                                      self.ctx.vehicle.wheelbase, gov)
+            need = path_steering_need(float(ego[2]), kappa, float(dp), float(dphi), wheelbase, gov)
+            delta = governed_steering(float(raw[0]), float(ego[2]), need, wheelbase, gov)
             if a < raw[1] or delta != raw[0]:
                 target, governed = np.array([delta, a]), True
         if self.settings.shield_enabled:
             others, curvature = self._shield_vehicles(ego, fields)
             others_pred = self.shield.predict_others(others, curvature, self.ctx.scenario)
             rate = self.settings.max_steering_rate_rps * self.shield.dt or None
+            stop = None
+            if self.settings.stop_steering == "path":
+                stop = pursuit_steering(float(ego[2]), kappa, float(dp), float(dphi), wheelbase, STOP_LOOKAHEAD_S)
             res: ShieldResult = self.shield.solve(ego, target, others_pred, delta_hold=float(self.last_command[0]),
-                                                  delta_rate=rate)
+                                                  delta_rate=rate, delta_stop=stop)
             cmd, status, horizon, u_seq = res.u, res.status, res.horizon, res.u_seq
         else:
             cmd = np.clip(target, self.shield.lo[:2], self.shield.hi[:2])

@@ -112,7 +112,7 @@ def make_controller(kind: str, scenario, task: str, checkpoint: str | None, trac
         ckpt = checkpoint or str(config_dir() / "models" / f"{task}.pt")
         settings = load_tracker_settings(tracker_params) if tracker_params else TrackerSettings()
         if kind == "idc-noshield":
-            settings = replace(settings, shield_enabled=False, governor=GovernorSettings())
+            settings = replace(settings, shield_enabled=False, governor=GovernorSettings(lateral_accel_mps2=0.0))
         return load_tracker(ckpt, scenario, task, settings)
     if kind == "mpc":
         from .baselines import MPCTracker

@@ -106,6 +106,18 @@ def test_a_stopped_car_ahead_makes_the_shield_brake(solver):
     assert r.status == "fallback" and r.u[1] == P.a_min and r.u[0] == pytest.approx(0.05)
 
 
+
+def test_the_controlled_stop_steers_as_told_within_the_steering_rate():
+    x0 = np.array([1.875, -45, 8.0, 0, math.pi / 2, 0])
+    pred = SHIELD.predict_others(np.array([[1.875, -40.0, 0.0, math.pi / 2]]), np.zeros(1), SC)  # too close
+    r = SHIELD.solve(x0, np.array([0.05, 1.5]), pred, delta_hold=0.05, delta_stop=-0.02)
+    assert r.status == "fallback" and r.u[1] == P.a_min and r.u[0] == pytest.approx(-0.02)
+    assert np.all(r.u_seq == r.u)  # the horizon shows the stop it will drive
+    r = SHIELD.solve(x0, np.array([0.05, 1.5]), pred, delta_hold=0.05, delta_rate=0.01, delta_stop=-0.02)
+    assert r.u[0] == pytest.approx(0.04)  # one step of the rate from the present angle
+    r = SHIELD.solve(x0, np.array([0.05, 1.5]), pred, delta_hold=0.05, delta_stop=float("nan"))
+    assert r.u[0] == pytest.approx(0.05)  # no usable angle: held
+
 def test_both_solvers_find_the_same_correction():
     # a car standing in the lane ahead: the QP's optimum is unique, DAQP exact, OSQP to its tolerance
     x0 = np.array([1.875, -45, 8.0, 0, math.pi / 2, 0])
@@ -288,3 +300,30 @@ def test_a_car_standing_in_the_road_margin_may_drive_on_along_its_lane():
     drifting = shield.solve(moving, np.array([-0.2, 0.0]), shield.predict_others(np.zeros((0, 4)), np.zeros(0), SC))
     assert drifting.status == "corrected" and drifting.u[0] > -0.2
     assert drifting.horizon[1:, 1].min() >= -10.45 - 0.02  # held at the margin it stood in (to linearization)
+
+
+@pytest.mark.parametrize("stop_steering", ["path", "hold"])
+def test_the_tracker_s_controlled_stop_follows_the_chosen_path(tracker, stop_steering):
+    # 1 m right of the chosen path at 8 m/s, a car standing 6 m ahead: the stop steers back onto the path
+    # (a held angle, braking for seconds, drives a circle into the next lane)
+    from idc_control.lateral_governor import pursuit_steering
+    from idc_control.tracker import STOP_LOOKAHEAD_S
+
+    tr = Tracker(tracker.ctx, tracker.policy, TrackerSettings(stop_steering=stop_steering))
+    tr.set_candidates(tracker.paths[:1])
+    path = tr.paths[0]
+    i = int(np.searchsorted(path.s, 25.0))
+    n = np.array([-math.sin(path.heading[i]), math.cos(path.heading[i])])
+    xy = path.xy[i] - 1.0 * n
+    ahead = xy + 6.0 * np.array([math.cos(path.heading[i]), math.sin(path.heading[i])])
+    ego = np.array([xy[0], xy[1], 8.0, 0.0, path.heading[i], 0.0])
+    v = VehicleArrays(np.array([ahead[0]]), np.array([ahead[1]]), np.array([path.heading[i]]), np.array([0.0]),
+                      np.array([SC.routes["dl"].index]))
+    tr.last_command = np.array([-0.03, 0.0])
+    d = tr.step(ego, v, {"ns": "green", "ew": "red", "right": "green"})
+    assert d.shield_status == "fallback" and d.command[1] == P.a_min
+    if stop_steering == "hold":
+        assert d.command[0] == pytest.approx(-0.03)
+    else:
+        want = pursuit_steering(8.0, float(path.curvature[i]), -1.0, 0.0, P.wheelbase, STOP_LOOKAHEAD_S)
+        assert want > 0.0 and d.command[0] == pytest.approx(want, rel=1e-3, abs=1e-4)
