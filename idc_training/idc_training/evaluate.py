@@ -177,12 +177,14 @@ def _worker(job: EvalJob) -> list[dict]:
             log = run_episode(env, controller)
             rec = log.summary()
             a = np.asarray(log.command)
+            raw = np.asarray(log.raw_action)  # the controller's own action, before governor and shield
             ego = np.asarray(log.ego)
             a_x, a_y = body_accelerations(ego, a)
             rec.update({"episode": ep, "controller": job.controller, "noise_level": job.noise_level,
                         "compute_ms": log.compute_ms, "a_lon": a[:, 1].tolist(), "a_x": a_x.tolist(),
                         "a_lat": a_y.tolist(), "v_lon": ego[:, 2].tolist(), "v_lat": ego[:, 3].tolist(),
-                        "yaw_rate": ego[:, 5].tolist(), "steering": a[:, 0].tolist(), "shield": log.shield,
+                        "yaw_rate": ego[:, 5].tolist(), "steering": a[:, 0].tolist(),
+                        "raw_steering": raw[:, 0].tolist(), "raw_accel": raw[:, 1].tolist(), "shield": log.shield,
                         "chosen": log.chosen, "start": log.ego[0],
                         "junction_time_s": junction_time_s(scenario, ego) if log.outcome == "passed" else None,
                         "collision": env.last_collision if log.outcome == "collision" else None})

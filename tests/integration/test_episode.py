@@ -78,6 +78,12 @@ def test_evaluate_runs_episodes_in_worker_processes(tmp_path, monkeypatch):
         [{k: v for k, v in r.items() if k not in timing} for r in two]
     assert [r["start"] for r in rule] == [r["start"] for r in one]
     assert one[0]["start"] != one[1]["start"]  # and each episode its own
+    for r in two:  # the actor's own action is kept beside the command the shield let through
+        assert len(r["raw_steering"]) == len(r["raw_accel"]) == len(r["steering"]) == r["steps"]
+        safe = [s == "pass" for s in r["shield"]]
+        # where the shield passed it, the command is the actor's, or less where the governor capped it
+        assert all(b <= a + 1e-9 for a, b, ok in zip(r["raw_accel"], r["a_lon"], safe) if ok)
+        assert any(ok and np.isclose(a, b) for a, b, ok in zip(r["raw_accel"], r["a_lon"], safe))
 
 
 def test_no_episode_starts_doomed_to_enter_on_red(tmp_path):
