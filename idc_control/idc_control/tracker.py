@@ -127,8 +127,7 @@ class Tracker:
         self.curvatures: list[np.ndarray] = []
         self.chosen = -1
         self.last_command = np.array([0.0, ctx.vehicle.a_min])
-        i = ctx.layout.names.index("ref.delta_p")
-        self.ref_slice = slice(i, i + 2)  # delta_p [m], delta_phi [rad] in an observation row
+        self.ref_index = ctx.layout.names.index("ref.delta_p")  # then delta_phi, in an observation row
 
     def set_candidates(self, paths: Sequence[Path]) -> None:
         """New candidate paths (e.g. from ``/idc/candidate_paths``); resets the path selection."""
@@ -231,14 +230,17 @@ class Tracker:
         if not (np.isfinite(raw).all() and np.isfinite(values).all()):
             return self.stop(ego, "network output non-finite", t0)
         target, governed = raw, False
-        i, wheelbase = int(seg[self.chosen]), self.ctx.vehicle.wheelbase
-        dp, dphi = obs[self.chosen, self.ref_slice] / self.ctx.layout.scale[self.ref_slice]
-        kappa = float(self.curvatures[self.chosen][i])
+        path_stop = self.settings.stop_steering == "path"
+        if self.ceilings or path_stop:  # where the ego is on the chosen path
+            i, wheelbase = int(seg[self.chosen]), self.ctx.vehicle.wheelbase
+            row, scale, ref = obs[self.chosen], self.ctx.layout.scale, self.ref_index
+            dp, dphi = float(row[ref] / scale[ref]), float(row[ref + 1] / scale[ref + 1])
+            kappa = float(self.curvatures[self.chosen][i])
         if self.ceilings:
             path, gov = self.paths[self.chosen], self.settings.governor
             a = governed_acceleration(float(raw[1]), float(ego[2]), float(path.s[i]), path.s,
                                       self.ceilings[self.chosen], gov)
-            need = path_steering_need(float(ego[2]), kappa, float(dp), float(dphi), wheelbase, gov)
+            need = path_steering_need(float(ego[2]), kappa, dp, dphi, wheelbase, gov)
             delta = governed_steering(float(raw[0]), float(ego[2]), need, wheelbase, gov)
             if a < raw[1] or delta != raw[0]:
                 target, governed = np.array([delta, a]), True
@@ -246,9 +248,7 @@ class Tracker:
             others, curvature = self._shield_vehicles(ego, fields)
             others_pred = self.shield.predict_others(others, curvature, self.ctx.scenario)
             rate = self.settings.max_steering_rate_rps * self.shield.dt or None
-            stop = None
-            if self.settings.stop_steering == "path":
-                stop = pursuit_steering(float(ego[2]), kappa, float(dp), float(dphi), wheelbase, STOP_LOOKAHEAD_S)
+            stop = pursuit_steering(float(ego[2]), kappa, dp, dphi, wheelbase, STOP_LOOKAHEAD_S) if path_stop else None
             res: ShieldResult = self.shield.solve(ego, target, others_pred, delta_hold=float(self.last_command[0]),
                                                   delta_rate=rate, delta_stop=stop)
             cmd, status, horizon, u_seq = res.u, res.status, res.horizon, res.u_seq
