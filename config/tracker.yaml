@@ -43,9 +43,10 @@ tracker:
                                    # (standing across the path) [m/s]; 0 = leaders only. At 0.5 the left model
                                    # stood in the box in 9 of 12 episodes (it stands among waiting cars)
     stop_steering: hold            # angle of the shield's controlled stop: hold (the last command's) or path
-                                   # (pure pursuit back onto the chosen path, 1 s ahead). Seed 0, path: left
-                                   # unchanged, straight 1 collision in 100 (the stop steered +-0.35 rad
-                                   # between two lanes' paths as the critic switched); hold: 0
+                                   # (pure pursuit, 1 s ahead, back onto the lane the ego is on when the stop
+                                   # begins). Seed 0, 100 episodes, path: left unchanged, straight 1 collision
+                                   # (hold: 0): the stop steered back across a car the shield had just
+                                   # steered 0.31 rad away from; the held angle keeps that evasion
     governor:                      # lateral acceleration governor: lowers the actor's acceleration where the
       lateral_accel_mps2: 2.0      # speed 1 s ahead would ask more than this in the chosen path's curves, and
                                    # holds v^2 tan(delta) / L to it (never below the pure-pursuit angle that

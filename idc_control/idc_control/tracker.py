@@ -50,9 +50,9 @@ class TrackerSettings:
                          "limits it anyway, and a shield that knows it predicts what the car will do")
     stop_steering: Literal["hold", "path"] = setting(
         "hold", doc="front-wheel angle of the shield's controlled stop: hold (the last command's) or path (a "
-                    "pure-pursuit arc back onto the chosen path, 1 s ahead). Seed 0, 100 episodes each: path "
-                    "left the left turn unchanged and gave the straight 1 collision (0 with hold): its angle "
-                    "jumped +-0.35 rad between two lanes' paths as the critic switched during the stop")
+                    "pure-pursuit arc, 1 s ahead, back onto the candidate the ego is laterally nearest to when "
+                    "the stop begins, kept until it ends: braking hard is no time to change lanes). hold keeps "
+                    "a steering evasion the shield began; path undoes it (seed 0: 1 straight collision in 100)")
     shield: ShieldSettings = setting(ShieldSettings())
     governor: GovernorSettings = setting(GovernorSettings())
     constraints: ConstraintSettings = setting(ConstraintSettings())
@@ -126,6 +126,7 @@ class Tracker:
         self.ceilings: list[np.ndarray] = []
         self.curvatures: list[np.ndarray] = []
         self.chosen = -1
+        self.stop_path = -1  # the candidate a path-keeping controlled stop follows while it lasts (-1: none)
         self.last_command = np.array([0.0, ctx.vehicle.a_min])
         self.ref_index = ctx.layout.names.index("ref.delta_p")  # then delta_phi, in an observation row
 
@@ -140,6 +141,7 @@ class Tracker:
         self.curvatures = [p.curvature for p in self.paths]
         self.segments = None
         self.chosen = -1
+        self.stop_path = -1
 
     def stop(self, ego: np.ndarray | None, reason: str, t0: float | None = None) -> Decision:
         """The controlled stop: strongest braking, steering held at the last command."""
@@ -198,6 +200,18 @@ class Tracker:
                                          2, 400)
         return self.segments
 
+    def _stop_steering(self, obs: np.ndarray, seg: np.ndarray, speed: float) -> float:
+        """The path-keeping controlled stop's front-wheel angle [rad]: the pure-pursuit arc back onto
+        :attr:`stop_path`, chosen (when a stop begins) as the candidate with the smallest lateral error, not the
+        critic's choice, which may be the next lane's path and may switch during the stop."""
+        scale, ref = self.ctx.layout.scale, self.ref_index
+        if not 0 <= self.stop_path < len(self.paths):
+            self.stop_path = int(np.argmin(np.abs(obs[:, ref])))
+        j = self.stop_path
+        dp, dphi = float(obs[j, ref] / scale[ref]), float(obs[j, ref + 1] / scale[ref + 1])
+        return pursuit_steering(speed, float(self.curvatures[j][int(seg[j])]), dp, dphi, self.ctx.vehicle.wheelbase,
+                                STOP_LOOKAHEAD_S)
+
     def step(self, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str]) -> Decision:
         """One control cycle. ``ego`` = [p_x, p_y, v_lon, v_lat, phi, omega] (map frame, SI)."""
         t0 = time.perf_counter()
@@ -230,13 +244,11 @@ class Tracker:
         if not (np.isfinite(raw).all() and np.isfinite(values).all()):
             return self.stop(ego, "network output non-finite", t0)
         target, governed = raw, False
-        path_stop = self.settings.stop_steering == "path"
-        if self.ceilings or path_stop:  # where the ego is on the chosen path
-            i, wheelbase = int(seg[self.chosen]), self.ctx.vehicle.wheelbase
-            row, scale, ref = obs[self.chosen], self.ctx.layout.scale, self.ref_index
-            dp, dphi = float(row[ref] / scale[ref]), float(row[ref + 1] / scale[ref + 1])
+        if self.ceilings:  # where the ego is on the chosen path, then the governor
+            i, wheelbase, scale, ref = int(seg[self.chosen]), self.ctx.vehicle.wheelbase, self.ctx.layout.scale, \
+                self.ref_index
+            dp, dphi = float(obs[self.chosen, ref] / scale[ref]), float(obs[self.chosen, ref + 1] / scale[ref + 1])
             kappa = float(self.curvatures[self.chosen][i])
-        if self.ceilings:
             path, gov = self.paths[self.chosen], self.settings.governor
             a = governed_acceleration(float(raw[1]), float(ego[2]), float(path.s[i]), path.s,
                                       self.ceilings[self.chosen], gov)
@@ -248,10 +260,13 @@ class Tracker:
             others, curvature = self._shield_vehicles(ego, fields)
             others_pred = self.shield.predict_others(others, curvature, self.ctx.scenario)
             rate = self.settings.max_steering_rate_rps * self.shield.dt or None
-            stop = pursuit_steering(float(ego[2]), kappa, dp, dphi, wheelbase, STOP_LOOKAHEAD_S) if path_stop else None
+            path_stop = self.settings.stop_steering == "path"
+            stop = self._stop_steering(obs, seg, float(ego[2])) if path_stop else None
             res: ShieldResult = self.shield.solve(ego, target, others_pred, delta_hold=float(self.last_command[0]),
                                                   delta_rate=rate, delta_stop=stop)
             cmd, status, horizon, u_seq = res.u, res.status, res.horizon, res.u_seq
+            if status != "fallback":
+                self.stop_path = -1
         else:
             cmd = np.clip(target, self.shield.lo[:2], self.shield.hi[:2])
             u_seq = np.tile(cmd, (self.settings.shield.steps, 1))

@@ -327,3 +327,42 @@ def test_the_tracker_s_controlled_stop_follows_the_chosen_path(tracker, stop_ste
     else:
         want = pursuit_steering(8.0, float(path.curvature[i]), -1.0, 0.0, P.wheelbase, STOP_LOOKAHEAD_S)
         assert want > 0.0 and d.command[0] == pytest.approx(want, rel=1e-3, abs=1e-4)
+
+
+def test_the_path_keeping_stop_follows_the_ego_s_own_lane_and_keeps_it_while_the_stop_lasts(tracker):
+    # in the box of the left turn, 0.3 m right of the inner lane's path, a car standing 6 m ahead, the critic's
+    # choice forced onto the outer lane's path (4.7 m further right): the stop steers back onto the inner path,
+    # the one the ego is on, and keeps aiming there on the next cycle although the ego now stands nearer the
+    # outer path (a stop that changes its target mid-way swings the wheels across the lanes)
+    paths = tracker.paths
+    inner, outer = 0, len(paths) - 1
+    path = paths[inner]
+    i = int(np.searchsorted(path.s, 70.0))
+    heading, n = path.heading[i], np.array([-math.sin(path.heading[i]), math.cos(path.heading[i])])
+
+    def scene(right_m):
+        xy = path.xy[i] - right_m * n
+        ahead = xy + 6.0 * np.array([math.cos(heading), math.sin(heading)])
+        return (np.array([xy[0], xy[1], 8.0, 0.0, heading, 0.0]),
+                VehicleArrays(np.array([ahead[0]]), np.array([ahead[1]]), np.array([heading]), np.array([0.0]),
+                              np.array([SC.routes["dl"].index])))
+
+    lights = {"ns": "green", "ew": "red", "right": "green"}
+
+    def stop_angle(candidates, right_m, chosen):
+        tr = Tracker(tracker.ctx, tracker.policy, TrackerSettings(stop_steering="path", hysteresis=1e9))
+        tr.set_candidates(candidates)
+        tr.chosen = chosen
+        d = tr.step(*scene(right_m), lights)
+        assert d.shield_status == "fallback"
+        return tr, d.command[0]
+
+    _, on_inner = stop_angle([paths[inner]], 0.3, 0)
+    _, on_outer = stop_angle([paths[outer]], 0.3, 0)
+    assert on_inner > on_outer + 0.05  # the two lanes' arcs differ: the inner one lies to the left
+    tr, first = stop_angle(paths, 0.3, outer)
+    assert tr.chosen == outer and tr.stop_path == inner and first == pytest.approx(on_inner)
+    second = tr.step(*scene(3.0), lights)  # now 1.7 m from the outer path, 3 m from the inner one
+    assert second.shield_status == "fallback" and tr.stop_path == inner
+    _, fresh = stop_angle(paths, 3.0, outer)  # a stop that began here would follow the outer path
+    assert second.command[0] > fresh + 0.05
