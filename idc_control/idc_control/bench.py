@@ -115,21 +115,26 @@ def recorded_states(tracker: Tracker, n: int, path: str | None) -> list[tuple]:
 
 
 def time_tracker(tracker: Tracker, states: list[tuple]) -> dict:
-    """Per-cycle wall and thread CPU time [ms] of :meth:`Tracker.step` and the shield's decision counts."""
+    """Per-cycle wall and thread CPU time [ms] of :meth:`Tracker.step`, the shield's decision counts, and the
+    wall time by shield outcome (``tracker_ms_by_shield``: which cycles make the tail)."""
     tracker.set_candidates(tracker.paths)
-    times, cpu, shield = [], [], {}
+    times, cpu, status = [], [], []
     for ego, v, lights in states:
         c, t = time.thread_time(), time.perf_counter()
         d = tracker.step(ego, v, lights)
         times.append(time.perf_counter() - t)
         cpu.append(time.thread_time() - c)
-        shield[d.shield_status] = shield.get(d.shield_status, 0) + 1
+        status.append(d.shield_status)
     p50, p95, p99 = _pct(times)
     c50, c95, c99 = _pct(cpu)
+    status = np.array(status)
+    names, counts = np.unique(status, return_counts=True)
+    by_status = {str(k): dict(zip(("p50", "p99"), _pct(np.asarray(times)[status == k], (50, 99)))) for k in names}
     return {"tracker_ms_p50": p50, "tracker_ms_p95": p95, "tracker_ms_p99": p99,
             "tracker_ms_max": float(np.max(times) * 1e3), "tracker_cpu_ms_p50": c50, "tracker_cpu_ms_p95": c95,
             "tracker_cpu_ms_p99": c99, "tracker_cpu_ms_max": float(np.max(cpu) * 1e3),
-            "shield_status_counts": shield, "states": len(states)}
+            "shield_status_counts": {str(k): int(n) for k, n in zip(names, counts)},
+            "tracker_ms_by_shield": by_status, "states": len(states)}
 
 
 def time_mpc(tracker: Tracker, states: list[tuple], m: int) -> dict:
