@@ -253,12 +253,18 @@ def linearize(x0, u_seq, states, others_pred, limit, p, dt, fd_step, offset, pai
                     dist[q], gx[q], gy[q] = d, dx / d, dy / d
                     # d centre / d phi = sx * offset * (-sin, cos)
                     gphi[q] = gx[q] * (-sx * se) + gy[q] * (sx * ce)
-    order = np.argsort(dist)
+    # sort only the pairs within pair_radius (most of the n * M * 4 are far): the same rows, half the time
+    near = np.empty(n_pairs, dtype=np.int64)
+    n_near = 0
+    for q in range(n_pairs):
+        if dist[q] < pair_radius:
+            near[n_near] = q
+            n_near += 1
+    near = near[:n_near]
+    order = near[np.argsort(dist[near], kind="mergesort")]  # stable: ties (a standing pair) by step
     row = n_u
-    for t in range(min(n_pairs, max_vehicle_rows)):
+    for t in range(min(n_near, max_vehicle_rows)):
         q = order[t]
-        if dist[q] >= pair_radius:
-            break
         k = q // (M * 4)
         rest = q % (M * 4)
         m, i, jj = rest // 4, (rest // 2) % 2, rest % 2
