@@ -127,9 +127,9 @@ def time_tracker(tracker: Tracker, states: list[tuple]) -> dict:
         status.append(d.shield_status)
     p50, p95, p99 = _pct(times)
     c50, c95, c99 = _pct(cpu)
-    status = np.array(status)
+    status, wall = np.array(status), np.asarray(times)
     names, counts = np.unique(status, return_counts=True)
-    by_status = {str(k): dict(zip(("p50", "p99"), _pct(np.asarray(times)[status == k], (50, 99)))) for k in names}
+    by_status = {str(k): dict(zip(("p50", "p99"), _pct(wall[status == k], (50, 99)))) for k in names}
     return {"tracker_ms_p50": p50, "tracker_ms_p95": p95, "tracker_ms_p99": p99,
             "tracker_ms_max": float(np.max(times) * 1e3), "tracker_cpu_ms_p50": c50, "tracker_cpu_ms_p95": c95,
             "tracker_cpu_ms_p99": c99, "tracker_cpu_ms_max": float(np.max(cpu) * 1e3),

@@ -200,17 +200,21 @@ class Tracker:
                                          2, 400)
         return self.segments
 
+    def _path_errors(self, obs: np.ndarray, j: int) -> tuple[float, float]:
+        """Lateral error [m] and heading error [rad] of the ego to candidate ``j``, read back from its
+        (scaled) observation row."""
+        scale, ref = self.ctx.layout.scale, self.ref_index
+        return float(obs[j, ref] / scale[ref]), float(obs[j, ref + 1] / scale[ref + 1])
+
     def _stop_steering(self, obs: np.ndarray, seg: np.ndarray, speed: float) -> float:
         """The path-keeping controlled stop's front-wheel angle [rad]: the pure-pursuit arc back onto
         :attr:`stop_path`, chosen (when a stop begins) as the candidate with the smallest lateral error, not the
         critic's choice, which may be the next lane's path and may switch during the stop."""
-        scale, ref = self.ctx.layout.scale, self.ref_index
         if not 0 <= self.stop_path < len(self.paths):
-            self.stop_path = int(np.argmin(np.abs(obs[:, ref])))
+            self.stop_path = int(np.argmin(np.abs(obs[:, self.ref_index])))
         j = self.stop_path
-        dp, dphi = float(obs[j, ref] / scale[ref]), float(obs[j, ref + 1] / scale[ref + 1])
-        return pursuit_steering(speed, float(self.curvatures[j][int(seg[j])]), dp, dphi, self.ctx.vehicle.wheelbase,
-                                STOP_LOOKAHEAD_S)
+        return pursuit_steering(speed, float(self.curvatures[j][int(seg[j])]), *self._path_errors(obs, j),
+                                self.ctx.vehicle.wheelbase, STOP_LOOKAHEAD_S)
 
     def step(self, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str]) -> Decision:
         """One control cycle. ``ego`` = [p_x, p_y, v_lon, v_lat, phi, omega] (map frame, SI)."""
@@ -244,15 +248,13 @@ class Tracker:
         if not (np.isfinite(raw).all() and np.isfinite(values).all()):
             return self.stop(ego, "network output non-finite", t0)
         target, governed = raw, False
-        if self.ceilings:  # where the ego is on the chosen path, then the governor
-            i, wheelbase, scale, ref = int(seg[self.chosen]), self.ctx.vehicle.wheelbase, self.ctx.layout.scale, \
-                self.ref_index
-            dp, dphi = float(obs[self.chosen, ref] / scale[ref]), float(obs[self.chosen, ref + 1] / scale[ref + 1])
-            kappa = float(self.curvatures[self.chosen][i])
+        if self.ceilings:  # the governor, where the ego is on the chosen path
+            i, wheelbase = int(seg[self.chosen]), self.ctx.vehicle.wheelbase
             path, gov = self.paths[self.chosen], self.settings.governor
             a = governed_acceleration(float(raw[1]), float(ego[2]), float(path.s[i]), path.s,
                                       self.ceilings[self.chosen], gov)
-            need = path_steering_need(float(ego[2]), kappa, dp, dphi, wheelbase, gov)
+            need = path_steering_need(float(ego[2]), float(self.curvatures[self.chosen][i]),
+                                      *self._path_errors(obs, self.chosen), wheelbase, gov)
             delta = governed_steering(float(raw[0]), float(ego[2]), need, wheelbase, gov)
             if a < raw[1] or delta != raw[0]:
                 target, governed = np.array([delta, a]), True
