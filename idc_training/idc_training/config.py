@@ -81,6 +81,10 @@ class TrainConfig:
     eval_every: int = setting(2000, ge=1, doc="closed-loop evaluation every this many iterations")
     eval_episodes: int = setting(10, ge=0, doc="episodes per evaluation")
     checkpoint_every_s: float = setting(180.0, gt=0.0, doc="checkpoint period [s wall time]")
+    snapshot_every: int = setting(
+        0, ge=0, doc="also keep DIR/snapshots/model_<iteration>.pt every this many iterations (0: off), to choose "
+                     "among a run's policies by closed-loop evaluation afterwards: continuations of the left model "
+                     "rose and fell by 10+ collisions per 100 episodes within 10,000 iterations")
     threads: int = setting(2, ge=1, doc="torch intra-op threads")
     compile: bool = setting(True, doc="torch.compile the rollout in chunks of compile_steps steps (the actor inside)")
     compile_steps: int = setting(

@@ -4,6 +4,7 @@ Run folder layout::
 
     DIR/config.yaml        the validated TrainConfig
     DIR/model.pt           latest policy checkpoint (train/serve contract; what the tracker loads)
+    DIR/snapshots/         model_<iteration>.pt every ``snapshot_every`` iterations (when set)
     DIR/state.pt           everything needed to resume exactly (optimizers, rho, buffer, RNG states)
     DIR/metrics.jsonl      one line per logged iteration; DIR/eval.jsonl per evaluation
     DIR/summary.json       final numbers
@@ -171,6 +172,10 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
                 last_eval = evaluate()
                 bar.write(f"iteration {it}: eval " + json.dumps(
                     {k: round(v, 3) for k, v in last_eval.items() if isinstance(v, float)}))
+            if rank == 0 and cfg.snapshot_every and it % cfg.snapshot_every == 0:
+                wall = wall_before + time.perf_counter() - t_start
+                save_checkpoint(out / "snapshots" / f"model_{it:06d}.pt", learner.actor, learner.critic,
+                                _meta(ctx, learner, cfg, wall))
             if rank == 0 and time.perf_counter() - last_ckpt > cfg.checkpoint_every_s:
                 checkpoint()
                 last_ckpt = time.perf_counter()

@@ -146,11 +146,18 @@ def test_torchrun_two_processes_keep_identical_weights(tmp_path):
 def test_training_continues_from_a_shipped_checkpoint(scenario, tmp_path):
     cfg = make_config("quick", {**TINY, "iterations": 10, "eval_episodes": 0})
     train(scenario, "left", cfg, tmp_path / "a", seed=1, progress=False)
-    cfg2 = make_config("quick", {**TINY, "iterations": 20, "eval_episodes": 0})
+    cfg2 = make_config("quick", {**TINY, "iterations": 20, "eval_episodes": 0, "snapshot_every": 5})
     s = train(scenario, "left", cfg2, tmp_path / "b", seed=2, progress=False, init_from=tmp_path / "a" / "model.pt")
     assert s["iterations"] == 20  # 10 carried over + 10 new
     st = torch.load(tmp_path / "b" / "state.pt", weights_only=False)
     assert st["learner"]["iteration"] == 20 and st["learner"]["sched_actor"]["last_epoch"] == 20
+    snaps = sorted(p.name for p in (tmp_path / "b" / "snapshots").iterdir())
+    assert snaps == ["model_000015.pt", "model_000020.pt"]  # numbered by the run's own iteration count
+    ctx = TaskContext(scenario, "left", cfg2.encoder)
+    first, last = (load_policy(tmp_path / "b" / "snapshots" / n, ctx) for n in snaps)
+    for k, v in last.actor.state_dict().items():
+        torch.testing.assert_close(v, st["learner"]["actor"][k])
+    assert any(not torch.equal(v, last.actor.state_dict()[k]) for k, v in first.actor.state_dict().items())
 
 
 def test_imitation_of_the_mpc_gives_a_checkpoint_the_tracker_runs(scenario, tmp_path):
