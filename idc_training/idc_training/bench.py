@@ -34,11 +34,12 @@ def synthetic_batch(ctx: TaskContext, learner: GEPLearner, n: int, seed: int = 0
 
 
 def time_iterations(scenario: Scenario, task: str, batch: int, horizon: int, iterations: int, compile: bool,
-                    device: str = "cpu", threads: int = 2, compile_steps: int | None = None) -> dict:
+                    device: str = "cpu", threads: int = 2, compile_steps: int | None = None,
+                    actor_precision: str = "float32") -> dict:
     import torch
 
     torch.set_num_threads(threads)
-    overrides = {"batch_size": batch, "horizon": horizon, "compile": compile}
+    overrides = {"batch_size": batch, "horizon": horizon, "compile": compile, "actor_precision": actor_precision}
     if compile_steps is not None:
         overrides["compile_steps"] = compile_steps
     cfg = make_config("quick", overrides)
@@ -59,9 +60,11 @@ def time_iterations(scenario: Scenario, task: str, batch: int, horizon: int, ite
     mlp = []
     for _ in range(max(3, iterations // 2)):
         t = time.perf_counter()
-        learner.actor(obs).sum().backward()
+        with torch.autocast(learner.device.type, dtype=torch.bfloat16, enabled=learner._bf16):
+            out = learner.actor(obs)
+        out.float().sum().backward()
         mlp.append(time.perf_counter() - t)
-    return {"batch": batch, "horizon": horizon, "compile": compile,
+    return {"batch": batch, "horizon": horizon, "compile": compile, "actor_precision": actor_precision,
             "compile_steps": cfg.compile_steps if compile else None, "warmup_s": round(warm, 2),
             "s_per_iteration_p50": round(float(np.median(samples)), 4),
             "s_per_iteration_min": round(float(np.min(samples)), 4),

@@ -92,10 +92,12 @@ def cmd_bench(args) -> int:
     scenario = load_scenario(resolve_config(args.scenario))
     result = {}
     for compile_ in ((False, True) if args.compile == "both" else (args.compile == "on",)):
-        r = time_iterations(scenario, args.task, args.batch, args.horizon, args.iterations, compile_, args.device,
-                            compile_steps=args.compile_steps)
-        result["compiled" if compile_ else "eager"] = r
-        print(json.dumps(r))
+        for precision in args.actor_precision:
+            r = time_iterations(scenario, args.task, args.batch, args.horizon, args.iterations, compile_, args.device,
+                                compile_steps=args.compile_steps, actor_precision=precision)
+            key = "compiled" if compile_ else "eager"
+            result[key if precision == "float32" else f"{key}_{precision}"] = r
+            print(json.dumps(r))
     if args.env_steps:
         result["env"] = time_env(scenario, args.task, args.env_steps)
         print(json.dumps(result["env"]))
@@ -228,6 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--compile-steps", type=int, default=None,
                     help="rollout steps per compiled graph (default: the quick preset's); the first compile of a "
                          "new length takes minutes, inductor's cache makes later ones ~30 s")
+    be.add_argument("--actor-precision", nargs="+", choices=("float32", "bfloat16"), default=["float32"],
+                    help="the training config's actor_precision, one timing each (default: %(default)s)")
     be.add_argument("--env-steps", type=int, default=2000, help="timed environment steps (0: skip)")
     be.add_argument("--device", default="cpu")
     be.add_argument("--json", help="also write the numbers as JSON here")

@@ -87,6 +87,11 @@ class TrainConfig:
                      "rose and fell by 10+ collisions per 100 episodes within 10,000 iterations")
     threads: int = setting(2, ge=1, doc="torch intra-op threads")
     compile: bool = setting(True, doc="torch.compile the rollout in chunks of compile_steps steps (the actor inside)")
+    actor_precision: Literal["float32", "bfloat16"] = setting(
+        "float32", doc="precision of the actor MLP's matrix products in the training rollout (torch.autocast; "
+                       "weights, optimizer state and the models stay float32). bfloat16 runs the MLP's forward and "
+                       "backward ~2.3x faster on a CPU with AVX512_BF16 (Zen 4) at 8 mantissa bits; the shipped "
+                       "models were trained in float32")
     compile_steps: int = setting(
         5, ge=1, le=200, doc="rollout steps per compiled graph: longer fuses more and compiles longer (batch 1024, "
                              "T = 25, 2 cores: 1 step 0.225 s per iteration after 38 s of compiling, 5 steps 0.177 s "

@@ -62,6 +62,7 @@ class GEPLearner:
         self.rho = cfg.rho_init
         self.iteration = 0
         self._compiled = None
+        self._bf16 = cfg.actor_precision == "bfloat16"
         self.frozen = torch.as_tensor(frozen_columns(ctx.layout.names, cfg.frozen_inputs), dtype=torch.long,
                                       device=self.device)
 
@@ -90,7 +91,9 @@ class GEPLearner:
             sit = Situation(ego, others, curvature, path_index, segment)
             ref = self.model.ref(sit)
             obs = encode(self.ctx, sit, self.arrays, ref)
-            u = self.model.scaling.to_physical(self.actor(obs))
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self._bf16):
+                a = self.actor(obs)
+            u = self.model.scaling.to_physical(a.float())
             t = self.model.terms(sit, u, ref)
             nxt = self.model.step(sit, u)
             ego, others, segment = nxt.ego, nxt.others, nxt.segment

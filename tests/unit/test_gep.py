@@ -37,9 +37,11 @@ def _leader_batch(ctx, learner, n=64):
     return Situation(ego, others, np.tile(ctx.slots.curvature, (n, 1)).astype(np.float32), k, seg)
 
 
-def test_short_gep_run_lowers_penalty_on_a_fixed_batch(scenario):
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_short_gep_run_lowers_penalty_on_a_fixed_batch(scenario, precision):
     torch.set_num_threads(1)
-    cfg = make_config("quick", {"batch_size": 64, "horizon": 20, "compile": False, "rho_init": 10.0})
+    cfg = make_config("quick", {"batch_size": 64, "horizon": 20, "compile": False, "rho_init": 10.0,
+                                "actor_precision": precision})
     ctx = TaskContext(scenario, "left", cfg.encoder)
     learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=0)
     batch = _leader_batch(ctx, learner)
@@ -66,6 +68,24 @@ def test_rollout_in_chunks_equals_the_rollout_in_one_piece(scenario):
     for a, b in zip(out[5], out[12]):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)  # float32 sums in another order
     assert float(out[12][2].mean()) > 1.0  # the stopped leader is run into: the penalty term is really summed
+
+
+def test_bfloat16_actor_rolls_out_close_to_float32(scenario):
+    """actor_precision bfloat16 runs the actor's products in bfloat16 (8 mantissa bits): the same weights give a
+    rollout that differs (autocast is on) by well under the cost's own scale."""
+    torch.set_num_threads(1)
+    out = {}
+    for precision in ("float32", "bfloat16"):
+        cfg = make_config("quick", {"batch_size": 32, "horizon": 20, "compile": False, "actor_precision": precision})
+        ctx = TaskContext(scenario, "left", cfg.encoder)
+        learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=0)
+        with torch.no_grad():
+            out[precision] = learner.rollout(learner.to_torch(_leader_batch(ctx, learner, 32)))
+    (obs_a, cost_a, pen_a), (obs_b, cost_b, pen_b) = out["float32"], out["bfloat16"]
+    torch.testing.assert_close(obs_a, obs_b)  # the first observation comes before any action
+    assert not torch.equal(cost_a, cost_b)
+    torch.testing.assert_close(cost_b, cost_a, rtol=0.02, atol=0.0)
+    torch.testing.assert_close(pen_b, pen_a, rtol=0.05, atol=1e-3)
 
 
 def test_braking_leaders_in_the_rollout_penalise_closing_up_on_a_moving_leader(scenario):
