@@ -53,9 +53,11 @@ def check_contract(meta: dict, ctx: TaskContext, source: str, same_geometry: boo
     if obs["names"] != want["names"]:  # before the hash: a changed layout also changes the task's hash
         diff = next((i for i, (a, b) in enumerate(zip(obs["names"], want["names"])) if a != b),
                     min(len(obs["names"]), len(want["names"])))
+        name = lambda names: repr(names[diff]) if diff < len(names) else "nothing"  # noqa: E731
         raise CheckpointError(
-            f"{source}: observation layout differs at entry {diff} (checkpoint has {len(obs['names'])} entries, "
-            f"this configuration {len(want['names'])}); retrain or use the matching encoder settings")
+            f"{source}: observation layout differs at entry {diff} ({name(obs['names'])} in the checkpoint, "
+            f"{name(want['names'])} here; checkpoint has {len(obs['names'])} entries, this configuration "
+            f"{len(want['names'])}); retrain or use the matching encoder settings")
     if obs["geometry_hash"] != want["geometry_hash"] and same_geometry:
         raise CheckpointError(f"{source}: trained for scenario geometry hash {obs['geometry_hash']!r}, but this "
                               f"tracker runs scenario geometry hash {want['geometry_hash']!r}")

@@ -119,17 +119,40 @@ def fill_slots(ego, x, y, speed, heading, route, d_in, stop_in, d_out, stop_out,
 
 
 @nb.njit(cache=True)
-def encode_candidates(ego, slots, table, heading, s, segment, preview_m, scale, out):
-    """:func:`idc_control.situation.encode` of one ego and its slots (M, 4) on every candidate k at
-    ``segment[k]``, into ``out`` (K, D): ``[ego, slots, delta_p, delta_phi, delta_v, previews] * scale``."""
+def observation_head(ego, slots, ego_frame, placeholder_xy, empty_row, empty_radius, head):
+    """The candidate-independent start of the observation, unscaled, into ``head``: the ego's features and the
+    slots (M, 4), in the map frame (``[v_lon, v_lat, omega, x, y, phi]``, slots as they are) or in the ego's
+    (``[v_lon, v_lat, omega, phi]``, slots as :func:`idc_control.situation.slots_in_ego_frame`)."""
+    if not ego_frame:
+        head[0], head[1], head[2], head[3], head[4], head[5] = ego[2], ego[3], ego[5], ego[0], ego[1], ego[4]
+        for j in range(slots.shape[0]):
+            for f in range(4):
+                head[6 + 4 * j + f] = slots[j, f]
+        return
+    head[0], head[1], head[2], head[3] = ego[2], ego[3], ego[5], ego[4]
+    c, sn = math.cos(ego[4]), math.sin(ego[4])
+    r2 = empty_radius * empty_radius
+    for j in range(slots.shape[0]):
+        o = 4 + 4 * j
+        ex, ey = slots[j, 0] - placeholder_xy[j, 0], slots[j, 1] - placeholder_xy[j, 1]
+        if ex * ex + ey * ey < r2:
+            for f in range(4):
+                head[o + f] = empty_row[f]
+        else:
+            dx, dy = slots[j, 0] - ego[0], slots[j, 1] - ego[1]
+            head[o], head[o + 1] = c * dx + sn * dy, c * dy - sn * dx
+            head[o + 2], head[o + 3] = slots[j, 2], _wrap(slots[j, 3] - ego[4])
+
+
+@nb.njit(cache=True)
+def encode_candidates(ego, head, table, heading, s, segment, preview_m, scale, out):
+    """:func:`idc_control.situation.encode` of one ego with its :func:`observation_head` on every candidate k
+    at ``segment[k]``, into ``out`` (K, D): ``[head, delta_p, delta_phi, delta_v, previews] * scale``."""
     n_points = heading.shape[1]
-    m = slots.shape[0]
+    r0 = head.shape[0]
     for k in range(table.shape[0]):
         o = out[k]
-        o[0], o[1], o[2], o[3], o[4], o[5] = ego[2], ego[3], ego[5], ego[0], ego[1], ego[4]
-        for j in range(m):
-            for f in range(4):
-                o[6 + 4 * j + f] = slots[j, f]
+        o[:r0] = head
         row = table[k, segment[k]]
         rx, ry = ego[0] - row[0], ego[1] - row[1]
         along = rx * row[2] + ry * row[3]
@@ -137,7 +160,6 @@ def encode_candidates(ego, slots, table, heading, s, segment, preview_m, scale, 
         t = min(max(along / row[4], 0.0), 1.0)
         path_heading = _wrap(row[6] + t * (row[7] - row[6]))
         speed = row[8] + t * (row[9] - row[8])
-        r0 = 6 + 4 * m
         o[r0], o[r0 + 1], o[r0 + 2] = lateral, _wrap(ego[4] - path_heading), ego[2] - speed
         ds = s[k, 1] - s[k, 0]
         for p in range(preview_m.shape[0]):
@@ -214,6 +236,9 @@ class CandidateObserver:
         self._wall = (_f(ctx.entry_lane.direction * -1.0), float(ctx.entry_arm.stop_line_m),
                       0.5 * float(ctx.vehicle.length), float(s.yellow_decel_mps2))
         self._preview, self._scale = _f(s.preview_m), _f(ctx.layout.scale)
+        self._frame = (s.frame == "ego", _f(slots.placeholder_xy), _f(ctx.empty_slot_ego_frame),
+                       float(ctx.empty_slot_radius_m))
+        self._head = np.empty(ctx.layout.dim - 3 - len(s.preview_m))
         self._arrays = arrays
         self._yields = bool(ctx.yield_walls)  # see situation.yield_wall (not compiled)
         self.wall: np.ndarray | None = None  # the last call's yield wall (4,), if any
@@ -241,7 +266,8 @@ class CandidateObserver:
         else:
             self.wall = None
         out = np.empty((self.table.shape[0], self._scale.shape[0]))
-        encode_candidates(ego, self.slots, self.table, self._heading, self._s, segment, self._preview,
+        observation_head(ego, self.slots, *self._frame, self._head)
+        encode_candidates(ego, self._head, self.table, self._heading, self._s, segment, self._preview,
                           self._scale, out)
         return out
 
@@ -261,7 +287,10 @@ def warm_up() -> None:
     slots = np.zeros((2, 4))
     fill_slots(ego, f, f, f, f, r, np.zeros((1, 2)), np.zeros(1), np.zeros((1, 2)), np.zeros(1), i1,
                np.ones(1, dtype=np.int64), i1, 40.0, 20.0, False, 0, np.zeros((2, 4)), np.zeros((1, 4)), True, slots)
-    encode_candidates(ego, slots, table, np.zeros((1, 4)), np.arange(4.0)[None], seg, np.array([5.0]),
-                      np.ones(6 + 8 + 4), np.empty((1, 18)))
+    for ego_frame in (False, True):
+        head = np.zeros(6 + 8)
+        observation_head(ego, slots, ego_frame, np.zeros((2, 2)), np.zeros(4), 15.0, head)
+        encode_candidates(ego, head, table, np.zeros((1, 4)), np.arange(4.0)[None], seg, np.array([5.0]),
+                          np.ones(6 + 8 + 4), np.empty((1, 18)))
     nearby_slots(ego, f, f, f, f, r, np.zeros(1), 30.0, 1.5, 0.7, np.empty((2, 4)), np.empty(2))
     all_valid(f, f, f, f, 2000.0)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Literal, Mapping
 
 import numpy as np
 
@@ -35,6 +35,9 @@ from .constraints import ConstraintSettings
 from .vehicle import VehicleParams
 
 OTHER_FIELDS = ("x", "y", "v", "phi")
+#: a slot's fields in the ego frame (``EncoderSettings.frame: ego``): position ahead / to the left of the ego [m],
+#: speed [m/s], heading relative to the ego's [rad]
+EGO_FRAME_FIELDS = ("dx", "dy", "v", "dphi")
 
 
 @dataclass(frozen=True)
@@ -50,6 +53,15 @@ class EncoderSettings:
     own_route_leaders_only: bool = setting(
         False, doc="slots of the ego's own route take only vehicles ahead of it (a follower's constant-speed "
                    "prediction would otherwise push the policy to accelerate away from it)")
+    frame: Literal["map", "ego"] = setting(
+        "map", doc="coordinates of the observation. map (the paper's): the ego's x, y and every slot's x, y, phi in "
+                   "the map frame, empty slots at their placeholder's map point. ego: no absolute position; slots "
+                   "as ahead / left of the ego, speed and relative heading, and an empty slot (one within "
+                   "placeholder_gap_m / 2 of its placeholder, where no vehicle of its route can be) at a fixed "
+                   "point of the ego frame, straight behind by relevant_before_m + placeholder_gap_m, standing, "
+                   "so that no input carries the ego's place on the map (the shipped left actor extrapolates on "
+                   "ego.y far out: README, Status of the trained models). The situation (what the models and "
+                   "constraints roll forward) stays in the map frame")
     # Scales (the authors' code): ego [v_lon, v_lat, omega, x, y, phi]; phi scales in 1/rad here.
     ego_scale: tuple[float, float, float, float, float, float] = setting(
         (0.2, 1.0, 2.0, 1 / 30, 1 / 30, 180 / math.pi / 180), doc="ego scale [v_lon, v_lat, omega, x, y, phi]")
@@ -147,19 +159,26 @@ class TaskContext:
             ph_xy.append(lane.start)
             ph_phi.append(lane.heading)
         self.slots = SlotInfo(tuple(routes), np.array(curv), np.array(ph_xy).reshape(-1, 2), np.array(ph_phi))
+        #: ego frame: where an empty slot is shown [dx, dy, v, dphi], and how near its placeholder a slot counts
+        #: as empty [m] (vehicles of a slot's route lie at least placeholder_gap_m from it)
+        self.empty_slot_ego_frame = np.array([-(settings.relevant_before_m + settings.placeholder_gap_m), 0.0, 0.0, 0.0])
+        self.empty_slot_radius_m = 0.5 * settings.placeholder_gap_m
         self.n_interested = len(routes) - settings.red_light_vehicles
         self.layout = self._layout()
         self.route_table = _RouteTable.build(scenario, spec.interested)
 
     def _layout(self) -> ObservationLayout:
         s = self.settings
-        names = [f"ego.{n}" for n in ("v_lon", "v_lat", "omega", "x", "y", "phi")]
-        scale = list(s.ego_scale)
+        fields = ("v_lon", "v_lat", "omega", "x", "y", "phi")
+        keep = EGO_FEATURES[s.frame]
+        names = [f"ego.{fields[i]}" for i in keep]
+        scale = [s.ego_scale[i] for i in keep]
         counters: dict[str, int] = {}
+        slot_fields = OTHER_FIELDS if s.frame == "map" else EGO_FRAME_FIELDS
         for r in self.slots.route:
             j = counters.get(r, 0)
             counters[r] = j + 1
-            names += [f"{r}{j}.{f}" for f in OTHER_FIELDS]
+            names += [f"{r}{j}.{f}" for f in slot_fields]
             scale += list(s.other_scale)
         names += ["ref.delta_p", "ref.delta_phi", "ref.delta_v"]
         scale += list(s.ref_scale)
@@ -525,14 +544,37 @@ def encode(ctx: TaskContext, sit: Situation, arrays: PathArrays, ref: tuple | No
     xp = array_module(sit.ego)
     ego = sit.ego
     dp, dphi, dv, _ = ref if ref is not None else ref_errors(ego, arrays, sit.path_index, sit.segment)
-    ego_feat = xp.stack([ego[..., 2], ego[..., 3], ego[..., 5], ego[..., 0], ego[..., 1], ego[..., 4]], -1)
+    feat = [ego[..., 2], ego[..., 3], ego[..., 5], ego[..., 0], ego[..., 1], ego[..., 4]]  # v_lon v_lat omega x y phi
+    ego_feat = xp.stack([feat[i] for i in EGO_FEATURES[ctx.settings.frame]], -1)
     batch_shape = ego.shape[:-1]
-    others = sit.others.reshape(*batch_shape, -1)
+    slots = sit.others if ctx.settings.frame == "map" else slots_in_ego_frame(ctx, ego, sit.others)
+    others = slots.reshape(*batch_shape, -1)
     preview = [wrap_angle(_gather_heading_ahead(arrays, sit.path_index, sit.segment, d) - ego[..., 4])
                for d in ctx.settings.preview_m]
     parts = [ego_feat, others, xp.stack([dp, dphi, dv] + preview, -1)]
     obs = xp.concatenate(parts, -1) if xp is np else xp.cat(parts, -1)
     return obs * (ctx.layout.scale if xp is np else _as_tensor(ctx.layout.scale, obs))
+
+
+#: which of the ego's [v_lon, v_lat, omega, x, y, phi] the observation carries, per EncoderSettings.frame
+EGO_FEATURES = {"map": (0, 1, 2, 3, 4, 5), "ego": (0, 1, 2, 5)}
+
+
+def slots_in_ego_frame(ctx: TaskContext, ego: Any, others: Any) -> Any:
+    """Slots (..., M, 4) ``[x, y, v, phi]`` of the map frame as ``[dx, dy, v, dphi]`` of the ego's frame (ahead,
+    left [m], speed [m/s], heading minus the ego's [rad]); an empty slot (within ``ctx.empty_slot_radius_m`` of
+    its placeholder) becomes ``ctx.empty_slot_ego_frame``. numpy or torch (differentiable)."""
+    xp = array_module(ego)
+    torch_like = xp is not np
+    ph = ctx.slots.placeholder_xy if not torch_like else _as_tensor(ctx.slots.placeholder_xy, others)
+    empty_row = ctx.empty_slot_ego_frame if not torch_like else _as_tensor(ctx.empty_slot_ego_frame, others)
+    phi = ego[..., 4:5]
+    c, s = xp.cos(phi), xp.sin(phi)
+    dx, dy = others[..., 0] - ego[..., 0:1], others[..., 1] - ego[..., 1:2]
+    rel = xp.stack([c * dx + s * dy, c * dy - s * dx, others[..., 2], wrap_angle(others[..., 3] - phi)], -1)
+    off = others[..., :2] - ph
+    empty = (off[..., 0] ** 2 + off[..., 1] ** 2 < ctx.empty_slot_radius_m ** 2)[..., None]
+    return xp.where(empty, empty_row, rel)
 
 
 _TENSORS: dict = {}

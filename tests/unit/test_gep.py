@@ -37,11 +37,11 @@ def _leader_batch(ctx, learner, n=64):
     return Situation(ego, others, np.tile(ctx.slots.curvature, (n, 1)).astype(np.float32), k, seg)
 
 
-@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
-def test_short_gep_run_lowers_penalty_on_a_fixed_batch(scenario, precision):
+@pytest.mark.parametrize("precision, frame", [("float32", "map"), ("bfloat16", "map"), ("float32", "ego")])
+def test_short_gep_run_lowers_penalty_on_a_fixed_batch(scenario, precision, frame):
     torch.set_num_threads(1)
     cfg = make_config("quick", {"batch_size": 64, "horizon": 20, "compile": False, "rho_init": 10.0,
-                                "actor_precision": precision})
+                                "actor_precision": precision, "encoder": {"frame": frame}})
     ctx = TaskContext(scenario, "left", cfg.encoder)
     learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=0)
     batch = _leader_batch(ctx, learner)
@@ -337,3 +337,33 @@ def test_widen_fits_a_checkpoint_to_a_task_that_watches_more_routes_for_the_trac
     assert main(["widen", str(moved), "--out", str(tmp_path / "moved_wide.pt")]) == 2
     assert "the geometry changed, not only the watched routes" in capsys.readouterr().err
     assert not (tmp_path / "moved_wide.pt").exists()
+
+
+def test_an_ego_frame_policy_runs_in_the_tracker_with_its_own_encoder(scenario, tmp_path):
+    """A checkpoint trained with ``encoder.frame: ego`` carries the setting (its training config); the tracker
+    builds that encoder from it, so its observation is the training encoder's, and its actor command is the
+    training actor's on that observation."""
+    from idc_control.situation import VehicleArrays, build_situation, encode
+    from idc_control.tracker import load_tracker
+    from idc_planning.settings import to_mapping
+
+    cfg = make_config("quick", {"compile": False, "hidden": (16, 16), "encoder": {"frame": "ego"}})
+    ctx = TaskContext(scenario, "left", cfg.encoder)
+    learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=3)
+    meta = {**contract(ctx, cfg.hidden, learner.model.scaling), "training": to_mapping(cfg)}
+    path = tmp_path / "ego_frame.pt"
+    save_checkpoint(path, learner.actor, learner.critic, meta)
+    tracker = load_tracker(path, scenario, "left")
+    assert tracker.ctx.settings.frame == "ego" and tracker.ctx.layout.names == ctx.layout.names
+    tracker.set_candidates(pregenerated_paths(scenario, "left"))
+    ego = np.array([1.875, -45.0, 5.0, 0.0, math.pi / 2, 0.0])
+    leader = VehicleArrays(np.array([1.875]), np.array([-33.0]), np.array([math.pi / 2]), np.array([3.0]),
+                           np.array([scenario.routes["dl"].index]))
+    decision = tracker.step(ego, leader, {"ns": "green"})
+    assert np.isfinite(decision.command).all() and decision.stop_reason is None
+    k = tracker.chosen
+    sit = build_situation(ctx, ego, leader, {"ns": "green"}, tracker.arrays, k)
+    obs = encode(ctx, sit, tracker.arrays)
+    with torch.no_grad():
+        want = learner.model.scaling.to_physical(learner.actor(torch.as_tensor(obs[None], dtype=torch.float32)))
+    np.testing.assert_allclose(decision.raw_action, want.numpy()[0], rtol=1e-4, atol=1e-5)

@@ -24,14 +24,15 @@ PROPS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthC
 LIGHTS = st.sampled_from([{}, {"ns": "red"}, {"ns": "yellow"}, {"ns": "green"}, {"ns": "off"}])
 
 
-def _setup(task: str, leaders_only: bool = False):
-    ctx = TaskContext(SC, task, replace(EncoderSettings(), own_route_leaders_only=leaders_only))
+def _setup(task: str, leaders_only: bool = False, frame: str = "map"):
+    ctx = TaskContext(SC, task, replace(EncoderSettings(), own_route_leaders_only=leaders_only, frame=frame))
     paths = pregenerated_paths(SC, task)
     arrays = stack_paths(paths)
     return ctx, paths, arrays, ok.CandidateObserver(ctx, arrays)
 
 
-SETUPS = {(t, lo): _setup(t, lo) for t in ("left", "straight", "right") for lo in (False, True)}
+SETUPS = {(t, lo, "map"): _setup(t, lo) for t in ("left", "straight", "right") for lo in (False, True)}
+SETUPS.update({(t, False, "ego"): _setup(t, False, "ego") for t in ("left", "straight", "right")})
 
 
 def reference_observation(ctx: TaskContext, arrays, ego, vehicles, lights, seg):
@@ -83,7 +84,7 @@ def test_compiled_observation_equals_the_training_encoder(key, ego, rows, lights
 
 
 def test_the_vehicles_of_an_interested_group_fill_its_slots_nearest_first():
-    setup = SETUPS[("left", False)]
+    setup = SETUPS[("left", False, "map")]
     ctx = setup[0]
     ud = SC.routes["ud"].index
     rows = [(-5.625, y, -math.pi / 2, 6.0, ud) for y in (30.0, 5.0, 10.0, 20.0, 90.0)]  # 90 m: not relevant
@@ -96,7 +97,7 @@ def test_the_vehicles_of_an_interested_group_fill_its_slots_nearest_first():
 @PROPS
 @given(st.sampled_from(["left", "straight", "right"]), ego_st, st.integers(-60, 60))
 def test_compiled_segment_walk_equals_advance_segment(task, ego, back):
-    _, paths, arrays, _ = SETUPS[(task, False)]
+    _, paths, arrays, _ = SETUPS[(task, False, "map")]
     k, n_seg = arrays.table.shape[:2]
     start = np.clip(_segments(paths, ego) + back, 0, n_seg - 1)
     want = advance_segment(np.tile(ego[:2], (k, 1)), start, arrays, np.arange(k), iterations=2, max_step=400)
@@ -108,7 +109,7 @@ def test_compiled_segment_walk_equals_advance_segment(task, ego, back):
 @PROPS
 @given(ego_st, st.lists(vehicle_st, max_size=40), st.floats(5.0, 60.0))
 def test_compiled_shield_selection_equals_nearby_vehicles(ego, rows, radius):
-    ctx = SETUPS[("left", False)][0]
+    ctx = SETUPS[("left", False, "map")][0]
     ego, v = np.array(ego), _vehicles(rows)
     want, want_curv = nearby_vehicles(ctx, ego, v, radius)
     out, curv = np.empty((len(v), 4)), np.empty(len(v))
@@ -154,7 +155,7 @@ def test_compiled_observation_shows_the_yield_wall_like_the_encoder():
     both, and the observer keeps it for the shield (``observer.wall``)."""
     from idc_control.situation import yield_zones
 
-    setup = SETUPS[("left", False)]
+    setup = SETUPS[("left", False, "map")]
     ctx, paths, arrays, observer = setup
     (z,) = yield_zones(ctx, arrays)
     n = int(arrays.n_points[0])
@@ -167,3 +168,19 @@ def test_compiled_observation_shows_the_yield_wall_like_the_encoder():
     np.testing.assert_allclose(observer.slots[0], z.wall)
     observer(ego, ok.vehicle_fields(VehicleArrays.empty()), {"ns": "green"}, _segments(paths, ego))
     assert observer.wall is None
+
+
+def test_compiled_ego_frame_observation_shows_the_yield_wall_like_the_encoder():
+    from idc_control.situation import yield_zones
+
+    setup = SETUPS[("left", False, "ego")]
+    ctx, paths, arrays, observer = setup
+    (z,) = yield_zones(ctx, arrays)
+    n = int(arrays.n_points[0])
+    i = int(np.searchsorted(arrays.s[0, :n], z.s_in - 8.0))
+    ego = np.array([arrays.xy[0, i, 0], arrays.xy[0, i, 1], 2.0, 0.0, arrays.heading[0, i], 0.0])
+    threat = VehicleArrays(np.array([-5.625]), np.array([10.0]), np.array([-math.pi / 2]), np.array([8.0]),
+                           np.array([SC.routes["ud"].index], dtype=np.int64))
+    assert_observation_equal(setup, ego, threat, {"ns": "green"}, _segments(paths, ego))
+    assert observer.wall is not None
+

@@ -116,6 +116,56 @@ def test_observation_numpy_equals_torch_and_ref_errors(crossroad):
     np.testing.assert_allclose(encode(ctx, tsit, tarr).numpy()[0], obs, atol=1e-9)
 
 
+def test_ego_frame_observation_carries_no_map_position(crossroad):
+    """frame: ego. A leader 10 m ahead and 0.5 m left, an oncoming car, empty slots and red-light slots: slots
+    read ahead / left / speed / relative heading, empty ones the fixed row; moving the ego and the two cars
+    together along the lead-in changes no input before the reference errors and path previews (which read the
+    path ahead), and numpy equals torch, with finite gradients."""
+    from idc_control.situation import Situation
+
+    ctx = TaskContext(crossroad, "left", EncoderSettings(frame="ego"))
+    arrays = stack_paths(pregenerated_paths(crossroad, "left"))
+    names = ctx.layout.names
+    assert names[:4] == ("ego.v_lon", "ego.v_lat", "ego.omega", "ego.phi") and "ego.x" not in names
+    assert names[4:8] == ("dl0.dx", "dl0.dy", "dl0.v", "dl0.dphi") and len(names) == 4 + 4 * 14 + 6
+
+    def obs_at(y):
+        ego = np.array([1.875, y, 5.0, 0.0, math.pi / 2, 0.0])
+        veh = _vehicles(crossroad, [("dl", 1.875 - 0.5, y + 10.0, math.pi / 2 + 0.1, 4.0)])
+        sit = build_situation(ctx, ego, veh, {"ns": "green"}, arrays, 0)
+        return sit, encode(ctx, sit, arrays) / ctx.layout.scale
+
+    sit, raw = obs_at(-45.0)
+    np.testing.assert_allclose(raw[4:8], [10.0, 0.5, 4.0, 0.1], atol=1e-12)
+    empty = ctx.empty_slot_ego_frame
+    np.testing.assert_allclose(empty, [-70.0, 0.0, 0.0, 0.0])
+    for j in range(1, ctx.layout.n_slots):  # dl1 ... red1: all empty at green without other traffic
+        np.testing.assert_allclose(raw[4 + 4 * j: 8 + 4 * j], empty)
+    _, raw2 = obs_at(-38.0)
+    np.testing.assert_allclose(raw2[:-6], raw[:-6], atol=1e-9)  # 7 m further on: the same ego and slots
+    assert raw2[ctx.layout.index("preview.20m")] != raw[ctx.layout.index("preview.20m")]  # the turn comes nearer
+    # torch: same numbers; gradients through the moving slot, none through the empty ones
+    tarr = arrays.to(lambda a: torch.as_tensor(a, dtype=torch.float64 if a.dtype.kind == "f" else torch.long))
+    others = torch.as_tensor(sit.others[None], dtype=torch.float64).requires_grad_(True)
+    tsit = Situation(torch.as_tensor(sit.ego[None]), others, torch.as_tensor(sit.curvature[None]),
+                     torch.tensor([int(sit.path_index)]), torch.tensor([int(sit.segment)]))
+    tobs = encode(ctx, tsit, tarr)
+    np.testing.assert_allclose(tobs.detach().numpy()[0] / ctx.layout.scale, raw, atol=1e-9)
+    tobs.sum().backward()
+    g = others.grad[0]
+    assert torch.isfinite(g).all() and g[0].abs().sum() > 0 and g[1:].abs().sum() == 0
+
+
+def test_map_frame_checkpoint_is_refused_by_an_ego_frame_encoder(crossroad, tmp_path):
+    from idc_control.checkpoint import CheckpointError, check_contract, contract
+
+    from idc_control.vehicle import ActionScaling
+
+    meta = contract(TaskContext(crossroad, "left"), (8, 8), ActionScaling())
+    with pytest.raises(CheckpointError, match=r"entry 3 \('ego.x' in the checkpoint, 'ego.phi' here"):
+        check_contract(meta, TaskContext(crossroad, "left", EncoderSettings(frame="ego")), "left.pt")
+
+
 def test_own_route_slots_can_take_leaders_only(crossroad):
     from dataclasses import replace as dc_replace
 
