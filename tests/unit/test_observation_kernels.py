@@ -150,12 +150,13 @@ def test_compiled_observation_equals_the_encoder_on_recorded_sumo_states():
     assert n_vehicles > 300 * 20  # real traffic, not empty roads
 
 
-def test_compiled_observation_shows_the_yield_wall_like_the_encoder():
+@pytest.mark.parametrize("frame", ["map", "ego"])
+def test_compiled_observation_shows_the_yield_wall_like_the_encoder(frame):
     """The left turn waiting in the box with oncoming traffic close: the wall is among the own-route slots of
     both, and the observer keeps it for the shield (``observer.wall``)."""
     from idc_control.situation import yield_zones
 
-    setup = SETUPS[("left", False, "map")]
+    setup = SETUPS[("left", False, frame)]
     ctx, paths, arrays, observer = setup
     (z,) = yield_zones(ctx, arrays)
     n = int(arrays.n_points[0])
@@ -168,19 +169,4 @@ def test_compiled_observation_shows_the_yield_wall_like_the_encoder():
     np.testing.assert_allclose(observer.slots[0], z.wall)
     observer(ego, ok.vehicle_fields(VehicleArrays.empty()), {"ns": "green"}, _segments(paths, ego))
     assert observer.wall is None
-
-
-def test_compiled_ego_frame_observation_shows_the_yield_wall_like_the_encoder():
-    from idc_control.situation import yield_zones
-
-    setup = SETUPS[("left", False, "ego")]
-    ctx, paths, arrays, observer = setup
-    (z,) = yield_zones(ctx, arrays)
-    n = int(arrays.n_points[0])
-    i = int(np.searchsorted(arrays.s[0, :n], z.s_in - 8.0))
-    ego = np.array([arrays.xy[0, i, 0], arrays.xy[0, i, 1], 2.0, 0.0, arrays.heading[0, i], 0.0])
-    threat = VehicleArrays(np.array([-5.625]), np.array([10.0]), np.array([-math.pi / 2]), np.array([8.0]),
-                           np.array([SC.routes["ud"].index], dtype=np.int64))
-    assert_observation_equal(setup, ego, threat, {"ns": "green"}, _segments(paths, ego))
-    assert observer.wall is not None
 
