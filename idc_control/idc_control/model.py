@@ -14,7 +14,7 @@ from idc_planning.path import PathArrays, advance_segment
 
 from .constraints import ConstraintSettings, RoadBounds, penalty
 from .cost import CostWeights, stage_cost
-from .prediction import predict_step, slow_down
+from .prediction import predict_step, slow_down, speed_up
 from .situation import Situation, TaskContext, _as_tensor, ref_errors
 from .vehicle import ActionScaling, VehicleParams, ego_step
 
@@ -31,7 +31,7 @@ class SystemModel:
 
     def __init__(self, ctx: TaskContext, arrays: PathArrays, *, weights: CostWeights = CostWeights(),
                  constraints: ConstraintSettings = ConstraintSettings(), dt: float = 0.1,
-                 own_route_decel_mps2: float = 0.0) -> None:
+                 own_route_decel_mps2: float = 0.0, priority_accel_mps2: float = 0.0) -> None:
         self.ctx = ctx
         self.arrays = arrays
         self.weights = weights
@@ -46,6 +46,11 @@ class SystemModel:
             decel[ctx.own_route_slots] = own_route_decel_mps2
         self._braking = bool(decel.any())
         self.own_route_decel = decel if isinstance(arrays.xy, np.ndarray) else _as_tensor(decel, arrays.xy)
+        # > 0 speeds up the moving vehicles of the routes the task yields to (up to the traffic's top speed)
+        accel = np.array([priority_accel_mps2 if r in ctx.spec.yield_to else 0.0 for r in ctx.slots.route])
+        self._speeding = bool(accel.any())
+        self.priority_accel = accel if isinstance(arrays.xy, np.ndarray) else _as_tensor(accel, arrays.xy)
+        self.traffic_max_speed = float(ctx.scenario.spec.traffic.vehicle.max_speed_mps)
 
     def ref(self, sit: Situation) -> tuple:
         """Path errors (delta_p, delta_phi, delta_v, query) of ``sit``: pass them to encode and terms."""
@@ -63,5 +68,7 @@ class SystemModel:
         others = predict_step(sit.others, sit.curvature, self.ctx.scenario, self.dt)
         if self._braking:
             others = slow_down(others, self.own_route_decel, self.dt)
+        if self._speeding:
+            others = speed_up(others, self.priority_accel, self.traffic_max_speed, self.dt)
         seg = advance_segment(ego[..., :2], sit.segment, self.arrays, sit.path_index)
         return Situation(ego, others, sit.curvature, sit.path_index, seg)

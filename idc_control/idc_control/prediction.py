@@ -33,6 +33,17 @@ def slow_down(others: Any, decel: Any, dt: float = 0.1) -> Any:
     return xp.stack([others[..., 0], others[..., 1], v - xp.minimum(v, dt * decel), others[..., 3]], -1)
 
 
+def speed_up(others: Any, accel: Any, v_max: float, dt: float = 0.1) -> Any:
+    """Slots ``others`` (..., M, 4) with each moving vehicle's speed raised by ``accel`` (M,) [m/s^2] over ``dt``
+    [s] up to ``v_max`` [m/s] (a faster one keeps its speed): a pessimistic variant of F_pred for priority traffic
+    that may speed up towards the ego, as a queue does that starts at green. Standing slots (placeholders, a car
+    waiting at red) stay. ``accel`` is of the same array module, dtype and device as ``others``."""
+    xp = array_module(others)
+    v = others[..., 2]
+    faster = xp.maximum(v, (v + dt * accel).clip(max=v_max))
+    return xp.stack([others[..., 0], others[..., 1], xp.where(v > 0, faster, v), others[..., 3]], -1)
+
+
 def predict_horizon(others: Any, curvature: Any, scenario: Scenario, steps: int, dt: float = 0.1) -> Any:
     """Slots ``others`` (..., M, 4) rolled ``steps`` times with F_pred: (steps + 1, ..., M, 4), index 0 = now."""
     xp = array_module(others)

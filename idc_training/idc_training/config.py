@@ -78,6 +78,12 @@ class TrainConfig:
             "F_pred's constant speed (0: the paper's model), so that the policy keeps the distance a braking leader "
             "needs. 2.5 continuing session 13's left run: networks-alone collisions with the own route 4 -> 0, with "
             "oncoming traffic 9 -> 1 (seed 0; left.summary.json, not_shipped_continuation_session14)")
+    priority_accel_mps2: float = setting(
+        0.0, ge=0.0, le=10.0,
+        doc="training rollouts speed up the moving vehicles of the routes the task yields to (the left turn's "
+            "oncoming traffic) at this rate [m/s^2] up to the traffic's top speed instead of F_pred's constant "
+            "speed (0: the paper's model), as the yield wall's gap test assumes: continuations of the left model "
+            "drove into oncoming cars starting up at 1-2 m/s, which constant speed predicts to be harmless")
     eval_every: int = setting(2000, ge=1, doc="closed-loop evaluation every this many iterations")
     eval_episodes: int = setting(10, ge=0, doc="episodes per evaluation")
     checkpoint_every_s: float = setting(180.0, gt=0.0, doc="checkpoint period [s wall time]")

@@ -52,7 +52,8 @@ class GEPLearner:
                                                           dtype=torch.float32 if a.dtype.kind == "f" else torch.long))
         weights = replace(CostWeights.preset(cfg.cost_preset), w_alat=cfg.lateral_accel_weight)
         self.model = SystemModel(ctx, self.arrays, weights=weights, constraints=cfg.constraints,
-                                 own_route_decel_mps2=cfg.own_route_decel_mps2)
+                                 own_route_decel_mps2=cfg.own_route_decel_mps2,
+                                 priority_accel_mps2=cfg.priority_accel_mps2)
         self.actor = Actor(ctx.layout.dim, cfg.hidden).to(self.device)
         self.critic = Critic(ctx.layout.dim, cfg.hidden).to(self.device)
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr[0], betas=(0.9, 0.999))

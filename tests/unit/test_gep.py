@@ -367,3 +367,28 @@ def test_an_ego_frame_policy_runs_in_the_tracker_with_its_own_encoder(scenario, 
     with torch.no_grad():
         want = learner.model.scaling.to_physical(learner.actor(torch.as_tensor(obs[None], dtype=torch.float32)))
     np.testing.assert_allclose(decision.raw_action, want.numpy()[0], rtol=1e-4, atol=1e-5)
+
+
+def test_priority_traffic_speeds_up_in_the_rollout_when_configured(scenario):
+    """priority_accel_mps2: the left turn's oncoming (yield_to) slots that move speed up to the traffic's top
+    speed; standing ones (placeholders, a car at red) and other routes keep F_pred's constant speed."""
+    torch.set_num_threads(1)
+    ctx = TaskContext(scenario, "left", make_config("quick").encoder)
+    ud = [j for j, r in enumerate(ctx.slots.route) if r in ctx.spec.yield_to]
+    dl = ctx.slots.route.index("dl")
+    assert list(ctx.spec.yield_to) == ["ud"] and len(ud) >= 2
+    speeds = {}
+    for accel in (0.0, 2.6):
+        cfg = make_config("quick", {"batch_size": 8, "compile": False, "priority_accel_mps2": accel})
+        learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=0)
+        sit = learner.to_torch(_leader_batch(ctx, learner, 4))
+        sit.others[:, ud[0], 2] = 1.0  # an oncoming car starting up
+        sit.others[:, ud[1], 2] = 7.5  # one near the top speed (8 m/s)
+        sit.others[:, dl, 2] = 1.0  # the ego's leader
+        for _ in range(10):  # 1 s
+            sit = learner.model.step(sit, torch.zeros(4, 2))
+        speeds[accel] = sit.others[0, :, 2]
+    torch.testing.assert_close(speeds[0.0][[ud[0], ud[1], dl]], torch.tensor([1.0, 7.5, 1.0]))
+    torch.testing.assert_close(speeds[2.6][[ud[0], ud[1], dl]], torch.tensor([3.6, 8.0, 1.0]))
+    standing = [j for j in range(ctx.layout.n_slots) if j not in (ud[0], ud[1], dl)]
+    assert torch.all(speeds[2.6][standing] == 0.0)  # placeholders stay where they are
