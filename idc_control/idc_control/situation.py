@@ -161,7 +161,8 @@ class TaskContext:
         self.slots = SlotInfo(tuple(routes), np.array(curv), np.array(ph_xy).reshape(-1, 2), np.array(ph_phi))
         #: ego frame: where an empty slot is shown [dx, dy, v, dphi], and how near its placeholder a slot counts
         #: as empty [m] (vehicles of a slot's route lie at least placeholder_gap_m from it)
-        self.empty_slot_ego_frame = np.array([-(settings.relevant_before_m + settings.placeholder_gap_m), 0.0, 0.0, 0.0])
+        behind = settings.relevant_before_m + settings.placeholder_gap_m
+        self.empty_slot_ego_frame = np.array([-behind, 0.0, 0.0, 0.0])
         self.empty_slot_radius_m = 0.5 * settings.placeholder_gap_m
         self.n_interested = len(routes) - settings.red_light_vehicles
         self.layout = self._layout()
