@@ -60,9 +60,7 @@ def time_iterations(scenario: Scenario, task: str, batch: int, horizon: int, ite
     mlp = []
     for _ in range(max(3, iterations // 2)):
         t = time.perf_counter()
-        with torch.autocast(learner.device.type, dtype=torch.bfloat16, enabled=learner._bf16):
-            out = learner.actor(obs)
-        out.float().sum().backward()
+        learner.act(obs).sum().backward()
         mlp.append(time.perf_counter() - t)
     return {"batch": batch, "horizon": horizon, "compile": compile, "actor_precision": actor_precision,
             "compile_steps": cfg.compile_steps if compile else None, "warmup_s": round(warm, 2),

@@ -60,7 +60,10 @@ class TrainConfig:
     rho_interval: int = setting(1000, ge=1, doc="amplify rho every m iterations")
     rho_max: float = setting(300.0, gt=0.0, doc="upper bound on rho")
     actor_lr: tuple[float, float] = setting((3e-4, 1e-5), doc="actor learning rate start, end (linear)")
-    critic_lr: tuple[float, float] = setting((8e-4, 1e-5), doc="critic learning rate start, end (linear)")
+    critic_lr: tuple[float, float] = setting(
+        (8e-4, 1e-5), doc="critic learning rate start, end (linear); a start of 0 freezes the critic (session 21: "
+                          "continuations of the left model with a trained critic broke within ~3,000 iterations, "
+                          "with it frozen they did not)")
     grad_clip: float = setting(10.0, gt=0.0, doc="gradient norm clip")
     hidden: tuple[int, ...] = setting((256, 256), doc="hidden layer sizes")
     buffer_size: int = setting(500000, ge=1000, doc="replay buffer capacity [states]")
@@ -82,22 +85,23 @@ class TrainConfig:
         0.0, ge=0.0, le=10.0,
         doc="training rollouts speed up the moving vehicles of the routes the task yields to (the left turn's "
             "oncoming traffic) at this rate [m/s^2] up to the traffic's top speed instead of F_pred's constant "
-            "speed (0: the paper's model), as the yield wall's gap test assumes: continuations of the left model "
-            "drove into oncoming cars starting up at 1-2 m/s, which constant speed predicts to be harmless")
+            "speed (0: the paper's model), as the yield wall's gap test assumes. 2.6 in a continuation of the left "
+            "model (session 21) did not stop it from driving into oncoming cars moving at 0-4 m/s: 4 -> 48 "
+            "collisions in 1,500 iterations, as without it (left.summary.json, not_shipped_continuation_session21)")
     eval_every: int = setting(2000, ge=1, doc="closed-loop evaluation every this many iterations")
     eval_episodes: int = setting(10, ge=0, doc="episodes per evaluation")
     checkpoint_every_s: float = setting(180.0, gt=0.0, doc="checkpoint period [s wall time]")
     snapshot_every: int = setting(
         0, ge=0, doc="also keep DIR/snapshots/model_<iteration>.pt every this many iterations (0: off), to choose "
                      "among a run's policies by closed-loop evaluation afterwards: continuations of the left model "
-                     "rose and fell by 10+ collisions per 100 episodes within 10,000 iterations")
+                     "went from 3 to 20-48 collisions per 100 episodes within 1,500 iterations")
     threads: int = setting(2, ge=1, doc="torch intra-op threads")
     compile: bool = setting(True, doc="torch.compile the rollout in chunks of compile_steps steps (the actor inside)")
     actor_precision: Literal["float32", "bfloat16"] = setting(
         "float32", doc="precision of the actor MLP's matrix products in the training rollout (torch.autocast; "
-                       "weights, optimizer state and the models stay float32). bfloat16 runs the MLP's forward and "
-                       "backward ~2.3x faster on a CPU with AVX512_BF16 (Zen 4) at 8 mantissa bits; the shipped "
-                       "models were trained in float32")
+                       "weights, optimizer state and the models stay float32). bfloat16, at 8 mantissa bits, on a Zen 4 "
+                       "CPU (AVX512_BF16), batch 1024, T = 25, compiled: the MLP's forward and backward 0.180 -> "
+                       "0.085 s, an iteration 0.281 -> 0.219 s; the shipped models were trained in float32")
     compile_steps: int = setting(
         5, ge=1, le=200, doc="rollout steps per compiled graph: longer fuses more and compiles longer (batch 1024, "
                              "T = 25, 2 cores: 1 step 0.225 s per iteration after 38 s of compiling, 5 steps 0.177 s "

@@ -39,6 +39,10 @@ def frozen_columns(names: Sequence[str], frozen: Sequence[str]) -> list[int]:
 
 
 def _linear(start: float, end: float, total: int):
+    """LambdaLR factor of a rate going linearly from ``start`` to ``end`` over ``total`` iterations; a start of 0
+    keeps the rate at 0 (the network is frozen: ``critic_lr: [0, 0]`` continues an actor against a fixed critic)."""
+    if start == 0.0:
+        return lambda it: 1.0
     return lambda it: (start + (end - start) * min(it, total) / total) / start
 
 
@@ -92,9 +96,7 @@ class GEPLearner:
             sit = Situation(ego, others, curvature, path_index, segment)
             ref = self.model.ref(sit)
             obs = encode(self.ctx, sit, self.arrays, ref)
-            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self._bf16):
-                a = self.actor(obs)
-            u = self.model.scaling.to_physical(a.float())
+            u = self.model.scaling.to_physical(self.act(obs))
             t = self.model.terms(sit, u, ref)
             nxt = self.model.step(sit, u)
             ego, others, segment = nxt.ego, nxt.others, nxt.segment
@@ -104,6 +106,12 @@ class GEPLearner:
             else:
                 j_cost, j_pen = j_cost + t.cost, j_pen + pen
         return obs0, j_cost, j_pen, ego, others, segment
+
+    def act(self, obs):
+        """The actor's normalized action (float32) on ``obs``, its products in ``cfg.actor_precision``."""
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self._bf16):
+            a = self.actor(obs)
+        return a.float()
 
     def rollout(self, sit: Situation):
         """(obs0, J_cost (B,), J_penalty (B,)) of rolling the actor ``horizon`` steps from ``sit``.

@@ -108,11 +108,16 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
         a = learner.numpy_actor()
         return lambda obs: a(obs)
 
+    def save_policy(path: Path) -> float:
+        """The policy checkpoint (train/serve contract) at ``path``; returns the run's wall time [s]."""
+        wall = wall_before + time.perf_counter() - t_start
+        save_checkpoint(path, learner.actor, learner.critic, _meta(ctx, learner, cfg, wall))
+        return wall
+
     def checkpoint() -> None:
         if rank != 0:
             return
-        wall = wall_before + time.perf_counter() - t_start
-        save_checkpoint(out / "model.pt", learner.actor, learner.critic, _meta(ctx, learner, cfg, wall))
+        wall = save_policy(out / "model.pt")
         torch.save({"learner": learner.state_dict(), "buffer": buffer.state_dict(), "rng": rng.bit_generator.state,
                     "torch_rng": torch.get_rng_state(), "wall_time_s": wall, "task": task,
                     "geometry_hash": scenario.task_geometry_hash(task)}, state_path.with_suffix(".tmp"))
@@ -173,9 +178,7 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
                 bar.write(f"iteration {it}: eval " + json.dumps(
                     {k: round(v, 3) for k, v in last_eval.items() if isinstance(v, float)}))
             if rank == 0 and cfg.snapshot_every and it % cfg.snapshot_every == 0:
-                wall = wall_before + time.perf_counter() - t_start
-                save_checkpoint(out / "snapshots" / f"model_{it:06d}.pt", learner.actor, learner.critic,
-                                _meta(ctx, learner, cfg, wall))
+                save_policy(out / "snapshots" / f"model_{it:06d}.pt")
             if rank == 0 and time.perf_counter() - last_ckpt > cfg.checkpoint_every_s:
                 checkpoint()
                 last_ckpt = time.perf_counter()

@@ -392,3 +392,22 @@ def test_priority_traffic_speeds_up_in_the_rollout_when_configured(scenario):
     torch.testing.assert_close(speeds[2.6][[ud[0], ud[1], dl]], torch.tensor([3.6, 8.0, 1.0]))
     standing = [j for j in range(ctx.layout.n_slots) if j not in (ud[0], ud[1], dl)]
     assert torch.all(speeds[2.6][standing] == 0.0)  # placeholders stay where they are
+
+
+def test_a_learning_rate_of_zero_freezes_that_network(scenario):
+    """critic_lr [0, 0]: the actor learns, the critic stays exactly as it was (continuing an actor against a
+    fixed critic); the schedule does not divide by the zero start."""
+    torch.set_num_threads(1)
+    cfg = make_config("quick", {"batch_size": 16, "horizon": 5, "compile": False, "critic_lr": [0.0, 0.0]})
+    ctx = TaskContext(scenario, "left", cfg.encoder)
+    learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=0)
+    learner.continue_at(500)
+    critic0 = {k: v.clone() for k, v in learner.critic.state_dict().items()}
+    actor0 = {k: v.clone() for k, v in learner.actor.state_dict().items()}
+    batch = _leader_batch(ctx, learner, 16)
+    for _ in range(3):
+        m = learner.update(batch)
+    assert np.isfinite(m["J_critic"]) and learner.opt_critic.param_groups[0]["lr"] == 0.0
+    for k, v in learner.critic.state_dict().items():
+        assert torch.equal(v, critic0[k])
+    assert any(not torch.equal(v, actor0[k]) for k, v in learner.actor.state_dict().items())
