@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from idc_planning.resources import DEFAULT_SCENARIO, resolve_config
 from idc_planning.cli import run_cli
@@ -12,19 +13,38 @@ from idc_planning.settings import load_yaml
 
 from .evaluate import EPISODE_STEPS, EPISODE_WARM_UP_S
 
+if TYPE_CHECKING:
+    from .config import TrainConfig
 
-def cmd_train(args) -> int:
-    from idc_planning.scenario import load_scenario
 
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    """The run's settings from the ``train`` options: the preset, then ``--config``, then ``--iterations``.
+
+    ``--resume`` starts from the run's own ``DIR/config.yaml`` instead of the preset, so that a resumed run
+    keeps the settings it was started with (``--config`` and ``--iterations`` still override them)."""
     from .config import make_config
-    from .train import train
 
-    overrides = {}
+    preset, overrides = args.preset or "quick", {}
+    saved = Path(args.out) / "config.yaml"
+    if args.resume and saved.exists():
+        overrides = dict(load_yaml(saved) or {})
+        if args.preset is not None and args.preset != overrides.get("preset", args.preset):
+            raise SystemExit(f"{saved}: the run was started with preset {overrides['preset']!r}, not "
+                             f"{args.preset!r}; leave --preset out to resume it")
+        preset = overrides.get("preset", preset)
     if args.config:
         overrides.update(load_yaml(args.config) or {})
     if args.iterations is not None:
         overrides["iterations"] = args.iterations
-    cfg = make_config(args.preset, overrides)
+    return make_config(preset, overrides)
+
+
+def cmd_train(args) -> int:
+    from idc_planning.scenario import load_scenario
+
+    from .train import train
+
+    cfg = train_config(args)
     scenario = load_scenario(resolve_config(args.scenario))
     scenario.task(args.task)
     summary = train(scenario, args.task, cfg, Path(args.out), seed=args.seed, device=args.device,
@@ -207,15 +227,17 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     tr = sub.add_parser("train", help="train a task's actor and critic")
     tr.add_argument("--task", required=True, help="task name of the scenario (left, straight, right)")
-    tr.add_argument("--preset", choices=("quick", "paper"), default="quick",
-                    help="quick: ~1 h on 2 CPU cores; paper: Table III (default: %(default)s)")
+    tr.add_argument("--preset", choices=("quick", "paper"), default=None,
+                    help="quick: ~1 h on 2 CPU cores; paper: Table III (default: quick; with --resume: the "
+                         "run's own)")
     tr.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario YAML (default: %(default)s)")
     tr.add_argument("--out", required=True, help="run folder (checkpoints, logs, TensorBoard)")
     tr.add_argument("--iterations", type=int, help="override the preset's iteration count")
     tr.add_argument("--config", help="YAML file of TrainConfig overrides (validated)")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 (default: %(default)s)")
-    tr.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    tr.add_argument("--resume", action="store_true",
+                    help="continue the run in --out exactly where it stopped, with its own DIR/config.yaml")
     tr.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this much wall time")
     tr.add_argument("--init-from", help="continue training a checkpoint (e.g. config/models/left.pt) with a "
                                         "fresh buffer: weights, rho and iteration count carry over")

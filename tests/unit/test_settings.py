@@ -199,3 +199,24 @@ def test_tracker_parameter_file_holds_the_tracker_defaults_and_bad_keys_are_name
     f.write_text("tracker:\n  ros__parameters:\n    shield:\n      stepz: 10\n")
     with pytest.raises(SettingsError, match=r"t\.yaml.*shield\.stepz.*unknown key"):
         load_tracker_settings(f)
+
+
+def test_resume_keeps_the_runs_own_settings_and_options_still_override_them(tmp_path):
+    """``train --resume`` without ``--config`` used to fall back to the preset's settings (a resumed
+    continuation silently lost its learning rates and iteration count)."""
+    from idc_training.cli import build_parser, train_config
+    from idc_training.config import make_config
+
+    run = make_config("quick", {"batch_size": 96, "critic_lr": [0.0, 0.0], "iterations": 5000})
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(to_mapping(run), sort_keys=False))
+    parse = build_parser().parse_args
+    base = ["train", "--task", "left", "--out", str(tmp_path)]
+    assert train_config(parse(base + ["--resume"])) == run
+    assert train_config(parse(base)).batch_size == make_config("quick").batch_size  # a new run: the preset
+    more = train_config(parse(base + ["--resume", "--iterations", "9000"]))
+    assert (more.iterations, more.batch_size) == (9000, 96)
+    over = tmp_path / "over.yaml"
+    over.write_text("batch_size: 128\n")
+    assert train_config(parse(base + ["--resume", "--config", str(over)])).batch_size == 128
+    with pytest.raises(SystemExit, match="started with preset 'quick'"):
+        train_config(parse(base + ["--resume", "--preset", "paper"]))
