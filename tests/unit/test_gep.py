@@ -411,3 +411,32 @@ def test_a_learning_rate_of_zero_freezes_that_network(scenario):
     for k, v in learner.critic.state_dict().items():
         assert torch.equal(v, critic0[k])
     assert any(not torch.equal(v, actor0[k]) for k, v in learner.actor.state_dict().items())
+
+
+def test_resumed_state_takes_the_configs_learning_rates(scenario):
+    """A run resumed with new ``critic_lr`` / ``actor_lr`` uses them (the saved schedule's base rate used to
+    win: session 22's resume with ``critic_lr: [0, 0]`` kept the saved 1e-12); the same config resumes at
+    exactly the saved rates."""
+    torch.set_num_threads(1)
+    base = {"batch_size": 16, "horizon": 5, "compile": False, "iterations": 1000}
+    cfg = make_config("quick", base)
+    ctx = TaskContext(scenario, "left", cfg.encoder)
+    paths = pregenerated_paths(scenario, "left")
+    learner = GEPLearner(ctx, paths, cfg, seed=0)
+    learner.continue_at(400)
+    learner.update(_leader_batch(ctx, learner, 16))
+    state = learner.state_dict()
+    rates = [learner.opt_actor.param_groups[0]["lr"], learner.opt_critic.param_groups[0]["lr"]]
+
+    same = GEPLearner(ctx, paths, cfg, seed=1)
+    same.load_state_dict(state)
+    assert [same.opt_actor.param_groups[0]["lr"], same.opt_critic.param_groups[0]["lr"]] == pytest.approx(rates)
+
+    new = make_config("quick", {**base, "critic_lr": [0.0, 0.0], "actor_lr": [2e-4, 2e-5]})
+    changed = GEPLearner(ctx, paths, new, seed=1)
+    changed.load_state_dict(state)
+    assert changed.opt_critic.param_groups[0]["lr"] == 0.0
+    assert changed.opt_actor.param_groups[0]["lr"] == pytest.approx(2e-4 + (2e-5 - 2e-4) * 401 / 1000)
+    changed.update(_leader_batch(ctx, changed, 16))  # the schedule goes on from there
+    assert changed.opt_actor.param_groups[0]["lr"] == pytest.approx(2e-4 + (2e-5 - 2e-4) * 402 / 1000)
+    assert changed.opt_critic.param_groups[0]["lr"] == 0.0
