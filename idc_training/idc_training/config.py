@@ -63,7 +63,8 @@ class TrainConfig:
     critic_lr: tuple[float, float] = setting(
         (8e-4, 1e-5), doc="critic learning rate start, end (linear); a start of 0 freezes the critic (session 21: "
                           "continuations of the left model with a trained critic broke within ~3,000 iterations, "
-                          "with it frozen they did not)")
+                          "with it frozen they did not; the shipped left model is such a continuation: 4,500 "
+                          "iterations, networks-alone collisions 5.3 -> 2.7 %)")
     grad_clip: float = setting(10.0, gt=0.0, doc="gradient norm clip")
     hidden: tuple[int, ...] = setting((256, 256), doc="hidden layer sizes")
     buffer_size: int = setting(500000, ge=1000, doc="replay buffer capacity [states]")
