@@ -210,15 +210,11 @@ class GEPLearner:
         self.critic.load_state_dict(d["critic"])
         self.opt_actor.load_state_dict(d["opt_actor"])
         self.opt_critic.load_state_dict(d["opt_critic"])
-        self.sched_actor.load_state_dict(d["sched_actor"])
-        self.sched_critic.load_state_dict(d["sched_critic"])
-        self.rho, self.iteration = d["rho"], d["iteration"]
-        # The saved state carries the schedule's base rate; the config's rates win, so that a resumed run with
-        # new ``actor_lr`` / ``critic_lr`` uses them (an unchanged config gives exactly the saved rates).
-        for opt, sched, (start, end) in ((self.opt_actor, self.sched_actor, self.cfg.actor_lr),
-                                         (self.opt_critic, self.sched_critic, self.cfg.critic_lr)):
-            sched.base_lrs = [start] * len(opt.param_groups)
-            sched.lr_lambdas = [_linear(start, end, self.cfg.iterations)] * len(opt.param_groups)
+        self.rho = d["rho"]
+        # The learning-rate schedules follow from the config and the iteration alone, so they are rebuilt rather
+        # than loaded: a run resumed with new ``actor_lr`` / ``critic_lr`` uses them (the saved base rates used to
+        # win), an unchanged config resumes at exactly the saved rates.
+        for opt, (start, _) in ((self.opt_actor, self.cfg.actor_lr), (self.opt_critic, self.cfg.critic_lr)):
             for group in opt.param_groups:
                 group["initial_lr"] = start
-                group["lr"] = start * sched.lr_lambdas[0](sched.last_epoch)
+        self.continue_at(d["iteration"])
