@@ -35,7 +35,7 @@ def synthetic_batch(ctx: TaskContext, learner: GEPLearner, n: int, seed: int = 0
 
 def time_iterations(scenario: Scenario, task: str, batch: int, horizon: int, iterations: int, compile: bool,
                     device: str = "cpu", threads: int = 2, compile_steps: int | None = None,
-                    actor_precision: str = "float32") -> dict:
+                    actor_precision: str = "auto") -> dict:
     import torch
 
     torch.set_num_threads(threads)
@@ -62,7 +62,7 @@ def time_iterations(scenario: Scenario, task: str, batch: int, horizon: int, ite
         t = time.perf_counter()
         learner.act(obs).sum().backward()
         mlp.append(time.perf_counter() - t)
-    return {"batch": batch, "horizon": horizon, "compile": compile, "actor_precision": actor_precision,
+    return {"batch": batch, "horizon": horizon, "compile": compile, "actor_precision": learner.actor_precision,
             "compile_steps": cfg.compile_steps if compile else None, "warmup_s": round(warm, 2),
             "s_per_iteration_p50": round(float(np.median(samples)), 4),
             "s_per_iteration_min": round(float(np.min(samples)), 4),

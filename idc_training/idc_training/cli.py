@@ -252,8 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--compile-steps", type=int, default=None,
                     help="rollout steps per compiled graph (default: the quick preset's); the first compile of a "
                          "new length takes minutes, inductor's cache makes later ones ~30 s")
-    be.add_argument("--actor-precision", nargs="+", choices=("float32", "bfloat16"), default=["float32"],
-                    help="the training config's actor_precision, one timing each (default: %(default)s)")
+    be.add_argument("--actor-precision", nargs="+", choices=("auto", "float32", "bfloat16"), default=["auto"],
+                    help="the training config's actor_precision, one timing each (default: %(default)s, the quick "
+                         "preset's: bfloat16 where the hardware has it)")
     be.add_argument("--env-steps", type=int, default=2000, help="timed environment steps (0: skip)")
     be.add_argument("--device", default="cpu")
     be.add_argument("--json", help="also write the numbers as JSON here")

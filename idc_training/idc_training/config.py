@@ -1,15 +1,24 @@
 """Training configuration: typed, validated, with the ``paper`` and ``quick`` presets.
 
-``paper`` is Table III exactly. ``quick`` is for a 2-core CPU and about an hour per task:
+``paper`` is Table III exactly. ``quick`` (the field defaults) is for a 2-core CPU and about an hour per task:
 
 * rho starts at 10 and is amplified by 1.5 every 1,000 iterations up to 300 (the paper's rho = 1 for the
   first 10,000 iterations leaves the policy colliding after an hour's worth of iterations: the probe saw
   33% collisions with it against 23% with rho = 10);
 * horizon T = 30 (3 s): stopping from 8 m/s at -3 m/s^2 takes 2.7 s, so T = 25 cannot see the end of a stop;
 * batch 512: half the cost per iteration of 1024 for little extra gradient noise at this learning rate;
-* learning rates as Table III, decayed linearly over the run; gradients clipped to norm 10 (the authors');
+* learning rates a third of Table III's (actor 1e-4, critic 3e-4, decayed linearly to 1e-5 over the run);
+  gradients clipped to norm 10 (the authors');
+* the position-free observation (``encoder.frame: ego``) with only leaders in the own route's slots, the own
+  route's slots braking at 2.5 m/s^2 in the rollouts and a small lateral-acceleration cost (the settings the
+  earlier left models were continued with), from scratch. Sessions 22-23: 60 minutes on a Zen 4 CPU (18,997
+  iterations, seed 221) gave a left policy whose networks alone collide in 3 of 300 paired evaluation episodes
+  (seeds 0 / 11 / 22), shipped as ``config/models/left.pt``; a fresh map-frame run with Table III's rates
+  (session 13) collided in 34 % after 138 minutes;
+* the actor's products in bfloat16 where the hardware has it (``actor_precision: auto``);
 * the rollout is compiled in chunks of 5 steps (``compile_steps``): the first compile takes ~3 minutes, not the
-  whole horizon's ~9, which an hour's run would not earn back. ``paper`` compiles all 25 steps as one graph.
+  whole horizon's ~9, which an hour's run would not earn back. ``paper`` compiles all 25 steps as one graph;
+* a snapshot every 2,000 iterations, to choose among a run's policies by closed-loop evaluation.
 """
 
 from __future__ import annotations
@@ -59,9 +68,9 @@ class TrainConfig:
     rho_amplifier: float = setting(1.5, ge=1.0, doc="penalty amplifier c")
     rho_interval: int = setting(1000, ge=1, doc="amplify rho every m iterations")
     rho_max: float = setting(300.0, gt=0.0, doc="upper bound on rho")
-    actor_lr: tuple[float, float] = setting((3e-4, 1e-5), doc="actor learning rate start, end (linear)")
+    actor_lr: tuple[float, float] = setting((1e-4, 1e-5), doc="actor learning rate start, end (linear; Table III: 3e-4, 1e-5)")
     critic_lr: tuple[float, float] = setting(
-        (8e-4, 1e-5), doc="critic learning rate start, end (linear); a start of 0 freezes the critic (session 21: "
+        (3e-4, 1e-5), doc="critic learning rate start, end (linear; Table III: 8e-4, 1e-5); a start of 0 freezes the critic (session 21: "
                           "continuations of the left model with a trained critic broke within ~3,000 iterations, "
                           "with it frozen they did not; the shipped left model is such a continuation: 4,500 "
                           "iterations, networks-alone collisions 5.3 -> 2.7 %)")
@@ -73,11 +82,11 @@ class TrainConfig:
     critic_includes_penalty: bool = setting(False, doc="critic target = cost + rho * penalty (paper: cost only)")
     cost_preset: Literal["authors", "paper"] = setting("authors", doc="stage-cost weights")
     lateral_accel_weight: float = setting(
-        0.0, ge=0.0, doc="weight of (v_lon omega)^2 added to the preset's stage cost [s^4/m^2] (CostWeights.w_alat; "
+        0.02, ge=0.0, doc="weight of (v_lon omega)^2 added to the preset's stage cost [s^4/m^2] (CostWeights.w_alat; "
                          "the presets do not weight lateral acceleration). 0.02 continuing the left model: comfort "
                          "2.2 -> 1.74; continuing the right model: 2.4 -> 2.7 (see config/train_comfort.yaml)")
     own_route_decel_mps2: float = setting(
-        0.0, ge=0.0, le=10.0,
+        2.5, ge=0.0, le=10.0,
         doc="training rollouts brake the ego's own-route slots at this rate [m/s^2] down to standstill instead of "
             "F_pred's constant speed (0: the paper's model), so that the policy keeps the distance a braking leader "
             "needs. 2.5 continuing session 13's left run: networks-alone collisions with the own route 4 -> 0, with "
@@ -93,16 +102,19 @@ class TrainConfig:
     eval_episodes: int = setting(10, ge=0, doc="episodes per evaluation")
     checkpoint_every_s: float = setting(180.0, gt=0.0, doc="checkpoint period [s wall time]")
     snapshot_every: int = setting(
-        0, ge=0, doc="also keep DIR/snapshots/model_<iteration>.pt every this many iterations (0: off), to choose "
+        2000, ge=0, doc="also keep DIR/snapshots/model_<iteration>.pt every this many iterations (0: off), to choose "
                      "among a run's policies by closed-loop evaluation afterwards: continuations of the left model "
                      "went from 3 to 20-48 collisions per 100 episodes within 1,500 iterations")
     threads: int = setting(2, ge=1, doc="torch intra-op threads")
     compile: bool = setting(True, doc="torch.compile the rollout in chunks of compile_steps steps (the actor inside)")
-    actor_precision: Literal["float32", "bfloat16"] = setting(
-        "float32", doc="precision of the actor MLP's matrix products in the training rollout (torch.autocast; "
+    actor_precision: Literal["auto", "float32", "bfloat16"] = setting(
+        "auto", doc="precision of the actor MLP's matrix products in the training rollout (torch.autocast; "
                        "weights, optimizer state and the models stay float32). bfloat16, at 8 mantissa bits, on a Zen 4 "
                        "CPU (AVX512_BF16), batch 1024, T = 25, compiled: the MLP's forward and backward 0.180 -> "
-                       "0.085 s, an iteration 0.281 -> 0.219 s; the shipped models were trained in float32")
+                       "0.085 s, an iteration 0.281 -> 0.219 s. auto: bfloat16 on a CUDA device with bf16 and on a "
+                       "CPU with AVX512_BF16 or AMX (elsewhere bf16 is emulated, slower than float32), else "
+                       "float32 (resolve_actor_precision; the run's summary records which). The shipped left model "
+                       "was trained in bfloat16, straight and right in float32")
     compile_steps: int = setting(
         5, ge=1, le=200, doc="rollout steps per compiled graph: longer fuses more and compiles longer (batch 1024, "
                              "T = 25, 2 cores: 1 step 0.225 s per iteration after 38 s of compiling, 5 steps 0.177 s "
@@ -112,7 +124,7 @@ class TrainConfig:
                 "('lu0.x'), slots ('lu0') or interested routes ('lu'). For continuing a model on new states "
                 "without also learning inputs it had at zero weight")
     env: EnvSettings = setting(EnvSettings(start_in_junction_fraction=0.25))
-    encoder: EncoderSettings = setting(EncoderSettings())
+    encoder: EncoderSettings = setting(EncoderSettings(frame="ego", own_route_leaders_only=True))
     constraints: ConstraintSettings = setting(ConstraintSettings())
 
 
@@ -120,7 +132,9 @@ PRESETS = {
     "quick": TrainConfig(),
     "paper": TrainConfig(preset="paper", iterations=200000, batch_size=1024, horizon=25, rho_init=1.0,
                          rho_amplifier=1.1, rho_interval=10000, rho_max=1e9, env_steps_per_iteration=10,
-                         compile_steps=25),
+                         actor_lr=(3e-4, 1e-5), critic_lr=(8e-4, 1e-5), lateral_accel_weight=0.0,
+                         own_route_decel_mps2=0.0, compile_steps=25, snapshot_every=0, actor_precision="float32",
+                         encoder=EncoderSettings()),
 }
 
 

@@ -46,6 +46,20 @@ def _linear(start: float, end: float, total: int):
     return lambda it: (start + (end - start) * min(it, total) / total) / start
 
 
+def resolve_actor_precision(precision: str, device: torch.device) -> str:
+    """``float32`` or ``bfloat16`` for a config's ``actor_precision`` on ``device``: ``auto`` is bfloat16 where
+    the hardware computes it natively (a CUDA device that supports it; a CPU with AVX512_BF16 or AMX tiles),
+    float32 elsewhere."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        native = torch.cuda.is_bf16_supported()
+    else:
+        native = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    return "bfloat16" if native else "float32"
+
+
+
 class GEPLearner:
     def __init__(self, ctx: TaskContext, paths: Sequence[Path], cfg: TrainConfig, device: str = "cpu",
                  seed: int = 0) -> None:
@@ -67,7 +81,8 @@ class GEPLearner:
         self.rho = cfg.rho_init
         self.iteration = 0
         self._compiled = None
-        self._bf16 = cfg.actor_precision == "bfloat16"
+        self.actor_precision = resolve_actor_precision(cfg.actor_precision, self.device)
+        self._bf16 = self.actor_precision == "bfloat16"
         self.frozen = torch.as_tensor(frozen_columns(ctx.layout.names, cfg.frozen_inputs), dtype=torch.long,
                                       device=self.device)
 

@@ -38,7 +38,7 @@ from .gep import GEPLearner
 def _meta(ctx: TaskContext, learner: GEPLearner, cfg: TrainConfig, wall_s: float) -> dict:
     meta = contract(ctx, cfg.hidden, learner.model.scaling)
     meta.update({"training": to_mapping(cfg), "iteration": learner.iteration, "rho": learner.rho,
-                 "wall_time_s": wall_s})
+                 "wall_time_s": wall_s, "actor_precision": learner.actor_precision})
     return meta
 
 
@@ -191,7 +191,8 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
     wall = wall_before + time.perf_counter() - t_start
     metrics_f.close()
     summary = {"task": task, "scenario": scenario.name, "iterations": learner.iteration, "wall_time_s": wall,
-               "env_steps": env.total_steps, "final": _last_metrics(out), "evaluation": last_eval}
+               "env_steps": env.total_steps, "actor_precision": learner.actor_precision,
+               "final": _last_metrics(out), "evaluation": last_eval}
     summary["world_size"] = world
     summary["actor_checksum"] = learner.parameter_checksum()
     if rank == 0:

@@ -11,8 +11,8 @@ from idc_control.situation import Situation, TaskContext, encode
 from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
 from idc_planning.scenario import load_scenario
-from idc_training.config import make_config
-from idc_training.gep import GEPLearner, frozen_columns
+from idc_training.config import PRESETS, make_config
+from idc_training.gep import GEPLearner, frozen_columns, resolve_actor_precision
 
 
 @pytest.fixture(scope="module")
@@ -135,6 +135,35 @@ def test_frozen_inputs_that_name_nothing_are_refused_by_name(scenario):
     assert frozen_columns(names, []) == []
     with pytest.raises(ValueError, match="'xu'.*slots: ego, dl0"):
         frozen_columns(names, ["xu"])
+
+
+def test_the_paper_preset_is_table_iii_with_the_papers_models_and_observation():
+    """``quick`` changed learning rates, models and observation (session 23); ``paper`` must not follow it."""
+    cfg = PRESETS["paper"]
+    assert (cfg.iterations, cfg.batch_size, cfg.horizon, cfg.buffer_size, cfg.hidden) == (200000, 1024, 25, 500000,
+                                                                                           (256, 256))
+    assert (cfg.rho_init, cfg.rho_amplifier, cfg.rho_interval) == (1.0, 1.1, 10000)
+    assert cfg.actor_lr == (3e-4, 1e-5) and cfg.critic_lr == (8e-4, 1e-5)
+    assert cfg.own_route_decel_mps2 == 0.0 and cfg.priority_accel_mps2 == 0.0 and cfg.lateral_accel_weight == 0.0
+    assert cfg.encoder.frame == "map" and not cfg.encoder.own_route_leaders_only
+    assert cfg.actor_precision == "float32"
+    quick = PRESETS["quick"]
+    assert quick.encoder.frame == "ego" and quick.actor_precision == "auto" and quick.own_route_decel_mps2 == 2.5
+
+
+@pytest.mark.parametrize("avx512_bf16, amx, want", [(True, False, "bfloat16"), (False, True, "bfloat16"),
+                                                    (False, False, "float32")])
+def test_auto_precision_is_bfloat16_only_on_a_cpu_that_computes_it(scenario, monkeypatch, avx512_bf16, amx, want):
+    """Without AVX512_BF16 or AMX the CPU emulates bfloat16, slower than float32: ``auto`` must not pick it there.
+    The learner records what it resolved (the run's summary and checkpoint carry it)."""
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    cpu = torch.device("cpu")
+    assert resolve_actor_precision("auto", cpu) == want
+    assert [resolve_actor_precision(p, cpu) for p in ("float32", "bfloat16")] == ["float32", "bfloat16"]
+    cfg = make_config("quick", {"batch_size": 8, "horizon": 2, "compile": False})
+    learner = GEPLearner(TaskContext(scenario, "left", cfg.encoder), pregenerated_paths(scenario, "left"), cfg)
+    assert learner.actor_precision == want
 
 
 def test_a_nested_override_keeps_the_presets_other_keys():
