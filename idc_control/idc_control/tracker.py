@@ -127,8 +127,17 @@ class Tracker:
         self.curvatures: list[np.ndarray] = []
         self.chosen = -1
         self.stop_path = -1  # the candidate a path-keeping controlled stop follows while it lasts (-1: none)
-        self.last_command = np.array([0.0, ctx.vehicle.a_min])
+        self.last_command = np.array([0.0, ctx.vehicle.a_min])  # what reset() restores
         self.ref_index = ctx.layout.names.index("ref.delta_p")  # then delta_phi, in an observation row
+
+    def reset(self) -> None:
+        """A new drive (an evaluation episode, the ego placed somewhere else): forget the path selection, a
+        controlled stop's path and the last command, so that the shield's steering-rate limit and a held stop
+        angle start from the wheels straight, as in a fresh tracker. ``set_candidates`` keeps the last command:
+        on the car new candidates arrive while it drives."""
+        self.chosen = -1
+        self.stop_path = -1
+        self.last_command = np.array([0.0, self.ctx.vehicle.a_min])
 
     def set_candidates(self, paths: Sequence[Path]) -> None:
         """New candidate paths (e.g. from ``/idc/candidate_paths``); resets the path selection."""

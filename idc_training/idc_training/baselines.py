@@ -21,6 +21,11 @@ class MPCTracker:
         self.paths: list[Path] = []
         self.mpc: MPCController | None = None
 
+    def reset(self) -> None:
+        """A new drive: forget the warm starts."""
+        if self.mpc is not None:
+            self.mpc.reset()
+
     def set_candidates(self, paths: Sequence[Path]) -> None:
         if self.mpc is None or [p.id for p in paths] != [p.id for p in self.paths]:
             self.mpc = MPCController(self.ctx, list(paths))

@@ -30,8 +30,10 @@ def record_decision(log: EpisodeLog, t: float, ego: np.ndarray, d: Decision, lig
 
 
 def run_episode(env: SamplingEnv, tracker: Tracker, record_vehicles: bool = False) -> EpisodeLog:
-    """Drive one episode from a fresh start with the tracker; returns the log."""
+    """Drive one episode from a fresh start with the tracker, reset first (the episode does not depend on the one
+    before it); returns the log."""
     env.reset()
+    tracker.reset()
     tracker.set_candidates(env.paths)
     log = EpisodeLog(env.ctx.task, "timeout", 0)
     while True:

@@ -320,6 +320,7 @@ class _Ego:
         else:
             env.ego, env.path_index, env.steps = np.asarray(self.spec.start, dtype=float), 0, 0
             env.sim.add_ego(env.ego[0], env.ego[1], env.ego[4], env.ego[2], env.ctx.route.code)
+        self.tracker.reset()
         self.tracker.set_candidates(env.paths)
         self.log, self.partners, self.world = EpisodeLog(self.label, "timeout", 0), [], []
 

@@ -246,11 +246,16 @@ class RuleBasedController:
         self.settings = settings
         self.paths: list[Path] = []
         self.arrays: PathArrays | None = None
-        self.chosen = -1
-        self.last_command = np.array([0.0, self.ctx.vehicle.a_min])
         self.reset()
 
     def reset(self) -> None:
+        """A new drive: forget the path selection, the last command (a held stop angle starts from the wheels
+        straight) and the tracking state, as in a fresh controller."""
+        self.chosen = -1
+        self.last_command = np.array([0.0, self.ctx.vehicle.a_min])
+        self._reset_tracking()
+
+    def _reset_tracking(self) -> None:
         """Forget the tracking state (reference speed, integrators)."""
         self.v_ref = math.nan  # reference speed [m/s]
         self.a_ref = 0.0  # reference acceleration of the last cycle [m/s^2]
@@ -264,7 +269,7 @@ class RuleBasedController:
         entry = self.ctx.entry_lane  # arc length of its stop line on each path (the paths start on it)
         self.s_line = np.array([float(np.dot(entry.end - path.xy[0], entry.direction)) for path in self.paths])
         self.chosen = -1
-        self.reset()
+        self._reset_tracking()
 
     # ------------------------------------------------------------------ the cycle
 
@@ -462,7 +467,7 @@ class RuleBasedController:
             for i in range(n):
                 horizon[i + 1] = ego_step(horizon[i], u, p, self.settings.dt_s)
         self.last_command = u
-        self.reset()
+        self._reset_tracking()
         return Decision(u, u.copy(), np.full(len(self.paths), np.nan), self.chosen,
                         self.paths[self.chosen].id if 0 <= self.chosen < len(self.paths) else "", False, "stop",
                         horizon, np.tile(u, (n, 1)), time.perf_counter() - t0, reason)

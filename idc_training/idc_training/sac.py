@@ -291,7 +291,12 @@ class SACController:
         self.chosen = -1
         p = self.ctx.vehicle
         self.lo, self.hi = np.array([-p.delta_max, p.a_min]), np.array([p.delta_max, p.a_max])
-        self.last_command = np.array([0.0, p.a_min])
+        self.reset()
+
+    def reset(self) -> None:
+        """A new drive: forget the path taken and the last command (a held stop angle starts straight)."""
+        self.chosen = -1
+        self.last_command = np.array([0.0, self.lo[1]])
 
     def set_candidates(self, paths: Sequence[CandidatePath]) -> None:
         self.paths = list(paths)

@@ -199,12 +199,20 @@ def test_a_continued_run_takes_the_schedules_learning_rates_at_its_iteration(sce
     assert learner.opt_actor.param_groups[0]["lr"] == pytest.approx(1e-3 + 0.41 * (1e-4 - 1e-3))
 
 
+def _policy_meta(ctx, cfg, learner) -> dict:
+    """A checkpoint's meta as training writes it: the contract and the training config (the tracker builds its
+    encoder from the latter)."""
+    from idc_planning.settings import to_mapping
+
+    return {**contract(ctx, cfg.hidden, learner.model.scaling), "training": to_mapping(cfg)}
+
+
 def test_checkpoint_round_trip_and_refusal(scenario, tmp_path):
     cfg = make_config("quick", {"compile": False})
     ctx = TaskContext(scenario, "left", cfg.encoder)
     learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg)
     path = tmp_path / "model.pt"
-    save_checkpoint(path, learner.actor, learner.critic, contract(ctx, cfg.hidden, learner.model.scaling))
+    save_checkpoint(path, learner.actor, learner.critic, _policy_meta(ctx, cfg, learner))
     policy = load_policy(path, ctx)
     batch = _leader_batch(ctx, learner, 4)
     obs = encode(ctx, learner.to_torch(batch), learner.arrays)
@@ -232,7 +240,7 @@ def test_checkpoint_round_trip_and_refusal(scenario, tmp_path):
     # a checkpoint from before yield walls runs without them (what it was trained with)
     from idc_control.tracker import load_tracker
 
-    meta = contract(ctx, cfg.hidden, learner.model.scaling)
+    meta = _policy_meta(ctx, cfg, learner)
     meta["observation"].pop("yield_walls")
     old = tmp_path / "before_walls.pt"
     save_checkpoint(old, learner.actor, learner.critic, meta)
@@ -257,7 +265,7 @@ def test_tracker_shield_keeps_clear_of_the_yield_wall(scenario, tmp_path):
     ctx = TaskContext(scenario, "left", cfg.encoder)
     learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg)
     path = tmp_path / "walls.pt"
-    save_checkpoint(path, learner.actor, learner.critic, contract(ctx, cfg.hidden, learner.model.scaling))
+    save_checkpoint(path, learner.actor, learner.critic, _policy_meta(ctx, cfg, learner))
     tracker = load_tracker(path, scenario, "left")
     tracker.set_candidates(pregenerated_paths(scenario, "left"))
     (z,) = yield_zones(tracker.ctx, tracker.arrays)
@@ -408,7 +416,8 @@ def test_priority_traffic_speeds_up_in_the_rollout_when_configured(scenario):
     assert list(ctx.spec.yield_to) == ["ud"] and len(ud) >= 2
     speeds = {}
     for accel in (0.0, 2.6):
-        cfg = make_config("quick", {"batch_size": 8, "compile": False, "priority_accel_mps2": accel})
+        cfg = make_config("quick", {"batch_size": 8, "compile": False, "priority_accel_mps2": accel,
+                                    "own_route_decel_mps2": 0.0})  # the leader at F_pred's constant speed
         learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=0)
         sit = learner.to_torch(_leader_batch(ctx, learner, 4))
         sit.others[:, ud[0], 2] = 1.0  # an oncoming car starting up

@@ -329,6 +329,35 @@ def test_the_tracker_s_controlled_stop_follows_the_chosen_path(tracker, stop_ste
         assert want > 0.0 and d.command[0] == pytest.approx(want, rel=1e-3, abs=1e-4)
 
 
+def test_reset_starts_a_new_drive_as_a_fresh_tracker_would(tracker):
+    """Evaluation runs a worker's episodes through one tracker: its controlled stop held the steering angle with
+    which the episode before ended (session 23: one episode timed out, passed or left the road depending on
+    which episode the worker had run before it). reset() forgets it; new candidates alone do not (on the car they
+    arrive while it drives)."""
+    tr = Tracker(tracker.ctx, tracker.policy, TrackerSettings(stop_steering="hold"))
+    tr.set_candidates(tracker.paths[:1])
+    path = tr.paths[0]
+    i = int(np.searchsorted(path.s, 25.0))
+    ahead = path.xy[i] + 6.0 * np.array([math.cos(path.heading[i]), math.sin(path.heading[i])])
+    ego = np.array([path.xy[i][0], path.xy[i][1], 8.0, 0.0, path.heading[i], 0.0])
+    v = VehicleArrays(np.array([ahead[0]]), np.array([ahead[1]]), np.array([path.heading[i]]), np.array([0.0]),
+                      np.array([SC.routes["dl"].index]))
+    lights = {"ns": "green", "ew": "red", "right": "green"}
+    fresh = Tracker(tracker.ctx, tracker.policy, TrackerSettings(stop_steering="hold"))
+    fresh.set_candidates(tracker.paths[:1])
+    want = fresh.step(ego, v, lights)
+    assert want.shield_status == "fallback" and want.command[0] == 0.0
+    tr.last_command = np.array([0.3, 1.0])  # how the episode before ended
+    tr.set_candidates(tracker.paths[:1])
+    assert tr.step(ego, v, lights).command[0] == pytest.approx(0.3)
+    tr.last_command = np.array([0.3, 1.0])
+    tr.reset()
+    tr.set_candidates(tracker.paths[:1])
+    got = tr.step(ego, v, lights)
+    np.testing.assert_array_equal(got.command, want.command)
+    assert (got.chosen, got.shield_status) == (want.chosen, want.shield_status)
+
+
 def test_the_path_keeping_stop_follows_the_ego_s_own_lane_and_keeps_it_while_the_stop_lasts(tracker):
     # in the box of the left turn, 0.3 m right of the inner lane's path, a car standing 6 m ahead, the critic's
     # choice forced onto the outer lane's path (4.7 m further right): the stop steers back onto the inner path,
