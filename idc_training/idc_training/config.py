@@ -68,12 +68,13 @@ class TrainConfig:
     rho_amplifier: float = setting(1.5, ge=1.0, doc="penalty amplifier c")
     rho_interval: int = setting(1000, ge=1, doc="amplify rho every m iterations")
     rho_max: float = setting(300.0, gt=0.0, doc="upper bound on rho")
-    actor_lr: tuple[float, float] = setting((1e-4, 1e-5), doc="actor learning rate start, end (linear; Table III: 3e-4, 1e-5)")
+    actor_lr: tuple[float, float] = setting(
+        (1e-4, 1e-5), doc="actor learning rate start, end (linear; Table III: 3e-4, 1e-5)")
     critic_lr: tuple[float, float] = setting(
-        (3e-4, 1e-5), doc="critic learning rate start, end (linear; Table III: 8e-4, 1e-5); a start of 0 freezes the critic (session 21: "
-                          "continuations of the left model with a trained critic broke within ~3,000 iterations, "
-                          "with it frozen they did not; the shipped left model is such a continuation: 4,500 "
-                          "iterations, networks-alone collisions 5.3 -> 2.7 %)")
+        (3e-4, 1e-5), doc="critic learning rate start, end (linear; Table III: 8e-4, 1e-5); a start of 0 freezes the "
+                          "critic (session 21: continuations of the map-frame left model with a trained critic broke "
+                          "within ~3,000 iterations, with it frozen they did not; session 22's left model was such a "
+                          "continuation: 4,500 iterations, networks-alone collisions 5.3 -> 2.7 %)")
     grad_clip: float = setting(10.0, gt=0.0, doc="gradient norm clip")
     hidden: tuple[int, ...] = setting((256, 256), doc="hidden layer sizes")
     buffer_size: int = setting(500000, ge=1000, doc="replay buffer capacity [states]")
@@ -108,13 +109,13 @@ class TrainConfig:
     threads: int = setting(2, ge=1, doc="torch intra-op threads")
     compile: bool = setting(True, doc="torch.compile the rollout in chunks of compile_steps steps (the actor inside)")
     actor_precision: Literal["auto", "float32", "bfloat16"] = setting(
-        "auto", doc="precision of the actor MLP's matrix products in the training rollout (torch.autocast; "
-                       "weights, optimizer state and the models stay float32). bfloat16, at 8 mantissa bits, on a Zen 4 "
-                       "CPU (AVX512_BF16), batch 1024, T = 25, compiled: the MLP's forward and backward 0.180 -> "
-                       "0.085 s, an iteration 0.281 -> 0.219 s. auto: bfloat16 on a CUDA device with bf16 and on a "
-                       "CPU with AVX512_BF16 or AMX (elsewhere bf16 is emulated, slower than float32), else "
-                       "float32 (resolve_actor_precision; the run's summary records which). The shipped left model "
-                       "was trained in bfloat16, straight and right in float32")
+        "auto", doc="precision of the actor MLP's matrix products in the training rollout (torch.autocast; weights, "
+                    "optimizer state and the models stay float32). bfloat16, at 8 mantissa bits, on a Zen 4 CPU "
+                    "(AVX512_BF16), batch 1024, T = 25, compiled: the MLP's forward and backward 0.180 -> 0.085 s, an "
+                    "iteration 0.281 -> 0.219 s. auto: bfloat16 on a CUDA device with bf16 and on a CPU with "
+                    "AVX512_BF16 or AMX (elsewhere bf16 is emulated, slower than float32), else float32 "
+                    "(gep.resolve_actor_precision; the run's summary and checkpoints record which). The shipped left "
+                    "model was trained in bfloat16, straight and right in float32")
     compile_steps: int = setting(
         5, ge=1, le=200, doc="rollout steps per compiled graph: longer fuses more and compiles longer (batch 1024, "
                              "T = 25, 2 cores: 1 step 0.225 s per iteration after 38 s of compiling, 5 steps 0.177 s "

@@ -59,7 +59,6 @@ def resolve_actor_precision(precision: str, device: torch.device) -> str:
     return "bfloat16" if native else "float32"
 
 
-
 class GEPLearner:
     def __init__(self, ctx: TaskContext, paths: Sequence[Path], cfg: TrainConfig, device: str = "cpu",
                  seed: int = 0) -> None:

@@ -288,7 +288,6 @@ class SACController:
         self.q_np = (NumpyMLP(self.policy.critic.q1, "linear"), NumpyMLP(self.policy.critic.q2, "linear"))
         self.paths: list[CandidatePath] = []
         self.arrays = None
-        self.chosen = -1
         p = self.ctx.vehicle
         self.lo, self.hi = np.array([-p.delta_max, p.a_min]), np.array([p.delta_max, p.a_max])
         self.reset()
