@@ -38,9 +38,10 @@ from pathlib import Path as FsPath  # noqa: E402
 import numpy as np  # noqa: E402
 
 from idc_planning.planner import pregenerated_paths  # noqa: E402
-from idc_planning.resources import DEFAULT_SCENARIO, config_dir, resolve_config  # noqa: E402
+from idc_planning.resources import DEFAULT_SCENARIO, resolve_config  # noqa: E402
 from idc_planning.scenario import load_scenario  # noqa: E402
 
+from .checkpoint import shipped_model  # noqa: E402
 from .constraints import ConstraintSettings, collided  # noqa: E402
 from .tracker import Tracker, load_tracker  # noqa: E402
 from .vehicle import ego_step  # noqa: E402
@@ -351,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.echo_node:
         return _echo_node(args.echo_node)
     scenario = load_scenario(resolve_config(args.scenario))
-    ckpt = args.checkpoint or config_dir() / "models" / f"{args.task}.pt"
+    ckpt = args.checkpoint or shipped_model(args.task)
     tracker = load_tracker(ckpt, scenario, args.task)
     tracker.set_candidates(pregenerated_paths(scenario, args.task))
     states = recorded_states(tracker, args.states, args.states_file)

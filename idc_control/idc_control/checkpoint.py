@@ -20,6 +20,16 @@ from .situation import TaskContext
 FORMAT = "idc-checkpoint/1"
 
 
+def shipped_model(task: str, kind: str = "idc") -> Path:
+    """The model shipped for ``task`` under ``config/models/``: ``<task>.pt`` (IDC) or ``sac_<task>.pt`` (SAC)."""
+    from idc_planning.resources import config_dir
+
+    prefix = {"idc": "", "sac": "sac_"}.get(kind)
+    if prefix is None:
+        raise ValueError(f"no shipped model of kind {kind!r}; expected idc or sac")
+    return config_dir() / "models" / f"{prefix}{task}.pt"
+
+
 class CheckpointError(ValueError):
     """The checkpoint is unreadable or does not match the scenario/task it is used for."""
 

@@ -73,10 +73,12 @@ def cmd_train_sac(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from .plots import plot_training
+    from .plots import plot_closed_loop, plot_training
 
     for p in plot_training(Path(args.dir)):
         print(f"wrote {p}")
+    if args.closed_loop:
+        print(f"wrote {plot_closed_loop([Path(e) for e in args.closed_loop], Path(args.dir) / 'closed_loop.png')}")
     return 0
 
 
@@ -128,10 +130,10 @@ def cmd_bench(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    from idc_control.checkpoint import shipped_model
     from idc_control.tracker import load_tracker
     from idc_planning.planner import pregenerated_paths
     from idc_planning.plotting import render_candidates
-    from idc_planning.resources import config_dir
     from idc_planning.scenario import load_scenario
 
     from .config import EnvSettings
@@ -144,7 +146,7 @@ def cmd_demo(args) -> int:
     scenario = load_scenario(resolve_config(args.scenario))
     paths = {t: pregenerated_paths(scenario, t) for t in scenario.task_names}
     print(f"wrote {render_candidates(scenario, paths, out / 'candidates.png')}")
-    ckpt = Path(args.checkpoint) if args.checkpoint else config_dir() / "models" / f"{args.task}.pt"
+    ckpt = Path(args.checkpoint) if args.checkpoint else shipped_model(args.task)
     tracker = load_tracker(ckpt, scenario, args.task)
     env = SamplingEnv(tracker.ctx, paths[args.task], EnvSettings(warm_up_s=args.warm_up), seed=args.seed)
     try:
@@ -315,6 +317,9 @@ def build_parser() -> argparse.ArgumentParser:
     wi.set_defaults(func=cmd_widen)
     pl = sub.add_parser("plot", help="draw training curves and evaluation rates of a run folder to PNG")
     pl.add_argument("dir", help="run folder")
+    pl.add_argument("--closed-loop", nargs="+", metavar="EVAL_DIR",
+                    help="also DIR/closed_loop.png: the outcome rates of these evaluate folders (of the run's "
+                         "snapshots, say) against the training wall time of the model each drove")
     pl.set_defaults(func=cmd_plot)
     im = sub.add_parser("imitate", help="fit actor and critic to the MPC's decisions in SUMO (a start for GEP: "
                                         "train --init-from OUT/model.pt)")

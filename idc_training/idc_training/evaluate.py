@@ -98,6 +98,28 @@ class NoisyInputs:
         return self.c.step(e, v, lights)
 
 
+def controller_checkpoint(kind: str, task: str, checkpoint: str | None) -> str | None:
+    """The checkpoint the controller ``kind`` runs for ``task``: ``checkpoint``, else the shipped model (IDC:
+    ``config/models/<task>.pt``, SAC: ``sac_<task>.pt``); None for the MPC and rule baselines, which have none."""
+    from idc_control.checkpoint import shipped_model
+
+    if kind in ("idc", "idc-noshield", "sac"):
+        return checkpoint or str(shipped_model(task, "sac" if kind == "sac" else "idc"))
+    return None
+
+
+def model_of(kind: str, task: str, checkpoint: str | None) -> dict | None:
+    """Which model an evaluation drove: checkpoint path, training iteration and wall time [s] (None where the
+    checkpoint does not record them); None for a controller without a checkpoint."""
+    from idc_control.checkpoint import read_meta
+
+    path = controller_checkpoint(kind, task, checkpoint)
+    if path is None:
+        return None
+    meta = read_meta(path)
+    return {"checkpoint": path, "iteration": meta.get("iteration"), "wall_time_s": meta.get("wall_time_s")}
+
+
 def make_controller(kind: str, scenario, task: str, checkpoint: str | None, tracker_params: str | None = None):
     """The controller of ``kind``; IDC with the settings of ``tracker_params`` (a tracker parameter file such
     as config/tracker.yaml; default: the TrackerSettings defaults); ``idc-noshield`` is the networks alone:
@@ -106,10 +128,9 @@ def make_controller(kind: str, scenario, task: str, checkpoint: str | None, trac
 
     from idc_control.lateral_governor import GovernorSettings
     from idc_control.tracker import TrackerSettings, load_tracker, load_tracker_settings
-    from idc_planning.resources import config_dir
 
+    ckpt = controller_checkpoint(kind, task, checkpoint)
     if kind in ("idc", "idc-noshield"):
-        ckpt = checkpoint or str(config_dir() / "models" / f"{task}.pt")
         settings = load_tracker_settings(tracker_params) if tracker_params else TrackerSettings()
         if kind == "idc-noshield":
             settings = replace(settings, shield_enabled=False, governor=GovernorSettings(lateral_accel_mps2=0.0))
@@ -125,7 +146,7 @@ def make_controller(kind: str, scenario, task: str, checkpoint: str | None, trac
     if kind == "sac":
         from .sac import SACController
 
-        return SACController(checkpoint or str(config_dir() / "models" / f"sac_{task}.pt"), scenario, task)
+        return SACController(ckpt, scenario, task)
     raise ValueError(f"unknown controller {kind!r}; expected idc, idc-noshield, mpc, rule or sac")
 
 
@@ -361,6 +382,7 @@ def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int
             f.write(json.dumps(r) + "\n")
     summary = {"controller": controller, "scenario": scenario, "seed": seed, "flow_scale": flow_scale,
                "noise_level": noise_level, "warm_up_s": warm_up_s,
+               "models": {t: m for t in tasks if (m := model_of(controller, t, checkpoint)) is not None},
                "per_task": {t: aggregate([r for r in records if r["task"] == t]) for t in tasks},
                "overall": aggregate(records)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -391,14 +391,14 @@ def _trained_arm(scenario: Scenario, task: str) -> str:
 def make_egos(scenario: Scenario, specs: Sequence[EgoSpec], sim: SumoSim, settings: MultiEgoSettings,
               seed: int) -> list[_Ego]:
     """Tracker, task frame and environment (sharing ``sim``) per ego; refuses a rotation that is not a symmetry."""
+    from idc_control.checkpoint import shipped_model
     from idc_planning.planner import pregenerated_paths
-    from idc_planning.resources import config_dir
 
     egos = []
     for i, (sp, label) in enumerate(zip(specs, _labels(specs, scenario))):
         trained = _trained_arm(scenario, sp.task)
         frame = TaskFrame(scenario, trained, sp.arm or trained)
-        ckpt = sp.checkpoint or str(config_dir() / "models" / f"{sp.task}.pt")
+        ckpt = sp.checkpoint or str(shipped_model(sp.task))
         tracker = load_tracker(ckpt, scenario, sp.task)
         view = EgoView(sim, frame, "ego_" + label.replace(".", "_").replace("#", "_"))
         env = SamplingEnv(tracker.ctx, pregenerated_paths(scenario, sp.task), settings.env, settings.constraints,

@@ -47,3 +47,47 @@ def plot_training(run: Path) -> list[Path]:
         fig.savefig(out[1], dpi=100)
         plt.close(fig)
     return out
+
+
+def plot_closed_loop(evaluations: list[Path], out: Path) -> Path:
+    """Outcome rates of ``evaluate`` folders against the training wall time of the model each one drove (issue 3's
+    "collision rate against wall-clock time"): one line per controller, seed and task, through the folders'
+    models in wall-time order; a point is labelled with its model's iteration. The folders' ``summary.json``
+    must name their models (``models``: written by ``evaluate`` for checkpoint controllers since session 23)."""
+    series: dict[tuple, list[tuple[float, int, dict]]] = {}
+    for folder in evaluations:
+        path = Path(folder) / "summary.json"
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: not an evaluate folder")
+        s = json.loads(path.read_text())
+        for task, metrics in s["per_task"].items():
+            model = s.get("models", {}).get(task)
+            if not model or model.get("wall_time_s") is None:
+                raise ValueError(f"{path}: no training wall time for task {task!r} (models.{task}.wall_time_s); "
+                                 f"evaluate a checkpoint written by train")
+            key = (s["controller"], s["seed"], task)
+            series.setdefault(key, []).append((model["wall_time_s"] / 60.0, model.get("iteration"), metrics))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for (controller, seed, task), points in sorted(series.items()):
+        points.sort(key=lambda p: p[0])
+        minutes = [p[0] for p in points]
+        n = [p[2]["episodes"] for p in points]
+        outcomes = [p[2].get("outcomes", {}) for p in points]
+        label = f"{task}, {controller}, seed {seed}"
+        ax.plot(minutes, [o.get("collision", 0) / k for o, k in zip(outcomes, n)], marker="o",
+                label=f"collisions ({label})")
+        ax.plot(minutes, [o.get("off_road", 0) / k for o, k in zip(outcomes, n)], marker="^", ls="--",
+                label=f"off road ({label})")
+        for x, (m, it, _) in zip(minutes, points):
+            if it is not None:
+                ax.annotate(f"{it}", (x, 0), textcoords="offset points", xytext=(0, -14), ha="center", fontsize=6)
+    ax.axhline(0.05, color="grey", lw=0.8, ls=":", label="5 %")
+    ax.set_xlabel("training wall time of the model [min]  (iteration below each point)")
+    ax.set_ylabel("fraction of evaluation episodes")
+    ax.set_ylim(bottom=-0.05)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

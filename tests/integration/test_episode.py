@@ -61,6 +61,8 @@ def test_evaluate_runs_episodes_in_worker_processes(tmp_path, monkeypatch):
     s = evaluate("crossroad", ["right"], "idc", episodes=2, seed=3, out=tmp_path / "ev", workers=2,
                  checkpoint=str(ckpt), max_steps=25, progress=False, noise_level=3)
     assert s["per_task"]["right"]["episodes"] == 2 and s["overall"]["episodes"] == 2
+    # which model it drove (the test checkpoint records no training iteration or wall time)
+    assert s["models"] == {"right": {"checkpoint": str(ckpt), "iteration": None, "wall_time_s": None}}
     lines = (tmp_path / "ev" / "episodes.jsonl").read_text().splitlines()
     assert sorted(json.loads(x)["episode"] for x in lines) == [0, 1]
     assert (tmp_path / "ev" / "table.md").read_text().startswith("| metric | right | overall |")
@@ -71,6 +73,7 @@ def test_evaluate_runs_episodes_in_worker_processes(tmp_path, monkeypatch):
              checkpoint=str(ckpt), max_steps=25, progress=False, noise_level=3)
     evaluate("crossroad", ["right"], "rule", episodes=2, seed=3, out=tmp_path / "rule", workers=1,
              max_steps=25, progress=False, noise_level=3)
+    assert json.loads((tmp_path / "rule" / "summary.json").read_text())["models"] == {}  # no checkpoint
     two, one, rule = ([json.loads(x) for x in (tmp_path / d / "episodes.jsonl").read_text().splitlines()]
                       for d in ("ev", "ev1", "rule"))
     timing = {"compute_ms", "tracker_ms_p50", "tracker_ms_p99"}
