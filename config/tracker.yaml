@@ -54,9 +54,11 @@ tracker:
                                    # comfort right 2.42 -> 2.16, straight 1.35 -> 1.30, all passed (README)
       decel_mps2: 2.0              # the curve limit is approached braking at most this hard [m/s^2]
       preview_s: 1.0               # the limit is read this far ahead (at the present speed) [s]
-      tasks: [straight, right]     # not left: the shipped left model leans on the shield braking it when it
-                                   # steers too hard far out; bounded, it reaches 10 m/s towards queues
-                                   # (seed 11: 1 collision in 100 against 0)
+      tasks: [straight, right]     # not left (yet): session 22's left model leaned on the shield braking it
+                                   # when it steered too hard far out; bounded, it reached 10 m/s towards queues
+                                   # (seed 11: 1 collision in 100 against 0). Session 23's model passes with it
+                                   # (seeds 0 / 11: 100 / 100 both, comfort 1.51 -> 1.50; Exp. 3: 0 collisions
+                                   # and no off-road against 1 and 1): add left with a make results run
     constraints:
       circle_offset_m: 1.4
       veh_safe_distance_m: 3.5
