@@ -125,9 +125,7 @@ class Tracker:
         self.segments: np.ndarray | None = None
         self.ceilings: list[np.ndarray] = []
         self.curvatures: list[np.ndarray] = []
-        self.chosen = -1
-        self.stop_path = -1  # the candidate a path-keeping controlled stop follows while it lasts (-1: none)
-        self.last_command = np.array([0.0, ctx.vehicle.a_min])  # what reset() restores
+        self.reset()  # chosen, stop_path (the candidate a path-keeping stop follows; -1: none), last_command
         self.ref_index = ctx.layout.names.index("ref.delta_p")  # then delta_phi, in an observation row
 
     def reset(self) -> None:

@@ -78,9 +78,9 @@ def plot_closed_loop(evaluations: list[Path], out: Path) -> Path:
                 label=f"collisions ({label})")
         ax.plot(minutes, [o.get("off_road", 0) / k for o, k in zip(outcomes, n)], marker="^", ls="--",
                 label=f"off road ({label})")
-        for x, (m, it, _) in zip(minutes, points):
+        for minute, it, _ in points:
             if it is not None:
-                ax.annotate(f"{it}", (x, 0), textcoords="offset points", xytext=(0, -14), ha="center", fontsize=6)
+                ax.annotate(f"{it}", (minute, 0), textcoords="offset points", xytext=(0, -14), ha="center", fontsize=6)
     ax.axhline(0.05, color="grey", lw=0.8, ls=":", label="5 %")
     ax.set_xlabel("training wall time of the model [min]  (iteration below each point)")
     ax.set_ylabel("fraction of evaluation episodes")
