@@ -12,9 +12,9 @@ import dataclasses
 import typing
 from typing import Any, Literal
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 
-from .settings import describe, from_mapping
+from .settings import SettingsError, describe, from_mapping
 
 UNSET = -1.0
 
@@ -37,11 +37,14 @@ def _ros_default(tp: Any, default: Any) -> Any:
     return default
 
 
-def declare_settings(node, cls: type, prefix: str = "", defaults: dict | None = None) -> None:
-    """Declare every leaf field of ``cls`` as a parameter of ``node`` (typed, ranged, documented)."""
+def declare_settings(node, cls: type, prefix: str = "", defaults: dict | None = None, read_only: bool = True) -> None:
+    """Declare every leaf field of ``cls`` as a parameter of ``node`` (typed, ranged, documented).
+
+    The settings are read once into a frozen dataclass at start-up, so by default the parameters are read-only:
+    a later ``set_parameters`` is refused instead of answering successful and changing nothing."""
     defaults = defaults or {}
     for name, tp, info in _leaves(cls):
-        d = ParameterDescriptor(description=info.get("doc") or name)
+        d = ParameterDescriptor(description=info.get("doc") or name, read_only=read_only)
         # unwrap ``X | None`` only: the args of a Literal are its values, not types
         base = [a for a in typing.get_args(tp) if a is not type(None)] if type(None) in typing.get_args(tp) else [tp]
         if type(None) in typing.get_args(tp):
@@ -79,3 +82,51 @@ def read_settings(node, cls: type, prefix: str = ""):
             cur = cur.setdefault(p, {})
         cur[parts[-1]] = value
     return from_mapping(cls, nested, source=f"parameters of node {node.get_name()}")
+
+
+def refuse_unknown_parameters(node) -> None:
+    """Raise :class:`SettingsError` naming the first parameter given to ``node`` (parameter file, ``-p`` or
+    ``parameter_overrides``) that it never declared: a misspelt key would otherwise be ignored silently.
+
+    Call after every declaration. Reads the overrides rclpy collected for this node (``_parameter_overrides``:
+    the file sections that matched the node's name and namespace, then the constructor's overrides)."""
+    given = getattr(node, "_parameter_overrides", None)
+    if given is None:  # an rclpy without the attribute: nothing can be checked, say so rather than pass silently
+        raise RuntimeError("rclpy.node.Node has no _parameter_overrides: cannot check for unknown parameters")
+    unknown = sorted(name for name in given if not node.has_parameter(name))
+    if unknown:
+        known = sorted(node.list_parameters([], 0).names)
+        raise SettingsError(f"parameters of node {node.get_fully_qualified_name()}", unknown[0],
+                            f"unknown parameter{' (and ' + ', '.join(unknown[1:]) + ')' if unknown[1:] else ''}; "
+                            f"expected one of {known}")
+
+
+def freeze_parameters(node, on_refused=None) -> None:
+    """Refuse every later change of ``node``'s parameters (declared ones, rclpy's own ``use_sim_time``, and
+    undeclared names): the node reads them at start-up only. ``on_refused(name, reason)`` is called for each
+    refused parameter (to count and report it); the refusal is also logged as a warning.
+
+    Call at the end of the node's constructor: rclpy runs set-parameter callbacks for declarations too."""
+    def reason_for(name: str) -> str:
+        return f"parameter {name!r} of {node.get_fully_qualified_name()} is read at start-up only; " \
+               "restart the node with the new value"
+
+    def pre_set(params):  # runs before rclpy's read-only and declared checks: sees every attempt
+        for p in params:
+            reason = reason_for(p.name)
+            node.get_logger().warning(f"refused to set {p.name}={_short(p.value)}: {reason}")
+            if on_refused is not None:
+                on_refused(p.name, reason)
+        return params
+
+    def on_set(params):
+        names = ", ".join(p.name for p in params)
+        return SetParametersResult(successful=False, reason=reason_for(names))
+
+    node.add_pre_set_parameters_callback(pre_set)
+    node.add_on_set_parameters_callback(on_set)
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."

@@ -195,6 +195,54 @@ def load_yaml(path: str | Path) -> Any:
         raise SettingsError(str(path), where, f"invalid YAML: {exc}") from exc
 
 
+#: Keys of a ROS parameter file that apply to every node in every namespace.
+WILDCARD_SECTIONS = ("/**", "**")
+
+
+def node_parameters(data: Any, node: str, *, source: str = "<parameters>") -> Any:
+    """The parameters a ROS parameter file gives the node named ``node``, as one nested mapping.
+
+    A ROS parameter file maps node names to ``{ros__parameters: {...}}``. The sections that apply to a node of
+    that name in any namespace are merged in file order (later keys win, as rcl does): ``/**``, ``**``,
+    ``/**/<node>``, ``<node>`` and ``/<node>``. Sections of other nodes are skipped. ``data`` without any
+    ``ros__parameters`` section is returned as it is (a bare mapping of the settings).
+
+    Raises:
+        SettingsError: ``data`` has node sections but none of them applies to ``node``, or a matching
+            section's ``ros__parameters`` is not a mapping.
+    """
+    if not isinstance(data, Mapping):
+        return data
+    sections = {k: v for k, v in data.items() if isinstance(v, Mapping) and "ros__parameters" in v}
+    if not sections:
+        return data
+    names = {*WILDCARD_SECTIONS, node, f"/{node}", f"/**/{node}"}
+    merged: dict[str, Any] = {}
+    matched = False
+    for key, section in sections.items():
+        if str(key) not in names:
+            continue
+        matched = True
+        params = section["ros__parameters"] or {}
+        if not isinstance(params, Mapping):
+            raise SettingsError(source, f"{key}.ros__parameters", f"expected a mapping, got {params!r}")
+        _merge_into(merged, params)
+    if not matched:
+        raise SettingsError(source, "", f"no section for node {node!r}: expected '/**:' or '{node}:' with "
+                                        f"ros__parameters, found {sorted(map(str, sections))}")
+    return merged
+
+
+def _merge_into(target: dict[str, Any], update: Mapping[str, Any]) -> None:
+    for key, value in update.items():
+        if isinstance(value, Mapping):
+            if not isinstance(target.get(key), dict):
+                target[key] = {}
+            _merge_into(target[key], value)
+        else:
+            target[key] = value
+
+
 def to_mapping(obj: Any) -> Any:
     """Plain-Python (YAML/JSON-ready) form of a settings dataclass."""
     if dataclasses.is_dataclass(obj):
