@@ -34,12 +34,12 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 def _params(file: str, node: str, overrides: dict):
     import rclpy
-    import yaml
 
     from idc_planning.resources import resolve_config
+    from idc_planning.settings import load_yaml, node_parameters
 
-    data = yaml.safe_load(Path(resolve_config(file)).read_text()) or {}
-    flat = _flatten(data.get(node, {}).get("ros__parameters", {}))
+    path = resolve_config(file)
+    flat = _flatten(node_parameters(load_yaml(path) or {}, node, source=str(path)))
     flat.update(overrides)
     return [rclpy.parameter.Parameter(k, value=v) for k, v in flat.items()]
 
