@@ -28,10 +28,10 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
-import pickle  # noqa: E402
 import sys  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
+import zipfile  # noqa: E402
 from dataclasses import replace  # noqa: E402
 from pathlib import Path as FsPath  # noqa: E402
 
@@ -43,6 +43,7 @@ from idc_planning.scenario import load_scenario  # noqa: E402
 
 from .checkpoint import shipped_model  # noqa: E402
 from .constraints import ConstraintSettings, collided  # noqa: E402
+from .realtime import GcPolicy, GcSettings  # noqa: E402
 from .tracker import Tracker, load_tracker  # noqa: E402
 from .vehicle import ego_step  # noqa: E402
 
@@ -100,42 +101,219 @@ def record_states(tracker: Tracker, n: int, seed: int = 0, progress: bool = True
     return states
 
 
+STATES_FORMAT = "idc_control.bench.states"
+STATES_VERSION = 1
+LIGHT_CODES = ("red", "yellow", "green")
+_VEHICLE_FLOATS = ("x", "y", "heading", "speed", "length", "width")
+
+
+class StatesFileError(ValueError):
+    """A states file that is not one :func:`save_states` wrote (the message names the file)."""
+
+
+def save_states(path: str | FsPath, states: list[tuple], meta: dict | None = None) -> None:
+    """Write recorded (ego, vehicles, lights) cycles to ``path`` as ``.npz`` (numpy arrays only, no pickle):
+    the egos (N, 6), the vehicles of all cycles end to end with each cycle's offset (N + 1,), the lights as
+    codes (N, G) of ``LIGHT_CODES`` (-1: absent) and a JSON ``meta`` (format, version, light groups, ``meta``)."""
+    n = len(states)
+    groups = sorted({g for _, _, lights in states for g in lights})
+    counts = np.array([len(v) for _, v, _ in states], dtype=np.int64)
+    offset = np.concatenate([[0], np.cumsum(counts)])
+    arrays: dict[str, np.ndarray] = {"ego": np.array([np.asarray(e, float) for e, _, _ in states]).reshape(n, 6),
+                                     "vehicle_offset": offset}
+    for f in _VEHICLE_FLOATS:
+        parts = [np.full(len(v), np.nan) if getattr(v, f) is None else np.asarray(getattr(v, f), float)
+                 for _, v, _ in states]
+        arrays[f"vehicle_{f}"] = np.concatenate(parts) if parts else np.zeros(0)
+    routes = [np.asarray(v.route, np.int64) for _, v, _ in states]
+    arrays["vehicle_route"] = np.concatenate(routes) if routes else np.zeros(0, np.int64)
+    lights = np.full((n, len(groups)), -1, dtype=np.int8)
+    for i, (_, _, li) in enumerate(states):
+        for j, g in enumerate(groups):
+            if g in li:
+                lights[i, j] = LIGHT_CODES.index(li[g])
+    arrays["lights"] = lights
+    info = {"format": STATES_FORMAT, "version": STATES_VERSION, "light_groups": groups, **(meta or {})}
+    arrays["meta"] = np.array(json.dumps(info))
+    path = FsPath(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as fh:  # a file object: np.savez would append ".npz" to a name without it
+        np.savez_compressed(fh, **arrays)
+
+
+def load_states(path: str | FsPath) -> tuple[list[tuple], dict]:
+    """The (ego, vehicles, lights) cycles and the metadata :func:`save_states` wrote to ``path``; anything else
+    (not an npz, a pickle, another npz, inconsistent arrays) raises :class:`StatesFileError` naming the file.
+    Never unpickles (``allow_pickle=False``)."""
+    from .situation import VehicleArrays
+
+    keys = ("ego", "vehicle_offset", "vehicle_route", "lights", "meta", *(f"vehicle_{f}" for f in _VEHICLE_FLOATS))
+    try:
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise StatesFileError(f"{path}: a single .npy array, not a recorded-states .npz file")
+        with z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise StatesFileError(f"{path}: not a recorded-states file (no {', '.join(missing)})")
+            a = {k: z[k] for k in keys}
+        meta = json.loads(str(a["meta"]))
+    except StatesFileError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError, TypeError, zipfile.BadZipFile) as e:
+        raise StatesFileError(f"{path}: not a recorded-states .npz file ({type(e).__name__}: {e})") from None
+    fmt = meta.get("format") if isinstance(meta, dict) else None
+    if fmt != STATES_FORMAT:
+        raise StatesFileError(f"{path}: not a recorded-states file (format {fmt!r}, expected {STATES_FORMAT!r})")
+    if meta.get("version") != STATES_VERSION:
+        raise StatesFileError(f"{path}: states file version {meta.get('version')}, this bench reads {STATES_VERSION}")
+    ego, off, lights = a["ego"], a["vehicle_offset"], a["lights"]
+    groups = meta.get("light_groups")
+    n = len(ego)
+    total = len(a["vehicle_x"])
+    problem = None
+    if ego.ndim != 2 or ego.shape[1] != 6 or ego.dtype != np.float64:
+        problem = f"ego array {ego.shape} {ego.dtype}, expected (N, 6) float64"
+    elif off.shape != (n + 1,) or off.dtype.kind != "i" or off[0] != 0 or off[-1] != total or np.any(np.diff(off) < 0):
+        problem = f"vehicle_offset {off.shape} inconsistent with {n} cycles and {total} vehicles"
+    elif any(a[f"vehicle_{f}"].shape != (total,) or a[f"vehicle_{f}"].dtype != np.float64 for f in _VEHICLE_FLOATS) \
+            or a["vehicle_route"].shape != (total,) or a["vehicle_route"].dtype.kind != "i":
+        problem = "vehicle arrays of different lengths or types"
+    elif not isinstance(groups, list) or lights.shape != (n, len(groups)) or lights.dtype != np.int8 \
+            or np.any((lights < -1) | (lights >= len(LIGHT_CODES))):
+        problem = f"lights {lights.shape} {lights.dtype} inconsistent with groups {groups!r}"
+    if problem:
+        raise StatesFileError(f"{path}: {problem}")
+    states = []
+    for i in range(n):
+        sl = slice(int(off[i]), int(off[i + 1]))
+        x, y, h, v, ln, w = (a[f"vehicle_{f}"][sl] for f in _VEHICLE_FLOATS)
+        veh = VehicleArrays(x, y, h, v, a["vehicle_route"][sl], None if np.isnan(ln).all() and len(ln) else ln,
+                            None if np.isnan(w).all() and len(w) else w, [])
+        li = {g: LIGHT_CODES[c] for g, c in zip(groups, lights[i].tolist()) if c >= 0}
+        states.append((ego[i].copy(), veh, li))
+    return states, meta
+
+
 def recorded_states(tracker: Tracker, n: int, path: str | None) -> list[tuple]:
-    """:func:`record_states` of ``n`` cycles, or the states kept in ``path`` (a pickle this function wrote;
-    written when it does not exist yet). Only read files of your own: unpickling runs code."""
+    """:func:`record_states` of ``n`` cycles, or the states kept in ``path`` (an ``.npz`` of
+    :func:`save_states`; written when it does not exist yet)."""
     if path and FsPath(path).exists():
-        states = pickle.loads(FsPath(path).read_bytes())
+        states, _ = load_states(path)
         if len(states) < n:
-            raise SystemExit(f"{path}: {len(states)} states recorded, {n} asked for")
+            raise StatesFileError(f"{path}: {len(states)} states recorded, {n} asked for")
         return states[:n]
     states = record_states(tracker, n)
     if path:
-        FsPath(path).parent.mkdir(parents=True, exist_ok=True)
-        FsPath(path).write_bytes(pickle.dumps(states))
+        save_states(path, states, {"scenario": tracker.ctx.scenario.name, "task": tracker.ctx.task, "seed": 0})
     return states
 
 
-def time_tracker(tracker: Tracker, states: list[tuple]) -> dict:
-    """Per-cycle wall and thread CPU time [ms] of :meth:`Tracker.step`, the shield's decision counts, and the
-    wall time by shield outcome (``tracker_ms_by_shield``: which cycles make the tail)."""
+#: percentiles of the per-cycle times reported (``p99_99``: the 99.99th)
+QUANTILES = (50, 95, 99, 99.9, 99.99)
+
+
+def _quantile_stats(prefix: str, seconds: np.ndarray) -> dict[str, float]:
+    """``{prefix}_p50 ... {prefix}_p99_99`` and ``{prefix}_max`` of ``seconds`` [ms]."""
+    ms = np.asarray(seconds) * 1e3
+    out = {f"{prefix}_p{q:g}".replace(".", "_"): float(v) for q, v in zip(QUANTILES, np.percentile(ms, QUANTILES))}
+    out[f"{prefix}_max"] = float(ms.max())
+    return out
+
+
+def time_tracker(tracker: Tracker, states: list[tuple], cycles: int | None = None,
+                 gc_policy: GcPolicy | None = None) -> dict:
+    """Per-cycle wall and thread CPU time [ms] of :meth:`Tracker.step` over ``cycles`` cycles (default: one per
+    state; more repeat the states in order), the shield's decision counts, the wall time by shield outcome
+    (``tracker_ms_by_shield``: which cycles make the tail), the worst cycle, and the garbage collections that
+    started inside a cycle (counted with ``gc.callbacks``). ``gc_policy``: its :meth:`~GcPolicy.between_cycles`
+    runs after every cycle (default: a monitor only, Python's automatic collection)."""
+    n = int(cycles or len(states))
+    if n < 1 or not states:
+        raise ValueError(f"time_tracker: {len(states)} states, {n} cycles: need at least one of each")
+    policy = gc_policy or GcPolicy(GcSettings(enabled=False))
+    policy.install_monitor()
+    gc0, pause0 = policy.collections_in_cycle, policy.pause_in_cycle_s
     tracker.set_candidates(tracker.paths)
-    times, cpu, status = [], [], []
-    for ego, v, lights in states:
-        c, t = time.thread_time(), time.perf_counter()
-        d = tracker.step(ego, v, lights)
-        times.append(time.perf_counter() - t)
-        cpu.append(time.thread_time() - c)
+    times, cpu, between = np.empty(n), np.empty(n), np.empty(n)
+    gc_hit = np.zeros(n, dtype=bool)
+    status = []
+    for i in range(n):
+        ego, v, lights = states[i % len(states)]
+        before = policy.collections_in_cycle
+        with policy.cycle():
+            c, t = time.thread_time(), time.perf_counter()
+            d = tracker.step(ego, v, lights)
+            times[i] = time.perf_counter() - t
+            cpu[i] = time.thread_time() - c
+        gc_hit[i] = policy.collections_in_cycle > before
         status.append(d.shield_status)
+        t = time.perf_counter()
+        policy.between_cycles()
+        between[i] = time.perf_counter() - t
     p50, p95, p99 = _pct(times)
     c50, c95, c99 = _pct(cpu)
-    status, wall = np.array(status), np.asarray(times)
-    names, counts = np.unique(status, return_counts=True)
-    by_status = {str(k): dict(zip(("p50", "p99"), _pct(wall[status == k], (50, 99)))) for k in names}
-    return {"tracker_ms_p50": p50, "tracker_ms_p95": p95, "tracker_ms_p99": p99,
-            "tracker_ms_max": float(np.max(times) * 1e3), "tracker_cpu_ms_p50": c50, "tracker_cpu_ms_p95": c95,
-            "tracker_cpu_ms_p99": c99, "tracker_cpu_ms_max": float(np.max(cpu) * 1e3),
-            "shield_status_counts": {str(k): int(n) for k, n in zip(names, counts)},
-            "tracker_ms_by_shield": by_status, "states": len(states)}
+    status_a = np.array(status)
+    names, counts = np.unique(status_a, return_counts=True)
+    by_status = {str(k): dict(zip(("p50", "p99"), _pct(times[status_a == k], (50, 99)))) for k in names}
+    worst = int(np.argmax(times))
+    out = {"tracker_ms_p50": p50, "tracker_ms_p95": p95, "tracker_ms_p99": p99,
+           "tracker_ms_max": float(np.max(times) * 1e3), "tracker_cpu_ms_p50": c50, "tracker_cpu_ms_p95": c95,
+           "tracker_cpu_ms_p99": c99, "tracker_cpu_ms_max": float(np.max(cpu) * 1e3)}
+    out.update(_quantile_stats("tracker_ms", times))
+    out.update(_quantile_stats("tracker_cpu_ms", cpu))
+    out.update({"shield_status_counts": {str(k): int(c) for k, c in zip(names, counts)},
+                "tracker_ms_by_shield": by_status, "states": len(states), "cycles": n,
+                "worst_cycle": {"cycle": worst, "state": worst % len(states), "wall_ms": float(times[worst] * 1e3),
+                                "cpu_ms": float(cpu[worst] * 1e3), "shield": status[worst],
+                                "gc_inside": bool(gc_hit[worst])},
+                "gc_policy": "between cycles" if policy.settings.enabled else "automatic",
+                "gc_collections_inside_cycles": policy.collections_in_cycle - gc0,
+                "gc_pause_inside_cycles_ms": 1e3 * (policy.pause_in_cycle_s - pause0),
+                "tracker_ms_max_without_gc_inside": float(times[~gc_hit].max() * 1e3) if (~gc_hit).any() else 0.0,
+                "between_cycles_ms_p99": _pct(between, (99,))[0], "between_cycles_ms_max": float(between.max() * 1e3)})
+    return out
+
+
+def time_gc_policies(tracker: Tracker, states: list[tuple], cycles: int, policies: tuple[str, ...],
+                     progress: bool = True) -> dict:
+    """:func:`time_tracker` under Python's automatic collection (``off``) and under :class:`GcPolicy`
+    (``on``), in that order; returns ``{policy: numbers}``."""
+    out = {}
+    for name in policies:
+        policy = GcPolicy(GcSettings(enabled=name == "on"))
+        policy.after_startup()
+        try:
+            out[name] = time_tracker(tracker, states, cycles, policy)
+        finally:
+            policy.close()
+        if progress:
+            r = out[name]
+            print(f"gc policy {name}: {r['cycles']} cycles, wall max {r['tracker_ms_max']:.3f} ms "
+                  f"p99.99 {r['tracker_ms_p99_99']:.3f} ms, CPU max {r['tracker_cpu_ms_max']:.3f} ms "
+                  f"p99.99 {r['tracker_cpu_ms_p99_99']:.3f} ms, {r['gc_collections_inside_cycles']} collections "
+                  f"inside cycles ({r['gc_pause_inside_cycles_ms']:.1f} ms)", file=sys.stderr)
+    return out
+
+
+#: what ``bench``'s JSON keeps of each GC policy's run (``gc`` section)
+_GC_KEYS = ("cycles", "gc_policy", "tracker_ms_p50", "tracker_ms_p99", "tracker_ms_p99_9", "tracker_ms_p99_99",
+            "tracker_ms_max", "tracker_cpu_ms_p99_99", "tracker_cpu_ms_max", "worst_cycle",
+            "gc_collections_inside_cycles", "gc_pause_inside_cycles_ms", "tracker_ms_max_without_gc_inside",
+            "between_cycles_ms_p99", "between_cycles_ms_max")
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; the platform's processor string elsewhere)."""
+    import platform
+
+    try:
+        for line in FsPath("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 def time_mpc(tracker: Tracker, states: list[tuple], m: int) -> dict:
@@ -340,7 +518,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--task", default="left")
     ap.add_argument("--checkpoint", help="default: config/models/<task>.pt")
     ap.add_argument("--states", type=int, default=10000, help="recorded SUMO states timed (default: %(default)s)")
-    ap.add_argument("--states-file", help="keep the recorded states in this file, or time the states it holds")
+    ap.add_argument("--states-file", help="keep the recorded states in this .npz file, or time the states it holds")
+    ap.add_argument("--cycles", type=int, default=100_000,
+                    help="tracker cycles timed, the recorded states repeated in order to reach it (default: "
+                         "%(default)s; at least --states)")
+    ap.add_argument("--gc-policy", choices=("both", "on", "off"), default="both",
+                    help="garbage collection while timing: off = Python's automatic collection, on = "
+                         "idc_control.realtime.GcPolicy (frozen start-up heap, collection between cycles), both = "
+                         "off then on; the headline numbers are the last (default: %(default)s)")
     ap.add_argument("--mpc-states", type=int, default=300, help="states also solved by the MPC (0: skip)")
     ap.add_argument("--ros-seconds", type=float, default=8.0, help="ROS latency/jitter run length (0: skip)")
     ap.add_argument("--json", help="write the numbers here")
@@ -355,9 +540,17 @@ def main(argv: list[str] | None = None) -> int:
     ckpt = args.checkpoint or shipped_model(args.task)
     tracker = load_tracker(ckpt, scenario, args.task)
     tracker.set_candidates(pregenerated_paths(scenario, args.task))
-    states = recorded_states(tracker, args.states, args.states_file)
-    out = time_tracker(tracker, states)
+    try:
+        states = recorded_states(tracker, args.states, args.states_file)
+    except StatesFileError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    policies = ("off", "on") if args.gc_policy == "both" else (args.gc_policy,)
+    by_policy = time_gc_policies(tracker, states, max(args.cycles, len(states)), policies)
+    out = dict(by_policy[policies[-1]])
+    out["gc"] = {name: {k: r[k] for k in _GC_KEYS} for name, r in by_policy.items()}
     out["shield_solver"] = tracker.settings.shield.solver
+    out["cpu_model"] = cpu_model()
     print(json.dumps(out))
     if args.compare_solver:
         other = "osqp" if out["shield_solver"] == "daqp" else "daqp"
@@ -377,7 +570,7 @@ def main(argv: list[str] | None = None) -> int:
         out.update(time_ros(str(resolve_config(args.scenario)), args.task, args.ros_seconds))
         out.update(time_ros_echo(args.ros_seconds))
     out["goals"] = {"tracker_ms_p99": 0.5, "mpc_over_tracker_p50": 100, "ros_latency_ms_p99": 2.0,
-                    "timer_jitter_ms_p99": 1.0}
+                    "timer_jitter_ms_p99": 1.0, "tracker_ms_max": 5.0}
     print(json.dumps(out, indent=2))
     if args.json:
         FsPath(args.json).parent.mkdir(parents=True, exist_ok=True)
