@@ -3,10 +3,20 @@
 A checkpoint holds actor and critic weights plus what is needed to use them correctly: the observation
 layout (names and scales), scenario name and geometry hash, task, network sizes, action scaling, and the
 training configuration. :func:`load_policy` refuses one that does not match the scenario and task.
+
+Every checkpoint and training state is read by :func:`load_file`, which cannot run code from the file: it unpickles
+only tensors and plain data (numbers, strings, lists, tuples, dicts; ``torch.load(weights_only=True)``), and
+:func:`write_checkpoint` stores nothing else. A SHA-256 manifest (``config/models/MANIFEST.sha256``, the format of
+``sha256sum``) lists the files approved to drive; given one, the loaders refuse any file whose digest it lacks.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
+import re
+import warnings
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,6 +28,8 @@ from .networks import Actor, Critic, NumpyMLP
 from .situation import TaskContext
 
 FORMAT = "idc-checkpoint/1"
+#: The manifest of the shipped models, next to them in ``config/models/``.
+MANIFEST = "MANIFEST.sha256"
 
 
 def shipped_model(task: str, kind: str = "idc") -> Path:
@@ -39,12 +51,20 @@ def contract(ctx: TaskContext, hidden: tuple[int, ...], scaling) -> dict[str, An
             "action_scale": list(scaling.scale), "action_offset": list(scaling.offset)}
 
 
+_CONTRACT = ("hidden", "action_scale", "action_offset")  # what contract() writes besides format and observation
+_OBSERVATION = ("scenario", "task", "names", "scale", "geometry_hash")
+
+
 def _check_identity(meta: dict, want: dict, source: str) -> None:
     """:class:`CheckpointError` unless ``meta`` is an IDC checkpoint for the scenario and task of ``want``
     (a :meth:`TaskContext.describe`)."""
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{source}: not an IDC checkpoint (format {meta.get('format')!r}, expected {FORMAT!r})")
-    obs = meta["observation"]
+    obs = meta.get("observation")
+    lacking = [k for k in _CONTRACT if k not in meta] + (
+        [f"observation.{k}" for k in _OBSERVATION if k not in obs] if isinstance(obs, dict) else ["observation"])
+    if lacking:
+        raise CheckpointError(f"{source}: not an IDC checkpoint (its metadata lacks {', '.join(lacking)})")
     for key in ("scenario", "task"):
         if obs[key] != want[key]:
             raise CheckpointError(
@@ -96,34 +116,162 @@ def save_checkpoint(path: str | Path, actor: Actor, critic: Critic, meta: dict, 
 
 
 def write_checkpoint(path: str | Path, data: dict) -> None:
-    """Write a whole checkpoint dictionary (``meta`` and state dicts) to ``path`` atomically."""
+    """Write a whole checkpoint dictionary (``meta`` and state dicts) to ``path``: :func:`save_file`."""
+    save_file(path, data)
+
+
+def save_file(path: str | Path, data: dict) -> None:
+    """Write ``data`` (a checkpoint or training state) to ``path`` atomically, as plain data (:func:`plain_data`)
+    that :func:`load_file` reads back."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(data, tmp)
+    torch.save(plain_data(data), tmp)
     tmp.replace(path)  # atomic: a stopped run never leaves half a checkpoint
 
 
-def _read(path: Path) -> dict:
+_SCALARS = (str, int, float, bool, type(None))
+
+
+def plain_data(value: Any, where: str = "checkpoint") -> Any:
+    """``value`` as only what :func:`load_file` accepts: tensors, numbers, strings, None, lists, tuples and dicts
+    (string or integer keys). Numpy arrays become tensors, numpy scalars Python numbers; anything else is a
+    ``TypeError`` naming its place (``where``), raised before a file is written that could not be read back."""
+    if isinstance(value, torch.Tensor):
+        return value.detach()
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(value))
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, _SCALARS):
+        return value
+    if isinstance(value, dict):
+        bad = [k for k in value if not isinstance(k, (str, int))]
+        if bad:
+            raise TypeError(f"{where}: key {bad[0]!r} is not a string or an integer")
+        out = {k: plain_data(v, f"{where}[{k!r}]") for k, v in value.items()}
+        if not isinstance(value, OrderedDict):
+            return out
+        ordered = OrderedDict(out)  # a module's state dict, with its version record
+        if isinstance(getattr(value, "_metadata", None), dict):
+            ordered._metadata = plain_data(value._metadata, f"{where}._metadata")
+        return ordered
+    if isinstance(value, (list, tuple)):
+        out = [plain_data(v, f"{where}[{i}]") for i, v in enumerate(value)]
+        return out if isinstance(value, list) else tuple(out)
+    raise TypeError(f"{where}: {type(value).__module__}.{type(value).__qualname__} is not plain data "
+                    "(tensors, numbers, strings, lists, tuples, dicts)")
+
+
+def file_digest(data: bytes) -> str:
+    """The SHA-256 digest of ``data`` (hex)."""
+    return hashlib.sha256(data).hexdigest()
+
+
+_MANIFEST_LINE = re.compile(r"([0-9a-fA-F]{64}) [ *](.+)")
+
+
+def read_manifest(path: str | Path) -> dict[str, str]:
+    """The digests of a manifest (lines ``<sha256 hex>  <file name>``, as ``sha256sum`` writes them; blank lines
+    and ``#`` comments skipped) mapped to their file names. :class:`CheckpointError` names the file and line of
+    anything else."""
+    path = Path(path)
     try:
-        data = torch.load(path, map_location="cpu", weights_only=False)
+        text = path.read_text()
     except FileNotFoundError:
-        raise CheckpointError(f"{path}: no such checkpoint") from None
-    except Exception as exc:  # noqa: BLE001 - torch raises many kinds for a corrupt file
-        raise CheckpointError(f"{path}: unreadable checkpoint ({exc})") from exc
-    if not isinstance(data, dict) or "meta" not in data:
-        raise CheckpointError(f"{path}: not an IDC checkpoint")
+        raise CheckpointError(f"{path}: no such manifest") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path}: unreadable manifest ({exc})") from None
+    digests: dict[str, str] = {}
+    for n, line in enumerate(text.splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        m = _MANIFEST_LINE.fullmatch(line)
+        if m is None:
+            raise CheckpointError(f"{path}:{n}: not '<sha256 hex>  <file>': {line[:80]!r}")
+        digests[m.group(1).lower()] = m.group(2)
+    if not digests:
+        raise CheckpointError(f"{path}: the manifest lists no file")
+    return digests
+
+
+def manifest_text(files: list[Path], root: Path) -> str:
+    """A manifest of ``files`` (names relative to ``root``), in the format :func:`read_manifest` reads and
+    ``sha256sum -c`` checks from ``root``."""
+    return "".join(f"{file_digest(f.read_bytes())}  {f.relative_to(root).as_posix()}\n" for f in sorted(files))
+
+
+def _refusal(exc: BaseException, what: str) -> str:
+    """Why torch could not (or would not) read a file, in one line."""
+    text = str(exc)
+    glob = re.search(r"GLOBAL ([\w.]+)", text)
+    if glob:
+        return (f"refused: loading it would run Python code ({glob.group(1)}); only tensors and plain data "
+                "are read")
+    if "central directory" in text or "zip archive" in text:
+        return f"unreadable {what}: not a complete zip archive (truncated, or another kind of file)"
+    if isinstance(exc, EOFError):
+        return f"unreadable {what}: empty or truncated"
+    operand = re.search(r"Unsupported operand (\d+)", text)
+    if operand:
+        return f"unreadable {what}: not written by torch.save (pickle opcode {operand.group(1)})"
+    first = text.strip().splitlines()[0][:160] if text.strip() else ""
+    return f"unreadable {what}: {type(exc).__name__}{': ' + first if first else ''}"
+
+
+def load_file(path: str | Path, what: str = "checkpoint", manifest: str | Path | None = None,
+              map_location: str | torch.device = "cpu") -> dict:
+    """The dictionary saved at ``path`` by :func:`write_checkpoint` (or a training state), read without running
+    any code from the file: ``torch.load(weights_only=True)`` builds only tensors and plain data.
+
+    With ``manifest`` (see :func:`read_manifest`) the file's SHA-256 digest must be listed in it; the digest is
+    taken of the very bytes that are loaded. Anything wrong (missing, unreadable, truncated, a pickle that would
+    build other objects, not a dictionary, not in the manifest) is one :class:`CheckpointError` line that starts
+    with the path. ``what`` names the kind of file in those lines.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such {what}")
+    if not path.is_file():
+        raise CheckpointError(f"{path}: not a file, so not a {what}")
+    source: Path | io.BytesIO = path
+    if manifest is not None:
+        try:
+            blob = path.read_bytes()
+        except OSError as exc:
+            raise CheckpointError(f"{path}: unreadable {what} ({exc.strerror or exc})") from None
+        digest = file_digest(blob)
+        if digest not in read_manifest(manifest):
+            raise CheckpointError(f"{path}: SHA-256 {digest} is not in the manifest {manifest}; refused")
+        source = io.BytesIO(blob)  # load the bytes that were hashed, not the file a second time
+    try:
+        with warnings.catch_warnings():  # torch warns about the pickle protocol of a foreign file
+            warnings.simplefilter("ignore")
+            data = torch.load(source, map_location=map_location, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch raises many kinds for a corrupt or refused file
+        raise CheckpointError(f"{path}: {_refusal(exc, what)}") from None
+    if not isinstance(data, dict):
+        raise CheckpointError(f"{path}: not an IDC {what} (it holds a {type(data).__name__}, not a dictionary)")
     return data
 
 
-def read_checkpoint(path: str | Path) -> dict:
-    """The whole checkpoint dictionary (``meta`` and the weights); :class:`CheckpointError` if unreadable."""
-    return _read(Path(path))
+def _read(path: Path, manifest: str | Path | None = None) -> dict:
+    data = load_file(path, "checkpoint", manifest)
+    if not isinstance(data.get("meta"), dict):
+        raise CheckpointError(f"{path}: not an IDC checkpoint (no metadata)")
+    return data
 
 
-def read_meta(path: str | Path) -> dict:
+def read_checkpoint(path: str | Path, manifest: str | Path | None = None) -> dict:
+    """The whole checkpoint dictionary (``meta`` and the weights); :class:`CheckpointError` if unreadable or
+    (with ``manifest``) not listed in the manifest."""
+    return _read(Path(path), manifest)
+
+
+def read_meta(path: str | Path, manifest: str | Path | None = None) -> dict:
     """The checkpoint's metadata (contract and training config) without building networks."""
-    return _read(Path(path))["meta"]
+    return _read(Path(path), manifest)["meta"]
 
 
 def fill_modules(path: str | Path, data: dict, modules: dict[str, torch.nn.Module]) -> None:
@@ -138,14 +286,19 @@ def fill_modules(path: str | Path, data: dict, modules: dict[str, torch.nn.Modul
         module.eval()
 
 
-def load_policy(path: str | Path, ctx: TaskContext, same_geometry: bool = True) -> Policy:
+def load_policy(path: str | Path, ctx: TaskContext, same_geometry: bool = True,
+                manifest: str | Path | None = None) -> Policy:
     """Load and validate a checkpoint for ``ctx``; raises :class:`CheckpointError` with the reason.
-    ``same_geometry``: see :func:`check_contract`."""
+    ``same_geometry``: see :func:`check_contract`; ``manifest``: see :func:`load_file`."""
     path = Path(path)
-    data = _read(path)
-    meta = data["meta"]
-    check_contract(meta, ctx, str(path), same_geometry)
-    return _policy(path, data, meta, ctx)
+    return checked_policy(_read(path, manifest), ctx, str(path), same_geometry)
+
+
+def checked_policy(data: dict, ctx: TaskContext, source: str, same_geometry: bool = True) -> Policy:
+    """The policy of a checkpoint dictionary already read (:func:`read_checkpoint`) from ``source``, after
+    :func:`check_contract`: one read of the file serves both its metadata and its weights."""
+    check_contract(data["meta"], ctx, source, same_geometry)
+    return _policy(Path(source), data, data["meta"], ctx)
 
 
 def _policy(path: Path, data: dict, meta: dict, ctx: TaskContext) -> Policy:

@@ -26,7 +26,7 @@ from idc_planning.path import Path, PathArrays, stack_paths
 from idc_planning.settings import from_mapping, setting
 
 from . import observation_kernels as obs_kernels
-from .checkpoint import Policy, load_policy, read_meta
+from .checkpoint import Policy, checked_policy, read_checkpoint
 from .constraints import ConstraintSettings, RoadBounds
 from .lateral_governor import (GovernorSettings, governed_acceleration, governed_steering, path_steering_need,
                                pursuit_steering, speed_ceiling)
@@ -78,8 +78,8 @@ class Decision:
 
 
 #: Parameters of the tracker node that are not :class:`TrackerSettings` (inputs, rate, timeouts, models).
-NODE_PARAMETERS = ("scenario_file", "task", "models_dir", "checkpoint_pattern", "rate_hz", "ego_timeout_s",
-                   "vehicles_timeout_s", "lights_timeout_s")
+NODE_PARAMETERS = ("scenario_file", "task", "models_dir", "checkpoint_pattern", "manifest_file", "rate_hz",
+                   "ego_timeout_s", "vehicles_timeout_s", "lights_timeout_s")
 
 
 def load_tracker_settings(path) -> TrackerSettings:
@@ -106,11 +106,13 @@ def encoder_settings_of(meta: dict, source: str = "checkpoint") -> EncoderSettin
     return from_mapping(EncoderSettings, enc, source=f"{source}: encoder")
 
 
-def load_tracker(checkpoint, scenario, task: str, settings: TrackerSettings = TrackerSettings()) -> "Tracker":
-    """A tracker for ``task`` of ``scenario`` from a checkpoint; refuses (CheckpointError) a mismatch."""
-    meta = read_meta(checkpoint)
-    ctx = TaskContext(scenario, task, encoder_settings_of(meta, str(checkpoint)))
-    return Tracker(ctx, load_policy(checkpoint, ctx), settings)
+def load_tracker(checkpoint, scenario, task: str, settings: TrackerSettings = TrackerSettings(),
+                 manifest=None) -> "Tracker":
+    """A tracker for ``task`` of ``scenario`` from a checkpoint; refuses (CheckpointError) a mismatch, and with
+    ``manifest`` (a SHA-256 manifest file) a checkpoint whose digest it does not list."""
+    data = read_checkpoint(checkpoint, manifest)  # one read: metadata and weights are of the same bytes
+    ctx = TaskContext(scenario, task, encoder_settings_of(data["meta"], str(checkpoint)))
+    return Tracker(ctx, checked_policy(data, ctx, str(checkpoint)), settings)
 
 
 class Tracker:

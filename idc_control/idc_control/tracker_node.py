@@ -56,6 +56,9 @@ class TrackerNode(Node):
         d("task", "left", ParameterDescriptor(description="initial task; switched on idc/task"))
         d("models_dir", "models", ParameterDescriptor(description="folder of checkpoints (relative: to config/)"))
         d("checkpoint_pattern", "{task}.pt", ParameterDescriptor(description="checkpoint file name per task"))
+        d("manifest_file", "", ParameterDescriptor(
+            description="SHA-256 manifest (relative: to config/) a checkpoint must be listed in; empty: none",
+            read_only=True))
         d("rate_hz", 10.0, _range(1.0, 50.0, "control rate [Hz]"))
         d("ego_timeout_s", 0.3, _range(0.01, 5.0, "ego state older than this is stale [s]"))
         d("vehicles_timeout_s", 0.5, _range(0.01, 5.0, "surrounding vehicles older than this are stale [s]"))
@@ -101,7 +104,10 @@ class TrackerNode(Node):
             folder = config_dir() / folder
         ckpt = folder / self.get_parameter("checkpoint_pattern").value.format(task=task)
         self.scenario.task(task)
-        return load_tracker(ckpt, self.scenario, task, self.settings)
+        manifest = self.get_parameter("manifest_file").value
+        if manifest and not FsPath(manifest).is_absolute():
+            manifest = config_dir() / manifest
+        return load_tracker(ckpt, self.scenario, task, self.settings, manifest or None)
 
     def _on_task(self, msg: String) -> None:
         task = msg.data.strip()

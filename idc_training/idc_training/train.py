@@ -23,7 +23,7 @@ import yaml
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from idc_control.checkpoint import contract, save_checkpoint
+from idc_control.checkpoint import CheckpointError, contract, load_file, save_checkpoint, save_file
 from idc_control.situation import TaskContext
 from idc_planning.planner import pregenerated_paths
 from idc_planning.scenario import Scenario
@@ -33,6 +33,24 @@ from .buffer import SituationBuffer
 from .config import TrainConfig
 from .env import SamplingEnv, summarize
 from .gep import GEPLearner
+
+
+#: The entries of ``state.pt``.
+STATE_KEYS = ("learner", "buffer", "rng", "torch_rng", "wall_time_s", "task", "geometry_hash")
+
+
+def read_state(path: str | Path, device: str | torch.device = "cpu") -> dict:
+    """The training state ``state.pt`` of a run folder (:data:`STATE_KEYS`), read without running code from it
+    (:func:`~idc_control.checkpoint.load_file`): learner and optimizer tensors on ``device``, the buffer's arrays
+    as numpy, the torch RNG state on the CPU. :class:`CheckpointError` names the file and what is wrong."""
+    st = load_file(path, "training state", map_location=device)
+    missing = [k for k in STATE_KEYS if k not in st]
+    if missing:
+        raise CheckpointError(f"{path}: not a training state (it lacks {', '.join(missing)})")
+    if not isinstance(st["buffer"], dict) or not isinstance(st["torch_rng"], torch.Tensor):
+        raise CheckpointError(f"{path}: not a training state (buffer or torch_rng of the wrong kind)")
+    buffer = {k: v.cpu().numpy() if isinstance(v, torch.Tensor) else v for k, v in st["buffer"].items()}
+    return {**st, "buffer": buffer, "torch_rng": st["torch_rng"].cpu()}
 
 
 def _meta(ctx: TaskContext, learner: GEPLearner, cfg: TrainConfig, wall_s: float) -> dict:
@@ -71,7 +89,11 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
     if resume:
         if not state_path.exists():
             raise FileNotFoundError(f"{state_path}: nothing to resume")
-        st = torch.load(state_path, map_location=device, weights_only=False)
+        try:
+            st = read_state(state_path, device)
+        except CheckpointError as exc:
+            raise CheckpointError(f"{exc}; to continue from the run's policy alone: --init-from {out / 'model.pt'}"
+                                  ) from None
         if st["task"] != task or st["geometry_hash"] != scenario.task_geometry_hash(task):
             raise ValueError(f"{state_path}: run is for task {st['task']} / geometry {st['geometry_hash']}")
         learner.load_state_dict(st["learner"])
@@ -118,10 +140,9 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
         if rank != 0:
             return
         wall = save_policy(out / "model.pt")
-        torch.save({"learner": learner.state_dict(), "buffer": buffer.state_dict(), "rng": rng.bit_generator.state,
-                    "torch_rng": torch.get_rng_state(), "wall_time_s": wall, "task": task,
-                    "geometry_hash": scenario.task_geometry_hash(task)}, state_path.with_suffix(".tmp"))
-        state_path.with_suffix(".tmp").replace(state_path)
+        save_file(state_path, {"learner": learner.state_dict(), "buffer": buffer.state_dict(),
+                               "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                               "wall_time_s": wall, "task": task, "geometry_hash": scenario.task_geometry_hash(task)})
 
     def evaluate() -> dict:
         res = env.run(policy_fn(), n_episodes=cfg.eval_episodes)

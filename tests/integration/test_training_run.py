@@ -16,7 +16,7 @@ from idc_planning.resources import resolve_config
 from idc_planning.scenario import load_scenario
 from idc_training.config import EnvSettings, make_config
 from idc_training.env import SamplingEnv, summarize
-from idc_training.train import train
+from idc_training.train import read_state, train
 
 TINY = {"batch_size": 32, "horizon": 5, "compile": False, "initial_env_steps": 100, "eval_every": 10,
         "eval_episodes": 1, "threads": 1, "checkpoint_every_s": 1000.0, "env": {"warm_up_s": 10.0}}
@@ -107,7 +107,7 @@ def test_train_then_resume_continues_the_same_run(scenario, tmp_path):
     cfg = make_config("quick", {**TINY, "iterations": 20})
     first = train(scenario, "left", cfg, tmp_path, seed=1, progress=False)
     assert first["iterations"] == 20
-    state = torch.load(tmp_path / "state.pt", weights_only=False)
+    state = read_state(tmp_path / "state.pt")
     saved_actor = {k: v.clone() for k, v in state["learner"]["actor"].items()}
     assert state["learner"]["iteration"] == 20 and state["buffer"]["size"] >= 100
     policy = load_policy(tmp_path / "model.pt", TaskContext(scenario, "left", cfg.encoder))
@@ -119,7 +119,7 @@ def test_train_then_resume_continues_the_same_run(scenario, tmp_path):
     assert second["iterations"] == 40
     its = [json.loads(x)["iteration"] for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert its == [20, 40]  # logged every 20 iterations, continuing the count
-    st2 = torch.load(tmp_path / "state.pt", weights_only=False)
+    st2 = read_state(tmp_path / "state.pt")
     assert st2["buffer"]["size"] > state["buffer"]["size"]  # the buffer was restored and grown
     assert st2["learner"]["sched_actor"]["last_epoch"] == 40  # learning-rate decay continued
     assert (tmp_path / "tb").is_dir() and (tmp_path / "eval.jsonl").read_text().count("\n") >= 4
@@ -149,7 +149,7 @@ def test_training_continues_from_a_shipped_checkpoint(scenario, tmp_path):
     cfg2 = make_config("quick", {**TINY, "iterations": 20, "eval_episodes": 0, "snapshot_every": 5})
     s = train(scenario, "left", cfg2, tmp_path / "b", seed=2, progress=False, init_from=tmp_path / "a" / "model.pt")
     assert s["iterations"] == 20  # 10 carried over + 10 new
-    st = torch.load(tmp_path / "b" / "state.pt", weights_only=False)
+    st = read_state(tmp_path / "b" / "state.pt")
     assert st["learner"]["iteration"] == 20 and st["learner"]["sched_actor"]["last_epoch"] == 20
     snaps = sorted(p.name for p in (tmp_path / "b" / "snapshots").iterdir())
     assert snaps == ["model_000015.pt", "model_000020.pt"]  # numbered by the run's own iteration count
@@ -208,5 +208,5 @@ def test_sigterm_stops_training_with_a_checkpoint(tmp_path):
             p.kill()
             p.wait()
     last_logged = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])["iteration"]
-    state = torch.load(out / "state.pt", weights_only=False)
+    state = read_state(out / "state.pt")
     assert state["learner"]["iteration"] >= last_logged >= 40
