@@ -1,6 +1,8 @@
 # ROS parameters of the tracker node:
 #   ros2 run idc_control tracker --ros-args --params-file config/tracker.yaml
-tracker:
+# "/**" applies to the node under any name and namespace (-r __ns:=/car1). A key the node does not declare
+# makes it refuse to start; every parameter is read at start-up only (ros2 param set is refused).
+/**:
   ros__parameters:
     scenario_file: scenarios/crossroad.yaml
     task: left                     # initial task; switched on /idc/task (checkpoint and candidates follow)
@@ -10,6 +12,10 @@ tracker:
     ego_timeout_s: 0.3             # inputs older than these are stale -> controlled stop [s]
     vehicles_timeout_s: 0.5
     lights_timeout_s: 1.0
+    future_stamp_tolerance_s: 0.1  # inputs stamped further ahead of the node's clock are stale [s]
+    gc:                            # Python's garbage collector (idc_control.realtime.GcPolicy)
+      enabled: true                # freeze the start-up heap, collect between cycles only (false: automatic)
+      full_every_cycles: 0         # also a full collection every this many cycles (0: when one is due)
     max_speed_mps: 25.0            # inputs outside this envelope -> controlled stop [m/s]
     max_lateral_speed_mps: 5.0     # [m/s]
     max_yaw_rate_rps: 2.0          # [rad/s]
@@ -35,13 +41,12 @@ tracker:
       fd_step: 0.0001
       all_vehicles: true           # check every real vehicle nearby, not only the networks' slots
       observe_radius_m: 30.0       # [m]
-      stopping_tail_s: 0.0         # > 0: the horizon's last state must be able to brake to a stop behind
-                                   # leaders in its lane within this long [s]; 0 = the paper's shield. Off:
-                                   # no change for the shipped models, fewer rear-end collisions for a
-                                   # policy that does not brake for queues itself (imitation of the MPC)
-      stopping_tail_standing_mps: 0.0  # with the tail: also brake early for any car ahead slower than this
-                                   # (standing across the path) [m/s]; 0 = leaders only. At 0.5 the left model
-                                   # stood in the box in 9 of 12 episodes (it stands among waiting cars)
+      stopping_tail_s: 8.0         # terminal stopping condition: able to brake to a standstill behind
+                                   # everything ahead within this long [s]; 0 = off (the paper's shield)
+      stopping_reaction_s: 0.2     # last command kept this long before braking [s]
+      stopping_others_decel_mps2: 6.0  # others ahead assumed to brake at this [m/s^2]; 0 = constant speed
+      stopping_tail_standing_mps: 0.5  # also every vehicle ahead slower than this, any heading [m/s]
+      stopping_search_steps: 8     # bisections of the acceleration cap before full braking
     stop_steering: hold            # angle of the shield's controlled stop: hold (the last command's) or path
                                    # (pure pursuit, 1 s ahead, back onto the lane the ego is on when the stop
                                    # begins). Seed 0, 100 episodes, path: left unchanged, straight 1 collision

@@ -29,8 +29,7 @@ from idc_planning.path import PathArrays
 from .situation import TaskContext, VehicleArrays, place_yield_wall, yield_wall
 
 #: light state of the ego's signal group -> code the kernel reads (anything else: no red-light vehicles)
-LIGHT_CODE = {"red": 0, "yellow": 1}
-NO_WALL = 2
+LIGHT_CODE = {"red": 0, "yellow": 1, "green": 2}  # any other value reads as red (0)
 
 
 @nb.njit(cache=True)
@@ -56,16 +55,16 @@ def advance_segments(px, py, segment, table, iterations, max_step):
 
 @nb.njit(cache=True)
 def red_wall_active(ego, d_out, stop_line, half_length, yellow_decel, light):
-    """:func:`idc_control.situation.red_wall_active` with the light as a code (0 red, 1 yellow, 2 other)."""
+    """:func:`idc_control.situation.red_wall_active` with the light as a code (0 red, 1 yellow, 2 green; any other: red)."""
     front_gap = (ego[0] * d_out[0] + ego[1] * d_out[1]) - stop_line - half_length
     if front_gap < -0.5:
         return False
-    if light == 0:
-        return True
+    if light == 2:
+        return False
     if light == 1:
         v = max(ego[2], 0.0)
         return front_gap >= v * v / (2.0 * yellow_decel)
-    return False
+    return True  # red, or any other code
 
 
 @nb.njit(cache=True)
@@ -191,15 +190,35 @@ def nearby_slots(ego, x, y, speed, heading, route, route_curvature, radius_m, fo
 
 
 @nb.njit(cache=True)
-def all_valid(x, y, heading, speed, max_distance):
-    """Whether every vehicle is finite, within ``max_distance`` [m] of the origin and below 100 m/s."""
+def all_valid(x, y, speed, heading, route, n_routes, max_distance):
+    """Whether every vehicle is as :mod:`idc_control.inputs` wants it: finite, within ``max_distance`` [m] of the
+    origin, below its speed limit, heading in (-pi, pi], route in [-1, ``n_routes``) (the allocation-free fast
+    path; where it fails, :func:`idc_control.inputs.clean_vehicles` reads the fields)."""
     for i in range(x.shape[0]):
         if not (math.isfinite(x[i]) and math.isfinite(y[i]) and math.isfinite(heading[i])
                 and math.isfinite(speed[i])):
             return False
         if abs(x[i]) > max_distance or abs(y[i]) > max_distance or abs(speed[i]) > 100.0:
             return False
+        if heading[i] <= -math.pi or heading[i] > math.pi or route[i] < -1 or route[i] >= n_routes:
+            return False
     return True
+
+
+@nb.njit(cache=True)
+def first_overlap(ego, x, y, heading, offset, distance):
+    """Index of the first vehicle whose circles (two per vehicle, ``offset`` [m] fore and aft of the centre on
+    its heading, as the constraints place them) come closer than ``distance`` [m] to the ego's; -1 if none."""
+    ce, se = math.cos(ego[4]), math.sin(ego[4])
+    for m in range(x.shape[0]):
+        co, so = math.cos(heading[m]), math.sin(heading[m])
+        for i in (-1.0, 1.0):
+            ex, ey = ego[0] + i * offset * ce, ego[1] + i * offset * se
+            for j in (-1.0, 1.0):
+                dx, dy = x[m] + j * offset * co - ex, y[m] + j * offset * so - ey
+                if dx * dx + dy * dy < distance * distance:
+                    return m
+    return -1
 
 
 def _f(a) -> np.ndarray:
@@ -246,8 +265,8 @@ class CandidateObserver:
         self.curvature = slots.curvature.copy()  # (M,) per slot [1/m], fixed
 
     def red_active(self, ego: np.ndarray, lights: Mapping[str, str]) -> bool:
-        """Whether the red-light vehicles stand on the stop line (a missing light state counts as red)."""
-        code = LIGHT_CODE.get(lights.get(self.ctx.signal_group, "red"), NO_WALL)
+        """Whether the red-light vehicles stand on the stop line (a missing or unknown light state counts as red)."""
+        code = LIGHT_CODE.get(lights.get(self.ctx.signal_group, "red"), 0)
         return bool(self._red.shape[0]) and red_wall_active(ego, *self._wall, code)
 
     def __call__(self, ego: np.ndarray, fields: tuple, lights: Mapping[str, str], segment: np.ndarray
@@ -293,4 +312,5 @@ def warm_up() -> None:
         encode_candidates(ego, head, table, np.zeros((1, 4)), np.arange(4.0)[None], seg, np.array([5.0]),
                           np.ones(6 + 8 + 4), np.empty((1, 18)))
     nearby_slots(ego, f, f, f, f, r, np.zeros(1), 30.0, 1.5, 0.7, np.empty((2, 4)), np.empty(2))
-    all_valid(f, f, f, f, 2000.0)
+    all_valid(f, f, f, f, r, 1, 2000.0)
+    first_overlap(np.zeros(6), f, f, f, 1.4, 2.5)

@@ -13,6 +13,13 @@ virtual vehicles in the slots. ``u_0`` is applied.
 * The QP (``solver``) is small and dense (2 n controls, at most ``max_vehicle_rows`` + 4 n rows): DAQP's dual
   active set solves it exactly in about 25 us; OSQP (ADMM, warm-started, one fixed sparsity pattern) takes
   about 0.6 ms with its update, and its inexact solutions fail the nonlinear check more often.
+* Terminal stopping condition (on by default, ``stopping_tail_s``): from the horizon's last state the ego must
+  still be able to brake to a standstill (after a reaction time, at the vehicle's ``a_min``) behind every
+  vehicle and virtual wall ahead, the others braking at ``stopping_others_decel_mps2``: the safe longitudinal
+  distance of Shalev-Shwartz, Shammah and Shashua ("On a Formal Model of Safe and Scalable Self-driving Cars",
+  2017) evaluated on the ego model. A sequence that keeps the horizon but not this condition gets its
+  acceleration capped (bisection) until it does. The horizon alone cannot see a standing queue that is
+  more than 1 s of travel away.
 * If that fails, or the QP is infeasible: a controlled stop (strongest braking; the steering held, or the angle
   the caller gives: the tracker's follows the chosen path), flagged.
 
@@ -40,7 +47,8 @@ Status = Literal["pass", "corrected", "fallback"]
 RHO0 = 0.1  # OSQP's default initial step size
 DAQP_INF = 1e30  # DAQP reads bounds at or beyond this as absent
 DAQP_OPTIMAL = 1  # DAQP's exit flag of an optimal solution
-TAIL_LATERAL_M = 2.0  # stopping tail: a leader is within this of the ego's axis [m]
+TAIL_LATERAL_M = 6.0  # stopping condition: a leader is within this of the ego's axis [m] (two lanes: the
+#   distance check decides; a narrow window loses the leader once the ego has turned a little)
 TAIL_CONE_RAD = math.pi / 4  # ... and heads within this of the ego's heading [rad]
 
 
@@ -68,15 +76,24 @@ class ShieldSettings:
                   "the networks see a fixed selection, the safety layer must not")
     observe_radius_m: float = setting(30.0, gt=0.0, doc="vehicles within this distance are checked [m]")
     stopping_tail_s: float = setting(
-        0.0, ge=0.0, le=10.0,
-        doc="also require that from the horizon's last state the ego can brake to a stop (strongest braking, "
-            "wheels held) behind every leader ahead in its lane driving on at constant speed, over at most this "
-            "long [s]; 0 = off (the paper's shield). The 5-step horizon alone cannot stop a car that approaches a "
-            "standing queue at speed")
+        8.0, ge=0.0, le=15.0,
+        doc="terminal stopping condition: from the horizon's last state the ego must be able to brake to a "
+            "standstill (after stopping_reaction_s, at the vehicle's a_min) behind every vehicle and virtual wall "
+            "ahead, within at most this long [s]; 0 = off (the paper's shield, which cannot stop a car that "
+            "approaches a standing queue at speed)")
+    stopping_reaction_s: float = setting(
+        0.2, ge=0.0, le=2.0, doc="reaction time of the stopping condition: the horizon's last command is kept "
+                                 "this long before braking [s]")
+    stopping_others_decel_mps2: float = setting(
+        3.0, ge=0.0, le=10.0, doc="others ahead are assumed to brake to a stop at this deceleration [m/s^2] "
+                                  "(RSS's leader braking); 0 = they drive on at constant speed")
     stopping_tail_standing_mps: float = setting(
-        0.0, ge=0.0, doc="with stopping_tail_s: vehicles ahead slower than this [m/s] are checked too, whatever "
-                         "their heading and lane (a car standing across the path, e.g. waiting in the junction); "
-                         "0 = leaders only")
+        0.5, ge=0.0, doc="the stopping condition also covers every vehicle ahead slower than this [m/s], "
+                         "whatever its heading and lane (a car standing across the path, a virtual wall); "
+                         "0 = leaders in the ego's lane only")
+    stopping_search_steps: int = setting(
+        8, ge=0, le=20, doc="bisections of the acceleration cap that keeps the stopping condition before the "
+                            "shield falls back to full braking (0: fall back at once)")
 
 
 @dataclass
@@ -87,6 +104,7 @@ class ShieldResult:
     u_seq: np.ndarray  # (n, 2) the shield's control sequence
     horizon: np.ndarray  # (n+1, 6) predicted ego states under u_seq
     min_distance_m: float  # smallest predicted circle distance under u_seq
+    capped: bool = False  # corrected by capping the acceleration for the stopping condition (not the QP's own)
 
 
 class SafetyShield:
@@ -105,7 +123,8 @@ class SafetyShield:
         self._A = np.zeros((self.n_rows, self.n_u))  # rows 0..n_u-1: the identity (the control bounds)
         self._lo_rows = np.empty(self.n_rows)
         self._hi_rows = np.empty(self.n_rows)
-        self._tail_steps = int(round(settings.stopping_tail_s / dt))  # 0: no stopping tail
+        self._tail_steps = int(round(settings.stopping_tail_s / dt))  # 0: no stopping condition
+        self._reaction_steps = int(round(settings.stopping_reaction_s / dt))
         self._model = kernels.ModelParams.of(vehicle)
         kernels.warm_up()
         arms = road.arms()
@@ -174,12 +193,14 @@ class SafetyShield:
         excess = kernels.road_excess(x0, self.c.circle_offset_m, *self._road, self.s.road_margin_m)
         self._margin = max(self.s.road_margin_m - excess - 1e-6, 0.0) if excess > 0.0 else self.s.road_margin_m
 
-    def is_safe(self, states: np.ndarray, others_pred: np.ndarray, delta_end: float = 0.0) -> tuple[bool, float]:
-        """Whether ``states`` (n+1, 6) keep every constraint at steps 1..n; and the smallest circle distance.
+    def is_safe(self, states: np.ndarray, others_pred: np.ndarray, u_end: np.ndarray | None = None
+                ) -> tuple[bool, float]:
+        """Whether ``states`` (n+1, 6) keep every constraint at steps 1..n and, with ``stopping_tail_s``, the
+        stopping condition from the last state (the last command ``u_end`` (2,) [rad, m/s^2] kept over the
+        reaction time; default: wheels straight, no acceleration); and the smallest circle distance.
 
         The vehicle limits and the road margin are those of the last :meth:`solve` (``distance_m`` if it saw
-        other slots). With ``stopping_tail_s``, the ego must also be able to brake to a stop from the last state,
-        the front wheels held at ``delta_end`` [rad]."""
+        other slots)."""
         others_pred = np.ascontiguousarray(others_pred, dtype=float)
         m = others_pred.shape[1]
         limit = getattr(self, "_limit", None)
@@ -188,32 +209,59 @@ class SafetyShield:
         states = np.ascontiguousarray(states, dtype=float)
         safe, dmin = kernels.is_safe(states, others_pred, limit, self.c.circle_offset_m, *self._road,
                                      self._margin, np.empty((m, 2, 2)))
-        return self._tail_safe(safe, states, delta_end, others_pred, limit), float(dmin)
+        u = np.zeros(2) if u_end is None else np.ascontiguousarray(u_end, dtype=float)
+        return bool(safe) and self._can_stop(states, u, others_pred, limit), float(dmin)
 
-    def _tail_safe(self, safe: bool, states: np.ndarray, delta_end: float, others_pred: np.ndarray,
-                   limit: np.ndarray) -> bool:
-        """``safe`` and, with ``stopping_tail_s``, the stop from the last of ``states`` behind the leaders."""
-        if safe and self._tail_steps > 0 and others_pred.shape[1]:
-            safe = kernels.stopping_tail_safe(
-                states[-1], float(delta_end), np.ascontiguousarray(others_pred[-1]), limit, self._model, self.dt,
-                self.p.a_min, self.c.circle_offset_m, self._tail_steps, TAIL_LATERAL_M, math.cos(TAIL_CONE_RAD),
-                self.s.stopping_tail_standing_mps)
-        return bool(safe)
+    def _can_stop(self, states: np.ndarray, u_end: np.ndarray, others_pred: np.ndarray, limit: np.ndarray) -> bool:
+        """The terminal stopping condition (:func:`~idc_control.shield_kernels.stopping_tail_safe`) from the last
+        of ``states`` with the last command ``u_end``; True where it is off or nobody is near."""
+        if self._tail_steps == 0 or not others_pred.shape[1]:
+            return True
+        s = self.s
+        return bool(kernels.stopping_tail_safe(
+            states[-1], u_end, np.ascontiguousarray(others_pred[0]), (states.shape[0] - 1) * self.dt, limit,
+            self._model, self.dt, self.p.a_min,
+            self.c.circle_offset_m, self._tail_steps, self._reaction_steps, TAIL_LATERAL_M, math.cos(TAIL_CONE_RAD),
+            s.stopping_tail_standing_mps, s.stopping_others_decel_mps2, *self._road, self._margin))
 
-    def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray) -> tuple[np.ndarray, bool, float]:
-        """Roll-out (n+1, 6) of ``U`` (n, 2) from ``x0`` and :meth:`is_safe` of it (limits of this solve), in
-        one compiled call: (states, safe, smallest circle distance [m])."""
+    def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray
+               ) -> tuple[np.ndarray, bool, bool, float]:
+        """Roll-out (n+1, 6) of ``U`` (n, 2) from ``x0``, whether it keeps the horizon's constraints (limits of
+        this solve), whether it also keeps the stopping condition, and the smallest circle distance [m]."""
         X = np.empty((U.shape[0] + 1, 6))
         safe, dmin = kernels.rollout_is_safe(x0, U, others_pred, self._limit, self._model, self.dt,
                                              self.c.circle_offset_m, *self._road, self._margin,
                                              self._work, X)
-        return X, self._tail_safe(safe, X, U[-1, 0], others_pred, self._limit), float(dmin)
+        can_stop = bool(safe) and self._can_stop(X, U[-1], others_pred, self._limit)
+        return X, bool(safe), can_stop, float(dmin)
 
     def _first_step_safe(self, X: np.ndarray, others_pred: np.ndarray) -> bool:
         """Whether step 1 of the roll-out ``X`` keeps the vehicle and road constraints (limits of this solve)."""
         safe, _ = kernels.is_safe(X[:2], others_pred[:2], self._limit, self.c.circle_offset_m, *self._road,
                                   self._margin, self._work)
         return bool(safe)
+
+    def _cap_acceleration(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """The sequence nearest to ``U`` (its steering kept, its accelerations capped at one value, found by
+        bisection) that keeps the horizon and the stopping condition: (U, roll-out, smallest distance), or None
+        where braking at ``a_min`` throughout does not keep them either."""
+        Uc = U.copy()
+        a_lo, a_hi = float(self._lo[1]), float(U[:, 1].max())
+        Uc[:, 1] = a_lo
+        X, _, ok, dmin = self._check(x0, Uc, others_pred)
+        if not ok:
+            return None
+        best = (Uc.copy(), X, dmin)
+        for _ in range(self.s.stopping_search_steps):
+            mid = 0.5 * (a_lo + a_hi)
+            np.minimum(U[:, 1], mid, out=Uc[:, 1])
+            X, _, ok, dmin = self._check(x0, Uc, others_pred)
+            if ok:
+                a_lo, best = mid, (Uc.copy(), X, dmin)
+            else:
+                a_hi = mid
+        return best
 
     # ------------------------------------------------------------------ the shield
 
@@ -222,10 +270,14 @@ class SafetyShield:
               delta_stop: float | None = None) -> ShieldResult:
         """The safe command for ego state ``x0`` given the policy's ``u_policy`` and the others' prediction.
 
-        ``delta_rate`` [rad per step], with ``delta_hold`` the present front-wheel angle, bounds how far the
-        steering of every step of the sequence may move from the previous one (a steering actuator's rate).
-        ``delta_stop`` [rad] is the front-wheel angle of the controlled stop (e.g. one that follows the path,
-        within the rate of ``delta_hold``); without it the stop holds ``delta_hold`` (else the policy's angle).
+        A command is safe when its sequence keeps the horizon's constraints and, from the horizon's end, the ego
+        can still brake to a standstill behind everything ahead (:attr:`ShieldSettings.stopping_tail_s`). Where
+        the policy's sequence (or the QP's) keeps the horizon but not the stopping condition, its acceleration is
+        capped (:meth:`_cap_acceleration`). ``delta_rate`` [rad per step], with ``delta_hold`` the present
+        front-wheel angle, bounds how far the steering of every step of the sequence may move from the previous
+        one (a steering actuator's rate). ``delta_stop`` [rad] is the front-wheel angle of the controlled stop
+        (e.g. one that follows the path, within the rate of ``delta_hold``); without it the stop holds
+        ``delta_hold`` (else the policy's angle). Where no sequence is found, the fallback: braking at ``a_min``.
         """
         n = self.s.steps
         x0 = np.ascontiguousarray(x0, dtype=float)
@@ -239,9 +291,11 @@ class SafetyShield:
         self._set_limits(x0, others_pred[0])
         U = np.empty((n, 2))
         U[:] = u_ref
-        X, safe, dmin = self._check(x0, U, others_pred)
+        X, horizon_ok, safe, dmin = self._check(x0, U, others_pred)
         if safe:
             return ShieldResult(u_ref, "pass", 0, U, X, dmin)
+        if horizon_ok:
+            return self._capped(x0, U, others_pred, stop, 0)
         if not self._first_step_safe(X, others_pred):
             # the position and heading one step ahead do not depend on the command (eq. 3 moves them with the
             # present speeds): no command satisfies step 1, so no QP can be feasible
@@ -250,15 +304,30 @@ class SafetyShield:
         # Warm start from the policy's sequence; re-linearizations within this cycle then start from the
         # previous QP's solution.
         self._reset_qp(U.reshape(-1))
+        it = 0
         for it in range(1, self.s.max_iterations + 1):
             ok, U_new = self._qp_step(x0, U, X, others_pred, q)
             if not ok:
                 break
             U = U_new
-            X, safe, dmin = self._check(x0, U, others_pred)
+            X, horizon_ok, safe, dmin = self._check(x0, U, others_pred)
             if safe:
                 return ShieldResult(U[0].copy(), "corrected", it, U, X, dmin)
-        return self._fallback(x0, others_pred, stop, it)
+            if horizon_ok:
+                return self._capped(x0, U, others_pred, stop, it)
+        # the QP found nothing (its linearization is poor where the ego stands: speeds cannot go below 0); the
+        # policy's steering with its acceleration capped may still keep everything
+        U[:] = u_ref
+        return self._capped(x0, U, others_pred, stop, it)
+
+    def _capped(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray, stop: float, it: int
+                ) -> ShieldResult:
+        """:meth:`_cap_acceleration` of ``U`` as a corrected result, or the fallback where none exists."""
+        capped = self._cap_acceleration(x0, U, others_pred)
+        if capped is None:
+            return self._fallback(x0, others_pred, stop, it)
+        Uc, X, dmin = capped
+        return ShieldResult(Uc[0].copy(), "corrected", it, Uc, X, dmin, capped=True)
 
     def _bounds(self, delta_hold: float | None, delta_rate: float | None) -> None:
         """Per-cycle control bounds: the actuator limits, narrowed by the steering rate around ``delta_hold``
@@ -303,6 +372,6 @@ class SafetyShield:
         u = np.array([float(np.clip(delta, -self.p.delta_max, self.p.delta_max)), self.p.a_min])
         U = np.empty((self.s.steps, 2))
         U[:] = u
-        X, _, dmin = self._check(x0, U, others_pred)
+        X, _, _, dmin = self._check(x0, U, others_pred)
         return ShieldResult(u, "fallback", iterations, U, X, dmin)
 

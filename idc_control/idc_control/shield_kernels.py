@@ -155,35 +155,63 @@ def rollout_is_safe(x0, u_seq, others_pred, limit, p, dt, offset, dirs, stops, r
 
 
 @nb.njit(cache=True)
-def stopping_tail_safe(x_end, delta, others_end, limit, p, dt, a_brake, offset, max_steps, lateral_m, cos_cone,
-                       standing_mps):
-    """Whether the ego can still brake to a stop from ``x_end`` (the horizon's last state; ``a_brake`` [m/s^2],
-    front wheels held at ``delta``) without coming closer than ``limit`` (M, 2, 2) to a leader: a vehicle ahead
-    within ``lateral_m`` of its axis, heading within the cone (``cos_cone``), driving on at constant speed; or
-    any vehicle ahead slower than ``standing_mps`` [m/s] (a car standing across the path)."""
+def _braked_travel(v, decel, t):
+    """Distance [m] covered in ``t`` [s] from speed ``v`` [m/s] braking at ``decel`` [m/s^2] to a stop (constant
+    speed where ``decel`` <= 0)."""
+    if decel <= 0.0:
+        return v * t
+    t_stop = v / decel
+    return v * t - 0.5 * decel * t * t if t < t_stop else 0.5 * v * t_stop
+
+
+@nb.njit(cache=True)
+def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, offset, max_steps, reaction_steps,
+                       lateral_m, cos_cone, standing_mps, others_decel, dirs, stops, ranges, signs, margin):
+    """Whether the ego can still brake to a standstill from ``x_end`` (the horizon's last state, ``t_end`` [s]
+    from now) without coming closer than ``limit`` (M, 2, 2) to any vehicle in or across its path: the terminal
+    stopping condition.
+
+    The ego keeps its last command ``u_end`` (2,) for ``reaction_steps`` steps of ``dt`` [s] (the reaction time),
+    then brakes at ``a_brake`` [m/s^2] with the front wheels held at ``u_end[0]``, for at most ``max_steps``
+    steps in all. The others (``others_now`` (M, 4), now) brake from now at ``others_decel`` [m/s^2] (> 0) to a
+    stop on their heading, or drive on at constant speed (``others_decel`` <= 0). Checked are those ahead of the
+    ego at ``t_end``: leaders (within ``lateral_m`` [m] of its axis and heading within the cone ``cos_cone``) and
+    every vehicle slower than ``standing_mps`` [m/s] whatever its heading (a car standing across the path, a
+    virtual wall). This is the safe longitudinal distance of Shalev-Shwartz et al. (RSS, 2017) with the
+    leader's braking ``others_decel`` and the follower's response time and braking ``a_brake``, evaluated on the
+    ego's nonlinear model instead of a point mass. The stop must also stay on the road (the arms' lateral
+    ranges less ``margin`` [m], as :func:`is_safe`): braking with the wheels turned must not count as a way out
+    by leaving the road."""
     c0, s0 = math.cos(x_end[4]), math.sin(x_end[4])
-    m_count = others_end.shape[0]
+    m_count = others_now.shape[0]
     leader = np.zeros(m_count, dtype=np.bool_)
     any_leader = False
     for m in range(m_count):
-        dx, dy = others_end[m, 0] - x_end[0], others_end[m, 1] - x_end[1]
+        travel = _braked_travel(max(others_now[m, 2], 0.0), others_decel, t_end)
+        dx = others_now[m, 0] + travel * math.cos(others_now[m, 3]) - x_end[0]
+        dy = others_now[m, 1] + travel * math.sin(others_now[m, 3]) - x_end[1]
         lon, lat = c0 * dx + s0 * dy, -s0 * dx + c0 * dy
-        if lon > 0.0 and ((abs(lat) < lateral_m and math.cos(others_end[m, 3] - x_end[4]) > cos_cone)
-                          or others_end[m, 2] < standing_mps):
+        if lon > 0.0 and ((abs(lat) < lateral_m and math.cos(others_now[m, 3] - x_end[4]) > cos_cone)
+                          or others_now[m, 2] < standing_mps):
             leader[m] = True
             any_leader = True
     if not any_leader:
         return True
     brake = np.empty((max_steps, 2))
-    brake[:, 0], brake[:, 1] = delta, a_brake
+    for k in range(max_steps):
+        brake[k, 0] = u_end[0]
+        brake[k, 1] = u_end[1] if k < reaction_steps else a_brake
     states = np.empty((max_steps + 1, 6))
     rollout(x_end, brake, p, dt, states)
-    others_k = others_end.copy()
+    others_k = others_now.copy()
     work = np.empty((m_count, 2, 2))
     for k in range(1, max_steps + 1):
-        for m in range(m_count):  # leaders straight on at constant speed
-            others_k[m, 0] = others_end[m, 0] + k * dt * others_end[m, 2] * math.cos(others_end[m, 3])
-            others_k[m, 1] = others_end[m, 1] + k * dt * others_end[m, 2] * math.sin(others_end[m, 3])
+        for m in range(m_count):
+            travel = _braked_travel(max(others_now[m, 2], 0.0), others_decel, t_end + k * dt)
+            others_k[m, 0] = others_now[m, 0] + travel * math.cos(others_now[m, 3])
+            others_k[m, 1] = others_now[m, 1] + travel * math.sin(others_now[m, 3])
+        if road_excess(states[k], offset, dirs, stops, ranges, signs, margin) > 1e-9:
+            return False
         pair_distances(states[k], others_k, offset, work)
         for m in range(m_count):
             if leader[m]:
@@ -191,7 +219,7 @@ def stopping_tail_safe(x_end, delta, others_end, limit, p, dt, a_brake, offset, 
                     for j in range(2):
                         if work[m, i, j] < limit[m, i, j] - 1e-9:
                             return False
-        if states[k, 2] <= 0.0:  # stopped: leaders that drive on only get farther
+        if states[k, 2] <= 0.0 and k >= reaction_steps:  # stopped; the others only get farther or stand
             break
     return True
 
@@ -322,7 +350,8 @@ def warm_up() -> None:
     ranges, signs = np.array([[0.0, 3.75], [0.0, 11.25]]), np.array([1.0, -1.0])
     is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))
     rollout_is_safe(x0, u, others, limit, p, 0.1, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)), states)
-    stopping_tail_safe(states[-1], 0.0, others[-1], limit, p, 0.1, -3.0, 1.4, 40, 2.0, 0.7, 0.5)
+    stopping_tail_safe(states[-1], np.array([0.0, 0.0]), others[0], 0.2, limit, p, 0.1, -3.0, 1.4, 40, 2, 2.0, 0.7,
+                       0.5, 3.0, dirs, stops, ranges, signs, 1.0)
     road_excess(x0, 1.4, dirs, stops, ranges, signs, 1.0)
     rows = 4 + 4 + 8
     linearize(x0, u, states, others, limit, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,

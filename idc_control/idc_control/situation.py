@@ -407,12 +407,12 @@ def red_wall_active(ctx: TaskContext, ego: np.ndarray, light: str) -> bool:
     front_gap = ahead_of_stop - 0.5 * ctx.vehicle.length
     if front_gap < -0.5:
         return False  # already entered
-    if light == "red":
-        return True
+    if light == "green":
+        return False
     if light == "yellow":
         v = max(float(ego[2]), 0.0)
         return front_gap >= v * v / (2.0 * ctx.settings.yellow_decel_mps2)
-    return False
+    return True  # red, or a value that is no light state
 
 
 def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,

@@ -23,11 +23,13 @@ from typing import Literal, Mapping, Sequence
 import numpy as np
 
 from idc_planning.path import Path, PathArrays, stack_paths
+from idc_planning.scenario import wrap_angle
 from idc_planning.settings import from_mapping, setting
 
 from . import observation_kernels as obs_kernels
 from .checkpoint import Policy, checked_policy, read_checkpoint
 from .constraints import ConstraintSettings, RoadBounds
+from .inputs import check_vehicles, clean_lights, clean_vehicles
 from .lateral_governor import (GovernorSettings, governed_acceleration, governed_steering, path_steering_need,
                                pursuit_steering, speed_ceiling)
 from .shield import SafetyShield, ShieldResult, ShieldSettings
@@ -75,22 +77,23 @@ class Decision:
     stop_reason: str | None = None
     timings: dict = field(default_factory=dict)
     governed: bool = False  # the lateral acceleration governor changed the actor's action before the shield
+    input_events: dict = field(default_factory=dict)  # input rules applied this cycle (idc_control.inputs)
 
 
 #: Parameters of the tracker node that are not :class:`TrackerSettings` (inputs, rate, timeouts, models).
 NODE_PARAMETERS = ("scenario_file", "task", "models_dir", "checkpoint_pattern", "manifest_file", "rate_hz",
-                   "ego_timeout_s", "vehicles_timeout_s", "lights_timeout_s")
+                   "ego_timeout_s", "vehicles_timeout_s", "lights_timeout_s", "future_stamp_tolerance_s",
+                   "use_sim_time", "gc")
 
 
 def load_tracker_settings(path) -> TrackerSettings:
-    """The :class:`TrackerSettings` in a tracker parameter file (``config/tracker.yaml``: the mapping under
-    ``tracker.ros__parameters``, or a bare mapping), validated; the node's own parameters are skipped, any
-    other unknown key is an error naming the file and key. Lets an evaluation run what the car runs."""
-    from idc_planning.settings import load_yaml
+    """The :class:`TrackerSettings` in a tracker parameter file (``config/tracker.yaml``: the ``ros__parameters``
+    of its ``/**`` or ``tracker`` sections, see :func:`~idc_planning.settings.node_parameters`, or a bare
+    mapping), validated; the node's own parameters are skipped, any other unknown key is an error naming the
+    file and key. Lets an evaluation run what the car runs."""
+    from idc_planning.settings import load_yaml, node_parameters
 
-    data = load_yaml(path) or {}
-    if isinstance(data, Mapping) and "tracker" in data:
-        data = (data["tracker"] or {}).get("ros__parameters", {})
+    data = node_parameters(load_yaml(path) or {}, "tracker", source=str(path))
     if not isinstance(data, Mapping):
         return from_mapping(TrackerSettings, data, source=str(path))  # raises: not a mapping
     return from_mapping(TrackerSettings, {k: v for k, v in data.items() if k not in NODE_PARAMETERS},
@@ -127,6 +130,7 @@ class Tracker:
         self.segments: np.ndarray | None = None
         self.ceilings: list[np.ndarray] = []
         self.curvatures: list[np.ndarray] = []
+        self.input_counts: dict[str, int] = {}  # input rules applied since start (idc_control.inputs)
         self.reset()  # chosen, stop_path (the candidate a path-keeping stop follows; -1: none), last_command
         self.ref_index = ctx.layout.names.index("ref.delta_p")  # then delta_phi, in an observation row
 
@@ -226,20 +230,50 @@ class Tracker:
                                 self.ctx.vehicle.wheelbase, STOP_LOOKAHEAD_S)
 
     def step(self, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str]) -> Decision:
-        """One control cycle. ``ego`` = [p_x, p_y, v_lon, v_lat, phi, omega] (map frame, SI)."""
+        """One control cycle. ``ego`` = [p_x, p_y, v_lon, v_lat, phi, omega] (map frame, SI).
+
+        Inputs are read by the rules of :mod:`idc_control.inputs` (a bad field never hides a vehicle); what
+        they changed this cycle is in :attr:`Decision.input_events`, and summed in :attr:`input_counts`.
+        Wrong types or shapes raise TypeError / ValueError naming the field."""
         t0 = time.perf_counter()
-        ego = np.ascontiguousarray(ego, dtype=float)
+        events: dict[str, int] = {}
+        decision = self._step(ego, vehicles, lights, t0, events)
+        if events:
+            decision.input_events = events
+            for key, k in events.items():
+                self.input_counts[key] = self.input_counts.get(key, 0) + k
+        return decision
+
+    def _step(self, ego, vehicles: VehicleArrays, lights: Mapping[str, str], t0: float,
+              events: dict[str, int]) -> Decision:
+        try:
+            ego = np.array(ego, dtype=float)
+        except (TypeError, ValueError):
+            raise TypeError(f"ego: expected 6 numbers [p_x, p_y, v_lon, v_lat, phi, omega], got {ego!r}") from None
+        check_vehicles(vehicles)
+        lights = clean_lights(lights, events)
         if ego.shape != (6,) or not np.isfinite(ego).all():
             return self.stop(None, f"ego state invalid: {ego.tolist()}", t0)
+        if not -math.pi < ego[4] <= math.pi:
+            ego[4] = wrap_angle(float(ego[4]))
+            events["ego_heading_wrapped"] = 1
         problem = self.envelope_problem(ego)
         if problem is not None:
             return self.stop(None, problem, t0)
         if not self.paths:
             return self.stop(ego, "no candidate paths", t0)
         fields = obs_kernels.vehicle_fields(vehicles)
-        if not obs_kernels.all_valid(*fields[:4], float(self.settings.max_distance_m)):
-            vehicles = _valid_vehicles(vehicles, self.settings.max_distance_m)
+        if not obs_kernels.all_valid(*fields, len(self.ctx.route_curvature), float(self.settings.max_distance_m)):
+            vehicles = clean_vehicles(vehicles, float(ego[4]), self.settings.max_distance_m,
+                                      len(self.ctx.route_curvature), events)
             fields = obs_kernels.vehicle_fields(vehicles)
+        c = self.settings.constraints
+        hit = obs_kernels.first_overlap(ego, fields[0], fields[1], fields[3], c.circle_offset_m,
+                                        c.collision_distance_m)
+        if hit >= 0:
+            events["overlap"] = 1
+            who = vehicles.ids[hit] if len(vehicles.ids) else f"#{hit}"
+            return self.stop(ego, f"vehicle {who} overlaps the ego", t0)
         t = {}
         k = len(self.paths)
         seg = self._segments(ego[:2])
@@ -287,19 +321,6 @@ class Tracker:
         if not np.isfinite(cmd).all():
             return self.stop(ego, "shield output non-finite", t0)
         self.last_command = cmd
+        reason = "no command keeps a way to stop: braking at the brake limit" if status == "fallback" else None
         return Decision(cmd, raw, values, self.chosen, self._id(self.chosen), switched, status, horizon, u_seq,
-                        time.perf_counter() - t0, None, t, governed)
-
-
-def _valid_vehicles(v: VehicleArrays, max_distance: float) -> VehicleArrays:
-    """Drop vehicles with a non-finite or absurd field (a broken track must not poison the observation)."""
-    if not len(v.x):
-        return v
-    ok = np.isfinite(v.x) & np.isfinite(v.y) & np.isfinite(v.heading) & np.isfinite(v.speed)
-    with np.errstate(invalid="ignore"):
-        ok &= (np.abs(v.x) <= max_distance) & (np.abs(v.y) <= max_distance) & (np.abs(v.speed) <= 100.0)
-    if ok.all():
-        return v
-    pick = lambda a: None if a is None else np.asarray(a)[ok]  # noqa: E731
-    return VehicleArrays(v.x[ok], v.y[ok], v.heading[ok], v.speed[ok], np.asarray(v.route)[ok], pick(v.length),
-                         pick(v.width), [i for i, o in zip(v.ids, ok) if o] if len(v.ids) else ())
+                        time.perf_counter() - t0, reason, t, governed)

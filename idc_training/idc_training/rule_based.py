@@ -47,9 +47,10 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from idc_control.constraints import ConstraintSettings, vehicle_distances
+from idc_control.inputs import read_vehicles
 from idc_control.prediction import predict_horizon
 from idc_control.situation import EncoderSettings, TaskContext, VehicleArrays, build_situation, ref_errors
-from idc_control.tracker import Decision, _valid_vehicles
+from idc_control.tracker import Decision
 from idc_control.vehicle import ego_step
 from idc_planning.path import Path, PathArrays, stack_paths
 from idc_planning.settings import setting
@@ -287,7 +288,8 @@ class RuleBasedController:
         k_all = np.arange(len(self.paths))
         seg = np.array([int(path.nearest_segment(ego[None, :2])[0]) for path in self.paths])
         dp, _, _, q = ref_errors(np.tile(ego, (len(k_all), 1)), self.arrays, k_all, seg)
-        vehicles = self.relevant(ego, _valid_vehicles(vehicles, s.max_distance_m))
+        vehicles = self.relevant(ego, read_vehicles(vehicles, float(ego[4]), s.max_distance_m,
+                                                    len(self.ctx.route_curvature)))
         sit = build_situation(self.ctx, ego, vehicles, lights, self.arrays, 0, int(seg[0]))
         others = predict_horizon(sit.others, sit.curvature, self.ctx.scenario, s.steps, s.dt_s)
         others = others[:, self.within_reach(ego, others)]

@@ -36,9 +36,10 @@ from torch import nn
 
 from idc_control.checkpoint import (CheckpointError, check_contract, contract, fill_modules, read_checkpoint,
                                     save_checkpoint)
+from idc_control.inputs import read_vehicles
 from idc_control.networks import NumpyMLP, mlp
 from idc_control.situation import EncoderSettings, Situation, TaskContext, VehicleArrays, build_situation, encode
-from idc_control.tracker import Decision, _valid_vehicles, encoder_settings_of
+from idc_control.tracker import Decision, encoder_settings_of
 from idc_control.vehicle import ActionScaling, ego_step
 from idc_planning.path import Path as CandidatePath
 from idc_planning.path import nearest_in_window, stack_paths
@@ -315,7 +316,7 @@ class SACController:
             return Decision(u, u.copy(), np.full(k, np.nan), self.chosen, "", False, "stop",
                             np.zeros((2, 6)), u[None], time.perf_counter() - t0,
                             "ego state invalid" if k else "no candidate paths")
-        vehicles = _valid_vehicles(vehicles, 2000.0)
+        vehicles = read_vehicles(vehicles, float(ego[4]), 2000.0, len(self.ctx.route_curvature))
         base = build_situation(self.ctx, ego, vehicles, lights, self.arrays, 0)
         seg = nearest_in_window(np.tile(ego[:2], (k, 1)), np.zeros(k, dtype=int), self.arrays,
                                 window=int(self.arrays.seg_len.shape[-1]), path_index=np.arange(k))

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from idc_control import observation_kernels as ok
 from idc_control.situation import (FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, Situation, TaskContext,
                                    VehicleArrays, build_situation, encode, nearby_vehicles)
-from idc_control.tracker import _valid_vehicles
+from idc_control.inputs import clean_vehicles
 from idc_planning.path import advance_segment, stack_paths
 from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
@@ -122,13 +122,16 @@ def test_compiled_shield_selection_equals_nearby_vehicles(ego, rows, radius):
 @settings(max_examples=100, deadline=None)
 @given(st.lists(st.tuples(st.sampled_from([0.0, 1e4, -3e3, math.nan, math.inf, 5.0]), st.integers(0, 3)),
                 max_size=6))
-def test_compiled_validity_check_agrees_with_the_filter(bad):
+def test_compiled_validity_check_agrees_with_the_input_rules(bad):
+    """The allocation-free fast path says "valid" exactly when no input rule of idc_control.inputs applies."""
     n = 6
-    f = [np.full(n, 1.0) for _ in range(4)]
+    f = [np.full(n, 1.0) for _ in range(4)]  # x, y, speed, heading
     for value, field in bad:
         f[field][len(bad) % n] = value
-    v = VehicleArrays(f[0], f[1], f[2], f[3], np.zeros(n, dtype=np.int64))
-    assert ok.all_valid(f[0], f[1], f[2], f[3], 2000.0) == (len(_valid_vehicles(v, 2000.0)) == n)
+    v = VehicleArrays(f[0], f[1], f[3], f[2], np.zeros(n, dtype=np.int64))
+    counts: dict = {}
+    clean_vehicles(v, 0.0, 2000.0, 4, counts)
+    assert ok.all_valid(*ok.vehicle_fields(v), 4, 2000.0) == (not counts)
 
 
 @pytest.mark.slow

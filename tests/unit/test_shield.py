@@ -1,11 +1,12 @@
 """Property tests of the QP shield and fuzzed tracker inputs (hypothesis)."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from idc_control.checkpoint import Policy
@@ -26,6 +27,9 @@ SHIELD = SafetyShield(P, RoadBounds.for_task(SC, "left"))
 SOLVERS = ("daqp", "osqp")
 SHIELDS = {name: SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=ShieldSettings(solver=name))
            for name in SOLVERS}
+PAPER = replace(ShieldSettings(), stopping_tail_s=0.0)  # the paper's shield: the horizon alone
+HORIZON_ONLY = {name: SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=replace(PAPER, solver=name))
+                for name in SOLVERS}  # for tests of the horizon's QP and check by themselves
 each_solver = pytest.mark.parametrize("solver", SOLVERS)
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -60,7 +64,7 @@ def test_policy_action_kept_when_already_safe(solver, ego, action):
     u = np.clip(np.array(action), [-P.delta_max, P.a_min], [P.delta_max, P.a_max])
     shield = SHIELDS[solver]
     r = shield.solve(x0, np.array(action), pred)
-    if shield.is_safe(shield.rollout(x0, np.tile(u, (shield.s.steps, 1))), pred)[0]:
+    if shield.is_safe(shield.rollout(x0, np.tile(u, (shield.s.steps, 1))), pred, u)[0]:
         assert r.status == "pass"
         np.testing.assert_array_equal(r.u, u)
 
@@ -73,10 +77,11 @@ def test_corrections_satisfy_linearized_constraints_and_infeasible_gives_the_sto
     shield = SHIELDS[solver]
     r = shield.solve(x0, np.array(action), pred)
     if r.status == "corrected":
-        a, lo, hi, x = shield.last_qp
-        v = a @ x
-        assert np.all(v >= lo - 1e-4) and np.all(v <= hi + 1e-4)
-        assert shield.is_safe(r.horizon, pred)[0]  # and the nonlinear check passed
+        if not r.capped:  # the QP's own solution (a capped one is the policy's or QP's with less acceleration)
+            a, lo, hi, x = shield.last_qp
+            v = a @ x
+            assert np.all(v >= lo - 1e-4) and np.all(v <= hi + 1e-4)
+        assert shield.is_safe(r.horizon, pred, r.u_seq[-1])[0]  # and the nonlinear check passed
     elif r.status == "fallback":
         assert r.u[1] == P.a_min  # strongest braking, steering held
         assert r.u[0] == pytest.approx(np.clip(action[0], -P.delta_max, P.delta_max))
@@ -93,7 +98,8 @@ def test_compiled_prediction_equals_f_pred():
 
 @each_solver
 def test_a_stopped_car_ahead_makes_the_shield_brake(solver):
-    SHIELD = SHIELDS[solver]
+    # the horizon's QP (the paper's shield: with the stopping condition this gap calls for full braking)
+    SHIELD = HORIZON_ONLY[solver]
     x0 = np.array([1.875, -45, 8.0, 0, math.pi / 2, 0])
     # centre gap at which braking at 2.5 m/s^2 over the horizon just keeps the circles distance_m apart
     t = SHIELD.s.steps * 0.1
@@ -124,7 +130,7 @@ def test_both_solvers_find_the_same_correction():
     t = SHIELD.s.steps * 0.1
     gap = 2 * SHIELD.c.circle_offset_m + SHIELD.s.distance_m + 8.0 * t - 0.5 * 2.0 * t * t  # 2 m/s^2 is enough
     pred = SHIELD.predict_others(np.array([[1.875, -45 + gap, 0.0, math.pi / 2]]), np.zeros(1), SC)
-    exact, admm = (SHIELDS[s].solve(x0, np.array([0.0, 1.5]), pred) for s in SOLVERS)
+    exact, admm = (HORIZON_ONLY[s].solve(x0, np.array([0.0, 1.5]), pred) for s in SOLVERS)
     assert exact.status == admm.status == "corrected" and exact.iterations == admm.iterations
     np.testing.assert_allclose(exact.u_seq, admm.u_seq, atol=2e-3)
     assert exact.min_distance_m >= SHIELD.s.distance_m - 1e-6
@@ -228,6 +234,7 @@ def test_compiled_rollout_equals_ego_step(ego, controls):
 def test_compiled_safety_check_agrees_with_the_constraint_functions(ego, others, action):
     from idc_control.constraints import ConstraintSettings, road_violation, vehicle_distances
 
+    SHIELD = HORIZON_ONLY["daqp"]
     x0, pred = _scene(ego, others)
     u = np.clip(np.array(action), [-P.delta_max, P.a_min], [P.delta_max, P.a_max])
     states = SHIELD.rollout(x0, np.tile(u, (SHIELD.s.steps, 1)))
@@ -242,21 +249,69 @@ def test_compiled_safety_check_agrees_with_the_constraint_functions(ego, others,
     assert safe == expected
 
 
-def test_stopping_tail_brakes_early_for_a_standing_queue_only_in_the_own_lane():
-    from dataclasses import replace
-
-    tail = SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=replace(ShieldSettings(), stopping_tail_s=4.0))
+def test_stopping_condition_brakes_early_for_a_standing_queue_only_in_the_own_lane():
+    paper = SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=PAPER)
     x0 = np.array([1.875, -60.0, 8.0, 0.0, math.pi / 2, 0.0])
     queue = np.array([[1.875, -40.0, 0.0, math.pi / 2]])  # standing 20 m ahead (centres) in the ego's lane
-    for shield, kept in ((SHIELD, True), (tail, False)):
+    for shield, kept in ((paper, True), (SHIELD, False)):
         pred = shield.predict_others(queue, np.zeros(1), SC)
         r = shield.solve(x0, np.array([0.0, 1.5]), pred)
-        # 0.5 s at full throttle keeps 3 m (the paper's shield passes it), but then 8.8 m/s cannot stop in time
+        # 1 s at full throttle keeps 3 m (the paper's shield passes it), but then 9.5 m/s cannot stop in time
         assert (r.status == "pass") == kept, r.status
-    assert r.u[1] < 0.0
-    next_lane = np.array([[1.875 + 3.75, -40.0, 0.0, math.pi / 2]])  # the same car one lane over: no leader
-    r = tail.solve(x0, np.array([0.0, 1.5]), tail.predict_others(next_lane, np.zeros(1), SC))
+    assert r.u[1] < 0.0 and r.capped
+    next_lane = np.array([[1.875 + 3.75, -40.0, 0.0, math.pi / 2]])  # the same car one lane over: not in the way
+    r = SHIELD.solve(x0, np.array([0.0, 1.5]), SHIELD.predict_others(next_lane, np.zeros(1), SC))
     assert r.status == "pass"
+
+
+def test_stopping_condition_assumes_the_leader_may_brake_hard():
+    # a leader 20 m ahead at the ego's 8 m/s: driving on at constant speed it is no threat, but if it brakes at
+    # 6 m/s^2 (RSS's leader braking) the ego at full throttle for 1 s more could not stop behind it
+    x0 = np.array([1.875, -60.0, 8.0, 0.0, math.pi / 2, 0.0])
+    leader = np.array([[1.875, -40.0, 8.0, math.pi / 2]])
+    cruising = SafetyShield(P, RoadBounds.for_task(SC, "left"),
+                            settings=replace(ShieldSettings(), stopping_others_decel_mps2=0.0))
+    braking = SafetyShield(P, RoadBounds.for_task(SC, "left"),
+                           settings=replace(ShieldSettings(), stopping_others_decel_mps2=6.0))
+    assert cruising.solve(x0, np.array([0.0, 1.5]), cruising.predict_others(leader, np.zeros(1), SC)).status == "pass"
+    r = braking.solve(x0, np.array([0.0, 1.5]), braking.predict_others(leader, np.zeros(1), SC))
+    assert r.status == "corrected" and r.u[1] < 1.5
+
+
+def test_stopping_condition_does_not_count_leaving_the_road_as_a_way_to_stop():
+    # with the wheels turned hard left, braking from 9 m/s would curve out of the entry arm before reaching the
+    # car standing ahead: that is no way to stop, the shield must brake (on the road) instead
+    x0 = np.array([1.875, -62.0, 9.0, 0.0, math.pi / 2, 0.0])
+    queue = np.array([[1.875, -44.0, 0.0, math.pi / 2]])
+    r = SHIELD.solve(x0, np.array([0.3, 1.5]), SHIELD.predict_others(queue, np.zeros(1), SC))
+    assert r.status in ("corrected", "fallback") and r.u[1] < 0.0
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(v0=st.floats(0.0, 9.0), lead_v=st.floats(0.0, 9.0), lead_decel=st.floats(0.0, 6.0),
+       gap=st.floats(6.0, 60.0), throttle=st.floats(-0.2, 0.4))
+def test_the_shield_keeps_a_way_to_stop_behind_a_braking_leader(v0, lead_v, lead_decel, gap, throttle):
+    """The guarantee: from a state where the ego can stop behind its leader, whatever the policy asks (here a
+    throttle and a steering pull), the shield's commands never bring it within the collision distance of a
+    leader that brakes no harder than the condition assumes, down to a standstill."""
+    from idc_control.constraints import ConstraintSettings, vehicle_distances
+    from idc_control.vehicle import ego_step
+
+    x = np.array([1.875, -70.0, v0, 0.0, math.pi / 2, 0.0])
+    lead = np.array([1.875, -70.0 + gap, lead_v, math.pi / 2])
+    brake = np.tile([0.0, P.a_min], (SHIELD.s.steps, 1))
+    pred = SHIELD.predict_others(lead[None], np.zeros(1), SC)
+    SHIELD._set_limits(x, pred[0])
+    assume(SHIELD._check(x, brake, pred)[2])  # the ego can stop behind it now
+    closest = math.inf
+    for _ in range(120):
+        pred = SHIELD.predict_others(lead[None], np.zeros(1), SC)
+        r = SHIELD.solve(x, np.array([throttle * 0.1, P.a_max]), pred, delta_hold=0.0)
+        x = np.asarray(ego_step(x, r.u, P), float)
+        lead[2] = max(lead[2] - lead_decel * 0.1, 0.0)
+        lead[1] += lead[2] * 0.1
+        closest = min(closest, float(vehicle_distances(x, lead[None], ConstraintSettings()).min()))
+    assert closest >= ConstraintSettings().collision_distance_m, closest
 
 
 def test_a_car_closing_in_within_one_step_gives_the_stop_without_a_qp():
@@ -270,21 +325,17 @@ def test_a_car_closing_in_within_one_step_gives_the_stop_without_a_qp():
     np.testing.assert_allclose(r.u, [0.05, P.a_min])
 
 
-def test_stopping_tail_brakes_early_for_a_car_standing_across_the_path():
-    from dataclasses import replace
-
+def test_stopping_condition_brakes_early_for_a_car_standing_across_the_path():
     x0 = np.array([1.875, -60.0, 8.0, 0.0, math.pi / 2, 0.0])
     across = np.array([[1.875, -40.0, 0.0, 0.0]])  # standing across the ego's lane 20 m ahead (not a leader)
     leaders_only = SafetyShield(P, RoadBounds.for_task(SC, "left"),
-                                settings=replace(ShieldSettings(), stopping_tail_s=4.0))
-    standing = SafetyShield(P, RoadBounds.for_task(SC, "left"),
-                            settings=replace(ShieldSettings(), stopping_tail_s=4.0, stopping_tail_standing_mps=0.5))
-    for shield, kept in ((leaders_only, True), (standing, False)):
+                                settings=replace(ShieldSettings(), stopping_tail_standing_mps=0.0))
+    for shield, kept in ((leaders_only, True), (SHIELD, False)):
         r = shield.solve(x0, np.array([0.0, 1.5]), shield.predict_others(across, np.zeros(1), SC))
         assert (r.status == "pass") == kept, r.status
     assert r.u[1] < 0.0
     moving = np.array([[1.875, -40.0, 8.0, 0.0]])  # the same car crossing at speed: no standing obstacle
-    r = standing.solve(x0, np.array([0.0, 1.5]), standing.predict_others(moving, np.zeros(1), SC))
+    r = SHIELD.solve(x0, np.array([0.0, 1.5]), SHIELD.predict_others(moving, np.zeros(1), SC))
     assert r.status == "pass"
 
 

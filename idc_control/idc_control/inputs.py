@@ -1,0 +1,114 @@
+"""Input hygiene of the tracker core: what :meth:`~idc_control.tracker.Tracker.step` accepts, and how it reads
+a bad field.
+
+The rules, each counted by the tracker (:attr:`~idc_control.tracker.Tracker.input_counts`):
+
+* Wrong types or shapes are refused with one clear error (:class:`TypeError` / :class:`ValueError` naming the
+  field): an array of strings, fields of different lengths, a non-mapping light table.
+* A vehicle whose position is known is never dropped. A non-finite or absurd speed (beyond ``MAX_SPEED_MPS``)
+  makes it a standing vehicle at its position (``bad_speed``); a non-finite heading gives it the ego's heading,
+  so that it reads as a standing leader where it is (``bad_heading``); a heading outside (-pi, pi] is wrapped
+  (``heading_wrapped``); an unknown route index reads as "unknown" (-1, ``bad_route``).
+* A vehicle without a finite position cannot be placed: it is left out and counted (``no_position``); one
+  beyond ``max_distance`` [m] of the junction is out of every check's reach and left out (``far_away``).
+* A light value other than red, yellow or green reads as red (``unknown_light``).
+
+The fast path (every field valid) allocates nothing and returns the caller's arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+import numpy as np
+
+from idc_planning.scenario import wrap_angle
+
+from .situation import VehicleArrays
+
+MAX_SPEED_MPS = 100.0  # speeds beyond this [m/s] are not a measurement
+LIGHT_VALUES = frozenset(("red", "yellow", "green"))
+_NUMERIC = "biuf"  # numpy dtype kinds accepted for numeric fields
+
+
+def _numeric(name: str, a) -> np.ndarray:
+    """``a`` as a 1-D numeric array, or a TypeError / ValueError naming the field."""
+    arr = np.asarray(a)
+    if arr.dtype.kind not in _NUMERIC:
+        raise TypeError(f"vehicles.{name}: expected numbers, got dtype {arr.dtype}")
+    if arr.ndim != 1:
+        raise ValueError(f"vehicles.{name}: expected a 1-D array, got shape {arr.shape}")
+    return arr
+
+
+def check_vehicles(v: VehicleArrays) -> None:
+    """Refuse ``v`` if it is not a :class:`VehicleArrays` of 1-D numeric fields of one length."""
+    if not isinstance(v, VehicleArrays):
+        raise TypeError(f"vehicles: expected VehicleArrays, got {type(v).__name__}")
+    n = len(_numeric("x", v.x))
+    for name in ("y", "heading", "speed", "route"):
+        if len(_numeric(name, getattr(v, name))) != n:
+            raise ValueError(f"vehicles.{name}: {len(getattr(v, name))} values, vehicles.x has {n}")
+    for name in ("length", "width"):
+        a = getattr(v, name)
+        if a is not None and len(_numeric(name, a)) != n:
+            raise ValueError(f"vehicles.{name}: {len(a)} values, vehicles.x has {n}")
+    if len(v.ids) not in (0, n):
+        raise ValueError(f"vehicles.ids: {len(v.ids)} ids, vehicles.x has {n}")
+
+
+def clean_vehicles(v: VehicleArrays, ego_heading: float, max_distance: float, n_routes: int,
+                   counts: dict[str, int]) -> VehicleArrays:
+    """``v`` (already :func:`check_vehicles`-ed) read by the rules of this module; ``counts`` gains one per
+    vehicle and rule that applied. Returns new arrays (the caller's are not changed)."""
+    x, y = np.asarray(v.x, float), np.asarray(v.y, float)
+    heading, speed = np.array(v.heading, float), np.array(v.speed, float)
+    route = np.asarray(v.route)
+    with np.errstate(invalid="ignore"):
+        placed = np.isfinite(x) & np.isfinite(y)
+        near = placed & (np.abs(x) <= max_distance) & (np.abs(y) <= max_distance)
+        bad_speed = near & ~(np.abs(speed) <= MAX_SPEED_MPS)
+        bad_heading = near & ~np.isfinite(heading)
+        wrapped = near & np.isfinite(heading) & ((heading <= -math.pi) | (heading > math.pi))
+        route_f = route.astype(float)
+        bad_route = near & ~(np.isfinite(route_f) & (route_f >= -1) & (route_f < n_routes)
+                             & (route_f == np.round(route_f)))
+    for key, mask in (("no_position", ~placed), ("far_away", placed & ~near), ("bad_speed", bad_speed),
+                      ("bad_heading", bad_heading), ("heading_wrapped", wrapped), ("bad_route", bad_route)):
+        k = int(mask.sum())
+        if k:
+            counts[key] = counts.get(key, 0) + k
+    speed[bad_speed] = 0.0
+    heading[bad_heading] = ego_heading
+    heading[wrapped] = wrap_angle(heading[wrapped])
+    route_i = np.where(bad_route, -1.0, np.nan_to_num(route_f, nan=-1.0)).astype(np.int64)
+    pick = lambda a: None if a is None else np.asarray(a)[near]  # noqa: E731
+    ids = [i for i, k in zip(v.ids, near) if k] if len(v.ids) else ()
+    return VehicleArrays(x[near], y[near], heading[near], speed[near], route_i[near], pick(v.length),
+                         pick(v.width), ids)
+
+
+def clean_lights(lights: Mapping[str, str], counts: dict[str, int]) -> Mapping[str, str]:
+    """``lights`` with every value other than red / yellow / green read as red (counted ``unknown_light``);
+    the caller's mapping itself where all are known. A non-mapping is a TypeError."""
+    if not isinstance(lights, Mapping):
+        raise TypeError(f"lights: expected a mapping of signal group -> red/yellow/green, got "
+                        f"{type(lights).__name__}")
+    bad = [k for k, val in lights.items() if not (isinstance(val, str) and val in LIGHT_VALUES)]
+    if not bad:
+        return lights
+    counts["unknown_light"] = counts.get("unknown_light", 0) + len(bad)
+    return {k: ("red" if k in bad else val) for k, val in lights.items()}
+
+
+def read_vehicles(v: VehicleArrays, ego_heading: float, max_distance: float, n_routes: int,
+                  counts: dict[str, int] | None = None) -> VehicleArrays:
+    """``v`` checked (:func:`check_vehicles`) and read by the rules of this module: ``v`` itself where every
+    field is valid, else :func:`clean_vehicles` of it. For controllers other than the tracker (baselines)."""
+    from .observation_kernels import all_valid, vehicle_fields
+
+    check_vehicles(v)
+    if all_valid(*vehicle_fields(v), n_routes, float(max_distance)):
+        return v
+    return clean_vehicles(v, ego_heading, max_distance, n_routes, {} if counts is None else counts)
