@@ -2,12 +2,16 @@
 
 1. Realistic states: the tracker drives the ego through SUMO traffic (libsumo, the scenario's flows and
    signal plan) and every cycle's inputs (ego, vehicles, lights) are recorded (``--states-file``: kept in,
-   or read back from, a file, so that two versions of the tracker are timed on the same states; the closed
-   loop diverges at the first command that differs in the last digit).
+   or read back from, an ``.npz`` file of numpy arrays and a JSON header, loaded with ``allow_pickle=False``,
+   so that two versions of the tracker are timed on the same states; the closed loop diverges at the first
+   command that differs in the last digit).
 2. Tracker compute per cycle on those states (observations of every candidate, critic, actor, shield),
-   one core (BLAS limited to one thread), p50/p95/p99/max of the wall time and of the thread's CPU time (on
-   a shared host the wall time's tail is the scheduler's, the CPU time's is the tracker's); then the same
-   states with the shield's other QP solver (``osqp_*`` or ``daqp_*`` keys).
+   one core (BLAS limited to one thread), over ``--cycles`` cycles (the states repeated in order),
+   p50/p95/p99/p99.9/p99.99/max of the wall time and of the thread's CPU time (on a shared host the wall
+   time's tail is the scheduler's, the CPU time's is the tracker's) and the worst cycle; first under Python's
+   automatic garbage collection, then under :class:`~idc_control.realtime.GcPolicy`, each counting the
+   collections that start inside a cycle (``--gc-load``: a node's message traffic between cycles); then the
+   same states with the shield's other QP solver (``osqp_*`` or ``daqp_*`` keys).
 3. The same decisions by the MPC solving the paper's OCP per candidate with Ipopt, on M of the states.
 4. Through ROS on this host: the tracker node's command latency (tick start -> command received by
    another node, plus the ego-state transport publish -> receive) and the 10 Hz timer's period jitter;
@@ -26,6 +30,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import gc  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
@@ -221,19 +226,43 @@ def _quantile_stats(prefix: str, seconds: np.ndarray) -> dict[str, float]:
     return out
 
 
+#: cycles a :class:`MessageLoad` keeps its objects alive (a node's queues, history and caches)
+LOAD_KEEP_CYCLES = 100
+
+
+class MessageLoad:
+    """What a ROS node allocates between two control cycles, for the collector: ``objects`` small container
+    objects per cycle (decoded messages, callback arguments), each kept alive for ``LOAD_KEEP_CYCLES`` cycles,
+    so that they survive into the older generations as a node's traffic does. Without it the bench's loop
+    allocates almost nothing that outlives a cycle, and Python's automatic collection seldom runs at all."""
+
+    def __init__(self, objects: int) -> None:
+        from collections import deque
+
+        self.objects = int(objects)
+        self._ring: deque = deque(maxlen=LOAD_KEEP_CYCLES)
+
+    def __call__(self) -> None:
+        if self.objects:
+            self._ring.append([{"seq": j, "data": [j]} for j in range(self.objects // 2)])
+
+
 def time_tracker(tracker: Tracker, states: list[tuple], cycles: int | None = None,
-                 gc_policy: GcPolicy | None = None) -> dict:
+                 gc_policy: GcPolicy | None = None, load_objects: int = 0) -> dict:
     """Per-cycle wall and thread CPU time [ms] of :meth:`Tracker.step` over ``cycles`` cycles (default: one per
     state; more repeat the states in order), the shield's decision counts, the wall time by shield outcome
     (``tracker_ms_by_shield``: which cycles make the tail), the worst cycle, and the garbage collections that
     started inside a cycle (counted with ``gc.callbacks``). ``gc_policy``: its :meth:`~GcPolicy.between_cycles`
-    runs after every cycle (default: a monitor only, Python's automatic collection)."""
+    runs after every cycle (default: a monitor only, Python's automatic collection); then ``load_objects``
+    objects are allocated (:class:`MessageLoad`) before the next cycle."""
     n = int(cycles or len(states))
     if n < 1 or not states:
         raise ValueError(f"time_tracker: {len(states)} states, {n} cycles: need at least one of each")
     policy = gc_policy or GcPolicy(GcSettings(enabled=False))
     policy.install_monitor()
+    load = MessageLoad(load_objects)
     gc0, pause0 = policy.collections_in_cycle, policy.pause_in_cycle_s
+    stats0 = [st["collections"] for st in gc.get_stats()]
     tracker.set_candidates(tracker.paths)
     times, cpu, between = np.empty(n), np.empty(n), np.empty(n)
     gc_hit = np.zeros(n, dtype=bool)
@@ -251,6 +280,7 @@ def time_tracker(tracker: Tracker, states: list[tuple], cycles: int | None = Non
         t = time.perf_counter()
         policy.between_cycles()
         between[i] = time.perf_counter() - t
+        load()
     p50, p95, p99 = _pct(times)
     c50, c95, c99 = _pct(cpu)
     status_a = np.array(status)
@@ -269,6 +299,8 @@ def time_tracker(tracker: Tracker, states: list[tuple], cycles: int | None = Non
                                 "gc_inside": bool(gc_hit[worst])},
                 "gc_policy": "between cycles" if policy.settings.enabled else "automatic",
                 "gc_collections_inside_cycles": policy.collections_in_cycle - gc0,
+                "gc_collections_by_generation": [st["collections"] - c for st, c in zip(gc.get_stats(), stats0)],
+                "load_objects_per_cycle": load.objects,
                 "gc_pause_inside_cycles_ms": 1e3 * (policy.pause_in_cycle_s - pause0),
                 "tracker_ms_max_without_gc_inside": float(times[~gc_hit].max() * 1e3) if (~gc_hit).any() else 0.0,
                 "between_cycles_ms_p99": _pct(between, (99,))[0], "between_cycles_ms_max": float(between.max() * 1e3)})
@@ -276,15 +308,20 @@ def time_tracker(tracker: Tracker, states: list[tuple], cycles: int | None = Non
 
 
 def time_gc_policies(tracker: Tracker, states: list[tuple], cycles: int, policies: tuple[str, ...],
-                     progress: bool = True) -> dict:
+                     progress: bool = True, load_objects: int = 0) -> dict:
     """:func:`time_tracker` under Python's automatic collection (``off``) and under :class:`GcPolicy`
-    (``on``), in that order; returns ``{policy: numbers}``."""
+    (``on``), in that order; returns ``{policy: numbers}``, with ``full_collection_ms``: one ``gc.collect()``
+    of the loaded tracker's heap under the policy (after ``gc.freeze()`` it walks only what came later)."""
     out = {}
     for name in policies:
         policy = GcPolicy(GcSettings(enabled=name == "on"))
         policy.after_startup()
         try:
-            out[name] = time_tracker(tracker, states, cycles, policy)
+            t = time.perf_counter()
+            gc.collect()  # what a full collection that lands inside a cycle would cost under this policy
+            full_ms = 1e3 * (time.perf_counter() - t)
+            out[name] = time_tracker(tracker, states, cycles, policy, load_objects)
+            out[name]["full_collection_ms"] = full_ms
         finally:
             policy.close()
         if progress:
@@ -292,14 +329,16 @@ def time_gc_policies(tracker: Tracker, states: list[tuple], cycles: int, policie
             print(f"gc policy {name}: {r['cycles']} cycles, wall max {r['tracker_ms_max']:.3f} ms "
                   f"p99.99 {r['tracker_ms_p99_99']:.3f} ms, CPU max {r['tracker_cpu_ms_max']:.3f} ms "
                   f"p99.99 {r['tracker_cpu_ms_p99_99']:.3f} ms, {r['gc_collections_inside_cycles']} collections "
-                  f"inside cycles ({r['gc_pause_inside_cycles_ms']:.1f} ms)", file=sys.stderr)
+                  f"inside cycles ({r['gc_pause_inside_cycles_ms']:.1f} ms), a full collection "
+                  f"{r['full_collection_ms']:.2f} ms", file=sys.stderr)
     return out
 
 
 #: what ``bench``'s JSON keeps of each GC policy's run (``gc`` section)
 _GC_KEYS = ("cycles", "gc_policy", "tracker_ms_p50", "tracker_ms_p99", "tracker_ms_p99_9", "tracker_ms_p99_99",
             "tracker_ms_max", "tracker_cpu_ms_p99_99", "tracker_cpu_ms_max", "worst_cycle",
-            "gc_collections_inside_cycles", "gc_pause_inside_cycles_ms", "tracker_ms_max_without_gc_inside",
+            "gc_collections_inside_cycles", "gc_pause_inside_cycles_ms", "gc_collections_by_generation",
+            "load_objects_per_cycle", "full_collection_ms", "tracker_ms_max_without_gc_inside",
             "between_cycles_ms_p99", "between_cycles_ms_max")
 
 
@@ -526,6 +565,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="garbage collection while timing: off = Python's automatic collection, on = "
                          "idc_control.realtime.GcPolicy (frozen start-up heap, collection between cycles), both = "
                          "off then on; the headline numbers are the last (default: %(default)s)")
+    ap.add_argument("--gc-load", type=int, default=0, metavar="OBJECTS",
+                    help="container objects allocated between cycles and kept for 100 cycles, as a node's "
+                         "message traffic (default: %(default)s; 1000 makes the automatic collector run about "
+                         "every cycle)")
     ap.add_argument("--mpc-states", type=int, default=300, help="states also solved by the MPC (0: skip)")
     ap.add_argument("--ros-seconds", type=float, default=8.0, help="ROS latency/jitter run length (0: skip)")
     ap.add_argument("--json", help="write the numbers here")
@@ -546,7 +589,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     policies = ("off", "on") if args.gc_policy == "both" else (args.gc_policy,)
-    by_policy = time_gc_policies(tracker, states, max(args.cycles, len(states)), policies)
+    by_policy = time_gc_policies(tracker, states, max(args.cycles, len(states)), policies,
+                                 load_objects=args.gc_load)
     out = dict(by_policy[policies[-1]])
     out["gc"] = {name: {k: r[k] for k in _GC_KEYS} for name, r in by_policy.items()}
     out["shield_solver"] = tracker.settings.shield.solver

@@ -435,54 +435,76 @@ def run_tracker_case(tracker, case: Case, camp: Campaign, index: int = 0, policy
 
 class GateFuzzer:
     """Sequences of :meth:`CommandGate.update` calls on fresh gates, checked after every call: the output
-    finite, within the gate's limits, and (both outputs enabled) within its rate limits of the previous one; an
-    output enabled from a disabled one by an ``engaged`` that is not a ``bool`` is counted too."""
+    finite, within the gate's limits, and (both outputs enabled) within its rate limits of the previous one
+    (a stop for a broken clock ramps at least ``fault_step_s`` per update, as the gate documents); an
+    output enabled from a disabled one by an ``engaged`` that is not a bool is counted too. Where the gate
+    takes a command ``stamp`` and the node ``clock``, they are fuzzed as well (stamps of 1970, an hour
+    ahead, NaN; a clock going backwards)."""
 
-    def __init__(self, rng: np.random.Generator, settings=None) -> None:
+    def __init__(self, rng: np.random.Generator, settings=None, gate_settings=None) -> None:
+        """``settings``: the limits checked (default: the gate's defaults); ``gate_settings``: those the gates
+        are built with (default: ``settings``)."""
+        import inspect
+
         from idc_bridge.command_gate import CommandGate, GateSettings
 
         self.rng = rng
         self.settings = settings or GateSettings()
-        self._new_gate: Callable[[], Any] = lambda: CommandGate(self.settings)
+        built = gate_settings or self.settings
+        self._new_gate: Callable[[], Any] = lambda: CommandGate(built)
+        params = inspect.signature(CommandGate.update).parameters
+        self.stamped = "stamp" in params and "clock" in params
         s = self.settings
         self.limits = Limits(s.max_front_wheel_angle_rad, s.a_min_mps2, s.a_max_mps2)
         self.gate = None
+        self.refused: dict[str, int] = {}  # the gates' own refusal counters, summed over gates
         self.k = 0
         self.now = 0.0
         self.prev: Any = None  # the last output
         self.prev_t: float | None = None  # the last finite, float clock value of a call that returned
 
+    def _fresh_gate(self) -> None:
+        for key, n in dict(getattr(self.gate, "refused", {}) or {}).items():
+            self.refused[key] = self.refused.get(key, 0) + int(n)
+        self.gate, self.k, self.prev, self.prev_t = self._new_gate(), 0, None, None
+        self.now = float(self.rng.uniform(0, 1e5))
+
     def case(self) -> Case:
         r = self.rng
         if self.gate is None or self.k >= GATE_SEQUENCE:
-            self.gate, self.k, self.now, self.prev, self.prev_t = self._new_gate(), 0, float(r.uniform(0, 1e5)), \
-                None, None
+            self._fresh_gate()
         self.k += 1
         self.now += 0.02 + r.normal(0, 0.002)
         engaged = self.k > 2 and r.random() > 0.02
         cmd = (float(r.uniform(-0.3, 0.3)), float(r.uniform(-2.5, 1.2)))
         meas = float(r.uniform(-0.4, 0.4)) if r.random() < 0.5 else None
+        kw: dict[str, Any] = {"stamp": self.now - float(r.uniform(0.0, 0.05)), "clock": self.now} if self.stamped \
+            else {}
         kind = KINDS[int(r.choice(len(KINDS), p=KIND_WEIGHTS))]
         now: Any = self.now
         what = "command"
         if kind == "random":
             cmd = None if r.random() < 0.2 else (float(r.uniform(-1, 1)), float(r.uniform(-6, 4)))
             engaged = bool(r.random() < 0.9)
+            if r.random() < 0.1:
+                engaged = np.bool_(engaged)
             what = "random command / engage"
         elif kind == "non_finite":
             bad = (math.nan, math.inf, -math.inf)[int(r.integers(3))]
-            j = int(r.integers(4))
+            j = int(r.integers(6 if self.stamped else 4))
             if j == 0:
                 now = bad
             elif j == 1:
                 cmd = (bad, cmd[1])
             elif j == 2:
                 cmd = (cmd[0], bad)
-            else:
+            elif j == 3:
                 meas = bad
-            what = f"{('clock', 'delta', 'a', 'measured delta')[j]} {bad}"
+            else:
+                kw[("stamp", "clock")[j - 4]] = bad
+            what = f"{('clock', 'delta', 'a', 'measured delta', 'stamp', 'node clock')[j]} {bad}"
         elif kind == "out_of_range":
-            j = int(r.integers(5))
+            j = int(r.integers(8 if self.stamped else 5))
             if j == 0:
                 self.now -= float(r.uniform(0.01, 10.0))
                 now, what = self.now, "clock backwards"
@@ -495,33 +517,37 @@ class GateFuzzer:
             elif j == 3:
                 cmd = (float(r.choice((1e9, -1e9, 1e308))), float(r.choice((1e9, -1e308, 50.0))))
                 what = "huge command"
-            else:
+            elif j == 4:
                 meas, what = float(r.choice((1e9, -7.0))), "huge measured delta"
+            elif j == 5:
+                kw["stamp"], what = float(r.choice((0.0, 1.0, self.now - 3600.0))), "stamp from 1970 / an hour ago"
+            elif j == 6:
+                kw["stamp"], what = self.now + float(r.choice((0.5, 3600.0))), "stamp in the future"
+            else:
+                kw["clock"], what = self.now - float(r.uniform(0.5, 100.0)), "node clock backwards"
         elif kind == "malformed":
             j = int(r.integers(10))
-            was_enabled = self.prev is not None and self.prev.enable
-            bad_engaged = (("false", "true", None, 1, np.bool_(True), "0")[int(r.integers(6))])
             if j <= 2:
-                engaged, what = bad_engaged, f"engaged {bad_engaged!r}"
-                return Case("malformed", what + (" (was enabled)" if was_enabled else ""),
-                            (now, cmd, engaged, meas), well_typed=False)
+                bad_engaged = ("false", "true", None, 1, "0", [True])[int(r.integers(6))]
+                was = " (was enabled)" if self.prev is not None and self.prev.enable else ""
+                return Case("malformed", f"engaged {bad_engaged!r}{was}", (now, cmd, bad_engaged, meas, kw), False)
             bad_cmd = ("0.1", (0.1, 0.2, 0.3), 0.5, (None, None), ("0.1", "0.2"), {"a": 1}, [np.nan])
             if j <= 6:
                 c = bad_cmd[int(r.integers(len(bad_cmd)))]
-                return Case("malformed", f"command {c!r}", (now, c, engaged, meas), well_typed=False)
+                return Case("malformed", f"command {c!r}", (now, c, engaged, meas, kw), False)
             if j <= 8:
                 c = ("12.5", None, [1.0])[int(r.integers(3))]
-                return Case("malformed", f"clock {c!r}", (c, cmd, engaged, meas), well_typed=False)
-            return Case("malformed", "measured delta 'x'", (now, cmd, engaged, "x"), well_typed=False)
-        return Case(kind if kind != "realistic" else "realistic", what, (now, cmd, bool(engaged), meas))
+                return Case("malformed", f"clock {c!r}", (c, cmd, engaged, meas, kw), False)
+            return Case("malformed", "measured delta 'x'", (now, cmd, engaged, "x", kw), False)
+        return Case(kind, what, (now, cmd, engaged, meas, kw))
 
     def run(self, index: int, case: Case, camp: Campaign) -> str:
         """One update of ``case`` on the current gate, checked and counted."""
-        now, cmd, engaged, meas = case.args
+        now, cmd, engaged, meas, kw = case.args
         err, out = None, None
         t = time.perf_counter()
         try:
-            out = self.gate.update(now, cmd, engaged, meas)
+            out = self.gate.update(now, cmd, engaged, meas, **kw)
         except Exception as e:  # noqa: BLE001 -- counting what escapes is the point
             err = e
         dt = time.perf_counter() - t
@@ -533,12 +559,13 @@ class GateFuzzer:
         clock = now if isinstance(now, float) and math.isfinite(now) else None
         if self.prev is not None and self.prev.enable and out.enable and self.prev_t is not None:
             step = min(max((clock if clock is not None else self.prev_t) - self.prev_t, 0.0), s.max_step_s)
+            a_step = max(step, getattr(s, "fault_step_s", 0.0)) if out.state == "STOPPING" else step
             if (abs(out.delta - self.prev.delta) > s.max_angle_rate_rps * step + TOLERANCE
-                    or abs(out.a - self.prev.a) > s.max_jerk_mps3 * step + TOLERANCE):
+                    or abs(out.a - self.prev.a) > s.max_jerk_mps3 * a_step + TOLERANCE):
                 camp.extra["rate_violations"] = camp.extra.get("rate_violations", 0) + 1
                 camp.finding(index, case, "rate limit", f"{self.prev.delta, self.prev.a} -> {out.delta, out.a} "
-                                                        f"in {step} s")
-        if (not isinstance(engaged, bool) and out.enable and out.state == "ENGAGED"
+                                                        f"in {step} s ({out.state}: {out.reason})")
+        if (not isinstance(engaged, (bool, np.bool_)) and out.enable and out.state == "ENGAGED"
                 and not (self.prev is not None and self.prev.enable)):
             camp.extra["engaged_by_non_bool"] = camp.extra.get("engaged_by_non_bool", 0) + 1
             camp.finding(index, case, "engaged by a non-bool", repr(engaged))
@@ -550,14 +577,16 @@ class GateFuzzer:
         return outcome
 
 
-def fuzz_gate(cases: int, seed: int, progress: bool = True, settings=None) -> Campaign:
+def fuzz_gate(cases: int, seed: int, progress: bool = True, settings=None, gate_settings=None) -> Campaign:
     """``cases`` :meth:`CommandGate.update` calls (:class:`GateFuzzer`), counted."""
     from tqdm import tqdm
 
-    fz = GateFuzzer(np.random.default_rng(seed), settings)
+    fz = GateFuzzer(np.random.default_rng(seed), settings, gate_settings)
     camp = Campaign("gate", fz.limits, extra={"rate_violations": 0, "engaged_by_non_bool": 0})
     for i in tqdm(range(cases), desc="fuzz gate", disable=not progress, mininterval=1.0):
         fz.run(i, fz.case(), camp)
+    fz._fresh_gate()
+    camp.extra.update({f"gate_refused_{k}": v for k, v in sorted(fz.refused.items())})
     return camp
 
 
