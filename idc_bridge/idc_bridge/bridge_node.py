@@ -1,9 +1,24 @@
 """ROS 2 node ``bridge``: ego state from CAN + RTK, traffic and lights from SUMO, commands back over CAN.
 
+Start-up is fail-safe: ``mode`` has no default (without it the node refuses to start, before it opens any
+bus); an unknown parameter is refused; every parameter is read at start-up only (later changes are refused);
+simulation mode runs on the python-can ``virtual`` interface unless told otherwise and refuses a real bus
+(only ``virtual`` or a socketcan ``vcan*`` channel).
+
 Car mode (``mode: car``): wall clock. A receive thread decodes the car's CAN frames; every
 ``step_length_s`` the fused ego state is published, the ego moved in SUMO, SUMO stepped and its vehicles and
-lights published; at ``gate_rate_hz`` the latest new command goes through the gate onto CAN (the gate
-brakes when commands stop). The gate starts disengaged: ``idc/engage`` engages it.
+lights published; at ``gate_rate_hz`` (a steady-clock timer) the latest new command goes through the gate
+onto CAN: its header stamp is checked against the node clock, and the node clock against the steady clock
+(frozen or backwards: the gate stops). Nothing engages at start (``engage_at_start`` is ignored with a
+warning): ``idc/engage`` (std_msgs/Bool) is only a request; the command path is enabled by the car's own
+engage switch on the CAN bus (VEHICLE_STATUS, see :mod:`idc_bridge.engage`).
+
+The engage state is published on ``idc/engage_state`` (std_msgs/String, JSON, latched, on every change):
+``{"mode", "engaged", "state", "reason", "requested", "driver_engage", "vehicle_ready", "gate_state",
+"gate_reason"}``, ``state`` one of ENGAGED, REQUESTED (waiting for the driver's switch), DISENGAGED,
+UNAVAILABLE (no valid vehicle status frame). ``/diagnostics`` carries it too, with every refused CAN frame
+counted by message and reason (``can.<MESSAGE>.<reason>``), the rejected RTK fixes (``fusion.rtk_jump``)
+and the gate's refusals (``gate.<reason>``: stale / future stamps, clock faults, engage types).
 
 Simulation mode (``mode: simulation``) runs in lock-step, faster than real time, and publishes ``/clock``
 (the other nodes use ``use_sim_time``). One step of ``step_length_s``:
@@ -22,6 +37,7 @@ Without a command in time the gate's stale-command brake takes over; the loop ne
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 import time
@@ -31,7 +47,10 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock as RosClock, ClockType
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState, PointCloud2
@@ -43,12 +62,13 @@ from idc_control.msgs import decode_command, encode_ego_state, encode_lights, en
 from idc_control.outcome import EpisodeJudge, unavoidable_ahead, unavoidable_behind
 from idc_control.situation import TaskContext
 from idc_planning.resources import DEFAULT_SCENARIO, resolve_config
-from idc_planning.ros_params import declare_settings, read_settings
+from idc_planning.ros_params import declare_settings, freeze_parameters, read_settings, refuse_unknown_parameters
 from idc_planning.scenario import load_scenario
 from idc_planning.spin_node import run_node
 
 from .can_interface import CanBusSettings, CanMapping, FrameTracker, VehicleCanCodec, create_bus
 from .command_gate import CommandGate, GateSettings
+from .engage import EngageArbiter, car_engage_signal
 from .fusion import EgoFusion, FusionSettings
 from .sumo_sim import SumoSim
 
@@ -60,15 +80,39 @@ def _stamp(t_ns: int) -> Time:
     return Time(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
 
 
+MODES = ("simulation", "car")
+#: python-can interface and channel of each mode when the parameters leave them empty
+BUS_BY_MODE = {"simulation": ("virtual", "idc_sim"), "car": ("socketcan", "can0")}
+
+
+def bus_for_mode(settings: CanBusSettings, mode: str) -> CanBusSettings:
+    """The bus settings with an empty interface / channel filled in by mode (simulation: ``virtual``).
+
+    Raises:
+        ValueError: simulation mode on a bus that may be real (anything but ``virtual`` or socketcan ``vcan*``).
+    """
+    interface, channel = BUS_BY_MODE[mode]
+    s = dataclasses.replace(settings, interface=settings.interface or interface, channel=settings.channel or channel)
+    if mode == "simulation" and not (s.interface == "virtual"
+                                     or (s.interface == "socketcan" and s.channel.startswith("vcan"))):
+        raise ValueError(f"parameter can.interface: simulation mode drives a simulated car, but {s.interface!r} "
+                         f"channel {s.channel!r} may be a real bus; use 'virtual' (the default) or a socketcan "
+                         "vcan channel")
+    return s
+
+
 class BridgeNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("bridge", **kwargs)
-        d = self.declare_parameter
+        def d(name, value, descriptor):  # every parameter is read at start-up only
+            descriptor.read_only = True
+            self.declare_parameter(name, value, descriptor)
+
         d("scenario_file", DEFAULT_SCENARIO, ParameterDescriptor(description="scenario YAML (path or name)"))
         d("task", "left", ParameterDescriptor(description="ego task (its route in SUMO)"))
-        d("mode", "simulation", ParameterDescriptor(
-            description="simulation: lock-step with vehicle_sim, publishes /clock; car: wall clock, real CAN",
-            additional_constraints="one of ['simulation', 'car']"))
+        d("mode", Parameter.Type.STRING, ParameterDescriptor(
+            description="required, no default: simulation (lock-step with vehicle_sim, publishes /clock) or car "
+                        "(wall clock, real CAN)", additional_constraints=f"one of {list(MODES)}"))
         d("gate_rate_hz", 50.0, ParameterDescriptor(description="car mode: command gate / CAN send rate [Hz]"))
         d("step_length_s", 0.1, ParameterDescriptor(description="simulation step [s]"))
         d("sumo_seed", 0, ParameterDescriptor(description="SUMO random seed"))
@@ -78,16 +122,26 @@ class BridgeNode(Node):
         d("max_steps", 600, ParameterDescriptor(description="episode limit [steps]"))
         d("command_wait_s", 2.0, ParameterDescriptor(description="wall time to wait for a command [s]"))
         d("frame_wait_s", 2.0, ParameterDescriptor(description="wall time to wait for the car's frames [s]"))
-        d("engage_at_start", True, ParameterDescriptor(description="simulation: command gate engaged at start"))
-        for prefix, cls in (("can.", CanBusSettings), ("mapping.", CanMapping), ("fusion.", FusionSettings),
-                            ("gate.", GateSettings)):
+        d("engage_at_start", False, ParameterDescriptor(
+            description="simulation only: command gate engaged at start (ignored with a warning in car mode)"))
+        declare_settings(self, CanBusSettings, "can.", defaults={"interface": "", "channel": ""})
+        for prefix, cls in (("mapping.", CanMapping), ("fusion.", FusionSettings), ("gate.", GateSettings)):
             declare_settings(self, cls, prefix)
+        refuse_unknown_parameters(self)
         p = lambda n: self.get_parameter(n).value  # noqa: E731
-        self.mode = p("mode")
-        if self.mode not in ("simulation", "car"):
+        try:
+            self.mode = p("mode")
+        except ParameterUninitializedException:
+            raise ValueError("parameter mode is required (no default): 'car' (the real car: CAN bus, wall clock, "
+                             "engaged only by the car's engage switch) or 'simulation' (lock-step with vehicle_sim "
+                             "on a virtual CAN bus)") from None
+        if self.mode not in MODES:
             raise ValueError(f"parameter mode: expected 'simulation' or 'car', got {self.mode!r}")
-        self.can_settings = read_settings(self, CanBusSettings, "can.")
+        self.can_settings = bus_for_mode(read_settings(self, CanBusSettings, "can."), self.mode)
         mapping = read_settings(self, CanMapping, "mapping.")
+        if self.mode == "car" and not mapping.driver_engage:
+            raise ValueError("parameter mapping.driver_engage: car mode needs the car's engage signal on the CAN "
+                             "bus (e.g. VEHICLE_STATUS.DriverEngage); without it nothing could engage")
         self.fusion_settings = read_settings(self, FusionSettings, "fusion.")
         self.gate = CommandGate(read_settings(self, GateSettings, "gate."))
         self.scenario = load_scenario(resolve_config(p("scenario_file")))
@@ -102,6 +156,10 @@ class BridgeNode(Node):
                            step_length=p("step_length_s"))
         self.dt_ns = int(round(p("step_length_s") * 1e9))
         self.engaged = bool(p("engage_at_start")) and self.mode == "simulation"
+        if self.mode == "car" and p("engage_at_start"):
+            self.get_logger().warning("engage_at_start is ignored in car mode: the car's engage switch engages")
+        self.arbiter = EngageArbiter()
+        self._engage_msg: str | None = None
         self._cmd: tuple[int, np.ndarray] | None = None
         self._cmd_event = threading.Event()
         self._stop = threading.Event()
@@ -112,11 +170,14 @@ class BridgeNode(Node):
         self.pub_lights = self.create_publisher(JointState, "idc/traffic_lights", STATE)
         self.pub_episode = self.create_publisher(String, "idc/episode", LATCHED)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.pub_engage = self.create_publisher(String, "idc/engage_state", LATCHED)
         self.create_subscription(JointTrajectory, "idc/control_cmd", self._on_cmd, STATE)
         self.create_subscription(Bool, "idc/engage", self._on_engage, LATCHED)
         self.result: dict | None = None
+        freeze_parameters(self)
         self._thread = threading.Thread(target=self._run_guarded, daemon=True, name="bridge-lockstep")
         if self.mode == "simulation":
+            self._publish_engage_state(None)
             self._thread.start()
         else:
             self._start_car_mode()
@@ -129,11 +190,13 @@ class BridgeNode(Node):
 
         self.receiver = CanReceiver(self.can_settings, self.codec)
         self.receiver.start()
-        self._new_cmd: np.ndarray | None = None
+        self._new_cmd: tuple[float, np.ndarray] | None = None
         self._ego_in_sumo = False
         self.sim.warm_up(self.get_parameter("warm_up_s").value)
         self.create_timer(self.dt_ns * 1e-9, self._car_tick)
-        self.create_timer(1.0 / self.get_parameter("gate_rate_hz").value, self._gate_tick)
+        # the gate runs on the steady clock, so that a node clock that freezes or runs backwards is seen by it
+        self.create_timer(1.0 / self.get_parameter("gate_rate_hz").value, self._gate_tick,
+                          clock=RosClock(clock_type=ClockType.STEADY_TIME))
 
     def _car_tick(self) -> None:
         try:
@@ -150,20 +213,51 @@ class BridgeNode(Node):
             self.sim.step()
             self.pub_veh.publish(encode_vehicles(self.sim.vehicles(), stamp))
             self.pub_lights.publish(encode_lights(self.sim.traffic_lights(), stamp))
-            if est.valid and self.gate.last is not None:
-                self._diagnostics(self.get_clock().now().nanoseconds, est, self.gate.last, True)
+            if self.gate.last is not None:
+                self._diagnostics(self.get_clock().now().nanoseconds, est, self.gate.last, self.gate.last.enable)
         except Exception as exc:  # noqa: BLE001 - the bridge keeps running; the gate brakes on stale input
             self.get_logger().error(f"bridge cycle failed: {exc!r}")
 
     def _gate_tick(self) -> None:
+        now = time.monotonic()
+        clock = self.get_clock().now().nanoseconds * 1e-9
+        engage = self.arbiter.update(car_engage_signal(self.receiver.snapshot(now)))
         cmd, self._new_cmd = self._new_cmd, None
-        out = self.gate.update(time.monotonic(), None if cmd is None else (float(cmd[0]), float(cmd[1])),
-                               self.engaged)
+        latest = self.fusion.latest
+        out = self.gate.update(now, None if cmd is None else (float(cmd[1][0]), float(cmd[1][1])), engage.engaged,
+                               latest.front_wheel_angle if latest is not None else None,
+                               stamp=None if cmd is None else cmd[0], clock=clock)
         try:
             self._send([self.codec.encode_control(out.delta, out.a, out.enable, out.brake_request),
                         self.codec.encode_heartbeat(out.state_code)])
         except Exception as exc:  # noqa: BLE001 - a failed send is reported; the car's own timeout brakes
             self.get_logger().error(f"CAN send failed: {exc!r}", throttle_duration_sec=1.0)
+        self._publish_engage_state(out)
+
+    def engage_state(self) -> dict:
+        """What ``idc/engage_state`` says now (see the module doc)."""
+        out = self.gate.last
+        if self.mode == "car":
+            e = self.arbiter.state
+            state = {"engaged": e.engaged, "state": e.state, "reason": e.reason, "requested": e.requested,
+                     "driver_engage": e.driver_engage, "vehicle_ready": e.vehicle_ready}
+        else:
+            state = {"engaged": self.engaged, "state": "ENGAGED" if self.engaged else "DISENGAGED",
+                     "reason": "simulation: engage_at_start or /idc/engage", "requested": self.engaged,
+                     "driver_engage": None, "vehicle_ready": None}
+        return {"mode": self.mode, **state, "gate_state": out.state if out else "INIT",
+                "gate_reason": out.reason if out else "not started"}
+
+    def _publish_engage_state(self, out) -> None:
+        state = self.engage_state()
+        text = json.dumps(state)
+        key = json.dumps({k: v for k, v in state.items() if k != "gate_reason"} | {
+            "gate_reason": "" if out is None or out.state != "STOPPING" else out.reason})
+        if key != self._engage_msg:
+            self._engage_msg = key
+            self.pub_engage.publish(String(data=text))
+            self.get_logger().info(f"engage state: {state['state']} ({state['reason']}); gate {state['gate_state']}: "
+                                   f"{state['gate_reason']}")
 
     # ------------------------------------------------------------------ callbacks (cache only)
 
@@ -173,12 +267,19 @@ class BridgeNode(Node):
         except ValueError as exc:
             self.get_logger().error(f"command rejected: {exc}")
             return
-        self._cmd = (msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, seq[0])
-        self._new_cmd = seq[0]
+        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        self._cmd = (stamp_ns, seq[0])
+        self._new_cmd = (stamp_ns * 1e-9, seq[0])
         self._cmd_event.set()
 
     def _on_engage(self, msg: Bool) -> None:
-        self.engaged = bool(msg.data)
+        """A request only: in car mode the car's engage switch decides (:class:`EngageArbiter`)."""
+        if not self.arbiter.request(msg.data):
+            self.get_logger().error(self.arbiter.last_refusal)
+            self.engaged = False
+        elif self.mode == "simulation":
+            self.engaged = bool(msg.data)
+            self._publish_engage_state(self.gate.last)
 
     # ------------------------------------------------------------------ the lock-step loop
 
@@ -248,7 +349,8 @@ class BridgeNode(Node):
             if not engaged_once and engaged:  # the gate engages on a rising edge
                 self.gate.update(t, None, False)
                 engaged_once = True
-            out = self.gate.update(t, None if cmd is None else (float(cmd[0]), float(cmd[1])), engaged)
+            out = self.gate.update(t, None if cmd is None else (float(cmd[1][0]), float(cmd[1][1])), engaged,
+                                   stamp=None if cmd is None else cmd[0])
             self._send([self.codec.encode_control(out.delta, out.a, out.enable, out.brake_request),
                         self.codec.encode_heartbeat(out.state_code)])
             red_before = self.judge.red_wall(ego, self._lights())
@@ -270,12 +372,13 @@ class BridgeNode(Node):
                               "sumo_events": len(self.sim.events)})
                 return
 
-    def _wait_command(self, t_ns: int, wait_s: float):
+    def _wait_command(self, t_ns: int, wait_s: float) -> tuple[float, np.ndarray] | None:
+        """The first command stamped at or after ``t_ns``: (stamp [s], command)."""
         deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline and not self._stop.is_set():
             c = self._cmd
             if c is not None and c[0] >= t_ns:
-                return c[1]
+                return c[0] * 1e-9, c[1]
             self._cmd_event.wait(timeout=0.01)
             self._cmd_event.clear()
         return None
@@ -283,11 +386,33 @@ class BridgeNode(Node):
     def _diagnostics(self, t_ns: int, est, out, got_cmd: bool) -> None:
         st = DiagnosticStatus(name=f"{self.get_name()}: bridge", hardware_id="idc")
         st.level = DiagnosticStatus.OK if est.valid and got_cmd else DiagnosticStatus.WARN
-        st.message = "ok" if est.valid and got_cmd else (est.reason if not est.valid else "no command in time")
+        st.message = "ok" if est.valid and got_cmd else (est.reason if not est.valid else
+                                                          "not engaged" if not out.enable else "no command in time")
+        engage = self.engage_state()
         kv = {"gate": out.reason, "gate_state": out.state, "ego_valid": str(est.valid),
-              "sumo_events": str(len(self.sim.events)), "sim_time_s": f"{t_ns * 1e-9:.1f}"}
+              "sumo_events": str(len(self.sim.events)), "sim_time_s": f"{t_ns * 1e-9:.1f}",
+              "engage_state": engage["state"], "engage_reason": engage["reason"]}
+        kv.update(self.rejections())
+        if est.note:
+            kv["fusion.note"] = est.note
+        if self.gate.last_refusal:
+            kv["gate.last_refusal"] = self.gate.last_refusal
         st.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
         self.pub_diag.publish(DiagnosticArray(status=[st]))
+
+    def rejections(self) -> dict[str, str]:
+        """Every refusal so far, counted by where and why: ``can.<MESSAGE>.<reason>`` and ``can.<kind>`` (frames),
+        ``fusion.<reason>`` (RTK fixes), ``gate.<reason>`` (commands, clocks, engage values), ``engage.<reason>``."""
+        snap = self.fusion.snapshot
+        counts: dict[str, int] = {}
+        if snap is not None:
+            for k, n in snap.stats.items():
+                if "." in k or k in ("unknown_id", "malformed", "internal_error"):
+                    counts[f"can.{k}"] = n
+        counts.update({f"fusion.{k}": n for k, n in self.fusion.rejected.items()})
+        counts.update({f"gate.{k}": n for k, n in self.gate.refused.items()})
+        counts.update({f"engage.{k}": n for k, n in self.arbiter.refused.items()})
+        return {k: str(n) for k, n in sorted(counts.items())}
 
     def _finish(self, result: dict) -> None:
         self.result = result

@@ -9,11 +9,17 @@ conventions (latitude/longitude/heading in degrees, heading 0 = north, clockwise
 
 End-to-end protection (per message, where the mapping names the signals):
 
-* rolling counter: +1 (mod 2^bits) per frame; a repeated counter or a jump larger than
-  ``max_counter_delta`` invalidates the frame (``max_counter_delta = 2`` tolerates one lost frame);
-* checksum (``checksum_algorithm``): an 8-bit, byte-aligned signal computed over all OTHER payload bytes,
-  ``crc8_j1850`` (default; CRC-8 SAE J1850: poly 0x1D, init 0xFF, xor-out 0xFF) or ``sum_xor``
-  (sum of the bytes mod 256, XOR 0xFF), or ``none``;
+* rolling counter (8 bits in the IDC DBC): +1 (mod 2^bits) per frame. Freshness rule: a repeated counter, or
+  one that goes back (a step of more than half the counter range: a replayed or delayed old frame), is
+  refused and does not move the receiver's counter, so a replayed sequence never becomes current; a forward
+  jump larger than ``max_counter_delta`` is refused and re-synchronises on the new value
+  (``max_counter_delta = 2`` tolerates one lost frame). After a timeout (no good frame for the message's
+  timeout) the next frame re-synchronises whatever its counter, and is refused itself;
+* checksum (``checksum_algorithm``, computed with ``crccheck``): an 8-bit, byte-aligned signal computed over
+  all OTHER payload bytes: ``crc8_j1850_id`` (default; CRC-8 SAE J1850, poly 0x1D, init 0xFF, xor-out 0xFF,
+  over the CAN identifier as data ID, low byte then high byte, followed by the payload: AUTOSAR E2E profile 1
+  style, so a valid frame copied onto another identifier fails), ``crc8_j1850`` (the payload only), or
+  ``sum_xor`` (sum of the bytes mod 256, XOR 0xFF), or ``none``;
 * DLC equal to the DBC length, decoded values inside the DBC [min, max];
 * timeout: a message is invalid when no good frame arrived for ``timeout_factor`` x its cycle time
   (``GenMsgCycleTime`` of the DBC, else ``default_cycle_time_s``).
@@ -39,6 +45,7 @@ from typing import Callable, Iterable, Literal, Mapping, NamedTuple
 
 import can
 import cantools
+from crccheck.crc import Crc8SaeJ1850
 
 from idc_planning.resources import resolve_config
 from idc_planning.settings import setting
@@ -78,11 +85,14 @@ class CanMapping:
     speed: str = setting("VEHICLE_STATE.Speed", doc="longitudinal speed, positive forward")
     yaw_rate: str = setting("VEHICLE_STATE.YawRate", doc="yaw rate, positive CCW")
     steering_wheel_angle: str = setting("VEHICLE_STATE.SteeringWheelAngle", doc="steering-wheel angle, + left")
-    latitude: str = setting("RTK_POSITION.Latitude", doc="antenna WGS-84 latitude [deg]")
-    longitude: str = setting("RTK_POSITION.Longitude", doc="antenna WGS-84 longitude [deg]")
+    latitude: str = setting("RTK_LATITUDE.Latitude", doc="antenna WGS-84 latitude [deg]")
+    longitude: str = setting("RTK_LONGITUDE.Longitude", doc="antenna WGS-84 longitude [deg]")
     altitude: str = setting("RTK_HEADING.Altitude", doc="antenna ellipsoidal height [m] ('' = origin height)")
     heading: str = setting("RTK_HEADING.Heading", doc="GNSS heading [deg], 0 = north, clockwise")
     fix_quality: str = setting("RTK_HEADING.FixQuality", doc="GNSS fix quality code (NMEA GGA) ('' = none)")
+    driver_engage: str = setting("VEHICLE_STATUS.DriverEngage",
+                                 doc="the car's engage switch, 1 = on ('' = none: car mode cannot engage)")
+    vehicle_ready: str = setting("VEHICLE_STATUS.DbwReady", doc="1 = drive-by-wire ready ('' = not provided)")
     # bridge -> car
     cmd_front_wheel_angle: str = setting("CONTROL_CMD.FrontWheelAngle", doc="steering request")
     cmd_acceleration: str = setting("CONTROL_CMD.Acceleration", doc="acceleration request [m/s^2]")
@@ -91,13 +101,16 @@ class CanMapping:
     heartbeat_state: str = setting("HEARTBEAT.State", doc="controller state code ('' = no heartbeat)")
     # end-to-end protection
     counters: tuple[str, ...] = setting(
-        ("CONTROL_CMD.Counter", "HEARTBEAT.Counter", "VEHICLE_STATE.Counter", "RTK_HEADING.Counter"),
+        ("CONTROL_CMD.Counter", "HEARTBEAT.Counter", "VEHICLE_STATE.Counter", "VEHICLE_STATUS.Counter",
+         "RTK_LATITUDE.Counter", "RTK_LONGITUDE.Counter", "RTK_HEADING.Counter"),
         doc="rolling counter signal of each protected message")
     checksums: tuple[str, ...] = setting(
-        ("CONTROL_CMD.Checksum", "HEARTBEAT.Checksum", "VEHICLE_STATE.Checksum", "RTK_HEADING.Checksum"),
+        ("CONTROL_CMD.Checksum", "HEARTBEAT.Checksum", "VEHICLE_STATE.Checksum", "VEHICLE_STATUS.Checksum",
+         "RTK_LATITUDE.Checksum", "RTK_LONGITUDE.Checksum", "RTK_HEADING.Checksum"),
         doc="checksum signal (8 bit, byte aligned) of each protected message")
-    checksum_algorithm: Literal["crc8_j1850", "sum_xor", "none"] = setting(
-        "crc8_j1850", doc="crc8_j1850 (poly 0x1D, init/xor-out 0xFF) or sum_xor (byte sum XOR 0xFF)")
+    checksum_algorithm: Literal["crc8_j1850_id", "crc8_j1850", "sum_xor", "none"] = setting(
+        "crc8_j1850_id", doc="crc8_j1850_id (CRC-8 SAE J1850 over the CAN id and the payload, AUTOSAR E2E "
+                             "profile 1 style), crc8_j1850 (payload only) or sum_xor (byte sum XOR 0xFF)")
     max_counter_delta: int = setting(2, ge=1, le=8, doc="largest accepted counter step (2 = one lost frame)")
     timeout_factor: float = setting(5.0, ge=1.5, le=50.0,
                                     doc="invalid after this many cycle times without a good frame")
@@ -123,6 +136,8 @@ QUANTITIES: Mapping[str, tuple[str | None, bool]] = MappingProxyType({
     "altitude": (None, True),
     "heading": (None, False),
     "fix_quality": (None, True),
+    "driver_engage": (None, True),
+    "vehicle_ready": (None, True),
     "cmd_front_wheel_angle": ("cmd_angle_unit", False),
     "cmd_acceleration": (None, False),
     "cmd_enable": (None, True),
@@ -131,7 +146,7 @@ QUANTITIES: Mapping[str, tuple[str | None, bool]] = MappingProxyType({
 })
 #: the quantities the car sends (the bridge receives) and those the bridge sends
 VEHICLE_QUANTITIES = ("speed", "yaw_rate", "steering_wheel_angle", "latitude", "longitude", "altitude", "heading",
-                      "fix_quality")
+                      "fix_quality", "driver_engage", "vehicle_ready")
 COMMAND_QUANTITIES = ("cmd_front_wheel_angle", "cmd_acceleration", "cmd_enable", "cmd_brake_request",
                       "heartbeat_state")
 
@@ -153,23 +168,23 @@ def create_bus(settings: CanBusSettings) -> can.BusABC:
 # ------------------------------------------------------------------------------------------- checksums
 
 
-def crc8_j1850(data: bytes) -> int:
-    """CRC-8 SAE J1850: poly 0x1D, init 0xFF, no reflection, xor-out 0xFF (check('123456789') = 0x4B)."""
-    crc = 0xFF
-    for b in data:
-        crc ^= b
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc ^ 0xFF
+def crc8_j1850(data: bytes, data_id: int | None = None) -> int:
+    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, no reflection, xor-out 0xFF; check('123456789') = 0x4B), by
+    ``crccheck``. With ``data_id`` (the CAN identifier) its low and high byte come first (AUTOSAR E2E profile 1,
+    data ID mode both)."""
+    prefix = b"" if data_id is None else bytes((data_id & 0xFF, (data_id >> 8) & 0xFF))
+    return Crc8SaeJ1850.calc(prefix + bytes(data))
 
 
-def sum_xor(data: bytes) -> int:
-    """Sum of the bytes mod 256, XOR 0xFF."""
+def sum_xor(data: bytes, data_id: int | None = None) -> int:
+    """Sum of the bytes mod 256, XOR 0xFF (``data_id`` is not used)."""
     return (sum(data) & 0xFF) ^ 0xFF
 
 
-CHECKSUMS: Mapping[str, Callable[[bytes], int] | None] = MappingProxyType(
-    {"crc8_j1850": crc8_j1850, "sum_xor": sum_xor, "none": None})
+#: algorithm -> (checksum(data, data_id), whether the CAN id is the data ID)
+CHECKSUMS: Mapping[str, tuple[Callable[[bytes, int | None], int], bool] | None] = MappingProxyType(
+    {"crc8_j1850_id": (crc8_j1850, True), "crc8_j1850": (crc8_j1850, False), "sum_xor": (sum_xor, False),
+     "none": None})
 
 
 # --------------------------------------------------------------------------------------------- codec
@@ -368,12 +383,13 @@ class VehicleCanCodec:
             values[e2e.checksum] = 0
         data = bytearray(msg.encode(values, scaling=True, strict=True))
         if e2e and e2e.checksum:
-            data[e2e.checksum_byte] = self._checksum(data, e2e.checksum_byte)
+            data[e2e.checksum_byte] = self._checksum(data, e2e.checksum_byte, msg.frame_id)
         return can.Message(arbitration_id=msg.frame_id, is_extended_id=bool(msg.is_extended_frame), data=data,
                            dlc=len(data))
 
-    def _checksum(self, data: bytes | bytearray, skip: int) -> int:
-        return self._checksum_fn(bytes(data[:skip]) + bytes(data[skip + 1:]))
+    def _checksum(self, data: bytes | bytearray, skip: int, frame_id: int) -> int:
+        fn, with_id = self._checksum_fn
+        return fn(bytes(data[:skip]) + bytes(data[skip + 1:]), frame_id if with_id else None)
 
     def encode_control(self, front_wheel_angle: float, acceleration: float, enable: bool,
                        brake_request: bool = False) -> can.Message:
@@ -404,7 +420,7 @@ class VehicleCanCodec:
                 return DecodeResult(msg.name, fid, "dlc", f"{msg.name}: DLC {len(data)}, expected {msg.length}")
             e2e = self._e2e.get(msg.name)
             if e2e and e2e.checksum:
-                want = self._checksum(data, e2e.checksum_byte)
+                want = self._checksum(data, e2e.checksum_byte, msg.frame_id)
                 if data[e2e.checksum_byte] != want:
                     return DecodeResult(msg.name, fid, "checksum",
                                         f"{msg.name}: checksum 0x{data[e2e.checksum_byte]:02X}, expected 0x{want:02X}")
@@ -457,19 +473,13 @@ class MessageValidity:
         self._last_counter: int | None = None
 
     def on_frame(self, now: float, result: DecodeResult) -> bool:
-        """Record a frame of this message; True if its values may be used."""
+        """Record a frame of this message; True if its values may be used (see the module doc's freshness rule)."""
         self.received += 1
         self.last_rx = now
         reason = result.error
         kind = result.kind
         if reason is None and self.counter_modulus and result.counter is not None:
-            last, self._last_counter = self._last_counter, result.counter
-            if last is not None:
-                step = (result.counter - last) % self.counter_modulus
-                if step == 0:
-                    kind, reason = "counter", f"{self.name}: counter repeated ({result.counter})"
-                elif step > self.max_counter_delta:
-                    kind, reason = "counter", f"{self.name}: counter jumped {last} -> {result.counter}"
+            kind, reason = self._check_counter(now, result.counter)
         if reason is not None:
             self.errors[kind] += 1
             self.last_error = self._bad = reason
@@ -478,6 +488,25 @@ class MessageValidity:
         self.last_good = now
         self._bad = None
         return True
+
+    def _check_counter(self, now: float, counter: int) -> tuple[str, str | None]:
+        last = self._last_counter
+        if last is None:
+            self._last_counter = counter
+            return "ok", None
+        step = (counter - last) % self.counter_modulus
+        if 1 <= step <= self.max_counter_delta:
+            self._last_counter = counter
+            return "ok", None
+        if self.last_good is None or now - self.last_good > self.timeout_s:
+            self._last_counter = counter
+            return "counter_resync", f"{self.name}: counter {counter} after a timeout: re-synchronising"
+        if step == 0:
+            return "counter_repeated", f"{self.name}: counter repeated ({counter}): a replayed frame?"
+        if step > self.counter_modulus // 2:
+            return "counter_went_back", f"{self.name}: counter went back {last} -> {counter}: a replayed frame?"
+        self._last_counter = counter
+        return "counter_jumped", f"{self.name}: counter jumped {last} -> {counter}"
 
     def status(self, now: float) -> ValidityStatus:
         if self.last_good is None:
@@ -502,6 +531,7 @@ class CanSnapshot:
     quantity_message: Mapping[str, str]
     stats: Mapping[str, int]
     last_error: str | None = None
+    counters: Mapping[str, int] = field(default_factory=dict)  # message -> counter of its last accepted frame
 
     def status_of(self, quantity: str) -> ValidityStatus:
         msg = self.quantity_message.get(quantity)
@@ -525,6 +555,7 @@ class FrameTracker:
         self._q_msg = {q: r.message for q, r in codec.refs.items() if r.message in self.validity}
         self._values: dict[str, float] = {}
         self._stamps: dict[str, float] = {}
+        self._counters: dict[str, int] = {}
         self.stats: Counter[str] = Counter()
         self.last_error: str | None = None
         self.lock = threading.Lock()
@@ -547,6 +578,8 @@ class FrameTracker:
                 for q, v in res.quantities.items():
                     self._values[q] = v
                     self._stamps[q] = now
+                if res.counter is not None:
+                    self._counters[res.message] = res.counter
             else:
                 self.stats["rejected"] += 1
                 self.last_error = val.last_error
@@ -564,7 +597,7 @@ class FrameTracker:
             return CanSnapshot(now, MappingProxyType(dict(self._values)), MappingProxyType(dict(self._stamps)),
                                MappingProxyType({n: v.status(now) for n, v in self.validity.items()}),
                                MappingProxyType(dict(self._q_msg)), MappingProxyType(stats),
-                               last_error or self.last_error)
+                               last_error or self.last_error, MappingProxyType(dict(self._counters)))
 
 
 # ------------------------------------------------------------------------------------ supervised bus

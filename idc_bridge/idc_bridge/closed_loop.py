@@ -158,7 +158,7 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
                                  parameter_overrides=_params("tracker.yaml", "tracker", {**common, **sim_time})))
         can = {"can.interface": "virtual", "can.channel": channel}
         nodes.append(VehicleSimNode(context=ctx, namespace=ns, parameter_overrides=_params(
-            "bridge.yaml", "vehicle_sim", {**common, **can, "start_before_stop_m": start_before_stop_m,
+            "vehicle_sim.yaml", "vehicle_sim", {**common, **can, "start_before_stop_m": start_before_stop_m,
                                            "start_speed_mps": start_speed_mps})))
         # One single-threaded executor per node, each in its own thread: rclpy's MultiThreadedExecutor over
         # all nodes was the loop's bottleneck (its scheduling, not DDS).
@@ -174,7 +174,8 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
             spin(n)
         time.sleep(1.0)  # discovery and the latched candidate paths before the loop starts
         bridge = BridgeNode(context=ctx, namespace=ns, parameter_overrides=_params(
-            "bridge.yaml", "bridge", {**common, **can, "mode": "simulation", "sumo_seed": seed,
+            "bridge.yaml", "bridge", {**common, **can, "mode": "simulation", "engage_at_start": True,
+                                      "sumo_seed": seed,
                                       "max_steps": max_steps}))
         nodes.append(bridge)
         spin(bridge)

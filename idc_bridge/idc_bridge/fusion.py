@@ -22,13 +22,24 @@ Functional core (no ROS). Sources:
   the fused velocities (at most ``max_extrapolation_s``), so a 20 Hz RTK does not delay the pose.
 
 The estimate is invalid (with a reason naming every failing source) when any message it uses is stale or
-invalid, the RTK fix quality is not accepted, or a value is missing/non-finite; missing values are NaN.
+invalid, the RTK fix quality is not accepted, latitude and longitude come from different fixes (their
+messages' counters differ), or a value is missing/non-finite; missing values are NaN.
+
+Plausibility (:class:`EgoFusion`): each new RTK fix is compared with the prediction of the last accepted
+fix (dead-reckoned to the new fix's time with the fused velocities). A fix whose position or heading
+is further from the prediction than ``max_position_jump_m`` / ``max_heading_jump_rad`` is rejected,
+counted and reported, and not fused: the estimate goes on from the prediction, valid for at most
+``max_extrapolation_s`` after the last accepted fix. After that long with only rejected fixes the pose is
+lost (invalid); it stays lost for another ``max_extrapolation_s`` at least (so that the loss is seen
+downstream), then the next fix re-initializes it (counted as ``rtk_reinit``). A fix after a gap without
+rejected fixes (the receiver was silent, or the fusion not asked) starts afresh.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections import Counter
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -50,6 +61,10 @@ class FusionSettings:
         "steady_state", doc="v_lat estimate: steady_state (from yaw rate), kinematic (from steering), zero")
     extrapolate: bool = setting(True, doc="dead-reckon the RTK pose from its receive time to now")
     max_extrapolation_s: float = setting(0.25, ge=0.0, le=2.0, doc="longest dead-reckoning interval [s]")
+    max_position_jump_m: float = setting(
+        1.0, gt=0.0, le=100.0, doc="an RTK fix further than this from the predicted position is rejected [m]")
+    max_heading_jump_rad: float = setting(
+        0.15, gt=0.0, le=math.pi, doc="an RTK heading further than this from the predicted one is rejected [rad]")
 
 
 @dataclass(frozen=True)
@@ -59,6 +74,7 @@ class EgoEstimate:
     valid: bool
     reason: str  # "ok" or the failing sources, '; '-separated
     front_wheel_angle: float = math.nan  # [rad]
+    note: str = ""  # what the plausibility check did with the latest fix ("" = accepted)
 
 
 def front_wheel_angle(steering_wheel_angle: float, steering_ratio: float) -> float:
@@ -114,6 +130,11 @@ def ego_from_snapshot(snap: CanSnapshot, origin: GeodeticOrigin, steering_ratio:
         if name not in q:
             reasons.append(f"{name}: no value")
     get = lambda k: float(q.get(k, math.nan))  # noqa: E731
+    lat_msg, lon_msg = snap.quantity_message.get("latitude"), snap.quantity_message.get("longitude")
+    if lat_msg != lon_msg and lat_msg in snap.counters and lon_msg in snap.counters \
+            and snap.counters[lat_msg] != snap.counters[lon_msg]:
+        reasons.append(f"latitude ({lat_msg} counter {snap.counters[lat_msg]}) and longitude ({lon_msg} counter "
+                       f"{snap.counters[lon_msg]}) are from different fixes")
     if "fix_quality" in snap.quantity_message and "fix_quality" in q:
         fix = int(q["fix_quality"])
         if fix not in settings.accepted_fix_quality:
@@ -138,8 +159,16 @@ def ego_from_snapshot(snap: CanSnapshot, origin: GeodeticOrigin, steering_ratio:
     return EgoEstimate(state, stamp, not reasons, "; ".join(reasons) if reasons else "ok", delta)
 
 
+def fix_innovation(fix: np.ndarray, predicted: np.ndarray) -> tuple[float, float]:
+    """Distance [m] and absolute heading difference [rad] of an RTK fix pose from the predicted pose."""
+    return (math.hypot(fix[0] - predicted[0], fix[1] - predicted[1]),
+            abs(wrap_angle(float(fix[4]) - float(predicted[4]))))
+
+
 class EgoFusion:
-    """Holds the configuration and the latest estimate; ``update(snapshot)`` fuses a receiver snapshot."""
+    """Fuses receiver snapshots (``update``) with the plausibility check of every new RTK fix (module doc).
+
+    ``rejected`` counts the fixes refused (``rtk_jump``) and the re-initializations (``rtk_reinit``)."""
 
     def __init__(self, origin: GeodeticOrigin, steering_ratio: float, params: VehicleParams = VehicleParams(),
                  settings: FusionSettings = FusionSettings()) -> None:
@@ -147,10 +176,66 @@ class EgoFusion:
         self.steering_ratio = steering_ratio
         self.params = params
         self.settings = settings
+        self._at_fix = replace(settings, extrapolate=False)
         self.latest: EgoEstimate | None = None
         self.snapshot: CanSnapshot | None = None
+        self.rejected: Counter[str] = Counter()
+        self.last_rejection: str | None = None
+        self._ref: np.ndarray | None = None  # pose of the last accepted fix (at its stamp)
+        self._ref_stamp = -math.inf
+        self._fix_stamp: float | None = None  # stamp of the last fix checked
+        self._lost_since: float | None = None  # fix stamp at which the pose was first reported lost
+        self._note = ""
 
     def update(self, snap: CanSnapshot) -> EgoEstimate:
+        s = self.settings
         self.snapshot = snap
-        self.latest = ego_from_snapshot(snap, self.origin, self.steering_ratio, self.params, self.settings)
+        raw = ego_from_snapshot(snap, self.origin, self.steering_ratio, self.params, self._at_fix)
+        if not raw.valid:
+            self.latest = raw
+            return raw
+        if raw.stamp != self._fix_stamp:
+            self._fix_stamp = raw.stamp
+            self._check_fix(raw)
+        since = raw.stamp - self._ref_stamp if self._ref is not None else math.inf
+        if self._ref is None or since > s.max_extrapolation_s + 1e-9:
+            if self._lost_since is None:
+                self._lost_since = raw.stamp
+            self.latest = EgoEstimate(np.full(6, math.nan), snap.now, False,
+                                      "no RTK fix accepted yet" if self._ref is None else
+                                      f"no plausible RTK fix for {since:.3f} s: {self._note}", raw.front_wheel_angle,
+                                      self._note)
+            return self.latest
+        state = raw.state.copy()
+        state[[0, 1, 4]] = self._ref[[0, 1, 4]]
+        stamp = self._ref_stamp
+        dt_max = s.max_extrapolation_s if s.extrapolate else 0.0
+        dt = min(max(0.0, (snap.now if s.extrapolate else raw.stamp) - stamp), dt_max)
+        if dt > 0.0:
+            state = extrapolate(state, dt)
+        self.latest = EgoEstimate(state, stamp + dt, True, "ok", raw.front_wheel_angle, self._note)
         return self.latest
+
+    def _check_fix(self, raw: EgoEstimate) -> None:
+        s = self.settings
+        stale = self._ref is not None and raw.stamp - self._ref_stamp > s.max_extrapolation_s + 1e-9
+        if stale and not self._note:  # a gap without rejected fixes: start afresh
+            self._ref = None
+        elif stale and (self._lost_since is None or raw.stamp - self._lost_since < s.max_extrapolation_s - 1e-9):
+            return  # lost: not re-initialized before the loss had time to show
+        if self._ref is not None and raw.stamp - self._ref_stamp <= s.max_extrapolation_s + 1e-9:
+            pred = self._ref.copy()
+            pred[[2, 3, 5]] = raw.state[[2, 3, 5]]
+            pred = extrapolate(pred, max(0.0, raw.stamp - self._ref_stamp))
+            dist, dphi = fix_innovation(raw.state, pred)
+            if dist > s.max_position_jump_m or dphi > s.max_heading_jump_rad:
+                self.rejected["rtk_jump"] += 1
+                self._note = self.last_rejection = (
+                    f"RTK fix rejected: {dist:.2f} m / {math.degrees(dphi):.1f} deg from the prediction "
+                    f"(limits {s.max_position_jump_m} m / {math.degrees(s.max_heading_jump_rad):.1f} deg)")
+                return
+            self._note = ""
+        elif self._ref is not None:
+            self.rejected["rtk_reinit"] += 1
+            self._note = f"re-initialized from RTK after {raw.stamp - self._ref_stamp:.3f} s without a plausible fix"
+        self._ref, self._ref_stamp, self._lost_since = raw.state.copy(), raw.stamp, None

@@ -5,7 +5,9 @@
 ``step(dt, command)`` integrates :func:`idc_control.vehicle.ego_step` (the one ego model) in substeps of
 ``substep_s`` (default 0.01 s = 100 Hz; the model is the paper's 10 Hz discretization, finer substeps only
 make it closer to the continuous model), and ``frames(now)`` returns VEHICLE_STATE and RTK frames at their
-DBC cycle times, optionally with Gaussian sensor noise.
+DBC cycle times, optionally with Gaussian sensor noise, and the VEHICLE_STATUS frame with the driver's engage
+switch (``driver_engage``, off at start; a test presses it with :meth:`SimulatedCar.set_driver_engage`) and
+the drive-by-wire ready flag (``vehicle_ready``).
 
 Actuators: optional first-order lag ``x += (target - x) (1 - exp(-h / tau))`` for the front-wheel angle and
 the acceleration (``tau = 0``: off), limited to the :class:`VehicleParams` actuator limits.
@@ -85,6 +87,14 @@ class SimulatedCar:
         self._cmd_msg = codec.message_of("cmd_front_wheel_angle")
         self._due: dict[str, float] = {}
         self._rng = np.random.default_rng(settings.seed)
+        self._fix_messages = set(codec.messages_for(("latitude", "longitude", "heading", "altitude", "fix_quality")))
+        self._fix_counter = -1  # the RTK messages of one fix carry the same counter
+        self.driver_engage = False  # the driver's engage switch
+        self.vehicle_ready = True  # drive-by-wire ready (no fault, no override)
+
+    def set_driver_engage(self, on: bool, ready: bool = True) -> None:
+        """Switch the driver's engage switch on or off (and set the drive-by-wire ready flag)."""
+        self.driver_engage, self.vehicle_ready = bool(on), bool(ready)
 
     # -- command side
 
@@ -142,12 +152,14 @@ class SimulatedCar:
             "steering_wheel_angle": self.delta * self.steering_ratio + noise(s.steering_noise_rad),
             "latitude": lat, "longitude": lon, "altitude": alt,
             "heading": heading, "fix_quality": float(s.fix_quality),
+            "driver_engage": float(self.driver_engage), "vehicle_ready": float(self.vehicle_ready),
         }
 
     def frames(self, now: float) -> list[can.Message]:
         """The frames due at ``now`` (each message at its DBC cycle time; all of them on the first call)."""
         out = []
         values = None
+        new_fix = False
         for name in self.codec.vehicle_messages:
             due = self._due.get(name, now)
             if now + 1e-9 < due:
@@ -158,7 +170,12 @@ class SimulatedCar:
             if values is None:
                 values = self.sensor_values()
             q = {k: v for k, v in values.items() if self.codec.message_of(k) == name}
-            out.append(self.codec.encode(name, q))
+            counter = None
+            if name in self._fix_messages:
+                if not new_fix:
+                    self._fix_counter, new_fix = self._fix_counter + 1, True
+                counter = self._fix_counter
+            out.append(self.codec.encode(name, q, counter=counter))
         return out
 
 
@@ -231,3 +248,8 @@ class VehicleSimRunner(_Worker):
     def state(self) -> np.ndarray:
         with self.lock:
             return self.car.state.copy()
+
+    def set_driver_engage(self, on: bool, ready: bool = True) -> None:
+        """The driver's engage switch (and the drive-by-wire ready flag) of the running car."""
+        with self.lock:
+            self.car.set_driver_engage(on, ready)

@@ -1,5 +1,6 @@
 """The bridge in car mode with real rclpy and a wall-clock simulated car on a virtual CAN bus."""
 
+import json
 import threading
 import time
 import uuid
@@ -11,7 +12,7 @@ from nav_msgs.msg import Odometry
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState, PointCloud2
-from std_msgs.msg import Bool
+from std_msgs.msg import Bool, String
 from trajectory_msgs.msg import JointTrajectory
 
 from idc_bridge.can_interface import CanBusSettings, CanMapping
@@ -55,8 +56,9 @@ def test_car_mode_engage_drive_and_brake_when_commands_stop(tmp_path, monkeypatc
         # generous: this test process runs the bridge, the car and the "tracker" under one GIL
         rclpy.parameter.Parameter("gate.command_timeout_s", value=1.0)])
     io = rclpy.create_node("io", context=ctx, namespace=ns)
-    ego_msgs, veh_msgs, light_msgs = [], [], []
+    ego_msgs, veh_msgs, light_msgs, engage_states = [], [], [], []
     io.create_subscription(Odometry, "idc/ego_state", lambda m: ego_msgs.append((time.monotonic(), m)), STATE)
+    io.create_subscription(String, "idc/engage_state", lambda m: engage_states.append(json.loads(m.data)), LATCHED)
     io.create_subscription(PointCloud2, "idc/surrounding_vehicles", lambda m: veh_msgs.append(m), STATE)
     io.create_subscription(JointState, "idc/traffic_lights", lambda m: light_msgs.append(m), STATE)
     cmd_pub = io.create_publisher(JointTrajectory, "idc/control_cmd", STATE)
@@ -74,16 +76,23 @@ def test_car_mode_engage_drive_and_brake_when_commands_stop(tmp_path, monkeypatc
         sending.set()
 
         def tracker():
-            while sending.is_set():
-                cmd_pub.publish(encode_command(np.array([[0.0, 1.0]])))
+            while sending.is_set():  # stamped with the clock, as the tracker does
+                cmd_pub.publish(encode_command(np.array([[0.0, 1.0]]), io.get_clock().now().to_msg()))
                 time.sleep(0.1)
 
         tracker_thread = threading.Thread(target=tracker, daemon=True)
         tracker_thread.start()
         time.sleep(1.0)
         assert car.state()[2] < 0.05  # disengaged: commands do not move the car
-        engage.publish(Bool(data=True))
-        assert _wait_for(lambda: bridge.gate.last and bridge.gate.last.enable, 10.0), (bridge.engaged, bridge.gate.last)
+        assert engage_states and engage_states[-1]["state"] == "DISENGAGED", engage_states
+        engage.publish(Bool(data=True))  # the stack's request: not enough
+        assert _wait_for(lambda: engage_states[-1]["state"] == "REQUESTED", 10.0), engage_states[-1]
+        time.sleep(0.5)
+        assert not bridge.gate.last.enable and car.state()[2] < 0.05
+        car.set_driver_engage(True)  # the driver's engage switch on the car
+        assert _wait_for(lambda: bridge.gate.last and bridge.gate.last.enable, 10.0), (bridge.arbiter.state,
+                                                                                       bridge.gate.last)
+        assert _wait_for(lambda: engage_states[-1]["state"] == "ENGAGED", 5.0), engage_states[-1]
         # about 1 m/s^2 after the jerk-limited start: 0.8 m/s within ~1.5 s on an idle machine
         assert _wait_for(lambda: decode_ego_state(ego_msgs[-1][1])[2] > 0.8, 10.0), bridge.gate.last
         sending.clear()

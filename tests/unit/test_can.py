@@ -17,7 +17,7 @@ from hypothesis import given, settings as hsettings, strategies as st
 from idc_bridge.can_interface import (CanBusSettings, CanConfigError, CanEncodeError, CanMapping, CanReceiver,
                                       CanSender, FrameTracker, MessageValidity, PeriodicJob, VehicleCanCodec,
                                       create_bus, crc8_j1850, sum_xor)
-from idc_planning.settings import SettingsError, from_mapping, load_yaml
+from idc_planning.settings import SettingsError, from_mapping, load_yaml, node_parameters
 
 
 @pytest.fixture(scope="module")
@@ -46,16 +46,34 @@ def test_dbc_messages_ids_periods(codec):
     db = cantools.database.load_file(str(codec.dbc_path), strict=True)
     got = {m.name: (m.frame_id, m.length, m.cycle_time) for m in db.messages}
     assert got == {"CONTROL_CMD": (0x100, 8, 20), "HEARTBEAT": (0x101, 8, 100), "VEHICLE_STATE": (0x200, 8, 20),
-                   "RTK_POSITION": (0x300, 8, 50), "RTK_HEADING": (0x301, 8, 50)}
-    assert codec.vehicle_messages == ("VEHICLE_STATE", "RTK_POSITION", "RTK_HEADING")
+                   "VEHICLE_STATUS": (0x201, 8, 50), "RTK_LATITUDE": (0x300, 8, 50),
+                   "RTK_LONGITUDE": (0x302, 8, 50), "RTK_HEADING": (0x301, 8, 50)}
+    assert codec.vehicle_messages == ("VEHICLE_STATE", "VEHICLE_STATUS", "RTK_LATITUDE", "RTK_LONGITUDE",
+                                      "RTK_HEADING")
     assert codec.command_messages == ("CONTROL_CMD", "HEARTBEAT")
     assert codec.cycle_time_s("VEHICLE_STATE") == pytest.approx(0.02)
+    # every frame that carries state or commands has an 8-bit counter and a checksum
+    for m in db.messages:
+        e2e = codec._e2e[m.name]
+        assert e2e.counter and e2e.checksum and codec.counter_modulus(m.name) == 256, m.name
 
 
 def test_checksum_algorithms():
     assert crc8_j1850(b"123456789") == 0x4B  # CRC-8/SAE-J1850 check value
+    # with the CAN id as data ID (AUTOSAR E2E profile 1 style): the id's low and high bytes come first
+    assert crc8_j1850(b"123", 0x1234) == crc8_j1850(bytes([0x34, 0x12]) + b"123") != crc8_j1850(b"123")
     assert sum_xor(bytes([1, 2, 3])) == 6 ^ 0xFF
     assert sum_xor(bytes([0xFF, 0x02])) == 0x01 ^ 0xFF
+
+
+def test_frame_copied_onto_another_id_fails_its_checksum(codec):
+    frame = codec.encode("VEHICLE_STATE", {"speed": 5.0, "yaw_rate": 0.0, "steering_wheel_angle": 0.0})
+    assert codec.decode(frame).ok
+    moved = can.Message(arbitration_id=0x201, data=bytes(frame.data), is_extended_id=False)  # VEHICLE_STATUS
+    assert codec.decode(moved).kind == "checksum"
+    plain = VehicleCanCodec(CanMapping(checksum_algorithm="crc8_j1850"))  # payload-only CRC cannot tell
+    moved_plain = plain.encode("VEHICLE_STATE", {"speed": 5.0, "yaw_rate": 0.0, "steering_wheel_angle": 0.0})
+    assert plain.decode(can.Message(arbitration_id=0x300, data=bytes(moved_plain.data), is_extended_id=False)).ok
 
 
 def _res(codec, q):
@@ -67,7 +85,9 @@ def _res(codec, q):
 ROUND_TRIPS = {
     "VEHICLE_STATE": {"speed": st.floats(-27.0, 83.0), "yaw_rate": st.floats(-5.2, 5.2),
                       "steering_wheel_angle": st.floats(-17.0, 17.0)},
-    "RTK_POSITION": {"latitude": st.floats(-89.9, 89.9), "longitude": st.floats(-179.9, 179.9)},
+    "RTK_LATITUDE": {"latitude": st.floats(-89.9, 89.9)},
+    "RTK_LONGITUDE": {"longitude": st.floats(-179.9, 179.9)},
+    "VEHICLE_STATUS": {"driver_engage": st.sampled_from([0.0, 1.0]), "vehicle_ready": st.sampled_from([0.0, 1.0])},
     "RTK_HEADING": {"heading": st.floats(0.0, 359.98), "altitude": st.floats(-499.0, 6000.0),
                     "fix_quality": st.sampled_from([0.0, 1.0, 2.0, 4.0, 5.0])},
     "CONTROL_CMD": {"cmd_front_wheel_angle": st.floats(-0.79, 0.79), "cmd_acceleration": st.floats(-9.9, 9.9),
@@ -93,8 +113,8 @@ def test_round_trip_every_message(codec, message):
 
 def test_counter_rolls_and_clipping():
     c = VehicleCanCodec()
-    counters = [c.decode(c.encode_control(0.0, 0.0, True)).counter for _ in range(20)]
-    assert counters == [i % 16 for i in range(20)]
+    counters = [c.decode(c.encode_control(0.0, 0.0, True)).counter for _ in range(300)]
+    assert counters == [i % 256 for i in range(300)]
     res = c.decode(c.encode_control(5.0, -100.0, True))  # clipped to the DBC range, not an exception
     assert res.ok and res.quantities["cmd_front_wheel_angle"] == pytest.approx(0.8)
     assert res.quantities["cmd_acceleration"] == pytest.approx(-10.0)
@@ -144,25 +164,51 @@ def test_counter_repeat_and_jump():
     assert not st_.valid and "counter jumped 5 -> 11" in st_.reason
     tr.handle(_vs(c, counter=12), 0.04)  # re-synchronised on the jumped counter
     assert tr.snapshot(0.04).validity["VEHICLE_STATE"].valid
-    tr.handle(_vs(c, counter=13), 0.05)
-    tr.handle(_vs(c, counter=14), 0.06)
-    tr.handle(_vs(c, counter=15), 0.07)
-    tr.handle(_vs(c, counter=0), 0.08)  # wrap 15 -> 0 is continuous
-    assert tr.snapshot(0.08).validity["VEHICLE_STATE"].valid
+    for n in range(13, 256):
+        tr.handle(_vs(c, counter=n), 0.05)
+    tr.handle(_vs(c, counter=0), 0.06)  # wrap 255 -> 0 is continuous
+    assert tr.snapshot(0.06).validity["VEHICLE_STATE"].valid
+    assert tr.snapshot(0.06).stats["VEHICLE_STATE.counter_jumped"] == 1
+
+
+def test_replayed_frames_are_refused_and_never_resynchronise():
+    c = VehicleCanCodec()
+    tr = FrameTracker(c, c.vehicle_messages)
+    recorded = []
+    for k in range(40):  # 0.8 s of VEHICLE_STATE at 50 Hz, the attacker records all of it
+        f = _vs(c, speed=1.0 + 0.1 * k)
+        recorded.append(f)
+        assert tr.handle(f, 0.02 * k).ok
+    assert tr.snapshot(0.8).validity["VEHICLE_STATE"].valid
+    # replaying the frame from 16 frames ago (it passed a 4-bit counter) and then the whole recording
+    for t, f in enumerate([recorded[-16]] + recorded, start=1):
+        tr.handle(f, 0.78 + 0.0001 * t)
+    snap = tr.snapshot(0.79)
+    assert not snap.validity["VEHICLE_STATE"].valid and "a replayed frame?" in snap.validity["VEHICLE_STATE"].reason
+    assert snap.quantities["speed"] == pytest.approx(1.0 + 0.1 * 39, abs=0.01)  # no replayed value was used
+    assert snap.stats["VEHICLE_STATE.counter_went_back"] == 40 and snap.stats["VEHICLE_STATE.counter_repeated"] == 1
+    tr.handle(_vs(c, speed=9.0), 0.80)  # the genuine sender's next frame is accepted: it was never re-synchronised
+    assert tr.snapshot(0.80).validity["VEHICLE_STATE"].valid
+    # after a timeout the next frame re-synchronises, whatever its counter, and is refused itself
+    tr.handle(_vs(c, counter=7), 2.0)
+    assert not tr.snapshot(2.0).validity["VEHICLE_STATE"].valid
+    tr.handle(_vs(c, counter=8), 2.02)
+    assert tr.snapshot(2.02).validity["VEHICLE_STATE"].valid
 
 
 def test_malformed_frames_are_counted_never_raised(codec):
     c = VehicleCanCodec()
     tr = FrameTracker(c, c.vehicle_messages)
     good = _vs(c)
+    lat = bytearray([0xFF, 0xFF, 0xFF, 0x7F, 0, 0, 0, 0])  # latitude 214.7 deg, counter 0, a valid checksum
+    lat[7] = c._checksum(lat, 7, 0x300)
     cases = {
         "dlc": can.Message(arbitration_id=0x200, data=bytes(good.data[:5]), is_extended_id=False),
         "unknown_id": can.Message(arbitration_id=0x7AB, data=bytes(8), is_extended_id=False),
         "unknown_id_ext": can.Message(arbitration_id=0x200, data=bytes(good.data), is_extended_id=True),
         "garbage": can.Message(arbitration_id=0x200, data=bytes([0xDE, 0xAD, 0xBE, 0xEF, 1, 2, 3, 4]),
                                is_extended_id=False),
-        "range": can.Message(arbitration_id=0x300, data=bytes([0xFF, 0xFF, 0xFF, 0x7F, 0, 0, 0, 0]),
-                             is_extended_id=False),  # latitude 214.7 deg (no checksum on RTK_POSITION)
+        "range": can.Message(arbitration_id=0x300, data=bytes(lat), is_extended_id=False),
         "empty": can.Message(arbitration_id=0x301, data=b"", is_extended_id=False),
         "error": can.Message(arbitration_id=0x200, is_error_frame=True, is_extended_id=False),
         "remote": can.Message(arbitration_id=0x200, is_remote_frame=True, dlc=8, is_extended_id=False),
@@ -172,11 +218,11 @@ def test_malformed_frames_are_counted_never_raised(codec):
                      "garbage": "checksum", "range": "range", "empty": "dlc", "error": "malformed",
                      "remote": "malformed"}
     snap = tr.snapshot(0.0)
-    for msg in ("VEHICLE_STATE", "RTK_POSITION", "RTK_HEADING"):
+    for msg in ("VEHICLE_STATE", "RTK_LATITUDE", "RTK_HEADING"):
         assert not snap.validity[msg].valid
     assert "checksum" in snap.validity["VEHICLE_STATE"].reason  # the latest bad frame: the garbage
     assert snap.stats["VEHICLE_STATE.dlc"] == 1 and snap.stats["VEHICLE_STATE.checksum"] == 1
-    assert "outside" in snap.validity["RTK_POSITION"].reason
+    assert "outside" in snap.validity["RTK_LATITUDE"].reason
     assert "DLC 0" in snap.validity["RTK_HEADING"].reason
     assert snap.stats["unknown_id"] == 2 and snap.stats["malformed"] == 2
     assert snap.quantities == {}
@@ -190,14 +236,14 @@ def test_timeout_relative_to_period():
     tr = FrameTracker(c, c.vehicle_messages)
     assert tr.snapshot(0.0).validity["VEHICLE_STATE"].reason == "VEHICLE_STATE: never received"
     tr.handle(_vs(c), 10.0)
-    tr.handle(c.encode("RTK_POSITION", {"latitude": 31.0, "longitude": 120.0}), 10.0)
+    tr.handle(c.encode("RTK_LATITUDE", {"latitude": 31.0}), 10.0)
     s = tr.snapshot(10.055)  # VEHICLE_STATE limit 3 x 20 ms, RTK 3 x 50 ms
-    assert s.validity["VEHICLE_STATE"].valid and s.validity["RTK_POSITION"].valid
+    assert s.validity["VEHICLE_STATE"].valid and s.validity["RTK_LATITUDE"].valid
     s = tr.snapshot(10.065)
     assert not s.validity["VEHICLE_STATE"].valid and "timeout" in s.validity["VEHICLE_STATE"].reason
-    assert s.validity["RTK_POSITION"].valid
+    assert s.validity["RTK_LATITUDE"].valid
     assert s.status_of("speed").valid is False and s.status_of("latitude").valid
-    assert not tr.snapshot(10.16).validity["RTK_POSITION"].valid
+    assert not tr.snapshot(10.16).validity["RTK_LATITUDE"].valid
 
 
 def test_message_validity_direct():
@@ -238,7 +284,7 @@ def test_user_dbc_mapped_by_names(tmp_path):
     m = from_mapping(CanMapping, {
         "dbc_file": str(path), "speed": "ESP_STATUS.VehSpd", "yaw_rate": "ESP_STATUS.YawRt",
         "steering_wheel_angle": "ESP_STATUS.SWA", "latitude": "GNSS_POS.Lat", "longitude": "GNSS_POS.Lon",
-        "altitude": "", "heading": "GNSS_HDG.Hdg", "fix_quality": "", "cmd_front_wheel_angle": "DBW_CMD.SteerReq",
+        "altitude": "", "heading": "GNSS_HDG.Hdg", "fix_quality": "", "driver_engage": "", "vehicle_ready": "", "cmd_front_wheel_angle": "DBW_CMD.SteerReq",
         "cmd_acceleration": "DBW_CMD.AccReq", "cmd_enable": "", "cmd_brake_request": "", "heartbeat_state": "",
         "counters": ["ESP_STATUS.Alive"], "checksums": ["ESP_STATUS.Crc"], "checksum_algorithm": "sum_xor",
         "speed_unit": "m/s", "yaw_rate_unit": "rad/s", "cmd_angle_unit": "deg", "cmd_angle_is_steering_wheel": True,
@@ -276,14 +322,18 @@ def test_bridge_yaml_builds_every_settings(repo_root):
     from idc_bridge.vehicle_sim import SimSettings
 
     doc = load_yaml(repo_root / "config" / "bridge.yaml")
-    p = doc["bridge"]["ros__parameters"]
+    assert list(doc) == ["/**"]  # applies to the bridge under any name space
+    p = node_parameters(doc, "bridge")
     src = "config/bridge.yaml"
+    assert p["mode"] == "car" and p["engage_at_start"] is False
     assert from_mapping(CanBusSettings, p["can"], source=src).interface == "socketcan"
     mapping = from_mapping(CanMapping, p["mapping"], source=src)
     assert mapping == CanMapping()
     assert from_mapping(FusionSettings, p["fusion"], source=src) == FusionSettings()
     assert from_mapping(GateSettings, p["gate"], source=src) == GateSettings()
-    s = doc["vehicle_sim"]["ros__parameters"]
+    sim_doc = load_yaml(repo_root / "config" / "vehicle_sim.yaml")
+    assert list(sim_doc) == ["/**"]
+    s = node_parameters(sim_doc, "vehicle_sim")
     assert from_mapping(CanBusSettings, s["can"], source=src).interface == "virtual"
     assert from_mapping(SimSettings, s["sim"], source=src) == SimSettings()
     VehicleCanCodec(mapping)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 from hypothesis import given, settings as hsettings, strategies as st
 
@@ -104,15 +105,74 @@ def test_disengaged_follows_measured_angle_for_a_bumpless_engage():
     assert o.enable and o.delta == pytest.approx(0.25 - S.max_angle_rate_rps * DT)
 
 
-def test_time_backwards_and_jumps():
+def test_time_jump_forward_allows_one_step():
     g = engaged_gate()
     run(g, DT, 0.5, (0.0, 0.0))
     o1 = g.update(0.5, (0.4, 1.5), True)
-    o2 = g.update(0.1, (0.4, 1.5), True)  # backwards: no change allowed
-    assert (o2.delta, o2.a) == (o1.delta, o1.a) and o2.enable and not o2.brake_request
     o3 = g.update(1000.0, (0.4, 1.5), True)  # a jump allows one max_step_s of change
-    assert o3.delta - o2.delta == pytest.approx(S.max_angle_rate_rps * S.max_step_s)
+    assert o3.delta - o1.delta == pytest.approx(S.max_angle_rate_rps * S.max_step_s)
     assert not o3.brake_request  # the command arrived at 1000 s itself
+
+
+def test_gate_time_backwards_or_frozen_stops_latched():
+    g = engaged_gate()
+    out, t = run(g, DT, 0.5, (0.0, 1.0))
+    o = g.update(0.1, (0.0, 1.0), True)  # backwards
+    assert o.brake_request and o.state == "STOPPING" and "ran backwards by 0.380 s" in o.reason
+    assert o.delta == out[-1].delta
+    out, t = run(g, 0.12, 1.5, (0.0, 1.0))  # time runs again, fresh commands: the stop is latched
+    assert all(x.brake_request for x in out) and out[-1].a == pytest.approx(-S.brake_decel_mps2)
+    assert g.refused["clock_backwards"] == 1
+    g2 = engaged_gate()
+    run(g2, DT, 0.5, (0.0, 1.0))
+    outs = [g2.update(0.5, (0.0, 1.0), True) for _ in range(S.max_frozen_updates + 3)]  # frozen
+    assert not outs[S.max_frozen_updates - 3].brake_request and outs[S.max_frozen_updates - 1].brake_request
+    assert "frozen" in outs[-1].reason and g2.refused["clock_frozen"] == 1  # counted once per fault
+    # the brake still ramps on a frozen clock: fault_step_s per update
+    assert outs[-1].a < outs[S.max_frozen_updates - 1].a
+
+
+def test_node_clock_frozen_backwards_or_jumping_stops():
+    for clocks, word in (([100.0] * 30, "frozen"), ([100.0 + 0.02 * k for k in range(10)] + [50.0], "backwards"),
+                         ([100.0 + 0.02 * k for k in range(10)] + [200.0], "jumped")):
+        g = engaged_gate()
+        outs = [g.update(DT * (k + 1), (0.0, 1.0), True, clock=c, stamp=c) for k, c in enumerate(clocks)]
+        stops = [o for o in outs if o.brake_request]
+        assert stops and "node clock" in stops[0].reason and word in stops[0].reason, (word, outs[-1])
+        if word == "frozen":  # after clock_freeze_s of the gate's own time
+            assert outs.index(stops[0]) == pytest.approx(S.clock_freeze_s / DT, abs=1.5)
+        else:
+            assert outs.index(stops[0]) == 10
+
+
+def test_stale_and_future_stamps_refused():
+    g = engaged_gate()
+    out, t = run(g, DT, 0.3, (0.0, 0.0))
+    t0 = 1_766_000_000.0  # the node clock: wall time
+    for stamp, kind, words in ((0.0, "stale_stamp", "1970"), (t0 + t - 3600.0, "stale_stamp", "s old"),
+                               (t0 + t + 3600.0, "future_stamp", "ahead"), (math.nan, "bad_stamp", "finite")):
+        o = g.update(t, (0.3, 1.5), True, clock=t0 + t, stamp=stamp)
+        assert o.delta == out[-1].delta and o.a <= out[-1].a, kind  # the command was not followed
+        assert g.refused[kind] >= 1 and words in g.last_refusal, (kind, g.last_refusal)
+        t = round(t + DT, 9)
+    o = g.update(t, (0.3, 1.5), True, clock=t0 + t, stamp=t0 + t - 0.05)  # fresh enough
+    assert o.delta > out[-1].delta
+    # commands stamped in 1970 only: the gate times out and brakes
+    out, t = run(g, t + DT, t + 1.0, None)
+    assert out[-1].brake_request
+
+
+def test_engage_must_be_a_bool():
+    for value in ("false", "true", 1, None, 1.0):
+        g = engaged_gate()
+        o = g.update(0.02, (0.1, 1.0), value)
+        assert not o.enable and o.state == "DISENGAGED" and g.refused["engage_type"] == 1, value
+        assert "must be a bool" in g.last_refusal and type(value).__name__ in g.last_refusal
+    g = engaged_gate()
+    assert g.update(0.02, (0.1, 1.0), np.bool_(True)).enable
+    # engaged, then a non-bool: disengaged (not a stop: the car is handed back)
+    o = g.update(0.04, (0.1, 1.0), "false")
+    assert not o.enable and not o.brake_request
 
 
 # ------------------------------------------------------------------------------------- properties
@@ -121,7 +181,8 @@ weird = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-2, 
                   st.sampled_from([1e308, -1e308, 5e-324]))
 time_step = st.one_of(st.floats(0.0, 0.05), st.floats(-1.0, 1.0), st.sampled_from([math.nan, math.inf, -math.inf,
                                                                                    1e6, -1e6, 0.3, 0.31]))
-step = st.tuples(time_step, st.one_of(st.none(), st.tuples(weird, weird)), st.booleans(),
+engage_value = st.one_of(st.booleans(), st.booleans(), st.sampled_from(["false", "true", 1, 0, None, 1.0]))
+step = st.tuples(time_step, st.one_of(st.none(), st.tuples(weird, weird)), engage_value,
                  st.one_of(st.none(), weird))
 gate_settings = st.builds(GateSettings, max_front_wheel_angle_rad=st.floats(0.05, 1.0),
                           max_angle_rate_rps=st.floats(0.01, 5.0), a_min_mps2=st.floats(-10.0, -2.0),
@@ -148,7 +209,12 @@ def test_outputs_finite_and_within_every_limit(s, steps):
         assert abs(o.delta) <= s.max_front_wheel_angle_rad
         assert s.a_min_mps2 <= o.a <= s.a_max_mps2
         assert not o.brake_request or o.enable
-        if o.enable:
+        if not isinstance(engaged, bool):
+            assert not o.enable  # "false", 1, None ... never engage
+        if o.enable and o.brake_request:  # a stop for a broken clock still ramps, one fault_step_s per update
+            assert abs(o.a - prev_a) <= s.max_jerk_mps3 * max(dt, s.fault_step_s) + 1e-9
+            assert abs(o.delta - prev_d) <= s.max_angle_rate_rps * dt + 1e-9
+        elif o.enable:
             assert abs(o.delta - prev_d) <= s.max_angle_rate_rps * dt + 1e-9
             assert abs(o.a - prev_a) <= s.max_jerk_mps3 * dt + 1e-9
         else:
@@ -156,3 +222,37 @@ def test_outputs_finite_and_within_every_limit(s, steps):
         if o.brake_request:
             assert o.delta == prev_d  # steering held
         prev_d, prev_a = o.delta, o.a
+
+
+stamp_offset = st.one_of(st.floats(0.31, 1e9), st.floats(-1e9, -0.11), st.sampled_from([math.nan, math.inf, -math.inf]))
+
+
+@hsettings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 0.05), st.one_of(st.none(), st.tuples(weird, weird)), stamp_offset,
+                          st.floats(-0.01, 0.05)), min_size=1, max_size=60))
+def test_commands_with_bad_stamps_never_move_the_car(steps):
+    """Stamped too old, too far ahead or non-finite (whatever the clocks do): the gate never follows them."""
+    g = CommandGate(GateSettings(start_disengaged=False))
+    now, clock = 0.0, 1000.0
+    for dt, cmd, offset, d_clock in steps:
+        now, clock = now + dt, clock + d_clock
+        o = g.update(now, cmd, True, clock=clock, stamp=clock - offset)
+        assert o.a <= 0.0 and o.delta == 0.0
+        assert o.state != "ENGAGED" or o.reason == "engaged, waiting for the first command"
+
+
+@hsettings(max_examples=200, deadline=None)
+@given(st.integers(1, 40), st.sampled_from(["frozen", "backwards"]), st.floats(0.001, 5.0))
+def test_a_broken_clock_always_stops_an_engaged_gate(n_ok, fault, size):
+    s = GateSettings()
+    g = engaged_gate(s)
+    t = 0.0
+    for _ in range(n_ok):
+        t = round(t + DT, 9)
+        g.update(t, (0.0, 0.5), True, clock=1000.0 + t, stamp=1000.0 + t)
+    clock = 1000.0 + t - (size if fault == "backwards" else 0.0)
+    outs = []
+    for _ in range(int(s.clock_freeze_s / DT) + 2):
+        t = round(t + DT, 9)
+        outs.append(g.update(t, (0.0, 0.5), True, clock=clock, stamp=clock))
+    assert outs[-1].brake_request and "node clock" in outs[-1].reason

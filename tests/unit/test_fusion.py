@@ -70,7 +70,7 @@ def test_fusion_invalid_reasons():
     assert not est.valid and "fix quality 5 not accepted" in est.reason
     assert ego_from_snapshot(tr.snapshot(t), ORIGIN, 15.0, settings=FusionSettings(accepted_fix_quality=(4, 5))).valid
     est = ego_from_snapshot(tr.snapshot(t + 0.2), ORIGIN, 15.0, settings=FusionSettings(accepted_fix_quality=(5,)))
-    assert not est.valid and "VEHICLE_STATE: timeout" in est.reason and "RTK_POSITION" not in est.reason
+    assert not est.valid and "VEHICLE_STATE: timeout" in est.reason and "RTK_LATITUDE" not in est.reason
 
 
 def test_extrapolation_to_now():
@@ -135,3 +135,79 @@ def test_sim_ignores_bad_and_stale_commands():
     car2.receive(VehicleCanCodec(mapping).encode_control(0.0, 1.0, False), 0.0)
     assert car2.command(0.03) == CarCommand(0.0, pytest.approx(1.0), False, False)
     assert car2.command(0.05) is None
+
+
+# ------------------------------------------------------------------------------------- plausibility
+
+
+def _spoof_fix(tracker, codec, t, x, y, phi):
+    """An attacker's RTK_LATITUDE + RTK_LONGITUDE pair with the next counters and valid checksums."""
+    from idc_bridge.geodesy import cg_pose_to_rtk
+
+    lat, lon, _, _ = cg_pose_to_rtk(x, y, phi, ORIGIN, LeverArm())
+    counters = tracker.snapshot(t).counters
+    for msg, q, v in (("RTK_LATITUDE", "latitude", lat), ("RTK_LONGITUDE", "longitude", lon)):
+        assert tracker.handle(codec.encode(msg, {q: v}, counter=(counters[msg] + 1) % 256), t).ok
+
+
+def test_spoofed_rtk_jump_is_rejected_reported_and_not_fused():
+    codec = VehicleCanCodec()
+    car = SimulatedCar(codec, ORIGIN, state=np.array([0.0, 0.0, 8.0, 0.0, math.pi / 2, 0.0]))
+    tr = FrameTracker(VehicleCanCodec(), codec.vehicle_messages)
+    fusion = EgoFusion(ORIGIN, 15.0)
+    cmd, atk = VehicleCanCodec(), VehicleCanCodec()
+    t, poses, spoofed_at = 0.0, [], None
+    for k in range(100):  # 1 s at 100 Hz, fused at 20 Hz
+        car.receive(cmd.encode_control(0.0, 0.0, True), t)
+        for f in car.frames(t):
+            tr.handle(f, t)
+        if k == 42:  # right after a genuine fix at 0.40 s: a spoofed fix 100 m further north
+            spoofed_at = t
+            _spoof_fix(tr, atk, t, car.state[0], car.state[1] + 100.0, car.state[4])
+        if k % 5 == 3:
+            est = fusion.update(tr.snapshot(t))
+            if est.valid:
+                poses.append((t, est.state.copy(), car.state.copy(), est.note))
+            else:  # the genuine fix after the spoofed one repeats its counter: refused, that message invalid
+                assert "counter repeated" in est.reason and 0.45 < t < 0.5, (t, est.reason)
+        car.step(0.01, car.command(t))
+        t = round(t + 0.01, 9)
+    assert fusion.rejected["rtk_jump"] == 1 and "rejected: 100.1" in fusion.last_rejection
+    assert any("RTK fix rejected" in note for *_, note in poses)
+    for (_, est, truth, _) in poses:  # never more than dead reckoning's error from the truth
+        assert math.hypot(*(est[:2] - truth[:2])) < 0.1
+    speeds = [math.hypot(*(b[1][:2] - a[1][:2])) / (b[0] - a[0]) for a, b in zip(poses, poses[1:])]
+    assert max(speeds) < 8.0 + 0.5  # no jump: the fused pose moves at the car's speed
+    assert poses[-1][3] == "" and len(poses) == 19  # the genuine fixes were accepted again after the spoofed one
+    assert spoofed_at == pytest.approx(0.42)
+
+
+def test_mixed_fixes_invalid_and_pose_lost_then_reinitialized():
+    codec = VehicleCanCodec()
+    car = SimulatedCar(codec, ORIGIN, state=np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    tr = FrameTracker(VehicleCanCodec(), codec.vehicle_messages)
+    fusion = EgoFusion(ORIGIN, 15.0)
+    for f in car.frames(0.0):
+        tr.handle(f, 0.0)
+    assert fusion.update(tr.snapshot(0.0)).valid
+    # only the latitude of the next fix arrives: latitude and longitude would be from different fixes
+    nxt = (tr.snapshot(0.0).counters["RTK_LATITUDE"] + 1) % 256
+    tr.handle(VehicleCanCodec().encode("RTK_LATITUDE", {"latitude": ORIGIN.latitude_deg}, counter=nxt), 0.05)
+    est = fusion.update(tr.snapshot(0.05))
+    assert not est.valid and "different fixes" in est.reason
+    # a real 5 m jump of the receiver (a wrong RTK fix): rejected, then after max_extrapolation_s the pose is
+    # lost (invalid), and the next fix re-initializes it
+    car.state[1] += 5.0
+    t, results = 0.05, []
+    while t < 0.8:
+        t = round(t + 0.01, 9)
+        for f in car.frames(t):
+            tr.handle(f, t)
+        results.append((t, fusion.update(tr.snapshot(t))))
+    lost = [r for _, r in results if not r.valid and "no plausible RTK fix" in r.reason]
+    assert lost and "RTK fix rejected: 5.00 m" in lost[0].reason
+    t_lost = next(t for t, r in results if not r.valid and "no plausible" in r.reason)
+    t_back = next(t for t, r in results if t > t_lost and r.valid)
+    assert t_back - t_lost >= fusion.settings.max_extrapolation_s - 0.011  # the loss lasts long enough to show
+    assert results[-1][1].valid and results[-1][1].state[1] == pytest.approx(5.0, abs=0.01)
+    assert fusion.rejected["rtk_reinit"] == 1 and fusion.rejected["rtk_jump"] >= 3
