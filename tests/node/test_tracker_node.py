@@ -1,7 +1,7 @@
 """The tracker node with real rclpy: 10 Hz commands, stale input -> stop, task switch, bad checkpoint refused."""
 
+import gc
 import math
-import threading
 import time
 import uuid
 
@@ -9,41 +9,17 @@ import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import String
-from nav_msgs.msg import Odometry
 from trajectory_msgs.msg import JointTrajectory
 
-from idc_control.checkpoint import contract, save_checkpoint
-from idc_control.msgs import decode_command, encode_ego_state, encode_lights, encode_vehicles
-from idc_control.networks import Actor, Critic
-from idc_control.situation import TaskContext, VehicleArrays
-from idc_control.vehicle import ActionScaling, VehicleParams
+from idc_control.msgs import decode_command
 from idc_planning.planner_node import PlannerNode
-from idc_planning.resources import resolve_config
-from idc_planning.scenario import load_scenario
+from node_fixtures import Feeder, collect, models, spin_each, stop_spinning  # noqa: F401 - models: a fixture
 
 pytestmark = pytest.mark.ros
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
-
-
-@pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    """Untrained but contract-complete checkpoints for every task (the node logic does not need skill)."""
-    sc = load_scenario(resolve_config("crossroad"))
-    out = tmp_path_factory.mktemp("models")
-    for task in sc.task_names:
-        ctx = TaskContext(sc, task)
-        torch_seed = hash(task) % 1000
-        import torch
-
-        torch.manual_seed(torch_seed)
-        meta = contract(ctx, (64, 64), ActionScaling.from_vehicle(VehicleParams()))
-        save_checkpoint(out / f"{task}.pt", Actor(ctx.layout.dim, (64, 64)), Critic(ctx.layout.dim, (64, 64)), meta)
-    return out
 
 
 @pytest.fixture
@@ -58,59 +34,17 @@ def graph(models):
         rclpy.parameter.Parameter("models_dir", value=str(models)),
         rclpy.parameter.Parameter("ego_timeout_s", value=0.3)])
     io = rclpy.create_node("test_io", context=ctx, namespace=ns)
-    # one executor per node, as separate processes would have (rclpy's MultiThreadedExecutor over all
-    # nodes delivers in bursts with pauses of up to a second: seen)
-    executors, threads = [], []
-    for n in (planner, tracker, io):
-        ex = SingleThreadedExecutor(context=ctx)
-        ex.add_node(n)
-        executors.append(ex)
-        threads.append(threading.Thread(target=ex.spin, daemon=True))
-        threads[-1].start()
+    nodes = (planner, tracker, io)
+    spinning = spin_each(ctx, nodes)
     yield ns, tracker, io
-    for ex in executors:
-        ex.shutdown()
-    for n in (planner, tracker, io):
-        n.destroy_node()
-    rclpy.shutdown(context=ctx)
-    for th in threads:
-        th.join(timeout=5)
-
-
-class Feeder:
-    """Publishes ego state (a car at standstill on the left-turn lane), vehicles and lights at 20 Hz."""
-
-    def __init__(self, io):
-        self.ego_pub = io.create_publisher(Odometry, "idc/ego_state", STATE)
-        self.veh_pub = io.create_publisher(PointCloud2, "idc/surrounding_vehicles", STATE)
-        self.light_pub = io.create_publisher(JointState, "idc/traffic_lights", STATE)
-        self.ego = np.array([1.875, -45.0, 0.0, 0.0, math.pi / 2, 0.0])
-        self.send_ego = True
-        self.stop = False
-        self.io = io
-        self.th = threading.Thread(target=self.run, daemon=True)
-        self.th.start()
-
-    def run(self):
-        while not self.stop:
-            stamp = self.io.get_clock().now().to_msg()
-            if self.send_ego:
-                self.ego_pub.publish(encode_ego_state(self.ego, stamp))
-            self.veh_pub.publish(encode_vehicles(VehicleArrays.empty(), stamp))
-            self.light_pub.publish(encode_lights({"ns": (2, 10.0), "ew": (0, 10.0), "right": (2, math.inf)}, stamp))
-            time.sleep(0.05)
-
-
-def _collect(io, topic, kind, qos=STATE):
-    got = []
-    io.create_subscription(kind, topic, lambda m: got.append((time.monotonic(), m)), qos)
-    return got
+    stop_spinning(ctx, nodes, *spinning)
+    assert gc.isenabled()  # the node gave the process-wide collector back when it was destroyed
 
 
 def test_commands_at_10hz_then_stop_on_stale_ego(graph):
     ns, tracker, io = graph
-    cmds = _collect(io, "idc/control_cmd", JointTrajectory)
-    diags = _collect(io, "/diagnostics", DiagnosticArray, 10)
+    cmds = collect(io, "idc/control_cmd", JointTrajectory)
+    diags = collect(io, "/diagnostics", DiagnosticArray, 10)
     feed = Feeder(io)
     try:
         # wait for steady state: the tracker runs on real inputs (not the startup stop); first-time imports
@@ -123,6 +57,10 @@ def test_commands_at_10hz_then_stop_on_stale_ego(graph):
         t_cut = time.monotonic()
         window = [t for t, _ in cmds if t_cut - 1.5 <= t <= t_cut]
         assert 13 <= len(window) <= 17  # 10 Hz over 1.5 s
+        # no garbage collection inside a cycle: the start-up heap is frozen, collections run between cycles
+        assert not gc.isenabled()
+        kv = {v.key: v.value for v in diags[-1][1].status[0].values}
+        assert kv["gc_in_cycle"] == "0" and int(kv["gc_between"]) > 0, kv
         for _, m in cmds:
             seq = decode_command(m)
             assert np.all(np.isfinite(seq)) and np.all(np.abs(seq[:, 0]) <= 0.4) and np.all(seq[:, 1] >= -3.0)
