@@ -47,11 +47,8 @@
       stopping_others_decel_mps2: 6.0  # others ahead assumed to brake at this [m/s^2]; 0 = constant speed
       stopping_tail_standing_mps: 0.5  # also every vehicle ahead slower than this, any heading [m/s]
       stopping_search_steps: 8     # bisections of the acceleration cap before full braking
-    stop_steering: hold            # angle of the shield's controlled stop: hold (the last command's) or path
-                                   # (pure pursuit, 1 s ahead, back onto the lane the ego is on when the stop
-                                   # begins). Seed 0, 100 episodes, path: left unchanged, straight 1 collision
-                                   # (hold: 0): the stop steered back across a car the shield had just
-                                   # steered 0.31 rad away from; the held angle keeps that evasion
+    stop_steering: path            # angle of the controlled stop (and of the stop the shield checks): path
+                                   # (pure pursuit, 1 s ahead, back onto the nearest candidate) or hold
     governor:                      # lateral acceleration governor: lowers the actor's acceleration where the
       lateral_accel_mps2: 2.0      # speed 1 s ahead would ask more than this in the chosen path's curves, and
                                    # holds v^2 tan(delta) / L to it (never below the pure-pursuit angle that

@@ -85,7 +85,7 @@ class ShieldSettings:
         0.2, ge=0.0, le=2.0, doc="reaction time of the stopping condition: the horizon's last command is kept "
                                  "this long before braking [s]")
     stopping_others_decel_mps2: float = setting(
-        3.0, ge=0.0, le=10.0, doc="others ahead are assumed to brake to a stop at this deceleration [m/s^2] "
+        6.0, ge=0.0, le=10.0, doc="others ahead are assumed to brake to a stop at this deceleration [m/s^2] "
                                   "(RSS's leader braking); 0 = they drive on at constant speed")
     stopping_tail_standing_mps: float = setting(
         0.5, ge=0.0, doc="the stopping condition also covers every vehicle ahead slower than this [m/s], "
@@ -131,6 +131,7 @@ class SafetyShield:
         self._road = (np.array([a[0] for a in arms], float), np.array([a[1] for a in arms], float),
                       np.array([a[2] for a in arms], float), np.array([a[3] for a in arms], float))
         self._margin = self.s.road_margin_m  # this solve's road margin (see _set_limits)
+        self._delta_tail: float | None = None  # this solve's stop angle for the stopping condition [rad]
         self._qp = None
         if settings.solver == "daqp":  # dense Hessian; the first n_u rows of A (identity) go in as simple bounds
             self._H = 2.0 * np.diag(w)
@@ -214,9 +215,12 @@ class SafetyShield:
 
     def _can_stop(self, states: np.ndarray, u_end: np.ndarray, others_pred: np.ndarray, limit: np.ndarray) -> bool:
         """The terminal stopping condition (:func:`~idc_control.shield_kernels.stopping_tail_safe`) from the last
-        of ``states`` with the last command ``u_end``; True where it is off or nobody is near."""
+        of ``states`` with the last command ``u_end``, the wheels at the controlled stop's angle where
+        :meth:`solve` was given one (``delta_stop``); True where it is off or nobody is near."""
         if self._tail_steps == 0 or not others_pred.shape[1]:
             return True
+        if self._delta_tail is not None:  # the stop the fallback would drive: its angle, the last acceleration
+            u_end = np.array([self._delta_tail, u_end[1]])
         s = self.s
         return bool(kernels.stopping_tail_safe(
             states[-1], u_end, np.ascontiguousarray(others_pred[0]), (states.shape[0] - 1) * self.dt, limit,
@@ -277,7 +281,9 @@ class SafetyShield:
         front-wheel angle, bounds how far the steering of every step of the sequence may move from the previous
         one (a steering actuator's rate). ``delta_stop`` [rad] is the front-wheel angle of the controlled stop
         (e.g. one that follows the path, within the rate of ``delta_hold``); without it the stop holds
-        ``delta_hold`` (else the policy's angle). Where no sequence is found, the fallback: braking at ``a_min``.
+        ``delta_hold`` (else the policy's angle); the stopping condition is checked for that same stop (given
+        ``delta_stop``), else with the sequence's last angle held. Where no sequence is found, the fallback:
+        braking at ``a_min``.
         """
         n = self.s.steps
         x0 = np.ascontiguousarray(x0, dtype=float)
@@ -286,8 +292,10 @@ class SafetyShield:
         u_ref = np.clip(np.asarray(u_policy, dtype=float), self._lo[:2], self._hi[:2])
         if delta_stop is not None and math.isfinite(delta_stop):
             stop = float(np.clip(delta_stop, self._lo[0], self._hi[0]))
+            self._delta_tail = stop
         else:
             stop = delta_hold if delta_hold is not None else float(u_ref[0])
+            self._delta_tail = None
         self._set_limits(x0, others_pred[0])
         U = np.empty((n, 2))
         U[:] = u_ref

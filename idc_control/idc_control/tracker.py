@@ -51,10 +51,9 @@ class TrackerSettings:
         0.0, ge=0.0, doc="front-wheel angle rate the command keeps [rad/s] (0: none); the car's command gate "
                          "limits it anyway, and a shield that knows it predicts what the car will do")
     stop_steering: Literal["hold", "path"] = setting(
-        "hold", doc="front-wheel angle of the shield's controlled stop: hold (the last command's) or path (a "
-                    "pure-pursuit arc, 1 s ahead, back onto the candidate the ego is laterally nearest to when "
-                    "the stop begins, kept until it ends: braking hard is no time to change lanes). hold keeps "
-                    "a steering evasion the shield began; path undoes it (seed 0: 1 straight collision in 100)")
+        "path", doc="front-wheel angle of the shield's controlled stop, and of the stop its stopping condition "
+                    "checks: path (a pure-pursuit arc, 1 s ahead, back onto the candidate the ego is laterally "
+                    "nearest to when the stop begins, kept until it ends) or hold (the last command's)")
     shield: ShieldSettings = setting(ShieldSettings())
     governor: GovernorSettings = setting(GovernorSettings())
     constraints: ConstraintSettings = setting(ConstraintSettings())
