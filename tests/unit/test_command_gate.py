@@ -256,3 +256,35 @@ def test_a_broken_clock_always_stops_an_engaged_gate(n_ok, fault, size):
         t = round(t + DT, 9)
         outs.append(g.update(t, (0.0, 0.5), True, clock=clock, stamp=clock))
     assert outs[-1].brake_request and "node clock" in outs[-1].reason
+
+
+# ------------------------------------------------------------------------------------- engage arbiter
+
+
+def test_car_engage_switch_decides_ros_only_requests():
+    from idc_bridge.engage import CarEngageSignal, EngageArbiter
+
+    on, off = CarEngageSignal(True, True, True), CarEngageSignal(True, False, True)
+    a = EngageArbiter()
+    assert a.update(on).state == "DISENGAGED"  # a switch already on at start engages nothing
+    assert a.request(True) and not a.update(on).engaged  # nor a request that comes later
+    assert a.update(off).state == "REQUESTED"
+    assert a.update(on).engaged  # the driver's 0 -> 1 edge while requested
+    assert a.request(False) and not a.update(on).engaged  # a ROS disengage is obeyed at once
+    assert a.request(True) and not a.update(on).engaged  # ... and a new request needs a new driver edge
+    a.update(off)
+    assert a.update(on).engaged
+    # a bad or stale status frame, or the car not ready: disengaged, and a new edge is needed afterwards
+    st = a.update(CarEngageSignal(False, reason="VEHICLE_STATUS: timeout"))
+    assert not st.engaged and st.state == "UNAVAILABLE" and "timeout" in st.reason
+    assert not a.update(on).engaged
+    a.update(off)
+    assert a.update(on).engaged
+    assert not a.update(CarEngageSignal(True, True, False)).engaged and not a.update(on).engaged
+    # only bools are requests: the string "false" (or 1) is refused, and disengages
+    a.update(off)
+    a.update(on)
+    assert a.engaged
+    for value in ("false", "true", 1, None):
+        assert not a.request(value) and not a.update(on).engaged
+    assert a.refused["request_type"] == 4 and "must be a bool" in a.last_refusal
