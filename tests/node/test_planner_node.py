@@ -218,9 +218,12 @@ def test_parameter_descriptors_carry_ranges():
             assert list(ranges["speed.junction_mps"]) == []  # optional: negative means "not set"
             assert "not set" in node.describe_parameter("speed.junction_mps").description
             assert "pregenerated" in node.describe_parameter("mode").additional_constraints
-            # a runtime change outside the range is refused by ROS
-            result = node.set_parameters([Parameter("point_spacing_m", value=5.0)])[0]
-            assert not result.successful
+            # a runtime change is refused, inside the range too: the settings are read at start-up only
+            for value in (5.0, 0.5):
+                result = node.set_parameters([Parameter("point_spacing_m", value=value)])[0]
+                assert not result.successful and "read-only" in result.reason
+            assert node.get_parameter("point_spacing_m").value == 0.1 and node.settings.point_spacing_m == 0.1
+            assert node.refused["parameters"] == 2
         finally:
             node.destroy_node()
     finally:
@@ -288,3 +291,57 @@ def test_node_process_stops_cleanly_on_a_signal(sig):
         if p.poll() is None:
             p.kill()
             p.wait()
+
+
+def test_realtime_planner_does_not_plan_from_a_stale_or_future_ego_stamp(ros):
+    from builtin_interfaces.msg import Time
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from nav_msgs.msg import Odometry
+
+    planner = start_planner(ros, task="left", mode="realtime", replan_period_s=0.1)
+    probe = ros.add(rclpy.create_node("probe", context=ros.context, namespace=ros.namespace))
+    paths, diags = Inbox(), Inbox()
+    probe.create_subscription(MultiDOFJointTrajectory, f"{ros.namespace}/idc/candidate_paths", paths, LATCHED)
+    probe.create_subscription(DiagnosticArray, "/diagnostics", diags, 50)
+    ego_pub = probe.create_publisher(Odometry, f"{ros.namespace}/idc/ego_state", 1)
+    clock = probe.get_clock()
+
+    def ego(offset_ns: int) -> Odometry:
+        msg = Odometry()
+        t = clock.now().nanoseconds + offset_ns
+        msg.header.stamp = Time(sec=t // 1_000_000_000, nanosec=t % 1_000_000_000)
+        msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.orientation.w = 1.875, -45.0, 1.0
+        msg.pose.pose.orientation.z = 0.0
+        return msg
+
+    def stamp_of(msg) -> int:
+        return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+    def publish_for(seconds: float, offset_ns: int) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            ego_pub.publish(ego(offset_ns))
+            time.sleep(0.05)
+
+    publish_for(1.0, 0)
+    assert len(paths.wait_for(1)) >= 1  # fresh ego states: the realtime planner replans
+    for offset_ns, expected in ((-3600 * 10**9, "s old (timeout 1.000 s)"), (3600 * 10**9, "s ahead of the clock")):
+        refused = planner.refused["stamp_ego"]
+        deadline = time.monotonic() + 10.0
+        while planner.refused["stamp_ego"] == refused and time.monotonic() < deadline:
+            publish_for(0.1, offset_ns)
+        assert planner.refused["stamp_ego"] > refused
+        publish_for(1.5, offset_ns)
+        errors = [m for m in diags.messages if m.status[0].name.endswith(": planner")
+                  and m.status[0].level == DiagnosticStatus.ERROR and expected in m.status[0].message]
+        assert errors and errors[0].status[0].message.startswith("refused: ego stamp ")
+        # by the planner's clock, nothing was published after it refused the first of those ego states
+        # (the stamps, not arrival counts: deliveries can lag on a loaded host)
+        t_refused = stamp_of(errors[0])
+        n = len(paths.messages)
+        assert all(stamp_of(m) < t_refused for m in paths.messages)
+        deadline = time.monotonic() + 10.0
+        while len(paths.messages) == n and time.monotonic() < deadline:
+            publish_for(0.1, 0)
+        assert len(paths.messages) > n  # fresh again: planning resumes
+    assert planner.refused["stamp_ego"] >= 2
