@@ -254,6 +254,23 @@ def test_second_process_cannot_engage_nor_drive_with_1970_commands(rig):
     assert _wait_for(lambda: rig.engage_states[-1]["state"] in ("REQUESTED", "DISENGAGED"), 10.0)
 
 
+def test_parameters_cannot_be_changed_at_run_time(rig):
+    from rcl_interfaces.srv import SetParameters
+
+    client = rig.io.create_client(SetParameters, f"{rig.ns}/bridge/set_parameters")
+    assert client.wait_for_service(timeout_sec=10.0)
+    P = rclpy.parameter.Parameter
+    for name, value in (("gate.a_max_mps2", 9.0), ("mapping.dbc_file", "/tmp/evil.dbc"), ("mode", "simulation"),
+                        ("engage_at_start", True), ("gate.max_command_age_s", 5000.0)):
+        future = client.call_async(SetParameters.Request(parameters=[P(name, value=value).to_parameter_msg()]))
+        assert _wait_for(future.done, 10.0), name
+        result = future.result().results[0]
+        assert not result.successful and name in result.reason, (name, result.reason)
+    assert rig.bridge.gate.s.a_max_mps2 == 1.5 and rig.bridge.mode == "car"
+    assert rig.bridge.get_parameter("mapping.dbc_file").value == "vehicle.dbc"
+    rig.io.destroy_client(client)
+
+
 class BusAttacker:
     """A node of its own on the car's CAN bus: reads every frame, sends what it likes."""
 
