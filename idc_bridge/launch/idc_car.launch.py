@@ -3,8 +3,10 @@
     ros2 launch idc_bridge idc_car.launch.py task:=left
 
 Starts planner, tracker and bridge with the parameter files installed under share/idc_planning/config.
-The bridge talks to the car over SocketCAN (``can0`` by default, see config/bridge.yaml); the command
-gate starts disengaged: engage with ``ros2 topic pub --once /idc/engage std_msgs/msg/Bool "{data: true}"``.
+The bridge talks to the car over SocketCAN (``can0`` by default, see config/bridge.yaml, ``mode: car``); the
+command gate starts disengaged. Request engagement with
+``ros2 topic pub --once /idc/engage std_msgs/msg/Bool "{data: true}"``, then switch the car's engage switch on
+(VEHICLE_STATUS.DriverEngage in config/vehicle.dbc): only that engages; watch ``/idc/engage_state``.
 """
 
 import os
