@@ -164,7 +164,7 @@ class TrackerNode(Node):
         if len(msg.data) > MAX_TASK_NAME:
             self._refuse("task", f"task name of {len(msg.data)} characters")
             self.get_logger().error(f"task refused ({len(msg.data)} characters, at most {MAX_TASK_NAME}), "
-                                    f"keeping {self.task!r}")
+                                    f"keeping {self.task!r}", throttle_duration_sec=1.0)
             return
         task = msg.data.strip()
         if task == self.task:
@@ -173,7 +173,7 @@ class TrackerNode(Node):
             tracker = self._load(task)
         except (CheckpointError, KeyError, SettingsError) as exc:
             self._refuse("task", f"task {task!r}")
-            self.get_logger().error(f"task {task!r} refused, keeping {self.task!r}: {exc}")
+            self.get_logger().error(f"task {task!r} refused, keeping {self.task!r}: {exc}", throttle_duration_sec=1.0)
             return
         tracker.last_command = self.tracker.last_command
         self.tracker, self.task = tracker, task
@@ -190,13 +190,13 @@ class TrackerNode(Node):
                                 self.future_tolerance)  # latched: any age, but not from the future
         if problem is not None:
             self._refuse("stamp_paths", problem)
-            self.get_logger().error(f"candidate paths refused: {problem}")
+            self.get_logger().error(f"candidate paths refused: {problem}", throttle_duration_sec=1.0)
             return
         try:
             paths = decode_candidates(msg)
         except ValueError as exc:
             self._refuse("paths", f"candidate paths: {exc}")
-            self.get_logger().error(f"candidate paths rejected: {exc}")
+            self.get_logger().error(f"candidate paths rejected: {exc}", throttle_duration_sec=1.0)
             return
         if not all(p.id.startswith(f"{self.task}:") for p in paths):
             return  # candidates of another task (the planner has not switched yet)

@@ -95,7 +95,8 @@ class PlannerNode(Node):
 
     def _on_task(self, msg: String) -> None:
         if len(msg.data) > MAX_TASK_NAME:
-            self.get_logger().error(f"ignoring a task name of {len(msg.data)} characters (at most {MAX_TASK_NAME})")
+            self.get_logger().error(f"ignoring a task name of {len(msg.data)} characters (at most {MAX_TASK_NAME})",
+                                    throttle_duration_sec=1.0)
             self._refuse("task", f"task name of {len(msg.data)} characters")
             return
         task = msg.data.strip()
@@ -103,8 +104,8 @@ class PlannerNode(Node):
             return
         if task not in self.scenario.task_names:
             self.get_logger().error(
-                f"ignoring unknown task {task!r}; expected one of {list(self.scenario.task_names)}"
-            )
+                f"ignoring unknown task {task!r}; expected one of {list(self.scenario.task_names)}",
+                throttle_duration_sec=1.0)
             self._refuse("task", f"unknown task {task!r}")
             return
         self.task = task
@@ -127,7 +128,7 @@ class PlannerNode(Node):
                                 self.future_tolerance)
         if problem is not None and not self._ego_refused:
             self._ego_refused = True
-            self.get_logger().error(f"not replanning: {problem}")
+            self.get_logger().error(f"not replanning: {problem}", throttle_duration_sec=1.0)
             self._refuse("stamp_ego", problem)
         return problem
 

@@ -114,7 +114,7 @@ def freeze_parameters(node, on_refused=None) -> None:
     def pre_set(params):  # runs before rclpy's read-only and declared checks: sees every attempt
         for p in params:
             reason = reason_for(p.name)
-            node.get_logger().warning(f"refused to set {p.name}={_short(p.value)}: {reason}")
+            node.get_logger().warning(f"refused to set {p.name}={_short(p.value)}: {reason}", throttle_duration_sec=1.0)
             if on_refused is not None:
                 on_refused(p.name, reason)
         return params

@@ -283,7 +283,12 @@ def test_node_process_stops_cleanly_on_a_signal(sig):
                           "-p", f"scenario_file:={SCENARIO_FILE}"], stdout=subprocess.DEVNULL,
                          stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(4.0)  # started and spinning
+        # started (its last constructor line is logged; on a loaded host that takes more than 4 s), then spinning
+        seen: list[str] = []
+        while not any("planner: scenario" in line for line in seen[-1:]):
+            seen.append(p.stderr.readline())
+            assert seen[-1] or p.poll() is None, "".join(seen)
+        time.sleep(1.0)
         assert p.poll() is None, p.stderr.read()
         p.send_signal(getattr(signal, sig))
         assert p.wait(timeout=10) == 0
