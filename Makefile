@@ -53,7 +53,7 @@ RESULTS_MPC_EPISODES ?= 10
 RESULTS_RULE_EPISODES ?= 100
 RESULTS_NOISE_EPISODES ?= 20
 RESULTS_EXP3_EPISODES ?= 20
-# The noise study needs a policy that passes at level 0: since session 16 the left turn (the paper's) does.
+# The noise study needs a policy that passes at level 0: the left turn (the paper's) does.
 RESULTS_NOISE_TASK ?= left
 RESULTS_WORKERS ?= 2
 RESULTS_CONTROLLERS ?= idc,mpc,rule,sac

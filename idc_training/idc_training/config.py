@@ -10,11 +10,8 @@
 * learning rates a third of Table III's (actor 1e-4, critic 3e-4, decayed linearly to 1e-5 over the run);
   gradients clipped to norm 10 (the authors');
 * the position-free observation (``encoder.frame: ego``) with only leaders in the own route's slots, the own
-  route's slots braking at 2.5 m/s^2 in the rollouts and a small lateral-acceleration cost (the settings the
-  earlier left models were continued with), from scratch. Sessions 22-23: 60 minutes on a Zen 4 CPU (18,997
-  iterations, seed 221) gave a left policy whose networks alone collide in 3 of 300 paired evaluation episodes
-  (seeds 0 / 11 / 22), shipped as ``config/models/left.pt``; a fresh map-frame run with Table III's rates
-  (session 13) collided in 34 % after 138 minutes;
+  route's slots braking at 2.5 m/s^2 in the rollouts and a small lateral-acceleration cost: the recipe of the
+  shipped left model (docs/models/left.md: 60 minutes, networks alone 3 collisions in 300 paired episodes);
 * the actor's products in bfloat16 where the hardware has it (``actor_precision: auto``);
 * the rollout is compiled in chunks of 5 steps (``compile_steps``): the first compile takes ~3 minutes, not the
   whole horizon's ~9, which an hour's run would not earn back. ``paper`` compiles all 25 steps as one graph;
@@ -52,8 +49,7 @@ class EnvSettings:
         ("green",),
         doc="the ego's light states at which an episode may start inside the junction. Adding yellow and red "
             "gives the states of a permissive left turn that went at the end of its green and is clearing the "
-            "junction while the crossing phase starts: the shipped left model crept through them at 1-2 m/s "
-            "although its own model rollout was cheaper at +1 m/s^2 (session 9)")
+            "junction while the crossing phase starts")
     flow_scale: float = setting(1.0, gt=0.0, le=3.0, doc="multiplies the scenario's flows")
     exploration_noise: float = setting(0.1, ge=0.0, le=1.0, doc="Gaussian noise on normalized actions while sampling")
 
@@ -72,9 +68,7 @@ class TrainConfig:
         (1e-4, 1e-5), doc="actor learning rate start, end (linear; Table III: 3e-4, 1e-5)")
     critic_lr: tuple[float, float] = setting(
         (3e-4, 1e-5), doc="critic learning rate start, end (linear; Table III: 8e-4, 1e-5); a start of 0 freezes the "
-                          "critic (session 21: continuations of the map-frame left model with a trained critic broke "
-                          "within ~3,000 iterations, with it frozen they did not; session 22's left model was such a "
-                          "continuation: 4,500 iterations, networks-alone collisions 5.3 -> 2.7 %)")
+                          "critic, which keeps a continuation of a trained model from breaking (docs/TRAINING.md)")
     grad_clip: float = setting(10.0, gt=0.0, doc="gradient norm clip")
     hidden: tuple[int, ...] = setting((256, 256), doc="hidden layer sizes")
     buffer_size: int = setting(500000, ge=1000, doc="replay buffer capacity [states]")
@@ -84,42 +78,34 @@ class TrainConfig:
     cost_preset: Literal["authors", "paper"] = setting("authors", doc="stage-cost weights")
     lateral_accel_weight: float = setting(
         0.02, ge=0.0, doc="weight of (v_lon omega)^2 added to the preset's stage cost [s^4/m^2] (CostWeights.w_alat; "
-                         "the presets do not weight lateral acceleration). 0.02 continuing the left model: comfort "
-                         "2.2 -> 1.74; continuing the right model: 2.4 -> 2.7 (see config/train_comfort.yaml)")
+                         "the paper preset does not weight lateral acceleration)")
     own_route_decel_mps2: float = setting(
         2.5, ge=0.0, le=10.0,
         doc="training rollouts brake the ego's own-route slots at this rate [m/s^2] down to standstill instead of "
             "F_pred's constant speed (0: the paper's model), so that the policy keeps the distance a braking leader "
-            "needs. 2.5 continuing session 13's left run: networks-alone collisions with the own route 4 -> 0, with "
-            "oncoming traffic 9 -> 1 (seed 0; left.summary.json, not_shipped_continuation_session14)")
+            "needs")
     priority_accel_mps2: float = setting(
         0.0, ge=0.0, le=10.0,
         doc="training rollouts speed up the moving vehicles of the routes the task yields to (the left turn's "
             "oncoming traffic) at this rate [m/s^2] up to the traffic's top speed instead of F_pred's constant "
-            "speed (0: the paper's model), as the yield wall's gap test assumes. 2.6 in a continuation of the left "
-            "model (session 21) did not stop it from driving into oncoming cars moving at 0-4 m/s: 4 -> 48 "
-            "collisions in 1,500 iterations, as without it (left.summary.json, not_shipped_continuation_session21)")
+            "speed (0: the paper's model), as the yield wall's gap test assumes")
     eval_every: int = setting(2000, ge=1, doc="closed-loop evaluation every this many iterations")
     eval_episodes: int = setting(10, ge=0, doc="episodes per evaluation")
     checkpoint_every_s: float = setting(180.0, gt=0.0, doc="checkpoint period [s wall time]")
     snapshot_every: int = setting(
         2000, ge=0, doc="also keep DIR/snapshots/model_<iteration>.pt every this many iterations (0: off), to choose "
-                     "among a run's policies by closed-loop evaluation afterwards: continuations of the left model "
-                     "went from 3 to 20-48 collisions per 100 episodes within 1,500 iterations")
+                     "among a run's policies by closed-loop evaluation afterwards (docs/TRAINING.md)")
     threads: int = setting(2, ge=1, doc="torch intra-op threads")
     compile: bool = setting(True, doc="torch.compile the rollout in chunks of compile_steps steps (the actor inside)")
     actor_precision: Literal["auto", "float32", "bfloat16"] = setting(
         "auto", doc="precision of the actor MLP's matrix products in the training rollout (torch.autocast; weights, "
-                    "optimizer state and the models stay float32). bfloat16, at 8 mantissa bits, on a Zen 4 CPU "
-                    "(AVX512_BF16), batch 1024, T = 25, compiled: the MLP's forward and backward 0.180 -> 0.085 s, an "
-                    "iteration 0.281 -> 0.219 s. auto: bfloat16 on a CUDA device with bf16 and on a CPU with "
-                    "AVX512_BF16 or AMX (elsewhere bf16 is emulated, slower than float32), else float32 "
-                    "(gep.resolve_actor_precision; the run's summary and checkpoints record which). The shipped left "
-                    "model was trained in bfloat16, straight and right in float32")
+                    "optimizer state and the models stay float32). auto: bfloat16 on a CUDA device with bf16 and on a "
+                    "CPU with AVX512_BF16 or AMX (elsewhere bf16 is emulated, slower than float32), else float32 "
+                    "(gep.resolve_actor_precision; the run's summary and checkpoints record which; timings in "
+                    "docs/BENCHMARKS.md)")
     compile_steps: int = setting(
-        5, ge=1, le=200, doc="rollout steps per compiled graph: longer fuses more and compiles longer (batch 1024, "
-                             "T = 25, 2 cores: 1 step 0.225 s per iteration after 38 s of compiling, 5 steps 0.177 s "
-                             "after 161 s, 25 steps 0.151 s after 541 s; inductor's cache makes later runs ~30 s)")
+        5, ge=1, le=200, doc="rollout steps per compiled graph: longer fuses more and compiles longer (timings in "
+                             "docs/BENCHMARKS.md)")
     frozen_inputs: tuple[str, ...] = setting(
         (), doc="observation entries whose input weights (actor and critic) are not trained: layout names "
                 "('lu0.x'), slots ('lu0') or interested routes ('lu'). For continuing a model on new states "

@@ -6,8 +6,8 @@ Each worker process owns one SUMO (libsumo is one per process) and runs whole ep
 core code as the nodes (:func:`episode.run_episode`). Episodes are paired: episode ``k`` of a task starts
 fresh traffic seeded by (``--seed``, task, ``k``) alone (:func:`episode_seed`), warmed up 60 s plus a uniform
 part of a signal cycle, so every controller, checkpoint and ``--workers`` count meets the same traffic and
-start state in it (before session 16 a worker's episodes shared one SUMO, and the queue an episode met
-depended on how the controller had driven the ones before). Metrics per task and overall:
+start state in it (were a worker's episodes to share one SUMO, the queue an episode met would depend on how
+the controller had driven the ones before). Metrics per task and overall:
 
 * ``success_rate`` (passed the junction), ``collisions``, ``red_light_violations``,
   ``failures`` (a decision took longer than 1 s, the paper's failure definition),
@@ -16,9 +16,9 @@ depended on how the controller had driven the ones before). Metrics per task and
 * ``junction_time_mean_s`` / ``_std_s`` over passed episodes: the time the ego's centre spent inside the junction
   box, the paper's "time used to pass the intersection" (its 7.86 +- 3.52 s over 100 runs cannot include waiting
   at red: the signal cycle is 60 s, with 35 s of red for each approach),
-* ``comfort_index`` = 1.4 sqrt(mean(a_x^2) + mean(a_y^2)) over all steps (REFERENCE.md), of the accelerations
+* ``comfort_index`` = 1.4 sqrt(mean(a_x^2) + mean(a_y^2)) over all steps (the paper's), of the accelerations
   the car body has (:func:`idc_bridge.episode_log.body_accelerations`: a brake held at standstill counts 0, not
-  the commanded -3 m/s^2; before session 16 the commanded acceleration counted, ``comfort_index_commanded``),
+  the commanded -3 m/s^2); ``comfort_index_commanded`` is the index of the commanded acceleration, for comparison,
 * ``compute_ms_p50``, ``compute_ms_upper_quantile`` (the 75 % quantile: the paper's box-plot upper
   quartile), ``compute_ms_std``, ``compute_ms_max``, ``shield_rate`` (cycles the shield changed the action).
 
@@ -265,7 +265,7 @@ def aggregate(records: Sequence[dict]) -> dict:
         "junction_time_mean_s": float(np.mean(in_box)) if in_box else None,
         "junction_time_std_s": float(np.std(in_box)) if in_box else None,
         "comfort_index": comfort_index(a_x, a_lat),
-        "comfort_index_commanded": comfort_index(a_cmd, a_lat),  # the definition before session 16
+        "comfort_index_commanded": comfort_index(a_cmd, a_lat),  # of the commanded acceleration, for comparison
         "compute_ms_p50": float(np.percentile(ms, 50)),
         "compute_ms_upper_quantile": float(np.percentile(ms, 75)),
         "compute_ms_p99": float(np.percentile(ms, 99)),
@@ -302,7 +302,7 @@ def format_queue_outcomes(by_queue: dict) -> str:
 # Table IV rows: label, aggregate() key, format (a format string, or a function of the value).
 TABLE_ROWS = (("compute time upper quantile [ms]", "compute_ms_upper_quantile", "{:.2f}"),
               ("compute time std [ms]", "compute_ms_std", "{:.2f}"), ("comfort index", "comfort_index", "{:.2f}"),
-              ("comfort index of the commanded a (before session 16)", "comfort_index_commanded", "{:.2f}"),
+              ("comfort index of the commanded a", "comfort_index_commanded", "{:.2f}"),
               ("time to pass [s]", "time_to_pass_mean_s", "{:.2f}"),
               ("time in the junction [s]", "junction_time_mean_s", "{:.2f}"), ("collisions", "collisions", "{}"),
               ("failures (decision > 1 s)", "failures", "{}"),

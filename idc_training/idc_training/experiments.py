@@ -43,7 +43,7 @@ from .evaluate import (EPISODE_STEPS, NOISE_OTHER_PHI_DEG, NOISE_OTHER_XYV, NOIS
                        TABLE_ROWS, aggregate, evaluate, format_metric, make_controller)
 
 DT = 0.1  # [s] per step
-# Paper Table IV (100 simulated runs), as in REFERENCE.md.
+# Paper Table IV (100 simulated runs).
 PAPER_TABLE_IV = {
     "paper IDC": {"compute_ms_upper_quantile": 5.81, "compute_ms_std": 0.60, "comfort_index": 1.84,
                   "time_to_pass_mean_s": 7.86, "time_to_pass_std_s": 3.52, "collisions": 0, "failures": 0,
@@ -348,7 +348,7 @@ def goals(exp2: dict | None) -> list[tuple[str, str, str]]:
     else:
         checks.append((None, "left not run"))
     ok, detail = _at_most(o.get("comfort_index"), 1.84)
-    if o.get("comfort_index_commanded") is not None:  # the definition before session 16, for comparison
+    if o.get("comfort_index_commanded") is not None:  # the commanded acceleration's, for comparison
         detail += f" (of the commanded acceleration: {o['comfort_index_commanded']:.2f})"
     checks.append((ok, detail))
     return [(n, "not run" if ok is None else "met" if ok else "not met", d) for n, (ok, d) in zip(names, checks)]

@@ -53,7 +53,7 @@ def plot_closed_loop(evaluations: list[Path], out: Path) -> Path:
     """Outcome rates of ``evaluate`` folders against the training wall time of the model each one drove (issue 3's
     "collision rate against wall-clock time"): one line per controller, seed and task, through the folders'
     models in wall-time order; a point is labelled with its model's iteration. The folders' ``summary.json``
-    must name their models (``models``: written by ``evaluate`` for checkpoint controllers since session 23)."""
+    must name their models (``models``, which ``evaluate`` writes for checkpoint controllers)."""
     series: dict[tuple, list[tuple[float, int, dict]]] = {}
     for folder in evaluations:
         path = Path(folder) / "summary.json"

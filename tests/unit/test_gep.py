@@ -138,7 +138,7 @@ def test_frozen_inputs_that_name_nothing_are_refused_by_name(scenario):
 
 
 def test_the_paper_preset_is_table_iii_with_the_papers_models_and_observation():
-    """``quick`` changed learning rates, models and observation (session 23); ``paper`` must not follow it."""
+    """``quick`` has its own learning rates, models and observation; ``paper`` must stay Table III."""
     cfg = PRESETS["paper"]
     assert (cfg.iterations, cfg.batch_size, cfg.horizon, cfg.buffer_size, cfg.hidden) == (200000, 1024, 25, 500000,
                                                                                            (256, 256))
@@ -326,7 +326,7 @@ def test_a_checkpoint_widens_to_a_layout_with_more_routes(scenario, tmp_path):
 
 
 def _left_without_rd(tmp_path, name: str, **task_changes):
-    """A crossroad whose left turn does not watch the E-W left-turners rd (as before session 15), with
+    """A crossroad whose left turn does not watch the E-W left-turners rd (as in checkpoints older than the rd slots), with
     ``task_changes`` to the left task's definition, and a checkpoint of random weights trained for it."""
     import yaml
 
@@ -453,7 +453,7 @@ def test_a_learning_rate_of_zero_freezes_that_network(scenario):
 
 def test_resumed_state_takes_the_configs_learning_rates(scenario):
     """A run resumed with new ``critic_lr`` / ``actor_lr`` uses them (the saved schedule's base rate used to
-    win: session 22's resume with ``critic_lr: [0, 0]`` kept the saved 1e-12); the same config resumes at
+    win: a resume with ``critic_lr: [0, 0]`` kept the saved 1e-12); the same config resumes at
     exactly the saved rates."""
     torch.set_num_threads(1)
     base = {"batch_size": 16, "horizon": 5, "compile": False, "iterations": 1000}

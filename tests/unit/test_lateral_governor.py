@@ -131,8 +131,8 @@ def test_the_tracker_holds_the_steering_to_the_lateral_acceleration_bound_on_the
 
 def test_the_tracker_allows_the_correction_of_a_lateral_error_on_the_straight():
     # 2 m right of the lead-in at 8 m/s, the actor steers hard left: the bound is the pursuit arc back onto the
-    # path, not the 2 m/s^2 bound (0.083 rad here; session 18's bound of the path's curvature alone let one
-    # straight episode in 100 leave the road)
+    # path, not the 2 m/s^2 bound (0.083 rad here; a bound of the path's curvature alone let one straight
+    # episode in 100 leave the road)
     n = np.array([-math.sin(LEFT.heading[50]), math.cos(LEFT.heading[50])])
     xy = LEFT.xy[50] - 2.0 * n
     ego = np.array([xy[0], xy[1], 8.0, 0.0, LEFT.heading[50], 0.0])

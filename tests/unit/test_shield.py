@@ -382,7 +382,7 @@ def test_the_tracker_s_controlled_stop_follows_the_chosen_path(tracker, stop_ste
 
 def test_reset_starts_a_new_drive_as_a_fresh_tracker_would(tracker):
     """Evaluation runs a worker's episodes through one tracker: its controlled stop held the steering angle with
-    which the episode before ended (session 23: one episode timed out, passed or left the road depending on
+    which the episode before ended (so one episode timed out, passed or left the road depending on
     which episode the worker had run before it). reset() forgets it; new candidates alone do not (on the car they
     arrive while it drives)."""
     tr = Tracker(tracker.ctx, tracker.policy, TrackerSettings(stop_steering="hold"))

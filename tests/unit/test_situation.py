@@ -42,7 +42,7 @@ def test_layout_names_every_slot(crossroad):
     assert "ud1.phi" in names and "lu1.phi" in names and "rd1.phi" in names and "red1.x" in names
     assert names[-6] == "ref.delta_p"
     assert ctx.slots.route[8:] == ("lu", "lu", "rd", "rd", "red", "red")
-    for task, n_veh in (("straight", 9 + 2), ("right", 5)):  # straight: the authors' 9 + 2 dr (session 16)
+    for task, n_veh in (("straight", 9 + 2), ("right", 5)):  # straight: the authors' 9 + 2 dr
         c, _ = _ctx(crossroad, task)
         assert c.n_interested == n_veh
 
