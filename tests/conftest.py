@@ -1,4 +1,4 @@
-"""Shared test set-up: DDS stays on this host, on a domain of our own (DESIGN.md, environment facts).
+"""Shared test set-up: DDS stays on this host, on a domain of our own (docs/ARCHITECTURE.md, test environment).
 
 The environment variables are set at import time, before any test module imports rclpy.
 """

@@ -37,7 +37,7 @@ def body_accelerations(ego, command, dt: float = 0.1) -> tuple[np.ndarray, np.nd
 
 
 def comfort_index(a_x, a_y) -> float:
-    """The paper's comfort index 1.4 sqrt(mean(a_x^2) + mean(a_y^2)) over all steps (REFERENCE.md), from the
+    """The paper's comfort index 1.4 sqrt(mean(a_x^2) + mean(a_y^2)) over all steps (docs/ARCHITECTURE.md), from the
     body's longitudinal and lateral accelerations [m/s^2] (:func:`body_accelerations`); 0 for no steps."""
     a_x, a_y = np.asarray(a_x, dtype=float), np.asarray(a_y, dtype=float)
     if not a_x.size:

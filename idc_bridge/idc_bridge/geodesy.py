@@ -1,7 +1,7 @@
 """RTK (WGS-84) <-> map frame, and the antenna-to-CG lever arm (functional core: no ROS).
 
 The ``map`` frame is the local East-North-Up tangent plane at the scenario's geodetic origin
-(``scenario.spec.geodetic_origin``): x east, y north (DESIGN.md). Geodetic <-> ENU uses pymap3d on the
+(``scenario.spec.geodetic_origin``): x east, y north (docs/ARCHITECTURE.md). Geodetic <-> ENU uses pymap3d on the
 WGS-84 ellipsoid.
 
 GNSS receivers report a heading in degrees, 0 = north, clockwise; the map frame uses a yaw in radians,

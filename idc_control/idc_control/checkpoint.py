@@ -1,4 +1,4 @@
-"""Checkpoints that carry the train/serve contract (DESIGN.md).
+"""Checkpoints that carry the train/serve contract (docs/ARCHITECTURE.md).
 
 A checkpoint holds actor and critic weights plus what is needed to use them correctly: the observation
 layout (names and scales), scenario name and geometry hash, task, network sizes, action scaling, and the

@@ -1,4 +1,4 @@
-"""The stack's state and command messages <-> numpy (DESIGN.md table). One place for each mapping.
+"""The stack's state and command messages <-> numpy (docs/ARCHITECTURE.md, topic table). One place for each mapping.
 
 The bridge produces ego state, surrounding vehicles and traffic lights, the tracker produces the command;
 both sides call these functions (they live here, below both in the dependency order). No rclpy: only

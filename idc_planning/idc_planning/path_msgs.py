@@ -1,4 +1,4 @@
-"""Candidate paths <-> ROS messages (DESIGN.md: ``/idc/candidate_paths``). Producer and consumers use these.
+"""Candidate paths <-> ROS messages (docs/ARCHITECTURE.md: ``/idc/candidate_paths``). Producer and consumers use these.
 
 ``trajectory_msgs/MultiDOFJointTrajectory``: ``joint_names`` = candidate ids; ``points[k].transforms[i]`` =
 pose of candidate i at sample k (map frame, heading as a yaw quaternion); ``points[k].velocities[i].linear.x``
