@@ -33,7 +33,7 @@ def models(tmp_path_factory):
 class Feeder:
     """Publishes ego state (a car at standstill on the left-turn lane), vehicles and lights at 20 Hz from the
     node ``io``. ``stamp[name]`` (ego, vehicles, lights), when set, gives the header stamp of that input
-    instead of ``io``'s clock; ``send_ego = False`` stops the ego state."""
+    instead of ``io``'s clock; ``send_ego = False`` stops the ego state; ``vehicles`` (None: none) is sent."""
 
     def __init__(self, io) -> None:
         import math
@@ -48,6 +48,7 @@ class Feeder:
         self.light_pub = io.create_publisher(JointState, "idc/traffic_lights", STATE)
         self.ego = np.array([1.875, -45.0, 0.0, 0.0, math.pi / 2, 0.0])
         self.send_ego = True
+        self.vehicles = None
         self.stamp: dict = {}
         self.stop = False
         self.io = io
@@ -66,7 +67,8 @@ class Feeder:
             stamps = {k: (self.stamp[k]() if self.stamp.get(k) else now) for k in ("ego", "vehicles", "lights")}
             if self.send_ego:
                 self.ego_pub.publish(encode_ego_state(self.ego, stamps["ego"]))
-            self.veh_pub.publish(encode_vehicles(VehicleArrays.empty(), stamps["vehicles"]))
+            vehicles = VehicleArrays.empty() if self.vehicles is None else self.vehicles
+            self.veh_pub.publish(encode_vehicles(vehicles, stamps["vehicles"]))
             self.light_pub.publish(encode_lights({"ns": (2, 10.0), "ew": (0, 10.0), "right": (2, math.inf)},
                                                  stamps["lights"]))
             time.sleep(0.05)

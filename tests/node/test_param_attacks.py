@@ -258,6 +258,22 @@ def test_oversized_task_name_is_refused(stack):
     attacker.node.destroy_publisher(pub)
 
 
+def test_core_input_counters_are_on_the_diagnostics(stack):
+    """A standing car ahead whose speed is NaN: the core keeps it (standing) and counts it; the node shows it."""
+    from idc_control.situation import VehicleArrays
+
+    _, _, _, _, _, feed, diags, _ = stack
+    feed.stamp.clear()
+    feed.vehicles = VehicleArrays(np.array([1.875]), np.array([-25.0]), np.array([np.pi / 2]), np.array([np.nan]),
+                                  np.array([-1]), np.array([4.8]), np.array([1.8]), ["v0"])
+    try:
+        d = _wait_for(diags, lambda d: int(_kv(d).get("input_bad_speed", "0")) > 0, timeout=15.0,
+                      what="counting the NaN speed")
+        assert d.status[0].level != DiagnosticStatus.ERROR
+    finally:
+        feed.vehicles = None
+
+
 def test_command_stamps_come_from_the_trackers_clock(stack):
     _, _, tracker, io, _, _, _, cmds = stack
     time.sleep(0.3)
