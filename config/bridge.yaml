@@ -68,6 +68,7 @@
       max_extrapolation_s: 0.25        # longest dead reckoning, also after rejected RTK fixes [s]
       max_position_jump_m: 1.0         # an RTK fix further than this from the prediction is rejected [m]
       max_heading_jump_rad: 0.15       # an RTK heading further than this from the prediction is rejected [rad]
+      drift_per_metre: 0.05            # the position limit grows by this per metre dead-reckoned [m/m]
     gate:                              # idc_bridge.command_gate.GateSettings
       max_front_wheel_angle_rad: 0.4   # [rad]
       max_angle_rate_rps: 0.5          # front-wheel angle rate [rad/s]

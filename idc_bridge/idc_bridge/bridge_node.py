@@ -104,6 +104,7 @@ def bus_for_mode(settings: CanBusSettings, mode: str) -> CanBusSettings:
 class BridgeNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("bridge", **kwargs)
+
         def d(name, value, descriptor):  # every parameter is read at start-up only
             descriptor.read_only = True
             self.declare_parameter(name, value, descriptor)
@@ -249,13 +250,12 @@ class BridgeNode(Node):
                 "gate_reason": out.reason if out else "not started"}
 
     def _publish_engage_state(self, out) -> None:
+        """Publish the engage state when it changed (the gate's reason counts only while it is stopping)."""
         state = self.engage_state()
-        text = json.dumps(state)
-        key = json.dumps({k: v for k, v in state.items() if k != "gate_reason"} | {
-            "gate_reason": "" if out is None or out.state != "STOPPING" else out.reason})
+        key = json.dumps({**state, "gate_reason": out.reason if out is not None and out.state == "STOPPING" else ""})
         if key != self._engage_msg:
             self._engage_msg = key
-            self.pub_engage.publish(String(data=text))
+            self.pub_engage.publish(String(data=json.dumps(state)))
             self.get_logger().info(f"engage state: {state['state']} ({state['reason']}); gate {state['gate_state']}: "
                                    f"{state['gate_reason']}")
 

@@ -252,7 +252,8 @@ class CommandGate:
                            if self._target is not None else "no command since engage")
         if self._stopping:
             a_goal = min(self._a, -s.brake_decel_mps2)
-            self._a = self._ramp(self._a, a_goal, s.max_jerk_mps3 * (max(dt, s.fault_step_s) if self._now_fault else dt))
+            step = max(dt, s.fault_step_s) if self._now_fault else dt  # a broken clock still brakes
+            self._a = self._ramp(self._a, a_goal, s.max_jerk_mps3 * step)
             return self._out(True, True, self._fault, "STOPPING")
         if self._target is None:  # engaged, first command not yet in (grace period)
             self._a = self._ramp(self._a, 0.0, s.max_jerk_mps3 * dt)

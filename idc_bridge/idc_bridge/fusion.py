@@ -25,14 +25,15 @@ The estimate is invalid (with a reason naming every failing source) when any mes
 invalid, the RTK fix quality is not accepted, latitude and longitude come from different fixes (their
 messages' counters differ), or a value is missing/non-finite; missing values are NaN.
 
-Plausibility (:class:`EgoFusion`): each new RTK fix is compared with the prediction of the last accepted
-fix (dead-reckoned to the new fix's time with the fused velocities). A fix whose position or heading
-is further from the prediction than ``max_position_jump_m`` / ``max_heading_jump_rad`` is rejected,
-counted and reported, and not fused: the estimate goes on from the prediction, valid for at most
-``max_extrapolation_s`` after the last accepted fix. After that long with only rejected fixes the pose is
-lost (invalid); it stays lost for another ``max_extrapolation_s`` at least (so that the loss is seen
-downstream), then the next fix re-initializes it (counted as ``rtk_reinit``). A fix after a gap without
-rejected fixes (the receiver was silent, or the fusion not asked) starts afresh.
+Plausibility (:class:`EgoFusion`): the pose is dead-reckoned from the last accepted RTK fix with the fused
+velocities, and each new fix is compared with that prediction. A fix further from it than
+``max_position_jump_m`` (plus ``drift_per_metre`` of the distance dead-reckoned since the last accepted fix)
+or ``max_heading_jump_rad`` is rejected, counted (``rtk_jump``) and reported, and not fused: the estimate goes
+on from the prediction, valid for ``max_extrapolation_s`` after the last accepted fix, then invalid ("no
+plausible RTK fix"). Only a plausible fix makes it valid again: a receiver that stays away from the
+prediction (a spoofer that took over the RTK messages, or a wrong fix) keeps the pose invalid, and the car
+stopped, until the true position is back or the bridge is restarted. A fix after a gap without rejected
+fixes (the receiver was silent, or the fusion not asked) starts afresh.
 """
 
 from __future__ import annotations
@@ -65,6 +66,8 @@ class FusionSettings:
         1.0, gt=0.0, le=100.0, doc="an RTK fix further than this from the predicted position is rejected [m]")
     max_heading_jump_rad: float = setting(
         0.15, gt=0.0, le=math.pi, doc="an RTK heading further than this from the predicted one is rejected [rad]")
+    drift_per_metre: float = setting(
+        0.05, ge=0.0, le=1.0, doc="allowed dead-reckoning drift per metre driven since the last accepted fix [m/m]")
 
 
 @dataclass(frozen=True)
@@ -168,7 +171,7 @@ def fix_innovation(fix: np.ndarray, predicted: np.ndarray) -> tuple[float, float
 class EgoFusion:
     """Fuses receiver snapshots (``update``) with the plausibility check of every new RTK fix (module doc).
 
-    ``rejected`` counts the fixes refused (``rtk_jump``) and the re-initializations (``rtk_reinit``)."""
+    ``rejected`` counts the fixes refused (``rtk_jump``); ``last_rejection`` says why the latest was."""
 
     def __init__(self, origin: GeodeticOrigin, steering_ratio: float, params: VehicleParams = VehicleParams(),
                  settings: FusionSettings = FusionSettings()) -> None:
@@ -181,11 +184,18 @@ class EgoFusion:
         self.snapshot: CanSnapshot | None = None
         self.rejected: Counter[str] = Counter()
         self.last_rejection: str | None = None
-        self._ref: np.ndarray | None = None  # pose of the last accepted fix (at its stamp)
-        self._ref_stamp = -math.inf
+        self._pred: np.ndarray | None = None  # dead-reckoned pose [x, y, phi] at ``_pred_stamp``
+        self._pred_stamp = -math.inf
+        self._accepted_stamp = -math.inf  # stamp of the last accepted fix
+        self._driven = 0.0  # distance dead-reckoned since the last accepted fix [m]
         self._fix_stamp: float | None = None  # stamp of the last fix checked
-        self._lost_since: float | None = None  # fix stamp at which the pose was first reported lost
-        self._note = ""
+        self._note = ""  # the latest fix's rejection ("" = accepted)
+
+    def _predict(self, raw: EgoEstimate, stamp: float) -> np.ndarray:
+        """The dead-reckoned state at ``stamp``, with the latest motion of ``raw``."""
+        state = raw.state.copy()
+        state[[0, 1, 4]] = self._pred
+        return extrapolate(state, max(0.0, stamp - self._pred_stamp))
 
     def update(self, snap: CanSnapshot) -> EgoEstimate:
         s = self.settings
@@ -197,20 +207,15 @@ class EgoFusion:
         if raw.stamp != self._fix_stamp:
             self._fix_stamp = raw.stamp
             self._check_fix(raw)
-        since = raw.stamp - self._ref_stamp if self._ref is not None else math.inf
-        if self._ref is None or since > s.max_extrapolation_s + 1e-9:
-            if self._lost_since is None:
-                self._lost_since = raw.stamp
+        since = raw.stamp - self._accepted_stamp
+        if since > s.max_extrapolation_s + 1e-9:
             self.latest = EgoEstimate(np.full(6, math.nan), snap.now, False,
-                                      "no RTK fix accepted yet" if self._ref is None else
                                       f"no plausible RTK fix for {since:.3f} s: {self._note}", raw.front_wheel_angle,
                                       self._note)
             return self.latest
-        state = raw.state.copy()
-        state[[0, 1, 4]] = self._ref[[0, 1, 4]]
-        stamp = self._ref_stamp
-        dt_max = s.max_extrapolation_s if s.extrapolate else 0.0
-        dt = min(max(0.0, (snap.now if s.extrapolate else raw.stamp) - stamp), dt_max)
+        stamp = self._pred_stamp
+        state = self._predict(raw, stamp)
+        dt = min(max(0.0, snap.now - stamp), s.max_extrapolation_s) if s.extrapolate else 0.0
         if dt > 0.0:
             state = extrapolate(state, dt)
         self.latest = EgoEstimate(state, stamp + dt, True, "ok", raw.front_wheel_angle, self._note)
@@ -218,24 +223,18 @@ class EgoFusion:
 
     def _check_fix(self, raw: EgoEstimate) -> None:
         s = self.settings
-        stale = self._ref is not None and raw.stamp - self._ref_stamp > s.max_extrapolation_s + 1e-9
-        if stale and not self._note:  # a gap without rejected fixes: start afresh
-            self._ref = None
-        elif stale and (self._lost_since is None or raw.stamp - self._lost_since < s.max_extrapolation_s - 1e-9):
-            return  # lost: not re-initialized before the loss had time to show
-        if self._ref is not None and raw.stamp - self._ref_stamp <= s.max_extrapolation_s + 1e-9:
-            pred = self._ref.copy()
-            pred[[2, 3, 5]] = raw.state[[2, 3, 5]]
-            pred = extrapolate(pred, max(0.0, raw.stamp - self._ref_stamp))
+        gap = raw.stamp - self._accepted_stamp > s.max_extrapolation_s + 1e-9
+        if self._pred is not None and not (gap and not self._note):  # not the first fix, nor after a quiet gap
+            pred = self._predict(raw, raw.stamp)
+            self._driven += math.hypot(pred[0] - self._pred[0], pred[1] - self._pred[1])
+            self._pred, self._pred_stamp = pred[[0, 1, 4]], raw.stamp
             dist, dphi = fix_innovation(raw.state, pred)
-            if dist > s.max_position_jump_m or dphi > s.max_heading_jump_rad:
+            limit = s.max_position_jump_m + s.drift_per_metre * self._driven
+            if dist > limit or dphi > s.max_heading_jump_rad:
                 self.rejected["rtk_jump"] += 1
                 self._note = self.last_rejection = (
                     f"RTK fix rejected: {dist:.2f} m / {math.degrees(dphi):.1f} deg from the prediction "
-                    f"(limits {s.max_position_jump_m} m / {math.degrees(s.max_heading_jump_rad):.1f} deg)")
+                    f"(limits {limit:.2f} m / {math.degrees(s.max_heading_jump_rad):.1f} deg)")
                 return
-            self._note = ""
-        elif self._ref is not None:
-            self.rejected["rtk_reinit"] += 1
-            self._note = f"re-initialized from RTK after {raw.stamp - self._ref_stamp:.3f} s without a plausible fix"
-        self._ref, self._ref_stamp, self._lost_since = raw.state.copy(), raw.stamp, None
+        self._pred, self._pred_stamp = raw.state[[0, 1, 4]].copy(), raw.stamp
+        self._accepted_stamp, self._driven, self._note = raw.stamp, 0.0, ""

@@ -26,7 +26,6 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.executors import MultiThreadedExecutor
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Bool, String
 from trajectory_msgs.msg import JointTrajectory
@@ -39,20 +38,10 @@ from idc_control.msgs import decode_ego_state, encode_command
 from idc_planning.resources import resolve_config
 from idc_planning.scenario import load_scenario
 
+from test_bridge_car_mode import LATCHED, STATE, _wait_for
+
 pytestmark = pytest.mark.ros
-STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
-LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 T_WALL = 1_766_000_000.0  # the simulated node clock starts at a wall-clock time [s]
-
-
-def _wait_for(condition, timeout_s: float) -> bool:
-    """Poll ``condition`` until it holds or ``timeout_s`` [s] pass (a loaded machine only makes this slower)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.02)
-    return bool(condition())
 
 
 def _time(t_s: float) -> Time:
@@ -214,7 +203,8 @@ rclpy.init()
 node = rclpy.create_node("attacker", namespace=ns)
 latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 engage = node.create_publisher(Bool, "idc/engage", latched)
-cmd = node.create_publisher(JointTrajectory, "idc/control_cmd", QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+state = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+cmd = node.create_publisher(JointTrajectory, "idc/control_cmd", state)
 time.sleep(1.0)  # discovery
 engage.publish(Bool(data=False))
 time.sleep(0.3)
@@ -294,21 +284,25 @@ class BusAttacker:
 
 
 def test_spoofed_rtk_fix_100m_away_is_rejected_and_fusion_does_not_jump(rig):
+    """The attacker outpaces the receiver: after every genuine fix, a fix 100 m north with the next counter (so
+    the genuine frames that follow repeat its counter and are refused): the RTK messages are the attacker's."""
     atk = BusAttacker(rig.channel)
     try:
         before = rig.count("fusion.rtk_jump")
         lat, lon, _, _ = cg_pose_to_rtk(rig.x0[0], rig.x0[1] + 100.0, rig.x0[4], rig.origin, LeverArm())
         n_ego = len(rig.ego)
-        for _ in range(3):  # three attempts, each right after a genuine fix, with its successor's counter
+        t_end = time.monotonic() + 1.5
+        while time.monotonic() < t_end:
             c = atk.codec.decode(atk.last(0x300)).counter
             atk.bus.send(atk.codec.encode("RTK_LATITUDE", {"latitude": lat}, counter=(c + 1) % 256))
             atk.bus.send(atk.codec.encode("RTK_LONGITUDE", {"longitude": lon}, counter=(c + 1) % 256))
-            time.sleep(0.3)
-        assert _wait_for(lambda: rig.count("fusion.rtk_jump") >= before + 1, 10.0), rig.diags[-1:]
+        assert _wait_for(lambda: rig.count("fusion.rtk_jump") >= before + 3, 10.0), rig.diags[-1:]
         assert rig.bridge.fusion.last_rejection.startswith("RTK fix rejected: 100.")
-        time.sleep(0.5)
+        assert rig.count("can.RTK_LATITUDE.counter_repeated") >= 3  # the genuine frames it displaced
+        during = len(rig.ego)
+        # the genuine fixes get through again and are plausible: the ego state is published again
+        assert _wait_for(lambda: len(rig.ego) > during + 5, 10.0)
         after = np.array(rig.ego[n_ego:])
-        assert len(after) >= 5
         # the published ego state never jumped: the car stands at x0
         assert np.max(np.hypot(after[:, 0] - rig.x0[0], after[:, 1] - rig.x0[1])) < 0.05
     finally:

@@ -284,7 +284,8 @@ def test_user_dbc_mapped_by_names(tmp_path):
     m = from_mapping(CanMapping, {
         "dbc_file": str(path), "speed": "ESP_STATUS.VehSpd", "yaw_rate": "ESP_STATUS.YawRt",
         "steering_wheel_angle": "ESP_STATUS.SWA", "latitude": "GNSS_POS.Lat", "longitude": "GNSS_POS.Lon",
-        "altitude": "", "heading": "GNSS_HDG.Hdg", "fix_quality": "", "driver_engage": "", "vehicle_ready": "", "cmd_front_wheel_angle": "DBW_CMD.SteerReq",
+        "altitude": "", "heading": "GNSS_HDG.Hdg", "fix_quality": "", "driver_engage": "", "vehicle_ready": "",
+        "cmd_front_wheel_angle": "DBW_CMD.SteerReq",
         "cmd_acceleration": "DBW_CMD.AccReq", "cmd_enable": "", "cmd_brake_request": "", "heartbeat_state": "",
         "counters": ["ESP_STATUS.Alive"], "checksums": ["ESP_STATUS.Crc"], "checksum_algorithm": "sum_xor",
         "speed_unit": "m/s", "yaw_rate_unit": "rad/s", "cmd_angle_unit": "deg", "cmd_angle_is_steering_wheel": True,

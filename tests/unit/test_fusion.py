@@ -182,7 +182,7 @@ def test_spoofed_rtk_jump_is_rejected_reported_and_not_fused():
     assert spoofed_at == pytest.approx(0.42)
 
 
-def test_mixed_fixes_invalid_and_pose_lost_then_reinitialized():
+def test_mixed_fixes_invalid_and_a_receiver_that_stays_off_keeps_the_pose_lost():
     codec = VehicleCanCodec()
     car = SimulatedCar(codec, ORIGIN, state=np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0]))
     tr = FrameTracker(VehicleCanCodec(), codec.vehicle_messages)
@@ -195,19 +195,26 @@ def test_mixed_fixes_invalid_and_pose_lost_then_reinitialized():
     tr.handle(VehicleCanCodec().encode("RTK_LATITUDE", {"latitude": ORIGIN.latitude_deg}, counter=nxt), 0.05)
     est = fusion.update(tr.snapshot(0.05))
     assert not est.valid and "different fixes" in est.reason
-    # a real 5 m jump of the receiver (a wrong RTK fix): rejected, then after max_extrapolation_s the pose is
-    # lost (invalid), and the next fix re-initializes it
+    # the receiver jumps 5 m (a wrong fix, or a spoofer that took over the RTK messages): rejected, the pose
+    # dead-reckoned for max_extrapolation_s, then lost, and it stays lost while the receiver stays off
     car.state[1] += 5.0
     t, results = 0.05, []
-    while t < 0.8:
-        t = round(t + 0.01, 9)
-        for f in car.frames(t):
-            tr.handle(f, t)
-        results.append((t, fusion.update(tr.snapshot(t))))
-    lost = [r for _, r in results if not r.valid and "no plausible RTK fix" in r.reason]
-    assert lost and "RTK fix rejected: 5.00 m" in lost[0].reason
-    t_lost = next(t for t, r in results if not r.valid and "no plausible" in r.reason)
-    t_back = next(t for t, r in results if t > t_lost and r.valid)
-    assert t_back - t_lost >= fusion.settings.max_extrapolation_s - 0.011  # the loss lasts long enough to show
-    assert results[-1][1].valid and results[-1][1].state[1] == pytest.approx(5.0, abs=0.01)
-    assert fusion.rejected["rtk_reinit"] == 1 and fusion.rejected["rtk_jump"] >= 3
+
+    def run_until(t_end, t):
+        while t < t_end:
+            t = round(t + 0.01, 9)
+            for f in car.frames(t):
+                tr.handle(f, t)
+            results.append((t, fusion.update(tr.snapshot(t))))
+        return t
+
+    t = run_until(2.0, t)
+    valid = [(t, r) for t, r in results if r.valid]
+    assert valid and max(t for t, _ in valid) <= 0.05 + fusion.settings.max_extrapolation_s + 0.06
+    assert all(abs(r.state[1]) < 0.01 for _, r in valid)  # the 5 m were never fused
+    assert "no plausible RTK fix" in results[-1][1].reason and "RTK fix rejected: 5.00 m" in results[-1][1].reason
+    assert fusion.rejected["rtk_jump"] >= 30
+    # the true position is back: plausible again, valid again
+    car.state[1] -= 5.0
+    run_until(2.2, t)
+    assert results[-1][1].valid and abs(results[-1][1].state[1]) < 0.01
