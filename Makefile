@@ -1,4 +1,4 @@
-# IDC stack: two commands do everything on a fresh machine.
+# IDC stack: two commands do everything on a fresh machine (`make help` lists every target).
 #   make demo   creates .venv if needed, installs the pinned dependencies, runs the main job
 #   make test   same set-up, then the whole test suite
 SHELL := /bin/bash
@@ -15,9 +15,13 @@ export ROS_DOMAIN_ID ?= 73
 export PYTHONDONTWRITEBYTECODE := 1
 export MPLBACKEND := Agg
 
-.PHONY: demo test venv bench results clean
+.PHONY: help demo test venv bench results clean
 
-venv: $(STAMP)
+# `make help` prints every target line that carries a `## description`.
+help: ## list the targets
+	@awk -F':.*## ' '/^[a-z][a-zA-Z_-]*:.*## /{printf "  make %-8s %s\n", $$1, $$2}' $(firstword $(MAKEFILE_LIST))
+
+venv: $(STAMP) ## create .venv (Python 3.11/3.12) and install the pinned dependencies and the four packages
 
 $(STAMP): requirements.txt idc_planning/setup.py idc_control/setup.py idc_bridge/setup.py idc_training/pyproject.toml
 	@if [ ! -x $(PY) ]; then \
@@ -30,21 +34,21 @@ $(STAMP): requirements.txt idc_planning/setup.py idc_control/setup.py idc_bridge
 
 # The main job on the embedded default: planner, tracker, bridge (SUMO + CAN) and vehicle_sim as ROS 2
 # nodes drive one left turn through SUMO traffic, faster than real time: summary.json, plots, animation.
-demo: $(STAMP)
+demo: $(STAMP) ## candidate paths + one left turn through SUMO with all ROS 2 nodes, into DEMO_OUT (demo_out/)
 	$(PY) -m idc_planning show --task all --png $(DEMO_OUT)/candidates.png
 	$(PY) -m idc_bridge.closed_loop --task left --out $(DEMO_OUT)
 
-test: $(STAMP)
+test: $(STAMP) ## the whole test suite (DDS on localhost, ROS_DOMAIN_ID=73; PYTEST_ARGS=...)
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 # Speed goals are measured here, never by timed tests: path queries, GEP iterations and environment
 # steps, tracker cycle vs Ipopt MPC vs ROS latency/jitter. Numbers are printed and written as JSON.
-bench: $(STAMP)
+bench: $(STAMP) ## path queries, GEP iteration, tracker vs MPC vs ROS latency; JSON into DEMO_OUT (demo_out/)
 	$(PY) -m idc_planning bench --json $(DEMO_OUT)/bench_paths.json
 	$(PY) -m idc_training bench --json $(DEMO_OUT)/bench_training.json
 	$(PY) -m idc_control.bench --json $(DEMO_OUT)/bench_tracker.json
 
-# The paper's experiments into $(DEMO_OUT)/results/, then docs/RESULTS.md (+ docs/results/*.png) from them:
+# The paper's experiments into DEMO_OUT/results/, then docs/RESULTS.md (+ docs/results/*.png) from them:
 # Exp. 1 IDC vs MPC on one episode, Exp. 2 Table IV per controller, robustness to Table V noise levels,
 # Exp. 3 distributed control (one trained ego per route in the same traffic). Counts: e.g.
 # make results RESULTS_EPISODES=10
@@ -60,7 +64,7 @@ RESULTS_CONTROLLERS ?= idc,mpc,rule,sac
 RESULTS_SEED ?= 0
 RESULTS_DIR := $(DEMO_OUT)/results
 EXPERIMENT := $(PY) -m idc_training experiment
-results: $(STAMP)
+results: $(STAMP) ## the paper's experiments into DEMO_OUT/results/, then docs/RESULTS.md
 	$(EXPERIMENT) exp1 --task left --seed $(RESULTS_SEED) --out $(RESULTS_DIR)/exp1
 	$(EXPERIMENT) exp2 --episodes $(RESULTS_EPISODES) --mpc-episodes $(RESULTS_MPC_EPISODES) \
 	  --rule-episodes $(RESULTS_RULE_EPISODES) \
@@ -71,5 +75,5 @@ results: $(STAMP)
 	$(PY) -m idc_training exp3 --episodes $(RESULTS_EXP3_EPISODES) --seed $(RESULTS_SEED) --out $(RESULTS_DIR)/exp3
 	$(EXPERIMENT) report --results $(RESULTS_DIR) --out docs/RESULTS.md
 
-clean:
+clean: ## remove .venv, DEMO_OUT and the colcon and pytest outputs
 	rm -rf $(VENV) $(DEMO_OUT) build install log .pytest_cache
