@@ -222,7 +222,7 @@ class BridgeNode(Node):
     def _gate_tick(self) -> None:
         now = time.monotonic()
         clock = self.get_clock().now().nanoseconds * 1e-9
-        engage = self.arbiter.update(car_engage_signal(self.receiver.snapshot(now)))
+        engage = self.arbiter.update(car_engage_signal(self.receiver.snapshot(now)), now)
         cmd, self._new_cmd = self._new_cmd, None
         latest = self.fusion.latest
         out = self.gate.update(now, None if cmd is None else (float(cmd[1][0]), float(cmd[1][1])), engage.engaged,

@@ -265,26 +265,37 @@ def test_car_engage_switch_decides_ros_only_requests():
     from idc_bridge.engage import CarEngageSignal, EngageArbiter
 
     on, off = CarEngageSignal(True, True, True), CarEngageSignal(True, False, True)
-    a = EngageArbiter()
-    assert a.update(on).state == "DISENGAGED"  # a switch already on at start engages nothing
-    assert a.request(True) and not a.update(on).engaged  # nor a request that comes later
-    assert a.update(off).state == "REQUESTED"
-    assert a.update(on).engaged  # the driver's 0 -> 1 edge while requested
-    assert a.request(False) and not a.update(on).engaged  # a ROS disengage is obeyed at once
-    assert a.request(True) and not a.update(on).engaged  # ... and a new request needs a new driver edge
-    a.update(off)
-    assert a.update(on).engaged
+    a = EngageArbiter(hold_s=0.15)
+    clock = iter(0.1 * k for k in range(1000))
+
+    def step(signal, n=1):  # n updates, 0.1 s apart
+        for _ in range(n):
+            st = a.update(signal, next(clock))
+        return st
+
+    assert step(on, 5).state == "DISENGAGED"  # a switch already on at start engages nothing
+    assert a.request(True) and not step(on, 5).engaged  # nor a request that comes later
+    assert step(off).state == "REQUESTED"
+    st = step(on, 2)  # the driver's 0 -> 1 edge while requested: engaged once it stayed on for hold_s
+    assert not st.engaged and "engaging after" in st.reason
+    assert step(on).engaged
+    step(off)
+    assert not step(on).engaged and not step(off).engaged and not step(on, 2).engaged  # one frame "on": nothing
+    assert step(on).engaged
+    assert a.request(False) and not a.engaged  # a ROS disengage is obeyed at once
+    assert a.request(True) and not step(on, 5).engaged  # ... and a new request needs a new driver edge
+    step(off)
+    assert step(on, 3).engaged
     # a bad or stale status frame, or the car not ready: disengaged, and a new edge is needed afterwards
-    st = a.update(CarEngageSignal(False, reason="VEHICLE_STATUS: timeout"))
+    st = step(CarEngageSignal(False, reason="VEHICLE_STATUS: timeout"))
     assert not st.engaged and st.state == "UNAVAILABLE" and "timeout" in st.reason
-    assert not a.update(on).engaged
-    a.update(off)
-    assert a.update(on).engaged
-    assert not a.update(CarEngageSignal(True, True, False)).engaged and not a.update(on).engaged
+    assert not step(on, 5).engaged
+    step(off)
+    assert step(on, 3).engaged
+    assert not step(CarEngageSignal(True, True, False)).engaged and not step(on, 5).engaged
     # only bools are requests: the string "false" (or 1) is refused, and disengages
-    a.update(off)
-    a.update(on)
-    assert a.engaged
+    step(off)
+    assert step(on, 3).engaged
     for value in ("false", "true", 1, None):
-        assert not a.request(value) and not a.update(on).engaged
+        assert not a.request(value) and not step(on, 3).engaged
     assert a.refused["request_type"] == 4 and "must be a bool" in a.last_refusal
