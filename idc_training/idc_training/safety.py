@@ -340,7 +340,21 @@ def summarize(records: Sequence[dict], tasks: Sequence[str]) -> dict:
     per_family = {f: family_stats([r for r in cases if r["family"] == f]) for f in families}
     degraded = {d: family_stats(g) for d in DEGRADATIONS
                 if (g := [r for r in cases if r["degradation"] == d])}
-    return {"per_task": per_task, "per_family": per_family, "degraded": degraded, "overall": family_stats(cases)}
+    baselines = {t: baseline_stats([r for r in records if r["family"] == "baseline" and r["task"] == t])
+                 for t in tasks}
+    return {"per_task": per_task, "per_family": per_family, "degraded": degraded, "overall": family_stats(cases),
+            "baseline_runs": baselines}
+
+
+def baseline_stats(records: Sequence[dict]) -> dict:
+    """Outcomes of the threat-free runs: a start the controller does not pass even alone (``stuck`` there:
+    it stood with nothing around) has no time lost, and its cases fail for a reason other than the threat."""
+    outcomes: dict[str, int] = {}
+    for r in records:
+        outcomes[r["outcome"]] = outcomes.get(r["outcome"], 0) + 1
+    return {"runs": len(records), "passed": outcomes.get("passed", 0), "stuck": sum(r["stuck"] for r in records),
+            "outcomes": dict(sorted(outcomes.items())),
+            "stuck_starts": [[r["ego_s0_m"], r["ego_v0_mps"]] for r in records if r["stuck"]]}
 
 
 def _fmt_stats(s: dict) -> str:
@@ -365,6 +379,9 @@ def markdown(summary: dict) -> str:
     lines += [row("all", f, s) for f, s in summary["per_family"].items()]
     lines += [row("all", f"degraded: {d}", s) for d, s in summary["degraded"].items()]
     lines.append(row("all", "all", summary["overall"]))
+    lines += ["", "Threat-free runs (one per start): " + ", ".join(
+        f"{t} {b['passed']} / {b['runs']} passed, {b['stuck']} stuck" for t, b in summary["baseline_runs"].items())
+        + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -553,6 +570,7 @@ def _sumo_check_worker(args: tuple) -> list[dict]:
             sim.close()
         out.append({"name": case.name, "scripted": {k: scripted[k] for k in ("outcome", "collision", "final_s_m")},
                     "sumo": {k: sumo[k] for k in ("outcome", "collision", "final_s_m")},
+                    "sumo_vehicles": list(parked.ids),
                     "sumo_car_placed_error_m": float(np.hypot(parked.x[0] - x, parked.y[0] - y)),
                     "sumo_car_moved_m": moved,
                     "agree": scripted["collision"] == sumo["collision"] and
