@@ -159,6 +159,9 @@ class BridgeNode(Node):
         self.engaged = bool(p("engage_at_start")) and self.mode == "simulation"
         if self.mode == "car" and p("engage_at_start"):
             self.get_logger().warning("engage_at_start is ignored in car mode: the car's engage switch engages")
+        if self.mode == "car" and p("use_sim_time"):
+            self.get_logger().warning("use_sim_time in car mode: the node clock comes from /clock; the command gate "
+                                      "stops when it freezes, runs backwards or jumps")
         self.arbiter = EngageArbiter()
         self._engage_msg: str | None = None
         self._cmd: tuple[int, np.ndarray] | None = None
