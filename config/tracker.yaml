@@ -21,21 +21,14 @@
     max_yaw_rate_rps: 2.0          # [rad/s]
     max_distance_m: 2000.0         # from the junction centre [m]
     hysteresis: 0.1                # switch path only if its critic value is lower by this much
-    max_steering_rate_rps: 0.0     # front-wheel angle rate the shield keeps [rad/s]; 0 = none. The present
-                                   # policies need fast steering: at 0.5 rad/s (the gate's) the right turn
-                                   # went off the road in 11 of 20 episodes
+    max_steering_rate_rps: 0.0     # front-wheel angle rate the shield keeps [rad/s]; 0 = none (docs/ARCHITECTURE.md)
     shield_enabled: true
     shield:
-      steps: 10                    # n_ss: 1 s (paper Table III: 5). Braking from 4 m/s takes 1.3 s; with 0.5 s
-                                   # the left turn drove at 3-4 m/s into E-W left-turners standing in its path.
-                                   # Seed 0, 1200-step episodes, 5 -> 10: left (40) 6 -> 2 collisions, 6 -> 13
-                                   # passed; straight (100) 100 passed both, comfort 1.66 -> 1.74; right (100)
-                                   # 100 passed both, comfort 2.55 -> 2.34
+      steps: 10                    # n_ss: predicted steps that must be safe, 1 s (paper: 5; docs/ARCHITECTURE.md)
       distance_m: 3.0              # circle centre distance enforced (training 3.5, collision 2.5) [m]
       road_margin_m: 1.0           # circle centres kept inside the road edges [m] (as in training)
       max_iterations: 3            # re-linearizations before the emergency stop
-      solver: daqp                 # QP solver: daqp (dense dual active set, exact) or osqp (ADMM). Left, the
-                                   # same 10,000 SUMO states: tracker p99 0.48 ms with daqp, 2.0 ms with osqp
+      solver: daqp                 # QP solver: daqp (dense dual active set, exact) or osqp (ADMM); docs/BENCHMARKS.md
       pair_radius_m: 12.0
       max_vehicle_rows: 48
       fd_step: 0.0001
@@ -49,18 +42,11 @@
       stopping_search_steps: 8     # bisections of the acceleration cap before full braking
     stop_steering: path            # angle of the controlled stop (and of the stop the shield checks): path
                                    # (pure pursuit, 1 s ahead, back onto the nearest candidate) or hold
-    governor:                      # lateral acceleration governor: lowers the actor's acceleration where the
-      lateral_accel_mps2: 2.0      # speed 1 s ahead would ask more than this in the chosen path's curves, and
-                                   # holds v^2 tan(delta) / L to it (never below the pure-pursuit angle that
-                                   # follows the path and steers back onto it) [m/s^2]; 0 = off. Seed 0:
-                                   # comfort right 2.42 -> 2.16, straight 1.35 -> 1.30, all passed (README)
+    governor:                      # lateral acceleration governor (docs/ARCHITECTURE.md)
+      lateral_accel_mps2: 2.0      # curve speed <= sqrt(this / curvature), v^2 tan(delta) / L <= this [m/s^2]; 0 = off
       decel_mps2: 2.0              # the curve limit is approached braking at most this hard [m/s^2]
       preview_s: 1.0               # the limit is read this far ahead (at the present speed) [s]
-      tasks: [straight, right]     # not left (yet): session 22's left model leaned on the shield braking it
-                                   # when it steered too hard far out; bounded, it reached 10 m/s towards queues
-                                   # (seed 11: 1 collision in 100 against 0). Session 23's model passes with it
-                                   # (seeds 0 / 11: 100 / 100 both, comfort 1.51 -> 1.50; Exp. 3: 0 collisions
-                                   # and no off-road against 1 and 1): add left with a make results run
+      tasks: [straight, right]     # tasks whose policy was validated with the governor (left: docs/models/left.md)
     constraints:
       circle_offset_m: 1.4
       veh_safe_distance_m: 3.5

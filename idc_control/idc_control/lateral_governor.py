@@ -43,9 +43,8 @@ class GovernorSettings:
 
     tasks: tuple[str, ...] = setting(
         ("straight", "right"),
-        doc="tasks the governor acts on (with lateral_accel_mps2 > 0): those whose policy was validated with it. "
-            "Not the shipped left model: it leans on the shield braking it when it steers too hard far out, and "
-            "with the steering bounded it drives faster into queues (left, seed 11: 1 collision in 100 against 0)")
+        doc="tasks the governor acts on (with lateral_accel_mps2 > 0): those whose policy was validated with it "
+            "(left: docs/models/left.md)")
 
     def enabled_for(self, task: str) -> bool:
         """Whether the governor acts on ``task``."""

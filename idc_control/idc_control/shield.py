@@ -55,19 +55,15 @@ TAIL_CONE_RAD = math.pi / 4  # ... and heads within this of the ego's heading [r
 @dataclass(frozen=True)
 class ShieldSettings:
     steps: int = setting(
-        10, ge=1, le=30, doc="n_ss: predicted steps that must be safe. 10 (1 s), not the paper's 5: braking from 4 "
-                             "m/s takes 1.3 s, and with 0.5 s the left turn drove at 3-4 m/s into E-W left-turners "
-                             "standing in its path, seen too late (left, 40 episodes: 2 collisions against 6)")
+        10, ge=1, le=30, doc="n_ss: predicted steps that must be safe (paper: 5; 10 = 1 s covers braking from "
+                             "4 m/s; docs/ARCHITECTURE.md)")
     distance_m: float = setting(3.0, gt=0.0, doc="circle centre distance the shield enforces [m]")
     road_margin_m: float = setting(
-        1.0, ge=0.0, doc="circle centres kept this far inside road edges [m]: 1.0 as in training keeps a car "
-                         "that drifts in its lane 2.9 m (circle centres) from one at the next lane's centre")
+        1.0, ge=0.0, doc="circle centres kept this far inside road edges [m] (as in training)")
     max_iterations: int = setting(3, ge=1, le=10, doc="re-linearizations before falling back")
     solver: Literal["daqp", "osqp"] = setting(
-        "daqp", doc="QP solver: daqp (dense dual active set, exact, ~25 us a solve here) or osqp (ADMM, ~0.6 ms "
-                    "a solve with its matrix update). Left, 10,000 recorded SUMO states: tracker p99 0.48 ms "
-                    "with daqp, 2.0 ms with osqp; the same 9,281 pass, daqp corrects 355 where osqp corrects "
-                    "325 and falls back 364 times against 394")
+        "daqp", doc="QP solver: daqp (dense dual active set, exact) or osqp (ADMM, slower with its matrix "
+                    "update); timings in docs/BENCHMARKS.md")
     pair_radius_m: float = setting(12.0, gt=0.0, doc="vehicle circle pairs closer than this become QP rows [m]")
     max_vehicle_rows: int = setting(48, ge=4, doc="most critical vehicle rows kept in the QP")
     fd_step: float = setting(1e-4, gt=0.0, doc="finite-difference step on the controls")

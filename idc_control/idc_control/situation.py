@@ -59,8 +59,8 @@ class EncoderSettings:
                    "as ahead / left of the ego, speed and relative heading, and an empty slot (one within "
                    "placeholder_gap_m / 2 of its placeholder, where no vehicle of its route can be) at a fixed "
                    "point of the ego frame, straight behind by relevant_before_m + placeholder_gap_m, standing, "
-                   "so that no input carries the ego's place on the map (the shipped left actor extrapolates on "
-                   "ego.y far out: README, Status of the trained models). The situation (what the models and "
+                   "so that no input carries the ego's place on the map (why: docs/TRAINING.md, the observation "
+                   "frame). The situation (what the models and "
                    "constraints roll forward) stays in the map frame")
     # Scales (the authors' code): ego [v_lon, v_lat, omega, x, y, phi]; phi scales in 1/rad here.
     ego_scale: tuple[float, float, float, float, float, float] = setting(
