@@ -264,7 +264,7 @@ def time_tracker(tracker: Tracker, states: list[tuple], cycles: int | None = Non
     gc0, pause0 = policy.collections_in_cycle, policy.pause_in_cycle_s
     stats0 = [st["collections"] for st in gc.get_stats()]
     tracker.set_candidates(tracker.paths)
-    times, cpu, between = np.empty(n), np.empty(n), np.empty(n)
+    times, cpu, between, between_cpu = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     gc_hit = np.zeros(n, dtype=bool)
     status = []
     for i in range(n):
@@ -277,16 +277,17 @@ def time_tracker(tracker: Tracker, states: list[tuple], cycles: int | None = Non
             cpu[i] = time.thread_time() - c
         gc_hit[i] = policy.collections_in_cycle > before
         status.append(d.shield_status)
-        t = time.perf_counter()
+        c, t = time.thread_time(), time.perf_counter()
         policy.between_cycles()
         between[i] = time.perf_counter() - t
+        between_cpu[i] = time.thread_time() - c
         load()
     p50, p95, p99 = _pct(times)
     c50, c95, c99 = _pct(cpu)
     status_a = np.array(status)
     names, counts = np.unique(status_a, return_counts=True)
     by_status = {str(k): dict(zip(("p50", "p99"), _pct(times[status_a == k], (50, 99)))) for k in names}
-    worst = int(np.argmax(times))
+    worst, worst_cpu = int(np.argmax(times)), int(np.argmax(cpu))
     out = {"tracker_ms_p50": p50, "tracker_ms_p95": p95, "tracker_ms_p99": p99,
            "tracker_ms_max": float(np.max(times) * 1e3), "tracker_cpu_ms_p50": c50, "tracker_cpu_ms_p95": c95,
            "tracker_cpu_ms_p99": c99, "tracker_cpu_ms_max": float(np.max(cpu) * 1e3)}
@@ -297,13 +298,17 @@ def time_tracker(tracker: Tracker, states: list[tuple], cycles: int | None = Non
                 "worst_cycle": {"cycle": worst, "state": worst % len(states), "wall_ms": float(times[worst] * 1e3),
                                 "cpu_ms": float(cpu[worst] * 1e3), "shield": status[worst],
                                 "gc_inside": bool(gc_hit[worst])},
+                "worst_cpu_cycle": {"cycle": worst_cpu, "state": worst_cpu % len(states),
+                                    "wall_ms": float(times[worst_cpu] * 1e3), "cpu_ms": float(cpu[worst_cpu] * 1e3),
+                                    "shield": status[worst_cpu], "gc_inside": bool(gc_hit[worst_cpu])},
                 "gc_policy": "between cycles" if policy.settings.enabled else "automatic",
                 "gc_collections_inside_cycles": policy.collections_in_cycle - gc0,
                 "gc_collections_by_generation": [st["collections"] - c for st, c in zip(gc.get_stats(), stats0)],
                 "load_objects_per_cycle": load.objects,
                 "gc_pause_inside_cycles_ms": 1e3 * (policy.pause_in_cycle_s - pause0),
                 "tracker_ms_max_without_gc_inside": float(times[~gc_hit].max() * 1e3) if (~gc_hit).any() else 0.0,
-                "between_cycles_ms_p99": _pct(between, (99,))[0], "between_cycles_ms_max": float(between.max() * 1e3)})
+                "between_cycles_ms_p99": _pct(between, (99,))[0], "between_cycles_ms_max": float(between.max() * 1e3),
+                "between_cycles_cpu_ms_max": float(between_cpu.max() * 1e3)})
     return out
 
 
@@ -336,10 +341,10 @@ def time_gc_policies(tracker: Tracker, states: list[tuple], cycles: int, policie
 
 #: what ``bench``'s JSON keeps of each GC policy's run (``gc`` section)
 _GC_KEYS = ("cycles", "gc_policy", "tracker_ms_p50", "tracker_ms_p99", "tracker_ms_p99_9", "tracker_ms_p99_99",
-            "tracker_ms_max", "tracker_cpu_ms_p99_99", "tracker_cpu_ms_max", "worst_cycle",
+            "tracker_ms_max", "tracker_cpu_ms_p99_99", "tracker_cpu_ms_max", "worst_cycle", "worst_cpu_cycle",
             "gc_collections_inside_cycles", "gc_pause_inside_cycles_ms", "gc_collections_by_generation",
             "load_objects_per_cycle", "full_collection_ms", "tracker_ms_max_without_gc_inside",
-            "between_cycles_ms_p99", "between_cycles_ms_max")
+            "between_cycles_ms_p99", "between_cycles_ms_max", "between_cycles_cpu_ms_max")
 
 
 def cpu_model() -> str:

@@ -383,8 +383,10 @@ def _bad(what: str, *args) -> Case:
 
 
 def fuzz_tracker(tracker, states: list[tuple], cases: int, seed: int, progress: bool = True,
-                 limits: Limits | None = None, gc_policy: GcPolicy | None = None) -> Campaign:
-    """``cases`` :meth:`Tracker.step` calls on generated inputs (:class:`TrackerCases`), counted."""
+                 limits: Limits | None = None, gc_policy: GcPolicy | None = None,
+                 max_seconds: float = math.inf) -> Campaign:
+    """``cases`` :meth:`Tracker.step` calls on generated inputs (:class:`TrackerCases`), counted; fewer if
+    ``max_seconds`` [s] of wall time run out first."""
     from tqdm import tqdm
 
     rng = np.random.default_rng(seed)
@@ -394,8 +396,11 @@ def fuzz_tracker(tracker, states: list[tuple], cases: int, seed: int, progress: 
     policy = gc_policy or GcPolicy()
     policy.after_startup()
     statuses: dict[str, int] = {}
+    end = time.monotonic() + max_seconds
     try:
         for i in tqdm(range(cases), desc="fuzz tracker", disable=not progress, mininterval=1.0):
+            if i % 100 == 0 and time.monotonic() > end:
+                break
             case = gen()
             run_tracker_case(tracker, case, camp, i, policy, statuses)
             if rng.random() < 0.01:
@@ -577,13 +582,18 @@ class GateFuzzer:
         return outcome
 
 
-def fuzz_gate(cases: int, seed: int, progress: bool = True, settings=None, gate_settings=None) -> Campaign:
-    """``cases`` :meth:`CommandGate.update` calls (:class:`GateFuzzer`), counted."""
+def fuzz_gate(cases: int, seed: int, progress: bool = True, settings=None, gate_settings=None,
+              max_seconds: float = math.inf) -> Campaign:
+    """``cases`` :meth:`CommandGate.update` calls (:class:`GateFuzzer`), counted; fewer if ``max_seconds``
+    [s] of wall time run out first."""
     from tqdm import tqdm
 
     fz = GateFuzzer(np.random.default_rng(seed), settings, gate_settings)
     camp = Campaign("gate", fz.limits, extra={"rate_violations": 0, "engaged_by_non_bool": 0})
+    end = time.monotonic() + max_seconds
     for i in tqdm(range(cases), desc="fuzz gate", disable=not progress, mininterval=1.0):
+        if i % 1000 == 0 and time.monotonic() > end:
+            break
         fz.run(i, fz.case(), camp)
     fz._fresh_gate()
     camp.extra.update({f"gate_refused_{k}": v for k, v in sorted(fz.refused.items())})
@@ -616,6 +626,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settings", help="a tracker.yaml (default: the shipped config/tracker.yaml)")
     ap.add_argument("--states", type=int, default=2000, help="SUMO states recorded to perturb (default: %(default)s)")
     ap.add_argument("--states-file", help="perturb the states of this bench --states-file (.npz) instead")
+    ap.add_argument("--max-seconds", type=float, default=math.inf,
+                    help="stop a target's campaign after this much wall time [s], reporting the cases done")
     ap.add_argument("--no-progress", dest="progress", action="store_false")
     args = ap.parse_args(argv)
     if args.cases < 1:
@@ -624,7 +636,7 @@ def main(argv: list[str] | None = None) -> int:
     camps = []
     if args.target in ("gate", "all"):
         t = time.perf_counter()
-        camp = fuzz_gate(args.cases, args.seed, args.progress)
+        camp = fuzz_gate(args.cases, args.seed, args.progress, max_seconds=args.max_seconds)
         out["gate"] = camp.summary(time.perf_counter() - t)
         camps.append(camp)
     if args.target in ("tracker", "all"):
@@ -648,7 +660,7 @@ def main(argv: list[str] | None = None) -> int:
         tracker.reset()
         tracker.set_candidates(tracker.paths)
         t = time.perf_counter()
-        camp = fuzz_tracker(tracker, states, args.cases, args.seed, args.progress)
+        camp = fuzz_tracker(tracker, states, args.cases, args.seed, args.progress, max_seconds=args.max_seconds)
         out["tracker"] = camp.summary(time.perf_counter() - t)
         out["tracker"]["input_counts"] = dict(getattr(tracker, "input_counts", {}))
         out["tracker"]["realistic_states"] = len(states)
