@@ -602,6 +602,8 @@ def cmd_safety(args) -> int:
         scenario.task(t)  # an unknown task refused here, naming the file
     if args.workers < 1:
         raise SystemExit(f"--workers must be >= 1, got {args.workers}")
+    if args.checkpoint and len(tasks) > 1:
+        raise SystemExit(f"--checkpoint is one task's model: give --task too (not {args.task})")
     families = tuple(args.families) if args.families else FAMILIES
     summary = safety(tasks, Path(args.out), args.controller, args.quick, args.scenario, args.tracker_params,
                      args.workers, families, not args.no_progress, args.sumo_check, args.checkpoint)

@@ -40,8 +40,8 @@ FAMILIES = ("CCRs", "CCRm", "CCRb", "cut-in", "CCFtap", "crossing", "degraded")
 #: what the controller is fed in a degraded case (the judge always sees the true motion):
 #: ``nan_speed`` the threat's speed is NaN in every cycle (its position known); ``missing`` the threat's track
 #: is absent in every ``DEGRADED_PERIOD``-th cycle; ``dropped`` every ``DEGRADED_PERIOD``-th cycle all inputs
-#: are the previous cycle's again (a lost message: the node's cache then holds 0.2 s old inputs, within its
-#: 0.3 s ego timeout, so it runs on them); ``late`` the threat's state is ``LATE_STEPS`` cycles old throughout
+#: are the previous cycle's again (a lost message: the node's cache then holds inputs one cycle older, within
+#: its 0.3 s ego timeout, so it runs on them); ``late`` the threat's state is ``LATE_STEPS`` cycles old throughout
 DEGRADATIONS = ("nan_speed", "missing", "dropped", "late")
 DEGRADED_PERIOD = 4
 LATE_STEPS = 3  # 0.3 s

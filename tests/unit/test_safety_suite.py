@@ -183,3 +183,6 @@ def test_cli_help_names_the_options(capsys):
         assert option in out
     with pytest.raises(SystemExit):
         build_parser().parse_args(["safety", "--out", "x", "--controller", "sac"])  # not offered
+    args = build_parser().parse_args(["safety", "--out", "x", "--checkpoint", "config/models/left.pt"])
+    with pytest.raises(SystemExit, match="one task's model"):
+        args.func(args)  # one checkpoint cannot drive every task
