@@ -222,7 +222,7 @@ class SafetyShield:
             states[-1], u_end, np.ascontiguousarray(others_pred[0]), (states.shape[0] - 1) * self.dt, limit,
             self._model, self.dt, self.p.a_min,
             self.c.circle_offset_m, self._tail_steps, self._reaction_steps, TAIL_LATERAL_M, math.cos(TAIL_CONE_RAD),
-            s.stopping_tail_standing_mps, s.stopping_others_decel_mps2, *self._road, self._margin))
+            s.stopping_tail_standing_mps, s.stopping_others_decel_mps2))
 
     def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray
                ) -> tuple[np.ndarray, bool, bool, float]:

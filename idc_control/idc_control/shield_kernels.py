@@ -166,7 +166,7 @@ def _braked_travel(v, decel, t):
 
 @nb.njit(cache=True)
 def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, offset, max_steps, reaction_steps,
-                       lateral_m, cos_cone, standing_mps, others_decel, dirs, stops, ranges, signs, margin):
+                       lateral_m, cos_cone, standing_mps, others_decel):
     """Whether the ego can still brake to a standstill from ``x_end`` (the horizon's last state, ``t_end`` [s]
     from now) without coming closer than ``limit`` (M, 2, 2) to any vehicle in or across its path: the terminal
     stopping condition.
@@ -179,9 +179,9 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
     every vehicle slower than ``standing_mps`` [m/s] whatever its heading (a car standing across the path, a
     virtual wall). This is the safe longitudinal distance of Shalev-Shwartz et al. (RSS, 2017) with the
     leader's braking ``others_decel`` and the follower's response time and braking ``a_brake``, evaluated on the
-    ego's nonlinear model instead of a point mass. The stop must also stay on the road (the arms' lateral
-    ranges less ``margin`` [m], as :func:`is_safe`): braking with the wheels turned must not count as a way out
-    by leaving the road."""
+    ego's nonlinear model instead of a point mass. The caller gives the stop's wheel angle (the controlled stop
+    follows the path); the road is the horizon's concern, not checked here, since a constant angle only
+    approximates a stop along a curved path and would find every turn's exit "off the road"."""
     c0, s0 = math.cos(x_end[4]), math.sin(x_end[4])
     m_count = others_now.shape[0]
     leader = np.zeros(m_count, dtype=np.bool_)
@@ -210,8 +210,6 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
             travel = _braked_travel(max(others_now[m, 2], 0.0), others_decel, t_end + k * dt)
             others_k[m, 0] = others_now[m, 0] + travel * math.cos(others_now[m, 3])
             others_k[m, 1] = others_now[m, 1] + travel * math.sin(others_now[m, 3])
-        if road_excess(states[k], offset, dirs, stops, ranges, signs, margin) > 1e-9:
-            return False
         pair_distances(states[k], others_k, offset, work)
         for m in range(m_count):
             if leader[m]:
@@ -351,7 +349,7 @@ def warm_up() -> None:
     is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))
     rollout_is_safe(x0, u, others, limit, p, 0.1, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)), states)
     stopping_tail_safe(states[-1], np.array([0.0, 0.0]), others[0], 0.2, limit, p, 0.1, -3.0, 1.4, 40, 2, 2.0, 0.7,
-                       0.5, 3.0, dirs, stops, ranges, signs, 1.0)
+                       0.5, 3.0)
     road_excess(x0, 1.4, dirs, stops, ranges, signs, 1.0)
     rows = 4 + 4 + 8
     linearize(x0, u, states, others, limit, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,

@@ -278,13 +278,15 @@ def test_stopping_condition_assumes_the_leader_may_brake_hard():
     assert r.status == "corrected" and r.u[1] < 1.5
 
 
-def test_stopping_condition_does_not_count_leaving_the_road_as_a_way_to_stop():
-    # with the wheels turned hard left, braking from 9 m/s would curve out of the entry arm before reaching the
-    # car standing ahead: that is no way to stop, the shield must brake (on the road) instead
+def test_stopping_condition_checks_the_stop_along_the_path_not_a_swerve():
+    # with the wheels turned hard left, braking from 9 m/s would curve away from the car standing ahead; the
+    # controlled stop follows the lane (delta_stop 0), and that stop must be possible: the shield brakes
     x0 = np.array([1.875, -62.0, 9.0, 0.0, math.pi / 2, 0.0])
     queue = np.array([[1.875, -44.0, 0.0, math.pi / 2]])
-    r = SHIELD.solve(x0, np.array([0.3, 1.5]), SHIELD.predict_others(queue, np.zeros(1), SC))
-    assert r.status in ("corrected", "fallback") and r.u[1] < 0.0
+    pred = SHIELD.predict_others(queue, np.zeros(1), SC)
+    swerving = SHIELD.solve(x0, np.array([0.3, 1.5]), pred)  # no stop angle given: the swerve's angle is held
+    r = SHIELD.solve(x0, np.array([0.3, 1.5]), pred, delta_stop=0.0)
+    assert r.status in ("corrected", "fallback") and r.u[1] < swerving.u[1] and r.u[1] < 0.0
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
