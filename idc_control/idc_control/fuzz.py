@@ -112,6 +112,8 @@ class Campaign:
     extra: dict[str, int] = field(default_factory=dict)  # target-specific counters
     findings: list[dict] = field(default_factory=list)
     times: list[float] = field(default_factory=list)  # [s] per call
+    kinds: list[str] = field(default_factory=list)  # the kind of each call
+    cpu_times: list[float] = field(default_factory=list)  # [s] thread CPU time per call (NaN: not measured)
 
     def count(self, kind: str, outcome: str) -> None:
         d = self.by_kind.setdefault(kind, {})
@@ -123,11 +125,13 @@ class Campaign:
                                   "detail": detail[:300]})
 
     def record(self, index: int, case: Case, result: Any = None, error: BaseException | None = None,
-               command: Any = None, seconds: float = 0.0) -> str:
-        """Count one call's outcome; returns it (``accepted``, ``refused``, ``escaped``, ``bad_refusal``,
-        ``non_finite``, ``out_of_limits``)."""
+               command: Any = None, seconds: float = 0.0, cpu_seconds: float = math.nan) -> str:
+        """Count one call's outcome (its wall and thread CPU time [s]); returns it (``accepted``, ``refused``,
+        ``escaped``, ``bad_refusal``, ``non_finite``, ``out_of_limits``)."""
         self.cases += 1
         self.times.append(seconds)
+        self.cpu_times.append(cpu_seconds)
+        self.kinds.append(case.kind)
         if error is not None:
             name = type(error).__name__
             if case.well_typed:
@@ -161,11 +165,17 @@ class Campaign:
     def summary(self, wall_s: float) -> dict:
         t = np.asarray(self.times) * 1e3
         p50, p99 = (np.percentile(t, (50, 99)) if len(t) else (math.nan, math.nan))
+        kinds, cpu = np.asarray(self.kinds), np.asarray(self.cpu_times) * 1e3
+        by_kind = {k: {"p99": float(np.percentile(t[kinds == k], 99)), "max": float(t[kinds == k].max())}
+                   for k in KINDS if (kinds == k).any()}
         return {"target": self.target, "cases": self.cases, "findings": self.findings_count,
                 "escaped": self.escaped, "refused": self.refused, "bad_refusals": self.bad_refusals,
                 "non_finite_commands": self.non_finite_commands, "out_of_limit_commands": self.out_of_limit_commands,
                 **self.extra, "by_kind": self.by_kind, "malformed": self.malformed, "limits": vars(self.limits),
                 "cycle_ms": {"p50": float(p50), "p99": float(p99), "max": float(t.max()) if len(t) else math.nan},
+                "cycle_ms_by_kind": by_kind,
+                "cycle_cpu_ms": {"p50": float(np.nanpercentile(cpu, 50)), "p99": float(np.nanpercentile(cpu, 99)),
+                                 "max": float(np.nanmax(cpu))} if np.isfinite(cpu).any() else {},
                 "wall_s": wall_s, "cases_per_s": self.cases / wall_s if wall_s > 0 else math.nan,
                 "first_findings": self.findings}
 
@@ -418,17 +428,17 @@ def run_tracker_case(tracker, case: Case, camp: Campaign, index: int = 0, policy
     policy = policy or GcPolicy()
     err, cmd, dec = None, None, None
     with policy.cycle():
-        t = time.perf_counter()
+        c, t = time.thread_time(), time.perf_counter()
         try:
             dec = tracker.step(*case.args)
             cmd = dec.command
         except Exception as e:  # noqa: BLE001 -- counting what escapes is the point
             err = e
-        dt = time.perf_counter() - t
+        dt, dc = time.perf_counter() - t, time.thread_time() - c
     policy.between_cycles()
     if dec is not None and statuses is not None:
         statuses[dec.shield_status] = statuses.get(dec.shield_status, 0) + 1
-    outcome = camp.record(index, case, dec, err, cmd, dt)
+    outcome = camp.record(index, case, dec, err, cmd, dt, dc)
     if dec is not None and not case.well_typed and dec.shield_status == "stop":
         d = camp.malformed[case.what]
         d["of which stop"] = d.get("of which stop", 0) + 1  # accepted as a controlled stop: a safe reaction
