@@ -48,6 +48,8 @@ def test_small_tracker_campaign_finds_nothing_and_covers_every_kind(tracker, sta
     assert set(out["refused"]) <= {"ValueError", "TypeError"}
     assert out["gc_inside_cycles"] == 0
     assert 0 < out["cycle_ms"]["p50"] <= out["cycle_ms"]["p99"] <= out["cycle_ms"]["max"]
+    assert 0 < out["cycle_cpu_ms"]["p50"] <= out["cycle_cpu_ms"]["max"]
+    assert set(out["cycle_ms_by_kind"]) == set(fuzz.KINDS)
 
 
 def test_small_gate_campaign_keeps_limits_and_rates():
