@@ -212,10 +212,11 @@ class TrackerCases:
         ego[3:] += r.normal(0.0, (0.05, 0.05, 0.05))
         n = len(v)
         keep = r.random(n) > 0.1
-        x, y = np.asarray(v.x, float)[keep] + r.normal(0, 0.3, keep.sum()), np.asarray(v.y, float)[keep]
-        y = y + r.normal(0, 0.3, len(y))
-        speed = np.maximum(0.0, np.asarray(v.speed, float)[keep] + r.normal(0, 0.3, len(y)))
-        heading = np.asarray(v.heading, float)[keep] + r.normal(0, 0.03, len(y))
+        m = int(keep.sum())
+        x = np.asarray(v.x, float)[keep] + r.normal(0, 0.3, m)
+        y = np.asarray(v.y, float)[keep] + r.normal(0, 0.3, m)
+        speed = np.maximum(0.0, np.asarray(v.speed, float)[keep] + r.normal(0, 0.3, m))
+        heading = np.asarray(v.heading, float)[keep] + r.normal(0, 0.03, m)
         route = np.asarray(v.route, np.int64)[keep]
         what = "noise"
         if r.random() < 0.3:  # a car close ahead of the ego, standing or slower
