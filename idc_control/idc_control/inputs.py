@@ -82,7 +82,7 @@ def clean_vehicles(v: VehicleArrays, ego_heading: float, max_distance: float, n_
     speed[bad_speed] = 0.0
     heading[bad_heading] = ego_heading
     heading[wrapped] = wrap_angle(heading[wrapped])
-    route_i = np.where(bad_route, -1.0, np.nan_to_num(route_f, nan=-1.0)).astype(np.int64)
+    route_i = np.where(bad_route, -1.0, np.nan_to_num(route_f, nan=-1.0, posinf=-1.0, neginf=-1.0)).astype(np.int64)
     pick = lambda a: None if a is None else np.asarray(a)[near]  # noqa: E731
     ids = [i for i, k in zip(v.ids, near) if k] if len(v.ids) else ()
     return VehicleArrays(x[near], y[near], heading[near], speed[near], route_i[near], pick(v.length),

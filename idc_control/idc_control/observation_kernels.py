@@ -227,7 +227,10 @@ def _f(a) -> np.ndarray:
 
 def vehicle_fields(v: VehicleArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``x, y, speed, heading`` (float64) and ``route`` (int64) of ``v`` as the kernels take them."""
-    return _f(v.x), _f(v.y), _f(v.speed), _f(v.heading), np.ascontiguousarray(v.route, dtype=np.int64)
+    route = np.asarray(v.route)
+    if route.dtype.kind == "f":  # a non-finite route index is "unknown" (-1); idc_control.inputs counts it
+        route = np.where(np.isfinite(route), route, -1.0)
+    return _f(v.x), _f(v.y), _f(v.speed), _f(v.heading), np.ascontiguousarray(route, dtype=np.int64)
 
 
 class CandidateObserver:

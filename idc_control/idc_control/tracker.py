@@ -245,10 +245,10 @@ class Tracker:
 
     def _step(self, ego, vehicles: VehicleArrays, lights: Mapping[str, str], t0: float,
               events: dict[str, int]) -> Decision:
-        try:
-            ego = np.array(ego, dtype=float)
-        except (TypeError, ValueError):
-            raise TypeError(f"ego: expected 6 numbers [p_x, p_y, v_lon, v_lat, phi, omega], got {ego!r}") from None
+        raw_ego = np.asarray(ego)
+        if raw_ego.dtype.kind not in "biuf":  # strings, objects, complex: not a state, even if they parse
+            raise TypeError(f"ego: expected 6 numbers [p_x, p_y, v_lon, v_lat, phi, omega], got {ego!r}")
+        ego = raw_ego.astype(float)
         check_vehicles(vehicles)
         lights = clean_lights(lights, events)
         if ego.shape != (6,) or not np.isfinite(ego).all():

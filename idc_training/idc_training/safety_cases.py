@@ -384,10 +384,15 @@ def suite_cases(ctx: TaskContext, paths: Sequence[Path], grid: SuiteGrid = FULL_
 
 # ------------------------------------------------------------------------------------------------ avoidability
 
+#: a candidate path counts as a way out only if it passes within this of the ego's start [m] (candidates of other
+#: exit lanes run side by side after the junction: the ego cannot be teleported onto one)
+START_TOLERANCE_M = 0.5
+
+
 def avoidability(case: Case, ctx: TaskContext, paths: Sequence[Path], grid: SuiteGrid = FULL_GRID,
                  constraints: ConstraintSettings = ConstraintSettings()) -> dict:
     """Whether the case's threat can be avoided from its start within the vehicle's limits: the ego on any
-    candidate path, braking at ``a_min``, keeping its speed or accelerating at ``a_max`` (to
+    candidate path through its start (:data:`START_TOLERANCE_M`), braking at ``a_min``, keeping its speed or accelerating at ``a_max`` (to
     ``grid.max_speed_mps``). Returns ``avoidable``, ``by`` (the first manoeuvre that avoids it: e.g.
     ``brake@0``, the path index after the ``@``; None) and ``brake_impact_speed_mps`` (the ego's speed at
     contact braking on path 0; None without contact)."""
@@ -401,7 +406,12 @@ def avoidability(case: Case, ctx: TaskContext, paths: Sequence[Path], grid: Suit
     s = travelled(v, case.ego_s0)
     others = case.threat.states[:, None, :]  # (n + 1, 1, 4)
     first_hit = []
+    start_xy, start_heading, _ = paths[0].at_arc_length(np.array([case.ego_s0]))
     for j, path in enumerate(paths):
+        xy0, heading0, _ = path.at_arc_length(np.array([case.ego_s0]))
+        if (np.hypot(*(xy0[0] - start_xy[0])) > START_TOLERANCE_M
+                or abs(math.remainder(float(heading0[0] - start_heading[0]), 2 * math.pi)) > 0.1):
+            continue  # this candidate does not pass through the ego's start: following it is no manoeuvre
         xy, heading, _ = path.at_arc_length(s)
         z = np.zeros_like(heading)
         ego = np.stack([xy[..., 0], xy[..., 1], v, z, heading, z], -1)  # (3, n + 1, 6)

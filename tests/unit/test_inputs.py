@@ -50,6 +50,8 @@ def test_tracker_refuses_wrong_types_with_one_clear_error(tracker):
     ego = np.array([LANE_X, -60.0, 5.0, 0.0, NORTH, 0.0])
     with pytest.raises(TypeError, match="ego: expected 6 numbers"):
         tracker.step(["a"] * 6, VehicleArrays.empty(), _green(tracker))
+    with pytest.raises(TypeError, match="ego: expected 6 numbers"):  # numbers as strings are no state either
+        tracker.step([str(v) for v in ego], VehicleArrays.empty(), _green(tracker))
     bad = _one(-40.0, 0.0)
     with pytest.raises(ValueError, match=r"vehicles\.heading"):
         tracker.step(ego, VehicleArrays(bad.x, bad.y, np.zeros(3), bad.speed, bad.route), _green(tracker))
@@ -120,6 +122,18 @@ def test_a_vehicle_on_top_of_the_ego_gives_the_emergency_stop(tracker):
     d = tracker.step(ego, _one(-49.0, 3.0), _green(tracker))
     assert d.shield_status == "stop" and d.command[1] == tracker.ctx.vehicle.a_min
     assert "threat" in d.stop_reason and d.input_events == {"overlap": 1}
+
+
+def test_a_non_finite_route_index_reads_as_unknown_without_warnings(tracker):
+    import warnings
+
+    v = _one(-30.0, 3.0)
+    v = VehicleArrays(v.x, v.y, v.heading, v.speed, np.array([np.nan]))
+    tracker.reset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        d = tracker.step(np.array([LANE_X, -50.0, 5.0, 0.0, NORTH, 0.0]), v, _green(tracker))
+    assert np.isfinite(d.command).all()
 
 
 def test_valid_input_takes_the_fast_path_and_is_not_copied(tracker):
