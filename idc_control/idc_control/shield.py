@@ -372,6 +372,12 @@ class SafetyShield:
             return None
         return res.x
 
+    def brake(self, x0: np.ndarray, others_pred: np.ndarray, delta: float) -> ShieldResult:
+        """The fallback (braking at ``a_min``, the front wheels at ``delta`` [rad]) from ``x0``, as a result;
+        for a caller that holds a stop in progress. The limits are those of the last :meth:`solve`."""
+        return self._fallback(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(others_pred, dtype=float),
+                              delta, 0)
+
     def _fallback(self, x0, others_pred, delta: float, iterations: int) -> ShieldResult:
         u = np.array([float(np.clip(delta, -self.p.delta_max, self.p.delta_max)), self.p.a_min])
         U = np.empty((self.s.steps, 2))

@@ -37,6 +37,7 @@ from .situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, T
 from .vehicle import ActionScaling
 
 STOP_LOOKAHEAD_S = 1.0  # the path-keeping controlled stop aims at the path this far ahead [s]
+BRAKE_RELEASE_MPS = 0.1  # a shield stop (fallback) holds until the policy's action passes or below this [m/s]
 
 
 @dataclass(frozen=True)
@@ -140,6 +141,7 @@ class Tracker:
         on the car new candidates arrive while it drives."""
         self.chosen = -1
         self.stop_path = -1
+        self.braking = False  # a shield stop is in progress (see BRAKE_RELEASE_MPS)
         self.last_command = np.array([0.0, self.ctx.vehicle.a_min])
 
     def set_candidates(self, paths: Sequence[Path]) -> None:
@@ -308,6 +310,12 @@ class Tracker:
             stop = self._stop_steering(obs, seg, float(ego[2])) if path_stop else None
             res: ShieldResult = self.shield.solve(ego, target, others_pred, delta_hold=float(self.last_command[0]),
                                                   delta_rate=rate, delta_stop=stop)
+            if self.braking and res.status == "corrected" and ego[2] > BRAKE_RELEASE_MPS:
+                # a stop in progress goes on until the policy's own action is safe again or the ego stands: a
+                # correction that swerves or eases off the brake is checked on a stop it would no longer drive
+                res = self.shield.brake(ego, others_pred, stop if stop is not None else float(self.last_command[0]))
+            self.braking = res.status == "fallback" or (self.braking and res.status != "pass"
+                                                        and ego[2] > BRAKE_RELEASE_MPS)
             cmd, status, horizon, u_seq = res.u, res.status, res.horizon, res.u_seq
             if status != "fallback":
                 self.stop_path = -1
