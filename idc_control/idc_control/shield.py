@@ -162,11 +162,18 @@ class SafetyShield:
         kernels.rollout(np.ascontiguousarray(x0, dtype=float), u_seq, self._model, self.dt, out)
         return out
 
-    def predict_others(self, others: np.ndarray, curvature: np.ndarray, scenario) -> np.ndarray:
-        """Others' slots (n+1, M, 4) over the horizon: F_pred (:func:`~idc_control.prediction.predict_horizon`),
-        compiled for the 10 Hz loop (tested equal)."""
+    @property
+    def prediction_steps(self) -> int:
+        """Steps of F_pred :meth:`solve` uses: the horizon's, then the stopping condition's (for drivers who do not
+        brake)."""
+        return self.s.steps + self._tail_steps
+
+    def predict_others(self, others: np.ndarray, curvature: np.ndarray, scenario, steps: int | None = None
+                       ) -> np.ndarray:
+        """Others' slots (steps+1, M, 4): F_pred (:func:`~idc_control.prediction.predict_horizon`), compiled for
+        the 10 Hz loop (tested equal), over the horizon (default) or ``steps`` (e.g. :attr:`prediction_steps`)."""
         j = scenario.spec.junction
-        out = np.empty((self.s.steps + 1,) + np.shape(others))
+        out = np.empty(((self.s.steps if steps is None else steps) + 1,) + np.shape(others))
         kernels.predict_others(np.ascontiguousarray(others, dtype=float),
                                np.ascontiguousarray(curvature, dtype=float), float(j.x_range_m[0]),
                                float(j.x_range_m[1]), float(j.y_range_m[0]), float(j.y_range_m[1]), self.dt, out)
@@ -222,7 +229,7 @@ class SafetyShield:
             states[-1], u_end, np.ascontiguousarray(others_pred[0]), (states.shape[0] - 1) * self.dt, limit,
             self._model, self.dt, self.p.a_min,
             self.c.circle_offset_m, self._tail_steps, self._reaction_steps, TAIL_LATERAL_M, math.cos(TAIL_CONE_RAD),
-            s.stopping_tail_standing_mps, s.stopping_others_decel_mps2))
+            s.stopping_tail_standing_mps, s.stopping_others_decel_mps2, others_pred, states.shape[0] - 1))
 
     def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray
                ) -> tuple[np.ndarray, bool, bool, float]:

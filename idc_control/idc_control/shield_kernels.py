@@ -154,6 +154,9 @@ def rollout_is_safe(x0, u_seq, others_pred, limit, p, dt, offset, dirs, stops, r
     return is_safe(states, others_pred, limit, offset, dirs, stops, ranges, signs, margin, work)
 
 
+CROSSING_COS = -0.1  # cos of the largest heading difference of a car that crosses rather than comes towards the ego
+
+
 @nb.njit(cache=True)
 def _braked_travel(v, decel, t):
     """Distance [m] covered in ``t`` [s] from speed ``v`` [m/s] braking at ``decel`` [m/s^2] to a stop (constant
@@ -166,7 +169,7 @@ def _braked_travel(v, decel, t):
 
 @nb.njit(cache=True)
 def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, offset, max_steps, reaction_steps,
-                       lateral_m, cos_cone, standing_mps, others_decel):
+                       lateral_m, cos_cone, standing_mps, others_decel, others_on, n_end):
     """Whether the ego can still brake to a standstill from ``x_end`` (the horizon's last state, ``t_end`` [s]
     from now) without coming closer than ``limit`` (M, 2, 2) to any vehicle in or across its path: the terminal
     stopping condition.
@@ -179,13 +182,21 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
     every vehicle slower than ``standing_mps`` [m/s] whatever its heading (a car standing across the path, a
     virtual wall). This is the safe longitudinal distance of Shalev-Shwartz et al. (RSS, 2017) with the
     leader's braking ``others_decel`` and the follower's response time and braking ``a_brake``, evaluated on the
-    ego's nonlinear model instead of a point mass. The caller gives the stop's wheel angle (the controlled stop
+    ego's nonlinear model instead of a point mass.
+
+    A driver who does not brake is the other hypothesis: ``others_on`` (K, M, 4) is F_pred continued (constant
+    speed, turning in the junction) from now, step ``n_end`` being the horizon's end; every moving vehicle ahead
+    that does not come towards the ego (heading within about 96 degrees of its own, at any lateral offset: a car
+    merging into or crossing its path, not oncoming traffic) must not come closer than ``limit`` under it either, for the steps
+    ``others_on`` covers. The caller gives the stop's wheel angle (the controlled stop
     follows the path); the road is the horizon's concern, not checked here, since a constant angle only
     approximates a stop along a curved path and would find every turn's exit "off the road"."""
     c0, s0 = math.cos(x_end[4]), math.sin(x_end[4])
     m_count = others_now.shape[0]
     leader = np.zeros(m_count, dtype=np.bool_)
+    driving_on = np.zeros(m_count, dtype=np.bool_)
     any_leader = False
+    k_on = others_on.shape[0] - 1 - n_end  # tail steps the continued prediction covers
     for m in range(m_count):
         travel = _braked_travel(max(others_now[m, 2], 0.0), others_decel, t_end)
         dx = others_now[m, 0] + travel * math.cos(others_now[m, 3]) - x_end[0]
@@ -195,6 +206,11 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
                           or others_now[m, 2] < standing_mps):
             leader[m] = True
             any_leader = True
+        if k_on > 0 and others_now[m, 2] >= standing_mps:
+            ex, ey = others_on[n_end, m, 0] - x_end[0], others_on[n_end, m, 1] - x_end[1]
+            if c0 * ex + s0 * ey > 0.0 and math.cos(others_on[n_end, m, 3] - x_end[4]) > CROSSING_COS:
+                driving_on[m] = True
+                any_leader = True
     if not any_leader:
         return True
     brake = np.empty((max_steps, 2))
@@ -217,6 +233,14 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
                     for j in range(2):
                         if work[m, i, j] < limit[m, i, j] - 1e-9:
                             return False
+        if k <= k_on:
+            pair_distances(states[k], others_on[n_end + k], offset, work)
+            for m in range(m_count):
+                if driving_on[m]:
+                    for i in range(2):
+                        for j in range(2):
+                            if work[m, i, j] < limit[m, i, j] - 1e-9:
+                                return False
         if states[k, 2] <= 0.0 and k >= reaction_steps:  # stopped; the others only get farther or stand
             break
     return True
@@ -349,7 +373,7 @@ def warm_up() -> None:
     is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))
     rollout_is_safe(x0, u, others, limit, p, 0.1, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)), states)
     stopping_tail_safe(states[-1], np.array([0.0, 0.0]), others[0], 0.2, limit, p, 0.1, -3.0, 1.4, 40, 2, 2.0, 0.7,
-                       0.5, 3.0)
+                       0.5, 3.0, others, 2)
     road_excess(x0, 1.4, dirs, stops, ranges, signs, 1.0)
     rows = 4 + 4 + 8
     linearize(x0, u, states, others, limit, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,

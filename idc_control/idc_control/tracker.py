@@ -304,7 +304,8 @@ class Tracker:
                 target, governed = np.array([delta, a]), True
         if self.settings.shield_enabled:
             others, curvature = self._shield_vehicles(ego, fields)
-            others_pred = self.shield.predict_others(others, curvature, self.ctx.scenario)
+            others_pred = self.shield.predict_others(others, curvature, self.ctx.scenario,
+                                                     self.shield.prediction_steps)
             rate = self.settings.max_steering_rate_rps * self.shield.dt or None
             path_stop = self.settings.stop_steering == "path"
             stop = self._stop_steering(obs, seg, float(ego[2])) if path_stop else None

@@ -278,6 +278,21 @@ def test_stopping_condition_assumes_the_leader_may_brake_hard():
     assert r.status == "corrected" and r.u[1] < 1.5
 
 
+def test_stopping_condition_covers_a_car_crossing_ahead_that_does_not_brake():
+    # a car from the right crossing the ego's lane 18 m ahead at 8 m/s: if it brakes it stops short of the lane,
+    # if it drives on it is in the lane when the ego, braking only after 1 s more at full throttle, gets there
+    x0 = np.array([1.875, -60.0, 8.0, 0.0, math.pi / 2, 0.0])
+    crossing = np.array([[15.0, -42.0, 8.0, math.pi]])
+    r = SHIELD.solve(x0, np.array([0.0, 1.5]), SHIELD.predict_others(crossing, np.zeros(1), SC,
+                                                                      SHIELD.prediction_steps))
+    assert r.status in ("corrected", "fallback") and r.u[1] < 1.5
+    # the same car oncoming in the next lane (it comes towards the ego: the yield rule's and the horizon's)
+    oncoming = np.array([[-1.875, -30.0, 8.0, -math.pi / 2]])
+    r = SHIELD.solve(x0, np.array([0.0, 1.5]), SHIELD.predict_others(oncoming, np.zeros(1), SC,
+                                                                      SHIELD.prediction_steps))
+    assert r.status == "pass"
+
+
 def test_stopping_condition_checks_the_stop_along_the_path_not_a_swerve():
     # with the wheels turned hard left, braking from 9 m/s would curve away from the car standing ahead; the
     # controlled stop follows the lane (delta_stop 0), and that stop must be possible: the shield brakes
