@@ -20,6 +20,7 @@
     max_lateral_speed_mps: 5.0     # [m/s]
     max_yaw_rate_rps: 2.0          # [rad/s]
     max_distance_m: 2000.0         # from the junction centre [m]
+    hold_missing_s: 0.5            # a vanished vehicle is kept this long, moved on at its last speed [s]
     hysteresis: 0.1                # switch path only if its critic value is lower by this much
     max_steering_rate_rps: 0.0     # front-wheel angle rate the shield keeps [rad/s]; 0 = none (docs/ARCHITECTURE.md)
     shield_enabled: true

@@ -112,3 +112,44 @@ def read_vehicles(v: VehicleArrays, ego_heading: float, max_distance: float, n_r
     if all_valid(*vehicle_fields(v), n_routes, float(max_distance)):
         return v
     return clean_vehicles(v, ego_heading, max_distance, n_routes, {} if counts is None else counts)
+
+
+class TrackMemory:
+    """Vehicles that vanish from the input are kept for ``hold_s`` [s], moved on at their last speed and heading
+    (counted ``held``): a detection dropped for a cycle or two does not hide a vehicle from the shield. Works
+    on the tracks' ids; without ids nothing is held."""
+
+    def __init__(self, hold_s: float, dt: float) -> None:
+        self.hold_cycles = int(round(hold_s / dt))
+        self.dt = dt
+        self.reset()
+
+    def reset(self) -> None:
+        self._last: VehicleArrays | None = None  # last cycle's vehicles, held ones included
+        self._age = np.zeros(0, dtype=np.int64)  # cycles since each of them was seen
+
+    def __call__(self, v: VehicleArrays, counts: dict[str, int]) -> VehicleArrays:
+        """``v`` with the held vehicles appended (``v`` itself where none is held)."""
+        last, self._last = self._last, v
+        age_last, self._age = self._age, np.zeros(len(v), dtype=np.int64)
+        if self.hold_cycles <= 0 or last is None or not len(last.ids) or not len(last):
+            return v
+        seen = set(v.ids)
+        keep = np.array([i not in seen for i in last.ids]) & (age_last < self.hold_cycles)
+        if not keep.any():
+            return v
+        k = np.flatnonzero(keep)
+        step = self.dt * np.maximum(np.asarray(last.speed, float)[k], 0.0)
+        h = np.asarray(last.heading, float)[k]
+        counts["held"] = counts.get("held", 0) + len(k)
+        size = [None if a is None or b is None else np.concatenate([np.asarray(a, float), np.asarray(b, float)[k]])
+                for a, b in ((v.length, last.length), (v.width, last.width))]
+        merged = VehicleArrays(
+            np.concatenate([np.asarray(v.x, float), np.asarray(last.x, float)[k] + step * np.cos(h)]),
+            np.concatenate([np.asarray(v.y, float), np.asarray(last.y, float)[k] + step * np.sin(h)]),
+            np.concatenate([np.asarray(v.heading, float), h]),
+            np.concatenate([np.asarray(v.speed, float), np.asarray(last.speed, float)[k]]),
+            np.concatenate([np.asarray(v.route), np.asarray(last.route)[k]]).astype(np.int64),
+            size[0], size[1], list(v.ids) + [last.ids[i] for i in k])
+        self._last, self._age = merged, np.concatenate([self._age, age_last[k] + 1])
+        return merged

@@ -29,7 +29,7 @@ from idc_planning.settings import from_mapping, setting
 from . import observation_kernels as obs_kernels
 from .checkpoint import Policy, checked_policy, read_checkpoint
 from .constraints import ConstraintSettings, RoadBounds
-from .inputs import check_vehicles, clean_lights, clean_vehicles
+from .inputs import TrackMemory, check_vehicles, clean_lights, clean_vehicles
 from .lateral_governor import (GovernorSettings, governed_acceleration, governed_steering, path_steering_need,
                                pursuit_steering, speed_ceiling)
 from .shield import SafetyShield, ShieldResult, ShieldSettings
@@ -48,6 +48,9 @@ class TrackerSettings:
     max_lateral_speed_mps: float = setting(5.0, gt=0.0, doc="|v_lat| beyond this is out of the envelope [m/s]")
     max_yaw_rate_rps: float = setting(2.0, gt=0.0, doc="|omega| beyond this is out of the envelope [rad/s]")
     max_distance_m: float = setting(2000.0, gt=0.0, doc="positions this far from the junction are invalid [m]")
+    hold_missing_s: float = setting(
+        0.5, ge=0.0, le=2.0, doc="a vehicle that vanishes from the input is kept this long, moved on at its last "
+                                 "speed and heading [s] (idc_control.inputs.TrackMemory); 0 = off")
     max_steering_rate_rps: float = setting(
         0.0, ge=0.0, doc="front-wheel angle rate the command keeps [rad/s] (0: none); the car's command gate "
                          "limits it anyway, and a shield that knows it predicts what the car will do")
@@ -131,6 +134,7 @@ class Tracker:
         self.ceilings: list[np.ndarray] = []
         self.curvatures: list[np.ndarray] = []
         self.input_counts: dict[str, int] = {}  # input rules applied since start (idc_control.inputs)
+        self.memory = TrackMemory(settings.hold_missing_s, self.shield.dt)
         self.reset()  # chosen, stop_path (the candidate a path-keeping stop follows; -1: none), last_command
         self.ref_index = ctx.layout.names.index("ref.delta_p")  # then delta_phi, in an observation row
 
@@ -141,6 +145,7 @@ class Tracker:
         on the car new candidates arrive while it drives."""
         self.chosen = -1
         self.stop_path = -1
+        self.memory.reset()
         self.braking = False  # a shield stop is in progress (see BRAKE_RELEASE_MPS)
         self.last_command = np.array([0.0, self.ctx.vehicle.a_min])
 
@@ -268,6 +273,9 @@ class Tracker:
             vehicles = clean_vehicles(vehicles, float(ego[4]), self.settings.max_distance_m,
                                       len(self.ctx.route_curvature), events)
             fields = obs_kernels.vehicle_fields(vehicles)
+        held = self.memory(vehicles, events)
+        if held is not vehicles:
+            vehicles, fields = held, obs_kernels.vehicle_fields(held)
         c = self.settings.constraints
         hit = obs_kernels.first_overlap(ego, fields[0], fields[1], fields[3], c.circle_offset_m,
                                         c.collision_distance_m)

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from idc_control.inputs import check_vehicles, clean_lights, clean_vehicles
+from idc_control.inputs import TrackMemory, check_vehicles, clean_lights, clean_vehicles
 from idc_control.situation import VehicleArrays
 from idc_control.tracker import load_tracker, load_tracker_settings
 from idc_planning.planner import pregenerated_paths
@@ -144,3 +144,31 @@ def test_valid_input_takes_the_fast_path_and_is_not_copied(tracker):
     tracker.reset()
     d = tracker.step(np.array([LANE_X, -50.0, 5.0, 0.0, NORTH, 0.0]), v, lights)
     assert d.input_events == {}
+
+
+def test_a_vanished_track_is_held_for_a_while_moved_on_at_its_speed():
+    memory = TrackMemory(0.3, 0.1)
+    counts: dict = {}
+    memory(_one(-40.0, 5.0), counts)
+    for k in range(1, 4):  # held three cycles, 0.5 m further each
+        held = memory(VehicleArrays.empty(), counts)
+        assert held.ids == ["threat"] and held.y[0] == pytest.approx(-40.0 + 0.5 * k)
+    assert len(memory(VehicleArrays.empty(), counts)) == 0  # then gone
+    assert counts == {"held": 3}
+
+
+def test_a_standing_car_that_drops_out_of_the_input_is_still_braked_for(tracker):
+    from idc_control.vehicle import ego_step
+
+    def drive(drop_every):
+        tracker.reset()
+        ego = np.array([LANE_X, -70.0, 8.0, 0.0, NORTH, 0.0])
+        for k in range(150):
+            car = VehicleArrays.empty() if drop_every and k % drop_every == 0 else _one(-45.0, 0.0)
+            d = tracker.step(ego, car, _green(tracker))
+            ego = np.asarray(ego_step(ego, d.command, tracker.ctx.vehicle), float)
+        return ego
+
+    steady, dropping = drive(0), drive(4)
+    assert dropping[2] < 0.05 and dropping[1] < -45.0 - 4.8
+    assert abs(dropping[1] - steady[1]) < 0.5
