@@ -132,8 +132,8 @@ class TrackMemory:
         """``v`` with the held vehicles appended (``v`` itself where none is held)."""
         last, self._last = self._last, v
         age_last, self._age = self._age, np.zeros(len(v), dtype=np.int64)
-        if self.hold_cycles <= 0 or last is None or not len(last.ids) or not len(last):
-            return v
+        if self.hold_cycles <= 0 or last is None or not len(last.ids) or not len(last) or (len(v) and not len(v.ids)):
+            return v  # nothing to hold, or tracks without ids to match
         seen = set(v.ids)
         keep = np.array([i not in seen for i in last.ids]) & (age_last < self.hold_cycles)
         if not keep.any():

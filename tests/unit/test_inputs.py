@@ -155,6 +155,10 @@ def test_a_vanished_track_is_held_for_a_while_moved_on_at_its_speed():
         assert held.ids == ["threat"] and held.y[0] == pytest.approx(-40.0 + 0.5 * k)
     assert len(memory(VehicleArrays.empty(), counts)) == 0  # then gone
     assert counts == {"held": 3}
+    memory(_one(-40.0, 5.0), counts)
+    no_ids = VehicleArrays(np.array([10.0]), np.array([0.0]), np.array([0.0]), np.array([1.0]), np.array([0]))
+    assert memory(no_ids, counts) is no_ids  # tracks without ids cannot be matched: nothing held
+    assert len(memory(_one(-30.0, 1.0), counts)) == 1
 
 
 def test_a_standing_car_that_drops_out_of_the_input_is_still_braked_for(tracker):
