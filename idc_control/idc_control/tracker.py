@@ -232,7 +232,9 @@ class Tracker:
         if not 0 <= self.stop_path < len(self.paths):
             self.stop_path = int(np.argmin(np.abs(obs[:, self.ref_index])))
         j = self.stop_path
-        return pursuit_steering(speed, float(self.curvatures[j][int(seg[j])]), *self._path_errors(obs, j),
+        curvature = self.curvatures[j]  # segments index the padded table: clip to this path's own points
+        return pursuit_steering(speed, float(curvature[min(int(seg[j]), len(curvature) - 1)]),
+                                *self._path_errors(obs, j),
                                 self.ctx.vehicle.wheelbase, STOP_LOOKAHEAD_S)
 
     def step(self, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str]) -> Decision:
