@@ -168,6 +168,20 @@ def _braked_travel(v, decel, t):
 
 
 @nb.njit(cache=True)
+def _closer_than(x, others, selected, limit, offset, work):
+    """Whether any ``selected`` (M,) vehicle of ``others`` (M, 4) has a circle pair closer to the ego state ``x``
+    than ``limit`` (M, 2, 2); ``work`` (M, 2, 2) is scratch."""
+    pair_distances(x, others, offset, work)
+    for m in range(others.shape[0]):
+        if selected[m]:
+            for i in range(2):
+                for j in range(2):
+                    if work[m, i, j] < limit[m, i, j] - 1e-9:
+                        return True
+    return False
+
+
+@nb.njit(cache=True)
 def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, offset, max_steps, reaction_steps,
                        lateral_m, cos_cone, standing_mps, others_decel, others_on, n_end):
     """Whether the ego can still brake to a standstill from ``x_end`` (the horizon's last state, ``t_end`` [s]
@@ -187,8 +201,10 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
     A driver who does not brake is the other hypothesis: ``others_on`` (K, M, 4) is F_pred continued (constant
     speed, turning in the junction) from now, step ``n_end`` being the horizon's end; every moving vehicle ahead
     that does not come towards the ego (heading within about 96 degrees of its own, at any lateral offset: a car
-    merging into or crossing its path, not oncoming traffic) must not come closer than ``limit`` under it either, for the steps
-    ``others_on`` covers. The caller gives the stop's wheel angle (the controlled stop
+    merging into or crossing its path, not oncoming traffic) must not come closer than ``limit`` under it either, over the
+    steps ``others_on`` covers until the ego stands (a car that drives on into a standing ego is not checked
+    after that: the condition is about the ego's own stop, and checking it would stop the ego for every car
+    that will cross its path). The caller gives the stop's wheel angle (the controlled stop
     follows the path); the road is the horizon's concern, not checked here, since a constant angle only
     approximates a stop along a curved path and would find every turn's exit "off the road"."""
     c0, s0 = math.cos(x_end[4]), math.sin(x_end[4])
@@ -226,22 +242,11 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
             travel = _braked_travel(max(others_now[m, 2], 0.0), others_decel, t_end + k * dt)
             others_k[m, 0] = others_now[m, 0] + travel * math.cos(others_now[m, 3])
             others_k[m, 1] = others_now[m, 1] + travel * math.sin(others_now[m, 3])
-        pair_distances(states[k], others_k, offset, work)
-        for m in range(m_count):
-            if leader[m]:
-                for i in range(2):
-                    for j in range(2):
-                        if work[m, i, j] < limit[m, i, j] - 1e-9:
-                            return False
-        if k <= k_on:
-            pair_distances(states[k], others_on[n_end + k], offset, work)
-            for m in range(m_count):
-                if driving_on[m]:
-                    for i in range(2):
-                        for j in range(2):
-                            if work[m, i, j] < limit[m, i, j] - 1e-9:
-                                return False
-        if states[k, 2] <= 0.0 and k >= reaction_steps:  # stopped; the others only get farther or stand
+        if _closer_than(states[k], others_k, leader, limit, offset, work):
+            return False
+        if k <= k_on and _closer_than(states[k], others_on[n_end + k], driving_on, limit, offset, work):
+            return False
+        if states[k, 2] <= 0.0 and k >= reaction_steps:  # stopped: the check ends here (see the docstring)
             break
     return True
 
