@@ -29,7 +29,7 @@ from idc_planning.settings import from_mapping, setting
 from . import observation_kernels as obs_kernels
 from .checkpoint import Policy, checked_policy, read_checkpoint
 from .constraints import ConstraintSettings, RoadBounds
-from .inputs import TrackMemory, check_vehicles, clean_lights, clean_vehicles
+from .inputs import TrackMemory, check_vehicles, clean_lights, read_vehicles
 from .lateral_governor import (GovernorSettings, governed_acceleration, governed_steering, path_steering_need,
                                pursuit_steering, speed_ceiling)
 from .shield import SafetyShield, ShieldResult, ShieldSettings
@@ -258,7 +258,7 @@ class Tracker:
         if raw_ego.dtype.kind not in "biuf":  # strings, objects, complex: not a state, even if they parse
             raise TypeError(f"ego: expected 6 numbers [p_x, p_y, v_lon, v_lat, phi, omega], got {ego!r}")
         ego = raw_ego.astype(float)
-        check_vehicles(vehicles)
+        check_vehicles(vehicles)  # wrong types raise whatever the ego state
         lights = clean_lights(lights, events)
         if ego.shape != (6,) or not np.isfinite(ego).all():
             return self.stop(None, f"ego state invalid: {ego.tolist()}", t0)
@@ -270,14 +270,9 @@ class Tracker:
             return self.stop(None, problem, t0)
         if not self.paths:
             return self.stop(ego, "no candidate paths", t0)
+        vehicles = self.memory(read_vehicles(vehicles, float(ego[4]), self.settings.max_distance_m,
+                                             len(self.ctx.route_curvature), events), events)
         fields = obs_kernels.vehicle_fields(vehicles)
-        if not obs_kernels.all_valid(*fields, len(self.ctx.route_curvature), float(self.settings.max_distance_m)):
-            vehicles = clean_vehicles(vehicles, float(ego[4]), self.settings.max_distance_m,
-                                      len(self.ctx.route_curvature), events)
-            fields = obs_kernels.vehicle_fields(vehicles)
-        held = self.memory(vehicles, events)
-        if held is not vehicles:
-            vehicles, fields = held, obs_kernels.vehicle_fields(held)
         c = self.settings.constraints
         hit = obs_kernels.first_overlap(ego, fields[0], fields[1], fields[3], c.circle_offset_m,
                                         c.collision_distance_m)
