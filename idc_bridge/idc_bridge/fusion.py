@@ -32,8 +32,11 @@ or ``max_heading_jump_rad`` is rejected, counted (``rtk_jump``) and reported, an
 on from the prediction, valid for ``max_extrapolation_s`` after the last accepted fix, then invalid ("no
 plausible RTK fix"). Only a plausible fix makes it valid again: a receiver that stays away from the
 prediction (a spoofer that took over the RTK messages, or a wrong fix) keeps the pose invalid, and the car
-stopped, until the true position is back or the bridge is restarted. A fix after a gap without rejected
-fixes (the receiver was silent, or the fusion not asked) starts afresh.
+stopped, until the true position is back or the bridge is restarted. Only the first fix after start anchors
+the pose unchecked: a fix after a gap (the receiver was silent, or the fusion not asked) is checked against the
+pose dead-reckoned over the gap with the latest motion, so an attacker gains nothing by waiting for, or causing,
+a gap. A dead reckoning that drifted further than the allowance (a long outage while turning) keeps the pose
+lost until the bridge is restarted: the car stops rather than trust an unverifiable fix.
 """
 
 from __future__ import annotations
@@ -223,8 +226,7 @@ class EgoFusion:
 
     def _check_fix(self, raw: EgoEstimate) -> None:
         s = self.settings
-        gap = raw.stamp - self._accepted_stamp > s.max_extrapolation_s + 1e-9
-        if self._pred is not None and not (gap and not self._note):  # not the first fix, nor after a quiet gap
+        if self._pred is not None:  # every fix but the first is checked, after a gap too (module doc)
             pred = self._predict(raw, raw.stamp)
             self._driven += math.hypot(pred[0] - self._pred[0], pred[1] - self._pred[1])
             self._pred, self._pred_stamp = pred[[0, 1, 4]], raw.stamp

@@ -218,3 +218,37 @@ def test_mixed_fixes_invalid_and_a_receiver_that_stays_off_keeps_the_pose_lost()
     car.state[1] -= 5.0
     run_until(2.2, t)
     assert results[-1][1].valid and abs(results[-1][1].state[1]) < 0.01
+
+
+def test_a_gap_is_no_fresh_start_a_spoofed_fix_after_it_is_rejected_the_true_one_accepted():
+    """The fusion is not asked for 1 s (a loaded bridge, a silent receiver): the next fix is still checked
+    against the pose dead-reckoned over the gap. A spoofer that waited for the gap is refused; the car's own fix,
+    8 m further on at 8 m/s, is plausible."""
+    codec = VehicleCanCodec()
+    car = SimulatedCar(codec, ORIGIN, state=np.array([0.0, 0.0, 8.0, 0.0, 0.0, 0.0]))
+    tr = FrameTracker(VehicleCanCodec(), codec.vehicle_messages)
+    fusion, atk = EgoFusion(ORIGIN, 15.0), VehicleCanCodec()
+    t = 0.0
+    for k in range(30):  # 0.3 s, fused every 50 ms
+        car.receive(codec.encode_control(0.0, 0.0, True), t)
+        for f in car.frames(t):
+            tr.handle(f, t)
+        if k % 5 == 3:
+            assert fusion.update(tr.snapshot(t)).valid
+        car.step(0.01, car.command(t))
+        t = round(t + 0.01, 9)
+    for _ in range(100):  # 1 s that the fusion is not asked
+        for f in car.frames(t):
+            tr.handle(f, t)
+        car.step(0.01, car.command(t))
+        t = round(t + 0.01, 9)
+    _spoof_fix(tr, atk, t, car.state[0] + 30.0, car.state[1], car.state[4])  # 30 m ahead, right heading
+    est = fusion.update(tr.snapshot(t))
+    assert not est.valid and fusion.rejected["rtk_jump"] == 1 and "rejected: 30." in fusion.last_rejection
+    for _ in range(10):  # the car's own fixes take the RTK messages back
+        for f in car.frames(t):
+            tr.handle(f, t)
+        car.step(0.01, car.command(t))
+        t = round(t + 0.01, 9)
+        est = fusion.update(tr.snapshot(t))
+    assert est.valid and est.note == "" and math.hypot(*(est.state[:2] - car.state[:2])) < 0.5
