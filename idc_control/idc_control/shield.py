@@ -87,6 +87,10 @@ class ShieldSettings:
         0.5, ge=0.0, doc="the stopping condition also covers every vehicle ahead slower than this [m/s], "
                          "whatever its heading and lane (a car standing across the path, a virtual wall); "
                          "0 = leaders in the ego's lane only")
+    stopping_merging_brake: bool = setting(
+        True, doc="the stopping condition also assumes that a car merging into or crossing the ego's path ahead "
+                  "brakes at stopping_others_decel_mps2 along its predicted path (a car that turns into the "
+                  "ego's lane and brakes there)")
     stopping_search_steps: int = setting(
         8, ge=0, le=20, doc="bisections of the acceleration cap that keeps the stopping condition before the "
                             "shield falls back to full braking (0: fall back at once)")
@@ -229,7 +233,8 @@ class SafetyShield:
             states[-1], u_end, np.ascontiguousarray(others_pred[0]), (states.shape[0] - 1) * self.dt, limit,
             self._model, self.dt, self.p.a_min,
             self.c.circle_offset_m, self._tail_steps, self._reaction_steps, TAIL_LATERAL_M, math.cos(TAIL_CONE_RAD),
-            s.stopping_tail_standing_mps, s.stopping_others_decel_mps2, others_pred, states.shape[0] - 1))
+            s.stopping_tail_standing_mps, s.stopping_others_decel_mps2, others_pred, states.shape[0] - 1,
+            s.stopping_merging_brake))
 
     def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray
                ) -> tuple[np.ndarray, bool, bool, float]:

@@ -154,6 +154,7 @@ def rollout_is_safe(x0, u_seq, others_pred, limit, p, dt, offset, dirs, stops, r
     return is_safe(states, others_pred, limit, offset, dirs, stops, ranges, signs, margin, work)
 
 
+MERGE_SAMPLES = 6  # points on a merging car's path between braking now and driving on (stopping_tail_safe)
 CROSSING_COS = -0.1  # cos of the largest heading difference of a car that crosses rather than comes towards the ego
 
 
@@ -183,7 +184,7 @@ def _closer_than(x, others, selected, limit, offset, work):
 
 @nb.njit(cache=True)
 def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, offset, max_steps, reaction_steps,
-                       lateral_m, cos_cone, standing_mps, others_decel, others_on, n_end):
+                       lateral_m, cos_cone, standing_mps, others_decel, others_on, n_end, merging_brake):
     """Whether the ego can still brake to a standstill from ``x_end`` (the horizon's last state, ``t_end`` [s]
     from now) without coming closer than ``limit`` (M, 2, 2) to any vehicle in or across its path: the terminal
     stopping condition.
@@ -204,7 +205,11 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
     merging into or crossing its path, not oncoming traffic) must not come closer than ``limit`` under it either, over the
     steps ``others_on`` covers until the ego stands (a car that drives on into a standing ego is not checked
     after that: the condition is about the ego's own stop, and checking it would stop the ego for every car
-    that will cross its path). The caller gives the stop's wheel angle (the controlled stop
+    that will cross its path). With ``merging_brake`` such a car may also start braking at ``others_decel`` at
+    any time from now on, along the same predicted path: at each step it is anywhere on that path between where
+    braking from now and driving on would bring it (``MERGE_SAMPLES`` points): a car that merges into the ego's
+    lane ahead and brakes there is a leader that braked, which the straight-line braking of leaders misses while
+    it still turns in. The caller gives the stop's wheel angle (the controlled stop
     follows the path); the road is the horizon's concern, not checked here, since a constant angle only
     approximates a stop along a curved path and would find every turn's exit "off the road"."""
     c0, s0 = math.cos(x_end[4]), math.sin(x_end[4])
@@ -236,16 +241,35 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
     states = np.empty((max_steps + 1, 6))
     rollout(x_end, brake, p, dt, states)
     others_k = others_now.copy()
+    braked_on = others_now.copy()
+    f_lo = np.zeros(m_count)
+    last = others_on.shape[0] - 1
+    check_braked_on = merging_brake and others_decel > 0.0
     work = np.empty((m_count, 2, 2))
     for k in range(1, max_steps + 1):
+        t = t_end + k * dt
         for m in range(m_count):
-            travel = _braked_travel(max(others_now[m, 2], 0.0), others_decel, t_end + k * dt)
+            travel = _braked_travel(max(others_now[m, 2], 0.0), others_decel, t)
             others_k[m, 0] = others_now[m, 0] + travel * math.cos(others_now[m, 3])
             others_k[m, 1] = others_now[m, 1] + travel * math.sin(others_now[m, 3])
+            f_lo[m] = travel / (others_now[m, 2] * dt) if others_now[m, 2] > 1e-9 else 0.0
         if _closer_than(states[k], others_k, leader, limit, offset, work):
             return False
         if k <= k_on and _closer_than(states[k], others_on[n_end + k], driving_on, limit, offset, work):
             return False
+        if check_braked_on:  # braking from any time on: anywhere between braked-from-now and driven-on (docstring)
+            f_hi = float(n_end + k)
+            for j in range(MERGE_SAMPLES):
+                for m in range(m_count):
+                    if driving_on[m]:
+                        f = min(f_lo[m] + (f_hi - f_lo[m]) * j / (MERGE_SAMPLES - 1), float(last))
+                        i = min(int(f), last - 1)
+                        w = f - i
+                        braked_on[m, 0] = (1.0 - w) * others_on[i, m, 0] + w * others_on[i + 1, m, 0]
+                        braked_on[m, 1] = (1.0 - w) * others_on[i, m, 1] + w * others_on[i + 1, m, 1]
+                        braked_on[m, 3] = others_on[i + 1, m, 3] if w > 0.5 else others_on[i, m, 3]
+                if _closer_than(states[k], braked_on, driving_on, limit, offset, work):
+                    return False
         if states[k, 2] <= 0.0 and k >= reaction_steps:  # stopped: the check ends here (see the docstring)
             break
     return True
@@ -378,7 +402,7 @@ def warm_up() -> None:
     is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))
     rollout_is_safe(x0, u, others, limit, p, 0.1, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)), states)
     stopping_tail_safe(states[-1], np.array([0.0, 0.0]), others[0], 0.2, limit, p, 0.1, -3.0, 1.4, 40, 2, 2.0, 0.7,
-                       0.5, 3.0, others, 2)
+                       0.5, 3.0, others, 2, True)
     road_excess(x0, 1.4, dirs, stops, ranges, signs, 1.0)
     rows = 4 + 4 + 8
     linearize(x0, u, states, others, limit, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,

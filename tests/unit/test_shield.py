@@ -463,3 +463,19 @@ def test_the_path_keeping_stop_follows_the_ego_s_own_lane_and_keeps_it_while_the
     assert second.shield_status == "fallback" and tr.stop_path == inner
     _, fresh = stop_angle(paths, 3.0, outer)  # a stop that began here would follow the outer path
     assert second.command[0] > fresh + 0.05
+
+
+def test_stopping_condition_assumes_a_car_turning_into_the_ego_s_lane_may_brake_there():
+    # going straight north through the junction at 5.5 m/s; a right-turner from the east at 8 m/s turns into the
+    # ego's exit lane 10 m ahead. Driving on it stays ahead, and braking on its present heading it stops beside
+    # the lane: only braking once it is in the lane (along its predicted path) calls for braking now
+    x0 = np.array([8.26, 5.52, 5.54, 0.0, math.radians(84.6), 0.0])
+    turning = np.array([[18.08, 10.88, 7.9, math.radians(159.0)]])
+    results = {}
+    for merging_brake in (False, True):
+        shield = SafetyShield(P, RoadBounds.for_task(SC, "straight"),
+                              settings=replace(ShieldSettings(), stopping_merging_brake=merging_brake))
+        pred = shield.predict_others(turning, np.full(1, -0.12), SC, shield.prediction_steps)
+        results[merging_brake] = shield.solve(x0, np.array([0.0, 1.5]), pred)
+    assert results[False].status == "pass"
+    assert results[True].status == "corrected" and results[True].u[1] < 0.0
