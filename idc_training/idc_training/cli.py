@@ -349,9 +349,10 @@ def build_parser() -> argparse.ArgumentParser:
     x3.add_argument("--out", required=True, help="output folder")
     x3.set_defaults(func=cmd_exp3)
     from .experiments import add_experiment_parser
+    from .optimality import add_optimality_parser
     from .safety import add_safety_parser
 
-    add_experiment_parser(sub)
+    add_optimality_parser(add_experiment_parser(sub))
     add_safety_parser(sub)
     return parser
 

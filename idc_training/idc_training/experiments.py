@@ -500,8 +500,8 @@ def cmd_experiment(args) -> int:
     return 0
 
 
-def add_experiment_parser(sub) -> None:
-    """The ``experiment`` subcommand of ``python -m idc_training``."""
+def add_experiment_parser(sub):
+    """The ``experiment`` subcommand of ``python -m idc_training``; returns its subparsers (more experiments)."""
     ex = sub.add_parser("experiment", help="the paper's experiments (exp1, exp2, noise) and docs/RESULTS.md",
                         description="The paper's simulation experiments, one command each; `report` gathers "
                                     "their outputs into docs/RESULTS.md. `make results` runs them all.")
@@ -552,3 +552,4 @@ def add_experiment_parser(sub) -> None:
                                    "results/ and writes the report with the goals of issue 6.")
     rp.add_argument("--results", required=True, help="folder holding exp1/, exp2/, noise/, exp3/")
     rp.add_argument("--out", default="docs/RESULTS.md", help="report file (default: %(default)s)")
+    return es
