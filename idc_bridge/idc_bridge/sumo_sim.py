@@ -38,11 +38,9 @@ from idc_planning.scenario import CODE_LIGHT, Scenario, wrap_angle
 from . import sumo_net
 
 EGO_ID = "ego"
-#: moveToXY mode of the ego: bit 1 = exact pose; bit 0 would restrict the mapping to the ego's own route. With 3
-#: an ego a metre off its connection in the junction stays on its route (followers stop behind it instead of
-#: pulling up beside it; with 2 SUMO maps it onto the nearest, possibly crossing, internal lane), but the closed
-#: loop got worse: straight, 20 episodes seed 11, 8 passed / 5 collisions / 7 timeouts with 3 against
-#: 16 / 1 / 3 with 2 (right: 18 / 2 / 0 against 18 / 1 / 1). Hence 2.
+#: moveToXY mode of the ego: bit 1 = exact pose; bit 0 (not set) would restrict the mapping to the ego's own
+#: route. With 2 SUMO maps an ego off its connection onto the nearest internal lane; 3 drove the closed loop
+#: worse (docs/DESIGN_CHOICES.md).
 KEEP_ROUTE = 2
 
 try:  # constants are identical for libsumo and traci

@@ -8,11 +8,10 @@ command where the speed ``preview_s`` ahead would exceed the curve limit sqrt(a_
 chosen path (braked into at ``decel_mps2``), and otherwise leaves the actor's command alone. Braking for
 traffic, and the safety shield after it, are untouched. The steering is held to the steady-state kinematic
 bound v^2 tan(delta) / L <= a_lat, but never below what it takes to follow the chosen path's curvature here and
-steer back onto the path (a pure-pursuit arc): the left-turn policies' largest lateral accelerations come from
-turning tighter than the path (yaw rate 0.5-0.75 rad/s at 6.7 m/s where the path asks 0.3), not from speed,
-while on a straight road a bound of the path's curvature alone (0.09 rad at 8 m/s) took away the correction
-of a lateral error and let one episode in 100 leave the road. On by default at 2 m/s^2 for the straight and
-right tasks (:attr:`GovernorSettings.tasks`); ``lateral_accel_mps2 = 0`` turns it off.
+steer back onto the path (a pure-pursuit arc), since a bound of the path's curvature alone would take away
+the correction of a lateral error. On by default at 2 m/s^2 for the straight and right tasks
+(:attr:`GovernorSettings.tasks`); ``lateral_accel_mps2 = 0`` turns it off. Why these defaults:
+docs/DESIGN_CHOICES.md.
 """
 
 from __future__ import annotations

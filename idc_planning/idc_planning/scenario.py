@@ -105,7 +105,7 @@ class VehicleTypeSpec:
     tau_s: float = setting(1.0, gt=0.0, doc="desired time headway [s]")
     min_gap_m: float = setting(2.5, ge=0.0, doc="standstill gap [m]")
     # SUMO's left-turners waiting inside the junction otherwise deadlock against foes stopped at red
-    # (measured on the crossroad: 1 of 40 left-turners per 3 min got through; 9 with this at 1.0).
+    # (docs/DESIGN_CHOICES.md).
     junction_foe_ignore_prob: float = setting(
         1.0, ge=0.0, le=1.0, doc="SUMO jmIgnoreJunctionFoeProb of left-turning vehicles: inside the junction "
                                  "they clear it")
@@ -113,9 +113,8 @@ class VehicleTypeSpec:
         None, ge=0.0, le=1.0,
         doc="jmIgnoreJunctionFoeProb of straight and right-turning vehicles (None: junction_foe_ignore_prob). "
             "At 1.0 they also drive into a vehicle still inside the junction when their light turns green - the "
-            "ego clearing the box. At 0.0 alone (straight, 20 episodes seed 11): 9 passed / 2 collisions / 9 "
-            "timeouts against 16 / 1 / 3, since the through queues then wait for left-turners in the box: use it "
-            "with through_ignores_left_turners (the crossroad does)")
+            "ego clearing the box. At 0.0 the through queues also wait for left-turners in the box: use it "
+            "with through_ignores_left_turners (the crossroad does; docs/DESIGN_CHOICES.md)")
     brake_for_ego: bool = setting(
         False,
         doc="SUMO's drivers brake (at decel_mps2) for an ego inside the junction box in their way: ahead within "

@@ -17,11 +17,8 @@ from .settings import SettingsError
 def make_executor(context=None):
     """The executor the stack's nodes spin in: rclpy's SingleThreadedExecutor, or with ``IDC_EXECUTOR=events``
     its EventsExecutor (callbacks dispatched from middleware events instead of a wait set rebuilt every cycle).
-
-    Measured on this 2-core host, one publish -> receive hop between two processes: idle, p50 1.39 -> 1.10 ms,
-    p99 2.37 -> 1.90 ms; with a training on one core, p50 2.2 -> 1.1 ms, p99 5.7 -> 3.4 ms. Through the whole
-    tracker (``python -m idc_control.bench``) the difference is within run-to-run noise, and the EventsExecutor
-    is still experimental in rclpy, so the default stays the supported one."""
+    The EventsExecutor is still experimental in rclpy, so the default stays the supported one (measurements:
+    docs/DESIGN_CHOICES.md)."""
     import os
 
     if os.environ.get("IDC_EXECUTOR", "single") == "events":
