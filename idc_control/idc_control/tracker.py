@@ -337,3 +337,15 @@ class Tracker:
         reason = "no command keeps a way to stop: braking at the brake limit" if status == "fallback" else None
         return Decision(cmd, raw, values, self.chosen, self._id(self.chosen), switched, status, horizon, u_seq,
                         time.perf_counter() - t0, reason, t, governed)
+
+
+def safe_sequence(d: Decision, tracker: Tracker) -> np.ndarray:
+    """The command sequence (n, 2) [rad, m/s^2] the tracker node publishes for ``d``: finite and inside the
+    actuator limits, whatever happened (the replay of a recording compares against the same)."""
+    seq = np.asarray(d.command_horizon, dtype=float).reshape(-1, 2)
+    seq[0] = d.command
+    lo, hi = tracker.shield.lo[:2], tracker.shield.hi[:2]
+    bad = ~np.isfinite(seq)
+    if bad.any():
+        seq[bad] = np.broadcast_to(np.array([0.0, lo[1]]), seq.shape)[bad]
+    return np.clip(seq, lo, hi)

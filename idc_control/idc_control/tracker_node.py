@@ -47,6 +47,7 @@ from .msgs import decode_ego_state, decode_lights, decode_vehicles, encode_comma
 from .realtime import GcPolicy, GcSettings
 from .situation import VehicleArrays
 from .tracker import Decision, TrackerSettings, load_tracker
+from .tracker import safe_sequence as _safe_sequence
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
@@ -317,17 +318,6 @@ def _header(stamp):
     from std_msgs.msg import Header
 
     return Header(stamp=stamp)
-
-
-def _safe_sequence(d: Decision, tracker) -> np.ndarray:
-    """The command sequence to publish: finite and inside the actuator limits, whatever happened."""
-    seq = np.asarray(d.command_horizon, dtype=float).reshape(-1, 2)
-    seq[0] = d.command
-    lo, hi = tracker.shield.lo[:2], tracker.shield.hi[:2]
-    bad = ~np.isfinite(seq)
-    if bad.any():
-        seq[bad] = np.broadcast_to(np.array([0.0, lo[1]]), seq.shape)[bad]
-    return np.clip(seq, lo, hi)
 
 
 def main(args: list[str] | None = None) -> int:
