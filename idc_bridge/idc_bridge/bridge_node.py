@@ -7,18 +7,26 @@ simulation mode runs on the python-can ``virtual`` interface unless told otherwi
 
 Car mode (``mode: car``): wall clock. A receive thread decodes the car's CAN frames; every
 ``step_length_s`` the fused ego state is published, the ego moved in SUMO, SUMO stepped and its vehicles and
-lights published; at ``gate_rate_hz`` (a steady-clock timer) the latest new command goes through the gate
-onto CAN: its header stamp is checked against the node clock, and the node clock against the steady clock
-(frozen or backwards: the gate stops). Nothing engages at start (``engage_at_start`` is ignored with a
+lights published (on the executor). A send thread of its own (:class:`CanSender`) runs the gate at
+``gate_rate_hz`` of the steady clock, whatever the executor does: the latest new command goes through the gate
+onto CAN, its header stamp checked against the node clock, and the node clock against the steady clock
+(frozen or backwards: the gate stops); the HEARTBEAT goes out at its DBC cycle time (``GenMsgCycleTime``).
+Both threads reopen a failed bus with exponential backoff; a bus that cannot be opened at start-up ends the
+start with one line naming interface and channel. Nothing engages at start (``engage_at_start`` is ignored with a
 warning): ``idc/engage`` (std_msgs/Bool) is only a request; the command path is enabled by the car's own
 engage switch on the CAN bus (VEHICLE_STATUS, see :mod:`idc_bridge.engage`).
 
 The engage state is published on ``idc/engage_state`` (std_msgs/String, JSON, latched, on every change):
 ``{"mode", "engaged", "state", "reason", "requested", "driver_engage", "vehicle_ready", "gate_state",
 "gate_reason"}``, ``state`` one of ENGAGED, REQUESTED (waiting for the driver's switch), DISENGAGED,
-UNAVAILABLE (no valid vehicle status frame). ``/diagnostics`` carries it too, with every refused CAN frame
-counted by message and reason (``can.<MESSAGE>.<reason>``), the rejected RTK fixes (``fusion.rtk_jump``)
-and the gate's refusals (``gate.<reason>``: stale / future stamps, clock faults, engage types).
+UNAVAILABLE (no valid vehicle status frame). ``/diagnostics`` (1 Hz of the steady clock in both modes, stamped
+with the node clock, in simulation with the step's time) carries three statuses: ``bridge: bridge`` (the
+engage state, every refused CAN frame counted by message and reason (``can.<MESSAGE>.<reason>``), the rejected
+RTK fixes (``fusion.rtk_jump``) and the gate's refusals (``gate.<reason>``: stale / future stamps, clock
+faults, engage types)), ``bridge: can`` (frames, rejects by reason, error frames, bus state ERROR_ACTIVE /
+ERROR_WARNING / ERROR_PASSIVE / BUS_OFF, opens and reopens of each bus; see
+:func:`idc_bridge.can_interface.can_report`) and ``bridge: fusion`` (estimate valid or why not, the RTK fix
+check, each message's validity).
 
 Simulation mode (``mode: simulation``) runs in lock-step, faster than real time, and publishes ``/clock``
 (the other nodes use ``use_sim_time``). One step of ``step_length_s``:
@@ -26,7 +34,8 @@ Simulation mode (``mode: simulation``) runs in lock-step, faster than real time,
 1. publish ``idc/ego_state`` (fused from the CAN frames of the car), ``idc/surrounding_vehicles`` and
    ``idc/traffic_lights`` (SUMO) stamped t, then ``/clock`` = t;
 2. wait (wall clock, ``command_wait_s``) for the tracker's ``idc/control_cmd`` stamped t;
-3. pass it through the command gate onto the CAN bus (CONTROL_CMD + HEARTBEAT);
+3. pass it through the command gate onto the CAN bus (CONTROL_CMD, and HEARTBEAT when its DBC period of
+   simulation time has passed), through the send thread;
 4. the car (``vehicle_sim``) integrates one step per CONTROL_CMD frame and answers with its state and
    RTK frames; the bridge fuses them into the ego state at t + step;
 5. move the ego in SUMO to that state, step SUMO, judge the step (collision, off road, red light,
@@ -66,12 +75,14 @@ from idc_planning.ros_params import declare_settings, freeze_parameters, read_se
 from idc_planning.scenario import load_scenario
 from idc_planning.spin_node import run_node
 
-from .can_interface import CanBusSettings, CanMapping, FrameTracker, VehicleCanCodec, create_bus
+from .can_interface import (CanBusSettings, CanBusUnavailable, CanMapping, CanReceiver, CanSender, FrameTracker,
+                            PeriodicJob, SupervisedBus, VehicleCanCodec, can_report, poll_interface_state)
 from .command_gate import CommandGate, GateSettings
 from .engage import EngageArbiter, car_engage_signal
 from .fusion import EgoFusion, FusionSettings
 from .sumo_sim import SumoSim
 
+DIAGNOSTICS_PERIOD_S = 1.0  # /diagnostics period, steady clock [s]
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 
@@ -94,10 +105,10 @@ def bus_for_mode(settings: CanBusSettings, mode: str) -> CanBusSettings:
     interface, channel = BUS_BY_MODE[mode]
     s = dataclasses.replace(settings, interface=settings.interface or interface, channel=settings.channel or channel)
     if mode == "simulation" and not (s.interface == "virtual"
-                                     or (s.interface == "socketcan" and s.channel.startswith("vcan"))):
+                                     or (s.interface in ("socketcan", "socketcand") and s.channel.startswith("vcan"))):
         raise ValueError(f"parameter can.interface: simulation mode drives a simulated car, but {s.interface!r} "
                          f"channel {s.channel!r} may be a real bus; use 'virtual' (the default) or a socketcan "
-                         "vcan channel")
+                         "(or socketcand, e.g. idc_bridge.can_hub) vcan channel")
     return s
 
 
@@ -152,7 +163,11 @@ class BridgeNode(Node):
         self.fusion = EgoFusion(self.scenario.spec.geodetic_origin, mapping.steering_ratio, self.ctx.vehicle,
                                 self.fusion_settings)
         self.frames = FrameTracker(self.codec, self.codec.vehicle_messages)
-        self.bus = create_bus(self.can_settings)  # car mode: the sending side; the receiver has its own
+        self.heartbeat_period_s = self.codec.cycle_time_s(self.codec.refs["heartbeat_state"].message) \
+            if "heartbeat_state" in self.codec.refs else None
+        self._stop = threading.Event()
+        self._cmd_lock = threading.Lock()
+        self._open_buses(p("gate_rate_hz"))  # before SUMO starts: a bus that cannot be opened ends the start here
         self.sim = SumoSim(self.scenario, seed=p("sumo_seed"), backend=p("sumo_backend"), use_gui=p("sumo_gui"),
                            step_length=p("step_length_s"))
         self.dt_ns = int(round(p("step_length_s") * 1e9))
@@ -166,7 +181,10 @@ class BridgeNode(Node):
         self._engage_msg: str | None = None
         self._cmd: tuple[int, np.ndarray] | None = None
         self._cmd_event = threading.Event()
-        self._stop = threading.Event()
+        self._sim_t_ns = 0  # simulation mode: the time of the step in progress [ns]
+        self._sim_est = None  # simulation mode: the latest ego estimate
+        self._sim_got_cmd = False
+        self._bus_state = "ERROR_ACTIVE"
 
         self.pub_clock = self.create_publisher(Clock, "/clock", 10)
         self.pub_ego = self.create_publisher(Odometry, "idc/ego_state", STATE)
@@ -178,29 +196,53 @@ class BridgeNode(Node):
         self.create_subscription(JointTrajectory, "idc/control_cmd", self._on_cmd, STATE)
         self.create_subscription(Bool, "idc/engage", self._on_engage, LATCHED)
         self.result: dict | None = None
+        # /diagnostics at 1 Hz of the steady clock in both modes, whatever the ego estimate and the loop do
+        self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,
+                          clock=RosClock(clock_type=ClockType.STEADY_TIME))
         freeze_parameters(self)
         self._thread = threading.Thread(target=self._run_guarded, daemon=True, name="bridge-lockstep")
         if self.mode == "simulation":
             self._publish_engage_state(None)
+            self.sender.start()
             self._thread.start()
         else:
             self._start_car_mode()
 
+    def _open_buses(self, gate_rate_hz: float) -> None:
+        """Open the CAN side (raises :class:`CanBusUnavailable` naming interface and channel).
+
+        Car mode: a receive thread (:class:`CanReceiver`) and a send thread (:class:`CanSender`) with the gate
+        at ``gate_rate_hz`` and the heartbeat at its DBC cycle time. Simulation: the lock-step loop receives
+        itself and hands its frames to the send thread. Every bus is reopened with backoff after a failure."""
+        self.receiver = None
+        self.rx_bus = None
+        if self.mode == "car":
+            jobs = [PeriodicJob("control", 1.0 / gate_rate_hz, self._gate_job)]
+            if self.heartbeat_period_s is not None:
+                jobs.append(PeriodicJob("heartbeat", self.heartbeat_period_s, self._heartbeat_job))
+            self.receiver = CanReceiver(self.can_settings, self.codec).open()
+        else:
+            jobs = []
+            self.rx_bus = SupervisedBus(self.can_settings, self._stop)
+            self.rx_bus.open_or_raise()
+        try:
+            self.sender = CanSender(self.can_settings, jobs).open()
+        except CanBusUnavailable:
+            (self.receiver.bus if self.receiver is not None else self.rx_bus).close()
+            raise
+
     # ------------------------------------------------------------------ car mode (wall clock)
 
     def _start_car_mode(self) -> None:
-        """Wall-clock stepping: CAN receive thread, 10 Hz SUMO + publishing, ``gate_rate_hz`` gate + CAN send."""
-        from .can_interface import CanReceiver
-
-        self.receiver = CanReceiver(self.can_settings, self.codec)
-        self.receiver.start()
+        """Wall-clock stepping: CAN receive thread, 10 Hz SUMO + publishing on the executor; the gate and the
+        CAN frames on the send thread (an executor busy with SUMO never delays or stops them)."""
         self._new_cmd: tuple[float, np.ndarray] | None = None
         self._ego_in_sumo = False
+        self.receiver.start()
         self.sim.warm_up(self.get_parameter("warm_up_s").value)
         self.create_timer(self.dt_ns * 1e-9, self._car_tick)
         # the gate runs on the steady clock, so that a node clock that freezes or runs backwards is seen by it
-        self.create_timer(1.0 / self.get_parameter("gate_rate_hz").value, self._gate_tick,
-                          clock=RosClock(clock_type=ClockType.STEADY_TIME))
+        self.sender.start()
 
     def _car_tick(self) -> None:
         try:
@@ -217,26 +259,29 @@ class BridgeNode(Node):
             self.sim.step()
             self.pub_veh.publish(encode_vehicles(self.sim.vehicles(), stamp))
             self.pub_lights.publish(encode_lights(self.sim.traffic_lights(), stamp))
-            if self.gate.last is not None:
-                self._diagnostics(self.get_clock().now().nanoseconds, est, self.gate.last, self.gate.last.enable)
         except Exception as exc:  # noqa: BLE001 - the bridge keeps running; the gate brakes on stale input
             self.get_logger().error(f"bridge cycle failed: {exc!r}")
 
-    def _gate_tick(self) -> None:
-        now = time.monotonic()
+    def _gate_job(self, now: float) -> list:
+        """Send thread, every 1 / ``gate_rate_hz`` of the steady clock: the latest new command through the gate.
+
+        A failure here is counted by the sender (``producer_errors``) and sends nothing: the car's own
+        command timeout brakes."""
         clock = self.get_clock().now().nanoseconds * 1e-9
         engage = self.arbiter.update(car_engage_signal(self.receiver.snapshot(now)), now)
-        cmd, self._new_cmd = self._new_cmd, None
+        with self._cmd_lock:
+            cmd, self._new_cmd = self._new_cmd, None
         latest = self.fusion.latest
         out = self.gate.update(now, None if cmd is None else (float(cmd[1][0]), float(cmd[1][1])), engage.engaged,
                                latest.front_wheel_angle if latest is not None else None,
                                stamp=None if cmd is None else cmd[0], clock=clock)
-        try:
-            self._send([self.codec.encode_control(out.delta, out.a, out.enable, out.brake_request),
-                        self.codec.encode_heartbeat(out.state_code)])
-        except Exception as exc:  # noqa: BLE001 - a failed send is reported; the car's own timeout brakes
-            self.get_logger().error(f"CAN send failed: {exc!r}", throttle_duration_sec=1.0)
         self._publish_engage_state(out)
+        return [self.codec.encode_control(out.delta, out.a, out.enable, out.brake_request)]
+
+    def _heartbeat_job(self, now: float) -> list:
+        """Send thread, at the heartbeat's DBC cycle time: the gate's state (INIT before its first update)."""
+        out = self.gate.last
+        return [self.codec.encode_heartbeat(out.state_code if out is not None else 0)]
 
     def engage_state(self) -> dict:
         """What ``idc/engage_state`` says now (see the module doc)."""
@@ -272,7 +317,8 @@ class BridgeNode(Node):
             return
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         self._cmd = (stamp_ns, seq[0])
-        self._new_cmd = (stamp_ns * 1e-9, seq[0])
+        with self._cmd_lock:
+            self._new_cmd = (stamp_ns * 1e-9, seq[0])
         self._cmd_event.set()
 
     def _on_engage(self, msg: Bool) -> None:
@@ -286,22 +332,39 @@ class BridgeNode(Node):
 
     # ------------------------------------------------------------------ the lock-step loop
 
-    def _send(self, frames) -> None:
-        for f in frames:
-            if f is not None:
-                self.bus.send(f)
+    def _send_step(self, t_ns: int, frames) -> None:
+        """Simulation: hand one step's frames to the send thread, with the heartbeat when its DBC period
+        (simulation time) has passed since the last one."""
+        frames = list(frames)
+        period_ns = None if self.heartbeat_period_s is None else int(round(self.heartbeat_period_s * 1e9))
+        if period_ns is not None and (self._hb_t_ns is None or t_ns - self._hb_t_ns >= period_ns):
+            self._hb_t_ns = t_ns
+            out = self.gate.last
+            frames.append(self.codec.encode_heartbeat(out.state_code if out is not None else 1))
+        self.sender.submit(frames)
 
     def _await_frames(self, t: float) -> bool:
         """Feed the car's frames (stamped ``t``) until each vehicle message arrived once."""
         missing = set(self.codec.vehicle_messages)
         ids = {self.codec.db.get_message_by_name(m).frame_id: m for m in missing}
         deadline = time.monotonic() + self.get_parameter("frame_wait_s").value
+        timeout = self.can_settings.receive_timeout_s
         while missing and time.monotonic() < deadline and not self._stop.is_set():
-            f = self.bus.recv(timeout=0.05)
+            bus = self.rx_bus.get()
+            if bus is None:
+                continue
+            try:
+                f = bus.recv(timeout=timeout)
+            except Exception as exc:  # noqa: BLE001 - CanError, OSError: reopened with backoff
+                self.rx_bus.fail(exc, "recv")
+                continue
+            self.rx_bus.ok()
             if f is None:
                 continue
             self.frames.handle(f, t)
             missing.discard(ids.get(f.arbitration_id))
+        if self.rx_bus.bus is not None:
+            poll_interface_state(self.rx_bus.bus, self.frames)
         return not missing
 
     def _publish_inputs(self, t_ns: int, ego, valid: bool) -> None:
@@ -325,10 +388,11 @@ class BridgeNode(Node):
         p = lambda n: self.get_parameter(n).value  # noqa: E731
         self.sim.warm_up(p("warm_up_s"))
         t_ns = 0
-        self._send([self.codec.encode_heartbeat(1)])  # the car answers with its state frames
+        self._hb_t_ns = None
+        self._send_step(0, [])  # the first heartbeat: the car answers with its state frames
         if not self._await_frames(0.0):
             raise RuntimeError("no frames from the car (is vehicle_sim on the same CAN channel?)")
-        est = self.fusion.update(self.frames.snapshot(0.0))
+        est = self._sim_est = self.fusion.update(self.frames.snapshot(0.0))
         ego = est.state
         if not est.valid:
             raise RuntimeError(f"initial ego state invalid: {est.reason}")
@@ -343,6 +407,7 @@ class BridgeNode(Node):
         steps, engaged_once = 0, False
         while not self._stop.is_set():
             t = t_ns * 1e-9
+            self._sim_t_ns = t_ns
             self._publish_inputs(t_ns, ego, est.valid)
             time.sleep(0.002)  # inputs before the clock tick that makes the tracker use them
             self._cmd_event.clear()
@@ -354,13 +419,13 @@ class BridgeNode(Node):
                 engaged_once = True
             out = self.gate.update(t, None if cmd is None else (float(cmd[1][0]), float(cmd[1][1])), engaged,
                                    stamp=None if cmd is None else cmd[0])
-            self._send([self.codec.encode_control(out.delta, out.a, out.enable, out.brake_request),
-                        self.codec.encode_heartbeat(out.state_code)])
+            self._send_step(t_ns, [self.codec.encode_control(out.delta, out.a, out.enable, out.brake_request)])
             red_before = self.judge.red_wall(ego, self._lights())
             t_ns += self.dt_ns
             if not self._await_frames(t_ns * 1e-9):
                 raise RuntimeError("the car stopped answering")
-            est = self.fusion.update(self.frames.snapshot(t_ns * 1e-9))
+            est = self._sim_est = self.fusion.update(self.frames.snapshot(t_ns * 1e-9))
+            self._sim_t_ns, self._sim_got_cmd = t_ns, cmd is not None
             if est.valid:
                 ego = est.state
                 self.sim.move_ego(ego[0], ego[1], ego[4], ego[2])
@@ -369,7 +434,6 @@ class BridgeNode(Node):
             outcome = self.judge.judge(ego, self.sim.vehicles(), red_before)
             if outcome is None and steps >= p("max_steps"):
                 outcome = "timeout"
-            self._diagnostics(t_ns, est, out, cmd is not None)
             if outcome is not None:
                 self._finish({"outcome": outcome, "steps": steps, "time_s": steps * self.dt_ns * 1e-9,
                               "sumo_events": len(self.sim.events)})
@@ -386,22 +450,70 @@ class BridgeNode(Node):
             self._cmd_event.clear()
         return None
 
-    def _diagnostics(self, t_ns: int, est, out, got_cmd: bool) -> None:
-        st = DiagnosticStatus(name=f"{self.get_name()}: bridge", hardware_id="idc")
-        st.level = DiagnosticStatus.OK if est.valid and got_cmd else DiagnosticStatus.WARN
-        st.message = "ok" if est.valid and got_cmd else (est.reason if not est.valid else
-                                                          "not engaged" if not out.enable else "no command in time")
+    def _publish_diagnostics(self) -> None:
+        """1 Hz (steady clock), both modes: the bridge, its CAN bus and the fusion on ``/diagnostics``."""
+        try:
+            self.pub_diag.publish(self.diagnostics())
+        except Exception as exc:  # noqa: BLE001 - a report that fails must not end the node
+            self.get_logger().error(f"diagnostics failed: {exc!r}", throttle_duration_sec=5.0)
+
+    def diagnostics(self) -> DiagnosticArray:
+        """Three statuses, stamped (car: node clock; simulation: the step's time): ``<node>: bridge`` (gate,
+        engage, every refusal counted), ``<node>: can`` (:func:`can_report`) and ``<node>: fusion``."""
+        if self.mode == "car":
+            t_ns = self.get_clock().now().nanoseconds
+            snap = self.receiver.snapshot()
+            est, out = self.fusion.latest, self.gate.last
+            got_cmd = out is not None and out.enable
+        else:
+            t_ns, snap = self._sim_t_ns, self.frames.snapshot(self._sim_t_ns * 1e-9)
+            est, out, got_cmd = self._sim_est, self.gate.last, self._sim_got_cmd
+        name = self.get_name()
+        valid = est is not None and est.valid
+        bridge = DiagnosticStatus(name=f"{name}: bridge", hardware_id="idc")
+        bridge.level = DiagnosticStatus.OK if valid and got_cmd else DiagnosticStatus.WARN
+        bridge.message = "ok" if valid and got_cmd else (
+            "no ego estimate yet" if est is None else est.reason if not est.valid else
+            "not engaged" if out is None or not out.enable else "no command in time")
         engage = self.engage_state()
-        kv = {"gate": out.reason, "gate_state": out.state, "ego_valid": str(est.valid),
-              "sumo_events": str(len(self.sim.events)), "sim_time_s": f"{t_ns * 1e-9:.1f}",
+        kv = {"gate": out.reason if out else "not started", "gate_state": out.state if out else "INIT",
+              "ego_valid": str(valid), "sumo_events": str(len(self.sim.events)), "sim_time_s": f"{t_ns * 1e-9:.1f}",
               "engage_state": engage["state"], "engage_reason": engage["reason"]}
         kv.update(self.rejections())
-        if est.note:
+        if est is not None and est.note:
             kv["fusion.note"] = est.note
         if self.gate.last_refusal:
             kv["gate.last_refusal"] = self.gate.last_refusal
-        st.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
-        self.pub_diag.publish(DiagnosticArray(status=[st]))
+        bridge.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
+
+        level, message, can_kv = can_report(snap, self.sender.snapshot_stats())
+        if snap.bus_state != self._bus_state:
+            self.get_logger().warning(f"CAN bus state {self._bus_state} -> {snap.bus_state} "
+                                      f"({self.can_settings.interface} {self.can_settings.channel})")
+            self._bus_state = snap.bus_state
+        can_st = DiagnosticStatus(name=f"{name}: can", hardware_id=f"{self.can_settings.interface}:"
+                                                                    f"{self.can_settings.channel}",
+                                  level=bytes([level]), message=message,
+                                  values=[KeyValue(key=k, value=v) for k, v in can_kv.items()])
+
+        fusion = DiagnosticStatus(name=f"{name}: fusion", hardware_id="idc")
+        fusion.level = DiagnosticStatus.OK if valid else DiagnosticStatus.WARN
+        fusion.message = "ok" if valid else ("no ego estimate yet" if est is None else est.reason)
+        fkv = {"valid": str(valid), "rtk_rejected": str(self.fusion.rejected.get("rtk_jump", 0)),
+               "last_rejection": self.fusion.last_rejection or ""}
+        if est is not None:
+            fkv["stamp_s"] = f"{est.stamp:.3f}"
+            if valid:
+                x, y, v, _, phi, _ = (float(q) for q in est.state)
+                fkv.update(x_m=f"{x:.3f}", y_m=f"{y:.3f}", v_mps=f"{v:.3f}", heading_rad=f"{phi:.4f}")
+        for msg_name, vs in sorted(snap.validity.items()):
+            fkv[f"{msg_name}.valid"] = str(vs.valid)
+            if not vs.valid:
+                fkv[f"{msg_name}.reason"] = vs.reason
+        fusion.values = [KeyValue(key=k, value=v) for k, v in fkv.items()]
+        arr = DiagnosticArray(status=[bridge, can_st, fusion])
+        arr.header.stamp = _stamp(t_ns)
+        return arr
 
     def rejections(self) -> dict[str, str]:
         """Every refusal so far, counted by where and why: ``can.<MESSAGE>.<reason>`` and ``can.<kind>`` (frames),
@@ -426,17 +538,20 @@ class BridgeNode(Node):
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=5)
-        if getattr(self, "receiver", None) is not None:
+        self.sender.stop()
+        if self.receiver is not None:
             self.receiver.stop()
         try:
             self.sim.close()
         finally:
-            self.bus.shutdown()
+            if self.rx_bus is not None:
+                self.rx_bus.close()
         super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(BridgeNode, "bridge", args)
+    # a bus that cannot be opened: one line naming interface and channel, exit status 1
+    return run_node(BridgeNode, "bridge", args, refused=(CanBusUnavailable,))
 
 
 if __name__ == "__main__":

@@ -29,7 +29,13 @@ good frame. Nothing here raises on bus data: errors are counted and reported.
 
 Threads: :class:`CanReceiver` and :class:`CanSender` each own a python-can bus made from
 :class:`CanBusSettings` (``socketcan``/``can0`` on the car, ``virtual`` in tests), survive
-``can.CanError``/``OSError`` and reopen the bus with exponential backoff.
+``can.CanError``/``OSError`` and reopen the bus with exponential backoff; ``open()`` before ``start()`` raises
+:class:`CanBusUnavailable` (one line naming interface and channel) for a bus that cannot be opened at all.
+
+Bus state: error frames (SocketCAN delivers them to every socket) are decoded (:func:`decode_error_frame`)
+into the controller's fault-confinement state ERROR_ACTIVE / ERROR_WARNING / ERROR_PASSIVE / BUS_OFF
+(:class:`BusHealth`), together with python-can's ``bus.state`` where the interface reports one;
+:func:`can_report` turns a snapshot and the sender's counts into the ``/diagnostics`` key/values.
 """
 
 from __future__ import annotations
@@ -163,6 +169,123 @@ def create_bus(settings: CanBusSettings) -> can.BusABC:
     """Open the bus the settings describe (own frames are never received back)."""
     return can.Bus(interface=settings.interface, channel=settings.channel, bitrate=settings.bitrate,
                    receive_own_messages=False)
+
+
+class CanBusUnavailable(RuntimeError):
+    """The bus cannot be opened; the message is one line naming interface, channel and the cause."""
+
+
+def open_failure(settings: CanBusSettings, exc: BaseException) -> str:
+    """One line saying which bus could not be opened and why (no traceback), with a hint for socketcan."""
+    cause = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+    text = f"CAN bus cannot be opened: interface {settings.interface!r} channel {settings.channel!r}: {cause}"
+    if settings.interface == "socketcan":
+        text += (f" (is the device up? `ip link show {settings.channel}`; a car's bus: `sudo ip link set "
+                 f"{settings.channel} up type can bitrate {settings.bitrate}`)")
+    return text
+
+
+def open_bus(settings: CanBusSettings,
+             factory: Callable[[CanBusSettings], can.BusABC] = create_bus) -> can.BusABC:
+    """Open the bus or raise :class:`CanBusUnavailable` with :func:`open_failure`'s line."""
+    try:
+        return factory(settings)
+    except Exception as exc:  # noqa: BLE001 - python-can raises OSError, CanError, ValueError, ImportError ...
+        raise CanBusUnavailable(open_failure(settings, exc)) from None
+
+
+# ------------------------------------------------------------------------------- error frames, bus state
+
+# Error class bits of a SocketCAN error frame (the frame's identifier; linux/can/error.h) and their names.
+ERROR_CLASSES: Mapping[int, str] = MappingProxyType({
+    0x001: "tx_timeout", 0x002: "lost_arbitration", 0x004: "controller", 0x008: "protocol",
+    0x010: "transceiver", 0x020: "no_ack", 0x040: "bus_off", 0x080: "bus_error", 0x100: "restarted",
+    0x200: "error_counter"})
+# data[1] of a controller error (CAN_ERR_CRTL_*)
+CONTROLLER_ERRORS: Mapping[int, str] = MappingProxyType({
+    0x01: "rx_overflow", 0x02: "tx_overflow", 0x04: "rx_warning", 0x08: "tx_warning", 0x10: "rx_passive",
+    0x20: "tx_passive", 0x40: "back_to_active"})
+#: controller states (ISO 11898-1 fault confinement), in order of severity
+BUS_STATES = ("ERROR_ACTIVE", "ERROR_WARNING", "ERROR_PASSIVE", "BUS_OFF")
+
+
+@dataclass(frozen=True)
+class ErrorFrame:
+    """A decoded error frame: its error classes (controller details as ``controller.<what>``), the controller
+    state it reports (None when it says nothing about the state) and the error counters it carries."""
+
+    kinds: tuple[str, ...]
+    state: str | None
+    tx_errors: int | None = None
+    rx_errors: int | None = None
+
+    def describe(self) -> str:
+        counters = "" if self.tx_errors is None else f" (TEC {self.tx_errors}, REC {self.rx_errors})"
+        return f"error frame: {', '.join(self.kinds) or 'no class bits'}{counters}"
+
+
+def decode_error_frame(frame: can.Message) -> ErrorFrame:
+    """Decode a SocketCAN error frame (``is_error_frame``; classes in the identifier, details in the data).
+
+    The state: bus-off on ``bus_off``; error passive / warning from the controller flags or, with
+    ``error_counter``, from the counters (>= 128 passive, >= 96 warning); error active on ``restarted`` or the
+    controller's ``back_to_active``. Never raises: a short payload reads as zeros."""
+    cls = int(frame.arbitration_id)
+    data = bytes(frame.data or b"").ljust(8, b"\0")
+    kinds = [name for bit, name in ERROR_CLASSES.items() if cls & bit]
+    ctrl = data[1] if cls & 0x004 else 0
+    kinds += [f"controller.{name}" for bit, name in CONTROLLER_ERRORS.items() if ctrl & bit]
+    tec, rec = (data[6], data[7]) if cls & 0x200 else (None, None)
+    state = None
+    if cls & 0x040:
+        state = "BUS_OFF"
+    elif ctrl & 0x30 or (tec is not None and max(tec, rec) >= 128):
+        state = "ERROR_PASSIVE"
+    elif ctrl & 0x0C or (tec is not None and max(tec, rec) >= 96):
+        state = "ERROR_WARNING"
+    elif cls & 0x100 or ctrl & 0x40 or tec is not None:
+        state = "ERROR_ACTIVE"
+    return ErrorFrame(tuple(kinds), state, tec, rec)
+
+
+class BusHealth:
+    """The bus's fault-confinement state from its error frames and python-can's ``bus.state``, with counts.
+
+    ``state`` starts ERROR_ACTIVE; every error frame that reports a state moves it there (and counts the
+    transition in ``stats["entered.<STATE>"]``). ``interface_state`` is python-can's ``BusState`` name as the
+    interface reports it (ACTIVE where the interface does not know better; ERROR counts as bus-off).
+    Not thread-safe (its owner locks)."""
+
+    def __init__(self) -> None:
+        self.state = "ERROR_ACTIVE"
+        self.interface_state = "ACTIVE"
+        self.stats: Counter[str] = Counter()
+        self.last_error: str | None = None
+        self.tx_errors: int | None = None
+        self.rx_errors: int | None = None
+
+    def on_error_frame(self, frame: can.Message) -> ErrorFrame:
+        ef = decode_error_frame(frame)
+        self.stats["error_frames"] += 1
+        for k in ef.kinds:
+            self.stats[f"error.{k}"] += 1
+        if ef.tx_errors is not None:
+            self.tx_errors, self.rx_errors = ef.tx_errors, ef.rx_errors
+        if ef.state is not None and ef.state != self.state:
+            self.state = ef.state
+            self.stats[f"entered.{ef.state}"] += 1
+        self.last_error = ef.describe()
+        return ef
+
+    def on_interface_state(self, state: object) -> None:
+        name = getattr(state, "name", None)
+        if isinstance(name, str):
+            self.interface_state = name
+
+    @property
+    def effective_state(self) -> str:
+        """The worse of the error-frame state and the interface's (python-can ERROR = bus-off)."""
+        return "BUS_OFF" if self.interface_state == "ERROR" else self.state
 
 
 # ------------------------------------------------------------------------------------------- checksums
@@ -532,6 +655,7 @@ class CanSnapshot:
     stats: Mapping[str, int]
     last_error: str | None = None
     counters: Mapping[str, int] = field(default_factory=dict)  # message -> counter of its last accepted frame
+    bus_state: str = "ERROR_ACTIVE"  # one of BUS_STATES (:class:`BusHealth`)
 
     def status_of(self, quantity: str) -> ValidityStatus:
         msg = self.quantity_message.get(quantity)
@@ -558,10 +682,19 @@ class FrameTracker:
         self._counters: dict[str, int] = {}
         self.stats: Counter[str] = Counter()
         self.last_error: str | None = None
+        self.health = BusHealth()
         self.lock = threading.Lock()
 
     def handle(self, frame: can.Message, now: float) -> DecodeResult | None:
-        """Decode and record one frame; returns the result (None for frames of other known messages)."""
+        """Decode and record one frame; returns the result (None for frames of other known messages).
+
+        An error frame (kind ``error_frame``) goes to :attr:`health`, which decodes the bus state from it."""
+        if getattr(frame, "is_error_frame", False):
+            with self.lock:
+                self.stats["frames"] += 1
+                ef = self.health.on_error_frame(frame)
+                self.last_error = ef.describe()
+            return DecodeResult(None, int(frame.arbitration_id), "error_frame", ef.describe())
         res = self.codec.decode(frame)
         with self.lock:
             self.stats["frames"] += 1
@@ -585,10 +718,16 @@ class FrameTracker:
                 self.last_error = val.last_error
             return res
 
+    def on_interface_state(self, state: object) -> None:
+        """Record python-can's ``bus.state`` (polled by the owner of the bus)."""
+        with self.lock:
+            self.health.on_interface_state(state)
+
     def snapshot(self, now: float, extra_stats: Mapping[str, int] | None = None,
                  last_error: str | None = None) -> CanSnapshot:
         with self.lock:
             stats = dict(self.stats)
+            stats.update(self.health.stats)
             if extra_stats:
                 stats.update(extra_stats)
             for v in self.validity.values():
@@ -597,8 +736,56 @@ class FrameTracker:
             return CanSnapshot(now, MappingProxyType(dict(self._values)), MappingProxyType(dict(self._stamps)),
                                MappingProxyType({n: v.status(now) for n, v in self.validity.items()}),
                                MappingProxyType(dict(self._q_msg)), MappingProxyType(stats),
-                               last_error or self.last_error, MappingProxyType(dict(self._counters)))
+                               last_error or self.last_error, MappingProxyType(dict(self._counters)),
+                               self.health.effective_state)
 
+
+
+#: diagnostic levels (diagnostic_msgs/DiagnosticStatus: OK, WARN, ERROR)
+OK, WARN, ERROR = 0, 1, 2
+_FRAME_REJECTS = ("unknown_id", "malformed", "internal_error")
+
+
+def can_report(snap: CanSnapshot, tx: Mapping[str, int]) -> tuple[int, str, dict[str, str]]:
+    """Level, message and key/values of the CAN bus for ``/diagnostics`` from a receiver snapshot and the
+    sender's statistics (:meth:`CanSender.snapshot_stats`).
+
+    Keys: ``bus_state`` (one of :data:`BUS_STATES`; python-can's ``BusState.ERROR`` reads as BUS_OFF), ``frames_rx``, ``accepted``, ``rejected``, ``ignored`` (frames of messages this receiver
+    does not track, e.g. our own commands), ``error_frames``, ``reject.<MESSAGE>.<reason>`` and
+    ``reject.<kind>`` (refused frames by message and reason), ``error.<class>`` (error frames by class),
+    ``entered.<STATE>`` (state changes), ``rx.*`` / ``tx.*`` bus opens, reopens and errors, ``frames_tx``,
+    ``send_errors``, ``tx_dropped``, ``producer_errors``, ``sent.<id>`` and ``last_error``.
+    Level: ERROR when bus-off or a bus is not open, WARN when error passive or warning, else OK."""
+    st = snap.stats
+    kv: dict[str, str] = {"bus_state": snap.bus_state}
+    for key in ("frames", "accepted", "rejected", "ignored", "error_frames"):
+        kv["frames_rx" if key == "frames" else key] = str(st.get(key, 0))
+    for k in sorted(st):
+        n = st[k]
+        if k.startswith(("error.", "entered.")):
+            kv[k] = str(n)
+        elif k in _FRAME_REJECTS or ("." in k and k.split(".", 1)[0] in snap.validity):
+            kv[f"reject.{k}"] = str(n)
+    for side, src, prefix in (("rx", st, "bus_"), ("tx", tx, "tx_bus_")):
+        for what in ("opens", "reopens", "errors", "open"):
+            if prefix + what in src:
+                kv[f"{side}.bus_{what}"] = str(src[prefix + what])
+    kv["frames_tx"] = str(tx.get("sent", 0))
+    kv["send_errors"] = str(tx.get("send_errors", 0))
+    kv["tx_dropped"] = str(tx.get("dropped", 0))
+    kv["producer_errors"] = str(tx.get("producer_errors", 0))
+    for k in sorted(tx):
+        if k.startswith("sent."):
+            kv[k] = str(tx[k])
+    if snap.last_error:
+        kv["last_error"] = snap.last_error
+    closed = [side for side in ("rx", "tx") if kv.get(f"{side}.bus_open") == "0"]
+    if snap.bus_state == "BUS_OFF" or closed:
+        what = "bus-off" if snap.bus_state == "BUS_OFF" else f"{' and '.join(closed)} bus not open, reopening"
+        return ERROR, f"CAN {what}", kv
+    if snap.bus_state in ("ERROR_PASSIVE", "ERROR_WARNING"):
+        return WARN, f"CAN {snap.bus_state.lower().replace('_', ' ')}", kv
+    return OK, "ok", kv
 
 # ------------------------------------------------------------------------------------ supervised bus
 
@@ -633,6 +820,13 @@ class SupervisedBus:
             self.opens += 1
         except Exception as exc:  # noqa: BLE001 - any open failure: retry later
             self.fail(exc, "open")
+        return self.bus
+
+    def open_or_raise(self) -> can.BusABC:
+        """Open the bus now; :class:`CanBusUnavailable` (one line naming interface and channel) if it cannot be."""
+        if self.bus is None:
+            self.bus = open_bus(self.settings, self.factory)
+            self.opens += 1
         return self.bus
 
     def ok(self) -> None:
@@ -701,6 +895,9 @@ class CanReceiver(_Worker):
 
     name = "can-rx"
 
+    #: how often python-can's ``bus.state`` is read [s]
+    state_poll_s = 1.0
+
     def __init__(self, bus_settings: CanBusSettings, codec: VehicleCanCodec, messages: Iterable[str] | None = None,
                  clock: Callable[[], float] = time.monotonic,
                  bus_factory: Callable[[CanBusSettings], can.BusABC] = create_bus) -> None:
@@ -709,12 +906,21 @@ class CanReceiver(_Worker):
         self.tracker = FrameTracker(codec, codec.vehicle_messages if messages is None else messages)
         self.bus = SupervisedBus(bus_settings, self._stop, bus_factory, clock)
 
+    def open(self) -> "CanReceiver":
+        """Open the bus before the thread starts: :class:`CanBusUnavailable` if it cannot be opened."""
+        self.bus.open_or_raise()
+        return self
+
     def _run(self) -> None:
+        polled = -math.inf
         try:
             while not self._stop.is_set():
                 bus = self.bus.get()
                 if bus is None:
                     continue
+                if self.clock() - polled >= self.state_poll_s:
+                    polled = self.clock()
+                    poll_interface_state(bus, self.tracker)
                 try:
                     frame = bus.recv(timeout=self.bus.settings.receive_timeout_s)
                 except Exception as exc:  # noqa: BLE001 - CanError, OSError, or a driver's own error
@@ -735,8 +941,18 @@ class CanReceiver(_Worker):
     def snapshot(self, now: float | None = None) -> CanSnapshot:
         b = self.bus
         return self.tracker.snapshot(self.clock() if now is None else now,
-                                     {"bus_errors": b.errors, "bus_opens": b.opens, "bus_reopens": b.reopens},
+                                     {"bus_errors": b.errors, "bus_opens": b.opens, "bus_reopens": b.reopens,
+                                      "bus_open": int(b.bus is not None)},
                                      b.last_error if b.bus is None else None)
+
+
+def poll_interface_state(bus: can.BusABC, tracker: FrameTracker) -> None:
+    """Give ``tracker`` python-can's ``bus.state`` (interfaces without it read ACTIVE; a failing read is skipped)."""
+    try:
+        state = bus.state
+    except Exception:  # noqa: BLE001 - NotImplementedError or a driver error: nothing to report
+        return
+    tracker.on_interface_state(state)
 
 
 @dataclass(frozen=True)
@@ -749,11 +965,17 @@ class PeriodicJob:
 
 
 class CanSender(_Worker):
-    """Send thread for periodic frames; survives bus errors (reopens with backoff) and producer errors."""
+    """Send thread: periodic jobs and frames handed over with :meth:`submit` (sent at once, in order).
+
+    Survives bus errors (reopens the bus with exponential backoff; frames submitted while the bus is down are
+    dropped and counted, as a car's receiver would judge them stale anyway) and producer errors. ``stats``:
+    ``sent``, ``send_errors``, ``producer_errors``, ``submitted``, ``dropped``, ``sent.<message id hex>``."""
 
     name = "can-tx"
+    #: frames waiting for the thread at most; older ones are dropped first
+    max_queue = 64
 
-    def __init__(self, bus_settings: CanBusSettings, jobs: Iterable[PeriodicJob],
+    def __init__(self, bus_settings: CanBusSettings, jobs: Iterable[PeriodicJob] = (),
                  clock: Callable[[], float] = time.monotonic,
                  bus_factory: Callable[[CanBusSettings], can.BusABC] = create_bus) -> None:
         super().__init__()
@@ -764,6 +986,64 @@ class CanSender(_Worker):
         self.bus = SupervisedBus(bus_settings, self._stop, bus_factory, clock)
         self.stats: Counter[str] = Counter()
         self.last_error: str | None = None
+        self._queue: list[can.Message] = []
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+
+    def open(self) -> "CanSender":
+        """Open the bus before the thread starts: :class:`CanBusUnavailable` if it cannot be opened."""
+        self.bus.open_or_raise()
+        return self
+
+    def submit(self, frames: Iterable[can.Message | None]) -> None:
+        """Hand frames to the send thread (None entries are skipped); returns at once."""
+        frames = [f for f in frames if f is not None]
+        with self._lock:
+            self._queue.extend(frames)
+            self.stats["submitted"] += len(frames)
+            over = len(self._queue) - self.max_queue
+            if over > 0:
+                del self._queue[:over]
+                self.stats["dropped"] += over
+        self._wake.set()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        super().stop(timeout)
+
+    def snapshot_stats(self) -> dict[str, int]:
+        """A copy of ``stats`` with the bus's opens, reopens and errors."""
+        with self._lock:
+            out = dict(self.stats)
+        b = self.bus
+        out.update(tx_bus_opens=b.opens, tx_bus_reopens=b.reopens, tx_bus_errors=b.errors,
+                   tx_bus_open=int(b.bus is not None))
+        return out
+
+    def _take(self) -> list[can.Message]:
+        with self._lock:
+            frames, self._queue = self._queue, []
+            self._wake.clear()
+        return frames
+
+    def _send_all(self, bus: can.BusABC, frames: list[can.Message]) -> bool:
+        """Send ``frames``; False (the rest dropped) when the bus failed."""
+        for i, frame in enumerate(frames):
+            try:
+                bus.send(frame, timeout=self.bus.settings.send_timeout_s)
+            except Exception as exc:  # noqa: BLE001 - CanError, OSError ...
+                with self._lock:
+                    self.stats["send_errors"] += 1
+                    self.stats["dropped"] += len(frames) - i - 1
+                self.last_error = f"send 0x{frame.arbitration_id:X}: {type(exc).__name__}: {exc}"
+                self.bus.fail(exc, "send")
+                return False
+            with self._lock:
+                self.stats["sent"] += 1
+                self.stats[f"sent.0x{frame.arbitration_id:X}"] += 1
+            self.bus.ok()
+        return True
 
     def _run(self) -> None:
         due = {j.name: self.clock() for j in self.jobs}
@@ -771,11 +1051,17 @@ class CanSender(_Worker):
             while not self._stop.is_set():
                 bus = self.bus.get()
                 if bus is None:
+                    dropped = self._take()  # commands for a bus that is down would be stale when it is back
+                    if dropped:
+                        with self._lock:
+                            self.stats["dropped"] += len(dropped)
+                    continue
+                if not self._send_all(bus, self._take()):
                     continue
                 now = self.clock()
                 wait = min(due.values()) - now if due else self.bus.settings.receive_timeout_s
                 if wait > 0:
-                    self._stop.wait(wait)
+                    self._wake.wait(wait)
                     continue
                 for job in self.jobs:
                     if due[job.name] > now:
@@ -784,21 +1070,13 @@ class CanSender(_Worker):
                     if due[job.name] < now:  # fell behind: no burst of catch-up frames
                         due[job.name] = now + job.period_s
                     try:
-                        frames = list(job.make(now))
+                        frames = [f for f in job.make(now) if f is not None]
                     except Exception as exc:  # noqa: BLE001 - a failing producer skips its frames
-                        self.stats["producer_errors"] += 1
+                        with self._lock:
+                            self.stats["producer_errors"] += 1
                         self.last_error = f"{job.name}: {exc!r}"
                         continue
-                    for frame in frames:
-                        try:
-                            bus.send(frame, timeout=self.bus.settings.send_timeout_s)
-                            self.stats["sent"] += 1
-                            self.bus.ok()
-                        except Exception as exc:  # noqa: BLE001 - CanError, OSError ...
-                            self.stats["send_errors"] += 1
-                            self.bus.fail(exc, "send")
-                            break
-                    if self.bus.bus is None:
+                    if not self._send_all(bus, frames):
                         break
         finally:
             self.bus.close()

@@ -215,7 +215,7 @@ def test_malformed_frames_are_counted_never_raised(codec):
     }
     kinds = {name: tr.handle(frame, 0.0).kind for name, frame in cases.items()}
     assert kinds == {"dlc": "dlc", "unknown_id": "unknown_id", "unknown_id_ext": "unknown_id",
-                     "garbage": "checksum", "range": "range", "empty": "dlc", "error": "malformed",
+                     "garbage": "checksum", "range": "range", "empty": "dlc", "error": "error_frame",
                      "remote": "malformed"}
     snap = tr.snapshot(0.0)
     for msg in ("VEHICLE_STATE", "RTK_LATITUDE", "RTK_HEADING"):
@@ -224,7 +224,7 @@ def test_malformed_frames_are_counted_never_raised(codec):
     assert snap.stats["VEHICLE_STATE.dlc"] == 1 and snap.stats["VEHICLE_STATE.checksum"] == 1
     assert "outside" in snap.validity["RTK_LATITUDE"].reason
     assert "DLC 0" in snap.validity["RTK_HEADING"].reason
-    assert snap.stats["unknown_id"] == 2 and snap.stats["malformed"] == 2
+    assert snap.stats["unknown_id"] == 2 and snap.stats["malformed"] == 1 and snap.stats["error_frames"] == 1
     assert snap.quantities == {}
     # frames of known messages this tracker does not track (our own commands) are ignored, not errors
     assert tr.handle(c.encode_control(0.0, 0.0, True), 0.0) is None
