@@ -422,3 +422,100 @@ def test_sender_periodic_and_survives_producer_errors():
         assert sender.stats["producer_errors"] == 1
     finally:
         rx_bus.shutdown()
+
+
+# ------------------------------------------------------------------------- error frames, sender queue
+
+
+def _error(cls: int, data: bytes = bytes(8)) -> can.Message:
+    return can.Message(arbitration_id=cls, is_error_frame=True, is_extended_id=False, data=data)
+
+
+@pytest.mark.parametrize("cls, data, kinds, state", [
+    (0x040, bytes(8), ("bus_off",), "BUS_OFF"),
+    (0x004, bytes([0, 0x10, 0, 0, 0, 0, 0, 0]), ("controller", "controller.rx_passive"), "ERROR_PASSIVE"),
+    (0x004, bytes([0, 0x08, 0, 0, 0, 0, 0, 0]), ("controller", "controller.tx_warning"), "ERROR_WARNING"),
+    (0x004, bytes([0, 0x01, 0, 0, 0, 0, 0, 0]), ("controller", "controller.rx_overflow"), None),
+    (0x200, bytes([0, 0, 0, 0, 0, 0, 130, 4]), ("error_counter",), "ERROR_PASSIVE"),
+    (0x200, bytes([0, 0, 0, 0, 0, 0, 12, 100]), ("error_counter",), "ERROR_WARNING"),
+    (0x200, bytes([0, 0, 0, 0, 0, 0, 3, 0]), ("error_counter",), "ERROR_ACTIVE"),
+    (0x100, bytes(8), ("restarted",), "ERROR_ACTIVE"),
+    (0x028, b"", ("protocol", "no_ack"), None),  # a short payload reads as zeros
+])
+def test_error_frames_decode_to_the_bus_state(cls, data, kinds, state):
+    from idc_bridge.can_interface import decode_error_frame
+
+    ef = decode_error_frame(_error(cls, data))
+    assert ef.kinds == kinds and ef.state == state
+    if cls == 0x200:
+        assert (ef.tx_errors, ef.rx_errors) == (data[6], data[7])
+
+
+def test_bus_state_follows_error_frames_and_reports_its_level():
+    from idc_bridge.can_interface import ERROR, OK, WARN, can_report
+
+    c = VehicleCanCodec()
+    tr = FrameTracker(c, c.vehicle_messages)
+    tx = {"sent": 5, "tx_bus_open": 1}
+    assert tr.snapshot(0.0).bus_state == "ERROR_ACTIVE" and can_report(tr.snapshot(0.0), tx)[0] == OK
+    tr.handle(_error(0x004, bytes([0, 0x20, 0, 0, 0, 0, 0, 0])), 0.0)
+    level, message, kv = can_report(tr.snapshot(0.0), tx)
+    assert (level, kv["bus_state"], kv["error.controller.tx_passive"]) == (WARN, "ERROR_PASSIVE", "1"), kv
+    tr.handle(_error(0x040), 0.1)
+    level, message, kv = can_report(tr.snapshot(0.1), tx)
+    assert level == ERROR and "bus-off" in message and kv["entered.BUS_OFF"] == "1" and kv["frames_tx"] == "5"
+    tr.handle(_error(0x100), 0.2)
+    assert tr.snapshot(0.2).bus_state == "ERROR_ACTIVE"
+    # python-can's own state, where an interface reports one: ERROR is bus-off
+    tr.on_interface_state(can.BusState.ERROR)
+    assert tr.snapshot(0.3).bus_state == "BUS_OFF"
+    tr.on_interface_state(can.BusState.ACTIVE)
+    assert tr.snapshot(0.3).bus_state == "ERROR_ACTIVE"
+    # a tx bus that is down is an error whatever the state
+    assert can_report(tr.snapshot(0.3), {"tx_bus_open": 0})[0] == ERROR
+    # rejected frames are listed by message and reason
+    tr.handle(can.Message(arbitration_id=0x200, data=bytes(8), is_extended_id=False), 0.4)
+    assert can_report(tr.snapshot(0.4), tx)[2]["reject.VEHICLE_STATE.checksum"] == "1"
+
+
+def test_open_failure_is_one_line_naming_interface_and_channel():
+    from idc_bridge.can_interface import CanBusUnavailable, open_bus
+
+    with pytest.raises(CanBusUnavailable) as err:
+        open_bus(CanBusSettings(interface="socketcan", channel="idc_nocan3"))
+    text = str(err.value)
+    assert "\n" not in text and "interface 'socketcan' channel 'idc_nocan3'" in text and "ip link" in text
+    with pytest.raises(CanBusUnavailable, match="interface 'nosuchinterface' channel 'x'"):
+        open_bus(CanBusSettings(interface="nosuchinterface", channel="x"))
+
+
+def test_sender_sends_submitted_frames_in_order_and_reopens_after_the_bus_goes_away():
+    bs = channel()
+    c = VehicleCanCodec()
+    rx_bus = create_bus(bs)
+    got: list[can.Message] = []
+
+    def drain(until):
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end and not until():
+            m = rx_bus.recv(timeout=0.02)
+            if m is not None:
+                got.append(m)
+        return until()
+
+    sender = CanSender(bs).open()
+    try:
+        with sender:
+            sender.submit([c.encode_control(0.0, float(i) * 0.1, True) for i in range(5)] + [None])
+            assert drain(lambda: len(got) >= 5)
+            assert [round(c.decode(m).quantities["cmd_acceleration"], 3) for m in got] == [0.0, 0.1, 0.2, 0.3, 0.4]
+            sender.bus.bus.shutdown()  # the bus goes away under the thread
+            sender.submit([c.encode_heartbeat(1)])  # fails on the closed bus
+            assert wait_for(lambda: sender.bus.reopens >= 1)
+            assert wait_for(lambda: sender.snapshot_stats()["send_errors"] >= 1)
+            sender.submit([c.encode_heartbeat(2)])
+            assert drain(lambda: any(m.arbitration_id == 0x101 for m in got))
+        stats = sender.snapshot_stats()
+        assert stats["tx_bus_reopens"] >= 1 and stats["sent.0x100"] == 5 and stats["submitted"] == 7
+    finally:
+        rx_bus.shutdown()
