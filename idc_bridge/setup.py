@@ -25,6 +25,7 @@ setup(
         "console_scripts": [
             "bridge = idc_bridge.bridge_node:main",
             "vehicle_sim = idc_bridge.vehicle_sim_node:main",
+            "viz = idc_bridge.viz_node:main",
         ],
     },
 )
