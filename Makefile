@@ -21,9 +21,11 @@ export MPLBACKEND := Agg
 help: ## list the targets
 	@awk -F':.*## ' '/^[a-z][a-zA-Z_-]*:.*## /{printf "  make %-8s %s\n", $$1, $$2}' $(firstword $(MAKEFILE_LIST))
 
-venv: $(STAMP) ## create .venv (Python 3.11/3.12) and install the pinned dependencies and the four packages
+venv: $(STAMP) ## create .venv (Python 3.11/3.12), install requirements/*.txt (pinned) and the four packages
 
-$(STAMP): requirements.txt idc_planning/setup.py idc_control/setup.py idc_bridge/setup.py idc_training/pyproject.toml
+# requirements.txt aggregates requirements/{car,training,dev}.txt (+ ros-pypi.txt): any of them changed re-installs.
+REQUIREMENTS := requirements.txt $(wildcard requirements/*.txt)
+$(STAMP): $(REQUIREMENTS) idc_planning/setup.py idc_control/setup.py idc_bridge/setup.py idc_training/pyproject.toml
 	@if [ ! -x $(PY) ]; then \
 	  $(PYTHON) -c 'import sys; assert sys.version_info[:2] in ((3, 11), (3, 12)), "need Python 3.11 or 3.12, got " + sys.version' && \
 	  $(PYTHON) -m venv $(VENV); fi

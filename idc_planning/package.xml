@@ -7,15 +7,24 @@
   <maintainer email="idc@example.com">IDC maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- run dependencies, by rosdep key: `rosdep install` installs them (docs/PACKAGING.md) -->
   <exec_depend>rclpy</exec_depend>
-  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>nav_msgs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
   <exec_depend>trajectory_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
-  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <!-- Python dependencies without a rosdep key (checked against ros/rosdistro rosdep/python.yaml): install them
+       with `python3 -m pip install -r requirements/car.txt` (pinned; see docs/PACKAGING.md): torch (only the
+       batched path queries of training import it) -->
 
   <test_depend>python3-pytest</test_depend>
 
