@@ -321,3 +321,12 @@ def test_a_taken_foxglove_port_refuses_to_start_with_one_line(ros):
             make_viz(ros, foxglove__enabled=True, foxglove__port=taken.port)
     finally:
         taken.stop()
+
+
+def test_the_shipped_parameter_file_starts_the_node(ros, repo_root):
+    params = repo_root / "config" / "viz.yaml"
+    node = VizNode(context=ros.context, namespace=ros.namespace,
+                   cli_args=["--ros-args", "--params-file", str(params)])
+    ros.nodes.append(node)
+    assert node.settings == viz.VizSettings()  # the file spells out the defaults
+    assert node.live is None and len(node.layout.bar_group) == 12
