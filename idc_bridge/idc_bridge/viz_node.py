@@ -2,7 +2,8 @@
 
 Subscribes ``idc/ego_state``, ``idc/surrounding_vehicles`` and ``idc/traffic_lights`` (best effort, so that
 it matches reliable and best-effort publishers and never holds one back) and publishes, for each message it
-receives, what :mod:`idc_bridge.viz` builds from it, with the input's header stamp:
+receives, what :mod:`idc_bridge.viz` builds from it, with the input's header stamp (the lights' markers are
+rebuilt, and restamped, only when a state or a shown second changes):
 
 * ``idc/viz/vehicles``, ``idc/viz/ego``, ``idc/viz/lights``: visualization_msgs/MarkerArray;
 * ``idc/viz/vehicle_points``: sensor_msgs/PointCloud2 with float32 x, y, z, intensity (= speed);
@@ -86,6 +87,8 @@ class VizNode(Node):
         #: inputs skipped because they could not be decoded, per input; the latest reason
         self.refused = {"ego": 0, "vehicles": 0, "lights": 0, "parameters": 0}
         self.last_refusal = ""
+        self._lights_key: tuple[str, ...] | None = None
+        self._lights_msg: MarkerArray | None = None
 
         self.pubs = {topic: self.create_publisher(kind, topic, OUTPUT) for topic, kind in viz.PUBLISHED.items()}
         tf_type = _tf_message_type()
@@ -183,8 +186,12 @@ class VizNode(Node):
             return
         states = decode_lights(msg)
         seconds = dict(zip(msg.name, msg.velocity))
-        self._publish(viz.LIGHT_MARKERS, viz.light_markers(self.layout, states, seconds, self.settings,
-                                                           msg.header.stamp))
+        # the lights change about once a second (their labels count whole seconds): rebuilt only then
+        key = tuple(viz.light_text(g, states.get(g), seconds.get(g)) for g in self.layout.groups)
+        if key != self._lights_key:
+            self._lights_key = key
+            self._lights_msg = viz.light_markers(self.layout, states, seconds, self.settings, msg.header.stamp)
+        self._publish(viz.LIGHT_MARKERS, self._lights_msg)
 
 
 def main(args: list[str] | None = None) -> int:
