@@ -1,11 +1,19 @@
-"""``python -m idc_bridge.closed_loop``: the whole stack as ROS 2 nodes, one simulated episode.
+"""``python -m idc_bridge.closed_loop``: the whole stack as ROS 2 nodes, one process each, one simulated episode.
 
-planner, tracker, bridge (SUMO + CAN) and vehicle_sim (the car on a virtual CAN bus) run as real nodes
-in one process (python-can's ``virtual`` bus connects buses of one process), talking over DDS on this
-host, in lock-step with ``/clock`` and faster than real time. Parameters come from the same
-``config/*.yaml`` files the car uses, with the simulation's overrides (virtual CAN, ``use_sim_time``).
-A recorder node listens to the topics and writes ``summary.json`` (``passed``, ``time_to_pass_s``,
-``collisions``, ``red_light_violations``, ``tracker_ms_p99``), the Fig.-6 plot and an animation.
+planner, tracker, bridge (SUMO + CAN) and vehicle_sim (the car on a simulated CAN bus) run as separate
+processes started from the console scripts ``ros2 run`` starts (``idc_planning planner``, ``idc_control
+tracker``, ``idc_bridge bridge``, ``idc_bridge vehicle_sim``), talking over DDS on this host, in lock-step
+with the bridge's ``/clock`` and faster than real time. Their CAN bus is a :class:`~idc_bridge.can_hub.CanHub`
+in this process (python-can's ``socketcand`` client; the ``virtual`` interface does not cross processes).
+Parameters are the shipped ``config/*.yaml`` files plus one override file per node (``<out>/nodes/``, with
+each node's log). :func:`sim_nodes` is the layout, shared with ``launch/idc_sim.launch.py``.
+
+This process observes: ``summary.json`` (``passed``, ``time_to_pass_s``, ``collisions``,
+``red_light_violations``, the tracker's own compute ``tracker_ms_p50/p99`` from its diagnostics, and
+``latency_ms``: trigger-to-command through the tracker next to a bare rclpy echo of the same shape measured
+in the same run), the Fig.-6 plot and an animation. With ``record`` (``--record``) it also records the
+drive (:mod:`idc_bridge.recorder_node`) into ``<out>/recording/``: ``drive.mcap`` and ``can.blf``, which
+``python -m idc_bridge.replay`` replays.
 """
 
 from __future__ import annotations
@@ -13,38 +21,162 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
+import subprocess
 import sys
 import threading
 import time
 import uuid
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+#: the stack's nodes in start order (the bridge last: its first step starts the loop)
+STACK = ("planner", "tracker", "vehicle_sim", "bridge")
+PACKAGE_OF = {"planner": "idc_planning", "tracker": "idc_control", "vehicle_sim": "idc_bridge",
+              "bridge": "idc_bridge"}
+PARAMS_FILE_OF = {"planner": "planner.yaml", "tracker": "tracker.yaml", "vehicle_sim": "vehicle_sim.yaml",
+                  "bridge": "bridge.yaml"}
+#: CAN interface and channel of a simulation (bridge and vehicle_sim through a CanHub)
+SIM_CAN_INTERFACE = "socketcand"
+START_TIMEOUT_S = 180.0  # wall time for the nodes to come up (model loading, compiled kernels) [s]
+STOP_TIMEOUT_S = 10.0  # wall time a node gets to shut down after SIGINT, then it is killed [s]
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
+
+@dataclass(frozen=True)
+class NodeProcess:
+    """One node of the layout: which console script of which package, its shipped parameter file and the
+    overrides of this run (ROS parameter names, dotted)."""
+
+    name: str
+    package: str
+    executable: str
+    params_file: str
+    overrides: dict = field(default_factory=dict)
+
+    def entry_point(self) -> str:
+        """``module:function`` of the console script (what ``ros2 run <package> <executable>`` runs).
+
+        Raises:
+            LookupError: the package is not installed with that console script.
+        """
+        from importlib.metadata import entry_points
+
+        for ep in entry_points(group="console_scripts", name=self.executable):
+            if ep.dist is None or ep.dist.name.replace("-", "_") == self.package:
+                return ep.value
+        raise LookupError(f"no console script {self.executable!r} of package {self.package} is installed "
+                          "(pip install -e the package, or source the colcon install)")
+
+    def command(self, namespace: str, params_files: list[Path]) -> list[str]:
+        """The command line: this Python running the console script's function with ROS arguments."""
+        module, func = self.entry_point().split(":")
+        args = [sys.executable, "-c", f"import sys; from {module} import {func}; sys.exit({func}())",
+                "--ros-args", "-r", f"__node:={self.name}"]
+        if namespace:
+            args += ["-r", f"__ns:={namespace}"]
+        for f in params_files:
+            args += ["--params-file", str(f)]
+        return args
+
+
+def sim_nodes(task: str = "left", scenario: str = "scenarios/crossroad.yaml", seed: int = 7,
+              start_before_stop_m: float = 25.0, start_speed_mps: float = 5.0, max_steps: int = 600,
+              can_interface: str = SIM_CAN_INTERFACE, can_channel: str = "vcan_idc") -> list[NodeProcess]:
+    """The simulation's nodes in start order, with the overrides that make it one: lock-step (``mode:
+    simulation``, ``use_sim_time``), the ego's start, the SUMO seed, the simulated car's bus."""
+    common = {"scenario_file": scenario, "task": task}
+    can = {"can.interface": can_interface, "can.channel": can_channel}
+    overrides = {
+        "planner": {**common, "use_sim_time": True},
+        "tracker": {**common, "use_sim_time": True},
+        "vehicle_sim": {**common, **can, "start_before_stop_m": float(start_before_stop_m),
+                        "start_speed_mps": float(start_speed_mps)},
+        "bridge": {**common, **can, "mode": "simulation", "engage_at_start": True, "sumo_seed": int(seed),
+                   "max_steps": int(max_steps)},
+    }
+    return [NodeProcess(n, PACKAGE_OF[n], n, PARAMS_FILE_OF[n], overrides[n]) for n in STACK]
+
+
+def nested(flat: dict) -> dict:
+    """``{"can.channel": x}`` -> ``{"can": {"channel": x}}`` (a ROS parameter file's layout)."""
+    out: dict = {}
+    for key, value in flat.items():
+        d = out
+        *parents, leaf = key.split(".")
+        for p in parents:
+            d = d.setdefault(p, {})
+        d[leaf] = value
     return out
 
 
-def _params(file: str, node: str, overrides: dict):
-    import rclpy
+def write_overrides(path: Path, overrides: dict) -> Path:
+    """A ROS parameter file (``/**``) with ``overrides``; returns its path."""
+    import yaml
 
-    from idc_planning.resources import resolve_config
-    from idc_planning.settings import load_yaml, node_parameters
-
-    path = resolve_config(file)
-    flat = _flatten(node_parameters(load_yaml(path) or {}, node, source=str(path)))
-    flat.update(overrides)
-    return [rclpy.parameter.Parameter(k, value=v) for k, v in flat.items()]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": nested(overrides)}}, sort_keys=False))
+    return path
 
 
-class Recorder:
+def percentiles(values, qs=(50, 99)) -> dict:
+    """``{"p50": .., "p99": .., "n": ..}`` of the finite values (None when there are none)."""
+    a = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
+    out = {f"p{q}": (float(np.percentile(a, q)) if a.size else None) for q in qs}
+    out["n"] = int(a.size)
+    return out
+
+
+class LatencyProbe:
+    """Receive times (steady clock) of the trigger, the input and the command of each step, and of each ping
+    and pong, on a node of its own (its own executor thread: nothing else delays these callbacks)."""
+
+    def __init__(self, node) -> None:
+        from nav_msgs.msg import Odometry
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rosgraph_msgs.msg import Clock
+        from std_msgs.msg import Header
+        from trajectory_msgs.msg import JointTrajectory
+
+        qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+        self.clock: dict[int, float] = {}
+        self.ego: dict[int, float] = {}
+        self.cmd: dict[int, float] = {}
+        self.ping: dict[str, float] = {}
+        self.pong: dict[str, float] = {}
+        self.window: tuple[float, float] | None = None
+
+        def ns(stamp) -> int:
+            return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+        def keep(table, key) -> None:
+            table.setdefault(key, time.perf_counter())
+
+        node.create_subscription(Clock, "/clock", lambda m: keep(self.clock, ns(m.clock)), qos)
+        node.create_subscription(Odometry, "idc/ego_state", lambda m: keep(self.ego, ns(m.header.stamp)), qos)
+        node.create_subscription(JointTrajectory, "idc/control_cmd", lambda m: keep(self.cmd, ns(m.header.stamp)),
+                                 qos)
+        node.create_subscription(Header, "latency/ping", lambda m: keep(self.ping, m.frame_id), qos)
+        node.create_subscription(Header, "latency/pong", lambda m: keep(self.pong, m.frame_id), qos)
+
+    def summary(self) -> dict:
+        """Latencies [ms]: ``input_to_command`` (the bridge's ``/clock`` tick that starts a tracker cycle to
+        its command), ``ego_to_command`` (from the ego state, which the bridge publishes just before the tick),
+        ``echo_two_hop`` (ping -> pong through the echo process, pings during the episode only) and the
+        ratio of the p99s."""
+        lo, hi = self.window or (-np.inf, np.inf)
+        trig = [1e3 * (self.cmd[t] - self.clock[t]) for t in self.cmd if t in self.clock]
+        ego = [1e3 * (self.cmd[t] - self.ego[t]) for t in self.cmd if t in self.ego]
+        echo = [1e3 * (self.pong[k] - self.ping[k]) for k in self.pong if k in self.ping and lo <= self.ping[k] <= hi]
+        out = {"input_to_command": percentiles(trig), "ego_to_command": percentiles(ego),
+               "echo_two_hop": percentiles(echo)}
+        a, b = out["input_to_command"]["p99"], out["echo_two_hop"]["p99"]
+        out["p99_ratio_to_echo"] = a / b if a is not None and b else None
+        return out
+
+
+class Monitor:
     """Collects what a person would watch: commands, ego state, tracker diagnostics, vehicles, lights."""
 
     def __init__(self, node, task: str) -> None:
@@ -121,86 +253,180 @@ class Recorder:
         return log
 
 
+class NodeProcesses:
+    """The child processes of a run: started, watched (one that exits early is an error naming it, with the
+    end of its log) and stopped with SIGINT, as ``ros2 launch`` does."""
+
+    def __init__(self, folder: Path, namespace: str, env: dict) -> None:
+        self.folder, self.namespace, self.env = folder, namespace, env
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.commands: dict[str, list[str]] = {}
+        self._logs: dict[str, object] = {}
+
+    def start(self, name: str, command: list[str]) -> None:
+        log = open(self.folder / f"{name}.log", "w")
+        self._logs[name] = log
+        self.commands[name] = command
+        self.procs[name] = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=self.env,
+                                            start_new_session=True)
+
+    def start_node(self, spec: NodeProcess) -> None:
+        from idc_planning.resources import resolve_config
+
+        files = [resolve_config(spec.params_file), write_overrides(self.folder / f"{spec.name}.params.yaml",
+                                                                   spec.overrides)]
+        self.start(spec.name, spec.command(self.namespace, files))
+
+    def tail(self, name: str, lines: int = 15) -> str:
+        try:
+            return "\n".join((self.folder / f"{name}.log").read_text().splitlines()[-lines:])
+        except OSError:
+            return ""
+
+    def check(self) -> None:
+        """Raises RuntimeError if a node has exited."""
+        for name, p in self.procs.items():
+            if p.poll() is not None:
+                raise RuntimeError(f"node {name} exited with code {p.returncode} "
+                                   f"(log {self.folder / (name + '.log')}):\n{self.tail(name)}")
+
+    def wait_until(self, ready, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not ready():
+            self.check()
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{what} not ready within {timeout_s:.0f} s (logs in {self.folder})")
+            time.sleep(0.05)
+
+    def stop(self) -> dict[str, int | None]:
+        """SIGINT to every process (the bridge first), then wait; one that does not end is killed."""
+        for name in reversed(list(self.procs)):
+            if self.procs[name].poll() is None:
+                self.procs[name].send_signal(signal.SIGINT)
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        for name, p in self.procs.items():
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=5)
+        for log in self._logs.values():
+            log.close()
+        return {n: p.returncode for n, p in self.procs.items()}
+
+    def layout(self, entry_points: dict[str, str]) -> dict:
+        return {n: {"pid": p.pid, "entry_point": entry_points.get(n, ""), "command": self.commands[n],
+                    "returncode": p.returncode} for n, p in self.procs.items()}
+
+
 def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/crossroad.yaml", seed: int = 7,
         start_before_stop_m: float = 25.0, start_speed_mps: float = 5.0, animation: bool = True,
-        timeout_s: float = 600.0, max_steps: int = 600) -> dict:
+        timeout_s: float = 600.0, max_steps: int = 600, record: bool = False) -> dict:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
     from idc_control.situation import TaskContext
-    from idc_control.tracker_node import TrackerNode
     from idc_planning.planner import pregenerated_paths
-    from idc_planning.planner_node import PlannerNode
     from idc_planning.resources import resolve_config
     from idc_planning.scenario import load_scenario
 
-    from .bridge_node import BridgeNode
+    from .can_hub import CanHub
+    from .recorder_node import RecorderNode
     from .report import animate_episode, plot_episode
-    from .vehicle_sim_node import VehicleSimNode
 
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    channel = f"idc_{uuid.uuid4().hex[:8]}"
-    common = {"scenario_file": scenario, "task": task}
-    sim_time = {"use_sim_time": True}
+    sc = load_scenario(resolve_config(scenario))  # a bad scenario or task fails here, before anything starts
+    tctx = TaskContext(sc, task)
+    channel = f"vcan_{uuid.uuid4().hex[:8]}"
+    ns = f"/sim{os.getpid()}"
+    specs = sim_nodes(task, scenario, seed, start_before_stop_m, start_speed_mps, max_steps,
+                      SIM_CAN_INTERFACE, channel)
+    hub = CanHub()
+    env = {**os.environ, "CAN_CONFIG": json.dumps(hub.client_config()), "PYTHONUNBUFFERED": "1"}
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    procs = NodeProcesses(out_dir / "nodes", ns, env)
+    procs.folder.mkdir(parents=True, exist_ok=True)
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
-    ns = f"/sim{os.getpid()}"
-    nodes = []
+    nodes, executors = [], []
+    recorder = None
+    finished, wall, recording = False, float("nan"), None
     try:
-        recorder_node = rclpy.create_node("recorder", context=ctx, namespace=ns)
-        recorder = Recorder(recorder_node, task)
-        nodes.append(recorder_node)
-        nodes.append(PlannerNode(context=ctx, namespace=ns,
-                                 parameter_overrides=_params("planner.yaml", "planner", {**common, **sim_time})))
-        nodes.append(TrackerNode(context=ctx, namespace=ns,
-                                 parameter_overrides=_params("tracker.yaml", "tracker", {**common, **sim_time})))
-        can = {"can.interface": "virtual", "can.channel": channel}
-        nodes.append(VehicleSimNode(context=ctx, namespace=ns, parameter_overrides=_params(
-            "vehicle_sim.yaml", "vehicle_sim", {**common, **can, "start_before_stop_m": start_before_stop_m,
-                                           "start_speed_mps": start_speed_mps})))
-        # One single-threaded executor per node, each in its own thread: rclpy's MultiThreadedExecutor over
-        # all nodes was the loop's bottleneck (its scheduling, not DDS).
-        executors = []
-
-        def spin(node) -> None:
+        def spin(node) -> None:  # one executor per node, each on its own thread
             ex = SingleThreadedExecutor(context=ctx)
             ex.add_node(node)
             executors.append(ex)
             threading.Thread(target=ex.spin, daemon=True).start()
+            nodes.append(node)
 
-        for n in nodes:
-            spin(n)
-        time.sleep(1.0)  # discovery and the latched candidate paths before the loop starts
-        bridge = BridgeNode(context=ctx, namespace=ns, parameter_overrides=_params(
-            "bridge.yaml", "bridge", {**common, **can, "mode": "simulation", "engage_at_start": True,
-                                      "sumo_seed": seed,
-                                      "max_steps": max_steps}))
-        nodes.append(bridge)
-        spin(bridge)
+        probe_node = rclpy.create_node("latency_probe", context=ctx, namespace=ns)
+        probe = LatencyProbe(probe_node)
+        spin(probe_node)
+        monitor_node = rclpy.create_node("monitor", context=ctx, namespace=ns)
+        monitor = Monitor(monitor_node, task)
+        spin(monitor_node)
+        if record:
+            meta = {"scenario_file": scenario, "task": task, "mode": "simulation", "seed": str(seed),
+                    "tracker_params": json.dumps([str(resolve_config("tracker.yaml"))]),
+                    "step_length_s": "0.1"}
+            recorder = RecorderNode(metadata=meta, can_options=hub.client_config(), context=ctx, namespace=ns,
+                                    parameter_overrides=[
+                                        rclpy.parameter.Parameter("output_dir", value=str(out_dir)),
+                                        rclpy.parameter.Parameter("name", value="recording"),
+                                        rclpy.parameter.Parameter("can.interface", value=SIM_CAN_INTERFACE),
+                                        rclpy.parameter.Parameter("can.channel", value=channel)])
+            spin(recorder)
+        for spec in specs[:-1]:
+            procs.start_node(spec)
+        python = [sys.executable, "-m", "idc_bridge.latency_echo_node", "--ros-args", "-r", f"__ns:={ns}"]
+        procs.start("latency_echo", python + ["-p", "role:=echo"])
+        procs.start("latency_source", python + ["-r", "__node:=latency_source", "-p", "role:=source"])
+        count = monitor_node.count_publishers
+        can_clients = 1 + (recorder is not None)
+        procs.wait_until(lambda: (count(f"{ns}/idc/control_cmd") >= 1 and count(f"{ns}/idc/candidate_paths") >= 1
+                                  and count(f"{ns}/latency/pong") >= 1 and count(f"{ns}/latency/ping") >= 1
+                                  and hub.active_clients(channel) >= can_clients),
+                         START_TIMEOUT_S, "planner, tracker, vehicle_sim and the latency echo")
+        time.sleep(0.5)  # the latched candidate paths reach the tracker
+        procs.start_node(specs[-1])
         t0 = time.monotonic()
-        finished = recorder.done.wait(timeout=timeout_s)
+        deadline = t0 + timeout_s
+        while not monitor.done.wait(timeout=0.2):
+            procs.check()
+            if time.monotonic() > deadline:
+                break
+        finished = monitor.done.is_set()
         wall = time.monotonic() - t0
-        time.sleep(0.3)
+        first_tick = min(probe.clock.values(), default=time.perf_counter())
+        probe.window = (first_tick, time.perf_counter())
+        time.sleep(0.3)  # the last messages reach the monitor and the recorder
+    finally:
+        returncodes = procs.stop()
+        if recorder is not None:
+            recorder.close()
+            recording = recorder.summary()
         for ex in executors:
             ex.shutdown()
-    finally:
         for n in nodes:
             n.destroy_node()
         rclpy.try_shutdown(context=ctx)
+        hub.close()
     if not finished:
-        raise RuntimeError(f"the episode did not finish within {timeout_s} s wall time")
-    sc = load_scenario(resolve_config(scenario))
-    tctx = TaskContext(sc, task)
+        raise RuntimeError(f"the episode did not finish within {timeout_s} s wall time (logs in {procs.folder})")
     paths = pregenerated_paths(sc, task)
-    log = recorder.log(tctx.signal_group, [p.id for p in paths])
+    log = monitor.log(tctx.signal_group, [p.id for p in paths])
     s = log.summary()
     ms = np.asarray([m for m in log.compute_ms if np.isfinite(m)]) if log.compute_ms else np.zeros(1)
+    entry = {spec.name: spec.entry_point() for spec in specs}
     s.update({"tracker_ms_p99": float(np.percentile(ms, 99)) if ms.size else None,
               "tracker_ms_p50": float(np.percentile(ms, 50)) if ms.size else None,
+              "latency_ms": probe.summary(),
               "wall_time_s": wall, "real_time_factor": (log.steps * 0.1) / wall if wall > 0 else None,
-              "bridge": recorder.episode, "seed": seed, "scenario": sc.name, "through": "ROS 2 nodes"})
+              "bridge": monitor.episode, "seed": seed, "scenario": sc.name, "through": "ROS 2 nodes",
+              "processes": procs.layout(entry), "closed_loop_pid": os.getpid(), "namespace": ns,
+              "exit_codes": returncodes, "recording": recording})
     (out_dir / "summary.json").write_text(json.dumps(s, indent=2))
     log.save(out_dir / "episode.json")
     if log.t:
@@ -220,11 +446,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=600, help="episode limit [steps of 0.1 s]")
     ap.add_argument("--out", default="demo_out")
     ap.add_argument("--no-animation", action="store_true")
+    ap.add_argument("--record", action="store_true",
+                    help="record the drive into OUT/recording/ (drive.mcap, can.blf) for python -m idc_bridge.replay")
     args = ap.parse_args(argv)
     s = run(args.task, args.out, args.scenario, args.seed, args.start_before_stop, args.start_speed,
-            not args.no_animation, max_steps=args.max_steps)
+            not args.no_animation, max_steps=args.max_steps, record=args.record)
     print(json.dumps(s, indent=2))
-    print(f"wrote {Path(args.out) / 'summary.json'}, episode.png" + ("" if args.no_animation else ", episode.gif"))
+    lat = s["latency_ms"]
+    print(f"tracker compute p50 {s['tracker_ms_p50']:.2f} / p99 {s['tracker_ms_p99']:.2f} ms; trigger-to-command "
+          f"p50 {lat['input_to_command']['p50']:.2f} / p99 {lat['input_to_command']['p99']:.2f} ms, bare rclpy "
+          f"echo p50 {lat['echo_two_hop']['p50']:.2f} / p99 {lat['echo_two_hop']['p99']:.2f} ms")
+    print(f"wrote {Path(args.out) / 'summary.json'}, episode.png" + ("" if args.no_animation else ", episode.gif")
+          + (f", {Path(args.out) / 'recording'}/" if args.record else ""))
     return 0
 
 

@@ -1,0 +1,293 @@
+"""Recording a drive: the ``/idc/*`` topics to MCAP, the raw CAN frames to a python-can log (no rclpy here).
+
+* :class:`McapRecording` writes serialized ROS 2 messages (CDR, as received) into an MCAP file with the
+  ``ros2`` profile: one ``ros2msg`` schema per message type (the full definition, dependencies appended as
+  rosbag2 writes them), one channel per topic. ``ros2 bag info/play`` (rosbag2's MCAP storage), Foxglove and
+  ``mcap`` + ``mcap-ros2-support`` read it.
+* :class:`CanLog` listens on a python-can bus and writes every frame with python-can's own writers
+  (``.blf`` binary logging format, or ``.asc`` text), which ``can.LogReader`` reads back.
+* :data:`KNOWN_TOPICS` is what the stack publishes, with the QoS to subscribe with; :func:`qos_for` picks
+  the QoS for any other topic from its publishers (as ``ros2 bag record`` adapts to them).
+
+The node is :mod:`idc_bridge.recorder_node`; :mod:`idc_bridge.replay` reads both files back.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+#: MCAP file and CAN log inside a recording folder
+MCAP_NAME = "drive.mcap"
+CAN_LOG_NAMES = ("can.blf", "can.asc")
+CAN_LOG_FORMATS = ("blf", "asc")
+
+#: topic (relative: under the node's namespace) -> (type, durability) of what the stack publishes
+KNOWN_TOPICS: dict[str, tuple[str, str]] = {
+    "idc/ego_state": ("nav_msgs/msg/Odometry", "volatile"),
+    "idc/surrounding_vehicles": ("sensor_msgs/msg/PointCloud2", "volatile"),
+    "idc/traffic_lights": ("sensor_msgs/msg/JointState", "volatile"),
+    "idc/control_cmd": ("trajectory_msgs/msg/JointTrajectory", "volatile"),
+    "idc/selected_path": ("nav_msgs/msg/Path", "volatile"),
+    "idc/candidate_paths": ("trajectory_msgs/msg/MultiDOFJointTrajectory", "transient_local"),
+    "idc/task": ("std_msgs/msg/String", "transient_local"),
+    "idc/engage": ("std_msgs/msg/Bool", "transient_local"),
+    "idc/engage_state": ("std_msgs/msg/String", "transient_local"),
+    "idc/episode": ("std_msgs/msg/String", "transient_local"),
+    "idc/tracker/markers": ("visualization_msgs/msg/MarkerArray", "volatile"),
+    "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", "volatile"),
+    "/clock": ("rosgraph_msgs/msg/Clock", "volatile"),
+}
+#: topics recorded when discovered: under these prefixes (relative: under the namespace), or these names
+RECORDED_PREFIXES = ("idc/",)
+RECORDED_ABSOLUTE = ("/diagnostics", "/clock", "/tf", "/tf_static")
+
+_PRIMITIVES = frozenset(("bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
+                         "int32", "uint32", "int64", "uint64", "string", "wstring"))
+_SEPARATOR = "=" * 80
+
+
+class RecordingError(RuntimeError):
+    """A recording cannot be written or read; the text says which file and why."""
+
+
+def _share_dirs(pkg: str) -> list[Path]:
+    """Where ``share/<pkg>`` may be: the ament index (a sourced ROS install), this Python's prefix (the
+    pip-installed ROS packages), and the prefix above the package's Python module."""
+    import importlib.util
+    import sys
+
+    dirs = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        dirs.append(Path(get_package_share_directory(pkg)))
+    except Exception:  # noqa: BLE001 - no index (AMENT_PREFIX_PATH unset) or not in it: try the others
+        pass
+    dirs.append(Path(sys.prefix) / "share" / pkg)
+    spec = importlib.util.find_spec(pkg)
+    if spec is not None and spec.origin:
+        dirs.extend(parent / "share" / pkg for parent in Path(spec.origin).parents[2:5])
+    return dirs
+
+
+def _msg_file(type_name: str) -> Path:
+    pkg, _, name = _split_type(type_name)
+    dirs = _share_dirs(pkg)
+    for d in dirs:
+        if (d / "msg" / f"{name}.msg").is_file():
+            return d / "msg" / f"{name}.msg"
+    raise RecordingError(f"message type {type_name}: no msg/{name}.msg in {[str(d) for d in dirs]}")
+
+
+def _split_type(type_name: str) -> tuple[str, str, str]:
+    """``pkg/msg/Name`` or ``pkg/Name`` -> (pkg, "msg", Name)."""
+    parts = type_name.split("/")
+    if len(parts) == 3 and parts[1] == "msg":
+        return parts[0], "msg", parts[2]
+    if len(parts) == 2:
+        return parts[0], "msg", parts[1]
+    raise RecordingError(f"message type {type_name!r}: expected 'package/msg/Name'")
+
+
+def _field_types(text: str, pkg: str) -> list[str]:
+    """The non-primitive field types of a ``.msg`` text, as ``pkg/Name`` (constants and comments skipped)."""
+    out = []
+    for line in text.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        words = line.split()
+        if len(words) < 2 or "=" in words[1] or (len(words) > 2 and words[2].startswith("=")):
+            continue  # a constant (TYPE NAME=VALUE)
+        base = re.sub(r"\[.*\]$", "", words[0])
+        base = re.sub(r"<=\d+$", "", base)
+        if base in _PRIMITIVES:
+            continue
+        if base == "Header":
+            out.append("std_msgs/Header")
+        elif "/" in base:
+            out.append(base)
+        else:
+            out.append(f"{pkg}/{base}")
+    return out
+
+
+def message_definition(type_name: str) -> str:
+    """The full ``ros2msg`` definition of a type: its ``.msg`` text, then every type it uses (depth first,
+    each once) after a line of ``=`` and ``MSG: pkg/Name``, as rosbag2 stores it in MCAP.
+
+    Raises:
+        RecordingError: the type or one it uses has no installed definition.
+    """
+    pkg, _, name = _split_type(type_name)
+    main = _msg_file(type_name).read_text()
+    parts, seen, todo = [main.rstrip("\n")], {f"{pkg}/{name}"}, list(_field_types(main, pkg))
+    while todo:
+        dep = todo.pop(0)
+        if dep in seen:
+            continue
+        seen.add(dep)
+        dpkg, _, dname = _split_type(dep)
+        text = _msg_file(dep).read_text()
+        parts.append(f"{_SEPARATOR}\nMSG: {dpkg}/{dname}\n{text.rstrip(chr(10))}")
+        todo.extend(_field_types(text, dpkg))
+    return "\n".join(parts) + "\n"
+
+
+def qos_for(publishers: list[tuple[str, str]]) -> tuple[str, str]:
+    """(reliability, durability) to subscribe with, given each publisher's (reliability, durability): reliable
+    only if every publisher is, transient_local only if every publisher is (a stricter request than one
+    publisher offers would not match it); no publisher yet: reliable, volatile."""
+    if not publishers:
+        return "reliable", "volatile"
+    rel = "reliable" if all(r == "reliable" for r, _ in publishers) else "best_effort"
+    dur = "transient_local" if all(d == "transient_local" for _, d in publishers) else "volatile"
+    return rel, dur
+
+
+def is_recorded(topic: str, namespace: str) -> bool:
+    """Whether a fully qualified ``topic`` is one the recorder takes, for a recorder in ``namespace``."""
+    ns = namespace.rstrip("/")
+    return topic in RECORDED_ABSOLUTE or any(topic.startswith(f"{ns}/{p}") for p in RECORDED_PREFIXES)
+
+
+def resolve(topic: str, namespace: str) -> str:
+    """A relative topic of :data:`KNOWN_TOPICS` under ``namespace``; an absolute one as it is."""
+    return topic if topic.startswith("/") else f"{namespace.rstrip('/')}/{topic}"
+
+
+class McapRecording:
+    """An MCAP file being written; thread-safe. ``add`` takes serialized messages as received from DDS."""
+
+    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None) -> None:
+        from mcap.writer import Writer
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._file = open(self.path, "wb")
+        except OSError as exc:
+            raise RecordingError(f"cannot write the recording {self.path}: {exc}") from exc
+        self._writer = Writer(self._file)
+        self._writer.start(profile="ros2", library="idc_bridge.recorder")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._sequence: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._open = True
+        if metadata:
+            self._writer.add_metadata("idc", {k: str(v) for k, v in metadata.items()})
+
+    def channel(self, topic: str, type_name: str) -> int:
+        """The channel id of ``topic`` (registered, with its type's schema, on first use)."""
+        with self._lock:
+            if topic in self._channels:
+                return self._channels[topic]
+            pkg, _, name = _split_type(type_name)
+            full = f"{pkg}/msg/{name}"
+            if full not in self._schemas:
+                self._schemas[full] = self._writer.register_schema(
+                    name=full, encoding="ros2msg", data=message_definition(full).encode())
+            cid = self._writer.register_channel(topic=topic, message_encoding="cdr", schema_id=self._schemas[full])
+            self._channels[topic], self._sequence[topic], self.counts[topic] = cid, 0, 0
+            return cid
+
+    def add(self, topic: str, type_name: str, data: bytes, log_time_ns: int | None = None) -> None:
+        """One serialized message of ``topic``, logged at ``log_time_ns`` (default: now, wall clock)."""
+        cid = self.channel(topic, type_name)
+        t = time.time_ns() if log_time_ns is None else int(log_time_ns)
+        with self._lock:
+            if not self._open:
+                return
+            self._sequence[topic] += 1
+            self.counts[topic] += 1
+            self._writer.add_message(channel_id=cid, log_time=t, data=bytes(data), publish_time=t,
+                                     sequence=self._sequence[topic])
+
+    def close(self) -> None:
+        """Write the summary and close the file (once; later ``add`` calls are dropped)."""
+        with self._lock:
+            if not self._open:
+                return
+            self._open = False
+            self._writer.finish()
+            self._file.close()
+
+
+class CanLog:
+    """Every frame of a python-can bus into a log file (``.blf`` or ``.asc`` by suffix), on a notifier thread.
+
+    The bus is opened here from its python-can ``interface``, ``channel`` and further ``options`` (nothing is
+    sent on it, so the log has exactly the bus's traffic), and closed by :meth:`close`."""
+
+    def __init__(self, path: str | Path, interface: str, channel: str, bitrate: int = 500000, **options) -> None:
+        import can
+
+        self.path = Path(path)
+        if self.path.suffix.lstrip(".") not in CAN_LOG_FORMATS:
+            raise RecordingError(f"CAN log {self.path}: the suffix must be one of {['.' + f for f in CAN_LOG_FORMATS]}")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.bus = can.Bus(interface=interface, channel=channel, bitrate=bitrate, receive_own_messages=False,
+                               **options)
+        except Exception as exc:  # noqa: BLE001 - python-can raises many kinds; one line names the bus
+            raise RecordingError(f"CAN log: cannot open {interface!r} channel {channel!r}: {exc}") from exc
+        self.writer = can.Logger(str(self.path))
+        self.frames = 0
+        self._counter = _counter(self)
+        self.notifier = can.Notifier(self.bus, [self.writer, self._counter], timeout=0.05)
+
+    def close(self) -> None:
+        """Stop listening, flush the log (the notifier stops its listeners) and close the bus; once."""
+        if self.notifier is None:
+            return
+        self.notifier.stop(timeout=1.0)
+        self.notifier = None
+        self.bus.shutdown()
+
+
+def _counter(log: CanLog):
+    """A python-can listener that counts the frames of ``log`` (for the recorder's summary)."""
+    import can
+
+    class Counter(can.Listener):
+        def on_message_received(self, msg) -> None:
+            log.frames += 1
+
+    return Counter()
+
+
+@dataclass(frozen=True)
+class RecordingFiles:
+    """The files of one recording folder."""
+
+    folder: Path
+    mcap: Path
+    can_log: Path | None
+
+
+def recording_files(path: str | Path) -> RecordingFiles:
+    """The MCAP file and CAN log of a recording: a folder holding :data:`MCAP_NAME` (and a CAN log), or an
+    ``.mcap`` file (its CAN log beside it, if any).
+
+    Raises:
+        RecordingError: no MCAP file there.
+    """
+    p = Path(path)
+    mcap = p / MCAP_NAME if p.is_dir() else p
+    if not mcap.is_file() or mcap.suffix != ".mcap":
+        raise RecordingError(f"{path}: no recording (expected a folder with {MCAP_NAME}, or an .mcap file)")
+    logs = [mcap.parent / n for n in CAN_LOG_NAMES if (mcap.parent / n).is_file()]
+    return RecordingFiles(mcap.parent, mcap, logs[0] if logs else None)
+
+
+def summary_json(rec: McapRecording, can_log: CanLog | None) -> dict:
+    """What a recording holds: messages per topic, CAN frames, file paths."""
+    return {"mcap": str(rec.path), "messages": dict(sorted(rec.counts.items())),
+            "can_log": None if can_log is None else str(can_log.path),
+            "can_frames": None if can_log is None else can_log.frames}
