@@ -58,6 +58,8 @@ from idc_planning.settings import from_mapping, setting
 #: Vehicle slots of the last step are moved this far away [m]: no constraint on x_T (GEP's rollout has none).
 FAR_M = 1e4
 #: Goals of the issue: path agreement, RMS first-action differences, rank correlation, median relative error.
+#: States slower than this count as standing in the summary's ``by_motion`` split [m/s].
+STANDING_MPS = 0.5
 GOALS = {"path_agreement": 0.9, "rms_steer_rad": 0.05, "rms_accel_mps2": 0.3, "spearman": 0.9,
          "median_rel_error": 0.1}
 
@@ -422,22 +424,31 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
 
 def pairs_of(results: Sequence[dict]) -> dict[str, np.ndarray]:
     """The (state, path) pairs of per-state results as flat arrays."""
-    def col(key, dtype=float):
-        return np.concatenate([np.asarray(r[key], dtype).reshape(len(r["paths"]), -1) for r in results]) \
-            if results else np.zeros((0, 1))
+    def col(key, dtype=float, width=1):
+        return np.concatenate([np.asarray(r[key], dtype).reshape(len(r["paths"]), width) for r in results]) \
+            if results else np.zeros((0, width), dtype)
 
     rows = {k: col(k)[:, 0] for k in ("mpc_cost", "mpc_tracking", "mpc_slack_m", "critic", "rollout_cost",
                                       "rollout_penalty", "mpc_solve_s")}
     rows["success"] = col("mpc_success", bool)[:, 0]
-    rows["mpc_u0"], rows["actor_u0"] = col("mpc_u0"), col("actor_u0")
+    rows["mpc_u0"], rows["actor_u0"] = col("mpc_u0", width=2), col("actor_u0", width=2)
     rows["path"] = np.concatenate([np.arange(len(r["paths"])) for r in results]) if results else np.zeros(0, int)
     rows["picked"] = np.concatenate([np.arange(len(r["paths"])) == r["mpc_pick"] for r in results]) \
         if results else np.zeros(0, bool)
     rep = lambda v: np.concatenate([np.full(len(r["paths"]), v(r)) for r in results]) if results else np.zeros(0)  # noqa: E731
-    rows["speed"] = rep(lambda r: r["ego"][2])
+    rows["ego"] = np.concatenate([np.tile(np.asarray(r["ego"], float), (len(r["paths"]), 1)) for r in results]) \
+        if results else np.zeros((0, 6))
+    rows["speed"] = rows["ego"][:, 2]
     rows["nearest_m"] = rep(lambda r: r["nearest_m"] if r["nearest_m"] is not None else math.inf)
     rows["source"] = rep(lambda r: r["source"]) if results else np.zeros(0, str)
+    rows["nearest_m"] = rows["nearest_m"].astype(float)
     return rows
+
+
+def realized_accel(a: np.ndarray, ego: np.ndarray, dt: float = 0.1) -> np.ndarray:
+    """The longitudinal acceleration [m/s^2] that commanding ``a`` (...,) realizes from ``ego`` (..., 6) in one
+    step of F_ego, whose speed stops at 0: at most the braking that brings the ego to a standstill."""
+    return np.maximum(a, -ego[..., 2] / dt - ego[..., 3] * ego[..., 5])
 
 
 def _rms(x: np.ndarray) -> float:
@@ -450,7 +461,8 @@ def task_summary(results: Sequence[dict], hysteresis: float, slack_tolerance_m: 
     * ``path_agreement``: the critic's pick equals MPC's on the states where MPC's two best objectives differ by
       more than ``hysteresis`` (``clear_states`` of them); ``path_agreement_all`` on every state;
     * ``rms_steer_rad`` / ``rms_accel_mps2``: actor minus MPC first action over every (state, path) pair with a
-      successful solve; ``*_picked`` on MPC's pick only;
+      successful solve; ``*_picked`` on MPC's pick only; ``rms_accel_realized_mps2`` of the accelerations the
+      ego model realizes (:func:`realized_accel`: any braking at a standstill is the same standstill);
     * ``spearman`` and ``median_rel_error`` (``|V - J*| / J*``) of the critic value V against MPC's tracking cost
       J*, over the same pairs; ``median_abs_error`` [cost units];
     * ``critic_vs_rollout_*``: the critic against the actor's own rollout cost (its regression target), and
@@ -462,6 +474,7 @@ def task_summary(results: Sequence[dict], hysteresis: float, slack_tolerance_m: 
     agree = np.array([r["critic_pick"] == r["mpc_pick"] for r in results], bool)
     clear = (gaps > hysteresis) & np.isfinite(gaps)
     d = p["actor_u0"][ok] - p["mpc_u0"][ok]
+    d_real = realized_accel(p["actor_u0"][ok, 1], p["ego"][ok]) - realized_accel(p["mpc_u0"][ok, 1], p["ego"][ok])
     dp = p["actor_u0"][ok & p["picked"]] - p["mpc_u0"][ok & p["picked"]]
     J, V, R = p["mpc_tracking"][ok], p["critic"][ok], p["rollout_cost"][ok]
     tiny = 1e-9  # J* of a state on the path at its speed is ~1e-9: relative errors divide by at least this
@@ -472,6 +485,7 @@ def task_summary(results: Sequence[dict], hysteresis: float, slack_tolerance_m: 
         "path_agreement": float(agree[clear].mean()) if clear.any() else math.nan,
         "path_agreement_all": float(agree.mean()) if len(agree) else math.nan,
         "rms_steer_rad": _rms(d[:, 0]), "rms_accel_mps2": _rms(d[:, 1]),
+        "rms_accel_realized_mps2": _rms(d_real),
         "rms_steer_picked_rad": _rms(dp[:, 0]), "rms_accel_picked_mps2": _rms(dp[:, 1]),
         "spearman": spearman(V, J),
         "median_rel_error": float(np.median(np.abs(V - J) / np.maximum(J, tiny))) if len(J) else math.nan,
@@ -622,12 +636,16 @@ def run_optimality(scenario: str, tasks: Sequence[str], seed: int, out: Path, se
         s = task_summary(results, settings.hysteresis)
         by_source = {src: task_summary([r for r in results if r["source"] == src], settings.hysteresis)
                      for src in settings.sources}
+        standing = [r["ego"][2] < STANDING_MPS for r in results]
+        by_motion = {name: task_summary([r for r, st in zip(results, standing) if st == want], settings.hysteresis)
+                     for name, want in (("standing", True), ("moving", False))}
         ocp = trained_ocp(read_meta(ckpt))
         title = (f"{task}: {len(results)} states ({', '.join(settings.sources)} episodes, seed {seed}), "
                  f"OCP of {Path(ckpt).name} (T = {ocp.horizon})")
         figures = [plot_values(results, out / f"{task}_values.png", title).name,
                    plot_actions(results, out / f"{task}_actions.png", title).name]
         summary["tasks"][task] = {"checkpoint": ckpt, "ocp": asdict(ocp), **s, "by_source": by_source,
+                                  "by_motion": by_motion,
                                   "goals": goals_of(s), "figures": figures}
     (out / "summary.json").write_text(json.dumps(plain(summary), indent=2))
     (out / "states.json").write_text(json.dumps(plain(everything)))
@@ -643,6 +661,7 @@ def format_table(summary: dict) -> str:
                                                                     f"{_num(t['rms_steer_picked_rad'], 3)}"),
             ("RMS accel diff [m/s^2], all / MPC's path", lambda t: f"{_num(t['rms_accel_mps2'], 2)} / "
                                                                    f"{_num(t['rms_accel_picked_mps2'], 2)}"),
+            ("RMS realized accel diff [m/s^2]", lambda t: _num(t["rms_accel_realized_mps2"], 2)),
             ("Spearman critic vs J*", lambda t: _num(t["spearman"], 2)),
             ("median rel. error critic vs J*", lambda t: _pct(t["median_rel_error"])),
             ("median abs. error critic vs J*", lambda t: _num(t["median_abs_error"], 2)),
