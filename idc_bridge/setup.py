@@ -4,11 +4,31 @@ from pathlib import Path
 from setuptools import find_packages, setup
 
 PACKAGE = "idc_bridge"
+# The repository's config/ holds every package's files; each package installs its own under
+# share/<package>/config (idc_planning.resources finds them there in an installed workspace).
+_REPO = Path(__file__).resolve().parent
+_CONFIG = _REPO.parent / "config"
+
+
+def config_files(*patterns: str) -> list[tuple[str, list[str]]]:
+    """data_files entries installing the config files matching ``patterns`` (globs relative to config/)."""
+    by_folder: dict[str, list[str]] = {}
+    for pattern in patterns:
+        for path in sorted(_CONFIG.glob(pattern)):
+            if path.is_file():
+                dest = f"share/{PACKAGE}/{path.parent.relative_to(_CONFIG.parent).as_posix()}"
+                by_folder.setdefault(dest, []).append(os.path.relpath(path, _REPO))
+    return sorted(by_folder.items())
+
+
 data_files = [
     ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
     (f"share/{PACKAGE}", ["package.xml"]),
-    (f"share/{PACKAGE}/launch", ["launch/idc_car.launch.py"]),
+    (f"share/{PACKAGE}/launch", sorted(os.path.relpath(p, _REPO) for p in (_REPO / "launch").glob("*.launch.py"))),
+    # bridge and simulated car parameters, the car's DBC, the SROS2 policy, RViz and Foxglove layouts
+    *config_files("bridge.yaml", "vehicle_sim.yaml", "vehicle.dbc", "security/*", "rviz/*", "foxglove/*"),
 ]
+
 
 setup(
     name=PACKAGE,

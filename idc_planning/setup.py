@@ -4,18 +4,28 @@ from pathlib import Path
 from setuptools import find_packages, setup
 
 PACKAGE = "idc_planning"
+# The repository's config/ holds every package's files; each package installs its own under
+# share/<package>/config (idc_planning.resources finds them there in an installed workspace).
+_REPO = Path(__file__).resolve().parent
+_CONFIG = _REPO.parent / "config"
+
+
+def config_files(*patterns: str) -> list[tuple[str, list[str]]]:
+    """data_files entries installing the config files matching ``patterns`` (globs relative to config/)."""
+    by_folder: dict[str, list[str]] = {}
+    for pattern in patterns:
+        for path in sorted(_CONFIG.glob(pattern)):
+            if path.is_file():
+                dest = f"share/{PACKAGE}/{path.parent.relative_to(_CONFIG.parent).as_posix()}"
+                by_folder.setdefault(dest, []).append(os.path.relpath(path, _REPO))
+    return sorted(by_folder.items())
+
+
 data_files = [
     ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
     (f"share/{PACKAGE}", ["package.xml"]),
+    *config_files("scenarios/*.yaml", "planner.yaml"),
 ]
-# The repository's config/ (scenarios, ROS parameter files, DBC, trained models) is installed once, here,
-# so that an installed workspace finds it under share/idc_planning/config.
-_CONFIG = Path(__file__).resolve().parent.parent / "config"
-for folder in sorted({p.parent for p in _CONFIG.rglob("*") if p.is_file()}):
-    rel = folder.relative_to(_CONFIG.parent)
-    data_files.append(
-        (f"share/{PACKAGE}/{rel}", [os.path.relpath(p, Path(__file__).parent) for p in sorted(folder.iterdir()) if p.is_file()])
-    )
 
 
 setup(

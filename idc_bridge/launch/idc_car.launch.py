@@ -2,7 +2,8 @@
 
     ros2 launch idc_bridge idc_car.launch.py task:=left
 
-Starts planner, tracker and bridge with the parameter files installed under share/idc_planning/config.
+Starts planner, tracker and bridge, each with the parameter file its package installs under
+share/<package>/config.
 The bridge talks to the car over SocketCAN (``can0`` by default, see config/bridge.yaml, ``mode: car``); the
 command gate starts disengaged. Request engagement with
 ``ros2 topic pub --once /idc/engage std_msgs/msg/Bool "{data: true}"``, then switch the car's engage switch on
@@ -19,15 +20,17 @@ from launch_ros.actions import Node
 
 
 def generate_launch_description():
-    config = os.path.join(get_package_share_directory("idc_planning"), "config")
+    def config(package: str, name: str) -> str:
+        return os.path.join(get_package_share_directory(package), "config", name)
+
     task = LaunchConfiguration("task")
     common = {"task": task}
     return LaunchDescription([
         DeclareLaunchArgument("task", default_value="left", description="left, straight or right"),
         Node(package="idc_planning", executable="planner", name="planner",
-             parameters=[os.path.join(config, "planner.yaml"), common]),
+             parameters=[config("idc_planning", "planner.yaml"), common]),
         Node(package="idc_control", executable="tracker", name="tracker",
-             parameters=[os.path.join(config, "tracker.yaml"), common]),
+             parameters=[config("idc_control", "tracker.yaml"), common]),
         Node(package="idc_bridge", executable="bridge", name="bridge",
-             parameters=[os.path.join(config, "bridge.yaml"), common]),
+             parameters=[config("idc_bridge", "bridge.yaml"), common]),
     ])

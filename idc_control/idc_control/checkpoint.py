@@ -39,7 +39,7 @@ def shipped_model(task: str, kind: str = "idc") -> Path:
     prefix = {"idc": "", "sac": "sac_"}.get(kind)
     if prefix is None:
         raise ValueError(f"no shipped model of kind {kind!r}; expected idc or sac")
-    return config_dir() / "models" / f"{prefix}{task}.pt"
+    return config_dir("idc_control") / "models" / f"{prefix}{task}.pt"
 
 
 class CheckpointError(ValueError):

@@ -659,7 +659,7 @@ def main(argv: list[str] | None = None) -> int:
         from .tracker import TrackerSettings, load_tracker, load_tracker_settings
 
         scenario = load_scenario(resolve_config(args.scenario or DEFAULT_SCENARIO))
-        settings_file = args.settings or config_dir() / "tracker.yaml"
+        settings_file = args.settings or config_dir("idc_control") / "tracker.yaml"
         settings = load_tracker_settings(settings_file) if FsPath(settings_file).exists() else TrackerSettings()
         tracker = load_tracker(args.checkpoint or shipped_model(args.task), scenario, args.task, settings)
         tracker.set_candidates(pregenerated_paths(scenario, args.task))

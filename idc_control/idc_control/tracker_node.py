@@ -154,11 +154,11 @@ class TrackerNode(Node):
         self.scenario.task(task)  # an unknown task (KeyError) never becomes part of a file name
         folder = FsPath(self.get_parameter("models_dir").value)
         if not folder.is_absolute():
-            folder = config_dir() / folder
+            folder = config_dir("idc_control") / folder
         ckpt = folder / self.get_parameter("checkpoint_pattern").value.format(task=task)
         manifest = self.get_parameter("manifest_file").value
         if manifest and not FsPath(manifest).is_absolute():
-            manifest = config_dir() / manifest
+            manifest = config_dir("idc_control") / manifest
         return load_tracker(ckpt, self.scenario, task, self.settings, manifest or None)
 
     def _on_task(self, msg: String) -> None:

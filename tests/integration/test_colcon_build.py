@@ -72,9 +72,35 @@ def test_ros2_run_layout(install):
         path = install / pkg / "lib" / pkg / exe
         assert path.is_file() and os.access(path, os.X_OK), f"ros2 run {pkg} {exe} would not find {path}"
     assert (install / "idc_bridge" / "share" / "idc_bridge" / "launch" / "idc_car.launch.py").is_file()
-    for rel in ("tracker.yaml", "bridge.yaml", "vehicle.dbc", "models/left.pt"):
-        assert (config / rel).is_file(), rel
+    # each package installs its own part of config/ under share/<package>/config, and only that
+    for pkg, rels, not_there in (
+            ("idc_planning", ("scenarios/crossroad.yaml", "planner.yaml"), ("tracker.yaml", "bridge.yaml")),
+            ("idc_control", ("tracker.yaml", "models/left.pt", "models/MANIFEST.sha256"), ("bridge.yaml",)),
+            ("idc_bridge", ("bridge.yaml", "vehicle_sim.yaml", "vehicle.dbc", "security/idc_policy.xml"),
+             ("tracker.yaml", "scenarios/crossroad.yaml"))):
+        own = install / pkg / "share" / pkg / "config"
+        for rel in rels:
+            assert (own / rel).is_file(), f"{pkg}: {rel}"
+            assert (own / rel).read_bytes() == (REPO / "config" / rel).read_bytes(), rel
+        for rel in not_there:
+            assert not (own / rel).exists(), f"{pkg} installs {rel}, which is another package's"
         assert (install / pkg / "share" / "ament_index" / "resource_index" / "packages" / pkg).is_file()
+
+
+def test_installed_packages_resolve_each_config_from_its_own_share(install, tmp_path):
+    script = (f"source {install / 'setup.bash'} && exec {sys.executable} -c \""
+              "from idc_planning.resources import config_dir, resolve_config; "
+              "print(resolve_config('vehicle.dbc')); print(resolve_config('tracker.yaml')); "
+              "print(resolve_config('crossroad')); print(config_dir('idc_control') / 'models')\"")
+    env = dict(os.environ)
+    env.pop("PYTHONPATH", None)
+    p = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    dbc, tracker, scenario, models = p.stdout.split()
+    assert dbc == str(install / "idc_bridge" / "share" / "idc_bridge" / "config" / "vehicle.dbc")
+    assert tracker == str(install / "idc_control" / "share" / "idc_control" / "config" / "tracker.yaml")
+    assert scenario == str(install / "idc_planning" / "share" / "idc_planning" / "config" / "scenarios" / "crossroad.yaml")
+    assert models == str(install / "idc_control" / "share" / "idc_control" / "config" / "models")
 
 
 def test_installed_planner_runs_from_the_install(install, tmp_path):
