@@ -77,13 +77,18 @@ def read_recording(mcap_path: Path) -> Recorded:
                     rec.metadata = dict(m.metadata)
             f.seek(0)
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            topics = [c.topic for c in reader.get_summary().channels.values()] if reader.get_summary() else []
-            cmd_topics = [t for t in topics if t.endswith("/idc/control_cmd")]
+            summary = reader.get_summary()
+            channels = summary.channels if summary is not None else {}
+            cmd_topics = [c.topic for c in channels.values() if c.topic.endswith("/idc/control_cmd")]
             rec.namespace = cmd_topics[0][: -len("/idc/control_cmd")] if cmd_topics else ""
             ns = rec.namespace
-            for schema, channel, message, msg in reader.iter_decoded_messages(log_time_order=False):
+            if summary is not None and summary.statistics is not None:
+                rec.counts = {channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()
+                              if c in channels}
+            needed = [f"{ns}/idc/{t}" for t in ("ego_state", "surrounding_vehicles", "traffic_lights", "control_cmd",
+                                                 "candidate_paths", "engage_state")] + ["/diagnostics"]
+            for schema, channel, message, msg in reader.iter_decoded_messages(topics=needed, log_time_order=False):
                 topic = channel.topic
-                rec.counts[topic] = rec.counts.get(topic, 0) + 1
                 if topic == f"{ns}/idc/ego_state":
                     rec.ego[_stamp(msg.header)] = msg
                 elif topic == f"{ns}/idc/surrounding_vehicles":
