@@ -282,6 +282,8 @@ class DrawnState:
     ego: np.ndarray  # (6,)
     vehicles: VehicleArrays
     lights: dict
+    chosen: int = -1  # the path the controller followed (the tracker's, with its hysteresis)
+    action: np.ndarray | None = None  # (2,) the controller's own action [rad, m/s^2], before shield and governor
 
 
 class _Recording:
@@ -302,15 +304,16 @@ class _Recording:
         self.states.append(DrawnState(self.source, self.episode, self.step_index, np.array(ego, float), vehicles,
                                       dict(lights)))
         self.step_index += 1
-        return self.c.step(ego, vehicles, lights)
+        d = self.c.step(ego, vehicles, lights)
+        self.states[-1].chosen, self.states[-1].action = int(d.chosen), np.array(d.raw_action, float)
+        return d
 
 
-def draw_states(scenario_name: str, task: str, checkpoint: str | None, n_states: int, seed: int,
-                sources: Sequence[str] = ("idc", "rule"), episodes: int = 2, max_steps: int | None = None,
-                progress: bool = True) -> list[DrawnState]:
-    """``n_states`` states drawn uniformly without replacement, an equal share per source controller, from its
-    first ``episodes`` paired evaluation episodes (:func:`evaluate.episode_seed` of ``seed``; at most
-    ``max_steps`` steps each, default the evaluation's)."""
+def record_episodes(scenario_name: str, task: str, checkpoint: str | None, seed: int,
+                    sources: Sequence[str] = ("idc", "rule"), episodes: int = 2, max_steps: int | None = None,
+                    progress: bool = True) -> dict[str, list[DrawnState]]:
+    """Every step's inputs of each source controller's first ``episodes`` paired evaluation episodes
+    (:func:`evaluate.episode_seed` of ``seed``; at most ``max_steps`` steps each, default the evaluation's)."""
     from tqdm import tqdm
 
     from idc_planning.planner import pregenerated_paths
@@ -322,16 +325,14 @@ def draw_states(scenario_name: str, task: str, checkpoint: str | None, n_states:
     from .episode import run_episode
     from .evaluate import EPISODE_STEPS, EPISODE_WARM_UP_S, episode_seed, make_controller
 
-    if n_states < 1 or episodes < 1:
-        raise ValueError(f"need at least one state and one episode per source, got {n_states} and {episodes}")
+    if episodes < 1:
+        raise ValueError(f"need at least one episode per source, got {episodes}")
     scenario = load_scenario(resolve_config(scenario_name))
     task_index = scenario.task_names.index(task)
     paths = pregenerated_paths(scenario, task)
-    rng = np.random.default_rng([seed, task_index])
-    shares = [n_states // len(sources) + (i < n_states % len(sources)) for i in range(len(sources))]
-    drawn: list[DrawnState] = []
+    recorded: dict[str, list[DrawnState]] = {}
     with tqdm(total=episodes * len(sources), disable=not progress, desc=f"{task}: episodes") as bar:
-        for source, share in zip(sources, shares):
+        for source in sources:
             rec = _Recording(make_controller(source, scenario, task, checkpoint), source)
             env = SamplingEnv(rec.ctx, paths, EnvSettings(warm_up_s=0.0, max_episode_steps=max_steps or EPISODE_STEPS),
                               seed=seed)
@@ -345,9 +346,31 @@ def draw_states(scenario_name: str, task: str, checkpoint: str | None, n_states:
                     bar.update(1)
             finally:
                 env.close()
-            take = rng.choice(len(rec.states), size=min(share, len(rec.states)), replace=False)
-            drawn += [rec.states[i] for i in sorted(take)]
+            recorded[source] = rec.states
+    return recorded
+
+
+def draw_states(recorded: Mapping[str, Sequence[DrawnState]], n_states: int, seed: int | Sequence[int]
+                ) -> list[DrawnState]:
+    """``n_states`` of the ``recorded`` states, drawn uniformly without replacement, an equal share per source
+    (in the order given), each source's in the order they were driven."""
+    if n_states < 1:
+        raise ValueError(f"need at least one state, got {n_states}")
+    rng = np.random.default_rng(seed)
+    n = len(recorded)
+    drawn: list[DrawnState] = []
+    for i, states in enumerate(recorded.values()):
+        share = n_states // n + (i < n_states % n)
+        take = rng.choice(len(states), size=min(share, len(states)), replace=False)
+        drawn += [states[j] for j in sorted(take)]
     return drawn
+
+
+def trace_states(recorded: Mapping[str, Sequence[DrawnState]], steps: int, every: int) -> list[DrawnState]:
+    """IDC's first episode as the paper's Exp. 1 figure shows it: every ``every``-th of its first ``steps`` steps."""
+    if "idc" not in recorded:
+        raise ValueError("a trace follows IDC's own drive: --sources must name idc")
+    return [s for s in recorded["idc"] if s.episode == 0 and s.step < steps and s.step % every == 0]
 
 
 # ----------------------------------------------------------------------------------------------- solving
@@ -390,7 +413,8 @@ def compare_states(scenario_name: str, task: str, checkpoint: str, states: Seque
     finally:
         bar.close()
     for i, (s, r) in enumerate(zip(states, out)):
-        r.update({"task": task, "state": i, "source": s.source, "episode": s.episode, "step": s.step})
+        r.update({"task": task, "state": i, "source": s.source, "episode": s.episode, "step": s.step,
+                  "tracker_chosen": s.chosen, "tracker_action": None if s.action is None else s.action.tolist()})
     return out
 
 
@@ -599,6 +623,45 @@ def plot_actions(results: Sequence[dict], out: Path, title: str, far_m: float = 
     return out
 
 
+def plot_trace(results: Sequence[dict], out: Path, title: str) -> Path:
+    """The paper's Fig. 6 a-c on one drive's states: steering and acceleration of the tracker's actor (on the
+    path it followed) and of Ipopt (on its cheapest path), the path each picks, and the critic's value against
+    MPC's optimal tracking cost on the tracker's path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.array([r["step"] for r in results]) * 0.1
+    k = [max(r["tracker_chosen"], 0) for r in results]
+    m = [max(r["mpc_pick"], 0) for r in results]
+    actor = np.array([r["tracker_action"] for r in results], float)
+    mpc = np.array([r["mpc_u0"][j] for r, j in zip(results, m)], float)
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    for i, ax, label in ((0, axes[0, 0], "(a) front wheel angle [rad]"), (1, axes[0, 1], "(b) acceleration [m/s^2]")):
+        ax.plot(t, actor[:, i], label="IDC actor (tracker's path)")
+        ax.plot(t, mpc[:, i], label="Ipopt (its cheapest path)")
+        ax.set_ylabel(label)
+    axes[1, 0].step(t, k, where="post", label="IDC (critic, hysteresis)")
+    axes[1, 0].step(t, m, where="post", ls="--", label="Ipopt")
+    axes[1, 0].set_ylabel("(c) chosen path")
+    axes[1, 0].yaxis.get_major_locator().set_params(integer=True)
+    axes[1, 1].plot(t, [r["critic"][j] for r, j in zip(results, k)], label="critic value")
+    axes[1, 1].plot(t, [r["mpc_tracking"][j] for r, j in zip(results, k)], label="Ipopt optimal cost J*")
+    axes[1, 1].plot(t, [r["rollout_cost"][j] for r, j in zip(results, k)], ":", label="actor rollout cost")
+    axes[1, 1].set_ylabel("(d) cost of the tracker's path")
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in axes[1]:
+        ax.set_xlabel("time [s]")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
 # ----------------------------------------------------------------------------------------------- experiment
 
 @dataclass(frozen=True)
@@ -611,6 +674,9 @@ class OptimalitySettings:
     sources: tuple[str, ...] = setting(("idc", "rule"), doc="controllers whose episodes give the states")
     hysteresis: float = setting(0.1, ge=0.0, doc="path-switch hysteresis of the tracker [cost units]: MPC's two "
                                                  "best paths must differ by more for a clear decision")
+    trace_steps: int = setting(0, ge=0, doc="also compare along IDC's first episode, its first this many steps "
+                                            "(the paper's Exp. 1 figure; 0: off)")
+    trace_every: int = setting(5, ge=1, doc="every this many steps of the trace")
 
 
 def run_optimality(scenario: str, tasks: Sequence[str], seed: int, out: Path, settings: OptimalitySettings,
@@ -619,19 +685,22 @@ def run_optimality(scenario: str, tasks: Sequence[str], seed: int, out: Path, se
     """Draw, compare, summarize per task; writes summary.json, states.json, pairs.csv and the plots to ``out``."""
     from idc_control.checkpoint import read_meta, shipped_model
 
-    from .experiments import meta
+    from .experiments import _load_scenario, meta
 
     if checkpoint is not None and len(tasks) > 1:
         raise ValueError("--checkpoint is one task's model: give one --task with it")
+    sc = _load_scenario(scenario, tasks)
     out.mkdir(parents=True, exist_ok=True)
     summary = {"meta": meta(command), "scenario": scenario, "seed": seed, "settings": asdict(settings),
                "goals": GOALS, "tasks": {}}
     everything: list[dict] = []
     for task in tasks:
         ckpt = checkpoint or str(shipped_model(task))
-        states = draw_states(scenario, task, ckpt, settings.states, seed, settings.sources, settings.episodes,
-                             settings.max_steps, progress)
-        results = compare_states(scenario, task, ckpt, states, workers, progress)
+        recorded = record_episodes(scenario, task, ckpt, seed, settings.sources, settings.episodes,
+                                   settings.max_steps, progress)
+        task_seed = (seed, sc.task_names.index(task))
+        results = compare_states(scenario, task, ckpt, draw_states(recorded, settings.states, task_seed), workers,
+                                 progress)
         everything += results
         s = task_summary(results, settings.hysteresis)
         by_source = {src: task_summary([r for r in results if r["source"] == src], settings.hysteresis)
@@ -645,8 +714,17 @@ def run_optimality(scenario: str, tasks: Sequence[str], seed: int, out: Path, se
         figures = [plot_values(results, out / f"{task}_values.png", title).name,
                    plot_actions(results, out / f"{task}_actions.png", title).name]
         summary["tasks"][task] = {"checkpoint": ckpt, "ocp": asdict(ocp), **s, "by_source": by_source,
-                                  "by_motion": by_motion,
-                                  "goals": goals_of(s), "figures": figures}
+                                  "by_motion": by_motion, "goals": goals_of(s), "figures": figures}
+        if settings.trace_steps:
+            trace = compare_states(scenario, task, ckpt, trace_states(recorded, settings.trace_steps,
+                                                                      settings.trace_every), workers, progress)
+            (out / f"{task}_trace.json").write_text(json.dumps(plain(trace)))
+            summary["tasks"][task]["trace"] = {
+                **task_summary(trace, settings.hysteresis), "every": settings.trace_every,
+                "tracker_agreement": float(np.mean([r["tracker_chosen"] == r["mpc_pick"] for r in trace])),
+                "figure": plot_trace(trace, out / f"{task}_trace.png",
+                                     f"{task}: IDC's drive (episode 0, seed {seed}), every {settings.trace_every} "
+                                     f"steps: the tracker's action and path against Ipopt's on the same state").name}
     (out / "summary.json").write_text(json.dumps(plain(summary), indent=2))
     (out / "states.json").write_text(json.dumps(plain(everything)))
     write_pairs_csv(everything, out / "pairs.csv")
@@ -689,6 +767,7 @@ def cmd_optimality(args) -> int:
     sc = _load_scenario(args.scenario, ())
     tasks = sc.task_names if args.task == "all" else parse_names(args.task, "--task", sc.task_names)
     settings = OptimalitySettings(states=args.states, episodes=args.episodes, max_steps=args.max_steps,
+                                  trace_steps=args.trace_steps, trace_every=args.trace_every,
                                   sources=parse_names(args.sources, "--sources", ("idc", "idc-noshield", "rule",
                                                                                    "mpc", "sac")))
     s = run_optimality(args.scenario, tasks, args.seed, Path(args.out), settings, args.checkpoint, args.workers,
@@ -724,6 +803,11 @@ def add_optimality_parser(experiments) -> None:
                    help="episode step limit, 0.1 s each (default: %(default)s)")
     p.add_argument("--sources", default="idc,rule", help="controllers whose episodes give the states "
                                                          "(default: %(default)s)")
+    p.add_argument("--trace-steps", type=_int_at_least(0), default=0,
+                   help="also compare along IDC's first episode, its first this many steps: the paper's Exp. 1 "
+                        "figure on IDC's own states, <task>_trace.png (default: %(default)s, off)")
+    p.add_argument("--trace-every", type=_int_at_least(1), default=5,
+                   help="every this many steps of the trace (default: %(default)s)")
     p.add_argument("--workers", type=_int_at_least(1),
                    help="solve states in this many processes (default: in this process)")
     p.set_defaults(func=cmd_optimality)

@@ -177,7 +177,7 @@ def test_command_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     out = tmp_path / "opt"
     assert main(["experiment", "optimality", "--task", "right", "--states", "4", "--episodes", "1",
-                 "--max-steps", "15", "--seed", "3", "--out", str(out)]) == 0
+                 "--max-steps", "15", "--seed", "3", "--trace-steps", "10", "--trace-every", "5", "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     t = summary["tasks"]["right"]
     assert t["states"] == 4 and t["pairs"] == 4 * len(json.loads((out / "states.json").read_text())[0]["paths"])
@@ -189,8 +189,12 @@ def test_command_end_to_end(tmp_path, monkeypatch):
     assert len(rows) == t["pairs"] and {r["source"] for r in rows} == {"idc", "rule"}
     assert all(math.isfinite(float(r["mpc_cost"])) for r in rows)
     assert all(int(r["step"]) < 15 for r in rows)
-    for name in t["figures"]:
+    for name in t["figures"] + [t["trace"]["figure"]]:
         assert (out / name).stat().st_size > 10_000
+    trace = json.loads((out / "right_trace.json").read_text())  # IDC's episode 0, steps 0 and 5, as it drove them
+    assert [(r["source"], r["episode"], r["step"]) for r in trace] == [("idc", 0, 0), ("idc", 0, 5)]
+    assert all(0 <= r["tracker_chosen"] < len(r["paths"]) and len(r["tracker_action"]) == 2 for r in trace)
+    assert t["trace"]["states"] == 2
     assert (out / "table.md").read_text().startswith("| | right |")
 
 
