@@ -15,11 +15,14 @@ import math
 import types
 import typing
 from pathlib import Path
-from typing import Any, Literal, Mapping, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, Mapping, TypeVar
 
 import yaml
 
-T = TypeVar("T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+T = TypeVar("T", bound="DataclassInstance")
 
 
 class SettingsError(ValueError):
@@ -87,7 +90,7 @@ def _convert(value: Any, tp: Any, source: str, key: str) -> Any:
         if value not in args:
             raise SettingsError(source, key, f"expected one of {list(args)}, got {value!r}")
         return value
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             raise SettingsError(source, key, f"expected a mapping ({tp.__name__}), got {value!r}")
         return from_mapping(tp, value, source=source, prefix=key)
