@@ -559,13 +559,29 @@ def write_pairs_csv(results: Sequence[dict], path: Path) -> Path:
     return path
 
 
-def plot_values(results: Sequence[dict], out: Path, title: str) -> Path:
-    """Critic value and actor-rollout cost against MPC's optimal tracking cost, a colour per path (log axes)."""
+def _pyplot():
+    """matplotlib's pyplot on the Agg backend (files only)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _save(fig, out: Path, title: str) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def plot_values(results: Sequence[dict], out: Path, title: str) -> Path:
+    """Critic value and actor-rollout cost against MPC's optimal tracking cost, a colour per path (log axes)."""
+    plt = _pyplot()
     p = pairs_of(results)
     ok = p["success"]
     floor = 1e-3
@@ -584,21 +600,13 @@ def plot_values(results: Sequence[dict], out: Path, title: str) -> Path:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return _save(fig, out, title)
 
 
 def plot_actions(results: Sequence[dict], out: Path, title: str, far_m: float = 60.0) -> Path:
     """Actor minus MPC first action (steering, acceleration) against speed and distance to the nearest vehicle
     (none, or farther than ``far_m``: drawn at ``far_m``), a marker per source controller."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     p = pairs_of(results)
     ok = p["success"]
     d = p["actor_u0"] - p["mpc_u0"]
@@ -616,22 +624,14 @@ def plot_actions(results: Sequence[dict], out: Path, title: str, far_m: float = 
         ax.legend(fontsize=7)
     axes[1, 0].set_xlabel("ego speed [m/s]")
     axes[1, 1].set_xlabel(f"distance to the nearest vehicle [m] (>= {far_m:g}: none that near)")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return _save(fig, out, title)
 
 
 def plot_trace(results: Sequence[dict], out: Path, title: str) -> Path:
     """The paper's Fig. 6 a-c on one drive's states: steering and acceleration of the tracker's actor (on the
     path it followed) and of Ipopt (on its cheapest path), the path each picks, and the critic's value against
     MPC's optimal tracking cost on the tracker's path."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     t = np.array([r["step"] for r in results]) * 0.1
     k = [max(r["tracker_chosen"], 0) for r in results]
     m = [max(r["mpc_pick"], 0) for r in results]
@@ -655,11 +655,7 @@ def plot_trace(results: Sequence[dict], out: Path, title: str) -> Path:
         ax.legend(fontsize=7)
     for ax in axes[1]:
         ax.set_xlabel("time [s]")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return _save(fig, out, title)
 
 
 # ----------------------------------------------------------------------------------------------- experiment
