@@ -46,6 +46,8 @@ setup(
             "bridge = idc_bridge.bridge_node:main",
             "vehicle_sim = idc_bridge.vehicle_sim_node:main",
             "viz = idc_bridge.viz_node:main",
+            "recorder = idc_bridge.recorder_node:main",
+            "can_hub = idc_bridge.can_hub:main",
         ],
     },
 )

@@ -149,6 +149,13 @@ def qos_for(publishers: list[tuple[str, str]]) -> tuple[str, str]:
     return rel, dur
 
 
+def compatible(subscription: tuple[str, str], publisher: tuple[str, str]) -> bool:
+    """Whether a subscription's (reliability, durability) matches a publisher's (DDS: the reader may not ask
+    for more than the writer offers)."""
+    return not ((subscription[0] == "reliable" and publisher[0] != "reliable")
+                or (subscription[1] == "transient_local" and publisher[1] != "transient_local"))
+
+
 def is_recorded(topic: str, namespace: str) -> bool:
     """Whether a fully qualified ``topic`` is one the recorder takes, for a recorder in ``namespace``."""
     ns = namespace.rstrip("/")

@@ -23,8 +23,8 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from idc_planning.spin_node import run_node
 
-from .recorder import (CAN_LOG_FORMATS, KNOWN_TOPICS, MCAP_NAME, CanLog, McapRecording, RecordingError, is_recorded,
-                       qos_for, resolve, summary_json)
+from .recorder import (CAN_LOG_FORMATS, KNOWN_TOPICS, MCAP_NAME, CanLog, McapRecording, RecordingError, compatible,
+                       is_recorded, qos_for, resolve, summary_json)
 
 _REL = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
 _DUR = {"volatile": DurabilityPolicy.VOLATILE, "transient_local": DurabilityPolicy.TRANSIENT_LOCAL}
@@ -71,6 +71,7 @@ class RecorderNode(Node):
                 self.recording.close()
                 raise
         self.subscriptions_by_topic: dict[str, object] = {}
+        self.qos_by_topic: dict[str, tuple[str, str]] = {}
         ns = self.get_namespace()
         for topic, (type_name, durability) in KNOWN_TOPICS.items():
             self._subscribe(resolve(topic, ns), type_name, "reliable", durability)
@@ -85,21 +86,34 @@ class RecorderNode(Node):
         def on_message(data: bytes, topic=topic, type_name=type_name) -> None:
             rec.add(topic, type_name, data)
 
+        old = self.subscriptions_by_topic.get(topic)
+        if old is not None:
+            self.destroy_subscription(old)
         self.subscriptions_by_topic[topic] = self.create_subscription(message_class(type_name), topic, on_message,
                                                                       qos, raw=True)
+        self.qos_by_topic[topic] = (reliability, durability)
 
     def _discover(self) -> None:
+        """Subscribe to new matching topics, and again to a topic whose publisher our QoS does not match (a
+        best-effort sensor publisher, a volatile one where the stack latches)."""
         ns = self.get_namespace()
         for topic, types in self.get_topic_names_and_types():
-            if topic in self.subscriptions_by_topic or not is_recorded(topic, ns) or len(types) != 1:
+            if not is_recorded(topic, ns) or len(types) != 1:
                 continue
+            if topic in self.subscriptions_by_topic and self.subscriptions_by_topic[topic] is None:
+                continue  # could not be recorded
             pubs = [(_policy_name(i.qos_profile.reliability, _REL), _policy_name(i.qos_profile.durability, _DUR))
                     for i in self.get_publishers_info_by_topic(topic)]
+            current = self.qos_by_topic.get(topic)
+            if current is not None and all(compatible(current, p) for p in pubs):
+                continue
             try:
                 self._subscribe(topic, types[0], *qos_for(pubs))
             except (RecordingError, ImportError, AttributeError, ValueError) as exc:
                 self.subscriptions_by_topic[topic] = None  # not again
                 self.get_logger().warning(f"topic {topic} ({types[0]}) not recorded: {exc}")
+            if current is not None:
+                self.get_logger().info(f"{topic}: subscribed again with {qos_for(pubs)} to match its publishers")
 
     def summary(self) -> dict:
         return summary_json(self.recording, self.can_log)
