@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Literal, Mapping
+from typing import Literal, Mapping, NoReturn
 
 import numpy as np
 
@@ -271,11 +271,11 @@ class Scenario:
                     far * out_dir + c * right_of_in, arm.stop_line_m * out_dir + c * right_of_in, c,
                 )
             offset = 0.0
-            for i, spec in enumerate(arm.lanes_out):
-                c = offset + 0.5 * spec.width_m
-                offset += spec.width_m
+            for i, out_spec in enumerate(arm.lanes_out):
+                c = offset + 0.5 * out_spec.width_m
+                offset += out_spec.width_m
                 lanes[f"{arm.id}_out_{i}"] = Lane(
-                    f"{arm.id}_out_{i}", arm.id, i, False, spec.width_m, (),
+                    f"{arm.id}_out_{i}", arm.id, i, False, out_spec.width_m, (),
                     arm.stop_line_m * out_dir - c * right_of_in, far * out_dir - c * right_of_in, -c,
                 )
         return lanes
@@ -429,7 +429,7 @@ def wrap_angle(a):
 
 
 def _validate(spec: ScenarioSpec, source: str) -> Scenario:
-    def fail(key: str, msg: str) -> None:
+    def fail(key: str, msg: str) -> NoReturn:
         raise ScenarioError(source, key, msg)
 
     ids = [a.id for a in spec.arms]
@@ -464,13 +464,13 @@ def _validate(spec: ScenarioSpec, source: str) -> Scenario:
         fail("signals.groups", f"group ids must be unique, got {group_ids}")
     controlled: dict[str, str] = {}
     for gi, g in enumerate(spec.signals.groups):
-        for m in g.movements:
-            arm_id, _, movement = m.partition(".")
+        for gm in g.movements:
+            arm_id, _, movement = gm.partition(".")
             if arm_id not in scenario.arms or movement not in ("left", "straight", "right"):
-                fail(f"signals.groups[{gi}].movements", f"expected '<arm>.<left|straight|right>', got {m!r}")
-            if m in controlled:
-                fail(f"signals.groups[{gi}].movements", f"{m} is already in group {controlled[m]}")
-            controlled[m] = g.id
+                fail(f"signals.groups[{gi}].movements", f"expected '<arm>.<left|straight|right>', got {gm!r}")
+            if gm in controlled:
+                fail(f"signals.groups[{gi}].movements", f"{gm} is already in group {controlled[gm]}")
+            controlled[gm] = g.id
     for arm in spec.arms:
         for lane in arm.lanes_in:
             for m in lane.movements:
@@ -492,8 +492,8 @@ def _validate(spec: ScenarioSpec, source: str) -> Scenario:
         fail("tasks", "expected at least one task")
     for name, task in spec.tasks.items():
         key = f"tasks.{name}"
-        lane = scenario.lanes.get(task.entry_lane)
-        if lane is None or not lane.inbound:
+        entry = scenario.lanes.get(task.entry_lane)
+        if entry is None or not entry.inbound:
             inbound = sorted(k for k, v in scenario.lanes.items() if v.inbound)
             fail(f"{key}.entry_lane", f"unknown inbound lane {task.entry_lane!r}; expected one of {inbound}")
         if not task.exit_lanes:
