@@ -49,14 +49,28 @@ def _load(name: str):
     return mod
 
 
-@pytest.mark.parametrize("name", ["idc_car.launch.py", "idc_sim.launch.py"])
-def test_launch_descriptions_build_with_their_arguments(name):
+@pytest.mark.parametrize("name, nodes", [
+    ("idc_car.launch.py", ["planner", "tracker", "bridge", "recorder"]),
+    ("idc_sim.launch.py", ["recorder", "planner", "tracker", "vehicle_sim"]),
+])
+def test_launch_descriptions_build_with_their_arguments(name, nodes):
     pytest.importorskip("launch")
     pytest.importorskip("launch_ros")
     from launch import LaunchContext
-    from launch.actions import DeclareLaunchArgument
+    from launch.actions import DeclareLaunchArgument, TimerAction
+    from launch_ros.actions import Node
 
-    ld = _load(name).generate_launch_description()
+    mod = _load(name)
+    ld = mod.generate_launch_description()
     args = {a.name for a in ld.entities if isinstance(a, DeclareLaunchArgument)}
-    assert {"namespace", "params_file", "task", "can_interface", "can_channel"} <= args
-    assert ld.describe_sub_entities() is not None and LaunchContext() is not None
+    assert {"namespace", "params_file", "task", "can_interface", "can_channel", "record"} <= set(args)
+    context = LaunchContext()
+    context.launch_configurations.update({n: d for n, d, _ in mod.ARGUMENTS})
+    context.launch_configurations.update({"namespace": "car7", "task": "right"})
+    actions = mod._actions(context)
+    started = [a for a in actions if isinstance(a, Node)]
+    assert [a.node_executable for a in started] == nodes
+    if name == "idc_sim.launch.py":  # the bridge after the others, the CAN hub with them
+        timers = [a for a in actions if isinstance(a, TimerAction)]
+        assert [e.node_executable for t in timers for e in t.describe_sub_entities()] == ["bridge"]
+        assert [type(a).__name__ for a in actions].count("ExecuteProcess") == 1  # the hub (socketcand default)
