@@ -137,7 +137,7 @@ def nearest_in_window(points: Any, previous: Any, arrays: PathArrays, window: in
 def stack_paths(paths: Sequence["Path"]) -> PathArrays:
     """Stack paths into one :class:`PathArrays` (numpy), padding each to the longest."""
     n = max(p.n for p in paths)
-    fields = {k: [] for k in ("xy", "seg_dir", "seg_len", "s", "heading", "speed")}
+    fields: dict[str, list[np.ndarray]] = {k: [] for k in ("xy", "seg_dir", "seg_len", "s", "heading", "speed")}
     for p in paths:
         extra = n - p.n
         ext = np.arange(1, extra + 1) * float(np.mean(p.seg_len))

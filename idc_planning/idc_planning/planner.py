@@ -71,7 +71,8 @@ class SpeedProfile:
 
     def speeds(self) -> tuple[float, float, float]:
         d = self.default_mps
-        return tuple(d if v is None else v for v in (self.entry_mps, self.junction_mps, self.exit_mps))
+        entry, junction, exit_ = (d if v is None else v for v in (self.entry_mps, self.junction_mps, self.exit_mps))
+        return entry, junction, exit_
 
     def shape(self, s: np.ndarray, speed: np.ndarray, curvature: np.ndarray) -> np.ndarray:
         """Region speeds (N,) [m/s] at arc lengths ``s`` (N,) [m], limited in curves of ``curvature`` (N,) [1/m]:
@@ -191,8 +192,8 @@ def realtime_paths(
     for base in pregenerated_paths(scenario, task, settings):
         q = base.query(ego[0])
         s_join = min(float(q.s) + settings.join_distance_m, base.length)
-        p_join, h_join, _ = base.at_arc_length(np.array([s_join]))
-        p_join, h_join = p_join[0], float(h_join[0])
+        p_joins, h_joins, _ = base.at_arc_length(np.array([s_join]))
+        p_join, h_join = p_joins[0], float(h_joins[0])
         chord = float(np.linalg.norm(p_join - ego[0]))
         if chord < 2.0 * settings.point_spacing_m:
             raise ValueError(f"ego is at the end of candidate {base.id}; nothing to plan")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path as FsPath
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import matplotlib
 
@@ -43,7 +43,7 @@ def draw_paths(ax, paths: Sequence[Path], **kw) -> None:
         ax.plot(p.xy[:, 0], p.xy[:, 1], lw=1.6, label=p.id, zorder=3, **kw)
 
 
-def render_candidates(scenario: Scenario, paths_by_task: dict[str, Sequence[Path]], out: str | FsPath,
+def render_candidates(scenario: Scenario, paths_by_task: Mapping[str, Sequence[Path]], out: str | FsPath,
                       extent_m: float | None = 70.0) -> FsPath:
     """PNG of the scenario with the candidates of each task, one panel per task. Returns the path."""
     out = FsPath(out)
