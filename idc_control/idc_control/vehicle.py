@@ -12,8 +12,8 @@ expression.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -66,7 +66,8 @@ def ego_step(x: Any, u: Any, p: VehicleParams, dt: float = 0.1, reverse: bool = 
     drive it backwards (eq. 3 itself would; the policy must not learn to reverse out of a conflict).
     """
     xp = array_module(x)
-    terms = list(ego_step_terms(*(x[..., i] for i in range(6)), u[..., 0], u[..., 1], p, dt, xp.cos, xp.sin))
+    px, py, v, vy, phi, w = (x[..., i] for i in range(6))
+    terms = list(ego_step_terms(px, py, v, vy, phi, w, u[..., 0], u[..., 1], p, dt, xp.cos, xp.sin))
     if not reverse:
         terms[2] = xp.clip(terms[2], 0.0, None)
     return xp.stack(terms, -1)
@@ -81,6 +82,9 @@ class ActionScaling:
 
     scale: tuple[float, float] = (0.4, 2.25)
     offset: tuple[float, float] = (0.0, -0.75)
+    if TYPE_CHECKING:  # set by __post_init__, not dataclass fields at run time
+        _scale: np.ndarray = field(init=False)
+        _offset: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_scale", np.asarray(self.scale, dtype=float))
