@@ -16,6 +16,7 @@
     lamp_size_m: 1.0               # [m]
     lamp_offset_m: 1.5             # right of the outermost inbound lane [m]
     base_frame: base_link          # /tf map -> base_link and the odometry's child frame
+    max_rate_hz: 20.0              # each input drawn at most this often (wall clock); 0: every message [Hz]
     foxglove:
       enabled: false               # true: a Foxglove WebSocket server (foxglove-sdk) for a live view
       host: 127.0.0.1              # 0.0.0.0 to serve other machines (no authentication: a trusted network only)

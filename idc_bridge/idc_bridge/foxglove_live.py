@@ -67,6 +67,10 @@ class FoxgloveLive:
         """The TCP port the server listens on."""
         return self.server.port
 
+    def wanted(self, topic: str) -> bool:
+        """Whether a client is subscribed to ``topic``'s channel."""
+        return self.channels[topic].has_sinks()
+
     def log(self, topic: str, cdr: bytes) -> None:
         """Send a serialized ROS message (CDR with its 4-byte encapsulation header) on ``topic``'s channel."""
         ch = self.channels[topic]

@@ -90,6 +90,9 @@ class VizSettings:
     lamp_offset_m: float = setting(1.5, ge=0.0, le=20.0,
                                    doc="lamps stand this far right of an approach's outermost inbound lane [m]")
     base_frame: str = setting("base_link", doc="child frame of the ego's transform and odometry")
+    max_rate_hz: float = setting(20.0, ge=0.0, le=1000.0,
+                                 doc="each input is drawn at most this often, by the wall clock (a simulation "
+                                     "faster than real time sends more than a viewer shows); 0: every message [Hz]")
     foxglove: FoxgloveSettings = setting(FoxgloveSettings())
 
 

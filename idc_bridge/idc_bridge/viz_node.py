@@ -3,7 +3,9 @@
 Subscribes ``idc/ego_state``, ``idc/surrounding_vehicles`` and ``idc/traffic_lights`` (best effort, so that
 it matches reliable and best-effort publishers and never holds one back) and publishes, for each message it
 receives, what :mod:`idc_bridge.viz` builds from it, with the input's header stamp (the lights' markers are
-rebuilt, and restamped, only when a state or a shown second changes):
+rebuilt, and restamped, only when a state or a shown second changes). Each input is drawn at most
+``max_rate_hz`` times a second by the wall clock, and nothing is built for a topic that nobody takes (no matched
+subscription, no Foxglove client on it):
 
 * ``idc/viz/vehicles``, ``idc/viz/ego``, ``idc/viz/lights``: visualization_msgs/MarkerArray;
 * ``idc/viz/vehicle_points``: sensor_msgs/PointCloud2 with float32 x, y, z, intensity (= speed);
@@ -21,7 +23,9 @@ the node refuse to start. An input that cannot be decoded is skipped, counted in
 
 from __future__ import annotations
 
+import math
 import sys
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
@@ -88,9 +92,12 @@ class VizNode(Node):
         self.refused = {"ego": 0, "vehicles": 0, "lights": 0, "parameters": 0}
         self.last_refusal = ""
         self._lights_key: tuple[str, ...] | None = None
+        self._drawn_at = {"ego": -math.inf, "vehicles": -math.inf, "lights": -math.inf}  # [s, monotonic]
+        self._min_period = 1.0 / self.settings.max_rate_hz if self.settings.max_rate_hz > 0 else 0.0
         self._lights_msg: MarkerArray | None = None
 
         self.pubs = {topic: self.create_publisher(kind, topic, OUTPUT) for topic, kind in viz.PUBLISHED.items()}
+        self.resolved = {topic: pub.topic_name for topic, pub in self.pubs.items()}
         tf_type = _tf_message_type()
         self.tf_type = tf_type
         self.pub_tf = self.create_publisher(tf_type, viz.TF_TOPIC, 100) if tf_type is not None else None
@@ -114,7 +121,7 @@ class VizNode(Node):
         return self.resolve_topic_name(topic)
 
     def _start_foxglove(self) -> None:
-        topics = {self._resolved(t): type_name(k) for t, k in viz.PUBLISHED.items()}
+        topics = {self.resolved[t]: type_name(k) for t, k in viz.PUBLISHED.items()}
         topics |= {self._resolved(t): type_name(k) for t, (k, _) in RELAYED.items()}
         latched = tuple(self._resolved(t) for t, (_, is_latched) in RELAYED.items() if is_latched)
         try:
@@ -141,12 +148,36 @@ class VizNode(Node):
         self.last_refusal = what
         self.get_logger().warning(f"viz: skipped {what}", throttle_duration_sec=2.0)
 
-    def _publish(self, topic: str, msg) -> None:
-        self.pubs[topic].publish(msg)
-        if self.live is not None:
-            self.live.log(self._resolved(topic), serialize_message(msg))
+    def _listened(self, topic: str) -> bool:
+        """Whether anyone takes ``topic``: a matched subscription (RViz, a recorder) or a Foxglove client."""
+        if self.pubs[topic].get_subscription_count() > 0:
+            return True
+        return self.live is not None and self.live.wanted(self.resolved[topic])
+
+    def _publish(self, topic: str, build) -> None:
+        """Publish ``build()`` on ``topic`` if anyone takes it (nothing is built for nobody); serialized once
+        for DDS and Foxglove alike."""
+        if not self._listened(topic):
+            return
+        msg = build()
+        if self.live is None:
+            self.pubs[topic].publish(msg)
+            return
+        data = serialize_message(msg)
+        self.pubs[topic].publish(data)
+        self.live.log(self.resolved[topic], data)
+
+    def _due(self, kind: str) -> bool:
+        """Whether input ``kind`` is to be drawn now (``max_rate_hz``); counts the time from here if so."""
+        now = time.monotonic()
+        if now - self._drawn_at[kind] < self._min_period:
+            return False
+        self._drawn_at[kind] = now
+        return True
 
     def _on_ego(self, msg: Odometry) -> None:
+        if not self._due("ego"):
+            return
         try:
             ego = decode_ego_state(msg)
         except MessageError as exc:
@@ -154,12 +185,12 @@ class VizNode(Node):
             return
         stamp = msg.header.stamp
         s = self.settings
-        self._publish(viz.EGO_MARKERS, viz.ego_markers(ego, s, stamp))
+        self._publish(viz.EGO_MARKERS, lambda: viz.ego_markers(ego, s, stamp))
         if not viz.ego_is_drawable(ego):
             self._refuse("ego", f"ego state with a non-finite pose {ego[[0, 1, 4]].tolist()}")
             return
-        self._publish(viz.EGO_POSE, viz.ego_pose(ego, stamp))
-        self._publish(viz.EGO_ODOM, viz.ego_odometry(ego, s, stamp))
+        self._publish(viz.EGO_POSE, lambda: viz.ego_pose(ego, stamp))
+        self._publish(viz.EGO_ODOM, lambda: viz.ego_odometry(ego, s, stamp))
         tf = viz.ego_transform(ego, s, stamp)
         if self.pub_tf is not None:
             self.pub_tf.publish(self.tf_type(transforms=[tf]))
@@ -170,28 +201,36 @@ class VizNode(Node):
                                     stamp.sec * 1_000_000_000 + stamp.nanosec)
 
     def _on_vehicles(self, msg: PointCloud2) -> None:
+        if not self._due("vehicles"):
+            return
         try:
             vehicles = decode_vehicles(msg)
         except MessageError as exc:
             self._refuse("vehicles", f"surrounding vehicles: {exc}")
             return
-        stamp = msg.header.stamp
-        self._publish(viz.VEHICLE_MARKERS, viz.vehicle_markers(vehicles, self.route_codes, self.settings, stamp))
-        self._publish(viz.VEHICLE_POINTS, viz.vehicle_points(vehicles, self.settings, stamp))
+        stamp, s = msg.header.stamp, self.settings
+        self._publish(viz.VEHICLE_MARKERS, lambda: viz.vehicle_markers(vehicles, self.route_codes, s, stamp))
+        self._publish(viz.VEHICLE_POINTS, lambda: viz.vehicle_points(vehicles, s, stamp))
 
     def _on_lights(self, msg: JointState) -> None:
+        if not self._due("lights"):
+            return
         if len(msg.velocity) not in (0, len(msg.name)) or len(msg.position) != len(msg.name):
             self._refuse("lights", f"traffic lights with {len(msg.name)} names, {len(msg.position)} states and "
                                    f"{len(msg.velocity)} times")
             return
         states = decode_lights(msg)
         seconds = dict(zip(msg.name, msg.velocity))
-        # the lights change about once a second (their labels count whole seconds): rebuilt only then
-        key = tuple(viz.light_text(g, states.get(g), seconds.get(g)) for g in self.layout.groups)
-        if key != self._lights_key:
-            self._lights_key = key
-            self._lights_msg = viz.light_markers(self.layout, states, seconds, self.settings, msg.header.stamp)
-        self._publish(viz.LIGHT_MARKERS, self._lights_msg)
+
+        def build() -> MarkerArray:
+            # the lights change about once a second (their labels count whole seconds): rebuilt only then
+            key = tuple(viz.light_text(g, states.get(g), seconds.get(g)) for g in self.layout.groups)
+            if key != self._lights_key:
+                self._lights_key = key
+                self._lights_msg = viz.light_markers(self.layout, states, seconds, self.settings, msg.header.stamp)
+            return self._lights_msg
+
+        self._publish(viz.LIGHT_MARKERS, build)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -330,3 +330,22 @@ def test_the_shipped_parameter_file_starts_the_node(ros, repo_root):
     ros.nodes.append(node)
     assert node.settings == viz.VizSettings()  # the file spells out the defaults
     assert node.live is None and len(node.layout.bar_group) == 12
+
+
+def test_each_input_is_drawn_at_most_max_rate_hz(ros):
+    node = make_viz(ros, max_rate_hz=0.001)  # once in 1000 s: the first message of each input only
+    io = rclpy.create_node("viz_probe", namespace=ros.namespace, context=ros.context)
+    got = Inbox()
+    io.create_subscription(MarkerArray, viz.EGO_MARKERS, got, STATE)
+    pub = io.create_publisher(Odometry, "idc/ego_state", STATE)
+    ros.start(node, io)
+    deadline = time.monotonic() + 15.0
+    while pub.get_subscription_count() < 1 or node.pubs[viz.EGO_MARKERS].get_subscription_count() < 1:
+        assert time.monotonic() < deadline, "viz and probe did not match"
+        time.sleep(0.05)
+    first = got.wait(poke=lambda: pub.publish(encode_ego_state(EGO)))
+    for k in range(20):
+        pub.publish(encode_ego_state(EGO + [k, 0, 0, 0, 0, 0]))
+        time.sleep(0.02)
+    time.sleep(0.5)
+    assert got.messages == [first]
