@@ -28,6 +28,9 @@ from idc_planning.path import PathArrays
 
 from .situation import TaskContext, VehicleArrays, place_yield_wall, yield_wall
 
+#: ``x, y, speed, heading`` (N,) float64 and ``route`` (N,) int64 of the other vehicles (:func:`vehicle_fields`)
+VehicleFields = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
 #: light state of the ego's signal group -> code the kernel reads (anything else: no red-light vehicles)
 LIGHT_CODE = {"red": 0, "yellow": 1, "green": 2}  # any other value reads as red (0)
 
@@ -225,7 +228,7 @@ def _f(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
-def vehicle_fields(v: VehicleArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def vehicle_fields(v: VehicleArrays) -> VehicleFields:
     """``x, y, speed, heading`` (float64) and ``route`` (int64) of ``v`` as the kernels take them."""
     route = np.asarray(v.route)
     if route.dtype.kind == "f":  # a non-finite route index is "unknown" (-1); idc_control.inputs counts it
@@ -272,7 +275,7 @@ class CandidateObserver:
         code = LIGHT_CODE.get(lights.get(self.ctx.signal_group, "red"), 0)
         return bool(self._red.shape[0]) and red_wall_active(ego, *self._wall, code)
 
-    def __call__(self, ego: np.ndarray, fields: tuple, lights: Mapping[str, str], segment: np.ndarray
+    def __call__(self, ego: np.ndarray, fields: VehicleFields, lights: Mapping[str, str], segment: np.ndarray
                  ) -> np.ndarray:
         """Observations (K, D) of ``ego`` (6,) float64 with vehicles ``fields`` (:func:`vehicle_fields`) on
         every candidate k at its nearest ``segment[k]`` (int64); the slots are left in :attr:`slots`."""
