@@ -88,8 +88,11 @@ def encode_vehicles(v: VehicleArrays, stamp=None) -> PointCloud2:
     if stamp is not None:
         msg.header.stamp = stamp
     msg.height, msg.width = 1, n
-    msg.fields = [PointField(name=name, offset=VEHICLE_DTYPE.fields[name][1], datatype=_PF[VEHICLE_DTYPE.fields[name][0].str],
-                             count=1) for name in VEHICLE_DTYPE.names]
+    layout, names = VEHICLE_DTYPE.fields, VEHICLE_DTYPE.names
+    if layout is None or names is None:
+        raise TypeError(f"VEHICLE_DTYPE must be a structured dtype, got {VEHICLE_DTYPE}")
+    msg.fields = [PointField(name=name, offset=layout[name][1], datatype=_PF[layout[name][0].str], count=1)
+                  for name in names]
     msg.is_bigendian = False
     msg.point_step = VEHICLE_DTYPE.itemsize
     msg.row_step = msg.point_step * n
