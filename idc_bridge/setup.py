@@ -25,8 +25,8 @@ data_files = [
     ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
     (f"share/{PACKAGE}", ["package.xml"]),
     (f"share/{PACKAGE}/launch", sorted(os.path.relpath(p, _REPO) for p in (_REPO / "launch").glob("*.launch.py"))),
-    # bridge and simulated car parameters, the car's DBC, the SROS2 policy, RViz and Foxglove layouts
-    *config_files("bridge.yaml", "vehicle_sim.yaml", "vehicle.dbc", "security/*", "rviz/*", "foxglove/*"),
+    # bridge, simulated car and viz parameters, the car's DBC, the SROS2 policy, RViz and Foxglove layouts
+    *config_files("bridge.yaml", "vehicle_sim.yaml", "viz.yaml", "vehicle.dbc", "security/*", "rviz/*", "foxglove/*"),
 ]
 
 
