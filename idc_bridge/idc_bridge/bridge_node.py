@@ -73,7 +73,8 @@ from idc_control.situation import TaskContext
 from idc_planning.resources import DEFAULT_SCENARIO, resolve_config
 from idc_planning.ros_params import declare_settings, freeze_parameters, read_settings, refuse_unknown_parameters
 from idc_planning.scenario import load_scenario
-from idc_planning.spin_node import run_node
+from idc_planning.qos import BridgeInputQos
+from idc_planning.spin_node import qos_profile, run_node
 
 from .can_interface import (CanBusSettings, CanBusUnavailable, CanMapping, CanReceiver, CanSender, FrameTracker,
                             PeriodicJob, SupervisedBus, VehicleCanCodec, can_report, poll_interface_state)
@@ -137,7 +138,8 @@ class BridgeNode(Node):
         d("engage_at_start", False, ParameterDescriptor(
             description="simulation only: command gate engaged at start (ignored with a warning in car mode)"))
         declare_settings(self, CanBusSettings, "can.", defaults={"interface": "", "channel": ""})
-        for prefix, cls in (("mapping.", CanMapping), ("fusion.", FusionSettings), ("gate.", GateSettings)):
+        for prefix, cls in (("mapping.", CanMapping), ("fusion.", FusionSettings), ("gate.", GateSettings),
+                            ("qos.", BridgeInputQos)):
             declare_settings(self, cls, prefix)
         refuse_unknown_parameters(self)
         p = lambda n: self.get_parameter(n).value  # noqa: E731
@@ -193,8 +195,9 @@ class BridgeNode(Node):
         self.pub_episode = self.create_publisher(String, "idc/episode", LATCHED)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.pub_engage = self.create_publisher(String, "idc/engage_state", LATCHED)
-        self.create_subscription(JointTrajectory, "idc/control_cmd", self._on_cmd, STATE)
-        self.create_subscription(Bool, "idc/engage", self._on_engage, LATCHED)
+        qos = read_settings(self, BridgeInputQos, "qos.")
+        self.create_subscription(JointTrajectory, "idc/control_cmd", self._on_cmd, qos_profile(qos.control_cmd))
+        self.create_subscription(Bool, "idc/engage", self._on_engage, qos_profile(qos.engage))
         self.result: dict | None = None
         # /diagnostics at 1 Hz of the steady clock in both modes, whatever the ego estimate and the loop do
         self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,

@@ -28,7 +28,7 @@ from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState, PointCloud2
 from std_msgs.msg import ColorRGBA, String
 from trajectory_msgs.msg import JointTrajectory, MultiDOFJointTrajectory
@@ -39,7 +39,8 @@ from idc_planning.resources import DEFAULT_SCENARIO, config_dir, resolve_config
 from idc_planning.ros_params import declare_settings, freeze_parameters, read_settings, refuse_unknown_parameters
 from idc_planning.scenario import load_scenario
 from idc_planning.settings import SettingsError
-from idc_planning.spin_node import run_node
+from idc_planning.qos import TrackerInputQos
+from idc_planning.spin_node import qos_profile, run_node
 from idc_planning.stamps import stamp_ns, stamp_problem
 
 from .checkpoint import CheckpointError
@@ -49,7 +50,6 @@ from .situation import VehicleArrays
 from .tracker import Decision, TrackerSettings, load_tracker
 from .tracker import safe_sequence as _safe_sequence
 
-LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 TIMED_INPUTS = ("ego", "vehicles", "lights")
 MAX_TASK_NAME = 64  # longer task names on idc/task are refused unread [characters]
@@ -95,8 +95,10 @@ class TrackerNode(Node):
                                                             "stale; candidate paths are refused [s]"))
         declare_settings(self, TrackerSettings)
         declare_settings(self, GcSettings, "gc.")
+        declare_settings(self, TrackerInputQos, "qos.")
         refuse_unknown_parameters(self)  # every parameter is declared above this line
         self.settings = read_settings(self, TrackerSettings)
+        qos = read_settings(self, TrackerInputQos, "qos.")
         self.scenario = load_scenario(resolve_config(self.get_parameter("scenario_file").value))
         self.rate = self.get_parameter("rate_hz").value
         self.timeouts = {k: self.get_parameter(f"{k}_timeout_s").value for k in TIMED_INPUTS}
@@ -118,11 +120,15 @@ class TrackerNode(Node):
         self.pub_sel = self.create_publisher(PathMsg, "idc/selected_path", STATE)
         self.pub_markers = self.create_publisher(MarkerArray, "idc/tracker/markers", 1)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(Odometry, "idc/ego_state", lambda m: self._cache("ego", m), STATE)
-        self.create_subscription(PointCloud2, "idc/surrounding_vehicles", lambda m: self._cache("vehicles", m), STATE)
-        self.create_subscription(JointState, "idc/traffic_lights", lambda m: self._cache("lights", m), STATE)
-        self.create_subscription(MultiDOFJointTrajectory, "idc/candidate_paths", self._on_paths, LATCHED)
-        self.create_subscription(String, "idc/task", self._on_task, LATCHED)
+        self.create_subscription(Odometry, "idc/ego_state", lambda m: self._cache("ego", m),
+                                 qos_profile(qos.ego_state))
+        self.create_subscription(PointCloud2, "idc/surrounding_vehicles", lambda m: self._cache("vehicles", m),
+                                 qos_profile(qos.surrounding_vehicles))
+        self.create_subscription(JointState, "idc/traffic_lights", lambda m: self._cache("lights", m),
+                                 qos_profile(qos.traffic_lights))
+        self.create_subscription(MultiDOFJointTrajectory, "idc/candidate_paths", self._on_paths,
+                                 qos_profile(qos.candidate_paths))
+        self.create_subscription(String, "idc/task", self._on_task, qos_profile(qos.task))
         self.period = 1.0 / self.rate
         self._last_tick: float | None = None
         self.create_timer(self.period, self._tick)
@@ -233,7 +239,7 @@ class TrackerNode(Node):
         return ego, vehicles, lights, ages, None
 
     def _tick(self) -> None:
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.thread_time()
         clock_now = self.get_clock().now()
         stamp = clock_now.to_msg()  # the command's stamp: when this cycle started, by this node's clock
         now_ns = clock_now.nanoseconds
@@ -254,6 +260,7 @@ class TrackerNode(Node):
                 decision = self.tracker.stop(None, f"internal error: {exc}")
             self.pub_cmd.publish(encode_command(_safe_sequence(decision, self.tracker), stamp))
         compute = time.perf_counter() - t0
+        self.last_cpu_s = time.thread_time() - cpu0  # this thread's CPU time: the cycle's cost without preemption
         self._account(decision, compute)
         self._publish_selected(decision, stamp)
         self._publish_markers(decision, stamp)
@@ -303,7 +310,8 @@ class TrackerNode(Node):
               "shield": d.shield_status, "governed": str(d.governed),
               "command": f"{d.command[0]:.4f} rad, {d.command[1]:.3f} m/s^2",
               "raw_action": f"{d.raw_action[0]:.4f} rad, {d.raw_action[1]:.3f} m/s^2",
-              "compute_ms": f"{compute * 1e3:.3f}", "jitter_ms": "" if jitter is None else f"{jitter * 1e3:.3f}"}
+              "compute_ms": f"{compute * 1e3:.3f}", "cpu_ms": f"{self.last_cpu_s * 1e3:.3f}",
+              "jitter_ms": "" if jitter is None else f"{jitter * 1e3:.3f}"}
         kv.update({f"age_{k}_s": f"{v:.3f}" for k, v in ages.items()})
         kv.update({k: str(v) for k, v in self.stats.items()})
         kv.update({f"refused_{k}": str(v) for k, v in self.refused.items()})

@@ -29,14 +29,14 @@ from visualization_msgs.msg import MarkerArray
 
 from .path_msgs import candidate_markers, encode_candidates, quaternion_to_yaw
 from .planner import PlannerSettings, plan
+from .qos import PlannerInputQos
 from .resources import DEFAULT_SCENARIO, resolve_config
 from .ros_params import declare_settings, freeze_parameters, read_settings, refuse_unknown_parameters
 from .scenario import load_scenario
-from .spin_node import run_node
+from .spin_node import qos_profile, run_node
 from .stamps import stamp_ns, stamp_problem
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 MAX_TASK_NAME = 64  # longer task names on idc/task are refused unread [characters]
 
 
@@ -59,8 +59,10 @@ class PlannerNode(Node):
         d("future_stamp_tolerance_s", 0.1, _param("realtime mode: no replanning from an ego state stamped further "
                                                   "ahead of the node's clock [s]", 0.0, 1.0))
         declare_settings(self, PlannerSettings)
+        declare_settings(self, PlannerInputQos, "qos.")
         refuse_unknown_parameters(self)  # every parameter is declared above this line
         self.settings = read_settings(self, PlannerSettings)
+        qos = read_settings(self, PlannerInputQos, "qos.")
         self.scenario = load_scenario(resolve_config(self.get_parameter("scenario_file").value))
         self.task = self.get_parameter("task").value
         self.scenario.task(self.task)  # raises a clear KeyError for an unknown task
@@ -76,9 +78,9 @@ class PlannerNode(Node):
         self.pub_paths = self.create_publisher(MultiDOFJointTrajectory, "idc/candidate_paths", LATCHED)
         self.pub_markers = self.create_publisher(MarkerArray, "idc/candidate_paths/markers", LATCHED)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(String, "idc/task", self._on_task, LATCHED)
+        self.create_subscription(String, "idc/task", self._on_task, qos_profile(qos.task))
         if self.settings.mode == "realtime":
-            self.create_subscription(Odometry, "idc/ego_state", self._on_ego, STATE)
+            self.create_subscription(Odometry, "idc/ego_state", self._on_ego, qos_profile(qos.ego_state))
             self.create_timer(self.get_parameter("replan_period_s").value, self._publish)
         else:
             self._publish()

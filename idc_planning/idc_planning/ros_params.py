@@ -19,11 +19,15 @@ from .settings import SettingsError, describe, from_mapping
 UNSET = -1.0
 
 
-def _leaves(cls: type, prefix: str = ""):
+def _leaves(cls: type, prefix: str = "", owner_default: Any = None):
+    """(dotted name, type, metadata) of every leaf field; a nested dataclass's defaults are those of the instance
+    its owner holds (``TrackerInputQos().task`` is latched, whatever ``TopicQos()`` says)."""
     for name, info in describe(cls).items():
         tp = info["type"]
+        if owner_default is not None:
+            info = {**info, "default": getattr(owner_default, name)}
         if dataclasses.is_dataclass(tp):
-            yield from _leaves(tp, f"{prefix}{name}.")
+            yield from _leaves(tp, f"{prefix}{name}.", info["default"])
         else:
             yield f"{prefix}{name}", tp, info
 
@@ -81,7 +85,8 @@ def read_settings(node, cls: type, prefix: str = ""):
         for p in parts[:-1]:
             cur = cur.setdefault(p, {})
         cur[parts[-1]] = value
-    return from_mapping(cls, nested, source=f"parameters of node {node.get_name()}")
+    # the prefix keeps the message naming the parameter as given (``gate.max_jerk_mps3``, not ``max_jerk_mps3``)
+    return from_mapping(cls, nested, source=f"parameters of node {node.get_name()}", prefix=prefix.rstrip("."))
 
 
 def refuse_unknown_parameters(node) -> None:

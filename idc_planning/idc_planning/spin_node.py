@@ -1,4 +1,5 @@
-"""Running a node as a console script: start, refuse bad configuration with one clear line, spin, shut down.
+"""Running a node as a console script: start, refuse bad configuration with one clear line, spin, shut down;
+and the QoS profile of a subscription from its settings.
 
 Shared by every ``*_node.py`` main of the stack.
 """
@@ -10,8 +11,19 @@ from typing import Callable
 
 import rclpy
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from .qos import TopicQos
 from .settings import SettingsError
+
+
+def qos_profile(q: TopicQos):
+    """The rclpy QoS profile of a :class:`TopicQos` setting (keep last ``depth``)."""
+    return QoSProfile(depth=q.depth, history=HistoryPolicy.KEEP_LAST,
+                      reliability=ReliabilityPolicy.RELIABLE if q.reliability == "reliable"
+                      else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if q.durability == "transient_local"
+                      else DurabilityPolicy.VOLATILE)
 
 
 def make_executor(context=None):
