@@ -181,7 +181,8 @@ class _CandidateProblem:
              + w.w_vlat * x0[3] ** 2 + w.w_omega * x0[5] ** 2 + w.w_alat * (x0[2] * x0[5]) ** 2)
         prev = x0
         for i in range(T):
-            nxt = ego_step_terms(*(prev[j] for j in range(6)), U[0, i], U[1, i], vehicle, dt, ca.cos, ca.sin)
+            nxt = ego_step_terms(prev[0], prev[1], prev[2], prev[3], prev[4], prev[5], U[0, i], U[1, i], vehicle, dt,
+                                 ca.cos, ca.sin)
             g.append(X[:, i] - ca.vertcat(*nxt))
             lbg += [0.0] * 6
             ubg += [0.0] * 6
@@ -233,9 +234,11 @@ class _CandidateProblem:
         p = ca.vertcat(x0, ref0, phi_off, ca.vec(OC), ca.vec(RF))
         self.np_ = p.numel()
         self.lbg, self.ubg = np.array(lbg, float), np.array(ubg, float)
-        opts = {"ipopt.max_iter": st.max_iter, "ipopt.tol": st.tolerance, "ipopt.constr_viol_tol": st.constr_viol_tol,
-                "ipopt.print_level": st.print_level,
-                "ipopt.acceptable_tol": st.acceptable_tol, "ipopt.acceptable_iter": st.acceptable_iter, "print_time": False, "ipopt.sb": "yes"}
+        opts: dict[str, bool | int | float | str] = {
+            "ipopt.max_iter": st.max_iter, "ipopt.tol": st.tolerance, "ipopt.constr_viol_tol": st.constr_viol_tol,
+            "ipopt.print_level": st.print_level,
+            "ipopt.acceptable_tol": st.acceptable_tol, "ipopt.acceptable_iter": st.acceptable_iter, "print_time": False,
+            "ipopt.sb": "yes"}
         self.solver = ca.nlpsol(f"mpc{k}", "ipopt", {"x": z, "p": p, "f": J, "g": ca.vertcat(*g)}, opts)
         self.f_track = ca.Function(f"jt{k}", [z, p], [J_track])
         # variable bounds that do not change
@@ -341,6 +344,8 @@ class MPCController:
         return X, U, s[:-1], np.zeros((T, pb.M)), np.zeros(T)
 
     def _warm_guess(self, pb: _CandidateProblem, x0: np.ndarray):
+        if pb.prev_z is None:
+            raise ValueError("warm start without a previous solution of this candidate")
         X, U, S, SV, SR = pb.split(pb.prev_z)
         T = self.settings.horizon
         last = ego_step(X[-1], np.zeros(2), self.vehicle, self.settings.dt)
