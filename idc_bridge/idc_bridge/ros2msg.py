@@ -13,6 +13,7 @@ import functools
 import importlib.util
 import os
 import re
+import sys
 from pathlib import Path
 
 SEPARATOR = "=" * 80
@@ -44,14 +45,22 @@ def _split(name: str) -> tuple[str, str]:
 
 
 def _prefixes(package: str) -> list[Path]:
-    """Install prefixes that may hold ``share/<package>``: the one of the importable module, then ament's."""
+    """Install prefixes that may hold ``share/<package>``: the ament index's, the one of the importable module,
+    the running Python's, then every one on ``AMENT_PREFIX_PATH``."""
     out: list[Path] = []
+    try:
+        from ament_index_python.packages import get_package_prefix
+
+        out.append(Path(get_package_prefix(package)))
+    except Exception:  # noqa: BLE001 - no index, or the package is not in it: the other places may have it
+        pass
     spec = importlib.util.find_spec(package)
     if spec is not None and spec.origin:
         # <prefix>/lib/pythonX.Y/site-packages/<package>/__init__.py
         out.append(Path(spec.origin).resolve().parents[4])
+    out.append(Path(sys.prefix))
     out += [Path(p) for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
-    return out
+    return list(dict.fromkeys(out))
 
 
 @functools.lru_cache(maxsize=None)
@@ -72,7 +81,7 @@ def field_types(text: str, package: str) -> list[str]:
     """The message types (``package/Type``, no primitives) that the fields of a ``.msg`` text use, in order.
 
     Constants (``int8 RED=0``) and comments are skipped; array and bound markers (``[]``, ``[3]``, ``<=8``)
-    are dropped; a type without a package is of ``package``."""
+    are dropped; a type without a package is of ``package`` (``Header`` is ``std_msgs/Header``)."""
     out: list[str] = []
     for raw in text.splitlines():
         line = raw.split("#", 1)[0].strip()
@@ -87,6 +96,8 @@ def field_types(text: str, package: str) -> list[str]:
         base = m.group(1)
         if base in PRIMITIVES:
             continue
+        if base == "Header":  # the one ROS 1 short name a .msg may still use
+            base = "std_msgs/Header"
         full = base if "/" in base else f"{package}/{base}"
         if full not in out:
             out.append(full)
@@ -95,7 +106,7 @@ def field_types(text: str, package: str) -> list[str]:
 
 @functools.lru_cache(maxsize=None)
 def message_definition(name: str) -> str:
-    """The ``ros2msg`` text of ``name``: its ``.msg`` text, then every type it uses (depth first, once each)
+    """The ``ros2msg`` text of ``name``: its ``.msg`` text, then every type it uses (breadth first, once each)
     after a ``MSG: package/Type`` header.
 
     Raises:
@@ -103,18 +114,13 @@ def message_definition(name: str) -> str:
     """
     package, typ = _split(name)
     main = msg_file_text(f"{package}/{typ}")
-    seen: list[str] = []
-
-    def visit(text: str, pkg: str) -> None:
-        for dep in field_types(text, pkg):
-            if dep in seen:
-                continue
-            seen.append(dep)
-            dep_pkg, _ = _split(dep)
-            visit(msg_file_text(dep), dep_pkg)
-
-    visit(main, package)
-    parts = [main.rstrip("\n")]
-    for dep in seen:
-        parts += [SEPARATOR, f"MSG: {dep}", msg_file_text(dep).rstrip("\n")]
+    parts, seen, todo = [main.rstrip("\n")], {f"{package}/{typ}"}, field_types(main, package)
+    while todo:
+        dep = todo.pop(0)
+        if dep in seen:
+            continue
+        seen.add(dep)
+        text = msg_file_text(dep)
+        parts += [SEPARATOR, f"MSG: {dep}", text.rstrip("\n")]
+        todo += field_types(text, _split(dep)[0])
     return "\n".join(parts) + "\n"

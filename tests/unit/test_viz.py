@@ -214,6 +214,7 @@ def test_field_types_skip_constants_comments_and_primitives():
     text = ("# a comment with geometry_msgs/Point\nint8 RED = 0\nuint8 GREEN=1\nstring<=8 name\n"
             "geometry_msgs/Point[] points  # trailing\nColorRGBA[4] colors\nfloat64 x 0.5\nbuiltin_interfaces/Time t\n")
     assert field_types(text, "std_msgs") == ["geometry_msgs/Point", "std_msgs/ColorRGBA", "builtin_interfaces/Time"]
+    assert field_types("Header header\nPoint p\n", "geometry_msgs") == ["std_msgs/Header", "geometry_msgs/Point"]
 
 
 def test_definitions_name_every_used_type_once():
