@@ -14,7 +14,8 @@ never gets its own frames back (as ``receive_own_messages=False``). Only data fr
 that joins receives frames from :data:`JOIN_DELAY_S` after its handshake on (python-can's client reads the
 handshake's last ``< ok >`` with one ``recv``: a frame right behind it would be read as part of it).
 
-``python -m idc_bridge.can_hub [--port N]`` runs one in the foreground (for ``idc_sim.launch.py``).
+``python -m idc_bridge.can_hub [--port N]`` runs one in the foreground (the closed loop and ``idc_sim.launch.py``
+start it so); :func:`hub_clients` asks it how many clients a channel has.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from dataclasses import dataclass, field
 LOOPBACK = "127.0.0.1"
 DEFAULT_PORT = 29536
 JOIN_DELAY_S = 0.1  # a new client gets frames this long after its handshake [s]
+SERVING = "can_hub: serving socketcand on"  # the first line ``main`` prints, with host:port
 MAX_PENDING = 4096  # a client's unparsed input longer than this is garbage: dropped [characters]
 
 
@@ -161,7 +163,10 @@ class CanHub:
     def _command(self, c: _Client, text: str) -> None:
         words = text.strip("<> ").split()
         if c.state == "open":
-            if len(words) == 2 and words[0] == "open":
+            if len(words) == 2 and words[0] == "clients":  # a query, not socketcand: how many are on a channel
+                self._send(c, f"< clients {self.active_clients(words[1])} >")
+                self._drop(c)
+            elif len(words) == 2 and words[0] == "open":
                 c.channel, c.state = words[1], "rawmode"
                 self._send(c, "< ok >")
             else:
@@ -234,17 +239,34 @@ class CanHub:
         self.close()
 
 
+def hub_clients(host: str, port: int, channel: str, timeout_s: float = 2.0) -> int:
+    """How many clients a hub (in another process) has on ``channel`` past their handshake.
+
+    Raises:
+        OSError: no hub answers there.
+    """
+    with socket.create_connection((host, port), timeout=timeout_s) as s:
+        if s.recv(64) != b"< hi >":
+            raise OSError(f"{host}:{port} is no CanHub")
+        s.sendall(f"< clients {channel} >".encode("ascii"))
+        words = s.recv(64).decode("ascii", errors="replace").strip("<> ").split()
+    if len(words) != 2 or words[0] != "clients":
+        raise OSError(f"{host}:{port}: unexpected answer {words}")
+    return int(words[1])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m idc_bridge.can_hub", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port on 127.0.0.1 (default: %(default)s)")
+    ap.add_argument("--port", type=int, default=DEFAULT_PORT,
+                    help="TCP port on 127.0.0.1, 0 = any free one (default: %(default)s)")
     args = ap.parse_args(argv)
     try:
         hub = CanHub(port=args.port)
     except OSError as exc:
         print(f"can_hub: cannot listen on {LOOPBACK}:{args.port}: {exc}", file=sys.stderr)
         return 1
-    print(f"can_hub: serving socketcand on {LOOPBACK}:{hub.port} "
-          f"(CAN_CONFIG='{{\"host\": \"{LOOPBACK}\", \"port\": {hub.port}}}')", flush=True)
+    print(f"{SERVING} {LOOPBACK}:{hub.port} (CAN_CONFIG='{{\"host\": \"{LOOPBACK}\", \"port\": {hub.port}}}')",
+          flush=True)
     try:
         while True:
             time.sleep(1.0)

@@ -40,6 +40,9 @@ PARAMS_FILE_OF = {"planner": "planner.yaml", "tracker": "tracker.yaml", "vehicle
                   "bridge": "bridge.yaml"}
 #: CAN interface and channel of a simulation (bridge and vehicle_sim through a CanHub)
 SIM_CAN_INTERFACE = "socketcand"
+#: the nodes' numerical libraries on one thread each (the tracker's networks are small: a second thread costs
+#: more in wake-ups than it gains, and on a shared host its spinning slows the others); the environment wins
+SINGLE_THREADED_MATH = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 START_TIMEOUT_S = 180.0  # wall time for the nodes to come up (model loading, compiled kernels) [s]
 STOP_TIMEOUT_S = 10.0  # wall time a node gets to shut down after SIGINT, then it is killed [s]
 
@@ -99,6 +102,14 @@ def sim_nodes(task: str = "left", scenario: str = "scenarios/crossroad.yaml", se
     return [NodeProcess(n, PACKAGE_OF[n], n, PARAMS_FILE_OF[n], overrides[n]) for n in STACK]
 
 
+def recorder_process(output_dir: str | Path, name: str, can_interface: str, can_channel: str,
+                     metadata: dict[str, str]) -> NodeProcess:
+    """The recorder node (:mod:`idc_bridge.recorder_node`) recording into ``output_dir/name``."""
+    return NodeProcess("recorder", "idc_bridge", "recorder", "", {
+        "output_dir": str(output_dir), "name": name, "can.interface": can_interface, "can.channel": can_channel,
+        "metadata_json": json.dumps(metadata)})
+
+
 def nested(flat: dict) -> dict:
     """``{"can.channel": x}`` -> ``{"can": {"channel": x}}`` (a ROS parameter file's layout)."""
     out: dict = {}
@@ -122,7 +133,7 @@ def write_overrides(path: Path, overrides: dict) -> Path:
 
 def percentiles(values, qs=(50, 99)) -> dict:
     """``{"p50": .., "p99": .., "n": ..}`` of the finite values (None when there are none)."""
-    a = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
+    a = np.asarray([v for v in list(values) if v is not None and np.isfinite(v)], dtype=float)
     out = {f"p{q}": (float(np.percentile(a, q)) if a.size else None) for q in qs}
     out["n"] = int(a.size)
     return out
@@ -263,18 +274,34 @@ class NodeProcesses:
         self.commands: dict[str, list[str]] = {}
         self._logs: dict[str, object] = {}
 
-    def start(self, name: str, command: list[str]) -> None:
+    def start(self, name: str, command: list[str], pipe_stdout: bool = False) -> subprocess.Popen:
         log = open(self.folder / f"{name}.log", "w")
         self._logs[name] = log
         self.commands[name] = command
-        self.procs[name] = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=self.env,
-                                            start_new_session=True)
+        self.procs[name] = subprocess.Popen(command, stdout=subprocess.PIPE if pipe_stdout else log,
+                                            stderr=log if pipe_stdout else subprocess.STDOUT, env=self.env,
+                                            start_new_session=True, text=pipe_stdout)
+        return self.procs[name]
+
+    def start_hub(self, timeout_s: float = 30.0) -> int:
+        """The CAN hub in a process of its own (no other work shares its interpreter); returns its port."""
+        import select
+
+        from .can_hub import SERVING
+
+        proc = self.start("can_hub", [sys.executable, "-m", "idc_bridge.can_hub", "--port", "0"], pipe_stdout=True)
+        ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
+        line = proc.stdout.readline() if ready else ""
+        if not line.startswith(SERVING):
+            self.check()
+            raise RuntimeError(f"the CAN hub did not start within {timeout_s:.0f} s: {line!r}")
+        return int(line[len(SERVING):].split()[0].rsplit(":", 1)[1])
 
     def start_node(self, spec: NodeProcess) -> None:
         from idc_planning.resources import resolve_config
 
-        files = [resolve_config(spec.params_file), write_overrides(self.folder / f"{spec.name}.params.yaml",
-                                                                   spec.overrides)]
+        shipped = [resolve_config(spec.params_file)] if spec.params_file else []
+        files = [*shipped, write_overrides(self.folder / f"{spec.name}.params.yaml", spec.overrides)]
         self.start(spec.name, spec.command(self.namespace, files))
 
     def tail(self, name: str, lines: int = 15) -> str:
@@ -330,8 +357,8 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
     from idc_planning.resources import resolve_config
     from idc_planning.scenario import load_scenario
 
-    from .can_hub import CanHub
-    from .recorder_node import RecorderNode
+    from .can_hub import LOOPBACK, hub_clients
+    from .recorder import recording_summary
     from .report import animate_episode, plot_episode
 
     out_dir = Path(out)
@@ -342,18 +369,18 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
     ns = f"/sim{os.getpid()}"
     specs = sim_nodes(task, scenario, seed, start_before_stop_m, start_speed_mps, max_steps,
                       SIM_CAN_INTERFACE, channel)
-    hub = CanHub()
-    env = {**os.environ, "CAN_CONFIG": json.dumps(hub.client_config()), "PYTHONUNBUFFERED": "1"}
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    procs = NodeProcesses(out_dir / "nodes", ns, {**SINGLE_THREADED_MATH, **os.environ, "PYTHONUNBUFFERED": "1"})
+    procs.env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    procs = NodeProcesses(out_dir / "nodes", ns, env)
     procs.folder.mkdir(parents=True, exist_ok=True)
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     nodes, executors = [], []
-    recorder = None
-    finished, wall, recording = False, float("nan"), None
+    finished, wall, loop_wall, recording = False, float("nan"), float("nan"), None
     try:
+        port = procs.start_hub()
+        procs.env["CAN_CONFIG"] = json.dumps({"host": LOOPBACK, "port": port, "tcp_tune": True})
+
         def spin(node) -> None:  # one executor per node, each on its own thread
             ex = SingleThreadedExecutor(context=ctx)
             ex.add_node(node)
@@ -368,27 +395,26 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
         monitor = Monitor(monitor_node, task)
         spin(monitor_node)
         if record:
-            meta = {"scenario_file": scenario, "task": task, "mode": "simulation", "seed": str(seed),
-                    "tracker_params": json.dumps([str(resolve_config("tracker.yaml"))]),
-                    "step_length_s": "0.1"}
-            recorder = RecorderNode(metadata=meta, can_options=hub.client_config(), context=ctx, namespace=ns,
-                                    parameter_overrides=[
-                                        rclpy.parameter.Parameter("output_dir", value=str(out_dir)),
-                                        rclpy.parameter.Parameter("name", value="recording"),
-                                        rclpy.parameter.Parameter("can.interface", value=SIM_CAN_INTERFACE),
-                                        rclpy.parameter.Parameter("can.channel", value=channel)])
-            spin(recorder)
+            procs.start_node(recorder_process(out_dir, "recording", SIM_CAN_INTERFACE, channel, {
+                "scenario_file": scenario, "task": task, "mode": "simulation", "seed": str(seed),
+                "step_length_s": "0.1", "tracker_params": json.dumps([str(resolve_config("tracker.yaml"))]),
+                "bridge_params": str(resolve_config("bridge.yaml"))}))
         for spec in specs[:-1]:
             procs.start_node(spec)
         python = [sys.executable, "-m", "idc_bridge.latency_echo_node", "--ros-args", "-r", f"__ns:={ns}"]
         procs.start("latency_echo", python + ["-p", "role:=echo"])
         procs.start("latency_source", python + ["-r", "__node:=latency_source", "-p", "role:=source"])
         count = monitor_node.count_publishers
-        can_clients = 1 + (recorder is not None)
+        can_clients = 1 + record
+
+        def recorder_ready() -> bool:
+            subs = monitor_node.get_subscriptions_info_by_topic(f"{ns}/idc/control_cmd")
+            return not record or any(i.node_name == "recorder" for i in subs)
+
         procs.wait_until(lambda: (count(f"{ns}/idc/control_cmd") >= 1 and count(f"{ns}/idc/candidate_paths") >= 1
                                   and count(f"{ns}/latency/pong") >= 1 and count(f"{ns}/latency/ping") >= 1
-                                  and hub.active_clients(channel) >= can_clients),
-                         START_TIMEOUT_S, "planner, tracker, vehicle_sim and the latency echo")
+                                  and recorder_ready() and hub_clients(LOOPBACK, port, channel) >= can_clients),
+                         START_TIMEOUT_S, "planner, tracker, vehicle_sim, the latency echo and the recorder")
         time.sleep(0.5)  # the latched candidate paths reach the tracker
         procs.start_node(specs[-1])
         t0 = time.monotonic()
@@ -401,18 +427,17 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
         wall = time.monotonic() - t0
         first_tick = min(probe.clock.values(), default=time.perf_counter())
         probe.window = (first_tick, time.perf_counter())
+        loop_wall = probe.window[1] - probe.window[0]  # the lock-step loop, from the first /clock
         time.sleep(0.3)  # the last messages reach the monitor and the recorder
     finally:
         returncodes = procs.stop()
-        if recorder is not None:
-            recorder.close()
-            recording = recorder.summary()
         for ex in executors:
             ex.shutdown()
         for n in nodes:
             n.destroy_node()
         rclpy.try_shutdown(context=ctx)
-        hub.close()
+    if record:
+        recording = recording_summary(out_dir / "recording")
     if not finished:
         raise RuntimeError(f"the episode did not finish within {timeout_s} s wall time (logs in {procs.folder})")
     paths = pregenerated_paths(sc, task)
@@ -420,10 +445,15 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
     s = log.summary()
     ms = np.asarray([m for m in log.compute_ms if np.isfinite(m)]) if log.compute_ms else np.zeros(1)
     entry = {spec.name: spec.entry_point() for spec in specs}
+    if record:
+        entry["recorder"] = recorder_process("", "", "", "", {}).entry_point()
     s.update({"tracker_ms_p99": float(np.percentile(ms, 99)) if ms.size else None,
               "tracker_ms_p50": float(np.percentile(ms, 50)) if ms.size else None,
               "latency_ms": probe.summary(),
-              "wall_time_s": wall, "real_time_factor": (log.steps * 0.1) / wall if wall > 0 else None,
+              "tracker_cpu_ms": percentiles(float(r["diag"]["cpu_ms"]) for r in monitor.rows.values()
+                                            if "cpu_ms" in r.get("diag", {})),
+              "wall_time_s": wall, "loop_wall_s": loop_wall,
+              "real_time_factor": (log.steps * 0.1) / loop_wall if loop_wall > 0 else None,
               "bridge": monitor.episode, "seed": seed, "scenario": sc.name, "through": "ROS 2 nodes",
               "processes": procs.layout(entry), "closed_loop_pid": os.getpid(), "namespace": ns,
               "exit_codes": returncodes, "recording": recording})
@@ -453,7 +483,9 @@ def main(argv: list[str] | None = None) -> int:
             not args.no_animation, max_steps=args.max_steps, record=args.record)
     print(json.dumps(s, indent=2))
     lat = s["latency_ms"]
-    print(f"tracker compute p50 {s['tracker_ms_p50']:.2f} / p99 {s['tracker_ms_p99']:.2f} ms; trigger-to-command "
+    cpu = s["tracker_cpu_ms"]
+    print(f"tracker compute p50 {s['tracker_ms_p50']:.2f} / p99 {s['tracker_ms_p99']:.2f} ms (its thread's CPU time "
+          f"p50 {cpu['p50'] or float('nan'):.2f} / p99 {cpu['p99'] or float('nan'):.2f} ms); trigger-to-command "
           f"p50 {lat['input_to_command']['p50']:.2f} / p99 {lat['input_to_command']['p99']:.2f} ms, bare rclpy "
           f"echo p50 {lat['echo_two_hop']['p50']:.2f} / p99 {lat['echo_two_hop']['p99']:.2f} ms")
     print(f"wrote {Path(args.out) / 'summary.json'}, episode.png" + ("" if args.no_animation else ", episode.gif")

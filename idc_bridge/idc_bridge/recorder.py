@@ -246,8 +246,7 @@ class CanLog:
             raise RecordingError(f"CAN log: cannot open {interface!r} channel {channel!r}: {exc}") from exc
         self.writer = can.Logger(str(self.path))
         self.frames = 0
-        self._counter = _counter(self)
-        self.notifier = can.Notifier(self.bus, [self.writer, self._counter], timeout=0.05)
+        self.notifier = can.Notifier(self.bus, [_one_channel(self)], timeout=0.05)
 
     def close(self) -> None:
         """Stop listening, flush the log (the notifier stops its listeners) and close the bus; once."""
@@ -258,15 +257,25 @@ class CanLog:
         self.bus.shutdown()
 
 
-def _counter(log: CanLog):
-    """A python-can listener that counts the frames of ``log`` (for the recorder's summary)."""
+def _one_channel(log: CanLog):
+    """The python-can listener that writes each frame into ``log`` as channel 1 (the log holds one bus; the
+    writers would read a number out of a channel name like ``vcan_3f2a1`` and refuse one too large) and counts
+    it."""
+    import copy
+
     import can
 
-    class Counter(can.Listener):
+    class Writer(can.Listener):
         def on_message_received(self, msg) -> None:
+            frame = copy.copy(msg)
+            frame.channel = None
+            log.writer.on_message_received(frame)
             log.frames += 1
 
-    return Counter()
+        def stop(self) -> None:
+            log.writer.stop()
+
+    return Writer()
 
 
 @dataclass(frozen=True)
@@ -298,3 +307,24 @@ def summary_json(rec: McapRecording, can_log: CanLog | None) -> dict:
     return {"mcap": str(rec.path), "messages": dict(sorted(rec.counts.items())),
             "can_log": None if can_log is None else str(can_log.path),
             "can_frames": None if can_log is None else can_log.frames}
+
+
+def recording_summary(folder: str | Path) -> dict:
+    """What a finished recording folder holds (from the MCAP summary and the CAN log), as
+    :func:`summary_json` gives it for an open one.
+
+    Raises:
+        RecordingError: no recording there.
+    """
+    import can
+    from mcap.reader import make_reader
+
+    files = recording_files(folder)
+    with open(files.mcap, "rb") as f:
+        summary = make_reader(f).get_summary()
+    counts = {}
+    if summary is not None and summary.statistics is not None:
+        counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+    frames = None if files.can_log is None else sum(1 for _ in can.LogReader(str(files.can_log)))
+    return {"mcap": str(files.mcap), "messages": dict(sorted(counts.items())),
+            "can_log": None if files.can_log is None else str(files.can_log), "can_frames": frames}

@@ -14,6 +14,7 @@ QoS its publishers offer. The files are closed when the node shuts down (SIGINT)
 from __future__ import annotations
 
 import importlib
+import json
 import time
 from pathlib import Path
 
@@ -54,7 +55,17 @@ class RecorderNode(Node):
         d("can.channel", "", "its channel, e.g. can0")
         d("can.bitrate", 500000, "bit rate [bit/s]")
         d("can_log_format", "blf", f"CAN log format, one of {list(CAN_LOG_FORMATS)}")
+        d("metadata_json", "", "a JSON object of strings written into the MCAP file as metadata 'idc' (what the "
+                               "replay needs to know: scenario_file, task, mode, step_length_s, parameter files)")
         p = lambda n: self.get_parameter(n).value  # noqa: E731
+        if p("metadata_json"):
+            try:
+                extra = json.loads(p("metadata_json"))
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"parameter metadata_json: not JSON: {exc}") from None
+            if not isinstance(extra, dict):
+                raise ValueError(f"parameter metadata_json: expected a JSON object, got {type(extra).__name__}")
+            metadata = {**{k: v if isinstance(v, str) else json.dumps(v) for k, v in extra.items()}, **(metadata or {})}
         if p("can_log_format") not in CAN_LOG_FORMATS:
             raise ValueError(f"parameter can_log_format: expected one of {list(CAN_LOG_FORMATS)}, "
                              f"got {p('can_log_format')!r}")

@@ -40,14 +40,16 @@ def _config(package: str, name: str) -> str:
 
 
 def _actions(context):
+    from idc_bridge.closed_loop import SINGLE_THREADED_MATH  # one thread per node's numerics, as benchmarked
+
     arg = {name: LaunchConfiguration(name).perform(context) for name, _, _ in ARGUMENTS}
     extra = [arg["params_file"]] if arg["params_file"] else []
     can = {"can.interface": arg["can_interface"], "can.channel": arg["can_channel"]}
     overrides = {"planner": {"task": arg["task"]}, "tracker": {"task": arg["task"]},
                  "bridge": {"task": arg["task"], **can}}
     nodes = [Node(package=pkg, executable=exe, name=exe, namespace=arg["namespace"],
-                  parameters=[_config(pkg, file), overrides[exe], *extra], output="screen")
-             for pkg, exe, file in NODES]
+                  parameters=[_config(pkg, file), overrides[exe], *extra], additional_env=SINGLE_THREADED_MATH,
+                  output="screen") for pkg, exe, file in NODES]
     if arg["record"].lower() in ("true", "1", "yes"):
         nodes.append(Node(package="idc_bridge", executable="recorder", name="recorder", namespace=arg["namespace"],
                           parameters=[{"output_dir": arg["record_dir"], **can}], output="screen"))

@@ -40,13 +40,13 @@ ARGUMENTS = (
 
 def _actions(context):
     from idc_bridge.can_hub import LOOPBACK
-    from idc_bridge.closed_loop import sim_nodes
+    from idc_bridge.closed_loop import SINGLE_THREADED_MATH, sim_nodes
     from idc_planning.resources import resolve_config
 
     arg = {name: LaunchConfiguration(name).perform(context) for name, _, _ in ARGUMENTS}
     specs = sim_nodes(task=arg["task"], seed=int(arg["seed"]), max_steps=int(arg["max_steps"]),
                       can_interface=arg["can_interface"], can_channel=arg["can_channel"])
-    env, actions = {}, []
+    env, actions = dict(SINGLE_THREADED_MATH), []
     if arg["can_interface"] == "socketcand":
         env["CAN_CONFIG"] = json.dumps({"host": LOOPBACK, "port": int(arg["can_port"]), "tcp_tune": True})
         actions.append(ExecuteProcess(cmd=[sys.executable, "-m", "idc_bridge.can_hub", "--port", arg["can_port"]],

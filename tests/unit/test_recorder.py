@@ -77,8 +77,9 @@ def test_can_log_holds_every_frame_of_the_bus(tmp_path, suffix):
     from idc_bridge.can_hub import CanHub
 
     with CanHub() as hub:
-        log = CanLog(tmp_path / f"can.{suffix}", "socketcand", "vcan_log", **hub.client_config())
-        tx = can.Bus(interface="socketcand", channel="vcan_log", **hub.client_config())
+        # a channel name ending in a number too large for a BLF channel index: the log numbers its one bus 1
+        log = CanLog(tmp_path / f"can.{suffix}", "socketcand", "vcan_log7000123", **hub.client_config())
+        tx = can.Bus(interface="socketcand", channel="vcan_log7000123", **hub.client_config())
         deadline = time.monotonic() + 5.0
         while hub.active_clients() < 2:
             assert time.monotonic() < deadline
