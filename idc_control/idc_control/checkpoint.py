@@ -63,7 +63,7 @@ def _check_identity(meta: dict, want: dict, source: str) -> None:
     obs = meta.get("observation")
     lacking = [k for k in _CONTRACT if k not in meta] + (
         [f"observation.{k}" for k in _OBSERVATION if k not in obs] if isinstance(obs, dict) else ["observation"])
-    if lacking:
+    if lacking or not isinstance(obs, dict):  # obs not a dict: "observation" is lacking
         raise CheckpointError(f"{source}: not an IDC checkpoint (its metadata lacks {', '.join(lacking)})")
     for key in ("scenario", "task"):
         if obs[key] != want[key]:
@@ -153,12 +153,13 @@ def plain_data(value: Any, where: str = "checkpoint") -> Any:
         if not isinstance(value, OrderedDict):
             return out
         ordered = OrderedDict(out)  # a module's state dict, with its version record
-        if isinstance(getattr(value, "_metadata", None), dict):
-            ordered._metadata = plain_data(value._metadata, f"{where}._metadata")
+        metadata = getattr(value, "_metadata", None)
+        if isinstance(metadata, dict):  # an attribute OrderedDict does not declare
+            vars(ordered)["_metadata"] = plain_data(metadata, f"{where}._metadata")
         return ordered
     if isinstance(value, (list, tuple)):
-        out = [plain_data(v, f"{where}[{i}]") for i, v in enumerate(value)]
-        return out if isinstance(value, list) else tuple(out)
+        items = [plain_data(v, f"{where}[{i}]") for i, v in enumerate(value)]
+        return items if isinstance(value, list) else tuple(items)
     raise TypeError(f"{where}: {type(value).__module__}.{type(value).__qualname__} is not plain data "
                     "(tensors, numbers, strings, lists, tuples, dicts)")
 
