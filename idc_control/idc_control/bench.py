@@ -39,6 +39,7 @@ import time  # noqa: E402
 import zipfile  # noqa: E402
 from dataclasses import replace  # noqa: E402
 from pathlib import Path as FsPath  # noqa: E402
+from typing import Any, Literal  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -143,7 +144,7 @@ def save_states(path: str | FsPath, states: list[tuple], meta: dict | None = Non
     path = FsPath(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as fh:  # a file object: np.savez would append ".npz" to a name without it
-        np.savez_compressed(fh, **arrays)
+        np.savez_compressed(fh, **arrays)  # type: ignore[arg-type]  # mypy: a key might be allow_pickle; none is
 
 
 def load_states(path: str | FsPath) -> tuple[list[tuple], dict]:
@@ -288,9 +289,10 @@ def time_tracker(tracker: Tracker, states: list[tuple], cycles: int | None = Non
     names, counts = np.unique(status_a, return_counts=True)
     by_status = {str(k): dict(zip(("p50", "p99"), _pct(times[status_a == k], (50, 99)))) for k in names}
     worst, worst_cpu = int(np.argmax(times)), int(np.argmax(cpu))
-    out = {"tracker_ms_p50": p50, "tracker_ms_p95": p95, "tracker_ms_p99": p99,
-           "tracker_ms_max": float(np.max(times) * 1e3), "tracker_cpu_ms_p50": c50, "tracker_cpu_ms_p95": c95,
-           "tracker_cpu_ms_p99": c99, "tracker_cpu_ms_max": float(np.max(cpu) * 1e3)}
+    out: dict[str, Any] = {
+        "tracker_ms_p50": p50, "tracker_ms_p95": p95, "tracker_ms_p99": p99,
+        "tracker_ms_max": float(np.max(times) * 1e3), "tracker_cpu_ms_p50": c50, "tracker_cpu_ms_p95": c95,
+        "tracker_cpu_ms_p99": c99, "tracker_cpu_ms_max": float(np.max(cpu) * 1e3)}
     out.update(_quantile_stats("tracker_ms", times))
     out.update(_quantile_stats("tracker_cpu_ms", cpu))
     out.update({"shield_status_counts": {str(k): int(c) for k, c in zip(names, counts)},
@@ -602,7 +604,7 @@ def main(argv: list[str] | None = None) -> int:
     out["cpu_model"] = cpu_model()
     print(json.dumps(out))
     if args.compare_solver:
-        other = "osqp" if out["shield_solver"] == "daqp" else "daqp"
+        other: Literal["daqp", "osqp"] = "osqp" if out["shield_solver"] == "daqp" else "daqp"
         settings = replace(tracker.settings, shield=replace(tracker.settings.shield, solver=other))
         alt_tracker = load_tracker(ckpt, scenario, args.task, settings)
         alt_tracker.set_candidates(tracker.paths)
