@@ -58,6 +58,8 @@ from idc_planning.settings import from_mapping, setting
 #: Vehicle slots of the last step are moved this far away [m]: no constraint on x_T (GEP's rollout has none).
 FAR_M = 1e4
 #: Goals of the issue: path agreement, RMS first-action differences, rank correlation, median relative error.
+#: MPC cost gaps [cost units] at which the summary also counts path agreement (besides the hysteresis).
+GAP_LEVELS = (1.0, 10.0)
 #: States slower than this count as standing in the summary's ``by_motion`` split [m/s].
 STANDING_MPS = 0.5
 GOALS = {"path_agreement": 0.9, "rms_steer_rad": 0.05, "rms_accel_mps2": 0.3, "spearman": 0.9,
@@ -483,7 +485,8 @@ def task_summary(results: Sequence[dict], hysteresis: float, slack_tolerance_m: 
     """The comparison's numbers over per-state results (:meth:`StateComparer.compare`):
 
     * ``path_agreement``: the critic's pick equals MPC's on the states where MPC's two best objectives differ by
-      more than ``hysteresis`` (``clear_states`` of them); ``path_agreement_all`` on every state;
+      more than ``hysteresis`` (``clear_states`` of them); ``path_agreement_all`` on every state,
+      ``path_agreement_gap_<g>`` where they differ by more than each of :data:`GAP_LEVELS` (``states_gap_<g>``);
     * ``rms_steer_rad`` / ``rms_accel_mps2``: actor minus MPC first action over every (state, path) pair with a
       successful solve; ``*_picked`` on MPC's pick only; ``rms_accel_realized_mps2`` of the accelerations the
       ego model realizes (:func:`realized_accel`: any braking at a standstill is the same standstill);
@@ -508,6 +511,10 @@ def task_summary(results: Sequence[dict], hysteresis: float, slack_tolerance_m: 
         "clear_states": int(clear.sum()),
         "path_agreement": float(agree[clear].mean()) if clear.any() else math.nan,
         "path_agreement_all": float(agree.mean()) if len(agree) else math.nan,
+        # the same where MPC's gap exceeds the critic's typical error, not only the hysteresis
+        **{f"path_agreement_gap_{g:g}": float(agree[gaps > g].mean()) if (gaps > g).any() else math.nan
+           for g in GAP_LEVELS},
+        **{f"states_gap_{g:g}": int((gaps > g).sum()) for g in GAP_LEVELS},
         "rms_steer_rad": _rms(d[:, 0]), "rms_accel_mps2": _rms(d[:, 1]),
         "rms_accel_realized_mps2": _rms(d_real),
         "rms_steer_picked_rad": _rms(dp[:, 0]), "rms_accel_picked_mps2": _rms(dp[:, 1]),
@@ -731,6 +738,9 @@ def format_table(summary: dict) -> str:
     """The per-task numbers as a markdown table."""
     rows = (("states (clear decisions)", lambda t: f"{t['states']} ({t['clear_states']})"),
             ("path agreement, clear / all", lambda t: f"{_pct(t['path_agreement'])} / {_pct(t['path_agreement_all'])}"),
+            ("path agreement, MPC gap > 1 / > 10", lambda t: f"{_pct(t['path_agreement_gap_1'])} "
+                                                           f"({t['states_gap_1']}) / {_pct(t['path_agreement_gap_10'])} "
+                                                           f"({t['states_gap_10']})"),
             ("RMS steering diff [rad], all / MPC's path", lambda t: f"{_num(t['rms_steer_rad'], 3)} / "
                                                                     f"{_num(t['rms_steer_picked_rad'], 3)}"),
             ("RMS accel diff [m/s^2], all / MPC's path", lambda t: f"{_num(t['rms_accel_mps2'], 2)} / "

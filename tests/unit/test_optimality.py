@@ -162,6 +162,8 @@ def test_summary_counts_agreement_only_on_clear_decisions():
     s = task_summary(results, hysteresis=0.1)
     assert s["clear_states"] == 2 and s["path_agreement"] == 0.5
     assert s["path_agreement_all"] == pytest.approx(1 / 3)
+    assert s["states_gap_1"] == 1 and s["path_agreement_gap_1"] == 1.0  # only the first: gap 1.1
+    assert s["states_gap_10"] == 0 and math.isnan(s["path_agreement_gap_10"])
     assert s["rms_steer_rad"] == pytest.approx(0.1) and s["rms_accel_mps2"] == pytest.approx(0.3)
     rel = np.abs(np.array([1, 2, 2, 1, 2, 1]) - np.array([1.1, 2.2, 1, 2, 1, 1.05])) / np.array([1.1, 2.2, 1, 2, 1, 1.05])
     assert s["median_rel_error"] == pytest.approx(float(np.median(rel)))
