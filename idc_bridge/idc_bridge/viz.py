@@ -32,6 +32,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from idc_control.msgs import encode_ego_state
 from idc_control.situation import VehicleArrays
 from idc_planning.path_msgs import FRAME_ID, yaw_to_quaternion
+from idc_planning.qos import SENSOR_DATA, TopicQos
 from idc_planning.scenario import Scenario
 from idc_planning.settings import setting
 
@@ -56,6 +57,16 @@ UNKNOWN_RGBA = (0.5, 0.5, 0.5, 1.0)  # a signal group the last lights message di
 VEHICLE_RGBA = (0.55, 0.6, 0.7, 0.9)
 EGO_RGBA = (0.1, 0.45, 0.95, 1.0)
 LABEL_RGBA = (1.0, 1.0, 1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class VizInputQos:
+    """The viz node's subscriptions (``qos.<topic>.*``): best effort, so that it matches reliable and sensor-data
+    publishers and never holds one back; a viewer draws the newest state."""
+
+    ego_state: TopicQos = setting(SENSOR_DATA, doc="idc/ego_state (nav_msgs/Odometry)")
+    surrounding_vehicles: TopicQos = setting(SENSOR_DATA, doc="idc/surrounding_vehicles (sensor_msgs/PointCloud2)")
+    traffic_lights: TopicQos = setting(SENSOR_DATA, doc="idc/traffic_lights (sensor_msgs/JointState)")
 
 
 @dataclass(frozen=True)

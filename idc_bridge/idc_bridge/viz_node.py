@@ -1,7 +1,8 @@
 """ROS 2 node ``viz``: the stack as RViz and Foxglove draw it (markers, a drawable point cloud, the ego's pose).
 
-Subscribes ``idc/ego_state``, ``idc/surrounding_vehicles`` and ``idc/traffic_lights`` (best effort, so that
-it matches reliable and best-effort publishers and never holds one back) and publishes, for each message it
+Subscribes ``idc/ego_state``, ``idc/surrounding_vehicles`` and ``idc/traffic_lights`` (``qos.<topic>.*``; best
+effort by default, so that it matches reliable and best-effort publishers and never holds one back) and
+publishes, for each message it
 receives, what :mod:`idc_bridge.viz` builds from it, with the input's header stamp (the lights' markers are
 rebuilt, and restamped, only when a state or a shown second changes). Each input is drawn at most
 ``max_rate_hz`` times a second by the wall clock, and nothing is built for a topic that nobody takes (no matched
@@ -43,13 +44,13 @@ from idc_control.msgs import MessageError, decode_ego_state, decode_lights, deco
 from idc_planning.resources import DEFAULT_SCENARIO, resolve_config
 from idc_planning.ros_params import declare_settings, freeze_parameters, read_settings, refuse_unknown_parameters
 from idc_planning.scenario import load_scenario
-from idc_planning.spin_node import run_node
+from idc_planning.spin_node import qos_profile, run_node
 
 from .foxglove_live import FoxgloveLive, FoxgloveUnavailable
 from .ros2msg import MessageDefinitionError, type_name
 from . import viz
 
-INPUT = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+RELAY = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)  # matches any publisher, holds none back
 OUTPUT = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: Relayed to Foxglove as they are: topic -> (type, latched). The inputs go too (speed and lights over time).
@@ -83,8 +84,10 @@ class VizNode(Node):
             description="scenario YAML (path, or name under config/scenarios): where the lights stand",
             read_only=True))
         declare_settings(self, viz.VizSettings)
+        declare_settings(self, viz.VizInputQos, "qos.")
         refuse_unknown_parameters(self)  # every parameter is declared above this line
         self.settings = read_settings(self, viz.VizSettings)
+        qos = read_settings(self, viz.VizInputQos, "qos.")
         scenario = load_scenario(resolve_config(self.get_parameter("scenario_file").value))
         self.layout = viz.light_layout(scenario, self.settings)
         self.route_codes = viz.route_codes(scenario)
@@ -101,9 +104,10 @@ class VizNode(Node):
         tf_type = _tf_message_type()
         self.tf_type = tf_type
         self.pub_tf = self.create_publisher(tf_type, viz.TF_TOPIC, 100) if tf_type is not None else None
-        self.create_subscription(Odometry, "idc/ego_state", self._on_ego, INPUT)
-        self.create_subscription(PointCloud2, "idc/surrounding_vehicles", self._on_vehicles, INPUT)
-        self.create_subscription(JointState, "idc/traffic_lights", self._on_lights, INPUT)
+        self.create_subscription(Odometry, "idc/ego_state", self._on_ego, qos_profile(qos.ego_state))
+        self.create_subscription(PointCloud2, "idc/surrounding_vehicles", self._on_vehicles,
+                                 qos_profile(qos.surrounding_vehicles))
+        self.create_subscription(JointState, "idc/traffic_lights", self._on_lights, qos_profile(qos.traffic_lights))
 
         self.live: FoxgloveLive | None = None
         if self.settings.foxglove.enabled:
@@ -131,7 +135,7 @@ class VizNode(Node):
         for topic, (kind, is_latched) in RELAYED.items():
             resolved = self._resolved(topic)
             self.create_subscription(kind, topic, lambda data, t=resolved: self.live.log(t, data),
-                                     LATCHED if is_latched else INPUT, raw=True)
+                                     LATCHED if is_latched else RELAY, raw=True)
         period = min(self.settings.foxglove.latched_repeat_s, 1.0)
         self.create_timer(period, self.live.repeat_latched)
 

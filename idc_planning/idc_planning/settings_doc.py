@@ -67,6 +67,8 @@ CATALOGUE: tuple[Section, ...] = (
     Section("Simulated car (vehicle_sim node)", "`config/vehicle_sim.yaml`, under `sim`",
             "idc_bridge.vehicle_sim:SimSettings", "sim."),
     Section("Visualization (viz node)", "`config/viz.yaml` (ROS parameters of `viz`)", "idc_bridge.viz:VizSettings"),
+    Section("Visualization (viz node): input QoS", "ROS parameters of `viz`, under `qos` (docs/TOPICS.md)",
+            "idc_bridge.viz:VizInputQos", "qos."),
     Section("Scenario file", "`config/scenarios/<name>.yaml`", "idc_planning.scenario:ScenarioSpec"),
     Section("Vehicle model (F_ego)", "code (`idc_control.vehicle.VehicleParams`)",
             "idc_control.vehicle:VehicleParams"),
