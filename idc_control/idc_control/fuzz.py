@@ -40,7 +40,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path as FsPath  # noqa: E402
-from typing import Any, Callable  # noqa: E402
+from typing import Any, Callable, cast  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -267,7 +267,9 @@ class TrackerCases:
                 i = int(r.integers(len(v)))
                 fields[f][i] = val
                 hits.append(f"{f}[{i}]={val}")
-        return Case("non_finite", ", ".join(hits), (ego, VehicleArrays(**fields), lights))
+        return Case("non_finite", ", ".join(hits), (ego, VehicleArrays(
+            fields["x"], fields["y"], fields["heading"], fields["speed"], fields["route"], fields["length"],
+            fields["width"]), lights))
 
     def out_of_range(self) -> Case:
         r = self.rng
@@ -333,7 +335,8 @@ class TrackerCases:
         elif choice == 14:  # other numeric dtypes
             dt = (np.float32, np.int32, np.int64, np.float16)[int(r.integers(4))]
             with np.errstate(over="ignore", invalid="ignore"):
-                v2 = VehicleArrays(*(f[k].astype(dt) for k in ("x", "y", "heading", "speed")), route.astype(dt))
+                v2 = VehicleArrays(f["x"].astype(dt), f["y"].astype(dt), f["heading"].astype(dt),
+                                   f["speed"].astype(dt), route.astype(dt))
             return Case("out_of_range", f"vehicle fields as {np.dtype(dt).name}", (ego.astype(np.float32), v2,
                                                                                     lights))
         else:
@@ -368,7 +371,7 @@ class TrackerCases:
             return _bad("vehicle x as strings", ego, VehicleArrays(x.astype(str), v.y, v.heading, v.speed, v.route),
                         lights)
         if choice == 8:
-            return _bad("vehicle y None", ego, VehicleArrays(x, None, v.heading, v.speed, v.route), lights)
+            return _bad("vehicle y None", ego, VehicleArrays(x, cast(Any, None), v.heading, v.speed, v.route), lights)
         if choice == 9:
             return _bad("vehicle fields of different lengths", ego,
                         VehicleArrays(np.append(x, 1.0), v.y, v.heading, v.speed, v.route), lights)
@@ -472,7 +475,7 @@ class GateFuzzer:
         self.stamped = "stamp" in params and "clock" in params
         s = self.settings
         self.limits = Limits(s.max_front_wheel_angle_rad, s.a_min_mps2, s.a_max_mps2)
-        self.gate = None
+        self.gate: CommandGate | None = None
         self.refused: dict[str, int] = {}  # the gates' own refusal counters, summed over gates
         self.k = 0
         self.now = 0.0
@@ -491,7 +494,8 @@ class GateFuzzer:
             self._fresh_gate()
         self.k += 1
         self.now += 0.02 + r.normal(0, 0.002)
-        engaged = self.k > 2 and r.random() > 0.02
+        engaged: bool | np.bool_ = self.k > 2 and r.random() > 0.02
+        cmd: tuple[float, float] | None  # None: no command (a random case)
         cmd = (float(r.uniform(-0.3, 0.3)), float(r.uniform(-2.5, 1.2)))
         meas = float(r.uniform(-0.4, 0.4)) if r.random() < 0.5 else None
         kw: dict[str, Any] = {"stamp": self.now - float(r.uniform(0.0, 0.05)), "clock": self.now} if self.stamped \
@@ -552,8 +556,8 @@ class GateFuzzer:
                 c = bad_cmd[int(r.integers(len(bad_cmd)))]
                 return Case("malformed", f"command {c!r}", (now, c, engaged, meas, kw), False)
             if j <= 8:
-                c = ("12.5", None, [1.0])[int(r.integers(3))]
-                return Case("malformed", f"clock {c!r}", (c, cmd, engaged, meas, kw), False)
+                clock = ("12.5", None, [1.0])[int(r.integers(3))]
+                return Case("malformed", f"clock {clock!r}", (clock, cmd, engaged, meas, kw), False)
             return Case("malformed", "measured delta 'x'", (now, cmd, engaged, "x", kw), False)
         return Case(kind, what, (now, cmd, engaged, meas, kw))
 
@@ -561,6 +565,8 @@ class GateFuzzer:
         """One update of ``case`` on the current gate, checked and counted."""
         now, cmd, engaged, meas, kw = case.args
         err, out = None, None
+        if self.gate is None:
+            raise RuntimeError("GateFuzzer.run before case(): no gate to update")
         t = time.perf_counter()
         try:
             out = self.gate.update(now, cmd, engaged, meas, **kw)
