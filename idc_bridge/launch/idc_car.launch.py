@@ -6,7 +6,8 @@
 Starts planner, tracker and bridge, each with the parameter file its package installs under
 share/<package>/config, then ``params_file`` if given (sections per node: ``tracker:`` or ``/**/tracker:``; a
 key a node does not declare makes it refuse to start), and the recorder (``record:=true``, the default: the
-``idc/*`` topics to MCAP and the CAN bus to a BLF log under ``record_dir``, see docs/RECORD_REPLAY.md).
+``idc/*`` topics to MCAP and the CAN bus to a BLF log under ``record_dir``, see docs/RECORD_REPLAY.md);
+``viz:=true`` adds the viz node for RViz and Foxglove (``foxglove:=true``: its server on 127.0.0.1).
 The bridge talks to the car over SocketCAN (``can_interface``/``can_channel``, ``socketcan``/``can0`` by
 default, ``mode: car``); the command gate starts disengaged. Request engagement with
 ``ros2 topic pub --once /idc/engage std_msgs/msg/Bool "{data: true}"``, then switch the car's engage switch on
@@ -29,6 +30,8 @@ ARGUMENTS = (
     ("can_channel", "can0", "its channel (SocketCAN device)"),
     ("record", "true", "record the drive (MCAP + CAN log) with the recorder node"),
     ("record_dir", "recordings", "folder the recordings go into"),
+    ("viz", "false", "start the viz node: markers for RViz and Foxglove (docs/VISUALIZATION.md)"),
+    ("foxglove", "false", "with viz: its Foxglove WebSocket server on 127.0.0.1:8765"),
 )
 #: (package, executable, shipped parameter file) of the car's nodes
 NODES = (("idc_planning", "planner", "planner.yaml"), ("idc_control", "tracker", "tracker.yaml"),
@@ -53,6 +56,11 @@ def _actions(context):
     if arg["record"].lower() in ("true", "1", "yes"):
         nodes.append(Node(package="idc_bridge", executable="recorder", name="recorder", namespace=arg["namespace"],
                           parameters=[{"output_dir": arg["record_dir"], **can}], output="screen"))
+    if arg["viz"].lower() in ("true", "1", "yes"):
+        nodes.append(Node(package="idc_bridge", executable="viz", name="viz", namespace=arg["namespace"],
+                          parameters=[_config("idc_bridge", "viz.yaml"),
+                                      {"foxglove.enabled": arg["foxglove"].lower() in ("true", "1", "yes")}, *extra],
+                          output="screen"))
     return nodes
 
 

@@ -4,7 +4,8 @@
 
 The same processes as ``python -m idc_bridge.closed_loop`` (:func:`idc_bridge.closed_loop.sim_nodes`):
 planner, tracker, vehicle_sim and bridge (``mode: simulation``, publishing ``/clock``; the others use sim
-time), plus the recorder (``record:=true``, into ``record_dir``). The bridge starts ``bridge_delay_s``
+time), plus the recorder (``record:=true``, into ``record_dir``) and, with ``viz:=true``, the viz node for
+RViz and Foxglove (``foxglove:=true``: its WebSocket server on 127.0.0.1). The bridge starts ``bridge_delay_s``
 after the others (its first step needs the simulated car on the bus and the tracker up).
 
 The CAN bus between bridge and vehicle_sim: ``can_interface:=socketcand`` (default) starts a
@@ -35,6 +36,8 @@ ARGUMENTS = (
     ("bridge_delay_s", "5.0", "start the bridge this long after the other nodes [s]"),
     ("record", "true", "record the drive (MCAP + CAN log) with the recorder node"),
     ("record_dir", "recordings", "folder the recordings go into"),
+    ("viz", "false", "start the viz node: markers for RViz and Foxglove (docs/VISUALIZATION.md)"),
+    ("foxglove", "false", "with viz: its Foxglove WebSocket server on 127.0.0.1:8765"),
 )
 
 
@@ -60,6 +63,11 @@ def _actions(context):
                              parameters=[{"output_dir": arg["record_dir"], "can.interface": arg["can_interface"],
                                           "can.channel": arg["can_channel"]}],
                              additional_env=env, output="screen"))
+    if arg["viz"].lower() in ("true", "1", "yes"):
+        nodes.insert(0, Node(package="idc_bridge", executable="viz", name="viz", namespace=arg["namespace"],
+                             parameters=[str(resolve_config("viz.yaml")),
+                                         {"foxglove.enabled": arg["foxglove"].lower() in ("true", "1", "yes")},
+                                         *extra], output="screen"))
     bridge = nodes.pop()  # the bridge is last in the layout
     return [*actions, *nodes, TimerAction(period=float(arg["bridge_delay_s"]), actions=[bridge])]
 
