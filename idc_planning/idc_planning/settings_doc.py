@@ -161,9 +161,10 @@ def range_text(meta: Mapping[str, Any]) -> str:
 def _element_class(tp: Any) -> tuple[type | None, str]:
     """The dataclass a list or map field holds, and the key suffix its elements get (``[]`` or ``.<name>``)."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)
-    if origin is tuple and len(args) == 2 and args[1] is Ellipsis and dataclasses.is_dataclass(args[0]):
+    if (origin is tuple and len(args) == 2 and args[1] is Ellipsis
+            and isinstance(args[0], type) and dataclasses.is_dataclass(args[0])):
         return args[0], "[]."
-    if origin is dict and dataclasses.is_dataclass(args[1]):
+    if origin is dict and isinstance(args[1], type) and dataclasses.is_dataclass(args[1]):
         return args[1], ".<name>."
     return None, ""
 
@@ -184,7 +185,7 @@ def rows(cls: type, prefix: str = "", instance: Any = None) -> Iterator[Row]:
         field = next(f for f in dataclasses.fields(cls) if f.name == name)
         default = getattr(instance, name) if instance is not None else field.default
         key = prefix + name
-        if dataclasses.is_dataclass(tp):
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
             yield from rows(tp, key + ".", default if dataclasses.is_dataclass(default) else None)
             continue
         element, suffix = _element_class(tp)
