@@ -26,7 +26,7 @@ def _leaves(cls: type, prefix: str = "", owner_default: Any = None):
         tp = info["type"]
         if owner_default is not None:
             info = {**info, "default": getattr(owner_default, name)}
-        if dataclasses.is_dataclass(tp):
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
             yield from _leaves(tp, f"{prefix}{name}.", info["default"])
         else:
             yield f"{prefix}{name}", tp, info
