@@ -39,7 +39,8 @@ Simulation mode (``mode: simulation``) runs in lock-step, faster than real time,
 4. the car (``vehicle_sim``) integrates one step per CONTROL_CMD frame and answers with its state and
    RTK frames; the bridge fuses them into the ego state at t + step;
 5. move the ego in SUMO to that state, step SUMO, judge the step (collision, off road, red light,
-   passed) and publish the episode status on ``idc/episode`` (std_msgs/String, JSON, latched).
+   passed) and publish the episode status on ``idc/episode`` (std_msgs/String, JSON, latched; with
+   ``command_latency_ms``: the wall time from each step's ``/clock`` tick to its command).
 
 Without a command in time the gate's stale-command brake takes over; the loop never blocks forever.
 """
@@ -408,6 +409,7 @@ class BridgeNode(Node):
         self.sim.add_ego(ego[0], ego[1], ego[4], ego[2], self.ctx.route.code)
         self.sim.step()
         steps, engaged_once = 0, False
+        latencies: list[float] = []  # wall time from each /clock tick to the command stamped at it [ms]
         while not self._stop.is_set():
             t = t_ns * 1e-9
             self._sim_t_ns = t_ns
@@ -415,7 +417,10 @@ class BridgeNode(Node):
             time.sleep(0.002)  # inputs before the clock tick that makes the tracker use them
             self._cmd_event.clear()
             self.pub_clock.publish(Clock(clock=_stamp(t_ns)))
+            ticked = time.perf_counter()
             cmd = self._wait_command(t_ns, p("command_wait_s"))
+            if cmd is not None:
+                latencies.append((time.perf_counter() - ticked) * 1e3)
             engaged = self.engaged
             if not engaged_once and engaged:  # the gate engages on a rising edge
                 self.gate.update(t, None, False)
@@ -439,7 +444,8 @@ class BridgeNode(Node):
                 outcome = "timeout"
             if outcome is not None:
                 self._finish({"outcome": outcome, "steps": steps, "time_s": steps * self.dt_ns * 1e-9,
-                              "sumo_events": len(self.sim.events)})
+                              "sumo_events": len(self.sim.events),
+                              "command_latency_ms": [round(x, 4) for x in latencies]})
                 return
 
     def _wait_command(self, t_ns: int, wait_s: float) -> tuple[float, np.ndarray] | None:

@@ -140,48 +140,33 @@ def percentiles(values, qs=(50, 99)) -> dict:
 
 
 class LatencyProbe:
-    """Receive times (steady clock) of the trigger, the input and the command of each step, and of each ping
-    and pong, on a node of its own (its own executor thread: nothing else delays these callbacks)."""
+    """The latencies of a run: the bare echo's round trips (published by the echo's source, collected here,
+    each with its arrival time) and the bridge's own tick-to-command times (in its episode result)."""
 
     def __init__(self, node) -> None:
-        from nav_msgs.msg import Odometry
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
         from rosgraph_msgs.msg import Clock
-        from std_msgs.msg import Header
-        from trajectory_msgs.msg import JointTrajectory
+        from std_msgs.msg import Float64
 
-        qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
-        self.clock: dict[int, float] = {}
-        self.ego: dict[int, float] = {}
-        self.cmd: dict[int, float] = {}
-        self.ping: dict[str, float] = {}
-        self.pong: dict[str, float] = {}
+        self.round_trips: list[tuple[float, float]] = []  # (arrival [s, steady clock], round trip [ms])
+        self.first_tick: float | None = None
         self.window: tuple[float, float] | None = None
 
-        def ns(stamp) -> int:
-            return stamp.sec * 1_000_000_000 + stamp.nanosec
+        def tick(_msg) -> None:
+            if self.first_tick is None:
+                self.first_tick = time.perf_counter()
 
-        def keep(table, key) -> None:
-            table.setdefault(key, time.perf_counter())
+        node.create_subscription(Clock, "/clock", tick, 10)
+        node.create_subscription(Float64, "latency/round_trip_ms",
+                                 lambda m: self.round_trips.append((time.perf_counter(), m.data)), 100)
 
-        node.create_subscription(Clock, "/clock", lambda m: keep(self.clock, ns(m.clock)), qos)
-        node.create_subscription(Odometry, "idc/ego_state", lambda m: keep(self.ego, ns(m.header.stamp)), qos)
-        node.create_subscription(JointTrajectory, "idc/control_cmd", lambda m: keep(self.cmd, ns(m.header.stamp)),
-                                 qos)
-        node.create_subscription(Header, "latency/ping", lambda m: keep(self.ping, m.frame_id), qos)
-        node.create_subscription(Header, "latency/pong", lambda m: keep(self.pong, m.frame_id), qos)
-
-    def summary(self) -> dict:
-        """Latencies [ms]: ``input_to_command`` (the bridge's ``/clock`` tick that starts a tracker cycle to
-        its command), ``ego_to_command`` (from the ego state, which the bridge publishes just before the tick),
-        ``echo_two_hop`` (ping -> pong through the echo process, pings during the episode only) and the
-        ratio of the p99s."""
+    def summary(self, episode: dict | None) -> dict:
+        """Latencies [ms]: ``input_to_command`` (the bridge's wall time from each ``/clock`` tick, which starts
+        a tracker cycle on its inputs published just before, to the command stamped at that tick),
+        ``echo_two_hop`` (the bare rclpy round trip source -> echo -> source while the loop ran) and the ratio
+        of their p99s."""
         lo, hi = self.window or (-np.inf, np.inf)
-        trig = [1e3 * (self.cmd[t] - self.clock[t]) for t in self.cmd if t in self.clock]
-        ego = [1e3 * (self.cmd[t] - self.ego[t]) for t in self.cmd if t in self.ego]
-        echo = [1e3 * (self.pong[k] - self.ping[k]) for k in self.pong if k in self.ping and lo <= self.ping[k] <= hi]
-        out = {"input_to_command": percentiles(trig), "ego_to_command": percentiles(ego),
-               "echo_two_hop": percentiles(echo)}
+        out = {"input_to_command": percentiles((episode or {}).get("command_latency_ms", [])),
+               "echo_two_hop": percentiles(rt for t, rt in self.round_trips if lo <= t <= hi)}
         a, b = out["input_to_command"]["p99"], out["echo_two_hop"]["p99"]
         out["p99_ratio_to_echo"] = a / b if a is not None and b else None
         return out
@@ -412,7 +397,7 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
             return not record or any(i.node_name == "recorder" for i in subs)
 
         procs.wait_until(lambda: (count(f"{ns}/idc/control_cmd") >= 1 and count(f"{ns}/idc/candidate_paths") >= 1
-                                  and count(f"{ns}/latency/pong") >= 1 and count(f"{ns}/latency/ping") >= 1
+                                  and count(f"{ns}/latency/pong") >= 1 and count(f"{ns}/latency/round_trip_ms") >= 1
                                   and recorder_ready() and hub_clients(LOOPBACK, port, channel) >= can_clients),
                          START_TIMEOUT_S, "planner, tracker, vehicle_sim, the latency echo and the recorder")
         time.sleep(0.5)  # the latched candidate paths reach the tracker
@@ -425,7 +410,7 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
                 break
         finished = monitor.done.is_set()
         wall = time.monotonic() - t0
-        first_tick = min(probe.clock.values(), default=time.perf_counter())
+        first_tick = probe.first_tick if probe.first_tick is not None else time.perf_counter()
         probe.window = (first_tick, time.perf_counter())
         loop_wall = probe.window[1] - probe.window[0]  # the lock-step loop, from the first /clock
         time.sleep(0.3)  # the last messages reach the monitor and the recorder
@@ -449,12 +434,13 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
         entry["recorder"] = recorder_process("", "", "", "", {}).entry_point()
     s.update({"tracker_ms_p99": float(np.percentile(ms, 99)) if ms.size else None,
               "tracker_ms_p50": float(np.percentile(ms, 50)) if ms.size else None,
-              "latency_ms": probe.summary(),
+              "latency_ms": probe.summary(monitor.episode),
               "tracker_cpu_ms": percentiles(float(r["diag"]["cpu_ms"]) for r in monitor.rows.values()
                                             if "cpu_ms" in r.get("diag", {})),
               "wall_time_s": wall, "loop_wall_s": loop_wall,
               "real_time_factor": (log.steps * 0.1) / loop_wall if loop_wall > 0 else None,
-              "bridge": monitor.episode, "seed": seed, "scenario": sc.name, "through": "ROS 2 nodes",
+              "bridge": {k: v for k, v in (monitor.episode or {}).items() if k != "command_latency_ms"},
+              "seed": seed, "scenario": sc.name, "through": "ROS 2 nodes",
               "processes": procs.layout(entry), "closed_loop_pid": os.getpid(), "namespace": ns,
               "exit_codes": returncodes, "recording": recording})
     (out_dir / "summary.json").write_text(json.dumps(s, indent=2))
@@ -482,12 +468,13 @@ def main(argv: list[str] | None = None) -> int:
     s = run(args.task, args.out, args.scenario, args.seed, args.start_before_stop, args.start_speed,
             not args.no_animation, max_steps=args.max_steps, record=args.record)
     print(json.dumps(s, indent=2))
-    lat = s["latency_ms"]
-    cpu = s["tracker_cpu_ms"]
-    print(f"tracker compute p50 {s['tracker_ms_p50']:.2f} / p99 {s['tracker_ms_p99']:.2f} ms (its thread's CPU time "
-          f"p50 {cpu['p50'] or float('nan'):.2f} / p99 {cpu['p99'] or float('nan'):.2f} ms); trigger-to-command "
-          f"p50 {lat['input_to_command']['p50']:.2f} / p99 {lat['input_to_command']['p99']:.2f} ms, bare rclpy "
-          f"echo p50 {lat['echo_two_hop']['p50']:.2f} / p99 {lat['echo_two_hop']['p99']:.2f} ms")
+    lat, cpu = s["latency_ms"], s["tracker_cpu_ms"]
+
+    def ms(d: dict) -> str:
+        return "/".join("n/a" if d[k] is None else f"{d[k]:.2f}" for k in ("p50", "p99"))
+
+    print(f"tracker compute p50/p99 {s['tracker_ms_p50']:.2f}/{s['tracker_ms_p99']:.2f} ms (thread CPU {ms(cpu)} ms); "
+          f"tick-to-command {ms(lat['input_to_command'])} ms; bare rclpy echo {ms(lat['echo_two_hop'])} ms")
     print(f"wrote {Path(args.out) / 'summary.json'}, episode.png" + ("" if args.no_animation else ", episode.gif")
           + (f", {Path(args.out) / 'recording'}/" if args.record else ""))
     return 0

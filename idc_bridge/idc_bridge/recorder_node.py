@@ -47,7 +47,9 @@ class RecorderNode(Node):
         """``metadata``: written into the MCAP file (``idc``); ``can_options``: more python-can bus arguments
         (e.g. a CanHub's host and port)."""
         super().__init__("recorder", **kwargs)
-        d = lambda n, v, doc: self.declare_parameter(n, v, ParameterDescriptor(description=doc, read_only=True))  # noqa: E731
+        def d(name: str, value, doc: str) -> None:  # every parameter is read at start-up only
+            self.declare_parameter(name, value, ParameterDescriptor(description=doc, read_only=True))
+
         d("output_dir", "recordings", "folder the recordings go into")
         d("name", "", "this recording's folder name; empty: the start time (YYYYmmdd-HHMMSS)")
         d("discovery_period_s", 0.5, "how often new topics are looked for [s]")
@@ -65,7 +67,8 @@ class RecorderNode(Node):
                 raise ValueError(f"parameter metadata_json: not JSON: {exc}") from None
             if not isinstance(extra, dict):
                 raise ValueError(f"parameter metadata_json: expected a JSON object, got {type(extra).__name__}")
-            metadata = {**{k: v if isinstance(v, str) else json.dumps(v) for k, v in extra.items()}, **(metadata or {})}
+            extra = {k: v if isinstance(v, str) else json.dumps(v) for k, v in extra.items()}
+            metadata = {**extra, **(metadata or {})}
         if p("can_log_format") not in CAN_LOG_FORMATS:
             raise ValueError(f"parameter can_log_format: expected one of {list(CAN_LOG_FORMATS)}, "
                              f"got {p('can_log_format')!r}")
