@@ -94,10 +94,10 @@ class VizNode(Node):
         #: inputs skipped because they could not be decoded, per input; the latest reason
         self.refused = {"ego": 0, "vehicles": 0, "lights": 0, "parameters": 0}
         self.last_refusal = ""
-        self._lights_key: tuple[str, ...] | None = None
+        self._lights_key: tuple[str, ...] | None = None  # the lights' labels the cached markers show
+        self._lights_msg: MarkerArray | None = None
         self._drawn_at = {"ego": -math.inf, "vehicles": -math.inf, "lights": -math.inf}  # [s, monotonic]
         self._min_period = 1.0 / self.settings.max_rate_hz if self.settings.max_rate_hz > 0 else 0.0
-        self._lights_msg: MarkerArray | None = None
 
         self.pubs = {topic: self.create_publisher(kind, topic, OUTPUT) for topic, kind in viz.PUBLISHED.items()}
         self.resolved = {topic: pub.topic_name for topic, pub in self.pubs.items()}
@@ -132,12 +132,12 @@ class VizNode(Node):
             self.live = FoxgloveLive(self.settings.foxglove, topics, latched, name=self.get_fully_qualified_name())
         except MessageDefinitionError as exc:
             raise FoxgloveUnavailable(f"viz: cannot describe a relayed message type: {exc}") from None
+        live = self.live  # the callbacks keep the server they were made for (destroy_node drops self.live)
         for topic, (kind, is_latched) in RELAYED.items():
             resolved = self._resolved(topic)
-            self.create_subscription(kind, topic, lambda data, t=resolved: self.live.log(t, data),
+            self.create_subscription(kind, topic, lambda data, t=resolved: live.log(t, data),
                                      LATCHED if is_latched else RELAY, raw=True)
-        period = min(self.settings.foxglove.latched_repeat_s, 1.0)
-        self.create_timer(period, self.live.repeat_latched)
+        self.create_timer(min(self.settings.foxglove.latched_repeat_s, 1.0), live.repeat_latched)
 
     def destroy_node(self) -> None:
         if self.live is not None:
