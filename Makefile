@@ -35,10 +35,11 @@ $(STAMP): $(REQUIREMENTS) idc_planning/setup.py idc_control/setup.py idc_bridge/
 	@touch $@
 
 # The main job on the embedded default: planner, tracker, bridge (SUMO + CAN) and vehicle_sim as ROS 2
-# nodes drive one left turn through SUMO traffic, faster than real time: summary.json, plots, animation.
+# nodes, one process each, drive one left turn through SUMO traffic, faster than real time: summary.json,
+# plots, animation, and the recording (recording/drive.mcap + can.blf; python -m idc_bridge.replay replays it).
 demo: $(STAMP) ## candidate paths + one left turn through SUMO with all ROS 2 nodes, into DEMO_OUT (demo_out/)
 	$(PY) -m idc_planning show --task all --png $(DEMO_OUT)/candidates.png
-	$(PY) -m idc_bridge.closed_loop --task left --out $(DEMO_OUT)
+	$(PY) -m idc_bridge.closed_loop --task left --out $(DEMO_OUT) --record
 
 test: $(STAMP) ## the whole test suite (DDS on localhost, ROS_DOMAIN_ID=73; PYTEST_ARGS=...)
 	$(PY) -m pytest $(PYTEST_ARGS)

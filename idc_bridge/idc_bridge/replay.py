@@ -223,11 +223,11 @@ class TrackerReplay:
         if task == self.task:
             return
         folder = Path(self.params.get("models_dir", "models"))
-        folder = folder if folder.is_absolute() else config_dir() / folder
+        folder = folder if folder.is_absolute() else config_dir("idc_control") / folder
         ckpt = folder / str(self.params.get("checkpoint_pattern", "{task}.pt")).format(task=task)
         manifest = str(self.params.get("manifest_file", "") or "")
         if manifest and not Path(manifest).is_absolute():
-            manifest = str(config_dir() / manifest)
+            manifest = str(config_dir("idc_control") / manifest)
         tracker = load_tracker(ckpt, self.scenario, task, self.settings, manifest or None)
         if self.tracker is not None:
             tracker.last_command = self.tracker.last_command
