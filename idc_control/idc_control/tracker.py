@@ -32,7 +32,7 @@ from .constraints import ConstraintSettings, RoadBounds
 from .inputs import TrackMemory, check_vehicles, clean_lights, read_vehicles
 from .lateral_governor import (GovernorSettings, governed_acceleration, governed_steering, path_steering_need,
                                pursuit_steering, speed_ceiling)
-from .shield import SafetyShield, ShieldResult, ShieldSettings
+from .shield import SafetyShield, ShieldResult, ShieldSettings, Status
 from .situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext, VehicleArrays
 from .vehicle import ActionScaling
 
@@ -153,7 +153,7 @@ class Tracker:
         """New candidate paths (e.g. from ``/idc/candidate_paths``); resets the path selection."""
         self.paths = list(paths)
         self.arrays = stack_paths(self.paths) if self.paths else None
-        self.observer = obs_kernels.CandidateObserver(self.ctx, self.arrays) if self.paths else None
+        self.observer = obs_kernels.CandidateObserver(self.ctx, self.arrays) if self.arrays is not None else None
         governor = self.settings.governor
         on = governor.enabled_for(self.ctx.task)
         self.ceilings = [speed_ceiling(p, governor) for p in self.paths] if on else []
@@ -190,12 +190,12 @@ class Tracker:
             return f"ego lateral motion out of envelope (v_lat {ego[3]:.2f} m/s, omega {ego[5]:.2f} rad/s)"
         return None
 
-    def _shield_vehicles(self, ego: np.ndarray, fields: tuple) -> tuple[np.ndarray, np.ndarray]:
+    def _shield_vehicles(self, ego: np.ndarray, fields: obs_kernels.VehicleFields) -> tuple[np.ndarray, np.ndarray]:
         """Slots (M, 4) and curvatures (M,) [1/m] the shield checks: the red-light virtual vehicles and either
         every nearby real vehicle (``ShieldSettings.all_vehicles``, as
         :func:`~idc_control.situation.nearby_vehicles` selects them) or the networks' interested slots (of
         the last observation)."""
-        s, n, obs = self.settings.shield, self.ctx.n_interested, self.observer
+        s, n, obs = self.settings.shield, self.ctx.n_interested, self._current_observer()
         if not s.all_vehicles:
             return obs.slots, obs.curvature
         n_red = obs.slots.shape[0] - n
@@ -207,6 +207,12 @@ class Tracker:
             return np.vstack([others[:m + n_red], obs.wall]), np.append(curv[:m + n_red], 0.0)
         return others[:m + n_red], curv[:m + n_red]
 
+    def _current_observer(self) -> obs_kernels.CandidateObserver:
+        """The observer of the current candidates (there is one from a :meth:`set_candidates` with paths)."""
+        if self.observer is None:
+            raise RuntimeError("no candidate paths: the tracker observes after set_candidates with paths")
+        return self.observer
+
     def _id(self, i: int) -> str:
         return self.paths[i].id if 0 <= i < len(self.paths) else ""
 
@@ -215,8 +221,8 @@ class Tracker:
         if self.segments is None:
             self.segments = np.array([int(p.nearest_segment(ego_xy[None])[0]) for p in self.paths], dtype=np.int64)
         else:  # advance_segment(..., iterations=2, max_step=400) of every path, compiled
-            obs_kernels.advance_segments(float(ego_xy[0]), float(ego_xy[1]), self.segments, self.observer.table,
-                                         2, 400)
+            obs_kernels.advance_segments(float(ego_xy[0]), float(ego_xy[1]), self.segments,
+                                         self._current_observer().table, 2, 400)
         return self.segments
 
     def _path_errors(self, obs: np.ndarray, j: int) -> tuple[float, float]:
@@ -283,7 +289,7 @@ class Tracker:
         t = {}
         k = len(self.paths)
         seg = self._segments(ego[:2])
-        obs = self.observer(ego, fields, lights, seg)
+        obs = self._current_observer()(ego, fields, lights, seg)
         t["observe_s"] = time.perf_counter() - t0
         values = self.policy.critic_np(obs)
         best = int(np.argmin(values))
@@ -307,6 +313,7 @@ class Tracker:
             delta = governed_steering(float(raw[0]), float(ego[2]), need, wheelbase, gov)
             if a < raw[1] or delta != raw[0]:
                 target, governed = np.array([delta, a]), True
+        status: Status | Literal["disabled"]
         if self.settings.shield_enabled:
             others, curvature = self._shield_vehicles(ego, fields)
             others_pred = self.shield.predict_others(others, curvature, self.ctx.scenario,
