@@ -3,17 +3,20 @@
 planner, tracker, bridge (SUMO + CAN) and vehicle_sim (the car on a simulated CAN bus) run as separate
 processes started from the console scripts ``ros2 run`` starts (``idc_planning planner``, ``idc_control
 tracker``, ``idc_bridge bridge``, ``idc_bridge vehicle_sim``), talking over DDS on this host, in lock-step
-with the bridge's ``/clock`` and faster than real time. Their CAN bus is a :class:`~idc_bridge.can_hub.CanHub`
-in this process (python-can's ``socketcand`` client; the ``virtual`` interface does not cross processes).
-Parameters are the shipped ``config/*.yaml`` files plus one override file per node (``<out>/nodes/``, with
-each node's log). :func:`sim_nodes` is the layout, shared with ``launch/idc_sim.launch.py``.
+with the bridge's ``/clock`` and faster than real time. Their CAN bus is a :mod:`~idc_bridge.can_hub` process
+(python-can's ``socketcand`` client; the ``virtual`` interface does not cross processes). Parameters are the
+shipped ``config/*.yaml`` files plus one override file per node; both, and each process's log, are in
+``<out>/nodes/``. :func:`sim_nodes` is the layout, shared with ``launch/idc_sim.launch.py``.
 
-This process observes: ``summary.json`` (``passed``, ``time_to_pass_s``, ``collisions``,
-``red_light_violations``, the tracker's own compute ``tracker_ms_p50/p99`` from its diagnostics, and
-``latency_ms``: trigger-to-command through the tracker next to a bare rclpy echo of the same shape measured
-in the same run), the Fig.-6 plot and an animation. With ``record`` (``--record``) it also records the
-drive (:mod:`idc_bridge.recorder_node`) into ``<out>/recording/``: ``drive.mcap`` and ``can.blf``, which
-``python -m idc_bridge.replay`` replays.
+This process only observes. ``summary.json``: ``passed``, ``time_to_pass_s``, ``collisions``,
+``red_light_violations``; the tracker's own compute from its diagnostics (``tracker_ms_p50/p99`` wall time
+per cycle, ``tracker_cpu_ms`` its thread's CPU time); ``latency_ms``: ``input_to_command`` (the bridge's
+wall time from each ``/clock`` tick to the command stamped at it) beside ``echo_two_hop`` (a bare rclpy round
+trip through two processes, :mod:`idc_bridge.latency_echo_node`, while the loop ran); ``real_time_factor``
+(simulated / wall time of the lock-step loop); ``processes`` (pid, entry point and command line of each).
+Also the Fig.-6 plot and an animation. With ``record`` (``--record``) the recorder node
+(:mod:`idc_bridge.recorder_node`, its own process too) records the drive into ``<out>/recording/``:
+``drive.mcap`` and ``can.blf``, which ``python -m idc_bridge.replay`` replays (docs/RECORD_REPLAY.md).
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ PACKAGE_OF = {"planner": "idc_planning", "tracker": "idc_control", "vehicle_sim"
               "bridge": "idc_bridge"}
 PARAMS_FILE_OF = {"planner": "planner.yaml", "tracker": "tracker.yaml", "vehicle_sim": "vehicle_sim.yaml",
                   "bridge": "bridge.yaml"}
-#: CAN interface and channel of a simulation (bridge and vehicle_sim through a CanHub)
+#: CAN interface of a simulation (bridge, vehicle_sim and the recorder through a CanHub)
 SIM_CAN_INTERFACE = "socketcand"
 #: the nodes' numerical libraries on one thread each (the tracker's networks are small: a second thread costs
 #: more in wake-ups than it gains, and on a shared host its spinning slows the others); the environment wins
