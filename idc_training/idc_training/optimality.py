@@ -156,6 +156,22 @@ class TrainedOCPController(MPCController):
         _, _, _, q = trajectory_ref_errors(X[:-1], self.arrays, int(sit.path_index))
         return X, np.asarray(u_seq, float), np.asarray(q.s, float), np.zeros((T, M)), np.zeros(T)
 
+    def solve_with_first(self, sit: Situation, u0: np.ndarray, start: tuple | None = None) -> MPCResult:
+        """:meth:`solve` with the first control fixed to ``u0`` (2,) [rad, m/s^2], clipped to the actuator limits
+        and to the braking that stops the ego (:func:`realized_accel`): the optimal cost after that first action,
+        Q*(x, u0)."""
+        pb = self.problems[int(sit.path_index)]
+        p, ego = self.vehicle, np.asarray(sit.ego, float)
+        u = np.array([np.clip(u0[0], -p.delta_max, p.delta_max),
+                      np.clip(realized_accel(np.asarray(u0[1], float), ego), p.a_min, p.a_max)], float)
+        lbx, ubx = pb.lbx, pb.ubx
+        pb.lbx, pb.ubx = lbx.copy(), ubx.copy()
+        pb.lbx[pb.nx:pb.nx + 2] = pb.ubx[pb.nx:pb.nx + 2] = u  # u_0 leads vec(U)
+        try:
+            return self.solve(sit, start)
+        finally:
+            pb.lbx, pb.ubx = lbx, ubx
+
     def solve(self, sit: Situation, start: tuple | None = None) -> MPCResult:
         """Solve from the path-following start (and full braking where it needs slack); with ``start`` (see
         :meth:`guess_from`) also from there, keeping the solution of the lower objective among the successful."""
@@ -260,6 +276,9 @@ class StateComparer:
         ok = np.array([r.success for r in res])
         cost = np.array([r.cost if r.success else math.inf for r in res])
         pick = int(np.argmin(cost)) if ok.any() else -1
+        c = int(np.argmin(values))  # the tracker's path: what its actor's first action costs there, Q* - V*
+        q = self.mpc.solve_with_first(sits[c], actor_u[c], self.mpc.guess_from(sits[c], roll.x_seq[c], roll.u_seq[c]))
+        regret = q.cost - res[c].cost if q.success and res[c].success else math.nan
         return {"ego": ego.tolist(), "light": lights.get(ctx.signal_group, "red"),
                 "in_junction": bool(ctx.scenario.in_junction(ego[None, :2])[0]),
                 "nearest_m": nearest_vehicle_m(ego, vehicles), "paths": [p.id for p in self.paths],
@@ -268,7 +287,7 @@ class StateComparer:
                 "mpc_status": [r.status for r in res], "mpc_solve_s": [r.solve_time_s for r in res],
                 "critic": values.tolist(), "actor_u0": np.asarray(actor_u, float).tolist(),
                 "rollout_cost": roll.cost.tolist(), "rollout_penalty": roll.penalty.tolist(),
-                "mpc_pick": pick, "critic_pick": int(np.argmin(values)), "mpc_gap": _gap(cost),
+                "first_action_regret": regret, "mpc_pick": pick, "critic_pick": c, "mpc_gap": _gap(cost),
                 "critic_gap": _gap(values)}
 
 
@@ -493,7 +512,8 @@ def task_summary(results: Sequence[dict], hysteresis: float, slack_tolerance_m: 
     * ``spearman`` and ``median_rel_error`` (``|V - J*| / J*``) of the critic value V against MPC's tracking cost
       J*, over the same pairs; ``median_abs_error`` [cost units];
     * ``critic_vs_rollout_*``: the critic against the actor's own rollout cost (its regression target), and
-      ``rollout_excess_median`` = median of (rollout cost - J*) / J*: the actor's suboptimality on the OCP.
+      ``rollout_excess_median`` = median of (rollout cost - J*) / J*: the actor's suboptimality on the OCP;
+    * ``regret_*``: :func:`regret_stats`.
     """
     p = pairs_of(results)
     ok = p["success"]
@@ -526,9 +546,27 @@ def task_summary(results: Sequence[dict], hysteresis: float, slack_tolerance_m: 
         if len(R) else math.nan,
         "rollout_excess_median": float(np.median((R - J) / np.maximum(J, tiny))) if len(J) else math.nan,
         "rollout_penalty_pairs": int((p["rollout_penalty"][ok] > 0).sum()),
+        **regret_stats(results),
         "solve_s_p50": float(np.median(p["mpc_solve_s"])) if len(ok) else math.nan,
         "solve_s_max": float(np.max(p["mpc_solve_s"])) if len(ok) else math.nan,
     }
+
+
+def regret_stats(results: Sequence[dict]) -> dict:
+    """What the actor's first action costs on the critic's path: ``Q*(x, u_actor) - V*(x)`` (the optimal cost
+    with the first action fixed to the actor's, minus the optimum), median and 90 % quantile [cost units], and
+    the median relative to V*. Small where the first action hardly matters (a flat optimum)."""
+    reg, base = [], []
+    for r in results:
+        x = r.get("first_action_regret")
+        if x is not None and math.isfinite(x):
+            reg.append(x)
+            base.append(r["mpc_cost"][r["critic_pick"]])
+    reg_a, base_a = np.asarray(reg, float), np.asarray(base, float)
+    if not len(reg_a):
+        return {"regret_median": math.nan, "regret_p90": math.nan, "regret_rel_median": math.nan}
+    return {"regret_median": float(np.median(reg_a)), "regret_p90": float(np.percentile(reg_a, 90)),
+            "regret_rel_median": float(np.median(reg_a / np.maximum(base_a, 1e-9)))}
 
 
 def goals_of(summary: dict) -> dict:
@@ -746,6 +784,8 @@ def format_table(summary: dict) -> str:
             ("RMS accel diff [m/s^2], all / MPC's path", lambda t: f"{_num(t['rms_accel_mps2'], 2)} / "
                                                                    f"{_num(t['rms_accel_picked_mps2'], 2)}"),
             ("RMS realized accel diff [m/s^2]", lambda t: _num(t["rms_accel_realized_mps2"], 2)),
+            ("actor's first action: Q* - V* median / p90 (rel. median)",
+             lambda t: f"{_num(t['regret_median'], 2)} / {_num(t['regret_p90'], 2)} ({_pct(t['regret_rel_median'])})"),
             ("Spearman critic vs J*", lambda t: _num(t["spearman"], 2)),
             ("median rel. error critic vs J*", lambda t: _pct(t["median_rel_error"])),
             ("median abs. error critic vs J*", lambda t: _num(t["median_abs_error"], 2)),

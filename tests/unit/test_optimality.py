@@ -58,6 +58,11 @@ def test_on_the_path_at_its_speed_with_nobody_the_optimum_is_to_do_nothing(left)
     assert res.success and not res.slack_used
     assert abs(res.u0[0]) < 1e-4 and abs(res.u0[1]) < 1e-3
     assert res.tracking_cost < 1e-6
+    # the first action fixed: doing nothing costs nothing more, a steering pulse at least its own stage cost
+    assert left.mpc.solve_with_first(sit, np.zeros(2)).cost == pytest.approx(res.cost, abs=1e-6)
+    pulse = left.mpc.solve_with_first(sit, np.array([0.2, 0.0]))
+    np.testing.assert_allclose(pulse.u0, [0.2, 0.0], atol=1e-7)
+    assert pulse.cost > res.cost + left.ocp.weights.w_delta * 0.2**2
 
 
 def _leader_state(cmp, crossroad, gap_m=20.0, speed=6.0):
@@ -135,6 +140,7 @@ def test_compare_uses_the_trackers_values_and_action(left, crossroad):
     np.testing.assert_allclose(r["actor_u0"][d.chosen], d.raw_action, atol=1e-5)  # float32 observer
     assert r["critic_pick"] == d.chosen
     assert all(r["mpc_success"]) and r["mpc_pick"] == int(np.argmin(r["mpc_cost"]))
+    assert r["first_action_regret"] >= -1e-6  # Q*(x, u_actor) >= V*(x)
     # the actor's own trajectory is one start: the optimum is never worse than its rollout where that is feasible
     for k in range(3):
         if r["rollout_penalty"][k] == 0.0:
