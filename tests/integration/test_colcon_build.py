@@ -120,7 +120,10 @@ def test_installed_planner_runs_from_the_install(install, tmp_path):
         proc = subprocess.Popen(["bash", "-c", script], cwd=run_dir, env=env, stdout=out, stderr=subprocess.STDOUT,
                                 start_new_session=True)
     try:
-        time.sleep(3.0)
+        deadline = time.monotonic() + 30.0  # a loaded host starts Python and rclpy slowly
+        while "planner: scenario crossroad" not in log.read_text() and proc.poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.2)
         text = log.read_text()
         assert proc.poll() is None, f"planner exited with {proc.returncode}:\n{text}"
         assert "planner: scenario crossroad" in text, text
