@@ -184,11 +184,21 @@ def cmd_evaluate(args) -> int:
 
         load_tracker_settings(args.tracker_params)
     flow = scenario.spec.traffic.veh_per_hour_per_lane
+    flow_scale = (args.flow / flow) if args.flow is not None and flow > 0 else 1.0
+    if args.render is not None:
+        from .evaluate import render
+
+        for t in tasks:
+            rec = render(args.scenario, t, args.controller, args.render, args.seed, Path(args.out),
+                         checkpoint=args.checkpoint, flow_scale=flow_scale, noise_level=args.noise_level,
+                         max_steps=args.max_steps, tracker_params=args.tracker_params, warm_up_s=args.warm_up)
+            print(f"{t} episode {args.render}: {rec['outcome']} after {rec['steps'] * 0.1:.1f} s; wrote "
+                  f"{Path(args.out) / 'render' / f'{t}_{args.render}.gif'} and .png")
+        return 0
     evaluate(args.scenario, tasks, args.controller, args.episodes, args.seed, Path(args.out),
-             workers=args.workers, checkpoint=args.checkpoint,
-             flow_scale=(args.flow / flow) if args.flow is not None and flow > 0 else 1.0,
+             workers=args.workers, checkpoint=args.checkpoint, flow_scale=flow_scale,
              noise_level=args.noise_level, max_steps=args.max_steps, tracker_params=args.tracker_params,
-             warm_up_s=args.warm_up)
+             warm_up_s=args.warm_up, resume=args.resume, bound=not args.no_bound)
     print((Path(args.out) / "table.md").read_text())
     print(f"wrote {Path(args.out) / 'summary.json'}")
     return 0
@@ -292,6 +302,14 @@ def build_parser() -> argparse.ArgumentParser:
                          "cycle (default: %(default)s); the left lane is below capacity (150 veh/h), so a longer one does "
                          "not lengthen its queue")
     ev.add_argument("--out", required=True, help="output folder")
+    ev.add_argument("--resume", action="store_true",
+                    help="add the episodes OUT lacks up to --episodes per task (the folder's settings must be these; "
+                         "a run cut off keeps every finished episode) and the bound of records without one")
+    ev.add_argument("--no-bound", action="store_true",
+                    help="skip each episode's clairvoyant bound (a replay of its traffic without the ego, ~1-3 s)")
+    ev.add_argument("--render", type=int, metavar="K",
+                    help="drive episode K again with these settings and draw it to OUT/render/<task>_K.gif and .png "
+                         "(as the demo does); where OUT holds an evaluation, it must end as recorded")
     ev.set_defaults(func=cmd_evaluate)
     sa = sub.add_parser(
         "train-sac", help="train the model-free RL baseline (SAC, sparse reward) of Table IV",

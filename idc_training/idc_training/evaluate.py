@@ -20,7 +20,14 @@ the controller had driven the ones before). Metrics per task and overall:
   the car body has (:func:`idc_bridge.episode_log.body_accelerations`: a brake held at standstill counts 0, not
   the commanded -3 m/s^2); ``comfort_index_commanded`` is the index of the commanded acceleration, for comparison,
 * ``compute_ms_p50``, ``compute_ms_upper_quantile`` (the 75 % quantile: the paper's box-plot upper
-  quartile), ``compute_ms_std``, ``compute_ms_max``, ``shield_rate`` (cycles the shield changed the action).
+  quartile), ``compute_ms_std``, ``compute_ms_max``, ``shield_rate`` (cycles the shield changed the action),
+* ``clairvoyant_mean_s`` and ``time_to_pass_over_bound_mean`` / ``_max``: each episode's clairvoyant bound
+  (:mod:`.clairvoyant`: the earliest lawful pass through the episode's traffic replayed without the ego, the same
+  for every controller) and the passed episodes' time to pass over it.
+
+``--resume`` adds episodes to an output folder (the evaluation's settings must be the folder's): each finished
+episode is appended to ``episodes.jsonl`` at once, so a run cut off keeps what it had; records without a bound
+get one. ``--render K`` drives episode K again and draws it (:func:`render`).
 
 ``--noise-level L`` (0..6) adds the paper's Table V Gaussian noise to what the controller observes: the
 ego position (std as delta_p) and heading (std as delta_phi), and the other vehicles' position, speed
@@ -35,7 +42,7 @@ import multiprocessing as mp
 from dataclasses import dataclass
 from pathlib import Path
 from queue import Empty
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -66,6 +73,8 @@ class EvalJob:
     max_steps: int
     tracker_params: str | None = None
     warm_up_s: float = EPISODE_WARM_UP_S
+    bound: bool = True  # also each episode's clairvoyant bound
+    bound_only: tuple = ()  # episodes of earlier records that only need their bound
 
 
 class NoisyInputs:
@@ -173,47 +182,93 @@ def _init_worker(queue) -> None:
     _PROGRESS = queue
 
 
+class _Episodes:
+    """One worker's SUMO, controller and paths for ``job``'s episodes."""
+
+    def __init__(self, job: EvalJob) -> None:
+        from idc_control.situation import TaskContext
+        from idc_planning.planner import pregenerated_paths
+        from idc_planning.resources import resolve_config
+        from idc_planning.scenario import load_scenario
+
+        from .config import EnvSettings
+        from .env import SamplingEnv
+
+        self.job = job
+        self.scenario = load_scenario(resolve_config(job.scenario))
+        self.controller = NoisyInputs(make_controller(job.controller, self.scenario, job.task, job.checkpoint,
+                                                      job.tracker_params), job.noise_level, job.seed)
+        self.paths = pregenerated_paths(self.scenario, job.task)
+        self.env = SamplingEnv(self.controller.ctx, self.paths,
+                               EnvSettings(warm_up_s=0.0, flow_scale=job.flow_scale, max_episode_steps=job.max_steps),
+                               seed=job.seed)
+        self.bound_ctx = TaskContext(self.scenario, job.task)  # the bound is the same for every controller
+        self.task_index = self.scenario.task_names.index(job.task)
+
+    def seed(self, ep: int) -> int:
+        return episode_seed(self.job.seed, self.task_index, ep)
+
+    def run(self, ep: int, record_vehicles: bool = False):
+        """Episode ``ep``: its record and its log."""
+        from .episode import run_episode
+
+        job, env = self.job, self.env
+        ep_seed = self.seed(ep)
+        env.restart_traffic(ep_seed, job.warm_up_s, phase_spread_s=self.scenario.cycle_s)
+        self.controller.reseed(ep_seed)
+        log = run_episode(env, self.controller, record_vehicles)
+        rec = log.summary()
+        a = np.asarray(log.command)
+        raw = np.asarray(log.raw_action)  # the controller's own action, before governor and shield
+        ego = np.asarray(log.ego)
+        a_x, a_y = body_accelerations(ego, a)
+        rec.update({"episode": ep, "controller": job.controller, "noise_level": job.noise_level,
+                    "compute_ms": log.compute_ms, "a_lon": a[:, 1].tolist(), "a_x": a_x.tolist(),
+                    "a_lat": a_y.tolist(), "v_lon": ego[:, 2].tolist(), "v_lat": ego[:, 3].tolist(),
+                    "yaw_rate": ego[:, 5].tolist(), "steering": a[:, 0].tolist(),
+                    "raw_steering": raw[:, 0].tolist(), "raw_accel": raw[:, 1].tolist(), "shield": log.shield,
+                    "chosen": log.chosen, "start": log.ego[0],
+                    "junction_time_s": junction_time_s(self.scenario, ego) if log.outcome == "passed" else None,
+                    "collision": env.last_collision if log.outcome == "collision" else None})
+        if job.bound:
+            rec.update(self.bound(ep, np.asarray(log.ego[0], float)))
+        return rec, log
+
+    def bound(self, ep: int, start: np.ndarray | None = None) -> dict:
+        """The clairvoyant bound of episode ``ep``: its traffic replayed without the ego (the same seed, warm-up
+        and start draw); ``start``: the episode's logged start, which the replay must reproduce."""
+        from .clairvoyant import episode_bound, record_traffic
+
+        job, env = self.job, self.env
+        env.restart_traffic(self.seed(ep), job.warm_up_s, phase_spread_s=self.scenario.cycle_s)
+        env.reset()
+        ego0 = env.ego.copy()
+        if start is not None and not np.allclose(ego0, start, atol=1e-9):
+            env.end_episode()
+            raise RuntimeError(f"clairvoyant bound of {job.task} episode {ep}: the replay starts at {ego0.tolist()}, "
+                               f"the episode started at {start.tolist()} (SUMO not deterministic?)")
+        return episode_bound(self.bound_ctx, self.paths, ego0, record_traffic(env, job.max_steps))
+
+    def close(self) -> None:
+        self.env.close()
+
+
 def _worker(job: EvalJob) -> list[dict]:
-    from idc_planning.planner import pregenerated_paths
-    from idc_planning.resources import resolve_config
-    from idc_planning.scenario import load_scenario
-
-    from .config import EnvSettings
-    from .env import SamplingEnv
-    from .episode import run_episode
-
-    scenario = load_scenario(resolve_config(job.scenario))
-    controller = NoisyInputs(make_controller(job.controller, scenario, job.task, job.checkpoint, job.tracker_params),
-                             job.noise_level, job.seed)
-    paths = pregenerated_paths(scenario, job.task)
-    env = SamplingEnv(controller.ctx, paths, EnvSettings(warm_up_s=0.0, flow_scale=job.flow_scale,
-                                                         max_episode_steps=job.max_steps), seed=job.seed)
-    task_index = scenario.task_names.index(job.task)
+    runner = _Episodes(job)
     out = []
     try:
         for ep in job.episodes:
-            ep_seed = episode_seed(job.seed, task_index, ep)
-            env.restart_traffic(ep_seed, job.warm_up_s, phase_spread_s=scenario.cycle_s)
-            controller.reseed(ep_seed)
-            log = run_episode(env, controller)
-            rec = log.summary()
-            a = np.asarray(log.command)
-            raw = np.asarray(log.raw_action)  # the controller's own action, before governor and shield
-            ego = np.asarray(log.ego)
-            a_x, a_y = body_accelerations(ego, a)
-            rec.update({"episode": ep, "controller": job.controller, "noise_level": job.noise_level,
-                        "compute_ms": log.compute_ms, "a_lon": a[:, 1].tolist(), "a_x": a_x.tolist(),
-                        "a_lat": a_y.tolist(), "v_lon": ego[:, 2].tolist(), "v_lat": ego[:, 3].tolist(),
-                        "yaw_rate": ego[:, 5].tolist(), "steering": a[:, 0].tolist(),
-                        "raw_steering": raw[:, 0].tolist(), "raw_accel": raw[:, 1].tolist(), "shield": log.shield,
-                        "chosen": log.chosen, "start": log.ego[0],
-                        "junction_time_s": junction_time_s(scenario, ego) if log.outcome == "passed" else None,
-                        "collision": env.last_collision if log.outcome == "collision" else None})
+            rec, _ = runner.run(ep)
             out.append(rec)
             if _PROGRESS is not None:
-                _PROGRESS.put(rec["outcome"])
+                _PROGRESS.put(rec)
+        for ep in job.bound_only:
+            rec = {"task": job.task, "episode": ep, "bound_only": True, **runner.bound(ep)}
+            out.append(rec)
+            if _PROGRESS is not None:
+                _PROGRESS.put(rec)
     finally:
-        env.close()
+        runner.close()
     return out
 
 
@@ -273,7 +328,20 @@ def aggregate(records: Sequence[dict]) -> dict:
         "compute_ms_max": float(np.max(ms)),
         "shield_rate": float(np.mean([s not in ("pass", "disabled") for s in shield])) if shield else 0.0,
         "outcomes_by_queue_ahead": outcomes_by_queue_ahead(records),
+        **ratio_to_bound(records),
     }
+
+
+def ratio_to_bound(records: Sequence[Mapping]) -> dict:
+    """Over the passed episodes with a bound: mean and max of time to pass / clairvoyant bound, and their count;
+    also the mean bound [s] over all episodes that have one."""
+    bounds = [r["clairvoyant_s"] for r in records if r.get("clairvoyant_s")]
+    ratios = [r["time_to_pass_s"] / r["clairvoyant_s"] for r in records
+              if r.get("passed") and r.get("clairvoyant_s") and r.get("time_to_pass_s") is not None]
+    return {"clairvoyant_mean_s": float(np.mean(bounds)) if bounds else None,
+            "time_to_pass_over_bound_mean": float(np.mean(ratios)) if ratios else None,
+            "time_to_pass_over_bound_max": float(np.max(ratios)) if ratios else None,
+            "episodes_with_bound": len(ratios)}
 
 
 QUEUE_BINS = ("0", "1", "2", "3+")  # vehicles of the ego's route ahead of it at the start
@@ -304,7 +372,10 @@ TABLE_ROWS = (("compute time upper quantile [ms]", "compute_ms_upper_quantile", 
               ("compute time std [ms]", "compute_ms_std", "{:.2f}"), ("comfort index", "comfort_index", "{:.2f}"),
               ("comfort index of the commanded a", "comfort_index_commanded", "{:.2f}"),
               ("time to pass [s]", "time_to_pass_mean_s", "{:.2f}"),
-              ("time in the junction [s]", "junction_time_mean_s", "{:.2f}"), ("collisions", "collisions", "{}"),
+              ("time in the junction [s]", "junction_time_mean_s", "{:.2f}"),
+              ("clairvoyant bound [s]", "clairvoyant_mean_s", "{:.2f}"),
+              ("time to pass / clairvoyant bound", "time_to_pass_over_bound_mean", "{:.2f}"),
+              ("collisions", "collisions", "{}"),
               ("failures (decision > 1 s)", "failures", "{}"),
               ("red-light violations", "red_light_violations", "{}"),
               ("success rate", "success_rate", "{:.2f}"),
@@ -338,10 +409,77 @@ def episode_split(tasks: Sequence[str], episodes: int, workers: int) -> list[tup
     return [(task, eps) for task in tasks for w in range(workers) if (eps := list(range(w, episodes, workers)))]
 
 
+#: the settings an output folder's episodes were run with: a resumed evaluation must have the same
+RESUME_KEYS = ("controller", "scenario", "seed", "flow_scale", "noise_level", "warm_up_s", "max_steps",
+               "tracker_params", "models")
+
+
+def run_settings(scenario: str, tasks: Sequence[str], controller: str, seed: int, checkpoint: str | None,
+                 flow_scale: float, noise_level: int, max_steps: int, tracker_params: str | None,
+                 warm_up_s: float) -> dict:
+    """The settings of an evaluation that decide its episodes (:data:`RESUME_KEYS`), as ``summary.json`` and
+    ``evaluation.json`` record them."""
+    return {"controller": controller, "scenario": scenario, "seed": seed, "flow_scale": flow_scale,
+            "noise_level": noise_level, "warm_up_s": warm_up_s, "max_steps": max_steps,
+            "tracker_params": tracker_params,
+            "models": {t: m for t in tasks if (m := model_of(controller, t, checkpoint)) is not None}}
+
+
+def read_episodes(out: Path) -> list[dict]:
+    """The records of ``out/episodes.jsonl`` ([] if none); a last line cut off by a killed run is dropped."""
+    path = out / "episodes.jsonl"
+    if not path.exists():
+        return []
+    lines = path.read_text().splitlines()
+    records = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                break  # written while the run was killed
+            raise ValueError(f"{path}:{i + 1}: not a JSON record") from None
+    return records
+
+
+def check_resume(out: Path, settings: Mapping, tasks: Sequence[str]) -> list[dict]:
+    """The records to continue in ``out``, after checking that ``settings`` (:data:`RESUME_KEYS`) and ``tasks``
+    are those of the folder's evaluation (``evaluation.json``; ``summary.json`` of a folder written before it).
+    A key the folder does not record is not checked. Raises ValueError naming what differs."""
+    folder = None
+    for name in ("evaluation.json", "summary.json"):
+        if (out / name).exists():
+            folder = json.loads((out / name).read_text())
+            break
+    if folder is None:
+        raise ValueError(f"--resume {out}: no evaluation there to resume (no evaluation.json or summary.json)")
+    differ = [f"{k}: folder {folder[k]!r}, now {settings[k]!r}" for k in RESUME_KEYS
+              if k in folder and k in settings and folder[k] != settings[k]]
+    folder_tasks = folder.get("tasks", list(folder.get("per_task", {})))
+    if sorted(folder_tasks) != sorted(tasks):
+        differ.append(f"tasks: folder {list(folder_tasks)}, now {list(tasks)}")
+    if differ:
+        raise ValueError(f"--resume {out}: this evaluation differs from the folder's ({'; '.join(differ)}); "
+                         f"resume with the folder's settings, or write to another --out")
+    records = read_episodes(out)
+    seen = set()
+    for r in records:
+        key = (r.get("task"), r.get("episode"))
+        if key in seen:
+            raise ValueError(f"--resume {out}: {key[0]} episode {key[1]} is recorded twice in episodes.jsonl")
+        seen.add(key)
+    return [r for r in records if r.get("task") in tasks]
+
+
 def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int, seed: int, out: Path,
              workers: int = 1, checkpoint: str | None = None, flow_scale: float = 1.0, noise_level: int = 0,
              max_steps: int = EPISODE_STEPS, progress: bool = True, tracker_params: str | None = None,
-             warm_up_s: float = EPISODE_WARM_UP_S) -> dict:
+             warm_up_s: float = EPISODE_WARM_UP_S, resume: bool = False, bound: bool = True) -> dict:
+    """Episodes 0..``episodes`` - 1 of every task into ``out`` (``resume``: only those the folder lacks, after
+    :func:`check_resume`; and the bound of records without one); returns the summary. ``bound``: each
+    episode's clairvoyant bound too."""
     from tqdm import tqdm
 
     if not 0 <= noise_level <= 6:
@@ -356,35 +494,97 @@ def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int
     sc = load_scenario(resolve_config(scenario))
     for task in tasks:
         sc.task(task)  # an unknown task refused here, naming the file, not in every worker
-    jobs = [EvalJob(scenario, task, controller, checkpoint, eps, seed, flow_scale, noise_level, max_steps,
-                    tracker_params, warm_up_s)
-            for task, eps in episode_split(tasks, episodes, workers)]
+    settings = run_settings(scenario, tasks, controller, seed, checkpoint, flow_scale, noise_level, max_steps,
+                            tracker_params, warm_up_s)
+    records = check_resume(out, settings, tasks) if resume else []
+    have = {(r["task"], r["episode"]) for r in records}
+    todo = {t: [k for k in range(episodes) if (t, k) not in have] for t in tasks}
+    backfill = {t: sorted(r["episode"] for r in records if r["task"] == t and "clairvoyant_s" not in r)
+                for t in tasks} if bound else {t: [] for t in tasks}
+    jobs = [EvalJob(scenario, task, controller, checkpoint, [todo[task][i] for i in idx], seed, flow_scale,
+                    noise_level, max_steps, tracker_params, warm_up_s, bound,
+                    tuple(backfill[task][w::workers]))
+            for task in tasks for w in range(workers)
+            if (idx := list(range(w, len(todo[task]), workers))) or backfill[task][w::workers]]
     out.mkdir(parents=True, exist_ok=True)
-    records: list[dict] = []
-    ctx = mp.get_context("spawn")  # libsumo: one simulation per fresh process
-    queue = ctx.Queue()  # the bar moves per episode, also with one worker
-    outcomes: dict[str, int] = {}
-    with ctx.Pool(min(workers, len(jobs)), initializer=_init_worker, initargs=(queue,)) as pool, \
-            tqdm(total=episodes * len(tasks), disable=not progress, desc=f"evaluate {controller}") as bar:
-        pending = pool.map_async(_worker, jobs)
-        while not pending.ready() or not queue.empty():
-            try:
-                outcome = queue.get(timeout=0.5)
-            except Empty:
-                continue
-            outcomes[outcome] = outcomes.get(outcome, 0) + 1
-            bar.set_postfix(outcomes, refresh=False)
-            bar.update(1)
-        for recs in pending.get():  # re-raises a worker's exception
-            records.extend(recs)
+    (out / "evaluation.json").write_text(json.dumps({**settings, "tasks": list(tasks)}, indent=2))
+    if not resume:
+        (out / "episodes.jsonl").write_text("")
+    n_new = sum(len(j.episodes) for j in jobs)
+    if jobs:
+        ctx = mp.get_context("spawn")  # libsumo: one simulation per fresh process
+        queue = ctx.Queue()  # the bar moves per episode, also with one worker
+        outcomes: dict[str, int] = {}
+        with ctx.Pool(min(workers, len(jobs)), initializer=_init_worker, initargs=(queue,)) as pool, \
+                tqdm(total=n_new, disable=not progress, desc=f"evaluate {controller}") as bar, \
+                (out / "episodes.jsonl").open("a") as log:
+            pending = pool.map_async(_worker, jobs)
+            while not pending.ready() or not queue.empty():
+                try:
+                    rec = queue.get(timeout=0.5)
+                except Empty:
+                    continue
+                if rec.get("bound_only"):
+                    continue  # merged below
+                log.write(json.dumps(rec) + "\n")  # kept at once: a run cut off resumes from here
+                log.flush()
+                outcomes[rec["outcome"]] = outcomes.get(rec["outcome"], 0) + 1
+                bar.set_postfix(outcomes, refresh=False)
+                bar.update(1)
+            results = [r for recs in pending.get() for r in recs]  # re-raises a worker's exception
+        bounds = {(r["task"], r["episode"]): r for r in results if r.get("bound_only")}
+        for r in records:
+            b = bounds.get((r["task"], r["episode"]))
+            if b is not None:
+                r.update({k: v for k, v in b.items() if k.startswith("clairvoyant")})
+        records.extend(r for r in results if not r.get("bound_only"))
+    records.sort(key=lambda r: (tasks.index(r["task"]), r["episode"]))
     with (out / "episodes.jsonl").open("w") as f:
-        for r in sorted(records, key=lambda r: (r["task"], r["episode"])):
+        for r in records:
             f.write(json.dumps(r) + "\n")
-    summary = {"controller": controller, "scenario": scenario, "seed": seed, "flow_scale": flow_scale,
-               "noise_level": noise_level, "warm_up_s": warm_up_s,
-               "models": {t: m for t in tasks if (m := model_of(controller, t, checkpoint)) is not None},
+    summary = {**settings, "bound": bound,
                "per_task": {t: aggregate([r for r in records if r["task"] == t]) for t in tasks},
                "overall": aggregate(records)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     (out / "table.md").write_text(markdown_table(summary))
     return summary
+
+
+def render(scenario: str, task: str, controller: str, episode: int, seed: int, out: Path,
+           checkpoint: str | None = None, flow_scale: float = 1.0, noise_level: int = 0,
+           max_steps: int = EPISODE_STEPS, tracker_params: str | None = None,
+           warm_up_s: float = EPISODE_WARM_UP_S) -> dict:
+    """Drive episode ``episode`` of ``task`` again (the evaluation's paired episode: the same traffic, start and
+    noise) with the vehicles recorded, and draw it as the demo does: ``out/render/<task>_<episode>.gif`` (the
+    animation) and ``.png`` (the time series). Where ``out`` holds an evaluation, the settings must be its
+    (:func:`check_resume`) and the drive must end as its record did (else RuntimeError). Returns the record."""
+    from idc_bridge.report import animate_episode, plot_episode
+
+    if episode < 0:
+        raise ValueError(f"--render needs an episode number >= 0, got {episode}")
+    job = EvalJob(scenario, task, controller, checkpoint, [episode], seed, flow_scale, noise_level, max_steps,
+                  tracker_params, warm_up_s, bound=False)
+    recorded = None
+    folder = next((json.loads((out / n).read_text()) for n in ("evaluation.json", "summary.json")
+                   if (out / n).exists()), None)
+    if folder is not None:
+        tasks = folder.get("tasks", list(folder.get("per_task", {})))
+        if task not in tasks:
+            raise ValueError(f"--render: {out} holds no {task} episodes (its tasks: {tasks})")
+        records = check_resume(out, run_settings(scenario, tasks, controller, seed, checkpoint, flow_scale,
+                                                 noise_level, max_steps, tracker_params, warm_up_s), tasks)
+        recorded = next((r for r in records if r["task"] == task and r["episode"] == episode), None)
+    runner = _Episodes(job)
+    try:
+        rec, log = runner.run(episode, record_vehicles=True)
+    finally:
+        runner.close()
+    if recorded is not None and (recorded["outcome"], recorded["steps"]) != (rec["outcome"], rec["steps"]):
+        raise RuntimeError(f"--render: {task} episode {episode} ended {rec['outcome']} after {rec['steps']} steps, "
+                           f"but {out}/episodes.jsonl records {recorded['outcome']} after {recorded['steps']}")
+    folder = out / "render"
+    folder.mkdir(parents=True, exist_ok=True)
+    name = f"{task}_{episode}"
+    plot_episode(log, folder / f"{name}.png")
+    animate_episode(log, runner.scenario, runner.paths, folder / f"{name}.gif")
+    return rec
