@@ -253,3 +253,23 @@ def test_bad_lattice_input_is_refused():
     lat = Lattice.build(0.0, 10.0, -3.0, 1.5, ClairvoyantSettings())
     with pytest.raises(ValueError, match="columns"):
         fastest_pass(lat, 0, np.ones((5, 3), bool), np.zeros(5, bool), None, 10)
+
+
+def test_the_search_reads_the_traffic_only_as_far_as_it_needs(left):
+    from idc_training.clairvoyant import CHUNK_STEPS
+
+    sc, ctx, paths = left
+    calls = []
+
+    def more():  # an empty road, one step at a time
+        calls.append(1)
+        return VehicleArrays.empty(), "green"
+
+    rec = TrafficRecord([VehicleArrays.empty()], ["green"], more, limit=1200)
+    ego0 = start_on(paths[0], stop_s(ctx, paths[0]) - 20.0)
+    b = episode_bound(ctx, paths, ego0, rec)
+    steps = round(b["clairvoyant_s"] / DT)
+    assert steps < 200
+    assert steps <= len(calls) <= steps + CHUNK_STEPS + round(ctx.settings.yield_gap_s / DT)
+    with pytest.raises(ValueError, match="2 vehicle steps but 1 light states"):
+        TrafficRecord([VehicleArrays.empty()] * 2, ["green"])
