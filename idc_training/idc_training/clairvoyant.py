@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Mapping, NamedTuple, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numba as nb
 import numpy as np
@@ -380,7 +380,8 @@ def record_traffic(env, steps: int) -> TrafficRecord:
         env.sim.step()
         return read()
 
-    return TrafficRecord([read()[0]], [read()[1]], more, steps)
+    vehicles, light = read()
+    return TrafficRecord([vehicles], [light], more, steps)
 
 
 # ----------------------------------------------------------------------------------------------------- the bound

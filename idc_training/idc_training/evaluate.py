@@ -100,7 +100,8 @@ class NoisyInputs:
         e[:2] += r.normal(0.0, NOISE_P[L], 2)
         e[4] += math.radians(r.normal(0.0, NOISE_PHI_DEG[L]))
         n = len(vehicles.x)
-        v = VehicleArrays(vehicles.x + r.normal(0, NOISE_OTHER_XYV[L], n), vehicles.y + r.normal(0, NOISE_OTHER_XYV[L], n),
+        v = VehicleArrays(vehicles.x + r.normal(0, NOISE_OTHER_XYV[L], n),
+                          vehicles.y + r.normal(0, NOISE_OTHER_XYV[L], n),
                           vehicles.heading + np.radians(r.normal(0, NOISE_OTHER_PHI_DEG[L], n)),
                           vehicles.speed + r.normal(0, NOISE_OTHER_XYV[L], n), vehicles.route, vehicles.length,
                           vehicles.width, vehicles.ids)
@@ -379,7 +380,8 @@ TABLE_ROWS = (("compute time upper quantile [ms]", "compute_ms_upper_quantile", 
               ("failures (decision > 1 s)", "failures", "{}"),
               ("red-light violations", "red_light_violations", "{}"),
               ("success rate", "success_rate", "{:.2f}"),
-              ("passed by queue ahead at start", "outcomes_by_queue_ahead", format_queue_outcomes), ("episodes", "episodes", "{}"))
+              ("passed by queue ahead at start", "outcomes_by_queue_ahead", format_queue_outcomes),
+              ("episodes", "episodes", "{}"))
 
 
 def format_metric(metrics: dict, key: str, fmt: str) -> str:
