@@ -313,13 +313,17 @@ class NodeProcesses:
                 raise RuntimeError(f"{what} not ready within {timeout_s:.0f} s (logs in {self.folder})")
             time.sleep(0.05)
 
-    def stop(self) -> dict[str, int | None]:
-        """SIGINT to every process (the bridge first), then wait; one that does not end is killed."""
+    def interrupt(self) -> None:
+        """SIGINT to every process still running (the bridge first), as ``ros2 launch`` stops them."""
         for name in reversed(list(self.procs)):
             if self.procs[name].poll() is None:
                 self.procs[name].send_signal(signal.SIGINT)
-        deadline = time.monotonic() + STOP_TIMEOUT_S
-        for name, p in self.procs.items():
+        self._deadline = time.monotonic() + STOP_TIMEOUT_S
+
+    def wait(self) -> dict[str, int | None]:
+        """Wait for the interrupted processes (:data:`STOP_TIMEOUT_S` in all); one that does not end is killed."""
+        deadline = getattr(self, "_deadline", time.monotonic() + STOP_TIMEOUT_S)
+        for p in self.procs.values():
             try:
                 p.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
@@ -328,6 +332,11 @@ class NodeProcesses:
         for log in self._logs.values():
             log.close()
         return {n: p.returncode for n, p in self.procs.items()}
+
+    def stop(self) -> dict[str, int | None]:
+        """:meth:`interrupt`, then :meth:`wait`."""
+        self.interrupt()
+        return self.wait()
 
     def layout(self, entry_points: dict[str, str]) -> dict:
         return {n: {"pid": p.pid, "entry_point": entry_points.get(n, ""), "command": self.commands[n],
@@ -418,18 +427,28 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
         loop_wall = probe.window[1] - probe.window[0]  # the lock-step loop, from the first /clock
         time.sleep(0.3)  # the last messages reach the monitor and the recorder
     finally:
-        returncodes = procs.stop()
+        procs.interrupt()  # they shut down while this process writes its results
         for ex in executors:
             ex.shutdown()
         for n in nodes:
             n.destroy_node()
         rclpy.try_shutdown(context=ctx)
+        if not finished:  # an error or a timeout: nothing to write, the processes end now
+            procs.wait()
+    try:
+        if not finished:
+            raise RuntimeError(f"the episode did not finish within {timeout_s} s wall time (logs in {procs.folder})")
+        paths = pregenerated_paths(sc, task)
+        log = monitor.log(tctx.signal_group, [p.id for p in paths])
+        log.save(out_dir / "episode.json")
+        if log.t:
+            plot_episode(log, out_dir / "episode.png")
+        if animation and log.t:
+            animate_episode(log, sc, paths, out_dir / "episode.gif")
+    finally:
+        returncodes = procs.wait()
     if record:
         recording = recording_summary(out_dir / "recording")
-    if not finished:
-        raise RuntimeError(f"the episode did not finish within {timeout_s} s wall time (logs in {procs.folder})")
-    paths = pregenerated_paths(sc, task)
-    log = monitor.log(tctx.signal_group, [p.id for p in paths])
     s = log.summary()
     ms = np.asarray([m for m in log.compute_ms if np.isfinite(m)]) if log.compute_ms else np.zeros(1)
     entry = {spec.name: spec.entry_point() for spec in specs}
@@ -447,11 +466,6 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
               "processes": procs.layout(entry), "closed_loop_pid": os.getpid(), "namespace": ns,
               "exit_codes": returncodes, "recording": recording})
     (out_dir / "summary.json").write_text(json.dumps(s, indent=2))
-    log.save(out_dir / "episode.json")
-    if log.t:
-        plot_episode(log, out_dir / "episode.png")
-    if animation and log.t:
-        animate_episode(log, sc, paths, out_dir / "episode.gif")
     return s
 
 

@@ -111,7 +111,7 @@ def test_replay_finds_a_command_that_differs(episode, tmp_path):
     from trajectory_msgs.msg import JointTrajectory
 
     from idc_bridge.recorder import McapRecording
-    from idc_bridge.replay import main, replay
+    from idc_bridge.replay import main
 
     s, out = episode
     src = out / "recording"
@@ -137,11 +137,12 @@ def test_replay_finds_a_command_that_differs(episode, tmp_path):
                     data = serialize_message(msg)
             w.add(channel.topic, schema.name, data, message.log_time)
         w.close()
-    report = replay(dst)
+    assert main([str(dst), "--json", str(tmp_path / "report.json")]) == 1  # exit code 1: something differs
+    report = json.loads((tmp_path / "report.json").read_text())
     assert not report["ok"] and report["tracker"]["differing"] == 1
     row = report["tracker"]["differences"][0]
     assert row["stamp_s"] == pytest.approx(changed_at) and row["diff"] == pytest.approx(0.25)
-    assert main([str(dst)]) == 1
+    assert report["fusion"]["differing"] == 0  # the CAN log was not changed
 
 
 def test_replay_of_a_folder_without_recording_says_so(tmp_path, capsys):
