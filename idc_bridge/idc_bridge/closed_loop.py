@@ -482,8 +482,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--record", action="store_true",
                     help="record the drive into OUT/recording/ (drive.mcap, can.blf) for python -m idc_bridge.replay")
     args = ap.parse_args(argv)
-    s = run(args.task, args.out, args.scenario, args.seed, args.start_before_stop, args.start_speed,
-            not args.no_animation, max_steps=args.max_steps, record=args.record)
+    try:
+        s = run(args.task, args.out, args.scenario, args.seed, args.start_before_stop, args.start_speed,
+                not args.no_animation, max_steps=args.max_steps, record=args.record)
+    except (KeyError, FileNotFoundError, LookupError, RuntimeError) as exc:
+        print(f"closed_loop: {exc.args[0] if isinstance(exc, KeyError) else exc}", file=sys.stderr)
+        return 1
     print(json.dumps(s, indent=2))
     lat, cpu = s["latency_ms"], s["tracker_cpu_ms"]
 

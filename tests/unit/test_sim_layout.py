@@ -74,3 +74,11 @@ def test_launch_descriptions_build_with_their_arguments(name, nodes):
         timers = [a for a in actions if isinstance(a, TimerAction)]
         assert [e.node_executable for t in timers for e in t.describe_sub_entities()] == ["bridge"]
         assert [type(a).__name__ for a in actions].count("ExecuteProcess") == 1  # the hub (socketcand default)
+
+
+def test_closed_loop_refuses_an_unknown_task_before_starting_anything(tmp_path, capsys):
+    from idc_bridge.closed_loop import main
+
+    assert main(["--task", "nope", "--out", str(tmp_path), "--no-animation"]) == 1
+    assert "unknown task 'nope'" in capsys.readouterr().err
+    assert not (tmp_path / "nodes").exists()  # no process was started
