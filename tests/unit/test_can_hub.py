@@ -77,3 +77,17 @@ def test_protocol_lines():
     for bad in ("< send 123 2 1 >", "< sent 123 1 0 >", "< send 12 1 0 >", "< send 123 1 zz >"):
         with pytest.raises(ValueError):
             parse_send(bad)
+
+
+def test_hub_clients_answers_from_another_connection(hub):
+    from idc_bridge.can_hub import hub_clients
+
+    assert hub_clients(hub.host, hub.port, "vcan_test") == 0
+    a, b = _bus(hub), _bus(hub, "vcan_other")
+    try:
+        _wait_active(hub, 2)
+        assert hub_clients(hub.host, hub.port, "vcan_test") == 1 and hub_clients(hub.host, hub.port, "vcan_other") == 1
+        assert hub.active_clients() == 2  # the queries are no clients
+    finally:
+        a.shutdown()
+        b.shutdown()
