@@ -7,7 +7,9 @@ exit line (what :class:`~idc_control.outcome.EpisodeJudge` calls passed, so the 
 * within the ego's limits: accelerations in [a_min, a_max] of :class:`~idc_control.vehicle.VehicleParams`, the
   stack's speed limit (:attr:`ConstraintSettings.speed_limit_mps`) and, in curves, the lateral acceleration of the
   planner's and the governor's curve limit (sqrt(a_lat / |curvature|));
-* lawfully: never crossing the stop line while the ego's light is red (the judge's red wall), and, for a task
+* lawfully: never crossing the stop line while the ego's light is red (the judge's red wall), nor at yellow from
+  where it could still stop braking at ``yellow_decel_mps2`` (the stack's wall at yellow:
+  :func:`~idc_control.situation.red_wall_active`), and, for a task
   that gives way (``yield_to``), out of the priority route's conflict strip from ``yield_gap_s`` before each
   priority vehicle reaches it until it has left it (the yield wall's rule, with the arrival times known);
 * without relying on anybody reacting to it: the other vehicles drive as they did in the episode's traffic
@@ -40,7 +42,8 @@ import numpy as np
 from idc_control.constraints import ConstraintSettings
 from idc_control.lateral_governor import GovernorSettings
 from idc_control.outcome import EpisodeJudge
-from idc_control.situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, TaskContext, yield_zones
+from idc_control.situation import (FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext,
+                                   yield_zones)
 from idc_planning.path import Path
 from idc_planning.planner import curve_speed_limit
 from idc_planning.settings import setting
@@ -61,6 +64,10 @@ class ClairvoyantSettings:
             "curve limit; 0 = no curve limit (the ego model's linear tyres have none)")
     accel_levels: int = setting(1, ge=1, le=4, doc="accelerations are multiples of a_max / this (the lattice's "
                                                    "resolution: speeds in steps of dt a_max / this)")
+    yellow_decel_mps2: float = setting(
+        EncoderSettings().yellow_decel_mps2, ge=0.0, le=10.0,
+        doc="at yellow the stop line holds an ego that can still stop before it braking at this [m/s^2], as the "
+            "stack's wall does; 0 = only red holds it (the judge counts only entering at red)")
 
 
 @dataclass(frozen=True)
@@ -127,6 +134,20 @@ class FastestPass:
         return None if self.steps is None else self.steps * DT
 
 
+#: the ego's light as the search reads it; a light state that is none of these holds the ego as red does
+LIGHT_CODE = {"green": 0, "yellow": 1, "red": 2}
+
+
+def light_codes(lights) -> np.ndarray:
+    """Light states (names, or booleans: red) as int8 :data:`LIGHT_CODE`."""
+    a = np.asarray(lights)
+    if a.dtype == bool:
+        return (a * 2).astype(np.int8)
+    if a.dtype.kind in "iu":
+        return a.astype(np.int8)
+    return np.array([LIGHT_CODE.get(str(x), 2) for x in a], dtype=np.int8)
+
+
 def pack(cells: np.ndarray) -> np.ndarray:
     """Boolean cells (..., C) as bit words (..., ceil(C / 64)) uint64: cell c is bit c % 64 of word c // 64."""
     b = np.packbits(np.asarray(cells, dtype=bool), axis=-1, bitorder="little")
@@ -143,50 +164,102 @@ def unpack(words: np.ndarray, n_cells: int) -> np.ndarray:
 
 
 @nb.njit(cache=True)
-def _advance(reach, free, red, wall, speed_ok, pass_cell, up, down, history):
-    """Carry the reachable set ``reach`` (J, W) bit words over the steps of ``free`` (n, W) (the cells free at
-    the next n steps); ``red`` (n,): the ego's light red before each of them; ``wall``: the last cell
-    before the stop line (-1: none). Returns the number of steps done until a cell beyond ``pass_cell`` was reached
-    (-1: not within them; -2: nothing reachable any more). ``history`` (n, J, W): the sets after each step."""
+def _carry(src, dst, moved, free, speed_ok, up, down, wall, hold):
+    """One step of the ego model for the cells ``src`` (J, W) into ``dst``: row j moves j cells (x += dt v), then
+    up to ``up`` rows up or ``down`` rows down (braking below 0 stops the car: rows 1..down reach row 0); kept
+    where ``free`` (W,) and ``speed_ok`` (J, W) allow. ``hold``: no step from ``wall`` or before it to beyond it."""
+    J, W = src.shape
+    full = np.uint64(0xFFFFFFFFFFFFFFFF)
+    for j in range(J):
+        q, r = j >> 6, j & 63
+        for w in range(W - 1, -1, -1):
+            lo = w - q
+            val = np.uint64(0)
+            if lo >= 0:
+                val = src[j, lo] << np.uint64(r) if r else src[j, lo]
+                if r and lo >= 1:
+                    val |= src[j, lo - 1] >> np.uint64(64 - r)
+            moved[j, w] = val
+        if hold and wall >= 0:
+            for c in range(wall + 1, min(wall + 1 + j, W * 64)):
+                moved[j, c >> 6] &= full ^ (np.uint64(1) << np.uint64(c & 63))
+    for j in range(J):
+        for w in range(W):
+            val = moved[j, w]
+            for d in range(1, up + 1):
+                if j - d >= 0:
+                    val |= moved[j - d, w]
+            for d in range(1, down + 1):
+                if j + d < J:
+                    val |= moved[j + d, w]
+            dst[j, w] = val & free[w] & speed_ok[j, w]
+
+
+@nb.njit(cache=True)
+def _hold_stoppable(reach, held, wall, yellow_src):
+    """Yellow begins: move the cells from which the ego can still stop before the line (per row j, cells up to
+    ``yellow_src[j]``, and not past ``wall``) from ``reach`` to ``held``."""
+    J, W = reach.shape
+    for j in range(J):
+        lim = min(wall, yellow_src[j])
+        if lim < 0:
+            continue
+        for w in range(min(lim >> 6, W - 1) + 1):
+            b = lim - w * 64
+            mask = np.uint64(0xFFFFFFFFFFFFFFFF) if b >= 63 else (np.uint64(1) << np.uint64(b + 1)) - np.uint64(1)
+            held[j, w] |= reach[j, w] & mask
+            reach[j, w] &= ~mask
+
+
+@nb.njit(cache=True)
+def _advance(reach, held, free, light, prev, wall, yellow_src, speed_ok, pass_cell, up, down, hist_reach,
+             hist_held):
+    """Carry the reachable cells over the steps of ``free`` (n, W) (the cells free at the next n steps).
+
+    ``reach`` (J, W): the cells free to cross the stop line (``wall``: the last cell before it, -1: none) unless the
+    light is red; ``held`` (J, W): the cells that could still stop when the light turned yellow, which may not
+    cross it until green. ``light`` (n,): the ego's light before each step (:data:`LIGHT_CODE`), ``prev`` the one
+    before the first; ``yellow_src`` (J,): per row, the last cell from which the ego can still stop before the line.
+    Returns the steps done until a cell beyond ``pass_cell`` was reached (-1: not within them; -2: nothing
+    reachable any more). ``hist_reach``, ``hist_held`` (n or 0, J, W): the sets after each step."""
     J, W = reach.shape
     moved = np.zeros_like(reach)
-    full = np.uint64(0xFFFFFFFFFFFFFFFF)
+    nxt = np.zeros_like(reach)
     for i in range(free.shape[0]):
-        for j in range(J):  # x_{k+1} = x_k + dt v_k: row j moves j cells
-            q, r = j >> 6, j & 63
-            for w in range(W - 1, -1, -1):
-                lo = w - q
-                val = np.uint64(0)
-                if lo >= 0:
-                    val = reach[j, lo] << np.uint64(r) if r else reach[j, lo]
-                    if r and lo >= 1:
-                        val |= reach[j, lo - 1] >> np.uint64(64 - r)
-                moved[j, w] = val
-        if wall >= 0 and red[i]:
-            for j in range(1, J):  # from the wall or before it to beyond it while red: the judge's red_light
-                for c in range(wall + 1, min(wall + 1 + j, W * 64)):
-                    moved[j, c >> 6] &= full ^ (np.uint64(1) << np.uint64(c & 63))
+        light_i = light[i]
+        if light_i == 1 and prev != 1:
+            if wall >= 0:
+                _hold_stoppable(reach, held, wall, yellow_src)
+        elif light_i != 1:
+            for j in range(J):
+                for w in range(W):
+                    reach[j, w] |= held[j, w]
+                    held[j, w] = 0
+        prev = light_i
+        _carry(reach, nxt, moved, free[i], speed_ok, up, down, wall, light_i == 2)
+        reach[:] = nxt
+        alive = False
+        for j in range(J):
+            for w in range(W):
+                if held[j, w]:
+                    alive = True
+        if alive:
+            _carry(held, nxt, moved, free[i], speed_ok, up, down, wall, True)
+            held[:] = nxt
         alive = False
         passed = False
         for j in range(J):
             for w in range(W):
-                val = moved[j, w]
-                for d in range(1, up + 1):
-                    if j - d >= 0:
-                        val |= moved[j - d, w]
-                for d in range(1, down + 1):  # braking below 0 stops the car: rows 1..down reach row 0
-                    if j + d < J:
-                        val |= moved[j + d, w]
-                val &= free[i, w] & speed_ok[j, w]
-                reach[j, w] = val
-                if val:
+                val = reach[j, w]
+                if val or held[j, w]:
                     alive = True
-                    if w * 64 + 63 > pass_cell:
-                        first = pass_cell + 1 - w * 64
-                        if first <= 0 or (val >> np.uint64(first)) != 0:
-                            passed = True
-        if history.shape[0]:
-            history[i] = reach
+                if val and w * 64 + 63 > pass_cell:
+                    first = pass_cell + 1 - w * 64
+                    if first <= 0 or (val >> np.uint64(first)) != 0:
+                        passed = True
+        if hist_reach.shape[0]:
+            hist_reach[i] = reach
+            hist_held[i] = held
         if passed:
             return i + 1
         if not alive:
@@ -198,41 +271,53 @@ class PassSearch:
     """:func:`fastest_pass` step by step: ``advance`` over the next steps' free cells as they become known."""
 
     def __init__(self, lattice: Lattice, start_row: int, wall_cell: int | None, pass_cell: int,
-                 speed_ok: np.ndarray | None = None, profile: bool = False) -> None:
+                 speed_ok: np.ndarray | None = None, profile: bool = False, yellow_decel_mps2: float = 0.0) -> None:
         J, C = lattice.n_rows, lattice.n_cells
         if not 0 <= start_row < J:
             raise ValueError(f"fastest_pass: start row {start_row} outside the lattice's 0..{J - 1}")
         self.lattice, self.wall, self.pass_cell = lattice, -1 if wall_cell is None else int(wall_cell), pass_cell
+        # per row, the last cell from which its speed still stops with the front at the line (0.5 m before the wall)
+        if yellow_decel_mps2 > 0.0 and wall_cell is not None:
+            stop = lattice.v() ** 2 / (2.0 * yellow_decel_mps2) + 0.5
+            self.yellow_src = np.floor(self.wall - stop / lattice.ds + 1e-9).astype(np.int64)
+        else:
+            self.yellow_src = np.full(J, -(10 ** 9), dtype=np.int64)  # yellow holds nobody
         start = np.zeros((J, C), dtype=bool)
         start[start_row, 0] = True
         self.reach = pack(start)
+        self.held = np.zeros_like(self.reach)
         self.speed_ok = pack(np.ones((J, C), bool) if speed_ok is None else speed_ok)
         self.steps = 0  # steps carried so far
         self.result: int | None = None  # the pass step, once found
         self.dead = False
-        self.history = [self.reach.copy()[None]] if profile else None
-        self.red: list[bool] = []
+        self.prev = 0  # the light before step 0 counts as green: a start at yellow is its onset
+        self.history = [(self.reach.copy()[None], self.held.copy()[None])] if profile else None
+        self.light: list[int] = []
 
     @property
     def done(self) -> bool:
         return self.result is not None or self.dead
 
-    def advance(self, free: np.ndarray, red: np.ndarray) -> None:
-        """Carry on over ``len(free)`` steps: ``free`` (n, n_cells) at steps steps + 1 .., ``red`` (n,) at steps
-        steps .. (the light before each step)."""
+    def advance(self, free: np.ndarray, light: np.ndarray) -> None:
+        """Carry on over ``len(free)`` steps: ``free`` (n, n_cells) at steps steps + 1 .., ``light`` (n,) at steps
+        steps .. (the light before each step: names, :data:`LIGHT_CODE`, or True for red)."""
         if self.done or not len(free):
             return
         if free.shape[1] != self.lattice.n_cells:
             raise ValueError(f"fastest_pass: free has {free.shape[1]} columns, the lattice {self.lattice.n_cells}")
         J, W = self.reach.shape
-        hist = np.zeros((len(free) if self.history is not None else 0, J, W), np.uint64)
-        red = np.asarray(red, dtype=np.bool_)[:len(free)]
-        done = _advance(self.reach, pack(free), red, self.wall, self.speed_ok, self.pass_cell,
-                        self.lattice.up, self.lattice.down, hist)
+        n_hist = len(free) if self.history is not None else 0
+        hist = np.zeros((n_hist, J, W), np.uint64), np.zeros((n_hist, J, W), np.uint64)
+        light = light_codes(light)[:len(free)]
+        if len(light) < len(free):
+            raise ValueError(f"fastest_pass: {len(free)} steps but the light of {len(light)}")
+        done = _advance(self.reach, self.held, pack(free), light, self.prev, self.wall, self.yellow_src,
+                        self.speed_ok, self.pass_cell, self.lattice.up, self.lattice.down, *hist)
         n = len(free) if done < 0 else done
+        self.prev = int(light[n - 1])
         if self.history is not None:
-            self.history.append(hist[:n])
-            self.red.extend(bool(x) for x in red[:n])
+            self.history.append((hist[0][:n], hist[1][:n]))
+            self.light.extend(int(x) for x in light[:n])
         self.steps += n
         if done > 0:
             self.result = self.steps
@@ -244,53 +329,62 @@ class PassSearch:
             return FastestPass(None)
         if self.history is None:
             return FastestPass(self.result)
-        return _backtrack(self.lattice, np.concatenate(self.history), np.array(self.red), self.wall,
-                          self.pass_cell, self.result)
+        return _backtrack(self, np.concatenate([h[0] for h in self.history]),
+                          np.concatenate([h[1] for h in self.history]))
 
 
 def fastest_pass(lattice: Lattice, start_row: int, free: np.ndarray, red: np.ndarray, wall_cell: int | None,
-                 pass_cell: int, speed_ok: np.ndarray | None = None, profile: bool = False) -> FastestPass:
+                 pass_cell: int, speed_ok: np.ndarray | None = None, profile: bool = False,
+                 yellow_decel_mps2: float = 0.0) -> FastestPass:
     """Earliest step at which a cell beyond column ``pass_cell`` is reachable from (``start_row``, column 0).
 
     ``free`` (K + 1, n_cells): where the ego's centre may be at each step 0..K (step 0 is not checked, as the
-    judge does not check it); ``red`` (>= K,): whether the ego's light is red at each step, which forbids the step
-    from a column <= ``wall_cell`` to one beyond it (None: no stop line ahead); ``speed_ok`` (n_rows, n_cells):
-    the speeds allowed at each position (None: all). ``profile``: also return a fastest profile.
+    judge does not check it); ``red`` (>= K,): whether the ego's light is red at each step (or its
+    :data:`LIGHT_CODE`), which forbids the step from a column <= ``wall_cell`` to one beyond it (None: no stop
+    line ahead), at yellow from where it could stop at ``yellow_decel_mps2`` (0: never); ``speed_ok`` (n_rows,
+    n_cells): the speeds allowed at each position (None: all). ``profile``: also return a fastest profile.
     """
     if free.shape[1] != lattice.n_cells:
         raise ValueError(f"fastest_pass: free has {free.shape[1]} columns, the lattice {lattice.n_cells}")
-    search = PassSearch(lattice, start_row, wall_cell, pass_cell, speed_ok, profile)
-    search.advance(free[1:], np.asarray(red)[:len(free) - 1])
+    search = PassSearch(lattice, start_row, wall_cell, pass_cell, speed_ok, profile, yellow_decel_mps2)
+    search.advance(free[1:], light_codes(red)[:len(free) - 1])
     return search.outcome()
 
 
-def _backtrack(lattice: Lattice, history: np.ndarray, red: np.ndarray, wall_cell: int, pass_cell: int,
-               steps: int) -> FastestPass:
-    """A profile through the kept reachable sets (steps + 1, J, W) that ends past ``pass_cell`` at ``steps``."""
-    C = lattice.n_cells
-    last = unpack(history[steps], C)
-    rows, cols = np.nonzero(last[:, pass_cell + 1:])
-    j, c = int(rows[0]), int(cols[0]) + pass_cell + 1
+def _backtrack(search: PassSearch, reach: np.ndarray, held: np.ndarray) -> FastestPass:
+    """A profile through the kept reachable sets ``reach``, ``held`` (steps + 1, J, W) of ``search`` that ends past
+    its pass cell at its pass step: from the last cell back, a predecessor at every step under the same rules."""
+    lat, C, wall, steps = search.lattice, search.lattice.n_cells, search.wall, search.result
+    light = np.array(search.light)
+    stoppable = np.arange(C)[None, :] <= np.minimum(wall, search.yellow_src)[:, None]
+    last = unpack(reach[steps], C)
+    rows, cols = np.nonzero(last[:, search.pass_cell + 1:])
+    j, c, layer = int(rows[0]), int(cols[0]) + search.pass_cell + 1, "reach"
     path = [(j, c)]
     for k in range(steps - 1, -1, -1):
-        prev = unpack(history[k], C)
+        a, h = unpack(reach[k], C), unpack(held[k], C)
+        before = light[k - 1] if k else 0
+        if light[k] == 1 and before != 1 and wall >= 0:  # yellow begins: the stoppable cells are held
+            a, h = a & ~stoppable, h | (a & stoppable)
+        elif light[k] != 1:
+            a, h = a | h, np.zeros_like(h)
+        src, hold = (a, light[k] == 2) if layer == "reach" else (h, True)
         found = None
-        lo, hi = (0, lattice.down) if j == 0 else (max(j - lattice.up, 0), min(j + lattice.down, lattice.n_rows - 1))
+        lo, hi = (0, lat.down) if j == 0 else (max(j - lat.up, 0), min(j + lat.down, lat.n_rows - 1))
         for jp in range(lo, hi + 1):
             cp = c - jp
-            if cp < 0 or not prev[jp, cp]:
-                continue
-            if wall_cell >= 0 and bool(red[k]) and cp <= wall_cell < c:
+            if cp < 0 or not src[jp, cp] or (hold and wall >= 0 and cp <= wall < c):
                 continue
             found = (jp, cp)
             break
         if found is None:  # cannot happen: every kept cell has a predecessor
             raise RuntimeError(f"clairvoyant profile: no predecessor of row {j}, column {c} at step {k + 1}")
         j, c = found
+        layer = "reach" if unpack(reach[k], C)[j, c] else "held"
         path.append(found)
     path.reverse()
     rows_, cols_ = np.array(path).T
-    return FastestPass(steps, lattice.s0 + lattice.ds * cols_, lattice.dv * rows_)
+    return FastestPass(steps, lat.s0 + lat.ds * cols_, lat.dv * rows_)
 
 
 # --------------------------------------------------------------------------------------------- recorded traffic
@@ -362,9 +456,9 @@ class TrafficRecord:
         step = np.concatenate([np.full(len(self._cols[0][k]), k) for k in range(k0, k1 + 1)])
         return Rows(step.astype(int), *(np.concatenate(c[k0:k1 + 1]) for c in self._cols))
 
-    def red(self, k0: int, k1: int) -> np.ndarray:
-        """Whether the ego's light is red at steps ``k0`` .. ``k1``."""
-        return np.array([light == "red" for light in self.lights[k0:k1 + 1]], dtype=bool)
+    def light_codes(self, k0: int, k1: int) -> np.ndarray:
+        """The ego's light at steps ``k0`` .. ``k1`` as :data:`LIGHT_CODE`."""
+        return light_codes(self.lights[k0:k1 + 1])
 
 
 def record_traffic(env, steps: int) -> TrafficRecord:
@@ -434,7 +528,7 @@ class PathBound:
             limit = np.interp(s_cells, path.s, curve_speed_limit(path.curvature, settings.lateral_accel_mps2))
             speed_ok = lat.v()[:, None] <= limit[None, :] + 1e-9
         self.search = PassSearch(lat, lat.row(float(ego0[2])), lat.cell(s_wall) if s_wall >= self.s_start else None,
-                                 lat.cell(self.s_pass), speed_ok, profile)
+                                 lat.cell(self.s_pass), speed_ok, profile, settings.yellow_decel_mps2)
         self.seen = np.zeros(0, dtype=bool)  # per vehicle number: first recorded already
         self.ignored = np.zeros(0, dtype=bool)  # per vehicle number: a follower of the own route
 
@@ -458,7 +552,7 @@ class PathBound:
             for d in range(1, self.lead + 1):  # out of the strip yield_gap_s before a priority vehicle is in it
                 closed[:-d] |= occupied[d:]
             free[np.ix_(closed[1:k1 - k0 + 1], strip)] = False
-        self.search.advance(free, traffic.red(k0, k1 - 1))
+        self.search.advance(free, traffic.light_codes(k0, k1 - 1))
 
     def _note_followers(self, rows: Rows, n_vehicles: int) -> None:
         """Vehicles of the ego's own route behind its start when first recorded: its followers, which never pass it

@@ -87,6 +87,24 @@ def test_red_light_until_10_s_holds_the_ego_at_the_stop_line():
     assert r.v[crossed] > 7.0  # and through it at speed, not from a standstill
 
 
+def test_yellow_holds_an_ego_that_can_stop_and_lets_one_go_that_cannot():
+    lat, free = grid(60.0, 300)
+    light = np.array(["yellow"] * 30 + ["red"] * 70 + ["green"] * 201)  # yellow 3 s, red until 10 s
+
+    def crossing(v0, wall, decel):
+        r = fastest_pass(lat, lat.row(v0), free, light, lat.cell(wall), lat.cell(60.0), profile=True,
+                         yellow_decel_mps2=decel)
+        return int(np.flatnonzero(r.s > wall)[0]), r
+
+    # 6 m/s, 20 m before the line: it could stop (6 m at 3 m/s^2), so it must, and waits for green
+    k, r = crossing(6.0, 20.0, 3.0)
+    assert k >= 101
+    assert crossing(6.0, 20.0, 0.0)[0] < 30  # the judge alone would let it through at yellow
+    # 9 m/s, 10 m before the line: it cannot stop (13.5 m), so it goes before red
+    k, r = crossing(9.0, 10.0, 3.0)
+    assert k < 30 and r.time_s < 7.0
+
+
 def test_a_car_in_the_conflict_zone_over_3_to_6_s_is_passed_after():
     lat, free = grid(40.0, 200, boxes=[(20.0, 25.0, 3.0, 6.0)])
     r = run(lat, free, distance=40.0, profile=True)
