@@ -7,9 +7,9 @@ exit line (what :class:`~idc_control.outcome.EpisodeJudge` calls passed, so the 
 * within the ego's limits: accelerations in [a_min, a_max] of :class:`~idc_control.vehicle.VehicleParams`, the
   stack's speed limit (:attr:`ConstraintSettings.speed_limit_mps`) and, in curves, the lateral acceleration of the
   planner's and the governor's curve limit (sqrt(a_lat / |curvature|));
-* lawfully: never crossing the stop line while the ego's light is red (the judge's red wall), nor at yellow from
-  where it could still stop braking at ``yellow_decel_mps2`` (the stack's wall at yellow:
-  :func:`~idc_control.situation.red_wall_active`), and, for a task
+* lawfully: never crossing the stop line while the ego's light is red (the judge's red wall), nor at yellow if it
+  could still stop before the line braking at ``yellow_decel_mps2`` when the yellow began (the stack's wall at
+  yellow, :func:`~idc_control.situation.red_wall_active`; an ego that could not stop then may go), and, for a task
   that gives way (``yield_to``), out of the priority route's conflict strip from ``yield_gap_s`` before each
   priority vehicle reaches it until it has left it (the yield wall's rule, with the arrival times known);
 * without relying on anybody reacting to it: the other vehicles drive as they did in the episode's traffic
@@ -21,9 +21,9 @@ exit line (what :class:`~idc_control.outcome.EpisodeJudge` calls passed, so the 
 The search is exact on a lattice (:class:`Lattice`): the ego model's own discrete step (x_{k+1} = x_k + dt v_k,
 v_{k+1} = v_k + dt a_k, kept >= 0), accelerations in multiples of a_max / ``accel_levels``, so speeds are multiples
 of dv = dt a_max / levels and positions multiples of dt dv: every lattice state is reached exactly. The
-reachable set of (speed, position) cells is carried forward step by step (a breadth-first dynamic program over
-passing each vehicle before or after it, all at once), and the first step with a reachable cell past the line is
-the bound. The vehicles' occupancy of the path is a boolean (step, position) grid, from the collision
+reachable set of (speed, position) cells is carried forward step by step as bit words (a breadth-first dynamic
+program over passing each vehicle before or after it, all at once; during yellow the cells held at its onset are
+a second set), and the first step with a reachable cell past the line is the bound. The vehicles' occupancy of the path is a boolean (step, position) grid, from the collision
 distance between the ego's two circles at each path point and every vehicle's two circles.
 
 The start lateral offset and heading error (< 0.5 m, 0.1 rad) are left out: the ego is on the path. Between
