@@ -23,8 +23,9 @@ v_{k+1} = v_k + dt a_k, kept >= 0), accelerations in multiples of a_max / ``acce
 of dv = dt a_max / levels and positions multiples of dt dv: every lattice state is reached exactly. The
 reachable set of (speed, position) cells is carried forward step by step as bit words (a breadth-first dynamic
 program over passing each vehicle before or after it, all at once; during yellow the cells held at its onset are
-a second set), and the first step with a reachable cell past the line is the bound. The vehicles' occupancy of the path is a boolean (step, position) grid, from the collision
-distance between the ego's two circles at each path point and every vehicle's two circles.
+a second set), and the first step with a reachable cell past the line is the bound. The vehicles' occupancy of
+the path is a boolean (step, position) grid, from the collision distance between the ego's two circles at each
+path point and every vehicle's two circles.
 
 The start lateral offset and heading error (< 0.5 m, 0.1 rad) are left out: the ego is on the path. Between
 candidate paths the bound takes the fastest; a change between them on the way is not searched.
