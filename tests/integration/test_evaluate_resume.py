@@ -77,3 +77,53 @@ def test_render_draws_an_episode_of_the_folder_as_it_ended(tmp_path, monkeypatch
         main(args)
     assert main([*args[:6], "6", *args[7:]]) == 2  # one line, before any episode runs
     assert "differs from the folder's (seed: folder 5, now 6)" in capsys.readouterr().err
+
+
+def test_the_bounds_profile_keeps_clear_of_the_replayed_traffic_by_the_judges_own_test(tmp_path):
+    """A left-turn episode's traffic replayed without the ego: the fastest profile the bound found, placed on its
+    path step by step, never collides with a vehicle by :func:`~idc_control.constraints.collided` (the judge's
+    test), followers exempt, and never crosses the stop line at red."""
+    import numpy as np
+
+    from idc_control.constraints import ConstraintSettings, collided
+    from idc_control.situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, TaskContext
+    from idc_planning.planner import pregenerated_paths
+    from idc_planning.resources import resolve_config
+    from idc_planning.scenario import load_scenario
+    from idc_training.clairvoyant import PathBound, record_traffic, search_bounds
+    from idc_training.config import EnvSettings
+    from idc_training.env import SamplingEnv
+    from idc_training.evaluate import episode_seed
+
+    sc = load_scenario(resolve_config(SC))
+    ctx, paths = TaskContext(sc, "left"), pregenerated_paths(sc, "left")
+    env = SamplingEnv(ctx, paths, EnvSettings(warm_up_s=0.0), seed=0, cache_dir=str(tmp_path / "cache"))
+    try:
+        env.restart_traffic(episode_seed(0, 0, 0), 60.0, phase_spread_s=sc.cycle_s)
+        env.reset()
+        ego0 = env.ego.copy()
+        traffic = record_traffic(env, 1200)
+        searches = [PathBound(ctx, p, ego0, profile=True) for p in paths]
+        search_bounds(searches, traffic)
+    finally:
+        env.close()
+    best = min((s for s in searches if s.search.result is not None), key=lambda s: s.search.result)
+    r = best.search.outcome()
+    assert 20.0 < r.time_s < 60.0  # it waits for the oncoming flow, then goes
+    xy, heading, _ = best.path.at_arc_length(r.s)
+    s_wall = float(np.dot(ctx.entry_lane.end - best.path.xy[0], ctx.entry_lane.direction)) - 2.4 + 0.5
+    for k in range(1, r.steps + 1):
+        ego = np.array([xy[k, 0], xy[k, 1], r.v[k], 0.0, heading[k], 0.0])
+        rows = traffic.rows(k, k)
+        keep = ~best.ignored[rows.vehicle]
+        dx, dy = rows.x - ego[0], rows.y - ego[1]
+        lon = dx * np.cos(ego[4]) + dy * np.sin(ego[4])
+        lat = -dx * np.sin(ego[4]) + dy * np.cos(ego[4])
+        follower = (lon < 0) & (np.abs(lat) < FOLLOWER_LATERAL_M) & (
+            np.cos(rows.heading - ego[4]) > np.cos(FOLLOWER_CONE_RAD))
+        sel = keep & ~follower
+        others = np.stack([rows.x[sel], rows.y[sel], np.zeros(sel.sum()), rows.heading[sel]], -1)
+        # the occupancy is sampled every 0.1 m: allow that much on the 2.5 m collision distance
+        assert not collided(ego, others, ConstraintSettings(collision_distance_m=2.4)), k
+        if traffic.lights[k - 1] == "red":
+            assert not (r.s[k - 1] <= s_wall < r.s[k]), k
