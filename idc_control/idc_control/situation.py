@@ -320,6 +320,10 @@ def yield_zones(ctx: TaskContext, paths: PathArrays) -> list[YieldZone]:
 
 
 _CIRCLES = ConstraintSettings()  # the vehicle-circle geometry the wall's stand-off follows
+#: the ego held by a yield wall stops with its centre at the strip's edge (s_in), give or take the shield's
+#: tolerance: it is committed (no wall) only when it could not stop within this far [m] past the edge, not when
+#: it creeps up to the edge
+YIELD_COMMIT_M = 1.0
 
 
 def time_to_cover(distance: float, v0: float, accel: float, v_max: float) -> float:
@@ -345,8 +349,8 @@ def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, light
     the path speed) must have left the strip ``yield_gap_s`` before any priority vehicle reaches it (from its
     speed; accelerating at the traffic's accel while its light is green). A priority vehicle that has passed the
     crossing, or that stands before its stop line at red or yellow and can stop there, is no threat. Once the
-    ego cannot stop before the strip any more (at ``yellow_decel_mps2``) or its centre is in it, it is
-    committed: no wall (it must not stop inside the strip). ``segment0``: the ego's nearest segment on path 0
+    ego cannot stop before the strip any more (at ``yellow_decel_mps2``, within ``YIELD_COMMIT_M`` past its
+    edge) or its centre is that far in it, it is committed: no wall (it must not stop inside the strip). ``segment0``: the ego's nearest segment on path 0
     if the caller has it (else it is searched).
     """
     s = ctx.settings
@@ -364,7 +368,8 @@ def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, light
     route = np.asarray(vehicles.route, int) if len(vehicles.x) else np.zeros(0, int)
     for z in zones:
         room = z.s_in - s_ego
-        if room < 0.3 or room > s.yield_view_m or v * v / (2.0 * s.yellow_decel_mps2) > room:
+        stopping_m = v * v / (2.0 * s.yellow_decel_mps2)
+        if room < -YIELD_COMMIT_M or room > s.yield_view_m or stopping_m > room + YIELD_COMMIT_M:
             continue
         t_clear = time_to_cover(z.s_out - s_ego, v, s.yield_accel_mps2, max(z.v_max, 1.0))
         green = lights.get(z.signal_group, "red") == "green"

@@ -278,11 +278,15 @@ def test_yield_wall_not_shown_to_a_committed_ego(crossroad):
     (z,) = yield_zones(ctx, arrays)
     threat = _vehicles(crossroad, [("ud", -5.625, 10.0, -math.pi / 2, 8.0)])
     lights = {"ns": "green"}
-    for ego in (_at_path(arrays, z.s_in + 1.0, 2.0),  # centre in the strip
+    for ego in (_at_path(arrays, z.s_in + 1.5, 2.0),  # centre in the strip
                 _at_path(arrays, z.s_in - 4.0, 6.0),  # 6 m/s needs 6 m to stop at 3 m/s^2: cannot stop before it
                 _at_path(arrays, z.s_in - 45.0, 8.0)):  # far upstream (beyond yield_view_m)
         assert not _has_wall(build_situation(ctx, ego, threat, lights, arrays, 0), z)
     assert _has_wall(build_situation(ctx, _at_path(arrays, z.s_in - 8.0), threat, lights, arrays, 0), z)
+    # an ego the wall has held creeps up to the strip's edge (the shield's tolerance): it can still stop, so it
+    # is not committed, and the wall stays while the oncoming car is near (else it would drive into its path)
+    for creeping in (_at_path(arrays, z.s_in - 0.05, 0.5), _at_path(arrays, z.s_in + 0.1, 0.3)):
+        assert _has_wall(build_situation(ctx, creeping, threat, lights, arrays, 0), z)
     ctx_off = TaskContext(crossroad, "left", EncoderSettings(yield_wall=False))
     assert not _has_wall(build_situation(ctx_off, _at_path(arrays, z.s_in - 8.0), threat, lights, arrays, 0), z)
 
