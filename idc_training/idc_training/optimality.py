@@ -11,15 +11,17 @@ For every state and every candidate path, on one :func:`~idc_control.situation.b
 * Ipopt solves the OCP the checkpoint was trained on (:class:`TrainedOCPController`): the training config's
   horizon, cost weights and constraint settings, and GEP's prediction of the others (:class:`SystemModel`, own-
   route leaders braking where the config says so). From two starts, the path-following one of the MPC baseline
-  and the actor's own rollout, the cheaper kept: the OCP is not convex, and the actor's trajectory is a
-  feasible point the optimum cannot be worse than;
+  and the actor's own rollout, the cheaper kept: the OCP is not convex, and where the actor's trajectory is
+  feasible the optimum cannot be worse than it;
 * the critic's value and the actor's first action are computed on the same observation the tracker computes
   (:func:`~idc_control.situation.encode`, which the tracker's compiled observer is tested equal to); the
   tracker's pick is the critic's argmin, MPC's the argmin of its optimal objective (penalty included, as
   :meth:`MPCController.decide`);
 * the actor is also rolled through GEP's model for the horizon (:func:`actor_rollout`): the cost the critic was
   regressed on, which splits the critic's error into regression error (critic vs rollout) and the actor's
-  suboptimality (rollout vs optimum).
+  suboptimality (rollout vs optimum);
+* on the critic's path, Ipopt solves once more with the first control fixed to the actor's: ``Q*(x, u_actor) -
+  V*(x)`` says what the actor's first action costs, however far it is from Ipopt's.
 
 Where GEP and the OCP differ, by construction: GEP penalizes violations (``rho * violation^2``, rho up to the
 checkpoint's ``rho``), the OCP keeps vehicle and road constraints with an exact L1 + L2 slack penalty
@@ -31,12 +33,12 @@ baseline x_1..x_T, so the controller here switches x_T's constraints off.
 Writes ``DIR/summary.json`` (per task: the numbers of :func:`task_summary` and the goals), ``DIR/pairs.csv`` (a row
 per state and path), ``DIR/states.json`` (per state), ``DIR/<task>_values.png`` (critic and actor-rollout cost
 against MPC's cost per path) and ``DIR/<task>_actions.png`` (first-action differences against speed and distance
-to the nearest vehicle).
+to the nearest vehicle); with ``--trace-steps``, ``DIR/<task>_trace.png`` and ``.json``: the same comparison along
+IDC's first episode, the paper's Exp. 1 figure on IDC's own states. Results: docs/OPTIMALITY.md.
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -776,16 +778,17 @@ def format_table(summary: dict) -> str:
     """The per-task numbers as a markdown table."""
     rows = (("states (clear decisions)", lambda t: f"{t['states']} ({t['clear_states']})"),
             ("path agreement, clear / all", lambda t: f"{_pct(t['path_agreement'])} / {_pct(t['path_agreement_all'])}"),
-            ("path agreement, MPC gap > 1 / > 10", lambda t: f"{_pct(t['path_agreement_gap_1'])} "
-                                                           f"({t['states_gap_1']}) / {_pct(t['path_agreement_gap_10'])} "
-                                                           f"({t['states_gap_10']})"),
+            ("path agreement, MPC gap > 1 / > 10",
+             lambda t: f"{_pct(t['path_agreement_gap_1'])} ({t['states_gap_1']}) / "
+                       f"{_pct(t['path_agreement_gap_10'])} ({t['states_gap_10']})"),
             ("RMS steering diff [rad], all / MPC's path", lambda t: f"{_num(t['rms_steer_rad'], 3)} / "
                                                                     f"{_num(t['rms_steer_picked_rad'], 3)}"),
             ("RMS accel diff [m/s^2], all / MPC's path", lambda t: f"{_num(t['rms_accel_mps2'], 2)} / "
                                                                    f"{_num(t['rms_accel_picked_mps2'], 2)}"),
             ("RMS realized accel diff [m/s^2]", lambda t: _num(t["rms_accel_realized_mps2"], 2)),
             ("actor's first action: Q* - V* median / p90 (rel. median)",
-             lambda t: f"{_num(t['regret_median'], 2)} / {_num(t['regret_p90'], 2)} ({_pct(t['regret_rel_median'])})"),
+             lambda t: f"{_num(t['regret_median'], 2)} / {_num(t['regret_p90'], 2)} "
+                       f"({_pct(t['regret_rel_median'])})"),
             ("Spearman critic vs J*", lambda t: _num(t["spearman"], 2)),
             ("median rel. error critic vs J*", lambda t: _pct(t["median_rel_error"])),
             ("median abs. error critic vs J*", lambda t: _num(t["median_abs_error"], 2)),

@@ -171,7 +171,8 @@ def test_summary_counts_agreement_only_on_clear_decisions():
     assert s["states_gap_1"] == 1 and s["path_agreement_gap_1"] == 1.0  # only the first: gap 1.1
     assert s["states_gap_10"] == 0 and math.isnan(s["path_agreement_gap_10"])
     assert s["rms_steer_rad"] == pytest.approx(0.1) and s["rms_accel_mps2"] == pytest.approx(0.3)
-    rel = np.abs(np.array([1, 2, 2, 1, 2, 1]) - np.array([1.1, 2.2, 1, 2, 1, 1.05])) / np.array([1.1, 2.2, 1, 2, 1, 1.05])
+    j = np.array([1.1, 2.2, 1, 2, 1, 1.05])
+    rel = np.abs(np.array([1, 2, 2, 1, 2, 1]) - j) / j
     assert s["median_rel_error"] == pytest.approx(float(np.median(rel)))
     assert -1.0 <= s["spearman"] <= 1.0
 
@@ -184,8 +185,8 @@ def test_realized_acceleration_stops_at_standstill():
 def test_command_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     out = tmp_path / "opt"
-    assert main(["experiment", "optimality", "--task", "right", "--states", "4", "--episodes", "1",
-                 "--max-steps", "15", "--seed", "3", "--trace-steps", "10", "--trace-every", "5", "--out", str(out)]) == 0
+    assert main(["experiment", "optimality", "--task", "right", "--states", "4", "--episodes", "1", "--max-steps",
+                 "15", "--seed", "3", "--trace-steps", "10", "--trace-every", "5", "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     t = summary["tasks"]["right"]
     assert t["states"] == 4 and t["pairs"] == 4 * len(json.loads((out / "states.json").read_text())[0]["paths"])
