@@ -132,6 +132,7 @@ class SafetyShield:
                       np.array([a[2] for a in arms], float), np.array([a[3] for a in arms], float))
         self._margin = self.s.road_margin_m  # this solve's road margin (see _set_limits)
         self._delta_tail: float | None = None  # this solve's stop angle for the stopping condition [rad]
+        self._stop_path = kernels.NO_STOP_PATH  # this solve's path the stop steers along (stop_rollout)
         self._qp = None
         if settings.solver == "daqp":  # dense Hessian; the first n_u rows of A (identity) go in as simple bounds
             self._H = 2.0 * np.diag(w)
@@ -234,7 +235,7 @@ class SafetyShield:
             self._model, self.dt, self.p.a_min,
             self.c.circle_offset_m, self._tail_steps, self._reaction_steps, TAIL_LATERAL_M, math.cos(TAIL_CONE_RAD),
             s.stopping_tail_standing_mps, s.stopping_others_decel_mps2, others_pred, states.shape[0] - 1,
-            s.stopping_merging_brake))
+            s.stopping_merging_brake, self._stop_path))
 
     def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray
                ) -> tuple[np.ndarray, bool, bool, float]:
@@ -279,7 +280,7 @@ class SafetyShield:
 
     def solve(self, x0: np.ndarray, u_policy: np.ndarray, others_pred: np.ndarray,
               delta_hold: float | None = None, delta_rate: float | None = None,
-              delta_stop: float | None = None) -> ShieldResult:
+              delta_stop: float | None = None, stop_path: tuple | None = None) -> ShieldResult:
         """The safe command for ego state ``x0`` given the policy's ``u_policy`` and the others' prediction.
 
         A command is safe when its sequence keeps the horizon's constraints and, from the horizon's end, the ego
@@ -290,14 +291,18 @@ class SafetyShield:
         one (a steering actuator's rate). ``delta_stop`` [rad] is the front-wheel angle of the controlled stop
         (e.g. one that follows the path, within the rate of ``delta_hold``); without it the stop holds
         ``delta_hold`` (else the policy's angle); the stopping condition is checked for that same stop (given
-        ``delta_stop``), else with the sequence's last angle held. Where no sequence is found, the fallback:
-        braking at ``a_min``.
+        ``delta_stop``), else with the sequence's last angle held. ``stop_path`` (:meth:`stop_path`) is the path
+        the controlled stop follows (the tracker's path-keeping stop steers back onto it every cycle): the
+        stopping condition then checks the stop steered along it after the reaction time, not a constant angle
+        (which, from a horizon that ends turning, would swerve the checked stop away from what it must stop for).
+        Where no sequence is found, the fallback: braking at ``a_min``.
         """
         n = self.s.steps
         x0 = np.ascontiguousarray(x0, dtype=float)
         others_pred = np.ascontiguousarray(others_pred, dtype=float)
         self._bounds(delta_hold, delta_rate)
         u_ref = np.clip(np.asarray(u_policy, dtype=float), self._lo[:2], self._hi[:2])
+        self._stop_path = kernels.NO_STOP_PATH if stop_path is None else stop_path
         if delta_stop is not None and math.isfinite(delta_stop):
             stop = float(np.clip(delta_stop, self._lo[0], self._hi[0]))
             self._delta_tail = stop
@@ -383,6 +388,16 @@ class SafetyShield:
         if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
             return None
         return res.x
+
+    def stop_path(self, xy: np.ndarray, heading: np.ndarray, curvature: np.ndarray, lookahead_s: float) -> tuple:
+        """A path for :meth:`solve`'s ``stop_path``: points (N, 2) [m], heading (N,) [rad], curvature (N,)
+        [1/m], steered by pure pursuit ``lookahead_s`` [s] ahead (at least MIN_LOOKAHEAD_M)."""
+        from .lateral_governor import MIN_LOOKAHEAD_M
+
+        n = len(xy)
+        return (np.ascontiguousarray(xy, dtype=float), np.ascontiguousarray(heading, dtype=float),
+                np.ascontiguousarray(np.resize(np.asarray(curvature, dtype=float), n)),
+                np.array([self.p.wheelbase, lookahead_s, MIN_LOOKAHEAD_M, self.p.delta_max]))
 
     def brake(self, x0: np.ndarray, others_pred: np.ndarray, delta: float) -> ShieldResult:
         """The fallback (braking at ``a_min``, the front wheels at ``delta`` [rad]) from ``x0``, as a result;

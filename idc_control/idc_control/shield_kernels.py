@@ -183,15 +183,75 @@ def _closer_than(x, others, selected, limit, offset, work):
 
 
 @nb.njit(cache=True)
+def _nearest_point(xy, x, y, start):
+    """Index of the point of ``xy`` (N, 2) nearest to (x, y), searched from ``start`` (-1: all points)."""
+    n = xy.shape[0]
+    if start < 0:
+        best, best_d = 0, math.inf
+        for i in range(n):
+            d = (xy[i, 0] - x) ** 2 + (xy[i, 1] - y) ** 2
+            if d < best_d:
+                best, best_d = i, d
+        return best
+    i = start
+    d = (xy[i, 0] - x) ** 2 + (xy[i, 1] - y) ** 2
+    while i + 1 < n:
+        d_next = (xy[i + 1, 0] - x) ** 2 + (xy[i + 1, 1] - y) ** 2
+        if d_next > d:
+            break
+        i, d = i + 1, d_next
+    return i
+
+
+@nb.njit(cache=True)
+def stop_rollout(x0, u_end, p, dt, a_brake, reaction_steps, stop_path, out):
+    """The controlled stop from ``x0`` into ``out`` (steps+1, 6): ``u_end`` (2,) kept for ``reaction_steps``,
+    then ``a_brake`` [m/s^2]. ``stop_path`` = (xy (N, 2), heading (N,), curvature (N,), [wheelbase, lookahead_s,
+    min_lookahead_m, delta_max]) with N >= 2: the wheels follow that path by pure pursuit (the arc to the path
+    point ``lookahead_s`` ahead at the present speed, as the tracker's path-keeping stop steers,
+    :func:`~idc_control.lateral_governor.pursuit_steering`); with N < 2 they stay at ``u_end[0]``."""
+    xy, heading, curv, geo = stop_path
+    follow = xy.shape[0] >= 2
+    wheelbase, lookahead_s, min_lookahead, delta_max = geo[0], geo[1], geo[2], geo[3]
+    px, py, v, vy, phi, w = x0[0], x0[1], x0[2], x0[3], x0[4], x0[5]
+    out[0, 0], out[0, 1], out[0, 2], out[0, 3], out[0, 4], out[0, 5] = px, py, v, vy, phi, w
+    i = _nearest_point(xy, px, py, -1) if follow else 0
+    for k in range(out.shape[0] - 1):
+        delta, a = u_end[0], u_end[1]
+        if k >= reaction_steps:
+            a = a_brake
+            if follow:
+                i = _nearest_point(xy, px, py, i)
+                c, s = math.cos(heading[i]), math.sin(heading[i])
+                lateral = -s * (px - xy[i, 0]) + c * (py - xy[i, 1])  # > 0: left of the path
+                d_phi = phi - heading[i]
+                d_phi = math.atan2(math.sin(d_phi), math.cos(d_phi))
+                ld = max(v * lookahead_s, min_lookahead)
+                target = -(lateral + ld * math.sin(d_phi))
+                delta = math.atan(wheelbase * (curv[min(i, curv.shape[0] - 1)] + 2.0 * target / (ld * ld)))
+                delta = min(max(delta, -delta_max), delta_max)
+        px, py, v, vy, phi, w = _terms(px, py, v, vy, phi, w, delta, a, p, dt, _cos, _sin)
+        if v < 0.0:
+            v = 0.0
+        out[k + 1, 0], out[k + 1, 1], out[k + 1, 2] = px, py, v
+        out[k + 1, 3], out[k + 1, 4], out[k + 1, 5] = vy, phi, w
+
+
+#: ``stop_path`` of a stop that holds its wheel angle (:func:`stop_rollout`)
+NO_STOP_PATH = (np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(4))
+
+
+@nb.njit(cache=True)
 def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, offset, max_steps, reaction_steps,
-                       lateral_m, cos_cone, standing_mps, others_decel, others_on, n_end, merging_brake):
+                       lateral_m, cos_cone, standing_mps, others_decel, others_on, n_end, merging_brake,
+                       stop_path):
     """Whether the ego can still brake to a standstill from ``x_end`` (the horizon's last state, ``t_end`` [s]
     from now) without coming closer than ``limit`` (M, 2, 2) to any vehicle in or across its path: the terminal
     stopping condition.
 
     The ego keeps its last command ``u_end`` (2,) for ``reaction_steps`` steps of ``dt`` [s] (the reaction time),
-    then brakes at ``a_brake`` [m/s^2] with the front wheels held at ``u_end[0]``, for at most ``max_steps``
-    steps in all. The others (``others_now`` (M, 4), now) brake from now at ``others_decel`` [m/s^2] (> 0) to a
+    then brakes at ``a_brake`` [m/s^2] steering as :func:`stop_rollout` says (along ``stop_path``, or the wheels
+    held at ``u_end[0]``), for at most ``max_steps`` steps in all. The others (``others_now`` (M, 4), now) brake from now at ``others_decel`` [m/s^2] (> 0) to a
     stop on their heading, or drive on at constant speed (``others_decel`` <= 0). Checked are those ahead of the
     ego at ``t_end``: leaders (within ``lateral_m`` [m] of its axis and heading within the cone ``cos_cone``) and
     every vehicle slower than ``standing_mps`` [m/s] whatever its heading (a car standing across the path, a
@@ -234,12 +294,8 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
                 any_leader = True
     if not any_leader:
         return True
-    brake = np.empty((max_steps, 2))
-    for k in range(max_steps):
-        brake[k, 0] = u_end[0]
-        brake[k, 1] = u_end[1] if k < reaction_steps else a_brake
     states = np.empty((max_steps + 1, 6))
-    rollout(x_end, brake, p, dt, states)
+    stop_rollout(x_end, u_end, p, dt, a_brake, reaction_steps, stop_path, states)
     others_k = others_now.copy()
     braked_on = others_now.copy()
     f_lo = np.zeros(m_count)
@@ -402,7 +458,10 @@ def warm_up() -> None:
     is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))
     rollout_is_safe(x0, u, others, limit, p, 0.1, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)), states)
     stopping_tail_safe(states[-1], np.array([0.0, 0.0]), others[0], 0.2, limit, p, 0.1, -3.0, 1.4, 40, 2, 2.0, 0.7,
-                       0.5, 3.0, others, 2, True)
+                       0.5, 3.0, others, 2, True, NO_STOP_PATH)
+    path = (np.array([[0.0, 0.0], [0.0, 10.0]]), np.full(2, math.pi / 2), np.zeros(2), np.array([2.8, 1.0, 3.0, 0.4]))
+    stopping_tail_safe(states[-1], np.array([0.0, 0.0]), others[0], 0.2, limit, p, 0.1, -3.0, 1.4, 40, 2, 2.0, 0.7,
+                       0.5, 3.0, others, 2, True, path)
     road_excess(x0, 1.4, dirs, stops, ranges, signs, 1.0)
     rows = 4 + 4 + 8
     linearize(x0, u, states, others, limit, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,

@@ -133,6 +133,7 @@ class Tracker:
         self.segments: np.ndarray | None = None
         self.ceilings: list[np.ndarray] = []
         self.curvatures: list[np.ndarray] = []
+        self.stop_paths: list[tuple] = []  # per candidate, the path a controlled stop follows (shield.stop_path)
         self.input_counts: dict[str, int] = {}  # input rules applied since start (idc_control.inputs)
         self.memory = TrackMemory(settings.hold_missing_s, self.shield.dt)
         self.reset()  # chosen, stop_path (the candidate a path-keeping stop follows; -1: none), last_command
@@ -158,6 +159,8 @@ class Tracker:
         on = governor.enabled_for(self.ctx.task)
         self.ceilings = [speed_ceiling(p, governor) for p in self.paths] if on else []
         self.curvatures = [p.curvature for p in self.paths]
+        self.stop_paths = [self.shield.stop_path(p.xy, p.heading, p.curvature, STOP_LOOKAHEAD_S)
+                           for p in self.paths]
         self.segments = None
         self.chosen = -1
         self.stop_path = -1
@@ -321,8 +324,9 @@ class Tracker:
             rate = self.settings.max_steering_rate_rps * self.shield.dt or None
             path_stop = self.settings.stop_steering == "path"
             stop = self._stop_steering(obs, seg, float(ego[2])) if path_stop else None
-            res: ShieldResult = self.shield.solve(ego, target, others_pred, delta_hold=float(self.last_command[0]),
-                                                  delta_rate=rate, delta_stop=stop)
+            res: ShieldResult = self.shield.solve(
+                ego, target, others_pred, delta_hold=float(self.last_command[0]), delta_rate=rate, delta_stop=stop,
+                stop_path=self.stop_paths[self.stop_path] if path_stop else None)
             if self.braking and res.status == "corrected" and ego[2] > BRAKE_RELEASE_MPS:
                 # a stop in progress goes on until the policy's own action is safe again or the ego stands: a
                 # correction that swerves or eases off the brake is checked on a stop it would no longer drive

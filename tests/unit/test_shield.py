@@ -479,3 +479,20 @@ def test_stopping_condition_assumes_a_car_turning_into_the_ego_s_lane_may_brake_
         results[merging_brake] = shield.solve(x0, np.array([0.0, 1.5]), pred)
     assert results[False].status == "pass"
     assert results[True].status == "corrected" and results[True].u[1] < 0.0
+
+
+def test_stopping_condition_checks_the_stop_the_fallback_drives_along_the_path():
+    # the policy swerves left (0.25 rad for the whole horizon) towards a car standing 20 m ahead on the path.
+    # Held at that angle, the checked stop curves away from the car; the tracker's controlled stop steers back
+    # onto the path, into the car: given the path, the condition checks that stop and brakes now
+    shield = SafetyShield(P, RoadBounds.for_task(SC, "straight"))
+    y = np.linspace(-80.0, 0.0, 161)
+    path = shield.stop_path(np.stack([np.full_like(y, 5.625), y], -1), np.full(len(y), math.pi / 2),
+                            np.zeros(len(y)), 1.0)
+    x0 = np.array([5.625, -60.0, 7.0, 0.0, math.pi / 2, 0.0])
+    pred = shield.predict_others(np.array([[5.625, -40.0, 0.0, math.pi / 2]]), np.zeros(1), SC,
+                                 shield.prediction_steps)
+    held = shield.solve(x0, np.array([0.25, 1.5]), pred, delta_stop=0.25)
+    along = shield.solve(x0, np.array([0.25, 1.5]), pred, delta_stop=0.25, stop_path=path)
+    assert held.u[1] > 1.0
+    assert along.u[1] < 0.0
