@@ -1,1 +1,2 @@
-"""Static path planning for Integrated Decision and Control: scenario model, cubic Bezier candidate paths, path queries and the planner node."""
+"""Static path planning for Integrated Decision and Control: scenario model, cubic Bezier candidate paths, path
+queries and the planner node."""
