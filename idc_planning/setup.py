@@ -37,7 +37,8 @@ setup(
     zip_safe=False,
     maintainer="IDC maintainers",
     maintainer_email="idc@example.com",
-    description="Static path planning for Integrated Decision and Control: scenario model, cubic Bezier candidate paths, path queries and the planner node.",
+    description=("Static path planning for Integrated Decision and Control: scenario model, cubic Bezier "
+                 "candidate paths, path queries and the planner node."),
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
