@@ -750,8 +750,9 @@ def can_report(snap: CanSnapshot, tx: Mapping[str, int]) -> tuple[int, str, dict
     """Level, message and key/values of the CAN bus for ``/diagnostics`` from a receiver snapshot and the
     sender's statistics (:meth:`CanSender.snapshot_stats`).
 
-    Keys: ``bus_state`` (one of :data:`BUS_STATES`; python-can's ``BusState.ERROR`` reads as BUS_OFF), ``frames_rx``, ``accepted``, ``rejected``, ``ignored`` (frames of messages this receiver
-    does not track, e.g. our own commands), ``error_frames``, ``reject.<MESSAGE>.<reason>`` and
+    Keys: ``bus_state`` (one of :data:`BUS_STATES`; python-can's ``BusState.ERROR`` reads as BUS_OFF),
+    ``frames_rx``, ``accepted``, ``rejected``, ``ignored`` (frames of messages this receiver does not track,
+    e.g. our own commands), ``error_frames``, ``reject.<MESSAGE>.<reason>`` and
     ``reject.<kind>`` (refused frames by message and reason), ``error.<class>`` (error frames by class),
     ``entered.<STATE>`` (state changes), ``rx.*`` / ``tx.*`` bus opens, reopens and errors, ``frames_tx``,
     ``send_errors``, ``tx_dropped``, ``producer_errors``, ``sent.<id>`` and ``last_error``.
