@@ -87,7 +87,7 @@ def read_recording(mcap_path: Path) -> Recorded:
                               if c in channels}
             needed = [f"{ns}/idc/{t}" for t in ("ego_state", "surrounding_vehicles", "traffic_lights", "control_cmd",
                                                  "candidate_paths", "engage_state")] + ["/diagnostics"]
-            for schema, channel, message, msg in reader.iter_decoded_messages(topics=needed, log_time_order=False):
+            for _, channel, message, msg in reader.iter_decoded_messages(topics=needed, log_time_order=False):
                 topic = channel.topic
                 if topic == f"{ns}/idc/ego_state":
                     rec.ego[_stamp(msg.header)] = msg
