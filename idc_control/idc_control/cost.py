@@ -3,7 +3,8 @@
 ``l = w_p dp^2 + w_v dv^2 + w_vlat v_lat^2 + w_phi dphi^2 + w_omega omega^2 + w_delta delta^2 + w_a a^2
 + w_alat (v_lon omega)^2`` with ``dp`` the lateral error to the path, ``dv`` the speed error, ``dphi`` the
 heading error [rad]; ``v_lon omega`` is the lateral (centripetal) acceleration, the larger half of the
-comfort index (docs/ARCHITECTURE.md). Neither preset weights it (0); training can (``TrainConfig.lateral_accel_weight``).
+comfort index (docs/ARCHITECTURE.md). Neither preset weights it (0); training can
+(``TrainConfig.lateral_accel_weight``).
 
 * ``authors`` (default): what the authors trained with (docs/ARCHITECTURE.md): 0.05 dv^2 + 0.8 dp^2 + 30 dphi^2 +
   0.02 omega^2 + 5 delta^2 + 0.05 a^2. Chosen because it is the tuning that produced the paper's results.
