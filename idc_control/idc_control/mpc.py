@@ -261,10 +261,14 @@ class _CandidateProblem:
     def split(self, z: np.ndarray):
         T, M = self.T, self.M
         o = 0
-        X = z[o:o + self.nx].reshape(T, 6); o += self.nx
-        U = z[o:o + self.nu].reshape(T, 2); o += self.nu
-        S = z[o:o + self.ns]; o += self.ns
-        SV = z[o:o + self.nsv].reshape(T, M); o += self.nsv
+        X = z[o:o + self.nx].reshape(T, 6)
+        o += self.nx
+        U = z[o:o + self.nu].reshape(T, 2)
+        o += self.nu
+        S = z[o:o + self.ns]
+        o += self.ns
+        SV = z[o:o + self.nsv].reshape(T, M)
+        o += self.nsv
         SR = z[o:o + self.nsr]
         return X, U, S, SV, SR
 
@@ -431,7 +435,8 @@ class MPCController:
             u0=U[0].copy(), u_seq=U.copy(), x_seq=np.vstack([x0[None], X]),
             cost=tracking + penalty, tracking_cost=tracking,
             success=success, status=str(stats.get("return_status", "")), solve_time_s=solve_time,
-            slack_used=max_slack > st.slack_tolerance_m, max_slack_m=max_slack, iterations=iters, path_s=S.copy(), ref=ref)
+            slack_used=max_slack > st.slack_tolerance_m, max_slack_m=max_slack, iterations=iters, path_s=S.copy(),
+            ref=ref)
 
     def decide(self, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str]) -> MPCDecision:
         """Solve every candidate's OCP and follow the cheapest (failed solves rank last)."""
