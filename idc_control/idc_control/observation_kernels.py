@@ -58,7 +58,8 @@ def advance_segments(px, py, segment, table, iterations, max_step):
 
 @nb.njit(cache=True)
 def red_wall_active(ego, d_out, stop_line, half_length, yellow_decel, light):
-    """:func:`idc_control.situation.red_wall_active` with the light as a code (0 red, 1 yellow, 2 green; any other: red)."""
+    """:func:`idc_control.situation.red_wall_active` with the light as a code (0 red, 1 yellow, 2 green; any
+    other: red)."""
     front_gap = (ego[0] * d_out[0] + ego[1] * d_out[1]) - stop_line - half_length
     if front_gap < -0.5:
         return False
