@@ -251,9 +251,10 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
 
     The ego keeps its last command ``u_end`` (2,) for ``reaction_steps`` steps of ``dt`` [s] (the reaction time),
     then brakes at ``a_brake`` [m/s^2] steering as :func:`stop_rollout` says (along ``stop_path``, or the wheels
-    held at ``u_end[0]``), for at most ``max_steps`` steps in all. The others (``others_now`` (M, 4), now) brake from now at ``others_decel`` [m/s^2] (> 0) to a
-    stop on their heading, or drive on at constant speed (``others_decel`` <= 0). Checked are those ahead of the
-    ego at ``t_end``: leaders (within ``lateral_m`` [m] of its axis and heading within the cone ``cos_cone``) and
+    held at ``u_end[0]``), for at most ``max_steps`` steps in all. The others (``others_now`` (M, 4), now) brake
+    from now at ``others_decel`` [m/s^2] (> 0) to a stop on their heading, or drive on at constant speed
+    (``others_decel`` <= 0). Checked are those ahead of the ego at ``t_end``:
+    leaders (within ``lateral_m`` [m] of its axis and heading within the cone ``cos_cone``) and
     every vehicle slower than ``standing_mps`` [m/s] whatever its heading (a car standing across the path, a
     virtual wall). This is the safe longitudinal distance of Shalev-Shwartz et al. (RSS, 2017) with the
     leader's braking ``others_decel`` and the follower's response time and braking ``a_brake``, evaluated on the
@@ -262,8 +263,8 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
     A driver who does not brake is the other hypothesis: ``others_on`` (K, M, 4) is F_pred continued (constant
     speed, turning in the junction) from now, step ``n_end`` being the horizon's end; every moving vehicle ahead
     that does not come towards the ego (heading within about 96 degrees of its own, at any lateral offset: a car
-    merging into or crossing its path, not oncoming traffic) must not come closer than ``limit`` under it either, over the
-    steps ``others_on`` covers until the ego stands (a car that drives on into a standing ego is not checked
+    merging into or crossing its path, not oncoming traffic) must not come closer than ``limit`` under it either,
+    over the steps ``others_on`` covers until the ego stands (a car that drives on into a standing ego is not checked
     after that: the condition is about the ego's own stop, and checking it would stop the ego for every car
     that will cross its path). With ``merging_brake`` such a car may also start braking at ``others_decel`` at
     any time from now on, along the same predicted path: at each step it is anywhere on that path between where
