@@ -48,7 +48,8 @@ class EncoderSettings:
     relevant_after_m: float = setting(20.0, gt=0.0, doc="vehicles further past their exit line are ignored [m]")
     placeholder_gap_m: float = setting(30.0, gt=0.0, doc="placeholders sit this far beyond the relevant area [m]")
     red_light_vehicles: int = setting(2, ge=0, le=4, doc="virtual stopped vehicles on the stop line while red")
-    yellow_decel_mps2: float = setting(3.0, gt=0.0, doc="yellow counts as red if the ego can stop at this decel [m/s^2]")
+    yellow_decel_mps2: float = setting(3.0, gt=0.0,
+                                       doc="yellow counts as red if the ego can stop at this decel [m/s^2]")
     preview_m: tuple[float, ...] = setting((5.0, 10.0, 20.0), doc="path heading preview distances ahead [m]")
     own_route_leaders_only: bool = setting(
         False, doc="slots of the ego's own route take only vehicles ahead of it (a follower's constant-speed "
@@ -350,8 +351,8 @@ def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, light
     speed; accelerating at the traffic's accel while its light is green). A priority vehicle that has passed the
     crossing, or that stands before its stop line at red or yellow and can stop there, is no threat. Once the
     ego cannot stop before the strip any more (at ``yellow_decel_mps2``, within ``YIELD_COMMIT_M`` past its
-    edge) or its centre is that far in it, it is committed: no wall (it must not stop inside the strip). ``segment0``: the ego's nearest segment on path 0
-    if the caller has it (else it is searched).
+    edge) or its centre is that far in it, it is committed: no wall (it must not stop inside the strip).
+    ``segment0``: the ego's nearest segment on path 0 if the caller has it (else it is searched).
     """
     s = ctx.settings
     if not (s.yield_wall and ctx.spec.yield_to):
