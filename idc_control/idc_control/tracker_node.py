@@ -21,7 +21,6 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path as FsPath
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point
 from nav_msgs.msg import Odometry
