@@ -55,7 +55,8 @@ def ego_step_terms(px, py, v, vy, phi, w, delta, a, p: VehicleParams, dt: float,
         v + dt * (a + vy * w),
         (m * v * vy + dt * ((lf * kf - lr * kr) * w - kf * delta * v - m * v * v * w)) / (m * v - dt * (kf + kr)),
         phi + dt * w,
-        (-iz * w * v - dt * ((lf * kf - lr * kr) * vy - lf * kf * delta * v)) / (dt * (lf * lf * kf + lr * lr * kr) - iz * v),
+        (-iz * w * v - dt * ((lf * kf - lr * kr) * vy - lf * kf * delta * v))
+        / (dt * (lf * lf * kf + lr * lr * kr) - iz * v),
     )
 
 
