@@ -512,7 +512,8 @@ def _validate(spec: ScenarioSpec, source: str) -> Scenario:
             fail(f"{key}.interested", f"each route may appear once, got {seen_routes}")
         for gi, grp in enumerate(task.interested):
             if grp.route not in scenario.routes:
-                fail(f"{key}.interested[{gi}].route", f"unknown route {grp.route!r}; expected one of {sorted(scenario.routes)}")
+                fail(f"{key}.interested[{gi}].route",
+                     f"unknown route {grp.route!r}; expected one of {sorted(scenario.routes)}")
         for yi, code in enumerate(task.yield_to):
             r = scenario.routes.get(code)
             if r is None or r.movement != "straight":
