@@ -299,8 +299,8 @@ def build_parser() -> argparse.ArgumentParser:
                                              "hysteresis and envelope settings IDC uses (default: built-in)")
     ev.add_argument("--warm-up", type=float, default=EPISODE_WARM_UP_S,
                     help="fresh traffic before each episode runs this long [s] plus a uniform part of one signal "
-                         "cycle (default: %(default)s); the left lane is below capacity (150 veh/h), so a longer one does "
-                         "not lengthen its queue")
+                         "cycle (default: %(default)s); the left lane is below capacity (150 veh/h), so a longer "
+                         "one does not lengthen its queue")
     ev.add_argument("--out", required=True, help="output folder")
     ev.add_argument("--resume", action="store_true",
                     help="add the episodes OUT lacks up to --episodes per task (the folder's settings must be these; "
