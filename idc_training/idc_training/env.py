@@ -87,7 +87,7 @@ class SamplingEnv:
         entry = ctx.entry_lane
         in_junction = (s.start_in_junction_fraction > 0.0 and self.rng.random() < s.start_in_junction_fraction
                        and self.sim.light_states().get(ctx.signal_group, "red") in s.start_in_junction_lights)
-        for attempt in range(20):
+        for _ in range(20):
             k = int(self.rng.integers(len(self.paths)))
             path = self.paths[k]
             # arc length of the stop line on this path = lead-in length: its first point is lead_in before.
@@ -142,7 +142,8 @@ class SamplingEnv:
         return [veh.ids[i] for i in hit]
 
     def observe(self) -> Situation:
-        return build_situation(self.ctx, self.ego, self._vehicles(), self.sim.light_states(), self.arrays, self.path_index)
+        return build_situation(self.ctx, self.ego, self._vehicles(), self.sim.light_states(), self.arrays,
+                               self.path_index)
 
     def step(self, action: np.ndarray) -> Outcome | None:
         """Apply a normalized action; returns the outcome if the episode ended."""
