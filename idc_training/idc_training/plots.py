@@ -22,7 +22,8 @@ def plot_training(run: Path) -> list[Path]:
     it = [m["iteration"] for m in metrics]
     fig, axes = plt.subplots(1, 4, figsize=(17, 3.6))
     for ax, key, label in zip(axes, ("J_actor", "J_penalty", "J_critic", "rho"),
-                              ("policy cost J_actor", "penalty J_penalty", "critic loss J_critic", "penalty factor rho")):
+                              ("policy cost J_actor", "penalty J_penalty", "critic loss J_critic",
+                               "penalty factor rho")):
         ax.plot(it, [m[key] for m in metrics], lw=1)
         ax.set_xlabel("iteration")
         ax.set_title(label)
