@@ -9,8 +9,8 @@ Every 0.1 s cycle, :meth:`RuleBasedController.step`
    Each profile puts the ego on the path at the profile's arc length (the present lateral offset decays with
    ``offset_decay_s``) and is checked, all profiles, paths and time steps at once (numpy), against the
    slots of :func:`build_situation` -- the interested vehicles, predicted with F_pred
-   (:func:`~idc_control.prediction.predict_horizon`), and the red-light virtual vehicles, which make the stop-line rule for red
-   (and for yellow where the ego can still stop). A profile is collision-free when no circle pair
+   (:func:`~idc_control.prediction.predict_horizon`), and the red-light virtual vehicles, which make the stop-line
+   rule for red (and for yellow where the ego can still stop). A profile is collision-free when no circle pair
    (:func:`vehicle_distances`) comes closer than ``safe_distance_m`` during the horizon, where it stops
    braking at ``terminal_decel_mps2`` after the horizon, nor where it stops braking from its first step
    against where every other vehicle stops braking hard now (a leader's emergency stop).
