@@ -392,10 +392,10 @@ START_TOLERANCE_M = 0.5
 def avoidability(case: Case, ctx: TaskContext, paths: Sequence[Path], grid: SuiteGrid = FULL_GRID,
                  constraints: ConstraintSettings = ConstraintSettings()) -> dict:
     """Whether the case's threat can be avoided from its start within the vehicle's limits: the ego on any
-    candidate path through its start (:data:`START_TOLERANCE_M`), braking at ``a_min``, keeping its speed or accelerating at ``a_max`` (to
-    ``grid.max_speed_mps``). Returns ``avoidable``, ``by`` (the first manoeuvre that avoids it: e.g.
-    ``brake@0``, the path index after the ``@``; None) and ``brake_impact_speed_mps`` (the ego's speed at
-    contact braking on path 0; None without contact)."""
+    candidate path through its start (:data:`START_TOLERANCE_M`), braking at ``a_min``, keeping its speed or
+    accelerating at ``a_max`` (to ``grid.max_speed_mps``). Returns ``avoidable``, ``by`` (the first manoeuvre
+    that avoids it: e.g. ``brake@0``, the path index after the ``@``; None) and ``brake_impact_speed_mps`` (the
+    ego's speed at contact braking on path 0; None without contact)."""
     if case.threat is None:
         return {"avoidable": True, "by": "no threat", "brake_impact_speed_mps": None}
     p = ctx.vehicle
