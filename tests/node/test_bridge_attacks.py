@@ -375,7 +375,7 @@ def test_frozen_then_backwards_node_clock_brakes(rig):
             time.sleep(1.0)
             assert r.bridge.gate.last.brake_request and words in r.bridge.gate.last.reason
             assert r.car.state()[2] < v_brake
-            assert _wait_for(lambda: r.count(f"gate.clock_{fault}") >= 1, 10.0), r.diags[-1:]
+            assert _wait_for(lambda fault=fault: r.count(f"gate.clock_{fault}") >= 1, 10.0), r.diags[-1:]
             r.car.set_driver_engage(False)  # the driver takes over; the next round engages afresh
             assert _wait_for(lambda: not r.bridge.gate.last.enable, 10.0)
             time.sleep(0.3)
