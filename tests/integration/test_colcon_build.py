@@ -64,7 +64,8 @@ def test_ros2_run_layout(install):
         assert (config / rel).is_file(), rel
         assert (config / rel).read_bytes() == (REPO / "config" / rel).read_bytes(), rel
     # the package itself is installed (not only linked to the source tree)
-    site = install / "idc_planning" / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages"
+    python = f"python{sys.version_info.major}.{sys.version_info.minor}"
+    site = install / "idc_planning" / "lib" / python / "site-packages"
     assert (site / "idc_planning" / "planner_node.py").is_file()
     for pkg in ("idc_control", "idc_bridge"):
         assert (install / pkg / "share" / pkg / "package.xml").is_file()
@@ -99,7 +100,8 @@ def test_installed_packages_resolve_each_config_from_its_own_share(install, tmp_
     dbc, tracker, scenario, models = p.stdout.split()
     assert dbc == str(install / "idc_bridge" / "share" / "idc_bridge" / "config" / "vehicle.dbc")
     assert tracker == str(install / "idc_control" / "share" / "idc_control" / "config" / "tracker.yaml")
-    assert scenario == str(install / "idc_planning" / "share" / "idc_planning" / "config" / "scenarios" / "crossroad.yaml")
+    assert scenario == str(install / "idc_planning" / "share" / "idc_planning" / "config" / "scenarios"
+                           / "crossroad.yaml")
     assert models == str(install / "idc_control" / "share" / "idc_control" / "config" / "models")
 
 
