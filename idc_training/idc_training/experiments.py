@@ -366,6 +366,14 @@ def _not_run(command: str) -> list[str]:
     return [f"not run (run `{command}`)", ""]
 
 
+#: what Exp. 1's two-drive comparison does not show, and where the same-state comparison is
+EXP1_CAVEAT = ('These are two drives: once their trajectories part, their states differ, and this MPC solves the '
+               "baseline's OCP (horizon 25, constant-speed prediction of the others, no lateral-acceleration "
+               "weight), not the one GEP was trained on. How close the critic and the actor are to Ipopt's optimum "
+               'of the training OCP on the same states, per task and path: [OPTIMALITY.md](OPTIMALITY.md) (`python '
+               '-m idc_training experiment optimality`).')
+
+
 def _section_exp1(r: dict | None, folder: Path, fig: Callable[[Path, str], str]) -> list[str]:
     lines = ["## Exp. 1: IDC vs MPC on the same episode (paper Fig. 6)", ""]
     if r is None:
@@ -375,7 +383,8 @@ def _section_exp1(r: dict | None, folder: Path, fig: Callable[[Path, str], str])
               f"(same start: {'yes' if r['same_start'] else 'NO'}), capped at {r['max_steps']} steps "
               f"({r['max_steps'] * DT:.0f} s) because MPC is slow. Same path chosen in "
               + (f"{100 * agree:.0f} %" if agree is not None else "-") + f" of the {r['common_steps']} common steps.",
-              "", "| controller | outcome | steps | compute mean [ms] | p50 [ms] | upper quantile [ms] | p99 [ms] | "
+              "", EXP1_CAVEAT, "",
+              "| controller | outcome | steps | compute mean [ms] | p50 [ms] | upper quantile [ms] | p99 [ms] | "
               "max [ms] | std [ms] |", "|---" * 9 + "|"]
     for c, s in r["controllers"].items():
         lines.append(f"| {c} | {s['outcome']} | {s['steps']} | " + " | ".join(
