@@ -66,8 +66,8 @@ def test_a_pickle_that_would_run_code_is_refused_and_never_runs(malicious, tmp_p
     marker, files = malicious
     ctx = TaskContext(SC, "left")
     for name, path in files.items():
-        for call in (lambda: load_file(path), lambda: read_meta(path), lambda: load_policy(path, ctx),
-                     lambda: load_tracker(path, SC, "left")):
+        for call in (lambda p=path: load_file(p), lambda p=path: read_meta(p), lambda p=path: load_policy(p, ctx),
+                     lambda p=path: load_tracker(p, SC, "left")):
             err = _refusal(call, path, "unreadable checkpoint|would run Python code")
             if name in ("zip", "inside", "raw2"):  # a pickle torch can parse: the object it would build is named
                 assert "would run Python code (posix.system)" in str(err)
@@ -84,7 +84,7 @@ def test_a_manifest_refuses_an_unlisted_file_before_reading_it(malicious, tmp_pa
     manifest.write_text(manifest_text([tmp_path / "listed.pt"], tmp_path))
     assert load_tracker(tmp_path / "listed.pt", SC, "left", manifest=manifest).ctx.task == "left"
     for path in files.values():
-        _refusal(lambda: load_tracker(path, SC, "left", manifest=manifest), path, "is not in the manifest")
+        _refusal(lambda p=path: load_tracker(p, SC, "left", manifest=manifest), path, "is not in the manifest")
     assert not marker.exists()
     # one changed byte (a weight, the file still a valid checkpoint) is refused; so is another shipped model
     data = read_checkpoint(tmp_path / "listed.pt")
