@@ -115,7 +115,8 @@ def test_episodes_are_dealt_once_to_jobs_and_seeded_by_seed_task_and_number_alon
 
 def test_evaluate_refuses_an_unknown_task_by_name_before_any_worker(tmp_path):
     out = tmp_path / "ev"
-    with pytest.raises(KeyError, match=r"crossroad.yaml: unknown task 'uturn'; expected one of \['left', 'right', 'straight'\]"):
+    with pytest.raises(KeyError,
+                       match=r"crossroad.yaml: unknown task 'uturn'; expected one of \['left', 'right', 'straight'\]"):
         evaluate("scenarios/crossroad.yaml", ("left", "uturn"), "idc", episodes=2, seed=0, out=out)
     assert not out.exists()  # nothing started, nothing written
 
