@@ -118,7 +118,8 @@ def test_frozen_inputs_keep_their_weights_while_the_others_learn(scenario):
     cols = frozen_columns(ctx.layout.names, cfg.frozen_inputs)
     names = [ctx.layout.names[i] for i in cols]
     assert names == [n for n in ctx.layout.names if n.startswith(("dl0.", "red0.", "red1."))] and len(names) == 12
-    before = {m: net.net[0].weight.detach().clone() for m, net in (("actor", learner.actor), ("critic", learner.critic))}
+    before = {m: net.net[0].weight.detach().clone()
+              for m, net in (("actor", learner.actor), ("critic", learner.critic))}
     batch = _leader_batch(ctx, learner, 16)  # the stopped leader sits in slot dl0: its inputs get gradients
     for _ in range(3):
         learner.update(batch)
@@ -326,8 +327,8 @@ def test_a_checkpoint_widens_to_a_layout_with_more_routes(scenario, tmp_path):
 
 
 def _left_without_rd(tmp_path, name: str, **task_changes):
-    """A crossroad whose left turn does not watch the E-W left-turners rd (as in checkpoints older than the rd slots), with
-    ``task_changes`` to the left task's definition, and a checkpoint of random weights trained for it."""
+    """A crossroad whose left turn does not watch the E-W left-turners rd (as in checkpoints older than the rd
+    slots), with ``task_changes`` to the left task's definition, and a checkpoint of random weights trained for it."""
     import yaml
 
     data = yaml.safe_load(resolve_config("crossroad").read_text())
