@@ -20,7 +20,8 @@ NORTH = math.pi / 2
 
 @pytest.fixture(scope="module")
 def tracker():
-    tr = load_tracker(resolve_config("models/left.pt"), SC, "left", load_tracker_settings(resolve_config("tracker.yaml")))
+    tr = load_tracker(resolve_config("models/left.pt"), SC, "left",
+                      load_tracker_settings(resolve_config("tracker.yaml")))
     tr.set_candidates(pregenerated_paths(SC, "left"))
     return tr
 
