@@ -306,7 +306,8 @@ def test_torch_and_numpy_give_identical_results():
 def test_torch_float32_and_multi_path():
     a, b = straight_path(), arc_path(10.0, n=201)
     arrays = stack_paths([a, b])
-    arrays_t = arrays.to(lambda x: torch.as_tensor(x, dtype=torch.float32) if x.dtype.kind == "f" else torch.as_tensor(x))
+    arrays_t = arrays.to(
+        lambda x: torch.as_tensor(x, dtype=torch.float32) if x.dtype.kind == "f" else torch.as_tensor(x))
     pts = np.array([[5.0, 2.0], [0.0, 9.0], [8.0, 5.0]])
     path_index = np.array([0, 1, 1])
     previous = np.array([9, 195, 68])
