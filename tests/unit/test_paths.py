@@ -207,7 +207,8 @@ def test_bezier_derivatives():
     np.testing.assert_allclose(d1[-1], 3 * (control[3] - control[2]))
     h = 1e-6
     for f, df in ((lambda tt: bezier(control, tt)[0], d1), (lambda tt: bezier(control, tt)[1], d2)):
-        num = (f(np.clip(t + h, 0, 1)) - f(np.clip(t - h, 0, 1))) / (np.clip(t + h, 0, 1) - np.clip(t - h, 0, 1))[:, None]
+        num = ((f(np.clip(t + h, 0, 1)) - f(np.clip(t - h, 0, 1)))
+               / (np.clip(t + h, 0, 1) - np.clip(t - h, 0, 1))[:, None])
         np.testing.assert_allclose(num, df, rtol=1e-5, atol=1e-5)
 
 
