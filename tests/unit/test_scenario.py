@@ -277,7 +277,8 @@ def test_phase_missing_a_group_state(tmp_path):
 
 def test_yaml_syntax_error(tmp_path):
     path = tmp_path / "syntax.yaml"
-    text = CROSSROAD_YAML.read_text().replace("junction: {x_range_m: [-25.0, 25.0]", "junction: {x_range_m: [-25.0, 25.0")
+    text = CROSSROAD_YAML.read_text().replace("junction: {x_range_m: [-25.0, 25.0]",
+                                              "junction: {x_range_m: [-25.0, 25.0")
     path.write_text(text)
     with pytest.raises(SettingsError) as exc:
         load_scenario(path)
