@@ -154,7 +154,8 @@ anyfloat = st.floats(allow_nan=True, allow_infinity=True, width=64)
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(anyfloat, min_size=6, max_size=6),
        st.lists(st.tuples(anyfloat, anyfloat, anyfloat, anyfloat, st.integers(-5, 20)), max_size=6),
-       st.dictionaries(st.sampled_from(["ns", "ew", "right", "bogus"]), st.sampled_from(["red", "yellow", "green", "?"])))
+       st.dictionaries(st.sampled_from(["ns", "ew", "right", "bogus"]),
+                       st.sampled_from(["red", "yellow", "green", "?"])))
 def test_fuzzed_inputs_never_raise_and_give_finite_bounded_commands(tracker, ego, vehicles, lights):
     v = VehicleArrays(*(np.array([row[i] for row in vehicles], dtype=float) for i in range(4)),
                       np.array([row[4] for row in vehicles], dtype=int)) if vehicles else VehicleArrays.empty()
