@@ -44,7 +44,7 @@ def test_lane_centrelines_match_scenario(built, name):
 @pytest.mark.parametrize("name", ["crossroad", "testroad"])
 def test_lane_index_mapping(built, name):
     sc, _ = built[name]
-    for lane_id, lane in sc.lanes.items():
+    for lane_id, _ in sc.lanes.items():
         sid = sumo_net.sumo_lane_id(sc, lane_id)
         assert sumo_net.scenario_lane_id(sc, sid) == lane_id
     # SUMO lane 0 is the kerb lane: the outermost of our lanes
@@ -168,7 +168,9 @@ def test_sumo_to_map_known_values():
 
 
 def test_conversion_vectorized():
-    xf = np.array([0.0, 10.0]); yf = np.array([10.0, 0.0]); ang = np.array([0.0, 90.0])
+    xf = np.array([0.0, 10.0])
+    yf = np.array([10.0, 0.0])
+    ang = np.array([0.0, 90.0])
     x, y, h = sumo_to_map(xf, yf, ang, np.array([4.8, 4.0]))
     np.testing.assert_allclose(x, [0.0, 8.0], atol=1e-12)
     np.testing.assert_allclose(y, [7.6, 0.0], atol=1e-12)
