@@ -15,7 +15,7 @@ export ROS_DOMAIN_ID ?= 73
 export PYTHONDONTWRITEBYTECODE := 1
 export MPLBACKEND := Agg
 
-.PHONY: help demo test venv bench results clean
+.PHONY: help demo test lint venv bench results clean
 
 # `make help` prints every target line that carries a `## description`.
 help: ## list the targets
@@ -41,8 +41,13 @@ demo: $(STAMP) ## candidate paths + one left turn through SUMO with all ROS 2 no
 	$(PY) -m idc_planning show --task all --png $(DEMO_OUT)/candidates.png
 	$(PY) -m idc_bridge.closed_loop --task left --out $(DEMO_OUT) --record
 
-test: $(STAMP) ## the whole test suite (DDS on localhost, ROS_DOMAIN_ID=73; PYTEST_ARGS=...)
+test: $(STAMP) lint ## lint, then the whole test suite (DDS on localhost, ROS_DOMAIN_ID=73; PYTEST_ARGS=...)
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+# Static checks (settings in pyproject.toml): ruff on every package and the tests, mypy on the functional cores.
+lint: $(STAMP) ## ruff on all code and tests, mypy on the cores of idc_planning and idc_control
+	$(PY) -m ruff check idc_planning idc_control idc_bridge idc_training tests
+	$(PY) -m mypy idc_planning/idc_planning idc_control/idc_control
 
 # Speed goals are measured here, never by timed tests: path queries, GEP iterations and environment
 # steps, tracker cycle vs Ipopt MPC vs ROS latency/jitter. Numbers are printed and written as JSON.
