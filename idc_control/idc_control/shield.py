@@ -395,8 +395,10 @@ class SafetyShield:
         from .lateral_governor import MIN_LOOKAHEAD_M
 
         n = len(xy)
-        return (np.ascontiguousarray(xy, dtype=float), np.ascontiguousarray(heading, dtype=float),
-                np.ascontiguousarray(np.resize(np.asarray(curvature, dtype=float), n)),
+        # writable copies: a path's read-only arrays would be another signature for numba, compiled in the
+        # first control cycle instead of at start-up (kernels.warm_up)
+        return (np.array(xy, dtype=float, order="C"), np.array(heading, dtype=float),
+                np.resize(np.asarray(curvature, dtype=float), n),
                 np.array([self.p.wheelbase, lookahead_s, MIN_LOOKAHEAD_M, self.p.delta_max]))
 
     def brake(self, x0: np.ndarray, others_pred: np.ndarray, delta: float) -> ShieldResult:

@@ -497,3 +497,18 @@ def test_stopping_condition_checks_the_stop_the_fallback_drives_along_the_path()
     along = shield.solve(x0, np.array([0.25, 1.5]), pred, delta_stop=0.25, stop_path=path)
     assert held.u[1] > 1.0
     assert along.u[1] < 0.0
+
+
+def test_a_control_cycle_compiles_nothing_after_start_up(tracker):
+    # the compiled stopping condition is specialised at start-up (shield_kernels.warm_up); a path handed over in
+    # another array type (read-only, as Path's are) would compile a second version inside a cycle (tens of s)
+    from idc_control import shield_kernels
+
+    tracker.set_candidates(pregenerated_paths(SC, "left"))
+    p = tracker.paths[0]
+    j = int(np.searchsorted(p.s, p.s[5] + 25.0))
+    ego = np.array([p.xy[5, 0], p.xy[5, 1], 6.0, 0.0, p.heading[5], 0.0])
+    ahead = VehicleArrays(np.array([p.xy[j, 0]]), np.array([p.xy[j, 1]]), np.array([p.heading[j]]),
+                          np.array([0.0]), np.array([0]))
+    tracker.step(ego, ahead, {})  # a standing car 25 m ahead: the stopping condition is checked
+    assert len(shield_kernels.stopping_tail_safe.signatures) == 1
