@@ -290,8 +290,9 @@ class SafetyShield:
         front-wheel angle, bounds how far the steering of every step of the sequence may move from the previous
         one (a steering actuator's rate). ``delta_stop`` [rad] is the front-wheel angle of the controlled stop
         (e.g. one that follows the path, within the rate of ``delta_hold``); without it the stop holds
-        ``delta_hold`` (else the policy's angle); the stopping condition is checked for that same stop (given
-        ``delta_stop``), else with the sequence's last angle held. ``stop_path`` (:meth:`stop_path`) is the path
+        ``delta_hold`` (else the policy's angle); the stopping condition is checked for that same stop (a
+        sequence whose last angle would curve the checked stop around what is ahead would otherwise pass while
+        the fallback brakes straight into it). ``stop_path`` (:meth:`stop_path`) is the path
         the controlled stop follows (the tracker's path-keeping stop steers back onto it every cycle): the
         stopping condition then checks the stop steered along it after the reaction time, not a constant angle
         (which, from a horizon that ends turning, would swerve the checked stop away from what it must stop for).
@@ -306,9 +307,9 @@ class SafetyShield:
         if delta_stop is not None and math.isfinite(delta_stop):
             stop = float(np.clip(delta_stop, self._lo[0], self._hi[0]))
             self._delta_tail = stop
-        else:
-            stop = delta_hold if delta_hold is not None else float(u_ref[0])
-            self._delta_tail = None
+        else:  # the fallback holds the present angle: the condition checks that same stop, not the sequence's
+            stop = delta_hold if delta_hold is not None and math.isfinite(delta_hold) else float(u_ref[0])
+            self._delta_tail = stop
         self._set_limits(x0, others_pred[0])
         U = np.empty((n, 2))
         U[:] = u_ref
