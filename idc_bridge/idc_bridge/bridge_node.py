@@ -86,7 +86,10 @@ from .sumo_sim import SumoSim
 
 DIAGNOSTICS_PERIOD_S = 1.0  # /diagnostics period, steady clock [s]
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+# the bridge's state outputs: reliable with a history, so that a reader that lags a step behind (a recorder on a
+# loaded host) still gets every step; the tracker's own subscriptions keep the latest only
+STATE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+MATCH_TIMEOUT_S = 5.0  # simulation: how long the first step waits for its readers to be matched [s]
 
 
 def _stamp(t_ns: int) -> Time:
@@ -347,6 +350,16 @@ class BridgeNode(Node):
             frames.append(self.codec.encode_heartbeat(out.state_code if out is not None else 1))
         self.sender.submit(frames)
 
+    def _await_readers(self, publishers, timeout_s: float) -> None:
+        """Until every subscriber the graph knows of each of ``publishers`` is matched to it (at most
+        ``timeout_s``): the lock-step's first step is not published before its readers (tracker, recorder) can
+        receive it."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not self._stop.is_set():
+            if all(p.get_subscription_count() >= self.count_subscribers(p.topic_name) for p in publishers):
+                return
+            time.sleep(0.02)
+
     def _await_frames(self, t: float) -> bool:
         """Feed the car's frames (stamped ``t``) until each vehicle message arrived once."""
         missing = set(self.codec.vehicle_messages)
@@ -408,6 +421,7 @@ class BridgeNode(Node):
         self.sim.remove_vehicles([veh.ids[i] for i in sorted(clear)])
         self.sim.add_ego(ego[0], ego[1], ego[4], ego[2], self.ctx.route.code)
         self.sim.step()
+        self._await_readers((self.pub_ego, self.pub_veh, self.pub_lights), MATCH_TIMEOUT_S)
         steps, engaged_once = 0, False
         latencies: list[float] = []  # wall time from each /clock tick to the command stamped at it [ms]
         while not self._stop.is_set():
