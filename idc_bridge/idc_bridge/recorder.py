@@ -14,11 +14,12 @@ The node is :mod:`idc_bridge.recorder_node`; :mod:`idc_bridge.replay` reads both
 
 from __future__ import annotations
 
-import re
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from . import ros2msg
 
 #: MCAP file and CAN log inside a recording folder
 MCAP_NAME = "drive.mcap"
@@ -45,97 +46,21 @@ KNOWN_TOPICS: dict[str, tuple[str, str]] = {
 RECORDED_PREFIXES = ("idc/",)
 RECORDED_ABSOLUTE = ("/diagnostics", "/clock", "/tf", "/tf_static")
 
-_PRIMITIVES = frozenset(("bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
-                         "int32", "uint32", "int64", "uint64", "string", "wstring"))
-_SEPARATOR = "=" * 80
-
-
 class RecordingError(RuntimeError):
     """A recording cannot be written or read; the text says which file and why."""
 
 
-def _share_dirs(pkg: str) -> list[Path]:
-    """Where ``share/<pkg>`` may be: the ament index (a sourced ROS install), this Python's prefix (the
-    pip-installed ROS packages), and the prefix above the package's Python module."""
-    import importlib.util
-    import sys
-
-    dirs = []
-    try:
-        from ament_index_python.packages import get_package_share_directory
-
-        dirs.append(Path(get_package_share_directory(pkg)))
-    except Exception:  # noqa: BLE001 - no index (AMENT_PREFIX_PATH unset) or not in it: try the others
-        pass
-    dirs.append(Path(sys.prefix) / "share" / pkg)
-    spec = importlib.util.find_spec(pkg)
-    if spec is not None and spec.origin:
-        dirs.extend(parent / "share" / pkg for parent in Path(spec.origin).parents[2:5])
-    return dirs
-
-
-def _msg_file(type_name: str) -> Path:
-    pkg, _, name = _split_type(type_name)
-    dirs = _share_dirs(pkg)
-    for d in dirs:
-        if (d / "msg" / f"{name}.msg").is_file():
-            return d / "msg" / f"{name}.msg"
-    raise RecordingError(f"message type {type_name}: no msg/{name}.msg in {[str(d) for d in dirs]}")
-
-
-def _split_type(type_name: str) -> tuple[str, str, str]:
-    """``pkg/msg/Name`` or ``pkg/Name`` -> (pkg, "msg", Name)."""
-    parts = type_name.split("/")
-    if len(parts) == 3 and parts[1] == "msg":
-        return parts[0], "msg", parts[2]
-    if len(parts) == 2:
-        return parts[0], "msg", parts[1]
-    raise RecordingError(f"message type {type_name!r}: expected 'package/msg/Name'")
-
-
-def _field_types(text: str, pkg: str) -> list[str]:
-    """The non-primitive field types of a ``.msg`` text, as ``pkg/Name`` (constants and comments skipped)."""
-    out = []
-    for line in text.splitlines():
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        words = line.split()
-        if len(words) < 2 or "=" in words[1] or (len(words) > 2 and words[2].startswith("=")):
-            continue  # a constant (TYPE NAME=VALUE)
-        base = re.sub(r"\[.*\]$", "", words[0])
-        base = re.sub(r"<=\d+$", "", base)
-        if base in _PRIMITIVES:
-            continue
-        if base == "Header":
-            out.append("std_msgs/Header")
-        elif "/" in base:
-            out.append(base)
-        else:
-            out.append(f"{pkg}/{base}")
-    return out
-
-
 def message_definition(type_name: str) -> str:
-    """The full ``ros2msg`` definition of a type: its ``.msg`` text, then every type it uses (depth first,
-    each once) after a line of ``=`` and ``MSG: pkg/Name``, as rosbag2 stores it in MCAP.
+    """The ``ros2msg`` definition of a type as rosbag2 stores it in MCAP
+    (:func:`idc_bridge.ros2msg.message_definition`).
 
     Raises:
         RecordingError: the type or one it uses has no installed definition.
     """
-    pkg, _, name = _split_type(type_name)
-    main = _msg_file(type_name).read_text()
-    parts, seen, todo = [main.rstrip("\n")], {f"{pkg}/{name}"}, list(_field_types(main, pkg))
-    while todo:
-        dep = todo.pop(0)
-        if dep in seen:
-            continue
-        seen.add(dep)
-        dpkg, _, dname = _split_type(dep)
-        text = _msg_file(dep).read_text()
-        parts.append(f"{_SEPARATOR}\nMSG: {dpkg}/{dname}\n{text.rstrip(chr(10))}")
-        todo.extend(_field_types(text, dpkg))
-    return "\n".join(parts) + "\n"
+    try:
+        return ros2msg.message_definition(type_name)
+    except ros2msg.MessageDefinitionError as exc:
+        raise RecordingError(str(exc)) from None
 
 
 def qos_for(publishers: list[tuple[str, str]]) -> tuple[str, str]:
@@ -195,7 +120,10 @@ class McapRecording:
         with self._lock:
             if topic in self._channels:
                 return self._channels[topic]
-            pkg, _, name = _split_type(type_name)
+            try:
+                pkg, name = ros2msg.split_name(type_name)
+            except ros2msg.MessageDefinitionError as exc:
+                raise RecordingError(str(exc)) from None
             full = f"{pkg}/msg/{name}"
             if full not in self._schemas:
                 self._schemas[full] = self._writer.register_schema(

@@ -35,7 +35,8 @@ def type_name(msg) -> str:
     return f"{package}/msg/{cls.__name__}"
 
 
-def _split(name: str) -> tuple[str, str]:
+def split_name(name: str) -> tuple[str, str]:
+    """(package, Type) of ``package/msg/Type`` or ``package/Type``."""
     parts = name.split("/")
     if len(parts) == 3 and parts[1] == "msg":
         return parts[0], parts[2]
@@ -66,7 +67,7 @@ def _prefixes(package: str) -> list[Path]:
 @functools.lru_cache(maxsize=None)
 def msg_file_text(name: str) -> str:
     """The text of the ``.msg`` file of ``name`` (``package/msg/Type`` or ``package/Type``)."""
-    package, typ = _split(name)
+    package, typ = split_name(name)
     tried = []
     for prefix in _prefixes(package):
         path = prefix / "share" / package / "msg" / f"{typ}.msg"
@@ -112,7 +113,7 @@ def message_definition(name: str) -> str:
     Raises:
         MessageDefinitionError: a ``.msg`` file of the type or of one it uses is not installed.
     """
-    package, typ = _split(name)
+    package, typ = split_name(name)
     main = msg_file_text(f"{package}/{typ}")
     parts, seen, todo = [main.rstrip("\n")], {f"{package}/{typ}"}, field_types(main, package)
     while todo:
@@ -122,5 +123,5 @@ def message_definition(name: str) -> str:
         seen.add(dep)
         text = msg_file_text(dep)
         parts += [SEPARATOR, f"MSG: {dep}", text.rstrip("\n")]
-        todo += field_types(text, _split(dep)[0])
+        todo += field_types(text, split_name(dep)[0])
     return "\n".join(parts) + "\n"
