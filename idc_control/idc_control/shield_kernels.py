@@ -204,6 +204,15 @@ def _nearest_point(xy, x, y, start):
 
 
 @nb.njit(cache=True)
+def pursuit_delta(v, curvature, lateral, d_phi, wheelbase, lookahead_s, min_lookahead):
+    """Compiled twin of :func:`idc_control.lateral_governor.pursuit_steering` (tested equal): the front-wheel
+    angle [rad] of the pure-pursuit arc to the path point ``lookahead_s`` ahead at speed ``v``."""
+    ld = max(v * lookahead_s, min_lookahead)
+    target = -(lateral + ld * math.sin(d_phi))
+    return math.atan(wheelbase * (curvature + 2.0 * target / (ld * ld)))
+
+
+@nb.njit(cache=True)
 def stop_rollout(x0, u_end, p, dt, a_brake, reaction_steps, stop_path, out):
     """The controlled stop from ``x0`` into ``out`` (steps+1, 6): ``u_end`` (2,) kept for ``reaction_steps``,
     then ``a_brake`` [m/s^2]. ``stop_path`` = (xy (N, 2), heading (N,), curvature (N,), [wheelbase, lookahead_s,
@@ -226,9 +235,8 @@ def stop_rollout(x0, u_end, p, dt, a_brake, reaction_steps, stop_path, out):
                 lateral = -s * (px - xy[i, 0]) + c * (py - xy[i, 1])  # > 0: left of the path
                 d_phi = phi - heading[i]
                 d_phi = math.atan2(math.sin(d_phi), math.cos(d_phi))
-                ld = max(v * lookahead_s, min_lookahead)
-                target = -(lateral + ld * math.sin(d_phi))
-                delta = math.atan(wheelbase * (curv[min(i, curv.shape[0] - 1)] + 2.0 * target / (ld * ld)))
+                delta = pursuit_delta(v, curv[min(i, curv.shape[0] - 1)], lateral, d_phi, wheelbase, lookahead_s,
+                                      min_lookahead)
                 delta = min(max(delta, -delta_max), delta_max)
         px, py, v, vy, phi, w = _terms(px, py, v, vy, phi, w, delta, a, p, dt, _cos, _sin)
         if v < 0.0:

@@ -149,3 +149,12 @@ def test_the_governor_acts_only_on_its_tasks():
     assert not right_only.enabled_for("left") and right_only.enabled_for("right")
     d = _flat_out_tracker(right_only).step(ego, VehicleArrays.empty(), GREEN)
     assert not d.governed and d.command[1] > 1.0
+
+
+@given(st.floats(0.0, 12.0), st.floats(-0.2, 0.2), st.floats(-3.0, 3.0), st.floats(-0.8, 0.8), st.floats(0.2, 2.0))
+def test_the_stopping_condition_s_compiled_pursuit_equals_pursuit_steering(v, curvature, lateral, d_phi, lookahead_s):
+    from idc_control.lateral_governor import MIN_LOOKAHEAD_M
+    from idc_control.shield_kernels import pursuit_delta
+
+    assert pursuit_delta(v, curvature, lateral, d_phi, WHEELBASE, lookahead_s, MIN_LOOKAHEAD_M) == pytest.approx(
+        pursuit_steering(v, curvature, lateral, d_phi, WHEELBASE, lookahead_s), abs=1e-12)
