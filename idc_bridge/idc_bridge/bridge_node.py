@@ -90,6 +90,7 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability
 # loaded host) still gets every step; the tracker's own subscriptions keep the latest only
 STATE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 MATCH_TIMEOUT_S = 5.0  # simulation: how long the first step waits for its readers to be matched [s]
+READERS_SETTLE_S = 0.3  # ... and how long their matched count must stay unchanged [s]
 
 
 def _stamp(t_ns: int) -> Time:
@@ -355,8 +356,13 @@ class BridgeNode(Node):
         ``timeout_s``): the lock-step's first step is not published before its readers (tracker, recorder) can
         receive it."""
         deadline = time.monotonic() + timeout_s
+        last, since = None, time.monotonic()
         while time.monotonic() < deadline and not self._stop.is_set():
-            if all(p.get_subscription_count() >= self.count_subscribers(p.topic_name) for p in publishers):
+            counts = [(p.get_subscription_count(), self.count_subscribers(p.topic_name)) for p in publishers]
+            if counts != last:  # discovery still going on: readers appear in the graph before they match
+                last, since = counts, time.monotonic()
+            elif all(1 <= matched >= known for matched, known in counts) and \
+                    time.monotonic() - since >= READERS_SETTLE_S:
                 return
             time.sleep(0.02)
 
