@@ -26,7 +26,7 @@ import numpy as np
 
 from idc_planning.path import PathArrays
 
-from .situation import TaskContext, VehicleArrays, place_yield_wall, yield_wall
+from .situation import TaskContext, VehicleArrays, YieldZone, place_yield_wall, yield_conflict
 
 #: ``x, y, speed, heading`` (N,) float64 and ``route`` (N,) int64 of the other vehicles (:func:`vehicle_fields`)
 VehicleFields = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -268,6 +268,7 @@ class CandidateObserver:
         self._arrays = arrays
         self._yields = bool(ctx.yield_walls)  # see situation.yield_wall (not compiled)
         self.wall: np.ndarray | None = None  # the last call's yield wall (4,), if any
+        self.zone: YieldZone | None = None  # ... and the zone it holds the ego before
         self.slots = np.empty((m, 4))  # the last call's slots
         self.curvature = slots.curvature.copy()  # (M,) per slot [1/m], fixed
 
@@ -281,16 +282,17 @@ class CandidateObserver:
         """Observations (K, D) of ``ego`` (6,) float64 with vehicles ``fields`` (:func:`vehicle_fields`) on
         every candidate k at its nearest ``segment[k]`` (int64); the slots are left in :attr:`slots`."""
         red = self.red_active(ego, lights)
-        self.wall = None
+        self.wall, self.zone = None, None
         fill_slots(ego, *fields, *self._route, *self._area, self._placeholder, self._red, red, self.slots)
         if self._yields and not red:
             x, y, speed, heading, route = fields
-            self.wall = yield_wall(self.ctx, ego, VehicleArrays(x, y, heading, speed, route), lights, self._arrays,
-                                   int(segment[0]))
-            if self.wall is not None:
+            self.zone = yield_conflict(self.ctx, ego, VehicleArrays(x, y, heading, speed, route), lights,
+                                       self._arrays)
+            if self.zone is not None:
+                self.wall = self.zone.wall
                 place_yield_wall(self.ctx, ego, self.slots, self.wall)
         else:
-            self.wall = None
+            self.zone = None
         out = np.empty((self.table.shape[0], self._scale.shape[0]))
         observation_head(ego, self.slots, *self._frame, self._head)
         encode_candidates(ego, self._head, self.table, self._heading, self._s, segment, self._preview,

@@ -274,7 +274,7 @@ class Situation:
 
 @dataclass(frozen=True)
 class YieldZone:
-    """Where candidate path 0 of a task crosses the lane strip of a priority route (straight, so its centreline
+    """Where a candidate path of a task crosses the lane strip of a priority route (straight, so its centreline
     is the line through its entry lane's stop-line point along its direction)."""
 
     route_index: int
@@ -282,21 +282,23 @@ class YieldZone:
     origin: np.ndarray  # (2,) the priority route's stop-line point [m]
     direction: np.ndarray  # (2,) its travel direction
     cross_along: float  # the crossing, as a distance along ``direction`` from ``origin`` [m]
-    s_in: float  # arc length on path 0 where the ego's centre enters the strip [m]
+    s_in: float  # arc length on the candidate path where the ego's centre enters the strip [m]
     s_out: float  # ... and leaves it [m]
     v_max: float  # the path's lowest expected speed in the strip: the ego crosses no faster [m/s]
     wall: np.ndarray  # (4,) the virtual stopped vehicle [x, y, v = 0, phi] that holds the ego before s_in
+    side: float = 1.0  # the side of the priority lane the path comes from: +1 left of its direction, -1 right
 
 
-def yield_zones(ctx: TaskContext, paths: PathArrays) -> list[YieldZone]:
-    """The task's :class:`YieldZone` per ``yield_to`` route on path 0 of ``paths`` (numpy), cached per arrays."""
-    key = id(paths.xy)
+def yield_zones(ctx: TaskContext, paths: PathArrays, k: int = 0) -> list[YieldZone]:
+    """The task's :class:`YieldZone` per ``yield_to`` route on candidate path ``k`` of ``paths`` (numpy), cached
+    per arrays and path."""
+    key = (id(paths.xy), k)
     cache = ctx.__dict__.setdefault("_yield_zones", {})
     if key in cache:
         return cache[key][1]
     zones = []
-    n = int(paths.n_points[0])
-    xy, s_arc, heading = np.asarray(paths.xy[0, :n]), np.asarray(paths.s[0, :n]), np.asarray(paths.heading[0, :n])
+    n = int(paths.n_points[k])
+    xy, s_arc, heading = np.asarray(paths.xy[k, :n]), np.asarray(paths.s[k, :n]), np.asarray(paths.heading[k, :n])
     for code in ctx.spec.yield_to:
         r = ctx.scenario.routes[code]
         lane = ctx.scenario.lanes[r.entry_lanes[0]]
@@ -312,15 +314,20 @@ def yield_zones(ctx: TaskContext, paths: PathArrays) -> list[YieldZone]:
         stand_off = 2.0 * _CIRCLES.circle_offset_m + _CIRCLES.veh_safe_distance_m
         i_wall = int(np.searchsorted(s_arc, s_arc[i_in] + stand_off).clip(0, n - 1))
         wall = np.array([xy[i_wall, 0], xy[i_wall, 1], 0.0, wrap_angle(heading[i_wall])])
-        v_max = float(np.asarray(paths.speed[0, i_in:i_out + 1]).min())
+        v_max = float(np.asarray(paths.speed[k, i_in:i_out + 1]).min())
+        side = 1.0 if rel[i_in, 0] * -d[1] + rel[i_in, 1] * d[0] >= 0.0 else -1.0
         zones.append(YieldZone(r.index, ctx.scenario.signal_group_of(r.from_arm, r.movement), lane.end.copy(),
                                d.copy(), float(rel[i_cross] @ d), float(s_arc[i_in]), float(s_arc[i_out]), v_max,
-                               wall))
+                               wall, side))
     cache[key] = (paths.xy, zones)  # keeps the arrays alive so that their id stays theirs
     return zones
 
 
 _CIRCLES = ConstraintSettings()  # the vehicle-circle geometry the wall's stand-off follows
+#: the chain of virtual cars in a priority lane (:func:`yield_barrier`): it reaches this far [m] along the lane
+#: beyond the candidates' crossings, and stands this far [m] off the lane's centre towards the ego's side
+YIELD_CHAIN_SPAN_M = 8.0
+YIELD_CHAIN_OFFSET_M = 0.5
 #: the ego held by a yield wall stops with its centre at the strip's edge (s_in), give or take the shield's
 #: tolerance: it is committed (no wall) only when it could not stop within this far [m] past the edge, not when
 #: it creeps up to the edge
@@ -342,9 +349,54 @@ def time_to_cover(distance: float, v0: float, accel: float, v_max: float) -> flo
     return t1 + (distance - d1) / v_max
 
 
+def nearest_candidate(ego: np.ndarray, paths: PathArrays) -> tuple[int, int]:
+    """The candidate path nearest to the ego's centre and its nearest point there: ``(k, point)``."""
+    xy = np.asarray(paths.xy)
+    d2 = (xy[..., 0] - ego[0]) ** 2 + (xy[..., 1] - ego[1]) ** 2  # (K, N), padded points repeat the last
+    k, seg = divmod(int(np.argmin(d2)), d2.shape[1])
+    return k, min(seg, int(paths.n_points[k]) - 1)
+
+
 def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str],
-               paths: PathArrays, segment0: int | None = None) -> np.ndarray | None:
-    """The virtual stopped vehicle (4,) that holds the ego before a priority route's conflict strip, or None.
+               paths: PathArrays) -> np.ndarray | None:
+    """The virtual stopped vehicle (4,) that holds the ego before a priority route's conflict strip, or None:
+    the wall of :func:`yield_conflict`'s zone."""
+    zone = yield_conflict(ctx, ego, vehicles, lights, paths)
+    return None if zone is None else zone.wall
+
+
+def yield_barrier(ctx: TaskContext, paths: PathArrays, route_index: int) -> np.ndarray:
+    """What the shield keeps clear of while a yield wall holds the ego before priority route ``route_index``
+    (J, 4) [x, y, v = 0, phi]: the wall of every candidate path that crosses the route's strip, and a chain of
+    virtual cars standing in the priority lane over the stretch the candidates cross (``YIELD_CHAIN_SPAN_M``
+    either side), ``YIELD_CHAIN_OFFSET_M`` towards the ego's side, spaced so that their circles are evenly
+    ``2 * circle_offset_m`` apart. One wall point alone can be steered around, into the lane; the chain cannot:
+    the ego's circles keep the shield's distance from the chain's."""
+    key = ("barrier", id(paths.xy), route_index)
+    cache = ctx.__dict__.setdefault("_yield_zones", {})
+    if key in cache:
+        return cache[key][1]
+    zones = [z for k in range(int(paths.xy.shape[0])) for z in yield_zones(ctx, paths, k)
+             if z.route_index == route_index]
+    if not zones:
+        return np.zeros((0, 4))
+    z0 = zones[0]
+    spacing = 4.0 * _CIRCLES.circle_offset_m
+    lo = min(z.cross_along for z in zones) - YIELD_CHAIN_SPAN_M
+    hi = max(z.cross_along for z in zones) + YIELD_CHAIN_SPAN_M
+    along = np.arange(lo, hi + 1e-9, spacing)
+    normal = np.array([-z0.direction[1], z0.direction[0]]) * z0.side * YIELD_CHAIN_OFFSET_M
+    chain = np.zeros((len(along), 4))
+    chain[:, :2] = z0.origin + along[:, None] * z0.direction + normal
+    chain[:, 3] = math.atan2(z0.direction[1], z0.direction[0])
+    out = np.vstack([np.array([z.wall for z in zones]), chain])
+    cache[key] = (paths.xy, out)
+    return out
+
+
+def yield_conflict(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str],
+                   paths: PathArrays) -> YieldZone | None:
+    """The zone of the priority route whose conflict strip the ego must not enter now, or None.
 
     Gap acceptance against constant-acceleration arrivals: the ego (from its speed, at ``yield_accel_mps2`` up to
     the path speed) must have left the strip ``yield_gap_s`` before any priority vehicle reaches it (from its
@@ -352,18 +404,17 @@ def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, light
     crossing, or that stands before its stop line at red or yellow and can stop there, is no threat. Once the
     ego cannot stop before the strip any more (at ``yellow_decel_mps2``, within ``YIELD_COMMIT_M`` past its
     edge) or its centre is that far in it, it is committed: no wall (it must not stop inside the strip).
-    ``segment0``: the ego's nearest segment on path 0 if the caller has it (else it is searched).
+    The strip and the wall are those of the candidate path nearest to the ego (:func:`nearest_candidate`): an ego
+    on an outer candidate measured on path 0 would reach the strip's edge before path 0 says so.
     """
     s = ctx.settings
     if not (s.yield_wall and ctx.spec.yield_to):
         return None
-    zones = yield_zones(ctx, paths)
+    k, seg = nearest_candidate(ego, paths)
+    zones = yield_zones(ctx, paths, k)
     if not zones:
         return None
-    if segment0 is None:
-        n = int(paths.n_points[0])
-        segment0 = int(np.argmin(((np.asarray(paths.xy[0, :n]) - ego[:2]) ** 2).sum(-1)))
-    s_ego = float(paths.s[0, segment0])
+    s_ego = float(paths.s[k, seg])
     v = max(float(ego[2]), 0.0)
     traffic = ctx.scenario.spec.traffic.vehicle
     route = np.asarray(vehicles.route, int) if len(vehicles.x) else np.zeros(0, int)
@@ -385,7 +436,7 @@ def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, light
             t_arrive = time_to_cover(to_cross - s.yield_clearance_m, vi, traffic.accel_mps2 if green else 0.0,
                                      traffic.max_speed_mps)
             if t_arrive < t_clear + s.yield_gap_s:
-                return z.wall
+                return z
     return None
 
 
@@ -465,7 +516,7 @@ def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
             c = lane.end + lane.direction * (0.5 * ctx.vehicle.length)
             others[slot + j] = (c[0], c[1], 0.0, lane.heading)
     else:
-        wall = yield_wall(ctx, ego, vehicles, lights, paths, segment if path_index == 0 else None)
+        wall = yield_wall(ctx, ego, vehicles, lights, paths)
         if wall is not None:
             place_yield_wall(ctx, ego, others, wall)
     seg = np.asarray([segment]) if segment is not None else None

@@ -33,7 +33,8 @@ from .inputs import TrackMemory, check_vehicles, clean_lights, read_vehicles
 from .lateral_governor import (GovernorSettings, governed_acceleration, governed_steering, path_steering_need,
                                pursuit_steering, speed_ceiling)
 from .shield import SafetyShield, ShieldResult, ShieldSettings, Status
-from .situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext, VehicleArrays
+from .situation import (FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext, VehicleArrays,
+                        yield_barrier)
 from .vehicle import ActionScaling
 
 STOP_LOOKAHEAD_S = 1.0  # the path-keeping controlled stop aims at the path this far ahead [s]
@@ -200,15 +201,19 @@ class Tracker:
         the last observation)."""
         s, n, obs = self.settings.shield, self.ctx.n_interested, self._current_observer()
         if not s.all_vehicles:
-            return obs.slots, obs.curvature
-        n_red = obs.slots.shape[0] - n
-        others, curv = np.empty((len(fields[0]) + n_red, 4)), np.empty(len(fields[0]) + n_red)
-        m = obs_kernels.nearby_slots(ego, *fields, self.ctx.route_curvature, s.observe_radius_m,
-                                     FOLLOWER_LATERAL_M, math.cos(FOLLOWER_CONE_RAD), others, curv)
-        others[m:m + n_red], curv[m:m + n_red] = obs.slots[n:], obs.curvature[n:]
-        if obs.wall is not None:  # the yield wall: a virtual vehicle the shield keeps clear of like a real one
-            return np.vstack([others[:m + n_red], obs.wall]), np.append(curv[:m + n_red], 0.0)
-        return others[:m + n_red], curv[:m + n_red]
+            others, curv = obs.slots, obs.curvature
+        else:
+            n_red = obs.slots.shape[0] - n
+            others, curv = np.empty((len(fields[0]) + n_red, 4)), np.empty(len(fields[0]) + n_red)
+            m = obs_kernels.nearby_slots(ego, *fields, self.ctx.route_curvature, s.observe_radius_m,
+                                         FOLLOWER_LATERAL_M, math.cos(FOLLOWER_CONE_RAD), others, curv)
+            others[m:m + n_red], curv[m:m + n_red] = obs.slots[n:], obs.curvature[n:]
+            others, curv = others[:m + n_red], curv[:m + n_red]
+        if obs.zone is not None and self.arrays is not None:
+            # the yield wall on every candidate: virtual vehicles kept clear of like real ones
+            barrier = yield_barrier(self.ctx, self.arrays, obs.zone.route_index)
+            return np.vstack([others, barrier]), np.append(curv, np.zeros(len(barrier)))
+        return others, curv
 
     def _current_observer(self) -> obs_kernels.CandidateObserver:
         """The observer of the current candidates (there is one from a :meth:`set_candidates` with paths)."""

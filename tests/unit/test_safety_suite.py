@@ -186,3 +186,23 @@ def test_cli_help_names_the_options(capsys):
     args = build_parser().parse_args(["safety", "--out", "x", "--checkpoint", "config/models/left.pt"])
     with pytest.raises(SystemExit, match="one task's model"):
         args.func(args)  # one checkpoint cannot drive every task
+
+
+def test_a_left_turner_held_by_the_yield_wall_is_not_steered_around_it_into_the_oncoming_lane():
+    """CCFtap: ego at 4 m/s 12 m before the crossing, an oncoming car at 4 m/s arriving with it. The wall holds
+    the ego; the shield must brake behind it, not swerve past the one wall point into the oncoming lane (where
+    the ego once stopped 1.8 m from the lane's centre and was hit)."""
+    from idc_training.evaluate import make_controller
+    from idc_training.safety import ScriptedEnv, build_cases, default_tracker_params, run_case
+    from idc_training.safety_cases import SuiteGrid
+
+    grid = replace(SuiteGrid(), ego_speeds_mps=(4.0,), tap_speeds_mps=(4.0,), tap_offsets_s=(0.0,),
+                   conflict_gaps_m=(12.0,))
+    cases, _ = build_cases(SCENARIO, ["left"], grid, families=("CCFtap",))
+    case = next(c for c in cases if c.degradation == "none")
+    scenario = load_scenario(resolve_config(SCENARIO))
+    controller = make_controller("idc", scenario, "left", None, default_tracker_params())
+    assert case.params["gap_m"] == 12.0 and case.params["offset_s"] == 0.0
+    rec = run_case(ScriptedEnv(controller.ctx, pregenerated_paths(scenario, "left")), controller, case)
+    assert not rec["collision"], rec
+    assert rec["min_circle_distance_m"] >= 2.5

@@ -335,3 +335,38 @@ def test_a_start_just_ahead_of_a_faster_follower_is_doomed(crossroad, gap_m, ego
                            np.array([crossroad.routes["dr"].index, crossroad.routes["du"].index]))
     hit = unavoidable_behind(ego, behind, ctx)
     assert hit.tolist() == ([0] if doomed else [])  # the car in the next lane (index 1) never counts
+
+
+def test_yield_barrier_is_every_candidate_wall_and_a_chain_in_the_priority_lane(crossroad):
+    from idc_control.situation import YIELD_CHAIN_OFFSET_M, YIELD_CHAIN_SPAN_M, yield_barrier, yield_zones
+
+    ctx, arrays = _ctx(crossroad)
+    k = int(arrays.xy.shape[0])
+    zones = [z for j in range(k) for z in yield_zones(ctx, arrays, j)]
+    assert len(zones) == k  # every left-turn candidate crosses the oncoming lane
+    barrier = yield_barrier(ctx, arrays, zones[0].route_index)
+    walls, chain = barrier[:k], barrier[k:]
+    np.testing.assert_allclose(walls, np.array([z.wall for z in zones]))
+    # the chain stands in the oncoming lane (x = -5.625, southbound), offset towards the ego's side (east)
+    np.testing.assert_allclose(chain[:, 0], -5.625 + YIELD_CHAIN_OFFSET_M, atol=1e-9)
+    np.testing.assert_allclose(chain[:, 2:], np.tile([0.0, -math.pi / 2], (len(chain), 1)), atol=1e-12)
+    # circles evenly 2 * 1.4 m apart: no gap an ego circle could pass through
+    circles_y = np.unique(np.round(np.concatenate([chain[:, 1] - 1.4, chain[:, 1] + 1.4]), 6))
+    np.testing.assert_allclose(np.diff(circles_y), 2.8, atol=1e-6)
+    # it covers every candidate's crossing by the span either way (along the lane = -y from its stop line y = 25)
+    crossings_y = [25.0 - z.cross_along for z in zones]
+    assert chain[:, 1].max() >= max(crossings_y) + YIELD_CHAIN_SPAN_M - 5.6
+    assert chain[:, 1].min() <= min(crossings_y) - YIELD_CHAIN_SPAN_M + 5.6
+
+
+def test_yield_wall_measures_the_ego_on_its_nearest_candidate(crossroad):
+    """An ego on the outer candidate is measured on that path, not projected onto path 0."""
+    from idc_control.situation import nearest_candidate
+
+    ctx, arrays = _ctx(crossroad)
+    k = int(arrays.xy.shape[0]) - 1
+    n = int(arrays.n_points[k])
+    i = n // 2
+    ego = np.array([arrays.xy[k, i, 0], arrays.xy[k, i, 1], 3.0, 0.0, arrays.heading[k, i], 0.0])
+    got_k, got_i = nearest_candidate(ego, arrays)
+    assert got_k == k and abs(arrays.s[k, got_i] - arrays.s[k, i]) < 1e-9
