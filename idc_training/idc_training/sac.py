@@ -22,13 +22,12 @@ run with a checkpoint.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -46,6 +45,10 @@ from idc_planning.path import nearest_in_window, stack_paths
 from idc_planning.settings import from_mapping, setting, to_mapping
 
 from .config import EnvSettings
+
+if TYPE_CHECKING:
+    from .env import SamplingEnv
+    from .run_loop import RunLoop
 
 ALGORITHM = "sac"
 #: Outcomes that end an episode for the agent (no bootstrapping); "timeout" is a truncation.
@@ -345,113 +348,105 @@ class SACController:
 # --------------------------------------------------------------------------------------------- training
 def train_sac(scenario, task: str, out: Path, settings: SACSettings = SACSettings(), *, seed: int = 0,
               max_wall_s: float | None = None, progress: bool = True) -> dict:
-    """Train SAC on ``task`` into ``out`` (see the module docstring); returns the summary."""
-    from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
-
+    """Train SAC on ``task`` into ``out`` (see the module docstring); ``max_wall_s`` [s] bounds the run's
+    time. Returns the summary."""
     from idc_planning.planner import pregenerated_paths
 
     from .env import SamplingEnv
-    from .train import _StopOnSigterm
+    from .run_loop import RunLoop
 
-    s = settings
-    torch.set_num_threads(s.threads)
+    torch.set_num_threads(settings.threads)
     out.mkdir(parents=True, exist_ok=True)
-    ctx = TaskContext(scenario, task, s.encoder)
-    paths = pregenerated_paths(scenario, task)
-    learner = SACLearner(ctx.layout.dim, s, seed)
-    buffer = ReplayBuffer(s.buffer_size, ctx.layout.dim)
-    rng = np.random.default_rng(seed)
-    env = SamplingEnv(ctx, paths, s.env, seed=seed)
-    writer = SummaryWriter(str(out / "tb"))
-    metrics_f = (out / "metrics.jsonl").open("w")
-    episodes_f = (out / "episodes.jsonl").open("w")
-    recent: deque[str] = deque(maxlen=s.recent_episodes)
-    outcomes: dict[str, int] = {}
-    t_start = time.perf_counter()
-    last_ckpt = t_start
-    step = episodes = 0
-    ep_return, losses = 0.0, {}
-    stop = _StopOnSigterm()
+    ctx = TaskContext(scenario, task, settings.encoder)
+    env = SamplingEnv(ctx, pregenerated_paths(scenario, task), settings.env, seed=seed)
+    try:
+        # With a wall-time limit the step count at the end is unknown: the bar counts steps without an ETA.
+        with RunLoop(out, until=settings.steps, max_wall_s=max_wall_s, checkpoint_every_s=settings.checkpoint_every_s,
+                     desc=f"SAC {task}", unit="step", show_total=max_wall_s is None, progress=progress) as loop:
+            run = _SACRun(ctx, env, settings, seed, loop)
+            loop.run(run.step, run.checkpoint)
+            summary = {"task": task, "scenario": scenario.name, "algorithm": ALGORITHM, "seed": seed,
+                       "steps": loop.iteration, "updates": run.learner.updates, "episodes": run.episodes,
+                       "wall_time_s": loop.wall_s(), "outcomes": dict(sorted(run.outcomes.items())),
+                       "last": {**run.rates(), **run.losses},
+                       "reward": {"pass": settings.reward_pass, "fail": settings.reward_fail,
+                                  "step_cost": settings.step_cost},
+                       "checkpoint": str(out / "model.pt")}
+            loop.write_summary(summary)
+    finally:
+        env.close()
+    return summary
 
-    def rates() -> dict:
+
+class _SACRun:
+    """One SAC run's learner, replay buffer and episode bookkeeping, and the environment step and checkpoint
+    :class:`~.run_loop.RunLoop` calls."""
+
+    def __init__(self, ctx: TaskContext, env: SamplingEnv, settings: SACSettings, seed: int, loop: RunLoop) -> None:
+        self.ctx, self.env, self.settings, self.seed, self.loop = ctx, env, settings, seed, loop
+        self.learner = SACLearner(ctx.layout.dim, settings, seed)
+        self.buffer = ReplayBuffer(settings.buffer_size, ctx.layout.dim)
+        self.rng = np.random.default_rng(seed)
+        self.metrics_log = loop.open_log("metrics.jsonl", append=False)
+        self.episodes_log = loop.open_log("episodes.jsonl", append=False)
+        self.recent: deque[str] = deque(maxlen=settings.recent_episodes)
+        self.outcomes: dict[str, int] = {}
+        self.episodes = 0
+        self.ep_return = 0.0
+        self.losses: dict[str, float] = {}
+        env.reset()
+        self.obs = encode(ctx, env.observe(), env.arrays)
+
+    def rates(self) -> dict:
+        """Success, collision and failure rates over the last ``recent_episodes`` episodes."""
+        recent = self.recent
         n = max(len(recent), 1)
         return {"success_rate": sum(o == "passed" for o in recent) / n,
                 "collision_rate": sum(o == "collision" for o in recent) / n,
                 "failure_rate": sum(o in FAILURES for o in recent) / n, "recent_episodes": len(recent)}
 
-    def checkpoint() -> None:
-        save_sac(out / "model.pt", learner, sac_meta(ctx, s, steps=step, episodes=episodes, seed=seed,
-                                                     wall_time_s=time.perf_counter() - t_start, **rates()))
+    def checkpoint(self) -> None:
+        save_sac(self.loop.out / "model.pt", self.learner,
+                 sac_meta(self.ctx, self.settings, steps=self.loop.iteration, episodes=self.episodes, seed=self.seed,
+                          wall_time_s=self.loop.wall_s(), **self.rates()))
 
-    # With a wall-time limit the step count at the end is unknown: the bar counts steps without an ETA.
-    bar = tqdm(total=s.steps if max_wall_s is None else None, disable=not progress, dynamic_ncols=True,
-               desc=f"SAC {task}", unit="step")
-    env.reset()
-    obs = encode(ctx, env.observe(), env.arrays)
-    try:
-        while step < s.steps:
-            if stop.requested or (max_wall_s is not None and time.perf_counter() - t_start > max_wall_s):
-                break
-            a = rng.uniform(-1.0, 1.0, 2) if step < s.start_steps else learner.act(obs)
-            outcome = env.step(a)
-            r = sparse_reward(outcome, s)
-            next_obs = encode(ctx, env.observe(), env.arrays)
-            buffer.add(obs, a, r, next_obs, outcome in TERMINAL)
-            ep_return += r
-            step += 1
-            obs = next_obs
-            if outcome is not None:
-                episodes += 1
-                recent.append(outcome)
-                outcomes[outcome] = outcomes.get(outcome, 0) + 1
-                episodes_f.write(json.dumps({"episode": episodes, "step": step, "outcome": outcome,
-                                             "return": ep_return, "length": env.steps,
-                                             "path": env.path_index}) + "\n")
-                writer.add_scalar("episode/return", ep_return, step)
-                writer.add_scalar("episode/length", env.steps, step)
-                for k_, v in rates().items():
-                    if k_ != "recent_episodes":
-                        writer.add_scalar(f"episode/{k_}", v, step)
-                env.end_episode()
-                env.reset()
-                obs = encode(ctx, env.observe(), env.arrays)
-                ep_return = 0.0
-            if step >= s.update_after and step % s.update_every == 0:
-                for _ in range(s.updates_per_round):
-                    losses = learner.update(buffer.sample(s.batch_size, rng))
-            if step % s.log_every == 0:
-                m = {"step": step, "episodes": episodes, "updates": learner.updates,
-                     "wall_s": time.perf_counter() - t_start, **rates(), **losses}
-                metrics_f.write(json.dumps(m) + "\n")
-                metrics_f.flush()
-                episodes_f.flush()
-                for k_, v in losses.items():
-                    writer.add_scalar(f"train/{k_}", v, step)
-                post = {"ep": episodes, "succ": f"{m['success_rate']:.2f}", "coll": f"{m['collision_rate']:.2f}",
-                        "alpha": f"{learner.alpha:.3g}"}
-                if max_wall_s is not None:
-                    post["min_left"] = f"{max(max_wall_s - m['wall_s'], 0.0) / 60:.1f}"
-                bar.set_postfix(post)
-            bar.update(1)
-            if time.perf_counter() - last_ckpt > s.checkpoint_every_s:
-                checkpoint()
-                last_ckpt = time.perf_counter()
-    finally:
-        stop.restore()
-        bar.close()
-        checkpoint()
-        env.close()
-        writer.close()
-        metrics_f.close()
-        episodes_f.close()
-    summary = {"task": task, "scenario": scenario.name, "algorithm": ALGORITHM, "seed": seed, "steps": step,
-               "updates": learner.updates, "episodes": episodes, "wall_time_s": time.perf_counter() - t_start,
-               "outcomes": dict(sorted(outcomes.items())), "last": {**rates(), **losses},
-               "reward": {"pass": s.reward_pass, "fail": s.reward_fail, "step_cost": s.step_cost},
-               "checkpoint": str(out / "model.pt")}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    def step(self, step: int) -> None:
+        """Environment step ``step`` (uniform random actions for the first ``start_steps``), the episode's end
+        when it ends, update rounds every ``update_every`` steps, metrics every ``log_every``."""
+        s, env, loop = self.settings, self.env, self.loop
+        a = self.rng.uniform(-1.0, 1.0, 2) if step <= s.start_steps else self.learner.act(self.obs)
+        outcome = env.step(a)
+        r = sparse_reward(outcome, s)
+        next_obs = encode(self.ctx, env.observe(), env.arrays)
+        self.buffer.add(self.obs, a, r, next_obs, outcome in TERMINAL)
+        self.ep_return += r
+        self.obs = next_obs
+        if outcome is not None:
+            self._end_episode(outcome, step)
+        if step >= s.update_after and step % s.update_every == 0:
+            for _ in range(s.updates_per_round):
+                self.losses = self.learner.update(self.buffer.sample(s.batch_size, self.rng))
+        if step % s.log_every == 0:
+            m = {"step": step, "episodes": self.episodes, "updates": self.learner.updates, "wall_s": loop.wall_s(),
+                 **self.rates(), **self.losses}
+            self.metrics_log.write(m)
+            loop.scalars("train", self.losses, step)
+            loop.show(ep=self.episodes, succ=f"{m['success_rate']:.2f}", coll=f"{m['collision_rate']:.2f}",
+                      alpha=f"{self.learner.alpha:.3g}")
+
+    def _end_episode(self, outcome: str, step: int) -> None:
+        env = self.env
+        self.episodes += 1
+        self.recent.append(outcome)
+        self.outcomes[outcome] = self.outcomes.get(outcome, 0) + 1
+        self.episodes_log.write({"episode": self.episodes, "step": step, "outcome": outcome,
+                                 "return": self.ep_return, "length": env.steps, "path": env.path_index})
+        self.loop.scalars("episode", {"return": self.ep_return, "length": env.steps}, step)
+        self.loop.scalars("episode", {k: v for k, v in self.rates().items() if k != "recent_episodes"}, step)
+        env.end_episode()
+        env.reset()
+        self.obs = encode(self.ctx, env.observe(), env.arrays)
+        self.ep_return = 0.0
 
 
 def make_settings(overrides: Mapping | None = None, source: str = "train-sac options") -> SACSettings:

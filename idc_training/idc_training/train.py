@@ -1,4 +1,4 @@
-"""The training run: sampling + GEP updates, progress bar, TensorBoard, evaluation, checkpoints, resume.
+"""The GEP training run: sampling + GEP updates, evaluation, checkpoints, resume, in :class:`.run_loop.RunLoop`.
 
 Run folder layout::
 
@@ -14,14 +14,13 @@ Run folder layout::
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 import yaml
-from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
 
 from idc_control.checkpoint import CheckpointError, contract, load_file, save_checkpoint, save_file
 from idc_control.situation import TaskContext
@@ -33,10 +32,16 @@ from .buffer import SituationBuffer
 from .config import TrainConfig
 from .env import SamplingEnv, summarize
 from .gep import GEPLearner
-
+from .run_loop import RunLoop
 
 #: The entries of ``state.pt``.
 STATE_KEYS = ("learner", "buffer", "rng", "torch_rng", "wall_time_s", "task", "geometry_hash")
+#: Iterations between metrics.jsonl lines (the ``*_s_per_it`` timings are means over them).
+LOG_EVERY = 20
+#: Iterations between refreshes of the numpy copy of the actor that drives the sampling environment.
+SAMPLING_POLICY_EVERY = 50
+TRAIN_SCALARS = ("J_actor", "J_penalty", "J_critic", "rho", "grad_norm", "lr_actor", "opt_s_per_it")
+EVAL_SCALARS = ("success_rate", "collision_rate", "off_road_rate", "red_light_rate", "timeout_rate")
 
 
 def read_state(path: str | Path, device: str | torch.device = "cpu") -> dict:
@@ -65,229 +70,181 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
           init_from: Path | None = None) -> dict:
     """Train (or resume) a task's actor and critic into ``out``; returns the summary.
 
+    ``resume`` continues the run in ``out`` exactly (``state.pt``); ``init_from`` starts from a policy
+    checkpoint's weights, rho and iteration with a fresh buffer; ``max_wall_s`` [s] bounds this process's time.
     Under ``torchrun --nproc-per-node N`` every process samples its own SUMO environment (seeded by rank)
     into its own buffer and the gradients are averaged over the group (gloo on CPU, nccl on CUDA); rank 0
     alone writes checkpoints, logs and TensorBoard.
     """
     rank, world = _init_distributed(device)
     if device == "cuda" and world > 1:
-        import os
-
         device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
-    seed = seed + 7919 * rank
-    progress = progress and rank == 0
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
-    ctx = TaskContext(scenario, task, cfg.encoder)
-    paths = pregenerated_paths(scenario, task)
-    learner = GEPLearner(ctx, paths, cfg, device, seed)
-    learner.broadcast_parameters()
-    buffer = SituationBuffer(cfg.buffer_size, ctx.layout.n_slots)
-    rng = np.random.default_rng(seed)
-    wall_before = 0.0
-    state_path = out / "state.pt"
+    run = _GEPRun(scenario, task, cfg, out, seed + 7919 * rank, device)
     if resume:
-        if not state_path.exists():
-            raise FileNotFoundError(f"{state_path}: nothing to resume")
-        try:
-            st = read_state(state_path, device)
-        except CheckpointError as exc:
-            raise CheckpointError(f"{exc}; to continue from the run's policy alone: --init-from {out / 'model.pt'}"
-                                  ) from None
-        if st["task"] != task or st["geometry_hash"] != scenario.task_geometry_hash(task):
-            raise ValueError(f"{state_path}: run is for task {st['task']} / geometry {st['geometry_hash']}")
-        learner.load_state_dict(st["learner"])
-        buffer.load_state_dict(st["buffer"])
-        rng.bit_generator.state = st["rng"]
-        torch.set_rng_state(st["torch_rng"])
-        wall_before = st["wall_time_s"]
+        run.resume()
     elif init_from is not None:
-        # Continue from a shipped checkpoint (weights, rho, iteration; a fresh buffer and optimizer state).
-        from idc_control.checkpoint import load_policy_widened
-
-        # the scenario may have changed since (a task gained yield_to, or watches another route): the new
-        # observation entries start with zero input weights, so the networks begin as they were trained
-        policy, added = load_policy_widened(init_from, ctx)
-        if added and rank == 0:
-            print(f"{init_from}: {len(added)} new observation entries start at zero weight: {', '.join(added)}")
-        learner.actor.load_state_dict(policy.actor.state_dict())
-        learner.critic.load_state_dict(policy.critic.state_dict())
-        learner.rho = float(policy.meta.get("rho", learner.rho))
-        learner.continue_at(int(policy.meta.get("iteration", 0)))
-        wall_before = float(policy.meta.get("wall_time_s", 0.0))
+        run.init_from(init_from, announce=rank == 0)
     if rank == 0:
         (out / "config.yaml").write_text(yaml.safe_dump(to_mapping(cfg), sort_keys=False))
+    run.open_env()
+    try:
+        with RunLoop(out, until=cfg.iterations, start=run.learner.iteration, wall_before_s=run.wall_before_s,
+                     max_wall_s=max_wall_s, checkpoint_every_s=cfg.checkpoint_every_s, desc=f"GEP {task}",
+                     progress=progress, rank=rank, world=world) as loop:
+            run.attach(loop)
+            loop.run(run.step, run.checkpoint)
+            if loop.primary and cfg.eval_episodes and run.last_eval.get("iteration") != run.learner.iteration:
+                run.evaluate()
+            summary = run.summary(world)
+            loop.write_summary(summary)
+    finally:
+        run.env.close()
+    return summary
 
-    env = SamplingEnv(ctx, paths, cfg.env, cfg.constraints, seed=seed + 1000 * learner.iteration)
-    writer = SummaryWriter(str(out / "tb")) if rank == 0 else _NullWriter()
-    t_start = time.perf_counter()
-    last_ckpt = t_start
-    metrics_f = (out / "metrics.jsonl").open("a") if rank == 0 else _NullFile()
-    eval_f = (out / "eval.jsonl").open("a") if rank == 0 else _NullFile()
-    episodes_done = 0
 
-    def policy_fn():
-        a = learner.numpy_actor()
-        return lambda obs: a(obs)
+class _GEPRun:
+    """One GEP run's learner, buffer, RNG and sampling environment, and the step, checkpoint and evaluation
+    :class:`RunLoop` calls (:meth:`attach` first)."""
 
-    def save_policy(path: Path) -> float:
-        """The policy checkpoint (train/serve contract) at ``path``; returns the run's wall time [s]."""
-        wall = wall_before + time.perf_counter() - t_start
-        save_checkpoint(path, learner.actor, learner.critic, _meta(ctx, learner, cfg, wall))
-        return wall
+    def __init__(self, scenario: Scenario, task: str, cfg: TrainConfig, out: Path, seed: int, device: str) -> None:
+        self.scenario, self.task, self.cfg, self.out, self.seed = scenario, task, cfg, out, seed
+        self.ctx = TaskContext(scenario, task, cfg.encoder)
+        self.paths = pregenerated_paths(scenario, task)
+        self.learner = GEPLearner(self.ctx, self.paths, cfg, device, seed)
+        self.learner.broadcast_parameters()
+        self.buffer = SituationBuffer(cfg.buffer_size, self.ctx.layout.n_slots)
+        self.rng = np.random.default_rng(seed)
+        self.device = device
+        self.wall_before_s = 0.0
+        self.last_eval: dict = {}
+        self.episodes_done = 0
+        self.env_time_s = self.opt_time_s = 0.0  # since the last metrics line
+        self._sampling_actor = None
 
-    def checkpoint() -> None:
-        if rank != 0:
-            return
-        wall = save_policy(out / "model.pt")
-        save_file(state_path, {"learner": learner.state_dict(), "buffer": buffer.state_dict(),
-                               "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-                               "wall_time_s": wall, "task": task, "geometry_hash": scenario.task_geometry_hash(task)})
+    @property
+    def state_path(self) -> Path:
+        return self.out / "state.pt"
 
-    def evaluate() -> dict:
-        res = env.run(policy_fn(), n_episodes=cfg.eval_episodes)
+    def resume(self) -> None:
+        """Continue the run in ``out`` from its ``state.pt``: learner, buffer, RNG states and wall time."""
+        if not self.state_path.exists():
+            raise FileNotFoundError(f"{self.state_path}: nothing to resume")
+        try:
+            st = read_state(self.state_path, self.device)
+        except CheckpointError as exc:
+            raise CheckpointError(f"{exc}; to continue from the run's policy alone: --init-from "
+                                  f"{self.out / 'model.pt'}") from None
+        if st["task"] != self.task or st["geometry_hash"] != self.scenario.task_geometry_hash(self.task):
+            raise ValueError(f"{self.state_path}: run is for task {st['task']} / geometry {st['geometry_hash']}")
+        self.learner.load_state_dict(st["learner"])
+        self.buffer.load_state_dict(st["buffer"])
+        self.rng.bit_generator.state = st["rng"]
+        torch.set_rng_state(st["torch_rng"])
+        self.wall_before_s = st["wall_time_s"]
+
+    def init_from(self, path: Path, announce: bool = True) -> None:
+        """Continue from a policy checkpoint (weights, rho, iteration, wall time; a fresh buffer and optimizer
+        state). A scenario changed since (a task gained yield_to, or watches another route) widens the
+        observation: the new entries start with zero input weights, so the networks begin as they were trained."""
+        from idc_control.checkpoint import load_policy_widened
+
+        policy, added = load_policy_widened(path, self.ctx)
+        if added and announce:
+            print(f"{path}: {len(added)} new observation entries start at zero weight: {', '.join(added)}")
+        self.learner.actor.load_state_dict(policy.actor.state_dict())
+        self.learner.critic.load_state_dict(policy.critic.state_dict())
+        self.learner.rho = float(policy.meta.get("rho", self.learner.rho))
+        self.learner.continue_at(int(policy.meta.get("iteration", 0)))
+        self.wall_before_s = float(policy.meta.get("wall_time_s", 0.0))
+
+    def open_env(self) -> None:
+        """The SUMO sampling environment, seeded by the run's seed and iteration (a resumed run sees new traffic)."""
+        self.env = SamplingEnv(self.ctx, self.paths, self.cfg.env, self.cfg.constraints,
+                               seed=self.seed + 1000 * self.learner.iteration)
+
+    def attach(self, loop: RunLoop) -> None:
+        """Open the logs in ``loop``'s folder and fill the buffer up to ``initial_env_steps``."""
+        self.loop = loop
+        self.metrics_log = loop.open_log("metrics.jsonl")
+        self.eval_log = loop.open_log("eval.jsonl")
+        cfg = self.cfg
+        if self.buffer.size < cfg.initial_env_steps:
+            self.env.run(self.learner.numpy_actor(), n_steps=cfg.initial_env_steps - self.buffer.size,
+                         noise=cfg.env.exploration_noise, record=self.buffer.add)
+
+    def step(self, it: int) -> None:
+        """GEP iteration ``it``: sample ``env_steps_per_iteration`` with the (periodically refreshed) actor, one
+        update; the metrics every :data:`LOG_EVERY`, evaluation and snapshot at their cadence."""
+        cfg, learner, loop = self.cfg, self.learner, self.loop
+        t0 = time.perf_counter()
+        if cfg.env_steps_per_iteration:
+            if self._sampling_actor is None or learner.iteration % SAMPLING_POLICY_EVERY == 0:
+                self._sampling_actor = learner.numpy_actor()
+            self.episodes_done += len(self.env.run(self._sampling_actor, n_steps=cfg.env_steps_per_iteration,
+                                                   noise=cfg.env.exploration_noise, record=self.buffer.add))
+        t1 = time.perf_counter()
+        m = learner.update(self.buffer.sample(cfg.batch_size, self.rng))
+        t2 = time.perf_counter()
+        self.env_time_s += t1 - t0
+        self.opt_time_s += t2 - t1
+        if it % LOG_EVERY == 0:
+            m.update({"iteration": it, "env_steps": self.env.total_steps, "sampled_episodes": self.episodes_done,
+                      "wall_s": loop.wall_s(), "opt_s_per_it": self.opt_time_s / LOG_EVERY,
+                      "env_s_per_it": self.env_time_s / LOG_EVERY})
+            self.env_time_s = self.opt_time_s = 0.0
+            self.metrics_log.write(m)
+            loop.scalars("train", {k: m[k] for k in TRAIN_SCALARS}, it)
+            loop.show(J_a=f"{m['J_actor']:.3g}", J_p=f"{m['J_penalty']:.3g}", J_c=f"{m['J_critic']:.3g}",
+                      rho=f"{m['rho']:.3g}")
+        if loop.primary and cfg.eval_episodes and it % cfg.eval_every == 0:
+            e = self.evaluate()
+            loop.note(f"iteration {it}: eval " + json.dumps({k: round(v, 3) for k, v in e.items()
+                                                             if isinstance(v, float)}))
+        if loop.primary and cfg.snapshot_every and it % cfg.snapshot_every == 0:
+            self.save_policy(self.out / "snapshots" / f"model_{it:06d}.pt", loop.wall_s())
+
+    def save_policy(self, path: Path, wall_s: float) -> None:
+        """The policy checkpoint (train/serve contract) at ``path``; ``wall_s``: the run's wall time [s]."""
+        save_checkpoint(path, self.learner.actor, self.learner.critic, _meta(self.ctx, self.learner, self.cfg, wall_s))
+
+    def checkpoint(self) -> None:
+        """``model.pt`` and ``state.pt`` (everything :meth:`resume` needs)."""
+        wall = self.loop.wall_s()
+        self.save_policy(self.out / "model.pt", wall)
+        save_file(self.state_path, {"learner": self.learner.state_dict(), "buffer": self.buffer.state_dict(),
+                                    "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                                    "wall_time_s": wall, "task": self.task,
+                                    "geometry_hash": self.scenario.task_geometry_hash(self.task)})
+
+    def evaluate(self) -> dict:
+        """``eval_episodes`` closed-loop episodes of the deterministic actor, to eval.jsonl and TensorBoard."""
+        res = self.env.run(self.learner.numpy_actor(), n_episodes=self.cfg.eval_episodes)
         summ = summarize(res)
-        summ["outcomes"] = [r.outcome for r in res]
-        summ["iteration"] = learner.iteration
-        summ["wall_s"] = wall_before + time.perf_counter() - t_start
-        eval_f.write(json.dumps(summ) + "\n")
-        eval_f.flush()
-        for k in ("success_rate", "collision_rate", "off_road_rate", "red_light_rate", "timeout_rate"):
-            writer.add_scalar(f"eval/{k}", summ[k], learner.iteration)
+        summ.update({"outcomes": [r.outcome for r in res], "iteration": self.learner.iteration,
+                     "wall_s": self.loop.wall_s()})
+        self.eval_log.write(summ)
+        self.loop.scalars("eval", {k: summ[k] for k in EVAL_SCALARS}, self.learner.iteration)
+        self.last_eval = summ
         return summ
 
-    if buffer.size < cfg.initial_env_steps:
-        env.run(policy_fn(), n_steps=cfg.initial_env_steps - buffer.size, noise=cfg.env.exploration_noise,
-                record=buffer.add)
-    last_eval: dict = {}
-    bar = tqdm(total=cfg.iterations, initial=learner.iteration, disable=not progress, dynamic_ncols=True,
-               desc=f"GEP {task}")
-    env_time = opt_time = 0.0
-    actor_np = None
-    stop = _StopOnSigterm()
-    try:
-        while learner.iteration < cfg.iterations:
-            late = max_wall_s is not None and time.perf_counter() - t_start > max_wall_s
-            if _stop_requested(late or stop.requested, world):
-                break
-            t0 = time.perf_counter()
-            if cfg.env_steps_per_iteration:
-                if actor_np is None or learner.iteration % 50 == 0:  # refresh the sampling policy
-                    actor_np = learner.numpy_actor()
-                episodes_done += len(env.run(actor_np, n_steps=cfg.env_steps_per_iteration,
-                                           noise=cfg.env.exploration_noise, record=buffer.add))
-            t1 = time.perf_counter()
-            m = learner.update(buffer.sample(cfg.batch_size, rng))
-            t2 = time.perf_counter()
-            env_time += t1 - t0
-            opt_time += t2 - t1
-            it = learner.iteration
-            if it % 20 == 0:
-                m.update({"iteration": it, "env_steps": env.total_steps, "sampled_episodes": episodes_done,
-                          "wall_s": wall_before + t2 - t_start,
-                          "opt_s_per_it": opt_time / 20, "env_s_per_it": env_time / 20})
-                env_time = opt_time = 0.0
-                metrics_f.write(json.dumps(m) + "\n")
-                metrics_f.flush()
-                for k in ("J_actor", "J_penalty", "J_critic", "rho", "grad_norm", "lr_actor", "opt_s_per_it"):
-                    writer.add_scalar(f"train/{k}", m[k], it)
-                bar.set_postfix(J_a=f"{m['J_actor']:.3g}", J_p=f"{m['J_penalty']:.3g}", J_c=f"{m['J_critic']:.3g}",
-                                rho=f"{m['rho']:.3g}")
-            bar.update(1)
-            if cfg.eval_episodes and it % cfg.eval_every == 0 and rank == 0:
-                last_eval = evaluate()
-                bar.write(f"iteration {it}: eval " + json.dumps(
-                    {k: round(v, 3) for k, v in last_eval.items() if isinstance(v, float)}))
-            if rank == 0 and cfg.snapshot_every and it % cfg.snapshot_every == 0:
-                save_policy(out / "snapshots" / f"model_{it:06d}.pt")
-            if rank == 0 and time.perf_counter() - last_ckpt > cfg.checkpoint_every_s:
-                checkpoint()
-                last_ckpt = time.perf_counter()
-    finally:
-        stop.restore()
-        bar.close()
-        checkpoint()
-    if rank == 0 and cfg.eval_episodes and (not last_eval or last_eval.get("iteration") != learner.iteration):
-        last_eval = evaluate()
-    wall = wall_before + time.perf_counter() - t_start
-    metrics_f.close()
-    summary = {"task": task, "scenario": scenario.name, "iterations": learner.iteration, "wall_time_s": wall,
-               "env_steps": env.total_steps, "actor_precision": learner.actor_precision,
-               "final": _last_metrics(out), "evaluation": last_eval}
-    summary["world_size"] = world
-    summary["actor_checksum"] = learner.parameter_checksum()
-    if rank == 0:
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    else:
-        (out / f"rank{rank}.json").write_text(json.dumps(summary, indent=2))
-    env.close()
-    writer.close()
-    eval_f.close()
-    return summary
+    def summary(self, world: int) -> dict:
+        learner = self.learner
+        return {"task": self.task, "scenario": self.scenario.name, "iterations": learner.iteration,
+                "wall_time_s": self.loop.wall_s(), "env_steps": self.env.total_steps,
+                "actor_precision": learner.actor_precision, "final": _last_metrics(self.out),
+                "evaluation": self.last_eval, "world_size": world, "actor_checksum": learner.parameter_checksum()}
 
 
 def _init_distributed(device: str) -> tuple[int, int]:
     """(rank, world size); joins the torchrun group when WORLD_SIZE > 1."""
-    import os
-
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return 0, 1
     if not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
     return torch.distributed.get_rank(), world
-
-
-class _StopOnSigterm:
-    """SIGTERM (a scheduler, ``kill``, a session ending) asks the loop to stop after this iteration, so the run
-    ends with a checkpoint to ``--resume`` from instead of losing the minutes since the last one."""
-
-    def __init__(self) -> None:
-        import signal
-        import threading
-
-        self.requested = False
-        self._old = None
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGTERM, self._on_term)
-
-    def _on_term(self, signum, frame) -> None:
-        self.requested = True
-
-    def restore(self) -> None:
-        import signal
-
-        if self._old is not None:
-            signal.signal(signal.SIGTERM, self._old)
-            self._old = None
-
-
-def _stop_requested(local: bool, world: int) -> bool:
-    """Every rank stops at the same iteration: any rank's wish to stop is shared."""
-    if world <= 1:
-        return local
-    flag = torch.tensor([1.0 if local else 0.0])
-    torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
-    return bool(flag.item() > 0)
-
-
-class _NullWriter:
-    def add_scalar(self, *a, **k) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-class _NullFile:
-    def write(self, *_a) -> None:
-        pass
-
-    def flush(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
 
 
 def _last_metrics(out: Path) -> dict:
