@@ -80,7 +80,7 @@ results: $(STAMP) ## the paper's experiments into DEMO_OUT/results/, then docs/R
 	  --workers $(RESULTS_WORKERS) --out $(RESULTS_DIR)/exp2
 	$(EXPERIMENT) noise --task $(RESULTS_NOISE_TASK) --episodes $(RESULTS_NOISE_EPISODES) --levels 0-6 --seed $(RESULTS_SEED) \
 	  --workers $(RESULTS_WORKERS) --out $(RESULTS_DIR)/noise
-	$(PY) -m idc_training exp3 --episodes $(RESULTS_EXP3_EPISODES) --seed $(RESULTS_SEED) --out $(RESULTS_DIR)/exp3
+	$(EXPERIMENT) exp3 --episodes $(RESULTS_EXP3_EPISODES) --seed $(RESULTS_SEED) --out $(RESULTS_DIR)/exp3
 	$(EXPERIMENT) report --results $(RESULTS_DIR) --out docs/RESULTS.md
 
 clean: ## remove .venv, DEMO_OUT and the colcon and pytest outputs

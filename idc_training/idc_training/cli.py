@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -218,19 +219,13 @@ def cmd_imitate(args) -> int:
     return 0
 
 
-def cmd_exp3(args) -> int:
-    from dataclasses import replace
+def cmd_exp3_deprecated(args) -> int:
+    """The old top-level ``exp3``: one line to the new spelling, then ``experiment exp3``."""
+    from .experiments import cmd_experiment
 
-    from .config import EnvSettings
-    from .multi_ego import MultiEgoSettings, run_multi_ego
-
-    env = EnvSettings(warm_up_s=args.warm_up, max_episode_steps=args.max_steps, flow_scale=args.flow_scale)
-    settings = replace(MultiEgoSettings(), env=env, plot_episode=args.plot_episode)
-    egos = [e.strip() for e in args.egos.split(",") if e.strip()] if args.egos else None
-    summary = run_multi_ego(args.scenario, egos, args.episodes, args.seed, Path(args.out), settings)
-    print(json.dumps({k: v for k, v in summary.items() if k != "settings"}, indent=2))
-    print(f"wrote {Path(args.out) / 'summary.json'}")
-    return 0
+    print("`python -m idc_training exp3` is deprecated: use `python -m idc_training experiment exp3` "
+          "(same options)", file=sys.stderr)
+    return cmd_experiment(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -352,21 +347,11 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--seed", type=int, default=0)
     im.add_argument("--out", required=True, help="output folder (model.pt, data.npz, summary.json)")
     im.set_defaults(func=cmd_imitate)
-    x3 = sub.add_parser("exp3", help="paper Exp. 3, distributed control: several egos with their own trackers "
-                                     "in one SUMO; collisions, success, time to pass to summary.json")
-    x3.add_argument("--episodes", type=int, default=10, help="episodes, all egos at once (default: %(default)s)")
-    x3.add_argument("--seed", type=int, default=0)
-    x3.add_argument("--egos", help="comma-separated '<arm>.<task>' (default: south.left,south.straight,"
-                                   "south.right,north.left,north.straight,west.right)")
-    x3.add_argument("--warm-up", type=float, default=60.0, help="traffic warm-up [s] (default: %(default)s)")
-    x3.add_argument("--max-steps", type=int, default=EPISODE_STEPS,
-                    help="steps of 0.1 s per episode (default: %(default)s, two signal cycles)")
-    x3.add_argument("--flow-scale", type=float, default=1.0, help="factor on the scenario's flows")
-    x3.add_argument("--plot-episode", type=int, default=0, help="episode drawn to trajectories.png")
-    x3.add_argument("--scenario", default=DEFAULT_SCENARIO)
-    x3.add_argument("--out", required=True, help="output folder")
-    x3.set_defaults(func=cmd_exp3)
-    from .experiments import add_experiment_parser
+    from .experiments import add_exp3_arguments, add_experiment_parser
+
+    x3 = sub.add_parser("exp3", help="deprecated: `experiment exp3` (same options)")
+    add_exp3_arguments(x3)
+    x3.set_defaults(func=cmd_exp3_deprecated, experiment="exp3")
     from .optimality import add_optimality_parser
     from .safety import add_safety_parser
 

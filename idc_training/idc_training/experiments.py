@@ -9,12 +9,16 @@
 ``python -m idc_training experiment noise --task left --episodes 20 --levels 0-6 --out R/noise``
     Robustness (Table V, Fig. 9): IDC at observation-noise levels 0..6; box plots of lateral velocity, yaw
     rate, steering and acceleration per level, success and collisions per level.
+``python -m idc_training experiment exp3 --episodes 20 --seed 0 --out R/exp3``
+    Exp. 3 (distributed control): several egos, each with its own tracker, in one SUMO
+    (:func:`multi_ego.run_multi_ego`); collisions among egos and with traffic, success, time to pass.
 ``python -m idc_training experiment report --results R --out docs/RESULTS.md``
     The report of whatever is under ``R`` (``exp1/``, ``exp2/``, ``noise/``, and ``exp3/summary.json``
     of the multi-ego experiment): tables, figures copied to ``docs/results/``, the paper's numbers, the
     commands, date, commit, episode counts and the goals of issue 6, met or not and by how much.
 
-``make results`` runs all four.
+``make results`` runs them all. ``experiment optimality`` (:mod:`.optimality`) compares the critic and the
+actor with Ipopt's optimum on the same states.
 """
 
 from __future__ import annotations
@@ -419,7 +423,7 @@ def _section_noise(r: dict | None, folder: Path, fig: Callable[[Path, str], str]
 def _section_exp3(r: dict | None, folder: Path, fig: Callable[[Path, str], str]) -> list[str]:
     lines = ["## Exp. 3: several egos driven by IDC at once (paper Exp. 3, distributed control)", ""]
     if r is None:
-        return lines + ["not run", ""]
+        return lines + _not_run("python -m idc_training experiment exp3 --out R/exp3")
     keys = (("episodes", "{}"), ("egos_per_episode", "{}"), ("success_rate", "{:.2f}"),
             ("collisions_among_egos", "{}"), ("collisions_with_traffic", "{}"))
     lines += ["| " + " | ".join(k.replace("_", " ") for k, _ in keys) + " |", "|---" * len(keys) + "|",
@@ -499,6 +503,10 @@ def cmd_experiment(args) -> int:
                      Path(args.out), args.workers, args.max_steps, cmd, args.rule_episodes)
         print((Path(args.out) / "table.md").read_text())
         print(f"wrote {Path(args.out) / 'summary.json'} and {Path(args.out) / r['figure']}")
+    elif args.experiment == "exp3":
+        r = run_exp3(args)
+        print(json.dumps({k: v for k, v in r.items() if k != "settings"}, indent=2))
+        print(f"wrote {Path(args.out) / 'summary.json'}")
     elif args.experiment == "noise":
         r = run_noise(args.scenario, args.task, args.episodes, parse_levels(args.levels), args.seed, Path(args.out),
                       args.workers, args.max_steps, args.checkpoint, cmd)
@@ -509,9 +517,39 @@ def cmd_experiment(args) -> int:
     return 0
 
 
+def run_exp3(args: argparse.Namespace) -> dict:
+    """Exp. 3 with the options of ``experiment exp3`` (:func:`add_exp3_arguments`); returns the summary."""
+    from dataclasses import replace
+
+    from .config import EnvSettings
+    from .multi_ego import MultiEgoSettings, run_multi_ego
+
+    env = EnvSettings(warm_up_s=args.warm_up, max_episode_steps=args.max_steps, flow_scale=args.flow_scale)
+    settings = replace(MultiEgoSettings(), env=env, plot_episode=args.plot_episode)
+    egos = list(parse_names(args.egos, "--egos")) if args.egos else None
+    return run_multi_ego(args.scenario, egos, args.episodes, args.seed, Path(args.out), settings)
+
+
+def add_exp3_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of Exp. 3 (``experiment exp3`` and its deprecated top-level spelling ``exp3``)."""
+    p.add_argument("--episodes", type=_int_at_least(1), default=10,
+                   help="episodes, all egos at once (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--egos", help="comma-separated '<arm>.<task>' (default: south.left,south.straight,"
+                                  "south.right,north.left,north.straight,west.right)")
+    p.add_argument("--warm-up", type=float, default=60.0, help="traffic warm-up [s] (default: %(default)s)")
+    p.add_argument("--max-steps", type=_int_at_least(1), default=EPISODE_STEPS,
+                   help="steps of 0.1 s per episode (default: %(default)s, two signal cycles)")
+    p.add_argument("--flow-scale", type=float, default=1.0, help="factor on the scenario's flows")
+    p.add_argument("--plot-episode", type=int, default=0, help="episode drawn to trajectories.png")
+    p.add_argument("--scenario", default=DEFAULT_SCENARIO)
+    p.add_argument("--out", required=True, help="output folder")
+
+
 def add_experiment_parser(sub):
     """The ``experiment`` subcommand of ``python -m idc_training``; returns its subparsers (more experiments)."""
-    ex = sub.add_parser("experiment", help="the paper's experiments (exp1, exp2, noise) and docs/RESULTS.md",
+    ex = sub.add_parser("experiment", help="the paper's experiments (exp1, exp2, exp3, noise, optimality) and "
+                                           "docs/RESULTS.md (report)",
                         description="The paper's simulation experiments, one command each; `report` gathers "
                                     "their outputs into docs/RESULTS.md. `make results` runs them all.")
     ex.set_defaults(func=cmd_experiment)
@@ -549,6 +587,12 @@ def add_experiment_parser(sub):
     e2.add_argument("--controllers", default="idc,mpc,rule",
                     help="comma-separated: idc, idc-noshield, mpc, rule, sac (default: %(default)s)")
     e2.add_argument("--tasks", default="left,straight,right", help="comma-separated (default: %(default)s)")
+    x3 = es.add_parser("exp3", help="Exp. 3, distributed control: several egos with their own trackers in one "
+                                    "SUMO; collisions, success, time to pass to summary.json",
+                       description="Several egos, each driven by its own IDC tracker (a south-arm model run on "
+                                   "another arm in a rotated frame), in the same SUMO traffic. Writes "
+                                   "summary.json, episodes.jsonl and trajectories.png.")
+    add_exp3_arguments(x3)
     no = es.add_parser("noise", help="robustness: IDC at observation-noise levels 0..6 (Table V, Fig. 9)",
                        description="IDC episodes at each Table V noise level with the same seeds; box plots of "
                                    "lateral velocity, yaw rate, steering and acceleration per level, and a table "

@@ -1,6 +1,6 @@
 """Exp. 3 of the seed paper, distributed control: several egos, each driven by its own IDC tracker, in one SUMO.
 
-``python -m idc_training exp3 --episodes 10 --seed 1 --out DIR`` runs :func:`run_multi_ego`, which writes
+``python -m idc_training experiment exp3 --episodes 10 --seed 1 --out DIR`` runs :func:`run_multi_ego`, which writes
 ``DIR/summary.json``, ``DIR/episodes.jsonl`` (one record per ego and episode) and ``DIR/trajectories.png``.
 
 Egos
