@@ -41,6 +41,7 @@
       stopping_others_decel_mps2: 6.0  # others ahead assumed to brake at this [m/s^2]; 0 = constant speed
       stopping_tail_standing_mps: 0.5  # also every vehicle ahead slower than this, any heading [m/s]
       stopping_merging_brake: true # cars turning into / crossing the path ahead may brake there too
+      stopping_side_traffic: true  # ... and cars coming in from the side at any angle short of head-on
       stopping_search_steps: 8     # bisections of the acceleration cap before full braking
     stop_steering: path            # angle of the controlled stop (and of the stop the shield checks): path
                                    # (pure pursuit, 1 s ahead, back onto the nearest candidate) or hold

@@ -156,6 +156,9 @@ def rollout_is_safe(x0, u_seq, others_pred, limit, p, dt, offset, dirs, stops, r
 
 MERGE_SAMPLES = 6  # points on a merging car's path between braking now and driving on (stopping_tail_safe)
 CROSSING_COS = -0.1  # cos of the largest heading difference of a car that crosses rather than comes towards the ego
+#: ... for a car that no yield wall gives way to: only a car within about 30 degrees of head-on counts as
+#: oncoming (it keeps to its own lane); one that comes in from the side (a red-light runner) is checked
+SIDE_CROSSING_COS = -0.87
 
 
 @nb.njit(cache=True)
@@ -252,7 +255,7 @@ NO_STOP_PATH = (np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(4))
 @nb.njit(cache=True)
 def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, offset, max_steps, reaction_steps,
                        lateral_m, cos_cone, standing_mps, others_decel, others_on, n_end, merging_brake,
-                       stop_path):
+                       stop_path, cos_crossing):
     """Whether the ego can still brake to a standstill from ``x_end`` (the horizon's last state, ``t_end`` [s]
     from now) without coming closer than ``limit`` (M, 2, 2) to any vehicle in or across its path: the terminal
     stopping condition.
@@ -270,8 +273,9 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
 
     A driver who does not brake is the other hypothesis: ``others_on`` (K, M, 4) is F_pred continued (constant
     speed, turning in the junction) from now, step ``n_end`` being the horizon's end; every moving vehicle ahead
-    that does not come towards the ego (heading within about 96 degrees of its own, at any lateral offset: a car
-    merging into or crossing its path, not oncoming traffic) must not come closer than ``limit`` under it either,
+    that does not come towards the ego (the cosine of its heading difference to the ego's above
+    ``cos_crossing[m]`` (M,), at any lateral offset: a car merging into or crossing its path, not oncoming
+    traffic, :data:`CROSSING_COS` or :data:`SIDE_CROSSING_COS`) must not come closer than ``limit`` under it either,
     over the steps ``others_on`` covers until the ego stands (a car that drives on into a standing ego is not checked
     after that: the condition is about the ego's own stop, and checking it would stop the ego for every car
     that will cross its path). With ``merging_brake`` such a car may also start braking at ``others_decel`` at
@@ -298,7 +302,7 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
             any_leader = True
         if k_on > 0 and others_now[m, 2] >= standing_mps:
             ex, ey = others_on[n_end, m, 0] - x_end[0], others_on[n_end, m, 1] - x_end[1]
-            if c0 * ex + s0 * ey > 0.0 and math.cos(others_on[n_end, m, 3] - x_end[4]) > CROSSING_COS:
+            if c0 * ex + s0 * ey > 0.0 and math.cos(others_on[n_end, m, 3] - x_end[4]) > cos_crossing[m]:
                 driving_on[m] = True
                 any_leader = True
     if not any_leader:
@@ -467,10 +471,10 @@ def warm_up() -> None:
     is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))
     rollout_is_safe(x0, u, others, limit, p, 0.1, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)), states)
     stopping_tail_safe(states[-1], np.array([0.0, 0.0]), others[0], 0.2, limit, p, 0.1, -3.0, 1.4, 40, 2, 2.0, 0.7,
-                       0.5, 3.0, others, 2, True, NO_STOP_PATH)
+                       0.5, 3.0, others, 2, True, NO_STOP_PATH, np.full(1, CROSSING_COS))
     path = (np.array([[0.0, 0.0], [0.0, 10.0]]), np.full(2, math.pi / 2), np.zeros(2), np.array([2.8, 1.0, 3.0, 0.4]))
     stopping_tail_safe(states[-1], np.array([0.0, 0.0]), others[0], 0.2, limit, p, 0.1, -3.0, 1.4, 40, 2, 2.0, 0.7,
-                       0.5, 3.0, others, 2, True, path)
+                       0.5, 3.0, others, 2, True, path, np.full(1, CROSSING_COS))
     road_excess(x0, 1.4, dirs, stops, ranges, signs, 1.0)
     rows = 4 + 4 + 8
     linearize(x0, u, states, others, limit, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,

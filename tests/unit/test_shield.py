@@ -294,6 +294,26 @@ def test_stopping_condition_covers_a_car_crossing_ahead_that_does_not_brake():
     assert r.status == "pass"
 
 
+def test_stopping_condition_covers_a_red_light_runner_coming_in_from_the_side_at_an_obtuse_angle():
+    """A car at 8 m/s heading 110 degrees off the ego's heading (coming from the front-left, as a cross-traffic
+    red-light runner meets a turning ego) crosses the ego's lane 18 m ahead: checked with stopping_side_traffic,
+    taken for oncoming traffic without it; and a car on a given-way lane stays the yield wall's."""
+    x0 = np.array([1.875, -60.0, 8.0, 0.0, math.pi / 2, 0.0])
+    heading = math.pi / 2 - math.radians(110.0)
+    t_cross = 2.0
+    at = np.array([1.875, -42.0]) - 8.0 * t_cross * np.array([math.cos(heading), math.sin(heading)])
+    runner = np.array([[at[0], at[1], 8.0, heading]])
+    side = SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=replace(SHIELD.s, stopping_side_traffic=True))
+    no_side = SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=replace(SHIELD.s, stopping_side_traffic=False))
+    for shield, checked in ((side, True), (no_side, False)):
+        r = shield.solve(x0, np.array([0.0, 1.5]), shield.predict_others(runner, np.zeros(1), SC,
+                                                                          shield.prediction_steps))
+        assert (r.status != "pass") == checked, r.status
+    side.yield_headings = np.array([heading + 0.2])  # its lane is one a yield wall gives way to
+    r = side.solve(x0, np.array([0.0, 1.5]), side.predict_others(runner, np.zeros(1), SC, side.prediction_steps))
+    assert r.status == "pass"
+
+
 def test_stopping_condition_checks_the_stop_along_the_path_not_a_swerve():
     # with the wheels turned hard left, braking from 9 m/s would curve away from the car standing ahead; the
     # controlled stop follows the lane (delta_stop 0), and that stop must be possible: the shield brakes
