@@ -271,7 +271,9 @@ def _run_chunk(job: tuple[SuiteGrid, list[Case]]) -> list[dict]:
         controller, env, paths = _task_setup(case.task)
         rec = run_case(env, controller, case)
         a = avoidability(case, env.ctx, paths, grid, env.collision)
-        rec.update(avoidable=a["avoidable"], avoid_by=a["by"], brake_impact_speed_mps=a["brake_impact_speed_mps"])
+        rec.update(avoidable=a["avoidable"], avoid_by=a["by"], brake_impact_speed_mps=a["brake_impact_speed_mps"],
+                   avoidable_once_seen=a["avoidable_once_seen"], once_seen_by=a["once_seen_by"],
+                   onset_s=float(case.meta.get("onset_s", 0.0)))
         out.append(rec)
     return out
 
@@ -317,9 +319,12 @@ def family_stats(records: Sequence[dict]) -> dict:
     outcomes: dict[str, int] = {}
     for r in records:
         outcomes[r["outcome"]] = outcomes.get(r["outcome"], 0) + 1
+    seen = [r for r in records if r.get("avoidable_once_seen", r["avoidable"])]
     return {"cases": len(records), "avoidable": len(avoidable),
+            "avoidable_once_seen": len(seen),
             "collisions": sum(r["collision"] for r in records),
             "collisions_avoidable": sum(r["collision"] for r in avoidable),
+            "collisions_avoidable_once_seen": sum(r["collision"] for r in seen),
             "collisions_unavoidable": sum(r["collision"] for r in unavoidable),
             "success": sum(r["success"] for r in records),
             "success_avoidable": sum(r["success"] for r in avoidable),
@@ -363,15 +368,17 @@ def _fmt_stats(s: dict) -> str:
 
 def markdown(summary: dict) -> str:
     """The summary as a markdown table: one row per task and family, then per degradation."""
-    head = ("| task | family | cases | avoidable | collisions (avoidable) | collisions (unavoidable) | success | "
+    head = ("| task | family | cases | avoidable | collisions (avoidable) | collisions (unavoidable) | "
+            "avoidable once seen | collisions (avoidable once seen) | success | "
             "stuck | impact speed unavoidable mean / max [m/s] | time lost mean / max [s] |")
     lines = [f"Controller `{summary['controller']}`, {summary['cases']} cases "
              f"({summary['baselines']} baseline runs), {summary['runtime_s']:.0f} s.", "", head,
-             "|---" * 10 + "|"]
+             "|---" * 12 + "|"]
 
     def row(task: str, family: str, s: dict) -> str:
         return (f"| {task} | {family} | {s['cases']} | {s['avoidable']} | {s['collisions_avoidable']} | "
-                f"{s['collisions_unavoidable']} | {s['success']} | {s['stuck']} | "
+                f"{s['collisions_unavoidable']} | {s['avoidable_once_seen']} | "
+                f"{s['collisions_avoidable_once_seen']} | {s['success']} | {s['stuck']} | "
                 f"{_fmt_stats(s['impact_speed_unavoidable_mps'])} | {_fmt_stats(s['time_lost_s'])} |")
 
     for task, fams in summary["per_task"].items():

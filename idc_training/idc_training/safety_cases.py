@@ -20,6 +20,12 @@ case start, under one of three longitudinal manoeuvres within the vehicle's limi
 ``a_min``, keeping its speed, accelerating at ``a_max`` up to ``max_speed_mps``), integrated as F_ego
 integrates speed; the case is avoidable when one of them never comes within the collision distance of the
 threat's scripted motion.
+
+That is avoidability with foresight: the manoeuvre may start before the threat shows itself. Each case also
+carries its onset (``meta["onset_s"]``): when the threat first departs from what a careful driver would
+predict (the cut-in's lane change begins; a red-light runner can no longer stop at its line at the traffic's
+braking), 0 where it is visible from the start. ``avoidable_once_seen`` asks the same question of manoeuvres
+that keep the ego's speed until the onset plus ``reaction_s``.
 """
 
 from __future__ import annotations
@@ -81,6 +87,8 @@ class SuiteGrid:
     degraded_every: int = setting(3, ge=1, doc="every n-th case of each family also runs degraded")
     steps: int = setting(300, ge=10, le=3000, doc="case length [steps of 0.1 s]")
     max_speed_mps: float = setting(9.0, gt=0.0, doc="avoidability: speed cap of the accelerating manoeuvre [m/s]")
+    reaction_s: float = setting(0.2, ge=0.0, doc="avoidability once seen: the manoeuvre starts this long after "
+                                                 "the threat's onset [s]")
 
 
 FULL_GRID = SuiteGrid()
@@ -293,8 +301,9 @@ def cutin_cases(task: str, geo: TaskGeometry, grid: SuiteGrid, length_m: float =
             for gap in grid.cutin_gaps_m:
                 v = speed_profile(v_c, grid.steps)
                 states = on_path(geo.path, travelled(v, s0 + length_m + gap), v, lateral)
-                out.append(_case("cut-in", task, geo, grid, s0, v0, Threat(states, geo.route, False),
-                                 {"speed_delta_mps": dv, "gap_m": gap}))
+                c = _case("cut-in", task, geo, grid, s0, v0, Threat(states, geo.route, False),
+                          {"speed_delta_mps": dv, "gap_m": gap})
+                out.append(replace(c, meta={"onset_s": grid.cutin_start_s}))
     return out
 
 
@@ -352,8 +361,23 @@ def crossing_cases(ctx: TaskContext, geo: TaskGeometry, grid: SuiteGrid) -> list
     routes = [r for r in _straight_routes(ctx, lambda arm: True)
               if geo.lights.get(ctx.scenario.signal_group_of(ctx.scenario.routes[r[0]].from_arm, "straight"))
               == "red"]
-    return _timed_crossers("crossing", ctx.task, geo, grid, routes, grid.crossing_speeds_mps,
-                           grid.crossing_offsets_s, {})
+    decel = ctx.scenario.spec.traffic.vehicle.decel_mps2
+    out = []
+    for c in _timed_crossers("crossing", ctx.task, geo, grid, routes, grid.crossing_speeds_mps,
+                             grid.crossing_offsets_s, {}):
+        origin, direction = next((o, d) for code, o, d, _ in routes if code == c.params["route"])
+        out.append(replace(c, meta={**c.meta, "onset_s": runner_onset_s(c.threat.states, origin, direction, decel)}))
+    return out
+
+
+def runner_onset_s(states: np.ndarray, stop_point: np.ndarray, direction: np.ndarray, decel: float) -> float:
+    """When a car with scripted ``states`` (n+1, 4) shows that it runs its red light [s]: the first step at
+    which it could no longer stop before its stop line (``stop_point``, travel ``direction``) braking at
+    ``decel`` [m/s^2]; 0 if it is past the line or cannot stop from the start, the case's end if never."""
+    to_line = -((states[:, :2] - stop_point) @ direction)
+    v = np.maximum(states[:, 2], 0.0)
+    cannot = to_line < v * v / (2.0 * decel)
+    return float(np.argmax(cannot) * DT) if cannot.any() else float((len(states) - 1) * DT)
 
 
 def degraded_cases(base: Sequence[Case], grid: SuiteGrid) -> list[Case]:
@@ -395,14 +419,27 @@ def avoidability(case: Case, ctx: TaskContext, paths: Sequence[Path], grid: Suit
     candidate path through its start (:data:`START_TOLERANCE_M`), braking at ``a_min``, keeping its speed or
     accelerating at ``a_max`` (to ``grid.max_speed_mps``). Returns ``avoidable``, ``by`` (the first manoeuvre
     that avoids it: e.g. ``brake@0``, the path index after the ``@``; None) and ``brake_impact_speed_mps`` (the
-    ego's speed at contact braking on path 0; None without contact)."""
+    ego's speed at contact braking on path 0; None without contact); and ``avoidable_once_seen`` /
+    ``once_seen_by``: the same for manoeuvres that begin ``grid.reaction_s`` after the case's onset."""
     if case.threat is None:
-        return {"avoidable": True, "by": "no threat", "brake_impact_speed_mps": None}
+        return {"avoidable": True, "by": "no threat", "brake_impact_speed_mps": None,
+                "avoidable_once_seen": True, "once_seen_by": "no threat"}
+    out = _avoidable_from(case, ctx, paths, grid, constraints, 0.0)
+    onset = float(case.meta.get("onset_s", 0.0))
+    seen = out if onset <= 0.0 and grid.reaction_s <= 0.0 else _avoidable_from(case, ctx, paths, grid, constraints,
+                                                                                onset + grid.reaction_s)
+    return {**out, "avoidable_once_seen": seen["avoidable"], "once_seen_by": seen["by"]}
+
+
+def _avoidable_from(case: Case, ctx: TaskContext, paths: Sequence[Path], grid: SuiteGrid,
+                    constraints: ConstraintSettings, t_start: float) -> dict:
+    """:func:`avoidability` of manoeuvres that begin at ``t_start`` [s] (the ego keeps its speed until then)."""
+    assert case.threat is not None
     p = ctx.vehicle
     n = case.threat.states.shape[0] - 1
     names = ("brake", "keep", "accelerate")
-    v = np.stack([speed_profile(case.ego_v0, n, p.a_min), speed_profile(case.ego_v0, n),
-                  speed_profile(case.ego_v0, n, p.a_max, v_max=grid.max_speed_mps)])  # (3, n + 1)
+    v = np.stack([speed_profile(case.ego_v0, n, p.a_min, t_start), speed_profile(case.ego_v0, n),
+                  speed_profile(case.ego_v0, n, p.a_max, t_start, v_max=grid.max_speed_mps)])  # (3, n + 1)
     s = travelled(v, case.ego_s0)
     others = case.threat.states[:, None, :]  # (n + 1, 1, 4)
     first_hit = []

@@ -45,7 +45,8 @@ def test_standing_car_avoidability_by_hand(left):
     # 60 m ahead at 4 m/s (the car inside the junction): braking stops the ego after 2.8 m
     assert geo.stop_s < 70.0 < geo.exit_s
     easy = avoidability(standing_case(geo, 70.0, 60.0, 4.0), ctx, paths)
-    assert easy == {"avoidable": True, "by": "brake@0", "brake_impact_speed_mps": None}
+    assert easy == {"avoidable": True, "by": "brake@0", "brake_impact_speed_mps": None,
+                    "avoidable_once_seen": True, "once_seen_by": "brake@0"}
     # the boundary, by hand: F_ego brakes 8 m/s to 0 in 27 steps over 0.1 * sum(8 - 0.3 k) = 11.07 m; the
     # circles (1.4 m from the centres) touch at 2.5 m, i.e. a bumper gap of 0.5 m is contact
     assert not avoidability(standing_case(geo, before_line, 11.0, 8.0), ctx, paths)["avoidable"]
@@ -65,6 +66,31 @@ def test_a_crossing_car_that_braking_cannot_avoid_is_avoided_by_accelerating(lef
     crossing = Case("crossing", "left", "hand", {}, s_c - 9.0, 8.0, Threat(crosser, 0), geo.lights, 200)
     a = avoidability(crossing, ctx, paths)
     assert a["avoidable"] and a["by"] == "accelerate@0" and a["brake_impact_speed_mps"] is not None
+
+
+def test_a_threat_seen_late_is_avoidable_only_with_foresight(left):
+    """A car standing 14 m ahead of the ego at 8 m/s (braking needs 11.07 m + 2.5 m circles): avoidable from
+    the start; if it only shows itself (onset) after 0.3 s, braking 0.2 s later comes 4 m too late."""
+    ctx, paths, geo = left
+    case = standing_case(geo, geo.stop_s - 10.0, 14.0, 8.0)
+    a = avoidability(case, ctx, paths)
+    assert a["avoidable"] and a["avoidable_once_seen"]  # onset 0: the same question
+    late = avoidability(replace(case, meta={"onset_s": 0.3}), ctx, paths)
+    assert late["avoidable"] and late["once_seen_by"] is None and not late["avoidable_once_seen"]
+
+
+def test_a_red_light_runner_shows_itself_when_it_can_no_longer_stop_at_its_line():
+    from idc_training.safety_cases import runner_onset_s
+
+    t = np.arange(101) * DT
+    line, direction = np.array([-25.0, -5.625]), np.array([1.0, 0.0])
+    # 8 m/s from 30 m before the line: it needs 8^2 / (2 * 4) = 8 m, so it shows at 22 m travelled, t = 2.75 s
+    states = np.stack([-55.0 + 8.0 * t, np.full_like(t, -5.625), np.full_like(t, 8.0), np.zeros_like(t)], -1)
+    assert runner_onset_s(states, line, direction, 4.0) == pytest.approx(2.8)  # the first step after 2.75 s
+    assert runner_onset_s(states[30:], line, direction, 4.0) == 0.0  # 6 m before the line: cannot stop from the start
+    standing = states.copy()
+    standing[:, 0], standing[:, 2] = -40.0, 0.0
+    assert runner_onset_s(standing, line, direction, 4.0) == pytest.approx(10.0)  # never: the case's end
 
 
 def test_ccrb_leader_brakes_to_a_stop_where_the_kinematics_say(left):
@@ -169,6 +195,7 @@ def test_summary_counts_on_a_tiny_grid_with_the_shipped_left_model(tmp_path):
     assert summary["per_family"]["CCRs"] == s and summary["overall"]["cases"] == 2
     md = (tmp_path / "summary.md").read_text()
     assert "| left | CCRs | 2 | 1 |" in md
+    assert s["avoidable_once_seen"] == 1 and s["collisions_avoidable_once_seen"] == s["collisions_avoidable"]
     assert (tmp_path / "CCRs.png").stat().st_size > 1000
 
 
