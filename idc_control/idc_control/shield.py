@@ -113,6 +113,20 @@ class ShieldResult:
     capped: bool = False  # corrected by capping the acceleration for the stopping condition (not the QP's own)
 
 
+@dataclass
+class CycleProblem:
+    """One control cycle's shield problem: set up once per :meth:`SafetyShield.solve` (:meth:`SafetyShield.problem`)
+    and passed to every check of that cycle, so that no check reads what another cycle left behind."""
+
+    limit: np.ndarray  # (M, 2, 2) required distance per circle pair [m] (no closer than now where closer already)
+    margin: float  # road margin [m] (no further out than now where in it already)
+    lo: np.ndarray  # (2n,) control bounds of the sequence [rad, m/s^2]: the actuator's, narrowed by the rate
+    hi: np.ndarray
+    delta_tail: float | None  # front-wheel angle of the stop the stopping condition checks [rad]; None: u_end's
+    stop_path: tuple  # the path that stop steers along (SafetyShield.stop_path), or kernels.NO_STOP_PATH
+    work: np.ndarray  # (M, 2, 2) scratch of the safety check
+
+
 class SafetyShield:
     def __init__(self, vehicle: VehicleParams, road: RoadBounds, constraints: ConstraintSettings = ConstraintSettings(),
                  settings: ShieldSettings = ShieldSettings(), dt: float = 0.1) -> None:
@@ -136,9 +150,7 @@ class SafetyShield:
         arms = road.arms()
         self._road = (np.array([a[0] for a in arms], float), np.array([a[1] for a in arms], float),
                       np.array([a[2] for a in arms], float), np.array([a[3] for a in arms], float))
-        self._margin = self.s.road_margin_m  # this solve's road margin (see _set_limits)
-        self._delta_tail: float | None = None  # this solve's stop angle for the stopping condition [rad]
-        self._stop_path = kernels.NO_STOP_PATH  # this solve's path the stop steers along (stop_rollout)
+        self.last_problem: CycleProblem | None = None  # the last solve's problem (brake() reuses it)
         self.yield_headings = np.zeros(0)  # directions [rad] of the priority lanes a yield wall gives way to
         self._qp = None
         if settings.solver == "daqp":  # dense Hessian; the first n_u rows of A (identity) go in as simple bounds
@@ -191,59 +203,67 @@ class SafetyShield:
                                float(j.x_range_m[1]), float(j.y_range_m[0]), float(j.y_range_m[1]), self.dt, out)
         return out
 
-    def _set_limits(self, x0: np.ndarray, others_now: np.ndarray) -> None:
-        """Required distance per circle pair: ``distance_m``, or the current distance if closer already; and
-        the road margin: ``road_margin_m``, or less if a circle centre is in the margin already.
+    def problem(self, x0: np.ndarray, others_now: np.ndarray, bounds: tuple[np.ndarray, np.ndarray] | None = None,
+                delta_tail: float | None = None, stop_path: tuple | None = None) -> CycleProblem:
+        """The cycle's :class:`CycleProblem` for ego state ``x0`` and the others now (M, 4): required distance per
+        circle pair ``distance_m``, or the current distance if closer already; the road margin ``road_margin_m``,
+        or less if a circle centre is in the margin already; the control ``bounds`` (lo, hi) (default: the
+        actuator limits); the stop the stopping condition checks (``delta_tail``, ``stop_path``).
 
         A stopped ego cannot back away from a car that stopped close to it, nor sideways out of the margin;
         demanding the full distance would make every cycle infeasible (a controlled stop for ever). The shield
         demands "no closer than now" for such pairs and "no further out than now" at the road edge instead.
         """
-        self._limit = np.empty((others_now.shape[0], 2, 2))
-        self._work = np.empty((others_now.shape[0], 2, 2))  # scratch of the safety check
+        m = others_now.shape[0]
+        limit = np.empty((m, 2, 2))
         x0 = np.ascontiguousarray(x0, dtype=float)
         kernels.required_distances(x0, np.ascontiguousarray(others_now), self.s.distance_m, self.c.circle_offset_m,
-                                   self._limit)
+                                   limit)
         # likewise the road band: a car that stands with a circle centre in the margin cannot move it out
         # within a step (position does not depend on the command), so "no further out than now"
         excess = kernels.road_excess(x0, self.c.circle_offset_m, *self._road, self.s.road_margin_m)
-        self._margin = max(self.s.road_margin_m - excess - 1e-6, 0.0) if excess > 0.0 else self.s.road_margin_m
+        margin = max(self.s.road_margin_m - excess - 1e-6, 0.0) if excess > 0.0 else self.s.road_margin_m
+        lo, hi = bounds if bounds is not None else (self.lo, self.hi)
+        return CycleProblem(limit, margin, lo, hi, delta_tail, kernels.NO_STOP_PATH if stop_path is None else stop_path,
+                            np.empty((m, 2, 2)))
 
-    def is_safe(self, states: np.ndarray, others_pred: np.ndarray, u_end: np.ndarray | None = None
-                ) -> tuple[bool, float]:
+    def is_safe(self, states: np.ndarray, others_pred: np.ndarray, u_end: np.ndarray | None = None,
+                problem: CycleProblem | None = None) -> tuple[bool, float]:
         """Whether ``states`` (n+1, 6) keep every constraint at steps 1..n and, with ``stopping_tail_s``, the
         stopping condition from the last state (the last command ``u_end`` (2,) [rad, m/s^2] kept over the
         reaction time; default: wheels straight, no acceleration); and the smallest circle distance.
 
-        The vehicle limits and the road margin are those of the last :meth:`solve` (``distance_m`` if it saw
-        other slots)."""
+        The limits, margin and checked stop are those of ``problem`` (e.g. :attr:`last_problem`); without one,
+        ``distance_m`` for every pair, ``road_margin_m`` and a stop at the sequence's angle."""
         others_pred = np.ascontiguousarray(others_pred, dtype=float)
         m = others_pred.shape[1]
-        limit = getattr(self, "_limit", None)
-        if limit is None or limit.shape[0] != m:
+        if problem is None or problem.limit.shape[0] != m:
             limit = np.full((m, 2, 2), self.s.distance_m)
+            problem = CycleProblem(limit, self.s.road_margin_m, self.lo, self.hi,
+                                   None if problem is None else problem.delta_tail,
+                                   kernels.NO_STOP_PATH if problem is None else problem.stop_path, np.empty((m, 2, 2)))
         states = np.ascontiguousarray(states, dtype=float)
-        safe, dmin = kernels.is_safe(states, others_pred, limit, self.c.circle_offset_m, *self._road,
-                                     self._margin, np.empty((m, 2, 2)))
+        safe, dmin = kernels.is_safe(states, others_pred, problem.limit, self.c.circle_offset_m, *self._road,
+                                     problem.margin, problem.work)
         u = np.zeros(2) if u_end is None else np.ascontiguousarray(u_end, dtype=float)
-        return bool(safe) and self._can_stop(states, u, others_pred, limit), float(dmin)
+        return bool(safe) and self._can_stop(states, u, others_pred, problem), float(dmin)
 
-    def _can_stop(self, states: np.ndarray, u_end: np.ndarray, others_pred: np.ndarray, limit: np.ndarray) -> bool:
+    def _can_stop(self, states: np.ndarray, u_end: np.ndarray, others_pred: np.ndarray, prob: CycleProblem) -> bool:
         """The terminal stopping condition (:func:`~idc_control.shield_kernels.stopping_tail_safe`) from the last
         of ``states`` with the last command ``u_end``, the wheels at the controlled stop's angle where
         :meth:`solve` was given one (``delta_stop``); True where it is off or nobody is near."""
         if self._tail_steps == 0 or not others_pred.shape[1]:
             return True
-        if self._delta_tail is not None:  # the stop the fallback would drive: its angle, the last acceleration
-            u_end = np.array([self._delta_tail, u_end[1]])
+        if prob.delta_tail is not None:  # the stop the fallback would drive: its angle, the last acceleration
+            u_end = np.array([prob.delta_tail, u_end[1]])
         s = self.s
         now = np.ascontiguousarray(others_pred[0])
         return bool(kernels.stopping_tail_safe(
-            states[-1], u_end, now, (states.shape[0] - 1) * self.dt, limit,
+            states[-1], u_end, now, (states.shape[0] - 1) * self.dt, prob.limit,
             self._model, self.dt, self.p.a_min,
             self.c.circle_offset_m, self._tail_steps, self._reaction_steps, TAIL_LATERAL_M, math.cos(TAIL_CONE_RAD),
             s.stopping_tail_standing_mps, s.stopping_others_decel_mps2, others_pred, states.shape[0] - 1,
-            s.stopping_merging_brake, self._stop_path, self.crossing_cosines(now[:, 3])))
+            s.stopping_merging_brake, prob.stop_path, self.crossing_cosines(now[:, 3])))
 
     def crossing_cosines(self, heading: np.ndarray) -> np.ndarray:
         """Per vehicle (M,) of headings ``heading`` [rad]: the cosine of the largest heading difference to the
@@ -256,39 +276,38 @@ class SafetyShield:
             out[given_way] = kernels.CROSSING_COS
         return out
 
-    def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray
+    def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray, prob: CycleProblem
                ) -> tuple[np.ndarray, bool, bool, float]:
         """Roll-out (n+1, 6) of ``U`` (n, 2) from ``x0``, whether it keeps the horizon's constraints (limits of
         this solve), whether it also keeps the stopping condition, and the smallest circle distance [m]."""
         X = np.empty((U.shape[0] + 1, 6))
-        safe, dmin = kernels.rollout_is_safe(x0, U, others_pred, self._limit, self._model, self.dt,
-                                             self.c.circle_offset_m, *self._road, self._margin,
-                                             self._work, X)
-        can_stop = bool(safe) and self._can_stop(X, U[-1], others_pred, self._limit)
+        safe, dmin = kernels.rollout_is_safe(x0, U, others_pred, prob.limit, self._model, self.dt,
+                                             self.c.circle_offset_m, *self._road, prob.margin, prob.work, X)
+        can_stop = bool(safe) and self._can_stop(X, U[-1], others_pred, prob)
         return X, bool(safe), can_stop, float(dmin)
 
-    def _first_step_safe(self, X: np.ndarray, others_pred: np.ndarray) -> bool:
+    def _first_step_safe(self, X: np.ndarray, others_pred: np.ndarray, prob: CycleProblem) -> bool:
         """Whether step 1 of the roll-out ``X`` keeps the vehicle and road constraints (limits of this solve)."""
-        safe, _ = kernels.is_safe(X[:2], others_pred[:2], self._limit, self.c.circle_offset_m, *self._road,
-                                  self._margin, self._work)
+        safe, _ = kernels.is_safe(X[:2], others_pred[:2], prob.limit, self.c.circle_offset_m, *self._road,
+                                  prob.margin, prob.work)
         return bool(safe)
 
-    def _cap_acceleration(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray
+    def _cap_acceleration(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray, prob: CycleProblem
                           ) -> tuple[np.ndarray, np.ndarray, float] | None:
         """The sequence nearest to ``U`` (its steering kept, its accelerations capped at one value, found by
         bisection) that keeps the horizon and the stopping condition: (U, roll-out, smallest distance), or None
         where braking at ``a_min`` throughout does not keep them either."""
         Uc = U.copy()
-        a_lo, a_hi = float(self._lo[1]), float(U[:, 1].max())
+        a_lo, a_hi = float(prob.lo[1]), float(U[:, 1].max())
         Uc[:, 1] = a_lo
-        X, _, ok, dmin = self._check(x0, Uc, others_pred)
+        X, _, ok, dmin = self._check(x0, Uc, others_pred, prob)
         if not ok:
             return None
         best = (Uc.copy(), X, dmin)
         for _ in range(self.s.stopping_search_steps):
             mid = 0.5 * (a_lo + a_hi)
             np.minimum(U[:, 1], mid, out=Uc[:, 1])
-            X, _, ok, dmin = self._check(x0, Uc, others_pred)
+            X, _, ok, dmin = self._check(x0, Uc, others_pred, prob)
             if ok:
                 a_lo, best = mid, (Uc.copy(), X, dmin)
             else:
@@ -320,77 +339,75 @@ class SafetyShield:
         n = self.s.steps
         x0 = np.ascontiguousarray(x0, dtype=float)
         others_pred = np.ascontiguousarray(others_pred, dtype=float)
-        self._bounds(delta_hold, delta_rate)
-        u_ref = np.clip(np.asarray(u_policy, dtype=float), self._lo[:2], self._hi[:2])
-        self._stop_path = kernels.NO_STOP_PATH if stop_path is None else stop_path
+        lo, hi = self._bounds(delta_hold, delta_rate)
+        u_ref = np.clip(np.asarray(u_policy, dtype=float), lo[:2], hi[:2])
         if delta_stop is not None and math.isfinite(delta_stop):
-            stop = float(np.clip(delta_stop, self._lo[0], self._hi[0]))
-            self._delta_tail = stop
+            stop = float(np.clip(delta_stop, lo[0], hi[0]))
         else:  # the fallback holds the present angle: the condition checks that same stop, not the sequence's
             stop = delta_hold if delta_hold is not None and math.isfinite(delta_hold) else float(u_ref[0])
-            self._delta_tail = stop
-        self._set_limits(x0, others_pred[0])
+        prob = self.problem(x0, others_pred[0], (lo, hi), stop, stop_path)
+        self.last_problem = prob
         U = np.empty((n, 2))
         U[:] = u_ref
-        X, horizon_ok, safe, dmin = self._check(x0, U, others_pred)
+        X, horizon_ok, safe, dmin = self._check(x0, U, others_pred, prob)
         if safe:
             return ShieldResult(u_ref, "pass", 0, U, X, dmin)
         if horizon_ok:
-            return self._capped(x0, U, others_pred, stop, 0)
-        if not self._first_step_safe(X, others_pred):
+            return self._capped(x0, U, others_pred, stop, 0, prob)
+        if not self._first_step_safe(X, others_pred, prob):
             # the position and heading one step ahead do not depend on the command (eq. 3 moves them with the
             # present speeds): no command satisfies step 1, so no QP can be feasible
-            return self._fallback(x0, others_pred, stop, 0)
+            return self._fallback(x0, others_pred, stop, 0, prob)
         q = -2.0 * self._w * U.reshape(-1)
         # Warm start from the policy's sequence; re-linearizations within this cycle then start from the
         # previous QP's solution.
         self._reset_qp(U.reshape(-1))
         it = 0
         for it in range(1, self.s.max_iterations + 1):
-            ok, U_new = self._qp_step(x0, U, X, others_pred, q)
+            ok, U_new = self._qp_step(x0, U, X, others_pred, q, prob)
             if not ok:
                 break
             U = U_new
-            X, horizon_ok, safe, dmin = self._check(x0, U, others_pred)
+            X, horizon_ok, safe, dmin = self._check(x0, U, others_pred, prob)
             if safe:
                 return ShieldResult(U[0].copy(), "corrected", it, U, X, dmin)
             if horizon_ok:
-                return self._capped(x0, U, others_pred, stop, it)
+                return self._capped(x0, U, others_pred, stop, it, prob)
         # the QP found nothing (its linearization is poor where the ego stands: speeds cannot go below 0); the
         # policy's steering with its acceleration capped may still keep everything
         U[:] = u_ref
-        return self._capped(x0, U, others_pred, stop, it)
+        return self._capped(x0, U, others_pred, stop, it, prob)
 
-    def _capped(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray, stop: float, it: int
-                ) -> ShieldResult:
+    def _capped(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray, stop: float, it: int,
+                prob: CycleProblem) -> ShieldResult:
         """:meth:`_cap_acceleration` of ``U`` as a corrected result, or the fallback where none exists."""
-        capped = self._cap_acceleration(x0, U, others_pred)
+        capped = self._cap_acceleration(x0, U, others_pred, prob)
         if capped is None:
-            return self._fallback(x0, others_pred, stop, it)
+            return self._fallback(x0, others_pred, stop, it, prob)
         Uc, X, dmin = capped
         return ShieldResult(Uc[0].copy(), "corrected", it, Uc, X, dmin, capped=True)
 
-    def _bounds(self, delta_hold: float | None, delta_rate: float | None) -> None:
-        """Per-cycle control bounds: the actuator limits, narrowed by the steering rate around ``delta_hold``
-        (step k may reach ``delta_hold +- (k + 1) * delta_rate``)."""
+    def _bounds(self, delta_hold: float | None, delta_rate: float | None) -> tuple[np.ndarray, np.ndarray]:
+        """Per-cycle control bounds (lo, hi) (2n,): the actuator limits, narrowed by the steering rate around
+        ``delta_hold`` (step k may reach ``delta_hold +- (k + 1) * delta_rate``)."""
         if delta_rate is None or delta_hold is None or not math.isfinite(delta_hold):
-            self._lo, self._hi = self.lo, self.hi  # read only
-            return
-        self._lo, self._hi = self.lo.copy(), self.hi.copy()
+            return self.lo, self.hi  # read only
+        lo, hi = self.lo.copy(), self.hi.copy()
         reach = delta_rate * np.arange(1, self.s.steps + 1)
-        self._lo[0::2] = np.clip(delta_hold - reach, self.lo[0::2], self.hi[0::2])
-        self._hi[0::2] = np.clip(delta_hold + reach, self.lo[0::2], self.hi[0::2])
+        lo[0::2] = np.clip(delta_hold - reach, self.lo[0::2], self.hi[0::2])
+        hi[0::2] = np.clip(delta_hold + reach, self.lo[0::2], self.hi[0::2])
+        return lo, hi
 
-    def _qp_step(self, x0, U, X, others_pred, q) -> tuple[bool, np.ndarray]:
+    def _qp_step(self, x0, U, X, others_pred, q, prob: CycleProblem) -> tuple[bool, np.ndarray]:
         n = self.s.steps
         A, lo, hi = self._A, self._lo_rows, self._hi_rows
-        kernels.linearize(x0, U, X, others_pred, self._limit, self._model, self.dt,
+        kernels.linearize(x0, U, X, others_pred, prob.limit, self._model, self.dt,
                           self.s.fd_step, self.c.circle_offset_m, self.s.pair_radius_m, self.s.max_vehicle_rows,
-                          *self._road, self._margin, self._lo, self._hi, A, lo, hi)
+                          *self._road, prob.margin, prob.lo, prob.hi, A, lo, hi)
         x = self._solve_qp(q, A, lo, hi)
         if x is None:
             return False, U
-        x = np.clip(x, self._lo, self._hi)
+        x = np.clip(x, prob.lo, prob.hi)
         self.last_qp = (A.copy(), lo.copy(), hi.copy(), x)
         return True, x.reshape(n, 2)
 
@@ -421,16 +438,22 @@ class SafetyShield:
                 np.resize(np.asarray(curvature, dtype=float), n),
                 np.array([self.p.wheelbase, lookahead_s, MIN_LOOKAHEAD_M, self.p.delta_max]))
 
-    def brake(self, x0: np.ndarray, others_pred: np.ndarray, delta: float) -> ShieldResult:
+    def brake(self, x0: np.ndarray, others_pred: np.ndarray, delta: float,
+              problem: CycleProblem | None = None) -> ShieldResult:
         """The fallback (braking at ``a_min``, the front wheels at ``delta`` [rad]) from ``x0``, as a result;
-        for a caller that holds a stop in progress. The limits are those of the last :meth:`solve`."""
-        return self._fallback(np.ascontiguousarray(x0, dtype=float), np.ascontiguousarray(others_pred, dtype=float),
-                              delta, 0)
+        for a caller that holds a stop in progress. The limits are those of ``problem`` (default: the last
+        :meth:`solve`'s, :attr:`last_problem`, which must have seen the same others)."""
+        x0 = np.ascontiguousarray(x0, dtype=float)
+        others_pred = np.ascontiguousarray(others_pred, dtype=float)
+        prob = problem or self.last_problem
+        if prob is None or prob.limit.shape[0] != others_pred.shape[1]:
+            prob = self.problem(x0, others_pred[0])
+        return self._fallback(x0, others_pred, delta, 0, prob)
 
-    def _fallback(self, x0, others_pred, delta: float, iterations: int) -> ShieldResult:
+    def _fallback(self, x0, others_pred, delta: float, iterations: int, prob: CycleProblem) -> ShieldResult:
         u = np.array([float(np.clip(delta, -self.p.delta_max, self.p.delta_max)), self.p.a_min])
         U = np.empty((self.s.steps, 2))
         U[:] = u
-        X, _, _, dmin = self._check(x0, U, others_pred)
+        X, _, _, dmin = self._check(x0, U, others_pred, prob)
         return ShieldResult(u, "fallback", iterations, U, X, dmin)
 

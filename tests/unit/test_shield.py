@@ -64,7 +64,7 @@ def test_policy_action_kept_when_already_safe(solver, ego, action):
     u = np.clip(np.array(action), [-P.delta_max, P.a_min], [P.delta_max, P.a_max])
     shield = SHIELDS[solver]
     r = shield.solve(x0, np.array(action), pred)
-    if shield.is_safe(shield.rollout(x0, np.tile(u, (shield.s.steps, 1))), pred, u)[0]:
+    if shield.is_safe(shield.rollout(x0, np.tile(u, (shield.s.steps, 1))), pred, u, shield.last_problem)[0]:
         assert r.status == "pass"
         np.testing.assert_array_equal(r.u, u)
 
@@ -81,7 +81,7 @@ def test_corrections_satisfy_linearized_constraints_and_infeasible_gives_the_sto
             a, lo, hi, x = shield.last_qp
             v = a @ x
             assert np.all(v >= lo - 1e-4) and np.all(v <= hi + 1e-4)
-        assert shield.is_safe(r.horizon, pred, r.u_seq[-1])[0]  # and the nonlinear check passed
+        assert shield.is_safe(r.horizon, pred, r.u_seq[-1], shield.last_problem)[0]  # and the nonlinear check
     elif r.status == "fallback":
         assert r.u[1] == P.a_min  # strongest braking, steering held
         assert r.u[0] == pytest.approx(np.clip(action[0], -P.delta_max, P.delta_max))
@@ -239,9 +239,7 @@ def test_compiled_safety_check_agrees_with_the_constraint_functions(ego, others,
     x0, pred = _scene(ego, others)
     u = np.clip(np.array(action), [-P.delta_max, P.a_min], [P.delta_max, P.a_max])
     states = SHIELD.rollout(x0, np.tile(u, (SHIELD.s.steps, 1)))
-    SHIELD._limit = np.full((pred.shape[1], 2, 2), SHIELD.s.distance_m)
-    SHIELD._margin = SHIELD.s.road_margin_m
-    safe, dmin = SHIELD.is_safe(states, pred)
+    safe, dmin = SHIELD.is_safe(states, pred)  # no problem given: distance_m for every pair, road_margin_m
     cs = ConstraintSettings(road_margin_m=SHIELD.s.road_margin_m, eps=1e-300)
     d = np.stack([vehicle_distances(states[k], pred[k], cs) for k in range(1, len(states))])
     road = np.stack([road_violation(states[k], SHIELD.road, cs) for k in range(1, len(states))])
@@ -339,8 +337,7 @@ def test_the_shield_keeps_a_way_to_stop_behind_a_braking_leader(v0, lead_v, lead
     lead = np.array([1.875, -70.0 + gap, lead_v, math.pi / 2])
     brake = np.tile([0.0, P.a_min], (SHIELD.s.steps, 1))
     pred = SHIELD.predict_others(lead[None], np.zeros(1), SC)
-    SHIELD._set_limits(x, pred[0])
-    assume(SHIELD._check(x, brake, pred)[2])  # the ego can stop behind it now
+    assume(SHIELD._check(x, brake, pred, SHIELD.problem(x, pred[0]))[2])  # the ego can stop behind it now
     closest = math.inf
     for _ in range(120):
         pred = SHIELD.predict_others(lead[None], np.zeros(1), SC)
