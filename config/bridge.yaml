@@ -19,6 +19,7 @@
     warm_up_s: 60.0                    # traffic warm-up before the ego enters [s]
     max_steps: 600                     # simulation mode: episode limit [steps]
     command_wait_s: 2.0                # simulation mode: wall time to wait for the tracker's command [s]
+    inputs_lead_s: 0.002               # simulation mode: wall time from a step's inputs to its /clock tick [s]
     frame_wait_s: 2.0                  # simulation mode: wall time to wait for the car's frames [s]
     engage_at_start: false             # simulation mode only (refused with a warning in car mode)
     can:                               # idc_bridge.can_interface.CanBusSettings

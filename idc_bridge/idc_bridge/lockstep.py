@@ -39,8 +39,8 @@ class LockStepSettings:
     command_wait_s: float = setting(2.0, ge=0.0, le=600.0,
                                     doc="wall time to wait for the command of a tick [s]; then the gate has none")
     inputs_lead_s: float = setting(0.002, ge=0.0, le=1.0, doc=(
-        "wall time from publishing a step's inputs to its clock tick [s]: the tracker's timer fires on the "
-        "tick and reads its latest inputs, and DDS here confirms no delivery cheaply"))
+        "wall time from publishing a step's inputs to its clock tick [s]: the tracker's timer fires on the tick "
+        "and uses the inputs it has; it reads them best effort, so there is no acknowledgement to wait for"))
 
 
 @dataclass(frozen=True)

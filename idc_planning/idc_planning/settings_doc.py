@@ -62,6 +62,8 @@ CATALOGUE: tuple[Section, ...] = (
             "idc_bridge.fusion:FusionSettings", "fusion."),
     Section("Bridge node: command gate", "`config/bridge.yaml`, under `gate`",
             "idc_bridge.command_gate:GateSettings", "gate."),
+    Section("Bridge node: lock-step episode (simulation mode)", "`config/bridge.yaml` (ROS parameters of `bridge`)",
+            "idc_bridge.lockstep:LockStepSettings"),
     Section("Bridge node: input QoS", "ROS parameters of `bridge`, under `qos` (docs/TOPICS.md)",
             "idc_planning.qos:BridgeInputQos", "qos."),
     Section("Simulated car (vehicle_sim node)", "`config/vehicle_sim.yaml`, under `sim`",
