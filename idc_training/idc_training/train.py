@@ -93,7 +93,7 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
         with RunLoop(out, until=cfg.iterations, start=run.learner.iteration, wall_before_s=run.wall_before_s,
                      max_wall_s=max_wall_s, checkpoint_every_s=cfg.checkpoint_every_s, desc=f"GEP {task}",
                      progress=progress, rank=rank, world=world) as loop:
-            run.attach(loop)
+            run.start(loop)
             loop.run(run.step, run.checkpoint)
             if loop.primary and cfg.eval_episodes and run.last_eval.get("iteration") != run.learner.iteration:
                 run.evaluate()
@@ -106,7 +106,7 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
 
 class _GEPRun:
     """One GEP run's learner, buffer, RNG and sampling environment, and the step, checkpoint and evaluation
-    :class:`RunLoop` calls (:meth:`attach` first)."""
+    :class:`RunLoop` calls (:meth:`start` first)."""
 
     def __init__(self, scenario: Scenario, task: str, cfg: TrainConfig, out: Path, seed: int, device: str) -> None:
         self.scenario, self.task, self.cfg, self.out, self.seed = scenario, task, cfg, out, seed
@@ -164,7 +164,7 @@ class _GEPRun:
         self.env = SamplingEnv(self.ctx, self.paths, self.cfg.env, self.cfg.constraints,
                                seed=self.seed + 1000 * self.learner.iteration)
 
-    def attach(self, loop: RunLoop) -> None:
+    def start(self, loop: RunLoop) -> None:
         """Open the logs in ``loop``'s folder and fill the buffer up to ``initial_env_steps``."""
         self.loop = loop
         self.metrics_log = loop.open_log("metrics.jsonl")
