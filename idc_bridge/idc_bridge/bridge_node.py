@@ -585,7 +585,8 @@ def BridgeNode(**kwargs) -> BridgeBase:  # noqa: N802 - builds the node of its m
     Raises:
         ValueError: ``mode`` missing or not one of :data:`MODES`.
     """
-    probe = Node("bridge", **{**kwargs, "start_parameter_services": False, "enable_rosout": False})
+    probe = Node("bridge", **{**kwargs, "start_parameter_services": False, "enable_rosout": False,
+                              "automatically_declare_parameters_from_overrides": False})
     try:
         _declare_mode(probe)
         mode = _read_mode(probe)

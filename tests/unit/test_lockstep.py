@@ -109,6 +109,7 @@ def test_episode_ends_with_the_outcome_of_the_world_and_every_tick_has_its_comma
     assert loop.t_ns == n * DT_NS and loop.got_command
     # the car got a start frame (None: heartbeat only), then one gate output per step
     assert car.sent[0] == (0, None) and [t for t, _ in car.sent[1:]] == [k * DT_NS for k in range(n)]
+    assert [out for _, out in car.sent[1:]] == [r.gate for r in loop.records]
     np.testing.assert_allclose(world.entered, [0.0, 0.0, 5.0, 0.0, 0.0, 0.0])
 
 
@@ -117,6 +118,19 @@ def test_episode_times_out_after_max_steps():
     io.tracker = answer(loop, 0.0)
     result = loop.run()
     assert result["outcome"] == "timeout" and result["steps"] == 4 and len(world.steps) == 4
+
+
+def test_the_gate_engages_on_the_first_tick_engaged_and_not_before():
+    """The gate starts disengaged and engages on a rising edge; the loop gives it that edge the first time
+    ``engaged`` says True, here from the fourth tick on."""
+    loop, io, _, world = make(max_steps=6)
+    loop.engaged = lambda: loop.t_ns >= 3 * DT_NS
+    io.tracker = answer(loop, 1.0)
+    loop.run()
+    assert [r.gate.state for r in loop.records] == ["DISENGAGED"] * 3 + ["ENGAGED"] * 3
+    assert not any(r.gate.enable for r in loop.records[:3]) and all(r.gate.enable for r in loop.records[3:])
+    # the harness car moves only on an enabled output
+    assert [after[0] > 0 for _, after in world.steps] == [False] * 3 + [True] * 3
 
 
 def test_missing_commands_hold_then_brake_through_the_gate():
