@@ -243,6 +243,7 @@ class BridgeBase(Node):
         raise NotImplementedError
 
     def _start(self) -> None:
+        """Start the mode's threads and timers (the last step of the node's construction)."""
         raise NotImplementedError
 
     def _command(self, stamp_ns: int, command: np.ndarray) -> None:
