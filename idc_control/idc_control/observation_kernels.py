@@ -174,9 +174,9 @@ def encode_candidates(ego, head, table, heading, s, segment, preview_m, scale, o
 
 @nb.njit(cache=True)
 def nearby_slots(ego, x, y, speed, heading, route, route_curvature, radius_m, follower_lateral_m, cos_cone,
-                 out, curvature):
-    """:func:`idc_control.situation.nearby_vehicles` into ``out`` (>= N, 4) and ``curvature`` (>= N,);
-    returns how many rows it filled."""
+                 out, curvature, source):
+    """:func:`idc_control.situation.nearby_vehicles` into ``out`` (>= N, 4) and ``curvature`` (>= N,), the
+    vehicle index of each row into ``source`` (>= N,); returns how many rows it filled."""
     c, s = math.cos(ego[4]), math.sin(ego[4])
     n_routes = route_curvature.shape[0]
     r2 = radius_m * radius_m
@@ -189,6 +189,7 @@ def nearby_slots(ego, x, y, speed, heading, route, route_curvature, radius_m, fo
             out[row, 0], out[row, 1], out[row, 2], out[row, 3] = x[i], y[i], speed[i], heading[i]
             r = route[i]
             curvature[row] = route_curvature[r] if 0 <= r < n_routes else 0.0
+            source[row] = i
             row += 1
     return row
 
@@ -320,6 +321,7 @@ def warm_up() -> None:
         observation_head(ego, slots, ego_frame, np.zeros((2, 2)), np.zeros(4), 15.0, head)
         encode_candidates(ego, head, table, np.zeros((1, 4)), np.arange(4.0)[None], seg, np.array([5.0]),
                           np.ones(6 + 8 + 4), np.empty((1, 18)))
-    nearby_slots(ego, f, f, f, f, r, np.zeros(1), 30.0, 1.5, 0.7, np.empty((2, 4)), np.empty(2))
+    nearby_slots(ego, f, f, f, f, r, np.zeros(1), 30.0, 1.5, 0.7, np.empty((2, 4)), np.empty(2),
+                 np.empty(2, dtype=np.int64))
     all_valid(f, f, f, f, r, 1, 2000.0)
     first_overlap(np.zeros(6), f, f, f, 1.4, 2.5)

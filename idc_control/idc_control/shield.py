@@ -125,6 +125,7 @@ class CycleProblem:
     delta_tail: float | None  # front-wheel angle of the stop the stopping condition checks [rad]; None: u_end's
     stop_path: tuple  # the path that stop steers along (SafetyShield.stop_path), or kernels.NO_STOP_PATH
     work: np.ndarray  # (M, 2, 2) scratch of the safety check
+    after_stop: np.ndarray  # (M,) bool: cars a standing ego must stay clear of (stopping_tail_safe)
 
 
 class SafetyShield:
@@ -204,11 +205,13 @@ class SafetyShield:
         return out
 
     def problem(self, x0: np.ndarray, others_now: np.ndarray, bounds: tuple[np.ndarray, np.ndarray] | None = None,
-                delta_tail: float | None = None, stop_path: tuple | None = None) -> CycleProblem:
+                delta_tail: float | None = None, stop_path: tuple | None = None,
+                after_stop: np.ndarray | None = None) -> CycleProblem:
         """The cycle's :class:`CycleProblem` for ego state ``x0`` and the others now (M, 4): required distance per
         circle pair ``distance_m``, or the current distance if closer already; the road margin ``road_margin_m``,
         or less if a circle centre is in the margin already; the control ``bounds`` (lo, hi) (default: the
-        actuator limits); the stop the stopping condition checks (``delta_tail``, ``stop_path``).
+        actuator limits); the stop the stopping condition checks (``delta_tail``, ``stop_path``); the cars a
+        standing ego must stay clear of (``after_stop`` (M,) bool, default none).
 
         A stopped ego cannot back away from a car that stopped close to it, nor sideways out of the margin;
         demanding the full distance would make every cycle infeasible (a controlled stop for ever). The shield
@@ -224,8 +227,11 @@ class SafetyShield:
         excess = kernels.road_excess(x0, self.c.circle_offset_m, *self._road, self.s.road_margin_m)
         margin = max(self.s.road_margin_m - excess - 1e-6, 0.0) if excess > 0.0 else self.s.road_margin_m
         lo, hi = bounds if bounds is not None else (self.lo, self.hi)
+        flags = np.zeros(m, dtype=np.bool_) if after_stop is None else np.ascontiguousarray(after_stop, dtype=np.bool_)
+        if flags.shape != (m,):
+            raise ValueError(f"after_stop: expected {m} flags (one per vehicle), got shape {flags.shape}")
         return CycleProblem(limit, margin, lo, hi, delta_tail, kernels.NO_STOP_PATH if stop_path is None else stop_path,
-                            np.empty((m, 2, 2)))
+                            np.empty((m, 2, 2)), flags)
 
     def is_safe(self, states: np.ndarray, others_pred: np.ndarray, u_end: np.ndarray | None = None,
                 problem: CycleProblem | None = None) -> tuple[bool, float]:
@@ -241,7 +247,8 @@ class SafetyShield:
             limit = np.full((m, 2, 2), self.s.distance_m)
             problem = CycleProblem(limit, self.s.road_margin_m, self.lo, self.hi,
                                    None if problem is None else problem.delta_tail,
-                                   kernels.NO_STOP_PATH if problem is None else problem.stop_path, np.empty((m, 2, 2)))
+                                   kernels.NO_STOP_PATH if problem is None else problem.stop_path, np.empty((m, 2, 2)),
+                                   np.zeros(m, dtype=np.bool_))
         states = np.ascontiguousarray(states, dtype=float)
         safe, dmin = kernels.is_safe(states, others_pred, problem.limit, self.c.circle_offset_m, *self._road,
                                      problem.margin, problem.work)
@@ -263,7 +270,7 @@ class SafetyShield:
             self._model, self.dt, self.p.a_min,
             self.c.circle_offset_m, self._tail_steps, self._reaction_steps, TAIL_LATERAL_M, math.cos(TAIL_CONE_RAD),
             s.stopping_tail_standing_mps, s.stopping_others_decel_mps2, others_pred, states.shape[0] - 1,
-            s.stopping_merging_brake, prob.stop_path, self.crossing_cosines(now[:, 3])))
+            s.stopping_merging_brake, prob.stop_path, self.crossing_cosines(now[:, 3]), prob.after_stop))
 
     def crossing_cosines(self, heading: np.ndarray) -> np.ndarray:
         """Per vehicle (M,) of headings ``heading`` [rad]: the cosine of the largest heading difference to the
@@ -318,7 +325,8 @@ class SafetyShield:
 
     def solve(self, x0: np.ndarray, u_policy: np.ndarray, others_pred: np.ndarray,
               delta_hold: float | None = None, delta_rate: float | None = None,
-              delta_stop: float | None = None, stop_path: tuple | None = None) -> ShieldResult:
+              delta_stop: float | None = None, stop_path: tuple | None = None,
+              after_stop: np.ndarray | None = None) -> ShieldResult:
         """The safe command for ego state ``x0`` given the policy's ``u_policy`` and the others' prediction.
 
         A command is safe when its sequence keeps the horizon's constraints and, from the horizon's end, the ego
@@ -334,6 +342,8 @@ class SafetyShield:
         the controlled stop follows (the tracker's path-keeping stop steers back onto it every cycle): the
         stopping condition then checks the stop steered along it after the reaction time, not a constant angle
         (which, from a horizon that ends turning, would swerve the checked stop away from what it must stop for).
+        ``after_stop`` (M,) flags the cars (one per vehicle of ``others_pred``) that the ego must not stand in
+        the path of (cars going on against their red light: the tracker's :func:`crossing_on_red`).
         Where no sequence is found, the fallback: braking at ``a_min``.
         """
         n = self.s.steps
@@ -345,7 +355,7 @@ class SafetyShield:
             stop = float(np.clip(delta_stop, lo[0], hi[0]))
         else:  # the fallback holds the present angle: the condition checks that same stop, not the sequence's
             stop = delta_hold if delta_hold is not None and math.isfinite(delta_hold) else float(u_ref[0])
-        prob = self.problem(x0, others_pred[0], (lo, hi), stop, stop_path)
+        prob = self.problem(x0, others_pred[0], (lo, hi), stop, stop_path, after_stop)
         self.last_problem = prob
         U = np.empty((n, 2))
         U[:] = u_ref

@@ -255,7 +255,7 @@ NO_STOP_PATH = (np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(4))
 @nb.njit(cache=True)
 def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, offset, max_steps, reaction_steps,
                        lateral_m, cos_cone, standing_mps, others_decel, others_on, n_end, merging_brake,
-                       stop_path, cos_crossing):
+                       stop_path, cos_crossing, after_stop):
     """Whether the ego can still brake to a standstill from ``x_end`` (the horizon's last state, ``t_end`` [s]
     from now) without coming closer than ``limit`` (M, 2, 2) to any vehicle in or across its path: the terminal
     stopping condition.
@@ -278,7 +278,9 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
     traffic, :data:`CROSSING_COS` or :data:`SIDE_CROSSING_COS`) must not come closer than ``limit`` under it either,
     over the steps ``others_on`` covers until the ego stands (a car that drives on into a standing ego is not checked
     after that: the condition is about the ego's own stop, and checking it would stop the ego for every car
-    that will cross its path). With ``merging_brake`` such a car may also start braking at ``others_decel`` at
+    that will cross its path), except a car flagged in ``after_stop`` (M,) (one that goes on against its red
+    light, :func:`idc_control.situation.crossing_on_red`): the standing ego must stay out of its path for as
+    long as ``others_on`` covers. With ``merging_brake`` such a car may also start braking at ``others_decel`` at
     any time from now on, along the same predicted path: at each step it is anywhere on that path between where
     braking from now and driving on would bring it (``MERGE_SAMPLES`` points): a car that merges into the ego's
     lane ahead and brakes there is a leader that braked, which the straight-line braking of leaders misses while
@@ -305,6 +307,12 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
             if c0 * ex + s0 * ey > 0.0 and math.cos(others_on[n_end, m, 3] - x_end[4]) > cos_crossing[m]:
                 driving_on[m] = True
                 any_leader = True
+    after = np.zeros(m_count, dtype=np.bool_)
+    any_after = False
+    for m in range(m_count):
+        if driving_on[m] and after_stop[m]:
+            after[m] = True
+            any_after = True
     if not any_leader:
         return True
     states = np.empty((max_steps + 1, 6))
@@ -340,6 +348,10 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
                 if _closer_than(states[k], braked_on, driving_on, limit, offset, work):
                     return False
         if states[k, 2] <= 0.0 and k >= reaction_steps:  # stopped: the check ends here (see the docstring)
+            if any_after:  # ... but for those that go on against their light
+                for kk in range(k + 1, k_on + 1):
+                    if _closer_than(states[k], others_on[n_end + kk], after, limit, offset, work):
+                        return False
             break
     return True
 
@@ -471,10 +483,10 @@ def warm_up() -> None:
     is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))
     rollout_is_safe(x0, u, others, limit, p, 0.1, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)), states)
     stopping_tail_safe(states[-1], np.array([0.0, 0.0]), others[0], 0.2, limit, p, 0.1, -3.0, 1.4, 40, 2, 2.0, 0.7,
-                       0.5, 3.0, others, 2, True, NO_STOP_PATH, np.full(1, CROSSING_COS))
+                       0.5, 3.0, others, 2, True, NO_STOP_PATH, np.full(1, CROSSING_COS), np.zeros(1, dtype=np.bool_))
     path = (np.array([[0.0, 0.0], [0.0, 10.0]]), np.full(2, math.pi / 2), np.zeros(2), np.array([2.8, 1.0, 3.0, 0.4]))
     stopping_tail_safe(states[-1], np.array([0.0, 0.0]), others[0], 0.2, limit, p, 0.1, -3.0, 1.4, 40, 2, 2.0, 0.7,
-                       0.5, 3.0, others, 2, True, path, np.full(1, CROSSING_COS))
+                       0.5, 3.0, others, 2, True, path, np.full(1, CROSSING_COS), np.zeros(1, dtype=np.bool_))
     road_excess(x0, 1.4, dirs, stops, ranges, signs, 1.0)
     rows = 4 + 4 + 8
     linearize(x0, u, states, others, limit, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,

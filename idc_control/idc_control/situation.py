@@ -440,6 +440,35 @@ def yield_conflict(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, l
     return None
 
 
+def crossing_on_red(ctx: TaskContext, x: np.ndarray, y: np.ndarray, speed: np.ndarray, route: np.ndarray,
+                    lights: Mapping[str, str]) -> np.ndarray:
+    """Per vehicle (N,) (positions [m], speeds [m/s], scenario route indices): whether it goes on through the
+    junction against its light: its route's signal is not green (a missing state counts as red) and it is
+    inside the junction (it entered on red, or is still clearing), or it approaches its stop line faster than
+    it could stop there braking at the traffic's ``decel_mps2`` (a red-light runner). A vehicle of unknown
+    route: False. The shield keeps a standing ego out of such a car's predicted path
+    (:attr:`~idc_control.shield.ShieldSettings.stopping_side_traffic`)."""
+    rt = ctx.route_table
+    route = np.asarray(route, dtype=int)
+    n_routes = len(rt.stop_in)
+    known = (route >= 0) & (route < n_routes)
+    r = np.where(known, route, 0)
+    groups = ctx.__dict__.get("_route_signal_groups")
+    if groups is None:
+        by_index = {sr.index: ctx.scenario.signal_group_of(sr.from_arm, sr.movement)
+                    for sr in ctx.scenario.routes.values()}
+        groups = ctx.__dict__["_route_signal_groups"] = tuple(by_index[i] for i in range(n_routes))
+    green = np.array([lights.get(g, "red") == "green" for g in groups], dtype=bool)  # per route (R,)
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    before = x * rt.d_in[r, 0] + y * rt.d_in[r, 1] - rt.stop_in[r]  # > 0: upstream of its stop line
+    after = x * rt.d_out[r, 0] + y * rt.d_out[r, 1] - rt.stop_out[r]  # > 0: out past its exit line
+    v = np.maximum(np.asarray(speed, float), 0.0)
+    decel = ctx.scenario.spec.traffic.vehicle.decel_mps2
+    inside = (before <= 0.0) & (after <= 0.0)
+    cannot_stop = (before > 0.0) & (v * v > 2.0 * decel * before)
+    return known & ~green[r] & (inside | cannot_stop)
+
+
 def place_yield_wall(ctx: TaskContext, ego: np.ndarray, others: np.ndarray, wall: np.ndarray) -> None:
     """Put the yield ``wall`` (4,) into ``others`` (M, 4) in place: as a stopped vehicle of the ego's own route
     (its group's slots stay ordered nearest first; the farthest drops out), so that the networks meet it as the

@@ -34,7 +34,7 @@ from .lateral_governor import (GovernorSettings, governed_acceleration, governed
                                pursuit_steering, speed_ceiling)
 from .shield import SafetyShield, ShieldResult, ShieldSettings, Status
 from .situation import (FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext, VehicleArrays,
-                        yield_barrier)
+                        crossing_on_red, yield_barrier)
 from .vehicle import ActionScaling
 
 STOP_LOOKAHEAD_S = 1.0  # the path-keeping controlled stop aims at the path this far ahead [s]
@@ -196,26 +196,35 @@ class Tracker:
             return f"ego lateral motion out of envelope (v_lat {ego[3]:.2f} m/s, omega {ego[5]:.2f} rad/s)"
         return None
 
-    def _shield_vehicles(self, ego: np.ndarray, fields: obs_kernels.VehicleFields) -> tuple[np.ndarray, np.ndarray]:
-        """Slots (M, 4) and curvatures (M,) [1/m] the shield checks: the red-light virtual vehicles and either
-        every nearby real vehicle (``ShieldSettings.all_vehicles``, as
-        :func:`~idc_control.situation.nearby_vehicles` selects them) or the networks' interested slots (of
-        the last observation)."""
+    def _shield_vehicles(self, ego: np.ndarray, fields: obs_kernels.VehicleFields, lights: Mapping[str, str]
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Slots (M, 4), curvatures (M,) [1/m] and crossing-on-red flags (M,) (:func:`crossing_on_red`) of what
+        the shield checks: the red-light virtual vehicles and either every nearby real vehicle
+        (``ShieldSettings.all_vehicles``, as :func:`~idc_control.situation.nearby_vehicles` selects them) or
+        the networks' interested slots (of the last observation; no flags)."""
         s, n, obs = self.settings.shield, self.ctx.n_interested, self._current_observer()
         if not s.all_vehicles:
             others, curv = obs.slots, obs.curvature
+            on_red = np.zeros(len(others), dtype=bool)
         else:
             n_red = obs.slots.shape[0] - n
             others, curv = np.empty((len(fields[0]) + n_red, 4)), np.empty(len(fields[0]) + n_red)
+            source = np.empty(len(fields[0]), dtype=np.int64)
             m = obs_kernels.nearby_slots(ego, *fields, self.ctx.route_curvature, s.observe_radius_m,
-                                         FOLLOWER_LATERAL_M, math.cos(FOLLOWER_CONE_RAD), others, curv)
+                                         FOLLOWER_LATERAL_M, math.cos(FOLLOWER_CONE_RAD), others, curv, source)
             others[m:m + n_red], curv[m:m + n_red] = obs.slots[n:], obs.curvature[n:]
             others, curv = others[:m + n_red], curv[:m + n_red]
+            on_red = np.zeros(m + n_red, dtype=bool)
+            if m and s.stopping_side_traffic:
+                x, y, speed, _, route = fields
+                idx = source[:m]
+                on_red[:m] = crossing_on_red(self.ctx, x[idx], y[idx], speed[idx], route[idx], lights)
         if obs.zone is not None and self.arrays is not None:
             # the yield wall on every candidate: virtual vehicles kept clear of like real ones
             barrier = yield_barrier(self.ctx, self.arrays, obs.zone.route_index)
-            return np.vstack([others, barrier]), np.append(curv, np.zeros(len(barrier)))
-        return others, curv
+            return (np.vstack([others, barrier]), np.append(curv, np.zeros(len(barrier))),
+                    np.append(on_red, np.zeros(len(barrier), dtype=bool)))
+        return others, curv, on_red
 
     def _current_observer(self) -> obs_kernels.CandidateObserver:
         """The observer of the current candidates (there is one from a :meth:`set_candidates` with paths)."""
@@ -325,7 +334,7 @@ class Tracker:
                 target, governed = np.array([delta, a]), True
         status: Status | Literal["disabled"]
         if self.settings.shield_enabled:
-            others, curvature = self._shield_vehicles(ego, fields)
+            others, curvature, on_red = self._shield_vehicles(ego, fields, lights)
             others_pred = self.shield.predict_others(others, curvature, self.ctx.scenario,
                                                      self.shield.prediction_steps)
             rate = self.settings.max_steering_rate_rps * self.shield.dt or None
@@ -333,7 +342,7 @@ class Tracker:
             stop = self._stop_steering(obs, seg, float(ego[2])) if path_stop else None
             res: ShieldResult = self.shield.solve(
                 ego, target, others_pred, delta_hold=float(self.last_command[0]), delta_rate=rate, delta_stop=stop,
-                stop_path=self.stop_paths[self.stop_path] if path_stop else None)
+                stop_path=self.stop_paths[self.stop_path] if path_stop else None, after_stop=on_red)
             if self.braking and res.status == "corrected" and ego[2] > BRAKE_RELEASE_MPS:
                 # a stop in progress goes on until the policy's own action is safe again or the ego stands: a
                 # correction that swerves or eases off the brake is checked on a stop it would no longer drive

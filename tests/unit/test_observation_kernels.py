@@ -112,10 +112,12 @@ def test_compiled_shield_selection_equals_nearby_vehicles(ego, rows, radius):
     ctx = SETUPS[("left", False, "map")][0]
     ego, v = np.array(ego), _vehicles(rows)
     want, want_curv = nearby_vehicles(ctx, ego, v, radius)
-    out, curv = np.empty((len(v), 4)), np.empty(len(v))
+    out, curv, src = np.empty((len(v), 4)), np.empty(len(v)), np.empty(len(v), dtype=np.int64)
     m = ok.nearby_slots(ego, *ok.vehicle_fields(v), ctx.route_curvature, radius, FOLLOWER_LATERAL_M,
-                        math.cos(FOLLOWER_CONE_RAD), out, curv)
+                        math.cos(FOLLOWER_CONE_RAD), out, curv, src)
     np.testing.assert_array_equal(out[:m], want)
+    fields = ok.vehicle_fields(v)
+    np.testing.assert_array_equal(np.stack([fields[0], fields[1], fields[2], fields[3]], -1)[src[:m]], want)
     np.testing.assert_array_equal(curv[:m], want_curv)
 
 

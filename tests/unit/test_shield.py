@@ -312,6 +312,24 @@ def test_stopping_condition_covers_a_red_light_runner_coming_in_from_the_side_at
     assert r.status == "pass"
 
 
+def test_a_standing_ego_stays_out_of_the_path_of_a_car_that_goes_on_against_its_red_light():
+    """The ego at 6 m/s asking for 1 m/s^2 would, braking after the horizon, stand on a crossing lane's
+    centreline (y = -13, its centre at y = -13.1); a car 47 m up that lane at 8 m/s gets there after the ego
+    stands. Unflagged, the condition ends when the ego stands (the car would drive into a standing
+    ego); flagged by ``after_stop`` (a red-light runner), the ego must not stand there: the shield brakes
+    earlier."""
+    x0 = np.array([1.875, -30.0, 6.0, 0.0, math.pi / 2, 0.0])
+    runner = np.array([[-45.0, -13.0, 8.0, 0.0]])  # heading east along y = -13, crossing the ego's lane
+    pred = SHIELD.predict_others(runner, np.zeros(1), SC, SHIELD.prediction_steps)
+    u = np.array([0.0, 1.0])
+    free = SHIELD.solve(x0, u, pred)
+    flagged = SHIELD.solve(x0, u, pred, after_stop=np.array([True]))
+    assert free.status == "pass"
+    assert flagged.status != "pass" and flagged.u[1] < u[1]
+    with pytest.raises(ValueError, match="after_stop"):
+        SHIELD.solve(x0, u, pred, after_stop=np.array([True, False]))
+
+
 def test_stopping_condition_checks_the_stop_along_the_path_not_a_swerve():
     # with the wheels turned hard left, braking from 9 m/s would curve away from the car standing ahead; the
     # controlled stop follows the lane (delta_stop 0), and that stop must be possible: the shield brakes

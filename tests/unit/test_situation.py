@@ -370,3 +370,24 @@ def test_yield_wall_measures_the_ego_on_its_nearest_candidate(crossroad):
     ego = np.array([arrays.xy[k, i, 0], arrays.xy[k, i, 1], 3.0, 0.0, arrays.heading[k, i], 0.0])
     got_k, got_i = nearest_candidate(ego, arrays)
     assert got_k == k and abs(arrays.s[k, got_i] - arrays.s[k, i]) < 1e-9
+
+
+def test_crossing_on_red_flags_runners_and_cars_in_the_box_against_their_light(crossroad):
+    from idc_control.situation import crossing_on_red
+
+    ctx, _ = _ctx(crossroad)
+    decel = crossroad.spec.traffic.vehicle.decel_mps2
+    d_stop = 8.0 ** 2 / (2.0 * decel)  # what a car at 8 m/s needs to stop
+    veh = _vehicles(crossroad, [("lr", -25.0 - d_stop + 1.0, -5.625, 0.0, 8.0),  # cannot stop before its line
+                                ("lr", -25.0 - d_stop - 1.0, -5.625, 0.0, 8.0),  # can: it will stop
+                                ("lr", -10.0, -5.625, 0.0, 3.0),  # in the box
+                                ("lr", 30.0, -5.625, 0.0, 8.0),  # out past its exit line: gone
+                                ("ud", -5.625, 30.0, -math.pi / 2, 8.0)])  # north-south has green
+    lights = {"ns": "green", "ew": "red"}
+    got = crossing_on_red(ctx, veh.x, veh.y, veh.speed, veh.route, lights)
+    assert got.tolist() == [True, False, True, False, False]
+    assert not crossing_on_red(ctx, veh.x, veh.y, veh.speed, veh.route, {"ns": "green", "ew": "green"}).any()
+    # a missing light state counts as red; an unknown route is not flagged
+    assert crossing_on_red(ctx, veh.x, veh.y, veh.speed, veh.route, {}).tolist() == [True, False, True, False, True]
+    unknown = np.array([-1, -1, -1, -1, -1])
+    assert not crossing_on_red(ctx, veh.x, veh.y, veh.speed, unknown, lights).any()
