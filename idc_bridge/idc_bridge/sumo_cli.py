@@ -6,7 +6,7 @@
 that left the network after ``--warm-up`` seconds against the demand [veh/h] (a route whose throughput
 stays below its demand is oversaturated: its queue grows without bound). ``--yield-gaps TASK`` prints, for a
 task that gives way (``yield_to``), the share of its green during which the gap test
-(:func:`idc_control.situation.yield_wall`) lets an ego go that stands at the yield wall (or arrives at it at
+(:func:`idc_control.right_of_way.yield_wall`) lets an ego go that stands at the yield wall (or arrives at it at
 ``--gap-speed``), and the open windows: how often the traffic leaves a gap the task may take at all.
 """
 
@@ -48,14 +48,15 @@ def _parser() -> argparse.ArgumentParser:
 
 
 class GapCounter:
-    """Counts, per step of the task's green, whether :func:`~idc_control.situation.yield_wall` lets an ego go
+    """Counts, per step of the task's green, whether :func:`~idc_control.right_of_way.yield_wall` lets an ego go
     that stands just before the first yield zone's strip (``speed`` 0) or drives towards it at ``speed`` [m/s]
     from where it could still stop at the yellow deceleration."""
 
     def __init__(self, scenario, task: str, speed: float = 0.0) -> None:
         import numpy as np
 
-        from idc_control.situation import TaskContext, yield_wall, yield_zones
+        from idc_control.situation import TaskContext
+        from idc_control.right_of_way import yield_wall, yield_zones
         from idc_planning.path import stack_paths
         from idc_planning.planner import pregenerated_paths
 

@@ -15,7 +15,8 @@ from idc_planning.path import PathArrays, advance_segment
 from .constraints import ConstraintSettings, RoadBounds, penalty
 from .cost import CostWeights, stage_cost
 from .prediction import predict_step, slow_down, speed_up
-from .situation import Situation, TaskContext, _as_tensor, ref_errors
+from .situation import Situation, TaskContext
+from .encoder import _as_tensor, ref_errors
 from .vehicle import ActionScaling, VehicleParams, ego_step
 
 

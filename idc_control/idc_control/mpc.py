@@ -34,7 +34,7 @@ Design choices
   ``t(h(s_i)) . (p_i - r(s_i)) = 0`` makes ``r(s_i)`` the foot of the perpendicular from the ego, and the
   errors are ``delta_p = n(h) . (p_i - r)`` (positive = left, ``n = (-sin h, cos h)``),
   ``delta_phi = phi_i - h(s_i)`` and ``delta_v = v_i - v_ref(s_i)``: smooth in ``s_i`` and equal to
-  :func:`~idc_control.situation.ref_errors` on the solution to ~1e-5 (tested at 1e-4). ``s_i`` is bounded
+  :func:`~idc_control.encoder.ref_errors` on the solution to ~1e-5 (tested at 1e-4). ``s_i`` is bounded
   to a window from ``window_margin_m`` behind the ego's projection to what the ego can reach in the
   horizon, which keeps the foot the local one. The ego yaw is shifted by the multiple of 2 pi that puts
   the initial heading error in (-pi, pi], so no wrap is needed inside the OCP.
@@ -73,7 +73,8 @@ from idc_planning.settings import setting
 from .constraints import ConstraintSettings, RoadBounds, circles
 from .cost import CostWeights
 from .prediction import predict_horizon
-from .situation import Situation, TaskContext, VehicleArrays, build_situation, ref_errors
+from .situation import Situation, TaskContext, VehicleArrays, build_situation
+from .encoder import ref_errors
 from .vehicle import VehicleParams, ego_step, ego_step_terms
 
 

@@ -1,6 +1,6 @@
 """Compiled (numba) observation of one ego state against every candidate path, for the 10 Hz loop.
 
-:func:`idc_control.situation.build_situation` + :func:`idc_control.situation.encode` define the observation
+:func:`idc_control.situation.build_situation` + :func:`idc_control.encoder.encode` define the observation
 (the training encoder, numpy or torch, batched). Called on one ego state they are ~100 small numpy
 operations (~0.25 ms, most of it call overhead). :class:`CandidateObserver` computes the same numbers in
 one compiled call (microseconds): the slots, the path projection and the preview of every candidate, the
@@ -26,7 +26,8 @@ import numpy as np
 
 from idc_planning.path import PathArrays
 
-from .situation import TaskContext, VehicleArrays, YieldZone, place_yield_wall, yield_conflict
+from .situation import TaskContext, VehicleArrays
+from .right_of_way import YieldZone, place_yield_wall, yield_conflict
 
 #: ``x, y, speed, heading`` (N,) float64 and ``route`` (N,) int64 of the other vehicles (:func:`vehicle_fields`)
 VehicleFields = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -58,7 +59,7 @@ def advance_segments(px, py, segment, table, iterations, max_step):
 
 @nb.njit(cache=True)
 def red_wall_active(ego, d_out, stop_line, half_length, yellow_decel, light):
-    """:func:`idc_control.situation.red_wall_active` with the light as a code (0 red, 1 yellow, 2 green; any
+    """:func:`idc_control.right_of_way.red_wall_active` with the light as a code (0 red, 1 yellow, 2 green; any
     other: red)."""
     front_gap = (ego[0] * d_out[0] + ego[1] * d_out[1]) - stop_line - half_length
     if front_gap < -0.5:
@@ -125,7 +126,7 @@ def fill_slots(ego, x, y, speed, heading, route, d_in, stop_in, d_out, stop_out,
 def observation_head(ego, slots, ego_frame, placeholder_xy, empty_row, empty_radius, head):
     """The candidate-independent start of the observation, unscaled, into ``head``: the ego's features and the
     slots (M, 4), in the map frame (``[v_lon, v_lat, omega, x, y, phi]``, slots as they are) or in the ego's
-    (``[v_lon, v_lat, omega, phi]``, slots as :func:`idc_control.situation.slots_in_ego_frame`)."""
+    (``[v_lon, v_lat, omega, phi]``, slots as :func:`idc_control.encoder.slots_in_ego_frame`)."""
     if not ego_frame:
         head[0], head[1], head[2], head[3], head[4], head[5] = ego[2], ego[3], ego[5], ego[0], ego[1], ego[4]
         for j in range(slots.shape[0]):
@@ -149,7 +150,7 @@ def observation_head(ego, slots, ego_frame, placeholder_xy, empty_row, empty_rad
 
 @nb.njit(cache=True)
 def encode_candidates(ego, head, table, heading, s, segment, preview_m, scale, out):
-    """:func:`idc_control.situation.encode` of one ego with its :func:`observation_head` on every candidate k
+    """:func:`idc_control.encoder.encode` of one ego with its :func:`observation_head` on every candidate k
     at ``segment[k]``, into ``out`` (K, D): ``[head, delta_p, delta_phi, delta_v, previews] * scale``."""
     n_points = heading.shape[1]
     r0 = head.shape[0]
@@ -267,7 +268,7 @@ class CandidateObserver:
                        float(ctx.empty_slot_radius_m))
         self._head = np.empty(ctx.layout.dim - 3 - len(s.preview_m))
         self._arrays = arrays
-        self._yields = bool(ctx.yield_walls)  # see situation.yield_wall (not compiled)
+        self._yields = bool(ctx.yield_walls)  # see right_of_way.yield_wall (not compiled)
         self.wall: np.ndarray | None = None  # the last call's yield wall (4,), if any
         self.zone: YieldZone | None = None  # ... and the zone it holds the ego before
         self.slots = np.empty((m, 4))  # the last call's slots

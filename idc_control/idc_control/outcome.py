@@ -12,7 +12,8 @@ from typing import Mapping
 import numpy as np
 
 from .constraints import ConstraintSettings, RoadBounds, collided, road_violation
-from .situation import TaskContext, VehicleArrays, red_wall_active
+from .situation import TaskContext, VehicleArrays
+from .right_of_way import red_wall_active
 
 OUTCOMES = ("passed", "collision", "off_road", "red_light", "timeout")
 

@@ -279,7 +279,7 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
     over the steps ``others_on`` covers until the ego stands (a car that drives on into a standing ego is not checked
     after that: the condition is about the ego's own stop, and checking it would stop the ego for every car
     that will cross its path), except a car flagged in ``after_stop`` (M,) (one that goes on against its red
-    light, :func:`idc_control.situation.crossing_on_red`): the standing ego must stay out of its path for as
+    light, :func:`idc_control.right_of_way.crossing_on_red`): the standing ego must stay out of its path for as
     long as ``others_on`` covers. With ``merging_brake`` such a car may also start braking at ``others_decel`` at
     any time from now on, along the same predicted path: at each step it is anywhere on that path between where
     braking from now and driving on would bring it (``MERGE_SAMPLES`` points): a car that merges into the ego's

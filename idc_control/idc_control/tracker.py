@@ -2,7 +2,7 @@
 
 :meth:`Tracker.step` is the whole 10 Hz computation on plain numpy inputs; the ROS node only converts
 messages and calls it. Every candidate's observation is the training encoder's
-(:func:`~idc_control.situation.build_situation` + :func:`~idc_control.situation.encode`), computed in one
+(:func:`~idc_control.situation.build_situation` + :func:`~idc_control.encoder.encode`), computed in one
 compiled call (:class:`~idc_control.observation_kernels.CandidateObserver`, tested equal), the critic values
 them in one batch, the lowest value wins
 (with a switching hysteresis), the actor acts on it, an optional lateral acceleration governor
@@ -33,8 +33,8 @@ from .inputs import TrackMemory, check_vehicles, clean_lights, read_vehicles
 from .lateral_governor import (GovernorSettings, governed_acceleration, governed_steering, path_steering_need,
                                pursuit_steering, speed_ceiling)
 from .shield import SafetyShield, ShieldResult, ShieldSettings, Status
-from .situation import (FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext, VehicleArrays,
-                        crossing_on_red, yield_barrier)
+from .situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext, VehicleArrays
+from .right_of_way import crossing_on_red, yield_barrier
 from .vehicle import ActionScaling
 
 STOP_LOOKAHEAD_S = 1.0  # the path-keeping controlled stop aims at the path this far ahead [s]

@@ -98,7 +98,7 @@ class ActionScaling:
     def to_physical(self, n: Any) -> Any:
         if array_module(n) is np:
             return n * self._scale + self._offset
-        from .situation import _as_tensor
+        from .encoder import _as_tensor
 
         return n * _as_tensor(self._scale, n) + _as_tensor(self._offset, n)
 

@@ -170,7 +170,7 @@ class TaskSpec:
     interested: tuple[InterestGroupSpec, ...] = setting(doc="interested vehicle groups in observation order")
     yield_to: tuple[str, ...] = setting(
         (), doc="straight routes with priority the ego gives way to inside the junction (an unprotected left turn: "
-                "the oncoming straight route); see idc_control.situation.yield_wall")
+                "the oncoming straight route); see idc_control.right_of_way.yield_wall")
 
 
 @dataclass(frozen=True)

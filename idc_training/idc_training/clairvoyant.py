@@ -9,7 +9,7 @@ exit line (what :class:`~idc_control.outcome.EpisodeJudge` calls passed, so the 
   planner's and the governor's curve limit (sqrt(a_lat / |curvature|));
 * lawfully: never crossing the stop line while the ego's light is red (the judge's red wall), nor at yellow if it
   could still stop before the line braking at ``yellow_decel_mps2`` when the yellow began (the stack's wall at
-  yellow, :func:`~idc_control.situation.red_wall_active`; an ego that could not stop then may go), and, for a task
+  yellow, :func:`~idc_control.right_of_way.red_wall_active`; an ego that could not stop then may go), and, for a task
   that gives way (``yield_to``), out of the priority route's conflict strip from ``yield_gap_s`` before each
   priority vehicle reaches it until it has left it (the yield wall's rule, with the arrival times known);
 * without relying on anybody reacting to it: the other vehicles drive as they did in the episode's traffic
@@ -43,8 +43,8 @@ import numpy as np
 from idc_control.constraints import ConstraintSettings
 from idc_control.lateral_governor import GovernorSettings
 from idc_control.outcome import EpisodeJudge
-from idc_control.situation import (FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext,
-                                   yield_zones)
+from idc_control.situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext
+from idc_control.right_of_way import yield_zones
 from idc_planning.path import Path
 from idc_planning.planner import curve_speed_limit
 from idc_planning.settings import setting

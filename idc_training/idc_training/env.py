@@ -19,7 +19,9 @@ import numpy as np
 from idc_bridge.sumo_sim import SumoSim
 from idc_control.constraints import ConstraintSettings, overlapping
 from idc_control.outcome import EpisodeJudge, collision_report, unavoidable_ahead, unavoidable_behind
-from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation, encode, red_wall_active
+from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation
+from idc_control.right_of_way import red_wall_active
+from idc_control.encoder import encode
 from idc_control.vehicle import ActionScaling, ego_step
 from idc_planning.path import Path, stack_paths
 

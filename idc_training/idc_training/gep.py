@@ -17,7 +17,8 @@ import torch
 from idc_control.cost import CostWeights
 from idc_control.model import SystemModel
 from idc_control.networks import Actor, Critic, NumpyMLP
-from idc_control.situation import Situation, TaskContext, encode
+from idc_control.situation import Situation, TaskContext
+from idc_control.encoder import encode
 from idc_planning.path import Path, stack_paths
 
 from .config import TrainConfig

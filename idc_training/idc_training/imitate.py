@@ -65,7 +65,8 @@ def _collect(job: CollectJob) -> dict:
     """One worker: its own SUMO, the MPC labelling every state (spawned process: libsumo is a singleton)."""
     from idc_control.checkpoint import load_policy
     from idc_control.mpc import MPCController
-    from idc_control.situation import TaskContext, build_situation, encode
+    from idc_control.situation import TaskContext, build_situation
+    from idc_control.encoder import encode
     from idc_planning.planner import pregenerated_paths
     from idc_planning.resources import resolve_config
     from idc_planning.scenario import load_scenario

@@ -14,7 +14,7 @@ For every state and every candidate path, on one :func:`~idc_control.situation.b
   and the actor's own rollout, the cheaper kept: the OCP is not convex, and where the actor's trajectory is
   feasible the optimum cannot be worse than it;
 * the critic's value and the actor's first action are computed on the same observation the tracker computes
-  (:func:`~idc_control.situation.encode`, which the tracker's compiled observer is tested equal to); the
+  (:func:`~idc_control.encoder.encode`, which the tracker's compiled observer is tested equal to); the
   tracker's pick is the critic's argmin, MPC's the argmin of its optimal objective (penalty included, as
   :meth:`MPCController.decide`);
 * the actor is also rolled through GEP's model for the horizon (:func:`actor_rollout`): the cost the critic was
@@ -53,7 +53,8 @@ from idc_control.constraints import ConstraintSettings
 from idc_control.cost import CostWeights
 from idc_control.model import SystemModel
 from idc_control.mpc import MPCController, MPCResult, MPCSettings, trajectory_ref_errors
-from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation, encode
+from idc_control.situation import Situation, TaskContext, VehicleArrays, build_situation
+from idc_control.encoder import encode
 from idc_planning.path import PathArrays, stack_paths
 from idc_planning.settings import from_mapping, setting
 

@@ -49,7 +49,8 @@ import numpy as np
 from idc_control.constraints import ConstraintSettings, vehicle_distances
 from idc_control.inputs import read_vehicles
 from idc_control.prediction import predict_horizon
-from idc_control.situation import EncoderSettings, TaskContext, VehicleArrays, build_situation, ref_errors
+from idc_control.situation import EncoderSettings, TaskContext, VehicleArrays, build_situation
+from idc_control.encoder import ref_errors
 from idc_control.tracker import Decision
 from idc_control.vehicle import ego_step
 from idc_planning.path import Path, PathArrays, stack_paths

@@ -37,7 +37,8 @@ from idc_control.checkpoint import (CheckpointError, check_contract, contract, f
                                     save_checkpoint)
 from idc_control.inputs import read_vehicles
 from idc_control.networks import NumpyMLP, mlp
-from idc_control.situation import EncoderSettings, Situation, TaskContext, VehicleArrays, build_situation, encode
+from idc_control.situation import EncoderSettings, Situation, TaskContext, VehicleArrays, build_situation
+from idc_control.encoder import encode
 from idc_control.tracker import Decision, encoder_settings_of
 from idc_control.vehicle import ActionScaling, ego_step
 from idc_planning.path import Path as CandidatePath

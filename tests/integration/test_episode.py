@@ -90,7 +90,7 @@ def test_evaluate_runs_episodes_in_worker_processes(tmp_path, monkeypatch):
 
 
 def test_no_episode_starts_doomed_to_enter_on_red(tmp_path):
-    from idc_control.situation import red_wall_active
+    from idc_control.right_of_way import red_wall_active
 
     sc = load_scenario(resolve_config("crossroad"))
     ctx = TaskContext(sc, "straight")

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from idc_control.situation import TaskContext, VehicleArrays, yield_zones
+from idc_control.situation import TaskContext, VehicleArrays
+from idc_control.right_of_way import yield_zones
 from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
 from idc_planning.scenario import load_scenario

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from idc_control.checkpoint import CheckpointError, contract, load_policy, save_checkpoint
-from idc_control.situation import Situation, TaskContext, encode
+from idc_control.situation import Situation, TaskContext
+from idc_control.encoder import encode
 from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
 from idc_planning.scenario import load_scenario
@@ -259,7 +260,8 @@ def test_tracker_shield_keeps_clear_of_the_yield_wall(scenario, tmp_path):
     """A left-turn tracker trained with walls, waiting before the oncoming lane with a car coming: the wall is
     one of the vehicles its shield checks; with the oncoming car gone, it is not."""
     from idc_control import observation_kernels as ok
-    from idc_control.situation import VehicleArrays, yield_zones
+    from idc_control.situation import VehicleArrays
+    from idc_control.right_of_way import yield_zones
     from idc_control.tracker import load_tracker
 
     cfg = make_config("quick", {"compile": False})
@@ -277,10 +279,10 @@ def test_tracker_shield_keeps_clear_of_the_yield_wall(scenario, tmp_path):
                              np.array([scenario.routes["ud"].index]))
     lights = {"ns": "green"}
     tracker.step(ego, oncoming, lights)
-    others, _ = tracker._shield_vehicles(ego, ok.vehicle_fields(oncoming))
+    others, _, _ = tracker._shield_vehicles(ego, ok.vehicle_fields(oncoming), lights)
     assert np.all(np.isclose(others, z.wall), axis=-1).any()
     tracker.step(ego, VehicleArrays.empty(), lights)
-    others, _ = tracker._shield_vehicles(ego, ok.vehicle_fields(VehicleArrays.empty()))
+    others, _, _ = tracker._shield_vehicles(ego, ok.vehicle_fields(VehicleArrays.empty()), lights)
     assert not np.all(np.isclose(others, z.wall), axis=-1).any()
 
 
@@ -381,7 +383,8 @@ def test_an_ego_frame_policy_runs_in_the_tracker_with_its_own_encoder(scenario, 
     """A checkpoint trained with ``encoder.frame: ego`` carries the setting (its training config); the tracker
     builds that encoder from it, so its observation is the training encoder's, and its actor command is the
     training actor's on that observation."""
-    from idc_control.situation import VehicleArrays, build_situation, encode
+    from idc_control.situation import VehicleArrays, build_situation
+    from idc_control.encoder import encode
     from idc_control.tracker import load_tracker
     from idc_planning.settings import to_mapping
 

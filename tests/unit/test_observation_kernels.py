@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 
 from idc_control import observation_kernels as ok
 from idc_control.situation import (FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, Situation, TaskContext,
-                                   VehicleArrays, build_situation, encode, nearby_vehicles)
+                                   VehicleArrays, build_situation, nearby_vehicles)
+from idc_control.encoder import encode
 from idc_control.inputs import clean_vehicles
 from idc_planning.path import advance_segment, stack_paths
 from idc_planning.planner import pregenerated_paths
@@ -159,7 +160,7 @@ def test_compiled_observation_equals_the_encoder_on_recorded_sumo_states():
 def test_compiled_observation_shows_the_yield_wall_like_the_encoder(frame):
     """The left turn waiting in the box with oncoming traffic close: the wall is among the own-route slots of
     both, and the observer keeps it for the shield (``observer.wall``)."""
-    from idc_control.situation import yield_zones
+    from idc_control.right_of_way import yield_zones
 
     setup = SETUPS[("left", False, frame)]
     ctx, paths, arrays, observer = setup

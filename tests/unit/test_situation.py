@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from idc_control.situation import (EncoderSettings, TaskContext, VehicleArrays, build_situation, encode,
-                                   queue_ahead, yield_zones)
+from idc_control.situation import EncoderSettings, TaskContext, VehicleArrays, build_situation, queue_ahead
+from idc_control.right_of_way import yield_zones
+from idc_control.encoder import encode
 from idc_planning.path import stack_paths
 from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
@@ -205,7 +206,7 @@ def _at_path(arrays, s_arc, speed=0.0):
 
 
 def test_time_to_cover_hand_values():
-    from idc_control.situation import time_to_cover
+    from idc_control.right_of_way import time_to_cover
 
     assert time_to_cover(0.0, 3.0, 1.0, 8.0) == 0.0
     assert time_to_cover(8.0, 0.0, 1.0, 8.0) == pytest.approx(4.0)  # 8 = a t^2 / 2
@@ -215,7 +216,7 @@ def test_time_to_cover_hand_values():
 
 
 def test_yield_zone_of_the_left_turn(crossroad):
-    from idc_control.situation import yield_zones
+    from idc_control.right_of_way import yield_zones
 
     ctx, arrays = _ctx(crossroad)
     (z,) = yield_zones(ctx, arrays)
@@ -293,7 +294,7 @@ def test_yield_wall_not_shown_to_a_committed_ego(crossroad):
 
 def test_tensor_cache_survives_a_reused_id():
     """A cached tensor belongs to its array, not to an id a freed array leaves behind."""
-    from idc_control.situation import _TENSORS, _as_tensor
+    from idc_control.encoder import _TENSORS, _as_tensor
 
     like = torch.zeros(1)
     a = np.arange(3.0)
@@ -338,7 +339,7 @@ def test_a_start_just_ahead_of_a_faster_follower_is_doomed(crossroad, gap_m, ego
 
 
 def test_yield_barrier_is_every_candidate_wall_and_a_chain_in_the_priority_lane(crossroad):
-    from idc_control.situation import YIELD_CHAIN_OFFSET_M, YIELD_CHAIN_SPAN_M, yield_barrier, yield_zones
+    from idc_control.right_of_way import YIELD_CHAIN_OFFSET_M, YIELD_CHAIN_SPAN_M, yield_barrier, yield_zones
 
     ctx, arrays = _ctx(crossroad)
     k = int(arrays.xy.shape[0])
@@ -361,7 +362,7 @@ def test_yield_barrier_is_every_candidate_wall_and_a_chain_in_the_priority_lane(
 
 def test_yield_wall_measures_the_ego_on_its_nearest_candidate(crossroad):
     """An ego on the outer candidate is measured on that path, not projected onto path 0."""
-    from idc_control.situation import nearest_candidate
+    from idc_control.right_of_way import nearest_candidate
 
     ctx, arrays = _ctx(crossroad)
     k = int(arrays.xy.shape[0]) - 1
@@ -373,7 +374,7 @@ def test_yield_wall_measures_the_ego_on_its_nearest_candidate(crossroad):
 
 
 def test_crossing_on_red_flags_runners_and_cars_in_the_box_against_their_light(crossroad):
-    from idc_control.situation import crossing_on_red
+    from idc_control.right_of_way import crossing_on_red
 
     ctx, _ = _ctx(crossroad)
     decel = crossroad.spec.traffic.vehicle.decel_mps2
