@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numba as nb
 import numpy as np
 
 from idc_planning.path import array_module
@@ -132,3 +133,37 @@ def overlapping(ego: np.ndarray, x: np.ndarray, y: np.ndarray, heading: np.ndarr
         return np.zeros(0, dtype=int)
     others = np.stack([x, y, np.zeros_like(x), heading], -1)
     return np.flatnonzero((vehicle_distances(ego, others, s) < distance_m).any(-1))
+
+
+# Compiled (numba) twins for the shield, one ego state at a time (tested equal to the functions above).
+
+@nb.njit(cache=True)
+def pair_distances(x, others, offset, out):
+    """Circle centre distances (M, 2 ego, 2 other) into ``out`` between one ego state ``x`` and slots (M, 4)."""
+    ce, se = math.cos(x[4]) * offset, math.sin(x[4]) * offset
+    for m in range(others.shape[0]):
+        co, so = math.cos(others[m, 3]) * offset, math.sin(others[m, 3]) * offset
+        for i in range(2):
+            sx = 1.0 - 2.0 * i
+            ex, ey = x[0] + sx * ce, x[1] + sx * se
+            for j in range(2):
+                sy = 1.0 - 2.0 * j
+                dx, dy = ex - (others[m, 0] + sy * co), ey - (others[m, 1] + sy * so)
+                out[m, i, j] = math.sqrt(dx * dx + dy * dy)
+
+
+@nb.njit(cache=True)
+def road_excess(x, offset, dirs, stops, ranges, signs, margin):
+    """How far [m] a circle centre of the ego state ``x`` lies outside the road band (``margin`` inside the
+    edges, as the shield checks it); 0 if none does."""
+    excess = 0.0
+    c, s = math.cos(x[4]) * offset, math.sin(x[4]) * offset
+    for i in range(2):
+        sx = 1.0 - 2.0 * i
+        cx, cy = x[0] + sx * c, x[1] + sx * s
+        for a in range(dirs.shape[0]):
+            along = cx * dirs[a, 0] + cy * dirs[a, 1]
+            lat = signs[a] * (cy * dirs[a, 0] - cx * dirs[a, 1])
+            if along > stops[a]:
+                excess = max(excess, ranges[a, 0] + margin - lat, lat - ranges[a, 1] + margin)
+    return excess

@@ -3,12 +3,16 @@
 Constant speed and constant turn rate; the turn rate is ``v * curvature`` inside the junction box and
 zero outside, with the curvature of each slot's route from the scenario geometry
 (:meth:`Scenario.turn_radius_m`: on the paper's crossroad v/26.875 for left and -v/15.625 for right
-turners). Numpy or torch.
+turners). Numpy or torch; :func:`predict_others` is its compiled (numba) twin for the shield, one state at a time
+(tested equal to :func:`predict_horizon`).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
+
+import numba as nb
 
 from idc_planning.path import array_module
 from idc_planning.scenario import Scenario
@@ -51,3 +55,20 @@ def predict_horizon(others: Any, curvature: Any, scenario: Scenario, steps: int,
     for _ in range(steps):
         out.append(predict_step(out[-1], curvature, scenario, dt))
     return xp.stack(out)
+
+
+@nb.njit(cache=True)
+def predict_others(others, curvature, x_lo, x_hi, y_lo, y_hi, dt, out):
+    """F_pred (eq. 4) over ``out.shape[0] - 1`` steps: constant speed, turning at ``v * curvature`` only while
+    inside the junction box [x_lo, x_hi] x [y_lo, y_hi]; slots (M, 4) -> ``out`` (n+1, M, 4)."""
+    for m in range(others.shape[0]):
+        x, y, v, phi = others[m, 0], others[m, 1], others[m, 2], others[m, 3]
+        turn = v * curvature[m] * dt
+        out[0, m, 0], out[0, m, 1], out[0, m, 2], out[0, m, 3] = x, y, v, phi
+        for k in range(1, out.shape[0]):
+            inside = x_lo <= x <= x_hi and y_lo <= y <= y_hi
+            x += dt * v * math.cos(phi)
+            y += dt * v * math.sin(phi)
+            if inside:
+                phi += turn
+            out[k, m, 0], out[k, m, 1], out[k, m, 2], out[k, m, 3] = x, y, v, phi

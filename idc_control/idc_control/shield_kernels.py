@@ -20,6 +20,8 @@ from typing import NamedTuple
 import numba as nb
 import numpy as np
 
+from .constraints import pair_distances, road_excess
+from .prediction import predict_others
 from .vehicle import VehicleParams, ego_step_terms
 
 
@@ -65,38 +67,6 @@ def rollout(x0, u_seq, p, dt, out):
 
 
 @nb.njit(cache=True)
-def predict_others(others, curvature, x_lo, x_hi, y_lo, y_hi, dt, out):
-    """F_pred (eq. 4) over ``out.shape[0] - 1`` steps: constant speed, turning at ``v * curvature`` only while
-    inside the junction box [x_lo, x_hi] x [y_lo, y_hi]; slots (M, 4) -> ``out`` (n+1, M, 4)."""
-    for m in range(others.shape[0]):
-        x, y, v, phi = others[m, 0], others[m, 1], others[m, 2], others[m, 3]
-        turn = v * curvature[m] * dt
-        out[0, m, 0], out[0, m, 1], out[0, m, 2], out[0, m, 3] = x, y, v, phi
-        for k in range(1, out.shape[0]):
-            inside = x_lo <= x <= x_hi and y_lo <= y <= y_hi
-            x += dt * v * math.cos(phi)
-            y += dt * v * math.sin(phi)
-            if inside:
-                phi += turn
-            out[k, m, 0], out[k, m, 1], out[k, m, 2], out[k, m, 3] = x, y, v, phi
-
-
-@nb.njit(cache=True)
-def pair_distances(x, others, offset, out):
-    """Circle centre distances (M, 2 ego, 2 other) into ``out`` between one ego state ``x`` and slots (M, 4)."""
-    ce, se = math.cos(x[4]) * offset, math.sin(x[4]) * offset
-    for m in range(others.shape[0]):
-        co, so = math.cos(others[m, 3]) * offset, math.sin(others[m, 3]) * offset
-        for i in range(2):
-            sx = 1.0 - 2.0 * i
-            ex, ey = x[0] + sx * ce, x[1] + sx * se
-            for j in range(2):
-                sy = 1.0 - 2.0 * j
-                dx, dy = ex - (others[m, 0] + sy * co), ey - (others[m, 1] + sy * so)
-                out[m, i, j] = math.sqrt(dx * dx + dy * dy)
-
-
-@nb.njit(cache=True)
 def required_distances(x0, others_now, distance, offset, out):
     """Per circle pair: ``distance``, or the present distance (less 1 mm) where the pair is closer already."""
     pair_distances(x0, others_now, offset, out)
@@ -104,23 +74,6 @@ def required_distances(x0, others_now, distance, offset, out):
         for i in range(2):
             for j in range(2):
                 out[m, i, j] = min(distance, out[m, i, j] - 1e-3)
-
-
-@nb.njit(cache=True)
-def road_excess(x, offset, dirs, stops, ranges, signs, margin):
-    """How far [m] a circle centre of the ego state ``x`` lies outside the road band (``margin`` inside the
-    edges, as :func:`is_safe` checks it); 0 if none does."""
-    excess = 0.0
-    c, s = math.cos(x[4]) * offset, math.sin(x[4]) * offset
-    for i in range(2):
-        sx = 1.0 - 2.0 * i
-        cx, cy = x[0] + sx * c, x[1] + sx * s
-        for a in range(dirs.shape[0]):
-            along = cx * dirs[a, 0] + cy * dirs[a, 1]
-            lat = signs[a] * (cy * dirs[a, 0] - cx * dirs[a, 1])
-            if along > stops[a]:
-                excess = max(excess, ranges[a, 0] + margin - lat, lat - ranges[a, 1] + margin)
-    return excess
 
 
 @nb.njit(cache=True)

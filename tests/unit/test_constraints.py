@@ -5,6 +5,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from idc_control.constraints import ConstraintSettings, RoadBounds, penalty, road_violation, vehicle_distances
 from idc_planning.resources import resolve_config
@@ -73,3 +75,27 @@ def test_speeding_is_penalized_with_the_road_and_only_above_the_limit(road):
     assert penalty(at_limit, far, road, s)[1] == pytest.approx(0.0)
     assert penalty(over, far, road, s)[1] == pytest.approx(4.0)  # (11 - 9)^2
     assert penalty(over, far, road, s)[0] == pytest.approx(0.0)  # not a vehicle violation
+
+
+_state = st.tuples(st.floats(-40, 40), st.floats(-40, 40), st.floats(-math.pi, math.pi))
+
+
+@settings(max_examples=200, deadline=None)
+@given(_state, st.lists(_state, min_size=1, max_size=5), st.sampled_from(["left", "straight", "right"]))
+def test_compiled_twins_equal_the_constraint_functions(ego, others, task):
+    """constraints.pair_distances / road_excess (numba, the shield's) equal vehicle_distances / road_violation."""
+    from idc_control.constraints import pair_distances, road_excess
+
+    sc = load_scenario(resolve_config("crossroad"))
+    road = RoadBounds.for_task(sc, task)
+    s = ConstraintSettings(eps=0.0)
+    x = np.array([ego[0], ego[1], 5.0, 0.0, ego[2], 0.0])
+    o = np.array([[a, b, 3.0, c] for a, b, c in others])
+    got = np.empty((len(o), 2, 2))
+    pair_distances(x, o, s.circle_offset_m, got)
+    np.testing.assert_allclose(got.reshape(len(o), 4), vehicle_distances(x, o, s), atol=1e-9)
+    arms = road.arms()
+    dirs, stops = np.array([a[0] for a in arms], float), np.array([a[1] for a in arms], float)
+    ranges, signs = np.array([a[2] for a in arms], float), np.array([a[3] for a in arms], float)
+    excess = road_excess(x, s.circle_offset_m, dirs, stops, ranges, signs, s.road_margin_m)
+    assert excess == pytest.approx(float(road_violation(x, road, s).max()), abs=1e-9)

@@ -12,7 +12,6 @@ from hypothesis import strategies as st
 from idc_control.checkpoint import Policy
 from idc_control.constraints import RoadBounds
 from idc_control.networks import Actor, Critic, NumpyMLP
-from idc_control.prediction import predict_horizon
 from idc_control.shield import SafetyShield, ShieldSettings
 from idc_control.situation import TaskContext, VehicleArrays
 from idc_control.tracker import Tracker, TrackerSettings
@@ -85,15 +84,6 @@ def test_corrections_satisfy_linearized_constraints_and_infeasible_gives_the_sto
     elif r.status == "fallback":
         assert r.u[1] == P.a_min  # strongest braking, steering held
         assert r.u[0] == pytest.approx(np.clip(action[0], -P.delta_max, P.delta_max))
-
-
-def test_compiled_prediction_equals_f_pred():
-    rng = np.random.default_rng(0)
-    others = np.c_[rng.uniform(-40, 40, (20, 2)), rng.uniform(0, 8, 20), rng.uniform(-3, 3, 20)]
-    curv = rng.choice([0.0, 1 / 26.875, -1 / 15.625], 20)
-    np.testing.assert_allclose(SHIELD.predict_others(others, curv, SC),
-                               predict_horizon(others, curv, SC, SHIELD.s.steps, 0.1),
-                               atol=1e-12)
 
 
 @each_solver

@@ -130,3 +130,17 @@ def test_brakes_stop_the_car_instead_of_reversing():
     assert ego_step(x, np.array([0.0, -3.0]), P, reverse=True)[2] == pytest.approx(-0.2)
     t = ego_step(torch.tensor(x), torch.tensor([0.0, -3.0]), P)
     assert float(t[2]) == 0.0
+
+
+def test_compiled_prediction_equals_f_pred():
+    """The shield's compiled F_pred (prediction.predict_others) rolls slots as predict_horizon does."""
+    from idc_control.prediction import predict_horizon, predict_others
+
+    sc = load_scenario(resolve_config("crossroad"))
+    rng = np.random.default_rng(0)
+    others = np.c_[rng.uniform(-40, 40, (20, 2)), rng.uniform(0, 8, 20), rng.uniform(-3, 3, 20)]
+    curv = rng.choice([0.0, 1 / 26.875, -1 / 15.625], 20)
+    jx, jy = sc.spec.junction.x_range_m, sc.spec.junction.y_range_m
+    out = np.empty((31, 20, 4))
+    predict_others(others, curv, jx[0], jx[1], jy[0], jy[1], 0.1, out)
+    np.testing.assert_allclose(out, predict_horizon(others, curv, sc, 30, 0.1), atol=1e-12)
