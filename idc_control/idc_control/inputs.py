@@ -6,9 +6,11 @@ The rules, each counted by the tracker (:attr:`~idc_control.tracker.Tracker.inpu
 * Wrong types or shapes are refused with one clear error (:class:`TypeError` / :class:`ValueError` naming the
   field): an array of strings, fields of different lengths, a non-mapping light table.
 * A vehicle whose position is known is never dropped. A non-finite or absurd speed (beyond ``MAX_SPEED_MPS``)
-  makes it a standing vehicle at its position (``bad_speed``); a non-finite heading gives it the ego's heading,
-  so that it reads as a standing leader where it is (``bad_heading``); a heading outside (-pi, pi] is wrapped
-  (``heading_wrapped``); an unknown route index reads as "unknown" (-1, ``bad_route``).
+  is estimated from the track's motion since the last cycle where the same id was seen (``speed_from_track``),
+  else it makes a standing vehicle at its position (``bad_speed`` counts both); a non-finite heading is the
+  direction of that motion where the track moved, else the ego's heading, so that it reads as a standing
+  leader where it is (``bad_heading``); a heading outside (-pi, pi] is wrapped (``heading_wrapped``); an unknown
+  route index reads as "unknown" (-1, ``bad_route``).
 * A vehicle without a finite position cannot be placed: it is left out and counted (``no_position``); one
   beyond ``max_distance`` [m] of the junction is out of every check's reach and left out (``far_away``).
 * A light value other than red, yellow or green reads as red (``unknown_light``).
@@ -59,9 +61,10 @@ def check_vehicles(v: VehicleArrays) -> None:
 
 
 def clean_vehicles(v: VehicleArrays, ego_heading: float, max_distance: float, n_routes: int,
-                   counts: dict[str, int]) -> VehicleArrays:
+                   counts: dict[str, int], last: VehicleArrays | None = None, dt: float = 0.1) -> VehicleArrays:
     """``v`` (already :func:`check_vehicles`-ed) read by the rules of this module; ``counts`` gains one per
-    vehicle and rule that applied. Returns new arrays (the caller's are not changed)."""
+    vehicle and rule that applied. ``last``: the previous cycle's vehicles (with ids), ``dt`` [s] before, from
+    which a bad speed or heading is estimated. Returns new arrays (the caller's are not changed)."""
     x, y = np.asarray(v.x, float), np.asarray(v.y, float)
     heading, speed = np.array(v.heading, float), np.array(v.speed, float)
     route = np.asarray(v.route)
@@ -80,13 +83,44 @@ def clean_vehicles(v: VehicleArrays, ego_heading: float, max_distance: float, n_
         if k:
             counts[key] = counts.get(key, 0) + k
     speed[bad_speed] = 0.0
-    heading[bad_heading] = ego_heading
+    est_heading = np.full(len(x), np.nan)
+    if last is not None and len(last.ids) and len(v.ids) and (bad_speed | bad_heading).any():
+        _from_track(v, last, dt, x, y, heading, speed, bad_speed, bad_heading, est_heading, counts)
+    heading[bad_heading] = np.where(np.isfinite(est_heading[bad_heading]), est_heading[bad_heading], ego_heading)
     heading[wrapped] = wrap_angle(heading[wrapped])
     route_i = np.where(bad_route, -1.0, np.nan_to_num(route_f, nan=-1.0, posinf=-1.0, neginf=-1.0)).astype(np.int64)
     pick = lambda a: None if a is None else np.asarray(a)[near]  # noqa: E731
     ids = [i for i, k in zip(v.ids, near) if k] if len(v.ids) else ()
     return VehicleArrays(x[near], y[near], heading[near], speed[near], route_i[near], pick(v.length),
                          pick(v.width), ids)
+
+
+#: a track that moved less than this [m] since the last cycle gives no heading estimate
+MIN_TRACK_MOTION_M = 0.05
+
+
+def _from_track(v: VehicleArrays, last: VehicleArrays, dt: float, x: np.ndarray, y: np.ndarray,
+                heading: np.ndarray, speed: np.ndarray, bad_speed: np.ndarray, bad_heading: np.ndarray,
+                est_heading: np.ndarray, counts: dict[str, int]) -> None:
+    """Fill, in place, the bad speeds (``speed``) and the heading estimates (``est_heading``) of the vehicles
+    flagged ``bad_speed`` / ``bad_heading`` whose id ``last`` holds: from the motion between the two cycles
+    (only the flagged rows are looked at: a bad field is rare)."""
+    where = {vid: j for j, vid in enumerate(last.ids)}
+    lx, ly = np.asarray(last.x, float), np.asarray(last.y, float)
+    for i in np.flatnonzero(bad_speed | bad_heading):
+        j = where.get(v.ids[i])
+        if j is None:
+            continue
+        dx, dy = x[i] - lx[j], y[i] - ly[j]
+        moved = math.hypot(dx, dy)
+        h = math.atan2(dy, dx) if moved >= MIN_TRACK_MOTION_M else math.nan
+        if bad_heading[i]:
+            est_heading[i] = h
+        if bad_speed[i]:
+            along = heading[i] if math.isfinite(heading[i]) and not bad_heading[i] else h
+            if math.isfinite(along):
+                speed[i] = min(max((dx * math.cos(along) + dy * math.sin(along)) / dt, 0.0), MAX_SPEED_MPS)
+                counts["speed_from_track"] = counts.get("speed_from_track", 0) + 1
 
 
 def clean_lights(lights: Mapping[str, str], counts: dict[str, int]) -> Mapping[str, str]:
@@ -103,15 +137,17 @@ def clean_lights(lights: Mapping[str, str], counts: dict[str, int]) -> Mapping[s
 
 
 def read_vehicles(v: VehicleArrays, ego_heading: float, max_distance: float, n_routes: int,
-                  counts: dict[str, int] | None = None) -> VehicleArrays:
+                  counts: dict[str, int] | None = None, last: VehicleArrays | None = None,
+                  dt: float = 0.1) -> VehicleArrays:
     """``v`` checked (:func:`check_vehicles`) and read by the rules of this module: ``v`` itself where every
-    field is valid, else :func:`clean_vehicles` of it. For controllers other than the tracker (baselines)."""
+    field is valid, else :func:`clean_vehicles` of it (``last``, ``dt``: the previous cycle's vehicles, for
+    estimating bad speeds and headings from the tracks' motion)."""
     from .observation_kernels import all_valid, vehicle_fields
 
     check_vehicles(v)
     if all_valid(*vehicle_fields(v), n_routes, float(max_distance)):
         return v
-    return clean_vehicles(v, ego_heading, max_distance, n_routes, {} if counts is None else counts)
+    return clean_vehicles(v, ego_heading, max_distance, n_routes, {} if counts is None else counts, last, dt)
 
 
 class TrackMemory:
@@ -127,6 +163,11 @@ class TrackMemory:
     def reset(self) -> None:
         self._last: VehicleArrays | None = None  # last cycle's vehicles, held ones included
         self._age = np.zeros(0, dtype=np.int64)  # cycles since each of them was seen
+
+    @property
+    def last(self) -> VehicleArrays | None:
+        """The last cycle's vehicles (held ones included), or None before the first cycle."""
+        return self._last
 
     def __call__(self, v: VehicleArrays, counts: dict[str, int]) -> VehicleArrays:
         """``v`` with the held vehicles appended (``v`` itself where none is held)."""

@@ -296,7 +296,8 @@ class Tracker:
         if not self.paths:
             return self.stop(ego, "no candidate paths", t0)
         vehicles = self.memory(read_vehicles(vehicles, float(ego[4]), self.settings.max_distance_m,
-                                             len(self.ctx.route_curvature), events), events)
+                                             len(self.ctx.route_curvature), events, self.memory.last,
+                                             self.shield.dt), events)
         fields = obs_kernels.vehicle_fields(vehicles)
         c = self.settings.constraints
         hit = obs_kernels.first_overlap(ego, fields[0], fields[1], fields[3], c.circle_offset_m,

@@ -83,7 +83,7 @@ def test_the_tracker_brakes_for_a_standing_car_whose_speed_is_nan(tracker):
     before = dict(tracker.input_counts)
     ego, d = drive(math.nan)
     assert ego[2] < 0.05 and ego[1] < -45.0 - 4.8, ego  # stopped behind it (centres more than a car apart)
-    assert d.input_events == {"bad_speed": 1}
+    assert d.input_events == {"bad_speed": 1, "speed_from_track": 1}  # estimated from its (no) motion: 0
     assert tracker.input_counts["bad_speed"] - before.get("bad_speed", 0) == 150
     reference, _ = drive(0.0)
     assert abs(reference[1] - ego[1]) < 0.5  # as for a car known to stand
@@ -177,3 +177,21 @@ def test_a_standing_car_that_drops_out_of_the_input_is_still_braked_for(tracker)
     steady, dropping = drive(0), drive(4)
     assert dropping[2] < 0.05 and dropping[1] < -45.0 - 4.8
     assert abs(dropping[1] - steady[1]) < 0.5
+
+
+def test_a_moving_track_with_a_nan_speed_gets_the_speed_of_its_motion():
+    """A car whose speed field is NaN (its position known) moved 0.8 m along its heading since the last cycle:
+    8 m/s, not a standing car; with a NaN heading too, the direction of its motion; a new id: standing."""
+    last = VehicleArrays(np.array([10.0, 0.0]), np.array([0.0, 5.0]), np.array([math.pi, 0.0]),
+                         np.array([8.0, 3.0]), np.array([0, 0]), ids=["a", "b"])
+    now = VehicleArrays(np.array([9.2, 0.0, 50.0]), np.array([0.0, 5.6, 0.0]),
+                        np.array([math.pi, np.nan, 0.0]), np.array([np.nan, np.nan, np.nan]),
+                        np.array([0, 0, 0]), ids=["a", "b", "c"])
+    counts: dict = {}
+    out = clean_vehicles(now, 0.3, 2000.0, 4, counts, last, 0.1)
+    np.testing.assert_allclose(out.speed, [8.0, 6.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(out.heading[1], math.pi / 2, atol=1e-9)  # moved north
+    assert counts == {"bad_speed": 3, "bad_heading": 1, "speed_from_track": 2}
+    # without the last cycle: standing, the ego's heading
+    out = clean_vehicles(now, 0.3, 2000.0, 4, {})
+    assert out.speed.tolist() == [0.0, 0.0, 0.0] and out.heading[1] == 0.3
