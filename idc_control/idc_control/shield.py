@@ -50,7 +50,6 @@ DAQP_OPTIMAL = 1  # DAQP's exit flag of an optimal solution
 TAIL_LATERAL_M = 6.0  # stopping condition: a leader is within this of the ego's axis [m] (two lanes: the
 #   distance check decides; a narrow window loses the leader once the ego has turned a little)
 TAIL_CONE_RAD = math.pi / 4  # ... and heads within this of the ego's heading [rad]
-YIELD_ROUTE_COS = math.cos(math.pi / 4)  # a car heading within 45 degrees of a given-way lane drives on it
 
 
 @dataclass(frozen=True)
@@ -93,10 +92,11 @@ class ShieldSettings:
                   "brakes at stopping_others_decel_mps2 along its predicted path (a car that turns into the "
                   "ego's lane and brakes there)")
     stopping_side_traffic: bool = setting(
-        True, doc="the stopping condition also checks cars coming in from the side at any angle short of head-on "
-                  "(a red-light runner), except those on a route a yield wall gives way to (within 45 degrees of "
-                  "its direction; the wall's gap acceptance handles them); off: only cars within 96 degrees of "
-                  "the ego's heading")
+        True, doc="a car that goes on against its light (inside the junction on red, or unable to stop at its "
+                  "line; idc_control.right_of_way.crossing_on_red) is checked coming in at any angle short of "
+                  "head-on (a red-light runner meets a turning ego at 110 degrees or more), and after the ego "
+                  "stands too; off: like every other car, within 96 degrees of the ego's heading and until the "
+                  "ego stands")
     stopping_search_steps: int = setting(
         8, ge=0, le=20, doc="bisections of the acceleration cap that keeps the stopping condition before the "
                             "shield falls back to full braking (0: fall back at once)")
@@ -152,7 +152,6 @@ class SafetyShield:
         self._road = (np.array([a[0] for a in arms], float), np.array([a[1] for a in arms], float),
                       np.array([a[2] for a in arms], float), np.array([a[3] for a in arms], float))
         self.last_problem: CycleProblem | None = None  # the last solve's problem (brake() reuses it)
-        self.yield_headings = np.zeros(0)  # directions [rad] of the priority lanes a yield wall gives way to
         self._qp = None
         if settings.solver == "daqp":  # dense Hessian; the first n_u rows of A (identity) go in as simple bounds
             self._H = 2.0 * np.diag(w)
@@ -270,17 +269,17 @@ class SafetyShield:
             self._model, self.dt, self.p.a_min,
             self.c.circle_offset_m, self._tail_steps, self._reaction_steps, TAIL_LATERAL_M, math.cos(TAIL_CONE_RAD),
             s.stopping_tail_standing_mps, s.stopping_others_decel_mps2, others_pred, states.shape[0] - 1,
-            s.stopping_merging_brake, prob.stop_path, self.crossing_cosines(now[:, 3]), prob.after_stop))
+            s.stopping_merging_brake, prob.stop_path, self.crossing_cosines(prob.after_stop), prob.after_stop))
 
-    def crossing_cosines(self, heading: np.ndarray) -> np.ndarray:
-        """Per vehicle (M,) of headings ``heading`` [rad]: the cosine of the largest heading difference to the
-        ego's at which the stopping condition still takes it for a car crossing or merging into the ego's path
-        (``kernels.SIDE_CROSSING_COS``), or ``kernels.CROSSING_COS`` for one on a route given way to
-        (:attr:`yield_headings`) or with ``stopping_side_traffic`` off."""
-        out = np.full(len(heading), kernels.SIDE_CROSSING_COS if self.s.stopping_side_traffic else kernels.CROSSING_COS)
-        if self.s.stopping_side_traffic and len(self.yield_headings):
-            given_way = (np.cos(heading[:, None] - self.yield_headings[None, :]) > YIELD_ROUTE_COS).any(-1)
-            out[given_way] = kernels.CROSSING_COS
+    def crossing_cosines(self, on_red: np.ndarray) -> np.ndarray:
+        """Per vehicle (M,): the cosine of the largest heading difference to the ego's at which the stopping
+        condition still takes it for a car crossing or merging into the ego's path: ``kernels.SIDE_CROSSING_COS``
+        for one flagged ``on_red`` (it goes on against its light) with ``stopping_side_traffic``, else
+        ``kernels.CROSSING_COS`` (traffic with a green light keeps its give-way rules: the yield wall, and the
+        oncoming turners that wait for the ego)."""
+        out = np.full(len(on_red), kernels.CROSSING_COS)
+        if self.s.stopping_side_traffic:
+            out[on_red] = kernels.SIDE_CROSSING_COS
         return out
 
     def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray, prob: CycleProblem

@@ -128,8 +128,6 @@ class Tracker:
         self.scaling = ActionScaling(tuple(policy.meta["action_scale"]), tuple(policy.meta["action_offset"]))
         self.shield = SafetyShield(ctx.vehicle, RoadBounds.for_task(ctx.scenario, ctx.task), settings.constraints,
                                    settings.shield)
-        self.shield.yield_headings = np.array([ctx.scenario.lanes[ctx.scenario.routes[code].entry_lanes[0]].heading
-                                               for code in ctx.yield_walls], dtype=float)
         self.paths: list[Path] = []
         self.arrays: PathArrays | None = None
         self.observer: obs_kernels.CandidateObserver | None = None

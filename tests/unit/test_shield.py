@@ -284,8 +284,9 @@ def test_stopping_condition_covers_a_car_crossing_ahead_that_does_not_brake():
 
 def test_stopping_condition_covers_a_red_light_runner_coming_in_from_the_side_at_an_obtuse_angle():
     """A car at 8 m/s heading 110 degrees off the ego's heading (coming from the front-left, as a cross-traffic
-    red-light runner meets a turning ego) crosses the ego's lane 18 m ahead: checked with stopping_side_traffic,
-    taken for oncoming traffic without it; and a car on a given-way lane stays the yield wall's."""
+    red-light runner meets a turning ego) crosses the ego's lane 18 m ahead: flagged as going on against its
+    light, it is checked with stopping_side_traffic and taken for oncoming traffic without it; unflagged (its
+    light is green: it keeps its give-way rule), it is oncoming traffic either way."""
     x0 = np.array([1.875, -60.0, 8.0, 0.0, math.pi / 2, 0.0])
     heading = math.pi / 2 - math.radians(110.0)
     t_cross = 2.0
@@ -293,13 +294,11 @@ def test_stopping_condition_covers_a_red_light_runner_coming_in_from_the_side_at
     runner = np.array([[at[0], at[1], 8.0, heading]])
     side = SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=replace(SHIELD.s, stopping_side_traffic=True))
     no_side = SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=replace(SHIELD.s, stopping_side_traffic=False))
-    for shield, checked in ((side, True), (no_side, False)):
+    for shield, flagged, checked in ((side, True, True), (no_side, True, False), (side, False, False)):
         r = shield.solve(x0, np.array([0.0, 1.5]), shield.predict_others(runner, np.zeros(1), SC,
-                                                                          shield.prediction_steps))
-        assert (r.status != "pass") == checked, r.status
-    side.yield_headings = np.array([heading + 0.2])  # its lane is one a yield wall gives way to
-    r = side.solve(x0, np.array([0.0, 1.5]), side.predict_others(runner, np.zeros(1), SC, side.prediction_steps))
-    assert r.status == "pass"
+                                                                          shield.prediction_steps),
+                         after_stop=np.array([flagged]))
+        assert (r.status != "pass") == checked, (flagged, r.status)
 
 
 def test_a_standing_ego_stays_out_of_the_path_of_a_car_that_goes_on_against_its_red_light():
