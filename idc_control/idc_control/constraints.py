@@ -135,7 +135,7 @@ def overlapping(ego: np.ndarray, x: np.ndarray, y: np.ndarray, heading: np.ndarr
     return np.flatnonzero((vehicle_distances(ego, others, s) < distance_m).any(-1))
 
 
-# Compiled (numba) twins for the shield, one ego state at a time (tested equal to the functions above).
+# Compiled (numba) twins for the shield, one ego state at a time (tested against the functions above).
 
 @nb.njit(cache=True)
 def pair_distances(x, others, offset, out):

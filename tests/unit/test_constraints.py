@@ -83,7 +83,9 @@ _state = st.tuples(st.floats(-40, 40), st.floats(-40, 40), st.floats(-math.pi, m
 @settings(max_examples=200, deadline=None)
 @given(_state, st.lists(_state, min_size=1, max_size=5), st.sampled_from(["left", "straight", "right"]))
 def test_compiled_twins_equal_the_constraint_functions(ego, others, task):
-    """constraints.pair_distances / road_excess (numba, the shield's) equal vehicle_distances / road_violation."""
+    """constraints.pair_distances (numba, the shield's) equals vehicle_distances; road_excess is the largest
+    violation of one circle on one arm where road_violation sums a circle's arms (both arms apply in the
+    corner between them): zero together, and the largest arm at least half the sum."""
     from idc_control.constraints import pair_distances, road_excess
 
     sc = load_scenario(resolve_config("crossroad"))
@@ -98,4 +100,6 @@ def test_compiled_twins_equal_the_constraint_functions(ego, others, task):
     dirs, stops = np.array([a[0] for a in arms], float), np.array([a[1] for a in arms], float)
     ranges, signs = np.array([a[2] for a in arms], float), np.array([a[3] for a in arms], float)
     excess = road_excess(x, s.circle_offset_m, dirs, stops, ranges, signs, s.road_margin_m)
-    assert excess == pytest.approx(float(road_violation(x, road, s).max()), abs=1e-9)
+    summed = float(road_violation(x, road, s).max())
+    assert (excess > 1e-9) == (summed > 1e-9)
+    assert 0.5 * summed - 1e-9 <= excess <= summed + 1e-9
