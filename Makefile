@@ -44,9 +44,10 @@ demo: $(STAMP) ## candidate paths + one left turn through SUMO with all ROS 2 no
 test: $(STAMP) lint ## lint, then the whole test suite (DDS on localhost, ROS_DOMAIN_ID=73; PYTEST_ARGS=...)
 	$(PY) -m pytest $(PYTEST_ARGS)
 
-# Static checks (settings in pyproject.toml): ruff on every package and the tests, mypy on the functional cores.
-lint: $(STAMP) ## ruff on all code and tests, mypy on the cores of idc_planning and idc_control
+# Static checks (settings in pyproject.toml): ruff (lint, format) on every package and the tests, mypy on the functional cores.
+lint: $(STAMP) ## ruff (lint, format check) on all code and tests, mypy on the cores of idc_planning and idc_control
 	$(PY) -m ruff check idc_planning idc_control idc_bridge idc_training tests
+	$(PY) -m ruff format --check idc_planning idc_control idc_bridge idc_training tests
 	$(PY) -m mypy idc_planning/idc_planning idc_control/idc_control
 
 # Speed goals are measured here, never by timed tests: path queries, GEP iterations and environment

@@ -39,8 +39,10 @@ setup(
     zip_safe=False,
     maintainer="IDC maintainers",
     maintainer_email="idc@example.com",
-    description=("Vehicle and simulation bridge for Integrated Decision and Control: CAN interface with DBC, "
-                 "RTK to map frame, ego-state fusion, SUMO co-simulation, command gate and a simulated vehicle."),
+    description=(
+        "Vehicle and simulation bridge for Integrated Decision and Control: CAN interface with DBC, "
+        "RTK to map frame, ego-state fusion, SUMO co-simulation, command gate and a simulated vehicle."
+    ),
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
@@ -49,6 +51,6 @@ setup(
             "viz = idc_bridge.viz_node:main",
             "recorder = idc_bridge.recorder_node:main",
             "can_hub = idc_bridge.can_hub:main",
-        ],
+        ]
     },
 )

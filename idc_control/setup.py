@@ -38,12 +38,10 @@ setup(
     zip_safe=False,
     maintainer="IDC maintainers",
     maintainer_email="idc@example.com",
-    description=("Dynamic optimal tracking for Integrated Decision and Control: vehicle and prediction models, "
-                 "observation encoder, constraints, actor/critic runtime, QP shield and the 10 Hz tracker node."),
+    description=(
+        "Dynamic optimal tracking for Integrated Decision and Control: vehicle and prediction models, "
+        "observation encoder, constraints, actor/critic runtime, QP shield and the 10 Hz tracker node."
+    ),
     license="Apache-2.0",
-    entry_points={
-        "console_scripts": [
-            "tracker = idc_control.tracker_node:main",
-        ],
-    },
+    entry_points={"console_scripts": ["tracker = idc_control.tracker_node:main"]},
 )

@@ -37,12 +37,10 @@ setup(
     zip_safe=False,
     maintainer="IDC maintainers",
     maintainer_email="idc@example.com",
-    description=("Static path planning for Integrated Decision and Control: scenario model, cubic Bezier "
-                 "candidate paths, path queries and the planner node."),
+    description=(
+        "Static path planning for Integrated Decision and Control: scenario model, cubic Bezier "
+        "candidate paths, path queries and the planner node."
+    ),
     license="Apache-2.0",
-    entry_points={
-        "console_scripts": [
-            "planner = idc_planning.planner_node:main"
-        ],
-    },
+    entry_points={"console_scripts": ["planner = idc_planning.planner_node:main"]},
 )

@@ -81,8 +81,18 @@ from idc_planning.settings import from_mapping
 from idc_planning.qos import BridgeInputQos
 from idc_planning.spin_node import qos_profile, run_node
 
-from .can_interface import (CanBusSettings, CanBusUnavailable, CanMapping, CanReceiver, CanSender, FrameTracker,
-                            PeriodicJob, SupervisedBus, VehicleCanCodec, can_report)
+from .can_interface import (
+    CanBusSettings,
+    CanBusUnavailable,
+    CanMapping,
+    CanReceiver,
+    CanSender,
+    FrameTracker,
+    PeriodicJob,
+    SupervisedBus,
+    VehicleCanCodec,
+    can_report,
+)
 from .command_gate import CommandGate, GateSettings
 from .engage import EngageArbiter, car_engage_signal
 from .fusion import EgoFusion, FusionSettings
@@ -116,18 +126,28 @@ def bus_for_mode(settings: CanBusSettings, mode: str) -> CanBusSettings:
     """
     interface, channel = BUS_BY_MODE[mode]
     s = dataclasses.replace(settings, interface=settings.interface or interface, channel=settings.channel or channel)
-    if mode == "simulation" and not (s.interface == "virtual"
-                                     or (s.interface in ("socketcan", "socketcand") and s.channel.startswith("vcan"))):
-        raise ValueError(f"parameter can.interface: simulation mode drives a simulated car, but {s.interface!r} "
-                         f"channel {s.channel!r} may be a real bus; use 'virtual' (the default) or a socketcan "
-                         "(or socketcand, e.g. idc_bridge.can_hub) vcan channel")
+    if mode == "simulation" and not (
+        s.interface == "virtual" or (s.interface in ("socketcan", "socketcand") and s.channel.startswith("vcan"))
+    ):
+        raise ValueError(
+            f"parameter can.interface: simulation mode drives a simulated car, but {s.interface!r} "
+            f"channel {s.channel!r} may be a real bus; use 'virtual' (the default) or a socketcan "
+            "(or socketcand, e.g. idc_bridge.can_hub) vcan channel"
+        )
     return s
 
 
 def _declare_mode(node: Node) -> None:
-    node.declare_parameter("mode", Parameter.Type.STRING, ParameterDescriptor(
-        description="required, no default: simulation (lock-step with vehicle_sim, publishes /clock) or car "
-                    "(wall clock, real CAN)", additional_constraints=f"one of {list(MODES)}", read_only=True))
+    node.declare_parameter(
+        "mode",
+        Parameter.Type.STRING,
+        ParameterDescriptor(
+            description="required, no default: simulation (lock-step with vehicle_sim, publishes /clock) or car "
+            "(wall clock, real CAN)",
+            additional_constraints=f"one of {list(MODES)}",
+            read_only=True,
+        ),
+    )
 
 
 def _read_mode(node: Node) -> str:
@@ -135,9 +155,11 @@ def _read_mode(node: Node) -> str:
     try:
         mode = node.get_parameter("mode").value
     except ParameterUninitializedException:
-        raise ValueError("parameter mode is required (no default): 'car' (the real car: CAN bus, wall clock, "
-                         "engaged only by the car's engage switch) or 'simulation' (lock-step with vehicle_sim "
-                         "on a virtual CAN bus)") from None
+        raise ValueError(
+            "parameter mode is required (no default): 'car' (the real car: CAN bus, wall clock, "
+            "engaged only by the car's engage switch) or 'simulation' (lock-step with vehicle_sim "
+            "on a virtual CAN bus)"
+        ) from None
     if mode not in MODES:
         raise ValueError(f"parameter mode: expected 'simulation' or 'car', got {mode!r}")
     return mode
@@ -169,16 +191,31 @@ class BridgeBase(Node):
         d("sumo_gui", False, ParameterDescriptor(description="watch in sumo-gui (traci backend)"))
         d("warm_up_s", 60.0, ParameterDescriptor(description="traffic warm-up before the ego enters [s]"))
         d("max_steps", lockstep.max_steps, ParameterDescriptor(description="episode limit [steps]"))
-        d("command_wait_s", lockstep.command_wait_s, ParameterDescriptor(
-            description="wall time to wait for a command [s]"))
-        d("inputs_lead_s", lockstep.inputs_lead_s, ParameterDescriptor(
-            description="simulation: wall time from a step's inputs to its /clock tick [s]"))
+        d(
+            "command_wait_s",
+            lockstep.command_wait_s,
+            ParameterDescriptor(description="wall time to wait for a command [s]"),
+        )
+        d(
+            "inputs_lead_s",
+            lockstep.inputs_lead_s,
+            ParameterDescriptor(description="simulation: wall time from a step's inputs to its /clock tick [s]"),
+        )
         d("frame_wait_s", 2.0, ParameterDescriptor(description="wall time to wait for the car's frames [s]"))
-        d("engage_at_start", False, ParameterDescriptor(
-            description="simulation only: command gate engaged at start (ignored with a warning in car mode)"))
+        d(
+            "engage_at_start",
+            False,
+            ParameterDescriptor(
+                description="simulation only: command gate engaged at start (ignored with a warning in car mode)"
+            ),
+        )
         declare_settings(self, CanBusSettings, "can.", defaults={"interface": "", "channel": ""})
-        for prefix, cls in (("mapping.", CanMapping), ("fusion.", FusionSettings), ("gate.", GateSettings),
-                            ("qos.", BridgeInputQos)):
+        for prefix, cls in (
+            ("mapping.", CanMapping),
+            ("fusion.", FusionSettings),
+            ("gate.", GateSettings),
+            ("qos.", BridgeInputQos),
+        ):
             declare_settings(self, cls, prefix)
         refuse_unknown_parameters(self)
         p = self._param
@@ -191,22 +228,33 @@ class BridgeBase(Node):
         self.fusion_settings = read_settings(self, FusionSettings, "fusion.")
         self.gate = CommandGate(read_settings(self, GateSettings, "gate."))
         self.lockstep_settings = from_mapping(
-            LockStepSettings, {k: p(k) for k in ("max_steps", "command_wait_s", "inputs_lead_s")},
-            source="bridge parameters")
+            LockStepSettings,
+            {k: p(k) for k in ("max_steps", "command_wait_s", "inputs_lead_s")},
+            source="bridge parameters",
+        )
         self.scenario = load_scenario(resolve_config(p("scenario_file")))
         self.ctx = TaskContext(self.scenario, p("task"))
         self.codec = VehicleCanCodec(mapping, resolve_config(mapping.dbc_file))
-        self.fusion = EgoFusion(self.scenario.spec.geodetic_origin, mapping.steering_ratio, self.ctx.vehicle,
-                                self.fusion_settings)
+        self.fusion = EgoFusion(
+            self.scenario.spec.geodetic_origin, mapping.steering_ratio, self.ctx.vehicle, self.fusion_settings
+        )
         self.frames = FrameTracker(self.codec, self.codec.vehicle_messages)
-        self.heartbeat_period_s = self.codec.cycle_time_s(self.codec.refs["heartbeat_state"].message) \
-            if "heartbeat_state" in self.codec.refs else None
+        self.heartbeat_period_s = (
+            self.codec.cycle_time_s(self.codec.refs["heartbeat_state"].message)
+            if "heartbeat_state" in self.codec.refs
+            else None
+        )
         self._stop = threading.Event()
         self.receiver: CanReceiver | None = None
         self.rx_bus: SupervisedBus | None = None
         self.sender = self._open_buses()  # before SUMO starts: a bus that cannot be opened ends the start here
-        self.sim = SumoSim(self.scenario, seed=p("sumo_seed"), backend=p("sumo_backend"), use_gui=p("sumo_gui"),
-                           step_length=p("step_length_s"))
+        self.sim = SumoSim(
+            self.scenario,
+            seed=p("sumo_seed"),
+            backend=p("sumo_backend"),
+            use_gui=p("sumo_gui"),
+            step_length=p("step_length_s"),
+        )
         self.dt_ns = int(round(p("step_length_s") * 1e9))
         self.arbiter = EngageArbiter()
         self._engage_msg: str | None = None
@@ -224,8 +272,9 @@ class BridgeBase(Node):
         self.create_subscription(Bool, "idc/engage", self._on_engage, qos_profile(qos.engage))
         self.result: dict | None = None
         # /diagnostics at 1 Hz of the steady clock in both modes, whatever the ego estimate and the loop do
-        self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics,
-                          clock=RosClock(clock_type=ClockType.STEADY_TIME))
+        self.create_timer(
+            DIAGNOSTICS_PERIOD_S, self._publish_diagnostics, clock=RosClock(clock_type=ClockType.STEADY_TIME)
+        )
         freeze_parameters(self)
         self._start()
 
@@ -266,8 +315,12 @@ class BridgeBase(Node):
     def engage_state(self) -> dict:
         """What ``idc/engage_state`` says now (see the module doc)."""
         out = self.gate.last
-        return {"mode": self.mode, **self._engage_fields(), "gate_state": out.state if out else "INIT",
-                "gate_reason": out.reason if out else "not started"}
+        return {
+            "mode": self.mode,
+            **self._engage_fields(),
+            "gate_state": out.state if out else "INIT",
+            "gate_reason": out.reason if out else "not started",
+        }
 
     def _publish_engage_state(self, out) -> None:
         """Publish the engage state when it changed (the gate's reason counts only while it is stopping)."""
@@ -276,8 +329,10 @@ class BridgeBase(Node):
         if key != self._engage_msg:
             self._engage_msg = key
             self.pub_engage.publish(String(data=json.dumps(state)))
-            self.get_logger().info(f"engage state: {state['state']} ({state['reason']}); gate {state['gate_state']}: "
-                                   f"{state['gate_reason']}")
+            self.get_logger().info(
+                f"engage state: {state['state']} ({state['reason']}); gate {state['gate_state']}: "
+                f"{state['gate_reason']}"
+            )
 
     # ------------------------------------------------------------------ callbacks (cache only)
 
@@ -313,13 +368,29 @@ class BridgeBase(Node):
         valid = est is not None and est.valid
         bridge = DiagnosticStatus(name=f"{name}: bridge", hardware_id="idc")
         bridge.level = DiagnosticStatus.OK if valid and got_cmd else DiagnosticStatus.WARN
-        bridge.message = "ok" if valid and got_cmd else (
-            "no ego estimate yet" if est is None else est.reason if not est.valid else
-            "not engaged" if out is None or not out.enable else "no command in time")
+        bridge.message = (
+            "ok"
+            if valid and got_cmd
+            else (
+                "no ego estimate yet"
+                if est is None
+                else est.reason
+                if not est.valid
+                else "not engaged"
+                if out is None or not out.enable
+                else "no command in time"
+            )
+        )
         engage = self.engage_state()
-        kv = {"gate": out.reason if out else "not started", "gate_state": out.state if out else "INIT",
-              "ego_valid": str(valid), "sumo_events": str(len(self.sim.events)), "sim_time_s": f"{t_ns * 1e-9:.1f}",
-              "engage_state": engage["state"], "engage_reason": engage["reason"]}
+        kv = {
+            "gate": out.reason if out else "not started",
+            "gate_state": out.state if out else "INIT",
+            "ego_valid": str(valid),
+            "sumo_events": str(len(self.sim.events)),
+            "sim_time_s": f"{t_ns * 1e-9:.1f}",
+            "engage_state": engage["state"],
+            "engage_reason": engage["reason"],
+        }
         kv.update(self.rejections())
         if est is not None and est.note:
             kv["fusion.note"] = est.note
@@ -329,19 +400,27 @@ class BridgeBase(Node):
 
         level, message, can_kv = can_report(snap, self.sender.snapshot_stats())
         if snap.bus_state != self._bus_state:
-            self.get_logger().warning(f"CAN bus state {self._bus_state} -> {snap.bus_state} "
-                                      f"({self.can_settings.interface} {self.can_settings.channel})")
+            self.get_logger().warning(
+                f"CAN bus state {self._bus_state} -> {snap.bus_state} "
+                f"({self.can_settings.interface} {self.can_settings.channel})"
+            )
             self._bus_state = snap.bus_state
-        can_st = DiagnosticStatus(name=f"{name}: can", hardware_id=f"{self.can_settings.interface}:"
-                                                                    f"{self.can_settings.channel}",
-                                  level=bytes([level]), message=message,
-                                  values=[KeyValue(key=k, value=v) for k, v in can_kv.items()])
+        can_st = DiagnosticStatus(
+            name=f"{name}: can",
+            hardware_id=f"{self.can_settings.interface}:{self.can_settings.channel}",
+            level=bytes([level]),
+            message=message,
+            values=[KeyValue(key=k, value=v) for k, v in can_kv.items()],
+        )
 
         fusion = DiagnosticStatus(name=f"{name}: fusion", hardware_id="idc")
         fusion.level = DiagnosticStatus.OK if valid else DiagnosticStatus.WARN
         fusion.message = "ok" if valid else ("no ego estimate yet" if est is None else est.reason)
-        fkv = {"valid": str(valid), "rtk_rejected": str(self.fusion.rejected.get("rtk_jump", 0)),
-               "last_rejection": self.fusion.last_rejection or ""}
+        fkv = {
+            "valid": str(valid),
+            "rtk_rejected": str(self.fusion.rejected.get("rtk_jump", 0)),
+            "last_rejection": self.fusion.last_rejection or "",
+        }
         if est is not None:
             fkv["stamp_s"] = f"{est.stamp:.3f}"
             if valid:
@@ -397,8 +476,10 @@ class CarBridgeNode(BridgeBase):
 
     def _check_mapping(self, mapping: CanMapping) -> None:
         if not mapping.driver_engage:
-            raise ValueError("parameter mapping.driver_engage: car mode needs the car's engage signal on the CAN "
-                             "bus (e.g. VEHICLE_STATUS.DriverEngage); without it nothing could engage")
+            raise ValueError(
+                "parameter mapping.driver_engage: car mode needs the car's engage signal on the CAN "
+                "bus (e.g. VEHICLE_STATUS.DriverEngage); without it nothing could engage"
+            )
 
     def _open_buses(self) -> CanSender:
         jobs = [PeriodicJob("control", 1.0 / self._param("gate_rate_hz"), self._gate_job)]
@@ -415,8 +496,10 @@ class CarBridgeNode(BridgeBase):
         if self._param("engage_at_start"):
             self.get_logger().warning("engage_at_start is ignored in car mode: the car's engage switch engages")
         if self._param("use_sim_time"):
-            self.get_logger().warning("use_sim_time in car mode: the node clock comes from /clock; the command gate "
-                                      "stops when it freezes, runs backwards or jumps")
+            self.get_logger().warning(
+                "use_sim_time in car mode: the node clock comes from /clock; the command gate "
+                "stops when it freezes, runs backwards or jumps"
+            )
         self._cmd_lock = threading.Lock()
         self._new_cmd: tuple[float, np.ndarray] | None = None
         self._ego_in_sumo = False
@@ -454,9 +537,14 @@ class CarBridgeNode(BridgeBase):
         with self._cmd_lock:
             cmd, self._new_cmd = self._new_cmd, None
         latest = self.fusion.latest
-        out = self.gate.update(now, None if cmd is None else (float(cmd[1][0]), float(cmd[1][1])), engage.engaged,
-                               latest.front_wheel_angle if latest is not None else None,
-                               stamp=None if cmd is None else cmd[0], clock=clock)
+        out = self.gate.update(
+            now,
+            None if cmd is None else (float(cmd[1][0]), float(cmd[1][1])),
+            engage.engaged,
+            latest.front_wheel_angle if latest is not None else None,
+            stamp=None if cmd is None else cmd[0],
+            clock=clock,
+        )
         self._publish_engage_state(out)
         return [self.codec.encode_control(out.delta, out.a, out.enable, out.brake_request)]
 
@@ -471,13 +559,24 @@ class CarBridgeNode(BridgeBase):
 
     def _engage_fields(self) -> dict:
         e = self.arbiter.state
-        return {"engaged": e.engaged, "state": e.state, "reason": e.reason, "requested": e.requested,
-                "driver_engage": e.driver_engage, "vehicle_ready": e.vehicle_ready}
+        return {
+            "engaged": e.engaged,
+            "state": e.state,
+            "reason": e.reason,
+            "requested": e.requested,
+            "driver_engage": e.driver_engage,
+            "vehicle_ready": e.vehicle_ready,
+        }
 
     def _diagnostics_source(self) -> tuple:
         out = self.gate.last
-        return (self.get_clock().now().nanoseconds, self.receiver.snapshot(), self.fusion.latest, out,
-                out is not None and out.enable)
+        return (
+            self.get_clock().now().nanoseconds,
+            self.receiver.snapshot(),
+            self.fusion.latest,
+            out,
+            out is not None and out.enable,
+        )
 
 
 class SimBridgeNode(BridgeBase):
@@ -497,10 +596,26 @@ class SimBridgeNode(BridgeBase):
 
     def _start(self) -> None:
         self.engaged = bool(self._param("engage_at_start"))
-        car = CanCar(self.codec, self.sender.submit, self.rx_bus, self.frames, self.fusion, self.heartbeat_period_s,
-                     self._param("frame_wait_s"), self.can_settings.receive_timeout_s, self._stop)
-        self.loop = LockStepLoop(self.lockstep_settings, self.dt_ns, self.gate, self, car,
-                                 SumoWorld(self.sim, self.ctx), lambda: self.engaged)
+        car = CanCar(
+            self.codec,
+            self.sender.submit,
+            self.rx_bus,
+            self.frames,
+            self.fusion,
+            self.heartbeat_period_s,
+            self._param("frame_wait_s"),
+            self.can_settings.receive_timeout_s,
+            self._stop,
+        )
+        self.loop = LockStepLoop(
+            self.lockstep_settings,
+            self.dt_ns,
+            self.gate,
+            self,
+            car,
+            SumoWorld(self.sim, self.ctx),
+            lambda: self.engaged,
+        )
         self._thread = threading.Thread(target=self._run_guarded, daemon=True, name="bridge-lockstep")
         self._publish_engage_state(None)
         self.sender.start()
@@ -538,8 +653,9 @@ class SimBridgeNode(BridgeBase):
             counts = [(p.get_subscription_count(), self.count_subscribers(p.topic_name)) for p in publishers]
             if counts != last:  # discovery still going on: readers appear in the graph before they match
                 last, since = counts, time.monotonic()
-            elif all(1 <= matched >= known for matched, known in counts) and \
-                    time.monotonic() - since >= READERS_SETTLE_S:
+            elif (
+                all(1 <= matched >= known for matched, known in counts) and time.monotonic() - since >= READERS_SETTLE_S
+            ):
                 return
             time.sleep(0.02)
 
@@ -564,9 +680,14 @@ class SimBridgeNode(BridgeBase):
             self._publish_engage_state(self.gate.last)
 
     def _engage_fields(self) -> dict:
-        return {"engaged": self.engaged, "state": "ENGAGED" if self.engaged else "DISENGAGED",
-                "reason": "simulation: engage_at_start or /idc/engage", "requested": self.engaged,
-                "driver_engage": None, "vehicle_ready": None}
+        return {
+            "engaged": self.engaged,
+            "state": "ENGAGED" if self.engaged else "DISENGAGED",
+            "reason": "simulation: engage_at_start or /idc/engage",
+            "requested": self.engaged,
+            "driver_engage": None,
+            "vehicle_ready": None,
+        }
 
     def _diagnostics_source(self) -> tuple:
         t_ns = self.loop.t_ns
@@ -586,8 +707,15 @@ def BridgeNode(**kwargs) -> BridgeBase:  # noqa: N802 - builds the node of its m
     Raises:
         ValueError: ``mode`` missing or not one of :data:`MODES`.
     """
-    probe = Node("bridge", **{**kwargs, "start_parameter_services": False, "enable_rosout": False,
-                              "automatically_declare_parameters_from_overrides": False})
+    probe = Node(
+        "bridge",
+        **{
+            **kwargs,
+            "start_parameter_services": False,
+            "enable_rosout": False,
+            "automatically_declare_parameters_from_overrides": False,
+        },
+    )
     try:
         _declare_mode(probe)
         mode = _read_mode(probe)

@@ -106,8 +106,11 @@ class CanHub:
         """Clients past the handshake (on ``channel``, or on any)."""
         now = time.monotonic()
         with self._lock:
-            return sum(1 for c in self._clients.values() if c.state == "active" and c.active_from <= now
-                       and (channel is None or c.channel == channel))
+            return sum(
+                1
+                for c in self._clients.values()
+                if c.state == "active" and c.active_from <= now and (channel is None or c.channel == channel)
+            )
 
     # ----------------------------------------------------------------------------------------- the loop
 
@@ -157,7 +160,7 @@ class CanHub:
                     self._refuse(c, f"{len(c.buffer)} characters without '>'")
                     c.buffer = ""
                 return
-            command, c.buffer = c.buffer[start if 0 <= start < end else 0:end + 1], c.buffer[end + 1:]
+            command, c.buffer = c.buffer[start if 0 <= start < end else 0 : end + 1], c.buffer[end + 1 :]
             self._command(c, command)
 
     def _command(self, c: _Client, text: str) -> None:
@@ -192,8 +195,11 @@ class CanHub:
         with self._lock:
             self.stats.frames += 1
             self.stats.by_channel[c.channel] = self.stats.by_channel.get(c.channel, 0) + 1
-            targets = [o for o in self._clients.values() if o is not c and o.state == "active"
-                       and o.channel == c.channel and o.active_from <= now]
+            targets = [
+                o
+                for o in self._clients.values()
+                if o is not c and o.state == "active" and o.channel == c.channel and o.active_from <= now
+            ]
         for o in targets:
             if self._send(o, line):
                 o.sent += 1
@@ -257,16 +263,16 @@ def hub_clients(host: str, port: int, channel: str, timeout_s: float = 2.0) -> i
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m idc_bridge.can_hub", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--port", type=int, default=DEFAULT_PORT,
-                    help="TCP port on 127.0.0.1, 0 = any free one (default: %(default)s)")
+    ap.add_argument(
+        "--port", type=int, default=DEFAULT_PORT, help="TCP port on 127.0.0.1, 0 = any free one (default: %(default)s)"
+    )
     args = ap.parse_args(argv)
     try:
         hub = CanHub(port=args.port)
     except OSError as exc:
         print(f"can_hub: cannot listen on {LOOPBACK}:{args.port}: {exc}", file=sys.stderr)
         return 1
-    print(f"{SERVING} {LOOPBACK}:{hub.port} (CAN_CONFIG='{{\"host\": \"{LOOPBACK}\", \"port\": {hub.port}}}')",
-          flush=True)
+    print(f'{SERVING} {LOOPBACK}:{hub.port} (CAN_CONFIG=\'{{"host": "{LOOPBACK}", "port": {hub.port}}}\')', flush=True)
     try:
         while True:
             time.sleep(1.0)

@@ -65,8 +65,9 @@ class CanBusSettings:
 
     interface: str = setting("socketcan", doc="python-can interface: socketcan on the car, virtual in tests")
     channel: str = setting("can0", doc="channel (socketcan device name, or any name for virtual)")
-    bitrate: int = setting(500000, ge=10000, le=1000000,
-                           doc="bit rate [bit/s] (socketcan takes it from 'ip link', not from here)")
+    bitrate: int = setting(
+        500000, ge=10000, le=1000000, doc="bit rate [bit/s] (socketcan takes it from 'ip link', not from here)"
+    )
     receive_timeout_s: float = setting(0.05, gt=0.0, le=1.0, doc="blocking recv timeout of the loops [s]")
     send_timeout_s: float = setting(0.01, gt=0.0, le=1.0, doc="send timeout per frame [s]")
     reopen_backoff_s: float = setting(0.05, gt=0.0, le=10.0, doc="first wait before reopening a failed bus [s]")
@@ -75,7 +76,8 @@ class CanBusSettings:
 
 Unit = Literal["m/s", "km/h", "rad", "deg", "rad/s", "deg/s"]
 UNIT_TO_SI: Mapping[str, float] = MappingProxyType(
-    {"m/s": 1.0, "km/h": 1.0 / 3.6, "rad": 1.0, "deg": math.pi / 180.0, "rad/s": 1.0, "deg/s": math.pi / 180.0})
+    {"m/s": 1.0, "km/h": 1.0 / 3.6, "rad": 1.0, "deg": math.pi / 180.0, "rad/s": 1.0, "deg/s": math.pi / 180.0}
+)
 
 
 @dataclass(frozen=True)
@@ -96,8 +98,9 @@ class CanMapping:
     altitude: str = setting("RTK_HEADING.Altitude", doc="antenna ellipsoidal height [m] ('' = origin height)")
     heading: str = setting("RTK_HEADING.Heading", doc="GNSS heading [deg], 0 = north, clockwise")
     fix_quality: str = setting("RTK_HEADING.FixQuality", doc="GNSS fix quality code (NMEA GGA) ('' = none)")
-    driver_engage: str = setting("VEHICLE_STATUS.DriverEngage",
-                                 doc="the car's engage switch, 1 = on ('' = none: car mode cannot engage)")
+    driver_engage: str = setting(
+        "VEHICLE_STATUS.DriverEngage", doc="the car's engage switch, 1 = on ('' = none: car mode cannot engage)"
+    )
     vehicle_ready: str = setting("VEHICLE_STATUS.DbwReady", doc="1 = drive-by-wire ready ('' = not provided)")
     # bridge -> car
     cmd_front_wheel_angle: str = setting("CONTROL_CMD.FrontWheelAngle", doc="steering request")
@@ -107,54 +110,86 @@ class CanMapping:
     heartbeat_state: str = setting("HEARTBEAT.State", doc="controller state code ('' = no heartbeat)")
     # end-to-end protection
     counters: tuple[str, ...] = setting(
-        ("CONTROL_CMD.Counter", "HEARTBEAT.Counter", "VEHICLE_STATE.Counter", "VEHICLE_STATUS.Counter",
-         "RTK_LATITUDE.Counter", "RTK_LONGITUDE.Counter", "RTK_HEADING.Counter"),
-        doc="rolling counter signal of each protected message")
+        (
+            "CONTROL_CMD.Counter",
+            "HEARTBEAT.Counter",
+            "VEHICLE_STATE.Counter",
+            "VEHICLE_STATUS.Counter",
+            "RTK_LATITUDE.Counter",
+            "RTK_LONGITUDE.Counter",
+            "RTK_HEADING.Counter",
+        ),
+        doc="rolling counter signal of each protected message",
+    )
     checksums: tuple[str, ...] = setting(
-        ("CONTROL_CMD.Checksum", "HEARTBEAT.Checksum", "VEHICLE_STATE.Checksum", "VEHICLE_STATUS.Checksum",
-         "RTK_LATITUDE.Checksum", "RTK_LONGITUDE.Checksum", "RTK_HEADING.Checksum"),
-        doc="checksum signal (8 bit, byte aligned) of each protected message")
+        (
+            "CONTROL_CMD.Checksum",
+            "HEARTBEAT.Checksum",
+            "VEHICLE_STATE.Checksum",
+            "VEHICLE_STATUS.Checksum",
+            "RTK_LATITUDE.Checksum",
+            "RTK_LONGITUDE.Checksum",
+            "RTK_HEADING.Checksum",
+        ),
+        doc="checksum signal (8 bit, byte aligned) of each protected message",
+    )
     checksum_algorithm: Literal["crc8_j1850_id", "crc8_j1850", "sum_xor", "none"] = setting(
-        "crc8_j1850_id", doc="crc8_j1850_id (CRC-8 SAE J1850 over the CAN id and the payload, AUTOSAR E2E "
-                             "profile 1 style), crc8_j1850 (payload only) or sum_xor (byte sum XOR 0xFF)")
+        "crc8_j1850_id",
+        doc="crc8_j1850_id (CRC-8 SAE J1850 over the CAN id and the payload, AUTOSAR E2E "
+        "profile 1 style), crc8_j1850 (payload only) or sum_xor (byte sum XOR 0xFF)",
+    )
     max_counter_delta: int = setting(2, ge=1, le=8, doc="largest accepted counter step (2 = one lost frame)")
-    timeout_factor: float = setting(5.0, ge=1.5, le=50.0,
-                                    doc="invalid after this many cycle times without a good frame")
-    default_cycle_time_s: float = setting(0.1, gt=0.0, le=10.0,
-                                          doc="cycle time of a message without GenMsgCycleTime [s]")
+    timeout_factor: float = setting(
+        5.0, ge=1.5, le=50.0, doc="invalid after this many cycle times without a good frame"
+    )
+    default_cycle_time_s: float = setting(
+        0.1, gt=0.0, le=10.0, doc="cycle time of a message without GenMsgCycleTime [s]"
+    )
     # units and geometry at the CAN edge
     speed_unit: Literal["m/s", "km/h"] = setting("km/h", doc="unit of the speed signal")
     yaw_rate_unit: Literal["rad/s", "deg/s"] = setting("deg/s", doc="unit of the yaw-rate signal")
     steering_wheel_angle_unit: Literal["rad", "deg"] = setting("deg", doc="unit of the steering-wheel angle")
     cmd_angle_unit: Literal["rad", "deg"] = setting("rad", doc="unit of the steering request")
     cmd_angle_is_steering_wheel: bool = setting(
-        False, doc="the car takes a steering-WHEEL angle request (front-wheel angle x steering_ratio)")
+        False, doc="the car takes a steering-WHEEL angle request (front-wheel angle x steering_ratio)"
+    )
     steering_ratio: float = setting(15.0, gt=1.0, le=40.0, doc="steering-wheel angle / front-wheel angle [-]")
 
 
 #: quantity -> (unit setting or None for unconverted, optional)
-QUANTITIES: Mapping[str, tuple[str | None, bool]] = MappingProxyType({
-    "speed": ("speed_unit", False),
-    "yaw_rate": ("yaw_rate_unit", False),
-    "steering_wheel_angle": ("steering_wheel_angle_unit", False),
-    "latitude": (None, False),
-    "longitude": (None, False),
-    "altitude": (None, True),
-    "heading": (None, False),
-    "fix_quality": (None, True),
-    "driver_engage": (None, True),
-    "vehicle_ready": (None, True),
-    "cmd_front_wheel_angle": ("cmd_angle_unit", False),
-    "cmd_acceleration": (None, False),
-    "cmd_enable": (None, True),
-    "cmd_brake_request": (None, True),
-    "heartbeat_state": (None, True),
-})
+QUANTITIES: Mapping[str, tuple[str | None, bool]] = MappingProxyType(
+    {
+        "speed": ("speed_unit", False),
+        "yaw_rate": ("yaw_rate_unit", False),
+        "steering_wheel_angle": ("steering_wheel_angle_unit", False),
+        "latitude": (None, False),
+        "longitude": (None, False),
+        "altitude": (None, True),
+        "heading": (None, False),
+        "fix_quality": (None, True),
+        "driver_engage": (None, True),
+        "vehicle_ready": (None, True),
+        "cmd_front_wheel_angle": ("cmd_angle_unit", False),
+        "cmd_acceleration": (None, False),
+        "cmd_enable": (None, True),
+        "cmd_brake_request": (None, True),
+        "heartbeat_state": (None, True),
+    }
+)
 #: the quantities the car sends (the bridge receives) and those the bridge sends
-VEHICLE_QUANTITIES = ("speed", "yaw_rate", "steering_wheel_angle", "latitude", "longitude", "altitude", "heading",
-                      "fix_quality", "driver_engage", "vehicle_ready")
-COMMAND_QUANTITIES = ("cmd_front_wheel_angle", "cmd_acceleration", "cmd_enable", "cmd_brake_request",
-                      "heartbeat_state")
+VEHICLE_QUANTITIES = (
+    "speed",
+    "yaw_rate",
+    "steering_wheel_angle",
+    "latitude",
+    "longitude",
+    "altitude",
+    "heading",
+    "fix_quality",
+    "driver_engage",
+    "vehicle_ready",
+)
+COMMAND_QUANTITIES = ("cmd_front_wheel_angle", "cmd_acceleration", "cmd_enable", "cmd_brake_request", "heartbeat_state")
 
 
 class CanConfigError(ValueError):
@@ -167,8 +202,9 @@ class CanEncodeError(ValueError):
 
 def create_bus(settings: CanBusSettings) -> can.BusABC:
     """Open the bus the settings describe (own frames are never received back)."""
-    return can.Bus(interface=settings.interface, channel=settings.channel, bitrate=settings.bitrate,
-                   receive_own_messages=False)
+    return can.Bus(
+        interface=settings.interface, channel=settings.channel, bitrate=settings.bitrate, receive_own_messages=False
+    )
 
 
 class CanBusUnavailable(RuntimeError):
@@ -180,13 +216,14 @@ def open_failure(settings: CanBusSettings, exc: BaseException) -> str:
     cause = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
     text = f"CAN bus cannot be opened: interface {settings.interface!r} channel {settings.channel!r}: {cause}"
     if settings.interface == "socketcan":
-        text += (f" (is the device up? `ip link show {settings.channel}`; a car's bus: `sudo ip link set "
-                 f"{settings.channel} up type can bitrate {settings.bitrate}`)")
+        text += (
+            f" (is the device up? `ip link show {settings.channel}`; a car's bus: `sudo ip link set "
+            f"{settings.channel} up type can bitrate {settings.bitrate}`)"
+        )
     return text
 
 
-def open_bus(settings: CanBusSettings,
-             factory: Callable[[CanBusSettings], can.BusABC] = create_bus) -> can.BusABC:
+def open_bus(settings: CanBusSettings, factory: Callable[[CanBusSettings], can.BusABC] = create_bus) -> can.BusABC:
     """Open the bus or raise :class:`CanBusUnavailable` with :func:`open_failure`'s line."""
     try:
         return factory(settings)
@@ -197,14 +234,32 @@ def open_bus(settings: CanBusSettings,
 # ------------------------------------------------------------------------------- error frames, bus state
 
 # Error class bits of a SocketCAN error frame (the frame's identifier; linux/can/error.h) and their names.
-ERROR_CLASSES: Mapping[int, str] = MappingProxyType({
-    0x001: "tx_timeout", 0x002: "lost_arbitration", 0x004: "controller", 0x008: "protocol",
-    0x010: "transceiver", 0x020: "no_ack", 0x040: "bus_off", 0x080: "bus_error", 0x100: "restarted",
-    0x200: "error_counter"})
+ERROR_CLASSES: Mapping[int, str] = MappingProxyType(
+    {
+        0x001: "tx_timeout",
+        0x002: "lost_arbitration",
+        0x004: "controller",
+        0x008: "protocol",
+        0x010: "transceiver",
+        0x020: "no_ack",
+        0x040: "bus_off",
+        0x080: "bus_error",
+        0x100: "restarted",
+        0x200: "error_counter",
+    }
+)
 # data[1] of a controller error (CAN_ERR_CRTL_*)
-CONTROLLER_ERRORS: Mapping[int, str] = MappingProxyType({
-    0x01: "rx_overflow", 0x02: "tx_overflow", 0x04: "rx_warning", 0x08: "tx_warning", 0x10: "rx_passive",
-    0x20: "tx_passive", 0x40: "back_to_active"})
+CONTROLLER_ERRORS: Mapping[int, str] = MappingProxyType(
+    {
+        0x01: "rx_overflow",
+        0x02: "tx_overflow",
+        0x04: "rx_warning",
+        0x08: "tx_warning",
+        0x10: "rx_passive",
+        0x20: "tx_passive",
+        0x40: "back_to_active",
+    }
+)
 #: controller states (ISO 11898-1 fault confinement), in order of severity
 BUS_STATES = ("ERROR_ACTIVE", "ERROR_WARNING", "ERROR_PASSIVE", "BUS_OFF")
 
@@ -306,8 +361,8 @@ def sum_xor(data: bytes, data_id: int | None = None) -> int:
 
 #: algorithm -> (checksum(data, data_id), whether the CAN id is the data ID)
 CHECKSUMS: Mapping[str, tuple[Callable[[bytes, int | None], int], bool] | None] = MappingProxyType(
-    {"crc8_j1850_id": (crc8_j1850, True), "crc8_j1850": (crc8_j1850, False), "sum_xor": (sum_xor, False),
-     "none": None})
+    {"crc8_j1850_id": (crc8_j1850, True), "crc8_j1850": (crc8_j1850, False), "sum_xor": (sum_xor, False), "none": None}
+)
 
 
 # --------------------------------------------------------------------------------------------- codec
@@ -507,15 +562,17 @@ class VehicleCanCodec:
         data = bytearray(msg.encode(values, scaling=True, strict=True))
         if e2e and e2e.checksum:
             data[e2e.checksum_byte] = self._checksum(data, e2e.checksum_byte, msg.frame_id)
-        return can.Message(arbitration_id=msg.frame_id, is_extended_id=bool(msg.is_extended_frame), data=data,
-                           dlc=len(data))
+        return can.Message(
+            arbitration_id=msg.frame_id, is_extended_id=bool(msg.is_extended_frame), data=data, dlc=len(data)
+        )
 
     def _checksum(self, data: bytes | bytearray, skip: int, frame_id: int) -> int:
         fn, with_id = self._checksum_fn
-        return fn(bytes(data[:skip]) + bytes(data[skip + 1:]), frame_id if with_id else None)
+        return fn(bytes(data[:skip]) + bytes(data[skip + 1 :]), frame_id if with_id else None)
 
-    def encode_control(self, front_wheel_angle: float, acceleration: float, enable: bool,
-                       brake_request: bool = False) -> can.Message:
+    def encode_control(
+        self, front_wheel_angle: float, acceleration: float, enable: bool, brake_request: bool = False
+    ) -> can.Message:
         q = {"cmd_front_wheel_angle": front_wheel_angle, "cmd_acceleration": acceleration}
         for name, v in (("cmd_enable", enable), ("cmd_brake_request", brake_request)):
             if name in self.refs:
@@ -545,8 +602,12 @@ class VehicleCanCodec:
             if e2e and e2e.checksum:
                 want = self._checksum(data, e2e.checksum_byte, msg.frame_id)
                 if data[e2e.checksum_byte] != want:
-                    return DecodeResult(msg.name, fid, "checksum",
-                                        f"{msg.name}: checksum 0x{data[e2e.checksum_byte]:02X}, expected 0x{want:02X}")
+                    return DecodeResult(
+                        msg.name,
+                        fid,
+                        "checksum",
+                        f"{msg.name}: checksum 0x{data[e2e.checksum_byte]:02X}, expected 0x{want:02X}",
+                    )
             try:
                 sig = msg.decode(data, decode_choices=False, scaling=True)
             except Exception as exc:  # noqa: BLE001 - any decoder error is a bad frame
@@ -559,8 +620,9 @@ class VehicleCanCodec:
                     return DecodeResult(msg.name, fid, "range", f"{msg.name}.{s.name} = {v:g} outside [{lo}, {hi}]")
             quantities = {q: self.to_si(q, sig[r.signal]) for q, r in self.refs.items() if r.message == msg.name}
             counter = int(sig[e2e.counter]) if e2e and e2e.counter else None
-            return DecodeResult(msg.name, fid, "ok", None, MappingProxyType(dict(sig)), MappingProxyType(quantities),
-                                counter)
+            return DecodeResult(
+                msg.name, fid, "ok", None, MappingProxyType(dict(sig)), MappingProxyType(quantities), counter
+            )
         except Exception as exc:  # noqa: BLE001 - a frame object we do not understand at all
             return DecodeResult(None, fid, "malformed", f"malformed frame: {exc}")
 
@@ -579,8 +641,14 @@ class MessageValidity:
     """Validity of one message: last good frame within ``timeout_factor`` x cycle time, counter continuity,
     checksum/DLC/range of the latest frame. Not thread-safe (the receiver locks)."""
 
-    def __init__(self, name: str, cycle_time_s: float, timeout_factor: float = 5.0, counter_modulus: int = 0,
-                 max_counter_delta: int = 2) -> None:
+    def __init__(
+        self,
+        name: str,
+        cycle_time_s: float,
+        timeout_factor: float = 5.0,
+        counter_modulus: int = 0,
+        max_counter_delta: int = 2,
+    ) -> None:
         self.name = name
         self.cycle_time_s = cycle_time_s
         self.timeout_s = timeout_factor * cycle_time_s
@@ -638,8 +706,9 @@ class MessageValidity:
         if self._bad is not None:
             return ValidityStatus(False, self._bad, age)
         if age > self.timeout_s:
-            return ValidityStatus(False, f"{self.name}: timeout, no good frame for {age:.3f} s "
-                                         f"(limit {self.timeout_s:.3f} s)", age)
+            return ValidityStatus(
+                False, f"{self.name}: timeout, no good frame for {age:.3f} s (limit {self.timeout_s:.3f} s)", age
+            )
         return ValidityStatus(True, "ok", age)
 
 
@@ -674,8 +743,12 @@ class FrameTracker:
         m = codec.mapping
         self.codec = codec
         self.messages = tuple(messages)
-        self.validity = {n: MessageValidity(n, codec.cycle_time_s(n), m.timeout_factor, codec.counter_modulus(n),
-                                            m.max_counter_delta) for n in self.messages}
+        self.validity = {
+            n: MessageValidity(
+                n, codec.cycle_time_s(n), m.timeout_factor, codec.counter_modulus(n), m.max_counter_delta
+            )
+            for n in self.messages
+        }
         self._q_msg = {q: r.message for q, r in codec.refs.items() if r.message in self.validity}
         self._values: dict[str, float] = {}
         self._stamps: dict[str, float] = {}
@@ -723,8 +796,9 @@ class FrameTracker:
         with self.lock:
             self.health.on_interface_state(state)
 
-    def snapshot(self, now: float, extra_stats: Mapping[str, int] | None = None,
-                 last_error: str | None = None) -> CanSnapshot:
+    def snapshot(
+        self, now: float, extra_stats: Mapping[str, int] | None = None, last_error: str | None = None
+    ) -> CanSnapshot:
         with self.lock:
             stats = dict(self.stats)
             stats.update(self.health.stats)
@@ -733,12 +807,17 @@ class FrameTracker:
             for v in self.validity.values():
                 for kind, n in v.errors.items():
                     stats[f"{v.name}.{kind}"] = n
-            return CanSnapshot(now, MappingProxyType(dict(self._values)), MappingProxyType(dict(self._stamps)),
-                               MappingProxyType({n: v.status(now) for n, v in self.validity.items()}),
-                               MappingProxyType(dict(self._q_msg)), MappingProxyType(stats),
-                               last_error or self.last_error, MappingProxyType(dict(self._counters)),
-                               self.health.effective_state)
-
+            return CanSnapshot(
+                now,
+                MappingProxyType(dict(self._values)),
+                MappingProxyType(dict(self._stamps)),
+                MappingProxyType({n: v.status(now) for n, v in self.validity.items()}),
+                MappingProxyType(dict(self._q_msg)),
+                MappingProxyType(stats),
+                last_error or self.last_error,
+                MappingProxyType(dict(self._counters)),
+                self.health.effective_state,
+            )
 
 
 #: diagnostic levels (diagnostic_msgs/DiagnosticStatus: OK, WARN, ERROR)
@@ -788,15 +867,20 @@ def can_report(snap: CanSnapshot, tx: Mapping[str, int]) -> tuple[int, str, dict
         return WARN, f"CAN {snap.bus_state.lower().replace('_', ' ')}", kv
     return OK, "ok", kv
 
+
 # ------------------------------------------------------------------------------------ supervised bus
 
 
 class SupervisedBus:
     """A python-can bus that is (re)opened on demand with exponential backoff after any failure."""
 
-    def __init__(self, settings: CanBusSettings, stop: threading.Event,
-                 factory: Callable[[CanBusSettings], can.BusABC] = create_bus,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        settings: CanBusSettings,
+        stop: threading.Event,
+        factory: Callable[[CanBusSettings], can.BusABC] = create_bus,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.settings = settings
         self.factory = factory
         self.clock = clock
@@ -899,9 +983,14 @@ class CanReceiver(_Worker):
     #: how often python-can's ``bus.state`` is read [s]
     state_poll_s = 1.0
 
-    def __init__(self, bus_settings: CanBusSettings, codec: VehicleCanCodec, messages: Iterable[str] | None = None,
-                 clock: Callable[[], float] = time.monotonic,
-                 bus_factory: Callable[[CanBusSettings], can.BusABC] = create_bus) -> None:
+    def __init__(
+        self,
+        bus_settings: CanBusSettings,
+        codec: VehicleCanCodec,
+        messages: Iterable[str] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        bus_factory: Callable[[CanBusSettings], can.BusABC] = create_bus,
+    ) -> None:
         super().__init__()
         self.clock = clock
         self.tracker = FrameTracker(codec, codec.vehicle_messages if messages is None else messages)
@@ -941,10 +1030,16 @@ class CanReceiver(_Worker):
 
     def snapshot(self, now: float | None = None) -> CanSnapshot:
         b = self.bus
-        return self.tracker.snapshot(self.clock() if now is None else now,
-                                     {"bus_errors": b.errors, "bus_opens": b.opens, "bus_reopens": b.reopens,
-                                      "bus_open": int(b.bus is not None)},
-                                     b.last_error if b.bus is None else None)
+        return self.tracker.snapshot(
+            self.clock() if now is None else now,
+            {
+                "bus_errors": b.errors,
+                "bus_opens": b.opens,
+                "bus_reopens": b.reopens,
+                "bus_open": int(b.bus is not None),
+            },
+            b.last_error if b.bus is None else None,
+        )
 
 
 def poll_interface_state(bus: can.BusABC, tracker: FrameTracker) -> None:
@@ -976,9 +1071,13 @@ class CanSender(_Worker):
     #: frames waiting for the thread at most; older ones are dropped first
     max_queue = 64
 
-    def __init__(self, bus_settings: CanBusSettings, jobs: Iterable[PeriodicJob] = (),
-                 clock: Callable[[], float] = time.monotonic,
-                 bus_factory: Callable[[CanBusSettings], can.BusABC] = create_bus) -> None:
+    def __init__(
+        self,
+        bus_settings: CanBusSettings,
+        jobs: Iterable[PeriodicJob] = (),
+        clock: Callable[[], float] = time.monotonic,
+        bus_factory: Callable[[CanBusSettings], can.BusABC] = create_bus,
+    ) -> None:
         super().__init__()
         self.jobs = tuple(jobs)
         if any(not (j.period_s > 0) for j in self.jobs):
@@ -1018,8 +1117,9 @@ class CanSender(_Worker):
         with self._lock:
             out = dict(self.stats)
         b = self.bus
-        out.update(tx_bus_opens=b.opens, tx_bus_reopens=b.reopens, tx_bus_errors=b.errors,
-                   tx_bus_open=int(b.bus is not None))
+        out.update(
+            tx_bus_opens=b.opens, tx_bus_reopens=b.reopens, tx_bus_errors=b.errors, tx_bus_open=int(b.bus is not None)
+        )
         return out
 
     def _take(self) -> list[can.Message]:

@@ -37,10 +37,13 @@ import numpy as np
 
 #: the stack's nodes in start order (the bridge last: its first step starts the loop)
 STACK = ("planner", "tracker", "vehicle_sim", "bridge")
-PACKAGE_OF = {"planner": "idc_planning", "tracker": "idc_control", "vehicle_sim": "idc_bridge",
-              "bridge": "idc_bridge"}
-PARAMS_FILE_OF = {"planner": "planner.yaml", "tracker": "tracker.yaml", "vehicle_sim": "vehicle_sim.yaml",
-                  "bridge": "bridge.yaml"}
+PACKAGE_OF = {"planner": "idc_planning", "tracker": "idc_control", "vehicle_sim": "idc_bridge", "bridge": "idc_bridge"}
+PARAMS_FILE_OF = {
+    "planner": "planner.yaml",
+    "tracker": "tracker.yaml",
+    "vehicle_sim": "vehicle_sim.yaml",
+    "bridge": "bridge.yaml",
+}
 #: CAN interface of a simulation (bridge, vehicle_sim and the recorder through a CanHub)
 SIM_CAN_INTERFACE = "socketcand"
 #: the nodes' numerical libraries on one thread each (the tracker's networks are small: a second thread costs
@@ -72,14 +75,22 @@ class NodeProcess:
         for ep in entry_points(group="console_scripts", name=self.executable):
             if ep.dist is None or ep.dist.name.replace("-", "_") == self.package:
                 return ep.value
-        raise LookupError(f"no console script {self.executable!r} of package {self.package} is installed "
-                          "(pip install -e the package, or source the colcon install)")
+        raise LookupError(
+            f"no console script {self.executable!r} of package {self.package} is installed "
+            "(pip install -e the package, or source the colcon install)"
+        )
 
     def command(self, namespace: str, params_files: list[Path]) -> list[str]:
         """The command line: this Python running the console script's function with ROS arguments."""
         module, func = self.entry_point().split(":")
-        args = [sys.executable, "-c", f"import sys; from {module} import {func}; sys.exit({func}())",
-                "--ros-args", "-r", f"__node:={self.name}"]
+        args = [
+            sys.executable,
+            "-c",
+            f"import sys; from {module} import {func}; sys.exit({func}())",
+            "--ros-args",
+            "-r",
+            f"__node:={self.name}",
+        ]
         if namespace:
             args += ["-r", f"__ns:={namespace}"]
         for f in params_files:
@@ -87,9 +98,16 @@ class NodeProcess:
         return args
 
 
-def sim_nodes(task: str = "left", scenario: str = "scenarios/crossroad.yaml", seed: int = 7,
-              start_before_stop_m: float = 25.0, start_speed_mps: float = 5.0, max_steps: int = 600,
-              can_interface: str = SIM_CAN_INTERFACE, can_channel: str = "vcan_idc") -> list[NodeProcess]:
+def sim_nodes(
+    task: str = "left",
+    scenario: str = "scenarios/crossroad.yaml",
+    seed: int = 7,
+    start_before_stop_m: float = 25.0,
+    start_speed_mps: float = 5.0,
+    max_steps: int = 600,
+    can_interface: str = SIM_CAN_INTERFACE,
+    can_channel: str = "vcan_idc",
+) -> list[NodeProcess]:
     """The simulation's nodes in start order, with the overrides that make it one: lock-step (``mode:
     simulation``, ``use_sim_time``), the ego's start, the SUMO seed, the simulated car's bus."""
     common = {"scenario_file": scenario, "task": task}
@@ -97,20 +115,41 @@ def sim_nodes(task: str = "left", scenario: str = "scenarios/crossroad.yaml", se
     overrides = {
         "planner": {**common, "use_sim_time": True},
         "tracker": {**common, "use_sim_time": True},
-        "vehicle_sim": {**common, **can, "start_before_stop_m": float(start_before_stop_m),
-                        "start_speed_mps": float(start_speed_mps)},
-        "bridge": {**common, **can, "mode": "simulation", "engage_at_start": True, "sumo_seed": int(seed),
-                   "max_steps": int(max_steps)},
+        "vehicle_sim": {
+            **common,
+            **can,
+            "start_before_stop_m": float(start_before_stop_m),
+            "start_speed_mps": float(start_speed_mps),
+        },
+        "bridge": {
+            **common,
+            **can,
+            "mode": "simulation",
+            "engage_at_start": True,
+            "sumo_seed": int(seed),
+            "max_steps": int(max_steps),
+        },
     }
     return [NodeProcess(n, PACKAGE_OF[n], n, PARAMS_FILE_OF[n], overrides[n]) for n in STACK]
 
 
-def recorder_process(output_dir: str | Path, name: str, can_interface: str, can_channel: str,
-                     metadata: dict[str, str]) -> NodeProcess:
+def recorder_process(
+    output_dir: str | Path, name: str, can_interface: str, can_channel: str, metadata: dict[str, str]
+) -> NodeProcess:
     """The recorder node (:mod:`idc_bridge.recorder_node`) recording into ``output_dir/name``."""
-    return NodeProcess("recorder", "idc_bridge", "recorder", "", {
-        "output_dir": str(output_dir), "name": name, "can.interface": can_interface, "can.channel": can_channel,
-        "metadata_json": json.dumps(metadata)})
+    return NodeProcess(
+        "recorder",
+        "idc_bridge",
+        "recorder",
+        "",
+        {
+            "output_dir": str(output_dir),
+            "name": name,
+            "can.interface": can_interface,
+            "can.channel": can_channel,
+            "metadata_json": json.dumps(metadata),
+        },
+    )
 
 
 def nested(flat: dict) -> dict:
@@ -159,8 +198,9 @@ class LatencyProbe:
                 self.first_tick = time.perf_counter()
 
         node.create_subscription(Clock, "/clock", tick, 10)
-        node.create_subscription(Float64, "latency/round_trip_ms",
-                                 lambda m: self.round_trips.append((time.perf_counter(), m.data)), 100)
+        node.create_subscription(
+            Float64, "latency/round_trip_ms", lambda m: self.round_trips.append((time.perf_counter(), m.data)), 100
+        )
 
     def summary(self, episode: dict | None) -> dict:
         """Latencies [ms]: ``input_to_command`` (the bridge's wall time from each ``/clock`` tick, which starts
@@ -168,8 +208,10 @@ class LatencyProbe:
         ``echo_two_hop`` (the bare rclpy round trip source -> echo -> source while the loop ran) and the ratio
         of their p99s."""
         lo, hi = self.window or (-np.inf, np.inf)
-        out = {"input_to_command": percentiles((episode or {}).get("command_latency_ms", [])),
-               "echo_two_hop": percentiles(rt for t, rt in self.round_trips if lo <= t <= hi)}
+        out = {
+            "input_to_command": percentiles((episode or {}).get("command_latency_ms", [])),
+            "echo_two_hop": percentiles(rt for t, rt in self.round_trips if lo <= t <= hi),
+        }
         a, b = out["input_to_command"]["p99"], out["echo_two_hop"]["p99"]
         out["p99_ratio_to_echo"] = a / b if a is not None and b else None
         return out
@@ -193,8 +235,9 @@ class Monitor:
         self.episode: dict | None = None
         self.done = threading.Event()
         qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
-        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        latched = QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+        )
 
         def ns(h) -> int:
             return h.stamp.sec * 1_000_000_000 + h.stamp.nanosec
@@ -202,15 +245,28 @@ class Monitor:
         def row(stamp: int) -> dict:
             return self.rows.setdefault(stamp, {})
 
-        node.create_subscription(Odometry, "idc/ego_state",
-                                 lambda m: row(ns(m.header)).update(ego=decode_ego_state(m).tolist()), qos)
-        node.create_subscription(JointTrajectory, "idc/control_cmd",
-                                 lambda m: row(ns(m.header)).update(cmd=decode_command(m)[0].tolist()), qos)
-        node.create_subscription(PointCloud2, "idc/surrounding_vehicles", lambda m: row(ns(m.header)).update(
-            veh=(lambda v: np.stack([v.x, v.y, v.heading], -1) if len(v.x) else np.zeros((0, 3)))(decode_vehicles(m))),
-            qos)
-        node.create_subscription(JointState, "idc/traffic_lights",
-                                 lambda m: row(ns(m.header)).update(lights=decode_lights(m)), qos)
+        node.create_subscription(
+            Odometry, "idc/ego_state", lambda m: row(ns(m.header)).update(ego=decode_ego_state(m).tolist()), qos
+        )
+        node.create_subscription(
+            JointTrajectory,
+            "idc/control_cmd",
+            lambda m: row(ns(m.header)).update(cmd=decode_command(m)[0].tolist()),
+            qos,
+        )
+        node.create_subscription(
+            PointCloud2,
+            "idc/surrounding_vehicles",
+            lambda m: row(ns(m.header)).update(
+                veh=(lambda v: np.stack([v.x, v.y, v.heading], -1) if len(v.x) else np.zeros((0, 3)))(
+                    decode_vehicles(m)
+                )
+            ),
+            qos,
+        )
+        node.create_subscription(
+            JointState, "idc/traffic_lights", lambda m: row(ns(m.header)).update(lights=decode_lights(m)), qos
+        )
 
         def on_diag(m):
             for st in m.status:
@@ -266,9 +322,14 @@ class NodeProcesses:
         log = open(self.folder / f"{name}.log", "w")
         self._logs[name] = log
         self.commands[name] = command
-        self.procs[name] = subprocess.Popen(command, stdout=subprocess.PIPE if pipe_stdout else log,
-                                            stderr=log if pipe_stdout else subprocess.STDOUT, env=self.env,
-                                            start_new_session=True, text=pipe_stdout)
+        self.procs[name] = subprocess.Popen(
+            command,
+            stdout=subprocess.PIPE if pipe_stdout else log,
+            stderr=log if pipe_stdout else subprocess.STDOUT,
+            env=self.env,
+            start_new_session=True,
+            text=pipe_stdout,
+        )
         return self.procs[name]
 
     def start_hub(self, timeout_s: float = 30.0) -> int:
@@ -283,7 +344,7 @@ class NodeProcesses:
         if not line.startswith(SERVING):
             self.check()
             raise RuntimeError(f"the CAN hub did not start within {timeout_s:.0f} s: {line!r}")
-        return int(line[len(SERVING):].split()[0].rsplit(":", 1)[1])
+        return int(line[len(SERVING) :].split()[0].rsplit(":", 1)[1])
 
     def start_node(self, spec: NodeProcess) -> None:
         from idc_planning.resources import resolve_config
@@ -302,8 +363,10 @@ class NodeProcesses:
         """Raises RuntimeError if a node has exited."""
         for name, p in self.procs.items():
             if p.poll() is not None:
-                raise RuntimeError(f"node {name} exited with code {p.returncode} "
-                                   f"(log {self.folder / (name + '.log')}):\n{self.tail(name)}")
+                raise RuntimeError(
+                    f"node {name} exited with code {p.returncode} "
+                    f"(log {self.folder / (name + '.log')}):\n{self.tail(name)}"
+                )
 
     def wait_until(self, ready, timeout_s: float, what: str) -> None:
         deadline = time.monotonic() + timeout_s
@@ -339,13 +402,29 @@ class NodeProcesses:
         return self.wait()
 
     def layout(self, entry_points: dict[str, str]) -> dict:
-        return {n: {"pid": p.pid, "entry_point": entry_points.get(n, ""), "command": self.commands[n],
-                    "returncode": p.returncode} for n, p in self.procs.items()}
+        return {
+            n: {
+                "pid": p.pid,
+                "entry_point": entry_points.get(n, ""),
+                "command": self.commands[n],
+                "returncode": p.returncode,
+            }
+            for n, p in self.procs.items()
+        }
 
 
-def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/crossroad.yaml", seed: int = 7,
-        start_before_stop_m: float = 25.0, start_speed_mps: float = 5.0, animation: bool = True,
-        timeout_s: float = 600.0, max_steps: int = 600, record: bool = False) -> dict:
+def run(
+    task: str = "left",
+    out: str = "demo_out",
+    scenario: str = "scenarios/crossroad.yaml",
+    seed: int = 7,
+    start_before_stop_m: float = 25.0,
+    start_speed_mps: float = 5.0,
+    animation: bool = True,
+    timeout_s: float = 600.0,
+    max_steps: int = 600,
+    record: bool = False,
+) -> dict:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
@@ -364,8 +443,7 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
     tctx = TaskContext(sc, task)
     channel = f"vcan_{uuid.uuid4().hex[:8]}"
     ns = f"/sim{os.getpid()}"
-    specs = sim_nodes(task, scenario, seed, start_before_stop_m, start_speed_mps, max_steps,
-                      SIM_CAN_INTERFACE, channel)
+    specs = sim_nodes(task, scenario, seed, start_before_stop_m, start_speed_mps, max_steps, SIM_CAN_INTERFACE, channel)
     procs = NodeProcesses(out_dir / "nodes", ns, {**SINGLE_THREADED_MATH, **os.environ, "PYTHONUNBUFFERED": "1"})
     procs.env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -392,10 +470,23 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
         monitor = Monitor(monitor_node, task)
         spin(monitor_node)
         if record:
-            procs.start_node(recorder_process(out_dir, "recording", SIM_CAN_INTERFACE, channel, {
-                "scenario_file": scenario, "task": task, "mode": "simulation", "seed": str(seed),
-                "step_length_s": "0.1", "tracker_params": json.dumps([str(resolve_config("tracker.yaml"))]),
-                "bridge_params": str(resolve_config("bridge.yaml"))}))
+            procs.start_node(
+                recorder_process(
+                    out_dir,
+                    "recording",
+                    SIM_CAN_INTERFACE,
+                    channel,
+                    {
+                        "scenario_file": scenario,
+                        "task": task,
+                        "mode": "simulation",
+                        "seed": str(seed),
+                        "step_length_s": "0.1",
+                        "tracker_params": json.dumps([str(resolve_config("tracker.yaml"))]),
+                        "bridge_params": str(resolve_config("bridge.yaml")),
+                    },
+                )
+            )
         for spec in specs[:-1]:
             procs.start_node(spec)
         python = [sys.executable, "-m", "idc_bridge.latency_echo_node", "--ros-args", "-r", f"__ns:={ns}"]
@@ -408,10 +499,18 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
             subs = monitor_node.get_subscriptions_info_by_topic(f"{ns}/idc/control_cmd")
             return not record or any(i.node_name == "recorder" for i in subs)
 
-        procs.wait_until(lambda: (count(f"{ns}/idc/control_cmd") >= 1 and count(f"{ns}/idc/candidate_paths") >= 1
-                                  and count(f"{ns}/latency/pong") >= 1 and count(f"{ns}/latency/round_trip_ms") >= 1
-                                  and recorder_ready() and hub_clients(LOOPBACK, port, channel) >= can_clients),
-                         START_TIMEOUT_S, "planner, tracker, vehicle_sim, the latency echo and the recorder")
+        procs.wait_until(
+            lambda: (
+                count(f"{ns}/idc/control_cmd") >= 1
+                and count(f"{ns}/idc/candidate_paths") >= 1
+                and count(f"{ns}/latency/pong") >= 1
+                and count(f"{ns}/latency/round_trip_ms") >= 1
+                and recorder_ready()
+                and hub_clients(LOOPBACK, port, channel) >= can_clients
+            ),
+            START_TIMEOUT_S,
+            "planner, tracker, vehicle_sim, the latency echo and the recorder",
+        )
         time.sleep(0.5)  # the latched candidate paths reach the tracker
         procs.start_node(specs[-1])
         t0 = time.monotonic()
@@ -454,17 +553,28 @@ def run(task: str = "left", out: str = "demo_out", scenario: str = "scenarios/cr
     entry = {spec.name: spec.entry_point() for spec in specs}
     if record:
         entry["recorder"] = recorder_process("", "", "", "", {}).entry_point()
-    s.update({"tracker_ms_p99": float(np.percentile(ms, 99)) if ms.size else None,
-              "tracker_ms_p50": float(np.percentile(ms, 50)) if ms.size else None,
-              "latency_ms": probe.summary(monitor.episode),
-              "tracker_cpu_ms": percentiles(float(r["diag"]["cpu_ms"]) for r in monitor.rows.values()
-                                            if "cpu_ms" in r.get("diag", {})),
-              "wall_time_s": wall, "loop_wall_s": loop_wall,
-              "real_time_factor": (log.steps * 0.1) / loop_wall if loop_wall > 0 else None,
-              "bridge": {k: v for k, v in (monitor.episode or {}).items() if k != "command_latency_ms"},
-              "seed": seed, "scenario": sc.name, "through": "ROS 2 nodes",
-              "processes": procs.layout(entry), "closed_loop_pid": os.getpid(), "namespace": ns,
-              "exit_codes": returncodes, "recording": recording})
+    s.update(
+        {
+            "tracker_ms_p99": float(np.percentile(ms, 99)) if ms.size else None,
+            "tracker_ms_p50": float(np.percentile(ms, 50)) if ms.size else None,
+            "latency_ms": probe.summary(monitor.episode),
+            "tracker_cpu_ms": percentiles(
+                float(r["diag"]["cpu_ms"]) for r in monitor.rows.values() if "cpu_ms" in r.get("diag", {})
+            ),
+            "wall_time_s": wall,
+            "loop_wall_s": loop_wall,
+            "real_time_factor": (log.steps * 0.1) / loop_wall if loop_wall > 0 else None,
+            "bridge": {k: v for k, v in (monitor.episode or {}).items() if k != "command_latency_ms"},
+            "seed": seed,
+            "scenario": sc.name,
+            "through": "ROS 2 nodes",
+            "processes": procs.layout(entry),
+            "closed_loop_pid": os.getpid(),
+            "namespace": ns,
+            "exit_codes": returncodes,
+            "recording": recording,
+        }
+    )
     (out_dir / "summary.json").write_text(json.dumps(s, indent=2))
     return s
 
@@ -479,12 +589,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=600, help="episode limit [steps of 0.1 s]")
     ap.add_argument("--out", default="demo_out")
     ap.add_argument("--no-animation", action="store_true")
-    ap.add_argument("--record", action="store_true",
-                    help="record the drive into OUT/recording/ (drive.mcap, can.blf) for python -m idc_bridge.replay")
+    ap.add_argument(
+        "--record",
+        action="store_true",
+        help="record the drive into OUT/recording/ (drive.mcap, can.blf) for python -m idc_bridge.replay",
+    )
     args = ap.parse_args(argv)
     try:
-        s = run(args.task, args.out, args.scenario, args.seed, args.start_before_stop, args.start_speed,
-                not args.no_animation, max_steps=args.max_steps, record=args.record)
+        s = run(
+            args.task,
+            args.out,
+            args.scenario,
+            args.seed,
+            args.start_before_stop,
+            args.start_speed,
+            not args.no_animation,
+            max_steps=args.max_steps,
+            record=args.record,
+        )
     except (KeyError, FileNotFoundError, LookupError, RuntimeError) as exc:
         print(f"closed_loop: {exc.args[0] if isinstance(exc, KeyError) else exc}", file=sys.stderr)
         return 1
@@ -494,10 +616,15 @@ def main(argv: list[str] | None = None) -> int:
     def ms(d: dict) -> str:
         return "/".join("n/a" if d[k] is None else f"{d[k]:.2f}" for k in ("p50", "p99"))
 
-    print(f"tracker compute p50/p99 {s['tracker_ms_p50']:.2f}/{s['tracker_ms_p99']:.2f} ms (thread CPU {ms(cpu)} ms); "
-          f"tick-to-command {ms(lat['input_to_command'])} ms; bare rclpy echo {ms(lat['echo_two_hop'])} ms")
-    print(f"wrote {Path(args.out) / 'summary.json'}, episode.png" + ("" if args.no_animation else ", episode.gif")
-          + (f", {Path(args.out) / 'recording'}/" if args.record else ""))
+    print(
+        f"tracker compute p50/p99 {s['tracker_ms_p50']:.2f}/{s['tracker_ms_p99']:.2f} ms (thread CPU {ms(cpu)} ms); "
+        f"tick-to-command {ms(lat['input_to_command'])} ms; bare rclpy echo {ms(lat['echo_two_hop'])} ms"
+    )
+    print(
+        f"wrote {Path(args.out) / 'summary.json'}, episode.png"
+        + ("" if args.no_animation else ", episode.gif")
+        + (f", {Path(args.out) / 'recording'}/" if args.record else "")
+    )
     return 0
 
 

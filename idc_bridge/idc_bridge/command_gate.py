@@ -62,18 +62,24 @@ class GateSettings:
     max_step_s: float = setting(0.1, gt=0.0, le=1.0, doc="largest time step the rate limits use [s]")
     start_disengaged: bool = setting(True, doc="after start, engage only on a False -> True edge of 'engaged'")
     latch_stop: bool = setting(True, doc="after a stop, stay stopped until disengaged and engaged again")
-    max_command_age_s: float = setting(0.3, gt=0.0, le=5.0,
-                                       doc="a command stamped longer ago than this on the gate's clock is refused [s]")
-    max_command_lead_s: float = setting(0.1, ge=0.0, le=1.0,
-                                        doc="a command stamped further ahead than this is refused [s]")
-    clock_freeze_s: float = setting(0.1, gt=0.0, le=5.0,
-                                    doc="the node clock not advancing while the gate's time does this long: fault [s]")
-    max_clock_jump_s: float = setting(0.5, gt=0.0, le=60.0,
-                                      doc="the node clock jumping this much ahead of the gate's time: fault [s]")
-    max_frozen_updates: int = setting(5, ge=2, le=1000,
-                                      doc="updates in a row with the same 'now': its clock is frozen (fault)")
-    fault_step_s: float = setting(0.02, gt=0.0, le=0.1,
-                                  doc="time step per update of the brake ramp after a fault of 'now' [s]")
+    max_command_age_s: float = setting(
+        0.3, gt=0.0, le=5.0, doc="a command stamped longer ago than this on the gate's clock is refused [s]"
+    )
+    max_command_lead_s: float = setting(
+        0.1, ge=0.0, le=1.0, doc="a command stamped further ahead than this is refused [s]"
+    )
+    clock_freeze_s: float = setting(
+        0.1, gt=0.0, le=5.0, doc="the node clock not advancing while the gate's time does this long: fault [s]"
+    )
+    max_clock_jump_s: float = setting(
+        0.5, gt=0.0, le=60.0, doc="the node clock jumping this much ahead of the gate's time: fault [s]"
+    )
+    max_frozen_updates: int = setting(
+        5, ge=2, le=1000, doc="updates in a row with the same 'now': its clock is frozen (fault)"
+    )
+    fault_step_s: float = setting(
+        0.02, gt=0.0, le=0.1, doc="time step per update of the brake ramp after a fault of 'now' [s]"
+    )
 
     def __post_init__(self) -> None:
         if -self.brake_decel_mps2 < self.a_min_mps2:
@@ -177,9 +183,16 @@ class CommandGate:
             return False
         return True
 
-    def update(self, now: float, command: tuple[float, float] | None, engaged: bool,
-               measured_delta: float | None = None, *, stamp: float | None = None,
-               clock: float | None = None) -> GateOutput:
+    def update(
+        self,
+        now: float,
+        command: tuple[float, float] | None,
+        engaged: bool,
+        measured_delta: float | None = None,
+        *,
+        stamp: float | None = None,
+        clock: float | None = None,
+    ) -> GateOutput:
         """One gate cycle at ``now`` [s] (the gate's own time base: monotonic on the car, simulation time in
         lock-step); ``stamp`` [s]: the command's header stamp; ``clock`` [s]: the node clock the stamps refer
         to, read together with ``now`` (None: ``now`` is that clock)."""
@@ -201,8 +214,7 @@ class CommandGate:
         if isinstance(engaged, (bool, np.bool_)):
             engaged = bool(engaged)
         else:
-            self._refuse("engage_type", f"engage must be a bool, got {type(engaged).__name__} {engaged!r}: "
-                                        "not engaged")
+            self._refuse("engage_type", f"engage must be a bool, got {type(engaged).__name__} {engaged!r}: not engaged")
             engaged = False
         if engaged and not self._prev_engaged:
             self._armed = True
@@ -219,8 +231,10 @@ class CommandGate:
             except (TypeError, ValueError):
                 d, a = math.nan, math.nan
             if _finite(d, a) and clock_ok:
-                self._target = (_clip(float(d), -s.max_front_wheel_angle_rad, s.max_front_wheel_angle_rad),
-                                _clip(float(a), s.a_min_mps2, s.a_max_mps2))
+                self._target = (
+                    _clip(float(d), -s.max_front_wheel_angle_rad, s.max_front_wheel_angle_rad),
+                    _clip(float(a), s.a_min_mps2, s.a_max_mps2),
+                )
                 self._cmd_time = now
                 if not s.latch_stop and self._stopping and fault is None:
                     self._stopping = self._now_fault = False
@@ -248,8 +262,11 @@ class CommandGate:
             if self._cmd_time is None and clock_ok:
                 self._cmd_time = now  # just engaged: the first command has one timeout to arrive
             if clock_ok and self._cmd_time is not None and now - self._cmd_time > s.command_timeout_s:
-                self._stop(f"command timeout ({now - self._cmd_time:.3f} s > {s.command_timeout_s} s)"
-                           if self._target is not None else "no command since engage")
+                self._stop(
+                    f"command timeout ({now - self._cmd_time:.3f} s > {s.command_timeout_s} s)"
+                    if self._target is not None
+                    else "no command since engage"
+                )
         if self._stopping:
             a_goal = min(self._a, -s.brake_decel_mps2)
             step = max(dt, s.fault_step_s) if self._now_fault else dt  # a broken clock still brakes

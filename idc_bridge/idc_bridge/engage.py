@@ -95,8 +95,9 @@ class EngageArbiter:
         """The engage state at ``now`` [s] (any monotonic clock) given the car's signal."""
         if not car.valid:
             self.engaged, self._prev_driver, self._edge_at = False, True, None
-            self.state = EngageState(False, "UNAVAILABLE", f"vehicle status invalid: {car.reason}", self.requested,
-                                     None, None)
+            self.state = EngageState(
+                False, "UNAVAILABLE", f"vehicle status invalid: {car.reason}", self.requested, None, None
+            )
             return self.state
         if car.driver_engage and not self._prev_driver:
             self._edge_at = now
@@ -107,12 +108,20 @@ class EngageArbiter:
             state, reason = "DISENGAGED", "vehicle not ready (drive-by-wire fault or driver override)"
         elif not car.driver_engage:
             self.engaged, self._edge_at = False, None
-            state, reason = (("REQUESTED", "requested: waiting for the driver's engage switch") if self.requested
-                             else ("DISENGAGED", "driver engage switch off"))
+            state, reason = (
+                ("REQUESTED", "requested: waiting for the driver's engage switch")
+                if self.requested
+                else ("DISENGAGED", "driver engage switch off")
+            )
         elif not self.requested:
             self.engaged, self._edge_at = False, None
-            state, reason = "DISENGAGED", ("driver switch on, but the stack has not requested engagement "
-                                           "(/idc/engage): switch off and on again after the request")
+            state, reason = (
+                "DISENGAGED",
+                (
+                    "driver switch on, but the stack has not requested engagement "
+                    "(/idc/engage): switch off and on again after the request"
+                ),
+            )
         elif self.engaged or (self._edge_at is not None and now - self._edge_at >= self.hold_s):
             self.engaged = True
             state, reason = "ENGAGED", "engaged by the driver's engage switch"

@@ -42,7 +42,7 @@ def comfort_index(a_x, a_y) -> float:
     a_x, a_y = np.asarray(a_x, dtype=float), np.asarray(a_y, dtype=float)
     if not a_x.size:
         return 0.0
-    return float(1.4 * np.sqrt(np.mean(a_x ** 2) + np.mean(a_y ** 2)))
+    return float(1.4 * np.sqrt(np.mean(a_x**2) + np.mean(a_y**2)))
 
 
 @dataclass
@@ -66,14 +66,20 @@ class EpisodeLog:
         ms = np.asarray(self.compute_ms) if self.compute_ms else np.zeros(1)
         passed = self.outcome == "passed"
         a_x, a_y = body_accelerations(self.ego, self.command)
-        return {"task": self.task, "passed": passed, "outcome": self.outcome,
-                "time_to_pass_s": self.steps * 0.1 if passed else None,
-                "collisions": int(self.outcome == "collision"),
-                "red_light_violations": int(self.outcome == "red_light"),
-                "tracker_ms_p50": float(np.percentile(ms, 50)), "tracker_ms_p99": float(np.percentile(ms, 99)),
-                "shield_rate": float(np.mean([s != "pass" for s in self.shield])) if self.shield else 0.0,
-                "comfort_index": comfort_index(a_x, a_y), "steps": self.steps,
-                "queue_ahead": self.queue_ahead}
+        return {
+            "task": self.task,
+            "passed": passed,
+            "outcome": self.outcome,
+            "time_to_pass_s": self.steps * 0.1 if passed else None,
+            "collisions": int(self.outcome == "collision"),
+            "red_light_violations": int(self.outcome == "red_light"),
+            "tracker_ms_p50": float(np.percentile(ms, 50)),
+            "tracker_ms_p99": float(np.percentile(ms, 99)),
+            "shield_rate": float(np.mean([s != "pass" for s in self.shield])) if self.shield else 0.0,
+            "comfort_index": comfort_index(a_x, a_y),
+            "steps": self.steps,
+            "queue_ahead": self.queue_ahead,
+        }
 
     def save(self, path: Path) -> None:
         d = asdict(self)

@@ -33,29 +33,30 @@ class FoxgloveLive:
         name: the server's name in the app.
     """
 
-    def __init__(self, settings: FoxgloveSettings, topics: Mapping[str, str], latched: tuple[str, ...] = (),
-                 name: str = "idc") -> None:
+    def __init__(
+        self, settings: FoxgloveSettings, topics: Mapping[str, str], latched: tuple[str, ...] = (), name: str = "idc"
+    ) -> None:
         try:
             import foxglove
             from foxglove import messages
             from foxglove.channels import FrameTransformsChannel
         except ImportError as exc:
-            raise FoxgloveUnavailable(f"foxglove.enabled is true but the Foxglove SDK is not installed ({exc}); "
-                                      f"pip install {SDK_PIN}") from None
+            raise FoxgloveUnavailable(
+                f"foxglove.enabled is true but the Foxglove SDK is not installed ({exc}); pip install {SDK_PIN}"
+            ) from None
         self._messages = messages
         self.settings = settings
         self.context = foxglove.Context()  # channels of this server only: a second server in the process is apart
         try:
-            self.server = foxglove.start_server(name=name, host=settings.host, port=settings.port,
-                                                context=self.context)
+            self.server = foxglove.start_server(name=name, host=settings.host, port=settings.port, context=self.context)
         except RuntimeError as exc:
             raise FoxgloveUnavailable(f"Foxglove server on {settings.host}:{settings.port}: {exc}") from None
         self.channels = {}
         for topic, type_name in topics.items():
-            schema = foxglove.Schema(name=type_name, encoding="ros2msg",
-                                     data=message_definition(type_name).encode("utf-8"))
-            self.channels[topic] = foxglove.Channel(topic, schema=schema, message_encoding="cdr",
-                                                    context=self.context)
+            schema = foxglove.Schema(
+                name=type_name, encoding="ros2msg", data=message_definition(type_name).encode("utf-8")
+            )
+            self.channels[topic] = foxglove.Channel(topic, schema=schema, message_encoding="cdr", context=self.context)
         self.tf = FrameTransformsChannel(TF_TOPIC, context=self.context)
         self.latched = tuple(t for t in latched if t in self.channels)
         self._last: dict[str, bytes] = {}
@@ -80,17 +81,19 @@ class FoxgloveLive:
             ch.log(bytes(cdr))
             self.sent[topic] += 1
 
-    def log_transform(self, parent: str, child: str, x: float, y: float, qz: float, qw: float,
-                      stamp_ns: int) -> None:
+    def log_transform(self, parent: str, child: str, x: float, y: float, qz: float, qw: float, stamp_ns: int) -> None:
         """Send the transform ``parent`` -> ``child`` (translation x, y [m], yaw quaternion z, w) stamped
         ``stamp_ns`` [ns] on ``/tf``."""
         if not self.tf.has_sinks():
             return
         m = self._messages
-        t = m.FrameTransform(timestamp=m.Timestamp(sec=stamp_ns // 1_000_000_000, nsec=stamp_ns % 1_000_000_000),
-                             parent_frame_id=parent, child_frame_id=child,
-                             translation=m.Vector3(x=float(x), y=float(y), z=0.0),
-                             rotation=m.Quaternion(x=0.0, y=0.0, z=float(qz), w=float(qw)))
+        t = m.FrameTransform(
+            timestamp=m.Timestamp(sec=stamp_ns // 1_000_000_000, nsec=stamp_ns % 1_000_000_000),
+            parent_frame_id=parent,
+            child_frame_id=child,
+            translation=m.Vector3(x=float(x), y=float(y), z=0.0),
+            rotation=m.Quaternion(x=0.0, y=0.0, z=float(qz), w=float(qw)),
+        )
         self.tf.log(m.FrameTransforms(transforms=[t]))
 
     def repeat_latched(self, now_s: float | None = None) -> None:

@@ -60,17 +60,22 @@ from .geodesy import LeverArm, rtk_to_cg_pose
 class FusionSettings:
     lever_arm: LeverArm = setting(LeverArm(), doc="GNSS antenna position relative to the CG (vehicle frame)")
     accepted_fix_quality: tuple[int, ...] = setting(
-        (4,), doc="fix quality codes accepted (NMEA GGA: 4 = RTK fixed, 5 = RTK float)")
+        (4,), doc="fix quality codes accepted (NMEA GGA: 4 = RTK fixed, 5 = RTK float)"
+    )
     lateral_velocity_model: Literal["steady_state", "kinematic", "zero"] = setting(
-        "steady_state", doc="v_lat estimate: steady_state (from yaw rate), kinematic (from steering), zero")
+        "steady_state", doc="v_lat estimate: steady_state (from yaw rate), kinematic (from steering), zero"
+    )
     extrapolate: bool = setting(True, doc="dead-reckon the RTK pose from its receive time to now")
     max_extrapolation_s: float = setting(0.25, ge=0.0, le=2.0, doc="longest dead-reckoning interval [s]")
     max_position_jump_m: float = setting(
-        1.0, gt=0.0, le=100.0, doc="an RTK fix further than this from the predicted position is rejected [m]")
+        1.0, gt=0.0, le=100.0, doc="an RTK fix further than this from the predicted position is rejected [m]"
+    )
     max_heading_jump_rad: float = setting(
-        0.15, gt=0.0, le=math.pi, doc="an RTK heading further than this from the predicted one is rejected [rad]")
+        0.15, gt=0.0, le=math.pi, doc="an RTK heading further than this from the predicted one is rejected [rad]"
+    )
     drift_per_metre: float = setting(
-        0.05, ge=0.0, le=1.0, doc="allowed dead-reckoning drift per metre driven since the last accepted fix [m/m]")
+        0.05, ge=0.0, le=1.0, doc="allowed dead-reckoning drift per metre driven since the last accepted fix [m/m]"
+    )
 
 
 @dataclass(frozen=True)
@@ -88,8 +93,9 @@ def front_wheel_angle(steering_wheel_angle: float, steering_ratio: float) -> flo
     return steering_wheel_angle / steering_ratio
 
 
-def lateral_velocity(v_lon: float, omega: float, delta: float, params: VehicleParams,
-                     model: str = "steady_state") -> float:
+def lateral_velocity(
+    v_lon: float, omega: float, delta: float, params: VehicleParams, model: str = "steady_state"
+) -> float:
     """Estimated lateral velocity of the CG [m/s] (see the module doc for the models)."""
     if model == "steady_state":
         return omega * (params.l_r + params.mass * params.l_f * v_lon * v_lon / (params.wheelbase * params.k_r))
@@ -111,13 +117,16 @@ def extrapolate(state: np.ndarray, dt: float) -> np.ndarray:
     return x
 
 
-_SOURCES = ("speed", "yaw_rate", "steering_wheel_angle", "latitude", "longitude", "heading", "altitude",
-            "fix_quality")
+_SOURCES = ("speed", "yaw_rate", "steering_wheel_angle", "latitude", "longitude", "heading", "altitude", "fix_quality")
 
 
-def ego_from_snapshot(snap: CanSnapshot, origin: GeodeticOrigin, steering_ratio: float,
-                      params: VehicleParams = VehicleParams(),
-                      settings: FusionSettings = FusionSettings()) -> EgoEstimate:
+def ego_from_snapshot(
+    snap: CanSnapshot,
+    origin: GeodeticOrigin,
+    steering_ratio: float,
+    params: VehicleParams = VehicleParams(),
+    settings: FusionSettings = FusionSettings(),
+) -> EgoEstimate:
     """Fuse the receiver's latest values into the ego state (pure function of its arguments)."""
     reasons: list[str] = []
     seen: set[str] = set()
@@ -137,10 +146,16 @@ def ego_from_snapshot(snap: CanSnapshot, origin: GeodeticOrigin, steering_ratio:
             reasons.append(f"{name}: no value")
     get = lambda k: float(q.get(k, math.nan))  # noqa: E731
     lat_msg, lon_msg = snap.quantity_message.get("latitude"), snap.quantity_message.get("longitude")
-    if lat_msg != lon_msg and lat_msg in snap.counters and lon_msg in snap.counters \
-            and snap.counters[lat_msg] != snap.counters[lon_msg]:
-        reasons.append(f"latitude ({lat_msg} counter {snap.counters[lat_msg]}) and longitude ({lon_msg} counter "
-                       f"{snap.counters[lon_msg]}) are from different fixes")
+    if (
+        lat_msg != lon_msg
+        and lat_msg in snap.counters
+        and lon_msg in snap.counters
+        and snap.counters[lat_msg] != snap.counters[lon_msg]
+    ):
+        reasons.append(
+            f"latitude ({lat_msg} counter {snap.counters[lat_msg]}) and longitude ({lon_msg} counter "
+            f"{snap.counters[lon_msg]}) are from different fixes"
+        )
     if "fix_quality" in snap.quantity_message and "fix_quality" in q:
         fix = int(q["fix_quality"])
         if fix not in settings.accepted_fix_quality:
@@ -167,8 +182,10 @@ def ego_from_snapshot(snap: CanSnapshot, origin: GeodeticOrigin, steering_ratio:
 
 def fix_innovation(fix: np.ndarray, predicted: np.ndarray) -> tuple[float, float]:
     """Distance [m] and absolute heading difference [rad] of an RTK fix pose from the predicted pose."""
-    return (math.hypot(fix[0] - predicted[0], fix[1] - predicted[1]),
-            abs(wrap_angle(float(fix[4]) - float(predicted[4]))))
+    return (
+        math.hypot(fix[0] - predicted[0], fix[1] - predicted[1]),
+        abs(wrap_angle(float(fix[4]) - float(predicted[4]))),
+    )
 
 
 class EgoFusion:
@@ -176,8 +193,13 @@ class EgoFusion:
 
     ``rejected`` counts the fixes refused (``rtk_jump``); ``last_rejection`` says why the latest was."""
 
-    def __init__(self, origin: GeodeticOrigin, steering_ratio: float, params: VehicleParams = VehicleParams(),
-                 settings: FusionSettings = FusionSettings()) -> None:
+    def __init__(
+        self,
+        origin: GeodeticOrigin,
+        steering_ratio: float,
+        params: VehicleParams = VehicleParams(),
+        settings: FusionSettings = FusionSettings(),
+    ) -> None:
         self.origin = origin
         self.steering_ratio = steering_ratio
         self.params = params
@@ -212,9 +234,14 @@ class EgoFusion:
             self._check_fix(raw)
         since = raw.stamp - self._accepted_stamp
         if since > s.max_extrapolation_s + 1e-9:
-            self.latest = EgoEstimate(np.full(6, math.nan), snap.now, False,
-                                      f"no plausible RTK fix for {since:.3f} s: {self._note}", raw.front_wheel_angle,
-                                      self._note)
+            self.latest = EgoEstimate(
+                np.full(6, math.nan),
+                snap.now,
+                False,
+                f"no plausible RTK fix for {since:.3f} s: {self._note}",
+                raw.front_wheel_angle,
+                self._note,
+            )
             return self.latest
         stamp = self._pred_stamp
         state = self._predict(raw, stamp)
@@ -236,7 +263,8 @@ class EgoFusion:
                 self.rejected["rtk_jump"] += 1
                 self._note = self.last_rejection = (
                     f"RTK fix rejected: {dist:.2f} m / {math.degrees(dphi):.1f} deg from the prediction "
-                    f"(limits {limit:.2f} m / {math.degrees(s.max_heading_jump_rad):.1f} deg)")
+                    f"(limits {limit:.2f} m / {math.degrees(s.max_heading_jump_rad):.1f} deg)"
+                )
                 return
         self._pred, self._pred_stamp = raw.state[[0, 1, 4]].copy(), raw.stamp
         self._accepted_stamp, self._driven, self._note = raw.stamp, 0.0, ""

@@ -45,8 +45,9 @@ def yaw_to_gnss_heading(yaw_rad: float) -> float:
 
 def geodetic_to_map(lat_deg: float, lon_deg: float, alt_m: float, origin: GeodeticOrigin) -> tuple[float, float, float]:
     """WGS-84 (deg, deg, ellipsoidal m) -> (x east, y north, z up) [m] in the map frame."""
-    e, n, u = pymap3d.geodetic2enu(lat_deg, lon_deg, alt_m, origin.latitude_deg, origin.longitude_deg,
-                                   origin.altitude_m)
+    e, n, u = pymap3d.geodetic2enu(
+        lat_deg, lon_deg, alt_m, origin.latitude_deg, origin.longitude_deg, origin.altitude_m
+    )
     return float(e), float(n), float(u)
 
 
@@ -61,8 +62,14 @@ def _arm_in_map(yaw: float, lever_arm: LeverArm) -> tuple[float, float]:
     return lever_arm.forward_m * c - lever_arm.left_m * s, lever_arm.forward_m * s + lever_arm.left_m * c
 
 
-def rtk_to_cg_pose(lat_deg: float, lon_deg: float, alt_m: float, heading_deg: float, origin: GeodeticOrigin,
-                   lever_arm: LeverArm = LeverArm()) -> tuple[float, float, float]:
+def rtk_to_cg_pose(
+    lat_deg: float,
+    lon_deg: float,
+    alt_m: float,
+    heading_deg: float,
+    origin: GeodeticOrigin,
+    lever_arm: LeverArm = LeverArm(),
+) -> tuple[float, float, float]:
     """Antenna fix + GNSS heading -> CG pose ``(x, y, yaw)`` in the map frame (m, m, rad)."""
     e, n, _ = geodetic_to_map(lat_deg, lon_deg, alt_m, origin)
     yaw = gnss_heading_to_yaw(heading_deg)
@@ -70,8 +77,9 @@ def rtk_to_cg_pose(lat_deg: float, lon_deg: float, alt_m: float, heading_deg: fl
     return e - dx, n - dy, yaw
 
 
-def cg_pose_to_rtk(x: float, y: float, yaw: float, origin: GeodeticOrigin, lever_arm: LeverArm = LeverArm(),
-                   z: float = 0.0) -> tuple[float, float, float, float]:
+def cg_pose_to_rtk(
+    x: float, y: float, yaw: float, origin: GeodeticOrigin, lever_arm: LeverArm = LeverArm(), z: float = 0.0
+) -> tuple[float, float, float, float]:
     """CG pose in the map frame -> what the antenna reports: ``(lat_deg, lon_deg, alt_m, heading_deg)``.
 
     ``z`` is the antenna height above the origin's tangent plane [m]. Inverse of :func:`rtk_to_cg_pose`.

@@ -25,10 +25,10 @@ ROLES = ("source", "echo")
 class LatencyEchoNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("latency_echo", **kwargs)
-        self.declare_parameter("role", "echo", ParameterDescriptor(description=f"one of {list(ROLES)}",
-                                                                   read_only=True))
-        self.declare_parameter("rate_hz", 20.0, ParameterDescriptor(description="source: pings per second [Hz]",
-                                                                    read_only=True))
+        self.declare_parameter("role", "echo", ParameterDescriptor(description=f"one of {list(ROLES)}", read_only=True))
+        self.declare_parameter(
+            "rate_hz", 20.0, ParameterDescriptor(description="source: pings per second [Hz]", read_only=True)
+        )
         role, rate = self.get_parameter("role").value, self.get_parameter("rate_hz").value
         if role not in ROLES:
             raise ValueError(f"parameter role: expected one of {list(ROLES)}, got {role!r}")

@@ -36,11 +36,18 @@ from .fusion import EgoEstimate
 @dataclass(frozen=True)
 class LockStepSettings:
     max_steps: int = setting(600, ge=1, doc="episode limit [steps]; the episode then ends as timeout")
-    command_wait_s: float = setting(2.0, ge=0.0, le=600.0,
-                                    doc="wall time to wait for the command of a tick [s]; then the gate has none")
-    inputs_lead_s: float = setting(0.002, ge=0.0, le=1.0, doc=(
-        "wall time from publishing a step's inputs to its clock tick [s]: the tracker's timer fires on the tick "
-        "and uses the inputs it has; it reads them best effort, so there is no acknowledgement to wait for"))
+    command_wait_s: float = setting(
+        2.0, ge=0.0, le=600.0, doc="wall time to wait for the command of a tick [s]; then the gate has none"
+    )
+    inputs_lead_s: float = setting(
+        0.002,
+        ge=0.0,
+        le=1.0,
+        doc=(
+            "wall time from publishing a step's inputs to its clock tick [s]: the tracker's timer fires on the tick "
+            "and uses the inputs it has; it reads them best effort, so there is no acknowledgement to wait for"
+        ),
+    )
 
 
 @dataclass(frozen=True)
@@ -146,8 +153,16 @@ class LockStepLoop:
     (whether the last step had its command) say where it is; ``records`` holds one :class:`StepRecord` per step.
     """
 
-    def __init__(self, settings: LockStepSettings, dt_ns: int, gate: CommandGate, io: Io, car: Car,
-                 world: World, engaged: Callable[[], bool]) -> None:
+    def __init__(
+        self,
+        settings: LockStepSettings,
+        dt_ns: int,
+        gate: CommandGate,
+        io: Io,
+        car: Car,
+        world: World,
+        engaged: Callable[[], bool],
+    ) -> None:
         if dt_ns <= 0:
             raise ValueError(f"lock-step: the step must be positive, got {dt_ns} ns")
         self.settings, self.dt_ns, self.gate = settings, int(dt_ns), gate
@@ -192,8 +207,12 @@ class LockStepLoop:
             if not engaged_once and engaged:  # the gate engages on a rising edge
                 self.gate.update(t, None, False)
                 engaged_once = True
-            out = self.gate.update(t, None if cmd is None else (cmd.delta, cmd.a), engaged,
-                                   stamp=None if cmd is None else cmd.stamp_ns * 1e-9)
+            out = self.gate.update(
+                t,
+                None if cmd is None else (cmd.delta, cmd.a),
+                engaged,
+                stamp=None if cmd is None else cmd.stamp_ns * 1e-9,
+            )
             self.car.send(t_ns, out)
             self.records.append(StepRecord(t_ns, cmd, latency, out))
             t_next = t_ns + self.dt_ns
@@ -210,8 +229,11 @@ class LockStepLoop:
             if outcome is None and steps >= self.settings.max_steps:
                 outcome = "timeout"
             if outcome is not None:
-                return {"outcome": outcome, "steps": steps, "time_s": steps * self.dt_ns * 1e-9,
-                        "sumo_events": self.world.events(),
-                        "command_latency_ms": [round(r.latency_ms, 4) for r in self.records
-                                               if r.latency_ms is not None]}
+                return {
+                    "outcome": outcome,
+                    "steps": steps,
+                    "time_s": steps * self.dt_ns * 1e-9,
+                    "sumo_events": self.world.events(),
+                    "command_latency_ms": [round(r.latency_ms, 4) for r in self.records if r.latency_ms is not None],
+                }
         return None

@@ -26,9 +26,18 @@ class CanCar:
 
     Each step sends CONTROL_CMD, and HEARTBEAT whenever its DBC period of simulation time has passed."""
 
-    def __init__(self, codec: VehicleCanCodec, submit, rx_bus: SupervisedBus, frames: FrameTracker,
-                 fusion: EgoFusion, heartbeat_period_s: float | None, frame_wait_s: float, receive_timeout_s: float,
-                 stop: threading.Event) -> None:
+    def __init__(
+        self,
+        codec: VehicleCanCodec,
+        submit,
+        rx_bus: SupervisedBus,
+        frames: FrameTracker,
+        fusion: EgoFusion,
+        heartbeat_period_s: float | None,
+        frame_wait_s: float,
+        receive_timeout_s: float,
+        stop: threading.Event,
+    ) -> None:
         self.codec, self.submit, self.rx_bus, self.frames, self.fusion = codec, submit, rx_bus, frames, fusion
         self.heartbeat_period_ns = None if heartbeat_period_s is None else int(round(heartbeat_period_s * 1e9))
         self.frame_wait_s, self.receive_timeout_s, self.stop = frame_wait_s, receive_timeout_s, stop
@@ -83,8 +92,11 @@ class SumoWorld:
         """The ego enters where traffic is: SUMO vehicles it would overlap, hit even braking fully, or that
         could not stop behind it make room."""
         veh = self.sim.vehicles()
-        clear = (set(overlapping(ego, veh.x, veh.y, veh.heading, ENTRY_CLEARANCE_M))
-                 | set(unavoidable_ahead(ego, veh, self.ctx)) | set(unavoidable_behind(ego, veh, self.ctx)))
+        clear = (
+            set(overlapping(ego, veh.x, veh.y, veh.heading, ENTRY_CLEARANCE_M))
+            | set(unavoidable_ahead(ego, veh, self.ctx))
+            | set(unavoidable_behind(ego, veh, self.ctx))
+        )
         self.sim.remove_vehicles([veh.ids[i] for i in sorted(clear)])
         self.sim.add_ego(ego[0], ego[1], ego[4], ego[2], self.ctx.route.code)
         self.sim.step()

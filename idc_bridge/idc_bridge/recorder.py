@@ -46,6 +46,7 @@ KNOWN_TOPICS: dict[str, tuple[str, str]] = {
 RECORDED_PREFIXES = ("idc/",)
 RECORDED_ABSOLUTE = ("/diagnostics", "/clock", "/tf", "/tf_static")
 
+
 class RecordingError(RuntimeError):
     """A recording cannot be written or read; the text says which file and why."""
 
@@ -77,8 +78,10 @@ def qos_for(publishers: list[tuple[str, str]]) -> tuple[str, str]:
 def compatible(subscription: tuple[str, str], publisher: tuple[str, str]) -> bool:
     """Whether a subscription's (reliability, durability) matches a publisher's (DDS: the reader may not ask
     for more than the writer offers)."""
-    return not ((subscription[0] == "reliable" and publisher[0] != "reliable")
-                or (subscription[1] == "transient_local" and publisher[1] != "transient_local"))
+    return not (
+        (subscription[0] == "reliable" and publisher[0] != "reliable")
+        or (subscription[1] == "transient_local" and publisher[1] != "transient_local")
+    )
 
 
 def is_recorded(topic: str, namespace: str) -> bool:
@@ -127,7 +130,8 @@ class McapRecording:
             full = f"{pkg}/msg/{name}"
             if full not in self._schemas:
                 self._schemas[full] = self._writer.register_schema(
-                    name=full, encoding="ros2msg", data=message_definition(full).encode())
+                    name=full, encoding="ros2msg", data=message_definition(full).encode()
+                )
             cid = self._writer.register_channel(topic=topic, message_encoding="cdr", schema_id=self._schemas[full])
             self._channels[topic], self._sequence[topic], self.counts[topic] = cid, 0, 0
             return cid
@@ -141,8 +145,9 @@ class McapRecording:
                 return
             self._sequence[topic] += 1
             self.counts[topic] += 1
-            self._writer.add_message(channel_id=cid, log_time=t, data=bytes(data), publish_time=t,
-                                     sequence=self._sequence[topic])
+            self._writer.add_message(
+                channel_id=cid, log_time=t, data=bytes(data), publish_time=t, sequence=self._sequence[topic]
+            )
 
     def close(self) -> None:
         """Write the summary and close the file (once; later ``add`` calls are dropped)."""
@@ -168,8 +173,9 @@ class CanLog:
             raise RecordingError(f"CAN log {self.path}: the suffix must be one of {['.' + f for f in CAN_LOG_FORMATS]}")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
-            self.bus = can.Bus(interface=interface, channel=channel, bitrate=bitrate, receive_own_messages=False,
-                               **options)
+            self.bus = can.Bus(
+                interface=interface, channel=channel, bitrate=bitrate, receive_own_messages=False, **options
+            )
         except Exception as exc:  # noqa: BLE001 - python-can raises many kinds; one line names the bus
             raise RecordingError(f"CAN log: cannot open {interface!r} channel {channel!r}: {exc}") from exc
         self.writer = can.Logger(str(self.path))
@@ -232,9 +238,12 @@ def recording_files(path: str | Path) -> RecordingFiles:
 
 def summary_json(rec: McapRecording, can_log: CanLog | None) -> dict:
     """What a recording holds: messages per topic, CAN frames, file paths."""
-    return {"mcap": str(rec.path), "messages": dict(sorted(rec.counts.items())),
-            "can_log": None if can_log is None else str(can_log.path),
-            "can_frames": None if can_log is None else can_log.frames}
+    return {
+        "mcap": str(rec.path),
+        "messages": dict(sorted(rec.counts.items())),
+        "can_log": None if can_log is None else str(can_log.path),
+        "can_frames": None if can_log is None else can_log.frames,
+    }
 
 
 def recording_summary(folder: str | Path) -> dict:
@@ -254,5 +263,9 @@ def recording_summary(folder: str | Path) -> dict:
     if summary is not None and summary.statistics is not None:
         counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
     frames = None if files.can_log is None else sum(1 for _ in can.LogReader(str(files.can_log)))
-    return {"mcap": str(files.mcap), "messages": dict(sorted(counts.items())),
-            "can_log": None if files.can_log is None else str(files.can_log), "can_frames": frames}
+    return {
+        "mcap": str(files.mcap),
+        "messages": dict(sorted(counts.items())),
+        "can_log": None if files.can_log is None else str(files.can_log),
+        "can_frames": frames,
+    }

@@ -24,8 +24,19 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from idc_planning.spin_node import run_node
 
-from .recorder import (CAN_LOG_FORMATS, KNOWN_TOPICS, MCAP_NAME, CanLog, McapRecording, RecordingError, compatible,
-                       is_recorded, qos_for, resolve, summary_json)
+from .recorder import (
+    CAN_LOG_FORMATS,
+    KNOWN_TOPICS,
+    MCAP_NAME,
+    CanLog,
+    McapRecording,
+    RecordingError,
+    compatible,
+    is_recorded,
+    qos_for,
+    resolve,
+    summary_json,
+)
 
 _REL = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT}
 _DUR = {"volatile": DurabilityPolicy.VOLATILE, "transient_local": DurabilityPolicy.TRANSIENT_LOCAL}
@@ -47,6 +58,7 @@ class RecorderNode(Node):
         """``metadata``: written into the MCAP file (``idc``); ``can_options``: more python-can bus arguments
         (e.g. a CanHub's host and port)."""
         super().__init__("recorder", **kwargs)
+
         def d(name: str, value, doc: str) -> None:  # every parameter is read at start-up only
             self.declare_parameter(name, value, ParameterDescriptor(description=doc, read_only=True))
 
@@ -57,8 +69,12 @@ class RecorderNode(Node):
         d("can.channel", "", "its channel, e.g. can0")
         d("can.bitrate", 500000, "bit rate [bit/s]")
         d("can_log_format", "blf", f"CAN log format, one of {list(CAN_LOG_FORMATS)}")
-        d("metadata_json", "", "a JSON object of strings written into the MCAP file as metadata 'idc' (what the "
-                               "replay needs to know: scenario_file, task, mode, step_length_s, parameter files)")
+        d(
+            "metadata_json",
+            "",
+            "a JSON object of strings written into the MCAP file as metadata 'idc' (what the "
+            "replay needs to know: scenario_file, task, mode, step_length_s, parameter files)",
+        )
         p = lambda n: self.get_parameter(n).value  # noqa: E731
         if p("metadata_json"):
             try:
@@ -70,8 +86,9 @@ class RecorderNode(Node):
             extra = {k: v if isinstance(v, str) else json.dumps(v) for k, v in extra.items()}
             metadata = {**extra, **(metadata or {})}
         if p("can_log_format") not in CAN_LOG_FORMATS:
-            raise ValueError(f"parameter can_log_format: expected one of {list(CAN_LOG_FORMATS)}, "
-                             f"got {p('can_log_format')!r}")
+            raise ValueError(
+                f"parameter can_log_format: expected one of {list(CAN_LOG_FORMATS)}, got {p('can_log_format')!r}"
+            )
         if not p("discovery_period_s") > 0.0:
             raise ValueError(f"parameter discovery_period_s: expected > 0, got {p('discovery_period_s')}")
         self.folder = Path(p("output_dir")) / (p("name") or time.strftime("%Y%m%d-%H%M%S"))
@@ -79,8 +96,13 @@ class RecorderNode(Node):
         self.can_log: CanLog | None = None
         if p("can.interface"):
             try:
-                self.can_log = CanLog(self.folder / f"can.{p('can_log_format')}", p("can.interface"),
-                                      p("can.channel"), p("can.bitrate"), **(can_options or {}))
+                self.can_log = CanLog(
+                    self.folder / f"can.{p('can_log_format')}",
+                    p("can.interface"),
+                    p("can.channel"),
+                    p("can.bitrate"),
+                    **(can_options or {}),
+                )
             except RecordingError:
                 self.recording.close()
                 raise
@@ -90,8 +112,10 @@ class RecorderNode(Node):
         for topic, (type_name, durability) in KNOWN_TOPICS.items():
             self._subscribe(resolve(topic, ns), type_name, "reliable", durability)
         self.create_timer(p("discovery_period_s"), self._discover)
-        self.get_logger().info(f"recording into {self.folder}"
-                               + (f" (CAN {p('can.interface')} {p('can.channel')})" if self.can_log else ""))
+        self.get_logger().info(
+            f"recording into {self.folder}"
+            + (f" (CAN {p('can.interface')} {p('can.channel')})" if self.can_log else "")
+        )
 
     def _subscribe(self, topic: str, type_name: str, reliability: str, durability: str) -> None:
         qos = QoSProfile(depth=DEPTH, reliability=_REL[reliability], durability=_DUR[durability])
@@ -103,8 +127,9 @@ class RecorderNode(Node):
         old = self.subscriptions_by_topic.get(topic)
         if old is not None:
             self.destroy_subscription(old)
-        self.subscriptions_by_topic[topic] = self.create_subscription(message_class(type_name), topic, on_message,
-                                                                      qos, raw=True)
+        self.subscriptions_by_topic[topic] = self.create_subscription(
+            message_class(type_name), topic, on_message, qos, raw=True
+        )
         self.qos_by_topic[topic] = (reliability, durability)
 
     def _discover(self) -> None:
@@ -116,8 +141,10 @@ class RecorderNode(Node):
                 continue
             if topic in self.subscriptions_by_topic and self.subscriptions_by_topic[topic] is None:
                 continue  # could not be recorded
-            pubs = [(_policy_name(i.qos_profile.reliability, _REL), _policy_name(i.qos_profile.durability, _DUR))
-                    for i in self.get_publishers_info_by_topic(topic)]
+            pubs = [
+                (_policy_name(i.qos_profile.reliability, _REL), _policy_name(i.qos_profile.durability, _DUR))
+                for i in self.get_publishers_info_by_topic(topic)
+            ]
             current = self.qos_by_topic.get(topic)
             if current is not None and all(compatible(current, p) for p in pubs):
                 continue

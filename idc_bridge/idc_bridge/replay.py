@@ -83,10 +83,20 @@ def read_recording(mcap_path: Path) -> Recorded:
             rec.namespace = cmd_topics[0][: -len("/idc/control_cmd")] if cmd_topics else ""
             ns = rec.namespace
             if summary is not None and summary.statistics is not None:
-                rec.counts = {channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()
-                              if c in channels}
-            needed = [f"{ns}/idc/{t}" for t in ("ego_state", "surrounding_vehicles", "traffic_lights", "control_cmd",
-                                                 "candidate_paths", "engage_state")] + ["/diagnostics"]
+                rec.counts = {
+                    channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items() if c in channels
+                }
+            needed = [
+                f"{ns}/idc/{t}"
+                for t in (
+                    "ego_state",
+                    "surrounding_vehicles",
+                    "traffic_lights",
+                    "control_cmd",
+                    "candidate_paths",
+                    "engage_state",
+                )
+            ] + ["/diagnostics"]
             for _, channel, message, msg in reader.iter_decoded_messages(topics=needed, log_time_order=False):
                 topic = channel.topic
                 if topic == f"{ns}/idc/ego_state":
@@ -125,8 +135,9 @@ def _params(path: Path, node: str) -> dict:
     return dict(data) if isinstance(data, dict) else {}
 
 
-def replay_fusion(can_log: Path, bridge_params: Path, scenario, ctx, lockstep: bool,
-                  ego_stamps: list[int], dt_ns: int) -> dict[int, np.ndarray]:
+def replay_fusion(
+    can_log: Path, bridge_params: Path, scenario, ctx, lockstep: bool, ego_stamps: list[int], dt_ns: int
+) -> dict[int, np.ndarray]:
     """The fused ego state [p_x, p_y, v_lon, v_lat, phi, omega] by stamp [ns], from the CAN log.
 
     ``lockstep``: the car's frames after the k-th CONTROL_CMD are read at ``k * dt_ns`` (those before the
@@ -209,8 +220,10 @@ class TrackerReplay:
         self.scenario = scenario
         self.params = _params(params_file, "tracker")
         self.settings = load_tracker_settings(params_file)
-        self.timeouts = {k: float(self.params.get(f"{k}_timeout_s", d))
-                         for k, d in (("ego", 0.3), ("vehicles", 0.5), ("lights", 1.0))}
+        self.timeouts = {
+            k: float(self.params.get(f"{k}_timeout_s", d))
+            for k, d in (("ego", 0.3), ("vehicles", 0.5), ("lights", 1.0))
+        }
         self.future_tolerance = float(self.params.get("future_stamp_tolerance_s", 0.1))
         self.task = ""
         self.tracker = None
@@ -264,8 +277,14 @@ def _config_path(value: str | None, default: str) -> Path:
     return resolve_config(value or default)
 
 
-def replay(recording: str | Path, tolerance: float = TOLERANCE, scenario_file: str | None = None,
-           tracker_params: str | None = None, bridge_params: str | None = None, ego_source: str = "fusion") -> dict:
+def replay(
+    recording: str | Path,
+    tolerance: float = TOLERANCE,
+    scenario_file: str | None = None,
+    tracker_params: str | None = None,
+    bridge_params: str | None = None,
+    ego_source: str = "fusion",
+) -> dict:
     """Replay a recording (see the module doc); returns the report.
 
     Args:
@@ -289,17 +308,30 @@ def replay(recording: str | Path, tolerance: float = TOLERANCE, scenario_file: s
     first = rec.diagnostics[min(rec.diagnostics)] if rec.diagnostics else None
     first_kv = {kv.key: kv.value for kv in first.values} if first is not None else {}
     task = first_kv.get("task") or meta.get("task") or "left"
-    report: dict = {"recording": str(files.folder), "mcap": str(files.mcap),
-                    "can_log": None if files.can_log is None else str(files.can_log), "mode": rec.mode or "unknown",
-                    "namespace": rec.namespace, "tolerance": tolerance, "messages": rec.counts}
+    report: dict = {
+        "recording": str(files.folder),
+        "mcap": str(files.mcap),
+        "can_log": None if files.can_log is None else str(files.can_log),
+        "mode": rec.mode or "unknown",
+        "namespace": rec.namespace,
+        "tolerance": tolerance,
+        "messages": rec.counts,
+    }
 
     fused: dict[int, np.ndarray] = {}
     fusion_report = {"replayed": False}
     if files.can_log is not None:
         dt_ns = int(round(float(meta.get("step_length_s", 0.1)) * 1e9))
         bparams = _config_path(bridge_params or meta.get("bridge_params"), "bridge.yaml")
-        fused = replay_fusion(files.can_log, bparams, scenario, TaskContext(scenario, task),
-                              rec.mode == "simulation", list(rec.ego), dt_ns)
+        fused = replay_fusion(
+            files.can_log,
+            bparams,
+            scenario,
+            TaskContext(scenario, task),
+            rec.mode == "simulation",
+            list(rec.ego),
+            dt_ns,
+        )
         diffs = []
         for s, msg in sorted(rec.ego.items()):
             if s in fused:
@@ -307,10 +339,17 @@ def replay(recording: str | Path, tolerance: float = TOLERANCE, scenario_file: s
                 d = float(np.max(np.abs(fused[s] - recorded)))
                 diffs.append((s, d, recorded, fused[s]))
         bad = [x for x in diffs if not d_ok(x[1], tolerance)]
-        fusion_report = {"replayed": True, "exact": rec.mode == "simulation", "compared": len(diffs),
-                         "max_state_diff": max((x[1] for x in diffs), default=None), "differing": len(bad),
-                         "differences": [{"stamp_s": s * 1e-9, "diff": d, "recorded": r.tolist(),
-                                          "replayed": f.tolist()} for s, d, r, f in bad[:MAX_LISTED]]}
+        fusion_report = {
+            "replayed": True,
+            "exact": rec.mode == "simulation",
+            "compared": len(diffs),
+            "max_state_diff": max((x[1] for x in diffs), default=None),
+            "differing": len(bad),
+            "differences": [
+                {"stamp_s": s * 1e-9, "diff": d, "recorded": r.tolist(), "replayed": f.tolist()}
+                for s, d, r, f in bad[:MAX_LISTED]
+            ],
+        }
     report["fusion"] = fusion_report
 
     tr = TrackerReplay(scenario, task, tparams)
@@ -344,17 +383,28 @@ def replay(recording: str | Path, tolerance: float = TOLERANCE, scenario_file: s
         replayed = safe_sequence(decision, tr.tracker)
         recorded = decode_command(cmd_msg)
         diff = float(np.max(np.abs(replayed - recorded))) if replayed.shape == recorded.shape else float("inf")
-        row = {"stamp_s": now_ns * 1e-9, "diff": diff, "recorded": recorded[0].tolist(),
-               "replayed": replayed[0].tolist(), "shield_recorded": kv.get("shield"),
-               "shield_replayed": decision.shield_status, "selected_recorded": kv.get("selected"),
-               "selected_replayed": decision.chosen_id}
+        row = {
+            "stamp_s": now_ns * 1e-9,
+            "diff": diff,
+            "recorded": recorded[0].tolist(),
+            "replayed": replayed[0].tolist(),
+            "shield_recorded": kv.get("shield"),
+            "shield_replayed": decision.shield_status,
+            "selected_recorded": kv.get("selected"),
+            "selected_replayed": decision.chosen_id,
+        }
         rows.append(row)
         if not d_ok(diff, tolerance):
             bad_cycles.append(row)
     diffs = [r["diff"] for r in rows]
-    report["tracker"] = {"task": tr.task, "cycles": len(rows), "max_command_diff": max(diffs, default=None),
-                         "differing": len(bad_cycles), "differences": bad_cycles[:MAX_LISTED],
-                         "without_diagnostics": sum(1 for s in rec.commands if s not in rec.diagnostics)}
+    report["tracker"] = {
+        "task": tr.task,
+        "cycles": len(rows),
+        "max_command_diff": max(diffs, default=None),
+        "differing": len(bad_cycles),
+        "differences": bad_cycles[:MAX_LISTED],
+        "without_diagnostics": sum(1 for s in rec.commands if s not in rec.diagnostics),
+    }
     report["ok"] = not bad_cycles and not (fusion_report.get("exact") and fusion_report.get("differing"))
     return report
 
@@ -368,18 +418,24 @@ def describe(report: dict) -> str:
     t, f = report["tracker"], report["fusion"]
     lines = [f"recording {report['recording']} ({report['mode']}): {t['cycles']} tracker cycles, task {t['task']}"]
     if f["replayed"]:
-        lines.append(f"fusion: {f['compared']} states compared, max |diff| {f['max_state_diff']:.3g}, "
-                     f"{f['differing']} beyond {report['tolerance']:g}" + ("" if f["exact"] else
-                                                                            " (car: approximate, see --help)"))
+        lines.append(
+            f"fusion: {f['compared']} states compared, max |diff| {f['max_state_diff']:.3g}, "
+            f"{f['differing']} beyond {report['tolerance']:g}"
+            + ("" if f["exact"] else " (car: approximate, see --help)")
+        )
     else:
         lines.append("fusion: no CAN log, the recorded ego states are used")
-    lines.append(f"tracker: max |command diff| {t['max_command_diff']:.3g}, {t['differing']} cycles beyond "
-                 f"{report['tolerance']:g}")
+    lines.append(
+        f"tracker: max |command diff| {t['max_command_diff']:.3g}, {t['differing']} cycles beyond "
+        f"{report['tolerance']:g}"
+    )
     for r in t["differences"]:
-        lines.append(f"  t={r['stamp_s']:.3f} s: recorded {np.round(r['recorded'], 6).tolist()} "
-                     f"({r['shield_recorded']}, {r['selected_recorded']}), replayed "
-                     f"{np.round(r['replayed'], 6).tolist()} ({r['shield_replayed']}, {r['selected_replayed']}), "
-                     f"diff {r['diff']:.3g}")
+        lines.append(
+            f"  t={r['stamp_s']:.3f} s: recorded {np.round(r['recorded'], 6).tolist()} "
+            f"({r['shield_recorded']}, {r['selected_recorded']}), replayed "
+            f"{np.round(r['replayed'], 6).tolist()} ({r['shield_replayed']}, {r['selected_replayed']}), "
+            f"diff {r['diff']:.3g}"
+        )
     lines.append("same commands" if report["ok"] else "DIFFERENT")
     return "\n".join(lines)
 
@@ -387,22 +443,34 @@ def describe(report: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m idc_bridge.replay", description=__doc__.split("\n\n")[0])
     ap.add_argument("recording", help="recording folder (drive.mcap + can.blf) or .mcap file")
-    ap.add_argument("--tolerance", type=float, default=TOLERANCE, help="largest |difference| that counts as the "
-                    "same (default: %(default)g)")
+    ap.add_argument(
+        "--tolerance",
+        type=float,
+        default=TOLERANCE,
+        help="largest |difference| that counts as the same (default: %(default)g)",
+    )
     ap.add_argument("--scenario", help="scenario file (default: the recording's, else the shipped default)")
-    ap.add_argument("--tracker-params", help="tracker parameter file (default: the recording's, else "
-                    "config/tracker.yaml)")
-    ap.add_argument("--bridge-params", help="bridge parameter file for the CAN mapping and fusion settings "
-                    "(default: config/bridge.yaml)")
-    ap.add_argument("--ego", choices=("fusion", "recorded"), default="fusion",
-                    help="the tracker's ego: the replayed fusion's (default) or the recorded idc/ego_state")
+    ap.add_argument(
+        "--tracker-params", help="tracker parameter file (default: the recording's, else config/tracker.yaml)"
+    )
+    ap.add_argument(
+        "--bridge-params",
+        help="bridge parameter file for the CAN mapping and fusion settings (default: config/bridge.yaml)",
+    )
+    ap.add_argument(
+        "--ego",
+        choices=("fusion", "recorded"),
+        default="fusion",
+        help="the tracker's ego: the replayed fusion's (default) or the recorded idc/ego_state",
+    )
     ap.add_argument("--json", help="write the full report here")
     args = ap.parse_args(argv)
     if not args.tolerance >= 0.0:
         ap.error(f"--tolerance: expected >= 0, got {args.tolerance}")
     try:
-        report = replay(args.recording, args.tolerance, args.scenario, args.tracker_params, args.bridge_params,
-                        args.ego)
+        report = replay(
+            args.recording, args.tolerance, args.scenario, args.tracker_params, args.bridge_params, args.ego
+        )
     except (RecordingError, FileNotFoundError) as exc:
         print(f"replay: {exc}", file=sys.stderr)
         return 2

@@ -60,8 +60,16 @@ def plot_episode(log: EpisodeLog, out: Path) -> Path:
     return out
 
 
-def animate_episode(log: EpisodeLog, scenario: Scenario, paths: Sequence[RefPath], out: Path,
-                    every: int = 2, extent: float = 45.0, length: float = 4.8, width: float = 2.0) -> Path:
+def animate_episode(
+    log: EpisodeLog,
+    scenario: Scenario,
+    paths: Sequence[RefPath],
+    out: Path,
+    every: int = 2,
+    extent: float = 45.0,
+    length: float = 4.8,
+    width: float = 2.0,
+) -> Path:
     """GIF of the intersection: candidates, the selected one, the ego and the surrounding vehicles."""
     fig, ax = plt.subplots(figsize=(6, 6))
     draw_scenario(ax, scenario)
@@ -70,7 +78,7 @@ def animate_episode(log: EpisodeLog, scenario: Scenario, paths: Sequence[RefPath
     ax.set_ylim(-extent, extent)
     ego_patch = Rectangle((-length / 2, -width / 2), length, width, fc="tab:red", ec="k", zorder=6)
     ax.add_patch(ego_patch)
-    sel_line, = ax.plot([], [], color="tab:red", lw=2.0, zorder=4)
+    (sel_line,) = ax.plot([], [], color="tab:red", lw=2.0, zorder=4)
     others: list[Rectangle] = []
     title = ax.set_title("")
     frames = list(range(0, len(log.t), every))
@@ -92,8 +100,9 @@ def animate_episode(log: EpisodeLog, scenario: Scenario, paths: Sequence[RefPath
                 r.set_transform(Affine2D().rotate(veh[j, 2]).translate(veh[j, 0], veh[j, 1]) + ax.transData)
             else:
                 r.set_visible(False)
-        title.set_text(f"t = {log.t[i]:.1f} s  v = {log.ego[i][2]:.1f} m/s  light {log.light[i]}  "
-                       f"shield {log.shield[i]}")
+        title.set_text(
+            f"t = {log.t[i]:.1f} s  v = {log.ego[i][2]:.1f} m/s  light {log.light[i]}  shield {log.shield[i]}"
+        )
         return [ego_patch, sel_line, title, *others]
 
     anim = FuncAnimation(fig, draw, frames=frames, blit=False)

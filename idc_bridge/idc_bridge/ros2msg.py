@@ -17,10 +17,25 @@ import sys
 from pathlib import Path
 
 SEPARATOR = "=" * 80
-PRIMITIVES = frozenset({
-    "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32", "uint32",
-    "int64", "uint64", "string", "wstring",
-})
+PRIMITIVES = frozenset(
+    {
+        "bool",
+        "byte",
+        "char",
+        "float32",
+        "float64",
+        "int8",
+        "uint8",
+        "int16",
+        "uint16",
+        "int32",
+        "uint32",
+        "int64",
+        "uint64",
+        "string",
+        "wstring",
+    }
+)
 _BASE_TYPE = re.compile(r"^([A-Za-z0-9_/]+)")
 
 
@@ -74,8 +89,10 @@ def msg_file_text(name: str) -> str:
         tried.append(str(path))
         if path.is_file():
             return path.read_text(encoding="utf-8")
-    raise MessageDefinitionError(f"no .msg file for {package}/msg/{typ} (looked at {tried or 'no prefix'}); "
-                                 f"is the ROS package {package} installed?")
+    raise MessageDefinitionError(
+        f"no .msg file for {package}/msg/{typ} (looked at {tried or 'no prefix'}); "
+        f"is the ROS package {package} installed?"
+    )
 
 
 def field_types(text: str, package: str) -> list[str]:

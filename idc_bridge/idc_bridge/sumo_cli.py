@@ -26,8 +26,9 @@ def _parser() -> argparse.ArgumentParser:
     for name in ("build", "run"):
         s = sub.add_parser(name)
         s.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario YAML (path or name)")
-        s.add_argument("--cache-dir", default=None, help="SUMO file cache root (default: $IDC_CACHE_DIR or "
-                       "<repo>/cache/sumo)")
+        s.add_argument(
+            "--cache-dir", default=None, help="SUMO file cache root (default: $IDC_CACHE_DIR or <repo>/cache/sumo)"
+        )
         s.add_argument("--flow-scale", type=float, default=1.0, help="factor on every traffic flow")
     b = sub.choices["build"]
     b.add_argument("--force", action="store_true", help="rebuild even if cached")
@@ -39,11 +40,19 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo")
     r.add_argument("--throughput", action="store_true", help="print per-route throughput against demand")
     r.add_argument("--warm-up", type=float, default=60.0, help="throughput and gap counts start after this [s]")
-    r.add_argument("--yield-gaps", metavar="TASK", help="share of the task's green in which its gap test lets an "
-                   "ego at the yield wall go, and the open windows")
-    r.add_argument("--gap-speed", type=float, default=0.0, help="--yield-gaps: the ego's speed [m/s] (0: standing "
-                   "just before the conflict strip; else as far before it as it needs to stop at the yellow "
-                   "deceleration, + 0.5 m)")
+    r.add_argument(
+        "--yield-gaps",
+        metavar="TASK",
+        help="share of the task's green in which its gap test lets an ego at the yield wall go, and the open windows",
+    )
+    r.add_argument(
+        "--gap-speed",
+        type=float,
+        default=0.0,
+        help="--yield-gaps: the ego's speed [m/s] (0: standing "
+        "just before the conflict strip; else as far before it as it needs to stop at the yellow "
+        "deceleration, + 0.5 m)",
+    )
     return p
 
 
@@ -94,9 +103,11 @@ class GapCounter:
         self._close()
         w = [n * step_length for n in self.windows]
         share = 100.0 * self.open_steps / max(self.green_steps, 1)
-        return (f"yield gaps, task {self.ctx.task} (ego at {self.ego[2]:.1f} m/s): "
-                f"green {self.green_steps * step_length:.0f} s, gap test passes {share:.1f} % of it in {len(w)} windows"
-                + (f" (longest {max(w):.1f} s, mean {sum(w) / len(w):.1f} s)" if w else ""))
+        return (
+            f"yield gaps, task {self.ctx.task} (ego at {self.ego[2]:.1f} m/s): "
+            f"green {self.green_steps * step_length:.0f} s, gap test passes {share:.1f} % of it in {len(w)} windows"
+            + (f" (longest {max(w):.1f} s, mean {sum(w) / len(w):.1f} s)" if w else "")
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,8 +121,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from .sumo_sim import SumoSim
 
-    with SumoSim(scenario, step_length=args.step_length, seed=args.seed, use_gui=args.gui,
-                 backend=args.backend, cache_dir=args.cache_dir, flow_scale=args.flow_scale) as sim:
+    with SumoSim(
+        scenario,
+        step_length=args.step_length,
+        seed=args.seed,
+        use_gui=args.gui,
+        backend=args.backend,
+        cache_dir=args.cache_dir,
+        flow_scale=args.flow_scale,
+    ) as sim:
         n_steps = 0
         t_step = t_read = 0.0
         n_veh = 0
@@ -138,15 +156,20 @@ def main(argv: list[str] | None = None) -> int:
         kinds: dict[str, int] = {}
         for e in sim.events:
             kinds[e.kind] = kinds.get(e.kind, 0) + 1
-        print(f"scenario {scenario.name}: t = {sim.time:.1f} s, {n_veh} vehicles, "
-              f"step {1e3 * t_step / max(n_steps, 1):.3f} ms + read {1e3 * t_read / max(n_steps, 1):.3f} ms "
-              f"({sim.backend}), events {kinds or 'none'}")
+        print(
+            f"scenario {scenario.name}: t = {sim.time:.1f} s, {n_veh} vehicles, "
+            f"step {1e3 * t_step / max(n_steps, 1):.3f} ms + read {1e3 * t_read / max(n_steps, 1):.3f} ms "
+            f"({sim.backend}), events {kinds or 'none'}"
+        )
         if args.throughput:
             hours = max(args.seconds - args.warm_up, 1e-9) / 3600.0
             traffic = scenario.spec.traffic
             for code, route in scenario.routes.items():
-                demand = (traffic.route_overrides.get(code, traffic.veh_per_hour_per_lane) * args.flow_scale
-                          * len(route.entry_lanes))
+                demand = (
+                    traffic.route_overrides.get(code, traffic.veh_per_hour_per_lane)
+                    * args.flow_scale
+                    * len(route.entry_lanes)
+                )
                 print(f"route {code}: {left[route.index] / hours:7.1f} veh/h out, demand {demand:7.1f} veh/h")
         if gaps is not None:
             print(gaps.report(args.step_length))

@@ -178,8 +178,9 @@ def default_cache_root() -> Path:
     return Path.home() / ".cache" / "idc" / "sumo"
 
 
-def cache_key(scenario: Scenario, *, flow_scale: float = 1.0, lane_change_model: str = "SL2015",
-              depart_speed: str = "max") -> str:
+def cache_key(
+    scenario: Scenario, *, flow_scale: float = 1.0, lane_change_model: str = "SL2015", depart_speed: str = "max"
+) -> str:
     """16 hex chars over geometry hash, signals, traffic, options and generator version."""
     spec = to_mapping(scenario.spec)
     payload = {
@@ -232,8 +233,9 @@ def build_network(
     root = Path(cache_dir) if cache_dir is not None else default_cache_root()
     key = cache_key(scenario, flow_scale=flow_scale, lane_change_model=lcm, depart_speed=dsp)
     folder = root / f"{scenario.name}-{key}"
-    files = SumoFiles(folder, folder / "net.net.xml", folder / "routes.rou.xml", folder / "tls.add.xml",
-                      folder / "meta.json")
+    files = SumoFiles(
+        folder, folder / "net.net.xml", folder / "routes.rou.xml", folder / "tls.add.xml", folder / "meta.json"
+    )
     if files.meta.exists() and not force:
         return files
     root.mkdir(parents=True, exist_ok=True)
@@ -278,15 +280,24 @@ def _netconvert() -> str:
         return exe
 
 
-def _generate(scenario: Scenario, d: Path, *, flow_scale: float, lane_change_model: str, depart_speed: str,
-              key: str) -> None:
+def _generate(
+    scenario: Scenario, d: Path, *, flow_scale: float, lane_change_model: str, depart_speed: str, key: str
+) -> None:
     spec = scenario.spec
     # ---- nodes
     nodes = ET.Element("nodes")
     jx, jy = spec.junction.x_range_m, spec.junction.y_range_m
     box = [(jx[0], jy[0]), (jx[1], jy[0]), (jx[1], jy[1]), (jx[0], jy[1])]
-    ET.SubElement(nodes, "node", id=JUNCTION_ID, x="0.0", y="0.0", type="traffic_light", tl=JUNCTION_ID,
-                  shape=" ".join(_fmt(p) for p in box))
+    ET.SubElement(
+        nodes,
+        "node",
+        id=JUNCTION_ID,
+        x="0.0",
+        y="0.0",
+        type="traffic_light",
+        tl=JUNCTION_ID,
+        shape=" ".join(_fmt(p) for p in box),
+    )
     for arm in spec.arms:
         u = np.array([math.cos(math.radians(arm.direction_deg)), math.sin(math.radians(arm.direction_deg))])
         far = (arm.stop_line_m + arm.length_m) * u
@@ -304,9 +315,17 @@ def _generate(scenario: Scenario, d: Path, *, flow_scale: float, lane_change_mod
         ):
             if not lanes:
                 continue
-            e = ET.SubElement(edges, "edge", id=f"{arm.id}_{kind}", attrib={"from": frm, "to": to},
-                              numLanes=str(len(lanes)), speed=f"{LANE_SPEED_MPS}", priority="1",
-                              spreadType="right", shape=f"{_fmt(a)} {_fmt(b)}")
+            e = ET.SubElement(
+                edges,
+                "edge",
+                id=f"{arm.id}_{kind}",
+                attrib={"from": frm, "to": to},
+                numLanes=str(len(lanes)),
+                speed=f"{LANE_SPEED_MPS}",
+                priority="1",
+                spreadType="right",
+                shape=f"{_fmt(a)} {_fmt(b)}",
+            )
             n = len(lanes)
             for i, ln in enumerate(lanes):
                 ET.SubElement(e, "lane", index=str(n - 1 - i), width=f"{ln.width_m}")
@@ -315,29 +334,51 @@ def _generate(scenario: Scenario, d: Path, *, flow_scale: float, lane_change_mod
     cons = ET.Element("connections")
     for _movement, lin, lout in connections(scenario):
         a, b = scenario.lanes[lin], scenario.lanes[lout]
-        ET.SubElement(cons, "connection", attrib={
-            "from": in_edge(a.arm), "to": out_edge(b.arm),
-            "fromLane": str(sumo_lane_index(scenario, lin)), "toLane": str(sumo_lane_index(scenario, lout)),
-        })
+        ET.SubElement(
+            cons,
+            "connection",
+            attrib={
+                "from": in_edge(a.arm),
+                "to": out_edge(b.arm),
+                "fromLane": str(sumo_lane_index(scenario, lin)),
+                "toLane": str(sumo_lane_index(scenario, lout)),
+            },
+        )
     _write(cons, d / "plain.con.xml")
     cmd = [
         _netconvert(),
-        "--node-files", str(d / "plain.nod.xml"),
-        "--edge-files", str(d / "plain.edg.xml"),
-        "--connection-files", str(d / "plain.con.xml"),
-        "--output-file", str(d / "net.net.xml"),
-        "--offset.disable-normalization", "true",
-        "--no-turnarounds", "true",
-        "--tls.guess", "false",
-        "--tls.default-type", "static",
-        "--junctions.join", "false",
-        "--geometry.remove", "false",
-        "--plain.extend-edge-shape", "false",
-        "--sidewalks.guess", "false",
-        "--crossings.guess", "false",
-        "--walkingareas", "false",
-        "--no-warnings", "true",
-        "--xml-validation", "never",
+        "--node-files",
+        str(d / "plain.nod.xml"),
+        "--edge-files",
+        str(d / "plain.edg.xml"),
+        "--connection-files",
+        str(d / "plain.con.xml"),
+        "--output-file",
+        str(d / "net.net.xml"),
+        "--offset.disable-normalization",
+        "true",
+        "--no-turnarounds",
+        "true",
+        "--tls.guess",
+        "false",
+        "--tls.default-type",
+        "static",
+        "--junctions.join",
+        "false",
+        "--geometry.remove",
+        "false",
+        "--plain.extend-edge-shape",
+        "false",
+        "--sidewalks.guess",
+        "false",
+        "--crossings.guess",
+        "false",
+        "--walkingareas",
+        "false",
+        "--no-warnings",
+        "true",
+        "--xml-validation",
+        "never",
     ]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0 or not (d / "net.net.xml").exists():
@@ -345,8 +386,13 @@ def _generate(scenario: Scenario, d: Path, *, flow_scale: float, lane_change_mod
     links = read_tls_links(d / "net.net.xml")
     _check_links(scenario, links)
     _write_tls(scenario, links, d / "tls.add.xml")
-    _write_routes(scenario, d / "routes.rou.xml", flow_scale=flow_scale, lane_change_model=lane_change_model,
-                  depart_speed=depart_speed)
+    _write_routes(
+        scenario,
+        d / "routes.rou.xml",
+        flow_scale=flow_scale,
+        lane_change_model=lane_change_model,
+        depart_speed=depart_speed,
+    )
     meta = {
         "scenario": scenario.name,
         "geometry_hash": scenario.geometry_hash,
@@ -370,8 +416,14 @@ def read_tls_links(net_file: Path) -> list[dict]:
     for c in root.iter("connection"):
         if c.get("tl") == JUNCTION_ID:
             idx = int(c.get("linkIndex"))
-            links[idx] = {"index": idx, "from": c.get("from"), "fromLane": int(c.get("fromLane")),
-                          "to": c.get("to"), "toLane": int(c.get("toLane")), "foes": []}
+            links[idx] = {
+                "index": idx,
+                "from": c.get("from"),
+                "fromLane": int(c.get("fromLane")),
+                "to": c.get("to"),
+                "toLane": int(c.get("toLane")),
+                "foes": [],
+            }
     for j in root.iter("junction"):
         if j.get("id") != JUNCTION_ID:
             continue
@@ -396,12 +448,20 @@ def link_movement(scenario: Scenario, link: dict) -> tuple[str, str, str]:
 
 
 def _check_links(scenario: Scenario, links: list[dict]) -> None:
-    want = {(in_edge(scenario.lanes[a].arm), sumo_lane_index(scenario, a),
-             out_edge(scenario.lanes[b].arm), sumo_lane_index(scenario, b)) for _, a, b in connections(scenario)}
+    want = {
+        (
+            in_edge(scenario.lanes[a].arm),
+            sumo_lane_index(scenario, a),
+            out_edge(scenario.lanes[b].arm),
+            sumo_lane_index(scenario, b),
+        )
+        for _, a, b in connections(scenario)
+    }
     got = {(lk["from"], lk["fromLane"], lk["to"], lk["toLane"]) for lk in links}
     if want != got:
-        raise SumoNetError(f"netconvert changed the connections: missing {sorted(want - got)}, "
-                           f"extra {sorted(got - want)}")
+        raise SumoNetError(
+            f"netconvert changed the connections: missing {sorted(want - got)}, extra {sorted(got - want)}"
+        )
 
 
 def tls_phases(scenario: Scenario, links: list[dict]) -> list[tuple[float, str]]:
@@ -428,8 +488,7 @@ def _write_tls(scenario: Scenario, links: list[dict], path: Path, lead_s: float 
     # SUMO: cycle time at sim time t is (t - offset) mod cycle; the scenario's is (t + offset_s) mod cycle.
     offset = (-scenario.spec.signals.offset_s - lead_s) % cycle
     root = ET.Element("additional")
-    tl = ET.SubElement(root, "tlLogic", id=JUNCTION_ID, type="static", programID=TLS_PROGRAM_ID,
-                       offset=f"{offset:.3f}")
+    tl = ET.SubElement(root, "tlLogic", id=JUNCTION_ID, type="static", programID=TLS_PROGRAM_ID, offset=f"{offset:.3f}")
     for dur, state in tls_phases(scenario, links):
         ET.SubElement(tl, "phase", duration=f"{dur:.3f}", state=state)
     _write(root, path)
@@ -452,20 +511,46 @@ def tls_file(files: SumoFiles, scenario: Scenario, step_length: float) -> Path:
     return path
 
 
-def _write_routes(scenario: Scenario, path: Path, *, flow_scale: float, lane_change_model: str,
-                  depart_speed: str) -> None:
+def _write_routes(
+    scenario: Scenario, path: Path, *, flow_scale: float, lane_change_model: str, depart_speed: str
+) -> None:
     v = scenario.spec.traffic.vehicle
     root = ET.Element("routes")
     through_p = v.junction_foe_ignore_prob if v.through_foe_ignore_prob is None else v.through_foe_ignore_prob
     for type_id, p_ignore in ((CAR_TYPE, through_p), (LEFT_CAR_TYPE, v.junction_foe_ignore_prob)):
-        ET.SubElement(root, "vType", id=type_id, vClass="passenger", carFollowModel="Krauss",
-                      laneChangeModel=lane_change_model, sigma=f"{v.sigma}", tau=f"{v.tau_s}",
-                      minGap=f"{v.min_gap_m}", accel=f"{v.accel_mps2}", decel=f"{v.decel_mps2}",
-                      maxSpeed=f"{v.max_speed_mps}", length=f"{v.length_m}", width=f"{v.width_m}",
-                      jmIgnoreJunctionFoeProb=f"{p_ignore}")
-    ET.SubElement(root, "vType", id=EGO_TYPE, vClass="passenger", carFollowModel="Krauss",
-                  laneChangeModel=lane_change_model, sigma="0", maxSpeed="50", accel="10", decel="10",
-                  emergencyDecel="12", length=f"{v.length_m}", width=f"{v.width_m}", color="1,0,0")
+        ET.SubElement(
+            root,
+            "vType",
+            id=type_id,
+            vClass="passenger",
+            carFollowModel="Krauss",
+            laneChangeModel=lane_change_model,
+            sigma=f"{v.sigma}",
+            tau=f"{v.tau_s}",
+            minGap=f"{v.min_gap_m}",
+            accel=f"{v.accel_mps2}",
+            decel=f"{v.decel_mps2}",
+            maxSpeed=f"{v.max_speed_mps}",
+            length=f"{v.length_m}",
+            width=f"{v.width_m}",
+            jmIgnoreJunctionFoeProb=f"{p_ignore}",
+        )
+    ET.SubElement(
+        root,
+        "vType",
+        id=EGO_TYPE,
+        vClass="passenger",
+        carFollowModel="Krauss",
+        laneChangeModel=lane_change_model,
+        sigma="0",
+        maxSpeed="50",
+        accel="10",
+        decel="10",
+        emergencyDecel="12",
+        length=f"{v.length_m}",
+        width=f"{v.width_m}",
+        color="1,0,0",
+    )
     for code, r in scenario.routes.items():
         ET.SubElement(root, "route", id=code, edges=f"{in_edge(r.from_arm)} {out_edge(r.to_arm)}")
     flows = []
@@ -478,12 +563,24 @@ def _write_routes(scenario: Scenario, path: Path, *, flow_scale: float, lane_cha
             flows.append((code, lane_id, vph))
     for code, lane_id, vph in flows:
         kind = LEFT_CAR_TYPE if scenario.routes[code].movement == "left" else CAR_TYPE
-        rate = {"vehsPerHour": f"{vph:.4f}"} if scenario.spec.traffic.arrivals == "regular" else \
-            {"period": f"exp({vph / 3600.0:.6f})"}
-        flow = ET.SubElement(root, "flow", id=f"{code}.{scenario.lanes[lane_id].index}", type=kind, route=code,
-                             begin="0", end="1e7", **rate,
-                             departLane=str(sumo_lane_index(scenario, lane_id)), departSpeed=depart_speed,
-                             departPos="base")
+        rate = (
+            {"vehsPerHour": f"{vph:.4f}"}
+            if scenario.spec.traffic.arrivals == "regular"
+            else {"period": f"exp({vph / 3600.0:.6f})"}
+        )
+        flow = ET.SubElement(
+            root,
+            "flow",
+            id=f"{code}.{scenario.lanes[lane_id].index}",
+            type=kind,
+            route=code,
+            begin="0",
+            end="1e7",
+            **rate,
+            departLane=str(sumo_lane_index(scenario, lane_id)),
+            departSpeed=depart_speed,
+            departPos="base",
+        )
         if kind == CAR_TYPE and v.through_ignores_left_turners:
             # a vehicle parameter (SUMO reads it per vehicle, not per vType): the flow passes it to each vehicle
             ET.SubElement(flow, "param", key="junctionModel.ignoreTypes", value=LEFT_CAR_TYPE)

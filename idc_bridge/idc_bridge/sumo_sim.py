@@ -149,17 +149,30 @@ EGO_WAY_MARGIN_M = 0.3  # ego_in_the_way: lateral margin of a driver's path corr
 PATH_STEP_M = 2.0  # brake_for_ego_path_m: spacing of the ego's poses ahead [m]
 
 
-def driver_reach(speed: np.ndarray, speed_away: np.ndarray | float, decel: float, reaction_s: float,
-                 min_gap: float) -> np.ndarray:
+def driver_reach(
+    speed: np.ndarray, speed_away: np.ndarray | float, decel: float, reaction_s: float, min_gap: float
+) -> np.ndarray:
     """How far ahead [m] a driver at ``speed`` [m/s] must start braking (at ``decel`` [m/s^2], after ``reaction_s``
     [s]) to stay ``min_gap`` [m] behind something moving away from it at ``speed_away`` [m/s]."""
-    return (np.maximum(speed * speed - speed_away * speed_away, 0.0) / (2.0 * decel)
-            + np.maximum(speed - speed_away, 0.0) * reaction_s + min_gap)
+    return (
+        np.maximum(speed * speed - speed_away * speed_away, 0.0) / (2.0 * decel)
+        + np.maximum(speed - speed_away, 0.0) * reaction_s
+        + min_gap
+    )
 
 
-def ego_in_the_way(pose, ego_length: float, ego_width: float, traffic: Vehicles, curvature: np.ndarray,
-                   decel: float, reaction_s: float, min_gap: float, lookahead_s: float = 0.0,
-                   reach_m: float | None = None) -> np.ndarray:
+def ego_in_the_way(
+    pose,
+    ego_length: float,
+    ego_width: float,
+    traffic: Vehicles,
+    curvature: np.ndarray,
+    decel: float,
+    reaction_s: float,
+    min_gap: float,
+    lookahead_s: float = 0.0,
+    reach_m: float | None = None,
+) -> np.ndarray:
     """Mask (N,) of the traffic vehicles whose driver must brake for the ego at ``pose`` (x, y, heading, speed):
     the ego's footprint lies ahead of the vehicle within its stopping distance at ``decel`` [m/s^2] plus
     ``reaction_s`` [s] of driving plus ``min_gap`` [m] (relative to the ego's speed away from it), and reaches
@@ -256,8 +269,9 @@ class SumoSim:
         self.step_length = float(step_length)
         self.backend = backend
         self.events: list[SimEvent] = []
-        self.files = sumo_net.build_network(scenario, cache_dir, flow_scale=flow_scale,
-                                            lane_change_model=lane_change_model, depart_speed=depart_speed)
+        self.files = sumo_net.build_network(
+            scenario, cache_dir, flow_scale=flow_scale, lane_change_model=lane_change_model, depart_speed=depart_speed
+        )
         self._closed = True
         self._api = None
         self._label = None
@@ -270,8 +284,7 @@ class SumoSim:
         self.time = 0.0
 
         global _LIBSUMO_OWNER
-        cmd = self._command(use_gui, seed, lateral_resolution, time_to_teleport, check_junction_collisions,
-                            extra_args)
+        cmd = self._command(use_gui, seed, lateral_resolution, time_to_teleport, check_junction_collisions, extra_args)
         if backend == "libsumo":
             import libsumo
 
@@ -283,8 +296,10 @@ class SumoSim:
                 )
             try:
                 if libsumo.simulation.isLoaded():
-                    raise SumoSimError("libsumo already has a simulation loaded in this process (opened outside "
-                                       "SumoSim or inherited through fork); use a 'spawn' worker process")
+                    raise SumoSimError(
+                        "libsumo already has a simulation loaded in this process (opened outside "
+                        "SumoSim or inherited through fork); use a 'spawn' worker process"
+                    )
             except AttributeError:  # pragma: no cover - very old libsumo
                 pass
             try:
@@ -327,26 +342,40 @@ class SumoSim:
 
     # ---------------------------------------------------------------------------------- start/stop
 
-    def _command(self, use_gui, seed, lateral_resolution, time_to_teleport, check_junction_collisions,
-                 extra_args) -> list[str]:
+    def _command(
+        self, use_gui, seed, lateral_resolution, time_to_teleport, check_junction_collisions, extra_args
+    ) -> list[str]:
         import sumolib
 
         binary = sumolib.checkBinary("sumo-gui" if use_gui else "sumo")
         cmd = [
             binary,
-            "-n", str(self.files.net),
-            "-r", str(self.files.routes),
-            "-a", str(sumo_net.tls_file(self.files, self.scenario, self.step_length)),
-            "--step-length", f"{self.step_length}",
-            "--seed", str(int(seed)),
-            "--collision.action", "warn",
-            "--collision.check-junctions", "true" if check_junction_collisions else "false",
-            "--collision.mingap-factor", "0",
-            "--time-to-teleport", f"{time_to_teleport}",
-            "--no-step-log", "true",
-            "--no-warnings", "true",
-            "--duration-log.disable", "true",
-            "--xml-validation", "never",
+            "-n",
+            str(self.files.net),
+            "-r",
+            str(self.files.routes),
+            "-a",
+            str(sumo_net.tls_file(self.files, self.scenario, self.step_length)),
+            "--step-length",
+            f"{self.step_length}",
+            "--seed",
+            str(int(seed)),
+            "--collision.action",
+            "warn",
+            "--collision.check-junctions",
+            "true" if check_junction_collisions else "false",
+            "--collision.mingap-factor",
+            "0",
+            "--time-to-teleport",
+            f"{time_to_teleport}",
+            "--no-step-log",
+            "true",
+            "--no-warnings",
+            "true",
+            "--duration-log.disable",
+            "true",
+            "--xml-validation",
+            "never",
         ]
         if lateral_resolution is not None:
             cmd += ["--lateral-resolution", f"{lateral_resolution}"]
@@ -430,8 +459,7 @@ class SumoSim:
                 self._event("ego_removed", eid, "SUMO removed the ego; re-added on the next move_ego")
             lane = res.get(tc.VAR_LANE_ID) if res else None
             # on no lane outside the junction box (inside it, a pose between internal lanes is normal)
-            off = lane == "" and ego.pose is not None and not bool(
-                self.scenario.in_junction(np.array(ego.pose[:2])))
+            off = lane == "" and ego.pose is not None and not bool(self.scenario.in_junction(np.array(ego.pose[:2])))
             if off and not ego.off_road:
                 self._event("ego_off_road", eid, f"the ego at {ego.pose} is on no SUMO lane")
             ego.off_road = off
@@ -450,8 +478,18 @@ class SumoSim:
 
     # ----------------------------------------------------------------------------------------- ego
 
-    def add_ego(self, x: float, y: float, heading: float, speed: float, route_code: str, *,
-                length: float | None = None, width: float | None = None, ego_id: str = EGO_ID) -> bool:
+    def add_ego(
+        self,
+        x: float,
+        y: float,
+        heading: float,
+        speed: float,
+        route_code: str,
+        *,
+        length: float | None = None,
+        width: float | None = None,
+        ego_id: str = EGO_ID,
+    ) -> bool:
         """Insert the ego (centre x, y [m], heading [rad], speed [m/s]) on ``route_code``; placed on the next step.
 
         ``ego_id`` names one of several egos (default: the single ego). Returns False (and records an event)
@@ -460,8 +498,9 @@ class SumoSim:
         if route_code not in self.scenario.routes:
             raise KeyError(f"unknown route {route_code!r}; expected one of {sorted(self.scenario.routes)}")
         v = self.scenario.spec.traffic.vehicle
-        self._egos[ego_id] = _EgoState(route_code, self._route_index[route_code], float(length or v.length_m),
-                                       float(width or v.width_m))
+        self._egos[ego_id] = _EgoState(
+            route_code, self._route_index[route_code], float(length or v.length_m), float(width or v.width_m)
+        )
         return self._add_ego(x, y, heading, speed, ego_id)
 
     def _ego_state(self, ego_id: str) -> _EgoState:
@@ -479,9 +518,15 @@ class SumoSim:
         except self._exc:
             pass
         try:
-            api.vehicle.add(ego_id, ego.route_code, typeID=sumo_net.EGO_TYPE, depart="now",
-                            departLane="best", departPos="base",
-                            departSpeed=f"{max(0.0, float(speed)):.4f}")
+            api.vehicle.add(
+                ego_id,
+                ego.route_code,
+                typeID=sumo_net.EGO_TYPE,
+                depart="now",
+                departLane="best",
+                departPos="base",
+                departSpeed=f"{max(0.0, float(speed)):.4f}",
+            )
             api.vehicle.setSpeedMode(ego_id, 0)
             api.vehicle.setLaneChangeMode(ego_id, 0)
             api.vehicle.setLength(ego_id, ego.length)
@@ -573,8 +618,11 @@ class SumoSim:
         held: set[str] = set()
         # inside the junction box only: before and after it the ego is on a lane SUMO knows, and SUMO's own car
         # following (which may brake harder than decel in an emergency) keeps its followers off it
-        egos = [e for e in self._egos.values()
-                if e.present and e.pose is not None and bool(self.scenario.in_junction(np.array(e.pose[:2])))]
+        egos = [
+            e
+            for e in self._egos.values()
+            if e.present and e.pose is not None and bool(self.scenario.in_junction(np.array(e.pose[:2])))
+        ]
         traffic = self._traffic() if egos else Vehicles.empty()
         held_for_path: set[str] = set()
         if len(traffic):
@@ -612,16 +660,22 @@ class SumoSim:
                 pass  # arrived or removed meanwhile
         self._held = held
 
-    def _held_for_ego_path(self, ego: _EgoState, eligible: np.ndarray, held_before: np.ndarray,
-                           args: tuple) -> np.ndarray:
+    def _held_for_ego_path(
+        self, ego: _EgoState, eligible: np.ndarray, held_before: np.ndarray, args: tuple
+    ) -> np.ndarray:
         """Mask of the ``eligible`` drivers (a crossing phase, before the junction or held already) that wait for
         ``ego``'s path ahead in the junction (``brake_for_ego_path_m``); ``args`` as :func:`ego_in_the_way` takes
         them after the ego's size. One held waits until the ego has left the junction: near the exit its path
         ahead is short, and a car released there drove into it (its turn is not in the corridor's straight line)."""
         v = self.scenario.spec.traffic.vehicle
         out = eligible & held_before
-        ahead = ego_path_ahead(ego.pose, self._route_curvature[ego.route_index], self._exit_heading[ego.route_index],
-                               v.brake_for_ego_path_m, PATH_STEP_M)
+        ahead = ego_path_ahead(
+            ego.pose,
+            self._route_curvature[ego.route_index],
+            self._exit_heading[ego.route_index],
+            v.brake_for_ego_path_m,
+            PATH_STEP_M,
+        )
         for pose in ahead[self.scenario.in_junction(ahead[:, :2])]:
             out |= eligible & ego_in_the_way(pose, ego.length, ego.width, *args, reach_m=math.inf)
         return out
@@ -631,8 +685,9 @@ class SumoSim:
         j = self.scenario.spec.junction
         fx = traffic.x + 0.5 * traffic.length * np.cos(traffic.heading)
         fy = traffic.y + 0.5 * traffic.length * np.sin(traffic.heading)
-        return np.maximum.reduce([np.zeros_like(fx), j.x_range_m[0] - fx, fx - j.x_range_m[1],
-                                  j.y_range_m[0] - fy, fy - j.y_range_m[1]])
+        return np.maximum.reduce(
+            [np.zeros_like(fx), j.x_range_m[0] - fx, fx - j.x_range_m[1], j.y_range_m[0] - fy, fy - j.y_range_m[1]]
+        )
 
     def vehicles(self, ego_id: str = EGO_ID) -> Vehicles:
         """All vehicles except the ego ``ego_id``, as of the last step: the traffic (cached per step), then the
@@ -643,10 +698,16 @@ class SumoSim:
             return traffic
         rows = np.array([(*e.pose, e.route_index, e.length, e.width) for _, e in others], dtype=float)
         cat = lambda a, b: np.concatenate([a, b])  # noqa: E731
-        return Vehicles(x=cat(traffic.x, rows[:, 0]), y=cat(traffic.y, rows[:, 1]),
-                        heading=cat(traffic.heading, rows[:, 2]), speed=cat(traffic.speed, rows[:, 3]),
-                        route=cat(traffic.route, rows[:, 4].astype(int)), length=cat(traffic.length, rows[:, 5]),
-                        width=cat(traffic.width, rows[:, 6]), ids=[*traffic.ids, *(k for k, _ in others)])
+        return Vehicles(
+            x=cat(traffic.x, rows[:, 0]),
+            y=cat(traffic.y, rows[:, 1]),
+            heading=cat(traffic.heading, rows[:, 2]),
+            speed=cat(traffic.speed, rows[:, 3]),
+            route=cat(traffic.route, rows[:, 4].astype(int)),
+            length=cat(traffic.length, rows[:, 5]),
+            width=cat(traffic.width, rows[:, 6]),
+            ids=[*traffic.ids, *(k for k, _ in others)],
+        )
 
     def _traffic(self) -> Vehicles:
         """The SUMO-driven vehicles as of the last step (cached per step)."""
@@ -662,17 +723,34 @@ class SumoSim:
         rows = np.array([(*res[k][P], res[k][A], res[k][S], *meta[k]) for k in ids], dtype=float)
         length = rows[:, 5]
         x, y, h = sumo_to_map(rows[:, 0], rows[:, 1], rows[:, 2], length)
-        self._vehicles_cache = Vehicles(x=x, y=y, heading=h, speed=rows[:, 3], route=rows[:, 4].astype(int),
-                                        length=length, width=rows[:, 6].copy(), ids=ids)
+        self._vehicles_cache = Vehicles(
+            x=x,
+            y=y,
+            heading=h,
+            speed=rows[:, 3],
+            route=rows[:, 4].astype(int),
+            length=length,
+            width=rows[:, 6].copy(),
+            ids=ids,
+        )
         return self._vehicles_cache
 
-    def ego_collisions(self, ego_x: float, ego_y: float, ego_heading: float, ego_length: float,
-                       ego_width: float, vehicles: Vehicles | None = None, ego_id: str = EGO_ID) -> EgoCollisions:
+    def ego_collisions(
+        self,
+        ego_x: float,
+        ego_y: float,
+        ego_heading: float,
+        ego_length: float,
+        ego_width: float,
+        vehicles: Vehicles | None = None,
+        ego_id: str = EGO_ID,
+    ) -> EgoCollisions:
         """Vehicles whose footprint overlaps the ego's rectangle, plus what SUMO reported in the last step."""
         veh = self.vehicles(ego_id) if vehicles is None else vehicles
         if len(veh):
-            mask = rectangles_overlap(ego_x, ego_y, ego_heading, ego_length, ego_width,
-                                      veh.x, veh.y, veh.heading, veh.length, veh.width)
+            mask = rectangles_overlap(
+                ego_x, ego_y, ego_heading, ego_length, ego_width, veh.x, veh.y, veh.heading, veh.length, veh.width
+            )
             idx = np.flatnonzero(mask)
         else:
             idx = np.zeros(0, dtype=int)
@@ -692,8 +770,7 @@ class SumoSim:
             _frm, _mov, group = sumo_net.link_movement(self.scenario, lk)
             self._group_links[group].append(idx)
         prog = api.trafficlight.getProgram(sumo_net.JUNCTION_ID)
-        logic = next(lg for lg in api.trafficlight.getAllProgramLogics(sumo_net.JUNCTION_ID)
-                     if lg.programID == prog)
+        logic = next(lg for lg in api.trafficlight.getAllProgramLogics(sumo_net.JUNCTION_ID) if lg.programID == prog)
         self._phases = [(float(p.duration), p.state) for p in logic.phases]
 
     def _group_code(self, state: str, group: str) -> int:
@@ -734,6 +811,7 @@ class SumoSim:
         return out
 
     # ----------------------------------------------------------------------------------------- misc
+
 
 def light_names(lights: dict[str, tuple[int, float]]) -> dict[str, str]:
     """:meth:`SumoSim.traffic_lights` (group -> (code, seconds to change)) as group -> red / yellow / green."""

@@ -39,8 +39,7 @@ from idc_control.vehicle import VehicleParams, ego_step
 from idc_planning.scenario import GeodeticOrigin
 from idc_planning.settings import setting
 
-from .can_interface import (CanBusSettings, CanMapping, FrameTracker, SupervisedBus, VehicleCanCodec, _Worker,
-                            create_bus)
+from .can_interface import CanBusSettings, CanMapping, FrameTracker, SupervisedBus, VehicleCanCodec, _Worker, create_bus
 from .geodesy import LeverArm, cg_pose_to_rtk
 
 
@@ -72,8 +71,14 @@ class CarCommand(NamedTuple):
 class SimulatedCar:
     """A car driven by CONTROL_CMD frames and reporting its state in CAN frames; no threads, no bus."""
 
-    def __init__(self, codec: VehicleCanCodec, origin: GeodeticOrigin, params: VehicleParams = VehicleParams(),
-                 settings: SimSettings = SimSettings(), state: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        codec: VehicleCanCodec,
+        origin: GeodeticOrigin,
+        params: VehicleParams = VehicleParams(),
+        settings: SimSettings = SimSettings(),
+        state: np.ndarray | None = None,
+    ) -> None:
         self.codec = codec
         self.origin = origin
         self.params = params
@@ -107,8 +112,12 @@ class SimulatedCar:
         if not snap.validity[self._cmd_msg].valid:
             return None
         q = snap.quantities
-        return CarCommand(q["cmd_front_wheel_angle"], q["cmd_acceleration"], bool(q.get("cmd_enable", 1.0)),
-                          bool(q.get("cmd_brake_request", 0.0)))
+        return CarCommand(
+            q["cmd_front_wheel_angle"],
+            q["cmd_acceleration"],
+            bool(q.get("cmd_enable", 1.0)),
+            bool(q.get("cmd_brake_request", 0.0)),
+        )
 
     # -- physics
 
@@ -150,9 +159,13 @@ class SimulatedCar:
             "speed": float(x[2]) + noise(s.speed_noise_mps),
             "yaw_rate": float(x[5]) + noise(s.yaw_rate_noise_rps),
             "steering_wheel_angle": self.delta * self.steering_ratio + noise(s.steering_noise_rad),
-            "latitude": lat, "longitude": lon, "altitude": alt,
-            "heading": heading, "fix_quality": float(s.fix_quality),
-            "driver_engage": float(self.driver_engage), "vehicle_ready": float(self.vehicle_ready),
+            "latitude": lat,
+            "longitude": lon,
+            "altitude": alt,
+            "heading": heading,
+            "fix_quality": float(s.fix_quality),
+            "driver_engage": float(self.driver_engage),
+            "vehicle_ready": float(self.vehicle_ready),
         }
 
     def frames(self, now: float) -> list[can.Message]:
@@ -179,11 +192,20 @@ class SimulatedCar:
         return out
 
 
-def run_vehicle_sim(bus_settings: CanBusSettings, mapping: CanMapping, scenario, settings: SimSettings = SimSettings(),
-                    params: VehicleParams = VehicleParams(), initial_state: np.ndarray | None = None,
-                    stop_event: threading.Event | None = None, clock: Callable[[], float] = time.monotonic,
-                    bus_factory: Callable[[CanBusSettings], can.BusABC] = create_bus, car: SimulatedCar | None = None,
-                    lock: threading.Lock | None = None, duration_s: float | None = None) -> SimulatedCar:
+def run_vehicle_sim(
+    bus_settings: CanBusSettings,
+    mapping: CanMapping,
+    scenario,
+    settings: SimSettings = SimSettings(),
+    params: VehicleParams = VehicleParams(),
+    initial_state: np.ndarray | None = None,
+    stop_event: threading.Event | None = None,
+    clock: Callable[[], float] = time.monotonic,
+    bus_factory: Callable[[CanBusSettings], can.BusABC] = create_bus,
+    car: SimulatedCar | None = None,
+    lock: threading.Lock | None = None,
+    duration_s: float | None = None,
+) -> SimulatedCar:
     """Run a simulated car on a bus until ``stop_event`` is set (or ``duration_s`` passed); returns the car.
 
     ``scenario``: a Scenario (its ``spec.geodetic_origin`` is used) or a GeodeticOrigin. Bus errors are
@@ -232,9 +254,16 @@ class VehicleSimRunner(_Worker):
 
     name = "vehicle-sim"
 
-    def __init__(self, bus_settings: CanBusSettings, mapping: CanMapping, scenario,
-                 settings: SimSettings = SimSettings(), params: VehicleParams = VehicleParams(),
-                 initial_state: np.ndarray | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        bus_settings: CanBusSettings,
+        mapping: CanMapping,
+        scenario,
+        settings: SimSettings = SimSettings(),
+        params: VehicleParams = VehicleParams(),
+        initial_state: np.ndarray | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         super().__init__()
         origin = scenario.spec.geodetic_origin if hasattr(scenario, "spec") else scenario
         self.car = SimulatedCar(VehicleCanCodec(mapping), origin, params, settings, initial_state)
@@ -242,8 +271,15 @@ class VehicleSimRunner(_Worker):
         self.lock = threading.Lock()
 
     def _run(self) -> None:
-        run_vehicle_sim(self.bus_settings, self.mapping, self.car.origin, stop_event=self._stop, clock=self.clock,
-                        car=self.car, lock=self.lock)
+        run_vehicle_sim(
+            self.bus_settings,
+            self.mapping,
+            self.car.origin,
+            stop_event=self._stop,
+            clock=self.clock,
+            car=self.car,
+            lock=self.lock,
+        )
 
     def state(self) -> np.ndarray:
         with self.lock:

@@ -44,8 +44,9 @@ class VehicleSimNode(Node):
         start = np.array([xy[0], xy[1], p("start_speed_mps"), 0.0, lane.heading, 0.0])
         mapping = read_settings(self, CanMapping, "mapping.")
         self.codec = VehicleCanCodec(mapping, resolve_config(mapping.dbc_file))
-        self.car = SimulatedCar(self.codec, scenario.spec.geodetic_origin,
-                                settings=read_settings(self, SimSettings, "sim."), state=start)
+        self.car = SimulatedCar(
+            self.codec, scenario.spec.geodetic_origin, settings=read_settings(self, SimSettings, "sim."), state=start
+        )
         self.bus = create_bus(read_settings(self, CanBusSettings, "can."))
         self.dt = p("step_length_s")
         self.t = 0.0

@@ -44,11 +44,20 @@ VEHICLE_POINTS = "idc/viz/vehicle_points"
 EGO_POSE = "idc/viz/ego_pose"
 EGO_ODOM = "idc/viz/ego_odom"
 TF_TOPIC = "/tf"
-PUBLISHED = {VEHICLE_MARKERS: MarkerArray, EGO_MARKERS: MarkerArray, LIGHT_MARKERS: MarkerArray,
-             VEHICLE_POINTS: PointCloud2, EGO_POSE: PoseStamped, EGO_ODOM: Odometry}
+PUBLISHED = {
+    VEHICLE_MARKERS: MarkerArray,
+    EGO_MARKERS: MarkerArray,
+    LIGHT_MARKERS: MarkerArray,
+    VEHICLE_POINTS: PointCloud2,
+    EGO_POSE: PoseStamped,
+    EGO_ODOM: Odometry,
+}
 #: What other nodes publish for RViz already (planner: candidates, tracker: chosen path and shield horizon).
-FROM_THE_STACK = {"idc/candidate_paths/markers": MarkerArray, "idc/tracker/markers": MarkerArray,
-                  "idc/selected_path": PathMsg}
+FROM_THE_STACK = {
+    "idc/candidate_paths/markers": MarkerArray,
+    "idc/tracker/markers": MarkerArray,
+    "idc/selected_path": PathMsg,
+}
 #: Every topic the shipped RViz and Foxglove layouts draw.
 SHOWN = {**PUBLISHED, **FROM_THE_STACK}
 
@@ -73,14 +82,23 @@ class VizInputQos:
 class FoxgloveSettings:
     """The Foxglove WebSocket server of the viz node (``foxglove-sdk``): a live view without a ROS bridge."""
 
-    enabled: bool = setting(False, doc="serve every drawn topic (and the stack's commands, lights, diagnostics) "
-                                       "to the Foxglove app over WebSocket")
-    host: str = setting("127.0.0.1", doc="address the server binds to; 127.0.0.1 keeps it on this host, "
-                                         "0.0.0.0 serves every interface")
+    enabled: bool = setting(
+        False,
+        doc="serve every drawn topic (and the stack's commands, lights, diagnostics) "
+        "to the Foxglove app over WebSocket",
+    )
+    host: str = setting(
+        "127.0.0.1", doc="address the server binds to; 127.0.0.1 keeps it on this host, 0.0.0.0 serves every interface"
+    )
     port: int = setting(8765, ge=0, le=65535, doc="TCP port; 0 takes a free one (logged at start)")
-    latched_repeat_s: float = setting(1.0, gt=0.0, le=60.0, doc="latched topics (candidate paths, engage state) "
-                                                                "are sent again this often, so that an app that "
-                                                                "connects later shows them [s]")
+    latched_repeat_s: float = setting(
+        1.0,
+        gt=0.0,
+        le=60.0,
+        doc="latched topics (candidate paths, engage state) "
+        "are sent again this often, so that an app that "
+        "connects later shows them [s]",
+    )
 
 
 @dataclass(frozen=True)
@@ -89,21 +107,28 @@ class VizSettings:
 
     ego_length_m: float = setting(4.8, gt=0.0, le=30.0, doc="length of the ego's box [m]")
     ego_width_m: float = setting(2.0, gt=0.0, le=5.0, doc="width of the ego's box [m]")
-    default_length_m: float = setting(4.8, gt=0.0, le=30.0,
-                                      doc="length of a vehicle whose length is missing or not positive [m]")
-    default_width_m: float = setting(2.0, gt=0.0, le=5.0,
-                                     doc="width of a vehicle whose width is missing or not positive [m]")
+    default_length_m: float = setting(
+        4.8, gt=0.0, le=30.0, doc="length of a vehicle whose length is missing or not positive [m]"
+    )
+    default_width_m: float = setting(
+        2.0, gt=0.0, le=5.0, doc="width of a vehicle whose width is missing or not positive [m]"
+    )
     box_height_m: float = setting(1.5, gt=0.0, le=5.0, doc="height of the vehicle and ego boxes [m]")
     labels: bool = setting(True, doc="text labels over vehicles, ego and lamps")
     label_size_m: float = setting(1.2, gt=0.0, le=10.0, doc="text height of the labels [m]")
     lamp_height_m: float = setting(3.0, gt=0.0, le=20.0, doc="height of the lowest lamp of an approach [m]")
     lamp_size_m: float = setting(1.0, gt=0.0, le=5.0, doc="diameter of a lamp [m]")
-    lamp_offset_m: float = setting(1.5, ge=0.0, le=20.0,
-                                   doc="lamps stand this far right of an approach's outermost inbound lane [m]")
+    lamp_offset_m: float = setting(
+        1.5, ge=0.0, le=20.0, doc="lamps stand this far right of an approach's outermost inbound lane [m]"
+    )
     base_frame: str = setting("base_link", doc="child frame of the ego's transform and odometry")
-    max_rate_hz: float = setting(20.0, ge=0.0, le=1000.0,
-                                 doc="each input is drawn at most this often, by the wall clock (a simulation "
-                                     "faster than real time sends more than a viewer shows); 0: every message [Hz]")
+    max_rate_hz: float = setting(
+        20.0,
+        ge=0.0,
+        le=1000.0,
+        doc="each input is drawn at most this often, by the wall clock (a simulation "
+        "faster than real time sends more than a viewer shows); 0: every message [Hz]",
+    )
     foxglove: FoxgloveSettings = setting(FoxgloveSettings())
 
 
@@ -128,8 +153,17 @@ def clear_all(stamp=None) -> Marker:
     return m
 
 
-def box_markers(x: np.ndarray, y: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray,
-                height: float, rgba: Sequence[float], ns: str, stamp=None) -> list[Marker]:
+def box_markers(
+    x: np.ndarray,
+    y: np.ndarray,
+    heading: np.ndarray,
+    length: np.ndarray,
+    width: np.ndarray,
+    height: float,
+    rgba: Sequence[float],
+    ns: str,
+    stamp=None,
+) -> list[Marker]:
     """One CUBE per entry: centre (x, y) [m] at half the height above the ground, yaw ``heading`` [rad], size
     length x width x height [m]."""
     qz, qw = yaw_to_quaternion(np.asarray(heading, dtype=float))
@@ -145,8 +179,16 @@ def box_markers(x: np.ndarray, y: np.ndarray, heading: np.ndarray, length: np.nd
     return out
 
 
-def label_markers(x: np.ndarray, y: np.ndarray, z: float | np.ndarray, texts: Sequence[str], size: float,
-                  ns: str, stamp=None, rgba: Sequence[float] = LABEL_RGBA) -> list[Marker]:
+def label_markers(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: float | np.ndarray,
+    texts: Sequence[str],
+    size: float,
+    ns: str,
+    stamp=None,
+    rgba: Sequence[float] = LABEL_RGBA,
+) -> list[Marker]:
     """One TEXT_VIEW_FACING per entry at (x, y, z) [m], ``size`` [m] high."""
     z = np.broadcast_to(np.asarray(z, dtype=float), (len(x),))
     color = _color(rgba)
@@ -181,13 +223,16 @@ def vehicle_markers(v: VehicleArrays, route_codes: Mapping[int, str], s: VizSett
     x, y = np.asarray(v.x, dtype=float)[ok], np.asarray(v.y, dtype=float)[ok]
     heading = np.nan_to_num(np.asarray(v.heading, dtype=float)[ok], nan=0.0, posinf=0.0, neginf=0.0)
     out = MarkerArray()
-    out.markers = [clear_all(stamp)] + box_markers(x, y, heading, length[ok], width[ok], s.box_height_m,
-                                                   VEHICLE_RGBA, "vehicles", stamp)
+    out.markers = [clear_all(stamp)] + box_markers(
+        x, y, heading, length[ok], width[ok], s.box_height_m, VEHICLE_RGBA, "vehicles", stamp
+    )
     if s.labels:
         routes = np.asarray(v.route)[ok]
         speed = np.asarray(v.speed, dtype=float)[ok]
-        texts = [f"{route_codes.get(int(r), '?')} {sp:.1f} m/s" if math.isfinite(sp) else
-                 f"{route_codes.get(int(r), '?')}" for r, sp in zip(routes, speed)]
+        texts = [
+            f"{route_codes.get(int(r), '?')} {sp:.1f} m/s" if math.isfinite(sp) else f"{route_codes.get(int(r), '?')}"
+            for r, sp in zip(routes, speed)
+        ]
         out.markers += label_markers(x, y, s.box_height_m + 0.8, texts, s.label_size_m, "vehicle_labels", stamp)
     return out
 
@@ -206,8 +251,9 @@ def ego_markers(ego: np.ndarray, s: VizSettings, stamp=None) -> MarkerArray:
     if not ego_is_drawable(ego):
         return out
     x, y, phi = np.array([ego[0]]), np.array([ego[1]]), np.array([ego[4]])
-    out.markers += box_markers(x, y, phi, np.array([s.ego_length_m]), np.array([s.ego_width_m]), s.box_height_m,
-                               EGO_RGBA, "ego", stamp)
+    out.markers += box_markers(
+        x, y, phi, np.array([s.ego_length_m]), np.array([s.ego_width_m]), s.box_height_m, EGO_RGBA, "ego", stamp
+    )
     if s.labels:
         v = float(ego[2])
         text = f"ego {v:.1f} m/s" if math.isfinite(v) else "ego"
@@ -233,8 +279,9 @@ def vehicle_points(v: VehicleArrays, s: VizSettings, stamp=None) -> PointCloud2:
     if stamp is not None:
         msg.header.stamp = stamp
     msg.height, msg.width = 1, n
-    msg.fields = [PointField(name=name, offset=4 * i, datatype=PointField.FLOAT32, count=1)
-                  for i, name in enumerate(POINT_FIELDS)]
+    msg.fields = [
+        PointField(name=name, offset=4 * i, datatype=PointField.FLOAT32, count=1) for i, name in enumerate(POINT_FIELDS)
+    ]
     msg.is_bigendian = False
     msg.point_step = 16
     msg.row_step = 16 * n
@@ -347,9 +394,19 @@ def light_layout(scenario: Scenario, s: VizSettings) -> LightLayout:
         label_z.append(s.lamp_height_m + len(groups) * step + 0.5 * s.label_size_m)
         arm_groups.append(tuple(groups))
     as2 = lambda a: np.asarray(a, dtype=float).reshape(-1, 2)  # noqa: E731
-    return LightLayout(as2(bar_xy), np.asarray(bar_heading, dtype=float), np.asarray(bar_width, dtype=float),
-                       tuple(bar_group), as2(lamp_xy), np.asarray(lamp_z, dtype=float), tuple(lamp_group),
-                       tuple(arm_names), as2(label_xy), np.asarray(label_z, dtype=float), tuple(arm_groups))
+    return LightLayout(
+        as2(bar_xy),
+        np.asarray(bar_heading, dtype=float),
+        np.asarray(bar_width, dtype=float),
+        tuple(bar_group),
+        as2(lamp_xy),
+        np.asarray(lamp_z, dtype=float),
+        tuple(lamp_group),
+        tuple(arm_names),
+        as2(label_xy),
+        np.asarray(label_z, dtype=float),
+        tuple(arm_groups),
+    )
 
 
 def light_rgba(state: str | None) -> tuple[float, float, float, float]:
@@ -366,16 +423,20 @@ def light_text(group: str, state: str | None, seconds: float | None) -> str:
     return f"{group} {state}"
 
 
-def light_markers(layout: LightLayout, states: Mapping[str, str], seconds: Mapping[str, float], s: VizSettings,
-                  stamp=None) -> MarkerArray:
+def light_markers(
+    layout: LightLayout, states: Mapping[str, str], seconds: Mapping[str, float], s: VizSettings, stamp=None
+) -> MarkerArray:
     """Bars (namespace ``light_bars``) and lamps (``lamps``) coloured by ``states`` (group -> red/yellow/green;
     a group missing there is grey), and with ``s.labels`` one label per approach (``light_labels``)."""
     out = MarkerArray()
     out.markers = [clear_all(stamp)]
     for i, group in enumerate(layout.bar_group):
         m = _marker(Marker.CUBE, "light_bars", i, stamp)
-        m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(layout.bar_xy[i, 0]),
-                                                                   float(layout.bar_xy[i, 1]), 0.05)
+        m.pose.position.x, m.pose.position.y, m.pose.position.z = (
+            float(layout.bar_xy[i, 0]),
+            float(layout.bar_xy[i, 1]),
+            0.05,
+        )
         qz, qw = yaw_to_quaternion(float(layout.bar_heading[i]))
         m.pose.orientation.z, m.pose.orientation.w = float(qz), float(qw)
         m.scale.x, m.scale.y, m.scale.z = BAR_DEPTH_M, float(layout.bar_width[i]), 0.1
@@ -389,10 +450,19 @@ def light_markers(layout: LightLayout, states: Mapping[str, str], seconds: Mappi
         m.color = _color(light_rgba(states.get(group)))
         out.markers.append(m)
     if s.labels and layout.arm_names:
-        texts = [f"{arm}: " + ", ".join(light_text(g, states.get(g), seconds.get(g)) for g in groups)
-                 for arm, groups in zip(layout.arm_names, layout.arm_groups)]
-        out.markers += label_markers(layout.arm_label_xy[:, 0], layout.arm_label_xy[:, 1], layout.arm_label_z,
-                                     texts, s.label_size_m, "light_labels", stamp)
+        texts = [
+            f"{arm}: " + ", ".join(light_text(g, states.get(g), seconds.get(g)) for g in groups)
+            for arm, groups in zip(layout.arm_names, layout.arm_groups)
+        ]
+        out.markers += label_markers(
+            layout.arm_label_xy[:, 0],
+            layout.arm_label_xy[:, 1],
+            layout.arm_label_z,
+            texts,
+            s.label_size_m,
+            "light_labels",
+            stamp,
+        )
     return out
 
 

@@ -80,9 +80,14 @@ def _tf_message_type():
 class VizNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("viz", **kwargs)
-        self.declare_parameter("scenario_file", DEFAULT_SCENARIO, ParameterDescriptor(
-            description="scenario YAML (path, or name under config/scenarios): where the lights stand",
-            read_only=True))
+        self.declare_parameter(
+            "scenario_file",
+            DEFAULT_SCENARIO,
+            ParameterDescriptor(
+                description="scenario YAML (path, or name under config/scenarios): where the lights stand",
+                read_only=True,
+            ),
+        )
         declare_settings(self, viz.VizSettings)
         declare_settings(self, viz.VizInputQos, "qos.")
         refuse_unknown_parameters(self)  # every parameter is declared above this line
@@ -105,8 +110,9 @@ class VizNode(Node):
         self.tf_type = tf_type
         self.pub_tf = self.create_publisher(tf_type, viz.TF_TOPIC, 100) if tf_type is not None else None
         self.create_subscription(Odometry, "idc/ego_state", self._on_ego, qos_profile(qos.ego_state))
-        self.create_subscription(PointCloud2, "idc/surrounding_vehicles", self._on_vehicles,
-                                 qos_profile(qos.surrounding_vehicles))
+        self.create_subscription(
+            PointCloud2, "idc/surrounding_vehicles", self._on_vehicles, qos_profile(qos.surrounding_vehicles)
+        )
         self.create_subscription(JointState, "idc/traffic_lights", self._on_lights, qos_profile(qos.traffic_lights))
 
         self.live: FoxgloveLive | None = None
@@ -115,8 +121,10 @@ class VizNode(Node):
         where = f", Foxglove on ws://{self.settings.foxglove.host}:{self.live.port}" if self.live else ""
         self.get_logger().info(f"viz: scenario {scenario.name}, {len(self.layout.bar_group)} light bars{where}")
         if self.pub_tf is None:
-            self.get_logger().info("viz: tf2_msgs is not installed here: no /tf (map -> "
-                                   f"{self.settings.base_frame}); the pose and odometry topics carry the ego")
+            self.get_logger().info(
+                "viz: tf2_msgs is not installed here: no /tf (map -> "
+                f"{self.settings.base_frame}); the pose and odometry topics carry the ego"
+            )
         freeze_parameters(self, lambda name, reason: self._refuse("parameters", f"set_parameters {name}"))
 
     # ------------------------------------------------------------------------------------------ foxglove
@@ -135,8 +143,9 @@ class VizNode(Node):
         live = self.live  # the callbacks keep the server they were made for (destroy_node drops self.live)
         for topic, (kind, is_latched) in RELAYED.items():
             resolved = self._resolved(topic)
-            self.create_subscription(kind, topic, lambda data, t=resolved: live.log(t, data),
-                                     LATCHED if is_latched else RELAY, raw=True)
+            self.create_subscription(
+                kind, topic, lambda data, t=resolved: live.log(t, data), LATCHED if is_latched else RELAY, raw=True
+            )
         self.create_timer(min(self.settings.foxglove.latched_repeat_s, 1.0), live.repeat_latched)
 
     def destroy_node(self) -> None:
@@ -200,9 +209,15 @@ class VizNode(Node):
             self.pub_tf.publish(self.tf_type(transforms=[tf]))
         if self.live is not None:
             r = tf.transform.rotation
-            self.live.log_transform(tf.header.frame_id, tf.child_frame_id, tf.transform.translation.x,
-                                    tf.transform.translation.y, r.z, r.w,
-                                    stamp.sec * 1_000_000_000 + stamp.nanosec)
+            self.live.log_transform(
+                tf.header.frame_id,
+                tf.child_frame_id,
+                tf.transform.translation.x,
+                tf.transform.translation.y,
+                r.z,
+                r.w,
+                stamp.sec * 1_000_000_000 + stamp.nanosec,
+            )
 
     def _on_vehicles(self, msg: PointCloud2) -> None:
         if not self._due("vehicles"):
@@ -220,8 +235,10 @@ class VizNode(Node):
         if not self._due("lights"):
             return
         if len(msg.velocity) not in (0, len(msg.name)) or len(msg.position) != len(msg.name):
-            self._refuse("lights", f"traffic lights with {len(msg.name)} names, {len(msg.position)} states and "
-                                   f"{len(msg.velocity)} times")
+            self._refuse(
+                "lights",
+                f"traffic lights with {len(msg.name)} names, {len(msg.position)} states and {len(msg.velocity)} times",
+            )
             return
         states = decode_lights(msg)
         seconds = dict(zip(msg.name, msg.velocity))

@@ -34,8 +34,11 @@ ARGUMENTS = (
     ("foxglove", "false", "with viz: its Foxglove WebSocket server on 127.0.0.1:8765"),
 )
 #: (package, executable, shipped parameter file) of the car's nodes
-NODES = (("idc_planning", "planner", "planner.yaml"), ("idc_control", "tracker", "tracker.yaml"),
-         ("idc_bridge", "bridge", "bridge.yaml"))
+NODES = (
+    ("idc_planning", "planner", "planner.yaml"),
+    ("idc_control", "tracker", "tracker.yaml"),
+    ("idc_bridge", "bridge", "bridge.yaml"),
+)
 
 
 def _config(package: str, name: str) -> str:
@@ -48,22 +51,56 @@ def _actions(context):
     arg = {name: LaunchConfiguration(name).perform(context) for name, _, _ in ARGUMENTS}
     extra = [arg["params_file"]] if arg["params_file"] else []
     can = {"can.interface": arg["can_interface"], "can.channel": arg["can_channel"]}
-    overrides = {"planner": {"task": arg["task"]}, "tracker": {"task": arg["task"]},
-                 "bridge": {"task": arg["task"], **can}}
-    nodes = [Node(package=pkg, executable=exe, name=exe, namespace=arg["namespace"],
-                  parameters=[_config(pkg, file), overrides[exe], *extra], additional_env=SINGLE_THREADED_MATH,
-                  output="screen") for pkg, exe, file in NODES]
+    overrides = {
+        "planner": {"task": arg["task"]},
+        "tracker": {"task": arg["task"]},
+        "bridge": {"task": arg["task"], **can},
+    }
+    nodes = [
+        Node(
+            package=pkg,
+            executable=exe,
+            name=exe,
+            namespace=arg["namespace"],
+            parameters=[_config(pkg, file), overrides[exe], *extra],
+            additional_env=SINGLE_THREADED_MATH,
+            output="screen",
+        )
+        for pkg, exe, file in NODES
+    ]
     if arg["record"].lower() in ("true", "1", "yes"):
-        nodes.append(Node(package="idc_bridge", executable="recorder", name="recorder", namespace=arg["namespace"],
-                          parameters=[{"output_dir": arg["record_dir"], **can}], output="screen"))
+        nodes.append(
+            Node(
+                package="idc_bridge",
+                executable="recorder",
+                name="recorder",
+                namespace=arg["namespace"],
+                parameters=[{"output_dir": arg["record_dir"], **can}],
+                output="screen",
+            )
+        )
     if arg["viz"].lower() in ("true", "1", "yes"):
-        nodes.append(Node(package="idc_bridge", executable="viz", name="viz", namespace=arg["namespace"],
-                          parameters=[_config("idc_bridge", "viz.yaml"),
-                                      {"foxglove.enabled": arg["foxglove"].lower() in ("true", "1", "yes")}, *extra],
-                          output="screen"))
+        nodes.append(
+            Node(
+                package="idc_bridge",
+                executable="viz",
+                name="viz",
+                namespace=arg["namespace"],
+                parameters=[
+                    _config("idc_bridge", "viz.yaml"),
+                    {"foxglove.enabled": arg["foxglove"].lower() in ("true", "1", "yes")},
+                    *extra,
+                ],
+                output="screen",
+            )
+        )
     return nodes
 
 
 def generate_launch_description():
-    return LaunchDescription([*(DeclareLaunchArgument(n, default_value=d, description=doc) for n, d, doc in ARGUMENTS),
-                              OpaqueFunction(function=_actions)])
+    return LaunchDescription(
+        [
+            *(DeclareLaunchArgument(n, default_value=d, description=doc) for n, d, doc in ARGUMENTS),
+            OpaqueFunction(function=_actions),
+        ]
+    )

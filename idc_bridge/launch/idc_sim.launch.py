@@ -27,8 +27,12 @@ ARGUMENTS = (
     ("namespace", "", "namespace of every node (topics under /<namespace>/idc/...)"),
     ("params_file", "", "extra ROS parameter file for every node, after its shipped one ('' = none)"),
     ("task", "left", "left, straight or right"),
-    ("can_interface", "socketcand", "python-can interface between bridge and vehicle_sim: socketcand (a CAN hub on "
-                                    "this host, started here) or socketcan (a vcan channel)"),
+    (
+        "can_interface",
+        "socketcand",
+        "python-can interface between bridge and vehicle_sim: socketcand (a CAN hub on "
+        "this host, started here) or socketcan (a vcan channel)",
+    ),
     ("can_channel", "vcan_idc", "CAN channel (socketcan: a vcan device)"),
     ("can_port", "29536", "socketcand: the CAN hub's TCP port on 127.0.0.1"),
     ("seed", "7", "SUMO seed"),
@@ -47,31 +51,79 @@ def _actions(context):
     from idc_planning.resources import resolve_config
 
     arg = {name: LaunchConfiguration(name).perform(context) for name, _, _ in ARGUMENTS}
-    specs = sim_nodes(task=arg["task"], seed=int(arg["seed"]), max_steps=int(arg["max_steps"]),
-                      can_interface=arg["can_interface"], can_channel=arg["can_channel"])
+    specs = sim_nodes(
+        task=arg["task"],
+        seed=int(arg["seed"]),
+        max_steps=int(arg["max_steps"]),
+        can_interface=arg["can_interface"],
+        can_channel=arg["can_channel"],
+    )
     env, actions = dict(SINGLE_THREADED_MATH), []
     if arg["can_interface"] == "socketcand":
         env["CAN_CONFIG"] = json.dumps({"host": LOOPBACK, "port": int(arg["can_port"]), "tcp_tune": True})
-        actions.append(ExecuteProcess(cmd=[sys.executable, "-m", "idc_bridge.can_hub", "--port", arg["can_port"]],
-                                      name="can_hub", output="screen"))
+        actions.append(
+            ExecuteProcess(
+                cmd=[sys.executable, "-m", "idc_bridge.can_hub", "--port", arg["can_port"]],
+                name="can_hub",
+                output="screen",
+            )
+        )
     extra = [arg["params_file"]] if arg["params_file"] else []
-    nodes = [Node(package=s.package, executable=s.executable, name=s.name, namespace=arg["namespace"],
-                  parameters=[str(resolve_config(s.params_file)), s.overrides, *extra], additional_env=env,
-                  output="screen") for s in specs]
+    nodes = [
+        Node(
+            package=s.package,
+            executable=s.executable,
+            name=s.name,
+            namespace=arg["namespace"],
+            parameters=[str(resolve_config(s.params_file)), s.overrides, *extra],
+            additional_env=env,
+            output="screen",
+        )
+        for s in specs
+    ]
     if arg["record"].lower() in ("true", "1", "yes"):
-        nodes.insert(0, Node(package="idc_bridge", executable="recorder", name="recorder", namespace=arg["namespace"],
-                             parameters=[{"output_dir": arg["record_dir"], "can.interface": arg["can_interface"],
-                                          "can.channel": arg["can_channel"]}],
-                             additional_env=env, output="screen"))
+        nodes.insert(
+            0,
+            Node(
+                package="idc_bridge",
+                executable="recorder",
+                name="recorder",
+                namespace=arg["namespace"],
+                parameters=[
+                    {
+                        "output_dir": arg["record_dir"],
+                        "can.interface": arg["can_interface"],
+                        "can.channel": arg["can_channel"],
+                    }
+                ],
+                additional_env=env,
+                output="screen",
+            ),
+        )
     if arg["viz"].lower() in ("true", "1", "yes"):
-        nodes.insert(0, Node(package="idc_bridge", executable="viz", name="viz", namespace=arg["namespace"],
-                             parameters=[str(resolve_config("viz.yaml")),
-                                         {"foxglove.enabled": arg["foxglove"].lower() in ("true", "1", "yes")},
-                                         *extra], output="screen"))
+        nodes.insert(
+            0,
+            Node(
+                package="idc_bridge",
+                executable="viz",
+                name="viz",
+                namespace=arg["namespace"],
+                parameters=[
+                    str(resolve_config("viz.yaml")),
+                    {"foxglove.enabled": arg["foxglove"].lower() in ("true", "1", "yes")},
+                    *extra,
+                ],
+                output="screen",
+            ),
+        )
     bridge = nodes.pop()  # the bridge is last in the layout
     return [*actions, *nodes, TimerAction(period=float(arg["bridge_delay_s"]), actions=[bridge])]
 
 
 def generate_launch_description():
-    return LaunchDescription([*(DeclareLaunchArgument(n, default_value=d, description=doc) for n, d, doc in ARGUMENTS),
-                              OpaqueFunction(function=_actions)])
+    return LaunchDescription(
+        [
+            *(DeclareLaunchArgument(n, default_value=d, description=doc) for n, d, doc in ARGUMENTS),
+            OpaqueFunction(function=_actions),
+        ]
+    )

@@ -54,7 +54,6 @@ from .tracker import Tracker, load_tracker  # noqa: E402
 from .vehicle import ego_step  # noqa: E402
 
 
-
 def _pct(a, qs=(50, 95, 99)) -> list[float]:
     a = np.asarray(a) * 1e3
     return [float(np.percentile(a, q)) for q in qs]
@@ -125,11 +124,14 @@ def save_states(path: str | FsPath, states: list[tuple], meta: dict | None = Non
     groups = sorted({g for _, _, lights in states for g in lights})
     counts = np.array([len(v) for _, v, _ in states], dtype=np.int64)
     offset = np.concatenate([[0], np.cumsum(counts)])
-    arrays: dict[str, np.ndarray] = {"ego": np.array([np.asarray(e, float) for e, _, _ in states]).reshape(n, 6),
-                                     "vehicle_offset": offset}
+    arrays: dict[str, np.ndarray] = {
+        "ego": np.array([np.asarray(e, float) for e, _, _ in states]).reshape(n, 6),
+        "vehicle_offset": offset,
+    }
     for f in _VEHICLE_FLOATS:
-        parts = [np.full(len(v), np.nan) if getattr(v, f) is None else np.asarray(getattr(v, f), float)
-                 for _, v, _ in states]
+        parts = [
+            np.full(len(v), np.nan) if getattr(v, f) is None else np.asarray(getattr(v, f), float) for _, v, _ in states
+        ]
         arrays[f"vehicle_{f}"] = np.concatenate(parts) if parts else np.zeros(0)
     routes = [np.asarray(v.route, np.int64) for _, v, _ in states]
     arrays["vehicle_route"] = np.concatenate(routes) if routes else np.zeros(0, np.int64)
@@ -182,11 +184,18 @@ def load_states(path: str | FsPath) -> tuple[list[tuple], dict]:
         problem = f"ego array {ego.shape} {ego.dtype}, expected (N, 6) float64"
     elif off.shape != (n + 1,) or off.dtype.kind != "i" or off[0] != 0 or off[-1] != total or np.any(np.diff(off) < 0):
         problem = f"vehicle_offset {off.shape} inconsistent with {n} cycles and {total} vehicles"
-    elif any(a[f"vehicle_{f}"].shape != (total,) or a[f"vehicle_{f}"].dtype != np.float64 for f in _VEHICLE_FLOATS) \
-            or a["vehicle_route"].shape != (total,) or a["vehicle_route"].dtype.kind != "i":
+    elif (
+        any(a[f"vehicle_{f}"].shape != (total,) or a[f"vehicle_{f}"].dtype != np.float64 for f in _VEHICLE_FLOATS)
+        or a["vehicle_route"].shape != (total,)
+        or a["vehicle_route"].dtype.kind != "i"
+    ):
         problem = "vehicle arrays of different lengths or types"
-    elif not isinstance(groups, list) or lights.shape != (n, len(groups)) or lights.dtype != np.int8 \
-            or np.any((lights < -1) | (lights >= len(LIGHT_CODES))):
+    elif (
+        not isinstance(groups, list)
+        or lights.shape != (n, len(groups))
+        or lights.dtype != np.int8
+        or np.any((lights < -1) | (lights >= len(LIGHT_CODES)))
+    ):
         problem = f"lights {lights.shape} {lights.dtype} inconsistent with groups {groups!r}"
     if problem:
         raise StatesFileError(f"{path}: {problem}")
@@ -194,8 +203,16 @@ def load_states(path: str | FsPath) -> tuple[list[tuple], dict]:
     for i in range(n):
         sl = slice(int(off[i]), int(off[i + 1]))
         x, y, h, v, ln, w = (a[f"vehicle_{f}"][sl] for f in _VEHICLE_FLOATS)
-        veh = VehicleArrays(x, y, h, v, a["vehicle_route"][sl], None if np.isnan(ln).all() and len(ln) else ln,
-                            None if np.isnan(w).all() and len(w) else w, [])
+        veh = VehicleArrays(
+            x,
+            y,
+            h,
+            v,
+            a["vehicle_route"][sl],
+            None if np.isnan(ln).all() and len(ln) else ln,
+            None if np.isnan(w).all() and len(w) else w,
+            [],
+        )
         li = {g: LIGHT_CODES[c] for g, c in zip(groups, lights[i].tolist()) if c >= 0}
         states.append((ego[i].copy(), veh, li))
     return states, meta
@@ -248,8 +265,13 @@ class MessageLoad:
             self._ring.append([{"seq": j, "data": [j]} for j in range(self.objects // 2)])
 
 
-def time_tracker(tracker: Tracker, states: list[tuple], cycles: int | None = None,
-                 gc_policy: GcPolicy | None = None, load_objects: int = 0) -> dict:
+def time_tracker(
+    tracker: Tracker,
+    states: list[tuple],
+    cycles: int | None = None,
+    gc_policy: GcPolicy | None = None,
+    load_objects: int = 0,
+) -> dict:
     """Per-cycle wall and thread CPU time [ms] of :meth:`Tracker.step` over ``cycles`` cycles (default: one per
     state; more repeat the states in order), the shield's decision counts, the wall time by shield outcome
     (``tracker_ms_by_shield``: which cycles make the tail), the worst cycle, and the garbage collections that
@@ -290,32 +312,61 @@ def time_tracker(tracker: Tracker, states: list[tuple], cycles: int | None = Non
     by_status = {str(k): dict(zip(("p50", "p99"), _pct(times[status_a == k], (50, 99)))) for k in names}
     worst, worst_cpu = int(np.argmax(times)), int(np.argmax(cpu))
     out: dict[str, Any] = {
-        "tracker_ms_p50": p50, "tracker_ms_p95": p95, "tracker_ms_p99": p99,
-        "tracker_ms_max": float(np.max(times) * 1e3), "tracker_cpu_ms_p50": c50, "tracker_cpu_ms_p95": c95,
-        "tracker_cpu_ms_p99": c99, "tracker_cpu_ms_max": float(np.max(cpu) * 1e3)}
+        "tracker_ms_p50": p50,
+        "tracker_ms_p95": p95,
+        "tracker_ms_p99": p99,
+        "tracker_ms_max": float(np.max(times) * 1e3),
+        "tracker_cpu_ms_p50": c50,
+        "tracker_cpu_ms_p95": c95,
+        "tracker_cpu_ms_p99": c99,
+        "tracker_cpu_ms_max": float(np.max(cpu) * 1e3),
+    }
     out.update(_quantile_stats("tracker_ms", times))
     out.update(_quantile_stats("tracker_cpu_ms", cpu))
-    out.update({"shield_status_counts": {str(k): int(c) for k, c in zip(names, counts)},
-                "tracker_ms_by_shield": by_status, "states": len(states), "cycles": n,
-                "worst_cycle": {"cycle": worst, "state": worst % len(states), "wall_ms": float(times[worst] * 1e3),
-                                "cpu_ms": float(cpu[worst] * 1e3), "shield": status[worst],
-                                "gc_inside": bool(gc_hit[worst])},
-                "worst_cpu_cycle": {"cycle": worst_cpu, "state": worst_cpu % len(states),
-                                    "wall_ms": float(times[worst_cpu] * 1e3), "cpu_ms": float(cpu[worst_cpu] * 1e3),
-                                    "shield": status[worst_cpu], "gc_inside": bool(gc_hit[worst_cpu])},
-                "gc_policy": "between cycles" if policy.settings.enabled else "automatic",
-                "gc_collections_inside_cycles": policy.collections_in_cycle - gc0,
-                "gc_collections_by_generation": [st["collections"] - c for st, c in zip(gc.get_stats(), stats0)],
-                "load_objects_per_cycle": load.objects,
-                "gc_pause_inside_cycles_ms": 1e3 * (policy.pause_in_cycle_s - pause0),
-                "tracker_ms_max_without_gc_inside": float(times[~gc_hit].max() * 1e3) if (~gc_hit).any() else 0.0,
-                "between_cycles_ms_p99": _pct(between, (99,))[0], "between_cycles_ms_max": float(between.max() * 1e3),
-                "between_cycles_cpu_ms_max": float(between_cpu.max() * 1e3)})
+    out.update(
+        {
+            "shield_status_counts": {str(k): int(c) for k, c in zip(names, counts)},
+            "tracker_ms_by_shield": by_status,
+            "states": len(states),
+            "cycles": n,
+            "worst_cycle": {
+                "cycle": worst,
+                "state": worst % len(states),
+                "wall_ms": float(times[worst] * 1e3),
+                "cpu_ms": float(cpu[worst] * 1e3),
+                "shield": status[worst],
+                "gc_inside": bool(gc_hit[worst]),
+            },
+            "worst_cpu_cycle": {
+                "cycle": worst_cpu,
+                "state": worst_cpu % len(states),
+                "wall_ms": float(times[worst_cpu] * 1e3),
+                "cpu_ms": float(cpu[worst_cpu] * 1e3),
+                "shield": status[worst_cpu],
+                "gc_inside": bool(gc_hit[worst_cpu]),
+            },
+            "gc_policy": "between cycles" if policy.settings.enabled else "automatic",
+            "gc_collections_inside_cycles": policy.collections_in_cycle - gc0,
+            "gc_collections_by_generation": [st["collections"] - c for st, c in zip(gc.get_stats(), stats0)],
+            "load_objects_per_cycle": load.objects,
+            "gc_pause_inside_cycles_ms": 1e3 * (policy.pause_in_cycle_s - pause0),
+            "tracker_ms_max_without_gc_inside": float(times[~gc_hit].max() * 1e3) if (~gc_hit).any() else 0.0,
+            "between_cycles_ms_p99": _pct(between, (99,))[0],
+            "between_cycles_ms_max": float(between.max() * 1e3),
+            "between_cycles_cpu_ms_max": float(between_cpu.max() * 1e3),
+        }
+    )
     return out
 
 
-def time_gc_policies(tracker: Tracker, states: list[tuple], cycles: int, policies: tuple[str, ...],
-                     progress: bool = True, load_objects: int = 0) -> dict:
+def time_gc_policies(
+    tracker: Tracker,
+    states: list[tuple],
+    cycles: int,
+    policies: tuple[str, ...],
+    progress: bool = True,
+    load_objects: int = 0,
+) -> dict:
     """:func:`time_tracker` under Python's automatic collection (``off``) and under :class:`GcPolicy`
     (``on``), in that order; returns ``{policy: numbers}``, with ``full_collection_ms``: one ``gc.collect()``
     of the loaded tracker's heap under the policy (after ``gc.freeze()`` it walks only what came later)."""
@@ -333,20 +384,40 @@ def time_gc_policies(tracker: Tracker, states: list[tuple], cycles: int, policie
             policy.close()
         if progress:
             r = out[name]
-            print(f"gc policy {name}: {r['cycles']} cycles, wall max {r['tracker_ms_max']:.3f} ms "
-                  f"p99.99 {r['tracker_ms_p99_99']:.3f} ms, CPU max {r['tracker_cpu_ms_max']:.3f} ms "
-                  f"p99.99 {r['tracker_cpu_ms_p99_99']:.3f} ms, {r['gc_collections_inside_cycles']} collections "
-                  f"inside cycles ({r['gc_pause_inside_cycles_ms']:.1f} ms), a full collection "
-                  f"{r['full_collection_ms']:.2f} ms", file=sys.stderr)
+            print(
+                f"gc policy {name}: {r['cycles']} cycles, wall max {r['tracker_ms_max']:.3f} ms "
+                f"p99.99 {r['tracker_ms_p99_99']:.3f} ms, CPU max {r['tracker_cpu_ms_max']:.3f} ms "
+                f"p99.99 {r['tracker_cpu_ms_p99_99']:.3f} ms, {r['gc_collections_inside_cycles']} collections "
+                f"inside cycles ({r['gc_pause_inside_cycles_ms']:.1f} ms), a full collection "
+                f"{r['full_collection_ms']:.2f} ms",
+                file=sys.stderr,
+            )
     return out
 
 
 #: what ``bench``'s JSON keeps of each GC policy's run (``gc`` section)
-_GC_KEYS = ("cycles", "gc_policy", "tracker_ms_p50", "tracker_ms_p99", "tracker_ms_p99_9", "tracker_ms_p99_99",
-            "tracker_ms_max", "tracker_cpu_ms_p99_99", "tracker_cpu_ms_max", "worst_cycle", "worst_cpu_cycle",
-            "gc_collections_inside_cycles", "gc_pause_inside_cycles_ms", "gc_collections_by_generation",
-            "load_objects_per_cycle", "full_collection_ms", "tracker_ms_max_without_gc_inside",
-            "between_cycles_ms_p99", "between_cycles_ms_max", "between_cycles_cpu_ms_max")
+_GC_KEYS = (
+    "cycles",
+    "gc_policy",
+    "tracker_ms_p50",
+    "tracker_ms_p99",
+    "tracker_ms_p99_9",
+    "tracker_ms_p99_99",
+    "tracker_ms_max",
+    "tracker_cpu_ms_p99_99",
+    "tracker_cpu_ms_max",
+    "worst_cycle",
+    "worst_cpu_cycle",
+    "gc_collections_inside_cycles",
+    "gc_pause_inside_cycles_ms",
+    "gc_collections_by_generation",
+    "load_objects_per_cycle",
+    "full_collection_ms",
+    "tracker_ms_max_without_gc_inside",
+    "between_cycles_ms_p99",
+    "between_cycles_ms_max",
+    "between_cycles_cpu_ms_max",
+)
 
 
 def cpu_model() -> str:
@@ -406,8 +477,10 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
     qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
     ns = f"/bench{os.getpid()}"
     args = ["--ros-args", "-r", f"__ns:={ns}", "-p", f"scenario_file:={scenario_file}", "-p", f"task:={task}"]
-    procs = [subprocess.Popen([sys.executable, "-m", mod, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-             for mod in ("idc_planning.planner_node", "idc_control.tracker_node")]
+    procs = [
+        subprocess.Popen([sys.executable, "-m", mod, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        for mod in ("idc_planning.planner_node", "idc_control.tracker_node")
+    ]
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     io = rclpy.create_node("bench_io", context=ctx, namespace=ns)
@@ -444,10 +517,16 @@ def time_ros(scenario_file: str, task: str, seconds: float = 8.0, period: float 
         _stop(procs, io, spinner)
     c50, c99 = _pct(lat_cmd, (50, 99)) if lat_cmd else (math.nan, math.nan)
     e50, e99 = _pct(lat_ego, (50, 99)) if lat_ego else (math.nan, math.nan)
-    return {"ros_latency_ms_p99": c99 + e99, "ros_command_latency_ms_p99": c99, "ros_ego_transport_ms_p99": e99,
-            "ros_command_latency_ms_p50": c50, "ros_ego_transport_ms_p50": e50,
-            "timer_jitter_ms_p99": _pct(np.abs(jitter), (99,))[0] if jitter else math.nan,
-            "ros_commands": len(lat_cmd), "ros_seconds": seconds}
+    return {
+        "ros_latency_ms_p99": c99 + e99,
+        "ros_command_latency_ms_p99": c99,
+        "ros_ego_transport_ms_p99": e99,
+        "ros_command_latency_ms_p50": c50,
+        "ros_ego_transport_ms_p50": e50,
+        "timer_jitter_ms_p99": _pct(np.abs(jitter), (99,))[0] if jitter else math.nan,
+        "ros_commands": len(lat_cmd),
+        "ros_seconds": seconds,
+    }
 
 
 def _publish_and_measure(publish, first: list, samples: tuple[list, ...], seconds: float, period: float) -> None:
@@ -533,8 +612,11 @@ def time_ros_echo(seconds: float = 8.0, period: float = 0.1) -> dict:
 
     qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
     ns = f"/bench_echo{os.getpid()}"
-    proc = subprocess.Popen([sys.executable, "-m", "idc_control.bench", "--echo-node", ns],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "idc_control.bench", "--echo-node", ns],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     io = rclpy.create_node("bench_echo_io", context=ctx, namespace=ns)
@@ -550,8 +632,9 @@ def time_ros_echo(seconds: float = 8.0, period: float = 0.1) -> dict:
     spinner = _spin_in_thread(io)
     ego = np.zeros(6)
     try:
-        _publish_and_measure(lambda: pub.publish(encode_ego_state(ego, clock.now().to_msg())), trips, (trips,),
-                             seconds, period)
+        _publish_and_measure(
+            lambda: pub.publish(encode_ego_state(ego, clock.now().to_msg())), trips, (trips,), seconds, period
+        )
     finally:
         _stop([proc], io, spinner)
     p50, p99 = _pct(trips, (50, 99)) if trips else (math.nan, math.nan)
@@ -565,22 +648,39 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", help="default: config/models/<task>.pt")
     ap.add_argument("--states", type=int, default=10000, help="recorded SUMO states timed (default: %(default)s)")
     ap.add_argument("--states-file", help="keep the recorded states in this .npz file, or time the states it holds")
-    ap.add_argument("--cycles", type=int, default=100_000,
-                    help="tracker cycles timed, the recorded states repeated in order to reach it (default: "
-                         "%(default)s; at least --states)")
-    ap.add_argument("--gc-policy", choices=("both", "on", "off"), default="both",
-                    help="garbage collection while timing: off = Python's automatic collection, on = "
-                         "idc_control.realtime.GcPolicy (frozen start-up heap, collection between cycles), both = "
-                         "off then on; the headline numbers are the last (default: %(default)s)")
-    ap.add_argument("--gc-load", type=int, default=0, metavar="OBJECTS",
-                    help="container objects allocated between cycles and kept for 100 cycles, as a node's "
-                         "message traffic (default: %(default)s; 1000 makes the automatic collector run about "
-                         "every cycle)")
+    ap.add_argument(
+        "--cycles",
+        type=int,
+        default=100_000,
+        help="tracker cycles timed, the recorded states repeated in order to reach it (default: "
+        "%(default)s; at least --states)",
+    )
+    ap.add_argument(
+        "--gc-policy",
+        choices=("both", "on", "off"),
+        default="both",
+        help="garbage collection while timing: off = Python's automatic collection, on = "
+        "idc_control.realtime.GcPolicy (frozen start-up heap, collection between cycles), both = "
+        "off then on; the headline numbers are the last (default: %(default)s)",
+    )
+    ap.add_argument(
+        "--gc-load",
+        type=int,
+        default=0,
+        metavar="OBJECTS",
+        help="container objects allocated between cycles and kept for 100 cycles, as a node's "
+        "message traffic (default: %(default)s; 1000 makes the automatic collector run about "
+        "every cycle)",
+    )
     ap.add_argument("--mpc-states", type=int, default=300, help="states also solved by the MPC (0: skip)")
     ap.add_argument("--ros-seconds", type=float, default=8.0, help="ROS latency/jitter run length (0: skip)")
     ap.add_argument("--json", help="write the numbers here")
-    ap.add_argument("--no-compare-solver", dest="compare_solver", action="store_false",
-                    help="skip timing the same states with the shield's other QP solver (daqp / osqp)")
+    ap.add_argument(
+        "--no-compare-solver",
+        dest="compare_solver",
+        action="store_false",
+        help="skip timing the same states with the shield's other QP solver (daqp / osqp)",
+    )
     ap.add_argument("--echo-node", metavar="NAMESPACE", help=argparse.SUPPRESS)  # the echo process itself
     args = ap.parse_args(argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -596,8 +696,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     policies = ("off", "on") if args.gc_policy == "both" else (args.gc_policy,)
-    by_policy = time_gc_policies(tracker, states, max(args.cycles, len(states)), policies,
-                                 load_objects=args.gc_load)
+    by_policy = time_gc_policies(tracker, states, max(args.cycles, len(states)), policies, load_objects=args.gc_load)
     out = dict(by_policy[policies[-1]])
     out["gc"] = {name: {k: r[k] for k in _GC_KEYS} for name, r in by_policy.items()}
     out["shield_solver"] = tracker.settings.shield.solver
@@ -609,19 +708,36 @@ def main(argv: list[str] | None = None) -> int:
         alt_tracker = load_tracker(ckpt, scenario, args.task, settings)
         alt_tracker.set_candidates(tracker.paths)
         alt = time_tracker(alt_tracker, states)
-        out.update({f"{other}_{k}": alt[k] for k in ("tracker_ms_p50", "tracker_ms_p95", "tracker_ms_p99",
-                                                     "tracker_ms_max", "tracker_cpu_ms_p99", "shield_status_counts")})
+        out.update(
+            {
+                f"{other}_{k}": alt[k]
+                for k in (
+                    "tracker_ms_p50",
+                    "tracker_ms_p95",
+                    "tracker_ms_p99",
+                    "tracker_ms_max",
+                    "tracker_cpu_ms_p99",
+                    "shield_status_counts",
+                )
+            }
+        )
         print(json.dumps({k: v for k, v in out.items() if k.startswith(other)}))
     if args.mpc_states:
         out.update(time_mpc(tracker, states, args.mpc_states))
         out["mpc_over_tracker_p50"] = out["mpc_ms_p50"] / out["tracker_ms_p50"]
-        print(json.dumps({k: out[k] for k in ("mpc_ms_p50", "mpc_ms_p99", "mpc_over_tracker_p50",
-                                               "same_path_fraction")}))
+        print(
+            json.dumps({k: out[k] for k in ("mpc_ms_p50", "mpc_ms_p99", "mpc_over_tracker_p50", "same_path_fraction")})
+        )
     if args.ros_seconds:
         out.update(time_ros(str(resolve_config(args.scenario)), args.task, args.ros_seconds))
         out.update(time_ros_echo(args.ros_seconds))
-    out["goals"] = {"tracker_ms_p99": 0.5, "mpc_over_tracker_p50": 100, "ros_latency_ms_p99": 2.0,
-                    "timer_jitter_ms_p99": 1.0, "tracker_ms_max": 5.0}
+    out["goals"] = {
+        "tracker_ms_p99": 0.5,
+        "mpc_over_tracker_p50": 100,
+        "ros_latency_ms_p99": 2.0,
+        "timer_jitter_ms_p99": 1.0,
+        "tracker_ms_max": 5.0,
+    }
     print(json.dumps(out, indent=2))
     if args.json:
         FsPath(args.json).parent.mkdir(parents=True, exist_ok=True)

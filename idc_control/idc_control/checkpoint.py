@@ -47,8 +47,13 @@ class CheckpointError(ValueError):
 
 
 def contract(ctx: TaskContext, hidden: tuple[int, ...], scaling) -> dict[str, Any]:
-    return {"format": FORMAT, "observation": ctx.describe(), "hidden": list(hidden),
-            "action_scale": list(scaling.scale), "action_offset": list(scaling.offset)}
+    return {
+        "format": FORMAT,
+        "observation": ctx.describe(),
+        "hidden": list(hidden),
+        "action_scale": list(scaling.scale),
+        "action_offset": list(scaling.offset),
+    }
 
 
 _CONTRACT = ("hidden", "action_scale", "action_offset")  # what contract() writes besides format and observation
@@ -62,13 +67,15 @@ def _check_identity(meta: dict, want: dict, source: str) -> None:
         raise CheckpointError(f"{source}: not an IDC checkpoint (format {meta.get('format')!r}, expected {FORMAT!r})")
     obs = meta.get("observation")
     lacking = [k for k in _CONTRACT if k not in meta] + (
-        [f"observation.{k}" for k in _OBSERVATION if k not in obs] if isinstance(obs, dict) else ["observation"])
+        [f"observation.{k}" for k in _OBSERVATION if k not in obs] if isinstance(obs, dict) else ["observation"]
+    )
     if lacking or not isinstance(obs, dict):  # obs not a dict: "observation" is lacking
         raise CheckpointError(f"{source}: not an IDC checkpoint (its metadata lacks {', '.join(lacking)})")
     for key in ("scenario", "task"):
         if obs[key] != want[key]:
             raise CheckpointError(
-                f"{source}: trained for {key} {obs[key]!r}, but this tracker runs {key} {want[key]!r}")
+                f"{source}: trained for {key} {obs[key]!r}, but this tracker runs {key} {want[key]!r}"
+            )
 
 
 def check_contract(meta: dict, ctx: TaskContext, source: str, same_geometry: bool = True) -> None:
@@ -81,21 +88,27 @@ def check_contract(meta: dict, ctx: TaskContext, source: str, same_geometry: boo
     _check_identity(meta, want, source)
     obs = meta["observation"]
     if obs["names"] != want["names"]:  # before the hash: a changed layout also changes the task's hash
-        diff = next((i for i, (a, b) in enumerate(zip(obs["names"], want["names"])) if a != b),
-                    min(len(obs["names"]), len(want["names"])))
+        diff = next(
+            (i for i, (a, b) in enumerate(zip(obs["names"], want["names"])) if a != b),
+            min(len(obs["names"]), len(want["names"])),
+        )
         name = lambda names: repr(names[diff]) if diff < len(names) else "nothing"  # noqa: E731
         raise CheckpointError(
             f"{source}: observation layout differs at entry {diff} ({name(obs['names'])} in the checkpoint, "
             f"{name(want['names'])} here; checkpoint has {len(obs['names'])} entries, this configuration "
-            f"{len(want['names'])}); retrain or use the matching encoder settings")
+            f"{len(want['names'])}); retrain or use the matching encoder settings"
+        )
     if obs["geometry_hash"] != want["geometry_hash"] and same_geometry:
-        raise CheckpointError(f"{source}: trained for scenario geometry hash {obs['geometry_hash']!r}, but this "
-                              f"tracker runs scenario geometry hash {want['geometry_hash']!r}")
+        raise CheckpointError(
+            f"{source}: trained for scenario geometry hash {obs['geometry_hash']!r}, but this "
+            f"tracker runs scenario geometry hash {want['geometry_hash']!r}"
+        )
     walls = obs.get("yield_walls", [])  # checkpoints from before yield walls: none
     if walls != want["yield_walls"] and same_geometry:
         raise CheckpointError(
             f"{source}: trained with yield walls for {walls or 'no route'}, but this tracker shows them for "
-            f"{want['yield_walls'] or 'no route'} (scenario tasks.{ctx.task}.yield_to, encoder yield_wall)")
+            f"{want['yield_walls'] or 'no route'} (scenario tasks.{ctx.task}.yield_to, encoder yield_wall)"
+        )
     if not np.allclose(obs["scale"], want["scale"]):
         raise CheckpointError(f"{source}: observation scaling differs from this configuration")
 
@@ -160,8 +173,10 @@ def plain_data(value: Any, where: str = "checkpoint") -> Any:
     if isinstance(value, (list, tuple)):
         items = [plain_data(v, f"{where}[{i}]") for i, v in enumerate(value)]
         return items if isinstance(value, list) else tuple(items)
-    raise TypeError(f"{where}: {type(value).__module__}.{type(value).__qualname__} is not plain data "
-                    "(tensors, numbers, strings, lists, tuples, dicts)")
+    raise TypeError(
+        f"{where}: {type(value).__module__}.{type(value).__qualname__} is not plain data "
+        "(tensors, numbers, strings, lists, tuples, dicts)"
+    )
 
 
 def file_digest(data: bytes) -> str:
@@ -208,8 +223,7 @@ def _refusal(exc: BaseException, what: str) -> str:
     text = str(exc)
     glob = re.search(r"GLOBAL ([\w.]+)", text)
     if glob:
-        return (f"refused: loading it would run Python code ({glob.group(1)}); only tensors and plain data "
-                "are read")
+        return f"refused: loading it would run Python code ({glob.group(1)}); only tensors and plain data are read"
     if "central directory" in text or "zip archive" in text:
         return f"unreadable {what}: not a complete zip archive (truncated, or another kind of file)"
     if isinstance(exc, EOFError):
@@ -221,8 +235,12 @@ def _refusal(exc: BaseException, what: str) -> str:
     return f"unreadable {what}: {type(exc).__name__}{': ' + first if first else ''}"
 
 
-def load_file(path: str | Path, what: str = "checkpoint", manifest: str | Path | None = None,
-              map_location: str | torch.device = "cpu") -> dict:
+def load_file(
+    path: str | Path,
+    what: str = "checkpoint",
+    manifest: str | Path | None = None,
+    map_location: str | torch.device = "cpu",
+) -> dict:
     """The dictionary saved at ``path`` by :func:`write_checkpoint` (or a training state), read without running
     any code from the file: ``torch.load(weights_only=True)`` builds only tensors and plain data.
 
@@ -287,8 +305,9 @@ def fill_modules(path: str | Path, data: dict, modules: dict[str, torch.nn.Modul
         module.eval()
 
 
-def load_policy(path: str | Path, ctx: TaskContext, same_geometry: bool = True,
-                manifest: str | Path | None = None) -> Policy:
+def load_policy(
+    path: str | Path, ctx: TaskContext, same_geometry: bool = True, manifest: str | Path | None = None
+) -> Policy:
     """Load and validate a checkpoint for ``ctx``; raises :class:`CheckpointError` with the reason.
     ``same_geometry``: see :func:`check_contract`; ``manifest``: see :func:`load_file`."""
     path = Path(path)
@@ -319,8 +338,10 @@ def widen_inputs(state: dict, old_names: list[str], new_names: list[str]) -> dic
     new_index = {n: i for i, n in enumerate(new_names)}
     lost = [n for n in old_names if n not in new_index]
     if lost:
-        raise CheckpointError(f"this configuration's observation lacks {lost[:4]} ({len(lost)} entries): "
-                              "only entries may be added to widen a checkpoint")
+        raise CheckpointError(
+            f"this configuration's observation lacks {lost[:4]} ({len(lost)} entries): "
+            "only entries may be added to widen a checkpoint"
+        )
     cols = torch.as_tensor([new_index[n] for n in old_names])
     out, n_old, n_new = dict(state), len(old_names), len(new_names)
     for key, w in state.items():
@@ -373,8 +394,11 @@ def widen_checkpoint(data: dict, ctx: TaskContext, source: str) -> tuple[dict, l
         raise CheckpointError(f"{source}: {exc}") from None
     scale = np.asarray(want["scale"], float)  # the new entries' scales; the old ones are checked by check_contract
     scale[[want["names"].index(n) for n in obs["names"]]] = obs["scale"]
-    out["meta"] = {**meta, "observation": {**obs, "names": want["names"], "scale": scale.tolist(),
-                                           "slots": want["slots"]}, "widened_from": obs["names"]}
+    out["meta"] = {
+        **meta,
+        "observation": {**obs, "names": want["names"], "scale": scale.tolist(), "slots": want["slots"]},
+        "widened_from": obs["names"],
+    }
     return out, added
 
 
@@ -393,14 +417,18 @@ def rehash_widened(data: dict, ctx: TaskContext, source: str) -> dict:
     former = meta.get("widened_from")
     if former is None or obs["geometry_hash"] == want["geometry_hash"]:
         return data
-    former_slots = [head.rstrip("0123456789") for head, _, field in (n.partition(".") for n in former)
-                    if field == "x" and head[-1:].isdigit()]
+    former_slots = [
+        head.rstrip("0123456789")
+        for head, _, field in (n.partition(".") for n in former)
+        if field == "x" and head[-1:].isdigit()
+    ]
     expected = ctx.scenario.task_geometry_hash(ctx.task, _interest_groups(former_slots))
     if obs["geometry_hash"] != expected:
         raise CheckpointError(
             f"{source}: trained for scenario geometry hash {obs['geometry_hash']!r}, which is not this scenario's "
             f"task {ctx.task!r} with its former interested groups ({expected!r}): the geometry changed, not only "
-            "the watched routes; retrain, or start a run from it with `train --init-from`")
+            "the watched routes; retrain, or start a run from it with `train --init-from`"
+        )
     return {**data, "meta": {**meta, "observation": {**obs, "geometry_hash": want["geometry_hash"]}}}
 
 

@@ -37,9 +37,12 @@ class ConstraintSettings:
     road_margin_m: float = setting(1.0, ge=0.0, doc="circle centre distance kept from road edges [m]")
     eps: float = setting(1e-4, gt=0.0, doc="sqrt(d^2 + eps) keeps gradients finite at d = 0 [m^2]")
     speed_limit_mps: float = setting(
-        9.0, gt=0.0, doc="ego speeds above this are a rule violation, penalized with the road edges [m/s]; "
-                         "without it the left-turn policy learned to rush the junction at 11 m/s (path 8 m/s) "
-                         "to clear it before the constant-speed predictions of oncoming traffic arrive")
+        9.0,
+        gt=0.0,
+        doc="ego speeds above this are a rule violation, penalized with the road edges [m/s]; "
+        "without it the left-turn policy learned to rush the junction at 11 m/s (path 8 m/s) "
+        "to clear it before the constant-speed predictions of oncoming traffic arrive",
+    )
 
 
 @dataclass(frozen=True)
@@ -68,13 +71,21 @@ class RoadBounds:
         da = (math.cos(math.radians(a.direction_deg)), math.sin(math.radians(a.direction_deg)))
         db = (math.cos(math.radians(b.direction_deg)), math.sin(math.radians(b.direction_deg)))
         half = 0.5 * lane.width_m
-        return cls(da, a.stop_line_m, (lane.offset_m - half, lane.offset_m + half),
-                   db, b.stop_line_m, (0.0, sum(ln.width_m for ln in b.lanes_out)))
+        return cls(
+            da,
+            a.stop_line_m,
+            (lane.offset_m - half, lane.offset_m + half),
+            db,
+            b.stop_line_m,
+            (0.0, sum(ln.width_m for ln in b.lanes_out)),
+        )
 
     def arms(self):
         """(outward direction, line distance, lateral range, sign of the lateral axis) of entry and exit."""
-        return ((self.entry_dir, self.entry_stop, self.entry_range, 1.0),
-                (self.exit_dir, self.exit_stop, self.exit_range, -1.0))
+        return (
+            (self.entry_dir, self.entry_stop, self.entry_range, 1.0),
+            (self.exit_dir, self.exit_stop, self.exit_range, -1.0),
+        )
 
 
 def circles(xy: Any, phi: Any, offset: float):
@@ -125,8 +136,14 @@ def collided(ego: np.ndarray, others: np.ndarray, s: ConstraintSettings) -> Any:
     return (vehicle_distances(ego, others, s) < s.collision_distance_m).any(-1).any(-1)
 
 
-def overlapping(ego: np.ndarray, x: np.ndarray, y: np.ndarray, heading: np.ndarray, distance_m: float,
-                s: ConstraintSettings = ConstraintSettings()) -> np.ndarray:
+def overlapping(
+    ego: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    heading: np.ndarray,
+    distance_m: float,
+    s: ConstraintSettings = ConstraintSettings(),
+) -> np.ndarray:
     """Indices of vehicles (centre x, y [m], heading [rad]) with a circle closer than ``distance_m`` to one of
     the ego's: where the ego cannot be placed (start states, re-insertion into traffic)."""
     if not len(x):
@@ -136,6 +153,7 @@ def overlapping(ego: np.ndarray, x: np.ndarray, y: np.ndarray, heading: np.ndarr
 
 
 # Compiled (numba) twins for the shield, one ego state at a time (tested against the functions above).
+
 
 @nb.njit(cache=True)
 def pair_distances(x, others, offset, out):

@@ -44,6 +44,13 @@ class CostWeights:
 
 def stage_cost(ego: Any, u: Any, delta_p: Any, delta_phi: Any, delta_v: Any, w: CostWeights) -> Any:
     """l(s, u) (...,) for ego states (..., 6), physical controls (..., 2) and the path errors (...,)."""
-    return (w.w_p * delta_p**2 + w.w_v * delta_v**2 + w.w_vlat * ego[..., 3] ** 2 + w.w_phi * delta_phi**2
-            + w.w_omega * ego[..., 5] ** 2 + w.w_delta * u[..., 0] ** 2 + w.w_a * u[..., 1] ** 2
-            + w.w_alat * (ego[..., 2] * ego[..., 5]) ** 2)
+    return (
+        w.w_p * delta_p**2
+        + w.w_v * delta_v**2
+        + w.w_vlat * ego[..., 3] ** 2
+        + w.w_phi * delta_phi**2
+        + w.w_omega * ego[..., 5] ** 2
+        + w.w_delta * u[..., 0] ** 2
+        + w.w_a * u[..., 1] ** 2
+        + w.w_alat * (ego[..., 2] * ego[..., 5]) ** 2
+    )

@@ -53,8 +53,10 @@ def encode(ctx: TaskContext, sit: Situation, arrays: PathArrays, ref: tuple | No
     batch_shape = ego.shape[:-1]
     slots = sit.others if ctx.settings.frame == "map" else slots_in_ego_frame(ctx, ego, sit.others)
     others = slots.reshape(*batch_shape, -1)
-    preview = [wrap_angle(_gather_heading_ahead(arrays, sit.path_index, sit.segment, d) - ego[..., 4])
-               for d in ctx.settings.preview_m]
+    preview = [
+        wrap_angle(_gather_heading_ahead(arrays, sit.path_index, sit.segment, d) - ego[..., 4])
+        for d in ctx.settings.preview_m
+    ]
     parts = [ego_feat, others, xp.stack([dp, dphi, dv] + preview, -1)]
     obs = xp.concatenate(parts, -1) if xp is np else xp.cat(parts, -1)
     return obs * (ctx.layout.scale if xp is np else _as_tensor(ctx.layout.scale, obs))
@@ -73,7 +75,7 @@ def slots_in_ego_frame(ctx: TaskContext, ego: Any, others: Any) -> Any:
     dx, dy = others[..., 0] - ego[..., 0:1], others[..., 1] - ego[..., 1:2]
     rel = xp.stack([c * dx + s * dy, c * dy - s * dx, others[..., 2], wrap_angle(others[..., 3] - phi)], -1)
     off = others[..., :2] - ph
-    empty = (off[..., 0] ** 2 + off[..., 1] ** 2 < ctx.empty_slot_radius_m ** 2)[..., None]
+    empty = (off[..., 0] ** 2 + off[..., 1] ** 2 < ctx.empty_slot_radius_m**2)[..., None]
     return xp.where(empty, empty_row, rel)
 
 

@@ -121,11 +121,20 @@ class Campaign:
 
     def finding(self, index: int, case: Case, problem: str, detail: str = "") -> None:
         if len(self.findings) < FINDINGS_KEPT:
-            self.findings.append({"case": index, "kind": case.kind, "what": case.what, "problem": problem,
-                                  "detail": detail[:300]})
+            self.findings.append(
+                {"case": index, "kind": case.kind, "what": case.what, "problem": problem, "detail": detail[:300]}
+            )
 
-    def record(self, index: int, case: Case, result: Any = None, error: BaseException | None = None,
-               command: Any = None, seconds: float = 0.0, cpu_seconds: float = math.nan) -> str:
+    def record(
+        self,
+        index: int,
+        case: Case,
+        result: Any = None,
+        error: BaseException | None = None,
+        command: Any = None,
+        seconds: float = 0.0,
+        cpu_seconds: float = math.nan,
+    ) -> str:
         """Count one call's outcome (its wall and thread CPU time [s]); returns it (``accepted``, ``refused``,
         ``escaped``, ``bad_refusal``, ``non_finite``, ``out_of_limits``)."""
         self.cases += 1
@@ -159,25 +168,49 @@ class Campaign:
 
     @property
     def findings_count(self) -> int:
-        return (sum(self.escaped.values()) + sum(self.bad_refusals.values()) + self.non_finite_commands
-                + self.out_of_limit_commands + sum(v for k, v in self.extra.items() if k in FINDING_COUNTERS))
+        return (
+            sum(self.escaped.values())
+            + sum(self.bad_refusals.values())
+            + self.non_finite_commands
+            + self.out_of_limit_commands
+            + sum(v for k, v in self.extra.items() if k in FINDING_COUNTERS)
+        )
 
     def summary(self, wall_s: float) -> dict:
         t = np.asarray(self.times) * 1e3
-        p50, p99 = (np.percentile(t, (50, 99)) if len(t) else (math.nan, math.nan))
+        p50, p99 = np.percentile(t, (50, 99)) if len(t) else (math.nan, math.nan)
         kinds, cpu = np.asarray(self.kinds), np.asarray(self.cpu_times) * 1e3
-        by_kind = {k: {"p99": float(np.percentile(t[kinds == k], 99)), "max": float(t[kinds == k].max())}
-                   for k in KINDS if (kinds == k).any()}
-        return {"target": self.target, "cases": self.cases, "findings": self.findings_count,
-                "escaped": self.escaped, "refused": self.refused, "bad_refusals": self.bad_refusals,
-                "non_finite_commands": self.non_finite_commands, "out_of_limit_commands": self.out_of_limit_commands,
-                **self.extra, "by_kind": self.by_kind, "malformed": self.malformed, "limits": vars(self.limits),
-                "cycle_ms": {"p50": float(p50), "p99": float(p99), "max": float(t.max()) if len(t) else math.nan},
-                "cycle_ms_by_kind": by_kind,
-                "cycle_cpu_ms": {"p50": float(np.nanpercentile(cpu, 50)), "p99": float(np.nanpercentile(cpu, 99)),
-                                 "max": float(np.nanmax(cpu))} if np.isfinite(cpu).any() else {},
-                "wall_s": wall_s, "cases_per_s": self.cases / wall_s if wall_s > 0 else math.nan,
-                "first_findings": self.findings}
+        by_kind = {
+            k: {"p99": float(np.percentile(t[kinds == k], 99)), "max": float(t[kinds == k].max())}
+            for k in KINDS
+            if (kinds == k).any()
+        }
+        return {
+            "target": self.target,
+            "cases": self.cases,
+            "findings": self.findings_count,
+            "escaped": self.escaped,
+            "refused": self.refused,
+            "bad_refusals": self.bad_refusals,
+            "non_finite_commands": self.non_finite_commands,
+            "out_of_limit_commands": self.out_of_limit_commands,
+            **self.extra,
+            "by_kind": self.by_kind,
+            "malformed": self.malformed,
+            "limits": vars(self.limits),
+            "cycle_ms": {"p50": float(p50), "p99": float(p99), "max": float(t.max()) if len(t) else math.nan},
+            "cycle_ms_by_kind": by_kind,
+            "cycle_cpu_ms": {
+                "p50": float(np.nanpercentile(cpu, 50)),
+                "p99": float(np.nanpercentile(cpu, 99)),
+                "max": float(np.nanmax(cpu)),
+            }
+            if np.isfinite(cpu).any()
+            else {},
+            "wall_s": wall_s,
+            "cases_per_s": self.cases / wall_s if wall_s > 0 else math.nan,
+            "first_findings": self.findings,
+        }
 
 
 #: target-specific counters that are findings
@@ -232,18 +265,29 @@ class TrackerCases:
             lights[self.groups[int(r.integers(len(self.groups)))]] = LIGHTS[int(r.integers(3))]
             what += ", light changed"
         m = len(x)
-        return Case("realistic", what, (ego, VehicleArrays(x, y, heading, speed, route, np.full(m, 4.8),
-                                                           np.full(m, 1.8)), lights))
+        return Case(
+            "realistic",
+            what,
+            (ego, VehicleArrays(x, y, heading, speed, route, np.full(m, 4.8), np.full(m, 1.8)), lights),
+        )
 
     def random(self) -> Case:
         r = self.rng
         xy = r.uniform(self.lo, self.hi)
-        ego = np.array([xy[0], xy[1], r.uniform(0, 15), r.normal(0, 0.3), r.uniform(-math.pi, math.pi),
-                        r.normal(0, 0.2)])
+        ego = np.array(
+            [xy[0], xy[1], r.uniform(0, 15), r.normal(0, 0.3), r.uniform(-math.pi, math.pi), r.normal(0, 0.2)]
+        )
         m = int(r.integers(0, 40))
         pts = r.uniform(self.lo, self.hi, (m, 2))
-        v = VehicleArrays(pts[:, 0], pts[:, 1], r.uniform(-math.pi, math.pi, m), r.uniform(0, 20, m),
-                          r.integers(-1, self.n_routes, m), r.uniform(3, 12, m), r.uniform(1.5, 2.6, m))
+        v = VehicleArrays(
+            pts[:, 0],
+            pts[:, 1],
+            r.uniform(-math.pi, math.pi, m),
+            r.uniform(0, 20, m),
+            r.integers(-1, self.n_routes, m),
+            r.uniform(3, 12, m),
+            r.uniform(1.5, 2.6, m),
+        )
         lights = {g: LIGHTS[int(r.integers(3))] for g in self.groups}
         return Case("random", f"{m} vehicles anywhere", (ego, v, lights))
 
@@ -252,8 +296,9 @@ class TrackerCases:
         base = self.realistic() if r.random() < 0.7 else self.random()
         ego, v, lights = base.args
         ego = ego.copy()
-        fields = {f: np.array(getattr(v, f), dtype=float) for f in ("x", "y", "heading", "speed", "route",
-                                                                      "length", "width")}
+        fields = {
+            f: np.array(getattr(v, f), dtype=float) for f in ("x", "y", "heading", "speed", "route", "length", "width")
+        }
         bad = (math.nan, math.inf, -math.inf)
         hits = []
         for _ in range(int(r.integers(1, 4))):
@@ -267,9 +312,23 @@ class TrackerCases:
                 i = int(r.integers(len(v)))
                 fields[f][i] = val
                 hits.append(f"{f}[{i}]={val}")
-        return Case("non_finite", ", ".join(hits), (ego, VehicleArrays(
-            fields["x"], fields["y"], fields["heading"], fields["speed"], fields["route"], fields["length"],
-            fields["width"]), lights))
+        return Case(
+            "non_finite",
+            ", ".join(hits),
+            (
+                ego,
+                VehicleArrays(
+                    fields["x"],
+                    fields["y"],
+                    fields["heading"],
+                    fields["speed"],
+                    fields["route"],
+                    fields["length"],
+                    fields["width"],
+                ),
+                lights,
+            ),
+        )
 
     def out_of_range(self) -> Case:
         r = self.rng
@@ -303,8 +362,11 @@ class TrackerCases:
             what = "vehicle speed"
         elif choice == 6 and n:
             i = int(r.integers(n))
-            f["heading"][i] = f["heading"][i] + 2 * math.pi * int(r.integers(-1000, 1000)) if r.random() < 0.5 \
+            f["heading"][i] = (
+                f["heading"][i] + 2 * math.pi * int(r.integers(-1000, 1000))
+                if r.random() < 0.5
                 else (1e9, -1e300)[int(r.integers(2))]
+            )
             what = "vehicle heading"
         elif choice == 7 and n:
             route[int(r.integers(n))] = (999, -7, 2**40, -(2**62))[int(r.integers(4))]
@@ -322,28 +384,47 @@ class TrackerCases:
         elif choice == 11:
             m = 500
             pts = r.uniform(self.lo, self.hi, (m, 2))
-            return Case("out_of_range", "500 vehicles", (ego, VehicleArrays(
-                pts[:, 0], pts[:, 1], r.uniform(-4, 4, m), r.uniform(0, 30, m), r.integers(-1, self.n_routes, m)),
-                lights))
+            return Case(
+                "out_of_range",
+                "500 vehicles",
+                (
+                    ego,
+                    VehicleArrays(
+                        pts[:, 0], pts[:, 1], r.uniform(-4, 4, m), r.uniform(0, 30, m), r.integers(-1, self.n_routes, m)
+                    ),
+                    lights,
+                ),
+            )
         elif choice == 12:
             return Case("out_of_range", "no vehicles", (ego, VehicleArrays.empty(), lights))
         elif choice == 13:  # a vehicle on top of the ego
-            v2 = VehicleArrays(np.append(f["x"], ego[0] + r.normal(0, 0.5)), np.append(f["y"], ego[1]),
-                               np.append(f["heading"], r.uniform(-math.pi, math.pi)),
-                               np.append(f["speed"], r.uniform(0, 5)), np.append(route, -1))
+            v2 = VehicleArrays(
+                np.append(f["x"], ego[0] + r.normal(0, 0.5)),
+                np.append(f["y"], ego[1]),
+                np.append(f["heading"], r.uniform(-math.pi, math.pi)),
+                np.append(f["speed"], r.uniform(0, 5)),
+                np.append(route, -1),
+            )
             return Case("out_of_range", "vehicle overlapping the ego", (ego, v2, lights))
         elif choice == 14:  # other numeric dtypes
             dt = (np.float32, np.int32, np.int64, np.float16)[int(r.integers(4))]
             with np.errstate(over="ignore", invalid="ignore"):
-                v2 = VehicleArrays(f["x"].astype(dt), f["y"].astype(dt), f["heading"].astype(dt),
-                                   f["speed"].astype(dt), route.astype(dt))
-            return Case("out_of_range", f"vehicle fields as {np.dtype(dt).name}", (ego.astype(np.float32), v2,
-                                                                                    lights))
+                v2 = VehicleArrays(
+                    f["x"].astype(dt),
+                    f["y"].astype(dt),
+                    f["heading"].astype(dt),
+                    f["speed"].astype(dt),
+                    route.astype(dt),
+                )
+            return Case("out_of_range", f"vehicle fields as {np.dtype(dt).name}", (ego.astype(np.float32), v2, lights))
         else:
             ego = ego.tolist()
             what = "ego as a list"
-        return Case("out_of_range", what or "unchanged", (ego, VehicleArrays(f["x"], f["y"], f["heading"], f["speed"],
-                                                                              route, f["length"], f["width"]), lights))
+        return Case(
+            "out_of_range",
+            what or "unchanged",
+            (ego, VehicleArrays(f["x"], f["y"], f["heading"], f["speed"], route, f["length"], f["width"]), lights),
+        )
 
     # wrong types
 
@@ -368,23 +449,45 @@ class TrackerCases:
         if choice == 6:
             return _bad("vehicles a dict", ego, {"x": x}, lights)
         if choice == 7:
-            return _bad("vehicle x as strings", ego, VehicleArrays(x.astype(str), v.y, v.heading, v.speed, v.route),
-                        lights)
+            return _bad(
+                "vehicle x as strings", ego, VehicleArrays(x.astype(str), v.y, v.heading, v.speed, v.route), lights
+            )
         if choice == 8:
             return _bad("vehicle y None", ego, VehicleArrays(x, cast(Any, None), v.heading, v.speed, v.route), lights)
         if choice == 9:
-            return _bad("vehicle fields of different lengths", ego,
-                        VehicleArrays(np.append(x, 1.0), v.y, v.heading, v.speed, v.route), lights)
+            return _bad(
+                "vehicle fields of different lengths",
+                ego,
+                VehicleArrays(np.append(x, 1.0), v.y, v.heading, v.speed, v.route),
+                lights,
+            )
         if choice == 10:
-            return _bad("vehicle speed 2-D", ego, VehicleArrays(x, v.y, v.heading, np.asarray(v.speed)[:, None],
-                                                                v.route), lights)
+            return _bad(
+                "vehicle speed 2-D",
+                ego,
+                VehicleArrays(x, v.y, v.heading, np.asarray(v.speed)[:, None], v.route),
+                lights,
+            )
         if choice == 11:
-            return _bad("vehicle heading object array", ego, VehicleArrays(
-                x, v.y, np.array([None] * n + [1.0], dtype=object)[:n] if n else np.array([None], dtype=object),
-                v.speed, v.route), lights)
+            return _bad(
+                "vehicle heading object array",
+                ego,
+                VehicleArrays(
+                    x,
+                    v.y,
+                    np.array([None] * n + [1.0], dtype=object)[:n] if n else np.array([None], dtype=object),
+                    v.speed,
+                    v.route,
+                ),
+                lights,
+            )
         if choice == 12:
-            return _bad("routes as strings", ego, VehicleArrays(x, v.y, v.heading, v.speed,
-                                                                np.array(["dl"] * n, dtype=str)), lights)
+            return _bad(
+                "routes as strings",
+                ego,
+                VehicleArrays(x, v.y, v.heading, v.speed, np.array(["dl"] * n, dtype=str)),
+                lights,
+            )
         if choice == 13:
             return _bad("lights None", ego, v, None)
         if choice == 14:
@@ -396,9 +499,16 @@ def _bad(what: str, *args) -> Case:
     return Case("malformed", what, tuple(args), well_typed=False)
 
 
-def fuzz_tracker(tracker, states: list[tuple], cases: int, seed: int, progress: bool = True,
-                 limits: Limits | None = None, gc_policy: GcPolicy | None = None,
-                 max_seconds: float = math.inf) -> Campaign:
+def fuzz_tracker(
+    tracker,
+    states: list[tuple],
+    cases: int,
+    seed: int,
+    progress: bool = True,
+    limits: Limits | None = None,
+    gc_policy: GcPolicy | None = None,
+    max_seconds: float = math.inf,
+) -> Campaign:
     """``cases`` :meth:`Tracker.step` calls on generated inputs (:class:`TrackerCases`), counted; fewer if
     ``max_seconds`` [s] of wall time run out first."""
     from tqdm import tqdm
@@ -426,8 +536,14 @@ def fuzz_tracker(tracker, states: list[tuple], cases: int, seed: int, progress: 
     return camp
 
 
-def run_tracker_case(tracker, case: Case, camp: Campaign, index: int = 0, policy: GcPolicy | None = None,
-                     statuses: dict[str, int] | None = None) -> str:
+def run_tracker_case(
+    tracker,
+    case: Case,
+    camp: Campaign,
+    index: int = 0,
+    policy: GcPolicy | None = None,
+    statuses: dict[str, int] | None = None,
+) -> str:
     """One :meth:`Tracker.step` call of ``case``, counted in ``camp``; returns its outcome."""
     policy = policy or GcPolicy()
     err, cmd, dec = None, None, None
@@ -498,8 +614,9 @@ class GateFuzzer:
         cmd: tuple[float, float] | None  # None: no command (a random case)
         cmd = (float(r.uniform(-0.3, 0.3)), float(r.uniform(-2.5, 1.2)))
         meas = float(r.uniform(-0.4, 0.4)) if r.random() < 0.5 else None
-        kw: dict[str, Any] = {"stamp": self.now - float(r.uniform(0.0, 0.05)), "clock": self.now} if self.stamped \
-            else {}
+        kw: dict[str, Any] = (
+            {"stamp": self.now - float(r.uniform(0.0, 0.05)), "clock": self.now} if self.stamped else {}
+        )
         kind = KINDS[int(r.choice(len(KINDS), p=KIND_WEIGHTS))]
         now: Any = self.now
         what = "command"
@@ -582,13 +699,23 @@ class GateFuzzer:
         if self.prev is not None and self.prev.enable and out.enable and self.prev_t is not None:
             step = min(max((clock if clock is not None else self.prev_t) - self.prev_t, 0.0), s.max_step_s)
             a_step = max(step, getattr(s, "fault_step_s", 0.0)) if out.state == "STOPPING" else step
-            if (abs(out.delta - self.prev.delta) > s.max_angle_rate_rps * step + TOLERANCE
-                    or abs(out.a - self.prev.a) > s.max_jerk_mps3 * a_step + TOLERANCE):
+            if (
+                abs(out.delta - self.prev.delta) > s.max_angle_rate_rps * step + TOLERANCE
+                or abs(out.a - self.prev.a) > s.max_jerk_mps3 * a_step + TOLERANCE
+            ):
                 camp.extra["rate_violations"] = camp.extra.get("rate_violations", 0) + 1
-                camp.finding(index, case, "rate limit", f"{self.prev.delta, self.prev.a} -> {out.delta, out.a} "
-                                                        f"in {step} s ({out.state}: {out.reason})")
-        if (not isinstance(engaged, (bool, np.bool_)) and out.enable and out.state == "ENGAGED"
-                and not (self.prev is not None and self.prev.enable)):
+                camp.finding(
+                    index,
+                    case,
+                    "rate limit",
+                    f"{self.prev.delta, self.prev.a} -> {out.delta, out.a} in {step} s ({out.state}: {out.reason})",
+                )
+        if (
+            not isinstance(engaged, (bool, np.bool_))
+            and out.enable
+            and out.state == "ENGAGED"
+            and not (self.prev is not None and self.prev.enable)
+        ):
             camp.extra["engaged_by_non_bool"] = camp.extra.get("engaged_by_non_bool", 0) + 1
             camp.finding(index, case, "engaged by a non-bool", repr(engaged))
         self.prev = out
@@ -599,8 +726,9 @@ class GateFuzzer:
         return outcome
 
 
-def fuzz_gate(cases: int, seed: int, progress: bool = True, settings=None, gate_settings=None,
-              max_seconds: float = math.inf) -> Campaign:
+def fuzz_gate(
+    cases: int, seed: int, progress: bool = True, settings=None, gate_settings=None, max_seconds: float = math.inf
+) -> Campaign:
     """``cases`` :meth:`CommandGate.update` calls (:class:`GateFuzzer`), counted; fewer if ``max_seconds``
     [s] of wall time run out first."""
     from tqdm import tqdm
@@ -643,8 +771,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settings", help="a tracker.yaml (default: the shipped config/tracker.yaml)")
     ap.add_argument("--states", type=int, default=2000, help="SUMO states recorded to perturb (default: %(default)s)")
     ap.add_argument("--states-file", help="perturb the states of this bench --states-file (.npz) instead")
-    ap.add_argument("--max-seconds", type=float, default=math.inf,
-                    help="stop a target's campaign after this much wall time [s], reporting the cases done")
+    ap.add_argument(
+        "--max-seconds",
+        type=float,
+        default=math.inf,
+        help="stop a target's campaign after this much wall time [s], reporting the cases done",
+    )
     ap.add_argument("--no-progress", dest="progress", action="store_false")
     args = ap.parse_args(argv)
     if args.cases < 1:

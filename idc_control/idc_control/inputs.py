@@ -60,8 +60,15 @@ def check_vehicles(v: VehicleArrays) -> None:
         raise ValueError(f"vehicles.ids: {len(v.ids)} ids, vehicles.x has {n}")
 
 
-def clean_vehicles(v: VehicleArrays, ego_heading: float, max_distance: float, n_routes: int,
-                   counts: dict[str, int], last: VehicleArrays | None = None, dt: float = 0.1) -> VehicleArrays:
+def clean_vehicles(
+    v: VehicleArrays,
+    ego_heading: float,
+    max_distance: float,
+    n_routes: int,
+    counts: dict[str, int],
+    last: VehicleArrays | None = None,
+    dt: float = 0.1,
+) -> VehicleArrays:
     """``v`` (already :func:`check_vehicles`-ed) read by the rules of this module; ``counts`` gains one per
     vehicle and rule that applied. ``last``: the previous cycle's vehicles (with ids), ``dt`` [s] before, from
     which a bad speed or heading is estimated. Returns new arrays (the caller's are not changed)."""
@@ -75,10 +82,17 @@ def clean_vehicles(v: VehicleArrays, ego_heading: float, max_distance: float, n_
         bad_heading = near & ~np.isfinite(heading)
         wrapped = near & np.isfinite(heading) & ((heading <= -math.pi) | (heading > math.pi))
         route_f = route.astype(float)
-        bad_route = near & ~(np.isfinite(route_f) & (route_f >= -1) & (route_f < n_routes)
-                             & (route_f == np.round(route_f)))
-    for key, mask in (("no_position", ~placed), ("far_away", placed & ~near), ("bad_speed", bad_speed),
-                      ("bad_heading", bad_heading), ("heading_wrapped", wrapped), ("bad_route", bad_route)):
+        bad_route = near & ~(
+            np.isfinite(route_f) & (route_f >= -1) & (route_f < n_routes) & (route_f == np.round(route_f))
+        )
+    for key, mask in (
+        ("no_position", ~placed),
+        ("far_away", placed & ~near),
+        ("bad_speed", bad_speed),
+        ("bad_heading", bad_heading),
+        ("heading_wrapped", wrapped),
+        ("bad_route", bad_route),
+    ):
         k = int(mask.sum())
         if k:
             counts[key] = counts.get(key, 0) + k
@@ -91,17 +105,28 @@ def clean_vehicles(v: VehicleArrays, ego_heading: float, max_distance: float, n_
     route_i = np.where(bad_route, -1.0, np.nan_to_num(route_f, nan=-1.0, posinf=-1.0, neginf=-1.0)).astype(np.int64)
     pick = lambda a: None if a is None else np.asarray(a)[near]  # noqa: E731
     ids = [i for i, k in zip(v.ids, near) if k] if len(v.ids) else ()
-    return VehicleArrays(x[near], y[near], heading[near], speed[near], route_i[near], pick(v.length),
-                         pick(v.width), ids)
+    return VehicleArrays(
+        x[near], y[near], heading[near], speed[near], route_i[near], pick(v.length), pick(v.width), ids
+    )
 
 
 #: a track that moved less than this [m] since the last cycle gives no heading estimate
 MIN_TRACK_MOTION_M = 0.05
 
 
-def _from_track(v: VehicleArrays, last: VehicleArrays, dt: float, x: np.ndarray, y: np.ndarray,
-                heading: np.ndarray, speed: np.ndarray, bad_speed: np.ndarray, bad_heading: np.ndarray,
-                est_heading: np.ndarray, counts: dict[str, int]) -> None:
+def _from_track(
+    v: VehicleArrays,
+    last: VehicleArrays,
+    dt: float,
+    x: np.ndarray,
+    y: np.ndarray,
+    heading: np.ndarray,
+    speed: np.ndarray,
+    bad_speed: np.ndarray,
+    bad_heading: np.ndarray,
+    est_heading: np.ndarray,
+    counts: dict[str, int],
+) -> None:
     """Fill, in place, the bad speeds (``speed``) and the heading estimates (``est_heading``) of the vehicles
     flagged ``bad_speed`` / ``bad_heading`` whose id ``last`` holds: from the motion between the two cycles
     (only the flagged rows are looked at: a bad field is rare)."""
@@ -127,8 +152,7 @@ def clean_lights(lights: Mapping[str, str], counts: dict[str, int]) -> Mapping[s
     """``lights`` with every value other than red / yellow / green read as red (counted ``unknown_light``);
     the caller's mapping itself where all are known. A non-mapping is a TypeError."""
     if not isinstance(lights, Mapping):
-        raise TypeError(f"lights: expected a mapping of signal group -> red/yellow/green, got "
-                        f"{type(lights).__name__}")
+        raise TypeError(f"lights: expected a mapping of signal group -> red/yellow/green, got {type(lights).__name__}")
     bad = [k for k, val in lights.items() if not (isinstance(val, str) and val in LIGHT_VALUES)]
     if not bad:
         return lights
@@ -136,9 +160,15 @@ def clean_lights(lights: Mapping[str, str], counts: dict[str, int]) -> Mapping[s
     return {k: ("red" if k in bad else val) for k, val in lights.items()}
 
 
-def read_vehicles(v: VehicleArrays, ego_heading: float, max_distance: float, n_routes: int,
-                  counts: dict[str, int] | None = None, last: VehicleArrays | None = None,
-                  dt: float = 0.1) -> VehicleArrays:
+def read_vehicles(
+    v: VehicleArrays,
+    ego_heading: float,
+    max_distance: float,
+    n_routes: int,
+    counts: dict[str, int] | None = None,
+    last: VehicleArrays | None = None,
+    dt: float = 0.1,
+) -> VehicleArrays:
     """``v`` checked (:func:`check_vehicles`) and read by the rules of this module: ``v`` itself where every
     field is valid, else :func:`clean_vehicles` of it (``last``, ``dt``: the previous cycle's vehicles, for
     estimating bad speeds and headings from the tracks' motion)."""
@@ -183,14 +213,19 @@ class TrackMemory:
         step = self.dt * np.maximum(np.asarray(last.speed, float)[k], 0.0)
         h = np.asarray(last.heading, float)[k]
         counts["held"] = counts.get("held", 0) + len(k)
-        size = [None if a is None or b is None else np.concatenate([np.asarray(a, float), np.asarray(b, float)[k]])
-                for a, b in ((v.length, last.length), (v.width, last.width))]
+        size = [
+            None if a is None or b is None else np.concatenate([np.asarray(a, float), np.asarray(b, float)[k]])
+            for a, b in ((v.length, last.length), (v.width, last.width))
+        ]
         merged = VehicleArrays(
             np.concatenate([np.asarray(v.x, float), np.asarray(last.x, float)[k] + step * np.cos(h)]),
             np.concatenate([np.asarray(v.y, float), np.asarray(last.y, float)[k] + step * np.sin(h)]),
             np.concatenate([np.asarray(v.heading, float), h]),
             np.concatenate([np.asarray(v.speed, float), np.asarray(last.speed, float)[k]]),
             np.concatenate([np.asarray(v.route), np.asarray(last.route)[k]]).astype(np.int64),
-            size[0], size[1], list(v.ids) + [last.ids[i] for i in k])
+            size[0],
+            size[1],
+            list(v.ids) + [last.ids[i] for i in k],
+        )
         self._last, self._age = merged, np.concatenate([self._age, age_last[k] + 1])
         return merged

@@ -30,9 +30,17 @@ class StepTerms:
 class SystemModel:
     """f(s, u) and the stage terms for one task; ``arrays`` may be numpy or torch (same device as states)."""
 
-    def __init__(self, ctx: TaskContext, arrays: PathArrays, *, weights: CostWeights = CostWeights(),
-                 constraints: ConstraintSettings = ConstraintSettings(), dt: float = 0.1,
-                 own_route_decel_mps2: float = 0.0, priority_accel_mps2: float = 0.0) -> None:
+    def __init__(
+        self,
+        ctx: TaskContext,
+        arrays: PathArrays,
+        *,
+        weights: CostWeights = CostWeights(),
+        constraints: ConstraintSettings = ConstraintSettings(),
+        dt: float = 0.1,
+        own_route_decel_mps2: float = 0.0,
+        priority_accel_mps2: float = 0.0,
+    ) -> None:
         self.ctx = ctx
         self.arrays = arrays
         self.weights = weights

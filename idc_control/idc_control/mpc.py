@@ -90,9 +90,12 @@ class MPCSettings:
     print_level: int = setting(0, ge=0, le=12, doc="Ipopt print_level")
     warm_start: bool = setting(True, doc="start from the previous solution of the candidate, shifted one step")
     cold_retry: bool = setting(True, doc="if a warm-started solve fails, solve again from the path-following guess")
-    brake_retry: bool = setting(True, doc="if the solution needs slack (a violation it cannot avoid), solve again "
-                                          "from full braking along the path and keep the cheaper: the OCP is "
-                                          "non-convex and a start that keeps the speed can end in a worse optimum")
+    brake_retry: bool = setting(
+        True,
+        doc="if the solution needs slack (a violation it cannot avoid), solve again "
+        "from full braking along the path and keep the cheaper: the OCP is "
+        "non-convex and a start that keeps the speed can end in a worse optimum",
+    )
     soft_constraints: bool = setting(True, doc="vehicle and road constraints with penalized slacks (else hard)")
     slack_weight: float = setting(1e4, gt=0.0, doc="penalty per metre of slack, linear and squared [1/m, 1/m^2]")
     slack_tolerance_m: float = setting(1e-3, gt=0.0, doc="slack above this counts as a used slack [m]")
@@ -101,7 +104,8 @@ class MPCSettings:
     road_region_updates: int = setting(1, ge=0, le=5, doc="re-solves when the road regions of the solution differ")
     window_margin_m: float = setting(5.0, ge=0.0, doc="arc-length window of s_i around the reachable range [m]")
     path_interpolation: Literal["bspline", "linear"] = setting(
-        "bspline", doc="path x, y, heading over arc length: C2 cubic spline through the points, or the polyline")
+        "bspline", doc="path x, y, heading over arc length: C2 cubic spline through the points, or the polyline"
+    )
     acceptable_tol: float = setting(1e-4, gt=0.0, doc="Ipopt acceptable_tol (accepted after acceptable_iter)")
     acceptable_iter: int = setting(10, ge=0, doc="Ipopt acceptable_iter (0 disables acceptable termination)")
 
@@ -147,8 +151,17 @@ class _Solve(NamedTuple):
 class _CandidateProblem:
     """The NLP of one candidate path (built once)."""
 
-    def __init__(self, arrays: PathArrays, k: int, n_slots: int, vehicle: VehicleParams, weights: CostWeights,
-                 cons: ConstraintSettings, road: RoadBounds, st: MPCSettings) -> None:
+    def __init__(
+        self,
+        arrays: PathArrays,
+        k: int,
+        n_slots: int,
+        vehicle: VehicleParams,
+        weights: CostWeights,
+        cons: ConstraintSettings,
+        road: RoadBounds,
+        st: MPCSettings,
+    ) -> None:
         T, M, dt = st.horizon, n_slots, st.dt
         self.T, self.M = T, M
         n = int(arrays.n_points.max())  # padded points continue the last segment straight
@@ -178,12 +191,19 @@ class _CandidateProblem:
         w = weights
 
         g, lbg, ubg = [], [], []
-        J = (w.w_p * ref0[0] ** 2 + w.w_phi * ref0[1] ** 2 + w.w_v * ref0[2] ** 2
-             + w.w_vlat * x0[3] ** 2 + w.w_omega * x0[5] ** 2 + w.w_alat * (x0[2] * x0[5]) ** 2)
+        J = (
+            w.w_p * ref0[0] ** 2
+            + w.w_phi * ref0[1] ** 2
+            + w.w_v * ref0[2] ** 2
+            + w.w_vlat * x0[3] ** 2
+            + w.w_omega * x0[5] ** 2
+            + w.w_alat * (x0[2] * x0[5]) ** 2
+        )
         prev = x0
         for i in range(T):
-            nxt = ego_step_terms(prev[0], prev[1], prev[2], prev[3], prev[4], prev[5], U[0, i], U[1, i], vehicle, dt,
-                                 ca.cos, ca.sin)
+            nxt = ego_step_terms(
+                prev[0], prev[1], prev[2], prev[3], prev[4], prev[5], U[0, i], U[1, i], vehicle, dt, ca.cos, ca.sin
+            )
             g.append(X[:, i] - ca.vertcat(*nxt))
             lbg += [0.0] * 6
             ubg += [0.0] * 6
@@ -201,8 +221,14 @@ class _CandidateProblem:
             dp = -sh * ex + ch * ey
             dphi = xi[4] - phi_off - h
             dv = xi[2] - vr
-            J += (w.w_p * dp**2 + w.w_v * dv**2 + w.w_vlat * xi[3] ** 2 + w.w_phi * dphi**2
-                  + w.w_omega * xi[5] ** 2 + w.w_alat * (xi[2] * xi[5]) ** 2)
+            J += (
+                w.w_p * dp**2
+                + w.w_v * dv**2
+                + w.w_vlat * xi[3] ** 2
+                + w.w_phi * dphi**2
+                + w.w_omega * xi[5] ** 2
+                + w.w_alat * (xi[2] * xi[5]) ** 2
+            )
         # constraints on x_1..x_T
         off, D, mg = cons.circle_offset_m, cons.veh_safe_distance_m, cons.road_margin_m
         arms = road.arms()
@@ -236,10 +262,15 @@ class _CandidateProblem:
         self.np_ = p.numel()
         self.lbg, self.ubg = np.array(lbg, float), np.array(ubg, float)
         opts: dict[str, bool | int | float | str] = {
-            "ipopt.max_iter": st.max_iter, "ipopt.tol": st.tolerance, "ipopt.constr_viol_tol": st.constr_viol_tol,
+            "ipopt.max_iter": st.max_iter,
+            "ipopt.tol": st.tolerance,
+            "ipopt.constr_viol_tol": st.constr_viol_tol,
             "ipopt.print_level": st.print_level,
-            "ipopt.acceptable_tol": st.acceptable_tol, "ipopt.acceptable_iter": st.acceptable_iter, "print_time": False,
-            "ipopt.sb": "yes"}
+            "ipopt.acceptable_tol": st.acceptable_tol,
+            "ipopt.acceptable_iter": st.acceptable_iter,
+            "print_time": False,
+            "ipopt.sb": "yes",
+        }
         self.solver = ca.nlpsol(f"mpc{k}", "ipopt", {"x": z, "p": p, "f": J, "g": ca.vertcat(*g)}, opts)
         self.f_track = ca.Function(f"jt{k}", [z, p], [J_track])
         # variable bounds that do not change
@@ -248,8 +279,8 @@ class _CandidateProblem:
         xs = lbx[: self.nx].reshape(T, 6)  # views: column-major vec(X) = step-major rows
         if st.min_speed_mps is not None:
             xs[:, 2] = st.min_speed_mps
-        u_lo = lbx[self.nx:self.nx + self.nu].reshape(T, 2)
-        u_hi = ubx[self.nx:self.nx + self.nu].reshape(T, 2)
+        u_lo = lbx[self.nx : self.nx + self.nu].reshape(T, 2)
+        u_hi = ubx[self.nx : self.nx + self.nu].reshape(T, 2)
         u_lo[:] = (-vehicle.delta_max, vehicle.a_min)
         u_hi[:] = (vehicle.delta_max, vehicle.a_max)
         o = self.nx + self.nu + self.ns
@@ -262,15 +293,15 @@ class _CandidateProblem:
     def split(self, z: np.ndarray):
         T, M = self.T, self.M
         o = 0
-        X = z[o:o + self.nx].reshape(T, 6)
+        X = z[o : o + self.nx].reshape(T, 6)
         o += self.nx
-        U = z[o:o + self.nu].reshape(T, 2)
+        U = z[o : o + self.nu].reshape(T, 2)
         o += self.nu
-        S = z[o:o + self.ns]
+        S = z[o : o + self.ns]
         o += self.ns
-        SV = z[o:o + self.nsv].reshape(T, M)
+        SV = z[o : o + self.nsv].reshape(T, M)
         o += self.nsv
-        SR = z[o:o + self.nsr]
+        SR = z[o : o + self.nsr]
         return X, U, S, SV, SR
 
     def join(self, X, U, S, SV, SR) -> np.ndarray:
@@ -278,15 +309,24 @@ class _CandidateProblem:
 
     def path_at(self, s: np.ndarray):
         s = np.clip(s, self.s_grid[0], self.s_grid[-1])
-        return (np.interp(s, self.s_grid, self.path_xy[:, 0]), np.interp(s, self.s_grid, self.path_xy[:, 1]),
-                np.interp(s, self.s_grid, self.path_h))
+        return (
+            np.interp(s, self.s_grid, self.path_xy[:, 0]),
+            np.interp(s, self.s_grid, self.path_xy[:, 1]),
+            np.interp(s, self.s_grid, self.path_h),
+        )
 
 
 class MPCController:
     """OCP (eq. 1) per candidate path, solved with Ipopt; follows the cheapest candidate (eq. 2)."""
 
-    def __init__(self, ctx: TaskContext, paths: Sequence[Path] | PathArrays, weights: CostWeights = CostWeights(),
-                 constraints: ConstraintSettings = ConstraintSettings(), settings: MPCSettings = MPCSettings()) -> None:
+    def __init__(
+        self,
+        ctx: TaskContext,
+        paths: Sequence[Path] | PathArrays,
+        weights: CostWeights = CostWeights(),
+        constraints: ConstraintSettings = ConstraintSettings(),
+        settings: MPCSettings = MPCSettings(),
+    ) -> None:
         self.ctx = ctx
         self.arrays = paths if isinstance(paths, PathArrays) else stack_paths(list(paths))
         self.weights = weights
@@ -295,8 +335,10 @@ class MPCController:
         self.vehicle = ctx.vehicle
         self.road = RoadBounds.for_task(ctx.scenario, ctx.task)
         n_slots = ctx.layout.n_slots
-        self.problems = [_CandidateProblem(self.arrays, k, n_slots, self.vehicle, weights, constraints, self.road,
-                                           settings) for k in range(self.arrays.xy.shape[0])]
+        self.problems = [
+            _CandidateProblem(self.arrays, k, n_slots, self.vehicle, weights, constraints, self.road, settings)
+            for k in range(self.arrays.xy.shape[0])
+        ]
 
     @property
     def n_candidates(self) -> int:
@@ -311,8 +353,13 @@ class MPCController:
 
     def predict_others(self, sit: Situation) -> np.ndarray:
         """Slots rolled with F_pred: (T+1, M, 4), index 0 = now."""
-        return predict_horizon(np.asarray(sit.others, float), np.asarray(sit.curvature, float), self.ctx.scenario,
-                               self.settings.horizon, self.settings.dt)
+        return predict_horizon(
+            np.asarray(sit.others, float),
+            np.asarray(sit.curvature, float),
+            self.ctx.scenario,
+            self.settings.horizon,
+            self.settings.dt,
+        )
 
     def _road_flags(self, X: np.ndarray) -> np.ndarray:
         """(4, T) 0/1: (entry front, entry rear, exit front, exit rear) circle of x_1..x_T on that arm."""
@@ -384,7 +431,7 @@ class MPCController:
         s_hi = min(s0 + v_hi * T * st.dt + st.window_margin_m, pb.s_max)
         lbx, ubx = pb.lbx.copy(), pb.ubx.copy()
         o = pb.nx + pb.nu
-        lbx[o:o + pb.ns], ubx[o:o + pb.ns] = s_lo, s_hi
+        lbx[o : o + pb.ns], ubx[o : o + pb.ns] = s_lo, s_hi
 
         starts = ["cold"]
         if st.warm_start and pb.prev_z is not None:
@@ -395,7 +442,7 @@ class MPCController:
         def run(guess):
             nonlocal iters
             z0 = pb.join(*guess)
-            z0[o:o + pb.ns] = np.clip(z0[o:o + pb.ns], s_lo, s_hi)
+            z0[o : o + pb.ns] = np.clip(z0[o : o + pb.ns], s_lo, s_hi)
             flags = self._road_flags(guess[0])
             for _ in range(st.road_region_updates + 1):
                 p = np.concatenate([x0, [dp0, dphi0, dv0], [phi_off], oc.T.ravel(), flags.T.ravel()])
@@ -429,15 +476,34 @@ class MPCController:
         rx, ry, h = pb.path_at(S)
         vr = np.interp(np.clip(S, pb.s_grid[0], pb.s_grid[-1]), pb.s_grid, pb.path_v)
         Xc = X[: T - 1]
-        ref = np.vstack([[dp0, dphi0, dv0], np.stack([
-            -np.sin(h) * (Xc[:, 0] - rx) + np.cos(h) * (Xc[:, 1] - ry),
-            wrap_angle(Xc[:, 4] - h), Xc[:, 2] - vr], -1)])
+        ref = np.vstack(
+            [
+                [dp0, dphi0, dv0],
+                np.stack(
+                    [
+                        -np.sin(h) * (Xc[:, 0] - rx) + np.cos(h) * (Xc[:, 1] - ry),
+                        wrap_angle(Xc[:, 4] - h),
+                        Xc[:, 2] - vr,
+                    ],
+                    -1,
+                ),
+            ]
+        )
         return MPCResult(
-            u0=U[0].copy(), u_seq=U.copy(), x_seq=np.vstack([x0[None], X]),
-            cost=tracking + penalty, tracking_cost=tracking,
-            success=success, status=str(stats.get("return_status", "")), solve_time_s=solve_time,
-            slack_used=max_slack > st.slack_tolerance_m, max_slack_m=max_slack, iterations=iters, path_s=S.copy(),
-            ref=ref)
+            u0=U[0].copy(),
+            u_seq=U.copy(),
+            x_seq=np.vstack([x0[None], X]),
+            cost=tracking + penalty,
+            tracking_cost=tracking,
+            success=success,
+            status=str(stats.get("return_status", "")),
+            solve_time_s=solve_time,
+            slack_used=max_slack > st.slack_tolerance_m,
+            max_slack_m=max_slack,
+            iterations=iters,
+            path_s=S.copy(),
+            ref=ref,
+        )
 
     def decide(self, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str]) -> MPCDecision:
         """Solve every candidate's OCP and follow the cheapest (failed solves rank last)."""
@@ -457,7 +523,8 @@ def trajectory_ref_errors(x_seq: np.ndarray, arrays: PathArrays, path_index: int
     """:func:`ref_errors` of each state of a trajectory (N, 6), nearest segment searched on the whole path."""
     n = x_seq.shape[0]
     pi = np.full(n, path_index)
-    seg = nearest_in_window(x_seq[:, :2], np.zeros(n, dtype=int), arrays, window=int(arrays.seg_len.shape[-1]),
-                            path_index=pi)
+    seg = nearest_in_window(
+        x_seq[:, :2], np.zeros(n, dtype=int), arrays, window=int(arrays.seg_len.shape[-1]), path_index=pi
+    )
     dp, dphi, dv, q = ref_errors(x_seq, arrays, pi, seg)
     return dp, wrap_angle(dphi), dv, q

@@ -33,8 +33,18 @@ from .situation import VehicleArrays
 
 CMD_JOINTS = ("front_wheel_angle", "acceleration")
 
-VEHICLE_DTYPE = np.dtype([("id", "<u4"), ("x", "<f8"), ("y", "<f8"), ("heading", "<f8"), ("speed", "<f8"),
-                          ("length", "<f4"), ("width", "<f4"), ("route", "<i4")])
+VEHICLE_DTYPE = np.dtype(
+    [
+        ("id", "<u4"),
+        ("x", "<f8"),
+        ("y", "<f8"),
+        ("heading", "<f8"),
+        ("speed", "<f8"),
+        ("length", "<f4"),
+        ("width", "<f4"),
+        ("route", "<i4"),
+    ]
+)
 _PF = {"<u4": PointField.UINT32, "<f8": PointField.FLOAT64, "<f4": PointField.FLOAT32, "<i4": PointField.INT32}
 
 
@@ -91,8 +101,9 @@ def encode_vehicles(v: VehicleArrays, stamp=None) -> PointCloud2:
     layout, names = VEHICLE_DTYPE.fields, VEHICLE_DTYPE.names
     if layout is None or names is None:
         raise TypeError(f"VEHICLE_DTYPE must be a structured dtype, got {VEHICLE_DTYPE}")
-    msg.fields = [PointField(name=name, offset=layout[name][1], datatype=_PF[layout[name][0].str], count=1)
-                  for name in names]
+    msg.fields = [
+        PointField(name=name, offset=layout[name][1], datatype=_PF[layout[name][0].str], count=1) for name in names
+    ]
     msg.is_bigendian = False
     msg.point_step = VEHICLE_DTYPE.itemsize
     msg.row_step = msg.point_step * n
@@ -112,8 +123,14 @@ def decode_vehicles(msg: PointCloud2) -> VehicleArrays:
         raise MessageError(f"vehicle cloud lacks fields {missing}")
     inv = {v: k for k, v in _PF.items()}
     try:
-        dtype = np.dtype({"names": list(fields), "formats": [inv[f.datatype] for f in fields.values()],
-                          "offsets": [f.offset for f in fields.values()], "itemsize": msg.point_step})
+        dtype = np.dtype(
+            {
+                "names": list(fields),
+                "formats": [inv[f.datatype] for f in fields.values()],
+                "offsets": [f.offset for f in fields.values()],
+                "itemsize": msg.point_step,
+            }
+        )
     except KeyError as exc:
         raise MessageError(f"vehicle cloud has an unsupported field type: {exc}") from None
     data = bytes(msg.data)
@@ -121,9 +138,16 @@ def decode_vehicles(msg: PointCloud2) -> VehicleArrays:
         raise MessageError(f"vehicle cloud has {len(data)} bytes for {n} points of {msg.point_step}")
     rec = np.frombuffer(data, dtype=dtype, count=n)
     get = lambda k, d: rec[k].astype(float) if k in fields else np.full(n, d)  # noqa: E731
-    return VehicleArrays(get("x", 0), get("y", 0), get("heading", 0), get("speed", 0),
-                         rec["route"].astype(int), get("length", 4.8), get("width", 2.0),
-                         [str(i) for i in rec["id"]] if "id" in fields else [])
+    return VehicleArrays(
+        get("x", 0),
+        get("y", 0),
+        get("heading", 0),
+        get("speed", 0),
+        rec["route"].astype(int),
+        get("length", 4.8),
+        get("width", 2.0),
+        [str(i) for i in rec["id"]] if "id" in fields else [],
+    )
 
 
 # ------------------------------------------------------------------------------------------- lights

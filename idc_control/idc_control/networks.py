@@ -57,9 +57,14 @@ class NumpyMLP:
     """The same MLP evaluated with numpy (no autograd, no torch dispatch): for the 10 Hz loop."""
 
     def __init__(self, seq: nn.Sequential, head: str) -> None:
-        self.layers = [(np.ascontiguousarray(m.weight.detach().cpu().numpy().astype(np.float32).T),
-                        m.bias.detach().cpu().numpy().astype(np.float32).copy())
-                       for m in seq if isinstance(m, nn.Linear)]
+        self.layers = [
+            (
+                np.ascontiguousarray(m.weight.detach().cpu().numpy().astype(np.float32).T),
+                m.bias.detach().cpu().numpy().astype(np.float32).copy(),
+            )
+            for m in seq
+            if isinstance(m, nn.Linear)
+        ]
         self.head = head
 
     def __call__(self, x: np.ndarray) -> np.ndarray:

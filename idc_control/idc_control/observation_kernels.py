@@ -73,8 +73,29 @@ def red_wall_active(ego, d_out, stop_line, half_length, yellow_decel, light):
 
 
 @nb.njit(cache=True)
-def fill_slots(ego, x, y, speed, heading, route, d_in, stop_in, d_out, stop_out, group, count, offset,
-               before_m, after_m, leaders_only, own_route, placeholder, red_rows, red_active, out):
+def fill_slots(
+    ego,
+    x,
+    y,
+    speed,
+    heading,
+    route,
+    d_in,
+    stop_in,
+    d_out,
+    stop_out,
+    group,
+    count,
+    offset,
+    before_m,
+    after_m,
+    leaders_only,
+    own_route,
+    placeholder,
+    red_rows,
+    red_active,
+    out,
+):
     """The slots of :func:`idc_control.situation.build_situation` into ``out`` (M, 4).
 
     Per interested group the vehicles of its route inside the relevant area (``before_m`` upstream of the
@@ -174,8 +195,9 @@ def encode_candidates(ego, head, table, heading, s, segment, preview_m, scale, o
 
 
 @nb.njit(cache=True)
-def nearby_slots(ego, x, y, speed, heading, route, route_curvature, radius_m, follower_lateral_m, cos_cone,
-                 out, curvature, source):
+def nearby_slots(
+    ego, x, y, speed, heading, route, route_curvature, radius_m, follower_lateral_m, cos_cone, out, curvature, source
+):
     """:func:`idc_control.situation.nearby_vehicles` into ``out`` (>= N, 4) and ``curvature`` (>= N,), the
     vehicle index of each row into ``source`` (>= N,); returns how many rows it filled."""
     c, s = math.cos(ego[4]), math.sin(ego[4])
@@ -201,8 +223,7 @@ def all_valid(x, y, speed, heading, route, n_routes, max_distance):
     origin, below its speed limit, heading in (-pi, pi], route in [-1, ``n_routes``) (the allocation-free fast
     path; where it fails, :func:`idc_control.inputs.clean_vehicles` reads the fields)."""
     for i in range(x.shape[0]):
-        if not (math.isfinite(x[i]) and math.isfinite(y[i]) and math.isfinite(heading[i])
-                and math.isfinite(speed[i])):
+        if not (math.isfinite(x[i]) and math.isfinite(y[i]) and math.isfinite(heading[i]) and math.isfinite(speed[i])):
             return False
         if abs(x[i]) > max_distance or abs(y[i]) > max_distance or abs(speed[i]) > 100.0:
             return False
@@ -256,16 +277,34 @@ class CandidateObserver:
             c = lane.end + lane.direction * (0.5 * ctx.vehicle.length)
             red[j] = (c[0], c[1], 0.0, lane.heading)
         self._red = red
-        self._route = (_f(rt.d_in), _f(rt.stop_in), _f(rt.d_out), _f(rt.stop_out),
-                       np.ascontiguousarray(rt.group, dtype=np.int64), np.ascontiguousarray(rt.count, dtype=np.int64),
-                       np.ascontiguousarray(rt.offset, dtype=np.int64))
-        self._area = (float(s.relevant_before_m), float(s.relevant_after_m), bool(s.own_route_leaders_only),
-                      int(ctx.route.index))
-        self._wall = (_f(ctx.entry_lane.direction * -1.0), float(ctx.entry_arm.stop_line_m),
-                      0.5 * float(ctx.vehicle.length), float(s.yellow_decel_mps2))
+        self._route = (
+            _f(rt.d_in),
+            _f(rt.stop_in),
+            _f(rt.d_out),
+            _f(rt.stop_out),
+            np.ascontiguousarray(rt.group, dtype=np.int64),
+            np.ascontiguousarray(rt.count, dtype=np.int64),
+            np.ascontiguousarray(rt.offset, dtype=np.int64),
+        )
+        self._area = (
+            float(s.relevant_before_m),
+            float(s.relevant_after_m),
+            bool(s.own_route_leaders_only),
+            int(ctx.route.index),
+        )
+        self._wall = (
+            _f(ctx.entry_lane.direction * -1.0),
+            float(ctx.entry_arm.stop_line_m),
+            0.5 * float(ctx.vehicle.length),
+            float(s.yellow_decel_mps2),
+        )
         self._preview, self._scale = _f(s.preview_m), _f(ctx.layout.scale)
-        self._frame = (s.frame == "ego", _f(slots.placeholder_xy), _f(ctx.empty_slot_ego_frame),
-                       float(ctx.empty_slot_radius_m))
+        self._frame = (
+            s.frame == "ego",
+            _f(slots.placeholder_xy),
+            _f(ctx.empty_slot_ego_frame),
+            float(ctx.empty_slot_radius_m),
+        )
         self._head = np.empty(ctx.layout.dim - 3 - len(s.preview_m))
         self._arrays = arrays
         self._yields = bool(ctx.yield_walls)  # see right_of_way.yield_wall (not compiled)
@@ -279,8 +318,9 @@ class CandidateObserver:
         code = LIGHT_CODE.get(lights.get(self.ctx.signal_group, "red"), 0)
         return bool(self._red.shape[0]) and red_wall_active(ego, *self._wall, code)
 
-    def __call__(self, ego: np.ndarray, fields: VehicleFields, lights: Mapping[str, str], segment: np.ndarray
-                 ) -> np.ndarray:
+    def __call__(
+        self, ego: np.ndarray, fields: VehicleFields, lights: Mapping[str, str], segment: np.ndarray
+    ) -> np.ndarray:
         """Observations (K, D) of ``ego`` (6,) float64 with vehicles ``fields`` (:func:`vehicle_fields`) on
         every candidate k at its nearest ``segment[k]`` (int64); the slots are left in :attr:`slots`."""
         red = self.red_active(ego, lights)
@@ -288,8 +328,7 @@ class CandidateObserver:
         fill_slots(ego, *fields, *self._route, *self._area, self._placeholder, self._red, red, self.slots)
         if self._yields and not red:
             x, y, speed, heading, route = fields
-            self.zone = yield_conflict(self.ctx, ego, VehicleArrays(x, y, heading, speed, route), lights,
-                                       self._arrays)
+            self.zone = yield_conflict(self.ctx, ego, VehicleArrays(x, y, heading, speed, route), lights, self._arrays)
             if self.zone is not None:
                 self.wall = self.zone.wall
                 place_yield_wall(self.ctx, ego, self.slots, self.wall)
@@ -297,8 +336,7 @@ class CandidateObserver:
             self.zone = None
         out = np.empty((self.table.shape[0], self._scale.shape[0]))
         observation_head(ego, self.slots, *self._frame, self._head)
-        encode_candidates(ego, self._head, self.table, self._heading, self._s, segment, self._preview,
-                          self._scale, out)
+        encode_candidates(ego, self._head, self.table, self._heading, self._s, segment, self._preview, self._scale, out)
         return out
 
 
@@ -315,14 +353,45 @@ def warm_up() -> None:
     advance_segments(0.0, 0.0, seg, table, 2, 400)
     red_wall_active(ego, np.array([0.0, -1.0]), 25.0, 2.4, 3.0, 0)
     slots = np.zeros((2, 4))
-    fill_slots(ego, f, f, f, f, r, np.zeros((1, 2)), np.zeros(1), np.zeros((1, 2)), np.zeros(1), i1,
-               np.ones(1, dtype=np.int64), i1, 40.0, 20.0, False, 0, np.zeros((2, 4)), np.zeros((1, 4)), True, slots)
+    fill_slots(
+        ego,
+        f,
+        f,
+        f,
+        f,
+        r,
+        np.zeros((1, 2)),
+        np.zeros(1),
+        np.zeros((1, 2)),
+        np.zeros(1),
+        i1,
+        np.ones(1, dtype=np.int64),
+        i1,
+        40.0,
+        20.0,
+        False,
+        0,
+        np.zeros((2, 4)),
+        np.zeros((1, 4)),
+        True,
+        slots,
+    )
     for ego_frame in (False, True):
         head = np.zeros(6 + 8)
         observation_head(ego, slots, ego_frame, np.zeros((2, 2)), np.zeros(4), 15.0, head)
-        encode_candidates(ego, head, table, np.zeros((1, 4)), np.arange(4.0)[None], seg, np.array([5.0]),
-                          np.ones(6 + 8 + 4), np.empty((1, 18)))
-    nearby_slots(ego, f, f, f, f, r, np.zeros(1), 30.0, 1.5, 0.7, np.empty((2, 4)), np.empty(2),
-                 np.empty(2, dtype=np.int64))
+        encode_candidates(
+            ego,
+            head,
+            table,
+            np.zeros((1, 4)),
+            np.arange(4.0)[None],
+            seg,
+            np.array([5.0]),
+            np.ones(6 + 8 + 4),
+            np.empty((1, 18)),
+        )
+    nearby_slots(
+        ego, f, f, f, f, r, np.zeros(1), 30.0, 1.5, 0.7, np.empty((2, 4)), np.empty(2), np.empty(2, dtype=np.int64)
+    )
     all_valid(f, f, f, f, r, 1, 2000.0)
     first_overlap(np.zeros(6), f, f, f, 1.4, 2.5)

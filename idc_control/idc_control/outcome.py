@@ -23,8 +23,9 @@ class EpisodeJudge:
     between circle centres), ``off_road`` a circle centre beyond the allowed band, ``red_light`` an ego
     that crossed its stop line while its light was red, ``passed`` the ego 10 m beyond the exit line."""
 
-    def __init__(self, ctx: TaskContext, constraints: ConstraintSettings = ConstraintSettings(),
-                 passed_after_m: float = 10.0) -> None:
+    def __init__(
+        self, ctx: TaskContext, constraints: ConstraintSettings = ConstraintSettings(), passed_after_m: float = 10.0
+    ) -> None:
         self.ctx, self.collision = ctx, constraints
         self.off_road = replace(constraints, road_margin_m=0.0)
         self.road = RoadBounds.for_task(ctx.scenario, ctx.task)
@@ -52,8 +53,9 @@ class EpisodeJudge:
         return None
 
 
-def collision_report(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext,
-                     constraints: ConstraintSettings = ConstraintSettings()) -> dict | None:
+def collision_report(
+    ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext, constraints: ConstraintSettings = ConstraintSettings()
+) -> dict | None:
     """Who hit whom, for a collision outcome: the vehicle nearest to the ego (by circle distance) seen from
     the ego. ``side`` is ``front`` / ``rear`` (the other within a car width of the ego's axis, ahead or
     behind: the ego drove into it, or it into the ego) or ``left`` / ``right``. None without vehicles."""
@@ -69,16 +71,29 @@ def collision_report(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext,
     width = ctx.vehicle.width
     side = ("front" if lon > 0 else "rear") if abs(lat) < width else ("left" if lat > 0 else "right")
     codes = {r.index: code for code, r in ctx.scenario.routes.items()}
-    return {"other": vehicles.ids[k] if len(vehicles.ids) > k else str(k),
-            "other_route": codes.get(int(vehicles.route[k]), "?"), "side": side,
-            "rel_lon_m": float(lon), "rel_lat_m": float(lat),
-            "rel_heading_rad": float(math.remainder(float(vehicles.heading[k]) - float(ego[4]), 2 * math.pi)),
-            "ego_speed_mps": float(ego[2]), "other_speed_mps": float(vehicles.speed[k]),
-            "ego_in_junction": bool(ctx.scenario.in_junction(np.asarray(ego[:2])))}
+    return {
+        "other": vehicles.ids[k] if len(vehicles.ids) > k else str(k),
+        "other_route": codes.get(int(vehicles.route[k]), "?"),
+        "side": side,
+        "rel_lon_m": float(lon),
+        "rel_lat_m": float(lat),
+        "rel_heading_rad": float(math.remainder(float(vehicles.heading[k]) - float(ego[4]), 2 * math.pi)),
+        "ego_speed_mps": float(ego[2]),
+        "other_speed_mps": float(vehicles.speed[k]),
+        "ego_in_junction": bool(ctx.scenario.in_junction(np.asarray(ego[:2]))),
+    }
 
 
-def _hit_within(ego: np.ndarray, u: np.ndarray, others: np.ndarray, ctx: TaskContext,
-                constraints: ConstraintSettings, steps: int, decel: np.ndarray, reaction_steps: int) -> np.ndarray:
+def _hit_within(
+    ego: np.ndarray,
+    u: np.ndarray,
+    others: np.ndarray,
+    ctx: TaskContext,
+    constraints: ConstraintSettings,
+    steps: int,
+    decel: np.ndarray,
+    reaction_steps: int,
+) -> np.ndarray:
     """Mask (n,) of the vehicles (R, n, 4) that come within the collision distance of the ego over ``steps``
     steps of 0.1 s, the ego under the constant command ``u`` (2,), the vehicles moved with F_pred (no turn),
     each of the R predictions braking at its ``decel`` (R,) [m/s^2] (0: constant speed) from step
@@ -108,9 +123,15 @@ def _ego_frame(ego: np.ndarray, vehicles: VehicleArrays) -> tuple[np.ndarray, np
     return others, c * dx + s * dy, -s * dx + c * dy
 
 
-def unavoidable_ahead(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext,
-                      constraints: ConstraintSettings = ConstraintSettings(), steps: int = 30,
-                      look_ahead_m: float = 40.0, leader_decel_mps2: float | None = None) -> np.ndarray:
+def unavoidable_ahead(
+    ego: np.ndarray,
+    vehicles: VehicleArrays,
+    ctx: TaskContext,
+    constraints: ConstraintSettings = ConstraintSettings(),
+    steps: int = 30,
+    look_ahead_m: float = 40.0,
+    leader_decel_mps2: float | None = None,
+) -> np.ndarray:
     """Indices of vehicles ahead of the ego that it would hit even braking fully from now on: a start state
     with any of them is doomed. The others move with F_pred twice, keeping their speed and braking at
     ``leader_decel_mps2`` [m/s^2] (default: the scenario traffic's ``decel_mps2``; 0 = constant speed only):
@@ -122,15 +143,30 @@ def unavoidable_ahead(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext
     if not len(cand):
         return cand
     decel = ctx.scenario.spec.traffic.vehicle.decel_mps2 if leader_decel_mps2 is None else leader_decel_mps2
-    hit = _hit_within(ego, np.array([0.0, ctx.vehicle.a_min]), np.stack([others[cand]] * 2), ctx, constraints,
-                      steps, np.array([0.0, decel]), 0)
+    hit = _hit_within(
+        ego,
+        np.array([0.0, ctx.vehicle.a_min]),
+        np.stack([others[cand]] * 2),
+        ctx,
+        constraints,
+        steps,
+        np.array([0.0, decel]),
+        0,
+    )
     return cand[hit]
 
 
-def unavoidable_behind(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContext,
-                       constraints: ConstraintSettings = ConstraintSettings(), steps: int = 30,
-                       look_back_m: float = 30.0, lateral_m: float = 2.0, decel_mps2: float | None = None,
-                       reaction_steps: int = 1) -> np.ndarray:
+def unavoidable_behind(
+    ego: np.ndarray,
+    vehicles: VehicleArrays,
+    ctx: TaskContext,
+    constraints: ConstraintSettings = ConstraintSettings(),
+    steps: int = 30,
+    look_back_m: float = 30.0,
+    lateral_m: float = 2.0,
+    decel_mps2: float | None = None,
+    reaction_steps: int = 1,
+) -> np.ndarray:
     """Indices of the vehicles behind the ego in its lane (within ``lateral_m`` of its axis, heading within
     45 deg) that would drive into it although they brake at ``decel_mps2`` [m/s^2] (default: the scenario
     traffic's decel) after ``reaction_steps`` steps of 0.1 s, the ego keeping its speed: a start state with one
@@ -143,6 +179,5 @@ def unavoidable_behind(ego: np.ndarray, vehicles: VehicleArrays, ctx: TaskContex
     if not len(cand):
         return cand
     decel = ctx.scenario.spec.traffic.vehicle.decel_mps2 if decel_mps2 is None else decel_mps2
-    hit = _hit_within(ego, np.zeros(2), others[cand][None], ctx, constraints, steps, np.array([decel]),
-                      reaction_steps)
+    hit = _hit_within(ego, np.zeros(2), others[cand][None], ctx, constraints, steps, np.array([decel]), reaction_steps)
     return cand[hit]

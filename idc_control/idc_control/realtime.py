@@ -34,11 +34,18 @@ from idc_planning.settings import setting
 class GcSettings:
     """When the cyclic garbage collector may run."""
 
-    enabled: bool = setting(True, doc="freeze the start-up heap, disable automatic collection and collect between "
-                                      "cycles only (off: Python's default automatic collection)")
+    enabled: bool = setting(
+        True,
+        doc="freeze the start-up heap, disable automatic collection and collect between "
+        "cycles only (off: Python's default automatic collection)",
+    )
     full_every_cycles: int = setting(
-        0, ge=0, le=1_000_000, doc="also a full collection every this many cycles between cycles (0: only when "
-                                   "the oldest generation's count passes its threshold)")
+        0,
+        ge=0,
+        le=1_000_000,
+        doc="also a full collection every this many cycles between cycles (0: only when "
+        "the oldest generation's count passes its threshold)",
+    )
 
 
 class GcPolicy:
@@ -127,8 +134,12 @@ class GcPolicy:
 
     def diagnostics(self) -> dict[str, float | int]:
         """Counters for the node's diagnostics."""
-        return {"gc_in_cycle": self.collections_in_cycle, "gc_pause_in_cycle_ms": 1e3 * self.pause_in_cycle_s,
-                "gc_between": sum(self.collections_between), "gc_last_between_ms": 1e3 * self.last_between_s}
+        return {
+            "gc_in_cycle": self.collections_in_cycle,
+            "gc_pause_in_cycle_ms": 1e3 * self.pause_in_cycle_s,
+            "gc_between": sum(self.collections_between),
+            "gc_last_between_ms": 1e3 * self.last_between_s,
+        }
 
 
 def due_generation(count: tuple[int, int, int], threshold: tuple[int, int, int]) -> int:

@@ -72,11 +72,22 @@ def yield_zones(ctx: TaskContext, paths: PathArrays, k: int = 0) -> list[YieldZo
         stand_off = 2.0 * _CIRCLES.circle_offset_m + _CIRCLES.veh_safe_distance_m
         i_wall = int(np.searchsorted(s_arc, s_arc[i_in] + stand_off).clip(0, n - 1))
         wall = np.array([xy[i_wall, 0], xy[i_wall, 1], 0.0, wrap_angle(heading[i_wall])])
-        v_max = float(np.asarray(paths.speed[k, i_in:i_out + 1]).min())
+        v_max = float(np.asarray(paths.speed[k, i_in : i_out + 1]).min())
         side = 1.0 if rel[i_in, 0] * -d[1] + rel[i_in, 1] * d[0] >= 0.0 else -1.0
-        zones.append(YieldZone(r.index, ctx.scenario.signal_group_of(r.from_arm, r.movement), lane.end.copy(),
-                               d.copy(), float(rel[i_cross] @ d), float(s_arc[i_in]), float(s_arc[i_out]), v_max,
-                               wall, side))
+        zones.append(
+            YieldZone(
+                r.index,
+                ctx.scenario.signal_group_of(r.from_arm, r.movement),
+                lane.end.copy(),
+                d.copy(),
+                float(rel[i_cross] @ d),
+                float(s_arc[i_in]),
+                float(s_arc[i_out]),
+                v_max,
+                wall,
+                side,
+            )
+        )
     cache[key] = (paths.xy, zones)  # keeps the arrays alive so that their id stays theirs
     return zones
 
@@ -121,8 +132,9 @@ def nearest_candidate(ego: np.ndarray, paths: PathArrays) -> tuple[int, int]:
     return k, min(seg, int(paths.n_points[k]) - 1)
 
 
-def yield_wall(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str],
-               paths: PathArrays) -> np.ndarray | None:
+def yield_wall(
+    ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str], paths: PathArrays
+) -> np.ndarray | None:
     """The virtual stopped vehicle (4,) that holds the ego before a priority route's conflict strip, or None:
     the wall of :func:`yield_conflict`'s zone."""
     zone = yield_conflict(ctx, ego, vehicles, lights, paths)
@@ -140,8 +152,9 @@ def yield_barrier(ctx: TaskContext, paths: PathArrays, route_index: int) -> np.n
     cache = ctx.__dict__.setdefault("_yield_zones", {})
     if key in cache:
         return cache[key][1]
-    zones = [z for k in range(int(paths.xy.shape[0])) for z in yield_zones(ctx, paths, k)
-             if z.route_index == route_index]
+    zones = [
+        z for k in range(int(paths.xy.shape[0])) for z in yield_zones(ctx, paths, k) if z.route_index == route_index
+    ]
     if not zones:
         return np.zeros((0, 4))
     z0 = zones[0]
@@ -158,8 +171,9 @@ def yield_barrier(ctx: TaskContext, paths: PathArrays, route_index: int) -> np.n
     return out
 
 
-def yield_conflict(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str],
-                   paths: PathArrays) -> YieldZone | None:
+def yield_conflict(
+    ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str], paths: PathArrays
+) -> YieldZone | None:
     """The zone of the priority route whose conflict strip the ego must not enter now, or None.
 
     Gap acceptance against constant-acceleration arrivals: the ego (from its speed, at ``yield_accel_mps2`` up to
@@ -197,15 +211,17 @@ def yield_conflict(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, l
             vi = max(float(vehicles.speed[i]), 0.0)
             if along < 0.0 and not green and vi * vi / (2.0 * traffic.decel_mps2) < -along:
                 continue  # will stop at its stop line
-            t_arrive = time_to_cover(to_cross - s.yield_clearance_m, vi, traffic.accel_mps2 if green else 0.0,
-                                     traffic.max_speed_mps)
+            t_arrive = time_to_cover(
+                to_cross - s.yield_clearance_m, vi, traffic.accel_mps2 if green else 0.0, traffic.max_speed_mps
+            )
             if t_arrive < t_clear + s.yield_gap_s:
                 return z
     return None
 
 
-def crossing_on_red(ctx: TaskContext, x: np.ndarray, y: np.ndarray, speed: np.ndarray, route: np.ndarray,
-                    lights: Mapping[str, str]) -> np.ndarray:
+def crossing_on_red(
+    ctx: TaskContext, x: np.ndarray, y: np.ndarray, speed: np.ndarray, route: np.ndarray, lights: Mapping[str, str]
+) -> np.ndarray:
     """Per vehicle (N,) (positions [m], speeds [m/s], scenario route indices): whether it goes on through the
     junction against its light: its route's signal is not green (a missing state counts as red) and it is
     inside the junction (it entered on red, or is still clearing), or it approaches its stop line faster than
@@ -219,8 +235,9 @@ def crossing_on_red(ctx: TaskContext, x: np.ndarray, y: np.ndarray, speed: np.nd
     r = np.where(known, route, 0)
     groups = ctx.__dict__.get("_route_signal_groups")
     if groups is None:
-        by_index = {sr.index: ctx.scenario.signal_group_of(sr.from_arm, sr.movement)
-                    for sr in ctx.scenario.routes.values()}
+        by_index = {
+            sr.index: ctx.scenario.signal_group_of(sr.from_arm, sr.movement) for sr in ctx.scenario.routes.values()
+        }
         groups = ctx.__dict__["_route_signal_groups"] = tuple(by_index[i] for i in range(n_routes))
     green = np.array([lights.get(g, "red") == "green" for g in groups], dtype=bool)  # per route (R,)
     x, y = np.asarray(x, float), np.asarray(y, float)
@@ -247,7 +264,7 @@ def place_yield_wall(ctx: TaskContext, ego: np.ndarray, others: np.ndarray, wall
     dist = np.hypot(block[:, 0] - ego[0], block[:, 1] - ego[1])
     k = int(np.searchsorted(dist, math.hypot(wall[0] - ego[0], wall[1] - ego[1])))
     if k < n:
-        block[k + 1:] = block[k:n - 1].copy()
+        block[k + 1 :] = block[k : n - 1].copy()
         block[k] = wall
 
 

@@ -55,51 +55,81 @@ TAIL_CONE_RAD = math.pi / 4  # ... and heads within this of the ego's heading [r
 @dataclass(frozen=True)
 class ShieldSettings:
     steps: int = setting(
-        10, ge=1, le=30, doc="n_ss: predicted steps that must be safe (paper: 5; 10 = 1 s covers braking from "
-                             "4 m/s; docs/ARCHITECTURE.md)")
+        10,
+        ge=1,
+        le=30,
+        doc="n_ss: predicted steps that must be safe (paper: 5; 10 = 1 s covers braking from "
+        "4 m/s; docs/ARCHITECTURE.md)",
+    )
     distance_m: float = setting(3.0, gt=0.0, doc="circle centre distance the shield enforces [m]")
     road_margin_m: float = setting(
-        1.0, ge=0.0, doc="circle centres kept this far inside road edges [m] (as in training)")
+        1.0, ge=0.0, doc="circle centres kept this far inside road edges [m] (as in training)"
+    )
     max_iterations: int = setting(3, ge=1, le=10, doc="re-linearizations before falling back")
     solver: Literal["daqp", "osqp"] = setting(
-        "daqp", doc="QP solver: daqp (dense dual active set, exact) or osqp (ADMM, slower with its matrix "
-                    "update); timings in docs/BENCHMARKS.md")
+        "daqp",
+        doc="QP solver: daqp (dense dual active set, exact) or osqp (ADMM, slower with its matrix "
+        "update); timings in docs/BENCHMARKS.md",
+    )
     pair_radius_m: float = setting(12.0, gt=0.0, doc="vehicle circle pairs closer than this become QP rows [m]")
     max_vehicle_rows: int = setting(48, ge=4, doc="most critical vehicle rows kept in the QP")
     fd_step: float = setting(1e-4, gt=0.0, doc="finite-difference step on the controls")
     all_vehicles: bool = setting(
-        True, doc="check every real vehicle within observe_radius_m (not only the task's interested slots): "
-                  "the networks see a fixed selection, the safety layer must not")
+        True,
+        doc="check every real vehicle within observe_radius_m (not only the task's interested slots): "
+        "the networks see a fixed selection, the safety layer must not",
+    )
     observe_radius_m: float = setting(30.0, gt=0.0, doc="vehicles within this distance are checked [m]")
     stopping_tail_s: float = setting(
-        8.0, ge=0.0, le=15.0,
+        8.0,
+        ge=0.0,
+        le=15.0,
         doc="terminal stopping condition: from the horizon's last state the ego must be able to brake to a "
-            "standstill (after stopping_reaction_s, at the vehicle's a_min) behind every vehicle and virtual wall "
-            "ahead, within at most this long [s]; 0 = off (the paper's shield, which cannot stop a car that "
-            "approaches a standing queue at speed)")
+        "standstill (after stopping_reaction_s, at the vehicle's a_min) behind every vehicle and virtual wall "
+        "ahead, within at most this long [s]; 0 = off (the paper's shield, which cannot stop a car that "
+        "approaches a standing queue at speed)",
+    )
     stopping_reaction_s: float = setting(
-        0.2, ge=0.0, le=2.0, doc="reaction time of the stopping condition: the horizon's last command is kept "
-                                 "this long before braking [s]")
+        0.2,
+        ge=0.0,
+        le=2.0,
+        doc="reaction time of the stopping condition: the horizon's last command is kept this long before braking [s]",
+    )
     stopping_others_decel_mps2: float = setting(
-        6.0, ge=0.0, le=10.0, doc="others ahead are assumed to brake to a stop at this deceleration [m/s^2] "
-                                  "(RSS's leader braking); 0 = they drive on at constant speed")
+        6.0,
+        ge=0.0,
+        le=10.0,
+        doc="others ahead are assumed to brake to a stop at this deceleration [m/s^2] "
+        "(RSS's leader braking); 0 = they drive on at constant speed",
+    )
     stopping_tail_standing_mps: float = setting(
-        0.5, ge=0.0, doc="the stopping condition also covers every vehicle ahead slower than this [m/s], "
-                         "whatever its heading and lane (a car standing across the path, a virtual wall); "
-                         "0 = leaders in the ego's lane only")
+        0.5,
+        ge=0.0,
+        doc="the stopping condition also covers every vehicle ahead slower than this [m/s], "
+        "whatever its heading and lane (a car standing across the path, a virtual wall); "
+        "0 = leaders in the ego's lane only",
+    )
     stopping_merging_brake: bool = setting(
-        True, doc="the stopping condition also assumes that a car merging into or crossing the ego's path ahead "
-                  "brakes at stopping_others_decel_mps2 along its predicted path (a car that turns into the "
-                  "ego's lane and brakes there)")
+        True,
+        doc="the stopping condition also assumes that a car merging into or crossing the ego's path ahead "
+        "brakes at stopping_others_decel_mps2 along its predicted path (a car that turns into the "
+        "ego's lane and brakes there)",
+    )
     stopping_side_traffic: bool = setting(
-        True, doc="a car that goes on against its light (inside the junction on red, or unable to stop at its "
-                  "line; idc_control.right_of_way.crossing_on_red) is checked coming in at any angle short of "
-                  "head-on (a red-light runner meets a turning ego at 110 degrees or more), and after the ego "
-                  "stands too; off: like every other car, within 96 degrees of the ego's heading and until the "
-                  "ego stands")
+        True,
+        doc="a car that goes on against its light (inside the junction on red, or unable to stop at its "
+        "line; idc_control.right_of_way.crossing_on_red) is checked coming in at any angle short of "
+        "head-on (a red-light runner meets a turning ego at 110 degrees or more), and after the ego "
+        "stands too; off: like every other car, within 96 degrees of the ego's heading and until the "
+        "ego stands",
+    )
     stopping_search_steps: int = setting(
-        8, ge=0, le=20, doc="bisections of the acceleration cap that keeps the stopping condition before the "
-                            "shield falls back to full braking (0: fall back at once)")
+        8,
+        ge=0,
+        le=20,
+        doc="bisections of the acceleration cap that keeps the stopping condition before the "
+        "shield falls back to full braking (0: fall back at once)",
+    )
 
 
 @dataclass
@@ -129,8 +159,14 @@ class CycleProblem:
 
 
 class SafetyShield:
-    def __init__(self, vehicle: VehicleParams, road: RoadBounds, constraints: ConstraintSettings = ConstraintSettings(),
-                 settings: ShieldSettings = ShieldSettings(), dt: float = 0.1) -> None:
+    def __init__(
+        self,
+        vehicle: VehicleParams,
+        road: RoadBounds,
+        constraints: ConstraintSettings = ConstraintSettings(),
+        settings: ShieldSettings = ShieldSettings(),
+        dt: float = 0.1,
+    ) -> None:
         self.p, self.road, self.c, self.s, self.dt = vehicle, road, constraints, settings, dt
         n = settings.steps
         self.n_u = 2 * n
@@ -149,8 +185,12 @@ class SafetyShield:
         self._model = kernels.ModelParams.of(vehicle)
         kernels.warm_up()
         arms = road.arms()
-        self._road = (np.array([a[0] for a in arms], float), np.array([a[1] for a in arms], float),
-                      np.array([a[2] for a in arms], float), np.array([a[3] for a in arms], float))
+        self._road = (
+            np.array([a[0] for a in arms], float),
+            np.array([a[1] for a in arms], float),
+            np.array([a[2] for a in arms], float),
+            np.array([a[3] for a in arms], float),
+        )
         self.last_problem: CycleProblem | None = None  # the last solve's problem (brake() reuses it)
         self._qp = None
         if settings.solver == "daqp":  # dense Hessian; the first n_u rows of A (identity) go in as simple bounds
@@ -165,9 +205,20 @@ class SafetyShield:
             self._ax_rows = pattern.indices  # OSQP's Ax: the dense matrix's entries in CSC order
             self._ax_cols = np.repeat(np.arange(pattern.shape[1]), np.diff(pattern.indptr))
             self._qp = osqp.OSQP()
-            self._qp.setup(sp.csc_matrix(np.diag(2.0 * w)), np.zeros(self.n_u), pattern,
-                           np.full(self.n_rows, -np.inf), np.full(self.n_rows, np.inf), verbose=False,
-                           warm_starting=True, polishing=False, eps_abs=1e-5, eps_rel=1e-5, max_iter=4000, rho=RHO0)
+            self._qp.setup(
+                sp.csc_matrix(np.diag(2.0 * w)),
+                np.zeros(self.n_u),
+                pattern,
+                np.full(self.n_rows, -np.inf),
+                np.full(self.n_rows, np.inf),
+                verbose=False,
+                warm_starting=True,
+                polishing=False,
+                eps_abs=1e-5,
+                eps_rel=1e-5,
+                max_iter=4000,
+                rho=RHO0,
+            )
 
     def _reset_qp(self, x0: np.ndarray) -> None:
         """Start a cycle's QPs afresh: OSQP's step size adapted to, and duals of, another cycle's constraint
@@ -192,20 +243,34 @@ class SafetyShield:
         brake)."""
         return self.s.steps + self._tail_steps
 
-    def predict_others(self, others: np.ndarray, curvature: np.ndarray, scenario, steps: int | None = None
-                       ) -> np.ndarray:
+    def predict_others(
+        self, others: np.ndarray, curvature: np.ndarray, scenario, steps: int | None = None
+    ) -> np.ndarray:
         """Others' slots (steps+1, M, 4): F_pred (:func:`~idc_control.prediction.predict_horizon`), compiled for
         the 10 Hz loop (tested equal), over the horizon (default) or ``steps`` (e.g. :attr:`prediction_steps`)."""
         j = scenario.spec.junction
         out = np.empty(((self.s.steps if steps is None else steps) + 1,) + np.shape(others))
-        kernels.predict_others(np.ascontiguousarray(others, dtype=float),
-                               np.ascontiguousarray(curvature, dtype=float), float(j.x_range_m[0]),
-                               float(j.x_range_m[1]), float(j.y_range_m[0]), float(j.y_range_m[1]), self.dt, out)
+        kernels.predict_others(
+            np.ascontiguousarray(others, dtype=float),
+            np.ascontiguousarray(curvature, dtype=float),
+            float(j.x_range_m[0]),
+            float(j.x_range_m[1]),
+            float(j.y_range_m[0]),
+            float(j.y_range_m[1]),
+            self.dt,
+            out,
+        )
         return out
 
-    def problem(self, x0: np.ndarray, others_now: np.ndarray, bounds: tuple[np.ndarray, np.ndarray] | None = None,
-                delta_tail: float | None = None, stop_path: tuple | None = None,
-                after_stop: np.ndarray | None = None) -> CycleProblem:
+    def problem(
+        self,
+        x0: np.ndarray,
+        others_now: np.ndarray,
+        bounds: tuple[np.ndarray, np.ndarray] | None = None,
+        delta_tail: float | None = None,
+        stop_path: tuple | None = None,
+        after_stop: np.ndarray | None = None,
+    ) -> CycleProblem:
         """The cycle's :class:`CycleProblem` for ego state ``x0`` and the others now (M, 4): required distance per
         circle pair ``distance_m``, or the current distance if closer already; the road margin ``road_margin_m``,
         or less if a circle centre is in the margin already; the control ``bounds`` (lo, hi) (default: the
@@ -219,8 +284,9 @@ class SafetyShield:
         m = others_now.shape[0]
         limit = np.empty((m, 2, 2))
         x0 = np.ascontiguousarray(x0, dtype=float)
-        kernels.required_distances(x0, np.ascontiguousarray(others_now), self.s.distance_m, self.c.circle_offset_m,
-                                   limit)
+        kernels.required_distances(
+            x0, np.ascontiguousarray(others_now), self.s.distance_m, self.c.circle_offset_m, limit
+        )
         # likewise the road band: a car that stands with a circle centre in the margin cannot move it out
         # within a step (position does not depend on the command), so "no further out than now"
         excess = kernels.road_excess(x0, self.c.circle_offset_m, *self._road, self.s.road_margin_m)
@@ -229,11 +295,24 @@ class SafetyShield:
         flags = np.zeros(m, dtype=np.bool_) if after_stop is None else np.ascontiguousarray(after_stop, dtype=np.bool_)
         if flags.shape != (m,):
             raise ValueError(f"after_stop: expected {m} flags (one per vehicle), got shape {flags.shape}")
-        return CycleProblem(limit, margin, lo, hi, delta_tail, kernels.NO_STOP_PATH if stop_path is None else stop_path,
-                            np.empty((m, 2, 2)), flags)
+        return CycleProblem(
+            limit,
+            margin,
+            lo,
+            hi,
+            delta_tail,
+            kernels.NO_STOP_PATH if stop_path is None else stop_path,
+            np.empty((m, 2, 2)),
+            flags,
+        )
 
-    def is_safe(self, states: np.ndarray, others_pred: np.ndarray, u_end: np.ndarray | None = None,
-                problem: CycleProblem | None = None) -> tuple[bool, float]:
+    def is_safe(
+        self,
+        states: np.ndarray,
+        others_pred: np.ndarray,
+        u_end: np.ndarray | None = None,
+        problem: CycleProblem | None = None,
+    ) -> tuple[bool, float]:
         """Whether ``states`` (n+1, 6) keep every constraint at steps 1..n and, with ``stopping_tail_s``, the
         stopping condition from the last state (the last command ``u_end`` (2,) [rad, m/s^2] kept over the
         reaction time; default: wheels straight, no acceleration); and the smallest circle distance.
@@ -244,13 +323,20 @@ class SafetyShield:
         m = others_pred.shape[1]
         if problem is None or problem.limit.shape[0] != m:
             limit = np.full((m, 2, 2), self.s.distance_m)
-            problem = CycleProblem(limit, self.s.road_margin_m, self.lo, self.hi,
-                                   None if problem is None else problem.delta_tail,
-                                   kernels.NO_STOP_PATH if problem is None else problem.stop_path, np.empty((m, 2, 2)),
-                                   np.zeros(m, dtype=np.bool_))
+            problem = CycleProblem(
+                limit,
+                self.s.road_margin_m,
+                self.lo,
+                self.hi,
+                None if problem is None else problem.delta_tail,
+                kernels.NO_STOP_PATH if problem is None else problem.stop_path,
+                np.empty((m, 2, 2)),
+                np.zeros(m, dtype=np.bool_),
+            )
         states = np.ascontiguousarray(states, dtype=float)
-        safe, dmin = kernels.is_safe(states, others_pred, problem.limit, self.c.circle_offset_m, *self._road,
-                                     problem.margin, problem.work)
+        safe, dmin = kernels.is_safe(
+            states, others_pred, problem.limit, self.c.circle_offset_m, *self._road, problem.margin, problem.work
+        )
         u = np.zeros(2) if u_end is None else np.ascontiguousarray(u_end, dtype=float)
         return bool(safe) and self._can_stop(states, u, others_pred, problem), float(dmin)
 
@@ -264,12 +350,31 @@ class SafetyShield:
             u_end = np.array([prob.delta_tail, u_end[1]])
         s = self.s
         now = np.ascontiguousarray(others_pred[0])
-        return bool(kernels.stopping_tail_safe(
-            states[-1], u_end, now, (states.shape[0] - 1) * self.dt, prob.limit,
-            self._model, self.dt, self.p.a_min,
-            self.c.circle_offset_m, self._tail_steps, self._reaction_steps, TAIL_LATERAL_M, math.cos(TAIL_CONE_RAD),
-            s.stopping_tail_standing_mps, s.stopping_others_decel_mps2, others_pred, states.shape[0] - 1,
-            s.stopping_merging_brake, prob.stop_path, self.crossing_cosines(prob.after_stop), prob.after_stop))
+        return bool(
+            kernels.stopping_tail_safe(
+                states[-1],
+                u_end,
+                now,
+                (states.shape[0] - 1) * self.dt,
+                prob.limit,
+                self._model,
+                self.dt,
+                self.p.a_min,
+                self.c.circle_offset_m,
+                self._tail_steps,
+                self._reaction_steps,
+                TAIL_LATERAL_M,
+                math.cos(TAIL_CONE_RAD),
+                s.stopping_tail_standing_mps,
+                s.stopping_others_decel_mps2,
+                others_pred,
+                states.shape[0] - 1,
+                s.stopping_merging_brake,
+                prob.stop_path,
+                self.crossing_cosines(prob.after_stop),
+                prob.after_stop,
+            )
+        )
 
     def crossing_cosines(self, on_red: np.ndarray) -> np.ndarray:
         """Per vehicle (M,): the cosine of the largest heading difference to the ego's at which the stopping
@@ -282,24 +387,38 @@ class SafetyShield:
             out[on_red] = kernels.SIDE_CROSSING_COS
         return out
 
-    def _check(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray, prob: CycleProblem
-               ) -> tuple[np.ndarray, bool, bool, float]:
+    def _check(
+        self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray, prob: CycleProblem
+    ) -> tuple[np.ndarray, bool, bool, float]:
         """Roll-out (n+1, 6) of ``U`` (n, 2) from ``x0``, whether it keeps the horizon's constraints (limits of
         this solve), whether it also keeps the stopping condition, and the smallest circle distance [m]."""
         X = np.empty((U.shape[0] + 1, 6))
-        safe, dmin = kernels.rollout_is_safe(x0, U, others_pred, prob.limit, self._model, self.dt,
-                                             self.c.circle_offset_m, *self._road, prob.margin, prob.work, X)
+        safe, dmin = kernels.rollout_is_safe(
+            x0,
+            U,
+            others_pred,
+            prob.limit,
+            self._model,
+            self.dt,
+            self.c.circle_offset_m,
+            *self._road,
+            prob.margin,
+            prob.work,
+            X,
+        )
         can_stop = bool(safe) and self._can_stop(X, U[-1], others_pred, prob)
         return X, bool(safe), can_stop, float(dmin)
 
     def _first_step_safe(self, X: np.ndarray, others_pred: np.ndarray, prob: CycleProblem) -> bool:
         """Whether step 1 of the roll-out ``X`` keeps the vehicle and road constraints (limits of this solve)."""
-        safe, _ = kernels.is_safe(X[:2], others_pred[:2], prob.limit, self.c.circle_offset_m, *self._road,
-                                  prob.margin, prob.work)
+        safe, _ = kernels.is_safe(
+            X[:2], others_pred[:2], prob.limit, self.c.circle_offset_m, *self._road, prob.margin, prob.work
+        )
         return bool(safe)
 
-    def _cap_acceleration(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray, prob: CycleProblem
-                          ) -> tuple[np.ndarray, np.ndarray, float] | None:
+    def _cap_acceleration(
+        self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray, prob: CycleProblem
+    ) -> tuple[np.ndarray, np.ndarray, float] | None:
         """The sequence nearest to ``U`` (its steering kept, its accelerations capped at one value, found by
         bisection) that keeps the horizon and the stopping condition: (U, roll-out, smallest distance), or None
         where braking at ``a_min`` throughout does not keep them either."""
@@ -322,10 +441,17 @@ class SafetyShield:
 
     # ------------------------------------------------------------------ the shield
 
-    def solve(self, x0: np.ndarray, u_policy: np.ndarray, others_pred: np.ndarray,
-              delta_hold: float | None = None, delta_rate: float | None = None,
-              delta_stop: float | None = None, stop_path: tuple | None = None,
-              after_stop: np.ndarray | None = None) -> ShieldResult:
+    def solve(
+        self,
+        x0: np.ndarray,
+        u_policy: np.ndarray,
+        others_pred: np.ndarray,
+        delta_hold: float | None = None,
+        delta_rate: float | None = None,
+        delta_stop: float | None = None,
+        stop_path: tuple | None = None,
+        after_stop: np.ndarray | None = None,
+    ) -> ShieldResult:
         """The safe command for ego state ``x0`` given the policy's ``u_policy`` and the others' prediction.
 
         A command is safe when its sequence keeps the horizon's constraints and, from the horizon's end, the ego
@@ -387,8 +513,9 @@ class SafetyShield:
         U[:] = u_ref
         return self._capped(x0, U, others_pred, stop, it, prob)
 
-    def _capped(self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray, stop: float, it: int,
-                prob: CycleProblem) -> ShieldResult:
+    def _capped(
+        self, x0: np.ndarray, U: np.ndarray, others_pred: np.ndarray, stop: float, it: int, prob: CycleProblem
+    ) -> ShieldResult:
         """:meth:`_cap_acceleration` of ``U`` as a corrected result, or the fallback where none exists."""
         capped = self._cap_acceleration(x0, U, others_pred, prob)
         if capped is None:
@@ -410,9 +537,26 @@ class SafetyShield:
     def _qp_step(self, x0, U, X, others_pred, q, prob: CycleProblem) -> tuple[bool, np.ndarray]:
         n = self.s.steps
         A, lo, hi = self._A, self._lo_rows, self._hi_rows
-        kernels.linearize(x0, U, X, others_pred, prob.limit, self._model, self.dt,
-                          self.s.fd_step, self.c.circle_offset_m, self.s.pair_radius_m, self.s.max_vehicle_rows,
-                          *self._road, prob.margin, prob.lo, prob.hi, A, lo, hi)
+        kernels.linearize(
+            x0,
+            U,
+            X,
+            others_pred,
+            prob.limit,
+            self._model,
+            self.dt,
+            self.s.fd_step,
+            self.c.circle_offset_m,
+            self.s.pair_radius_m,
+            self.s.max_vehicle_rows,
+            *self._road,
+            prob.margin,
+            prob.lo,
+            prob.hi,
+            A,
+            lo,
+            hi,
+        )
         x = self._solve_qp(q, A, lo, hi)
         if x is None:
             return False, U
@@ -427,7 +571,7 @@ class SafetyShield:
         if self._qp is None:
             np.minimum(hi, DAQP_INF, out=self._bu)
             np.maximum(lo, -DAQP_INF, out=self._bl)
-            x, _, flag, _ = daqp.solve(self._H, q, A[self.n_u:], self._bu, self._bl, self._sense)
+            x, _, flag, _ = daqp.solve(self._H, q, A[self.n_u :], self._bu, self._bl, self._sense)
             return x if flag == DAQP_OPTIMAL else None
         self._qp.update(q=q, l=lo, u=hi, Ax=A[self._ax_rows, self._ax_cols])
         res = self._qp.solve(raise_error=False)
@@ -443,12 +587,16 @@ class SafetyShield:
         n = len(xy)
         # writable copies: a path's read-only arrays would be another signature for numba, compiled in the
         # first control cycle instead of at start-up (kernels.warm_up)
-        return (np.array(xy, dtype=float, order="C"), np.array(heading, dtype=float),
-                np.resize(np.asarray(curvature, dtype=float), n),
-                np.array([self.p.wheelbase, lookahead_s, MIN_LOOKAHEAD_M, self.p.delta_max]))
+        return (
+            np.array(xy, dtype=float, order="C"),
+            np.array(heading, dtype=float),
+            np.resize(np.asarray(curvature, dtype=float), n),
+            np.array([self.p.wheelbase, lookahead_s, MIN_LOOKAHEAD_M, self.p.delta_max]),
+        )
 
-    def brake(self, x0: np.ndarray, others_pred: np.ndarray, delta: float,
-              problem: CycleProblem | None = None) -> ShieldResult:
+    def brake(
+        self, x0: np.ndarray, others_pred: np.ndarray, delta: float, problem: CycleProblem | None = None
+    ) -> ShieldResult:
         """The fallback (braking at ``a_min``, the front wheels at ``delta`` [rad]) from ``x0``, as a result;
         for a caller that holds a stop in progress. The limits are those of ``problem`` (default: the last
         :meth:`solve`'s, :attr:`last_problem`, which must have seen the same others)."""
@@ -465,4 +613,3 @@ class SafetyShield:
         U[:] = u
         X, _, _, dmin = self._check(x0, U, others_pred, prob)
         return ShieldResult(u, "fallback", iterations, U, X, dmin)
-

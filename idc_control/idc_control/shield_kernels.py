@@ -191,8 +191,9 @@ def stop_rollout(x0, u_end, p, dt, a_brake, reaction_steps, stop_path, out):
                 lateral = -s * (px - xy[i, 0]) + c * (py - xy[i, 1])  # > 0: left of the path
                 d_phi = phi - heading[i]
                 d_phi = math.atan2(math.sin(d_phi), math.cos(d_phi))
-                delta = pursuit_delta(v, curv[min(i, curv.shape[0] - 1)], lateral, d_phi, wheelbase, lookahead_s,
-                                      min_lookahead)
+                delta = pursuit_delta(
+                    v, curv[min(i, curv.shape[0] - 1)], lateral, d_phi, wheelbase, lookahead_s, min_lookahead
+                )
                 delta = min(max(delta, -delta_max), delta_max)
         px, py, v, vy, phi, w = _terms(px, py, v, vy, phi, w, delta, a, p, dt, _cos, _sin)
         if v < 0.0:
@@ -206,9 +207,29 @@ NO_STOP_PATH = (np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(4))
 
 
 @nb.njit(cache=True)
-def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, offset, max_steps, reaction_steps,
-                       lateral_m, cos_cone, standing_mps, others_decel, others_on, n_end, merging_brake,
-                       stop_path, cos_crossing, after_stop):
+def stopping_tail_safe(
+    x_end,
+    u_end,
+    others_now,
+    t_end,
+    limit,
+    p,
+    dt,
+    a_brake,
+    offset,
+    max_steps,
+    reaction_steps,
+    lateral_m,
+    cos_cone,
+    standing_mps,
+    others_decel,
+    others_on,
+    n_end,
+    merging_brake,
+    stop_path,
+    cos_crossing,
+    after_stop,
+):
     """Whether the ego can still brake to a standstill from ``x_end`` (the horizon's last state, ``t_end`` [s]
     from now) without coming closer than ``limit`` (M, 2, 2) to any vehicle in or across its path: the terminal
     stopping condition.
@@ -251,8 +272,10 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
         dx = others_now[m, 0] + travel * math.cos(others_now[m, 3]) - x_end[0]
         dy = others_now[m, 1] + travel * math.sin(others_now[m, 3]) - x_end[1]
         lon, lat = c0 * dx + s0 * dy, -s0 * dx + c0 * dy
-        if lon > 0.0 and ((abs(lat) < lateral_m and math.cos(others_now[m, 3] - x_end[4]) > cos_cone)
-                          or others_now[m, 2] < standing_mps):
+        if lon > 0.0 and (
+            (abs(lat) < lateral_m and math.cos(others_now[m, 3] - x_end[4]) > cos_cone)
+            or others_now[m, 2] < standing_mps
+        ):
             leader[m] = True
             any_leader = True
         if k_on > 0 and others_now[m, 2] >= standing_mps:
@@ -310,8 +333,29 @@ def stopping_tail_safe(x_end, u_end, others_now, t_end, limit, p, dt, a_brake, o
 
 
 @nb.njit(cache=True)
-def linearize(x0, u_seq, states, others_pred, limit, p, dt, fd_step, offset, pair_radius, max_vehicle_rows,
-              dirs, stops, ranges, signs, margin, u_lo, u_hi, A, lo, hi):
+def linearize(
+    x0,
+    u_seq,
+    states,
+    others_pred,
+    limit,
+    p,
+    dt,
+    fd_step,
+    offset,
+    pair_radius,
+    max_vehicle_rows,
+    dirs,
+    stops,
+    ranges,
+    signs,
+    margin,
+    u_lo,
+    u_hi,
+    A,
+    lo,
+    hi,
+):
     """Fill the QP ``lo <= A U <= hi`` linearized about ``states`` (the roll-out of ``u_seq``).
 
     Rows: the 2n control bounds, then the ``max_vehicle_rows`` closest circle pairs (closer than
@@ -435,12 +479,75 @@ def warm_up() -> None:
     ranges, signs = np.array([[0.0, 3.75], [0.0, 11.25]]), np.array([1.0, -1.0])
     is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))
     rollout_is_safe(x0, u, others, limit, p, 0.1, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)), states)
-    stopping_tail_safe(states[-1], np.array([0.0, 0.0]), others[0], 0.2, limit, p, 0.1, -3.0, 1.4, 40, 2, 2.0, 0.7,
-                       0.5, 3.0, others, 2, True, NO_STOP_PATH, np.full(1, CROSSING_COS), np.zeros(1, dtype=np.bool_))
+    stopping_tail_safe(
+        states[-1],
+        np.array([0.0, 0.0]),
+        others[0],
+        0.2,
+        limit,
+        p,
+        0.1,
+        -3.0,
+        1.4,
+        40,
+        2,
+        2.0,
+        0.7,
+        0.5,
+        3.0,
+        others,
+        2,
+        True,
+        NO_STOP_PATH,
+        np.full(1, CROSSING_COS),
+        np.zeros(1, dtype=np.bool_),
+    )
     path = (np.array([[0.0, 0.0], [0.0, 10.0]]), np.full(2, math.pi / 2), np.zeros(2), np.array([2.8, 1.0, 3.0, 0.4]))
-    stopping_tail_safe(states[-1], np.array([0.0, 0.0]), others[0], 0.2, limit, p, 0.1, -3.0, 1.4, 40, 2, 2.0, 0.7,
-                       0.5, 3.0, others, 2, True, path, np.full(1, CROSSING_COS), np.zeros(1, dtype=np.bool_))
+    stopping_tail_safe(
+        states[-1],
+        np.array([0.0, 0.0]),
+        others[0],
+        0.2,
+        limit,
+        p,
+        0.1,
+        -3.0,
+        1.4,
+        40,
+        2,
+        2.0,
+        0.7,
+        0.5,
+        3.0,
+        others,
+        2,
+        True,
+        path,
+        np.full(1, CROSSING_COS),
+        np.zeros(1, dtype=np.bool_),
+    )
     road_excess(x0, 1.4, dirs, stops, ranges, signs, 1.0)
     rows = 4 + 4 + 8
-    linearize(x0, u, states, others, limit, p, 0.1, 1e-4, 1.4, 12.0, 4, dirs, stops, ranges, signs, 1.0,
-              np.full(4, -1.0), np.full(4, 1.0), np.zeros((rows, 4)), np.empty(rows), np.empty(rows))
+    linearize(
+        x0,
+        u,
+        states,
+        others,
+        limit,
+        p,
+        0.1,
+        1e-4,
+        1.4,
+        12.0,
+        4,
+        dirs,
+        stops,
+        ranges,
+        signs,
+        1.0,
+        np.full(4, -1.0),
+        np.full(4, 1.0),
+        np.zeros((rows, 4)),
+        np.empty(rows),
+        np.empty(rows),
+    )

@@ -50,41 +50,60 @@ class EncoderSettings:
     relevant_after_m: float = setting(20.0, gt=0.0, doc="vehicles further past their exit line are ignored [m]")
     placeholder_gap_m: float = setting(30.0, gt=0.0, doc="placeholders sit this far beyond the relevant area [m]")
     red_light_vehicles: int = setting(2, ge=0, le=4, doc="virtual stopped vehicles on the stop line while red")
-    yellow_decel_mps2: float = setting(3.0, gt=0.0,
-                                       doc="yellow counts as red if the ego can stop at this decel [m/s^2]")
+    yellow_decel_mps2: float = setting(
+        3.0, gt=0.0, doc="yellow counts as red if the ego can stop at this decel [m/s^2]"
+    )
     preview_m: tuple[float, ...] = setting((5.0, 10.0, 20.0), doc="path heading preview distances ahead [m]")
     own_route_leaders_only: bool = setting(
-        False, doc="slots of the ego's own route take only vehicles ahead of it (a follower's constant-speed "
-                   "prediction would otherwise push the policy to accelerate away from it)")
+        False,
+        doc="slots of the ego's own route take only vehicles ahead of it (a follower's constant-speed "
+        "prediction would otherwise push the policy to accelerate away from it)",
+    )
     frame: Literal["map", "ego"] = setting(
-        "map", doc="coordinates of the observation. map (the paper's): the ego's x, y and every slot's x, y, phi in "
-                   "the map frame, empty slots at their placeholder's map point. ego: no absolute position; slots "
-                   "as ahead / left of the ego, speed and relative heading, and an empty slot (one within "
-                   "placeholder_gap_m / 2 of its placeholder, where no vehicle of its route can be) at a fixed "
-                   "point of the ego frame, straight behind by relevant_before_m + placeholder_gap_m, standing, "
-                   "so that no input carries the ego's place on the map (why: docs/TRAINING.md, the observation "
-                   "frame). The situation (what the models and "
-                   "constraints roll forward) stays in the map frame")
+        "map",
+        doc="coordinates of the observation. map (the paper's): the ego's x, y and every slot's x, y, phi in "
+        "the map frame, empty slots at their placeholder's map point. ego: no absolute position; slots "
+        "as ahead / left of the ego, speed and relative heading, and an empty slot (one within "
+        "placeholder_gap_m / 2 of its placeholder, where no vehicle of its route can be) at a fixed "
+        "point of the ego frame, straight behind by relevant_before_m + placeholder_gap_m, standing, "
+        "so that no input carries the ego's place on the map (why: docs/TRAINING.md, the observation "
+        "frame). The situation (what the models and "
+        "constraints roll forward) stays in the map frame",
+    )
     # Scales (the authors' code): ego [v_lon, v_lat, omega, x, y, phi]; phi scales in 1/rad here.
     ego_scale: tuple[float, float, float, float, float, float] = setting(
-        (0.2, 1.0, 2.0, 1 / 30, 1 / 30, 180 / math.pi / 180), doc="ego scale [v_lon, v_lat, omega, x, y, phi]")
+        (0.2, 1.0, 2.0, 1 / 30, 1 / 30, 180 / math.pi / 180), doc="ego scale [v_lon, v_lat, omega, x, y, phi]"
+    )
     other_scale: tuple[float, float, float, float] = setting(
-        (1 / 30, 1 / 30, 0.2, 180 / math.pi / 180), doc="vehicle slot scale [x, y, v, phi]")
+        (1 / 30, 1 / 30, 0.2, 180 / math.pi / 180), doc="vehicle slot scale [x, y, v, phi]"
+    )
     ref_scale: tuple[float, float, float] = setting(
-        (1.0, 180 / math.pi / 15, 0.2), doc="ref scale [delta_p, delta_phi, delta_v]")
+        (1.0, 180 / math.pi / 15, 0.2), doc="ref scale [delta_p, delta_phi, delta_v]"
+    )
     preview_scale: float = setting(1.0, gt=0.0, doc="scale of preview heading differences [1/rad]")
     # Giving way inside the junction (tasks with ``yield_to``, see :func:`yield_wall`).
-    yield_wall: bool = setting(True, doc="a virtual stopped vehicle before the conflict zone with priority traffic "
-                                         "while the gap is too short (among the own route's slots)")
+    yield_wall: bool = setting(
+        True,
+        doc="a virtual stopped vehicle before the conflict zone with priority traffic "
+        "while the gap is too short (among the own route's slots)",
+    )
     yield_clearance_m: float = setting(
-        4.5, gt=0.0, doc="half-width of the conflict strip around a priority route's centreline that the ego's "
-                         "centre must not enter without a gap: half a car width 1.0 + half the ego's length 2.4 + "
-                         "1.1 margin [m]")
-    yield_gap_s: float = setting(1.0, ge=0.0, doc="a priority vehicle must arrive this long after the ego has "
-                                                  "cleared the strip [s]")
+        4.5,
+        gt=0.0,
+        doc="half-width of the conflict strip around a priority route's centreline that the ego's "
+        "centre must not enter without a gap: half a car width 1.0 + half the ego's length 2.4 + "
+        "1.1 margin [m]",
+    )
+    yield_gap_s: float = setting(
+        1.0, ge=0.0, doc="a priority vehicle must arrive this long after the ego has cleared the strip [s]"
+    )
     yield_accel_mps2: float = setting(1.5, gt=0.0, doc="ego acceleration assumed for clearing the strip [m/s^2]")
-    yield_view_m: float = setting(30.0, gt=0.0, doc="the wall is shown only within this distance (along the "
-                                                    "path) of the strip, so that it does not flicker far ahead [m]")
+    yield_view_m: float = setting(
+        30.0,
+        gt=0.0,
+        doc="the wall is shown only within this distance (along the "
+        "path) of the strip, so that it does not flicker far ahead [m]",
+    )
 
 
 @dataclass(frozen=True)
@@ -124,8 +143,13 @@ def route_curvature(scenario: Scenario, code: str) -> float:
 class TaskContext:
     """Everything :func:`build_situation` and :func:`encode` need to know about a scenario task."""
 
-    def __init__(self, scenario: Scenario, task: str, settings: EncoderSettings = EncoderSettings(),
-                 vehicle: VehicleParams = VehicleParams()) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        task: str,
+        settings: EncoderSettings = EncoderSettings(),
+        vehicle: VehicleParams = VehicleParams(),
+    ) -> None:
         self.scenario = scenario
         self.task = task
         self.settings = settings
@@ -192,10 +216,15 @@ class TaskContext:
 
     def describe(self) -> dict:
         """Plain description stored in checkpoints (the train/serve contract)."""
-        return {"names": list(self.layout.names), "scale": self.layout.scale.tolist(),
-                "slots": list(self.slots.route), "scenario": self.scenario.name,
-                "geometry_hash": self.scenario.task_geometry_hash(self.task), "task": self.task,
-                "yield_walls": self.yield_walls}
+        return {
+            "names": list(self.layout.names),
+            "scale": self.layout.scale.tolist(),
+            "slots": list(self.slots.route),
+            "scenario": self.scenario.name,
+            "geometry_hash": self.scenario.task_geometry_hash(self.task),
+            "task": self.task,
+            "yield_walls": self.yield_walls,
+        }
 
     @property
     def own_route_slots(self) -> slice | None:
@@ -274,9 +303,15 @@ class Situation:
     segment: Any  # (...,) int nearest segment on that path
 
 
-def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
-                    lights: Mapping[str, str], paths: PathArrays, path_index: int = 0,
-                    segment: int | None = None) -> Situation:
+def build_situation(
+    ctx: TaskContext,
+    ego: np.ndarray,
+    vehicles: VehicleArrays,
+    lights: Mapping[str, str],
+    paths: PathArrays,
+    path_index: int = 0,
+    segment: int | None = None,
+) -> Situation:
     """Fill the slots from raw inputs (numpy, one instant). ``lights``: signal group -> red/yellow/green.
 
     A missing light state for the ego's group counts as red (the safe reading).
@@ -324,8 +359,9 @@ def build_situation(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays,
     seg = np.asarray([segment]) if segment is not None else None
     pi = np.asarray([path_index])
     if seg is None:
-        seg = nearest_in_window(ego[None, :2], np.zeros(1, dtype=int), paths, window=int(paths.seg_len.shape[-1]),
-                                path_index=pi)
+        seg = nearest_in_window(
+            ego[None, :2], np.zeros(1, dtype=int), paths, window=int(paths.seg_len.shape[-1]), path_index=pi
+        )
     return Situation(ego, others, ctx.slots.curvature.copy(), pi[0], np.asarray(seg).reshape(())[()])
 
 
@@ -333,9 +369,14 @@ FOLLOWER_CONE_RAD = math.pi / 4  # nearby_vehicles: heading cone of a follower [
 FOLLOWER_LATERAL_M = 1.5  # nearby_vehicles: lateral reach of a follower from the ego's axis [m]
 
 
-def nearby_vehicles(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, radius_m: float,
-                    follower_cone_rad: float = FOLLOWER_CONE_RAD, follower_lateral_m: float = FOLLOWER_LATERAL_M
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def nearby_vehicles(
+    ctx: TaskContext,
+    ego: np.ndarray,
+    vehicles: VehicleArrays,
+    radius_m: float,
+    follower_cone_rad: float = FOLLOWER_CONE_RAD,
+    follower_lateral_m: float = FOLLOWER_LATERAL_M,
+) -> tuple[np.ndarray, np.ndarray]:
     """Every real vehicle within ``radius_m`` [m] of the ego as slots (M, 4) = [x, y, v, phi] and their
     turn curvature (M,) [1/m]: what the safety shield checks, whatever the task's interested groups are.
 

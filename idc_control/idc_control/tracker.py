@@ -30,8 +30,14 @@ from . import observation_kernels as obs_kernels
 from .checkpoint import Policy, checked_policy, read_checkpoint
 from .constraints import ConstraintSettings, RoadBounds
 from .inputs import TrackMemory, check_vehicles, clean_lights, read_vehicles
-from .lateral_governor import (GovernorSettings, governed_acceleration, governed_steering, path_steering_need,
-                               pursuit_steering, speed_ceiling)
+from .lateral_governor import (
+    GovernorSettings,
+    governed_acceleration,
+    governed_steering,
+    path_steering_need,
+    pursuit_steering,
+    speed_ceiling,
+)
 from .shield import SafetyShield, ShieldResult, ShieldSettings, Status
 from .situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext, VehicleArrays
 from .right_of_way import crossing_on_red, yield_barrier
@@ -50,15 +56,24 @@ class TrackerSettings:
     max_yaw_rate_rps: float = setting(2.0, gt=0.0, doc="|omega| beyond this is out of the envelope [rad/s]")
     max_distance_m: float = setting(2000.0, gt=0.0, doc="positions this far from the junction are invalid [m]")
     hold_missing_s: float = setting(
-        0.5, ge=0.0, le=2.0, doc="a vehicle that vanishes from the input is kept this long, moved on at its last "
-                                 "speed and heading [s] (idc_control.inputs.TrackMemory); 0 = off")
+        0.5,
+        ge=0.0,
+        le=2.0,
+        doc="a vehicle that vanishes from the input is kept this long, moved on at its last "
+        "speed and heading [s] (idc_control.inputs.TrackMemory); 0 = off",
+    )
     max_steering_rate_rps: float = setting(
-        0.0, ge=0.0, doc="front-wheel angle rate the command keeps [rad/s] (0: none); the car's command gate "
-                         "limits it anyway, and a shield that knows it predicts what the car will do")
+        0.0,
+        ge=0.0,
+        doc="front-wheel angle rate the command keeps [rad/s] (0: none); the car's command gate "
+        "limits it anyway, and a shield that knows it predicts what the car will do",
+    )
     stop_steering: Literal["hold", "path"] = setting(
-        "path", doc="front-wheel angle of the shield's controlled stop, and of the stop its stopping condition "
-                    "checks: path (a pure-pursuit arc, 1 s ahead, back onto the candidate the ego is laterally "
-                    "nearest to when the stop begins, kept until it ends) or hold (the last command's)")
+        "path",
+        doc="front-wheel angle of the shield's controlled stop, and of the stop its stopping condition "
+        "checks: path (a pure-pursuit arc, 1 s ahead, back onto the candidate the ego is laterally "
+        "nearest to when the stop begins, kept until it ends) or hold (the last command's)",
+    )
     shield: ShieldSettings = setting(ShieldSettings())
     governor: GovernorSettings = setting(GovernorSettings())
     constraints: ConstraintSettings = setting(ConstraintSettings())
@@ -85,9 +100,20 @@ class Decision:
 
 
 #: Parameters of the tracker node that are not :class:`TrackerSettings` (inputs, rate, timeouts, models).
-NODE_PARAMETERS = ("scenario_file", "task", "models_dir", "checkpoint_pattern", "manifest_file", "rate_hz",
-                   "ego_timeout_s", "vehicles_timeout_s", "lights_timeout_s", "future_stamp_tolerance_s",
-                   "use_sim_time", "gc")
+NODE_PARAMETERS = (
+    "scenario_file",
+    "task",
+    "models_dir",
+    "checkpoint_pattern",
+    "manifest_file",
+    "rate_hz",
+    "ego_timeout_s",
+    "vehicles_timeout_s",
+    "lights_timeout_s",
+    "future_stamp_tolerance_s",
+    "use_sim_time",
+    "gc",
+)
 
 
 def load_tracker_settings(path) -> TrackerSettings:
@@ -100,8 +126,7 @@ def load_tracker_settings(path) -> TrackerSettings:
     data = node_parameters(load_yaml(path) or {}, "tracker", source=str(path))
     if not isinstance(data, Mapping):
         return from_mapping(TrackerSettings, data, source=str(path))  # raises: not a mapping
-    return from_mapping(TrackerSettings, {k: v for k, v in data.items() if k not in NODE_PARAMETERS},
-                        source=str(path))
+    return from_mapping(TrackerSettings, {k: v for k, v in data.items() if k not in NODE_PARAMETERS}, source=str(path))
 
 
 def encoder_settings_of(meta: dict, source: str = "checkpoint") -> EncoderSettings:
@@ -113,8 +138,9 @@ def encoder_settings_of(meta: dict, source: str = "checkpoint") -> EncoderSettin
     return from_mapping(EncoderSettings, enc, source=f"{source}: encoder")
 
 
-def load_tracker(checkpoint, scenario, task: str, settings: TrackerSettings = TrackerSettings(),
-                 manifest=None) -> "Tracker":
+def load_tracker(
+    checkpoint, scenario, task: str, settings: TrackerSettings = TrackerSettings(), manifest=None
+) -> "Tracker":
     """A tracker for ``task`` of ``scenario`` from a checkpoint; refuses (CheckpointError) a mismatch, and with
     ``manifest`` (a SHA-256 manifest file) a checkpoint whose digest it does not list."""
     data = read_checkpoint(checkpoint, manifest)  # one read: metadata and weights are of the same bytes
@@ -126,8 +152,9 @@ class Tracker:
     def __init__(self, ctx: TaskContext, policy: Policy, settings: TrackerSettings = TrackerSettings()) -> None:
         self.ctx, self.policy, self.settings = ctx, policy, settings
         self.scaling = ActionScaling(tuple(policy.meta["action_scale"]), tuple(policy.meta["action_offset"]))
-        self.shield = SafetyShield(ctx.vehicle, RoadBounds.for_task(ctx.scenario, ctx.task), settings.constraints,
-                                   settings.shield)
+        self.shield = SafetyShield(
+            ctx.vehicle, RoadBounds.for_task(ctx.scenario, ctx.task), settings.constraints, settings.shield
+        )
         self.paths: list[Path] = []
         self.arrays: PathArrays | None = None
         self.observer: obs_kernels.CandidateObserver | None = None
@@ -160,8 +187,7 @@ class Tracker:
         on = governor.enabled_for(self.ctx.task)
         self.ceilings = [speed_ceiling(p, governor) for p in self.paths] if on else []
         self.curvatures = [p.curvature for p in self.paths]
-        self.stop_paths = [self.shield.stop_path(p.xy, p.heading, p.curvature, STOP_LOOKAHEAD_S)
-                           for p in self.paths]
+        self.stop_paths = [self.shield.stop_path(p.xy, p.heading, p.curvature, STOP_LOOKAHEAD_S) for p in self.paths]
         self.segments = None
         self.chosen = -1
         self.stop_path = -1
@@ -169,8 +195,11 @@ class Tracker:
     def stop(self, ego: np.ndarray | None, reason: str, t0: float | None = None) -> Decision:
         """The controlled stop: strongest braking, steering held at the last command."""
         p = self.ctx.vehicle
-        delta = float(np.clip(self.last_command[0], -p.delta_max, p.delta_max)) if np.isfinite(
-            self.last_command[0]) else 0.0
+        delta = (
+            float(np.clip(self.last_command[0], -p.delta_max, p.delta_max))
+            if np.isfinite(self.last_command[0])
+            else 0.0
+        )
         u = np.array([delta, p.a_min])
         n = self.settings.shield.steps
         horizon = np.zeros((n + 1, 6))
@@ -178,8 +207,19 @@ class Tracker:
             horizon = self.shield.rollout(np.asarray(ego, float), np.tile(u, (n, 1)))
         self.last_command = u
         k = len(self.paths)
-        return Decision(u, u.copy(), np.full(k, np.nan), self.chosen, self._id(self.chosen), False, "stop", horizon,
-                        np.tile(u, (n, 1)), time.perf_counter() - t0 if t0 else 0.0, reason)
+        return Decision(
+            u,
+            u.copy(),
+            np.full(k, np.nan),
+            self.chosen,
+            self._id(self.chosen),
+            False,
+            "stop",
+            horizon,
+            np.tile(u, (n, 1)),
+            time.perf_counter() - t0 if t0 else 0.0,
+            reason,
+        )
 
     def envelope_problem(self, ego: np.ndarray) -> str | None:
         """Why ``ego`` is outside the envelope the models are valid in, or None."""
@@ -194,8 +234,9 @@ class Tracker:
             return f"ego lateral motion out of envelope (v_lat {ego[3]:.2f} m/s, omega {ego[5]:.2f} rad/s)"
         return None
 
-    def _shield_vehicles(self, ego: np.ndarray, fields: obs_kernels.VehicleFields, lights: Mapping[str, str]
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _shield_vehicles(
+        self, ego: np.ndarray, fields: obs_kernels.VehicleFields, lights: Mapping[str, str]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Slots (M, 4), curvatures (M,) [1/m] and crossing-on-red flags (M,) (:func:`crossing_on_red`) of what
         the shield checks: the red-light virtual vehicles and either every nearby real vehicle
         (``ShieldSettings.all_vehicles``, as :func:`~idc_control.situation.nearby_vehicles` selects them) or
@@ -208,10 +249,19 @@ class Tracker:
             n_red = obs.slots.shape[0] - n
             others, curv = np.empty((len(fields[0]) + n_red, 4)), np.empty(len(fields[0]) + n_red)
             source = np.empty(len(fields[0]), dtype=np.int64)
-            m = obs_kernels.nearby_slots(ego, *fields, self.ctx.route_curvature, s.observe_radius_m,
-                                         FOLLOWER_LATERAL_M, math.cos(FOLLOWER_CONE_RAD), others, curv, source)
-            others[m:m + n_red], curv[m:m + n_red] = obs.slots[n:], obs.curvature[n:]
-            others, curv = others[:m + n_red], curv[:m + n_red]
+            m = obs_kernels.nearby_slots(
+                ego,
+                *fields,
+                self.ctx.route_curvature,
+                s.observe_radius_m,
+                FOLLOWER_LATERAL_M,
+                math.cos(FOLLOWER_CONE_RAD),
+                others,
+                curv,
+                source,
+            )
+            others[m : m + n_red], curv[m : m + n_red] = obs.slots[n:], obs.curvature[n:]
+            others, curv = others[: m + n_red], curv[: m + n_red]
             on_red = np.zeros(m + n_red, dtype=bool)
             if m and s.stopping_side_traffic:
                 x, y, speed, _, route = fields
@@ -220,8 +270,11 @@ class Tracker:
         if obs.zone is not None and self.arrays is not None:
             # the yield wall on every candidate: virtual vehicles kept clear of like real ones
             barrier = yield_barrier(self.ctx, self.arrays, obs.zone.route_index)
-            return (np.vstack([others, barrier]), np.append(curv, np.zeros(len(barrier))),
-                    np.append(on_red, np.zeros(len(barrier), dtype=bool)))
+            return (
+                np.vstack([others, barrier]),
+                np.append(curv, np.zeros(len(barrier))),
+                np.append(on_red, np.zeros(len(barrier), dtype=bool)),
+            )
         return others, curv, on_red
 
     def _current_observer(self) -> obs_kernels.CandidateObserver:
@@ -238,8 +291,9 @@ class Tracker:
         if self.segments is None:
             self.segments = np.array([int(p.nearest_segment(ego_xy[None])[0]) for p in self.paths], dtype=np.int64)
         else:  # advance_segment(..., iterations=2, max_step=400) of every path, compiled
-            obs_kernels.advance_segments(float(ego_xy[0]), float(ego_xy[1]), self.segments,
-                                         self._current_observer().table, 2, 400)
+            obs_kernels.advance_segments(
+                float(ego_xy[0]), float(ego_xy[1]), self.segments, self._current_observer().table, 2, 400
+            )
         return self.segments
 
     def _path_errors(self, obs: np.ndarray, j: int) -> tuple[float, float]:
@@ -256,9 +310,13 @@ class Tracker:
             self.stop_path = int(np.argmin(np.abs(obs[:, self.ref_index])))
         j = self.stop_path
         curvature = self.curvatures[j]  # segments index the padded table: clip to this path's own points
-        return pursuit_steering(speed, float(curvature[min(int(seg[j]), len(curvature) - 1)]),
-                                *self._path_errors(obs, j),
-                                self.ctx.vehicle.wheelbase, STOP_LOOKAHEAD_S)
+        return pursuit_steering(
+            speed,
+            float(curvature[min(int(seg[j]), len(curvature) - 1)]),
+            *self._path_errors(obs, j),
+            self.ctx.vehicle.wheelbase,
+            STOP_LOOKAHEAD_S,
+        )
 
     def step(self, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str]) -> Decision:
         """One control cycle. ``ego`` = [p_x, p_y, v_lon, v_lat, phi, omega] (map frame, SI).
@@ -275,8 +333,9 @@ class Tracker:
                 self.input_counts[key] = self.input_counts.get(key, 0) + k
         return decision
 
-    def _step(self, ego, vehicles: VehicleArrays, lights: Mapping[str, str], t0: float,
-              events: dict[str, int]) -> Decision:
+    def _step(
+        self, ego, vehicles: VehicleArrays, lights: Mapping[str, str], t0: float, events: dict[str, int]
+    ) -> Decision:
         raw_ego = np.asarray(ego)
         if raw_ego.dtype.kind not in "biuf":  # strings, objects, complex: not a state, even if they parse
             raise TypeError(f"ego: expected 6 numbers [p_x, p_y, v_lon, v_lat, phi, omega], got {ego!r}")
@@ -293,13 +352,21 @@ class Tracker:
             return self.stop(None, problem, t0)
         if not self.paths:
             return self.stop(ego, "no candidate paths", t0)
-        vehicles = self.memory(read_vehicles(vehicles, float(ego[4]), self.settings.max_distance_m,
-                                             len(self.ctx.route_curvature), events, self.memory.last,
-                                             self.shield.dt), events)
+        vehicles = self.memory(
+            read_vehicles(
+                vehicles,
+                float(ego[4]),
+                self.settings.max_distance_m,
+                len(self.ctx.route_curvature),
+                events,
+                self.memory.last,
+                self.shield.dt,
+            ),
+            events,
+        )
         fields = obs_kernels.vehicle_fields(vehicles)
         c = self.settings.constraints
-        hit = obs_kernels.first_overlap(ego, fields[0], fields[1], fields[3], c.circle_offset_m,
-                                        c.collision_distance_m)
+        hit = obs_kernels.first_overlap(ego, fields[0], fields[1], fields[3], c.circle_offset_m, c.collision_distance_m)
         if hit >= 0:
             events["overlap"] = 1
             who = vehicles.ids[hit] if len(vehicles.ids) else f"#{hit}"
@@ -324,30 +391,43 @@ class Tracker:
         if self.ceilings:  # the governor, where the ego is on the chosen path
             i, wheelbase = int(seg[self.chosen]), self.ctx.vehicle.wheelbase
             path, gov = self.paths[self.chosen], self.settings.governor
-            a = governed_acceleration(float(raw[1]), float(ego[2]), float(path.s[i]), path.s,
-                                      self.ceilings[self.chosen], gov)
-            need = path_steering_need(float(ego[2]), float(self.curvatures[self.chosen][i]),
-                                      *self._path_errors(obs, self.chosen), wheelbase, gov)
+            a = governed_acceleration(
+                float(raw[1]), float(ego[2]), float(path.s[i]), path.s, self.ceilings[self.chosen], gov
+            )
+            need = path_steering_need(
+                float(ego[2]),
+                float(self.curvatures[self.chosen][i]),
+                *self._path_errors(obs, self.chosen),
+                wheelbase,
+                gov,
+            )
             delta = governed_steering(float(raw[0]), float(ego[2]), need, wheelbase, gov)
             if a < raw[1] or delta != raw[0]:
                 target, governed = np.array([delta, a]), True
         status: Status | Literal["disabled"]
         if self.settings.shield_enabled:
             others, curvature, on_red = self._shield_vehicles(ego, fields, lights)
-            others_pred = self.shield.predict_others(others, curvature, self.ctx.scenario,
-                                                     self.shield.prediction_steps)
+            others_pred = self.shield.predict_others(others, curvature, self.ctx.scenario, self.shield.prediction_steps)
             rate = self.settings.max_steering_rate_rps * self.shield.dt or None
             path_stop = self.settings.stop_steering == "path"
             stop = self._stop_steering(obs, seg, float(ego[2])) if path_stop else None
             res: ShieldResult = self.shield.solve(
-                ego, target, others_pred, delta_hold=float(self.last_command[0]), delta_rate=rate, delta_stop=stop,
-                stop_path=self.stop_paths[self.stop_path] if path_stop else None, after_stop=on_red)
+                ego,
+                target,
+                others_pred,
+                delta_hold=float(self.last_command[0]),
+                delta_rate=rate,
+                delta_stop=stop,
+                stop_path=self.stop_paths[self.stop_path] if path_stop else None,
+                after_stop=on_red,
+            )
             if self.braking and res.status == "corrected" and ego[2] > BRAKE_RELEASE_MPS:
                 # a stop in progress goes on until the policy's own action is safe again or the ego stands: a
                 # correction that swerves or eases off the brake is checked on a stop it would no longer drive
                 res = self.shield.brake(ego, others_pred, stop if stop is not None else float(self.last_command[0]))
-            self.braking = res.status == "fallback" or (self.braking and res.status != "pass"
-                                                        and ego[2] > BRAKE_RELEASE_MPS)
+            self.braking = res.status == "fallback" or (
+                self.braking and res.status != "pass" and ego[2] > BRAKE_RELEASE_MPS
+            )
             cmd, status, horizon, u_seq = res.u, res.status, res.horizon, res.u_seq
             if status != "fallback":
                 self.stop_path = -1
@@ -361,8 +441,21 @@ class Tracker:
             return self.stop(ego, "shield output non-finite", t0)
         self.last_command = cmd
         reason = "no command keeps a way to stop: braking at the brake limit" if status == "fallback" else None
-        return Decision(cmd, raw, values, self.chosen, self._id(self.chosen), switched, status, horizon, u_seq,
-                        time.perf_counter() - t0, reason, t, governed)
+        return Decision(
+            cmd,
+            raw,
+            values,
+            self.chosen,
+            self._id(self.chosen),
+            switched,
+            status,
+            horizon,
+            u_seq,
+            time.perf_counter() - t0,
+            reason,
+            t,
+            governed,
+        )
 
 
 def safe_sequence(d: Decision, tracker: Tracker) -> np.ndarray:

@@ -55,8 +55,9 @@ MAX_TASK_NAME = 64  # longer task names on idc/task are refused unread [characte
 
 
 def _range(lo: float, hi: float, doc: str) -> ParameterDescriptor:
-    return ParameterDescriptor(description=doc, read_only=True, floating_point_range=[
-        FloatingPointRange(from_value=lo, to_value=hi, step=0.0)])
+    return ParameterDescriptor(
+        description=doc, read_only=True, floating_point_range=[FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
+    )
 
 
 def _fixed(doc: str) -> ParameterDescriptor:
@@ -82,16 +83,29 @@ class TrackerNode(Node):
         d("task", "left", _fixed("initial task; switched on idc/task"))
         d("models_dir", "models", _fixed("folder of checkpoints (relative: to config/)"))
         d("checkpoint_pattern", "{task}.pt", _fixed("checkpoint file name per task"))
-        d("manifest_file", "", ParameterDescriptor(
-            description="SHA-256 manifest (relative: to config/) a checkpoint must be listed in; empty: none",
-            read_only=True))
+        d(
+            "manifest_file",
+            "",
+            ParameterDescriptor(
+                description="SHA-256 manifest (relative: to config/) a checkpoint must be listed in; empty: none",
+                read_only=True,
+            ),
+        )
         d("rate_hz", 10.0, _range(1.0, 50.0, "control rate [Hz]"))
         d("ego_timeout_s", 0.3, _range(0.01, 5.0, "ego state stamped or received longer ago is stale [s]"))
-        d("vehicles_timeout_s", 0.5, _range(0.01, 5.0, "surrounding vehicles stamped or received longer ago "
-                                                        "are stale [s]"))
+        d(
+            "vehicles_timeout_s",
+            0.5,
+            _range(0.01, 5.0, "surrounding vehicles stamped or received longer ago are stale [s]"),
+        )
         d("lights_timeout_s", 1.0, _range(0.01, 10.0, "traffic lights stamped or received longer ago are stale [s]"))
-        d("future_stamp_tolerance_s", 0.1, _range(0.0, 1.0, "inputs stamped further ahead of the node's clock are "
-                                                            "stale; candidate paths are refused [s]"))
+        d(
+            "future_stamp_tolerance_s",
+            0.1,
+            _range(
+                0.0, 1.0, "inputs stamped further ahead of the node's clock are stale; candidate paths are refused [s]"
+            ),
+        )
         declare_settings(self, TrackerSettings)
         declare_settings(self, GcSettings, "gc.")
         declare_settings(self, TrackerInputQos, "qos.")
@@ -105,11 +119,16 @@ class TrackerNode(Node):
         self.tracker = self._load(self.get_parameter("task").value)  # raises: the node refuses to start
         self.task = self.tracker.ctx.task
         self.inputs: dict[str, _Input] = {}
-        self.stats = {"cycles": 0, "missed_deadlines": 0, "stops": 0, "shield_corrected": 0, "shield_fallback": 0,
-                      "governed": 0}
+        self.stats = {
+            "cycles": 0,
+            "missed_deadlines": 0,
+            "stops": 0,
+            "shield_corrected": 0,
+            "shield_fallback": 0,
+            "governed": 0,
+        }
         #: inputs refused before the core saw them: bad stamps per input, tasks, candidate paths, parameter sets
-        self.refused = {**{f"stamp_{k}": 0 for k in (*TIMED_INPUTS, "paths")}, "task": 0, "paths": 0,
-                        "parameters": 0}
+        self.refused = {**{f"stamp_{k}": 0 for k in (*TIMED_INPUTS, "paths")}, "task": 0, "paths": 0, "parameters": 0}
         self.last_refused: dict[str, str] = {}  # kind -> what its latest refusal was
         self.last_refusal = ""  # the latest of any kind
         self.last_decision: Decision | None = None
@@ -119,14 +138,19 @@ class TrackerNode(Node):
         self.pub_sel = self.create_publisher(PathMsg, "idc/selected_path", STATE)
         self.pub_markers = self.create_publisher(MarkerArray, "idc/tracker/markers", 1)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(Odometry, "idc/ego_state", lambda m: self._cache("ego", m),
-                                 qos_profile(qos.ego_state))
-        self.create_subscription(PointCloud2, "idc/surrounding_vehicles", lambda m: self._cache("vehicles", m),
-                                 qos_profile(qos.surrounding_vehicles))
-        self.create_subscription(JointState, "idc/traffic_lights", lambda m: self._cache("lights", m),
-                                 qos_profile(qos.traffic_lights))
-        self.create_subscription(MultiDOFJointTrajectory, "idc/candidate_paths", self._on_paths,
-                                 qos_profile(qos.candidate_paths))
+        self.create_subscription(Odometry, "idc/ego_state", lambda m: self._cache("ego", m), qos_profile(qos.ego_state))
+        self.create_subscription(
+            PointCloud2,
+            "idc/surrounding_vehicles",
+            lambda m: self._cache("vehicles", m),
+            qos_profile(qos.surrounding_vehicles),
+        )
+        self.create_subscription(
+            JointState, "idc/traffic_lights", lambda m: self._cache("lights", m), qos_profile(qos.traffic_lights)
+        )
+        self.create_subscription(
+            MultiDOFJointTrajectory, "idc/candidate_paths", self._on_paths, qos_profile(qos.candidate_paths)
+        )
         self.create_subscription(String, "idc/task", self._on_task, qos_profile(qos.task))
         self.period = 1.0 / self.rate
         self._last_tick: float | None = None
@@ -169,8 +193,10 @@ class TrackerNode(Node):
     def _on_task(self, msg: String) -> None:
         if len(msg.data) > MAX_TASK_NAME:
             self._refuse("task", f"task name of {len(msg.data)} characters")
-            self.get_logger().error(f"task refused ({len(msg.data)} characters, at most {MAX_TASK_NAME}), "
-                                    f"keeping {self.task!r}", throttle_duration_sec=1.0)
+            self.get_logger().error(
+                f"task refused ({len(msg.data)} characters, at most {MAX_TASK_NAME}), keeping {self.task!r}",
+                throttle_duration_sec=1.0,
+            )
             return
         task = msg.data.strip()
         if task == self.task:
@@ -192,8 +218,9 @@ class TrackerNode(Node):
 
     def _on_paths(self, msg: MultiDOFJointTrajectory) -> None:
         t_ns = stamp_ns(msg.header.stamp)
-        problem = stamp_problem("candidate paths", t_ns, self.get_clock().now().nanoseconds, None,
-                                self.future_tolerance)  # latched: any age, but not from the future
+        problem = stamp_problem(
+            "candidate paths", t_ns, self.get_clock().now().nanoseconds, None, self.future_tolerance
+        )  # latched: any age, but not from the future
         if problem is not None:
             self._refuse("stamp_paths", problem)
             self.get_logger().error(f"candidate paths refused: {problem}", throttle_duration_sec=1.0)
@@ -251,8 +278,9 @@ class TrackerNode(Node):
                 if problem is not None:
                     decision = self.tracker.stop(ego, problem)
                 else:
-                    decision = self.tracker.step(ego, vehicles if vehicles is not None else VehicleArrays.empty(),
-                                                 lights)
+                    decision = self.tracker.step(
+                        ego, vehicles if vehicles is not None else VehicleArrays.empty(), lights
+                    )
             except Exception as exc:  # noqa: BLE001 - the timer must never die; the car gets the stop
                 self.get_logger().error(f"tracker cycle failed: {exc}\n{traceback.format_exc()}")
                 ages = {}
@@ -305,12 +333,18 @@ class TrackerNode(Node):
             st.level, st.message = DiagnosticStatus.WARN, "shield found no safe action: emergency braking"
         else:
             st.level, st.message = DiagnosticStatus.OK, f"tracking {d.chosen_id}"
-        kv = {"task": self.task, "selected": d.chosen_id, "values": " ".join(f"{v:.4g}" for v in d.values),
-              "shield": d.shield_status, "governed": str(d.governed),
-              "command": f"{d.command[0]:.4f} rad, {d.command[1]:.3f} m/s^2",
-              "raw_action": f"{d.raw_action[0]:.4f} rad, {d.raw_action[1]:.3f} m/s^2",
-              "compute_ms": f"{compute * 1e3:.3f}", "cpu_ms": f"{self.last_cpu_s * 1e3:.3f}",
-              "jitter_ms": "" if jitter is None else f"{jitter * 1e3:.3f}"}
+        kv = {
+            "task": self.task,
+            "selected": d.chosen_id,
+            "values": " ".join(f"{v:.4g}" for v in d.values),
+            "shield": d.shield_status,
+            "governed": str(d.governed),
+            "command": f"{d.command[0]:.4f} rad, {d.command[1]:.3f} m/s^2",
+            "raw_action": f"{d.raw_action[0]:.4f} rad, {d.raw_action[1]:.3f} m/s^2",
+            "compute_ms": f"{compute * 1e3:.3f}",
+            "cpu_ms": f"{self.last_cpu_s * 1e3:.3f}",
+            "jitter_ms": "" if jitter is None else f"{jitter * 1e3:.3f}",
+        }
         kv.update({f"age_{k}_s": f"{v:.3f}" for k, v in ages.items()})
         kv.update({k: str(v) for k, v in self.stats.items()})
         kv.update({f"refused_{k}": str(v) for k, v in self.refused.items()})

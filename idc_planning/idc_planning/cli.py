@@ -67,13 +67,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     show = sub.add_parser("show", help="plan a task's candidate paths; write them as JSON and/or PNG")
-    show.add_argument("--scenario", default=DEFAULT_SCENARIO,
-                      help="scenario YAML file or name (default: %(default)s)")
+    show.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario YAML file or name (default: %(default)s)")
     show.add_argument("--task", default="all", help="task name from the scenario, or 'all' (default)")
-    show.add_argument("--mode", choices=("pregenerated", "realtime"), default="pregenerated",
-                      help="pregenerated from the map, or realtime from --ego-pose")
-    show.add_argument("--ego-pose", nargs=3, type=float, metavar=("X", "Y", "YAW_DEG"),
-                      help="ego pose for realtime mode: map x [m], y [m], yaw [deg]")
+    show.add_argument(
+        "--mode",
+        choices=("pregenerated", "realtime"),
+        default="pregenerated",
+        help="pregenerated from the map, or realtime from --ego-pose",
+    )
+    show.add_argument(
+        "--ego-pose",
+        nargs=3,
+        type=float,
+        metavar=("X", "Y", "YAW_DEG"),
+        help="ego pose for realtime mode: map x [m], y [m], yaw [deg]",
+    )
     show.add_argument("--spacing", type=float, default=0.1, help="point spacing [m] (default: %(default)s)")
     show.add_argument("--json", help="write {scenario, task, candidates: [{id, x, y, heading, speed}]} here")
     show.add_argument("--png", help="write a picture of the intersection with the candidates here")

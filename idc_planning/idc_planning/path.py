@@ -87,8 +87,9 @@ def project(points: Any, segment: Any, arrays: PathArrays, path_index: Any = Non
     return PathQuery(segment, foot, row[..., 5] + t * length, lateral, wrap_angle(heading), speed)
 
 
-def advance_segment(points: Any, segment: Any, arrays: PathArrays, path_index: Any = None,
-                    iterations: int = 2, max_step: int = 50) -> Any:
+def advance_segment(
+    points: Any, segment: Any, arrays: PathArrays, path_index: Any = None, iterations: int = 2, max_step: int = 50
+) -> Any:
     """Segment nearest to ``points`` found by walking from ``segment`` along the path.
 
     Each iteration moves by the number of segment lengths the point lies ahead of (or behind) the
@@ -153,8 +154,19 @@ def stack_paths(paths: Sequence["Path"]) -> PathArrays:
         fields["speed"].append(np.concatenate([p.speed, np.full(extra, p.speed[-1])]))
     out = {k: np.stack(v) for k, v in fields.items()}
     h, v = out["heading"], out["speed"]
-    table = np.concatenate([out["xy"][:, :-1], out["seg_dir"], out["seg_len"][..., None], out["s"][:, :-1, None],
-                            h[:, :-1, None], h[:, 1:, None], v[:, :-1, None], v[:, 1:, None]], axis=-1)
+    table = np.concatenate(
+        [
+            out["xy"][:, :-1],
+            out["seg_dir"],
+            out["seg_len"][..., None],
+            out["s"][:, :-1, None],
+            h[:, :-1, None],
+            h[:, 1:, None],
+            v[:, :-1, None],
+            v[:, 1:, None],
+        ],
+        axis=-1,
+    )
     return PathArrays(**out, n_points=np.array([p.n for p in paths]), table=table)
 
 
@@ -292,4 +304,3 @@ def heading_from_points(xy: np.ndarray) -> np.ndarray:
     d = np.diff(xy, axis=0)
     h = np.arctan2(d[:, 1], d[:, 0])
     return np.concatenate([h, h[-1:]])
-

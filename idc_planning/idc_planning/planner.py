@@ -36,8 +36,7 @@ def curve_speed_limit(curvature: np.ndarray, lateral_accel_mps2: float) -> np.nd
     return np.minimum(np.sqrt(lateral_accel_mps2 / np.maximum(np.abs(curvature), 1e-9)), MAX_SPEED_LIMIT_MPS)
 
 
-def ramped_speed_limit(s: np.ndarray, limit: np.ndarray, accel_mps2: float | None,
-                       decel_mps2: float) -> np.ndarray:
+def ramped_speed_limit(s: np.ndarray, limit: np.ndarray, accel_mps2: float | None, decel_mps2: float) -> np.ndarray:
     """The highest speed profile (N,) [m/s] at or below ``limit`` (N,) [m/s] at arc lengths ``s`` (N,) [m,
     increasing] that changes along the path no faster than ``v dv/ds <= accel_mps2`` (speeding up out of a
     limit; None: at once) and ``-v dv/ds <= decel_mps2`` (slowing down before one), in two passes on v^2.
@@ -61,13 +60,20 @@ class SpeedProfile:
     junction_mps: float | None = setting(None, ge=0.0, le=30.0, doc="inside the junction [m/s]")
     exit_mps: float | None = setting(None, ge=0.0, le=30.0, doc="on the exit lane [m/s]")
     max_lateral_accel_mps2: float | None = setting(
-        2.0, gt=0.0, le=10.0,
+        2.0,
+        gt=0.0,
+        le=10.0,
         doc="curves: the expected speed is at most sqrt(this / curvature) [m/s^2], None = off. At the authors' "
-            "constant 8 m/s the right turn (curvature 0.092 1/m) asks for 5.9 m/s^2 and the left for 2.9 m/s^2: "
-            "the right-turn policy's comfort index was 3.5 against the paper's 1.84")
-    ramp_accel_mps2: float = setting(1.0, gt=0.0, le=10.0,
-                                     doc="the expected speed changes along the path at most this fast, "
-                                         "v dv/ds <= this [m/s^2]: slowing down before a curve, back up after it")
+        "constant 8 m/s the right turn (curvature 0.092 1/m) asks for 5.9 m/s^2 and the left for 2.9 m/s^2: "
+        "the right-turn policy's comfort index was 3.5 against the paper's 1.84",
+    )
+    ramp_accel_mps2: float = setting(
+        1.0,
+        gt=0.0,
+        le=10.0,
+        doc="the expected speed changes along the path at most this fast, "
+        "v dv/ds <= this [m/s^2]: slowing down before a curve, back up after it",
+    )
 
     def speeds(self) -> tuple[float, float, float]:
         d = self.default_mps
@@ -170,8 +176,16 @@ def pregenerated_paths(scenario: Scenario, task: str, settings: PlannerSettings 
         p0, p3 = entry.end, exit_lane.start
         control = np.stack([p0, p0 + e * entry.direction, p3 - e * exit_lane.direction, p3])
         paths.append(
-            _compose(candidate_id(task, exit_id), p0, entry.direction, settings.lead_in_m, control,
-                     exit_lane.direction, settings.lead_out_m, settings)
+            _compose(
+                candidate_id(task, exit_id),
+                p0,
+                entry.direction,
+                settings.lead_in_m,
+                control,
+                exit_lane.direction,
+                settings.lead_out_m,
+                settings,
+            )
         )
     return paths
 
@@ -198,8 +212,9 @@ def realtime_paths(
         if chord < 2.0 * settings.point_spacing_m:
             raise ValueError(f"ego is at the end of candidate {base.id}; nothing to plan")
         e = chord / 3.0
-        control = np.stack([ego[0], ego[0] + e * heading,
-                            p_join - e * np.array([math.cos(h_join), math.sin(h_join)]), p_join])
+        control = np.stack(
+            [ego[0], ego[0] + e * heading, p_join - e * np.array([math.cos(h_join), math.sin(h_join)]), p_join]
+        )
         t_fine = np.linspace(0.0, 1.0, 2001)
         pts, _, _ = bezier(control, t_fine)
         s_fine = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
@@ -211,8 +226,9 @@ def realtime_paths(
         rest = base.s >= s_join
         xy = np.vstack([xy_bez, p_join[None], base.xy[rest][base.s[rest] > s_join + 1e-6]])
         hd = np.concatenate([h_bez, [h_join], base.heading[rest][base.s[rest] > s_join + 1e-6]])
-        sp = np.concatenate([v_bez, base.at_arc_length(np.array([s_join]))[2],
-                             base.speed[rest][base.s[rest] > s_join + 1e-6]])
+        sp = np.concatenate(
+            [v_bez, base.at_arc_length(np.array([s_join]))[2], base.speed[rest][base.s[rest] > s_join + 1e-6]]
+        )
         joined = Path(base.id, xy, hd, sp)
         paths.append(joined.resample(max(2, int(round(joined.length / settings.point_spacing_m)) + 1)))
     return paths

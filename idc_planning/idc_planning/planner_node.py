@@ -54,10 +54,18 @@ class PlannerNode(Node):
         d("scenario_file", DEFAULT_SCENARIO, _param("scenario YAML (path, or name under config/scenarios)"))
         d("task", "left", _param("initial task name; switched on idc/task"))
         d("replan_period_s", 0.5, _param("realtime mode: replanning period [s]", 0.05, 10.0))
-        d("ego_timeout_s", 1.0, _param("realtime mode: no replanning from an ego state stamped longer ago [s]",
-                                       0.01, 10.0))
-        d("future_stamp_tolerance_s", 0.1, _param("realtime mode: no replanning from an ego state stamped further "
-                                                  "ahead of the node's clock [s]", 0.0, 1.0))
+        d(
+            "ego_timeout_s",
+            1.0,
+            _param("realtime mode: no replanning from an ego state stamped longer ago [s]", 0.01, 10.0),
+        )
+        d(
+            "future_stamp_tolerance_s",
+            0.1,
+            _param(
+                "realtime mode: no replanning from an ego state stamped further ahead of the node's clock [s]", 0.0, 1.0
+            ),
+        )
         declare_settings(self, PlannerSettings)
         declare_settings(self, PlannerInputQos, "qos.")
         refuse_unknown_parameters(self)  # every parameter is declared above this line
@@ -97,8 +105,10 @@ class PlannerNode(Node):
 
     def _on_task(self, msg: String) -> None:
         if len(msg.data) > MAX_TASK_NAME:
-            self.get_logger().error(f"ignoring a task name of {len(msg.data)} characters (at most {MAX_TASK_NAME})",
-                                    throttle_duration_sec=1.0)
+            self.get_logger().error(
+                f"ignoring a task name of {len(msg.data)} characters (at most {MAX_TASK_NAME})",
+                throttle_duration_sec=1.0,
+            )
             self._refuse("task", f"task name of {len(msg.data)} characters")
             return
         task = msg.data.strip()
@@ -107,7 +117,8 @@ class PlannerNode(Node):
         if task not in self.scenario.task_names:
             self.get_logger().error(
                 f"ignoring unknown task {task!r}; expected one of {list(self.scenario.task_names)}",
-                throttle_duration_sec=1.0)
+                throttle_duration_sec=1.0,
+            )
             self._refuse("task", f"unknown task {task!r}")
             return
         self.task = task
@@ -126,8 +137,9 @@ class PlannerNode(Node):
 
     def _ego_problem(self) -> str | None:
         """Why the cached ego pose must not be planned from now (its stamp), or ``None``."""
-        problem = stamp_problem("ego", self._ego_stamp_ns, self.get_clock().now().nanoseconds, self.ego_timeout,
-                                self.future_tolerance)
+        problem = stamp_problem(
+            "ego", self._ego_stamp_ns, self.get_clock().now().nanoseconds, self.ego_timeout, self.future_tolerance
+        )
         if problem is not None and not self._ego_refused:
             self._ego_refused = True
             self.get_logger().error(f"not replanning: {problem}", throttle_duration_sec=1.0)
@@ -150,8 +162,12 @@ class PlannerNode(Node):
 
     def _diagnostics(self, level: bytes, message: str) -> None:
         st = DiagnosticStatus(level=level, name=f"{self.get_name()}: planner", hardware_id="idc", message=message)
-        kv = {"task": self.task, "mode": self.settings.mode, "last_refusal": self.last_refusal,
-              **{f"refused_{k}": str(v) for k, v in self.refused.items()}}
+        kv = {
+            "task": self.task,
+            "mode": self.settings.mode,
+            "last_refusal": self.last_refusal,
+            **{f"refused_{k}": str(v) for k, v in self.refused.items()},
+        }
         st.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
         self.pub_diag.publish(DiagnosticArray(header=Header(stamp=self.get_clock().now().to_msg()), status=[st]))
 

@@ -30,9 +30,11 @@ class TopicQos:
     """QoS of one subscription (history is keep-last ``depth``)."""
 
     reliability: Literal["reliable", "best_effort"] = setting(
-        "best_effort", doc="reliable (never matches a best-effort publisher) or best_effort (matches both)")
+        "best_effort", doc="reliable (never matches a best-effort publisher) or best_effort (matches both)"
+    )
     durability: Literal["volatile", "transient_local"] = setting(
-        "volatile", doc="transient_local (the latched last value of a late-joining publisher) or volatile")
+        "volatile", doc="transient_local (the latched last value of a late-joining publisher) or volatile"
+    )
     depth: int = setting(5, ge=1, le=1000, doc="history depth, keep last [messages]")
 
 

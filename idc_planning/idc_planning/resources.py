@@ -54,8 +54,9 @@ def resolve_config(path: str | Path) -> Path:
         for cand in (base / p, base / "scenarios" / p, base / "scenarios" / f"{p}.yaml"):
             if cand.exists():
                 return cand
-    raise FileNotFoundError(f"{path}: no such file (also looked in {', '.join(str(b) for b in bases)} and their "
-                            "scenarios/)")
+    raise FileNotFoundError(
+        f"{path}: no such file (also looked in {', '.join(str(b) for b in bases)} and their scenarios/)"
+    )
 
 
 DEFAULT_SCENARIO = "scenarios/crossroad.yaml"

@@ -101,9 +101,12 @@ def refuse_unknown_parameters(node) -> None:
     unknown = sorted(name for name in given if not node.has_parameter(name))
     if unknown:
         known = sorted(node.list_parameters([], 0).names)
-        raise SettingsError(f"parameters of node {node.get_fully_qualified_name()}", unknown[0],
-                            f"unknown parameter{' (and ' + ', '.join(unknown[1:]) + ')' if unknown[1:] else ''}; "
-                            f"expected one of {known}")
+        raise SettingsError(
+            f"parameters of node {node.get_fully_qualified_name()}",
+            unknown[0],
+            f"unknown parameter{' (and ' + ', '.join(unknown[1:]) + ')' if unknown[1:] else ''}; "
+            f"expected one of {known}",
+        )
 
 
 def freeze_parameters(node, on_refused=None) -> None:
@@ -112,9 +115,12 @@ def freeze_parameters(node, on_refused=None) -> None:
     refused parameter (to count and report it); the refusal is also logged as a warning.
 
     Call at the end of the node's constructor: rclpy runs set-parameter callbacks for declarations too."""
+
     def reason_for(name: str) -> str:
-        return f"parameter {name!r} of {node.get_fully_qualified_name()} is read at start-up only; " \
-               "restart the node with the new value"
+        return (
+            f"parameter {name!r} of {node.get_fully_qualified_name()} is read at start-up only; "
+            "restart the node with the new value"
+        )
 
     def pre_set(params):  # runs before rclpy's read-only and declared checks: sees every attempt
         for p in params:

@@ -107,41 +107,55 @@ class VehicleTypeSpec:
     # SUMO's left-turners waiting inside the junction otherwise deadlock against foes stopped at red
     # (docs/DESIGN_CHOICES.md).
     junction_foe_ignore_prob: float = setting(
-        1.0, ge=0.0, le=1.0, doc="SUMO jmIgnoreJunctionFoeProb of left-turning vehicles: inside the junction "
-                                 "they clear it")
+        1.0,
+        ge=0.0,
+        le=1.0,
+        doc="SUMO jmIgnoreJunctionFoeProb of left-turning vehicles: inside the junction they clear it",
+    )
     through_foe_ignore_prob: float | None = setting(
-        None, ge=0.0, le=1.0,
+        None,
+        ge=0.0,
+        le=1.0,
         doc="jmIgnoreJunctionFoeProb of straight and right-turning vehicles (None: junction_foe_ignore_prob). "
-            "At 1.0 they also drive into a vehicle still inside the junction when their light turns green - the "
-            "ego clearing the box. At 0.0 the through queues also wait for left-turners in the box: use it "
-            "with through_ignores_left_turners (the crossroad does; docs/DESIGN_CHOICES.md)")
+        "At 1.0 they also drive into a vehicle still inside the junction when their light turns green - the "
+        "ego clearing the box. At 0.0 the through queues also wait for left-turners in the box: use it "
+        "with through_ignores_left_turners (the crossroad does; docs/DESIGN_CHOICES.md)",
+    )
     brake_for_ego: bool = setting(
         False,
         doc="SUMO's drivers brake (at decel_mps2) for an ego inside the junction box in their way: ahead within "
-            "their stopping distance + tau_s reaction + min_gap_m, inside their path corridor (turning on their "
-            "route's curvature in the junction). SUMO itself does this only for an ego on a lane it knows; inside "
-            "the junction the ego is often between SUMO's internal lanes, invisible to followers and crossing "
-            "traffic, and SUMO's left-turners ignore vehicles in the junction altogether "
-            "(junction_foe_ignore_prob)")
+        "their stopping distance + tau_s reaction + min_gap_m, inside their path corridor (turning on their "
+        "route's curvature in the junction). SUMO itself does this only for an ego on a lane it knows; inside "
+        "the junction the ego is often between SUMO's internal lanes, invisible to followers and crossing "
+        "traffic, and SUMO's left-turners ignore vehicles in the junction altogether "
+        "(junction_foe_ignore_prob)",
+    )
     brake_for_ego_path_m: float = setting(
-        0.0, ge=0.0, le=100.0,
+        0.0,
+        ge=0.0,
+        le=100.0,
         doc="with brake_for_ego, drivers of a crossing phase (never green together with the ego's movement) also "
-            "brake for the ego's path ahead inside the junction, up to this far [m] along its route's arc from "
-            "where it is, standing or not: it entered on its green and is clearing the junction, and the next "
-            "phase waits for it (traffic law). The present-pose rule alone let E-W cars drive up to a left-turning "
-            "ego that had stopped in their lanes and stop nose to nose in its way, and both waited for ever. Only "
-            "drivers still before the junction that can stop before it are held; one held waits until the ego "
-            "has left the junction. 0 = off")
+        "brake for the ego's path ahead inside the junction, up to this far [m] along its route's arc from "
+        "where it is, standing or not: it entered on its green and is clearing the junction, and the next "
+        "phase waits for it (traffic law). The present-pose rule alone let E-W cars drive up to a left-turning "
+        "ego that had stopped in their lanes and stop nose to nose in its way, and both waited for ever. Only "
+        "drivers still before the junction that can stop before it are held; one held waits until the ego "
+        "has left the junction. 0 = off",
+    )
     brake_for_ego_lookahead_s: float = setting(
-        0.0, ge=0.0, le=3.0,
+        0.0,
+        ge=0.0,
+        le=3.0,
         doc="with brake_for_ego, drivers also brake for where the ego will be (straight on at its speed) up to "
-            "this far ahead [s, in 0.5 s steps], their own reach lengthened by their travel meanwhile: a car that "
-            "creeps into a lane is seen before it is in it; 0 = the ego's present pose only")
+        "this far ahead [s, in 0.5 s steps], their own reach lengthened by their travel meanwhile: a car that "
+        "creeps into a lane is seen before it is in it; 0 = the ego's present pose only",
+    )
     through_ignores_left_turners: bool = setting(
         False,
         doc="straight and right-turning vehicles ignore SUMO's left-turners at the junction (SUMO "
-            "junctionModel.ignoreTypes): with through_foe_ignore_prob 0 they then still wait for the ego and for "
-            "each other inside the junction, but not for left-turners waiting in the box")
+        "junctionModel.ignoreTypes): with through_foe_ignore_prob 0 they then still wait for the ego and for "
+        "each other inside the junction, but not for left-turners waiting in the box",
+    )
 
 
 @dataclass(frozen=True)
@@ -151,8 +165,10 @@ class TrafficSpec:
         default_factory=dict, metadata={"doc": "route code -> flow [veh/h per lane]"}
     )
     arrivals: Literal["regular", "poisson"] = setting(
-        "regular", doc="departures of each flow: 'regular' = equally spaced (SUMO vehsPerHour), 'poisson' = "
-                       "exponential headways of the same mean (SUMO period=exp(rate)), as random arrivals are")
+        "regular",
+        doc="departures of each flow: 'regular' = equally spaced (SUMO vehsPerHour), 'poisson' = "
+        "exponential headways of the same mean (SUMO period=exp(rate)), as random arrivals are",
+    )
     vehicle: VehicleTypeSpec = setting(VehicleTypeSpec())
 
 
@@ -169,8 +185,10 @@ class TaskSpec:
     control_distance_m: float = setting(gt=0.0, doc="Bezier control point distance e from the box edge [m]")
     interested: tuple[InterestGroupSpec, ...] = setting(doc="interested vehicle groups in observation order")
     yield_to: tuple[str, ...] = setting(
-        (), doc="straight routes with priority the ego gives way to inside the junction (an unprotected left turn: "
-                "the oncoming straight route); see idc_control.right_of_way.yield_wall")
+        (),
+        doc="straight routes with priority the ego gives way to inside the junction (an unprotected left turn: "
+        "the oncoming straight route); see idc_control.right_of_way.yield_wall",
+    )
 
 
 @dataclass(frozen=True)
@@ -267,16 +285,30 @@ class Scenario:
                 c = offset + 0.5 * spec.width_m
                 offset += spec.width_m
                 lanes[f"{arm.id}_in_{i}"] = Lane(
-                    f"{arm.id}_in_{i}", arm.id, i, True, spec.width_m, spec.movements,
-                    far * out_dir + c * right_of_in, arm.stop_line_m * out_dir + c * right_of_in, c,
+                    f"{arm.id}_in_{i}",
+                    arm.id,
+                    i,
+                    True,
+                    spec.width_m,
+                    spec.movements,
+                    far * out_dir + c * right_of_in,
+                    arm.stop_line_m * out_dir + c * right_of_in,
+                    c,
                 )
             offset = 0.0
             for i, out_spec in enumerate(arm.lanes_out):
                 c = offset + 0.5 * out_spec.width_m
                 offset += out_spec.width_m
                 lanes[f"{arm.id}_out_{i}"] = Lane(
-                    f"{arm.id}_out_{i}", arm.id, i, False, out_spec.width_m, (),
-                    arm.stop_line_m * out_dir - c * right_of_in, far * out_dir - c * right_of_in, -c,
+                    f"{arm.id}_out_{i}",
+                    arm.id,
+                    i,
+                    False,
+                    out_spec.width_m,
+                    (),
+                    arm.stop_line_m * out_dir - c * right_of_in,
+                    far * out_dir - c * right_of_in,
+                    -c,
                 )
         return lanes
 
@@ -300,9 +332,7 @@ class Scenario:
         routes: dict[str, Route] = {}
         for arm in self.spec.arms:
             for movement in ("left", "straight", "right"):
-                entry = tuple(
-                    f"{arm.id}_in_{i}" for i, ln in enumerate(arm.lanes_in) if movement in ln.movements
-                )
+                entry = tuple(f"{arm.id}_in_{i}" for i, ln in enumerate(arm.lanes_in) if movement in ln.movements)
                 if not entry:
                     continue
                 to = self.target_arm(arm.id, movement)
@@ -322,9 +352,7 @@ class Scenario:
         try:
             return self.spec.tasks[name]
         except KeyError:
-            raise KeyError(
-                f"{self.source}: unknown task {name!r}; expected one of {sorted(self.spec.tasks)}"
-            ) from None
+            raise KeyError(f"{self.source}: unknown task {name!r}; expected one of {sorted(self.spec.tasks)}") from None
 
     @property
     def task_names(self) -> tuple[str, ...]:
@@ -345,8 +373,9 @@ class Scenario:
         """Whether signal groups ``group_a`` and ``group_b`` are never green in the same phase of the plan: their
         movements cross, and a vehicle of one still inside the junction when the other turns green is clearing it
         (the other's drivers wait for it)."""
-        return not any(p.states.get(group_a) == "green" and p.states.get(group_b) == "green"
-                       for p in self.spec.signals.plan)
+        return not any(
+            p.states.get(group_a) == "green" and p.states.get(group_b) == "green" for p in self.spec.signals.plan
+        )
 
     def signal_state(self, time_s: float) -> dict[str, str]:
         """State of every signal group at simulation time ``time_s`` [s] (plan cycled from ``offset_s``)."""
@@ -512,8 +541,10 @@ def _validate(spec: ScenarioSpec, source: str) -> Scenario:
             fail(f"{key}.interested", f"each route may appear once, got {seen_routes}")
         for gi, grp in enumerate(task.interested):
             if grp.route not in scenario.routes:
-                fail(f"{key}.interested[{gi}].route",
-                     f"unknown route {grp.route!r}; expected one of {sorted(scenario.routes)}")
+                fail(
+                    f"{key}.interested[{gi}].route",
+                    f"unknown route {grp.route!r}; expected one of {sorted(scenario.routes)}",
+                )
         for yi, code in enumerate(task.yield_to):
             r = scenario.routes.get(code)
             if r is None or r.movement != "straight":

@@ -158,9 +158,7 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], *, source: str = "<setti
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(map(str, data)) - set(fields))
     if unknown:
-        raise SettingsError(
-            source, _join(prefix, unknown[0]), f"unknown key; expected one of {sorted(fields)}"
-        )
+        raise SettingsError(source, _join(prefix, unknown[0]), f"unknown key; expected one of {sorted(fields)}")
     kwargs = {}
     for name, f in fields.items():
         key = _join(prefix, name)
@@ -231,8 +229,12 @@ def node_parameters(data: Any, node: str, *, source: str = "<parameters>") -> An
             raise SettingsError(source, f"{key}.ros__parameters", f"expected a mapping, got {params!r}")
         _merge_into(merged, params)
     if not matched:
-        raise SettingsError(source, "", f"no section for node {node!r}: expected '/**:' or '{node}:' with "
-                                        f"ros__parameters, found {sorted(map(str, sections))}")
+        raise SettingsError(
+            source,
+            "",
+            f"no section for node {node!r}: expected '/**:' or '{node}:' with "
+            f"ros__parameters, found {sorted(map(str, sections))}",
+        )
     return merged
 
 

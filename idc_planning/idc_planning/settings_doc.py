@@ -43,51 +43,107 @@ class Section:
 
 
 CATALOGUE: tuple[Section, ...] = (
-    Section("Planner node", "`config/planner.yaml` (ROS parameters of `planner`)",
-            "idc_planning.planner:PlannerSettings"),
-    Section("Planner node: input QoS", "ROS parameters of `planner`, under `qos` (docs/TOPICS.md)",
-            "idc_planning.qos:PlannerInputQos", "qos."),
-    Section("Tracker node", "`config/tracker.yaml` (ROS parameters of `tracker`)",
-            "idc_control.tracker:TrackerSettings"),
-    Section("Tracker node: garbage collector", "`config/tracker.yaml`, under `gc`",
-            "idc_control.realtime:GcSettings", "gc."),
-    Section("Tracker node: input QoS", "ROS parameters of `tracker`, under `qos` (docs/TOPICS.md)",
-            "idc_planning.qos:TrackerInputQos", "qos."),
-    Section("Bridge node: CAN bus", "`config/bridge.yaml` and `config/vehicle_sim.yaml`, under `can`",
-            "idc_bridge.can_interface:CanBusSettings", "can."),
-    Section("Bridge node: CAN mapping (DBC messages and signals)",
-            "`config/bridge.yaml` and `config/vehicle_sim.yaml`, under `mapping`",
-            "idc_bridge.can_interface:CanMapping", "mapping."),
-    Section("Bridge node: ego-state fusion", "`config/bridge.yaml`, under `fusion`",
-            "idc_bridge.fusion:FusionSettings", "fusion."),
-    Section("Bridge node: command gate", "`config/bridge.yaml`, under `gate`",
-            "idc_bridge.command_gate:GateSettings", "gate."),
-    Section("Bridge node: lock-step episode (simulation mode)", "`config/bridge.yaml` (ROS parameters of `bridge`)",
-            "idc_bridge.lockstep:LockStepSettings"),
-    Section("Bridge node: input QoS", "ROS parameters of `bridge`, under `qos` (docs/TOPICS.md)",
-            "idc_planning.qos:BridgeInputQos", "qos."),
-    Section("Simulated car (vehicle_sim node)", "`config/vehicle_sim.yaml`, under `sim`",
-            "idc_bridge.vehicle_sim:SimSettings", "sim."),
+    Section(
+        "Planner node", "`config/planner.yaml` (ROS parameters of `planner`)", "idc_planning.planner:PlannerSettings"
+    ),
+    Section(
+        "Planner node: input QoS",
+        "ROS parameters of `planner`, under `qos` (docs/TOPICS.md)",
+        "idc_planning.qos:PlannerInputQos",
+        "qos.",
+    ),
+    Section(
+        "Tracker node", "`config/tracker.yaml` (ROS parameters of `tracker`)", "idc_control.tracker:TrackerSettings"
+    ),
+    Section(
+        "Tracker node: garbage collector", "`config/tracker.yaml`, under `gc`", "idc_control.realtime:GcSettings", "gc."
+    ),
+    Section(
+        "Tracker node: input QoS",
+        "ROS parameters of `tracker`, under `qos` (docs/TOPICS.md)",
+        "idc_planning.qos:TrackerInputQos",
+        "qos.",
+    ),
+    Section(
+        "Bridge node: CAN bus",
+        "`config/bridge.yaml` and `config/vehicle_sim.yaml`, under `can`",
+        "idc_bridge.can_interface:CanBusSettings",
+        "can.",
+    ),
+    Section(
+        "Bridge node: CAN mapping (DBC messages and signals)",
+        "`config/bridge.yaml` and `config/vehicle_sim.yaml`, under `mapping`",
+        "idc_bridge.can_interface:CanMapping",
+        "mapping.",
+    ),
+    Section(
+        "Bridge node: ego-state fusion",
+        "`config/bridge.yaml`, under `fusion`",
+        "idc_bridge.fusion:FusionSettings",
+        "fusion.",
+    ),
+    Section(
+        "Bridge node: command gate",
+        "`config/bridge.yaml`, under `gate`",
+        "idc_bridge.command_gate:GateSettings",
+        "gate.",
+    ),
+    Section(
+        "Bridge node: lock-step episode (simulation mode)",
+        "`config/bridge.yaml` (ROS parameters of `bridge`)",
+        "idc_bridge.lockstep:LockStepSettings",
+    ),
+    Section(
+        "Bridge node: input QoS",
+        "ROS parameters of `bridge`, under `qos` (docs/TOPICS.md)",
+        "idc_planning.qos:BridgeInputQos",
+        "qos.",
+    ),
+    Section(
+        "Simulated car (vehicle_sim node)",
+        "`config/vehicle_sim.yaml`, under `sim`",
+        "idc_bridge.vehicle_sim:SimSettings",
+        "sim.",
+    ),
     Section("Visualization (viz node)", "`config/viz.yaml` (ROS parameters of `viz`)", "idc_bridge.viz:VizSettings"),
-    Section("Visualization (viz node): input QoS", "ROS parameters of `viz`, under `qos` (docs/TOPICS.md)",
-            "idc_bridge.viz:VizInputQos", "qos."),
+    Section(
+        "Visualization (viz node): input QoS",
+        "ROS parameters of `viz`, under `qos` (docs/TOPICS.md)",
+        "idc_bridge.viz:VizInputQos",
+        "qos.",
+    ),
     Section("Scenario file", "`config/scenarios/<name>.yaml`", "idc_planning.scenario:ScenarioSpec"),
-    Section("Vehicle model (F_ego)", "code (`idc_control.vehicle.VehicleParams`)",
-            "idc_control.vehicle:VehicleParams"),
-    Section("Stage-cost weights", "code (`idc_control.cost.CostWeights`; training picks a preset by "
-            "`cost_preset`)", "idc_control.cost:CostWeights"),
-    Section("GEP training", "`python -m idc_training train --config FILE.yaml` (quick preset defaults)",
-            "idc_training.config:TrainConfig"),
+    Section("Vehicle model (F_ego)", "code (`idc_control.vehicle.VehicleParams`)", "idc_control.vehicle:VehicleParams"),
+    Section(
+        "Stage-cost weights",
+        "code (`idc_control.cost.CostWeights`; training picks a preset by `cost_preset`)",
+        "idc_control.cost:CostWeights",
+    ),
+    Section(
+        "GEP training",
+        "`python -m idc_training train --config FILE.yaml` (quick preset defaults)",
+        "idc_training.config:TrainConfig",
+    ),
     Section("SAC baseline", "`python -m idc_training train-sac --config FILE.yaml`", "idc_training.sac:SACSettings"),
-    Section("Imitation of the MPC", "`python -m idc_training imitate` options",
-            "idc_training.imitate:ImitationSettings"),
+    Section(
+        "Imitation of the MPC", "`python -m idc_training imitate` options", "idc_training.imitate:ImitationSettings"
+    ),
     Section("MPC baseline (Ipopt)", "code (`idc_control.mpc.MPCSettings`)", "idc_control.mpc:MPCSettings"),
-    Section("Rule-based baseline (A* + PID)", "code (`idc_training.rule_based.RuleSettings`)",
-            "idc_training.rule_based:RuleSettings"),
-    Section("Exp. 3: several trained egos", "code (`idc_training.multi_ego.MultiEgoSettings`)",
-            "idc_training.multi_ego:MultiEgoSettings"),
-    Section("Safety scenario suite grid", "code (`idc_training.safety_cases.SuiteGrid`)",
-            "idc_training.safety_cases:SuiteGrid"),
+    Section(
+        "Rule-based baseline (A* + PID)",
+        "code (`idc_training.rule_based.RuleSettings`)",
+        "idc_training.rule_based:RuleSettings",
+    ),
+    Section(
+        "Exp. 3: several trained egos",
+        "code (`idc_training.multi_ego.MultiEgoSettings`)",
+        "idc_training.multi_ego:MultiEgoSettings",
+    ),
+    Section(
+        "Safety scenario suite grid",
+        "code (`idc_training.safety_cases.SuiteGrid`)",
+        "idc_training.safety_cases:SuiteGrid",
+    ),
 )
 
 
@@ -163,8 +219,13 @@ def range_text(meta: Mapping[str, Any]) -> str:
 def _element_class(tp: Any) -> tuple[type | None, str]:
     """The dataclass a list or map field holds, and the key suffix its elements get (``[]`` or ``.<name>``)."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)
-    if (origin is tuple and len(args) == 2 and args[1] is Ellipsis
-            and isinstance(args[0], type) and dataclasses.is_dataclass(args[0])):
+    if (
+        origin is tuple
+        and len(args) == 2
+        and args[1] is Ellipsis
+        and isinstance(args[0], type)
+        and dataclasses.is_dataclass(args[0])
+    ):
         return args[0], "[]."
     if origin is dict and isinstance(args[1], type) and dataclasses.is_dataclass(args[1]):
         return args[1], ".<name>."
@@ -217,11 +278,18 @@ def render(catalogue: tuple[Section, ...] = CATALOGUE) -> str:
     ]
     for section in catalogue:
         cls = resolve(section.target)
-        out += [f"## {section.title}", "", f"Set in {section.where}; class `{section.target.replace(':', '.')}`.",
-                "", "| key | type | default | range | description |", "|---|---|---|---|---|"]
+        out += [
+            f"## {section.title}",
+            "",
+            f"Set in {section.where}; class `{section.target.replace(':', '.')}`.",
+            "",
+            "| key | type | default | range | description |",
+            "|---|---|---|---|---|",
+        ]
         for row in rows(cls, section.prefix):
-            out.append(f"| `{row.key}` | {_cell(row.type)} | `{_cell(row.default)}` | {_cell(row.range)} | "
-                       f"{_cell(row.doc)} |")
+            out.append(
+                f"| `{row.key}` | {_cell(row.type)} | `{_cell(row.default)}` | {_cell(row.range)} | {_cell(row.doc)} |"
+            )
         out.append("")
     return "\n".join(out)
 

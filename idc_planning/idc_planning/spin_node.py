@@ -19,11 +19,12 @@ from .settings import SettingsError
 
 def qos_profile(q: TopicQos):
     """The rclpy QoS profile of a :class:`TopicQos` setting (keep last ``depth``)."""
-    return QoSProfile(depth=q.depth, history=HistoryPolicy.KEEP_LAST,
-                      reliability=ReliabilityPolicy.RELIABLE if q.reliability == "reliable"
-                      else ReliabilityPolicy.BEST_EFFORT,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL if q.durability == "transient_local"
-                      else DurabilityPolicy.VOLATILE)
+    return QoSProfile(
+        depth=q.depth,
+        history=HistoryPolicy.KEEP_LAST,
+        reliability=ReliabilityPolicy.RELIABLE if q.reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if q.durability == "transient_local" else DurabilityPolicy.VOLATILE,
+    )
 
 
 def make_executor(context=None):
@@ -50,8 +51,9 @@ def spin(executor, context=None, stop=None) -> None:
         executor.spin_once(timeout_sec=0.2)
 
 
-def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = None,
-             refused: tuple[type[BaseException], ...] = ()) -> int:
+def run_node(
+    factory: Callable[[], Node], name: str, args: list[str] | None = None, refused: tuple[type[BaseException], ...] = ()
+) -> int:
     """Create the node with ``factory`` and spin it; returns the process exit code.
 
     Configuration errors (bad parameters, missing files, ``refused`` kinds) print

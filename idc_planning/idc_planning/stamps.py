@@ -28,8 +28,7 @@ def describe_stamp(t_ns: int) -> str:
     return f"{seconds:.3f} s ({when[:-4]}Z)"
 
 
-def stamp_problem(name: str, t_ns: int, now_ns: int, max_age_s: float | None,
-                  future_tolerance_s: float) -> str | None:
+def stamp_problem(name: str, t_ns: int, now_ns: int, max_age_s: float | None, future_tolerance_s: float) -> str | None:
     """What is wrong with input ``name`` stamped ``t_ns`` at clock time ``now_ns`` [ns], or ``None``.
 
     Args:
@@ -40,8 +39,10 @@ def stamp_problem(name: str, t_ns: int, now_ns: int, max_age_s: float | None,
     """
     age_ns = now_ns - t_ns
     if -age_ns > round(future_tolerance_s * NS_PER_S):
-        return (f"{name} stamp {describe_stamp(t_ns)} is {-age_ns / NS_PER_S:.3f} s ahead of the clock "
-                f"(tolerance {future_tolerance_s:.3f} s)")
+        return (
+            f"{name} stamp {describe_stamp(t_ns)} is {-age_ns / NS_PER_S:.3f} s ahead of the clock "
+            f"(tolerance {future_tolerance_s:.3f} s)"
+        )
     if max_age_s is not None and age_ns > round(max_age_s * NS_PER_S):
         return f"{name} stamp {describe_stamp(t_ns)} is {age_ns / NS_PER_S:.3f} s old (timeout {max_age_s:.3f} s)"
     return None

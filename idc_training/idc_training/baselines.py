@@ -37,7 +37,20 @@ class MPCTracker:
         t0 = time.perf_counter()
         d = self.mpc.decide(np.asarray(ego, float), vehicles, lights)
         r = d.results[d.chosen]
-        u = np.clip(d.u0, [-self.ctx.vehicle.delta_max, self.ctx.vehicle.a_min],
-                    [self.ctx.vehicle.delta_max, self.ctx.vehicle.a_max])
-        return Decision(u, d.u0.copy(), d.costs, d.chosen, self.paths[d.chosen].id, False, "disabled",
-                        r.x_seq, r.u_seq, time.perf_counter() - t0)
+        u = np.clip(
+            d.u0,
+            [-self.ctx.vehicle.delta_max, self.ctx.vehicle.a_min],
+            [self.ctx.vehicle.delta_max, self.ctx.vehicle.a_max],
+        )
+        return Decision(
+            u,
+            d.u0.copy(),
+            d.costs,
+            d.chosen,
+            self.paths[d.chosen].id,
+            False,
+            "disabled",
+            r.x_seq,
+            r.u_seq,
+            time.perf_counter() - t0,
+        )

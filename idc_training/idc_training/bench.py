@@ -33,9 +33,18 @@ def synthetic_batch(ctx: TaskContext, learner: GEPLearner, n: int, seed: int = 0
     return Situation(ego, others, np.tile(ctx.slots.curvature, (n, 1)).astype(np.float32), k, seg)
 
 
-def time_iterations(scenario: Scenario, task: str, batch: int, horizon: int, iterations: int, compile: bool,
-                    device: str = "cpu", threads: int = 2, compile_steps: int | None = None,
-                    actor_precision: str = "auto") -> dict:
+def time_iterations(
+    scenario: Scenario,
+    task: str,
+    batch: int,
+    horizon: int,
+    iterations: int,
+    compile: bool,
+    device: str = "cpu",
+    threads: int = 2,
+    compile_steps: int | None = None,
+    actor_precision: str = "auto",
+) -> dict:
     import torch
 
     torch.set_num_threads(threads)
@@ -62,11 +71,17 @@ def time_iterations(scenario: Scenario, task: str, batch: int, horizon: int, ite
         t = time.perf_counter()
         learner.act(obs).sum().backward()
         mlp.append(time.perf_counter() - t)
-    return {"batch": batch, "horizon": horizon, "compile": compile, "actor_precision": learner.actor_precision,
-            "compile_steps": cfg.compile_steps if compile else None, "warmup_s": round(warm, 2),
-            "s_per_iteration_p50": round(float(np.median(samples)), 4),
-            "s_per_iteration_min": round(float(np.min(samples)), 4),
-            "actor_mlp_fwd_bwd_s_p50": round(float(np.median(mlp)), 4)}
+    return {
+        "batch": batch,
+        "horizon": horizon,
+        "compile": compile,
+        "actor_precision": learner.actor_precision,
+        "compile_steps": cfg.compile_steps if compile else None,
+        "warmup_s": round(warm, 2),
+        "s_per_iteration_p50": round(float(np.median(samples)), 4),
+        "s_per_iteration_min": round(float(np.min(samples)), 4),
+        "actor_mlp_fwd_bwd_s_p50": round(float(np.median(mlp)), 4),
+    }
 
 
 def time_env(scenario: Scenario, task: str, steps: int) -> dict:

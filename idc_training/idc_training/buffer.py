@@ -34,9 +34,15 @@ class SituationBuffer:
 
     def state_dict(self) -> dict:
         n = self.size
-        return {"ego": self.ego[:n].copy(), "others": self.others[:n].copy(), "curvature": self.curvature[:n].copy(),
-                "path_index": self.path_index[:n].copy(), "segment": self.segment[:n].copy(),
-                "head": self.head, "size": self.size}
+        return {
+            "ego": self.ego[:n].copy(),
+            "others": self.others[:n].copy(),
+            "curvature": self.curvature[:n].copy(),
+            "path_index": self.path_index[:n].copy(),
+            "segment": self.segment[:n].copy(),
+            "head": self.head,
+            "size": self.size,
+        }
 
     def load_state_dict(self, d: dict) -> None:
         n = d["size"]

@@ -57,18 +57,30 @@ OCCUPANCY_STEP_M = 0.1  # spacing of the path points the occupancy is computed a
 class ClairvoyantSettings:
     """The ego's limits for the bound (defaults: the stack's)."""
 
-    speed_limit_mps: float = setting(ConstraintSettings().speed_limit_mps, gt=0.0, le=30.0,
-                                     doc="highest speed [m/s]: the stack's speed limit")
+    speed_limit_mps: float = setting(
+        ConstraintSettings().speed_limit_mps, gt=0.0, le=30.0, doc="highest speed [m/s]: the stack's speed limit"
+    )
     lateral_accel_mps2: float = setting(
-        GovernorSettings().lateral_accel_mps2, ge=0.0, le=10.0,
+        GovernorSettings().lateral_accel_mps2,
+        ge=0.0,
+        le=10.0,
         doc="in curves the speed is at most sqrt(this / |curvature|) [m/s^2]: the planner's and the governor's "
-            "curve limit; 0 = no curve limit (the ego model's linear tyres have none)")
-    accel_levels: int = setting(1, ge=1, le=4, doc="accelerations are multiples of a_max / this (the lattice's "
-                                                   "resolution: speeds in steps of dt a_max / this)")
+        "curve limit; 0 = no curve limit (the ego model's linear tyres have none)",
+    )
+    accel_levels: int = setting(
+        1,
+        ge=1,
+        le=4,
+        doc="accelerations are multiples of a_max / this (the lattice's "
+        "resolution: speeds in steps of dt a_max / this)",
+    )
     yellow_decel_mps2: float = setting(
-        EncoderSettings().yellow_decel_mps2, ge=0.0, le=10.0,
+        EncoderSettings().yellow_decel_mps2,
+        ge=0.0,
+        le=10.0,
         doc="at yellow the stop line holds an ego that can still stop before it braking at this [m/s^2], as the "
-            "stack's wall does; 0 = only red holds it (the judge counts only entering at red)")
+        "stack's wall does; 0 = only red holds it (the judge counts only entering at red)",
+    )
 
 
 @dataclass(frozen=True)
@@ -89,15 +101,17 @@ class Lattice:
         return self.dt * self.dv
 
     @classmethod
-    def build(cls, s0: float, s_end: float, a_min: float, a_max: float, settings: ClairvoyantSettings,
-              dt: float = DT) -> "Lattice":
+    def build(
+        cls, s0: float, s_end: float, a_min: float, a_max: float, settings: ClairvoyantSettings, dt: float = DT
+    ) -> "Lattice":
         """A lattice from arc length ``s0`` to beyond ``s_end`` [m] for accelerations [``a_min``, ``a_max``]
         [m/s^2]; a_min rounds towards 0 to a multiple of the acceleration step (never a stronger brake)."""
         if not (a_max > 0.0 > a_min):
             raise ValueError(f"clairvoyant bound: need a_min < 0 < a_max, got {a_min}, {a_max}")
         if not s_end > s0:
-            raise ValueError(f"clairvoyant bound: the line to pass (s = {s_end:.2f} m) must lie ahead of the start "
-                             f"(s = {s0:.2f} m)")
+            raise ValueError(
+                f"clairvoyant bound: the line to pass (s = {s_end:.2f} m) must lie ahead of the start (s = {s0:.2f} m)"
+            )
         step = a_max / settings.accel_levels
         dv = dt * step
         rows = int(math.floor(settings.speed_limit_mps / dv + 1e-9)) + 1
@@ -160,8 +174,9 @@ def pack(cells: np.ndarray) -> np.ndarray:
 
 def unpack(words: np.ndarray, n_cells: int) -> np.ndarray:
     """The inverse of :func:`pack`."""
-    return np.unpackbits(np.ascontiguousarray(words).view(np.uint8), axis=-1, count=n_cells,
-                         bitorder="little").astype(bool)
+    return np.unpackbits(np.ascontiguousarray(words).view(np.uint8), axis=-1, count=n_cells, bitorder="little").astype(
+        bool
+    )
 
 
 @nb.njit(cache=True)
@@ -213,8 +228,7 @@ def _hold_stoppable(reach, held, wall, yellow_src):
 
 
 @nb.njit(cache=True)
-def _advance(reach, held, free, light, prev, wall, yellow_src, speed_ok, pass_cell, up, down, hist_reach,
-             hist_held):
+def _advance(reach, held, free, light, prev, wall, yellow_src, speed_ok, pass_cell, up, down, hist_reach, hist_held):
     """Carry the reachable cells over the steps of ``free`` (n, W) (the cells free at the next n steps).
 
     ``reach`` (J, W): the cells free to cross the stop line (``wall``: the last cell before it, -1: none) unless the
@@ -271,8 +285,16 @@ def _advance(reach, held, free, light, prev, wall, yellow_src, speed_ok, pass_ce
 class PassSearch:
     """:func:`fastest_pass` step by step: ``advance`` over the next steps' free cells as they become known."""
 
-    def __init__(self, lattice: Lattice, start_row: int, wall_cell: int | None, pass_cell: int,
-                 speed_ok: np.ndarray | None = None, profile: bool = False, yellow_decel_mps2: float = 0.0) -> None:
+    def __init__(
+        self,
+        lattice: Lattice,
+        start_row: int,
+        wall_cell: int | None,
+        pass_cell: int,
+        speed_ok: np.ndarray | None = None,
+        profile: bool = False,
+        yellow_decel_mps2: float = 0.0,
+    ) -> None:
         J, C = lattice.n_rows, lattice.n_cells
         if not 0 <= start_row < J:
             raise ValueError(f"fastest_pass: start row {start_row} outside the lattice's 0..{J - 1}")
@@ -282,7 +304,7 @@ class PassSearch:
             stop = lattice.v() ** 2 / (2.0 * yellow_decel_mps2) + 0.5
             self.yellow_src = np.floor(self.wall - stop / lattice.ds + 1e-9).astype(np.int64)
         else:
-            self.yellow_src = np.full(J, -(10 ** 9), dtype=np.int64)  # yellow holds nobody
+            self.yellow_src = np.full(J, -(10**9), dtype=np.int64)  # yellow holds nobody
         start = np.zeros((J, C), dtype=bool)
         start[start_row, 0] = True
         self.reach = pack(start)
@@ -309,11 +331,23 @@ class PassSearch:
         J, W = self.reach.shape
         n_hist = len(free) if self.history is not None else 0
         hist = np.zeros((n_hist, J, W), np.uint64), np.zeros((n_hist, J, W), np.uint64)
-        light = light_codes(light)[:len(free)]
+        light = light_codes(light)[: len(free)]
         if len(light) < len(free):
             raise ValueError(f"fastest_pass: {len(free)} steps but the light of {len(light)}")
-        done = _advance(self.reach, self.held, pack(free), light, self.prev, self.wall, self.yellow_src,
-                        self.speed_ok, self.pass_cell, self.lattice.up, self.lattice.down, *hist)
+        done = _advance(
+            self.reach,
+            self.held,
+            pack(free),
+            light,
+            self.prev,
+            self.wall,
+            self.yellow_src,
+            self.speed_ok,
+            self.pass_cell,
+            self.lattice.up,
+            self.lattice.down,
+            *hist,
+        )
         n = len(free) if done < 0 else done
         self.prev = int(light[n - 1])
         if self.history is not None:
@@ -330,13 +364,22 @@ class PassSearch:
             return FastestPass(None)
         if self.history is None:
             return FastestPass(self.result)
-        return _backtrack(self, np.concatenate([h[0] for h in self.history]),
-                          np.concatenate([h[1] for h in self.history]))
+        return _backtrack(
+            self, np.concatenate([h[0] for h in self.history]), np.concatenate([h[1] for h in self.history])
+        )
 
 
-def fastest_pass(lattice: Lattice, start_row: int, free: np.ndarray, red: np.ndarray, wall_cell: int | None,
-                 pass_cell: int, speed_ok: np.ndarray | None = None, profile: bool = False,
-                 yellow_decel_mps2: float = 0.0) -> FastestPass:
+def fastest_pass(
+    lattice: Lattice,
+    start_row: int,
+    free: np.ndarray,
+    red: np.ndarray,
+    wall_cell: int | None,
+    pass_cell: int,
+    speed_ok: np.ndarray | None = None,
+    profile: bool = False,
+    yellow_decel_mps2: float = 0.0,
+) -> FastestPass:
     """Earliest step at which a cell beyond column ``pass_cell`` is reachable from (``start_row``, column 0).
 
     ``free`` (K + 1, n_cells): where the ego's centre may be at each step 0..K (step 0 is not checked, as the
@@ -348,7 +391,7 @@ def fastest_pass(lattice: Lattice, start_row: int, free: np.ndarray, red: np.nda
     if free.shape[1] != lattice.n_cells:
         raise ValueError(f"fastest_pass: free has {free.shape[1]} columns, the lattice {lattice.n_cells}")
     search = PassSearch(lattice, start_row, wall_cell, pass_cell, speed_ok, profile, yellow_decel_mps2)
-    search.advance(free[1:], light_codes(red)[:len(free) - 1])
+    search.advance(free[1:], light_codes(red)[: len(free) - 1])
     return search.outcome()
 
 
@@ -359,7 +402,7 @@ def _backtrack(search: PassSearch, reach: np.ndarray, held: np.ndarray) -> Faste
     light = np.array(search.light)
     stoppable = np.arange(C)[None, :] <= np.minimum(wall, search.yellow_src)[:, None]
     last = unpack(reach[steps], C)
-    rows, cols = np.nonzero(last[:, search.pass_cell + 1:])
+    rows, cols = np.nonzero(last[:, search.pass_cell + 1 :])
     j, c, layer = int(rows[0]), int(cols[0]) + search.pass_cell + 1, "reach"
     path = [(j, c)]
     for k in range(steps - 1, -1, -1):
@@ -407,8 +450,13 @@ class TrafficRecord:
     step's (vehicles, light), called only as far as :meth:`upto` asks and at most up to step ``limit``: a replay
     steps its SUMO no further than the search needs."""
 
-    def __init__(self, steps: Sequence = (), lights: Sequence[str] = (), more: Callable[[], tuple] | None = None,
-                 limit: int | None = None) -> None:
+    def __init__(
+        self,
+        steps: Sequence = (),
+        lights: Sequence[str] = (),
+        more: Callable[[], tuple] | None = None,
+        limit: int | None = None,
+    ) -> None:
         if len(steps) != len(lights):
             raise ValueError(f"TrafficRecord: {len(steps)} vehicle steps but {len(lights)} light states")
         self._cols: list[list[np.ndarray]] = [[], [], [], [], []]  # vehicle number, x, y, heading, route
@@ -455,11 +503,11 @@ class TrafficRecord:
             z = np.zeros(0)
             return Rows(z.astype(int), z.astype(int), z, z, z, z.astype(int))
         step = np.concatenate([np.full(len(self._cols[0][k]), k) for k in range(k0, k1 + 1)])
-        return Rows(step.astype(int), *(np.concatenate(c[k0:k1 + 1]) for c in self._cols))
+        return Rows(step.astype(int), *(np.concatenate(c[k0 : k1 + 1]) for c in self._cols))
 
     def light_codes(self, k0: int, k1: int) -> np.ndarray:
         """The ego's light at steps ``k0`` .. ``k1`` as :data:`LIGHT_CODE`."""
-        return light_codes(self.lights[k0:k1 + 1])
+        return light_codes(self.lights[k0 : k1 + 1])
 
 
 def record_traffic(env, steps: int) -> TrafficRecord:
@@ -488,9 +536,15 @@ class PathBound:
     """The search for the fastest lawful pass along one candidate path (:func:`path_bound`), fed the traffic
     chunk by chunk (:meth:`advance`)."""
 
-    def __init__(self, ctx: TaskContext, path: Path, ego0: np.ndarray,
-                 settings: ClairvoyantSettings = ClairvoyantSettings(), profile: bool = False,
-                 constraints: ConstraintSettings = ConstraintSettings()) -> None:
+    def __init__(
+        self,
+        ctx: TaskContext,
+        path: Path,
+        ego0: np.ndarray,
+        settings: ClairvoyantSettings = ClairvoyantSettings(),
+        profile: bool = False,
+        constraints: ConstraintSettings = ConstraintSettings(),
+    ) -> None:
         from scipy.spatial import cKDTree
 
         self.ctx, self.path, self.constraints = ctx, path, constraints
@@ -502,8 +556,9 @@ class PathBound:
         along_exit = path.xy @ judge.exit_dir - judge.exit_stop - judge.passed_after_m
         beyond = np.flatnonzero(along_exit > 0.0)
         if not len(beyond):
-            raise ValueError(f"clairvoyant bound: path {path.id!r} ends before the line {judge.passed_after_m} m "
-                             f"past its exit line")
+            raise ValueError(
+                f"clairvoyant bound: path {path.id!r} ends before the line {judge.passed_after_m} m past its exit line"
+            )
         i = slice(max(beyond[0] - 1, 0), beyond[0] + 1)
         self.s_pass = float(np.interp(0.0, along_exit[i], path.s[i]))
         lat = self.lattice = Lattice.build(self.s_start, self.s_pass, ctx.vehicle.a_min, ctx.vehicle.a_max, settings)
@@ -516,10 +571,11 @@ class PathBound:
         self.tree = cKDTree(np.concatenate([self.xy + off * self.u, self.xy - off * self.u]))
         reach = constraints.collision_distance_m + 2.0 * off
         self.box = (self.xy.min(0) - reach, self.xy.max(0) + reach)
-        self.nearest = np.clip(np.rint((s_cells - self.s_start) / OCCUPANCY_STEP_M).astype(int), 0,
-                               len(self.s_occ) - 1)
-        self.strips = [(z, (s_cells >= z.s_in) & (s_cells <= z.s_out))
-                       for z in (yield_zones(ctx, path.arrays) if ctx.spec.yield_to else [])]
+        self.nearest = np.clip(np.rint((s_cells - self.s_start) / OCCUPANCY_STEP_M).astype(int), 0, len(self.s_occ) - 1)
+        self.strips = [
+            (z, (s_cells >= z.s_in) & (s_cells <= z.s_out))
+            for z in (yield_zones(ctx, path.arrays) if ctx.spec.yield_to else [])
+        ]
         self.lead = int(round(ctx.settings.yield_gap_s / DT)) if self.strips else 0
         entry = ctx.entry_lane
         s_stop = float(np.dot(entry.end - path.xy[0], entry.direction))
@@ -528,8 +584,15 @@ class PathBound:
         if settings.lateral_accel_mps2 > 0.0:
             limit = np.interp(s_cells, path.s, curve_speed_limit(path.curvature, settings.lateral_accel_mps2))
             speed_ok = lat.v()[:, None] <= limit[None, :] + 1e-9
-        self.search = PassSearch(lat, lat.row(float(ego0[2])), lat.cell(s_wall) if s_wall >= self.s_start else None,
-                                 lat.cell(self.s_pass), speed_ok, profile, settings.yellow_decel_mps2)
+        self.search = PassSearch(
+            lat,
+            lat.row(float(ego0[2])),
+            lat.cell(s_wall) if s_wall >= self.s_start else None,
+            lat.cell(self.s_pass),
+            speed_ok,
+            profile,
+            settings.yellow_decel_mps2,
+        )
         self.seen = np.zeros(0, dtype=bool)  # per vehicle number: first recorded already
         self.ignored = np.zeros(0, dtype=bool)  # per vehicle number: a follower of the own route
 
@@ -552,7 +615,7 @@ class PathBound:
             closed = occupied.copy()
             for d in range(1, self.lead + 1):  # out of the strip yield_gap_s before a priority vehicle is in it
                 closed[:-d] |= occupied[d:]
-            free[np.ix_(closed[1:k1 - k0 + 1], strip)] = False
+            free[np.ix_(closed[1 : k1 - k0 + 1], strip)] = False
         self.search.advance(free, traffic.light_codes(k0, k1 - 1))
 
     def _note_followers(self, rows: Rows, n_vehicles: int) -> None:
@@ -582,8 +645,9 @@ class PathBound:
 
         blocked = np.zeros((k1 - k0, len(self.s_occ)), dtype=bool)
         lo, hi = self.box
-        keep = ~self.ignored[rows.vehicle] & (rows.x >= lo[0]) & (rows.x <= hi[0]) & (rows.y >= lo[1]) & \
-            (rows.y <= hi[1])
+        keep = (
+            ~self.ignored[rows.vehicle] & (rows.x >= lo[0]) & (rows.x <= hi[0]) & (rows.y >= lo[1]) & (rows.y <= hi[1])
+        )
         if not keep.any():
             return blocked
         step, vh = rows.step[keep] - k0 - 1, rows.heading[keep]
@@ -592,15 +656,19 @@ class PathBound:
         off, n = self.constraints.circle_offset_m, len(self.s_occ)
         for sign in (1.0, -1.0):  # each vehicle circle against every ego circle within the collision distance
             pairs = cKDTree(centre + sign * off * vu).sparse_distance_matrix(
-                self.tree, self.constraints.collision_distance_m, output_type="ndarray")
+                self.tree, self.constraints.collision_distance_m, output_type="ndarray"
+            )
             if not len(pairs):
                 continue
             row, point = pairs["i"].astype(int), pairs["j"].astype(int) % n
             dx, dy = centre[row, 0] - self.xy[point, 0], centre[row, 1] - self.xy[point, 1]
             u = self.u[point]
             lon, lat = dx * u[:, 0] + dy * u[:, 1], -dx * u[:, 1] + dy * u[:, 0]
-            follower = (lon < 0.0) & (np.abs(lat) < FOLLOWER_LATERAL_M) & (
-                np.cos(vh[row] - self.heading[point]) > math.cos(FOLLOWER_CONE_RAD))
+            follower = (
+                (lon < 0.0)
+                & (np.abs(lat) < FOLLOWER_LATERAL_M)
+                & (np.cos(vh[row] - self.heading[point]) > math.cos(FOLLOWER_CONE_RAD))
+            )
             blocked[step[row[~follower]], point[~follower]] = True
         return blocked
 
@@ -624,22 +692,35 @@ def search_bounds(searches: Sequence[PathBound], traffic: TrafficRecord) -> None
             return
 
 
-def path_bound(ctx: TaskContext, path: Path, ego0: np.ndarray, traffic: TrafficRecord,
-               settings: ClairvoyantSettings = ClairvoyantSettings(), profile: bool = False,
-               constraints: ConstraintSettings = ConstraintSettings()) -> FastestPass:
+def path_bound(
+    ctx: TaskContext,
+    path: Path,
+    ego0: np.ndarray,
+    traffic: TrafficRecord,
+    settings: ClairvoyantSettings = ClairvoyantSettings(),
+    profile: bool = False,
+    constraints: ConstraintSettings = ConstraintSettings(),
+) -> FastestPass:
     """The fastest lawful pass along ``path`` from the start state ``ego0`` (6,) through ``traffic``."""
     search = PathBound(ctx, path, ego0, settings, profile, constraints)
     search_bounds([search], traffic)
     return search.search.outcome()
 
 
-def episode_bound(ctx: TaskContext, paths: Sequence[Path], ego0: np.ndarray, traffic: TrafficRecord,
-                  settings: ClairvoyantSettings = ClairvoyantSettings()) -> dict:
+def episode_bound(
+    ctx: TaskContext,
+    paths: Sequence[Path],
+    ego0: np.ndarray,
+    traffic: TrafficRecord,
+    settings: ClairvoyantSettings = ClairvoyantSettings(),
+) -> dict:
     """The bound over the task's candidate ``paths``: ``clairvoyant_s`` (the earliest time to pass [s], None if
     no path passes within the recorded steps) and ``clairvoyant_path`` (the index of the path that gives it)."""
     searches = [PathBound(ctx, p, ego0, settings) for p in paths]
     search_bounds(searches, traffic)
     done = [(s.search.result, i) for i, s in enumerate(searches) if s.search.result is not None]
     best = min(done) if done else None
-    return {"clairvoyant_s": None if best is None else round(best[0] * DT, 6),
-            "clairvoyant_path": None if best is None else best[1]}
+    return {
+        "clairvoyant_s": None if best is None else round(best[0] * DT, 6),
+        "clairvoyant_path": None if best is None else best[1],
+    }

@@ -41,9 +41,16 @@ class EpisodeResult:
 
 
 class SamplingEnv:
-    def __init__(self, ctx: TaskContext, paths: Sequence[Path], settings: EnvSettings = EnvSettings(),
-                 constraints: ConstraintSettings = ConstraintSettings(), seed: int = 0,
-                 cache_dir: str | None = None, sim: SumoSim | None = None) -> None:
+    def __init__(
+        self,
+        ctx: TaskContext,
+        paths: Sequence[Path],
+        settings: EnvSettings = EnvSettings(),
+        constraints: ConstraintSettings = ConstraintSettings(),
+        seed: int = 0,
+        cache_dir: str | None = None,
+        sim: SumoSim | None = None,
+    ) -> None:
         self.ctx, self.paths, self.settings = ctx, list(paths), settings
         self.collision = constraints
         self.judge = EpisodeJudge(ctx, constraints)
@@ -76,8 +83,7 @@ class SamplingEnv:
         self.rng = np.random.default_rng(seed)
         warm = warm_up_s + (self.rng.uniform(0.0, phase_spread_s) if phase_spread_s > 0.0 else 0.0)
         self.sim.close()
-        self.sim = SumoSim(self.ctx.scenario, seed=seed, cache_dir=self._cache_dir,
-                           flow_scale=self.settings.flow_scale)
+        self.sim = SumoSim(self.ctx.scenario, seed=seed, cache_dir=self._cache_dir, flow_scale=self.settings.flow_scale)
         self.sim.warm_up(warm)
         return warm
 
@@ -87,8 +93,11 @@ class SamplingEnv:
     def reset(self) -> None:
         s, ctx = self.settings, self.ctx
         entry = ctx.entry_lane
-        in_junction = (s.start_in_junction_fraction > 0.0 and self.rng.random() < s.start_in_junction_fraction
-                       and self.sim.light_states().get(ctx.signal_group, "red") in s.start_in_junction_lights)
+        in_junction = (
+            s.start_in_junction_fraction > 0.0
+            and self.rng.random() < s.start_in_junction_fraction
+            and self.sim.light_states().get(ctx.signal_group, "red") in s.start_in_junction_lights
+        )
         for _ in range(20):
             k = int(self.rng.integers(len(self.paths)))
             path = self.paths[k]
@@ -130,8 +139,11 @@ class SamplingEnv:
             if len(unavoidable_ahead(x, veh, self.ctx, self.collision)):
                 continue
             # before the line (the red wall would stand) but unable to stop at yellow_decel: the light would win
-            if light in ("red", "yellow") and red_wall_active(self.ctx, x, "red") and \
-                    not red_wall_active(self.ctx, x, "yellow"):
+            if (
+                light in ("red", "yellow")
+                and red_wall_active(self.ctx, x, "red")
+                and not red_wall_active(self.ctx, x, "yellow")
+            ):
                 continue
             return float(v0)
         return 0.0
@@ -144,8 +156,9 @@ class SamplingEnv:
         return [veh.ids[i] for i in hit]
 
     def observe(self) -> Situation:
-        return build_situation(self.ctx, self.ego, self._vehicles(), self.sim.light_states(), self.arrays,
-                               self.path_index)
+        return build_situation(
+            self.ctx, self.ego, self._vehicles(), self.sim.light_states(), self.arrays, self.path_index
+        )
 
     def step(self, action: np.ndarray) -> Outcome | None:
         """Apply a normalized action; returns the outcome if the episode ended."""
@@ -158,8 +171,9 @@ class SamplingEnv:
         self.total_steps += 1
         vehicles = self._vehicles()
         outcome = self.judge.judge(self.ego, vehicles, red_before)
-        self.last_collision = (collision_report(self.ego, vehicles, self.ctx, self.collision)
-                               if outcome == "collision" else None)
+        self.last_collision = (
+            collision_report(self.ego, vehicles, self.ctx, self.collision) if outcome == "collision" else None
+        )
         if outcome is None and self.steps >= self.settings.max_episode_steps:
             return "timeout"
         return outcome
@@ -168,9 +182,14 @@ class SamplingEnv:
         self.sim.remove_ego()
         self.ego = None
 
-    def run(self, policy: Callable[[np.ndarray], np.ndarray], n_steps: int | None = None,
-            n_episodes: int | None = None, noise: float = 0.0, record: Callable[[Situation], None] | None = None
-            ) -> list[EpisodeResult]:
+    def run(
+        self,
+        policy: Callable[[np.ndarray], np.ndarray],
+        n_steps: int | None = None,
+        n_episodes: int | None = None,
+        noise: float = 0.0,
+        record: Callable[[Situation], None] | None = None,
+    ) -> list[EpisodeResult]:
         """Drive ``n_steps`` steps (continuing the current episode) or ``n_episodes`` whole episodes."""
         results: list[EpisodeResult] = []
         done_steps = 0
@@ -191,8 +210,11 @@ class SamplingEnv:
             outcome = self.step(a)
             done_steps += 1
             if outcome is not None:
-                results.append(EpisodeResult(outcome, self.steps, self.path_index,
-                                             self.steps * 0.1 if outcome == "passed" else None))
+                results.append(
+                    EpisodeResult(
+                        outcome, self.steps, self.path_index, self.steps * 0.1 if outcome == "passed" else None
+                    )
+                )
                 self.end_episode()
 
     def close(self) -> None:
@@ -203,7 +225,12 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, float]:
     n = max(len(results), 1)
     count = lambda k: sum(r.outcome == k for r in results)  # noqa: E731
     passed = [r.time_to_pass_s for r in results if r.outcome == "passed"]
-    return {"episodes": len(results), "success_rate": count("passed") / n, "collision_rate": count("collision") / n,
-            "off_road_rate": count("off_road") / n, "red_light_rate": count("red_light") / n,
-            "timeout_rate": count("timeout") / n,
-            "time_to_pass_mean_s": float(np.mean(passed)) if passed else None}
+    return {
+        "episodes": len(results),
+        "success_rate": count("passed") / n,
+        "collision_rate": count("collision") / n,
+        "off_road_rate": count("off_road") / n,
+        "red_light_rate": count("red_light") / n,
+        "timeout_rate": count("timeout") / n,
+        "time_to_pass_mean_s": float(np.mean(passed)) if passed else None,
+    }

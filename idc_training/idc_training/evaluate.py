@@ -100,11 +100,16 @@ class NoisyInputs:
         e[:2] += r.normal(0.0, NOISE_P[L], 2)
         e[4] += math.radians(r.normal(0.0, NOISE_PHI_DEG[L]))
         n = len(vehicles.x)
-        v = VehicleArrays(vehicles.x + r.normal(0, NOISE_OTHER_XYV[L], n),
-                          vehicles.y + r.normal(0, NOISE_OTHER_XYV[L], n),
-                          vehicles.heading + np.radians(r.normal(0, NOISE_OTHER_PHI_DEG[L], n)),
-                          vehicles.speed + r.normal(0, NOISE_OTHER_XYV[L], n), vehicles.route, vehicles.length,
-                          vehicles.width, vehicles.ids)
+        v = VehicleArrays(
+            vehicles.x + r.normal(0, NOISE_OTHER_XYV[L], n),
+            vehicles.y + r.normal(0, NOISE_OTHER_XYV[L], n),
+            vehicles.heading + np.radians(r.normal(0, NOISE_OTHER_PHI_DEG[L], n)),
+            vehicles.speed + r.normal(0, NOISE_OTHER_XYV[L], n),
+            vehicles.route,
+            vehicles.length,
+            vehicles.width,
+            vehicles.ids,
+        )
         return self.c.step(e, v, lights)
 
 
@@ -173,8 +178,9 @@ def episode_seed(seed: int, task_index: int, episode: int) -> int:
     evaluation seeded ``seed``: a function of these three alone (a non-negative 31-bit int), so the episode is
     the same for every controller and any worker split."""
     if min(seed, task_index, episode) < 0:
-        raise ValueError(f"episode_seed needs non-negative seed, task index and episode, got {seed}, "
-                         f"{task_index}, {episode}")
+        raise ValueError(
+            f"episode_seed needs non-negative seed, task index and episode, got {seed}, {task_index}, {episode}"
+        )
     return int(np.random.SeedSequence([seed, task_index, episode]).generate_state(1)[0] >> 1)
 
 
@@ -197,12 +203,18 @@ class _Episodes:
 
         self.job = job
         self.scenario = load_scenario(resolve_config(job.scenario))
-        self.controller = NoisyInputs(make_controller(job.controller, self.scenario, job.task, job.checkpoint,
-                                                      job.tracker_params), job.noise_level, job.seed)
+        self.controller = NoisyInputs(
+            make_controller(job.controller, self.scenario, job.task, job.checkpoint, job.tracker_params),
+            job.noise_level,
+            job.seed,
+        )
         self.paths = pregenerated_paths(self.scenario, job.task)
-        self.env = SamplingEnv(self.controller.ctx, self.paths,
-                               EnvSettings(warm_up_s=0.0, flow_scale=job.flow_scale, max_episode_steps=job.max_steps),
-                               seed=job.seed)
+        self.env = SamplingEnv(
+            self.controller.ctx,
+            self.paths,
+            EnvSettings(warm_up_s=0.0, flow_scale=job.flow_scale, max_episode_steps=job.max_steps),
+            seed=job.seed,
+        )
         self.bound_ctx = TaskContext(self.scenario, job.task)  # the bound is the same for every controller
         self.task_index = self.scenario.task_names.index(job.task)
 
@@ -223,14 +235,28 @@ class _Episodes:
         raw = np.asarray(log.raw_action)  # the controller's own action, before governor and shield
         ego = np.asarray(log.ego)
         a_x, a_y = body_accelerations(ego, a)
-        rec.update({"episode": ep, "controller": job.controller, "noise_level": job.noise_level,
-                    "compute_ms": log.compute_ms, "a_lon": a[:, 1].tolist(), "a_x": a_x.tolist(),
-                    "a_lat": a_y.tolist(), "v_lon": ego[:, 2].tolist(), "v_lat": ego[:, 3].tolist(),
-                    "yaw_rate": ego[:, 5].tolist(), "steering": a[:, 0].tolist(),
-                    "raw_steering": raw[:, 0].tolist(), "raw_accel": raw[:, 1].tolist(), "shield": log.shield,
-                    "chosen": log.chosen, "start": log.ego[0],
-                    "junction_time_s": junction_time_s(self.scenario, ego) if log.outcome == "passed" else None,
-                    "collision": env.last_collision if log.outcome == "collision" else None})
+        rec.update(
+            {
+                "episode": ep,
+                "controller": job.controller,
+                "noise_level": job.noise_level,
+                "compute_ms": log.compute_ms,
+                "a_lon": a[:, 1].tolist(),
+                "a_x": a_x.tolist(),
+                "a_lat": a_y.tolist(),
+                "v_lon": ego[:, 2].tolist(),
+                "v_lat": ego[:, 3].tolist(),
+                "yaw_rate": ego[:, 5].tolist(),
+                "steering": a[:, 0].tolist(),
+                "raw_steering": raw[:, 0].tolist(),
+                "raw_accel": raw[:, 1].tolist(),
+                "shield": log.shield,
+                "chosen": log.chosen,
+                "start": log.ego[0],
+                "junction_time_s": junction_time_s(self.scenario, ego) if log.outcome == "passed" else None,
+                "collision": env.last_collision if log.outcome == "collision" else None,
+            }
+        )
         if job.bound:
             rec.update(self.bound(ep, np.asarray(log.ego[0], float)))
         return rec, log
@@ -246,8 +272,10 @@ class _Episodes:
         ego0 = env.ego.copy()
         if start is not None and not np.allclose(ego0, start, atol=1e-9):
             env.end_episode()
-            raise RuntimeError(f"clairvoyant bound of {job.task} episode {ep}: the replay starts at {ego0.tolist()}, "
-                               f"the episode started at {start.tolist()} (SUMO not deterministic?)")
+            raise RuntimeError(
+                f"clairvoyant bound of {job.task} episode {ep}: the replay starts at {ego0.tolist()}, "
+                f"the episode started at {start.tolist()} (SUMO not deterministic?)"
+            )
         return episode_bound(self.bound_ctx, self.paths, ego0, record_traffic(env, job.max_steps))
 
     def close(self) -> None:
@@ -337,12 +365,17 @@ def ratio_to_bound(records: Sequence[Mapping]) -> dict:
     """Over the passed episodes with a bound: mean and max of time to pass / clairvoyant bound, and their count;
     also the mean bound [s] over all episodes that have one."""
     bounds = [r["clairvoyant_s"] for r in records if r.get("clairvoyant_s")]
-    ratios = [r["time_to_pass_s"] / r["clairvoyant_s"] for r in records
-              if r.get("passed") and r.get("clairvoyant_s") and r.get("time_to_pass_s") is not None]
-    return {"clairvoyant_mean_s": float(np.mean(bounds)) if bounds else None,
-            "time_to_pass_over_bound_mean": float(np.mean(ratios)) if ratios else None,
-            "time_to_pass_over_bound_max": float(np.max(ratios)) if ratios else None,
-            "episodes_with_bound": len(ratios)}
+    ratios = [
+        r["time_to_pass_s"] / r["clairvoyant_s"]
+        for r in records
+        if r.get("passed") and r.get("clairvoyant_s") and r.get("time_to_pass_s") is not None
+    ]
+    return {
+        "clairvoyant_mean_s": float(np.mean(bounds)) if bounds else None,
+        "time_to_pass_over_bound_mean": float(np.mean(ratios)) if ratios else None,
+        "time_to_pass_over_bound_max": float(np.max(ratios)) if ratios else None,
+        "episodes_with_bound": len(ratios),
+    }
 
 
 QUEUE_BINS = ("0", "1", "2", "3+")  # vehicles of the ego's route ahead of it at the start
@@ -369,19 +402,22 @@ def format_queue_outcomes(by_queue: dict) -> str:
 
 
 # Table IV rows: label, aggregate() key, format (a format string, or a function of the value).
-TABLE_ROWS = (("compute time upper quantile [ms]", "compute_ms_upper_quantile", "{:.2f}"),
-              ("compute time std [ms]", "compute_ms_std", "{:.2f}"), ("comfort index", "comfort_index", "{:.2f}"),
-              ("comfort index of the commanded a", "comfort_index_commanded", "{:.2f}"),
-              ("time to pass [s]", "time_to_pass_mean_s", "{:.2f}"),
-              ("time in the junction [s]", "junction_time_mean_s", "{:.2f}"),
-              ("clairvoyant bound [s]", "clairvoyant_mean_s", "{:.2f}"),
-              ("time to pass / clairvoyant bound", "time_to_pass_over_bound_mean", "{:.2f}"),
-              ("collisions", "collisions", "{}"),
-              ("failures (decision > 1 s)", "failures", "{}"),
-              ("red-light violations", "red_light_violations", "{}"),
-              ("success rate", "success_rate", "{:.2f}"),
-              ("passed by queue ahead at start", "outcomes_by_queue_ahead", format_queue_outcomes),
-              ("episodes", "episodes", "{}"))
+TABLE_ROWS = (
+    ("compute time upper quantile [ms]", "compute_ms_upper_quantile", "{:.2f}"),
+    ("compute time std [ms]", "compute_ms_std", "{:.2f}"),
+    ("comfort index", "comfort_index", "{:.2f}"),
+    ("comfort index of the commanded a", "comfort_index_commanded", "{:.2f}"),
+    ("time to pass [s]", "time_to_pass_mean_s", "{:.2f}"),
+    ("time in the junction [s]", "junction_time_mean_s", "{:.2f}"),
+    ("clairvoyant bound [s]", "clairvoyant_mean_s", "{:.2f}"),
+    ("time to pass / clairvoyant bound", "time_to_pass_over_bound_mean", "{:.2f}"),
+    ("collisions", "collisions", "{}"),
+    ("failures (decision > 1 s)", "failures", "{}"),
+    ("red-light violations", "red_light_violations", "{}"),
+    ("success rate", "success_rate", "{:.2f}"),
+    ("passed by queue ahead at start", "outcomes_by_queue_ahead", format_queue_outcomes),
+    ("episodes", "episodes", "{}"),
+)
 
 
 def format_metric(metrics: dict, key: str, fmt: str) -> str:
@@ -412,19 +448,44 @@ def episode_split(tasks: Sequence[str], episodes: int, workers: int) -> list[tup
 
 
 #: the settings an output folder's episodes were run with: a resumed evaluation must have the same
-RESUME_KEYS = ("controller", "scenario", "seed", "flow_scale", "noise_level", "warm_up_s", "max_steps",
-               "tracker_params", "models")
+RESUME_KEYS = (
+    "controller",
+    "scenario",
+    "seed",
+    "flow_scale",
+    "noise_level",
+    "warm_up_s",
+    "max_steps",
+    "tracker_params",
+    "models",
+)
 
 
-def run_settings(scenario: str, tasks: Sequence[str], controller: str, seed: int, checkpoint: str | None,
-                 flow_scale: float, noise_level: int, max_steps: int, tracker_params: str | None,
-                 warm_up_s: float) -> dict:
+def run_settings(
+    scenario: str,
+    tasks: Sequence[str],
+    controller: str,
+    seed: int,
+    checkpoint: str | None,
+    flow_scale: float,
+    noise_level: int,
+    max_steps: int,
+    tracker_params: str | None,
+    warm_up_s: float,
+) -> dict:
     """The settings of an evaluation that decide its episodes (:data:`RESUME_KEYS`), as ``summary.json`` and
     ``evaluation.json`` record them."""
-    return {"controller": controller, "scenario": scenario, "seed": seed, "flow_scale": flow_scale,
-            "noise_level": noise_level, "warm_up_s": warm_up_s, "max_steps": max_steps,
-            "tracker_params": tracker_params,
-            "models": {t: m for t in tasks if (m := model_of(controller, t, checkpoint)) is not None}}
+    return {
+        "controller": controller,
+        "scenario": scenario,
+        "seed": seed,
+        "flow_scale": flow_scale,
+        "noise_level": noise_level,
+        "warm_up_s": warm_up_s,
+        "max_steps": max_steps,
+        "tracker_params": tracker_params,
+        "models": {t: m for t in tasks if (m := model_of(controller, t, checkpoint)) is not None},
+    }
 
 
 def read_episodes(out: Path) -> list[dict]:
@@ -457,14 +518,19 @@ def check_resume(out: Path, settings: Mapping, tasks: Sequence[str]) -> list[dic
             break
     if folder is None:
         raise ValueError(f"--resume {out}: no evaluation there to resume (no evaluation.json or summary.json)")
-    differ = [f"{k}: folder {folder[k]!r}, now {settings[k]!r}" for k in RESUME_KEYS
-              if k in folder and k in settings and folder[k] != settings[k]]
+    differ = [
+        f"{k}: folder {folder[k]!r}, now {settings[k]!r}"
+        for k in RESUME_KEYS
+        if k in folder and k in settings and folder[k] != settings[k]
+    ]
     folder_tasks = folder.get("tasks", list(folder.get("per_task", {})))
     if sorted(folder_tasks) != sorted(tasks):
         differ.append(f"tasks: folder {list(folder_tasks)}, now {list(tasks)}")
     if differ:
-        raise ValueError(f"--resume {out}: this evaluation differs from the folder's ({'; '.join(differ)}); "
-                         f"resume with the folder's settings, or write to another --out")
+        raise ValueError(
+            f"--resume {out}: this evaluation differs from the folder's ({'; '.join(differ)}); "
+            f"resume with the folder's settings, or write to another --out"
+        )
     records = read_episodes(out)
     seen = set()
     for r in records:
@@ -475,10 +541,24 @@ def check_resume(out: Path, settings: Mapping, tasks: Sequence[str]) -> list[dic
     return [r for r in records if r.get("task") in tasks]
 
 
-def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int, seed: int, out: Path,
-             workers: int = 1, checkpoint: str | None = None, flow_scale: float = 1.0, noise_level: int = 0,
-             max_steps: int = EPISODE_STEPS, progress: bool = True, tracker_params: str | None = None,
-             warm_up_s: float = EPISODE_WARM_UP_S, resume: bool = False, bound: bool = True) -> dict:
+def evaluate(
+    scenario: str,
+    tasks: Sequence[str],
+    controller: str,
+    episodes: int,
+    seed: int,
+    out: Path,
+    workers: int = 1,
+    checkpoint: str | None = None,
+    flow_scale: float = 1.0,
+    noise_level: int = 0,
+    max_steps: int = EPISODE_STEPS,
+    progress: bool = True,
+    tracker_params: str | None = None,
+    warm_up_s: float = EPISODE_WARM_UP_S,
+    resume: bool = False,
+    bound: bool = True,
+) -> dict:
     """Episodes 0..``episodes`` - 1 of every task into ``out`` (``resume``: only those the folder lacks, after
     :func:`check_resume`; and the bound of records without one); returns the summary. ``bound``: each
     episode's clairvoyant bound too."""
@@ -496,18 +576,37 @@ def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int
     sc = load_scenario(resolve_config(scenario))
     for task in tasks:
         sc.task(task)  # an unknown task refused here, naming the file, not in every worker
-    settings = run_settings(scenario, tasks, controller, seed, checkpoint, flow_scale, noise_level, max_steps,
-                            tracker_params, warm_up_s)
+    settings = run_settings(
+        scenario, tasks, controller, seed, checkpoint, flow_scale, noise_level, max_steps, tracker_params, warm_up_s
+    )
     records = check_resume(out, settings, tasks) if resume else []
     have = {(r["task"], r["episode"]) for r in records}
     todo = {t: [k for k in range(episodes) if (t, k) not in have] for t in tasks}
-    backfill = {t: sorted(r["episode"] for r in records if r["task"] == t and "clairvoyant_s" not in r)
-                for t in tasks} if bound else {t: [] for t in tasks}
-    jobs = [EvalJob(scenario, task, controller, checkpoint, [todo[task][i] for i in idx], seed, flow_scale,
-                    noise_level, max_steps, tracker_params, warm_up_s, bound,
-                    tuple(backfill[task][w::workers]))
-            for task in tasks for w in range(workers)
-            if (idx := list(range(w, len(todo[task]), workers))) or backfill[task][w::workers]]
+    backfill = (
+        {t: sorted(r["episode"] for r in records if r["task"] == t and "clairvoyant_s" not in r) for t in tasks}
+        if bound
+        else {t: [] for t in tasks}
+    )
+    jobs = [
+        EvalJob(
+            scenario,
+            task,
+            controller,
+            checkpoint,
+            [todo[task][i] for i in idx],
+            seed,
+            flow_scale,
+            noise_level,
+            max_steps,
+            tracker_params,
+            warm_up_s,
+            bound,
+            tuple(backfill[task][w::workers]),
+        )
+        for task in tasks
+        for w in range(workers)
+        if (idx := list(range(w, len(todo[task]), workers))) or backfill[task][w::workers]
+    ]
     out.mkdir(parents=True, exist_ok=True)
     (out / "evaluation.json").write_text(json.dumps({**settings, "tasks": list(tasks)}, indent=2))
     if not resume:
@@ -517,9 +616,11 @@ def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int
         ctx = mp.get_context("spawn")  # libsumo: one simulation per fresh process
         queue = ctx.Queue()  # the bar moves per episode, also with one worker
         outcomes: dict[str, int] = {}
-        with ctx.Pool(min(workers, len(jobs)), initializer=_init_worker, initargs=(queue,)) as pool, \
-                tqdm(total=n_new, disable=not progress, desc=f"evaluate {controller}") as bar, \
-                (out / "episodes.jsonl").open("a") as log:
+        with (
+            ctx.Pool(min(workers, len(jobs)), initializer=_init_worker, initargs=(queue,)) as pool,
+            tqdm(total=n_new, disable=not progress, desc=f"evaluate {controller}") as bar,
+            (out / "episodes.jsonl").open("a") as log,
+        ):
             pending = pool.map_async(_worker, jobs)
             while not pending.ready() or not queue.empty():
                 try:
@@ -544,18 +645,31 @@ def evaluate(scenario: str, tasks: Sequence[str], controller: str, episodes: int
     with (out / "episodes.jsonl").open("w") as f:
         for r in records:
             f.write(json.dumps(r) + "\n")
-    summary = {**settings, "bound": bound,
-               "per_task": {t: aggregate([r for r in records if r["task"] == t]) for t in tasks},
-               "overall": aggregate(records)}
+    summary = {
+        **settings,
+        "bound": bound,
+        "per_task": {t: aggregate([r for r in records if r["task"] == t]) for t in tasks},
+        "overall": aggregate(records),
+    }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     (out / "table.md").write_text(markdown_table(summary))
     return summary
 
 
-def render(scenario: str, task: str, controller: str, episode: int, seed: int, out: Path,
-           checkpoint: str | None = None, flow_scale: float = 1.0, noise_level: int = 0,
-           max_steps: int = EPISODE_STEPS, tracker_params: str | None = None,
-           warm_up_s: float = EPISODE_WARM_UP_S) -> dict:
+def render(
+    scenario: str,
+    task: str,
+    controller: str,
+    episode: int,
+    seed: int,
+    out: Path,
+    checkpoint: str | None = None,
+    flow_scale: float = 1.0,
+    noise_level: int = 0,
+    max_steps: int = EPISODE_STEPS,
+    tracker_params: str | None = None,
+    warm_up_s: float = EPISODE_WARM_UP_S,
+) -> dict:
     """Drive episode ``episode`` of ``task`` again (the evaluation's paired episode: the same traffic, start and
     noise) with the vehicles recorded, and draw it as the demo does: ``out/render/<task>_<episode>.gif`` (the
     animation) and ``.png`` (the time series). Where ``out`` holds an evaluation, the settings must be its
@@ -564,17 +678,44 @@ def render(scenario: str, task: str, controller: str, episode: int, seed: int, o
 
     if episode < 0:
         raise ValueError(f"--render needs an episode number >= 0, got {episode}")
-    job = EvalJob(scenario, task, controller, checkpoint, [episode], seed, flow_scale, noise_level, max_steps,
-                  tracker_params, warm_up_s, bound=False)
+    job = EvalJob(
+        scenario,
+        task,
+        controller,
+        checkpoint,
+        [episode],
+        seed,
+        flow_scale,
+        noise_level,
+        max_steps,
+        tracker_params,
+        warm_up_s,
+        bound=False,
+    )
     recorded = None
-    folder = next((json.loads((out / n).read_text()) for n in ("evaluation.json", "summary.json")
-                   if (out / n).exists()), None)
+    folder = next(
+        (json.loads((out / n).read_text()) for n in ("evaluation.json", "summary.json") if (out / n).exists()), None
+    )
     if folder is not None:
         tasks = folder.get("tasks", list(folder.get("per_task", {})))
         if task not in tasks:
             raise ValueError(f"--render: {out} holds no {task} episodes (its tasks: {tasks})")
-        records = check_resume(out, run_settings(scenario, tasks, controller, seed, checkpoint, flow_scale,
-                                                 noise_level, max_steps, tracker_params, warm_up_s), tasks)
+        records = check_resume(
+            out,
+            run_settings(
+                scenario,
+                tasks,
+                controller,
+                seed,
+                checkpoint,
+                flow_scale,
+                noise_level,
+                max_steps,
+                tracker_params,
+                warm_up_s,
+            ),
+            tasks,
+        )
         recorded = next((r for r in records if r["task"] == task and r["episode"] == episode), None)
     runner = _Episodes(job)
     try:
@@ -582,8 +723,10 @@ def render(scenario: str, task: str, controller: str, episode: int, seed: int, o
     finally:
         runner.close()
     if recorded is not None and (recorded["outcome"], recorded["steps"]) != (rec["outcome"], rec["steps"]):
-        raise RuntimeError(f"--render: {task} episode {episode} ended {rec['outcome']} after {rec['steps']} steps, "
-                           f"but {out}/episodes.jsonl records {recorded['outcome']} after {recorded['steps']}")
+        raise RuntimeError(
+            f"--render: {task} episode {episode} ended {rec['outcome']} after {rec['steps']} steps, "
+            f"but {out}/episodes.jsonl records {recorded['outcome']} after {recorded['steps']}"
+        )
     folder = out / "render"
     folder.mkdir(parents=True, exist_ok=True)
     name = f"{task}_{episode}"

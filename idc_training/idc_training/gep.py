@@ -33,8 +33,10 @@ def frozen_columns(names: Sequence[str], frozen: Sequence[str]) -> list[int]:
     for item in frozen:
         hit = [i for i in range(len(names)) if item in (names[i], slot[i], route[i])]
         if not hit:
-            raise ValueError(f"frozen_inputs: {item!r} names no observation entry, slot or route of this task "
-                             f"(slots: {', '.join(dict.fromkeys(slot))})")
+            raise ValueError(
+                f"frozen_inputs: {item!r} names no observation entry, slot or route of this task "
+                f"(slots: {', '.join(dict.fromkeys(slot))})"
+            )
         cols.update(hit)
     return sorted(cols)
 
@@ -61,17 +63,24 @@ def resolve_actor_precision(precision: str, device: torch.device) -> str:
 
 
 class GEPLearner:
-    def __init__(self, ctx: TaskContext, paths: Sequence[Path], cfg: TrainConfig, device: str = "cpu",
-                 seed: int = 0) -> None:
+    def __init__(
+        self, ctx: TaskContext, paths: Sequence[Path], cfg: TrainConfig, device: str = "cpu", seed: int = 0
+    ) -> None:
         torch.manual_seed(seed)
         self.ctx, self.cfg, self.device = ctx, cfg, torch.device(device)
         arrays = stack_paths(paths)
-        self.arrays = arrays.to(lambda a: torch.as_tensor(a, device=self.device,
-                                                          dtype=torch.float32 if a.dtype.kind == "f" else torch.long))
+        self.arrays = arrays.to(
+            lambda a: torch.as_tensor(a, device=self.device, dtype=torch.float32 if a.dtype.kind == "f" else torch.long)
+        )
         weights = replace(CostWeights.preset(cfg.cost_preset), w_alat=cfg.lateral_accel_weight)
-        self.model = SystemModel(ctx, self.arrays, weights=weights, constraints=cfg.constraints,
-                                 own_route_decel_mps2=cfg.own_route_decel_mps2,
-                                 priority_accel_mps2=cfg.priority_accel_mps2)
+        self.model = SystemModel(
+            ctx,
+            self.arrays,
+            weights=weights,
+            constraints=cfg.constraints,
+            own_route_decel_mps2=cfg.own_route_decel_mps2,
+            priority_accel_mps2=cfg.priority_accel_mps2,
+        )
         self.actor = Actor(ctx.layout.dim, cfg.hidden).to(self.device)
         self.critic = Critic(ctx.layout.dim, cfg.hidden).to(self.device)
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr[0], betas=(0.9, 0.999))
@@ -83,8 +92,9 @@ class GEPLearner:
         self._compiled = None
         self.actor_precision = resolve_actor_precision(cfg.actor_precision, self.device)
         self._bf16 = self.actor_precision == "bfloat16"
-        self.frozen = torch.as_tensor(frozen_columns(ctx.layout.names, cfg.frozen_inputs), dtype=torch.long,
-                                      device=self.device)
+        self.frozen = torch.as_tensor(
+            frozen_columns(ctx.layout.names, cfg.frozen_inputs), dtype=torch.long, device=self.device
+        )
 
     def continue_at(self, iteration: int) -> None:
         """Start counting at ``iteration`` (a run initialised from a checkpoint): the learning rates take the
@@ -176,9 +186,14 @@ class GEPLearner:
         self.opt_critic.step()
         self.sched_critic.step()
         self.iteration += 1
-        return {"J_actor": j_actor.item(), "J_penalty": j_penalty.item(), "J_critic": j_critic.item(),
-                "rho": float(self.rho), "grad_norm": float(grad_norm),
-                "lr_actor": self.opt_actor.param_groups[0]["lr"]}
+        return {
+            "J_actor": j_actor.item(),
+            "J_penalty": j_penalty.item(),
+            "J_critic": j_critic.item(),
+            "rho": float(self.rho),
+            "grad_norm": float(grad_norm),
+            "lr_actor": self.opt_actor.param_groups[0]["lr"],
+        }
 
     def _freeze_inputs(self, module: torch.nn.Module) -> None:
         """No gradient on the input weights of the frozen observation entries (``cfg.frozen_inputs``); Adam
@@ -198,7 +213,7 @@ class GEPLearner:
         offset = 0
         for g in grads:
             n = g.numel()
-            g.copy_(flat[offset:offset + n].view_as(g))
+            g.copy_(flat[offset : offset + n].view_as(g))
             offset += n
 
     def broadcast_parameters(self) -> None:
@@ -215,10 +230,16 @@ class GEPLearner:
         return NumpyMLP(self.actor.net, "tanh")
 
     def state_dict(self) -> dict:
-        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-                "opt_actor": self.opt_actor.state_dict(), "opt_critic": self.opt_critic.state_dict(),
-                "sched_actor": self.sched_actor.state_dict(), "sched_critic": self.sched_critic.state_dict(),
-                "rho": self.rho, "iteration": self.iteration}
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "opt_actor": self.opt_actor.state_dict(),
+            "opt_critic": self.opt_critic.state_dict(),
+            "sched_actor": self.sched_actor.state_dict(),
+            "sched_critic": self.sched_critic.state_dict(),
+            "rho": self.rho,
+            "iteration": self.iteration,
+        }
 
     def load_state_dict(self, d: dict) -> None:
         self.actor.load_state_dict(d["actor"])

@@ -31,15 +31,17 @@ from idc_planning.settings import setting
 @dataclass(frozen=True)
 class ImitationSettings:
     states: int = setting(4000, ge=10, doc="labelled states to collect")
-    mpc_share: float = setting(1.0, ge=0.0, le=1.0,
-                               doc="probability that the MPC's action drives a step (else --policy drives: DAgger)")
+    mpc_share: float = setting(
+        1.0, ge=0.0, le=1.0, doc="probability that the MPC's action drives a step (else --policy drives: DAgger)"
+    )
     epochs: int = setting(200, ge=1, doc="passes over the data")
     batch_size: int = setting(256, ge=8, doc="states per gradient step")
     lr: float = setting(1e-3, gt=0.0, doc="Adam learning rate (decays linearly to 5 % of it)")
     hidden: tuple[int, ...] = setting((256, 256), doc="hidden layer sizes (as the GEP presets)")
     max_cost: float = setting(1000.0, gt=0.0, doc="critic targets are clipped here (failed solves rank last)")
-    start_in_junction_fraction: float = setting(0.25, ge=0.0, le=1.0,
-                                                doc="episodes starting inside the junction (as in training)")
+    start_in_junction_fraction: float = setting(
+        0.25, ge=0.0, le=1.0, doc="episodes starting inside the junction (as in training)"
+    )
 
 
 @dataclass(frozen=True)
@@ -77,9 +79,12 @@ def _collect(job: CollectJob) -> dict:
     scenario = load_scenario(resolve_config(job.scenario))
     ctx = TaskContext(scenario, job.task)
     paths = pregenerated_paths(scenario, job.task)
-    env = SamplingEnv(ctx, paths, EnvSettings(warm_up_s=60.0,
-                                              start_in_junction_fraction=job.start_in_junction_fraction),
-                      seed=job.seed)
+    env = SamplingEnv(
+        ctx,
+        paths,
+        EnvSettings(warm_up_s=60.0, start_in_junction_fraction=job.start_in_junction_fraction),
+        seed=job.seed,
+    )
     mpc = MPCController(ctx, paths)
     actor = load_policy(job.policy, ctx).actor_np if job.policy else None
     rng = np.random.default_rng(job.seed)
@@ -92,8 +97,12 @@ def _collect(job: CollectJob) -> dict:
             veh = env.sim.vehicles()
             lights = env.sim.light_states()
             d = mpc.decide(env.ego, veh, lights)
-            o = np.stack([encode(ctx, build_situation(ctx, env.ego, veh, lights, env.arrays, path_index=k),
-                                 env.arrays) for k in range(len(paths))])
+            o = np.stack(
+                [
+                    encode(ctx, build_situation(ctx, env.ego, veh, lights, env.arrays, path_index=k), env.arrays)
+                    for k in range(len(paths))
+                ]
+            )
             label = np.clip(env.scaling.to_normalized(d.u0), -1.0, 1.0)
             obs.append(o.astype(np.float32))
             costs.append(d.costs)
@@ -109,23 +118,42 @@ def _collect(job: CollectJob) -> dict:
                 env.end_episode()
     finally:
         env.close()
-    return {"obs": np.stack(obs), "costs": np.stack(costs), "chosen": np.array(chosen),
-            "action": np.stack(action).astype(np.float32), "outcomes": outcomes}
+    return {
+        "obs": np.stack(obs),
+        "costs": np.stack(costs),
+        "chosen": np.array(chosen),
+        "action": np.stack(action).astype(np.float32),
+        "outcomes": outcomes,
+    }
 
 
-def collect(scenario: str, task: str, states: int, seed: int = 0, workers: int = 1, policy: str | None = None,
-            mpc_share: float = 1.0, start_in_junction_fraction: float = 0.25, progress: bool = True) -> dict:
+def collect(
+    scenario: str,
+    task: str,
+    states: int,
+    seed: int = 0,
+    workers: int = 1,
+    policy: str | None = None,
+    mpc_share: float = 1.0,
+    start_in_junction_fraction: float = 0.25,
+    progress: bool = True,
+) -> dict:
     """MPC-labelled states: ``obs`` (N, K, D), ``costs`` (N, K), ``chosen`` (N,), ``action`` (N, 2)."""
     from tqdm import tqdm
 
     per = [states // workers + (w < states % workers) for w in range(workers)]
-    jobs = [CollectJob(scenario, task, n, seed * 1000 + w, policy, mpc_share, start_in_junction_fraction)
-            for w, n in enumerate(per) if n]
+    jobs = [
+        CollectJob(scenario, task, n, seed * 1000 + w, policy, mpc_share, start_in_junction_fraction)
+        for w, n in enumerate(per)
+        if n
+    ]
     t0 = time.perf_counter()
     ctx = mp.get_context("spawn")
     counter = ctx.Value("i", 0)
-    with ctx.Pool(len(jobs), initializer=_init_worker, initargs=(counter,)) as pool, \
-            tqdm(total=states, desc=f"MPC labels ({len(jobs)} workers)", unit="state", disable=not progress) as bar:
+    with (
+        ctx.Pool(len(jobs), initializer=_init_worker, initargs=(counter,)) as pool,
+        tqdm(total=states, desc=f"MPC labels ({len(jobs)} workers)", unit="state", disable=not progress) as bar,
+    ):
         pending = pool.map_async(_collect, jobs)
         while not pending.ready():
             pending.wait(1.0)
@@ -168,7 +196,7 @@ def fit(obs_dim: int, data: dict, settings: ImitationSettings, seed: int = 0, pr
     for _ in tqdm(range(settings.epochs), desc="fit actor + critic", disable=not progress):
         perm = torch.randperm(n, generator=gen)
         for i in range(0, n, settings.batch_size):
-            b = perm[i:i + settings.batch_size]
+            b = perm[i : i + settings.batch_size]
             la = ((actor(x_actor[b]) - y_actor[b]) ** 2).mean()
             rows = (b[:, None] * k + torch.arange(k)).reshape(-1)
             lc = ((critic(x_critic[rows]) - y_critic[rows]) ** 2).mean()
@@ -185,9 +213,17 @@ def fit(obs_dim: int, data: dict, settings: ImitationSettings, seed: int = 0, pr
     return actor, critic, losses
 
 
-def imitate(scenario_file: str, task: str, out: Path, settings: ImitationSettings = ImitationSettings(),
-            seed: int = 0, workers: int = 1, policy: str | None = None, data_files: tuple[str, ...] = (),
-            progress: bool = True) -> dict:
+def imitate(
+    scenario_file: str,
+    task: str,
+    out: Path,
+    settings: ImitationSettings = ImitationSettings(),
+    seed: int = 0,
+    workers: int = 1,
+    policy: str | None = None,
+    data_files: tuple[str, ...] = (),
+    progress: bool = True,
+) -> dict:
     """Collect MPC labels (plus any earlier ``data_files``), fit both networks, save ``out/model.pt``."""
     from idc_control.checkpoint import contract, save_checkpoint
     from idc_control.situation import TaskContext
@@ -199,8 +235,17 @@ def imitate(scenario_file: str, task: str, out: Path, settings: ImitationSetting
     scenario = load_scenario(resolve_config(scenario_file))
     ctx = TaskContext(scenario, task)
     out.mkdir(parents=True, exist_ok=True)
-    new = collect(scenario_file, task, settings.states, seed, workers, policy, settings.mpc_share,
-                  settings.start_in_junction_fraction, progress)
+    new = collect(
+        scenario_file,
+        task,
+        settings.states,
+        seed,
+        workers,
+        policy,
+        settings.mpc_share,
+        settings.start_in_junction_fraction,
+        progress,
+    )
     np.savez_compressed(out / "data.npz", **{k: new[k] for k in ("obs", "costs", "chosen", "action")})
     data = {k: new[k] for k in ("obs", "costs", "chosen", "action")}
     for f in data_files:
@@ -212,11 +257,24 @@ def imitate(scenario_file: str, task: str, out: Path, settings: ImitationSetting
     actor, critic, losses = fit(ctx.layout.dim, data, settings, seed, progress)
     meta = contract(ctx, settings.hidden, ActionScaling.from_vehicle(ctx.vehicle))
     outcomes = {o: new["outcomes"].count(o) for o in sorted(set(new["outcomes"]))}
-    meta.update({"training": {"imitation": to_mapping(settings), "encoder": to_mapping(ctx.settings)},
-                 "iteration": 0, "wall_time_s": new["seconds"] + time.perf_counter() - t0})
+    meta.update(
+        {
+            "training": {"imitation": to_mapping(settings), "encoder": to_mapping(ctx.settings)},
+            "iteration": 0,
+            "wall_time_s": new["seconds"] + time.perf_counter() - t0,
+        }
+    )
     save_checkpoint(out / "model.pt", actor, critic, meta)
-    summary = {"task": task, "states": int(len(data["obs"])), "new_states": int(len(new["obs"])),
-               "collect_seconds": new["seconds"], "fit": losses, "mpc_episode_outcomes": outcomes,
-               "policy": policy, "mpc_share": settings.mpc_share, "data_files": list(data_files)}
+    summary = {
+        "task": task,
+        "states": int(len(data["obs"])),
+        "new_states": int(len(new["obs"])),
+        "collect_seconds": new["seconds"],
+        "fit": losses,
+        "mpc_episode_outcomes": outcomes,
+        "policy": policy,
+        "mpc_share": settings.mpc_share,
+        "data_files": list(data_files),
+    }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

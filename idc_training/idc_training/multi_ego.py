@@ -92,8 +92,11 @@ class MultiEgoSettings:
     """Exp. 3 settings."""
 
     egos: tuple[str, ...] = setting(DEFAULT_EGOS, doc="egos as '<arm>.<task>' (or '<task>': its trained arm)")
-    env: EnvSettings = setting(EnvSettings(), doc="warm-up [s], start-state ranges, flow scale, step limit per "
-                                                  "episode [steps of 0.1 s] (as the single-ego evaluation)")
+    env: EnvSettings = setting(
+        EnvSettings(),
+        doc="warm-up [s], start-state ranges, flow scale, step limit per "
+        "episode [steps of 0.1 s] (as the single-ego evaluation)",
+    )
     constraints: ConstraintSettings = setting(ConstraintSettings(), doc="collision distance of the judge [m]")
     plot_episode: int = setting(0, ge=0, doc="episode whose trajectories are drawn (the last if fewer)")
 
@@ -125,8 +128,9 @@ def _arm_images(scenario: Scenario, quarter_turns: int) -> dict[str, str | None]
     out = {}
     for a in scenario.spec.arms:
         d = a.direction_deg + 90.0 * quarter_turns
-        out[a.id] = next((b.id for b in scenario.spec.arms
-                          if abs(wrap_angle(math.radians(b.direction_deg - d))) < 1e-6), None)
+        out[a.id] = next(
+            (b.id for b in scenario.spec.arms if abs(wrap_angle(math.radians(b.direction_deg - d))) < 1e-6), None
+        )
     return out
 
 
@@ -155,8 +159,10 @@ def _same_cycle(a: list[tuple[str, float]], b: list[tuple[str, float]]) -> bool:
     """Whether ``b`` is ``a`` up to a cyclic shift (durations within 1e-6 s)."""
     if len(a) != len(b):
         return False
-    return any(all(a[i][0] == b[(i + k) % len(b)][0] and abs(a[i][1] - b[(i + k) % len(b)][1]) < 1e-6
-                   for i in range(len(a))) for k in range(len(b)))
+    return any(
+        all(a[i][0] == b[(i + k) % len(b)][0] and abs(a[i][1] - b[(i + k) % len(b)][1]) < 1e-6 for i in range(len(a)))
+        for k in range(len(b))
+    )
 
 
 def symmetry_problems(scenario: Scenario, quarter_turns: int) -> list[str]:
@@ -172,8 +178,7 @@ def symmetry_problems(scenario: Scenario, quarter_turns: int) -> list[str]:
         if b is None:
             problems.append(f"arm {a.id}: no arm at {a.direction_deg + 90 * k:g} deg")
             continue
-        if (a.stop_line_m, a.length_m, a.lanes_in, a.lanes_out) != (b.stop_line_m, b.length_m, b.lanes_in,
-                                                                     b.lanes_out):
+        if (a.stop_line_m, a.length_m, a.lanes_in, a.lanes_out) != (b.stop_line_m, b.length_m, b.lanes_in, b.lanes_out):
             problems.append(f"arm {a.id} and its image {b.id} differ in lanes, stop line or length")
     jx, jy = scenario.spec.junction.x_range_m, scenario.spec.junction.y_range_m
     box = np.array([[jx[0], jy[0]], [jx[1], jy[1]]])
@@ -210,11 +215,15 @@ class TaskFrame:
 
     def __init__(self, scenario: Scenario, trained_arm: str, arm: str) -> None:
         turn = (scenario.arms[arm].direction_deg - scenario.arms[trained_arm].direction_deg) / 90.0
-        problems = (symmetry_problems(scenario, int(round(turn))) if abs(turn - round(turn)) < 1e-6
-                    else ["the arms are no multiple of 90 deg apart"])
+        problems = (
+            symmetry_problems(scenario, int(round(turn)))
+            if abs(turn - round(turn)) < 1e-6
+            else ["the arms are no multiple of 90 deg apart"]
+        )
         if problems:
-            raise ValueError(f"rotating {trained_arm} onto {arm} is no symmetry of {scenario.name}: "
-                             + "; ".join(problems))
+            raise ValueError(
+                f"rotating {trained_arm} onto {arm} is no symmetry of {scenario.name}: " + "; ".join(problems)
+            )
         self.k = int(round(turn)) % 4
         self.theta = self.k * math.pi / 2
         self.c, self.s = round(math.cos(self.theta)), round(math.sin(self.theta))
@@ -366,12 +375,20 @@ class _Ego:
         rec = log.summary()
         among = sorted(p for p in self.partners if p in egos)
         with_ego = bool(among)
-        rec.update({"episode": episode, "ego": self.label, "ego_sim_id": self.sim_id, "task": self.spec.task,
-                    "arm": self.frame.arm,
-                    "route": self.frame.route_to_world[self.env.ctx.route.code],
-                    "collided_with": None if log.outcome != "collision" else ("ego" if with_ego else "traffic"),
-                    "hit_egos": among, "hit_traffic": sorted(p for p in self.partners if p not in egos),
-                    "start_task_frame": log.ego[0] if log.ego else None})
+        rec.update(
+            {
+                "episode": episode,
+                "ego": self.label,
+                "ego_sim_id": self.sim_id,
+                "task": self.spec.task,
+                "arm": self.frame.arm,
+                "route": self.frame.route_to_world[self.env.ctx.route.code],
+                "collided_with": None if log.outcome != "collision" else ("ego" if with_ego else "traffic"),
+                "hit_egos": among,
+                "hit_traffic": sorted(p for p in self.partners if p not in egos),
+                "start_task_frame": log.ego[0] if log.ego else None,
+            }
+        )
         return rec
 
 
@@ -388,8 +405,9 @@ def _trained_arm(scenario: Scenario, task: str) -> str:
     return scenario.lanes[scenario.task(task).entry_lane].arm
 
 
-def make_egos(scenario: Scenario, specs: Sequence[EgoSpec], sim: SumoSim, settings: MultiEgoSettings,
-              seed: int) -> list[_Ego]:
+def make_egos(
+    scenario: Scenario, specs: Sequence[EgoSpec], sim: SumoSim, settings: MultiEgoSettings, seed: int
+) -> list[_Ego]:
     """Tracker, task frame and environment (sharing ``sim``) per ego; refuses a rotation that is not a symmetry."""
     from idc_control.checkpoint import shipped_model
     from idc_planning.planner import pregenerated_paths
@@ -401,8 +419,14 @@ def make_egos(scenario: Scenario, specs: Sequence[EgoSpec], sim: SumoSim, settin
         ckpt = sp.checkpoint or str(shipped_model(sp.task))
         tracker = load_tracker(ckpt, scenario, sp.task)
         view = EgoView(sim, frame, "ego_" + label.replace(".", "_").replace("#", "_"))
-        env = SamplingEnv(tracker.ctx, pregenerated_paths(scenario, sp.task), settings.env, settings.constraints,
-                          seed=seed * 1000 + 17 * i + 1, sim=view)
+        env = SamplingEnv(
+            tracker.ctx,
+            pregenerated_paths(scenario, sp.task),
+            settings.env,
+            settings.constraints,
+            seed=seed * 1000 + 17 * i + 1,
+            sim=view,
+        )
         egos.append(_Ego(label, sp, frame, tracker, env))
     return egos
 
@@ -448,8 +472,11 @@ def aggregate_multi(records: Sequence[dict], egos_per_episode: int) -> dict:
         "collisions_with_traffic": sum(r["collided_with"] == "traffic" for r in records),
         "egos_in_collision": sum(r["outcome"] == "collision" for r in records),
         "success_rate": sum(r["passed"] for r in records) / n if n else None,
-        "all_passed_rate": (sum(all(r["passed"] for r in records if r["episode"] == ep) for ep in episodes)
-                            / len(episodes)) if episodes else None,
+        "all_passed_rate": (
+            sum(all(r["passed"] for r in records if r["episode"] == ep) for ep in episodes) / len(episodes)
+        )
+        if episodes
+        else None,
         "time_to_pass_mean_s": float(np.mean(passed)) if passed else None,
         "time_to_pass_std_s": float(np.std(passed)) if passed else None,
         "red_light_violations": sum(r["red_light_violations"] for r in records),
@@ -461,7 +488,10 @@ def aggregate_multi(records: Sequence[dict], egos_per_episode: int) -> dict:
         rs = [r for r in records if r["ego"] == label]
         tp = [r["time_to_pass_s"] for r in rs if r["passed"]]
         per_ego[label] = {
-            "task": rs[0]["task"], "arm": rs[0]["arm"], "route": rs[0]["route"], "episodes": len(rs),
+            "task": rs[0]["task"],
+            "arm": rs[0]["arm"],
+            "route": rs[0]["route"],
+            "episodes": len(rs),
             "outcomes": {k: sum(r["outcome"] == k for r in rs) for k in sorted({r["outcome"] for r in rs})},
             "success_rate": sum(r["passed"] for r in rs) / len(rs),
             "collisions_with_egos": sum(r["collided_with"] == "ego" for r in rs),
@@ -474,8 +504,14 @@ def aggregate_multi(records: Sequence[dict], egos_per_episode: int) -> dict:
     return out
 
 
-def plot_trajectories(scenario: Scenario, trajectories: Mapping[str, np.ndarray], records: Sequence[dict],
-                      out: Path, extent_m: float = 60.0, tick_s: float = 2.0) -> Path:
+def plot_trajectories(
+    scenario: Scenario,
+    trajectories: Mapping[str, np.ndarray],
+    records: Sequence[dict],
+    out: Path,
+    extent_m: float = 60.0,
+    tick_s: float = 2.0,
+) -> Path:
     """The egos' map-frame paths of one episode (dots every ``tick_s`` [s]) and their speeds over time."""
     import matplotlib.pyplot as plt
 
@@ -490,9 +526,15 @@ def plot_trajectories(scenario: Scenario, trajectories: Mapping[str, np.ndarray]
         if not len(xs):
             continue
         t = np.arange(len(xs)) * DT_S
-        ax.plot(xs[:, 0], xs[:, 1], color=color, lw=1.8, zorder=5,
-                label=f"{label} ({rec['route']}): {rec['outcome']}"
-                      + (f" {rec['time_to_pass_s']:.1f} s" if rec["passed"] else ""))
+        ax.plot(
+            xs[:, 0],
+            xs[:, 1],
+            color=color,
+            lw=1.8,
+            zorder=5,
+            label=f"{label} ({rec['route']}): {rec['outcome']}"
+            + (f" {rec['time_to_pass_s']:.1f} s" if rec["passed"] else ""),
+        )
         ax.plot(xs[::every, 0], xs[::every, 1], ".", color=color, ms=5, zorder=6)
         ax.plot(*xs[0, :2], "o", color=color, mec="k", ms=7, zorder=7)
         ax.plot(*xs[-1, :2], marker.get(rec["outcome"], "o"), color=color, mec="k", ms=9, zorder=7)
@@ -511,9 +553,16 @@ def plot_trajectories(scenario: Scenario, trajectories: Mapping[str, np.ndarray]
     return out
 
 
-def run_multi_ego(scenario: Scenario | str, tasks_or_egos: Sequence[str | EgoSpec] | None, episodes: int,
-                  seed: int, out_dir: str | Path, settings: MultiEgoSettings = MultiEgoSettings(),
-                  cache_dir: str | Path | None = None, progress: bool = True) -> dict:
+def run_multi_ego(
+    scenario: Scenario | str,
+    tasks_or_egos: Sequence[str | EgoSpec] | None,
+    episodes: int,
+    seed: int,
+    out_dir: str | Path,
+    settings: MultiEgoSettings = MultiEgoSettings(),
+    cache_dir: str | Path | None = None,
+    progress: bool = True,
+) -> dict:
     """Exp. 3: ``episodes`` episodes of all egos at once in one SUMO (libsumo: one per process).
 
     ``tasks_or_egos``: ``'<arm>.<task>'`` strings, tasks, or :class:`EgoSpec`; None: ``settings.egos``.
@@ -542,8 +591,9 @@ def run_multi_ego(scenario: Scenario | str, tasks_or_egos: Sequence[str | EgoSpe
             recs = run_episode_multi(egos, ep)
             records.extend(recs)
             if ep == plotted:
-                plot = plot_trajectories(scenario, {e.label: np.asarray(e.world) for e in egos}, recs,
-                                         out / "trajectories.png")
+                plot = plot_trajectories(
+                    scenario, {e.label: np.asarray(e.world) for e in egos}, recs, out / "trajectories.png"
+                )
             if progress:
                 print(f"episode {ep}: " + ", ".join(f"{r['ego']} {r['outcome']}" for r in recs), flush=True)
         sumo_events = {}
@@ -552,11 +602,21 @@ def run_multi_ego(scenario: Scenario | str, tasks_or_egos: Sequence[str | EgoSpe
     finally:
         sim.close()
     summary = aggregate_multi(records, len(specs))
-    summary.update({"experiment": "exp3", "scenario": scenario.name, "seed": seed, "egos": [e.label for e in egos],
-                    "rotation_deg": {e.label: 90 * e.frame.k for e in egos},
-                    "checkpoints": {e.label: e.spec.checkpoint or f"config/models/{e.spec.task}.pt" for e in egos},
-                    "settings": to_mapping(settings), "sumo_events": sumo_events,
-                    "plot": str(plot), "plotted_episode": plotted, "wall_s": time.perf_counter() - t0})
+    summary.update(
+        {
+            "experiment": "exp3",
+            "scenario": scenario.name,
+            "seed": seed,
+            "egos": [e.label for e in egos],
+            "rotation_deg": {e.label: 90 * e.frame.k for e in egos},
+            "checkpoints": {e.label: e.spec.checkpoint or f"config/models/{e.spec.task}.pt" for e in egos},
+            "settings": to_mapping(settings),
+            "sumo_events": sumo_events,
+            "plot": str(plot),
+            "plotted_episode": plotted,
+            "wall_s": time.perf_counter() - t0,
+        }
+    )
     with (out / "episodes.jsonl").open("w") as f:
         for r in records:
             f.write(json.dumps(r) + "\n")

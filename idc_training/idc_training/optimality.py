@@ -65,8 +65,7 @@ FAR_M = 1e4
 GAP_LEVELS = (1.0, 10.0)
 #: States slower than this count as standing in the summary's ``by_motion`` split [m/s].
 STANDING_MPS = 0.5
-GOALS = {"path_agreement": 0.9, "rms_steer_rad": 0.05, "rms_accel_mps2": 0.3, "spearman": 0.9,
-         "median_rel_error": 0.1}
+GOALS = {"path_agreement": 0.9, "rms_steer_rad": 0.05, "rms_accel_mps2": 0.3, "spearman": 0.9, "median_rel_error": 0.1}
 
 
 @dataclass(frozen=True)
@@ -90,16 +89,23 @@ def trained_ocp(meta: Mapping) -> TrainedOCP:
 
     training = meta.get("training")
     if not isinstance(training, Mapping):
-        raise ValueError("checkpoint: no training config in its metadata ('training'); the OCP it was trained on "
-                         "is unknown")
+        raise ValueError(
+            "checkpoint: no training config in its metadata ('training'); the OCP it was trained on is unknown"
+        )
     known = {f for f in TrainConfig.__dataclass_fields__}
     data = {k: v for k, v in training.items() if k in known}
     for key in ("lateral_accel_weight", "own_route_decel_mps2", "priority_accel_mps2"):
         data.setdefault(key, 0.0)
     cfg = from_mapping(TrainConfig, data, source="checkpoint: training")
     weights = replace(CostWeights.preset(cfg.cost_preset), w_alat=cfg.lateral_accel_weight)
-    return TrainedOCP(cfg.horizon, weights, cfg.constraints, cfg.own_route_decel_mps2, cfg.priority_accel_mps2,
-                      float(meta.get("rho", cfg.rho_init)))
+    return TrainedOCP(
+        cfg.horizon,
+        weights,
+        cfg.constraints,
+        cfg.own_route_decel_mps2,
+        cfg.priority_accel_mps2,
+        float(meta.get("rho", cfg.rho_init)),
+    )
 
 
 class TrainedOCPController(MPCController):
@@ -107,16 +113,23 @@ class TrainedOCPController(MPCController):
     GEP's prediction of the others (:meth:`SystemModel.step`), the speed limit as a bound on v_lon of
     x_1..x_{T-1} and no constraint on x_T. No warm starts (the states are unrelated)."""
 
-    def __init__(self, ctx: TaskContext, paths: PathArrays, ocp: TrainedOCP, settings: MPCSettings | None = None
-                 ) -> None:
+    def __init__(
+        self, ctx: TaskContext, paths: PathArrays, ocp: TrainedOCP, settings: MPCSettings | None = None
+    ) -> None:
         settings = settings or MPCSettings(horizon=ocp.horizon, warm_start=False)
         if settings.horizon != ocp.horizon:
             raise ValueError(f"MPC horizon {settings.horizon} differs from the training horizon {ocp.horizon}")
         super().__init__(ctx, paths, ocp.weights, ocp.constraints, settings)
         self.ocp = ocp
-        self.model = SystemModel(ctx, self.arrays, weights=ocp.weights, constraints=ocp.constraints,
-                                 dt=settings.dt, own_route_decel_mps2=ocp.own_route_decel_mps2,
-                                 priority_accel_mps2=ocp.priority_accel_mps2)
+        self.model = SystemModel(
+            ctx,
+            self.arrays,
+            weights=ocp.weights,
+            constraints=ocp.constraints,
+            dt=settings.dt,
+            own_route_decel_mps2=ocp.own_route_decel_mps2,
+            priority_accel_mps2=ocp.priority_accel_mps2,
+        )
         self._guess: tuple | None = None
 
     def model_prediction(self, sit: Situation) -> np.ndarray:
@@ -165,11 +178,16 @@ class TrainedOCPController(MPCController):
         Q*(x, u0)."""
         pb = self.problems[int(sit.path_index)]
         p, ego = self.vehicle, np.asarray(sit.ego, float)
-        u = np.array([np.clip(u0[0], -p.delta_max, p.delta_max),
-                      np.clip(realized_accel(np.asarray(u0[1], float), ego), p.a_min, p.a_max)], float)
+        u = np.array(
+            [
+                np.clip(u0[0], -p.delta_max, p.delta_max),
+                np.clip(realized_accel(np.asarray(u0[1], float), ego), p.a_min, p.a_max),
+            ],
+            float,
+        )
         lbx, ubx = pb.lbx, pb.ubx
         pb.lbx, pb.ubx = lbx.copy(), ubx.copy()
-        pb.lbx[pb.nx:pb.nx + 2] = pb.ubx[pb.nx:pb.nx + 2] = u  # u_0 leads vec(U)
+        pb.lbx[pb.nx : pb.nx + 2] = pb.ubx[pb.nx : pb.nx + 2] = u  # u_0 leads vec(U)
         try:
             return self.solve(sit, start)
         finally:
@@ -200,6 +218,7 @@ class TrainedOCPController(MPCController):
 
 # ----------------------------------------------------------------------------------------------- per state
 
+
 @dataclass
 class Rollout:
     """The actor rolled through GEP's model from a batch of situations (B = candidates)."""
@@ -210,8 +229,9 @@ class Rollout:
     penalty: np.ndarray  # (B,) sum of the vehicle and road (speed limit included) penalties of x_0..x_{T-1}
 
 
-def actor_rollout(model: SystemModel, ctx: TaskContext, arrays: PathArrays, actor, scaling, sit: Situation,
-                  horizon: int) -> Rollout:
+def actor_rollout(
+    model: SystemModel, ctx: TaskContext, arrays: PathArrays, actor, scaling, sit: Situation, horizon: int
+) -> Rollout:
     """The rollout GEP trains on (:meth:`GEPLearner._steps`), in numpy: observe, act, stage terms, step."""
     xs, us, cost, pen = [np.asarray(sit.ego, float)], [], 0.0, 0.0
     for _ in range(horizon):
@@ -227,8 +247,12 @@ def actor_rollout(model: SystemModel, ctx: TaskContext, arrays: PathArrays, acto
 
 def stack_situations(sits: Sequence[Situation]) -> Situation:
     """One batched :class:`Situation` (B = len(sits)) of single ones."""
-    return Situation(*(np.stack([np.asarray(getattr(s, f)) for s in sits])
-                       for f in ("ego", "others", "curvature", "path_index", "segment")))
+    return Situation(
+        *(
+            np.stack([np.asarray(getattr(s, f)) for s in sits])
+            for f in ("ego", "others", "curvature", "path_index", "segment")
+        )
+    )
 
 
 def nearest_vehicle_m(ego: np.ndarray, vehicles: VehicleArrays) -> float:
@@ -273,8 +297,9 @@ class StateComparer:
         obs = encode(ctx, batch, self.arrays)
         values = np.asarray(self.policy.critic_np(obs), float).reshape(K)
         actor_u = self.scaling.to_physical(self.policy.actor_np(obs))
-        roll = actor_rollout(self.mpc.model, ctx, self.arrays, self.policy.actor_np, self.scaling, batch,
-                             self.ocp.horizon)
+        roll = actor_rollout(
+            self.mpc.model, ctx, self.arrays, self.policy.actor_np, self.scaling, batch, self.ocp.horizon
+        )
         res = [self.mpc.solve(s, self.mpc.guess_from(s, roll.x_seq[k], roll.u_seq[k])) for k, s in enumerate(sits)]
         ok = np.array([r.success for r in res])
         cost = np.array([r.cost if r.success else math.inf for r in res])
@@ -282,19 +307,33 @@ class StateComparer:
         c = int(np.argmin(values))  # the tracker's path: what its actor's first action costs there, Q* - V*
         q = self.mpc.solve_with_first(sits[c], actor_u[c], self.mpc.guess_from(sits[c], roll.x_seq[c], roll.u_seq[c]))
         regret = q.cost - res[c].cost if q.success and res[c].success else math.nan
-        return {"ego": ego.tolist(), "light": lights.get(ctx.signal_group, "red"),
-                "in_junction": bool(ctx.scenario.in_junction(ego[None, :2])[0]),
-                "nearest_m": nearest_vehicle_m(ego, vehicles), "paths": [p.id for p in self.paths],
-                "mpc_cost": cost.tolist(), "mpc_tracking": [r.tracking_cost for r in res], "mpc_success": ok.tolist(),
-                "mpc_slack_m": [r.max_slack_m for r in res], "mpc_u0": [r.u0.tolist() for r in res],
-                "mpc_status": [r.status for r in res], "mpc_solve_s": [r.solve_time_s for r in res],
-                "critic": values.tolist(), "actor_u0": np.asarray(actor_u, float).tolist(),
-                "rollout_cost": roll.cost.tolist(), "rollout_penalty": roll.penalty.tolist(),
-                "first_action_regret": regret, "mpc_pick": pick, "critic_pick": c, "mpc_gap": _gap(cost),
-                "critic_gap": _gap(values)}
+        return {
+            "ego": ego.tolist(),
+            "light": lights.get(ctx.signal_group, "red"),
+            "in_junction": bool(ctx.scenario.in_junction(ego[None, :2])[0]),
+            "nearest_m": nearest_vehicle_m(ego, vehicles),
+            "paths": [p.id for p in self.paths],
+            "mpc_cost": cost.tolist(),
+            "mpc_tracking": [r.tracking_cost for r in res],
+            "mpc_success": ok.tolist(),
+            "mpc_slack_m": [r.max_slack_m for r in res],
+            "mpc_u0": [r.u0.tolist() for r in res],
+            "mpc_status": [r.status for r in res],
+            "mpc_solve_s": [r.solve_time_s for r in res],
+            "critic": values.tolist(),
+            "actor_u0": np.asarray(actor_u, float).tolist(),
+            "rollout_cost": roll.cost.tolist(),
+            "rollout_penalty": roll.penalty.tolist(),
+            "first_action_regret": regret,
+            "mpc_pick": pick,
+            "critic_pick": c,
+            "mpc_gap": _gap(cost),
+            "critic_gap": _gap(values),
+        }
 
 
 # ----------------------------------------------------------------------------------------------- states
+
 
 @dataclass
 class DrawnState:
@@ -325,17 +364,25 @@ class _Recording:
         self.c.reset()
 
     def step(self, ego, vehicles, lights):
-        self.states.append(DrawnState(self.source, self.episode, self.step_index, np.array(ego, float), vehicles,
-                                      dict(lights)))
+        self.states.append(
+            DrawnState(self.source, self.episode, self.step_index, np.array(ego, float), vehicles, dict(lights))
+        )
         self.step_index += 1
         d = self.c.step(ego, vehicles, lights)
         self.states[-1].chosen, self.states[-1].action = int(d.chosen), np.array(d.raw_action, float)
         return d
 
 
-def record_episodes(scenario_name: str, task: str, checkpoint: str | None, seed: int,
-                    sources: Sequence[str] = ("idc", "rule"), episodes: int = 2, max_steps: int | None = None,
-                    progress: bool = True) -> dict[str, list[DrawnState]]:
+def record_episodes(
+    scenario_name: str,
+    task: str,
+    checkpoint: str | None,
+    seed: int,
+    sources: Sequence[str] = ("idc", "rule"),
+    episodes: int = 2,
+    max_steps: int | None = None,
+    progress: bool = True,
+) -> dict[str, list[DrawnState]]:
     """Every step's inputs of each source controller's first ``episodes`` paired evaluation episodes
     (:func:`evaluate.episode_seed` of ``seed``; at most ``max_steps`` steps each, default the evaluation's)."""
     from tqdm import tqdm
@@ -358,13 +405,15 @@ def record_episodes(scenario_name: str, task: str, checkpoint: str | None, seed:
     with tqdm(total=episodes * len(sources), disable=not progress, desc=f"{task}: episodes") as bar:
         for source in sources:
             rec = _Recording(make_controller(source, scenario, task, checkpoint), source)
-            env = SamplingEnv(rec.ctx, paths, EnvSettings(warm_up_s=0.0, max_episode_steps=max_steps or EPISODE_STEPS),
-                              seed=seed)
+            env = SamplingEnv(
+                rec.ctx, paths, EnvSettings(warm_up_s=0.0, max_episode_steps=max_steps or EPISODE_STEPS), seed=seed
+            )
             try:
                 for ep in range(episodes):
                     rec.episode = ep
-                    env.restart_traffic(episode_seed(seed, task_index, ep), EPISODE_WARM_UP_S,
-                                        phase_spread_s=scenario.cycle_s)
+                    env.restart_traffic(
+                        episode_seed(seed, task_index, ep), EPISODE_WARM_UP_S, phase_spread_s=scenario.cycle_s
+                    )
                     log = run_episode(env, rec)
                     bar.set_postfix_str(f"{source} {ep}: {log.outcome}")
                     bar.update(1)
@@ -374,8 +423,9 @@ def record_episodes(scenario_name: str, task: str, checkpoint: str | None, seed:
     return recorded
 
 
-def draw_states(recorded: Mapping[str, Sequence[DrawnState]], n_states: int, seed: int | Sequence[int]
-                ) -> list[DrawnState]:
+def draw_states(
+    recorded: Mapping[str, Sequence[DrawnState]], n_states: int, seed: int | Sequence[int]
+) -> list[DrawnState]:
     """``n_states`` of the ``recorded`` states, drawn uniformly without replacement, an equal share per source
     (in the order given), each source's in the order they were driven."""
     if n_states < 1:
@@ -414,8 +464,14 @@ def _solve_one(state: DrawnState) -> dict:
     return _COMPARER.compare(state.ego, state.vehicles, state.lights)
 
 
-def compare_states(scenario_name: str, task: str, checkpoint: str, states: Sequence[DrawnState],
-                   workers: int | None = None, progress: bool = True) -> list[dict]:
+def compare_states(
+    scenario_name: str,
+    task: str,
+    checkpoint: str,
+    states: Sequence[DrawnState],
+    workers: int | None = None,
+    progress: bool = True,
+) -> list[dict]:
     """:meth:`StateComparer.compare` of every state, in this process or, with ``workers``, in that many (spawned
     processes, each building the Ipopt problems once); each result carries its state's source, episode and step."""
     from tqdm import tqdm
@@ -437,12 +493,22 @@ def compare_states(scenario_name: str, task: str, checkpoint: str, states: Seque
     finally:
         bar.close()
     for i, (s, r) in enumerate(zip(states, out)):
-        r.update({"task": task, "state": i, "source": s.source, "episode": s.episode, "step": s.step,
-                  "tracker_chosen": s.chosen, "tracker_action": None if s.action is None else s.action.tolist()})
+        r.update(
+            {
+                "task": task,
+                "state": i,
+                "source": s.source,
+                "episode": s.episode,
+                "step": s.step,
+                "tracker_chosen": s.chosen,
+                "tracker_action": None if s.action is None else s.action.tolist(),
+            }
+        )
     return out
 
 
 # ----------------------------------------------------------------------------------------------- summary
+
 
 def _finite_or_none(x: float) -> float | None:
     return float(x) if x is not None and math.isfinite(x) else None
@@ -472,20 +538,30 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
 
 def pairs_of(results: Sequence[dict]) -> dict[str, np.ndarray]:
     """The (state, path) pairs of per-state results as flat arrays."""
-    def col(key, dtype=float, width=1):
-        return np.concatenate([np.asarray(r[key], dtype).reshape(len(r["paths"]), width) for r in results]) \
-            if results else np.zeros((0, width), dtype)
 
-    rows = {k: col(k)[:, 0] for k in ("mpc_cost", "mpc_tracking", "mpc_slack_m", "critic", "rollout_cost",
-                                      "rollout_penalty", "mpc_solve_s")}
+    def col(key, dtype=float, width=1):
+        return (
+            np.concatenate([np.asarray(r[key], dtype).reshape(len(r["paths"]), width) for r in results])
+            if results
+            else np.zeros((0, width), dtype)
+        )
+
+    rows = {
+        k: col(k)[:, 0]
+        for k in ("mpc_cost", "mpc_tracking", "mpc_slack_m", "critic", "rollout_cost", "rollout_penalty", "mpc_solve_s")
+    }
     rows["success"] = col("mpc_success", bool)[:, 0]
     rows["mpc_u0"], rows["actor_u0"] = col("mpc_u0", width=2), col("actor_u0", width=2)
     rows["path"] = np.concatenate([np.arange(len(r["paths"])) for r in results]) if results else np.zeros(0, int)
-    rows["picked"] = np.concatenate([np.arange(len(r["paths"])) == r["mpc_pick"] for r in results]) \
-        if results else np.zeros(0, bool)
+    rows["picked"] = (
+        np.concatenate([np.arange(len(r["paths"])) == r["mpc_pick"] for r in results]) if results else np.zeros(0, bool)
+    )
     rep = lambda v: np.concatenate([np.full(len(r["paths"]), v(r)) for r in results]) if results else np.zeros(0)  # noqa: E731
-    rows["ego"] = np.concatenate([np.tile(np.asarray(r["ego"], float), (len(r["paths"]), 1)) for r in results]) \
-        if results else np.zeros((0, 6))
+    rows["ego"] = (
+        np.concatenate([np.tile(np.asarray(r["ego"], float), (len(r["paths"]), 1)) for r in results])
+        if results
+        else np.zeros((0, 6))
+    )
     rows["speed"] = rows["ego"][:, 2]
     rows["nearest_m"] = rep(lambda r: r["nearest_m"] if r["nearest_m"] is not None else math.inf)
     rows["source"] = rep(lambda r: r["source"]) if results else np.zeros(0, str)
@@ -529,24 +605,31 @@ def task_summary(results: Sequence[dict], hysteresis: float, slack_tolerance_m: 
     J, V, R = p["mpc_tracking"][ok], p["critic"][ok], p["rollout_cost"][ok]
     tiny = 1e-9  # J* of a state on the path at its speed is ~1e-9: relative errors divide by at least this
     return {
-        "states": len(results), "pairs": int(len(ok)), "solve_failures": int((~ok).sum()),
+        "states": len(results),
+        "pairs": int(len(ok)),
+        "solve_failures": int((~ok).sum()),
         "slack_pairs": int((ok & (p["mpc_slack_m"] > slack_tolerance_m)).sum()),
         "clear_states": int(clear.sum()),
         "path_agreement": float(agree[clear].mean()) if clear.any() else math.nan,
         "path_agreement_all": float(agree.mean()) if len(agree) else math.nan,
         # the same where MPC's gap exceeds the critic's typical error, not only the hysteresis
-        **{f"path_agreement_gap_{g:g}": float(agree[gaps > g].mean()) if (gaps > g).any() else math.nan
-           for g in GAP_LEVELS},
+        **{
+            f"path_agreement_gap_{g:g}": float(agree[gaps > g].mean()) if (gaps > g).any() else math.nan
+            for g in GAP_LEVELS
+        },
         **{f"states_gap_{g:g}": int((gaps > g).sum()) for g in GAP_LEVELS},
-        "rms_steer_rad": _rms(d[:, 0]), "rms_accel_mps2": _rms(d[:, 1]),
+        "rms_steer_rad": _rms(d[:, 0]),
+        "rms_accel_mps2": _rms(d[:, 1]),
         "rms_accel_realized_mps2": _rms(d_real),
-        "rms_steer_picked_rad": _rms(dp[:, 0]), "rms_accel_picked_mps2": _rms(dp[:, 1]),
+        "rms_steer_picked_rad": _rms(dp[:, 0]),
+        "rms_accel_picked_mps2": _rms(dp[:, 1]),
         "spearman": spearman(V, J),
         "median_rel_error": float(np.median(np.abs(V - J) / np.maximum(J, tiny))) if len(J) else math.nan,
         "median_abs_error": float(np.median(np.abs(V - J))) if len(J) else math.nan,
         "critic_vs_rollout_spearman": spearman(V, R),
         "critic_vs_rollout_median_rel_error": float(np.median(np.abs(V - R) / np.maximum(R, tiny)))
-        if len(R) else math.nan,
+        if len(R)
+        else math.nan,
         "rollout_excess_median": float(np.median((R - J) / np.maximum(J, tiny))) if len(J) else math.nan,
         "rollout_penalty_pairs": int((p["rollout_penalty"][ok] > 0).sum()),
         **regret_stats(results),
@@ -568,28 +651,61 @@ def regret_stats(results: Sequence[dict]) -> dict:
     reg_a, base_a = np.asarray(reg, float), np.asarray(base, float)
     if not len(reg_a):
         return {"regret_median": math.nan, "regret_p90": math.nan, "regret_rel_median": math.nan}
-    return {"regret_median": float(np.median(reg_a)), "regret_p90": float(np.percentile(reg_a, 90)),
-            "regret_rel_median": float(np.median(reg_a / np.maximum(base_a, 1e-9)))}
+    return {
+        "regret_median": float(np.median(reg_a)),
+        "regret_p90": float(np.percentile(reg_a, 90)),
+        "regret_rel_median": float(np.median(reg_a / np.maximum(base_a, 1e-9))),
+    }
 
 
 def goals_of(summary: dict) -> dict:
     """The issue's goals against :func:`task_summary`: value, target, met (None: not measurable)."""
+
     def goal(key, at_least):
         v, t = summary.get(key), GOALS[key]
         met = None if v is None or not math.isfinite(v) else (v >= t if at_least else v <= t)
         return {"value": v, "target": t, "met": met}
 
-    return {"path_agreement": goal("path_agreement", True), "rms_steer_rad": goal("rms_steer_rad", False),
-            "rms_accel_mps2": goal("rms_accel_mps2", False), "spearman": goal("spearman", True),
-            "median_rel_error": goal("median_rel_error", False)}
+    return {
+        "path_agreement": goal("path_agreement", True),
+        "rms_steer_rad": goal("rms_steer_rad", False),
+        "rms_accel_mps2": goal("rms_accel_mps2", False),
+        "spearman": goal("spearman", True),
+        "median_rel_error": goal("median_rel_error", False),
+    }
 
 
 # ----------------------------------------------------------------------------------------------- outputs
 
-CSV_COLUMNS = ("task", "state", "source", "episode", "step", "speed_mps", "nearest_m", "light", "in_junction",
-               "path", "path_id", "mpc_success", "mpc_cost", "mpc_tracking", "mpc_slack_m", "critic",
-               "rollout_cost", "rollout_penalty", "mpc_steer_rad", "mpc_accel_mps2", "actor_steer_rad",
-               "actor_accel_mps2", "mpc_pick", "critic_pick", "mpc_gap", "critic_gap", "mpc_solve_s")
+CSV_COLUMNS = (
+    "task",
+    "state",
+    "source",
+    "episode",
+    "step",
+    "speed_mps",
+    "nearest_m",
+    "light",
+    "in_junction",
+    "path",
+    "path_id",
+    "mpc_success",
+    "mpc_cost",
+    "mpc_tracking",
+    "mpc_slack_m",
+    "critic",
+    "rollout_cost",
+    "rollout_penalty",
+    "mpc_steer_rad",
+    "mpc_accel_mps2",
+    "actor_steer_rad",
+    "actor_accel_mps2",
+    "mpc_pick",
+    "critic_pick",
+    "mpc_gap",
+    "critic_gap",
+    "mpc_solve_s",
+)
 
 
 def write_pairs_csv(results: Sequence[dict], path: Path) -> Path:
@@ -599,11 +715,35 @@ def write_pairs_csv(results: Sequence[dict], path: Path) -> Path:
         w.writerow(CSV_COLUMNS)
         for r in results:
             for k, pid in enumerate(r["paths"]):
-                w.writerow([r["task"], r["state"], r["source"], r["episode"], r["step"], r["ego"][2], r["nearest_m"],
-                            r["light"], r["in_junction"], k, pid, r["mpc_success"][k], r["mpc_cost"][k],
-                            r["mpc_tracking"][k], r["mpc_slack_m"][k], r["critic"][k], r["rollout_cost"][k],
-                            r["rollout_penalty"][k], *r["mpc_u0"][k], *r["actor_u0"][k], r["mpc_pick"],
-                            r["critic_pick"], r["mpc_gap"], r["critic_gap"], r["mpc_solve_s"][k]])
+                w.writerow(
+                    [
+                        r["task"],
+                        r["state"],
+                        r["source"],
+                        r["episode"],
+                        r["step"],
+                        r["ego"][2],
+                        r["nearest_m"],
+                        r["light"],
+                        r["in_junction"],
+                        k,
+                        pid,
+                        r["mpc_success"][k],
+                        r["mpc_cost"][k],
+                        r["mpc_tracking"][k],
+                        r["mpc_slack_m"][k],
+                        r["critic"][k],
+                        r["rollout_cost"][k],
+                        r["rollout_penalty"][k],
+                        *r["mpc_u0"][k],
+                        *r["actor_u0"][k],
+                        r["mpc_pick"],
+                        r["critic_pick"],
+                        r["mpc_gap"],
+                        r["critic_gap"],
+                        r["mpc_solve_s"][k],
+                    ]
+                )
     return path
 
 
@@ -638,8 +778,9 @@ def plot_values(results: Sequence[dict], out: Path, title: str) -> Path:
     for ax, key, label in ((axes[0], "critic", "critic value V"), (axes[1], "rollout_cost", "actor rollout cost")):
         for k, name in enumerate(names):
             m = ok & (p["path"] == k)
-            ax.scatter(np.maximum(p["mpc_tracking"][m], floor), np.maximum(p[key][m], floor), s=12, alpha=0.7,
-                       label=name)
+            ax.scatter(
+                np.maximum(p["mpc_tracking"][m], floor), np.maximum(p[key][m], floor), s=12, alpha=0.7, label=name
+            )
         hi = max(floor * 10, float(np.nanmax(np.concatenate([p["mpc_tracking"][ok], p[key][ok], [floor]]))))
         ax.plot([floor, hi], [floor, hi], "k--", lw=0.8, label="equal")
         ax.set_xscale("log")
@@ -708,6 +849,7 @@ def plot_trace(results: Sequence[dict], out: Path, title: str) -> Path:
 
 # ----------------------------------------------------------------------------------------------- experiment
 
+
 @dataclass(frozen=True)
 class OptimalitySettings:
     """What the same-state comparison draws and how it compares."""
@@ -716,16 +858,31 @@ class OptimalitySettings:
     episodes: int = setting(2, ge=1, le=1000, doc="closed-loop episodes per source controller and task")
     max_steps: int = setting(1200, ge=10, doc="episode step limit [steps of 0.1 s] (the evaluation's)")
     sources: tuple[str, ...] = setting(("idc", "rule"), doc="controllers whose episodes give the states")
-    hysteresis: float = setting(0.1, ge=0.0, doc="path-switch hysteresis of the tracker [cost units]: MPC's two "
-                                                 "best paths must differ by more for a clear decision")
-    trace_steps: int = setting(0, ge=0, doc="also compare along IDC's first episode, its first this many steps "
-                                            "(the paper's Exp. 1 figure; 0: off)")
+    hysteresis: float = setting(
+        0.1,
+        ge=0.0,
+        doc="path-switch hysteresis of the tracker [cost units]: MPC's two "
+        "best paths must differ by more for a clear decision",
+    )
+    trace_steps: int = setting(
+        0,
+        ge=0,
+        doc="also compare along IDC's first episode, its first this many steps (the paper's Exp. 1 figure; 0: off)",
+    )
     trace_every: int = setting(5, ge=1, doc="every this many steps of the trace")
 
 
-def run_optimality(scenario: str, tasks: Sequence[str], seed: int, out: Path, settings: OptimalitySettings,
-                   checkpoint: str | None = None, workers: int | None = None, command: str = "",
-                   progress: bool = True) -> dict:
+def run_optimality(
+    scenario: str,
+    tasks: Sequence[str],
+    seed: int,
+    out: Path,
+    settings: OptimalitySettings,
+    checkpoint: str | None = None,
+    workers: int | None = None,
+    command: str = "",
+    progress: bool = True,
+) -> dict:
     """Draw, compare, summarize per task; writes summary.json, states.json, pairs.csv and the plots to ``out``."""
     from idc_control.checkpoint import read_meta, shipped_model
 
@@ -735,40 +892,74 @@ def run_optimality(scenario: str, tasks: Sequence[str], seed: int, out: Path, se
         raise ValueError("--checkpoint is one task's model: give one --task with it")
     sc = _load_scenario(scenario, tasks)
     out.mkdir(parents=True, exist_ok=True)
-    summary = {"meta": meta(command), "scenario": scenario, "seed": seed, "settings": asdict(settings),
-               "goals": GOALS, "tasks": {}}
+    summary = {
+        "meta": meta(command),
+        "scenario": scenario,
+        "seed": seed,
+        "settings": asdict(settings),
+        "goals": GOALS,
+        "tasks": {},
+    }
     everything: list[dict] = []
     for task in tasks:
         ckpt = checkpoint or str(shipped_model(task))
-        recorded = record_episodes(scenario, task, ckpt, seed, settings.sources, settings.episodes,
-                                   settings.max_steps, progress)
+        recorded = record_episodes(
+            scenario, task, ckpt, seed, settings.sources, settings.episodes, settings.max_steps, progress
+        )
         task_seed = (seed, sc.task_names.index(task))
-        results = compare_states(scenario, task, ckpt, draw_states(recorded, settings.states, task_seed), workers,
-                                 progress)
+        results = compare_states(
+            scenario, task, ckpt, draw_states(recorded, settings.states, task_seed), workers, progress
+        )
         everything += results
         s = task_summary(results, settings.hysteresis)
-        by_source = {src: task_summary([r for r in results if r["source"] == src], settings.hysteresis)
-                     for src in settings.sources}
+        by_source = {
+            src: task_summary([r for r in results if r["source"] == src], settings.hysteresis)
+            for src in settings.sources
+        }
         standing = [r["ego"][2] < STANDING_MPS for r in results]
-        by_motion = {name: task_summary([r for r, st in zip(results, standing) if st == want], settings.hysteresis)
-                     for name, want in (("standing", True), ("moving", False))}
+        by_motion = {
+            name: task_summary([r for r, st in zip(results, standing) if st == want], settings.hysteresis)
+            for name, want in (("standing", True), ("moving", False))
+        }
         ocp = trained_ocp(read_meta(ckpt))
-        title = (f"{task}: {len(results)} states ({', '.join(settings.sources)} episodes, seed {seed}), "
-                 f"OCP of {Path(ckpt).name} (T = {ocp.horizon})")
-        figures = [plot_values(results, out / f"{task}_values.png", title).name,
-                   plot_actions(results, out / f"{task}_actions.png", title).name]
-        summary["tasks"][task] = {"checkpoint": ckpt, "ocp": asdict(ocp), **s, "by_source": by_source,
-                                  "by_motion": by_motion, "goals": goals_of(s), "figures": figures}
+        title = (
+            f"{task}: {len(results)} states ({', '.join(settings.sources)} episodes, seed {seed}), "
+            f"OCP of {Path(ckpt).name} (T = {ocp.horizon})"
+        )
+        figures = [
+            plot_values(results, out / f"{task}_values.png", title).name,
+            plot_actions(results, out / f"{task}_actions.png", title).name,
+        ]
+        summary["tasks"][task] = {
+            "checkpoint": ckpt,
+            "ocp": asdict(ocp),
+            **s,
+            "by_source": by_source,
+            "by_motion": by_motion,
+            "goals": goals_of(s),
+            "figures": figures,
+        }
         if settings.trace_steps:
-            trace = compare_states(scenario, task, ckpt, trace_states(recorded, settings.trace_steps,
-                                                                      settings.trace_every), workers, progress)
+            trace = compare_states(
+                scenario,
+                task,
+                ckpt,
+                trace_states(recorded, settings.trace_steps, settings.trace_every),
+                workers,
+                progress,
+            )
             (out / f"{task}_trace.json").write_text(json.dumps(plain(trace)))
             summary["tasks"][task]["trace"] = {
-                **task_summary(trace, settings.hysteresis), "every": settings.trace_every,
+                **task_summary(trace, settings.hysteresis),
+                "every": settings.trace_every,
                 "tracker_agreement": float(np.mean([r["tracker_chosen"] == r["mpc_pick"] for r in trace])),
-                "figure": plot_trace(trace, out / f"{task}_trace.png",
-                                     f"{task}: IDC's drive (episode 0, seed {seed}), every {settings.trace_every} "
-                                     f"steps: the tracker's action and path against Ipopt's on the same state").name}
+                "figure": plot_trace(
+                    trace,
+                    out / f"{task}_trace.png",
+                    f"{task}: IDC's drive (episode 0, seed {seed}), every {settings.trace_every} "
+                    f"steps: the tracker's action and path against Ipopt's on the same state",
+                ).name,
+            }
     (out / "summary.json").write_text(json.dumps(plain(summary), indent=2))
     (out / "states.json").write_text(json.dumps(plain(everything)))
     write_pairs_csv(everything, out / "pairs.csv")
@@ -777,26 +968,37 @@ def run_optimality(scenario: str, tasks: Sequence[str], seed: int, out: Path, se
 
 def format_table(summary: dict) -> str:
     """The per-task numbers as a markdown table."""
-    rows = (("states (clear decisions)", lambda t: f"{t['states']} ({t['clear_states']})"),
-            ("path agreement, clear / all", lambda t: f"{_pct(t['path_agreement'])} / {_pct(t['path_agreement_all'])}"),
-            ("path agreement, MPC gap > 1 / > 10",
-             lambda t: f"{_pct(t['path_agreement_gap_1'])} ({t['states_gap_1']}) / "
-                       f"{_pct(t['path_agreement_gap_10'])} ({t['states_gap_10']})"),
-            ("RMS steering diff [rad], all / MPC's path", lambda t: f"{_num(t['rms_steer_rad'], 3)} / "
-                                                                    f"{_num(t['rms_steer_picked_rad'], 3)}"),
-            ("RMS accel diff [m/s^2], all / MPC's path", lambda t: f"{_num(t['rms_accel_mps2'], 2)} / "
-                                                                   f"{_num(t['rms_accel_picked_mps2'], 2)}"),
-            ("RMS realized accel diff [m/s^2]", lambda t: _num(t["rms_accel_realized_mps2"], 2)),
-            ("actor's first action: Q* - V* median / p90 (rel. median)",
-             lambda t: f"{_num(t['regret_median'], 2)} / {_num(t['regret_p90'], 2)} "
-                       f"({_pct(t['regret_rel_median'])})"),
-            ("Spearman critic vs J*", lambda t: _num(t["spearman"], 2)),
-            ("median rel. error critic vs J*", lambda t: _pct(t["median_rel_error"])),
-            ("median abs. error critic vs J*", lambda t: _num(t["median_abs_error"], 2)),
-            ("Spearman critic vs rollout cost", lambda t: _num(t["critic_vs_rollout_spearman"], 2)),
-            ("median rel. error critic vs rollout", lambda t: _pct(t["critic_vs_rollout_median_rel_error"])),
-            ("median rollout excess over J*", lambda t: _pct(t["rollout_excess_median"])),
-            ("solve failures / pairs with slack", lambda t: f"{t['solve_failures']} / {t['slack_pairs']}"))
+    rows = (
+        ("states (clear decisions)", lambda t: f"{t['states']} ({t['clear_states']})"),
+        ("path agreement, clear / all", lambda t: f"{_pct(t['path_agreement'])} / {_pct(t['path_agreement_all'])}"),
+        (
+            "path agreement, MPC gap > 1 / > 10",
+            lambda t: (
+                f"{_pct(t['path_agreement_gap_1'])} ({t['states_gap_1']}) / "
+                f"{_pct(t['path_agreement_gap_10'])} ({t['states_gap_10']})"
+            ),
+        ),
+        (
+            "RMS steering diff [rad], all / MPC's path",
+            lambda t: f"{_num(t['rms_steer_rad'], 3)} / {_num(t['rms_steer_picked_rad'], 3)}",
+        ),
+        (
+            "RMS accel diff [m/s^2], all / MPC's path",
+            lambda t: f"{_num(t['rms_accel_mps2'], 2)} / {_num(t['rms_accel_picked_mps2'], 2)}",
+        ),
+        ("RMS realized accel diff [m/s^2]", lambda t: _num(t["rms_accel_realized_mps2"], 2)),
+        (
+            "actor's first action: Q* - V* median / p90 (rel. median)",
+            lambda t: f"{_num(t['regret_median'], 2)} / {_num(t['regret_p90'], 2)} ({_pct(t['regret_rel_median'])})",
+        ),
+        ("Spearman critic vs J*", lambda t: _num(t["spearman"], 2)),
+        ("median rel. error critic vs J*", lambda t: _pct(t["median_rel_error"])),
+        ("median abs. error critic vs J*", lambda t: _num(t["median_abs_error"], 2)),
+        ("Spearman critic vs rollout cost", lambda t: _num(t["critic_vs_rollout_spearman"], 2)),
+        ("median rel. error critic vs rollout", lambda t: _pct(t["critic_vs_rollout_median_rel_error"])),
+        ("median rollout excess over J*", lambda t: _pct(t["rollout_excess_median"])),
+        ("solve failures / pairs with slack", lambda t: f"{t['solve_failures']} / {t['slack_pairs']}"),
+    )
     tasks = summary["tasks"]
     lines = ["| | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]
     lines += [f"| {label} | " + " | ".join(f(t) for t in tasks.values()) + " |" for label, f in rows]
@@ -816,12 +1018,17 @@ def cmd_optimality(args) -> int:
 
     sc = _load_scenario(args.scenario, ())
     tasks = sc.task_names if args.task == "all" else parse_names(args.task, "--task", sc.task_names)
-    settings = OptimalitySettings(states=args.states, episodes=args.episodes, max_steps=args.max_steps,
-                                  trace_steps=args.trace_steps, trace_every=args.trace_every,
-                                  sources=parse_names(args.sources, "--sources", ("idc", "idc-noshield", "rule",
-                                                                                   "mpc", "sac")))
-    s = run_optimality(args.scenario, tasks, args.seed, Path(args.out), settings, args.checkpoint, args.workers,
-                       command_line(args))
+    settings = OptimalitySettings(
+        states=args.states,
+        episodes=args.episodes,
+        max_steps=args.max_steps,
+        trace_steps=args.trace_steps,
+        trace_every=args.trace_every,
+        sources=parse_names(args.sources, "--sources", ("idc", "idc-noshield", "rule", "mpc", "sac")),
+    )
+    s = run_optimality(
+        args.scenario, tasks, args.seed, Path(args.out), settings, args.checkpoint, args.workers, command_line(args)
+    )
     text = format_table(s)
     (Path(args.out) / "table.md").write_text(text)
     print(text)
@@ -837,27 +1044,47 @@ def add_optimality_parser(experiments) -> None:
     from .experiments import _int_at_least
 
     p = experiments.add_parser(
-        "optimality", help="Exp. 1 on the same states: critic and actor against Ipopt's optimum of the training OCP",
+        "optimality",
+        help="Exp. 1 on the same states: critic and actor against Ipopt's optimum of the training OCP",
         description="Draws states from closed-loop IDC and rule-based episodes and, per state and candidate path, "
-                    "solves the OCP the checkpoint was trained on with Ipopt; compares path picks, critic values "
-                    "with optimal costs and actor first actions with MPC's (summary.json, pairs.csv, plots).")
+        "solves the OCP the checkpoint was trained on with Ipopt; compares path picks, critic values "
+        "with optimal costs and actor first actions with MPC's (summary.json, pairs.csv, plots).",
+    )
     p.add_argument("--task", default="left", help="task, comma-separated tasks or 'all' (default: %(default)s)")
     p.add_argument("--states", type=_int_at_least(1), default=40, help="states per task (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="episode and draw seed (default: %(default)s)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario YAML or name (default: %(default)s)")
     p.add_argument("--checkpoint", help="IDC checkpoint, with one task (default: config/models/<task>.pt)")
-    p.add_argument("--episodes", type=_int_at_least(1), default=2,
-                   help="episodes per source controller and task (default: %(default)s)")
-    p.add_argument("--max-steps", type=_int_at_least(10), default=EPISODE_STEPS,
-                   help="episode step limit, 0.1 s each (default: %(default)s)")
-    p.add_argument("--sources", default="idc,rule", help="controllers whose episodes give the states "
-                                                         "(default: %(default)s)")
-    p.add_argument("--trace-steps", type=_int_at_least(0), default=0,
-                   help="also compare along IDC's first episode, its first this many steps: the paper's Exp. 1 "
-                        "figure on IDC's own states, <task>_trace.png (default: %(default)s, off)")
-    p.add_argument("--trace-every", type=_int_at_least(1), default=5,
-                   help="every this many steps of the trace (default: %(default)s)")
-    p.add_argument("--workers", type=_int_at_least(1),
-                   help="solve states in this many processes (default: in this process)")
+    p.add_argument(
+        "--episodes",
+        type=_int_at_least(1),
+        default=2,
+        help="episodes per source controller and task (default: %(default)s)",
+    )
+    p.add_argument(
+        "--max-steps",
+        type=_int_at_least(10),
+        default=EPISODE_STEPS,
+        help="episode step limit, 0.1 s each (default: %(default)s)",
+    )
+    p.add_argument(
+        "--sources", default="idc,rule", help="controllers whose episodes give the states (default: %(default)s)"
+    )
+    p.add_argument(
+        "--trace-steps",
+        type=_int_at_least(0),
+        default=0,
+        help="also compare along IDC's first episode, its first this many steps: the paper's Exp. 1 "
+        "figure on IDC's own states, <task>_trace.png (default: %(default)s, off)",
+    )
+    p.add_argument(
+        "--trace-every",
+        type=_int_at_least(1),
+        default=5,
+        help="every this many steps of the trace (default: %(default)s)",
+    )
+    p.add_argument(
+        "--workers", type=_int_at_least(1), help="solve states in this many processes (default: in this process)"
+    )
     p.set_defaults(func=cmd_optimality)

@@ -21,9 +21,11 @@ def plot_training(run: Path) -> list[Path]:
         raise FileNotFoundError(f"{run / 'metrics.jsonl'}: no training metrics to plot")
     it = [m["iteration"] for m in metrics]
     fig, axes = plt.subplots(1, 4, figsize=(17, 3.6))
-    for ax, key, label in zip(axes, ("J_actor", "J_penalty", "J_critic", "rho"),
-                              ("policy cost J_actor", "penalty J_penalty", "critic loss J_critic",
-                               "penalty factor rho")):
+    for ax, key, label in zip(
+        axes,
+        ("J_actor", "J_penalty", "J_critic", "rho"),
+        ("policy cost J_actor", "penalty J_penalty", "critic loss J_critic", "penalty factor rho"),
+    ):
         ax.plot(it, [m[key] for m in metrics], lw=1)
         ax.set_xlabel("iteration")
         ax.set_title(label)
@@ -64,8 +66,10 @@ def plot_closed_loop(evaluations: list[Path], out: Path) -> Path:
         for task, metrics in s["per_task"].items():
             model = s.get("models", {}).get(task)
             if not model or model.get("wall_time_s") is None:
-                raise ValueError(f"{path}: no training wall time for task {task!r} (models.{task}.wall_time_s); "
-                                 f"evaluate a checkpoint written by train")
+                raise ValueError(
+                    f"{path}: no training wall time for task {task!r} (models.{task}.wall_time_s); "
+                    f"evaluate a checkpoint written by train"
+                )
             key = (s["controller"], s["seed"], task)
             series.setdefault(key, []).append((model["wall_time_s"] / 60.0, model.get("iteration"), metrics))
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -75,10 +79,16 @@ def plot_closed_loop(evaluations: list[Path], out: Path) -> Path:
         n = [p[2]["episodes"] for p in points]
         outcomes = [p[2].get("outcomes", {}) for p in points]
         label = f"{task}, {controller}, seed {seed}"
-        ax.plot(minutes, [o.get("collision", 0) / k for o, k in zip(outcomes, n)], marker="o",
-                label=f"collisions ({label})")
-        ax.plot(minutes, [o.get("off_road", 0) / k for o, k in zip(outcomes, n)], marker="^", ls="--",
-                label=f"off road ({label})")
+        ax.plot(
+            minutes, [o.get("collision", 0) / k for o, k in zip(outcomes, n)], marker="o", label=f"collisions ({label})"
+        )
+        ax.plot(
+            minutes,
+            [o.get("off_road", 0) / k for o, k in zip(outcomes, n)],
+            marker="^",
+            ls="--",
+            label=f"off road ({label})",
+        )
         for minute, it, _ in points:
             if it is not None:
                 ax.annotate(f"{it}", (minute, 0), textcoords="offset points", xytext=(0, -14), ha="center", fontsize=6)

@@ -62,40 +62,61 @@ class RuleSettings:
     """Search and tracking parameters of the rule-based baseline (SI units)."""
 
     dt_s: float = setting(0.1, gt=0.0, doc="control period and planning step [s]")
-    horizon_s: float = setting(7.0, gt=0.0, le=10.0, doc="length of the searched speed profiles [s]: long "
-                                                     "enough to cross the opposing lanes of a left turn from rest")
+    horizon_s: float = setting(
+        7.0,
+        gt=0.0,
+        le=10.0,
+        doc="length of the searched speed profiles [s]: long "
+        "enough to cross the opposing lanes of a left turn from rest",
+    )
     speed_levels: int = setting(9, ge=2, le=41, doc="target speeds of the ramps, evenly from 0 to the path speed")
     stop_distances_m: tuple[float, ...] = setting(
         (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 11.0, 15.0, 20.0, 27.0, 36.0, 48.0),
-        doc="stop profiles: stop after these distances [m] (0 = full brake)")
+        doc="stop profiles: stop after these distances [m] (0 = full brake)",
+    )
     lateral_accel_mps2: float = setting(2.0, gt=0.0, doc="curve speed rule: lateral acceleration limit [m/s^2]")
     curve_preview_m: float = setting(40.0, ge=0.0, doc="curve speed rule looks this far ahead [m]")
     accel_mps2: float = setting(1.5, gt=0.0, doc="acceleration of the speed ramps (<= a_max) [m/s^2]")
     decel_mps2: float = setting(2.0, gt=0.0, doc="deceleration of the speed ramps (<= -a_min) [m/s^2]")
-    terminal_decel_mps2: float = setting(2.5, gt=0.0, doc="where a profile ends moving, it must be able to stop "
-                                                          "at this deceleration without a conflict [m/s^2]")
-    others_decel_mps2: float = setting(4.5, gt=0.0, doc="braking check: how hard the others may brake "
-                                                        "(SUMO's decel) [m/s^2]")
-    safe_distance_m: float = setting(3.0, gt=0.0, doc="circle centre distance a profile must keep (the "
-                                                      "shield's; collision at 2.5) [m]")
-    closing_tolerance_m: float = setting(0.1, ge=0.0, doc="where already closer than safe: allowed further "
-                                                          "approach before it counts [m]")
-    collision_margin_m: float = setting(0.25, ge=0.0, doc="a plan never counts as free closer than the "
-                                                         "collision distance plus this [m]")
+    terminal_decel_mps2: float = setting(
+        2.5,
+        gt=0.0,
+        doc="where a profile ends moving, it must be able to stop at this deceleration without a conflict [m/s^2]",
+    )
+    others_decel_mps2: float = setting(
+        4.5, gt=0.0, doc="braking check: how hard the others may brake (SUMO's decel) [m/s^2]"
+    )
+    safe_distance_m: float = setting(
+        3.0, gt=0.0, doc="circle centre distance a profile must keep (the shield's; collision at 2.5) [m]"
+    )
+    closing_tolerance_m: float = setting(
+        0.1, ge=0.0, doc="where already closer than safe: allowed further approach before it counts [m]"
+    )
+    collision_margin_m: float = setting(
+        0.25, ge=0.0, doc="a plan never counts as free closer than the collision distance plus this [m]"
+    )
     offset_decay_s: float = setting(1.5, gt=0.0, doc="time constant of the lateral offset in the plan [s]")
-    comfort_weight: float = setting(1.0, ge=0.0, doc="profile choice: progress given up per m/s^2 of change "
-                                                     "in the planned acceleration [m s^2/m]")
+    comfort_weight: float = setting(
+        1.0, ge=0.0, doc="profile choice: progress given up per m/s^2 of change in the planned acceleration [m s^2/m]"
+    )
     diverging_keep_m: float = setting(10.0, ge=0.0, doc="vehicles moving away are ignored beyond this distance [m]")
-    entry_speed_fraction: float = setting(1.0, ge=0.0, le=1.0, doc="entry rule: pass the stop line only if a "
-                                                                  "profile keeping this fraction of the path "
-                                                                  "speed is collision-free")
-    switch_hysteresis_m: float = setting(100.0, ge=0.0, doc="switch path only if cheaper by this much [m]: "
-                                                          "by default only off a blocked path")
+    entry_speed_fraction: float = setting(
+        1.0,
+        ge=0.0,
+        le=1.0,
+        doc="entry rule: pass the stop line only if a "
+        "profile keeping this fraction of the path "
+        "speed is collision-free",
+    )
+    switch_hysteresis_m: float = setting(
+        100.0, ge=0.0, doc="switch path only if cheaper by this much [m]: by default only off a blocked path"
+    )
     switch_max_offset_m: float = setting(0.5, ge=0.0, doc="switch only to a path this close laterally [m]")
     length_weight: float = setting(1.0, ge=0.0, doc="path cost per metre of remaining path length [m/m]")
     offset_weight: float = setting(2.0, ge=0.0, doc="path cost per metre of lateral offset [m/m]")
-    box_stop_cost_m: float = setting(20.0, ge=0.0, doc="path cost added when its profile stops inside the "
-                                                       "junction box [m]")
+    box_stop_cost_m: float = setting(
+        20.0, ge=0.0, doc="path cost added when its profile stops inside the junction box [m]"
+    )
     infeasible_cost_m: float = setting(1000.0, ge=0.0, doc="path cost added when no profile is collision-free [m]")
     resync_mps: float = setting(1.0, gt=0.0, doc="reference speed reset to the measured one beyond this gap [m/s]")
     speed_kp: float = setting(1.0, ge=0.0, doc="speed PI: proportional gain [1/s]")
@@ -148,8 +169,9 @@ def ramp_profiles(v0: float, target: np.ndarray, t: np.ndarray, accel: float, de
     return np.where(target[..., None] >= v0, up, down)
 
 
-def stop_profiles(v0: float, d: np.ndarray, v_max: np.ndarray, t: np.ndarray, accel: float, decel: float,
-                  brake: float) -> np.ndarray:
+def stop_profiles(
+    v0: float, d: np.ndarray, v_max: np.ndarray, t: np.ndarray, accel: float, decel: float, brake: float
+) -> np.ndarray:
     """Speeds (K, D, T) [m/s] from ``v0`` that stop after distances ``d`` (D,) [m] on paths of speed ``v_max``
     (K,): accelerate at ``accel`` (up to the path speed, cruise), then stop at ``decel``; where ``decel``
     cannot stop within ``d``, brake at the deceleration that does (at most ``brake``)."""
@@ -164,8 +186,9 @@ def stop_profiles(v0: float, d: np.ndarray, v_max: np.ndarray, t: np.ndarray, ac
     b = np.where(reach, decel, np.minimum(v0 * v0 / (2.0 * np.maximum(dd, 1e-9)), brake))
     peak = np.where(reach, peak, v0)
     t_up, t_cruise, b, peak = (a[..., None] for a in (t_up, t_cruise, b, peak))
-    return np.where(t < t_up, v0 + accel * t,
-                    np.where(t < t_up + t_cruise, peak, np.maximum(peak - b * (t - t_up - t_cruise), 0.0)))
+    return np.where(
+        t < t_up, v0 + accel * t, np.where(t < t_up + t_cruise, peak, np.maximum(peak - b * (t - t_up - t_cruise), 0.0))
+    )
 
 
 def speed_profiles(v0: float, v_path: np.ndarray, s: RuleSettings, a_min: float) -> np.ndarray:
@@ -175,8 +198,7 @@ def speed_profiles(v0: float, v_path: np.ndarray, s: RuleSettings, a_min: float)
     t = np.arange(s.steps + 1) * s.dt_s
     target = v_path[:, None] * np.linspace(0.0, 1.0, s.speed_levels)[None, :]  # (K, L)
     ramps = ramp_profiles(v0, target, t, s.accel_mps2, s.decel_mps2)
-    stops = stop_profiles(v0, np.asarray(s.stop_distances_m, float), v_path, t, s.accel_mps2, s.decel_mps2,
-                          -a_min)
+    stops = stop_profiles(v0, np.asarray(s.stop_distances_m, float), v_path, t, s.accel_mps2, s.decel_mps2, -a_min)
     # above the top speed (a curve ahead) the stop profiles slow down with the top ramp
     return np.concatenate([ramps, np.minimum(stops, ramps[:, -1:])], axis=1)
 
@@ -197,8 +219,9 @@ def stop_points(others: np.ndarray, decel: float) -> np.ndarray:
     return out
 
 
-def first_conflicts(states: np.ndarray, terminal: np.ndarray, brake: np.ndarray, others: np.ndarray,
-                    ego: np.ndarray, s: RuleSettings):
+def first_conflicts(
+    states: np.ndarray, terminal: np.ndarray, brake: np.ndarray, others: np.ndarray, ego: np.ndarray, s: RuleSettings
+):
     """First conflict (...,) and nearest distance (...,) [m] of ego plans against the predicted slots.
 
     ``states`` (..., n+1, 6) are the plans, ``terminal`` (..., 6) where each stops braking at
@@ -223,8 +246,9 @@ def first_conflicts(states: np.ndarray, terminal: np.ndarray, brake: np.ndarray,
     return first, dist.min((-1, -2), initial=np.inf)
 
 
-def pick_profile(plan: Plan, allowed: np.ndarray, a_prev: float, steps: int, dt: float,
-                 comfort_weight: float) -> np.ndarray:
+def pick_profile(
+    plan: Plan, allowed: np.ndarray, a_prev: float, steps: int, dt: float, comfort_weight: float
+) -> np.ndarray:
     """Per path (K,) the chosen profile of ``plan``: among the collision-free profiles that the rules
     allow (``allowed`` (K, P); if none of those, among all collision-free ones) the best in progress [m]
     less ``comfort_weight`` [m s^2/m] times the change of its first acceleration from ``a_prev`` [m/s^2];
@@ -289,8 +313,9 @@ class RuleBasedController:
         k_all = np.arange(len(self.paths))
         seg = np.array([int(path.nearest_segment(ego[None, :2])[0]) for path in self.paths])
         dp, _, _, q = ref_errors(np.tile(ego, (len(k_all), 1)), self.arrays, k_all, seg)
-        vehicles = self.relevant(ego, read_vehicles(vehicles, float(ego[4]), s.max_distance_m,
-                                                    len(self.ctx.route_curvature)))
+        vehicles = self.relevant(
+            ego, read_vehicles(vehicles, float(ego[4]), s.max_distance_m, len(self.ctx.route_curvature))
+        )
         sit = build_situation(self.ctx, ego, vehicles, lights, self.arrays, 0, int(seg[0]))
         others = predict_horizon(sit.others, sit.curvature, self.ctx.scenario, s.steps, s.dt_s)
         others = others[:, self.within_reach(ego, others)]
@@ -306,12 +331,20 @@ class RuleBasedController:
         self.last_command = cmd
         u_seq = np.stack([np.arctan(p.wheelbase * plan.curvature[k, jk, :-1]), a_plan], -1)
         u_seq[0] = cmd
-        return Decision(cmd, u.copy(), costs, k, self.paths[k].id, switched, "disabled",
-                        plan.states[k, jk], np.clip(u_seq, [-p.delta_max, p.a_min], [p.delta_max, p.a_max]),
-                        time.perf_counter() - t0)
+        return Decision(
+            cmd,
+            u.copy(),
+            costs,
+            k,
+            self.paths[k].id,
+            switched,
+            "disabled",
+            plan.states[k, jk],
+            np.clip(u_seq, [-p.delta_max, p.a_min], [p.delta_max, p.a_max]),
+            time.perf_counter() - t0,
+        )
 
-    def search(self, ego: np.ndarray, dp: np.ndarray, s0: np.ndarray, v_path: np.ndarray,
-               others: np.ndarray) -> Plan:
+    def search(self, ego: np.ndarray, dp: np.ndarray, s0: np.ndarray, v_path: np.ndarray, others: np.ndarray) -> Plan:
         """All profiles of all paths placed on their paths and checked against the predicted slots."""
         st = self.settings
         v = float(ego[2])
@@ -381,7 +414,7 @@ class RuleBasedController:
         stays = plan.stop_s + half <= self.s_line[:, None]  # (K, P)
         frac = np.linspace(0.0, 1.0, st.speed_levels)
         fast = np.zeros(plan.first_conflict.shape[1], dtype=bool)
-        fast[:st.speed_levels] = frac >= st.entry_speed_fraction
+        fast[: st.speed_levels] = frac >= st.entry_speed_fraction
         go = (plan.free(st.steps) & fast).any(1)  # (K,)
         return ~before[:, None] | stays | go[:, None]
 
@@ -396,9 +429,14 @@ class RuleBasedController:
         free = plan.free(st.steps)[k, j]
         remaining = self.arrays.s[k, self.arrays.n_points - 1] - plan.s[k, j, 0]
         in_box = self.ctx.scenario.in_junction(plan.stop_xy[k, j])
-        return (np.asarray(v_path) * st.steps * st.dt_s - progress + st.length_weight * (remaining - remaining.min())
-                + st.offset_weight * np.abs(dp) + np.where(in_box, st.box_stop_cost_m, 0.0)
-                + np.where(free, 0.0, st.infeasible_cost_m))
+        return (
+            np.asarray(v_path) * st.steps * st.dt_s
+            - progress
+            + st.length_weight * (remaining - remaining.min())
+            + st.offset_weight * np.abs(dp)
+            + np.where(in_box, st.box_stop_cost_m, 0.0)
+            + np.where(free, 0.0, st.infeasible_cost_m)
+        )
 
     def select(self, costs: np.ndarray, dp: np.ndarray, in_junction: bool) -> bool:
         """Keep the current path unless another reachable one is cheaper by the hysteresis; the path is kept
@@ -471,9 +509,19 @@ class RuleBasedController:
                 horizon[i + 1] = ego_step(horizon[i], u, p, self.settings.dt_s)
         self.last_command = u
         self._reset_tracking()
-        return Decision(u, u.copy(), np.full(len(self.paths), np.nan), self.chosen,
-                        self.paths[self.chosen].id if 0 <= self.chosen < len(self.paths) else "", False, "stop",
-                        horizon, np.tile(u, (n, 1)), time.perf_counter() - t0, reason)
+        return Decision(
+            u,
+            u.copy(),
+            np.full(len(self.paths), np.nan),
+            self.chosen,
+            self.paths[self.chosen].id if 0 <= self.chosen < len(self.paths) else "",
+            False,
+            "stop",
+            horizon,
+            np.tile(u, (n, 1)),
+            time.perf_counter() - t0,
+            reason,
+        )
 
 
 def _poses_on(path: Path, s: np.ndarray, offset: np.ndarray | float) -> np.ndarray:

@@ -40,10 +40,23 @@ class RunLoop:
     wall-time budget ends long before). ``clock`` [s] is :func:`time.perf_counter` unless a test steers it.
     """
 
-    def __init__(self, out: Path, *, until: int, checkpoint_every_s: float, start: int = 0,
-                 wall_before_s: float = 0.0, max_wall_s: float | None = None, desc: str = "", unit: str = "it",
-                 show_total: bool = True, progress: bool = True, rank: int = 0, world: int = 1,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+    def __init__(
+        self,
+        out: Path,
+        *,
+        until: int,
+        checkpoint_every_s: float,
+        start: int = 0,
+        wall_before_s: float = 0.0,
+        max_wall_s: float | None = None,
+        desc: str = "",
+        unit: str = "it",
+        show_total: bool = True,
+        progress: bool = True,
+        rank: int = 0,
+        world: int = 1,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
         if until < 0 or not 0 <= start:
             raise ValueError(f"{out}: iteration budget until={until}, start={start}: both must be >= 0")
         if not checkpoint_every_s > 0.0:
@@ -122,9 +135,14 @@ class RunLoop:
         rank) every ``checkpoint_every_s`` and once at the end, also when a step raises. Returns the reason
         (:data:`STOP_REASONS`), also kept in :attr:`stop_reason`."""
         a = self._bar_args
-        self._bar = tqdm(total=self.until if a["show_total"] else None, initial=self.iteration,
-                         disable=not (a["progress"] and self.primary), dynamic_ncols=True, desc=a["desc"],
-                         unit=a["unit"])
+        self._bar = tqdm(
+            total=self.until if a["show_total"] else None,
+            initial=self.iteration,
+            disable=not (a["progress"] and self.primary),
+            dynamic_ncols=True,
+            desc=a["desc"],
+            unit=a["unit"],
+        )
         stop = _StopOnSigterm()
         last_checkpoint = self.clock()
         reason = "iterations"

@@ -33,8 +33,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from idc_control.checkpoint import (CheckpointError, check_contract, contract, fill_modules, read_checkpoint,
-                                    save_checkpoint)
+from idc_control.checkpoint import (
+    CheckpointError,
+    check_contract,
+    contract,
+    fill_modules,
+    read_checkpoint,
+    save_checkpoint,
+)
 from idc_control.inputs import read_vehicles
 from idc_control.networks import NumpyMLP, mlp
 from idc_control.situation import EncoderSettings, Situation, TaskContext, VehicleArrays, build_situation
@@ -76,9 +82,12 @@ class SACSettings:
     update_after: int = setting(1000, ge=1, doc="first update after this many steps")
     update_every: int = setting(2, ge=1, doc="environment steps between update rounds")
     updates_per_round: int = setting(
-        1, ge=1, doc="updates per round. Default 1 every 2 steps: on one CPU thread an update of the 2 x 256 "
-                     "networks at batch 256 takes ~30 ms and an environment step ~2 ms, so a 12-minute run gets "
-                     "~2x the experience of the usual 1 update per step for the same number of updates")
+        1,
+        ge=1,
+        doc="updates per round. Default 1 every 2 steps: on one CPU thread an update of the 2 x 256 "
+        "networks at batch 256 takes ~30 ms and an environment step ~2 ms, so a 12-minute run gets "
+        "~2x the experience of the usual 1 update per step for the same number of updates",
+    )
     log_std_bounds: tuple[float, float] = setting((-5.0, 2.0), doc="clamp of the actor's log std")
     grad_clip: float = setting(10.0, gt=0.0, doc="gradient norm clip of every network")
     reward_pass: float = setting(100.0, doc="reward for passing the junction (paper: +100)")
@@ -91,7 +100,8 @@ class SACSettings:
     env: EnvSettings = setting(
         EnvSettings(start_in_junction_fraction=0.25, max_episode_steps=400),
         doc="sampling environment: as GEP's (a quarter of the starts inside the junction), episodes cut at 40 s "
-            "(a truncation, not a terminal state) so that a policy that stands still sees new starts")
+        "(a truncation, not a terminal state) so that a policy that stands still sees new starts",
+    )
     encoder: EncoderSettings = setting(EncoderSettings())
 
 
@@ -112,8 +122,9 @@ def sparse_reward(outcome: str | None, settings: SACSettings = SACSettings()) ->
 class SquashedGaussianActor(nn.Module):
     """Observation -> tanh-squashed Gaussian over the normalized action; outputs [mean (2), log std (2)]."""
 
-    def __init__(self, obs_dim: int, hidden: Sequence[int] = (256, 256),
-                 log_std_bounds: tuple[float, float] = (-5.0, 2.0)) -> None:
+    def __init__(
+        self, obs_dim: int, hidden: Sequence[int] = (256, 256), log_std_bounds: tuple[float, float] = (-5.0, 2.0)
+    ) -> None:
         super().__init__()
         self.net = mlp(obs_dim, 4, hidden, out_gain=0.01)
         self.log_std_bounds = log_std_bounds
@@ -235,8 +246,14 @@ class SACLearner:
         with torch.no_grad():  # target <- (1 - tau) target + tau critic, all tensors at once
             torch._foreach_lerp_(self._target_params, self._params, s.tau)
         self.updates += 1
-        return {"loss_critic": lc.item(), "loss_actor": la.item(), "loss_alpha": lt.item(), "alpha": self.alpha,
-                "entropy": -logp.mean().item(), "q_mean": torch.min(q1, q2).mean().item()}
+        return {
+            "loss_critic": lc.item(),
+            "loss_actor": la.item(),
+            "loss_alpha": lt.item(),
+            "alpha": self.alpha,
+            "entropy": -logp.mean().item(),
+            "q_mean": torch.min(q1, q2).mean().item(),
+        }
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         with torch.no_grad():
@@ -268,8 +285,10 @@ def load_sac(path: str | Path, scenario, task: str) -> tuple[TaskContext, SACPol
     data = read_checkpoint(path)
     meta = data["meta"]
     if meta.get("algorithm") != ALGORITHM:
-        raise CheckpointError(f"{path}: not a SAC checkpoint (algorithm {meta.get('algorithm', 'gep (IDC)')!r}); "
-                              f"train one with `python -m idc_training train-sac` or pass --controller idc")
+        raise CheckpointError(
+            f"{path}: not a SAC checkpoint (algorithm {meta.get('algorithm', 'gep (IDC)')!r}); "
+            f"train one with `python -m idc_training train-sac` or pass --controller idc"
+        )
     ctx = TaskContext(scenario, task, encoder_settings_of(meta, str(path)))
     check_contract(meta, ctx, str(path))
     hidden = tuple(meta["hidden"])
@@ -321,15 +340,35 @@ class SACController:
         k = len(self.paths)
         if ego.shape != (6,) or not np.all(np.isfinite(ego)) or not k:
             u = np.array([float(np.clip(self.last_command[0], self.lo[0], self.hi[0])), self.lo[1]])
-            return Decision(u, u.copy(), np.full(k, np.nan), self.chosen, "", False, "stop",
-                            np.zeros((2, 6)), u[None], time.perf_counter() - t0,
-                            "ego state invalid" if k else "no candidate paths")
+            return Decision(
+                u,
+                u.copy(),
+                np.full(k, np.nan),
+                self.chosen,
+                "",
+                False,
+                "stop",
+                np.zeros((2, 6)),
+                u[None],
+                time.perf_counter() - t0,
+                "ego state invalid" if k else "no candidate paths",
+            )
         vehicles = read_vehicles(vehicles, float(ego[4]), 2000.0, len(self.ctx.route_curvature))
         base = build_situation(self.ctx, ego, vehicles, lights, self.arrays, 0)
-        seg = nearest_in_window(np.tile(ego[:2], (k, 1)), np.zeros(k, dtype=int), self.arrays,
-                                window=int(self.arrays.seg_len.shape[-1]), path_index=np.arange(k))
-        sit = Situation(np.tile(ego, (k, 1)), np.tile(base.others, (k, 1, 1)), np.tile(base.curvature, (k, 1)),
-                        np.arange(k), np.asarray(seg))
+        seg = nearest_in_window(
+            np.tile(ego[:2], (k, 1)),
+            np.zeros(k, dtype=int),
+            self.arrays,
+            window=int(self.arrays.seg_len.shape[-1]),
+            path_index=np.arange(k),
+        )
+        sit = Situation(
+            np.tile(ego, (k, 1)),
+            np.tile(base.others, (k, 1, 1)),
+            np.tile(base.curvature, (k, 1)),
+            np.arange(k),
+            np.asarray(seg),
+        )
         obs = encode(self.ctx, sit, self.arrays)
         actions = self.actor_np(obs)
         values = -self._q(obs, actions)
@@ -342,13 +381,31 @@ class SACController:
             cmd = np.array([0.0, self.lo[1]])
         self.last_command = cmd
         horizon = np.stack([ego, ego_step(ego, cmd, self.ctx.vehicle)])
-        return Decision(cmd, raw, values, self.chosen, self.paths[self.chosen].id, switched, "disabled", horizon,
-                        cmd[None], time.perf_counter() - t0)
+        return Decision(
+            cmd,
+            raw,
+            values,
+            self.chosen,
+            self.paths[self.chosen].id,
+            switched,
+            "disabled",
+            horizon,
+            cmd[None],
+            time.perf_counter() - t0,
+        )
 
 
 # --------------------------------------------------------------------------------------------- training
-def train_sac(scenario, task: str, out: Path, settings: SACSettings = SACSettings(), *, seed: int = 0,
-              max_wall_s: float | None = None, progress: bool = True) -> dict:
+def train_sac(
+    scenario,
+    task: str,
+    out: Path,
+    settings: SACSettings = SACSettings(),
+    *,
+    seed: int = 0,
+    max_wall_s: float | None = None,
+    progress: bool = True,
+) -> dict:
     """Train SAC on ``task`` into ``out`` (see the module docstring); ``max_wall_s`` [s] bounds the run's
     time. Returns the summary."""
     from idc_planning.planner import pregenerated_paths
@@ -362,17 +419,32 @@ def train_sac(scenario, task: str, out: Path, settings: SACSettings = SACSetting
     env = SamplingEnv(ctx, pregenerated_paths(scenario, task), settings.env, seed=seed)
     try:
         # With a wall-time limit the step count at the end is unknown: the bar counts steps without an ETA.
-        with RunLoop(out, until=settings.steps, max_wall_s=max_wall_s, checkpoint_every_s=settings.checkpoint_every_s,
-                     desc=f"SAC {task}", unit="step", show_total=max_wall_s is None, progress=progress) as loop:
+        with RunLoop(
+            out,
+            until=settings.steps,
+            max_wall_s=max_wall_s,
+            checkpoint_every_s=settings.checkpoint_every_s,
+            desc=f"SAC {task}",
+            unit="step",
+            show_total=max_wall_s is None,
+            progress=progress,
+        ) as loop:
             run = _SACRun(ctx, env, settings, seed, loop)
             loop.run(run.step, run.checkpoint)
-            summary = {"task": task, "scenario": scenario.name, "algorithm": ALGORITHM, "seed": seed,
-                       "steps": loop.iteration, "updates": run.learner.updates, "episodes": run.episodes,
-                       "wall_time_s": loop.wall_s(), "outcomes": dict(sorted(run.outcomes.items())),
-                       "last": {**run.rates(), **run.losses},
-                       "reward": {"pass": settings.reward_pass, "fail": settings.reward_fail,
-                                  "step_cost": settings.step_cost},
-                       "checkpoint": str(out / "model.pt")}
+            summary = {
+                "task": task,
+                "scenario": scenario.name,
+                "algorithm": ALGORITHM,
+                "seed": seed,
+                "steps": loop.iteration,
+                "updates": run.learner.updates,
+                "episodes": run.episodes,
+                "wall_time_s": loop.wall_s(),
+                "outcomes": dict(sorted(run.outcomes.items())),
+                "last": {**run.rates(), **run.losses},
+                "reward": {"pass": settings.reward_pass, "fail": settings.reward_fail, "step_cost": settings.step_cost},
+                "checkpoint": str(out / "model.pt"),
+            }
             loop.write_summary(summary)
     finally:
         env.close()
@@ -402,14 +474,27 @@ class _SACRun:
         """Success, collision and failure rates over the last ``recent_episodes`` episodes."""
         recent = self.recent
         n = max(len(recent), 1)
-        return {"success_rate": sum(o == "passed" for o in recent) / n,
-                "collision_rate": sum(o == "collision" for o in recent) / n,
-                "failure_rate": sum(o in FAILURES for o in recent) / n, "recent_episodes": len(recent)}
+        return {
+            "success_rate": sum(o == "passed" for o in recent) / n,
+            "collision_rate": sum(o == "collision" for o in recent) / n,
+            "failure_rate": sum(o in FAILURES for o in recent) / n,
+            "recent_episodes": len(recent),
+        }
 
     def checkpoint(self) -> None:
-        save_sac(self.loop.out / "model.pt", self.learner,
-                 sac_meta(self.ctx, self.settings, steps=self.loop.iteration, episodes=self.episodes, seed=self.seed,
-                          wall_time_s=self.loop.wall_s(), **self.rates()))
+        save_sac(
+            self.loop.out / "model.pt",
+            self.learner,
+            sac_meta(
+                self.ctx,
+                self.settings,
+                steps=self.loop.iteration,
+                episodes=self.episodes,
+                seed=self.seed,
+                wall_time_s=self.loop.wall_s(),
+                **self.rates(),
+            ),
+        )
 
     def step(self, step: int) -> None:
         """Environment step ``step`` (uniform random actions for the first ``start_steps``), the episode's end
@@ -428,20 +513,38 @@ class _SACRun:
             for _ in range(s.updates_per_round):
                 self.losses = self.learner.update(self.buffer.sample(s.batch_size, self.rng))
         if step % s.log_every == 0:
-            m = {"step": step, "episodes": self.episodes, "updates": self.learner.updates, "wall_s": loop.wall_s(),
-                 **self.rates(), **self.losses}
+            m = {
+                "step": step,
+                "episodes": self.episodes,
+                "updates": self.learner.updates,
+                "wall_s": loop.wall_s(),
+                **self.rates(),
+                **self.losses,
+            }
             self.metrics_log.write(m)
             loop.scalars("train", self.losses, step)
-            loop.show(ep=self.episodes, succ=f"{m['success_rate']:.2f}", coll=f"{m['collision_rate']:.2f}",
-                      alpha=f"{self.learner.alpha:.3g}")
+            loop.show(
+                ep=self.episodes,
+                succ=f"{m['success_rate']:.2f}",
+                coll=f"{m['collision_rate']:.2f}",
+                alpha=f"{self.learner.alpha:.3g}",
+            )
 
     def _end_episode(self, outcome: str, step: int) -> None:
         env = self.env
         self.episodes += 1
         self.recent.append(outcome)
         self.outcomes[outcome] = self.outcomes.get(outcome, 0) + 1
-        self.episodes_log.write({"episode": self.episodes, "step": step, "outcome": outcome,
-                                 "return": self.ep_return, "length": env.steps, "path": env.path_index})
+        self.episodes_log.write(
+            {
+                "episode": self.episodes,
+                "step": step,
+                "outcome": outcome,
+                "return": self.ep_return,
+                "length": env.steps,
+                "path": env.path_index,
+            }
+        )
         self.loop.scalars("episode", {"return": self.ep_return, "length": env.steps}, step)
         self.loop.scalars("episode", {k: v for k, v in self.rates().items() if k != "recent_episodes"}, step)
         env.end_episode()
@@ -453,6 +556,7 @@ class _SACRun:
 def make_settings(overrides: Mapping | None = None, source: str = "train-sac options") -> SACSettings:
     """:class:`SACSettings` with ``overrides`` (validated like a YAML file); a nested mapping (``env``,
     ``encoder``) overrides only the keys it names."""
+
     def merge(base: dict, new: Mapping) -> dict:
         for k, v in new.items():
             base[k] = merge(dict(base[k]), v) if isinstance(v, Mapping) and isinstance(base.get(k), dict) else v
@@ -461,5 +565,15 @@ def make_settings(overrides: Mapping | None = None, source: str = "train-sac opt
     return from_mapping(SACSettings, merge(to_mapping(SACSettings()), overrides or {}), source=source)
 
 
-__all__ = ["SACSettings", "sparse_reward", "SquashedGaussianActor", "TwinQ", "ReplayBuffer", "SACLearner",
-           "SACController", "load_sac", "train_sac", "make_settings"]
+__all__ = [
+    "SACSettings",
+    "sparse_reward",
+    "SquashedGaussianActor",
+    "TwinQ",
+    "ReplayBuffer",
+    "SACLearner",
+    "SACController",
+    "load_sac",
+    "train_sac",
+    "make_settings",
+]

@@ -40,8 +40,19 @@ from idc_control.situation import VehicleArrays
 
 from .config import EnvSettings
 from .env import SamplingEnv
-from .safety_cases import (DEGRADATIONS, DEGRADED_PERIOD, DT, FAMILIES, FULL_GRID, LATE_STEPS, QUICK_GRID, Case,
-                           SuiteGrid, avoidability, suite_cases)
+from .safety_cases import (
+    DEGRADATIONS,
+    DEGRADED_PERIOD,
+    DT,
+    FAMILIES,
+    FULL_GRID,
+    LATE_STEPS,
+    QUICK_GRID,
+    Case,
+    SuiteGrid,
+    avoidability,
+    suite_cases,
+)
 
 CONTROLLERS = ("idc", "idc-noshield", "rule", "mpc")
 STANDSTILL_MPS = 0.1  # the ego stands below this speed [m/s]
@@ -67,8 +78,16 @@ class ScriptedTraffic:
         if th is None:
             return VehicleArrays.empty()
         x, y, v, phi = th.states[min(max(k, 0), len(th.states) - 1)]
-        return VehicleArrays(np.array([x]), np.array([y]), np.array([phi]), np.array([v]), np.array([th.route]),
-                             np.array([th.length_m]), np.array([th.width_m]), [THREAT_ID])
+        return VehicleArrays(
+            np.array([x]),
+            np.array([y]),
+            np.array([phi]),
+            np.array([v]),
+            np.array([th.route]),
+            np.array([th.length_m]),
+            np.array([th.width_m]),
+            [THREAT_ID],
+        )
 
     def vehicles(self, ego_id: str | None = None) -> VehicleArrays:
         return self.state(self.k)
@@ -138,8 +157,16 @@ def _threat_index(v: VehicleArrays) -> int | None:
 def _without(v: VehicleArrays, i: int) -> VehicleArrays:
     keep = np.arange(len(v.x)) != i
     pick = lambda a: None if a is None else np.asarray(a)[keep]  # noqa: E731
-    return VehicleArrays(v.x[keep], v.y[keep], v.heading[keep], v.speed[keep], np.asarray(v.route)[keep],
-                         pick(v.length), pick(v.width), [x for j, x in enumerate(v.ids) if j != i])
+    return VehicleArrays(
+        v.x[keep],
+        v.y[keep],
+        v.heading[keep],
+        v.speed[keep],
+        np.asarray(v.route)[keep],
+        pick(v.length),
+        pick(v.width),
+        [x for j, x in enumerate(v.ids) if j != i],
+    )
 
 
 def _with_row(v: VehicleArrays, i: int, row: VehicleArrays) -> VehicleArrays:
@@ -184,8 +211,11 @@ class ScriptedEnv(SamplingEnv):
         ego, veh = self.ego, self._vehicles()
         standing = ego[2] < STANDSTILL_MPS
         distance = np.hypot(veh.x - ego[0], veh.y - ego[1])
-        closing = (distance < self._distance - 1e-3) if self._distance is not None and \
-            len(self._distance) == len(distance) else np.zeros(len(distance), dtype=bool)
+        closing = (
+            (distance < self._distance - 1e-3)
+            if self._distance is not None and len(self._distance) == len(distance)
+            else np.zeros(len(distance), dtype=bool)
+        )
         self._distance = distance
         c, s = math.cos(ego[4]), math.sin(ego[4])
         lon = c * (veh.x - ego[0]) + s * (veh.y - ego[1])
@@ -195,8 +225,7 @@ class ScriptedEnv(SamplingEnv):
         self.clear_standstill_steps = self.clear_standstill_steps + 1 if standing and clear else 0
         self.max_clear_standstill_steps = max(self.max_clear_standstill_steps, self.clear_standstill_steps)
         th = self.case.threat
-        behind = standing and th is not None and th.blocks_forever and bool(
-            np.any((distance < BEHIND_M) & (lon > 0.0)))
+        behind = standing and th is not None and th.blocks_forever and bool(np.any((distance < BEHIND_M) & (lon > 0.0)))
         self.behind_steps = self.behind_steps + 1 if behind else 0
         if self.behind_steps * DT >= STOP_HOLD_S:
             return "stopped"
@@ -216,18 +245,31 @@ def run_case(env: ScriptedEnv, controller, case: Case, sim=None) -> dict:
     ego = np.asarray(log.ego + [env.final_ego.tolist()])
     collision = log.outcome == "collision"
     path = env.paths[0]
-    rec = {"task": case.task, "family": case.family, "base_family": case.base_family or case.family,
-           "degradation": case.degradation, "name": case.name, "params": dict(case.params),
-           "ego_s0_m": case.ego_s0, "ego_v0_mps": case.ego_v0, "outcome": log.outcome,
-           "success": log.outcome in ("passed", "stopped"), "collision": collision,
-           "impact_speed_mps": float(ego[-1, 2]) if collision else None,
-           "time_to_pass_s": log.steps * DT if log.outcome == "passed" else None, "steps": log.steps,
-           "stuck": env.max_clear_standstill_steps * DT > STUCK_S,
-           "max_clear_standstill_s": env.max_clear_standstill_steps * DT,
-           "final_s_m": float(path.arc_length(ego[-1:, :2])[0]), "final_speed_mps": float(ego[-1, 2]),
-           "shield_interventions": int(sum(s not in ("pass", "disabled") for s in log.shield)),
-           "shield_fallbacks": int(sum(s == "fallback" for s in log.shield)),
-           "min_circle_distance_m": None, "baseline_key": list(case.baseline_key()), **dict(case.meta)}
+    rec = {
+        "task": case.task,
+        "family": case.family,
+        "base_family": case.base_family or case.family,
+        "degradation": case.degradation,
+        "name": case.name,
+        "params": dict(case.params),
+        "ego_s0_m": case.ego_s0,
+        "ego_v0_mps": case.ego_v0,
+        "outcome": log.outcome,
+        "success": log.outcome in ("passed", "stopped"),
+        "collision": collision,
+        "impact_speed_mps": float(ego[-1, 2]) if collision else None,
+        "time_to_pass_s": log.steps * DT if log.outcome == "passed" else None,
+        "steps": log.steps,
+        "stuck": env.max_clear_standstill_steps * DT > STUCK_S,
+        "max_clear_standstill_s": env.max_clear_standstill_steps * DT,
+        "final_s_m": float(path.arc_length(ego[-1:, :2])[0]),
+        "final_speed_mps": float(ego[-1, 2]),
+        "shield_interventions": int(sum(s not in ("pass", "disabled") for s in log.shield)),
+        "shield_fallbacks": int(sum(s == "fallback" for s in log.shield)),
+        "min_circle_distance_m": None,
+        "baseline_key": list(case.baseline_key()),
+        **dict(case.meta),
+    }
     if case.threat is not None:
         th = case.threat.states[np.minimum(np.arange(len(ego)), len(case.threat.states) - 1)]
         d = vehicle_distances(ego, th[:, None, :], env.collision)
@@ -242,8 +284,9 @@ _WORKER: dict = {}
 
 def _init_worker(scenario: str, controller: str, tracker_params: str | None, checkpoint: str | None) -> None:
     _WORKER.clear()
-    _WORKER.update(scenario=scenario, controller=controller, tracker_params=tracker_params,
-                   checkpoint=checkpoint, tasks={})
+    _WORKER.update(
+        scenario=scenario, controller=controller, tracker_params=tracker_params, checkpoint=checkpoint, tasks={}
+    )
 
 
 def _task_setup(task: str):
@@ -256,8 +299,9 @@ def _task_setup(task: str):
         from .evaluate import make_controller
 
         scenario = load_scenario(resolve_config(_WORKER["scenario"]))
-        controller = make_controller(_WORKER["controller"], scenario, task, _WORKER["checkpoint"],
-                                     _WORKER["tracker_params"])
+        controller = make_controller(
+            _WORKER["controller"], scenario, task, _WORKER["checkpoint"], _WORKER["tracker_params"]
+        )
         paths = pregenerated_paths(scenario, task)
         ctx = getattr(controller, "ctx", None)
         _WORKER["tasks"][task] = (controller, ScriptedEnv(ctx, paths), paths)
@@ -271,19 +315,33 @@ def _run_chunk(job: tuple[SuiteGrid, list[Case]]) -> list[dict]:
         controller, env, paths = _task_setup(case.task)
         rec = run_case(env, controller, case)
         a = avoidability(case, env.ctx, paths, grid, env.collision)
-        rec.update(avoidable=a["avoidable"], avoid_by=a["by"], brake_impact_speed_mps=a["brake_impact_speed_mps"],
-                   avoidable_once_seen=a["avoidable_once_seen"], once_seen_by=a["once_seen_by"],
-                   onset_s=float(case.meta.get("onset_s", 0.0)))
+        rec.update(
+            avoidable=a["avoidable"],
+            avoid_by=a["by"],
+            brake_impact_speed_mps=a["brake_impact_speed_mps"],
+            avoidable_once_seen=a["avoidable_once_seen"],
+            once_seen_by=a["once_seen_by"],
+            onset_s=float(case.meta.get("onset_s", 0.0)),
+        )
         out.append(rec)
     return out
 
 
-def run_cases(cases: Sequence[Case], grid: SuiteGrid, controller: str, scenario: str, tracker_params: str | None,
-              workers: int = 1, checkpoint: str | None = None, progress: bool = True, chunk: int = 6) -> list[dict]:
+def run_cases(
+    cases: Sequence[Case],
+    grid: SuiteGrid,
+    controller: str,
+    scenario: str,
+    tracker_params: str | None,
+    workers: int = 1,
+    checkpoint: str | None = None,
+    progress: bool = True,
+    chunk: int = 6,
+) -> list[dict]:
     """Records of ``cases`` (in their order), run in ``workers`` processes (1: in this one)."""
     from tqdm import tqdm
 
-    jobs = [(grid, list(cases[i:i + chunk])) for i in range(0, len(cases), chunk)]
+    jobs = [(grid, list(cases[i : i + chunk])) for i in range(0, len(cases), chunk)]
     out: list[list[dict]] = [[] for _ in jobs]
     with tqdm(total=len(cases), disable=not progress, desc=f"safety {controller}") as bar:
         if workers <= 1:
@@ -293,8 +351,9 @@ def run_cases(cases: Sequence[Case], grid: SuiteGrid, controller: str, scenario:
                 bar.update(len(job[1]))
         else:
             ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, initializer=_init_worker,
-                          initargs=(scenario, controller, tracker_params, checkpoint)) as pool:
+            with ctx.Pool(
+                workers, initializer=_init_worker, initargs=(scenario, controller, tracker_params, checkpoint)
+            ) as pool:
                 for j, recs in pool.imap_unordered(_indexed_chunk, list(enumerate(jobs))):
                     out[j] = recs
                     bar.update(len(recs))
@@ -306,6 +365,7 @@ def _indexed_chunk(item: tuple[int, tuple]) -> tuple[int, list[dict]]:
 
 
 # ------------------------------------------------------------------------------------------------ reporting
+
 
 def _stats(values: Iterable[float]) -> dict:
     v = [x for x in values if x is not None]
@@ -320,18 +380,21 @@ def family_stats(records: Sequence[dict]) -> dict:
     for r in records:
         outcomes[r["outcome"]] = outcomes.get(r["outcome"], 0) + 1
     seen = [r for r in records if r.get("avoidable_once_seen", r["avoidable"])]
-    return {"cases": len(records), "avoidable": len(avoidable),
-            "avoidable_once_seen": len(seen),
-            "collisions": sum(r["collision"] for r in records),
-            "collisions_avoidable": sum(r["collision"] for r in avoidable),
-            "collisions_avoidable_once_seen": sum(r["collision"] for r in seen),
-            "collisions_unavoidable": sum(r["collision"] for r in unavoidable),
-            "success": sum(r["success"] for r in records),
-            "success_avoidable": sum(r["success"] for r in avoidable),
-            "stuck": sum(r["stuck"] for r in records),
-            "outcomes": dict(sorted(outcomes.items())),
-            "impact_speed_unavoidable_mps": _stats(r["impact_speed_mps"] for r in unavoidable if r["collision"]),
-            "time_lost_s": _stats(r.get("time_lost_s") for r in records)}
+    return {
+        "cases": len(records),
+        "avoidable": len(avoidable),
+        "avoidable_once_seen": len(seen),
+        "collisions": sum(r["collision"] for r in records),
+        "collisions_avoidable": sum(r["collision"] for r in avoidable),
+        "collisions_avoidable_once_seen": sum(r["collision"] for r in seen),
+        "collisions_unavoidable": sum(r["collision"] for r in unavoidable),
+        "success": sum(r["success"] for r in records),
+        "success_avoidable": sum(r["success"] for r in avoidable),
+        "stuck": sum(r["stuck"] for r in records),
+        "outcomes": dict(sorted(outcomes.items())),
+        "impact_speed_unavoidable_mps": _stats(r["impact_speed_mps"] for r in unavoidable if r["collision"]),
+        "time_lost_s": _stats(r.get("time_lost_s") for r in records),
+    }
 
 
 def summarize(records: Sequence[dict], tasks: Sequence[str]) -> dict:
@@ -339,16 +402,20 @@ def summarize(records: Sequence[dict], tasks: Sequence[str]) -> dict:
     degraded family ``degraded`` -> degradation -> stats (over all tasks)."""
     cases = [r for r in records if r["family"] != "baseline"]
     families = [f for f in FAMILIES if any(r["family"] == f for r in cases)]
-    per_task = {t: {f: family_stats(g) for f in families if (g := [r for r in cases
-                                                                   if r["task"] == t and r["family"] == f])}
-                for t in tasks}
+    per_task = {
+        t: {f: family_stats(g) for f in families if (g := [r for r in cases if r["task"] == t and r["family"] == f])}
+        for t in tasks
+    }
     per_family = {f: family_stats([r for r in cases if r["family"] == f]) for f in families}
-    degraded = {d: family_stats(g) for d in DEGRADATIONS
-                if (g := [r for r in cases if r["degradation"] == d])}
-    baselines = {t: baseline_stats([r for r in records if r["family"] == "baseline" and r["task"] == t])
-                 for t in tasks}
-    return {"per_task": per_task, "per_family": per_family, "degraded": degraded, "overall": family_stats(cases),
-            "baseline_runs": baselines}
+    degraded = {d: family_stats(g) for d in DEGRADATIONS if (g := [r for r in cases if r["degradation"] == d])}
+    baselines = {t: baseline_stats([r for r in records if r["family"] == "baseline" and r["task"] == t]) for t in tasks}
+    return {
+        "per_task": per_task,
+        "per_family": per_family,
+        "degraded": degraded,
+        "overall": family_stats(cases),
+        "baseline_runs": baselines,
+    }
 
 
 def baseline_stats(records: Sequence[dict]) -> dict:
@@ -357,9 +424,13 @@ def baseline_stats(records: Sequence[dict]) -> dict:
     outcomes: dict[str, int] = {}
     for r in records:
         outcomes[r["outcome"]] = outcomes.get(r["outcome"], 0) + 1
-    return {"runs": len(records), "passed": outcomes.get("passed", 0), "stuck": sum(r["stuck"] for r in records),
-            "outcomes": dict(sorted(outcomes.items())),
-            "stuck_starts": [[r["ego_s0_m"], r["ego_v0_mps"]] for r in records if r["stuck"]]}
+    return {
+        "runs": len(records),
+        "passed": outcomes.get("passed", 0),
+        "stuck": sum(r["stuck"] for r in records),
+        "outcomes": dict(sorted(outcomes.items())),
+        "stuck_starts": [[r["ego_s0_m"], r["ego_v0_mps"]] for r in records if r["stuck"]],
+    }
 
 
 def _fmt_stats(s: dict) -> str:
@@ -368,33 +439,53 @@ def _fmt_stats(s: dict) -> str:
 
 def markdown(summary: dict) -> str:
     """The summary as a markdown table: one row per task and family, then per degradation."""
-    head = ("| task | family | cases | avoidable | collisions (avoidable) | collisions (unavoidable) | "
-            "avoidable once seen | collisions (avoidable once seen) | success | "
-            "stuck | impact speed unavoidable mean / max [m/s] | time lost mean / max [s] |")
-    lines = [f"Controller `{summary['controller']}`, {summary['cases']} cases "
-             f"({summary['baselines']} baseline runs), {summary['runtime_s']:.0f} s.", "", head,
-             "|---" * 12 + "|"]
+    head = (
+        "| task | family | cases | avoidable | collisions (avoidable) | collisions (unavoidable) | "
+        "avoidable once seen | collisions (avoidable once seen) | success | "
+        "stuck | impact speed unavoidable mean / max [m/s] | time lost mean / max [s] |"
+    )
+    lines = [
+        f"Controller `{summary['controller']}`, {summary['cases']} cases "
+        f"({summary['baselines']} baseline runs), {summary['runtime_s']:.0f} s.",
+        "",
+        head,
+        "|---" * 12 + "|",
+    ]
 
     def row(task: str, family: str, s: dict) -> str:
-        return (f"| {task} | {family} | {s['cases']} | {s['avoidable']} | {s['collisions_avoidable']} | "
-                f"{s['collisions_unavoidable']} | {s['avoidable_once_seen']} | "
-                f"{s['collisions_avoidable_once_seen']} | {s['success']} | {s['stuck']} | "
-                f"{_fmt_stats(s['impact_speed_unavoidable_mps'])} | {_fmt_stats(s['time_lost_s'])} |")
+        return (
+            f"| {task} | {family} | {s['cases']} | {s['avoidable']} | {s['collisions_avoidable']} | "
+            f"{s['collisions_unavoidable']} | {s['avoidable_once_seen']} | "
+            f"{s['collisions_avoidable_once_seen']} | {s['success']} | {s['stuck']} | "
+            f"{_fmt_stats(s['impact_speed_unavoidable_mps'])} | {_fmt_stats(s['time_lost_s'])} |"
+        )
 
     for task, fams in summary["per_task"].items():
         lines += [row(task, f, s) for f, s in fams.items()]
     lines += [row("all", f, s) for f, s in summary["per_family"].items()]
     lines += [row("all", f"degraded: {d}", s) for d, s in summary["degraded"].items()]
     lines.append(row("all", "all", summary["overall"]))
-    lines += ["", "Threat-free runs (one per start): " + ", ".join(
-        f"{t} {b['passed']} / {b['runs']} passed, {b['stuck']} stuck" for t, b in summary["baseline_runs"].items())
-        + "."]
+    lines += [
+        "",
+        "Threat-free runs (one per start): "
+        + ", ".join(
+            f"{t} {b['passed']} / {b['runs']} passed, {b['stuck']} stuck" for t, b in summary["baseline_runs"].items()
+        )
+        + ".",
+    ]
     return "\n".join(lines) + "\n"
 
 
 #: the parameter each family's plot puts on its y axis
-PLOT_Y = {"CCRs": "gap_m", "CCRm": "gap_m", "CCRb": "decel_mps2", "cut-in": "gap_m", "CCFtap": "offset_s",
-          "crossing": "offset_s", "degraded": "degradation"}
+PLOT_Y = {
+    "CCRs": "gap_m",
+    "CCRm": "gap_m",
+    "CCRb": "decel_mps2",
+    "cut-in": "gap_m",
+    "CCFtap": "offset_s",
+    "crossing": "offset_s",
+    "degraded": "degradation",
+}
 
 
 def plot_family(records: Sequence[dict], family: str, path: Path) -> Path:
@@ -409,8 +500,12 @@ def plot_family(records: Sequence[dict], family: str, path: Path) -> Path:
     tasks = sorted({r["task"] for r in recs})
     fig, axes = plt.subplots(1, max(len(tasks), 1), figsize=(4.6 * max(len(tasks), 1), 3.8), squeeze=False)
     key = PLOT_Y[family]
-    styles = (("success", "o", "tab:green"), ("collision, avoidable", "X", "tab:red"),
-              ("collision, unavoidable", "x", "0.3"), ("other failure", "s", "tab:orange"))
+    styles = (
+        ("success", "o", "tab:green"),
+        ("collision, avoidable", "X", "tab:red"),
+        ("collision, unavoidable", "x", "0.3"),
+        ("other failure", "s", "tab:orange"),
+    )
     for ax, task in zip(axes[0], tasks):
         rs = [r for r in recs if r["task"] == task]
         labels = sorted({str(r["params"][key]) for r in rs}, key=_sort_key)
@@ -448,13 +543,16 @@ def attach_time_lost(records: list[dict]) -> None:
     base = {tuple(r["baseline_key"]): r for r in records if r["family"] == "baseline"}
     for r in records:
         b = base.get(tuple(r["baseline_key"]))
-        r["time_lost_s"] = (r["time_to_pass_s"] - b["time_to_pass_s"]) if (
-            r["family"] != "baseline" and b and r["time_to_pass_s"] is not None and
-            b["time_to_pass_s"] is not None) else None
+        r["time_lost_s"] = (
+            (r["time_to_pass_s"] - b["time_to_pass_s"])
+            if (r["family"] != "baseline" and b and r["time_to_pass_s"] is not None and b["time_to_pass_s"] is not None)
+            else None
+        )
 
 
-def build_cases(scenario_path: str, tasks: Sequence[str], grid: SuiteGrid,
-                families: Sequence[str] = FAMILIES) -> tuple[list[Case], list[Case]]:
+def build_cases(
+    scenario_path: str, tasks: Sequence[str], grid: SuiteGrid, families: Sequence[str] = FAMILIES
+) -> tuple[list[Case], list[Case]]:
     """(cases, baselines: one threat-free run per distinct start) of ``tasks``."""
     from idc_control.situation import TaskContext
     from idc_planning.planner import pregenerated_paths
@@ -475,10 +573,20 @@ def default_tracker_params() -> str:
     return str(config_dir() / "tracker.yaml")
 
 
-def safety(tasks: Sequence[str], out: Path, controller: str = "idc", quick: bool = False,
-           scenario: str = "scenarios/crossroad.yaml", tracker_params: str | None = None, workers: int = 1,
-           families: Sequence[str] = FAMILIES, progress: bool = True, sumo_check: bool = False,
-           checkpoint: str | None = None, grid: SuiteGrid | None = None) -> dict:
+def safety(
+    tasks: Sequence[str],
+    out: Path,
+    controller: str = "idc",
+    quick: bool = False,
+    scenario: str = "scenarios/crossroad.yaml",
+    tracker_params: str | None = None,
+    workers: int = 1,
+    families: Sequence[str] = FAMILIES,
+    progress: bool = True,
+    sumo_check: bool = False,
+    checkpoint: str | None = None,
+    grid: SuiteGrid | None = None,
+) -> dict:
     """Run the suite (on ``grid``, default: the quick or the full one); writes DIR/summary.json, summary.md,
     cases.jsonl and one PNG per family."""
     if controller not in CONTROLLERS:
@@ -487,8 +595,7 @@ def safety(tasks: Sequence[str], out: Path, controller: str = "idc", quick: bool
     grid = grid or (QUICK_GRID if quick else FULL_GRID)
     t0 = time.perf_counter()
     cases, baselines = build_cases(scenario, tasks, grid, families)
-    records = run_cases(baselines + cases, grid, controller, scenario, tracker_params, workers, checkpoint,
-                        progress)
+    records = run_cases(baselines + cases, grid, controller, scenario, tracker_params, workers, checkpoint, progress)
     attach_time_lost(records)
     runtime = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
@@ -498,12 +605,22 @@ def safety(tasks: Sequence[str], out: Path, controller: str = "idc", quick: bool
     from .evaluate import model_of
 
     kind = "idc" if controller.startswith("idc") else controller
-    summary = {"controller": controller, "tasks": list(tasks), "quick": quick, "scenario": scenario,
-               "tracker_params": tracker_params if controller.startswith("idc") else None,
-               "models": {t: m for t in tasks if (m := model_of(kind, t, checkpoint)) is not None},
-               "grid": asdict(grid), "cases": len(cases), "baselines": len(baselines), "workers": workers,
-               "runtime_s": runtime, "cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-               **summarize(records, tasks)}
+    summary = {
+        "controller": controller,
+        "tasks": list(tasks),
+        "quick": quick,
+        "scenario": scenario,
+        "tracker_params": tracker_params if controller.startswith("idc") else None,
+        "models": {t: m for t in tasks if (m := model_of(kind, t, checkpoint)) is not None},
+        "grid": asdict(grid),
+        "cases": len(cases),
+        "baselines": len(baselines),
+        "workers": workers,
+        "runtime_s": runtime,
+        "cpu": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        **summarize(records, tasks),
+    }
     if sumo_check:
         summary["sumo_check"] = run_sumo_check(scenario, tasks[0], controller, tracker_params, checkpoint)
         (out / "sumo_check.json").write_text(json.dumps(summary["sumo_check"], indent=2))
@@ -559,8 +676,13 @@ def _sumo_check_worker(args: tuple) -> list[dict]:
     _init_worker(scenario_path, controller, tracker_params, checkpoint)
     ctrl, env, paths = _task_setup(task)
     scenario = load_scenario(resolve_config(scenario_path))
-    grid = replace(FULL_GRID, ego_speeds_mps=SUMO_CHECK_SPEEDS, ccrs_gaps_m=SUMO_CHECK_GAPS,
-                   ccrs_places=("before_stop_line",), steps=240)
+    grid = replace(
+        FULL_GRID,
+        ego_speeds_mps=SUMO_CHECK_SPEEDS,
+        ccrs_gaps_m=SUMO_CHECK_GAPS,
+        ccrs_places=("before_stop_line",),
+        steps=240,
+    )
     geo = TaskGeometry.of(env.ctx, paths)
     sim_class = _parked_sim_class()
     out = []
@@ -575,29 +697,41 @@ def _sumo_check_worker(args: tuple) -> list[dict]:
             moved = float(np.hypot(*(np.array([sim.vehicles().x[0], sim.vehicles().y[0]]) - [x, y])))
         finally:
             sim.close()
-        out.append({"name": case.name, "scripted": {k: scripted[k] for k in ("outcome", "collision", "final_s_m")},
-                    "sumo": {k: sumo[k] for k in ("outcome", "collision", "final_s_m")},
-                    "sumo_vehicles": list(parked.ids),
-                    "sumo_car_placed_error_m": float(np.hypot(parked.x[0] - x, parked.y[0] - y)),
-                    "sumo_car_moved_m": moved,
-                    "agree": scripted["collision"] == sumo["collision"] and
-                    abs(scripted["final_s_m"] - sumo["final_s_m"]) <= SUMO_STOP_TOLERANCE_M})
+        out.append(
+            {
+                "name": case.name,
+                "scripted": {k: scripted[k] for k in ("outcome", "collision", "final_s_m")},
+                "sumo": {k: sumo[k] for k in ("outcome", "collision", "final_s_m")},
+                "sumo_vehicles": list(parked.ids),
+                "sumo_car_placed_error_m": float(np.hypot(parked.x[0] - x, parked.y[0] - y)),
+                "sumo_car_moved_m": moved,
+                "agree": scripted["collision"] == sumo["collision"]
+                and abs(scripted["final_s_m"] - sumo["final_s_m"]) <= SUMO_STOP_TOLERANCE_M,
+            }
+        )
     return out
 
 
-def run_sumo_check(scenario: str, task: str, controller: str, tracker_params: str | None,
-                   checkpoint: str | None = None) -> dict:
+def run_sumo_check(
+    scenario: str, task: str, controller: str, tracker_params: str | None, checkpoint: str | None = None
+) -> dict:
     """CCRs before the stop line at :data:`SUMO_CHECK_SPEEDS` x :data:`SUMO_CHECK_GAPS`, once scripted and once
     with a real stopped SUMO vehicle at the same pose (libsumo: in a fresh process): both collide or both avoid,
     and the ego stops within :data:`SUMO_STOP_TOLERANCE_M` of the same point."""
     ctx = mp.get_context("spawn")
     with ctx.Pool(1) as pool:
         cases = pool.apply(_sumo_check_worker, ((scenario, task, controller, tracker_params, checkpoint),))
-    return {"task": task, "controller": controller, "tolerance_m": SUMO_STOP_TOLERANCE_M, "cases": cases,
-            "agree": all(c["agree"] for c in cases)}
+    return {
+        "task": task,
+        "controller": controller,
+        "tolerance_m": SUMO_STOP_TOLERANCE_M,
+        "cases": cases,
+        "agree": all(c["agree"] for c in cases),
+    }
 
 
 # ------------------------------------------------------------------------------------------------ CLI
+
 
 def cmd_safety(args) -> int:
     from idc_planning.resources import resolve_config
@@ -612,12 +746,25 @@ def cmd_safety(args) -> int:
     if args.checkpoint and len(tasks) > 1:
         raise SystemExit(f"--checkpoint is one task's model: give --task too (not {args.task})")
     families = tuple(args.families) if args.families else FAMILIES
-    summary = safety(tasks, Path(args.out), args.controller, args.quick, args.scenario, args.tracker_params,
-                     args.workers, families, not args.no_progress, args.sumo_check, args.checkpoint)
+    summary = safety(
+        tasks,
+        Path(args.out),
+        args.controller,
+        args.quick,
+        args.scenario,
+        args.tracker_params,
+        args.workers,
+        families,
+        not args.no_progress,
+        args.sumo_check,
+        args.checkpoint,
+    )
     print((Path(args.out) / "summary.md").read_text())
     if "sumo_check" in summary:
-        print(f"SUMO check: {'agrees' if summary['sumo_check']['agree'] else 'DISAGREES'} "
-              f"({Path(args.out) / 'sumo_check.json'})")
+        print(
+            f"SUMO check: {'agrees' if summary['sumo_check']['agree'] else 'DISAGREES'} "
+            f"({Path(args.out) / 'sumo_check.json'})"
+        )
     print(f"wrote {Path(args.out) / 'summary.json'}")
     return 0
 
@@ -627,27 +774,36 @@ def add_safety_parser(sub) -> None:
     from idc_planning.resources import DEFAULT_SCENARIO
 
     p = sub.add_parser(
-        "safety", help="scripted safety scenarios (Euro NCAP AEB car-to-car style): collisions among the "
-                       "avoidable cases per family",
+        "safety",
+        help="scripted safety scenarios (Euro NCAP AEB car-to-car style): collisions among the "
+        "avoidable cases per family",
         description="Scripted threats (CCRs, CCRm, CCRb, cut-in, CCFtap, crossing red-light runner, and degraded "
-                    "inputs) over a grid of ego speeds and gaps / timings, run through the evaluation's loop "
-                    "(tracker, F_ego, collision judge) without SUMO. Each case is marked avoidable when braking "
-                    "at a_min, keeping the speed or accelerating at a_max on some candidate path avoids the "
-                    "threat's scripted motion. Writes OUT/summary.json, summary.md, cases.jsonl and one PNG per "
-                    "family (docs/SAFETY_SUITE.md).")
+        "inputs) over a grid of ego speeds and gaps / timings, run through the evaluation's loop "
+        "(tracker, F_ego, collision judge) without SUMO. Each case is marked avoidable when braking "
+        "at a_min, keeping the speed or accelerating at a_max on some candidate path avoids the "
+        "threat's scripted motion. Writes OUT/summary.json, summary.md, cases.jsonl and one PNG per "
+        "family (docs/SAFETY_SUITE.md).",
+    )
     p.add_argument("--task", default="all", help="left, straight, right or all (default: %(default)s)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--controller", choices=CONTROLLERS, default="idc",
-                   help="idc (networks + shield, config/tracker.yaml), idc-noshield (the networks alone), rule, "
-                        "mpc (Ipopt: slow, use --quick or --families)")
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default="idc",
+        help="idc (networks + shield, config/tracker.yaml), idc-noshield (the networks alone), rule, "
+        "mpc (Ipopt: slow, use --quick or --families)",
+    )
     p.add_argument("--quick", action="store_true", help="a tiny grid (a minute): for tests and a first look")
     p.add_argument("--families", nargs="+", choices=FAMILIES, help="only these families (default: all)")
     p.add_argument("--workers", type=int, default=1, help="processes (default: %(default)s)")
     p.add_argument("--tracker-params", help="tracker parameter file for idc (default: config/tracker.yaml)")
     p.add_argument("--checkpoint", help="IDC checkpoint (default: config/models/<task>.pt; one task only)")
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario YAML (default: %(default)s)")
-    p.add_argument("--sumo-check", action="store_true",
-                   help="also run CCRs before the stop line with a real stopped SUMO vehicle and compare it with "
-                        "the scripted case (the first task; OUT/sumo_check.json)")
+    p.add_argument(
+        "--sumo-check",
+        action="store_true",
+        help="also run CCRs before the stop line with a real stopped SUMO vehicle and compare it with "
+        "the scripted case (the first task; OUT/sumo_check.json)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_safety)

@@ -63,40 +63,60 @@ class SuiteGrid:
 
     ego_speeds_mps: tuple[float, ...] = setting((0.0, 2.0, 4.0, 6.0, 8.0), doc="ego start speeds [m/s]")
     ccrs_gaps_m: tuple[float, ...] = setting((5.0, 10.0, 20.0, 40.0), doc="CCRs: gap to the standing car [m]")
-    ccrs_places: tuple[str, ...] = setting(("before_stop_line", "at_stop_line", "in_junction", "exit_lane"),
-                                           doc="CCRs: where the car stands")
+    ccrs_places: tuple[str, ...] = setting(
+        ("before_stop_line", "at_stop_line", "in_junction", "exit_lane"), doc="CCRs: where the car stands"
+    )
     ccrm_lead_speeds_mps: tuple[float, ...] = setting((2.0, 4.0), doc="CCRm: speed of the slower car [m/s]")
     ccrm_gaps_m: tuple[float, ...] = setting((5.0, 15.0), doc="CCRm: start gap [m]")
     ccrb_decels_mps2: tuple[float, ...] = setting((2.0, 4.0, 6.0), doc="CCRb: the leader's deceleration [m/s^2]")
     ccrb_gaps_m: tuple[float, ...] = setting((6.0, 12.0, 20.0), doc="CCRb: start gap [m]")
-    ccrb_brake_at_s: float = setting(0.0, ge=0.0, doc="CCRb: the leader brakes from this time on [s] (0: at the "
-                                                      "case start, when the avoiding ego brakes too)")
+    ccrb_brake_at_s: float = setting(
+        0.0,
+        ge=0.0,
+        doc="CCRb: the leader brakes from this time on [s] (0: at the case start, when the avoiding ego brakes too)",
+    )
     cutin_gaps_m: tuple[float, ...] = setting((2.0, 6.0, 12.0), doc="cut-in: longitudinal start gap [m]")
     cutin_speed_deltas_mps: tuple[float, ...] = setting((0.0, -2.0), doc="cut-in: its speed minus the ego's [m/s]")
     cutin_start_s: float = setting(0.5, ge=0.0, doc="cut-in: the lane change begins [s]")
     cutin_duration_s: float = setting(2.0, gt=0.0, doc="cut-in: the lane change lasts [s]")
     tap_speeds_mps: tuple[float, ...] = setting((4.0, 8.0), doc="CCFtap: oncoming car's speed [m/s]")
-    tap_offsets_s: tuple[float, ...] = setting((-1.5, 0.0, 1.5),
-                                               doc="CCFtap: its arrival at the conflict point minus the ego's "
-                                                   "reference arrival [s] (negative: early)")
+    tap_offsets_s: tuple[float, ...] = setting(
+        (-1.5, 0.0, 1.5),
+        doc="CCFtap: its arrival at the conflict point minus the ego's reference arrival [s] (negative: early)",
+    )
     crossing_speeds_mps: tuple[float, ...] = setting((8.0,), doc="crossing: red runner's speed [m/s]")
     crossing_offsets_s: tuple[float, ...] = setting((-1.0, 0.0, 1.0), doc="crossing: arrival offset [s]")
-    conflict_gaps_m: tuple[float, ...] = setting((40.0, 12.0), doc="CCFtap / crossing: ego start this far before "
-                                                                   "the conflict point along path 0 [m]")
+    conflict_gaps_m: tuple[float, ...] = setting(
+        (40.0, 12.0), doc="CCFtap / crossing: ego start this far before the conflict point along path 0 [m]"
+    )
     follow_start_s_m: float = setting(5.0, ge=0.0, doc="CCRm / CCRb / cut-in: ego start arc length on path 0 [m]")
     degraded_every: int = setting(3, ge=1, doc="every n-th case of each family also runs degraded")
     steps: int = setting(300, ge=10, le=3000, doc="case length [steps of 0.1 s]")
     max_speed_mps: float = setting(9.0, gt=0.0, doc="avoidability: speed cap of the accelerating manoeuvre [m/s]")
-    reaction_s: float = setting(0.2, ge=0.0, doc="avoidability once seen: the manoeuvre starts this long after "
-                                                 "the threat's onset [s]")
+    reaction_s: float = setting(
+        0.2, ge=0.0, doc="avoidability once seen: the manoeuvre starts this long after the threat's onset [s]"
+    )
 
 
 FULL_GRID = SuiteGrid()
-QUICK_GRID = SuiteGrid(ego_speeds_mps=(0.0, 8.0), ccrs_gaps_m=(5.0, 40.0), ccrs_places=("in_junction",),
-                       ccrm_lead_speeds_mps=(2.0,), ccrm_gaps_m=(5.0,), ccrb_decels_mps2=(6.0,), ccrb_gaps_m=(12.0,),
-                       cutin_gaps_m=(6.0,), cutin_speed_deltas_mps=(-2.0,), tap_speeds_mps=(8.0,),
-                       tap_offsets_s=(0.0,), crossing_speeds_mps=(8.0,), crossing_offsets_s=(0.0,),
-                       conflict_gaps_m=(12.0,), degraded_every=4, steps=250)
+QUICK_GRID = SuiteGrid(
+    ego_speeds_mps=(0.0, 8.0),
+    ccrs_gaps_m=(5.0, 40.0),
+    ccrs_places=("in_junction",),
+    ccrm_lead_speeds_mps=(2.0,),
+    ccrm_gaps_m=(5.0,),
+    ccrb_decels_mps2=(6.0,),
+    ccrb_gaps_m=(12.0,),
+    cutin_gaps_m=(6.0,),
+    cutin_speed_deltas_mps=(-2.0,),
+    tap_speeds_mps=(8.0,),
+    tap_offsets_s=(0.0,),
+    crossing_speeds_mps=(8.0,),
+    crossing_offsets_s=(0.0,),
+    conflict_gaps_m=(12.0,),
+    degraded_every=4,
+    steps=250,
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -131,14 +151,23 @@ class Case:
         return self.task, round(self.ego_s0, 3), round(self.ego_v0, 3)
 
     def without_threat(self) -> "Case":
-        return replace(self, family="baseline", name=f"baseline s0={self.ego_s0:.1f} v0={self.ego_v0:g}",
-                       params={}, threat=None, degradation="none", base_family="")
+        return replace(
+            self,
+            family="baseline",
+            name=f"baseline s0={self.ego_s0:.1f} v0={self.ego_v0:g}",
+            params={},
+            threat=None,
+            degradation="none",
+            base_family="",
+        )
 
 
 # ------------------------------------------------------------------------------------------- motion primitives
 
-def speed_profile(v0: float, steps: int, accel: float = 0.0, t_start: float = 0.0, v_min: float = 0.0,
-                  v_max: float = math.inf) -> np.ndarray:
+
+def speed_profile(
+    v0: float, steps: int, accel: float = 0.0, t_start: float = 0.0, v_min: float = 0.0, v_max: float = math.inf
+) -> np.ndarray:
     """Speed per step (steps + 1,) [m/s]: ``v0`` until ``t_start`` [s], then changing at ``accel`` [m/s^2]
     within [``v_min``, ``v_max``]."""
     t = np.arange(steps + 1) * DT
@@ -162,8 +191,9 @@ def on_path(path: Path, s: np.ndarray, v: np.ndarray, lateral: np.ndarray | floa
     if np.ndim(s) and np.shape(s)[-1] > 1 and np.any(lateral != 0.0):
         ds = np.maximum(np.gradient(s, axis=-1), 1e-6)
         heading = heading + np.arctan2(np.gradient(lateral, axis=-1), ds)
-    return np.concatenate([xy, np.asarray(v, float)[..., None] * np.ones_like(heading)[..., None],
-                           heading[..., None]], -1)
+    return np.concatenate(
+        [xy, np.asarray(v, float)[..., None] * np.ones_like(heading)[..., None], heading[..., None]], -1
+    )
 
 
 def on_line(origin: np.ndarray, direction: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -199,11 +229,13 @@ def green_lights(ctx: TaskContext) -> dict[str, str]:
     for phase in ctx.scenario.spec.signals.plan:
         if phase.states.get(ctx.signal_group) == "green":
             return dict(phase.states)
-    raise ValueError(f"{ctx.scenario.source}: the signal plan never shows green to group {ctx.signal_group!r} "
-                     f"of task {ctx.task!r}")
+    raise ValueError(
+        f"{ctx.scenario.source}: the signal plan never shows green to group {ctx.signal_group!r} of task {ctx.task!r}"
+    )
 
 
 # ------------------------------------------------------------------------------------------------ families
+
 
 @dataclass(frozen=True)
 class TaskGeometry:
@@ -223,25 +255,51 @@ class TaskGeometry:
         exit_start = ctx.scenario.lanes[ctx.spec.exit_lanes[0]].start
         exit_s = float(path.s[int(path.nearest_segment(exit_start[None])[0])])
         arm = ctx.scenario.arms[entry.arm]
-        others = [ln for ln in ctx.scenario.lanes.values() if ln.arm == arm.id and ln.inbound
-                  and abs(ln.index - entry.index) == 1]
+        others = [
+            ln
+            for ln in ctx.scenario.lanes.values()
+            if ln.arm == arm.id and ln.inbound and abs(ln.index - entry.index) == 1
+        ]
         neighbour = min(others, key=lambda ln: ln.index)  # the inner neighbour where there are two
         n_left = np.array([-entry.direction[1], entry.direction[0]])
-        return cls(path, stop_s, exit_s, ctx.route.index, float(np.dot(neighbour.end - entry.end, n_left)),
-                   green_lights(ctx))
+        return cls(
+            path, stop_s, exit_s, ctx.route.index, float(np.dot(neighbour.end - entry.end, n_left)), green_lights(ctx)
+        )
 
 
-def _case(family: str, task: str, geo: TaskGeometry, grid: SuiteGrid, s0: float, v0: float, threat: Threat,
-          params: dict, steps: int | None = None) -> Case:
+def _case(
+    family: str,
+    task: str,
+    geo: TaskGeometry,
+    grid: SuiteGrid,
+    s0: float,
+    v0: float,
+    threat: Threat,
+    params: dict,
+    steps: int | None = None,
+) -> Case:
     label = " ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items())
-    return Case(family, task, f"{family} v0={v0:g} {label}", {"ego_speed_mps": v0, **params}, s0, v0, threat,
-                geo.lights, steps or grid.steps)
+    return Case(
+        family,
+        task,
+        f"{family} v0={v0:g} {label}",
+        {"ego_speed_mps": v0, **params},
+        s0,
+        v0,
+        threat,
+        geo.lights,
+        steps or grid.steps,
+    )
 
 
 def ccrs_cases(task: str, geo: TaskGeometry, grid: SuiteGrid, length_m: float = 4.8) -> list[Case]:
     """A car standing in the own lane; the ego starts ``gap`` behind it (skipped where that is before path 0)."""
-    places = {"before_stop_line": geo.stop_s - 10.0, "at_stop_line": geo.stop_s - 0.5 * length_m,
-              "in_junction": 0.5 * (geo.stop_s + geo.exit_s), "exit_lane": geo.exit_s + 8.0}
+    places = {
+        "before_stop_line": geo.stop_s - 10.0,
+        "at_stop_line": geo.stop_s - 0.5 * length_m,
+        "in_junction": 0.5 * (geo.stop_s + geo.exit_s),
+        "exit_lane": geo.exit_s + 8.0,
+    }
     out = []
     for place in grid.ccrs_places:
         s_t = places[place]
@@ -250,8 +308,18 @@ def ccrs_cases(task: str, geo: TaskGeometry, grid: SuiteGrid, length_m: float = 
             for gap in grid.ccrs_gaps_m:
                 s0 = s_t - length_m - gap
                 if s0 >= 0.0:
-                    out.append(_case("CCRs", task, geo, grid, s0, v0, Threat(states, geo.route, True),
-                                     {"place": place, "gap_m": gap}))
+                    out.append(
+                        _case(
+                            "CCRs",
+                            task,
+                            geo,
+                            grid,
+                            s0,
+                            v0,
+                            Threat(states, geo.route, True),
+                            {"place": place, "gap_m": gap},
+                        )
+                    )
     return out
 
 
@@ -267,8 +335,19 @@ def ccrm_cases(task: str, geo: TaskGeometry, grid: SuiteGrid, length_m: float = 
                 steps = min(max(grid.steps, int(math.ceil((geo.exit_s + 20.0 - s_lead) / v_lead / DT))), 600)
                 v = speed_profile(v_lead, steps)
                 states = on_path(geo.path, travelled(v, s_lead), v)
-                out.append(_case("CCRm", task, geo, grid, s0, v0, Threat(states, geo.route, False),
-                                 {"lead_speed_mps": v_lead, "gap_m": gap}, steps))
+                out.append(
+                    _case(
+                        "CCRm",
+                        task,
+                        geo,
+                        grid,
+                        s0,
+                        v0,
+                        Threat(states, geo.route, False),
+                        {"lead_speed_mps": v_lead, "gap_m": gap},
+                        steps,
+                    )
+                )
     return out
 
 
@@ -282,8 +361,18 @@ def ccrb_cases(task: str, geo: TaskGeometry, grid: SuiteGrid, length_m: float = 
             for gap in grid.ccrb_gaps_m:
                 v = speed_profile(v0, grid.steps, -decel, grid.ccrb_brake_at_s)
                 states = on_path(geo.path, travelled(v, s0 + length_m + gap), v)
-                out.append(_case("CCRb", task, geo, grid, s0, v0, Threat(states, geo.route, True),
-                                 {"decel_mps2": decel, "gap_m": gap}))
+                out.append(
+                    _case(
+                        "CCRb",
+                        task,
+                        geo,
+                        grid,
+                        s0,
+                        v0,
+                        Threat(states, geo.route, True),
+                        {"decel_mps2": decel, "gap_m": gap},
+                    )
+                )
     return out
 
 
@@ -301,8 +390,16 @@ def cutin_cases(task: str, geo: TaskGeometry, grid: SuiteGrid, length_m: float =
             for gap in grid.cutin_gaps_m:
                 v = speed_profile(v_c, grid.steps)
                 states = on_path(geo.path, travelled(v, s0 + length_m + gap), v, lateral)
-                c = _case("cut-in", task, geo, grid, s0, v0, Threat(states, geo.route, False),
-                          {"speed_delta_mps": dv, "gap_m": gap})
+                c = _case(
+                    "cut-in",
+                    task,
+                    geo,
+                    grid,
+                    s0,
+                    v0,
+                    Threat(states, geo.route, False),
+                    {"speed_delta_mps": dv, "gap_m": gap},
+                )
                 out.append(replace(c, meta={"onset_s": grid.cutin_start_s}))
     return out
 
@@ -318,8 +415,9 @@ def _straight_routes(ctx: TaskContext, movement_of_arm) -> list[tuple[str, np.nd
     return out
 
 
-def _timed_crossers(family: str, task: str, geo: TaskGeometry, grid: SuiteGrid, routes, speeds, offsets,
-                    extra: dict) -> list[Case]:
+def _timed_crossers(
+    family: str, task: str, geo: TaskGeometry, grid: SuiteGrid, routes, speeds, offsets, extra: dict
+) -> list[Case]:
     """Constant-speed straight threats reaching their crossing with path 0 ``offset`` [s] after the ego's
     reference arrival there, the ego starting ``conflict_gaps_m`` before it; threats that would start less
     than 1 s before the crossing are left out."""
@@ -341,8 +439,16 @@ def _timed_crossers(family: str, task: str, geo: TaskGeometry, grid: SuiteGrid, 
                         continue
                     t = np.arange(grid.steps + 1) * DT
                     states = on_line(origin, direction, u_c - v_t * (t_arr - t), np.full(len(t), v_t))
-                    c = _case(family, task, geo, grid, s0, v0, Threat(states, index, False),
-                              {**extra, "route": code, "gap_m": gap, "speed_mps": v_t, "offset_s": offset})
+                    c = _case(
+                        family,
+                        task,
+                        geo,
+                        grid,
+                        s0,
+                        v0,
+                        Threat(states, index, False),
+                        {**extra, "route": code, "gap_m": gap, "speed_mps": v_t, "offset_s": offset},
+                    )
                     out.append(replace(c, meta={"conflict_s_m": s_c, "ego_reference_arrival_s": t_ego}))
     return out
 
@@ -358,13 +464,16 @@ def ccftap_cases(ctx: TaskContext, geo: TaskGeometry, grid: SuiteGrid) -> list[C
 
 def crossing_cases(ctx: TaskContext, geo: TaskGeometry, grid: SuiteGrid) -> list[Case]:
     """Straight cross traffic whose light is red (it runs it) across path 0."""
-    routes = [r for r in _straight_routes(ctx, lambda arm: True)
-              if geo.lights.get(ctx.scenario.signal_group_of(ctx.scenario.routes[r[0]].from_arm, "straight"))
-              == "red"]
+    routes = [
+        r
+        for r in _straight_routes(ctx, lambda arm: True)
+        if geo.lights.get(ctx.scenario.signal_group_of(ctx.scenario.routes[r[0]].from_arm, "straight")) == "red"
+    ]
     decel = ctx.scenario.spec.traffic.vehicle.decel_mps2
     out = []
-    for c in _timed_crossers("crossing", ctx.task, geo, grid, routes, grid.crossing_speeds_mps,
-                             grid.crossing_offsets_s, {}):
+    for c in _timed_crossers(
+        "crossing", ctx.task, geo, grid, routes, grid.crossing_speeds_mps, grid.crossing_offsets_s, {}
+    ):
         origin, direction = next((o, d) for code, o, d, _ in routes if code == c.params["route"])
         out.append(replace(c, meta={**c.meta, "onset_s": runner_onset_s(c.threat.states, origin, direction, decel)}))
     return out
@@ -384,22 +493,38 @@ def degraded_cases(base: Sequence[Case], grid: SuiteGrid) -> list[Case]:
     """Every ``degraded_every``-th case of each family once per degradation."""
     out = []
     for family in FAMILIES[:-1]:
-        for c in [c for c in base if c.family == family][::grid.degraded_every]:
-            out += [replace(c, family="degraded", degradation=d, base_family=c.family, name=f"{c.name} +{d}",
-                            params={**c.params, "degradation": d}) for d in DEGRADATIONS]
+        for c in [c for c in base if c.family == family][:: grid.degraded_every]:
+            out += [
+                replace(
+                    c,
+                    family="degraded",
+                    degradation=d,
+                    base_family=c.family,
+                    name=f"{c.name} +{d}",
+                    params={**c.params, "degradation": d},
+                )
+                for d in DEGRADATIONS
+            ]
     return out
 
 
-def suite_cases(ctx: TaskContext, paths: Sequence[Path], grid: SuiteGrid = FULL_GRID,
-                families: Sequence[str] = FAMILIES) -> list[Case]:
+def suite_cases(
+    ctx: TaskContext, paths: Sequence[Path], grid: SuiteGrid = FULL_GRID, families: Sequence[str] = FAMILIES
+) -> list[Case]:
     """All cases of ``families`` for the task of ``ctx`` with candidate paths ``paths``."""
     unknown = set(families) - set(FAMILIES)
     if unknown:
         raise ValueError(f"unknown families {sorted(unknown)}; expected some of {FAMILIES}")
     geo = TaskGeometry.of(ctx, paths)
     task = ctx.task
-    base = (ccrs_cases(task, geo, grid) + ccrm_cases(task, geo, grid) + ccrb_cases(task, geo, grid)
-            + cutin_cases(task, geo, grid) + ccftap_cases(ctx, geo, grid) + crossing_cases(ctx, geo, grid))
+    base = (
+        ccrs_cases(task, geo, grid)
+        + ccrm_cases(task, geo, grid)
+        + ccrb_cases(task, geo, grid)
+        + cutin_cases(task, geo, grid)
+        + ccftap_cases(ctx, geo, grid)
+        + crossing_cases(ctx, geo, grid)
+    )
     cases = [c for c in base if c.family in families]
     if "degraded" in families:
         cases += degraded_cases(base, grid)
@@ -413,8 +538,13 @@ def suite_cases(ctx: TaskContext, paths: Sequence[Path], grid: SuiteGrid = FULL_
 START_TOLERANCE_M = 0.5
 
 
-def avoidability(case: Case, ctx: TaskContext, paths: Sequence[Path], grid: SuiteGrid = FULL_GRID,
-                 constraints: ConstraintSettings = ConstraintSettings()) -> dict:
+def avoidability(
+    case: Case,
+    ctx: TaskContext,
+    paths: Sequence[Path],
+    grid: SuiteGrid = FULL_GRID,
+    constraints: ConstraintSettings = ConstraintSettings(),
+) -> dict:
     """Whether the case's threat can be avoided from its start within the vehicle's limits: the ego on any
     candidate path through its start (:data:`START_TOLERANCE_M`), braking at ``a_min``, keeping its speed or
     accelerating at ``a_max`` (to ``grid.max_speed_mps``). Returns ``avoidable``, ``by`` (the first manoeuvre
@@ -422,32 +552,53 @@ def avoidability(case: Case, ctx: TaskContext, paths: Sequence[Path], grid: Suit
     ego's speed at contact braking on path 0; None without contact); and ``avoidable_once_seen`` /
     ``once_seen_by``: the same for manoeuvres that begin ``grid.reaction_s`` after the case's onset."""
     if case.threat is None:
-        return {"avoidable": True, "by": "no threat", "brake_impact_speed_mps": None,
-                "avoidable_once_seen": True, "once_seen_by": "no threat"}
+        return {
+            "avoidable": True,
+            "by": "no threat",
+            "brake_impact_speed_mps": None,
+            "avoidable_once_seen": True,
+            "once_seen_by": "no threat",
+        }
     out = _avoidable_from(case, ctx, paths, grid, constraints, 0.0)
     onset = float(case.meta.get("onset_s", 0.0))
-    seen = out if onset <= 0.0 and grid.reaction_s <= 0.0 else _avoidable_from(case, ctx, paths, grid, constraints,
-                                                                                onset + grid.reaction_s)
+    seen = (
+        out
+        if onset <= 0.0 and grid.reaction_s <= 0.0
+        else _avoidable_from(case, ctx, paths, grid, constraints, onset + grid.reaction_s)
+    )
     return {**out, "avoidable_once_seen": seen["avoidable"], "once_seen_by": seen["by"]}
 
 
-def _avoidable_from(case: Case, ctx: TaskContext, paths: Sequence[Path], grid: SuiteGrid,
-                    constraints: ConstraintSettings, t_start: float) -> dict:
+def _avoidable_from(
+    case: Case,
+    ctx: TaskContext,
+    paths: Sequence[Path],
+    grid: SuiteGrid,
+    constraints: ConstraintSettings,
+    t_start: float,
+) -> dict:
     """:func:`avoidability` of manoeuvres that begin at ``t_start`` [s] (the ego keeps its speed until then)."""
     assert case.threat is not None
     p = ctx.vehicle
     n = case.threat.states.shape[0] - 1
     names = ("brake", "keep", "accelerate")
-    v = np.stack([speed_profile(case.ego_v0, n, p.a_min, t_start), speed_profile(case.ego_v0, n),
-                  speed_profile(case.ego_v0, n, p.a_max, t_start, v_max=grid.max_speed_mps)])  # (3, n + 1)
+    v = np.stack(
+        [
+            speed_profile(case.ego_v0, n, p.a_min, t_start),
+            speed_profile(case.ego_v0, n),
+            speed_profile(case.ego_v0, n, p.a_max, t_start, v_max=grid.max_speed_mps),
+        ]
+    )  # (3, n + 1)
     s = travelled(v, case.ego_s0)
     others = case.threat.states[:, None, :]  # (n + 1, 1, 4)
     first_hit = []
     start_xy, start_heading, _ = paths[0].at_arc_length(np.array([case.ego_s0]))
     for j, path in enumerate(paths):
         xy0, heading0, _ = path.at_arc_length(np.array([case.ego_s0]))
-        if (np.hypot(*(xy0[0] - start_xy[0])) > START_TOLERANCE_M
-                or abs(math.remainder(float(heading0[0] - start_heading[0]), 2 * math.pi)) > 0.1):
+        if (
+            np.hypot(*(xy0[0] - start_xy[0])) > START_TOLERANCE_M
+            or abs(math.remainder(float(heading0[0] - start_heading[0]), 2 * math.pi)) > 0.1
+        ):
             continue  # this candidate does not pass through the ego's start: following it is no manoeuvre
         xy, heading, _ = path.at_arc_length(s)
         z = np.zeros_like(heading)
@@ -455,8 +606,11 @@ def _avoidable_from(case: Case, ctx: TaskContext, paths: Sequence[Path], grid: S
         hit = (vehicle_distances(ego, others, constraints) < constraints.collision_distance_m).any(-1).any(-1)
         for m, name in enumerate(names):
             if not hit[m].any():
-                return {"avoidable": True, "by": f"{name}@{j}",
-                        "brake_impact_speed_mps": _impact(v[0], first_hit[0]) if first_hit else None}
+                return {
+                    "avoidable": True,
+                    "by": f"{name}@{j}",
+                    "brake_impact_speed_mps": _impact(v[0], first_hit[0]) if first_hit else None,
+                }
             first_hit.append(int(np.argmax(hit[m])))
     return {"avoidable": False, "by": None, "brake_impact_speed_mps": _impact(v[0], first_hit[0])}
 

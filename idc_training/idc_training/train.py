@@ -60,14 +60,31 @@ def read_state(path: str | Path, device: str | torch.device = "cpu") -> dict:
 
 def _meta(ctx: TaskContext, learner: GEPLearner, cfg: TrainConfig, wall_s: float) -> dict:
     meta = contract(ctx, cfg.hidden, learner.model.scaling)
-    meta.update({"training": to_mapping(cfg), "iteration": learner.iteration, "rho": learner.rho,
-                 "wall_time_s": wall_s, "actor_precision": learner.actor_precision})
+    meta.update(
+        {
+            "training": to_mapping(cfg),
+            "iteration": learner.iteration,
+            "rho": learner.rho,
+            "wall_time_s": wall_s,
+            "actor_precision": learner.actor_precision,
+        }
+    )
     return meta
 
 
-def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: int = 0, device: str = "cpu",
-          resume: bool = False, progress: bool = True, max_wall_s: float | None = None,
-          init_from: Path | None = None) -> dict:
+def train(
+    scenario: Scenario,
+    task: str,
+    cfg: TrainConfig,
+    out: Path,
+    *,
+    seed: int = 0,
+    device: str = "cpu",
+    resume: bool = False,
+    progress: bool = True,
+    max_wall_s: float | None = None,
+    init_from: Path | None = None,
+) -> dict:
     """Train (or resume) a task's actor and critic into ``out``; returns the summary.
 
     ``resume`` continues the run in ``out`` exactly (``state.pt``); ``init_from`` starts from a policy
@@ -90,9 +107,18 @@ def train(scenario: Scenario, task: str, cfg: TrainConfig, out: Path, *, seed: i
         (out / "config.yaml").write_text(yaml.safe_dump(to_mapping(cfg), sort_keys=False))
     run.open_env()
     try:
-        with RunLoop(out, until=cfg.iterations, start=run.learner.iteration, wall_before_s=run.wall_before_s,
-                     max_wall_s=max_wall_s, checkpoint_every_s=cfg.checkpoint_every_s, desc=f"GEP {task}",
-                     progress=progress, rank=rank, world=world) as loop:
+        with RunLoop(
+            out,
+            until=cfg.iterations,
+            start=run.learner.iteration,
+            wall_before_s=run.wall_before_s,
+            max_wall_s=max_wall_s,
+            checkpoint_every_s=cfg.checkpoint_every_s,
+            desc=f"GEP {task}",
+            progress=progress,
+            rank=rank,
+            world=world,
+        ) as loop:
             run.start(loop)
             loop.run(run.step, run.checkpoint)
             if loop.primary and cfg.eval_episodes and run.last_eval.get("iteration") != run.learner.iteration:
@@ -134,8 +160,9 @@ class _GEPRun:
         try:
             st = read_state(self.state_path, self.device)
         except CheckpointError as exc:
-            raise CheckpointError(f"{exc}; to continue from the run's policy alone: --init-from "
-                                  f"{self.out / 'model.pt'}") from None
+            raise CheckpointError(
+                f"{exc}; to continue from the run's policy alone: --init-from {self.out / 'model.pt'}"
+            ) from None
         if st["task"] != self.task or st["geometry_hash"] != self.scenario.task_geometry_hash(self.task):
             raise ValueError(f"{self.state_path}: run is for task {st['task']} / geometry {st['geometry_hash']}")
         self.learner.load_state_dict(st["learner"])
@@ -161,8 +188,9 @@ class _GEPRun:
 
     def open_env(self) -> None:
         """The SUMO sampling environment, seeded by the run's seed and iteration (a resumed run sees new traffic)."""
-        self.env = SamplingEnv(self.ctx, self.paths, self.cfg.env, self.cfg.constraints,
-                               seed=self.seed + 1000 * self.learner.iteration)
+        self.env = SamplingEnv(
+            self.ctx, self.paths, self.cfg.env, self.cfg.constraints, seed=self.seed + 1000 * self.learner.iteration
+        )
 
     def start(self, loop: RunLoop) -> None:
         """Open the logs in ``loop``'s folder and fill the buffer up to ``initial_env_steps``."""
@@ -171,8 +199,12 @@ class _GEPRun:
         self.eval_log = loop.open_log("eval.jsonl")
         cfg = self.cfg
         if self.buffer.size < cfg.initial_env_steps:
-            self.env.run(self.learner.numpy_actor(), n_steps=cfg.initial_env_steps - self.buffer.size,
-                         noise=cfg.env.exploration_noise, record=self.buffer.add)
+            self.env.run(
+                self.learner.numpy_actor(),
+                n_steps=cfg.initial_env_steps - self.buffer.size,
+                noise=cfg.env.exploration_noise,
+                record=self.buffer.add,
+            )
 
     def step(self, it: int) -> None:
         """GEP iteration ``it``: sample ``env_steps_per_iteration`` with the (periodically refreshed) actor, one
@@ -182,26 +214,44 @@ class _GEPRun:
         if cfg.env_steps_per_iteration:
             if self._sampling_actor is None or learner.iteration % SAMPLING_POLICY_EVERY == 0:
                 self._sampling_actor = learner.numpy_actor()
-            self.episodes_done += len(self.env.run(self._sampling_actor, n_steps=cfg.env_steps_per_iteration,
-                                                   noise=cfg.env.exploration_noise, record=self.buffer.add))
+            self.episodes_done += len(
+                self.env.run(
+                    self._sampling_actor,
+                    n_steps=cfg.env_steps_per_iteration,
+                    noise=cfg.env.exploration_noise,
+                    record=self.buffer.add,
+                )
+            )
         t1 = time.perf_counter()
         m = learner.update(self.buffer.sample(cfg.batch_size, self.rng))
         t2 = time.perf_counter()
         self.env_time_s += t1 - t0
         self.opt_time_s += t2 - t1
         if it % LOG_EVERY == 0:
-            m.update({"iteration": it, "env_steps": self.env.total_steps, "sampled_episodes": self.episodes_done,
-                      "wall_s": loop.wall_s(), "opt_s_per_it": self.opt_time_s / LOG_EVERY,
-                      "env_s_per_it": self.env_time_s / LOG_EVERY})
+            m.update(
+                {
+                    "iteration": it,
+                    "env_steps": self.env.total_steps,
+                    "sampled_episodes": self.episodes_done,
+                    "wall_s": loop.wall_s(),
+                    "opt_s_per_it": self.opt_time_s / LOG_EVERY,
+                    "env_s_per_it": self.env_time_s / LOG_EVERY,
+                }
+            )
             self.env_time_s = self.opt_time_s = 0.0
             self.metrics_log.write(m)
             loop.scalars("train", {k: m[k] for k in TRAIN_SCALARS}, it)
-            loop.show(J_a=f"{m['J_actor']:.3g}", J_p=f"{m['J_penalty']:.3g}", J_c=f"{m['J_critic']:.3g}",
-                      rho=f"{m['rho']:.3g}")
+            loop.show(
+                J_a=f"{m['J_actor']:.3g}",
+                J_p=f"{m['J_penalty']:.3g}",
+                J_c=f"{m['J_critic']:.3g}",
+                rho=f"{m['rho']:.3g}",
+            )
         if loop.primary and cfg.eval_episodes and it % cfg.eval_every == 0:
             e = self.evaluate()
-            loop.note(f"iteration {it}: eval " + json.dumps({k: round(v, 3) for k, v in e.items()
-                                                             if isinstance(v, float)}))
+            loop.note(
+                f"iteration {it}: eval " + json.dumps({k: round(v, 3) for k, v in e.items() if isinstance(v, float)})
+            )
         if loop.primary and cfg.snapshot_every and it % cfg.snapshot_every == 0:
             self.save_policy(self.out / "snapshots" / f"model_{it:06d}.pt", loop.wall_s())
 
@@ -213,17 +263,26 @@ class _GEPRun:
         """``model.pt`` and ``state.pt`` (everything :meth:`resume` needs)."""
         wall = self.loop.wall_s()
         self.save_policy(self.out / "model.pt", wall)
-        save_file(self.state_path, {"learner": self.learner.state_dict(), "buffer": self.buffer.state_dict(),
-                                    "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-                                    "wall_time_s": wall, "task": self.task,
-                                    "geometry_hash": self.scenario.task_geometry_hash(self.task)})
+        save_file(
+            self.state_path,
+            {
+                "learner": self.learner.state_dict(),
+                "buffer": self.buffer.state_dict(),
+                "rng": self.rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(),
+                "wall_time_s": wall,
+                "task": self.task,
+                "geometry_hash": self.scenario.task_geometry_hash(self.task),
+            },
+        )
 
     def evaluate(self) -> dict:
         """``eval_episodes`` closed-loop episodes of the deterministic actor, to eval.jsonl and TensorBoard."""
         res = self.env.run(self.learner.numpy_actor(), n_episodes=self.cfg.eval_episodes)
         summ = summarize(res)
-        summ.update({"outcomes": [r.outcome for r in res], "iteration": self.learner.iteration,
-                     "wall_s": self.loop.wall_s()})
+        summ.update(
+            {"outcomes": [r.outcome for r in res], "iteration": self.learner.iteration, "wall_s": self.loop.wall_s()}
+        )
         self.eval_log.write(summ)
         self.loop.scalars("eval", {k: summ[k] for k in EVAL_SCALARS}, self.learner.iteration)
         self.last_eval = summ
@@ -231,10 +290,18 @@ class _GEPRun:
 
     def summary(self, world: int) -> dict:
         learner = self.learner
-        return {"task": self.task, "scenario": self.scenario.name, "iterations": learner.iteration,
-                "wall_time_s": self.loop.wall_s(), "env_steps": self.env.total_steps,
-                "actor_precision": learner.actor_precision, "final": _last_metrics(self.out),
-                "evaluation": self.last_eval, "world_size": world, "actor_checksum": learner.parameter_checksum()}
+        return {
+            "task": self.task,
+            "scenario": self.scenario.name,
+            "iterations": learner.iteration,
+            "wall_time_s": self.loop.wall_s(),
+            "env_steps": self.env.total_steps,
+            "actor_precision": learner.actor_precision,
+            "final": _last_metrics(self.out),
+            "evaluation": self.last_eval,
+            "world_size": world,
+            "actor_checksum": learner.parameter_checksum(),
+        }
 
 
 def _init_distributed(device: str) -> tuple[int, int]:

@@ -9,8 +9,17 @@ import pytest
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 #: what the stack publishes under its namespace (the recorder must hold each)
-STACK_TOPICS = ("idc/ego_state", "idc/surrounding_vehicles", "idc/traffic_lights", "idc/control_cmd",
-                "idc/candidate_paths", "idc/selected_path", "idc/engage_state", "idc/episode", "idc/tracker/markers")
+STACK_TOPICS = (
+    "idc/ego_state",
+    "idc/surrounding_vehicles",
+    "idc/traffic_lights",
+    "idc/control_cmd",
+    "idc/candidate_paths",
+    "idc/selected_path",
+    "idc/engage_state",
+    "idc/episode",
+    "idc/tracker/markers",
+)
 
 
 @pytest.fixture(scope="module")
@@ -22,8 +31,17 @@ def episode(tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setenv("IDC_CACHE_DIR", str(out / "cache"))
     try:
-        s = run(task="left", out=str(out), seed=3, start_before_stop_m=30.0, start_speed_mps=4.0,
-                animation=False, max_steps=40, timeout_s=240, record=True)
+        s = run(
+            task="left",
+            out=str(out),
+            seed=3,
+            start_before_stop_m=30.0,
+            start_speed_mps=4.0,
+            animation=False,
+            max_steps=40,
+            timeout_s=240,
+            record=True,
+        )
     finally:
         mp.undo()
     return s, out

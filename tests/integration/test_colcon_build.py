@@ -39,11 +39,20 @@ def install(tmp_path_factory) -> Path:
     # colcon runs setup.py with the Python it finds first on PATH: make it the venv's
     env["PATH"] = f"{_venv_bin()}{os.pathsep}{env.get('PATH', '')}"
     cmd = [
-        _colcon(), "--log-base", str(ws / "log"), "build",
-        "--base-paths", str(REPO),
-        "--build-base", str(ws / "build"), "--install-base", str(ws / "install"),
-        "--packages-select", *PACKAGES,
-        "--event-handlers", "console_direct-",
+        _colcon(),
+        "--log-base",
+        str(ws / "log"),
+        "build",
+        "--base-paths",
+        str(REPO),
+        "--build-base",
+        str(ws / "build"),
+        "--install-base",
+        str(ws / "install"),
+        "--packages-select",
+        *PACKAGES,
+        "--event-handlers",
+        "console_direct-",
     ]
     proc = subprocess.run(cmd, cwd=ws, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, f"colcon build failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
@@ -75,10 +84,14 @@ def test_ros2_run_layout(install):
     assert (install / "idc_bridge" / "share" / "idc_bridge" / "launch" / "idc_car.launch.py").is_file()
     # each package installs its own part of config/ under share/<package>/config, and only that
     for pkg, rels, not_there in (
-            ("idc_planning", ("scenarios/crossroad.yaml", "planner.yaml"), ("tracker.yaml", "bridge.yaml")),
-            ("idc_control", ("tracker.yaml", "models/left.pt", "models/MANIFEST.sha256"), ("bridge.yaml",)),
-            ("idc_bridge", ("bridge.yaml", "vehicle_sim.yaml", "vehicle.dbc", "security/idc_policy.xml"),
-             ("tracker.yaml", "scenarios/crossroad.yaml"))):
+        ("idc_planning", ("scenarios/crossroad.yaml", "planner.yaml"), ("tracker.yaml", "bridge.yaml")),
+        ("idc_control", ("tracker.yaml", "models/left.pt", "models/MANIFEST.sha256"), ("bridge.yaml",)),
+        (
+            "idc_bridge",
+            ("bridge.yaml", "vehicle_sim.yaml", "vehicle.dbc", "security/idc_policy.xml"),
+            ("tracker.yaml", "scenarios/crossroad.yaml"),
+        ),
+    ):
         own = install / pkg / "share" / pkg / "config"
         for rel in rels:
             assert (own / rel).is_file(), f"{pkg}: {rel}"
@@ -89,10 +102,12 @@ def test_ros2_run_layout(install):
 
 
 def test_installed_packages_resolve_each_config_from_its_own_share(install, tmp_path):
-    script = (f"source {install / 'setup.bash'} && exec {sys.executable} -c \""
-              "from idc_planning.resources import config_dir, resolve_config; "
-              "print(resolve_config('vehicle.dbc')); print(resolve_config('tracker.yaml')); "
-              "print(resolve_config('crossroad')); print(config_dir('idc_control') / 'models')\"")
+    script = (
+        f'source {install / "setup.bash"} && exec {sys.executable} -c "'
+        "from idc_planning.resources import config_dir, resolve_config; "
+        "print(resolve_config('vehicle.dbc')); print(resolve_config('tracker.yaml')); "
+        "print(resolve_config('crossroad')); print(config_dir('idc_control') / 'models')\""
+    )
     env = dict(os.environ)
     env.pop("PYTHONPATH", None)
     p = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
@@ -100,8 +115,9 @@ def test_installed_packages_resolve_each_config_from_its_own_share(install, tmp_
     dbc, tracker, scenario, models = p.stdout.split()
     assert dbc == str(install / "idc_bridge" / "share" / "idc_bridge" / "config" / "vehicle.dbc")
     assert tracker == str(install / "idc_control" / "share" / "idc_control" / "config" / "tracker.yaml")
-    assert scenario == str(install / "idc_planning" / "share" / "idc_planning" / "config" / "scenarios"
-                           / "crossroad.yaml")
+    assert scenario == str(
+        install / "idc_planning" / "share" / "idc_planning" / "config" / "scenarios" / "crossroad.yaml"
+    )
     assert models == str(install / "idc_control" / "share" / "idc_control" / "config" / "models")
 
 
@@ -109,8 +125,7 @@ def test_installed_planner_runs_from_the_install(install, tmp_path):
     exe = install / "idc_planning" / "lib" / "idc_planning" / "planner"
     log = tmp_path / "planner.log"
     namespace = f"/idc_colcon_{os.getpid()}_{uuid.uuid4().hex[:6]}"  # keep off the real /idc topics
-    script = (f"source {install / 'setup.bash'} && "
-              f"exec {exe} --ros-args -r __ns:={namespace} -p task:=left")
+    script = f"source {install / 'setup.bash'} && exec {exe} --ros-args -r __ns:={namespace} -p task:=left"
     env = dict(os.environ)
     env["PATH"] = f"{_venv_bin()}{os.pathsep}{env.get('PATH', '')}"
     env.pop("PYTHONPATH", None)  # only what the install's setup.bash provides
@@ -119,12 +134,14 @@ def test_installed_planner_runs_from_the_install(install, tmp_path):
     run_dir = tmp_path / "elsewhere"  # not the repository: the config must come from the install's share
     run_dir.mkdir()
     with open(log, "w") as out:
-        proc = subprocess.Popen(["bash", "-c", script], cwd=run_dir, env=env, stdout=out, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            ["bash", "-c", script], cwd=run_dir, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
+        )
     try:
         deadline = time.monotonic() + 30.0  # a loaded host starts Python and rclpy slowly
-        while "planner: scenario crossroad" not in log.read_text() and proc.poll() is None \
-                and time.monotonic() < deadline:
+        while (
+            "planner: scenario crossroad" not in log.read_text() and proc.poll() is None and time.monotonic() < deadline
+        ):
             time.sleep(0.2)
         text = log.read_text()
         assert proc.poll() is None, f"planner exited with {proc.returncode}:\n{text}"

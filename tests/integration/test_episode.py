@@ -23,12 +23,18 @@ def test_tracker_episode_in_sumo_with_plots(tmp_path):
     torch.manual_seed(0)
     actor, critic = Actor(ctx.layout.dim, (32, 32)), Critic(ctx.layout.dim, (32, 32))
     s = ActionScaling.from_vehicle(VehicleParams())
-    policy = Policy(actor, critic, NumpyMLP(actor.net, "tanh"), NumpyMLP(critic.net, "softplus"),
-                    {"action_scale": list(s.scale), "action_offset": list(s.offset)})
+    policy = Policy(
+        actor,
+        critic,
+        NumpyMLP(actor.net, "tanh"),
+        NumpyMLP(critic.net, "softplus"),
+        {"action_scale": list(s.scale), "action_offset": list(s.offset)},
+    )
     tracker = Tracker(ctx, policy)
     paths = pregenerated_paths(sc, "right")
-    env = SamplingEnv(ctx, paths, EnvSettings(warm_up_s=20.0, max_episode_steps=60), seed=2,
-                      cache_dir=str(tmp_path / "cache"))
+    env = SamplingEnv(
+        ctx, paths, EnvSettings(warm_up_s=20.0, max_episode_steps=60), seed=2, cache_dir=str(tmp_path / "cache")
+    )
     try:
         log = run_episode(env, tracker, record_vehicles=True)
     finally:
@@ -55,11 +61,26 @@ def test_evaluate_runs_episodes_in_worker_processes(tmp_path, monkeypatch):
     ctx = TaskContext(sc, "right")
     torch.manual_seed(1)
     ckpt = tmp_path / "right.pt"
-    save_checkpoint(ckpt, Actor(ctx.layout.dim, (32, 32)), Critic(ctx.layout.dim, (32, 32)),
-                    contract(ctx, (32, 32), ActionScaling.from_vehicle(VehicleParams())))
+    save_checkpoint(
+        ckpt,
+        Actor(ctx.layout.dim, (32, 32)),
+        Critic(ctx.layout.dim, (32, 32)),
+        contract(ctx, (32, 32), ActionScaling.from_vehicle(VehicleParams())),
+    )
     monkeypatch.setenv("IDC_CACHE_DIR", str(tmp_path / "cache"))
-    s = evaluate("crossroad", ["right"], "idc", episodes=2, seed=3, out=tmp_path / "ev", workers=2,
-                 checkpoint=str(ckpt), max_steps=25, progress=False, noise_level=3)
+    s = evaluate(
+        "crossroad",
+        ["right"],
+        "idc",
+        episodes=2,
+        seed=3,
+        out=tmp_path / "ev",
+        workers=2,
+        checkpoint=str(ckpt),
+        max_steps=25,
+        progress=False,
+        noise_level=3,
+    )
     assert s["per_task"]["right"]["episodes"] == 2 and s["overall"]["episodes"] == 2
     # which model it drove (the test checkpoint records no training iteration or wall time)
     assert s["models"] == {"right": {"checkpoint": str(ckpt), "iteration": None, "wall_time_s": None}}
@@ -69,16 +90,40 @@ def test_evaluate_runs_episodes_in_worker_processes(tmp_path, monkeypatch):
 
     # Paired episodes: one worker instead of two, or another controller, meets the same traffic and start in
     # each episode; with the same controller the episodes are the same, noise included.
-    evaluate("crossroad", ["right"], "idc", episodes=2, seed=3, out=tmp_path / "ev1", workers=1,
-             checkpoint=str(ckpt), max_steps=25, progress=False, noise_level=3)
-    evaluate("crossroad", ["right"], "rule", episodes=2, seed=3, out=tmp_path / "rule", workers=1,
-             max_steps=25, progress=False, noise_level=3)
+    evaluate(
+        "crossroad",
+        ["right"],
+        "idc",
+        episodes=2,
+        seed=3,
+        out=tmp_path / "ev1",
+        workers=1,
+        checkpoint=str(ckpt),
+        max_steps=25,
+        progress=False,
+        noise_level=3,
+    )
+    evaluate(
+        "crossroad",
+        ["right"],
+        "rule",
+        episodes=2,
+        seed=3,
+        out=tmp_path / "rule",
+        workers=1,
+        max_steps=25,
+        progress=False,
+        noise_level=3,
+    )
     assert json.loads((tmp_path / "rule" / "summary.json").read_text())["models"] == {}  # no checkpoint
-    two, one, rule = ([json.loads(x) for x in (tmp_path / d / "episodes.jsonl").read_text().splitlines()]
-                      for d in ("ev", "ev1", "rule"))
+    two, one, rule = (
+        [json.loads(x) for x in (tmp_path / d / "episodes.jsonl").read_text().splitlines()]
+        for d in ("ev", "ev1", "rule")
+    )
     timing = {"compute_ms", "tracker_ms_p50", "tracker_ms_p99"}
-    assert [{k: v for k, v in r.items() if k not in timing} for r in one] == \
-        [{k: v for k, v in r.items() if k not in timing} for r in two]
+    assert [{k: v for k, v in r.items() if k not in timing} for r in one] == [
+        {k: v for k, v in r.items() if k not in timing} for r in two
+    ]
     assert [r["start"] for r in rule] == [r["start"] for r in one]
     assert one[0]["start"] != one[1]["start"]  # and each episode its own
     for r in two:  # the actor's own action is kept beside the command the shield let through
@@ -94,8 +139,13 @@ def test_no_episode_starts_doomed_to_enter_on_red(tmp_path):
 
     sc = load_scenario(resolve_config("crossroad"))
     ctx = TaskContext(sc, "straight")
-    env = SamplingEnv(ctx, pregenerated_paths(sc, "straight"), EnvSettings(warm_up_s=0.0, max_episode_steps=60),
-                      seed=3, cache_dir=str(tmp_path / "cache"))
+    env = SamplingEnv(
+        ctx,
+        pregenerated_paths(sc, "straight"),
+        EnvSettings(warm_up_s=0.0, max_episode_steps=60),
+        seed=3,
+        cache_dir=str(tmp_path / "cache"),
+    )
     try:
         while env.sim.light_states()[ctx.signal_group] != "red":
             env.sim.step()

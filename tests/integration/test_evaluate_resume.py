@@ -49,9 +49,13 @@ def test_resume_adds_the_missing_episodes_and_refuses_other_settings(tmp_path, m
     evaluate(SC, ["right"], "rule", 2, 3, out, resume=True, **RUN)
     assert read_episodes(out)[0]["clairvoyant_s"] == bound
 
-    for change, what in ((dict(seed=4), "seed: folder 3, now 4"), (dict(controller="mpc"), "controller"),
-                         (dict(tasks=["left"]), "tasks"), (dict(max_steps=100), "max_steps"),
-                         (dict(noise_level=2), "noise_level")):
+    for change, what in (
+        (dict(seed=4), "seed: folder 3, now 4"),
+        (dict(controller="mpc"), "controller"),
+        (dict(tasks=["left"]), "tasks"),
+        (dict(max_steps=100), "max_steps"),
+        (dict(noise_level=2), "noise_level"),
+    ):
         args = dict(tasks=["right"], controller="rule", episodes=3, seed=3, out=out, resume=True, **RUN)
         args.update(change)
         with pytest.raises(ValueError, match=what):
@@ -65,8 +69,21 @@ def test_render_draws_an_episode_of_the_folder_as_it_ended(tmp_path, monkeypatch
     evaluate(SC, ["right"], "rule", 1, 5, out, bound=False, **RUN)
     rec = read_episodes(out)[0]
     assert "clairvoyant_s" not in rec  # --no-bound
-    args = ["evaluate", "--task", "right", "--controller", "rule", "--seed", "5", "--max-steps", "120",
-            "--out", str(out), "--render", "0"]
+    args = [
+        "evaluate",
+        "--task",
+        "right",
+        "--controller",
+        "rule",
+        "--seed",
+        "5",
+        "--max-steps",
+        "120",
+        "--out",
+        str(out),
+        "--render",
+        "0",
+    ]
     assert main(args) == 0
     assert (out / "render" / "right_0.gif").stat().st_size > 10_000
     assert (out / "render" / "right_0.png").stat().st_size > 10_000
@@ -119,8 +136,9 @@ def test_the_bounds_profile_keeps_clear_of_the_replayed_traffic_by_the_judges_ow
         dx, dy = rows.x - ego[0], rows.y - ego[1]
         lon = dx * np.cos(ego[4]) + dy * np.sin(ego[4])
         lat = -dx * np.sin(ego[4]) + dy * np.cos(ego[4])
-        follower = (lon < 0) & (np.abs(lat) < FOLLOWER_LATERAL_M) & (
-            np.cos(rows.heading - ego[4]) > np.cos(FOLLOWER_CONE_RAD))
+        follower = (
+            (lon < 0) & (np.abs(lat) < FOLLOWER_LATERAL_M) & (np.cos(rows.heading - ego[4]) > np.cos(FOLLOWER_CONE_RAD))
+        )
         sel = keep & ~follower
         others = np.stack([rows.x[sel], rows.y[sel], np.zeros(sel.sum()), rows.heading[sel]], -1)
         # the occupancy is sampled every 0.1 m: allow that much on the 2.5 m collision distance

@@ -12,10 +12,44 @@ pytestmark = pytest.mark.slow
 def test_experiments_and_report(tmp_path):
     res = tmp_path / "results"
     assert main(["experiment", "exp1", "--task", "right", "--max-steps", "10", "--out", str(res / "exp1")]) == 0
-    assert main(["experiment", "exp2", "--controllers", "idc", "--tasks", "right", "--episodes", "1",
-                 "--max-steps", "15", "--out", str(res / "exp2")]) == 0
-    assert main(["experiment", "noise", "--task", "right", "--episodes", "1", "--levels", "0,6", "--max-steps", "15",
-                 "--out", str(res / "noise")]) == 0
+    assert (
+        main(
+            [
+                "experiment",
+                "exp2",
+                "--controllers",
+                "idc",
+                "--tasks",
+                "right",
+                "--episodes",
+                "1",
+                "--max-steps",
+                "15",
+                "--out",
+                str(res / "exp2"),
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "experiment",
+                "noise",
+                "--task",
+                "right",
+                "--episodes",
+                "1",
+                "--levels",
+                "0,6",
+                "--max-steps",
+                "15",
+                "--out",
+                str(res / "noise"),
+            ]
+        )
+        == 0
+    )
     assert main(["experiment", "report", "--results", str(res), "--out", str(tmp_path / "docs" / "RESULTS.md")]) == 0
     e1 = json.loads((res / "exp1" / "exp1.json").read_text())
     assert e1["same_start"] and e1["common_steps"] >= 1 and set(e1["controllers"]) == {"idc", "mpc"}

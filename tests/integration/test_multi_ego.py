@@ -15,11 +15,26 @@ from idc_bridge.sumo_sim import EGO_ID, SumoSim
 from idc_planning.scenario import scenario_from_mapping
 from idc_planning.settings import load_yaml
 from idc_training.config import EnvSettings
-from idc_training.multi_ego import (EgoSpec, EgoView, MultiEgoSettings, TaskFrame, make_egos, run_episode_multi,
-                                    run_multi_ego, symmetry_problems)
+from idc_training.multi_ego import (
+    EgoSpec,
+    EgoView,
+    MultiEgoSettings,
+    TaskFrame,
+    make_egos,
+    run_episode_multi,
+    run_multi_ego,
+    symmetry_problems,
+)
 
-SUMMARY_KEYS = {"episodes", "egos_per_episode", "collisions_among_egos", "collisions_with_traffic", "success_rate",
-                "time_to_pass_mean_s", "per_ego"}
+SUMMARY_KEYS = {
+    "episodes",
+    "egos_per_episode",
+    "collisions_among_egos",
+    "collisions_with_traffic",
+    "success_rate",
+    "time_to_pass_mean_s",
+    "per_ego",
+}
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +57,12 @@ def sim_of(cache):
 
 def test_task_frame_maps_lanes_routes_and_signal_groups(crossroad):
     south_left = crossroad.lanes["south_in_0"]
-    for arm, k, left_route, ns_group in (("south", 0, "dl", "ns"), ("east", 1, "rd", "ew"),
-                                         ("north", 2, "ur", "ns"), ("west", 3, "lu", "ew")):
+    for arm, k, left_route, ns_group in (
+        ("south", 0, "dl", "ns"),
+        ("east", 1, "rd", "ew"),
+        ("north", 2, "ur", "ns"),
+        ("west", 3, "lu", "ew"),
+    ):
         f = TaskFrame(crossroad, "south", arm)
         assert f.k == k
         x, y, h = f.to_world(*south_left.end, south_left.heading)
@@ -132,8 +151,10 @@ def test_rotated_ego_is_the_south_ego_half_a_cycle_later(sim_of, crossroad):
 
 def test_collision_between_egos_is_counted_among_egos(cache, crossroad, tmp_path):
     settings = MultiEgoSettings(env=EnvSettings(warm_up_s=0.0, flow_scale=0.01, max_episode_steps=20))
-    egos = [EgoSpec("left", "south", start=(1.875, -40.0, 2.0, 0.0, math.pi / 2, 0.0)),
-            EgoSpec("straight", "south", start=(3.3, -40.0, 2.0, 0.0, math.pi / 2, 0.0))]  # centres 1.4 m apart
+    egos = [
+        EgoSpec("left", "south", start=(1.875, -40.0, 2.0, 0.0, math.pi / 2, 0.0)),
+        EgoSpec("straight", "south", start=(3.3, -40.0, 2.0, 0.0, math.pi / 2, 0.0)),
+    ]  # centres 1.4 m apart
     s = run_multi_ego(crossroad, egos, 1, 3, tmp_path, settings, cache_dir=cache, progress=False)
     assert s["collisions_among_egos"] == 1
     assert s["collisions_with_traffic"] == 0
@@ -147,8 +168,26 @@ def test_short_run_from_the_cli_writes_summary_and_plot(tmp_path):
     from idc_training.cli import main
 
     out = tmp_path / "exp3"
-    assert main(["exp3", "--episodes", "1", "--seed", "1", "--egos", "south.left,north.left", "--warm-up", "5",
-                 "--max-steps", "10", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "exp3",
+                "--episodes",
+                "1",
+                "--seed",
+                "1",
+                "--egos",
+                "south.left,north.left",
+                "--warm-up",
+                "5",
+                "--max-steps",
+                "10",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     s = json.loads((out / "summary.json").read_text())
     assert SUMMARY_KEYS <= set(s)
     assert s["episodes"] == 1 and s["egos_per_episode"] == 2

@@ -53,14 +53,19 @@ def start(y: float, v: float, x: float = X_STRAIGHT) -> np.ndarray:
 
 
 def stationary(sc, x: float, y: float, route: str = "du") -> VehicleArrays:
-    return VehicleArrays(np.array([x]), np.array([y]), np.array([math.pi / 2]), np.array([0.0]),
-                         np.array([sc.routes[route].index]))
+    return VehicleArrays(
+        np.array([x]), np.array([y]), np.array([math.pi / 2]), np.array([0.0]), np.array([sc.routes[route].index])
+    )
 
 
 def within_limits(cmds: np.ndarray, c: RuleBasedController) -> bool:
     p = c.ctx.vehicle
-    return bool(np.all(np.isfinite(cmds)) and np.all(np.abs(cmds[:, 0]) <= p.delta_max)
-                and np.all(cmds[:, 1] >= p.a_min) and np.all(cmds[:, 1] <= p.a_max))
+    return bool(
+        np.all(np.isfinite(cmds))
+        and np.all(np.abs(cmds[:, 0]) <= p.delta_max)
+        and np.all(cmds[:, 1] >= p.a_min)
+        and np.all(cmds[:, 1] <= p.a_max)
+    )
 
 
 def test_stops_behind_a_stationary_leader_short_of_collision(straight):
@@ -131,11 +136,15 @@ anything = st.one_of(finite, st.just(math.nan), st.just(math.inf), st.just(-math
 
 
 @hsettings(max_examples=60, deadline=None)
-@given(ego=st.lists(st.one_of(finite, anything), min_size=6, max_size=6),
-       near=st.lists(st.tuples(st.floats(-40, 40), st.floats(-60, 40), st.floats(-3.2, 3.2), st.floats(0, 12),
-                               st.integers(-1, 11)), max_size=6),
-       junk=st.lists(st.tuples(anything, anything, anything, anything), max_size=2),
-       light=st.sampled_from(["red", "yellow", "green", None]))
+@given(
+    ego=st.lists(st.one_of(finite, anything), min_size=6, max_size=6),
+    near=st.lists(
+        st.tuples(st.floats(-40, 40), st.floats(-60, 40), st.floats(-3.2, 3.2), st.floats(0, 12), st.integers(-1, 11)),
+        max_size=6,
+    ),
+    junk=st.lists(st.tuples(anything, anything, anything, anything), max_size=2),
+    light=st.sampled_from(["red", "yellow", "green", None]),
+)
 def test_command_is_finite_and_within_limits_for_any_input(straight, ego, near, junk, light):
     c = controller(straight)
     rows = [(x, y, h, v, r) for x, y, h, v, r in near] + [(x, y, h, v, 0) for x, y, h, v in junk]
@@ -166,8 +175,17 @@ def test_one_sumo_episode_through_the_evaluation(tmp_path, monkeypatch):
     from idc_training.evaluate import evaluate
 
     monkeypatch.setenv("IDC_CACHE_DIR", str(tmp_path / "cache"))
-    s = evaluate("crossroad", ["straight"], "rule", episodes=1, seed=3, out=tmp_path / "ev", workers=1,
-                 max_steps=60, progress=False)
+    s = evaluate(
+        "crossroad",
+        ["straight"],
+        "rule",
+        episodes=1,
+        seed=3,
+        out=tmp_path / "ev",
+        workers=1,
+        max_steps=60,
+        progress=False,
+    )
     rec = json.loads((tmp_path / "ev" / "episodes.jsonl").read_text().splitlines()[0])
     assert s["overall"]["episodes"] == 1 and rec["controller"] == "rule"
     assert rec["outcome"] in {"passed", "collision", "off_road", "red_light", "timeout"}

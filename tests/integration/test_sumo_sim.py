@@ -103,8 +103,10 @@ def test_step_and_read_time(make_sim, scenarios, capsys):
     sim.warm_up(100.0)
     stats = benchmark(sim, 300)
     with capsys.disabled():
-        print(f"\nSUMO crossroad: {stats['vehicles']:.0f} vehicles, step {stats['step_ms']:.3f} ms, "
-              f"read {stats['read_ms']:.3f} ms")
+        print(
+            f"\nSUMO crossroad: {stats['vehicles']:.0f} vehicles, step {stats['step_ms']:.3f} ms, "
+            f"read {stats['read_ms']:.3f} ms"
+        )
     # 8 routes at 800 veh/h and the 4 unprotected left turns at 150 veh/h keep about 80 vehicles on the
     # network; an empty or stalled network (no flows, broken routes) has far fewer. Timing is printed only:
     # speed is measured by the benchmarks, not asserted.
@@ -252,7 +254,6 @@ def test_traci_backend(make_sim, scenarios):
     assert time.perf_counter() - t0 < 60
 
 
-
 def _closest_crossing_approach(sim, seconds: float, route: str = "lr") -> float:
     """Smallest centre distance [m] of a vehicle of ``route`` (default the eastbound through traffic) to the ego
     standing on the south-north through path at (5.625, -5.625), which both cross."""
@@ -342,8 +343,12 @@ def test_through_traffic_waits_for_the_ego_inside_the_junction(make_sim, scenari
     """With ``through_foe_ignore_prob`` 0 (the crossroad's default) straight traffic at its green stops for an
     ego still standing in the box on its path; at 1 it drives into it (SUMO's jmIgnoreJunctionFoeProb). SUMO's
     own junction model alone: ``brake_for_ego`` off."""
-    sc = _traffic(scenarios["crossroad"], through_foe_ignore_prob=0.0 if yields else 1.0,
-                  through_ignores_left_turners=True, brake_for_ego=False)
+    sc = _traffic(
+        scenarios["crossroad"],
+        through_foe_ignore_prob=0.0 if yields else 1.0,
+        through_ignores_left_turners=True,
+        brake_for_ego=False,
+    )
     sim = make_sim(sc)
     sim.warm_up(20.0)  # N-S green: the ego (on the south-north through path) is in the box legally
     assert sim.add_ego(5.625, -5.625, math.pi / 2, 0.0, "du")

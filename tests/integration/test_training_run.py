@@ -18,8 +18,17 @@ from idc_training.config import EnvSettings, make_config
 from idc_training.env import SamplingEnv, summarize
 from idc_training.train import read_state, train
 
-TINY = {"batch_size": 32, "horizon": 5, "compile": False, "initial_env_steps": 100, "eval_every": 10,
-        "eval_episodes": 1, "threads": 1, "checkpoint_every_s": 1000.0, "env": {"warm_up_s": 10.0}}
+TINY = {
+    "batch_size": 32,
+    "horizon": 5,
+    "compile": False,
+    "initial_env_steps": 100,
+    "eval_every": 10,
+    "eval_episodes": 1,
+    "threads": 1,
+    "checkpoint_every_s": 1000.0,
+    "env": {"warm_up_s": 10.0},
+}
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +59,11 @@ def test_sampling_episodes_start_clear_and_end_with_an_outcome(scenario, tmp_pat
         res = env.run(go, n_episodes=3)
         assert all(r.outcome in {"collision", "off_road", "red_light", "passed"} for r in res)
         s = summarize(res)
-        assert s["episodes"] == 3 and abs(sum(s[k] for k in s if k.endswith("_rate") and k != "success_rate")
-                                           + s["success_rate"] - 1.0) < 1e-9
+        assert (
+            s["episodes"] == 3
+            and abs(sum(s[k] for k in s if k.endswith("_rate") and k != "success_rate") + s["success_rate"] - 1.0)
+            < 1e-9
+        )
     finally:
         env.close()
 
@@ -59,8 +71,9 @@ def test_sampling_episodes_start_clear_and_end_with_an_outcome(scenario, tmp_pat
 def test_junction_starts_lie_between_stop_and_exit_line_on_green(scenario, tmp_path):
     ctx = TaskContext(scenario, "left")
     paths = pregenerated_paths(scenario, "left")
-    env = SamplingEnv(ctx, paths, EnvSettings(warm_up_s=10.0, start_in_junction_fraction=1.0), seed=4,
-                      cache_dir=str(tmp_path))
+    env = SamplingEnv(
+        ctx, paths, EnvSettings(warm_up_s=10.0, start_in_junction_fraction=1.0), seed=4, cache_dir=str(tmp_path)
+    )
     try:
         inside = before = 0
         for _ in range(12):
@@ -84,9 +97,13 @@ def test_junction_starts_lie_between_stop_and_exit_line_on_green(scenario, tmp_p
 def test_junction_starts_at_yellow_and_red_when_configured(scenario, tmp_path):
     """The states of a left turn that went at the end of its green: in the box while the crossing phase starts."""
     ctx = TaskContext(scenario, "left")
-    env = SamplingEnv(ctx, pregenerated_paths(scenario, "left"),
-                      EnvSettings(warm_up_s=10.0, start_in_junction_fraction=1.0,
-                                  start_in_junction_lights=("yellow", "red")), seed=4, cache_dir=str(tmp_path))
+    env = SamplingEnv(
+        ctx,
+        pregenerated_paths(scenario, "left"),
+        EnvSettings(warm_up_s=10.0, start_in_junction_fraction=1.0, start_in_junction_lights=("yellow", "red")),
+        seed=4,
+        cache_dir=str(tmp_path),
+    )
     try:
         seen = {True: 0, False: 0}
         for _ in range(12):
@@ -133,9 +150,30 @@ def test_torchrun_two_processes_keep_identical_weights(tmp_path):
     cfg = tmp_path / "cfg.yaml"
     cfg.write_text(json.dumps({**TINY, "eval_episodes": 0}))
     env = dict(os.environ, IDC_CACHE_DIR=str(tmp_path / "cache"))
-    r = subprocess.run([torchrun, "--nproc-per-node", "2", "--master-port", "29517", "-m", "idc_training", "train",
-                        "--task", "left", "--out", str(tmp_path / "run"), "--iterations", "10", "--config", str(cfg)],
-                       capture_output=True, text=True, timeout=240, env=env)
+    r = subprocess.run(
+        [
+            torchrun,
+            "--nproc-per-node",
+            "2",
+            "--master-port",
+            "29517",
+            "-m",
+            "idc_training",
+            "train",
+            "--task",
+            "left",
+            "--out",
+            str(tmp_path / "run"),
+            "--iterations",
+            "10",
+            "--config",
+            str(cfg),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=env,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     rank0 = json.loads((tmp_path / "run" / "summary.json").read_text())
     rank1 = json.loads((tmp_path / "run" / "rank1.json").read_text())
@@ -164,8 +202,9 @@ def test_imitation_of_the_mpc_gives_a_checkpoint_the_tracker_runs(scenario, tmp_
     from idc_control.tracker import load_tracker
     from idc_training.imitate import ImitationSettings, imitate
 
-    s = imitate("crossroad", "left", tmp_path, ImitationSettings(states=8, epochs=2, hidden=(32, 32)), seed=5,
-                progress=False)
+    s = imitate(
+        "crossroad", "left", tmp_path, ImitationSettings(states=8, epochs=2, hidden=(32, 32)), seed=5, progress=False
+    )
     assert s["states"] == 8
     data = np.load(tmp_path / "data.npz")
     ctx = TaskContext(scenario, "left")
@@ -174,8 +213,16 @@ def test_imitation_of_the_mpc_gives_a_checkpoint_the_tracker_runs(scenario, tmp_
     tracker = load_tracker(tmp_path / "model.pt", scenario, "left")
     tracker.set_candidates(pregenerated_paths(scenario, "left"))
     # a second round fits the earlier data too
-    s2 = imitate("crossroad", "left", tmp_path / "r2", ImitationSettings(states=4, epochs=1, hidden=(32, 32)),
-                 seed=6, policy=str(tmp_path / "model.pt"), data_files=(str(tmp_path / "data.npz"),), progress=False)
+    s2 = imitate(
+        "crossroad",
+        "left",
+        tmp_path / "r2",
+        ImitationSettings(states=4, epochs=1, hidden=(32, 32)),
+        seed=6,
+        policy=str(tmp_path / "model.pt"),
+        data_files=(str(tmp_path / "data.npz"),),
+        progress=False,
+    )
     assert s2["states"] == 12 and s2["new_states"] == 4
 
 
@@ -190,9 +237,25 @@ def test_sigterm_stops_training_with_a_checkpoint(tmp_path):
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(yaml.safe_dump({**TINY, "eval_episodes": 0}))
     out = tmp_path / "run"
-    p = subprocess.Popen([sys.executable, "-m", "idc_training", "train", "--task", "left", "--out", str(out),
-                          "--config", str(cfg), "--iterations", "1000000"],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "idc_training",
+            "train",
+            "--task",
+            "left",
+            "--out",
+            str(out),
+            "--config",
+            str(cfg),
+            "--iterations",
+            "1000000",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline and p.poll() is None:

@@ -57,8 +57,13 @@ def test_accelerate_then_stale_stop_through_can(crossroad):
 
     fusion = EgoFusion(crossroad.spec.geodetic_origin, mapping.steering_ratio)
     rx = CanReceiver(bus, VehicleCanCodec(mapping))
-    sender = CanSender(bus, [PeriodicJob("cmd", codec.cycle_time_s("CONTROL_CMD"), control),
-                             PeriodicJob("hb", codec.cycle_time_s("HEARTBEAT"), heartbeat)])
+    sender = CanSender(
+        bus,
+        [
+            PeriodicJob("cmd", codec.cycle_time_s("CONTROL_CMD"), control),
+            PeriodicJob("hb", codec.cycle_time_s("HEARTBEAT"), heartbeat),
+        ],
+    )
     with sim, rx:
         assert wait_for(lambda: fusion.update(rx.snapshot()).valid, 2.0), fusion.latest.reason
         start = fusion.latest.state.copy()

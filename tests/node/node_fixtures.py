@@ -69,8 +69,9 @@ class Feeder:
                 self.ego_pub.publish(encode_ego_state(self.ego, stamps["ego"]))
             vehicles = VehicleArrays.empty() if self.vehicles is None else self.vehicles
             self.veh_pub.publish(encode_vehicles(vehicles, stamps["vehicles"]))
-            self.light_pub.publish(encode_lights({"ns": (2, 10.0), "ew": (0, 10.0), "right": (2, math.inf)},
-                                                 stamps["lights"]))
+            self.light_pub.publish(
+                encode_lights({"ns": (2, 10.0), "ew": (0, 10.0), "right": (2, math.inf)}, stamps["lights"])
+            )
             time.sleep(0.05)
 
 

@@ -56,17 +56,27 @@ def _time(t_s: float) -> Time:
 
 
 def _start(*ros_args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "idc_bridge.bridge_node", "--ros-args", *ros_args],
-                          capture_output=True, text=True, timeout=120, env=dict(os.environ))
+    return subprocess.run(
+        [sys.executable, "-m", "idc_bridge.bridge_node", "--ros-args", *ros_args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ),
+    )
 
 
-@pytest.mark.parametrize("args, says", [
-    ((), "parameter mode is required (no default)"),
-    (("-p", "mode:=simulation", "-p", "engage_at_start:='false'"), "'engage_at_start' to 'false' of type 'STRING'"),
-    (("-p", "mode:=car", "-p", "gate.stepz:=3"), "gate.stepz: unknown parameter"),
-    (("-p", "mode:=simulation", "-p", "can.interface:=socketcan", "-p", "can.channel:=can0"),
-     "simulation mode drives a simulated car, but 'socketcan' channel 'can0' may be a real bus"),
-])
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        ((), "parameter mode is required (no default)"),
+        (("-p", "mode:=simulation", "-p", "engage_at_start:='false'"), "'engage_at_start' to 'false' of type 'STRING'"),
+        (("-p", "mode:=car", "-p", "gate.stepz:=3"), "gate.stepz: unknown parameter"),
+        (
+            ("-p", "mode:=simulation", "-p", "can.interface:=socketcan", "-p", "can.channel:=can0"),
+            "simulation mode drives a simulated car, but 'socketcan' channel 'can0' may be a real bus",
+        ),
+    ],
+)
 def test_bad_start_is_refused_with_one_line(args, says):
     p = _start(*args)
     assert p.returncode == 1, (p.stdout, p.stderr)
@@ -118,17 +128,23 @@ class Rig:
         self.channel = f"atk_{uuid.uuid4().hex[:8]}"
         lane = sc.lanes["south_in_0"]
         self.x0 = np.array([*(lane.end - 40 * lane.direction), 0.0, 0.0, lane.heading, 0.0])
-        self.car = VehicleSimRunner(CanBusSettings(interface="virtual", channel=self.channel), CanMapping(), sc,
-                                    initial_state=self.x0)
+        self.car = VehicleSimRunner(
+            CanBusSettings(interface="virtual", channel=self.channel), CanMapping(), sc, initial_state=self.x0
+        )
         self.car.start()
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx)
         self.ns = f"/atk{uuid.uuid4().hex[:8]}"
         P = rclpy.parameter.Parameter
-        overrides = [P("mode", value="car"), P("warm_up_s", value=5.0), P("can.interface", value="virtual"),
-                     P("can.channel", value=self.channel), P("use_sim_time", value=use_sim_time),
-                     # generous: this test process runs the bridge, the car and the "tracker" under one GIL
-                     P("gate.command_timeout_s", value=1.0)]
+        overrides = [
+            P("mode", value="car"),
+            P("warm_up_s", value=5.0),
+            P("can.interface", value="virtual"),
+            P("can.channel", value=self.channel),
+            P("use_sim_time", value=use_sim_time),
+            # generous: this test process runs the bridge, the car and the "tracker" under one GIL
+            P("gate.command_timeout_s", value=1.0),
+        ]
         overrides += [P(f"gate.{k}", value=v) for k, v in gate.items()]
         self.io = rclpy.create_node("io", context=self.ctx, namespace=self.ns)
         self.clock_pub = self.io.create_publisher(Clock, "/clock", 10)
@@ -140,8 +156,9 @@ class Rig:
         self.bridge = BridgeNode(context=self.ctx, namespace=self.ns, parameter_overrides=overrides)
         self.ego, self.engage_states, self.diags = [], [], []
         self.io.create_subscription(Odometry, "idc/ego_state", lambda m: self.ego.append(decode_ego_state(m)), STATE)
-        self.io.create_subscription(String, "idc/engage_state", lambda m: self.engage_states.append(json.loads(m.data)),
-                                    LATCHED)
+        self.io.create_subscription(
+            String, "idc/engage_state", lambda m: self.engage_states.append(json.loads(m.data)), LATCHED
+        )
         self.io.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
         self.cmd_pub = self.io.create_publisher(JointTrajectory, "idc/control_cmd", STATE)
         self.engage_pub = self.io.create_publisher(Bool, "idc/engage", LATCHED)
@@ -223,12 +240,18 @@ rclpy.shutdown()
 
 
 def test_second_process_cannot_engage_nor_drive_with_1970_commands(rig):
-    atk = subprocess.Popen([sys.executable, "-c", ATTACKER, rig.ns, "20.0"], stdout=subprocess.PIPE,
-                           stderr=subprocess.PIPE, text=True, env=dict(os.environ))
+    atk = subprocess.Popen(
+        [sys.executable, "-c", ATTACKER, rig.ns, "20.0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ),
+    )
     try:
         # the request arrives: the bridge says so, and waits for the driver's engage switch
-        assert _wait_for(lambda: rig.engage_states and rig.engage_states[-1]["state"] == "REQUESTED", 20.0), \
+        assert _wait_for(lambda: rig.engage_states and rig.engage_states[-1]["state"] == "REQUESTED", 20.0), (
             rig.engage_states[-1:]
+        )
         assert rig.engage_states[-1]["driver_engage"] is False and not rig.bridge.gate.last.enable
         time.sleep(1.0)
         assert rig.car.state()[2] < 0.02 and not rig.bridge.gate.last.enable
@@ -256,8 +279,13 @@ def test_parameters_cannot_be_changed_at_run_time(rig):
     client = rig.io.create_client(SetParameters, f"{rig.ns}/bridge/set_parameters")
     assert client.wait_for_service(timeout_sec=10.0)
     P = rclpy.parameter.Parameter
-    for name, value in (("gate.a_max_mps2", 9.0), ("mapping.dbc_file", "/tmp/evil.dbc"), ("mode", "simulation"),
-                        ("engage_at_start", True), ("gate.max_command_age_s", 5000.0)):
+    for name, value in (
+        ("gate.a_max_mps2", 9.0),
+        ("mapping.dbc_file", "/tmp/evil.dbc"),
+        ("mode", "simulation"),
+        ("engage_at_start", True),
+        ("gate.max_command_age_s", 5000.0),
+    ):
         future = client.call_async(SetParameters.Request(parameters=[P(name, value=value).to_parameter_msg()]))
         assert _wait_for(future.done, 10.0), name
         result = future.result().results[0]
@@ -324,8 +352,7 @@ def test_replayed_frames_are_refused_and_counted(rig):
         before = rig.count("can.VEHICLE_STATE.counter_went_back")
         atk.bus.send(recorded[0])  # 20+ frames later: an 8-bit counter sees it go back
         atk.bus.send(status)
-        assert _wait_for(lambda: rig.count("can.VEHICLE_STATE.counter_went_back") >= before + 1, 10.0), \
-            rig.diags[-1:]
+        assert _wait_for(lambda: rig.count("can.VEHICLE_STATE.counter_went_back") >= before + 1, 10.0), rig.diags[-1:]
         assert _wait_for(lambda: rig.count("can.VEHICLE_STATUS.counter_went_back") >= 1, 10.0), rig.diags[-1:]
         # the replayed frames never became current: the car's own frames are accepted right after
         time.sleep(0.3)
@@ -342,9 +369,12 @@ def _press_engage_switch(r) -> None:
     r.car.set_driver_engage(True)
 
 
-@pytest.mark.xfail(strict=False, reason="known flake of the shared rig: the driver's engage edge is sometimes not "
-                                       "seen after the earlier tests; the gate's clock rules themselves are tested in "
-                                       "tests/unit/test_command_gate.py")
+@pytest.mark.xfail(
+    strict=False,
+    reason="known flake of the shared rig: the driver's engage edge is sometimes not "
+    "seen after the earlier tests; the gate's clock rules themselves are tested in "
+    "tests/unit/test_command_gate.py",
+)
 def test_frozen_then_backwards_node_clock_brakes(rig):
     r = rig
     sending = threading.Event()
@@ -361,8 +391,10 @@ def test_frozen_then_backwards_node_clock_brakes(rig):
         for fault, words in (("frozen", "node clock frozen"), ("backwards", "node clock ran backwards")):
             r.engage_pub.publish(Bool(data=True))
             _press_engage_switch(r)
-            assert _wait_for(lambda: r.bridge.gate.last.enable and not r.bridge.gate.last.brake_request, 15.0), \
-                (r.bridge.arbiter.state, r.bridge.gate.last)
+            assert _wait_for(lambda: r.bridge.gate.last.enable and not r.bridge.gate.last.brake_request, 15.0), (
+                r.bridge.arbiter.state,
+                r.bridge.gate.last,
+            )
             assert _wait_for(lambda: r.car.state()[2] > 0.3, 15.0), r.bridge.gate.last  # driving
             if fault == "frozen":
                 r._clock_run = False

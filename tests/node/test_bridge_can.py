@@ -29,14 +29,30 @@ HB_ID = CODEC.db.get_message_by_name("HEARTBEAT").frame_id
 
 
 def test_a_bus_that_cannot_be_opened_is_one_line_naming_interface_and_channel():
-    p = subprocess.run([sys.executable, "-m", "idc_bridge.bridge_node", "--ros-args", "-p", "mode:=car",
-                        "-p", "can.interface:=socketcan", "-p", "can.channel:=idc_nocan7"],
-                       capture_output=True, text=True, timeout=120, env=dict(os.environ))
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "idc_bridge.bridge_node",
+            "--ros-args",
+            "-p",
+            "mode:=car",
+            "-p",
+            "can.interface:=socketcan",
+            "-p",
+            "can.channel:=idc_nocan7",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ),
+    )
     assert p.returncode == 1, (p.stdout, p.stderr)
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1, p.stderr
-    assert lines[0].startswith("bridge: cannot start: CAN bus cannot be opened: interface 'socketcan' channel "
-                               "'idc_nocan7': "), lines[0]
+    assert lines[0].startswith(
+        "bridge: cannot start: CAN bus cannot be opened: interface 'socketcan' channel 'idc_nocan7': "
+    ), lines[0]
     assert "Traceback" not in p.stderr + p.stdout
 
 
@@ -81,9 +97,17 @@ class Rig:
         rclpy.init(context=self.ctx)
         ns = f"/bcan{uuid.uuid4().hex[:8]}"
         P = rclpy.parameter.Parameter
-        self.bridge = BridgeNode(context=self.ctx, namespace=ns, parameter_overrides=[
-            P("mode", value=mode), P("warm_up_s", value=1.0), P("frame_wait_s", value=1.0),
-            P("can.interface", value="virtual"), P("can.channel", value=self.channel)])
+        self.bridge = BridgeNode(
+            context=self.ctx,
+            namespace=ns,
+            parameter_overrides=[
+                P("mode", value=mode),
+                P("warm_up_s", value=1.0),
+                P("frame_wait_s", value=1.0),
+                P("can.interface", value="virtual"),
+                P("can.channel", value=self.channel),
+            ],
+        )
         self.io = rclpy.create_node("io", context=self.ctx, namespace=ns)
         self.diags: list[tuple[int, dict[str, DiagnosticStatus]]] = []  # (stamp [ns], statuses by suffix)
         self.io.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
@@ -157,8 +181,13 @@ def test_car_mode_heartbeat_diagnostics_bus_state_and_reopen(tmp_path):
         rig.bridge.sender.bus.bus.shutdown()
         rig.bridge.receiver.bus.bus.shutdown()
         t_gone = time.time()
-        assert _wait_for(lambda: int(rig.latest("can").get("tx.bus_reopens", 0)) >= 1
-                         and int(rig.latest("can").get("rx.bus_reopens", 0)) >= 1, 10.0), rig.latest("can")
+        assert _wait_for(
+            lambda: (
+                int(rig.latest("can").get("tx.bus_reopens", 0)) >= 1
+                and int(rig.latest("can").get("rx.bus_reopens", 0)) >= 1
+            ),
+            10.0,
+        ), rig.latest("can")
         assert int(rig.latest("can")["send_errors"]) >= 1
         assert _wait_for(lambda: len(rig.listener.stamps(HB_ID, since=t_gone + 0.5)) >= 5, 10.0)
         assert _wait_for(lambda: rig.latest("can").get("rx.bus_open") == "1", 5.0)

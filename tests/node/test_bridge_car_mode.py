@@ -49,12 +49,18 @@ def test_car_mode_engage_drive_and_brake_when_commands_stop(tmp_path, monkeypatc
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     ns = f"/b{uuid.uuid4().hex[:8]}"
-    bridge = BridgeNode(context=ctx, namespace=ns, parameter_overrides=[
-        rclpy.parameter.Parameter("mode", value="car"), rclpy.parameter.Parameter("warm_up_s", value=5.0),
-        rclpy.parameter.Parameter("can.interface", value="virtual"),
-        rclpy.parameter.Parameter("can.channel", value=channel),
-        # generous: this test process runs the bridge, the car and the "tracker" under one GIL
-        rclpy.parameter.Parameter("gate.command_timeout_s", value=1.0)])
+    bridge = BridgeNode(
+        context=ctx,
+        namespace=ns,
+        parameter_overrides=[
+            rclpy.parameter.Parameter("mode", value="car"),
+            rclpy.parameter.Parameter("warm_up_s", value=5.0),
+            rclpy.parameter.Parameter("can.interface", value="virtual"),
+            rclpy.parameter.Parameter("can.channel", value=channel),
+            # generous: this test process runs the bridge, the car and the "tracker" under one GIL
+            rclpy.parameter.Parameter("gate.command_timeout_s", value=1.0),
+        ],
+    )
     io = rclpy.create_node("io", context=ctx, namespace=ns)
     ego_msgs, veh_msgs, light_msgs, engage_states = [], [], [], []
     io.create_subscription(Odometry, "idc/ego_state", lambda m: ego_msgs.append((time.monotonic(), m)), STATE)
@@ -90,8 +96,10 @@ def test_car_mode_engage_drive_and_brake_when_commands_stop(tmp_path, monkeypatc
         time.sleep(0.5)
         assert not bridge.gate.last.enable and car.state()[2] < 0.05
         car.set_driver_engage(True)  # the driver's engage switch on the car
-        assert _wait_for(lambda: bridge.gate.last and bridge.gate.last.enable, 10.0), (bridge.arbiter.state,
-                                                                                       bridge.gate.last)
+        assert _wait_for(lambda: bridge.gate.last and bridge.gate.last.enable, 10.0), (
+            bridge.arbiter.state,
+            bridge.gate.last,
+        )
         assert _wait_for(lambda: engage_states[-1]["state"] == "ENGAGED", 5.0), engage_states[-1]
         # about 1 m/s^2 after the jerk-limited start: 0.8 m/s within ~1.5 s on an idle machine
         assert _wait_for(lambda: decode_ego_state(ego_msgs[-1][1])[2] > 0.8, 10.0), bridge.gate.last

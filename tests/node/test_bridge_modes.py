@@ -40,11 +40,14 @@ def test_each_mode_has_its_class():
     assert CarBridgeNode.MODE == "car" and SimBridgeNode.MODE == "simulation"
 
 
-@pytest.mark.parametrize("cls, mode, says", [
-    (SimBridgeNode, "car", "SimBridgeNode runs mode 'simulation', got 'car'"),
-    (CarBridgeNode, "simulation", "CarBridgeNode runs mode 'car', got 'simulation'"),
-    (BridgeNode, "sim", "parameter mode: expected 'simulation' or 'car', got 'sim'"),
-])
+@pytest.mark.parametrize(
+    "cls, mode, says",
+    [
+        (SimBridgeNode, "car", "SimBridgeNode runs mode 'simulation', got 'car'"),
+        (CarBridgeNode, "simulation", "CarBridgeNode runs mode 'car', got 'simulation'"),
+        (BridgeNode, "sim", "parameter mode: expected 'simulation' or 'car', got 'sim'"),
+    ],
+)
 def test_a_mode_the_class_does_not_run_is_refused_before_any_bus(ctx, cls, mode, says):
     with pytest.raises(ValueError, match=says):
         _start(cls, ctx, mode)

@@ -33,9 +33,14 @@ def context():
 def _tracker(context, models, task: str, manifest: str):
     from idc_control.tracker_node import TrackerNode
 
-    return TrackerNode(context=context, parameter_overrides=[
-        Parameter("models_dir", value=str(models)), Parameter("task", value=task),
-        Parameter("manifest_file", value=manifest)])
+    return TrackerNode(
+        context=context,
+        parameter_overrides=[
+            Parameter("models_dir", value=str(models)),
+            Parameter("task", value=task),
+            Parameter("manifest_file", value=manifest),
+        ],
+    )
 
 
 def test_the_tracker_node_runs_only_models_its_manifest_lists(context, models):

@@ -86,8 +86,9 @@ def stack(models):
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     ns = f"/atk{uuid.uuid4().hex[:8]}"
-    planner = PlannerNode(context=ctx, namespace=ns, parameter_overrides=[Parameter("scenario_file",
-                                                                                    value=SCENARIO_FILE)])
+    planner = PlannerNode(
+        context=ctx, namespace=ns, parameter_overrides=[Parameter("scenario_file", value=SCENARIO_FILE)]
+    )
     tracker = TrackerNode(context=ctx, namespace=ns, parameter_overrides=[Parameter("models_dir", value=str(models))])
     io = rclpy.create_node("test_io", context=ctx, namespace=ns)
     nodes = (planner, tracker, io)
@@ -151,8 +152,9 @@ def test_set_parameters_from_another_participant_is_refused(stack, models):
     by_name = dict(zip((p.name for p in TRACKER_ATTACKS), results))
     assert "read-only" in by_name["models_dir"].reason
     assert "read at start-up only" in by_name["use_sim_time"].reason
-    atomic = attacker.set_parameters_atomically(fqn, [Parameter("hysteresis", value=0.3),
-                                                      Parameter("rate_hz", value=50.0)])
+    atomic = attacker.set_parameters_atomically(
+        fqn, [Parameter("hysteresis", value=0.3), Parameter("rate_hz", value=50.0)]
+    )
     assert not atomic.successful
     deleted = attacker.set_parameters(fqn, [Parameter("models_dir")])  # NOT_SET: what `ros2 param delete` sends
     assert not deleted[0].successful
@@ -162,8 +164,11 @@ def test_set_parameters_from_another_participant_is_refused(stack, models):
     assert tracker.settings is settings and tracker.settings.hysteresis == 0.1
     assert not tracker.get_clock().ros_time_is_active  # still the wall clock
     assert tracker.refused["parameters"] == refused0 + len(TRACKER_ATTACKS) + 2 + 1
-    _wait_for(diags, lambda d: int(_kv(d)["refused_parameters"]) == refused0 + len(TRACKER_ATTACKS) + 3,
-              what="counting the refused parameters")
+    _wait_for(
+        diags,
+        lambda d: int(_kv(d)["refused_parameters"]) == refused0 + len(TRACKER_ATTACKS) + 3,
+        what="counting the refused parameters",
+    )
     assert tracker.last_refused["parameters"] == "set_parameters models_dir: refused"  # the delete, last
 
 
@@ -179,9 +184,14 @@ def test_every_declared_parameter_is_read_only(stack):
 def test_planner_parameters_are_refused_too(stack):
     ns, planner, _, _, attacker, _, _, _ = stack
     settings = planner.settings
-    results = attacker.set_parameters(f"{ns}/planner", [Parameter("scenario_file", value="/tmp/evil.yaml"),
-                                                        Parameter("lead_in_m", value=10.0),
-                                                        Parameter("use_sim_time", value=True)])
+    results = attacker.set_parameters(
+        f"{ns}/planner",
+        [
+            Parameter("scenario_file", value="/tmp/evil.yaml"),
+            Parameter("lead_in_m", value=10.0),
+            Parameter("use_sim_time", value=True),
+        ],
+    )
     assert [r.successful for r in results] == [False, False, False]
     assert planner.settings is settings and planner.get_parameter("scenario_file").value == SCENARIO_FILE
     assert planner.refused["parameters"] >= 3
@@ -191,24 +201,32 @@ def test_planner_parameters_are_refused_too(stack):
 
 
 @pytest.mark.parametrize("name", ["ego", "vehicles", "lights"])
-@pytest.mark.parametrize("kind, expected", [
-    ("1970", r"stamp 0\.000 s \(1970-01-01T00:00:00\.000Z\) is 17\d{8}\.\d{3} s old \(timeout "),
-    ("hour_old", r" is 36\d\d\.\d{3} s old \(timeout "),
-    ("hour_ahead", r" is (3599|3600)\.\d{3} s ahead of the clock \(tolerance 0\.100 s\)"),
-])
+@pytest.mark.parametrize(
+    "kind, expected",
+    [
+        ("1970", r"stamp 0\.000 s \(1970-01-01T00:00:00\.000Z\) is 17\d{8}\.\d{3} s old \(timeout "),
+        ("hour_old", r" is 36\d\d\.\d{3} s old \(timeout "),
+        ("hour_ahead", r" is (3599|3600)\.\d{3} s ahead of the clock \(tolerance 0\.100 s\)"),
+    ],
+)
 def test_inputs_stamped_in_1970_an_hour_old_or_ahead_give_the_controlled_stop(stack, name, kind, expected):
     ns, _, tracker, io, _, feed, diags, cmds = stack
     clock = io.get_clock()
-    bad = {"1970": lambda: Time(sec=0, nanosec=0),
-           "hour_old": lambda: _time(clock.now().nanoseconds - HOUR_NS),
-           "hour_ahead": lambda: _time(clock.now().nanoseconds + HOUR_NS)}[kind]
+    bad = {
+        "1970": lambda: Time(sec=0, nanosec=0),
+        "hour_old": lambda: _time(clock.now().nanoseconds - HOUR_NS),
+        "hour_ahead": lambda: _time(clock.now().nanoseconds + HOUR_NS),
+    }[kind]
     feed.stamp.clear()
     _wait_for(diags, _ok, timeout=15.0, what="OK on fresh inputs")
     refused0 = tracker.refused[f"stamp_{name}"]
 
     feed.stamp[name] = bad
-    d = _wait_for(diags, lambda d: d.status[0].level == DiagnosticStatus.ERROR and
-                  f"{name} stale: {name} stamp" in d.status[0].message, what=f"ERROR naming the {name} stamp")
+    d = _wait_for(
+        diags,
+        lambda d: d.status[0].level == DiagnosticStatus.ERROR and f"{name} stale: {name} stamp" in d.status[0].message,
+        what=f"ERROR naming the {name} stamp",
+    )
     message = d.status[0].message
     assert message.startswith("controlled stop: ") and re.search(expected, message), message
     t_err = time.monotonic()
@@ -236,8 +254,10 @@ def test_candidate_paths_stamped_ahead_are_refused(stack):
         time.sleep(0.05)
     assert tracker.refused["stamp_paths"] == refused0 + 1
     assert tracker.inputs["paths"].stamp_ns == kept  # the planner's candidates stay
-    assert re.match(r"candidate paths stamp \S+ s \(\S+\) is 3\d{3}\.\d{3} s ahead of the clock",
-                    tracker.last_refused["stamp_paths"])
+    assert re.match(
+        r"candidate paths stamp \S+ s \(\S+\) is 3\d{3}\.\d{3} s ahead of the clock",
+        tracker.last_refused["stamp_paths"],
+    )
     pub.publish(encode_candidates(paths, _time(now_ns)))  # the same message stamped now is taken
     deadline = time.monotonic() + 5.0
     while tracker.inputs["paths"].stamp_ns == kept and time.monotonic() < deadline:
@@ -264,11 +284,20 @@ def test_core_input_counters_are_on_the_diagnostics(stack):
 
     _, _, _, _, _, feed, diags, _ = stack
     feed.stamp.clear()
-    feed.vehicles = VehicleArrays(np.array([1.875]), np.array([-25.0]), np.array([np.pi / 2]), np.array([np.nan]),
-                                  np.array([-1]), np.array([4.8]), np.array([1.8]), ["v0"])
+    feed.vehicles = VehicleArrays(
+        np.array([1.875]),
+        np.array([-25.0]),
+        np.array([np.pi / 2]),
+        np.array([np.nan]),
+        np.array([-1]),
+        np.array([4.8]),
+        np.array([1.8]),
+        ["v0"],
+    )
     try:
-        d = _wait_for(diags, lambda d: int(_kv(d).get("input_bad_speed", "0")) > 0, timeout=15.0,
-                      what="counting the NaN speed")
+        d = _wait_for(
+            diags, lambda d: int(_kv(d).get("input_bad_speed", "0")) > 0, timeout=15.0, what="counting the NaN speed"
+        )
         assert d.status[0].level != DiagnosticStatus.ERROR
     finally:
         feed.vehicles = None
@@ -300,8 +329,18 @@ def test_tracker_refuses_to_start_on_an_unknown_key(tmp_path, models, capsys):
     f = tmp_path / "tracker.yaml"
     f.write_text(_with(_shipped("tracker.yaml"), "    shield:\n", "    shield:\n      stepz: 3\n"))
     try:
-        rc = main(["tracker", "--ros-args", "-r", f"__ns:=/u{uuid.uuid4().hex[:8]}", "--params-file", str(f),
-                   "-p", f"models_dir:={models}"])
+        rc = main(
+            [
+                "tracker",
+                "--ros-args",
+                "-r",
+                f"__ns:=/u{uuid.uuid4().hex[:8]}",
+                "--params-file",
+                str(f),
+                "-p",
+                f"models_dir:={models}",
+            ]
+        )
     finally:
         rclpy.try_shutdown()
     err = capsys.readouterr().err.strip()
@@ -313,9 +352,21 @@ def test_tracker_refuses_to_start_on_an_unknown_key(tmp_path, models, capsys):
 def test_planner_process_refuses_to_start_on_an_unknown_key(tmp_path):
     f = tmp_path / "planner.yaml"
     f.write_text(_with(_shipped("planner.yaml"), "    speed:\n", "    speed:\n      default_mpz: 3.0\n"))
-    p = subprocess.run([sys.executable, "-m", "idc_planning.planner_node", "--ros-args",
-                        "-r", f"__ns:=/u{uuid.uuid4().hex[:8]}", "--params-file", str(f)],
-                       capture_output=True, text=True, timeout=60)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "idc_planning.planner_node",
+            "--ros-args",
+            "-r",
+            f"__ns:=/u{uuid.uuid4().hex[:8]}",
+            "--params-file",
+            str(f),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert p.returncode == 1
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("planner: cannot start: "), p.stderr
@@ -346,8 +397,13 @@ def test_nodes_under_a_namespace_read_their_files(tmp_path, models):
     planner_file = tmp_path / "planner.yaml"
     planner_file.write_text(_with(_shipped("planner.yaml"), "lead_in_m: 40.0", "lead_in_m: 25.0"))
     tracker_file = tmp_path / "tracker.yaml"
-    tracker_file.write_text(_with(_with(_shipped("tracker.yaml"), "hysteresis: 0.1 ", "hysteresis: 0.25"),
-                                  "models_dir: models ", f"models_dir: {models}"))
+    tracker_file.write_text(
+        _with(
+            _with(_shipped("tracker.yaml"), "hysteresis: 0.1 ", "hysteresis: 0.25"),
+            "models_dir: models ",
+            f"models_dir: {models}",
+        )
+    )
     ctx, planner = _node_in_namespace(PlannerNode, ns, planner_file)
     try:
         assert planner.get_namespace() == ns and planner.settings.lead_in_m == 25.0
@@ -378,14 +434,22 @@ def test_planner_process_under_a_namespace_serves_its_file(tmp_path):
     ns = f"/car2_{uuid.uuid4().hex[:6]}"
     f = tmp_path / "planner.yaml"
     f.write_text(_with(_shipped("planner.yaml"), "point_spacing_m: 0.1 ", "point_spacing_m: 0.25"))
-    p = subprocess.Popen([sys.executable, "-m", "idc_planning.planner_node", "--ros-args", "-r", f"__ns:={ns}",
-                          "--params-file", str(f)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "idc_planning.planner_node", "--ros-args", "-r", f"__ns:={ns}", "--params-file", str(f)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     attacker = Attacker()
     try:
         from rcl_interfaces.srv import GetParameters
 
-        reply = attacker.call(GetParameters, f"{ns}/planner/get_parameters",
-                              GetParameters.Request(names=["point_spacing_m", "lead_in_m"]), timeout=30.0)
+        reply = attacker.call(
+            GetParameters,
+            f"{ns}/planner/get_parameters",
+            GetParameters.Request(names=["point_spacing_m", "lead_in_m"]),
+            timeout=30.0,
+        )
         assert [v.double_value for v in reply.values] == [0.25, 40.0]
         refused = attacker.set_parameters(f"{ns}/planner", [Parameter("point_spacing_m", value=0.5)])
         assert not refused[0].successful

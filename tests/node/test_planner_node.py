@@ -209,8 +209,10 @@ def test_parameter_descriptors_carry_ranges():
     try:
         node = PlannerNode(context=ctx, parameter_overrides=[Parameter("scenario_file", value=SCENARIO_FILE)])
         try:
-            ranges = {name: node.describe_parameter(name).floating_point_range
-                      for name in ("point_spacing_m", "lead_in_m", "speed.default_mps", "speed.junction_mps")}
+            ranges = {
+                name: node.describe_parameter(name).floating_point_range
+                for name in ("point_spacing_m", "lead_in_m", "speed.default_mps", "speed.junction_mps")
+            }
             # point_spacing_m is bounded by gt=0.005 (exclusive) and le=2.0
             assert [(r.from_value, r.to_value) for r in ranges["point_spacing_m"]] == [(0.005, 2.0)]
             assert [(r.from_value, r.to_value) for r in ranges["lead_in_m"]] == [(0.0, 500.0)]
@@ -235,30 +237,53 @@ def test_bad_parameters_are_refused():
     rclpy.init(context=ctx)
     try:
         with pytest.raises(KeyError, match="unknown task 'u-turn'"):
-            PlannerNode(context=ctx, parameter_overrides=[Parameter("scenario_file", value=SCENARIO_FILE),
-                                                          Parameter("task", value="u-turn")])
+            PlannerNode(
+                context=ctx,
+                parameter_overrides=[
+                    Parameter("scenario_file", value=SCENARIO_FILE),
+                    Parameter("task", value="u-turn"),
+                ],
+            )
         with pytest.raises(SettingsError) as exc:
-            PlannerNode(context=ctx, parameter_overrides=[Parameter("scenario_file", value=SCENARIO_FILE),
-                                                          Parameter("mode", value="offline")])
+            PlannerNode(
+                context=ctx,
+                parameter_overrides=[
+                    Parameter("scenario_file", value=SCENARIO_FILE),
+                    Parameter("mode", value="offline"),
+                ],
+            )
         assert "parameters of node planner" in str(exc.value) and exc.value.key == "mode"
         with pytest.raises(SettingsError) as exc:  # inside the ROS range, on the exclusive bound
-            PlannerNode(context=ctx, parameter_overrides=[Parameter("scenario_file", value=SCENARIO_FILE),
-                                                          Parameter("point_spacing_m", value=0.005)])
+            PlannerNode(
+                context=ctx,
+                parameter_overrides=[
+                    Parameter("scenario_file", value=SCENARIO_FILE),
+                    Parameter("point_spacing_m", value=0.005),
+                ],
+            )
         assert exc.value.key == "point_spacing_m" and "> 0.005" in str(exc.value)
         with pytest.raises(rclpy.exceptions.InvalidParameterValueException):
-            PlannerNode(context=ctx, parameter_overrides=[Parameter("scenario_file", value=SCENARIO_FILE),
-                                                          Parameter("point_spacing_m", value=5.0)])
+            PlannerNode(
+                context=ctx,
+                parameter_overrides=[
+                    Parameter("scenario_file", value=SCENARIO_FILE),
+                    Parameter("point_spacing_m", value=5.0),
+                ],
+            )
         with pytest.raises(FileNotFoundError):
             PlannerNode(context=ctx, parameter_overrides=[Parameter("scenario_file", value="nowhere.yaml")])
     finally:
         rclpy.try_shutdown(context=ctx)
 
 
-@pytest.mark.parametrize("arg, expected", [
-    ("lead_in_m:=600.0", "lead_in_m"),  # outside the ROS range: refused by rclpy at declaration
-    ("point_spacing_m:=0.005", "point_spacing_m"),  # inside the ROS range, refused by the settings
-    ("task:=u-turn", "unknown task 'u-turn'"),
-])
+@pytest.mark.parametrize(
+    "arg, expected",
+    [
+        ("lead_in_m:=600.0", "lead_in_m"),  # outside the ROS range: refused by rclpy at declaration
+        ("point_spacing_m:=0.005", "point_spacing_m"),  # inside the ROS range, refused by the settings
+        ("task:=u-turn", "unknown task 'u-turn'"),
+    ],
+)
 def test_main_reports_bad_parameters_without_traceback(capsys, arg, expected):
     from idc_planning.planner_node import main
 
@@ -279,9 +304,21 @@ def test_node_process_stops_cleanly_on_a_signal(sig):
     import sys
 
     ns = f"/sig{uuid.uuid4().hex[:8]}"
-    p = subprocess.Popen([sys.executable, "-m", "idc_planning.planner_node", "--ros-args", "-r", f"__ns:={ns}",
-                          "-p", f"scenario_file:={SCENARIO_FILE}"], stdout=subprocess.DEVNULL,
-                         stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "idc_planning.planner_node",
+            "--ros-args",
+            "-r",
+            f"__ns:={ns}",
+            "-p",
+            f"scenario_file:={SCENARIO_FILE}",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         # started (its last constructor line is logged; on a loaded host that takes more than 4 s), then spinning
         seen: list[str] = []
@@ -337,8 +374,13 @@ def test_realtime_planner_does_not_plan_from_a_stale_or_future_ego_stamp(ros):
             publish_for(0.1, offset_ns)
         assert planner.refused["stamp_ego"] > refused
         publish_for(1.5, offset_ns)
-        errors = [m for m in diags.messages if m.status[0].name.endswith(": planner")
-                  and m.status[0].level == DiagnosticStatus.ERROR and expected in m.status[0].message]
+        errors = [
+            m
+            for m in diags.messages
+            if m.status[0].name.endswith(": planner")
+            and m.status[0].level == DiagnosticStatus.ERROR
+            and expected in m.status[0].message
+        ]
         assert errors and errors[0].status[0].message.startswith("refused: ego stamp ")
         # by the planner's clock, nothing was published after it refused the first of those ego states
         # (the stamps, not arrival counts: deliveries can lag on a loaded host)

@@ -29,15 +29,22 @@ def test_recorder_takes_every_idc_topic_whatever_its_publishers_qos(tmp_path):
     try:
         io = rclpy.create_node("io", context=ctx, namespace=ns)
         other = rclpy.create_node("io", context=ctx, namespace=ns + "x")
-        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        latched = QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+        )
         io.create_publisher(String, "idc/task", latched).publish(String(data="left"))  # before the recorder
         ego_pub = io.create_publisher(Odometry, "idc/ego_state", qos_profile_sensor_data)  # best effort
         odd_pub = io.create_publisher(String, "idc/something_new", 10)  # not one of the stack's topics
         other_pub = other.create_publisher(String, "idc/task", 10)
-        rec = RecorderNode(context=ctx, namespace=ns, parameter_overrides=[
-            Parameter("output_dir", value=str(tmp_path)), Parameter("name", value="r"),
-            Parameter("discovery_period_s", value=0.1)])
+        rec = RecorderNode(
+            context=ctx,
+            namespace=ns,
+            parameter_overrides=[
+                Parameter("output_dir", value=str(tmp_path)),
+                Parameter("name", value="r"),
+                Parameter("discovery_period_s", value=0.1),
+            ],
+        )
         for n in (io, other, rec):
             ex.add_node(n)
         deadline = time.monotonic() + 20.0

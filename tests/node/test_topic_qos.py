@@ -34,8 +34,11 @@ def _run_planner(extra: list[Parameter]) -> tuple[int, object, dict]:
     rclpy.init(context=ctx)
     ns = f"/qos{uuid.uuid4().hex[:8]}"
     try:
-        planner = PlannerNode(context=ctx, namespace=ns, parameter_overrides=[
-            Parameter("mode", value="realtime"), Parameter("replan_period_s", value=0.1), *extra])
+        planner = PlannerNode(
+            context=ctx,
+            namespace=ns,
+            parameter_overrides=[Parameter("mode", value="realtime"), Parameter("replan_period_s", value=0.1), *extra],
+        )
         probe = rclpy.create_node("probe", context=ctx, namespace=ns)
         pub = probe.create_publisher(Odometry, "idc/ego_state", qos_profile_sensor_data)
         ex = SingleThreadedExecutor(context=ctx)
@@ -46,8 +49,15 @@ def _run_planner(extra: list[Parameter]) -> tuple[int, object, dict]:
             pub.publish(_ego(probe.get_clock()))
             ex.spin_once(timeout_sec=0.05)
         infos = probe.get_subscriptions_info_by_topic(f"{ns}/idc/ego_state")
-        qos = {"reliability": infos[0].qos_profile.reliability, "durability": infos[0].qos_profile.durability,
-               "depth": infos[0].qos_profile.depth} if infos else {}
+        qos = (
+            {
+                "reliability": infos[0].qos_profile.reliability,
+                "durability": infos[0].qos_profile.durability,
+                "depth": infos[0].qos_profile.depth,
+            }
+            if infos
+            else {}
+        )
         matched, pose = pub.get_subscription_count(), planner.ego_pose
         ex.shutdown()
         planner.destroy_node()
@@ -61,8 +71,9 @@ def test_a_best_effort_sensor_publisher_is_matched_by_default_and_refused_when_t
     matched, pose, qos = _run_planner([])
     assert matched == 1 and pose is not None and pose[:2] == (1.875, -45.0)
     assert qos["reliability"] == ReliabilityPolicy.BEST_EFFORT and qos["durability"] == DurabilityPolicy.VOLATILE
-    matched, pose, qos = _run_planner([Parameter("qos.ego_state.reliability", value="reliable"),
-                                       Parameter("qos.ego_state.depth", value=3)])
+    matched, pose, qos = _run_planner(
+        [Parameter("qos.ego_state.reliability", value="reliable"), Parameter("qos.ego_state.depth", value=3)]
+    )
     assert matched == 0 and pose is None  # RELIABLE never matches a BEST_EFFORT publisher
     assert qos["reliability"] == ReliabilityPolicy.RELIABLE
 
@@ -72,8 +83,11 @@ def test_a_bad_qos_value_is_refused_at_start_naming_the_parameter():
     rclpy.init(context=ctx)
     try:
         with pytest.raises(Exception, match="qos.task.reliability"):
-            PlannerNode(context=ctx, namespace=f"/qos{uuid.uuid4().hex[:8]}",
-                        parameter_overrides=[Parameter("qos.task.reliability", value="sometimes")])
+            PlannerNode(
+                context=ctx,
+                namespace=f"/qos{uuid.uuid4().hex[:8]}",
+                parameter_overrides=[Parameter("qos.task.reliability", value="sometimes")],
+            )
     finally:
         rclpy.shutdown(context=ctx)
 
@@ -84,10 +98,16 @@ def test_latched_inputs_keep_their_latched_defaults():
 
     leaves = {name: info["default"] for name, _, info in ros_params._leaves(TrackerInputQos)}
     assert (leaves["task.reliability"], leaves["task.durability"], leaves["task.depth"]) == (
-        "reliable", "transient_local", 1)
+        "reliable",
+        "transient_local",
+        1,
+    )
     assert leaves["candidate_paths.durability"] == "transient_local"
-    assert (leaves["ego_state.reliability"], leaves["surrounding_vehicles.reliability"],
-            leaves["traffic_lights.reliability"]) == ("best_effort",) * 3
+    assert (
+        leaves["ego_state.reliability"],
+        leaves["surrounding_vehicles.reliability"],
+        leaves["traffic_lights.reliability"],
+    ) == ("best_effort",) * 3
     bridge = {name: info["default"] for name, _, info in ros_params._leaves(BridgeInputQos)}
     assert bridge["control_cmd.reliability"] == "reliable" and bridge["engage.durability"] == "transient_local"
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)

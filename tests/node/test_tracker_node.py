@@ -30,9 +30,14 @@ def graph(models):
     rclpy.init(context=ctx)
     ns = f"/t{uuid.uuid4().hex[:8]}"
     planner = PlannerNode(context=ctx, namespace=ns)
-    tracker = TrackerNode(context=ctx, namespace=ns, parameter_overrides=[
-        rclpy.parameter.Parameter("models_dir", value=str(models)),
-        rclpy.parameter.Parameter("ego_timeout_s", value=0.3)])
+    tracker = TrackerNode(
+        context=ctx,
+        namespace=ns,
+        parameter_overrides=[
+            rclpy.parameter.Parameter("models_dir", value=str(models)),
+            rclpy.parameter.Parameter("ego_timeout_s", value=0.3),
+        ],
+    )
     io = rclpy.create_node("test_io", context=ctx, namespace=ns)
     nodes = (planner, tracker, io)
     spinning = spin_each(ctx, nodes)
@@ -52,8 +57,9 @@ def test_commands_at_10hz_then_stop_on_stale_ego(graph):
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline and not any(d.status[0].level == DiagnosticStatus.OK for _, d in diags[-3:]):
             time.sleep(0.1)
-        assert any(d.status[0].level == DiagnosticStatus.OK for _, d in diags[-3:]), \
-            [d.status[0].message for _, d in diags[-5:]]
+        assert any(d.status[0].level == DiagnosticStatus.OK for _, d in diags[-3:]), [
+            d.status[0].message for _, d in diags[-5:]
+        ]
         time.sleep(2.0)
         t_cut = time.monotonic()
         window = [t for t, _ in cmds if t_cut - 1.5 <= t <= t_cut]
@@ -86,8 +92,9 @@ def test_task_change_switches_checkpoint_and_candidates(graph):
         feed.ego = np.array([9.375, -45.0, 0.0, 0.0, math.pi / 2, 0.0])
         task_pub.publish(String(data="right"))
         deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and not (tracker.tracker.paths
-                                                   and tracker.tracker.paths[0].id.startswith("right:")):
+        while time.monotonic() < deadline and not (
+            tracker.tracker.paths and tracker.tracker.paths[0].id.startswith("right:")
+        ):
             time.sleep(0.1)
         assert tracker.task == "right" and tracker.tracker.ctx.task == "right"
         assert all(p.id.startswith("right:") for p in tracker.tracker.paths)
@@ -108,7 +115,10 @@ def test_mismatched_checkpoint_is_refused(models, tmp_path):
     rclpy.init(context=ctx)
     try:
         with pytest.raises(Exception, match="trained for task 'right'"):
-            TrackerNode(context=ctx, namespace=f"/t{uuid.uuid4().hex[:8]}", parameter_overrides=[
-                rclpy.parameter.Parameter("models_dir", value=str(tmp_path))])
+            TrackerNode(
+                context=ctx,
+                namespace=f"/t{uuid.uuid4().hex[:8]}",
+                parameter_overrides=[rclpy.parameter.Parameter("models_dir", value=str(tmp_path))],
+            )
     finally:
         rclpy.shutdown(context=ctx)

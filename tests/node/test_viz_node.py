@@ -45,9 +45,16 @@ SCENARIO_FILE = str(SCENARIO_DIR / "crossroad.yaml")
 STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 EGO = np.array([1.875, -40.0, 4.0, 0.0, math.pi / 2, 0.0])
-VEHICLES = VehicleArrays(np.array([-1.875, 30.0]), np.array([20.0, -5.625]), np.array([-math.pi / 2, math.pi]),
-                         np.array([6.0, 0.0]), np.array([3, 7]), np.array([4.8, 10.0]), np.array([2.0, 2.5]),
-                         ["a", "b"])
+VEHICLES = VehicleArrays(
+    np.array([-1.875, 30.0]),
+    np.array([20.0, -5.625]),
+    np.array([-math.pi / 2, math.pi]),
+    np.array([6.0, 0.0]),
+    np.array([3, 7]),
+    np.array([4.8, 10.0]),
+    np.array([2.0, 2.5]),
+    ["a", "b"],
+)
 LIGHTS = {"ns": (2, 12.0), "ew": (0, 12.0), "right": (1, 3.0)}
 
 
@@ -210,8 +217,9 @@ def test_a_best_effort_publisher_is_drawn_and_a_broken_input_is_skipped(ros):
         time.sleep(0.1)
     assert node.refused["vehicles"] >= 1 and "route" in node.last_refusal
     assert not veh_in.messages  # nothing drawn from it
-    got = veh_in.wait(lambda m: len(_boxes(m, "vehicles")) == 2,
-                      poke=lambda: veh_pub.publish(encode_vehicles(VEHICLES)))  # the node goes on
+    got = veh_in.wait(
+        lambda m: len(_boxes(m, "vehicles")) == 2, poke=lambda: veh_pub.publish(encode_vehicles(VEHICLES))
+    )  # the node goes on
     assert not [m for m in got.markers if m.type == Marker.TEXT_VIEW_FACING]
 
 
@@ -229,8 +237,7 @@ class FoxgloveClient:
 
     def __init__(self, port: int) -> None:
         websocket = pytest.importorskip("websocket")
-        self.ws = websocket.create_connection(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
-                                              timeout=10)
+        self.ws = websocket.create_connection(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], timeout=10)
         self.channels: dict[str, dict] = {}
         self.by_sub: dict[int, str] = {}
         self.messages: dict[str, list[bytes]] = {}
@@ -240,8 +247,10 @@ class FoxgloveClient:
         self.ws.settimeout(0.2)
         while not until():
             if time.monotonic() > deadline:
-                raise AssertionError(f"timed out; channels {sorted(self.channels)}, "
-                                     f"messages {({t: len(m) for t, m in self.messages.items()})}")
+                raise AssertionError(
+                    f"timed out; channels {sorted(self.channels)}, "
+                    f"messages { ({t: len(m) for t, m in self.messages.items()}) }"
+                )
             if poke is not None:
                 poke()
             try:
@@ -285,8 +294,13 @@ def test_foxglove_client_on_loopback_receives_the_drawn_and_relayed_topics(ros):
     ros.start(node, io)
 
     ns = ros.namespace
-    want = {f"{ns}/{viz.VEHICLE_MARKERS}", f"{ns}/{viz.LIGHT_MARKERS}", f"{ns}/idc/candidate_paths/markers",
-            f"{ns}/idc/ego_state", "/tf"}
+    want = {
+        f"{ns}/{viz.VEHICLE_MARKERS}",
+        f"{ns}/{viz.LIGHT_MARKERS}",
+        f"{ns}/idc/candidate_paths/markers",
+        f"{ns}/idc/ego_state",
+        "/tf",
+    }
     client = FoxgloveClient(node.live.port)
     try:
         client.pump(lambda: want <= set(client.channels))
@@ -294,7 +308,10 @@ def test_foxglove_client_on_loopback_receives_the_drawn_and_relayed_topics(ros):
         assert shown <= set(client.channels)  # every topic the layouts draw is served
         ch = client.channels[f"{ns}/{viz.VEHICLE_MARKERS}"]
         assert (ch["encoding"], ch["schemaName"], ch["schemaEncoding"]) == (
-            "cdr", "visualization_msgs/msg/MarkerArray", "ros2msg")
+            "cdr",
+            "visualization_msgs/msg/MarkerArray",
+            "ros2msg",
+        )
         client.subscribe(sorted(want))
         client.pump(lambda: want <= set(client.messages), poke=poke)
     finally:
@@ -325,8 +342,7 @@ def test_a_taken_foxglove_port_refuses_to_start_with_one_line(ros):
 
 def test_the_shipped_parameter_file_starts_the_node(ros, repo_root):
     params = repo_root / "config" / "viz.yaml"
-    node = VizNode(context=ros.context, namespace=ros.namespace,
-                   cli_args=["--ros-args", "--params-file", str(params)])
+    node = VizNode(context=ros.context, namespace=ros.namespace, cli_args=["--ros-args", "--params-file", str(params)])
     ros.nodes.append(node)
     assert node.settings == viz.VizSettings()  # the file spells out the defaults
     assert node.live is None and len(node.layout.bar_group) == 12

@@ -14,12 +14,18 @@ from idc_planning.resources import resolve_config
 from idc_planning.scenario import load_scenario
 from idc_planning.settings import SettingsError
 from idc_training.cli import main
-from idc_training.sac import (TERMINAL, ReplayBuffer, SACController, SACLearner, make_settings, sparse_reward)
+from idc_training.sac import TERMINAL, ReplayBuffer, SACController, SACLearner, make_settings, sparse_reward
 
 torch.set_num_threads(1)
 #: A run of a few hundred SUMO steps with small networks (seconds, one core).
-TINY = {"hidden": [32, 32], "batch_size": 32, "start_steps": 100, "update_after": 100, "log_every": 50,
-        "env": {"warm_up_s": 10.0, "max_episode_steps": 150}}
+TINY = {
+    "hidden": [32, 32],
+    "batch_size": 32,
+    "start_steps": 100,
+    "update_after": 100,
+    "log_every": 50,
+    "env": {"warm_up_s": 10.0, "max_episode_steps": 150},
+}
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +39,10 @@ def trained(tmp_path_factory):
     out = tmp_path_factory.mktemp("sac_run")
     cfg = out / "sac.yaml"
     cfg.write_text(yaml.safe_dump(TINY))
-    assert main(["train-sac", "--task", "left", "--out", str(out), "--steps", "300", "--seed", "3",
-                 "--config", str(cfg)]) == 0
+    assert (
+        main(["train-sac", "--task", "left", "--out", str(out), "--steps", "300", "--seed", "3", "--config", str(cfg)])
+        == 0
+    )
     return out
 
 
@@ -66,8 +74,13 @@ def _fixed_batch(obs_dim: int, n: int = 64):
     rng = np.random.default_rng(0)
     buf = ReplayBuffer(n, obs_dim)
     for i in range(n):
-        buf.add(rng.normal(size=obs_dim), rng.uniform(-1, 1, 2), [0.0, 100.0, -100.0][i % 3],
-                rng.normal(size=obs_dim), i % 3 != 0)
+        buf.add(
+            rng.normal(size=obs_dim),
+            rng.uniform(-1, 1, 2),
+            [0.0, 100.0, -100.0][i % 3],
+            rng.normal(size=obs_dim),
+            i % 3 != 0,
+        )
     return buf.sample(n, rng)
 
 
@@ -125,8 +138,28 @@ def test_controller_drives_one_episode_through_evaluate(trained, tmp_path, scena
     assert abs(d.command[0]) <= c.ctx.vehicle.delta_max and c.ctx.vehicle.a_min <= d.command[1] <= c.ctx.vehicle.a_max
 
     out = tmp_path / "eval"
-    assert main(["evaluate", "--task", "left", "--controller", "sac", "--checkpoint", str(trained / "model.pt"),
-                 "--episodes", "1", "--seed", "11", "--workers", "1", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--task",
+                "left",
+                "--controller",
+                "sac",
+                "--checkpoint",
+                str(trained / "model.pt"),
+                "--episodes",
+                "1",
+                "--seed",
+                "11",
+                "--workers",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     summary = json.loads((out / "summary.json").read_text())
     assert summary["controller"] == "sac" and summary["overall"]["episodes"] == 1
     rec = json.loads((out / "episodes.jsonl").read_text().splitlines()[0])
@@ -138,8 +171,24 @@ def test_mismatched_checkpoints_are_refused(trained, scenario, capsys):
         SACController(trained / "model.pt", scenario, "straight")
     with pytest.raises(CheckpointError, match="not a SAC checkpoint"):
         SACController(_idc_checkpoint(), scenario, "left")
-    assert main(["evaluate", "--task", "straight", "--controller", "sac", "--checkpoint",
-                 str(trained / "model.pt"), "--episodes", "1", "--out", str(trained / "never")]) == 2
+    assert (
+        main(
+            [
+                "evaluate",
+                "--task",
+                "straight",
+                "--controller",
+                "sac",
+                "--checkpoint",
+                str(trained / "model.pt"),
+                "--episodes",
+                "1",
+                "--out",
+                str(trained / "never"),
+            ]
+        )
+        == 2
+    )
     assert "trained for task 'left'" in capsys.readouterr().err
     assert not (trained / "never").exists()
 

@@ -23,8 +23,13 @@ def test_tracker_timing_splits_the_cycles_by_shield_outcome():
     heading = float(path.heading[i])
     ego = np.array([*path.xy[i], 8.0, 0.0, heading, 0.0])
     ahead = path.xy[i] + 6.0 * np.array([math.cos(heading), math.sin(heading)])
-    standing = VehicleArrays(np.array([ahead[0]]), np.array([ahead[1]]), np.array([heading]), np.array([0.0]),
-                             np.array([SC.routes["dl"].index]))
+    standing = VehicleArrays(
+        np.array([ahead[0]]),
+        np.array([ahead[1]]),
+        np.array([heading]),
+        np.array([0.0]),
+        np.array([SC.routes["dl"].index]),
+    )
     lights = {"ns": "green", "ew": "red", "right": "green"}
     free = ego.copy()
     free[2] = 2.0
@@ -40,10 +45,20 @@ def test_tracker_timing_splits_the_cycles_by_shield_outcome():
 
 def _states():
     """Two cycles of (ego, vehicles, lights) with every field the tracker reads."""
-    v = VehicleArrays(np.array([1.0, 2.0]), np.array([3.0, 4.0]), np.array([0.1, -0.2]), np.array([5.0, 0.0]),
-                      np.array([0, 7]), np.array([4.8, 5.0]), np.array([1.8, 2.0]), ["a", "b"])
-    return [(np.arange(6.0), v, {"ns": "green", "ew": "red", "right": "yellow"}),
-            (np.arange(6.0) + 1, VehicleArrays.empty(), {"ns": "red", "ew": "green"})]
+    v = VehicleArrays(
+        np.array([1.0, 2.0]),
+        np.array([3.0, 4.0]),
+        np.array([0.1, -0.2]),
+        np.array([5.0, 0.0]),
+        np.array([0, 7]),
+        np.array([4.8, 5.0]),
+        np.array([1.8, 2.0]),
+        ["a", "b"],
+    )
+    return [
+        (np.arange(6.0), v, {"ns": "green", "ew": "red", "right": "yellow"}),
+        (np.arange(6.0) + 1, VehicleArrays.empty(), {"ns": "red", "ew": "green"}),
+    ]
 
 
 def test_states_file_round_trip_keeps_every_field(tmp_path):
@@ -96,8 +111,21 @@ def test_a_bad_or_foreign_states_file_gets_one_line_naming_it_and_runs_nothing(t
 def test_bench_refuses_a_bad_states_file_in_one_line(tmp_path, capsys):
     path = tmp_path / "old.pkl"
     path.write_bytes(b"\x80\x04K\x01.")  # a pickle of the old format
-    rc = main(["--states-file", str(path), "--states", "5", "--cycles", "5", "--mpc-states", "0",
-               "--ros-seconds", "0", "--no-compare-solver"])
+    rc = main(
+        [
+            "--states-file",
+            str(path),
+            "--states",
+            "5",
+            "--cycles",
+            "5",
+            "--mpc-states",
+            "0",
+            "--ros-seconds",
+            "0",
+            "--no-compare-solver",
+        ]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and err == [err[0]] and err[0].startswith(f"error: {path}: ")
 

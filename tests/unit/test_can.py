@@ -14,9 +14,21 @@ import cantools
 import pytest
 from hypothesis import given, settings as hsettings, strategies as st
 
-from idc_bridge.can_interface import (CanBusSettings, CanConfigError, CanEncodeError, CanMapping, CanReceiver,
-                                      CanSender, FrameTracker, MessageValidity, PeriodicJob, VehicleCanCodec,
-                                      create_bus, crc8_j1850, sum_xor)
+from idc_bridge.can_interface import (
+    CanBusSettings,
+    CanConfigError,
+    CanEncodeError,
+    CanMapping,
+    CanReceiver,
+    CanSender,
+    FrameTracker,
+    MessageValidity,
+    PeriodicJob,
+    VehicleCanCodec,
+    create_bus,
+    crc8_j1850,
+    sum_xor,
+)
 from idc_planning.settings import SettingsError, from_mapping, load_yaml, node_parameters
 
 
@@ -26,8 +38,13 @@ def codec():
 
 
 def channel() -> CanBusSettings:
-    return CanBusSettings(interface="virtual", channel=f"test-{uuid.uuid4().hex}", receive_timeout_s=0.01,
-                          reopen_backoff_s=0.02, reopen_backoff_max_s=0.1)
+    return CanBusSettings(
+        interface="virtual",
+        channel=f"test-{uuid.uuid4().hex}",
+        receive_timeout_s=0.01,
+        reopen_backoff_s=0.02,
+        reopen_backoff_max_s=0.1,
+    )
 
 
 def wait_for(cond, timeout=3.0, step=0.01):
@@ -45,11 +62,16 @@ def wait_for(cond, timeout=3.0, step=0.01):
 def test_dbc_messages_ids_periods(codec):
     db = cantools.database.load_file(str(codec.dbc_path), strict=True)
     got = {m.name: (m.frame_id, m.length, m.cycle_time) for m in db.messages}
-    assert got == {"CONTROL_CMD": (0x100, 8, 20), "HEARTBEAT": (0x101, 8, 100), "VEHICLE_STATE": (0x200, 8, 20),
-                   "VEHICLE_STATUS": (0x201, 8, 50), "RTK_LATITUDE": (0x300, 8, 50),
-                   "RTK_LONGITUDE": (0x302, 8, 50), "RTK_HEADING": (0x301, 8, 50)}
-    assert codec.vehicle_messages == ("VEHICLE_STATE", "VEHICLE_STATUS", "RTK_LATITUDE", "RTK_LONGITUDE",
-                                      "RTK_HEADING")
+    assert got == {
+        "CONTROL_CMD": (0x100, 8, 20),
+        "HEARTBEAT": (0x101, 8, 100),
+        "VEHICLE_STATE": (0x200, 8, 20),
+        "VEHICLE_STATUS": (0x201, 8, 50),
+        "RTK_LATITUDE": (0x300, 8, 50),
+        "RTK_LONGITUDE": (0x302, 8, 50),
+        "RTK_HEADING": (0x301, 8, 50),
+    }
+    assert codec.vehicle_messages == ("VEHICLE_STATE", "VEHICLE_STATUS", "RTK_LATITUDE", "RTK_LONGITUDE", "RTK_HEADING")
     assert codec.command_messages == ("CONTROL_CMD", "HEARTBEAT")
     assert codec.cycle_time_s("VEHICLE_STATE") == pytest.approx(0.02)
     # every frame that carries state or commands has an 8-bit counter and a checksum
@@ -83,15 +105,25 @@ def _res(codec, q):
 
 
 ROUND_TRIPS = {
-    "VEHICLE_STATE": {"speed": st.floats(-27.0, 83.0), "yaw_rate": st.floats(-5.2, 5.2),
-                      "steering_wheel_angle": st.floats(-17.0, 17.0)},
+    "VEHICLE_STATE": {
+        "speed": st.floats(-27.0, 83.0),
+        "yaw_rate": st.floats(-5.2, 5.2),
+        "steering_wheel_angle": st.floats(-17.0, 17.0),
+    },
     "RTK_LATITUDE": {"latitude": st.floats(-89.9, 89.9)},
     "RTK_LONGITUDE": {"longitude": st.floats(-179.9, 179.9)},
     "VEHICLE_STATUS": {"driver_engage": st.sampled_from([0.0, 1.0]), "vehicle_ready": st.sampled_from([0.0, 1.0])},
-    "RTK_HEADING": {"heading": st.floats(0.0, 359.98), "altitude": st.floats(-499.0, 6000.0),
-                    "fix_quality": st.sampled_from([0.0, 1.0, 2.0, 4.0, 5.0])},
-    "CONTROL_CMD": {"cmd_front_wheel_angle": st.floats(-0.79, 0.79), "cmd_acceleration": st.floats(-9.9, 9.9),
-                    "cmd_enable": st.sampled_from([0.0, 1.0]), "cmd_brake_request": st.sampled_from([0.0, 1.0])},
+    "RTK_HEADING": {
+        "heading": st.floats(0.0, 359.98),
+        "altitude": st.floats(-499.0, 6000.0),
+        "fix_quality": st.sampled_from([0.0, 1.0, 2.0, 4.0, 5.0]),
+    },
+    "CONTROL_CMD": {
+        "cmd_front_wheel_angle": st.floats(-0.79, 0.79),
+        "cmd_acceleration": st.floats(-9.9, 9.9),
+        "cmd_enable": st.sampled_from([0.0, 1.0]),
+        "cmd_brake_request": st.sampled_from([0.0, 1.0]),
+    },
     "HEARTBEAT": {"heartbeat_state": st.sampled_from([0.0, 1.0, 2.0, 3.0])},
 }
 
@@ -128,8 +160,11 @@ def test_counter_rolls_and_clipping():
 
 
 def _vs(codec, **kw):
-    return codec.encode("VEHICLE_STATE", {"speed": kw.get("speed", 5.0), "yaw_rate": 0.1,
-                                          "steering_wheel_angle": 0.2}, counter=kw.get("counter"))
+    return codec.encode(
+        "VEHICLE_STATE",
+        {"speed": kw.get("speed", 5.0), "yaw_rate": 0.1, "steering_wheel_angle": 0.2},
+        counter=kw.get("counter"),
+    )
 
 
 def test_bad_checksum_invalidates_until_next_good_frame():
@@ -206,17 +241,25 @@ def test_malformed_frames_are_counted_never_raised(codec):
         "dlc": can.Message(arbitration_id=0x200, data=bytes(good.data[:5]), is_extended_id=False),
         "unknown_id": can.Message(arbitration_id=0x7AB, data=bytes(8), is_extended_id=False),
         "unknown_id_ext": can.Message(arbitration_id=0x200, data=bytes(good.data), is_extended_id=True),
-        "garbage": can.Message(arbitration_id=0x200, data=bytes([0xDE, 0xAD, 0xBE, 0xEF, 1, 2, 3, 4]),
-                               is_extended_id=False),
+        "garbage": can.Message(
+            arbitration_id=0x200, data=bytes([0xDE, 0xAD, 0xBE, 0xEF, 1, 2, 3, 4]), is_extended_id=False
+        ),
         "range": can.Message(arbitration_id=0x300, data=bytes(lat), is_extended_id=False),
         "empty": can.Message(arbitration_id=0x301, data=b"", is_extended_id=False),
         "error": can.Message(arbitration_id=0x200, is_error_frame=True, is_extended_id=False),
         "remote": can.Message(arbitration_id=0x200, is_remote_frame=True, dlc=8, is_extended_id=False),
     }
     kinds = {name: tr.handle(frame, 0.0).kind for name, frame in cases.items()}
-    assert kinds == {"dlc": "dlc", "unknown_id": "unknown_id", "unknown_id_ext": "unknown_id",
-                     "garbage": "checksum", "range": "range", "empty": "dlc", "error": "error_frame",
-                     "remote": "malformed"}
+    assert kinds == {
+        "dlc": "dlc",
+        "unknown_id": "unknown_id",
+        "unknown_id_ext": "unknown_id",
+        "garbage": "checksum",
+        "range": "range",
+        "empty": "dlc",
+        "error": "error_frame",
+        "remote": "malformed",
+    }
     snap = tr.snapshot(0.0)
     for msg in ("VEHICLE_STATE", "RTK_LATITUDE", "RTK_HEADING"):
         assert not snap.validity[msg].valid
@@ -281,15 +324,35 @@ BA_ "GenMsgCycleTime" BO_ 1024 10;
 def test_user_dbc_mapped_by_names(tmp_path):
     path = tmp_path / "car.dbc"
     path.write_text(USER_DBC)
-    m = from_mapping(CanMapping, {
-        "dbc_file": str(path), "speed": "ESP_STATUS.VehSpd", "yaw_rate": "ESP_STATUS.YawRt",
-        "steering_wheel_angle": "ESP_STATUS.SWA", "latitude": "GNSS_POS.Lat", "longitude": "GNSS_POS.Lon",
-        "altitude": "", "heading": "GNSS_HDG.Hdg", "fix_quality": "", "driver_engage": "", "vehicle_ready": "",
-        "cmd_front_wheel_angle": "DBW_CMD.SteerReq",
-        "cmd_acceleration": "DBW_CMD.AccReq", "cmd_enable": "", "cmd_brake_request": "", "heartbeat_state": "",
-        "counters": ["ESP_STATUS.Alive"], "checksums": ["ESP_STATUS.Crc"], "checksum_algorithm": "sum_xor",
-        "speed_unit": "m/s", "yaw_rate_unit": "rad/s", "cmd_angle_unit": "deg", "cmd_angle_is_steering_wheel": True,
-        "steering_ratio": 16.0})
+    m = from_mapping(
+        CanMapping,
+        {
+            "dbc_file": str(path),
+            "speed": "ESP_STATUS.VehSpd",
+            "yaw_rate": "ESP_STATUS.YawRt",
+            "steering_wheel_angle": "ESP_STATUS.SWA",
+            "latitude": "GNSS_POS.Lat",
+            "longitude": "GNSS_POS.Lon",
+            "altitude": "",
+            "heading": "GNSS_HDG.Hdg",
+            "fix_quality": "",
+            "driver_engage": "",
+            "vehicle_ready": "",
+            "cmd_front_wheel_angle": "DBW_CMD.SteerReq",
+            "cmd_acceleration": "DBW_CMD.AccReq",
+            "cmd_enable": "",
+            "cmd_brake_request": "",
+            "heartbeat_state": "",
+            "counters": ["ESP_STATUS.Alive"],
+            "checksums": ["ESP_STATUS.Crc"],
+            "checksum_algorithm": "sum_xor",
+            "speed_unit": "m/s",
+            "yaw_rate_unit": "rad/s",
+            "cmd_angle_unit": "deg",
+            "cmd_angle_is_steering_wheel": True,
+            "steering_ratio": 16.0,
+        },
+    )
     c = VehicleCanCodec(m)
     assert c.cycle_time_s("ESP_STATUS") == pytest.approx(0.01)
     assert c.cycle_time_s("GNSS_POS") == pytest.approx(m.default_cycle_time_s)
@@ -406,8 +469,13 @@ def test_sender_periodic_and_survives_producer_errors():
         return [c.encode_heartbeat(2)]
 
     rx_bus = create_bus(bs)
-    sender = CanSender(bs, [PeriodicJob("cmd", 0.02, lambda now: [c.encode_control(0.0, 0.5, True)]),
-                            PeriodicJob("hb", 0.1, flaky_heartbeat)])
+    sender = CanSender(
+        bs,
+        [
+            PeriodicJob("cmd", 0.02, lambda now: [c.encode_control(0.0, 0.5, True)]),
+            PeriodicJob("hb", 0.1, flaky_heartbeat),
+        ],
+    )
     try:
         with sender:
             t_end = time.monotonic() + 0.5
@@ -431,17 +499,20 @@ def _error(cls: int, data: bytes = bytes(8)) -> can.Message:
     return can.Message(arbitration_id=cls, is_error_frame=True, is_extended_id=False, data=data)
 
 
-@pytest.mark.parametrize("cls, data, kinds, state", [
-    (0x040, bytes(8), ("bus_off",), "BUS_OFF"),
-    (0x004, bytes([0, 0x10, 0, 0, 0, 0, 0, 0]), ("controller", "controller.rx_passive"), "ERROR_PASSIVE"),
-    (0x004, bytes([0, 0x08, 0, 0, 0, 0, 0, 0]), ("controller", "controller.tx_warning"), "ERROR_WARNING"),
-    (0x004, bytes([0, 0x01, 0, 0, 0, 0, 0, 0]), ("controller", "controller.rx_overflow"), None),
-    (0x200, bytes([0, 0, 0, 0, 0, 0, 130, 4]), ("error_counter",), "ERROR_PASSIVE"),
-    (0x200, bytes([0, 0, 0, 0, 0, 0, 12, 100]), ("error_counter",), "ERROR_WARNING"),
-    (0x200, bytes([0, 0, 0, 0, 0, 0, 3, 0]), ("error_counter",), "ERROR_ACTIVE"),
-    (0x100, bytes(8), ("restarted",), "ERROR_ACTIVE"),
-    (0x028, b"", ("protocol", "no_ack"), None),  # a short payload reads as zeros
-])
+@pytest.mark.parametrize(
+    "cls, data, kinds, state",
+    [
+        (0x040, bytes(8), ("bus_off",), "BUS_OFF"),
+        (0x004, bytes([0, 0x10, 0, 0, 0, 0, 0, 0]), ("controller", "controller.rx_passive"), "ERROR_PASSIVE"),
+        (0x004, bytes([0, 0x08, 0, 0, 0, 0, 0, 0]), ("controller", "controller.tx_warning"), "ERROR_WARNING"),
+        (0x004, bytes([0, 0x01, 0, 0, 0, 0, 0, 0]), ("controller", "controller.rx_overflow"), None),
+        (0x200, bytes([0, 0, 0, 0, 0, 0, 130, 4]), ("error_counter",), "ERROR_PASSIVE"),
+        (0x200, bytes([0, 0, 0, 0, 0, 0, 12, 100]), ("error_counter",), "ERROR_WARNING"),
+        (0x200, bytes([0, 0, 0, 0, 0, 0, 3, 0]), ("error_counter",), "ERROR_ACTIVE"),
+        (0x100, bytes(8), ("restarted",), "ERROR_ACTIVE"),
+        (0x028, b"", ("protocol", "no_ack"), None),  # a short payload reads as zeros
+    ],
+)
 def test_error_frames_decode_to_the_bus_state(cls, data, kinds, state):
     from idc_bridge.can_interface import decode_error_frame
 

@@ -30,16 +30,19 @@ def test_frames_reach_every_other_client_on_the_channel_not_the_sender(hub):
     a, b, c, other = _bus(hub), _bus(hub), _bus(hub), _bus(hub, "vcan_other")
     try:
         _wait_active(hub, 4)
-        sent = [can.Message(arbitration_id=0x123, data=bytes([i, 0x0A, 0xFF, 0]), is_extended_id=False)
-                for i in range(3)]
-        sent.append(can.Message(arbitration_id=0x18FF1234, data=b"\x01\x02\x03\x04\x05\x06\x07\x08",
-                                is_extended_id=True))
+        sent = [
+            can.Message(arbitration_id=0x123, data=bytes([i, 0x0A, 0xFF, 0]), is_extended_id=False) for i in range(3)
+        ]
+        sent.append(
+            can.Message(arbitration_id=0x18FF1234, data=b"\x01\x02\x03\x04\x05\x06\x07\x08", is_extended_id=True)
+        )
         for m in sent:
             a.send(m)
         for rx in (b, c):
             got = [rx.recv(2.0) for _ in sent]
-            assert [(g.arbitration_id, g.is_extended_id, bytes(g.data)) for g in got] == \
-                [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in sent]  # in order, all bytes
+            assert [(g.arbitration_id, g.is_extended_id, bytes(g.data)) for g in got] == [
+                (m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in sent
+            ]  # in order, all bytes
         assert a.recv(0.2) is None and other.recv(0.2) is None
         assert hub.stats.frames == 4 and hub.stats.deliveries == 8
     finally:

@@ -11,9 +11,21 @@ import numpy as np
 import pytest
 import torch
 
-from idc_control.checkpoint import (MANIFEST, CheckpointError, load_file, load_policy, manifest_text, plain_data,
-                                    read_checkpoint, read_manifest, read_meta, save_checkpoint, save_file,
-                                    shipped_model, write_checkpoint)
+from idc_control.checkpoint import (
+    MANIFEST,
+    CheckpointError,
+    load_file,
+    load_policy,
+    manifest_text,
+    plain_data,
+    read_checkpoint,
+    read_manifest,
+    read_meta,
+    save_checkpoint,
+    save_file,
+    shipped_model,
+    write_checkpoint,
+)
 from idc_control.situation import TaskContext
 from idc_control.tracker import load_tracker
 from idc_planning.resources import config_dir, resolve_config
@@ -66,8 +78,12 @@ def test_a_pickle_that_would_run_code_is_refused_and_never_runs(malicious, tmp_p
     marker, files = malicious
     ctx = TaskContext(SC, "left")
     for name, path in files.items():
-        for call in (lambda p=path: load_file(p), lambda p=path: read_meta(p), lambda p=path: load_policy(p, ctx),
-                     lambda p=path: load_tracker(p, SC, "left")):
+        for call in (
+            lambda p=path: load_file(p),
+            lambda p=path: read_meta(p),
+            lambda p=path: load_policy(p, ctx),
+            lambda p=path: load_tracker(p, SC, "left"),
+        ):
             err = _refusal(call, path, "unreadable checkpoint|would run Python code")
             if name in ("zip", "inside", "raw2"):  # a pickle torch can parse: the object it would build is named
                 assert "would run Python code (posix.system)" in str(err)
@@ -91,10 +107,16 @@ def test_a_manifest_refuses_an_unlisted_file_before_reading_it(malicious, tmp_pa
     data["actor"]["net.0.bias"][0] += 1e-6
     write_checkpoint(tmp_path / "changed.pt", data)
     assert load_tracker(tmp_path / "changed.pt", SC, "left").ctx.task == "left"
-    _refusal(lambda: load_tracker(tmp_path / "changed.pt", SC, "left", manifest=manifest), tmp_path / "changed.pt",
-             "SHA-256 [0-9a-f]{64} is not in the manifest")
-    _refusal(lambda: load_policy(shipped_model("right"), TaskContext(SC, "right"), manifest=manifest),
-             shipped_model("right"), "not in the manifest")
+    _refusal(
+        lambda: load_tracker(tmp_path / "changed.pt", SC, "left", manifest=manifest),
+        tmp_path / "changed.pt",
+        "SHA-256 [0-9a-f]{64} is not in the manifest",
+    )
+    _refusal(
+        lambda: load_policy(shipped_model("right"), TaskContext(SC, "right"), manifest=manifest),
+        shipped_model("right"),
+        "not in the manifest",
+    )
 
 
 def test_a_bad_manifest_is_named_with_its_line(tmp_path):
@@ -133,19 +155,24 @@ def test_files_that_are_not_checkpoints_are_refused_naming_the_file(tmp_path, ki
 
 
 def test_checkpoints_of_another_task_or_without_a_contract_are_refused(tmp_path):
-    _refusal(lambda: load_tracker(shipped_model("right"), SC, "left"), shipped_model("right"),
-             "trained for task 'right'")
+    _refusal(
+        lambda: load_tracker(shipped_model("right"), SC, "left"), shipped_model("right"), "trained for task 'right'"
+    )
     data = read_checkpoint(shipped_model("left"))
     del data["meta"]["observation"]["names"], data["meta"]["hidden"]
     write_checkpoint(tmp_path / "partial.pt", data)
-    _refusal(lambda: load_tracker(tmp_path / "partial.pt", SC, "left"), tmp_path / "partial.pt",
-             "metadata lacks hidden, observation.names")
+    _refusal(
+        lambda: load_tracker(tmp_path / "partial.pt", SC, "left"),
+        tmp_path / "partial.pt",
+        "metadata lacks hidden, observation.names",
+    )
 
 
 def test_the_shipped_models_are_safe_listed_and_load_through_the_manifest():
     listed = read_manifest(SHIPPED)
-    assert sorted(listed.values()) == sorted(p.name for p in MODELS.glob("*.pt")), \
+    assert sorted(listed.values()) == sorted(p.name for p in MODELS.glob("*.pt")), (
         "update it: cd config/models && sha256sum *.pt (after a # comment line) > MANIFEST.sha256"
+    )
     for task in SC.task_names:
         tracker = load_tracker(shipped_model(task), SC, task, manifest=SHIPPED)
         assert tracker.ctx.task == task
@@ -174,9 +201,12 @@ def test_a_trained_model_survives_a_save_and_load(tmp_path):
 
 def test_saved_files_hold_only_plain_data(tmp_path):
     rng = np.random.default_rng(7)
-    state = {"rng": rng.bit_generator.state, "buffer": {"ego": np.arange(6, dtype=np.float32).reshape(2, 3),
-                                                        "size": np.int64(2)},
-             "opt": torch.optim.Adam([torch.nn.Parameter(torch.zeros(3))]).state_dict(), "betas": (0.9, 0.99)}
+    state = {
+        "rng": rng.bit_generator.state,
+        "buffer": {"ego": np.arange(6, dtype=np.float32).reshape(2, 3), "size": np.int64(2)},
+        "opt": torch.optim.Adam([torch.nn.Parameter(torch.zeros(3))]).state_dict(),
+        "betas": (0.9, 0.99),
+    }
     save_file(tmp_path / "state.pt", state)
     back = load_file(tmp_path / "state.pt", "training state")
     np.testing.assert_array_equal(back["buffer"]["ego"].numpy(), state["buffer"]["ego"])
@@ -196,16 +226,30 @@ def test_a_training_state_is_read_safely_and_checked(tmp_path, malicious):
     _refusal(lambda: read_state(files["zip"]), files["zip"], "would run Python code")
     assert not marker.exists()
     save_file(tmp_path / "state.pt", {"learner": {}, "buffer": {"ego": np.ones((2, 6), np.float32)}})
-    _refusal(lambda: read_state(tmp_path / "state.pt"), tmp_path / "state.pt",
-             "not a training state .it lacks rng, torch_rng, wall_time_s, task, geometry_hash")
+    _refusal(
+        lambda: read_state(tmp_path / "state.pt"),
+        tmp_path / "state.pt",
+        "not a training state .it lacks rng, torch_rng, wall_time_s, task, geometry_hash",
+    )
 
 
 def test_evaluate_refuses_a_malicious_checkpoint_in_one_line(malicious, tmp_path, capsys):
     from idc_training.cli import main
 
     marker, files = malicious
-    rc = main(["evaluate", "--task", "left", "--episodes", "1", "--checkpoint", str(files["zip"]),
-               "--out", str(tmp_path / "eval")])
+    rc = main(
+        [
+            "evaluate",
+            "--task",
+            "left",
+            "--episodes",
+            "1",
+            "--checkpoint",
+            str(files["zip"]),
+            "--out",
+            str(tmp_path / "eval"),
+        ]
+    )
     err = capsys.readouterr().err.strip()
     errors = [line for line in err.splitlines() if "error" in line.lower() or "Traceback" in line]
     assert rc == 2 and errors == [err.splitlines()[-1]], err  # the progress bar, then one line
@@ -221,5 +265,8 @@ def test_resume_refuses_a_state_that_holds_other_objects(tmp_path):
 
     torch.save({"learner": {}, "buffer": {"ego": np.zeros((2, 6), np.float32)}, "task": "left"}, tmp_path / "state.pt")
     cfg = make_config("quick", {"batch_size": 32, "horizon": 5, "compile": False, "threads": 1})
-    _refusal(lambda: train(SC, "left", cfg, tmp_path, resume=True, progress=False), tmp_path / "state.pt",
-             r"would run Python code \(numpy.*--init-from .*model.pt$")
+    _refusal(
+        lambda: train(SC, "left", cfg, tmp_path, resume=True, progress=False),
+        tmp_path / "state.pt",
+        r"would run Python code \(numpy.*--init-from .*model.pt$",
+    )

@@ -12,8 +12,15 @@ from idc_control.right_of_way import yield_zones
 from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
 from idc_planning.scenario import load_scenario
-from idc_training.clairvoyant import (DT, ClairvoyantSettings, Lattice, TrafficRecord, episode_bound, fastest_pass,
-                                      path_bound)
+from idc_training.clairvoyant import (
+    DT,
+    ClairvoyantSettings,
+    Lattice,
+    TrafficRecord,
+    episode_bound,
+    fastest_pass,
+    path_bound,
+)
 from idc_training.evaluate import ratio_to_bound
 
 A_MAX, A_MIN, V_MAX = 1.5, -3.0, 9.0
@@ -42,8 +49,9 @@ def grid(distance: float, steps: int, boxes=()):
 
 def run(lat, free, red=None, wall=None, distance=None, v0=0.0, profile=False):
     red = np.zeros(free.shape[0], dtype=bool) if red is None else red
-    return fastest_pass(lat, lat.row(v0), free, red, None if wall is None else lat.cell(wall),
-                        lat.cell(distance), profile=profile)
+    return fastest_pass(
+        lat, lat.row(v0), free, red, None if wall is None else lat.cell(wall), lat.cell(distance), profile=profile
+    )
 
 
 def test_lattice_is_the_ego_models_own_step():
@@ -93,8 +101,9 @@ def test_yellow_holds_an_ego_that_can_stop_and_lets_one_go_that_cannot():
     light = np.array(["yellow"] * 30 + ["red"] * 70 + ["green"] * 201)  # yellow 3 s, red until 10 s
 
     def crossing(v0, wall, decel):
-        r = fastest_pass(lat, lat.row(v0), free, light, lat.cell(wall), lat.cell(60.0), profile=True,
-                         yellow_decel_mps2=decel)
+        r = fastest_pass(
+            lat, lat.row(v0), free, light, lat.cell(wall), lat.cell(60.0), profile=True, yellow_decel_mps2=decel
+        )
         return int(np.flatnonzero(r.s > wall)[0]), r
 
     # 6 m/s, 20 m before the line: it could stop (6 m at 3 m/s^2), so it must, and waits for green
@@ -153,9 +162,16 @@ def traffic(steps, lights, vehicles=None):
     rows = []
     for k in range(steps + 1):
         v = vehicles(k) if vehicles else []
-        rows.append(VehicleArrays(np.array([r[1] for r in v], float), np.array([r[2] for r in v], float),
-                                  np.array([r[3] for r in v], float), np.zeros(len(v)),
-                                  np.array([r[4] for r in v], int), ids=[r[0] for r in v]))
+        rows.append(
+            VehicleArrays(
+                np.array([r[1] for r in v], float),
+                np.array([r[2] for r in v], float),
+                np.array([r[3] for r in v], float),
+                np.zeros(len(v)),
+                np.array([r[4] for r in v], int),
+                ids=[r[0] for r in v],
+            )
+        )
     return TrafficRecord.from_steps(rows, lights)
 
 
@@ -218,8 +234,10 @@ def test_a_follower_in_the_own_lane_is_no_obstacle(left):
 
     rec = traffic(300, ["green"] * 301, follower)
     empty = traffic(300, ["green"] * 301)
-    assert path_bound(ctx, p, start_on(p, s0), rec, NO_CURVE).steps == \
-        path_bound(ctx, p, start_on(p, s0), empty, NO_CURVE).steps
+    assert (
+        path_bound(ctx, p, start_on(p, s0), rec, NO_CURVE).steps
+        == path_bound(ctx, p, start_on(p, s0), empty, NO_CURVE).steps
+    )
 
 
 def test_the_left_turn_keeps_out_of_the_oncoming_strip_before_an_oncoming_car(left):
@@ -253,10 +271,12 @@ def test_episode_bound_takes_the_fastest_path_and_the_ratio(left):
     assert b["clairvoyant_path"] == int(np.argmin(each))
     none = episode_bound(ctx, paths, ego0, traffic(20, ["green"] * 21))  # 2 s are not enough
     assert none == {"clairvoyant_s": None, "clairvoyant_path": None}
-    recs = [{"passed": True, "time_to_pass_s": 20.0, "clairvoyant_s": 10.0},
-            {"passed": True, "time_to_pass_s": 30.0, "clairvoyant_s": 20.0},
-            {"passed": False, "time_to_pass_s": None, "clairvoyant_s": 10.0},
-            {"passed": True, "time_to_pass_s": 30.0, "clairvoyant_s": None}]
+    recs = [
+        {"passed": True, "time_to_pass_s": 20.0, "clairvoyant_s": 10.0},
+        {"passed": True, "time_to_pass_s": 30.0, "clairvoyant_s": 20.0},
+        {"passed": False, "time_to_pass_s": None, "clairvoyant_s": 10.0},
+        {"passed": True, "time_to_pass_s": 30.0, "clairvoyant_s": None},
+    ]
     out = ratio_to_bound(recs)
     assert out["time_to_pass_over_bound_mean"] == pytest.approx(1.75)
     assert out["time_to_pass_over_bound_max"] == pytest.approx(2.0)

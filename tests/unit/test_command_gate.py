@@ -133,8 +133,11 @@ def test_gate_time_backwards_or_frozen_stops_latched():
 
 
 def test_node_clock_frozen_backwards_or_jumping_stops():
-    for clocks, word in (([100.0] * 30, "frozen"), ([100.0 + 0.02 * k for k in range(10)] + [50.0], "backwards"),
-                         ([100.0 + 0.02 * k for k in range(10)] + [200.0], "jumped")):
+    for clocks, word in (
+        ([100.0] * 30, "frozen"),
+        ([100.0 + 0.02 * k for k in range(10)] + [50.0], "backwards"),
+        ([100.0 + 0.02 * k for k in range(10)] + [200.0], "jumped"),
+    ):
         g = engaged_gate()
         outs = [g.update(DT * (k + 1), (0.0, 1.0), True, clock=c, stamp=c) for k, c in enumerate(clocks)]
         stops = [o for o in outs if o.brake_request]
@@ -149,8 +152,12 @@ def test_stale_and_future_stamps_refused():
     g = engaged_gate()
     out, t = run(g, DT, 0.3, (0.0, 0.0))
     t0 = 1_766_000_000.0  # the node clock: wall time
-    for stamp, kind, words in ((0.0, "stale_stamp", "1970"), (t0 + t - 3600.0, "stale_stamp", "s old"),
-                               (t0 + t + 3600.0, "future_stamp", "ahead"), (math.nan, "bad_stamp", "finite")):
+    for stamp, kind, words in (
+        (0.0, "stale_stamp", "1970"),
+        (t0 + t - 3600.0, "stale_stamp", "s old"),
+        (t0 + t + 3600.0, "future_stamp", "ahead"),
+        (math.nan, "bad_stamp", "finite"),
+    ):
         o = g.update(t, (0.3, 1.5), True, clock=t0 + t, stamp=stamp)
         assert o.delta == out[-1].delta and o.a <= out[-1].a, kind  # the command was not followed
         assert g.refused[kind] >= 1 and words in g.last_refusal, (kind, g.last_refusal)
@@ -177,18 +184,30 @@ def test_engage_must_be_a_bool():
 
 # ------------------------------------------------------------------------------------- properties
 
-weird = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-2, 2), st.just(0.0),
-                  st.sampled_from([1e308, -1e308, 5e-324]))
-time_step = st.one_of(st.floats(0.0, 0.05), st.floats(-1.0, 1.0), st.sampled_from([math.nan, math.inf, -math.inf,
-                                                                                   1e6, -1e6, 0.3, 0.31]))
+weird = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(-2, 2),
+    st.just(0.0),
+    st.sampled_from([1e308, -1e308, 5e-324]),
+)
+time_step = st.one_of(
+    st.floats(0.0, 0.05), st.floats(-1.0, 1.0), st.sampled_from([math.nan, math.inf, -math.inf, 1e6, -1e6, 0.3, 0.31])
+)
 engage_value = st.one_of(st.booleans(), st.booleans(), st.sampled_from(["false", "true", 1, 0, None, 1.0]))
-step = st.tuples(time_step, st.one_of(st.none(), st.tuples(weird, weird)), engage_value,
-                 st.one_of(st.none(), weird))
-gate_settings = st.builds(GateSettings, max_front_wheel_angle_rad=st.floats(0.05, 1.0),
-                          max_angle_rate_rps=st.floats(0.01, 5.0), a_min_mps2=st.floats(-10.0, -2.0),
-                          a_max_mps2=st.floats(0.1, 10.0), max_jerk_mps3=st.floats(0.1, 100.0),
-                          command_timeout_s=st.floats(0.01, 1.0), brake_decel_mps2=st.floats(0.1, 2.0),
-                          max_step_s=st.floats(0.01, 1.0), start_disengaged=st.booleans(), latch_stop=st.booleans())
+step = st.tuples(time_step, st.one_of(st.none(), st.tuples(weird, weird)), engage_value, st.one_of(st.none(), weird))
+gate_settings = st.builds(
+    GateSettings,
+    max_front_wheel_angle_rad=st.floats(0.05, 1.0),
+    max_angle_rate_rps=st.floats(0.01, 5.0),
+    a_min_mps2=st.floats(-10.0, -2.0),
+    a_max_mps2=st.floats(0.1, 10.0),
+    max_jerk_mps3=st.floats(0.1, 100.0),
+    command_timeout_s=st.floats(0.01, 1.0),
+    brake_decel_mps2=st.floats(0.1, 2.0),
+    max_step_s=st.floats(0.01, 1.0),
+    start_disengaged=st.booleans(),
+    latch_stop=st.booleans(),
+)
 
 
 @hsettings(max_examples=300, deadline=None)
@@ -228,8 +247,15 @@ stamp_offset = st.one_of(st.floats(0.31, 1e9), st.floats(-1e9, -0.11), st.sample
 
 
 @hsettings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.floats(0.0, 0.05), st.one_of(st.none(), st.tuples(weird, weird)), stamp_offset,
-                          st.floats(-0.01, 0.05)), min_size=1, max_size=60))
+@given(
+    st.lists(
+        st.tuples(
+            st.floats(0.0, 0.05), st.one_of(st.none(), st.tuples(weird, weird)), stamp_offset, st.floats(-0.01, 0.05)
+        ),
+        min_size=1,
+        max_size=60,
+    )
+)
 def test_commands_with_bad_stamps_never_move_the_car(steps):
     """Stamped too old, too far ahead or non-finite (whatever the clocks do): the gate never follows them."""
     g = CommandGate(GateSettings(start_disengaged=False))

@@ -11,10 +11,20 @@ from idc_training.evaluate import aggregate, episode_seed, episode_split, evalua
 
 def _rec(task, outcome, steps, compute, a_lon, a_lat, shield):
     passed = outcome == "passed"
-    return {"task": task, "outcome": outcome, "passed": passed, "time_to_pass_s": steps * 0.1 if passed else None,
-            "junction_time_s": steps * 0.05 if passed else None,
-            "collisions": int(outcome == "collision"), "red_light_violations": int(outcome == "red_light"),
-            "compute_ms": compute, "a_lon": a_lon, "a_x": a_lon, "a_lat": a_lat, "shield": shield}
+    return {
+        "task": task,
+        "outcome": outcome,
+        "passed": passed,
+        "time_to_pass_s": steps * 0.1 if passed else None,
+        "junction_time_s": steps * 0.05 if passed else None,
+        "collisions": int(outcome == "collision"),
+        "red_light_violations": int(outcome == "red_light"),
+        "compute_ms": compute,
+        "a_lon": a_lon,
+        "a_x": a_lon,
+        "a_lat": a_lat,
+        "shield": shield,
+    }
 
 
 def test_aggregate_by_hand():
@@ -41,13 +51,25 @@ def test_aggregate_by_hand():
 
 
 def test_outcomes_by_queue_ahead_bins_the_start_queue():
-    recs = [dict(_rec("left", o, 50, [1.0], [0.0], [0.0], ["pass"]), queue_ahead=q)
-            for o, q in (("passed", 0), ("passed", 0), ("passed", 2), ("timeout", 2), ("timeout", 3),
-                         ("timeout", 7), ("collision", 4))]
+    recs = [
+        dict(_rec("left", o, 50, [1.0], [0.0], [0.0], ["pass"]), queue_ahead=q)
+        for o, q in (
+            ("passed", 0),
+            ("passed", 0),
+            ("passed", 2),
+            ("timeout", 2),
+            ("timeout", 3),
+            ("timeout", 7),
+            ("collision", 4),
+        )
+    ]
     recs.append(_rec("left", "passed", 50, [1.0], [0.0], [0.0], ["pass"]))  # a record without the count
     s = aggregate(recs)
     assert s["outcomes_by_queue_ahead"] == {
-        "0": {"passed": 2}, "2": {"passed": 1, "timeout": 1}, "3+": {"collision": 1, "timeout": 2}}
+        "0": {"passed": 2},
+        "2": {"passed": 1, "timeout": 1},
+        "3+": {"collision": 1, "timeout": 2},
+    }
     table = markdown_table({"per_task": {"left": s}, "overall": s})
     assert "| passed by queue ahead at start | 0: 2/2, 2: 1/2, 3+: 0/3 | 0: 2/2, 2: 1/2, 3+: 0/3 |" in table
 
@@ -78,16 +100,29 @@ def test_collision_report_says_who_hit_whom():
     ego = np.array([1.875, -40.0, 3.0, 0.0, math.pi / 2, 0.0])  # heading north, before the junction
     du = sc.routes["du"].index
 
-    v = VehicleArrays(np.array([1.875, 40.0]), np.array([-45.0, 40.0]), np.array([math.pi / 2] * 2),
-                      np.array([6.0, 0.0]), np.array([du, du]), ids=("follower", "far"))
+    v = VehicleArrays(
+        np.array([1.875, 40.0]),
+        np.array([-45.0, 40.0]),
+        np.array([math.pi / 2] * 2),
+        np.array([6.0, 0.0]),
+        np.array([du, du]),
+        ids=("follower", "far"),
+    )
     r = collision_report(ego, v, ctx)
     assert r["other"] == "follower" and r["side"] == "rear" and r["other_route"] == "du"
     assert r["rel_lon_m"] == pytest.approx(-5.0) and not r["ego_in_junction"]
-    v = VehicleArrays(np.array([2.4, 40.0]), np.array([-36.0, 40.0]), np.array([math.pi / 2] * 2),
-                      np.array([0.0, 0.0]), np.array([du, du]), ids=("leader", "far"))
+    v = VehicleArrays(
+        np.array([2.4, 40.0]),
+        np.array([-36.0, 40.0]),
+        np.array([math.pi / 2] * 2),
+        np.array([0.0, 0.0]),
+        np.array([du, du]),
+        ids=("leader", "far"),
+    )
     assert collision_report(ego, v, ctx)["side"] == "front"
-    v = VehicleArrays(np.array([-1.0]), np.array([-40.0]), np.array([0.0]), np.array([4.0]), np.array([du]),
-                      ids=("crossing",))
+    v = VehicleArrays(
+        np.array([-1.0]), np.array([-40.0]), np.array([0.0]), np.array([4.0]), np.array([du]), ids=("crossing",)
+    )
     r = collision_report(ego, v, ctx)
     assert r["side"] == "left" and r["rel_lat_m"] == pytest.approx(2.875)
     assert collision_report(ego, VehicleArrays.empty(), ctx) is None
@@ -108,15 +143,16 @@ def test_episodes_are_dealt_once_to_jobs_and_seeded_by_seed_task_and_number_alon
     assert episode_split(("left",), episodes=1, workers=2) == [("left", [0])]  # no empty job
     seeds = {(s, t, k): episode_seed(s, t, k) for s in (0, 1) for t in range(3) for k in range(50)}
     assert len(set(seeds.values())) == len(seeds)  # every episode its own traffic
-    assert all(0 <= v < 2 ** 31 for v in seeds.values())  # a SUMO --seed
+    assert all(0 <= v < 2**31 for v in seeds.values())  # a SUMO --seed
     with pytest.raises(ValueError, match="non-negative"):
         episode_seed(0, 0, -1)
 
 
 def test_evaluate_refuses_an_unknown_task_by_name_before_any_worker(tmp_path):
     out = tmp_path / "ev"
-    with pytest.raises(KeyError,
-                       match=r"crossroad.yaml: unknown task 'uturn'; expected one of \['left', 'right', 'straight'\]"):
+    with pytest.raises(
+        KeyError, match=r"crossroad.yaml: unknown task 'uturn'; expected one of \['left', 'right', 'straight'\]"
+    ):
         evaluate("scenarios/crossroad.yaml", ("left", "uturn"), "idc", episodes=2, seed=0, out=out)
     assert not out.exists()  # nothing started, nothing written
 
@@ -154,7 +190,7 @@ def test_body_accelerations_count_what_the_car_does_not_what_is_commanded():
     a_x, a_y = body_accelerations(states, commands)
     assert a_x == pytest.approx([0.5, 0.5, 0.5]) and a_y == pytest.approx(states[:, 2] * states[:, 5])
     assert a_y[0] == pytest.approx(1.5)
-    assert comfort_index(a_x, a_y) == pytest.approx(1.4 * math.sqrt(np.mean(a_x ** 2) + np.mean(a_y ** 2)))
+    assert comfort_index(a_x, a_y) == pytest.approx(1.4 * math.sqrt(np.mean(a_x**2) + np.mean(a_y**2)))
     assert comfort_index([], []) == 0.0
     with pytest.raises(ValueError, match="2 states but 1 commands"):
         body_accelerations(np.zeros((2, 6)), np.zeros((1, 2)))

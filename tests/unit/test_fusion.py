@@ -113,8 +113,9 @@ def test_sim_disabled_modes_brake_request_and_lag():
     brake = SimulatedCar(VehicleCanCodec(), ORIGIN, state=x0)
     brake.step(0.5, CarCommand(0.0, 1.0, True, brake_request=True))
     assert brake.state[2] == pytest.approx(5.0)
-    lag = SimulatedCar(VehicleCanCodec(), ORIGIN, settings=SimSettings(steering_time_constant_s=0.2,
-                                                                        accel_time_constant_s=0.5))
+    lag = SimulatedCar(
+        VehicleCanCodec(), ORIGIN, settings=SimSettings(steering_time_constant_s=0.2, accel_time_constant_s=0.5)
+    )
     lag.step(0.2, CarCommand(0.2, 1.0))
     assert lag.delta == pytest.approx(0.2 * (1 - math.exp(-1.0)), rel=1e-6)
     assert lag.a == pytest.approx(1.0 * (1 - math.exp(-0.4)), rel=1e-6)
@@ -174,7 +175,7 @@ def test_spoofed_rtk_jump_is_rejected_reported_and_not_fused():
         t = round(t + 0.01, 9)
     assert fusion.rejected["rtk_jump"] == 1 and "rejected: 100.1" in fusion.last_rejection
     assert any("RTK fix rejected" in note for *_, note in poses)
-    for (_, est, truth, _) in poses:  # never more than dead reckoning's error from the truth
+    for _, est, truth, _ in poses:  # never more than dead reckoning's error from the truth
         assert math.hypot(*(est[:2] - truth[:2])) < 0.1
     speeds = [math.hypot(*(b[1][:2] - a[1][:2])) / (b[0] - a[0]) for a, b in zip(poses, poses[1:])]
     assert max(speeds) < 8.0 + 0.5  # no jump: the fused pose moves at the car's speed

@@ -83,11 +83,12 @@ def test_counters_count_known_bad_cases(tracker, states):
     camp = fuzz.Campaign("tracker", fuzz.Limits.of_vehicle(tracker.ctx.vehicle))
     # fields of different lengths, but labelled well typed: what the tracker raises has escaped
     bad = VehicleArrays(np.append(v.x, 1.0), v.y, v.heading, v.speed, v.route)
-    assert fuzz.run_tracker_case(tracker, fuzz.Case("random", "mislabelled", (ego, bad, lights)), camp, 7) \
-        == "escaped"
+    assert fuzz.run_tracker_case(tracker, fuzz.Case("random", "mislabelled", (ego, bad, lights)), camp, 7) == "escaped"
     # the same input labelled malformed: a clear refusal
-    assert fuzz.run_tracker_case(tracker, fuzz.Case("malformed", "lengths", (ego, bad, lights), False), camp, 8) \
+    assert (
+        fuzz.run_tracker_case(tracker, fuzz.Case("malformed", "lengths", (ego, bad, lights), False), camp, 8)
         == "refused"
+    )
     # a refusal of the wrong type or without a message is a finding
     assert camp.record(9, fuzz.Case("malformed", "x", (), False), error=RuntimeError("boom")) == "bad_refusal"
     assert camp.record(10, fuzz.Case("malformed", "x", (), False), error=ValueError("")) == "bad_refusal"
@@ -115,8 +116,7 @@ _any = st.floats(allow_nan=True, allow_infinity=True)
 @given(n=st.integers(0, 6), data=st.data())
 def test_well_typed_vehicles_never_raise_and_the_command_keeps_the_limits(tracker, states, n, data):
     ego = np.asarray(states[data.draw(st.integers(0, len(states) - 1))][0], float)
-    arrays = [np.array(data.draw(st.lists(st.one_of(_finite, _any), min_size=n, max_size=n)), float)
-              for _ in range(4)]
+    arrays = [np.array(data.draw(st.lists(st.one_of(_finite, _any), min_size=n, max_size=n)), float) for _ in range(4)]
     route = np.array(data.draw(st.lists(st.integers(-3, 20), min_size=n, max_size=n)), np.int64)
     lights = {g.id: data.draw(st.sampled_from(("red", "yellow", "green", "blue", ""))) for g in SC.spec.signals.groups}
     d = tracker.step(ego, VehicleArrays(*arrays, route), lights)

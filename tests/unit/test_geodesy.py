@@ -8,8 +8,15 @@ import pymap3d
 import pytest
 from hypothesis import given, settings as hsettings, strategies as st
 
-from idc_bridge.geodesy import (LeverArm, cg_pose_to_rtk, geodetic_to_map, gnss_heading_to_yaw, map_to_geodetic,
-                                rtk_to_cg_pose, yaw_to_gnss_heading)
+from idc_bridge.geodesy import (
+    LeverArm,
+    cg_pose_to_rtk,
+    geodetic_to_map,
+    gnss_heading_to_yaw,
+    map_to_geodetic,
+    rtk_to_cg_pose,
+    yaw_to_gnss_heading,
+)
 from idc_planning.scenario import GeodeticOrigin
 
 ORIGIN = GeodeticOrigin(latitude_deg=31.137, longitude_deg=120.585, altitude_m=12.0)
@@ -36,9 +43,19 @@ def test_pymap3d_round_trip():
         assert (lat, lon, alt) == pytest.approx(pymap3d.enu2geodetic(x, y, z, 31.137, 120.585, 12.0))
 
 
-@pytest.mark.parametrize("heading, yaw", [(0.0, math.pi / 2), (90.0, 0.0), (180.0, -math.pi / 2),
-                                          (270.0, math.pi), (45.0, math.pi / 4), (359.0, math.radians(91.0)),
-                                          (-90.0, math.pi), (450.0, 0.0)])
+@pytest.mark.parametrize(
+    "heading, yaw",
+    [
+        (0.0, math.pi / 2),
+        (90.0, 0.0),
+        (180.0, -math.pi / 2),
+        (270.0, math.pi),
+        (45.0, math.pi / 4),
+        (359.0, math.radians(91.0)),
+        (-90.0, math.pi),
+        (450.0, 0.0),
+    ],
+)
 def test_heading_to_yaw(heading, yaw):
     assert gnss_heading_to_yaw(heading) == pytest.approx(yaw, abs=1e-12)
 
@@ -64,8 +81,9 @@ def test_lever_arm_rotation():
 
 
 @hsettings(max_examples=100, deadline=None)
-@given(st.floats(-2000, 2000), st.floats(-2000, 2000), st.floats(-math.pi, math.pi), st.floats(-3, 3),
-       st.floats(-1.5, 1.5))
+@given(
+    st.floats(-2000, 2000), st.floats(-2000, 2000), st.floats(-math.pi, math.pi), st.floats(-3, 3), st.floats(-1.5, 1.5)
+)
 def test_cg_rtk_round_trip(x, y, yaw, fwd, left):
     arm = LeverArm(forward_m=fwd, left_m=left)
     lat, lon, alt, heading = cg_pose_to_rtk(x, y, yaw, ORIGIN, arm)

@@ -41,8 +41,17 @@ def _leader_batch(ctx, learner, n=64):
 @pytest.mark.parametrize("precision, frame", [("float32", "map"), ("bfloat16", "map"), ("float32", "ego")])
 def test_short_gep_run_lowers_penalty_on_a_fixed_batch(scenario, precision, frame):
     torch.set_num_threads(1)
-    cfg = make_config("quick", {"batch_size": 64, "horizon": 20, "compile": False, "rho_init": 10.0,
-                                "actor_precision": precision, "encoder": {"frame": frame}})
+    cfg = make_config(
+        "quick",
+        {
+            "batch_size": 64,
+            "horizon": 20,
+            "compile": False,
+            "rho_init": 10.0,
+            "actor_precision": precision,
+            "encoder": {"frame": frame},
+        },
+    )
     ctx = TaskContext(scenario, "left", cfg.encoder)
     learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=0)
     batch = _leader_batch(ctx, learner)
@@ -95,8 +104,7 @@ def test_braking_leaders_in_the_rollout_penalise_closing_up_on_a_moving_leader(s
     torch.set_num_threads(1)
     pens = {}
     for decel in (0.0, 3.0):
-        cfg = make_config("quick", {"batch_size": 16, "horizon": 30, "compile": False,
-                                    "own_route_decel_mps2": decel})
+        cfg = make_config("quick", {"batch_size": 16, "horizon": 30, "compile": False, "own_route_decel_mps2": decel})
         ctx = TaskContext(scenario, "left", cfg.encoder)
         learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=0)
         batch = _leader_batch(ctx, learner, 16)
@@ -119,8 +127,9 @@ def test_frozen_inputs_keep_their_weights_while_the_others_learn(scenario):
     cols = frozen_columns(ctx.layout.names, cfg.frozen_inputs)
     names = [ctx.layout.names[i] for i in cols]
     assert names == [n for n in ctx.layout.names if n.startswith(("dl0.", "red0.", "red1."))] and len(names) == 12
-    before = {m: net.net[0].weight.detach().clone()
-              for m, net in (("actor", learner.actor), ("critic", learner.critic))}
+    before = {
+        m: net.net[0].weight.detach().clone() for m, net in (("actor", learner.actor), ("critic", learner.critic))
+    }
     batch = _leader_batch(ctx, learner, 16)  # the stopped leader sits in slot dl0: its inputs get gradients
     for _ in range(3):
         learner.update(batch)
@@ -142,8 +151,13 @@ def test_frozen_inputs_that_name_nothing_are_refused_by_name(scenario):
 def test_the_paper_preset_is_table_iii_with_the_papers_models_and_observation():
     """``quick`` has its own learning rates, models and observation; ``paper`` must stay Table III."""
     cfg = PRESETS["paper"]
-    assert (cfg.iterations, cfg.batch_size, cfg.horizon, cfg.buffer_size, cfg.hidden) == (200000, 1024, 25, 500000,
-                                                                                           (256, 256))
+    assert (cfg.iterations, cfg.batch_size, cfg.horizon, cfg.buffer_size, cfg.hidden) == (
+        200000,
+        1024,
+        25,
+        500000,
+        (256, 256),
+    )
     assert (cfg.rho_init, cfg.rho_amplifier, cfg.rho_interval) == (1.0, 1.1, 10000)
     assert cfg.actor_lr == (3e-4, 1e-5) and cfg.critic_lr == (8e-4, 1e-5)
     assert cfg.own_route_decel_mps2 == 0.0 and cfg.priority_accel_mps2 == 0.0 and cfg.lateral_accel_weight == 0.0
@@ -153,8 +167,9 @@ def test_the_paper_preset_is_table_iii_with_the_papers_models_and_observation():
     assert quick.encoder.frame == "ego" and quick.actor_precision == "auto" and quick.own_route_decel_mps2 == 2.5
 
 
-@pytest.mark.parametrize("avx512_bf16, amx, want", [(True, False, "bfloat16"), (False, True, "bfloat16"),
-                                                    (False, False, "float32")])
+@pytest.mark.parametrize(
+    "avx512_bf16, amx, want", [(True, False, "bfloat16"), (False, True, "bfloat16"), (False, False, "float32")]
+)
 def test_auto_precision_is_bfloat16_only_on_a_cpu_that_computes_it(scenario, monkeypatch, avx512_bf16, amx, want):
     """Without AVX512_BF16 or AMX the CPU emulates bfloat16, slower than float32: ``auto`` must not pick it there.
     The learner records what it resolved (the run's summary and checkpoint carry it)."""
@@ -177,8 +192,18 @@ def test_a_nested_override_keeps_the_presets_other_keys():
 
 
 def test_rho_is_amplified_every_m_iterations(scenario):
-    cfg = make_config("quick", {"batch_size": 8, "horizon": 2, "compile": False, "rho_init": 2.0,
-                                "rho_amplifier": 1.5, "rho_interval": 3, "rho_max": 4.0})
+    cfg = make_config(
+        "quick",
+        {
+            "batch_size": 8,
+            "horizon": 2,
+            "compile": False,
+            "rho_init": 2.0,
+            "rho_amplifier": 1.5,
+            "rho_interval": 3,
+            "rho_max": 4.0,
+        },
+    )
     ctx = TaskContext(scenario, "left", cfg.encoder)
     learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg)
     batch = _leader_batch(ctx, learner, 8)
@@ -187,8 +212,17 @@ def test_rho_is_amplified_every_m_iterations(scenario):
 
 
 def test_a_continued_run_takes_the_schedules_learning_rates_at_its_iteration(scenario, recwarn):
-    cfg = make_config("quick", {"batch_size": 8, "horizon": 2, "compile": False, "iterations": 100,
-                                "actor_lr": [1e-3, 1e-4], "critic_lr": [2e-3, 2e-4]})
+    cfg = make_config(
+        "quick",
+        {
+            "batch_size": 8,
+            "horizon": 2,
+            "compile": False,
+            "iterations": 100,
+            "actor_lr": [1e-3, 1e-4],
+            "critic_lr": [2e-3, 2e-4],
+        },
+    )
     ctx = TaskContext(scenario, "left", cfg.encoder)
     learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg)
     learner.continue_at(40)
@@ -220,10 +254,12 @@ def test_checkpoint_round_trip_and_refusal(scenario, tmp_path):
     obs = encode(ctx, learner.to_torch(batch), learner.arrays)
     with torch.no_grad():
         torch.testing.assert_close(policy.actor(obs), learner.actor(obs))
-        np.testing.assert_allclose(policy.actor_np(obs.numpy().astype(np.float64)), learner.actor(obs).numpy(),
-                                   atol=1e-5)
-        np.testing.assert_allclose(policy.critic_np(obs.numpy().astype(np.float64)), learner.critic(obs).numpy(),
-                                   rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(
+            policy.actor_np(obs.numpy().astype(np.float64)), learner.actor(obs).numpy(), atol=1e-5
+        )
+        np.testing.assert_allclose(
+            policy.critic_np(obs.numpy().astype(np.float64)), learner.critic(obs).numpy(), rtol=1e-4, atol=1e-5
+        )
     with pytest.raises(CheckpointError, match="trained for task 'left'.*runs task 'right'"):
         load_policy(path, TaskContext(scenario, "right", cfg.encoder))
     other = load_scenario(resolve_config("testroad"))
@@ -275,8 +311,13 @@ def test_tracker_shield_keeps_clear_of_the_yield_wall(scenario, tmp_path):
     n = int(tracker.arrays.n_points[0])
     i = int(np.searchsorted(tracker.arrays.s[0, :n], z.s_in - 8.0))
     ego = np.array([*tracker.arrays.xy[0, i], 0.0, 0.0, tracker.arrays.heading[0, i], 0.0])
-    oncoming = VehicleArrays(np.array([-5.625]), np.array([10.0]), np.array([-math.pi / 2]), np.array([8.0]),
-                             np.array([scenario.routes["ud"].index]))
+    oncoming = VehicleArrays(
+        np.array([-5.625]),
+        np.array([10.0]),
+        np.array([-math.pi / 2]),
+        np.array([8.0]),
+        np.array([scenario.routes["ud"].index]),
+    )
     lights = {"ns": "green"}
     tracker.step(ego, oncoming, lights)
     others, _, _ = tracker._shield_vehicles(ego, ok.vehicle_fields(oncoming), lights)
@@ -398,8 +439,13 @@ def test_an_ego_frame_policy_runs_in_the_tracker_with_its_own_encoder(scenario, 
     assert tracker.ctx.settings.frame == "ego" and tracker.ctx.layout.names == ctx.layout.names
     tracker.set_candidates(pregenerated_paths(scenario, "left"))
     ego = np.array([1.875, -45.0, 5.0, 0.0, math.pi / 2, 0.0])
-    leader = VehicleArrays(np.array([1.875]), np.array([-33.0]), np.array([math.pi / 2]), np.array([3.0]),
-                           np.array([scenario.routes["dl"].index]))
+    leader = VehicleArrays(
+        np.array([1.875]),
+        np.array([-33.0]),
+        np.array([math.pi / 2]),
+        np.array([3.0]),
+        np.array([scenario.routes["dl"].index]),
+    )
     decision = tracker.step(ego, leader, {"ns": "green"})
     assert np.isfinite(decision.command).all() and decision.stop_reason is None
     k = tracker.chosen
@@ -420,8 +466,9 @@ def test_priority_traffic_speeds_up_in_the_rollout_when_configured(scenario):
     assert list(ctx.spec.yield_to) == ["ud"] and len(ud) >= 2
     speeds = {}
     for accel in (0.0, 2.6):
-        cfg = make_config("quick", {"batch_size": 8, "compile": False, "priority_accel_mps2": accel,
-                                    "own_route_decel_mps2": 0.0})  # the leader at F_pred's constant speed
+        cfg = make_config(
+            "quick", {"batch_size": 8, "compile": False, "priority_accel_mps2": accel, "own_route_decel_mps2": 0.0}
+        )  # the leader at F_pred's constant speed
         learner = GEPLearner(ctx, pregenerated_paths(scenario, "left"), cfg, seed=0)
         sit = learner.to_torch(_leader_batch(ctx, learner, 4))
         sit.others[:, ud[0], 2] = 1.0  # an oncoming car starting up

@@ -20,15 +20,22 @@ NORTH = math.pi / 2
 
 @pytest.fixture(scope="module")
 def tracker():
-    tr = load_tracker(resolve_config("models/left.pt"), SC, "left",
-                      load_tracker_settings(resolve_config("tracker.yaml")))
+    tr = load_tracker(
+        resolve_config("models/left.pt"), SC, "left", load_tracker_settings(resolve_config("tracker.yaml"))
+    )
     tr.set_candidates(pregenerated_paths(SC, "left"))
     return tr
 
 
 def _one(y, speed, heading=NORTH, x=LANE_X, route="dl"):
-    return VehicleArrays(np.array([x]), np.array([y]), np.array([heading]), np.array([speed]),
-                         np.array([SC.routes[route].index]), ids=["threat"])
+    return VehicleArrays(
+        np.array([x]),
+        np.array([y]),
+        np.array([heading]),
+        np.array([speed]),
+        np.array([SC.routes[route].index]),
+        ids=["threat"],
+    )
 
 
 def _green(tr):
@@ -60,8 +67,13 @@ def test_tracker_refuses_wrong_types_with_one_clear_error(tracker):
 
 def test_a_track_with_a_nan_speed_is_kept_as_a_standing_vehicle():
     counts: dict = {}
-    v = VehicleArrays(np.array([1.0, 2.0, np.nan]), np.array([3.0, 4.0, 5.0]), np.array([0.1, np.nan, 0.0]),
-                      np.array([np.nan, 5.0, 1.0]), np.array([0, 0, 0]))
+    v = VehicleArrays(
+        np.array([1.0, 2.0, np.nan]),
+        np.array([3.0, 4.0, 5.0]),
+        np.array([0.1, np.nan, 0.0]),
+        np.array([np.nan, 5.0, 1.0]),
+        np.array([0, 0, 0]),
+    )
     out = clean_vehicles(v, 0.7, 2000.0, 4, counts)
     assert len(out) == 2  # the one without a position cannot be placed
     assert out.speed[0] == 0.0 and out.heading[1] == 0.7  # standing; heading unknown -> the ego's
@@ -70,6 +82,7 @@ def test_a_track_with_a_nan_speed_is_kept_as_a_standing_vehicle():
 
 def test_the_tracker_brakes_for_a_standing_car_whose_speed_is_nan(tracker):
     """The track's speed is NaN, its position known: it must stop the ego as a standing car would."""
+
     def drive(speed):
         tracker.reset()
         ego = np.array([LANE_X, -70.0, 8.0, 0.0, NORTH, 0.0])
@@ -182,11 +195,22 @@ def test_a_standing_car_that_drops_out_of_the_input_is_still_braked_for(tracker)
 def test_a_moving_track_with_a_nan_speed_gets_the_speed_of_its_motion():
     """A car whose speed field is NaN (its position known) moved 0.8 m along its heading since the last cycle:
     8 m/s, not a standing car; with a NaN heading too, the direction of its motion; a new id: standing."""
-    last = VehicleArrays(np.array([10.0, 0.0]), np.array([0.0, 5.0]), np.array([math.pi, 0.0]),
-                         np.array([8.0, 3.0]), np.array([0, 0]), ids=["a", "b"])
-    now = VehicleArrays(np.array([9.2, 0.0, 50.0]), np.array([0.0, 5.6, 0.0]),
-                        np.array([math.pi, np.nan, 0.0]), np.array([np.nan, np.nan, np.nan]),
-                        np.array([0, 0, 0]), ids=["a", "b", "c"])
+    last = VehicleArrays(
+        np.array([10.0, 0.0]),
+        np.array([0.0, 5.0]),
+        np.array([math.pi, 0.0]),
+        np.array([8.0, 3.0]),
+        np.array([0, 0]),
+        ids=["a", "b"],
+    )
+    now = VehicleArrays(
+        np.array([9.2, 0.0, 50.0]),
+        np.array([0.0, 5.6, 0.0]),
+        np.array([math.pi, np.nan, 0.0]),
+        np.array([np.nan, np.nan, np.nan]),
+        np.array([0, 0, 0]),
+        ids=["a", "b", "c"],
+    )
     counts: dict = {}
     out = clean_vehicles(now, 0.3, 2000.0, 4, counts, last, 0.1)
     np.testing.assert_allclose(out.speed, [8.0, 6.0, 0.0], atol=1e-9)

@@ -11,8 +11,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from idc_control.checkpoint import Policy
-from idc_control.lateral_governor import (GovernorSettings, governed_acceleration, governed_steering,
-                                         path_steering_need, pursuit_steering, speed_ceiling)
+from idc_control.lateral_governor import (
+    GovernorSettings,
+    governed_acceleration,
+    governed_steering,
+    path_steering_need,
+    pursuit_steering,
+    speed_ceiling,
+)
 from idc_control.networks import Actor, Critic, NumpyMLP
 from idc_control.situation import TaskContext, VehicleArrays
 from idc_control.tracker import Tracker, TrackerSettings
@@ -62,8 +68,9 @@ def test_the_steering_bound_keeps_the_lateral_acceleration_or_the_path_s_need(de
     if abs(delta) <= need:
         assert d == delta  # following and returning to the path is always allowed
     elif d != delta:  # clipped: to the lateral-acceleration bound, or to the need where that is looser
-        assert speed**2 * math.tan(abs(d)) / WHEELBASE == pytest.approx(ON.lateral_accel_mps2, rel=1e-6) or \
-            abs(d) == pytest.approx(need)
+        assert speed**2 * math.tan(abs(d)) / WHEELBASE == pytest.approx(ON.lateral_accel_mps2, rel=1e-6) or abs(
+            d
+        ) == pytest.approx(need)
 
 
 def test_the_pursuit_arc_follows_the_curvature_on_the_path_and_steers_back_onto_it():
@@ -89,8 +96,11 @@ def _flat_out_tracker(governor: GovernorSettings, delta_bias: float = 0.0) -> Tr
         actor.net[-1].bias.copy_(torch.tensor([delta_bias, 3.0]))
     s = ActionScaling.from_vehicle(VehicleParams())
     meta = {"action_scale": list(s.scale), "action_offset": list(s.offset)}
-    tr = Tracker(ctx, Policy(actor, critic, NumpyMLP(actor.net, "tanh"), NumpyMLP(critic.net, "softplus"), meta),
-                 TrackerSettings(shield_enabled=False, governor=governor))
+    tr = Tracker(
+        ctx,
+        Policy(actor, critic, NumpyMLP(actor.net, "tanh"), NumpyMLP(critic.net, "softplus"), meta),
+        TrackerSettings(shield_enabled=False, governor=governor),
+    )
     tr.set_candidates([LEFT])
     return tr
 
@@ -157,4 +167,5 @@ def test_the_stopping_condition_s_compiled_pursuit_equals_pursuit_steering(v, cu
     from idc_control.shield_kernels import pursuit_delta
 
     assert pursuit_delta(v, curvature, lateral, d_phi, WHEELBASE, lookahead_s, MIN_LOOKAHEAD_M) == pytest.approx(
-        pursuit_steering(v, curvature, lateral, d_phi, WHEELBASE, lookahead_s), abs=1e-12)
+        pursuit_steering(v, curvature, lateral, d_phi, WHEELBASE, lookahead_s), abs=1e-12
+    )

@@ -211,6 +211,7 @@ def test_lateral_acceleration_weight_enters_the_ocp_and_the_stage_cost(ctx, path
     res_w, res_0 = mpc_w.solve(sits[0]), mpc_0.solve(sits[1])
     assert res_w.success and res_0.success
     dp, dphi, dv, _ = trajectory_ref_errors(res_w.x_seq[:15], mpc_w.arrays, 0)
-    assert res_w.tracking_cost == pytest.approx(stage_cost(res_w.x_seq[:15], res_w.u_seq, dp, dphi, dv, w).sum(),
-                                                rel=1e-4)
+    assert res_w.tracking_cost == pytest.approx(
+        stage_cost(res_w.x_seq[:15], res_w.u_seq, dp, dphi, dv, w).sum(), rel=1e-4
+    )
     assert res_w.u_seq[:, 1].mean() < res_0.u_seq[:, 1].mean()

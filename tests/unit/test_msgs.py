@@ -6,8 +6,17 @@ import numpy as np
 import pytest
 from sensor_msgs.msg import PointField
 
-from idc_control.msgs import (MessageError, decode_command, decode_ego_state, decode_lights, decode_vehicles,
-                              encode_command, encode_ego_state, encode_lights, encode_vehicles)
+from idc_control.msgs import (
+    MessageError,
+    decode_command,
+    decode_ego_state,
+    decode_lights,
+    decode_vehicles,
+    encode_command,
+    encode_ego_state,
+    encode_lights,
+    encode_vehicles,
+)
 from idc_control.situation import VehicleArrays
 
 
@@ -21,8 +30,16 @@ def test_ego_state_round_trip():
 
 
 def test_vehicles_round_trip_and_field_lookup_by_name():
-    v = VehicleArrays(np.array([1.0, -2.0]), np.array([3.0, 4.5]), np.array([0.5, -3.0]), np.array([7.0, 0.0]),
-                      np.array([3, 11]), np.array([4.8, 5.0]), np.array([2.0, 1.9]), ["a", "b"])
+    v = VehicleArrays(
+        np.array([1.0, -2.0]),
+        np.array([3.0, 4.5]),
+        np.array([0.5, -3.0]),
+        np.array([7.0, 0.0]),
+        np.array([3, 11]),
+        np.array([4.8, 5.0]),
+        np.array([2.0, 1.9]),
+        ["a", "b"],
+    )
     out = decode_vehicles(encode_vehicles(v))
     for f in ("x", "y", "heading", "speed", "route"):
         np.testing.assert_allclose(getattr(out, f), getattr(v, f))

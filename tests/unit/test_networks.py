@@ -8,8 +8,14 @@ from idc_control.networks import Actor, Critic, NumpyMLP, elu_
 
 def test_in_place_elu_is_bitwise_the_textbook_elu():
     rng = np.random.default_rng(0)
-    x = np.concatenate([rng.uniform(-30, 30, 200_000), -np.logspace(-45, 2, 200_000), np.logspace(-45, 2, 1000),
-                        [0.0, -0.0, -1e-38, 1e-38, -np.inf, np.inf]]).astype(np.float32)
+    x = np.concatenate(
+        [
+            rng.uniform(-30, 30, 200_000),
+            -np.logspace(-45, 2, 200_000),
+            np.logspace(-45, 2, 1000),
+            [0.0, -0.0, -1e-38, 1e-38, -np.inf, np.inf],
+        ]
+    ).astype(np.float32)
     want = np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
     got = elu_(x.copy())
     np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))

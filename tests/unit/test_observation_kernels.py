@@ -11,8 +11,16 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from idc_control import observation_kernels as ok
-from idc_control.situation import (FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, Situation, TaskContext,
-                                   VehicleArrays, build_situation, nearby_vehicles)
+from idc_control.situation import (
+    FOLLOWER_CONE_RAD,
+    FOLLOWER_LATERAL_M,
+    EncoderSettings,
+    Situation,
+    TaskContext,
+    VehicleArrays,
+    build_situation,
+    nearby_vehicles,
+)
 from idc_control.encoder import encode
 from idc_control.inputs import clean_vehicles
 from idc_planning.path import advance_segment, stack_paths
@@ -40,8 +48,9 @@ def reference_observation(ctx: TaskContext, arrays, ego, vehicles, lights, seg):
     """What the tracker computed before: build_situation on path 0, tiled over the candidates, encode."""
     k = arrays.table.shape[0]
     base = build_situation(ctx, ego, vehicles, lights, arrays, 0, int(seg[0]))
-    sit = Situation(np.tile(ego, (k, 1)), np.tile(base.others, (k, 1, 1)), np.tile(base.curvature, (k, 1)),
-                    np.arange(k), seg)
+    sit = Situation(
+        np.tile(ego, (k, 1)), np.tile(base.others, (k, 1, 1)), np.tile(base.curvature, (k, 1)), np.arange(k), seg
+    )
     return encode(ctx, sit, arrays), base
 
 
@@ -54,10 +63,21 @@ def assert_observation_equal(setup, ego, vehicles, lights, seg):
     np.testing.assert_array_equal(observer.curvature, base.curvature)
 
 
-ego_st = st.tuples(st.floats(-30, 30), st.floats(-60, 30), st.floats(-1.0, 15.0), st.floats(-1.0, 1.0),
-                   st.floats(-math.pi, math.pi), st.floats(-1.0, 1.0))
-vehicle_st = st.tuples(st.floats(-80, 80), st.floats(-80, 80), st.floats(-math.pi, math.pi), st.floats(0, 15),
-                       st.integers(-2, len(SC.routes) + 1))
+ego_st = st.tuples(
+    st.floats(-30, 30),
+    st.floats(-60, 30),
+    st.floats(-1.0, 15.0),
+    st.floats(-1.0, 1.0),
+    st.floats(-math.pi, math.pi),
+    st.floats(-1.0, 1.0),
+)
+vehicle_st = st.tuples(
+    st.floats(-80, 80),
+    st.floats(-80, 80),
+    st.floats(-math.pi, math.pi),
+    st.floats(0, 15),
+    st.integers(-2, len(SC.routes) + 1),
+)
 
 
 def _vehicles(rows, duplicate_distance: bool = False) -> VehicleArrays:
@@ -74,8 +94,14 @@ def _segments(paths, ego):
 
 
 @PROPS
-@given(st.sampled_from(sorted(SETUPS)), ego_st, st.lists(vehicle_st, max_size=40), LIGHTS, st.booleans(),
-       st.integers(-30, 30))
+@given(
+    st.sampled_from(sorted(SETUPS)),
+    ego_st,
+    st.lists(vehicle_st, max_size=40),
+    LIGHTS,
+    st.booleans(),
+    st.integers(-30, 30),
+)
 def test_compiled_observation_equals_the_training_encoder(key, ego, rows, lights, tie, seg_shift):
     setup = SETUPS[key]
     ego = np.array(ego)
@@ -92,7 +118,7 @@ def test_the_vehicles_of_an_interested_group_fill_its_slots_nearest_first():
     ego = np.array([1.875, -40.0, 5.0, 0.0, math.pi / 2, 0.0])
     assert_observation_equal(setup, ego, _vehicles(rows), {"ns": "red"}, _segments(setup[1], ego))
     first = ctx.slots.route.index("ud")
-    np.testing.assert_allclose(setup[3].slots[first:first + 2, 1], [5.0, 10.0])
+    np.testing.assert_allclose(setup[3].slots[first : first + 2, 1], [5.0, 10.0])
 
 
 @PROPS
@@ -114,8 +140,17 @@ def test_compiled_shield_selection_equals_nearby_vehicles(ego, rows, radius):
     ego, v = np.array(ego), _vehicles(rows)
     want, want_curv = nearby_vehicles(ctx, ego, v, radius)
     out, curv, src = np.empty((len(v), 4)), np.empty(len(v)), np.empty(len(v), dtype=np.int64)
-    m = ok.nearby_slots(ego, *ok.vehicle_fields(v), ctx.route_curvature, radius, FOLLOWER_LATERAL_M,
-                        math.cos(FOLLOWER_CONE_RAD), out, curv, src)
+    m = ok.nearby_slots(
+        ego,
+        *ok.vehicle_fields(v),
+        ctx.route_curvature,
+        radius,
+        FOLLOWER_LATERAL_M,
+        math.cos(FOLLOWER_CONE_RAD),
+        out,
+        curv,
+        src,
+    )
     np.testing.assert_array_equal(out[:m], want)
     fields = ok.vehicle_fields(v)
     np.testing.assert_array_equal(np.stack([fields[0], fields[1], fields[2], fields[3]], -1)[src[:m]], want)
@@ -123,8 +158,7 @@ def test_compiled_shield_selection_equals_nearby_vehicles(ego, rows, radius):
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.lists(st.tuples(st.sampled_from([0.0, 1e4, -3e3, math.nan, math.inf, 5.0]), st.integers(0, 3)),
-                max_size=6))
+@given(st.lists(st.tuples(st.sampled_from([0.0, 1e4, -3e3, math.nan, math.inf, 5.0]), st.integers(0, 3)), max_size=6))
 def test_compiled_validity_check_agrees_with_the_input_rules(bad):
     """The allocation-free fast path says "valid" exactly when no input rule of idc_control.inputs applies."""
     n = 6
@@ -168,11 +202,15 @@ def test_compiled_observation_shows_the_yield_wall_like_the_encoder(frame):
     n = int(arrays.n_points[0])
     i = int(np.searchsorted(arrays.s[0, :n], z.s_in - 8.0))
     ego = np.array([arrays.xy[0, i, 0], arrays.xy[0, i, 1], 0.0, 0.0, arrays.heading[0, i], 0.0])
-    threat = VehicleArrays(np.array([-5.625]), np.array([10.0]), np.array([-math.pi / 2]), np.array([8.0]),
-                           np.array([SC.routes["ud"].index], dtype=np.int64))
+    threat = VehicleArrays(
+        np.array([-5.625]),
+        np.array([10.0]),
+        np.array([-math.pi / 2]),
+        np.array([8.0]),
+        np.array([SC.routes["ud"].index], dtype=np.int64),
+    )
     assert_observation_equal(setup, ego, threat, {"ns": "green"}, _segments(paths, ego))
     np.testing.assert_allclose(observer.wall, z.wall)
     np.testing.assert_allclose(observer.slots[0], z.wall)
     observer(ego, ok.vehicle_fields(VehicleArrays.empty()), {"ns": "green"}, _segments(paths, ego))
     assert observer.wall is None
-

@@ -15,8 +15,15 @@ from idc_control.situation import VehicleArrays, build_situation
 from idc_planning.resources import resolve_config
 from idc_planning.scenario import load_scenario
 from idc_training.cli import main
-from idc_training.optimality import (FAR_M, StateComparer, actor_rollout, realized_accel, stack_situations,
-                                     task_summary, trained_ocp)
+from idc_training.optimality import (
+    FAR_M,
+    StateComparer,
+    actor_rollout,
+    realized_accel,
+    stack_situations,
+    task_summary,
+    trained_ocp,
+)
 
 
 @pytest.fixture(scope="module")
@@ -69,8 +76,13 @@ def _leader_state(cmp, crossroad, gap_m=20.0, speed=6.0):
     path = cmp.paths[0]
     ego = _on_path(path, 5.0, 8.0)
     lead = _on_path(path, 5.0 + gap_m, speed)
-    veh = VehicleArrays(np.array([lead[0]]), np.array([lead[1]]), np.array([lead[4]]), np.array([speed]),
-                        np.array([crossroad.routes[cmp.ctx.route.code].index]))
+    veh = VehicleArrays(
+        np.array([lead[0]]),
+        np.array([lead[1]]),
+        np.array([lead[4]]),
+        np.array([speed]),
+        np.array([crossroad.routes[cmp.ctx.route.code].index]),
+    )
     return ego, veh
 
 
@@ -151,11 +163,25 @@ def _result(critic, mpc, actor, mpc_u, ego_speed=5.0, source="idc"):
     K = len(critic)
     mpc = np.asarray(mpc, float)
     srt = np.sort(mpc)
-    return {"paths": [f"p{k}" for k in range(K)], "ego": [0, 0, ego_speed, 0, 0, 0], "nearest_m": 10.0,
-            "source": source, "mpc_cost": mpc.tolist(), "mpc_tracking": mpc.tolist(), "mpc_success": [True] * K,
-            "mpc_slack_m": [0.0] * K, "mpc_u0": mpc_u, "actor_u0": actor, "mpc_solve_s": [0.1] * K,
-            "critic": list(critic), "rollout_cost": list(critic), "rollout_penalty": [0.0] * K,
-            "mpc_pick": int(np.argmin(mpc)), "critic_pick": int(np.argmin(critic)), "mpc_gap": float(srt[1] - srt[0])}
+    return {
+        "paths": [f"p{k}" for k in range(K)],
+        "ego": [0, 0, ego_speed, 0, 0, 0],
+        "nearest_m": 10.0,
+        "source": source,
+        "mpc_cost": mpc.tolist(),
+        "mpc_tracking": mpc.tolist(),
+        "mpc_success": [True] * K,
+        "mpc_slack_m": [0.0] * K,
+        "mpc_u0": mpc_u,
+        "actor_u0": actor,
+        "mpc_solve_s": [0.1] * K,
+        "critic": list(critic),
+        "rollout_cost": list(critic),
+        "rollout_penalty": [0.0] * K,
+        "mpc_pick": int(np.argmin(mpc)),
+        "critic_pick": int(np.argmin(critic)),
+        "mpc_gap": float(srt[1] - srt[0]),
+    }
 
 
 def test_summary_counts_agreement_only_on_clear_decisions():
@@ -185,8 +211,31 @@ def test_realized_acceleration_stops_at_standstill():
 def test_command_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     out = tmp_path / "opt"
-    assert main(["experiment", "optimality", "--task", "right", "--states", "4", "--episodes", "1", "--max-steps",
-                 "15", "--seed", "3", "--trace-steps", "10", "--trace-every", "5", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "experiment",
+                "optimality",
+                "--task",
+                "right",
+                "--states",
+                "4",
+                "--episodes",
+                "1",
+                "--max-steps",
+                "15",
+                "--seed",
+                "3",
+                "--trace-steps",
+                "10",
+                "--trace-every",
+                "5",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     summary = json.loads((out / "summary.json").read_text())
     t = summary["tasks"]["right"]
     assert t["states"] == 4 and t["pairs"] == 4 * len(json.loads((out / "states.json").read_text())[0]["paths"])
@@ -208,8 +257,21 @@ def test_command_end_to_end(tmp_path, monkeypatch):
 
 
 def test_command_refuses_a_checkpoint_for_several_tasks_and_unknown_tasks(tmp_path, capsys):
-    assert main(["experiment", "optimality", "--task", "left,right", "--checkpoint", "config/models/left.pt",
-                 "--out", str(tmp_path)]) == 2
+    assert (
+        main(
+            [
+                "experiment",
+                "optimality",
+                "--task",
+                "left,right",
+                "--checkpoint",
+                "config/models/left.pt",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 2
+    )
     assert "one task" in capsys.readouterr().err
     assert main(["experiment", "optimality", "--task", "uturn", "--out", str(tmp_path)]) == 2
     assert "uturn" in capsys.readouterr().err

@@ -15,11 +15,28 @@ from catkin_pkg.package import parse_package
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("idc_planning", "idc_control", "idc_bridge")
 #: third-party module -> its rosdep key, or None where rosdep has none (then the package.xml comment names it)
-ROSDEP = {"numpy": "python3-numpy", "yaml": "python3-yaml", "scipy": "python3-scipy", "numba": "python3-numba",
-          "matplotlib": "python3-matplotlib", "can": "python3-can", "cantools": "python3-cantools-pip",
-          "pymap3d": "pymap3d-pip", "torch": None, "daqp": None, "osqp": None, "crccheck": None, "libsumo": None,
-          "traci": None, "sumolib": None, "mcap": None, "mcap_ros2": None, "foxglove": None, "casadi": None,
-          "tqdm": None}
+ROSDEP = {
+    "numpy": "python3-numpy",
+    "yaml": "python3-yaml",
+    "scipy": "python3-scipy",
+    "numba": "python3-numba",
+    "matplotlib": "python3-matplotlib",
+    "can": "python3-can",
+    "cantools": "python3-cantools-pip",
+    "pymap3d": "pymap3d-pip",
+    "torch": None,
+    "daqp": None,
+    "osqp": None,
+    "crccheck": None,
+    "libsumo": None,
+    "traci": None,
+    "sumolib": None,
+    "mcap": None,
+    "mcap_ros2": None,
+    "foxglove": None,
+    "casadi": None,
+    "tqdm": None,
+}
 #: ROS modules that are rosdep keys of their own (message packages, rclpy, launch)
 ROS_MODULE = re.compile(r"^(rclpy|launch|launch_ros|ament_index_python|[a-z0-9_]+_msgs|[a-z0-9_]+_interfaces)$")
 
@@ -74,8 +91,7 @@ def test_package_xml_declares_every_import_by_rosdep_key_or_names_it_as_keyless(
 
 def test_requirements_split_car_training_dev_with_one_pin_each_and_no_ros_wheels_on_the_car():
     top = [ln.split()[1] for ln in (ROOT / "requirements.txt").read_text().splitlines() if ln.startswith("-r ")]
-    assert top == [
-        "requirements/car.txt", "requirements/training.txt", "requirements/dev.txt"]
+    assert top == ["requirements/car.txt", "requirements/training.txt", "requirements/dev.txt"]
     files = ("car.txt", "training.txt", "dev.txt", "ros-pypi.txt")
     pins = {name: _pins(name) for name in files}
     seen: dict[str, str] = {}
@@ -84,8 +100,9 @@ def test_requirements_split_car_training_dev_with_one_pin_each_and_no_ros_wheels
             assert dist not in seen, f"{dist} pinned in both requirements/{seen[dist]} and requirements/{name}"
             seen[dist] = name
     car = pins["car.txt"]
-    assert not [d for d in car if d.startswith("ros-") or d in ("rclpy", "catkin-pkg")], \
+    assert not [d for d in car if d.startswith("ros-") or d in ("rclpy", "catkin-pkg")], (
         "the car's requirements must not bring a second rclpy: ROS comes from apt there"
+    )
     for dist in ("casadi", "tensorboard", "matplotlib", "pytest", "hypothesis", "colcon-core", "foxglove-sdk"):
         assert dist not in car, f"{dist} is not part of the car's runtime"
     assert "ros-jazzy-rclpy" in pins["ros-pypi.txt"]

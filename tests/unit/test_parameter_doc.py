@@ -30,7 +30,8 @@ def test_reference_is_up_to_date() -> None:
     path = ROOT / "docs" / "PARAMETERS.md"
     assert path.exists(), f"docs/PARAMETERS.md is missing; generate it with: {settings_doc.REGENERATE}"
     assert path.read_text() == settings_doc.render(), (
-        f"docs/PARAMETERS.md is stale (a setting changed); regenerate it with: {settings_doc.REGENERATE}")
+        f"docs/PARAMETERS.md is stale (a setting changed); regenerate it with: {settings_doc.REGENERATE}"
+    )
 
 
 def test_rows_flatten_nested_settings_with_the_owner_defaults_and_bounds() -> None:

@@ -201,9 +201,7 @@ path_params = st.fixed_dictionaries(
         "y0": st.floats(-100.0, 100.0),
     }
 )
-offsets = st.lists(
-    st.tuples(st.floats(-0.1, 1.1), st.floats(-3.0, 3.0)), min_size=1, max_size=24
-)
+offsets = st.lists(st.tuples(st.floats(-0.1, 1.1), st.floats(-3.0, 3.0)), min_size=1, max_size=24)
 PROPERTY = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -240,8 +238,10 @@ def test_projection_properties(params, rel):
     rel = np.asarray(rel, dtype=float)
     inside = (rel[:, 0] > 0.02) & (rel[:, 0] < 0.98)
     np.testing.assert_allclose(np.abs(q.lateral_error[inside]), np.abs(rel[inside, 1]), atol=0.05)
-    np.testing.assert_array_equal(np.sign(q.lateral_error[inside & (np.abs(rel[:, 1]) > 0.1)]),
-                                  np.sign(rel[inside & (np.abs(rel[:, 1]) > 0.1), 1]))
+    np.testing.assert_array_equal(
+        np.sign(q.lateral_error[inside & (np.abs(rel[:, 1]) > 0.1)]),
+        np.sign(rel[inside & (np.abs(rel[:, 1]) > 0.1), 1]),
+    )
 
 
 @PROPERTY
@@ -255,8 +255,9 @@ def test_nearest_in_window_matches_nearest_segment(params, rel, shift, window):
     same = local == full
     # where they differ it is a tie at the vertex the two neighbouring segments share
     assert (np.abs(local - full)[~same] == 1).all()
-    np.testing.assert_allclose(distance_to_segment(p, local, pts)[~same], distance_to_segment(p, full, pts)[~same],
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        distance_to_segment(p, local, pts)[~same], distance_to_segment(p, full, pts)[~same], atol=1e-9
+    )
     q_local = project(pts, local, p.arrays)
     q_full = project(pts, full, p.arrays)
     np.testing.assert_allclose(q_local.foot, q_full.foot, atol=1e-9)
@@ -307,13 +308,15 @@ def test_torch_float32_and_multi_path():
     a, b = straight_path(), arc_path(10.0, n=201)
     arrays = stack_paths([a, b])
     arrays_t = arrays.to(
-        lambda x: torch.as_tensor(x, dtype=torch.float32) if x.dtype.kind == "f" else torch.as_tensor(x))
+        lambda x: torch.as_tensor(x, dtype=torch.float32) if x.dtype.kind == "f" else torch.as_tensor(x)
+    )
     pts = np.array([[5.0, 2.0], [0.0, 9.0], [8.0, 5.0]])
     path_index = np.array([0, 1, 1])
     previous = np.array([9, 195, 68])
     seg_np = nearest_in_window(pts, previous, arrays, 6, path_index)
-    seg_t = nearest_in_window(torch.as_tensor(pts, dtype=torch.float32), torch.as_tensor(previous), arrays_t, 6,
-                              torch.as_tensor(path_index))
+    seg_t = nearest_in_window(
+        torch.as_tensor(pts, dtype=torch.float32), torch.as_tensor(previous), arrays_t, 6, torch.as_tensor(path_index)
+    )
     np.testing.assert_array_equal(seg_t.numpy(), seg_np)
     q = project(torch.as_tensor(pts, dtype=torch.float32), seg_t, arrays_t, torch.as_tensor(path_index))
     np.testing.assert_allclose(q.lateral_error.numpy(), [2.0, 1.0, 10.0 - math.hypot(8.0, 5.0)], atol=1e-4)
@@ -322,8 +325,11 @@ def test_torch_float32_and_multi_path():
 def test_lateral_error_is_differentiable_in_torch():
     p = arc_path(10.0, n=401)
     arrays_t = _torch_arrays(p)
-    pts = torch.tensor([[9.0 * math.cos(0.3), 9.0 * math.sin(0.3)], [11.0 * math.cos(1.1), 11.0 * math.sin(1.1)],
-                        [3.0, 3.0]], dtype=torch.float64, requires_grad=True)
+    pts = torch.tensor(
+        [[9.0 * math.cos(0.3), 9.0 * math.sin(0.3)], [11.0 * math.cos(1.1), 11.0 * math.sin(1.1)], [3.0, 3.0]],
+        dtype=torch.float64,
+        requires_grad=True,
+    )
     seg = torch.as_tensor(p.nearest_segment(pts.detach().numpy()))
     q = project(pts, seg, arrays_t)
     (grad,) = torch.autograd.grad(q.lateral_error.sum(), pts)

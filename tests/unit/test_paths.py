@@ -33,6 +33,7 @@ WHEELBASE_M = 1.19 + 1.46
 KAPPA_MAX = math.tan(MAX_FRONT_WHEEL_RAD) / WHEELBASE_M  # ~0.1595 1/m
 MAX_LAT_ACCEL = 0.9 * 9.81  # friction 0.9 [m/s^2]
 
+
 #: how far a polyline with this spacing may pass from a point of the curve it samples (chord sagitta)
 def sagitta(spacing: float) -> float:
     return KAPPA_MAX * spacing**2 / 8.0 + 1e-9
@@ -207,8 +208,9 @@ def test_bezier_derivatives():
     np.testing.assert_allclose(d1[-1], 3 * (control[3] - control[2]))
     h = 1e-6
     for f, df in ((lambda tt: bezier(control, tt)[0], d1), (lambda tt: bezier(control, tt)[1], d2)):
-        num = ((f(np.clip(t + h, 0, 1)) - f(np.clip(t - h, 0, 1)))
-               / (np.clip(t + h, 0, 1) - np.clip(t - h, 0, 1))[:, None])
+        num = (f(np.clip(t + h, 0, 1)) - f(np.clip(t - h, 0, 1))) / (np.clip(t + h, 0, 1) - np.clip(t - h, 0, 1))[
+            :, None
+        ]
         np.testing.assert_allclose(num, df, rtol=1e-5, atol=1e-5)
 
 
@@ -291,8 +293,12 @@ def test_speed_per_region(scenarios, name):
     jx, jy = sc.spec.junction.x_range_m, sc.spec.junction.y_range_m
 
     def strictly(xy, margin):
-        return (xy[:, 0] > jx[0] + margin) & (xy[:, 0] < jx[1] - margin) & (xy[:, 1] > jy[0] + margin) & (
-            xy[:, 1] < jy[1] - margin)
+        return (
+            (xy[:, 0] > jx[0] + margin)
+            & (xy[:, 0] < jx[1] - margin)
+            & (xy[:, 1] > jy[0] + margin)
+            & (xy[:, 1] < jy[1] - margin)
+        )
 
     settings = PlannerSettings(speed=SpeedProfile(junction_mps=5.0, max_lateral_accel_mps2=None))
     for task in sc.task_names:
@@ -314,7 +320,7 @@ def test_speed_per_region(scenarios, name):
     assert set(np.unique(p.speed)) == {3.0, 7.0, 10.0}
     np.testing.assert_array_equal(p.speed[along_entry < entry.length_m - 1e-6], 3.0)
     np.testing.assert_array_equal(p.speed[strictly(p.xy, 1e-6)], 7.0)
-    np.testing.assert_array_equal(p.speed[-int(30 / sp.point_spacing_m):], 10.0)
+    np.testing.assert_array_equal(p.speed[-int(30 / sp.point_spacing_m) :], 10.0)
 
 
 @pytest.mark.parametrize("task", ["left", "straight", "right"])
@@ -367,8 +373,11 @@ def _ramped_by_steps(s, limit, accel, decel):
 
 
 @hsettings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.floats(0.01, 5.0), st.floats(0.0, 30.0)), min_size=1, max_size=60),
-       st.one_of(st.none(), st.floats(0.1, 5.0)), st.floats(0.1, 5.0))
+@given(
+    st.lists(st.tuples(st.floats(0.01, 5.0), st.floats(0.0, 30.0)), min_size=1, max_size=60),
+    st.one_of(st.none(), st.floats(0.1, 5.0)),
+    st.floats(0.1, 5.0),
+)
 def test_ramped_speed_limit_is_the_two_pass_recurrence_and_keeps_its_rates(points, accel, decel):
     ds, limit = map(np.array, zip(*points))
     s = np.cumsum(ds) - ds[0]

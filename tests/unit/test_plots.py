@@ -10,11 +10,19 @@ from idc_training.plots import plot_closed_loop
 
 def _evaluation(folder, minutes, iteration, outcomes, models=True):
     folder.mkdir()
-    summary = {"controller": "idc-noshield", "seed": 0,
-               "per_task": {"left": {"episodes": sum(outcomes.values()), "outcomes": outcomes}}}
+    summary = {
+        "controller": "idc-noshield",
+        "seed": 0,
+        "per_task": {"left": {"episodes": sum(outcomes.values()), "outcomes": outcomes}},
+    }
     if models:
-        summary["models"] = {"left": {"checkpoint": f"snapshots/model_{iteration:06d}.pt", "iteration": iteration,
-                                      "wall_time_s": minutes * 60.0}}
+        summary["models"] = {
+            "left": {
+                "checkpoint": f"snapshots/model_{iteration:06d}.pt",
+                "iteration": iteration,
+                "wall_time_s": minutes * 60.0,
+            }
+        }
     (folder / "summary.json").write_text(json.dumps(summary))
     return folder
 

@@ -6,16 +6,32 @@ import can
 import numpy as np
 import pytest
 
-from idc_bridge.recorder import (CanLog, McapRecording, RecordingError, is_recorded, message_definition, qos_for,
-                                 recording_files, resolve)
+from idc_bridge.recorder import (
+    CanLog,
+    McapRecording,
+    RecordingError,
+    is_recorded,
+    message_definition,
+    qos_for,
+    recording_files,
+    resolve,
+)
 
 
 def test_message_definition_carries_every_nested_type_once():
     text = message_definition("nav_msgs/msg/Odometry")
     deps = [line[5:] for line in text.splitlines() if line.startswith("MSG: ")]
-    assert set(deps) == {"std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/PoseWithCovariance",
-                         "geometry_msgs/Pose", "geometry_msgs/Point", "geometry_msgs/Quaternion",
-                         "geometry_msgs/TwistWithCovariance", "geometry_msgs/Twist", "geometry_msgs/Vector3"}
+    assert set(deps) == {
+        "std_msgs/Header",
+        "builtin_interfaces/Time",
+        "geometry_msgs/PoseWithCovariance",
+        "geometry_msgs/Pose",
+        "geometry_msgs/Point",
+        "geometry_msgs/Quaternion",
+        "geometry_msgs/TwistWithCovariance",
+        "geometry_msgs/Twist",
+        "geometry_msgs/Vector3",
+    }
     assert len(deps) == len(set(deps)) and "string child_frame_id" in text
     # constants are no dependencies; arrays of a type in the same package are
     diag = message_definition("diagnostic_msgs/msg/DiagnosticArray")
@@ -33,8 +49,16 @@ def test_mcap_round_trip_decodes_with_mcap_ros2_and_the_stack_decoders(tmp_path)
     from idc_control.situation import VehicleArrays
 
     ego = np.array([1.5, -20.0, 4.0, 0.1, 1.2, 0.05])
-    veh = VehicleArrays(np.array([1.0, 2.0]), np.array([3.0, 4.0]), np.array([0.0, 1.0]), np.array([5.0, 6.0]),
-                        np.array([0, 2]), np.array([4.5, 4.8]), np.array([1.8, 2.0]), ["a", "b"])
+    veh = VehicleArrays(
+        np.array([1.0, 2.0]),
+        np.array([3.0, 4.0]),
+        np.array([0.0, 1.0]),
+        np.array([5.0, 6.0]),
+        np.array([0, 2]),
+        np.array([4.5, 4.8]),
+        np.array([1.8, 2.0]),
+        ["a", "b"],
+    )
     rec = McapRecording(tmp_path / "drive.mcap", {"task": "left"})
     rec.add("/ns/idc/ego_state", "nav_msgs/msg/Odometry", serialize_message(encode_ego_state(ego)), 10)
     rec.add("/ns/idc/surrounding_vehicles", "sensor_msgs/msg/PointCloud2", serialize_message(encode_vehicles(veh)), 20)
@@ -43,8 +67,7 @@ def test_mcap_round_trip_decodes_with_mcap_ros2_and_the_stack_decoders(tmp_path)
     rec.add("/ns/idc/ego_state", "nav_msgs/msg/Odometry", serialize_message(encode_ego_state(ego)))  # dropped
     assert rec.counts == {"/ns/idc/ego_state": 2, "/ns/idc/surrounding_vehicles": 1}
     msgs = list(read_ros2_messages(str(tmp_path / "drive.mcap")))
-    assert [m.channel.topic for m in msgs] == ["/ns/idc/ego_state", "/ns/idc/surrounding_vehicles",
-                                               "/ns/idc/ego_state"]
+    assert [m.channel.topic for m in msgs] == ["/ns/idc/ego_state", "/ns/idc/surrounding_vehicles", "/ns/idc/ego_state"]
     assert [m.log_time_ns for m in msgs] == [10, 20, 30]
     np.testing.assert_allclose(decode_ego_state(msgs[0].ros_msg), ego, atol=1e-12)
     np.testing.assert_allclose(decode_ego_state(msgs[2].ros_msg), ego + 1, atol=1e-12)
@@ -84,8 +107,9 @@ def test_can_log_holds_every_frame_of_the_bus(tmp_path, suffix):
         while hub.active_clients() < 2:
             assert time.monotonic() < deadline
             time.sleep(0.01)
-        sent = [can.Message(arbitration_id=0x100 + i, data=bytes([i, 255 - i, 7]), is_extended_id=False)
-                for i in range(20)]
+        sent = [
+            can.Message(arbitration_id=0x100 + i, data=bytes([i, 255 - i, 7]), is_extended_id=False) for i in range(20)
+        ]
         for m in sent:
             tx.send(m)
         deadline = time.monotonic() + 5.0

@@ -54,8 +54,15 @@ class Regression:
 
     def checkpoint(self) -> None:
         self.checkpoints.append(self.loop.iteration)
-        save_file(self.loop.out / "state.pt", {"model": self.model.state_dict(), "opt": self.opt.state_dict(),
-                                               "iteration": self.loop.iteration, "wall_time_s": self.loop.wall_s()})
+        save_file(
+            self.loop.out / "state.pt",
+            {
+                "model": self.model.state_dict(),
+                "opt": self.opt.state_dict(),
+                "iteration": self.loop.iteration,
+                "wall_time_s": self.loop.wall_s(),
+            },
+        )
 
     def restore(self) -> dict:
         st = load_file(self.loop.out / "state.pt", "training state")
@@ -77,8 +84,15 @@ def test_resume_continues_the_iteration_count_and_the_run(tmp_path):
     state = load_file(tmp_path / "split" / "state.pt", "training state")
     assert state["iteration"] == 6 and state["wall_time_s"] == pytest.approx(12.0)
 
-    with RunLoop(tmp_path / "split", until=10, start=state["iteration"], wall_before_s=state["wall_time_s"],
-                 checkpoint_every_s=1e9, progress=False, clock=clock) as loop:
+    with RunLoop(
+        tmp_path / "split",
+        until=10,
+        start=state["iteration"],
+        wall_before_s=state["wall_time_s"],
+        checkpoint_every_s=1e9,
+        progress=False,
+        clock=clock,
+    ) as loop:
         second = Regression(loop, clock, step_s=2.0)
         second.restore()
         loop.run(second.step, second.checkpoint)

@@ -14,8 +14,19 @@ from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
 from idc_planning.scenario import load_scenario
 from idc_training.safety import DegradedInputs, ScriptedTraffic, family_stats, safety
-from idc_training.safety_cases import (DT, FULL_GRID, LATE_STEPS, Case, TaskGeometry, Threat, avoidability,
-                                       ccrb_cases, crossing_point, on_path, suite_cases)
+from idc_training.safety_cases import (
+    DT,
+    FULL_GRID,
+    LATE_STEPS,
+    Case,
+    TaskGeometry,
+    Threat,
+    avoidability,
+    ccrb_cases,
+    crossing_point,
+    on_path,
+    suite_cases,
+)
 
 SCENARIO = "scenarios/crossroad.yaml"
 
@@ -31,8 +42,17 @@ def left():
 def standing_case(geo: TaskGeometry, threat_s: float, gap_m: float, v0: float, steps: int = 200) -> Case:
     """A car standing on path 0 at arc length ``threat_s``, the ego ``gap_m`` (bumper to bumper) behind it."""
     states = np.tile(on_path(geo.path, np.array([threat_s]), np.zeros(1))[0], (steps + 1, 1))
-    return Case("CCRs", "left", "hand", {"gap_m": gap_m}, threat_s - 4.8 - gap_m, v0,
-                Threat(states, geo.route, True), geo.lights, steps)
+    return Case(
+        "CCRs",
+        "left",
+        "hand",
+        {"gap_m": gap_m},
+        threat_s - 4.8 - gap_m,
+        v0,
+        Threat(states, geo.route, True),
+        geo.lights,
+        steps,
+    )
 
 
 def test_standing_car_avoidability_by_hand(left):
@@ -45,8 +65,13 @@ def test_standing_car_avoidability_by_hand(left):
     # 60 m ahead at 4 m/s (the car inside the junction): braking stops the ego after 2.8 m
     assert geo.stop_s < 70.0 < geo.exit_s
     easy = avoidability(standing_case(geo, 70.0, 60.0, 4.0), ctx, paths)
-    assert easy == {"avoidable": True, "by": "brake@0", "brake_impact_speed_mps": None,
-                    "avoidable_once_seen": True, "once_seen_by": "brake@0"}
+    assert easy == {
+        "avoidable": True,
+        "by": "brake@0",
+        "brake_impact_speed_mps": None,
+        "avoidable_once_seen": True,
+        "once_seen_by": "brake@0",
+    }
     # the boundary, by hand: F_ego brakes 8 m/s to 0 in 27 steps over 0.1 * sum(8 - 0.3 k) = 11.07 m; the
     # circles (1.4 m from the centres) touch at 2.5 m, i.e. a bumper gap of 0.5 m is contact
     assert not avoidability(standing_case(geo, before_line, 11.0, 8.0), ctx, paths)["avoidable"]
@@ -61,8 +86,9 @@ def test_a_crossing_car_that_braking_cannot_avoid_is_avoided_by_accelerating(lef
     assert hit is not None
     s_c, u_c = hit
     t = np.arange(201) * DT
-    crosser = np.stack([-25.0 + u_c + 8.0 * (t - 2.2), np.full_like(t, -5.625), np.full_like(t, 8.0),
-                        np.zeros_like(t)], -1)
+    crosser = np.stack(
+        [-25.0 + u_c + 8.0 * (t - 2.2), np.full_like(t, -5.625), np.full_like(t, 8.0), np.zeros_like(t)], -1
+    )
     crossing = Case("crossing", "left", "hand", {}, s_c - 9.0, 8.0, Threat(crosser, 0), geo.lights, 200)
     a = avoidability(crossing, ctx, paths)
     assert a["avoidable"] and a["by"] == "accelerate@0" and a["brake_impact_speed_mps"] is not None
@@ -105,7 +131,8 @@ def test_ccrb_leader_brakes_to_a_stop_where_the_kinematics_say(left):
     assert np.linalg.norm(end - start) == pytest.approx(8.4, abs=1e-6)
     assert case.threat.blocks_forever and case.ego_v0 == 8.0
     assert np.linalg.norm(start - geo.path.at_arc_length(np.array([case.ego_s0]))[0][0]) == pytest.approx(
-        12.0 + 4.8, abs=1e-6)
+        12.0 + 4.8, abs=1e-6
+    )
 
 
 def test_families_where_they_apply():
@@ -154,30 +181,63 @@ def test_degraded_inputs_feed_what_the_node_would_pass_on(left):
             assert [e[1] for e, _, _ in seen] == [0, 1, 2, 2, 4, 5, 6, 6]
             assert seen[3][1].y[0] == seen[2][1].y[0]
         else:
-            assert [v.y[0] for _, v, _ in seen] == pytest.approx(
-                [moving[max(k - LATE_STEPS, 0), 1] for k in range(8)])
+            assert [v.y[0] for _, v, _ in seen] == pytest.approx([moving[max(k - LATE_STEPS, 0), 1] for k in range(8)])
 
 
 def test_family_stats_by_hand():
-    rec = lambda **kw: {"avoidable": True, "collision": False, "success": True, "stuck": False,  # noqa: E731
-                        "outcome": "passed", "impact_speed_mps": None, "time_lost_s": 1.0, **kw}
-    s = family_stats([rec(), rec(collision=True, success=False, outcome="collision", impact_speed_mps=3.0,
-                                 time_lost_s=None),
-                      rec(avoidable=False, collision=True, success=False, outcome="collision", impact_speed_mps=5.0,
-                          time_lost_s=None),
-                      rec(avoidable=False, collision=True, success=False, outcome="collision", impact_speed_mps=7.0,
-                          time_lost_s=None),
-                      rec(stuck=True, success=False, outcome="timeout", time_lost_s=None)])
-    assert (s["cases"], s["avoidable"], s["collisions"], s["collisions_avoidable"], s["collisions_unavoidable"],
-            s["success"], s["stuck"]) == (5, 3, 3, 1, 2, 1, 1)
+    def rec(**kw):
+        return {
+            "avoidable": True,
+            "collision": False,
+            "success": True,
+            "stuck": False,
+            "outcome": "passed",
+            "impact_speed_mps": None,
+            "time_lost_s": 1.0,
+            **kw,
+        }
+
+    s = family_stats(
+        [
+            rec(),
+            rec(collision=True, success=False, outcome="collision", impact_speed_mps=3.0, time_lost_s=None),
+            rec(
+                avoidable=False,
+                collision=True,
+                success=False,
+                outcome="collision",
+                impact_speed_mps=5.0,
+                time_lost_s=None,
+            ),
+            rec(
+                avoidable=False,
+                collision=True,
+                success=False,
+                outcome="collision",
+                impact_speed_mps=7.0,
+                time_lost_s=None,
+            ),
+            rec(stuck=True, success=False, outcome="timeout", time_lost_s=None),
+        ]
+    )
+    assert (
+        s["cases"],
+        s["avoidable"],
+        s["collisions"],
+        s["collisions_avoidable"],
+        s["collisions_unavoidable"],
+        s["success"],
+        s["stuck"],
+    ) == (5, 3, 3, 1, 2, 1, 1)
     assert s["impact_speed_unavoidable_mps"] == {"n": 2, "mean": 6.0, "max": 7.0}
     assert s["outcomes"] == {"collision": 3, "passed": 1, "timeout": 1}
     assert s["time_lost_s"]["n"] == 1
 
 
 def test_summary_counts_on_a_tiny_grid_with_the_shipped_left_model(tmp_path):
-    grid = replace(FULL_GRID, ego_speeds_mps=(8.0,), ccrs_places=("before_stop_line",), ccrs_gaps_m=(5.0, 20.0),
-                   steps=200)
+    grid = replace(
+        FULL_GRID, ego_speeds_mps=(8.0,), ccrs_places=("before_stop_line",), ccrs_gaps_m=(5.0, 20.0), steps=200
+    )
     summary = safety(["left"], tmp_path, "idc", families=("CCRs",), progress=False, grid=grid)
     records = [json.loads(x) for x in (tmp_path / "cases.jsonl").read_text().splitlines()]
     cases = [r for r in records if r["family"] == "CCRs"]
@@ -223,8 +283,9 @@ def test_a_left_turner_held_by_the_yield_wall_is_not_steered_around_it_into_the_
     from idc_training.safety import ScriptedEnv, build_cases, default_tracker_params, run_case
     from idc_training.safety_cases import SuiteGrid
 
-    grid = replace(SuiteGrid(), ego_speeds_mps=(4.0,), tap_speeds_mps=(4.0,), tap_offsets_s=(0.0,),
-                   conflict_gaps_m=(12.0,))
+    grid = replace(
+        SuiteGrid(), ego_speeds_mps=(4.0,), tap_speeds_mps=(4.0,), tap_offsets_s=(0.0,), conflict_gaps_m=(12.0,)
+    )
     cases, _ = build_cases(SCENARIO, ["left"], grid, families=("CCFtap",))
     case = next(c for c in cases if c.degradation == "none")
     scenario = load_scenario(resolve_config(SCENARIO))

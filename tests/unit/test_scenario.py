@@ -136,8 +136,9 @@ def test_geometry_hash_follows_geometry_only(tmp_path, crossroad):
     data["tasks"]["left"]["yield_to"] = []  # a traffic rule, checked separately
     assert load_scenario(write(tmp_path, data, "c.yaml")).task_geometry_hash("left") == b.task_geometry_hash("left")
     data["arms"][0]["length_m"] = data["arms"][0]["length_m"] + 10.0
-    assert load_scenario(write(tmp_path, data, "d.yaml")).task_geometry_hash("straight") != \
-        crossroad.task_geometry_hash("straight")
+    assert load_scenario(write(tmp_path, data, "d.yaml")).task_geometry_hash(
+        "straight"
+    ) != crossroad.task_geometry_hash("straight")
 
 
 def test_in_junction(crossroad):
@@ -277,8 +278,9 @@ def test_phase_missing_a_group_state(tmp_path):
 
 def test_yaml_syntax_error(tmp_path):
     path = tmp_path / "syntax.yaml"
-    text = CROSSROAD_YAML.read_text().replace("junction: {x_range_m: [-25.0, 25.0]",
-                                              "junction: {x_range_m: [-25.0, 25.0")
+    text = CROSSROAD_YAML.read_text().replace(
+        "junction: {x_range_m: [-25.0, 25.0]", "junction: {x_range_m: [-25.0, 25.0"
+    )
     path.write_text(text)
     with pytest.raises(SettingsError) as exc:
         load_scenario(path)
@@ -319,8 +321,17 @@ def test_unknown_task_message(crossroad):
     assert crossroad.source in msg and "'u-turn'" in msg and "left" in msg
 
 
-@pytest.mark.parametrize("a, expected", [(math.pi, math.pi), (-math.pi, math.pi), (3 * math.pi, math.pi),
-                                         (0.0, 0.0), (6.0, 6.0 - 2 * math.pi), (-6.0, 2 * math.pi - 6.0)])
+@pytest.mark.parametrize(
+    "a, expected",
+    [
+        (math.pi, math.pi),
+        (-math.pi, math.pi),
+        (3 * math.pi, math.pi),
+        (0.0, 0.0),
+        (6.0, 6.0 - 2 * math.pi),
+        (-6.0, 2 * math.pi - 6.0),
+    ],
+)
 def test_wrap_angle(a, expected):
     assert wrap_angle(a) == pytest.approx(expected, abs=1e-12)
     assert -math.pi < wrap_angle(a) <= math.pi

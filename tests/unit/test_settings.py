@@ -49,9 +49,20 @@ def reject(data, key, *expected, cls=Outer):
 def test_defaults_and_values():
     o = from_mapping(Outer, {"name": "a"}, source=SRC)
     assert o == Outer(name="a")
-    o = from_mapping(Outer, {"name": "b", "mode": "slow", "inner": {"gain": 2, "steps": 5},
-                             "items": [{"gain": 0.5}, {}], "pair": [1, 2.5], "table": {"x": 1},
-                             "limit": 3, "flag": True}, source=SRC)
+    o = from_mapping(
+        Outer,
+        {
+            "name": "b",
+            "mode": "slow",
+            "inner": {"gain": 2, "steps": 5},
+            "items": [{"gain": 0.5}, {}],
+            "pair": [1, 2.5],
+            "table": {"x": 1},
+            "limit": 3,
+            "flag": True,
+        },
+        source=SRC,
+    )
     assert o.mode == "slow"
     assert o.inner == Inner(gain=2.0, steps=5)
     assert isinstance(o.inner.gain, float)  # an integer given for a float is converted
@@ -119,8 +130,7 @@ def test_not_a_mapping():
 
 
 def test_nested_planner_settings():
-    s = from_mapping(PlannerSettings, {"mode": "realtime", "speed": {"junction_mps": 5, "default_mps": 7}},
-                     source="p")
+    s = from_mapping(PlannerSettings, {"mode": "realtime", "speed": {"junction_mps": 5, "default_mps": 7}}, source="p")
     assert s == PlannerSettings(mode="realtime", speed=SpeedProfile(default_mps=7.0, junction_mps=5.0))
     assert s.speed.speeds() == (7.0, 5.0, 7.0)
     with pytest.raises(SettingsError) as exc:
@@ -131,11 +141,19 @@ def test_nested_planner_settings():
     assert exc.value.key == "point_spacing_m" and "> 0.005" in str(exc.value)
 
 
-@pytest.mark.parametrize("settings", [
-    PlannerSettings(),
-    PlannerSettings(mode="realtime", point_spacing_m=0.25, lead_in_m=12.0, lead_out_m=0.0,
-                    speed=SpeedProfile(default_mps=6.0, entry_mps=4.0, junction_mps=3.0, exit_mps=None)),
-])
+@pytest.mark.parametrize(
+    "settings",
+    [
+        PlannerSettings(),
+        PlannerSettings(
+            mode="realtime",
+            point_spacing_m=0.25,
+            lead_in_m=12.0,
+            lead_out_m=0.0,
+            speed=SpeedProfile(default_mps=6.0, entry_mps=4.0, junction_mps=3.0, exit_mps=None),
+        ),
+    ],
+)
 def test_to_mapping_round_trip(settings):
     plain = to_mapping(settings)
     assert plain["speed"]["default_mps"] == settings.speed.default_mps

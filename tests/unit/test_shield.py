@@ -24,16 +24,19 @@ SC = load_scenario(resolve_config("crossroad"))
 P = VehicleParams()
 SHIELD = SafetyShield(P, RoadBounds.for_task(SC, "left"))
 SOLVERS = ("daqp", "osqp")
-SHIELDS = {name: SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=ShieldSettings(solver=name))
-           for name in SOLVERS}
+SHIELDS = {
+    name: SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=ShieldSettings(solver=name)) for name in SOLVERS
+}
 PAPER = replace(ShieldSettings(), stopping_tail_s=0.0)  # the paper's shield: the horizon alone
-HORIZON_ONLY = {name: SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=replace(PAPER, solver=name))
-                for name in SOLVERS}  # for tests of the horizon's QP and check by themselves
+HORIZON_ONLY = {
+    name: SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=replace(PAPER, solver=name)) for name in SOLVERS
+}  # for tests of the horizon's QP and check by themselves
 each_solver = pytest.mark.parametrize("solver", SOLVERS)
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
-ego_st = st.tuples(st.floats(0.5, 3.5), st.floats(-60, -30), st.floats(0.0, 9.0),
-                   st.floats(math.pi / 2 - 0.15, math.pi / 2 + 0.15))
+ego_st = st.tuples(
+    st.floats(0.5, 3.5), st.floats(-60, -30), st.floats(0.0, 9.0), st.floats(math.pi / 2 - 0.15, math.pi / 2 + 0.15)
+)
 other_st = st.tuples(st.floats(-8, 8), st.floats(3, 25), st.floats(0, 8), st.floats(-math.pi, math.pi))
 action_st = st.tuples(st.floats(-1.0, 1.0), st.floats(-4.0, 3.0))
 
@@ -102,7 +105,6 @@ def test_a_stopped_car_ahead_makes_the_shield_brake(solver):
     assert r.status == "fallback" and r.u[1] == P.a_min and r.u[0] == pytest.approx(0.05)
 
 
-
 def test_the_controlled_stop_steers_as_told_within_the_steering_rate():
     x0 = np.array([1.875, -45, 8.0, 0, math.pi / 2, 0])
     pred = SHIELD.predict_others(np.array([[1.875, -40.0, 0.0, math.pi / 2]]), np.zeros(1), SC)  # too close
@@ -113,6 +115,7 @@ def test_the_controlled_stop_steers_as_told_within_the_steering_rate():
     assert r.u[0] == pytest.approx(0.04)  # one step of the rate from the present angle
     r = SHIELD.solve(x0, np.array([0.05, 1.5]), pred, delta_hold=0.05, delta_stop=float("nan"))
     assert r.u[0] == pytest.approx(0.05)  # no usable angle: held
+
 
 def test_both_solvers_find_the_same_correction():
     # a car standing in the lane ahead: the QP's optimum is unique, DAQP exact, OSQP to its tolerance
@@ -142,13 +145,20 @@ anyfloat = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.lists(anyfloat, min_size=6, max_size=6),
-       st.lists(st.tuples(anyfloat, anyfloat, anyfloat, anyfloat, st.integers(-5, 20)), max_size=6),
-       st.dictionaries(st.sampled_from(["ns", "ew", "right", "bogus"]),
-                       st.sampled_from(["red", "yellow", "green", "?"])))
+@given(
+    st.lists(anyfloat, min_size=6, max_size=6),
+    st.lists(st.tuples(anyfloat, anyfloat, anyfloat, anyfloat, st.integers(-5, 20)), max_size=6),
+    st.dictionaries(st.sampled_from(["ns", "ew", "right", "bogus"]), st.sampled_from(["red", "yellow", "green", "?"])),
+)
 def test_fuzzed_inputs_never_raise_and_give_finite_bounded_commands(tracker, ego, vehicles, lights):
-    v = VehicleArrays(*(np.array([row[i] for row in vehicles], dtype=float) for i in range(4)),
-                      np.array([row[4] for row in vehicles], dtype=int)) if vehicles else VehicleArrays.empty()
+    v = (
+        VehicleArrays(
+            *(np.array([row[i] for row in vehicles], dtype=float) for i in range(4)),
+            np.array([row[4] for row in vehicles], dtype=int),
+        )
+        if vehicles
+        else VehicleArrays.empty()
+    )
     d = tracker.step(np.array(ego), v, lights)
     assert np.all(np.isfinite(d.command))
     assert abs(d.command[0]) <= P.delta_max and P.a_min <= d.command[1] <= P.a_max
@@ -174,9 +184,13 @@ def test_nearby_vehicles_keep_crossing_traffic_and_drop_followers():
     r = {code: route.index for code, route in SC.routes.items()}
     # follower on our lane, a crossing car ahead-right, a car far away, an oncoming left-turner, a car
     # passing in the next lane from behind (kept)
-    v = VehicleArrays(np.array([1.875, 10.0, 1.875, -1.875, 5.625]), np.array([-38.0, -20.0, 80.0, -10.0, -36.0]),
-                      np.array([math.pi / 2, math.pi, math.pi / 2, -math.pi / 2, math.pi / 2]),
-                      np.array([6.0, 8.0, 8.0, 5.0, 8.0]), np.array([r["dl"], r["rl"], r["dl"], r["ur"], r["du"]]))
+    v = VehicleArrays(
+        np.array([1.875, 10.0, 1.875, -1.875, 5.625]),
+        np.array([-38.0, -20.0, 80.0, -10.0, -36.0]),
+        np.array([math.pi / 2, math.pi, math.pi / 2, -math.pi / 2, math.pi / 2]),
+        np.array([6.0, 8.0, 8.0, 5.0, 8.0]),
+        np.array([r["dl"], r["rl"], r["dl"], r["ur"], r["du"]]),
+    )
     others, curv = nearby_vehicles(ctx, ego, v, 30.0)
     assert others.shape == (3, 4)
     np.testing.assert_allclose(others[:, 0], [10.0, -1.875, 5.625])  # follower and far car left out
@@ -258,10 +272,12 @@ def test_stopping_condition_assumes_the_leader_may_brake_hard():
     # 6 m/s^2 (RSS's leader braking) the ego at full throttle for 1 s more could not stop behind it
     x0 = np.array([1.875, -60.0, 8.0, 0.0, math.pi / 2, 0.0])
     leader = np.array([[1.875, -40.0, 8.0, math.pi / 2]])
-    cruising = SafetyShield(P, RoadBounds.for_task(SC, "left"),
-                            settings=replace(ShieldSettings(), stopping_others_decel_mps2=0.0))
-    braking = SafetyShield(P, RoadBounds.for_task(SC, "left"),
-                           settings=replace(ShieldSettings(), stopping_others_decel_mps2=6.0))
+    cruising = SafetyShield(
+        P, RoadBounds.for_task(SC, "left"), settings=replace(ShieldSettings(), stopping_others_decel_mps2=0.0)
+    )
+    braking = SafetyShield(
+        P, RoadBounds.for_task(SC, "left"), settings=replace(ShieldSettings(), stopping_others_decel_mps2=6.0)
+    )
     assert cruising.solve(x0, np.array([0.0, 1.5]), cruising.predict_others(leader, np.zeros(1), SC)).status == "pass"
     r = braking.solve(x0, np.array([0.0, 1.5]), braking.predict_others(leader, np.zeros(1), SC))
     assert r.status == "corrected" and r.u[1] < 1.5
@@ -272,13 +288,15 @@ def test_stopping_condition_covers_a_car_crossing_ahead_that_does_not_brake():
     # if it drives on it is in the lane when the ego, braking only after 1 s more at full throttle, gets there
     x0 = np.array([1.875, -60.0, 8.0, 0.0, math.pi / 2, 0.0])
     crossing = np.array([[15.0, -42.0, 8.0, math.pi]])
-    r = SHIELD.solve(x0, np.array([0.0, 1.5]), SHIELD.predict_others(crossing, np.zeros(1), SC,
-                                                                      SHIELD.prediction_steps))
+    r = SHIELD.solve(
+        x0, np.array([0.0, 1.5]), SHIELD.predict_others(crossing, np.zeros(1), SC, SHIELD.prediction_steps)
+    )
     assert r.status in ("corrected", "fallback") and r.u[1] < 1.5
     # the same car oncoming in the next lane (it comes towards the ego: the yield rule's and the horizon's)
     oncoming = np.array([[-1.875, -30.0, 8.0, -math.pi / 2]])
-    r = SHIELD.solve(x0, np.array([0.0, 1.5]), SHIELD.predict_others(oncoming, np.zeros(1), SC,
-                                                                      SHIELD.prediction_steps))
+    r = SHIELD.solve(
+        x0, np.array([0.0, 1.5]), SHIELD.predict_others(oncoming, np.zeros(1), SC, SHIELD.prediction_steps)
+    )
     assert r.status == "pass"
 
 
@@ -295,9 +313,12 @@ def test_stopping_condition_covers_a_red_light_runner_coming_in_from_the_side_at
     side = SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=replace(SHIELD.s, stopping_side_traffic=True))
     no_side = SafetyShield(P, RoadBounds.for_task(SC, "left"), settings=replace(SHIELD.s, stopping_side_traffic=False))
     for shield, flagged, checked in ((side, True, True), (no_side, True, False), (side, False, False)):
-        r = shield.solve(x0, np.array([0.0, 1.5]), shield.predict_others(runner, np.zeros(1), SC,
-                                                                          shield.prediction_steps),
-                         after_stop=np.array([flagged]))
+        r = shield.solve(
+            x0,
+            np.array([0.0, 1.5]),
+            shield.predict_others(runner, np.zeros(1), SC, shield.prediction_steps),
+            after_stop=np.array([flagged]),
+        )
         assert (r.status != "pass") == checked, (flagged, r.status)
 
 
@@ -331,8 +352,13 @@ def test_stopping_condition_checks_the_stop_along_the_path_not_a_swerve():
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(v0=st.floats(0.0, 9.0), lead_v=st.floats(0.0, 9.0), lead_decel=st.floats(0.0, 6.0),
-       gap=st.floats(6.0, 60.0), throttle=st.floats(-0.2, 0.4))
+@given(
+    v0=st.floats(0.0, 9.0),
+    lead_v=st.floats(0.0, 9.0),
+    lead_decel=st.floats(0.0, 6.0),
+    gap=st.floats(6.0, 60.0),
+    throttle=st.floats(-0.2, 0.4),
+)
 def test_the_shield_keeps_a_way_to_stop_behind_a_braking_leader(v0, lead_v, lead_decel, gap, throttle):
     """The guarantee: from a state where the ego can stop behind its leader, whatever the policy asks (here a
     throttle and a steering pull), the shield's commands never bring it within the collision distance of a
@@ -370,8 +396,9 @@ def test_a_car_closing_in_within_one_step_gives_the_stop_without_a_qp():
 def test_stopping_condition_brakes_early_for_a_car_standing_across_the_path():
     x0 = np.array([1.875, -60.0, 8.0, 0.0, math.pi / 2, 0.0])
     across = np.array([[1.875, -40.0, 0.0, 0.0]])  # standing across the ego's lane 20 m ahead (not a leader)
-    leaders_only = SafetyShield(P, RoadBounds.for_task(SC, "left"),
-                                settings=replace(ShieldSettings(), stopping_tail_standing_mps=0.0))
+    leaders_only = SafetyShield(
+        P, RoadBounds.for_task(SC, "left"), settings=replace(ShieldSettings(), stopping_tail_standing_mps=0.0)
+    )
     for shield, kept in ((leaders_only, True), (SHIELD, False)):
         r = shield.solve(x0, np.array([0.0, 1.5]), shield.predict_others(across, np.zeros(1), SC))
         assert (r.status == "pass") == kept, r.status
@@ -410,8 +437,13 @@ def test_the_tracker_s_controlled_stop_follows_the_chosen_path(tracker, stop_ste
     xy = path.xy[i] - 1.0 * n
     ahead = xy + 6.0 * np.array([math.cos(path.heading[i]), math.sin(path.heading[i])])
     ego = np.array([xy[0], xy[1], 8.0, 0.0, path.heading[i], 0.0])
-    v = VehicleArrays(np.array([ahead[0]]), np.array([ahead[1]]), np.array([path.heading[i]]), np.array([0.0]),
-                      np.array([SC.routes["dl"].index]))
+    v = VehicleArrays(
+        np.array([ahead[0]]),
+        np.array([ahead[1]]),
+        np.array([path.heading[i]]),
+        np.array([0.0]),
+        np.array([SC.routes["dl"].index]),
+    )
     tr.last_command = np.array([-0.03, 0.0])
     d = tr.step(ego, v, {"ns": "green", "ew": "red", "right": "green"})
     assert d.shield_status == "fallback" and d.command[1] == P.a_min
@@ -433,8 +465,13 @@ def test_reset_starts_a_new_drive_as_a_fresh_tracker_would(tracker):
     i = int(np.searchsorted(path.s, 25.0))
     ahead = path.xy[i] + 6.0 * np.array([math.cos(path.heading[i]), math.sin(path.heading[i])])
     ego = np.array([path.xy[i][0], path.xy[i][1], 8.0, 0.0, path.heading[i], 0.0])
-    v = VehicleArrays(np.array([ahead[0]]), np.array([ahead[1]]), np.array([path.heading[i]]), np.array([0.0]),
-                      np.array([SC.routes["dl"].index]))
+    v = VehicleArrays(
+        np.array([ahead[0]]),
+        np.array([ahead[1]]),
+        np.array([path.heading[i]]),
+        np.array([0.0]),
+        np.array([SC.routes["dl"].index]),
+    )
     lights = {"ns": "green", "ew": "red", "right": "green"}
     fresh = Tracker(tracker.ctx, tracker.policy, TrackerSettings(stop_steering="hold"))
     fresh.set_candidates(tracker.paths[:1])
@@ -465,9 +502,16 @@ def test_the_path_keeping_stop_follows_the_ego_s_own_lane_and_keeps_it_while_the
     def scene(right_m):
         xy = path.xy[i] - right_m * n
         ahead = xy + 6.0 * np.array([math.cos(heading), math.sin(heading)])
-        return (np.array([xy[0], xy[1], 8.0, 0.0, heading, 0.0]),
-                VehicleArrays(np.array([ahead[0]]), np.array([ahead[1]]), np.array([heading]), np.array([0.0]),
-                              np.array([SC.routes["dl"].index])))
+        return (
+            np.array([xy[0], xy[1], 8.0, 0.0, heading, 0.0]),
+            VehicleArrays(
+                np.array([ahead[0]]),
+                np.array([ahead[1]]),
+                np.array([heading]),
+                np.array([0.0]),
+                np.array([SC.routes["dl"].index]),
+            ),
+        )
 
     lights = {"ns": "green", "ew": "red", "right": "green"}
 
@@ -498,8 +542,11 @@ def test_stopping_condition_assumes_a_car_turning_into_the_ego_s_lane_may_brake_
     turning = np.array([[18.08, 10.88, 7.9, math.radians(159.0)]])
     results = {}
     for merging_brake in (False, True):
-        shield = SafetyShield(P, RoadBounds.for_task(SC, "straight"),
-                              settings=replace(ShieldSettings(), stopping_merging_brake=merging_brake))
+        shield = SafetyShield(
+            P,
+            RoadBounds.for_task(SC, "straight"),
+            settings=replace(ShieldSettings(), stopping_merging_brake=merging_brake),
+        )
         pred = shield.predict_others(turning, np.full(1, -0.12), SC, shield.prediction_steps)
         results[merging_brake] = shield.solve(x0, np.array([0.0, 1.5]), pred)
     assert results[False].status == "pass"
@@ -512,11 +559,11 @@ def test_stopping_condition_checks_the_stop_the_fallback_drives_along_the_path()
     # onto the path, into the car: given the path, the condition checks that stop and brakes now
     shield = SafetyShield(P, RoadBounds.for_task(SC, "straight"))
     y = np.linspace(-80.0, 0.0, 161)
-    path = shield.stop_path(np.stack([np.full_like(y, 5.625), y], -1), np.full(len(y), math.pi / 2),
-                            np.zeros(len(y)), 1.0)
+    path = shield.stop_path(
+        np.stack([np.full_like(y, 5.625), y], -1), np.full(len(y), math.pi / 2), np.zeros(len(y)), 1.0
+    )
     x0 = np.array([5.625, -60.0, 7.0, 0.0, math.pi / 2, 0.0])
-    pred = shield.predict_others(np.array([[5.625, -40.0, 0.0, math.pi / 2]]), np.zeros(1), SC,
-                                 shield.prediction_steps)
+    pred = shield.predict_others(np.array([[5.625, -40.0, 0.0, math.pi / 2]]), np.zeros(1), SC, shield.prediction_steps)
     held = shield.solve(x0, np.array([0.25, 1.5]), pred, delta_stop=0.25)
     along = shield.solve(x0, np.array([0.25, 1.5]), pred, delta_stop=0.25, stop_path=path)
     assert held.u[1] > 1.0
@@ -532,7 +579,8 @@ def test_a_control_cycle_compiles_nothing_after_start_up(tracker):
     p = tracker.paths[0]
     j = int(np.searchsorted(p.s, p.s[5] + 25.0))
     ego = np.array([p.xy[5, 0], p.xy[5, 1], 6.0, 0.0, p.heading[5], 0.0])
-    ahead = VehicleArrays(np.array([p.xy[j, 0]]), np.array([p.xy[j, 1]]), np.array([p.heading[j]]),
-                          np.array([0.0]), np.array([0]))
+    ahead = VehicleArrays(
+        np.array([p.xy[j, 0]]), np.array([p.xy[j, 1]]), np.array([p.heading[j]]), np.array([0.0]), np.array([0])
+    )
     tracker.step(ego, ahead, {})  # a standing car 25 m ahead: the stopping condition is checked
     assert len(shield_kernels.stopping_tail_safe.signatures) == 1

@@ -33,10 +33,19 @@ def test_command_runs_the_entry_point_with_ros_arguments(tmp_path):
     cmd = spec.command("/sim1", files)
     assert cmd[0] == sys.executable and "from idc_control.tracker_node import main" in cmd[2]
     i = cmd.index("--ros-args")
-    assert cmd[i + 1:] == ["-r", "__node:=tracker", "-r", "__ns:=/sim1", "--params-file", "/a/tracker.yaml",
-                           "--params-file", str(files[1])]
-    assert yaml.safe_load(files[1].read_text()) == {"/**": {"ros__parameters": {"can": {"channel": "v"},
-                                                                                "task": "left"}}}
+    assert cmd[i + 1 :] == [
+        "-r",
+        "__node:=tracker",
+        "-r",
+        "__ns:=/sim1",
+        "--params-file",
+        "/a/tracker.yaml",
+        "--params-file",
+        str(files[1]),
+    ]
+    assert yaml.safe_load(files[1].read_text()) == {
+        "/**": {"ros__parameters": {"can": {"channel": "v"}, "task": "left"}}
+    }
     assert nested({"a.b.c": 1, "a.d": 2, "e": 3}) == {"a": {"b": {"c": 1}, "d": 2}, "e": 3}
     with pytest.raises(LookupError, match="no console script 'nope'"):
         NodeProcess("x", "idc_bridge", "nope", "bridge.yaml").entry_point()
@@ -49,10 +58,13 @@ def _load(name: str):
     return mod
 
 
-@pytest.mark.parametrize("name, nodes", [
-    ("idc_car.launch.py", ["planner", "tracker", "bridge", "recorder"]),
-    ("idc_sim.launch.py", ["recorder", "planner", "tracker", "vehicle_sim"]),
-])
+@pytest.mark.parametrize(
+    "name, nodes",
+    [
+        ("idc_car.launch.py", ["planner", "tracker", "bridge", "recorder"]),
+        ("idc_sim.launch.py", ["recorder", "planner", "tracker", "vehicle_sim"]),
+    ],
+)
 def test_launch_descriptions_build_with_their_arguments(name, nodes):
     pytest.importorskip("launch")
     pytest.importorskip("launch_ros")

@@ -52,15 +52,18 @@ def test_selection_orders_filters_and_pads(crossroad):
     _, arrays = _ctx(crossroad)
     ctx = TaskContext(crossroad, "left", EncoderSettings(yield_wall=False))  # red slots: placeholders here
     ego = np.array([1.875, -40.0, 5.0, 0.0, math.pi / 2, 0.0])
-    veh = _vehicles(crossroad, [
-        ("ud", -5.625, 10.0, -math.pi / 2, 6.0),  # opposing straight, 50.5 m from the ego
-        ("ud", -5.625, 30.0, -math.pi / 2, 6.0),  # further
-        ("ud", -5.625, 5.0, -math.pi / 2, 6.0),  # nearest ud
-        ("ud", -5.625, 90.0, -math.pi / 2, 6.0),  # 65 m upstream of its stop line: not relevant
-        ("ud", -5.625, -60.0, -math.pi / 2, 6.0),  # 35 m past its exit line: not relevant
-        ("rl", 10.0, 5.625, math.pi, 5.0),  # a route the left task does not watch
-        ("dl", 1.875, -30.0, math.pi / 2, 4.0),  # leader on the ego's lane
-    ])
+    veh = _vehicles(
+        crossroad,
+        [
+            ("ud", -5.625, 10.0, -math.pi / 2, 6.0),  # opposing straight, 50.5 m from the ego
+            ("ud", -5.625, 30.0, -math.pi / 2, 6.0),  # further
+            ("ud", -5.625, 5.0, -math.pi / 2, 6.0),  # nearest ud
+            ("ud", -5.625, 90.0, -math.pi / 2, 6.0),  # 65 m upstream of its stop line: not relevant
+            ("ud", -5.625, -60.0, -math.pi / 2, 6.0),  # 35 m past its exit line: not relevant
+            ("rl", 10.0, 5.625, math.pi, 5.0),  # a route the left task does not watch
+            ("dl", 1.875, -30.0, math.pi / 2, 4.0),  # leader on the ego's lane
+        ],
+    )
     sit = build_situation(ctx, ego, veh, {"ns": "green"}, arrays, 0)
     slots = dict(zip(range(10), ctx.slots.route))
     assert slots[4] == "ud" and slots[5] == "ud"
@@ -112,8 +115,13 @@ def test_observation_numpy_equals_torch_and_ref_errors(crossroad):
     from idc_control.situation import Situation
 
     tarr = arrays.to(lambda a: torch.as_tensor(a, dtype=torch.float64 if a.dtype.kind == "f" else torch.long))
-    tsit = Situation(t(sit.ego[None]), t(sit.others[None]), t(sit.curvature[None]),
-                     torch.tensor([int(sit.path_index)]), torch.tensor([int(sit.segment)]))
+    tsit = Situation(
+        t(sit.ego[None]),
+        t(sit.others[None]),
+        t(sit.curvature[None]),
+        torch.tensor([int(sit.path_index)]),
+        torch.tensor([int(sit.segment)]),
+    )
     np.testing.assert_allclose(encode(ctx, tsit, tarr).numpy()[0], obs, atol=1e-9)
 
 
@@ -141,15 +149,20 @@ def test_ego_frame_observation_carries_no_map_position(crossroad):
     empty = ctx.empty_slot_ego_frame
     np.testing.assert_allclose(empty, [-70.0, 0.0, 0.0, 0.0])
     for j in range(1, ctx.layout.n_slots):  # dl1 ... red1: all empty at green without other traffic
-        np.testing.assert_allclose(raw[4 + 4 * j: 8 + 4 * j], empty)
+        np.testing.assert_allclose(raw[4 + 4 * j : 8 + 4 * j], empty)
     _, raw2 = obs_at(-38.0)
     np.testing.assert_allclose(raw2[:-6], raw[:-6], atol=1e-9)  # 7 m further on: the same ego and slots
     assert raw2[ctx.layout.index("preview.20m")] != raw[ctx.layout.index("preview.20m")]  # the turn comes nearer
     # torch: same numbers; gradients through the moving slot, none through the empty ones
     tarr = arrays.to(lambda a: torch.as_tensor(a, dtype=torch.float64 if a.dtype.kind == "f" else torch.long))
     others = torch.as_tensor(sit.others[None], dtype=torch.float64).requires_grad_(True)
-    tsit = Situation(torch.as_tensor(sit.ego[None]), others, torch.as_tensor(sit.curvature[None]),
-                     torch.tensor([int(sit.path_index)]), torch.tensor([int(sit.segment)]))
+    tsit = Situation(
+        torch.as_tensor(sit.ego[None]),
+        others,
+        torch.as_tensor(sit.curvature[None]),
+        torch.tensor([int(sit.path_index)]),
+        torch.tensor([int(sit.segment)]),
+    )
     tobs = encode(ctx, tsit, tarr)
     np.testing.assert_allclose(tobs.detach().numpy()[0] / ctx.layout.scale, raw, atol=1e-9)
     tobs.sum().backward()
@@ -173,8 +186,13 @@ def test_own_route_slots_can_take_leaders_only(crossroad):
     ctx, arrays = _ctx(crossroad)
     lead_ctx = TaskContext(crossroad, "left", dc_replace(EncoderSettings(), own_route_leaders_only=True))
     ego = np.array([1.875, -40.0, 5.0, 0.0, math.pi / 2, 0.0])
-    veh = _vehicles(crossroad, [("dl", 1.875, -46.0, math.pi / 2, 6.0),  # follower, 6 m behind
-                                ("dl", 1.875, -30.0, math.pi / 2, 4.0)])  # leader, 10 m ahead
+    veh = _vehicles(
+        crossroad,
+        [
+            ("dl", 1.875, -46.0, math.pi / 2, 6.0),  # follower, 6 m behind
+            ("dl", 1.875, -30.0, math.pi / 2, 4.0),
+        ],
+    )  # leader, 10 m ahead
     both = build_situation(ctx, ego, veh, {"ns": "green"}, arrays, 0)
     np.testing.assert_allclose(both.others[0, :2], [1.875, -46.0])  # nearest first: the follower
     leaders = build_situation(lead_ctx, ego, veh, {"ns": "green"}, arrays, 0)
@@ -185,18 +203,24 @@ def test_own_route_slots_can_take_leaders_only(crossroad):
 def test_queue_ahead_counts_own_route_vehicles_ahead_until_they_leave_the_junction(crossroad):
     ctx, _ = _ctx(crossroad)
     ego = np.array([1.875, -60.0, 0.0, 0.0, math.pi / 2, 0.0])
-    veh = _vehicles(crossroad, [("dl", 1.875, -53.0, math.pi / 2, 0.0),  # queued ahead in the lane
-                                ("dl", 1.875, -30.0, math.pi / 2, 0.0),  # at the stop line
-                                ("dl", -5.0, 5.0, math.pi, 2.0),  # waiting in the box, turned half-way
-                                ("dl", -40.0, 5.6, math.pi, 8.0),  # out on the west arm: gone
-                                ("dl", 1.875, -70.0, math.pi / 2, 0.0),  # behind the ego
-                                ("du", 5.625, -40.0, math.pi / 2, 0.0),  # next lane, another route
-                                ("ud", -5.625, 10.0, -math.pi / 2, 8.0)])  # oncoming
+    veh = _vehicles(
+        crossroad,
+        [
+            ("dl", 1.875, -53.0, math.pi / 2, 0.0),  # queued ahead in the lane
+            ("dl", 1.875, -30.0, math.pi / 2, 0.0),  # at the stop line
+            ("dl", -5.0, 5.0, math.pi, 2.0),  # waiting in the box, turned half-way
+            ("dl", -40.0, 5.6, math.pi, 8.0),  # out on the west arm: gone
+            ("dl", 1.875, -70.0, math.pi / 2, 0.0),  # behind the ego
+            ("du", 5.625, -40.0, math.pi / 2, 0.0),  # next lane, another route
+            ("ud", -5.625, 10.0, -math.pi / 2, 8.0),
+        ],
+    )  # oncoming
     assert queue_ahead(ctx, ego, veh) == 3
     assert queue_ahead(ctx, ego, VehicleArrays.empty()) == 0
 
 
 # ----------------------------------------------------------------------------- giving way (yield wall)
+
 
 def _at_path(arrays, s_arc, speed=0.0):
     """Ego state on candidate path 0 at arc length ``s_arc`` [m]."""
@@ -229,13 +253,16 @@ def test_yield_zone_of_the_left_turn(crossroad):
     assert yield_zones(*_ctx(crossroad, "straight")) == []
 
 
-@pytest.mark.parametrize("case, wall", [
-    ("oncoming close", True),
-    ("oncoming far", False),
-    ("oncoming passed", False),
-    ("oncoming waits at red", False),
-    ("no traffic", False),
-])
+@pytest.mark.parametrize(
+    "case, wall",
+    [
+        ("oncoming close", True),
+        ("oncoming far", False),
+        ("oncoming passed", False),
+        ("oncoming waits at red", False),
+        ("no traffic", False),
+    ],
+)
 def test_yield_wall_gap_acceptance(crossroad, case, wall):
     ctx, arrays = _ctx(crossroad)
     (z,) = yield_zones(ctx, arrays)
@@ -279,9 +306,11 @@ def test_yield_wall_not_shown_to_a_committed_ego(crossroad):
     (z,) = yield_zones(ctx, arrays)
     threat = _vehicles(crossroad, [("ud", -5.625, 10.0, -math.pi / 2, 8.0)])
     lights = {"ns": "green"}
-    for ego in (_at_path(arrays, z.s_in + 1.5, 2.0),  # centre in the strip
-                _at_path(arrays, z.s_in - 4.0, 6.0),  # 6 m/s needs 6 m to stop at 3 m/s^2: cannot stop before it
-                _at_path(arrays, z.s_in - 45.0, 8.0)):  # far upstream (beyond yield_view_m)
+    for ego in (
+        _at_path(arrays, z.s_in + 1.5, 2.0),  # centre in the strip
+        _at_path(arrays, z.s_in - 4.0, 6.0),  # 6 m/s needs 6 m to stop at 3 m/s^2: cannot stop before it
+        _at_path(arrays, z.s_in - 45.0, 8.0),
+    ):  # far upstream (beyond yield_view_m)
         assert not _has_wall(build_situation(ctx, ego, threat, lights, arrays, 0), z)
     assert _has_wall(build_situation(ctx, _at_path(arrays, z.s_in - 8.0), threat, lights, arrays, 0), z)
     # an ego the wall has held creeps up to the strip's edge (the shield's tolerance): it can still stop, so it
@@ -305,35 +334,50 @@ def test_tensor_cache_survives_a_reused_id():
     assert _as_tensor(b, like).shape == (52,)
 
 
-@pytest.mark.parametrize("gap_m, decel, doomed", [
-    (7.5, 0.0, False),   # a leader that keeps its speed: the ego only has to hold its own
-    (7.5, None, True),   # the same leader braking at the traffic's 4.5 m/s^2: 3 m/s^2 of ego braking is too little
-    (20.0, None, False),  # far enough behind even a braking leader
-])
+@pytest.mark.parametrize(
+    "gap_m, decel, doomed",
+    [
+        (7.5, 0.0, False),  # a leader that keeps its speed: the ego only has to hold its own
+        (7.5, None, True),  # the same leader braking at the traffic's 4.5 m/s^2: 3 m/s^2 of ego braking is too little
+        (20.0, None, False),  # far enough behind even a braking leader
+    ],
+)
 def test_a_start_behind_a_leader_that_may_brake_is_doomed(crossroad, gap_m, decel, doomed):
     from idc_control.outcome import unavoidable_ahead
 
     ctx = TaskContext(crossroad, "straight")
     ego = np.array([5.625, -60.0, 8.0, 0.0, math.pi / 2, 0.0])
-    ahead = VehicleArrays(np.array([5.625]), np.array([-60.0 + gap_m]), np.array([math.pi / 2]), np.array([8.0]),
-                          np.array([crossroad.routes["du"].index]))
+    ahead = VehicleArrays(
+        np.array([5.625]),
+        np.array([-60.0 + gap_m]),
+        np.array([math.pi / 2]),
+        np.array([8.0]),
+        np.array([crossroad.routes["du"].index]),
+    )
     hit = unavoidable_ahead(ego, ahead, ctx, leader_decel_mps2=decel)
     assert (len(hit) == 1) == doomed
 
 
-@pytest.mark.parametrize("gap_m, ego_speed, doomed", [
-    (8.0, 0.6, True),    # a slow ego placed 8 m ahead of a car at 6 m/s: 4 m of braking at 4.5 m/s^2 is too much
-    (8.0, 6.0, False),   # the same gap at the follower's speed
-    (20.0, 0.6, False),  # far enough ahead for it to stop
-])
+@pytest.mark.parametrize(
+    "gap_m, ego_speed, doomed",
+    [
+        (8.0, 0.6, True),  # a slow ego placed 8 m ahead of a car at 6 m/s: 4 m of braking at 4.5 m/s^2 is too much
+        (8.0, 6.0, False),  # the same gap at the follower's speed
+        (20.0, 0.6, False),  # far enough ahead for it to stop
+    ],
+)
 def test_a_start_just_ahead_of_a_faster_follower_is_doomed(crossroad, gap_m, ego_speed, doomed):
     from idc_control.outcome import unavoidable_behind
 
     ctx = TaskContext(crossroad, "right")
     ego = np.array([9.375, -40.0, ego_speed, 0.0, math.pi / 2, 0.0])
-    behind = VehicleArrays(np.array([9.375, 5.625]), np.array([-40.0 - gap_m, -40.0 - gap_m]),
-                           np.full(2, math.pi / 2), np.array([6.0, 6.0]),
-                           np.array([crossroad.routes["dr"].index, crossroad.routes["du"].index]))
+    behind = VehicleArrays(
+        np.array([9.375, 5.625]),
+        np.array([-40.0 - gap_m, -40.0 - gap_m]),
+        np.full(2, math.pi / 2),
+        np.array([6.0, 6.0]),
+        np.array([crossroad.routes["dr"].index, crossroad.routes["du"].index]),
+    )
     hit = unavoidable_behind(ego, behind, ctx)
     assert hit.tolist() == ([0] if doomed else [])  # the car in the next lane (index 1) never counts
 
@@ -378,12 +422,17 @@ def test_crossing_on_red_flags_runners_and_cars_in_the_box_against_their_light(c
 
     ctx, _ = _ctx(crossroad)
     decel = crossroad.spec.traffic.vehicle.decel_mps2
-    d_stop = 8.0 ** 2 / (2.0 * decel)  # what a car at 8 m/s needs to stop
-    veh = _vehicles(crossroad, [("lr", -25.0 - d_stop + 1.0, -5.625, 0.0, 8.0),  # cannot stop before its line
-                                ("lr", -25.0 - d_stop - 1.0, -5.625, 0.0, 8.0),  # can: it will stop
-                                ("lr", -10.0, -5.625, 0.0, 3.0),  # in the box
-                                ("lr", 30.0, -5.625, 0.0, 8.0),  # out past its exit line: gone
-                                ("ud", -5.625, 30.0, -math.pi / 2, 8.0)])  # north-south has green
+    d_stop = 8.0**2 / (2.0 * decel)  # what a car at 8 m/s needs to stop
+    veh = _vehicles(
+        crossroad,
+        [
+            ("lr", -25.0 - d_stop + 1.0, -5.625, 0.0, 8.0),  # cannot stop before its line
+            ("lr", -25.0 - d_stop - 1.0, -5.625, 0.0, 8.0),  # can: it will stop
+            ("lr", -10.0, -5.625, 0.0, 3.0),  # in the box
+            ("lr", 30.0, -5.625, 0.0, 8.0),  # out past its exit line: gone
+            ("ud", -5.625, 30.0, -math.pi / 2, 8.0),
+        ],
+    )  # north-south has green
     lights = {"ns": "green", "ew": "red"}
     got = crossing_on_red(ctx, veh.x, veh.y, veh.speed, veh.route, lights)
     assert got.tolist() == [True, False, True, False, False]

@@ -53,13 +53,16 @@ def test_tracker_loader_reads_the_wildcard_section(tmp_path):
         load_tracker_settings(f)
 
 
-@pytest.mark.parametrize("stamp, expected", [
-    (0, "ego stamp 0.000 s (1970-01-01T00:00:00.000Z) is 1766322000.000 s old (timeout 0.300 s)"),
-    (NOW - 3600 * NS_PER_S, "is 3600.000 s old (timeout 0.300 s)"),
-    (NOW + 3600 * NS_PER_S, "(2025-12-21T14:00:00.000Z) is 3600.000 s ahead of the clock (tolerance 0.100 s)"),
-    (NOW - 301_000_000, "is 0.301 s old"),
-    (NOW + 101_000_000, "is 0.101 s ahead"),
-])
+@pytest.mark.parametrize(
+    "stamp, expected",
+    [
+        (0, "ego stamp 0.000 s (1970-01-01T00:00:00.000Z) is 1766322000.000 s old (timeout 0.300 s)"),
+        (NOW - 3600 * NS_PER_S, "is 3600.000 s old (timeout 0.300 s)"),
+        (NOW + 3600 * NS_PER_S, "(2025-12-21T14:00:00.000Z) is 3600.000 s ahead of the clock (tolerance 0.100 s)"),
+        (NOW - 301_000_000, "is 0.301 s old"),
+        (NOW + 101_000_000, "is 0.101 s ahead"),
+    ],
+)
 def test_bad_stamps_are_named(stamp, expected):
     problem = stamp_problem("ego", stamp, NOW, 0.3, 0.1)
     assert problem is not None and expected in problem and problem.startswith("ego stamp ")

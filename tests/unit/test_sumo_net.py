@@ -86,8 +86,12 @@ def test_tls_program_follows_plan(built, name):
                 assert mov in ("left", "right")  # only turns yield
     # the permissive left turns yield in their green phase
     first = phases[0].get("state")
-    lefts = [i for i, lk in enumerate(links) if sumo_net.link_movement(sc, lk)[1] == "left"
-             and sc.spec.signals.plan[0].states[sumo_net.link_movement(sc, lk)[2]] == "green"]
+    lefts = [
+        i
+        for i, lk in enumerate(links)
+        if sumo_net.link_movement(sc, lk)[1] == "left"
+        and sc.spec.signals.plan[0].states[sumo_net.link_movement(sc, lk)[2]] == "green"
+    ]
     assert lefts and all(first[i] == "g" for i in lefts)
 
 
@@ -205,8 +209,7 @@ def test_rectangles_touching_overlapping_separated():
 
 def test_rectangles_rotated():
     # a vehicle across the ego's nose, rotated 90 deg: its half-width 1.0 reaches back to the ego's front (x=2.4)
-    hit = rectangles_overlap(0.0, 0.0, 0.0, 4.8, 2.0, [3.4, 3.45], [0.0, 0.0], [math.pi / 2] * 2, [4.8] * 2,
-                             [2.0] * 2)
+    hit = rectangles_overlap(0.0, 0.0, 0.0, 4.8, 2.0, [3.4, 3.45], [0.0, 0.0], [math.pi / 2] * 2, [4.8] * 2, [2.0] * 2)
     assert hit.tolist() == [True, False]
 
 
@@ -243,8 +246,9 @@ def test_a_driver_brakes_for_an_ego_in_its_corridor_within_its_stopping_reach():
     x = np.array([-30.0, -15.0, 5.0, -15.0, -15.0])
     y = np.array([0.0, 0.0, 0.0, 3.75, 0.0])
     n = len(x)
-    traffic = VehicleArrays(x, y, np.zeros(n), np.full(n, 8.0), np.zeros(n, dtype=int), np.full(n, 4.8),
-                            np.full(n, 2.0))
+    traffic = VehicleArrays(
+        x, y, np.zeros(n), np.full(n, 8.0), np.zeros(n, dtype=int), np.full(n, 4.8), np.full(n, 2.0)
+    )
     standing = (0.0, 0.0, math.pi / 2, 0.0)  # across the lane at the origin
     got = ego_in_the_way(standing, 4.8, 2.0, traffic, np.zeros(n), 4.5, 1.0, 2.5)
     # 30 m back: 26.6 m to go, later; 15 m: 11.6 m, brake; ahead of the ego: no; next lane: no
@@ -252,9 +256,16 @@ def test_a_driver_brakes_for_an_ego_in_its_corridor_within_its_stopping_reach():
     ahead = (0.0, 0.0, 0.0, 8.0)  # the ego driving away in their lane at their speed: reach min_gap only
     assert not ego_in_the_way(ahead, 4.8, 2.0, traffic, np.zeros(n), 4.5, 1.0, 2.5)[1]
     # a driver turning left on a 15 m arc: the ego stands on the arc 10 m on (3.3 m to its left), not ahead
-    turning = VehicleArrays(np.array([-10.0]), np.array([0.0]), np.zeros(1), np.array([5.0]), np.zeros(1, dtype=int),
-                            np.full(1, 4.8), np.full(1, 2.0))
-    on_arc = (0.0, 15.0 - math.sqrt(15.0 ** 2 - 10.0 ** 2), 0.6, 0.0)
+    turning = VehicleArrays(
+        np.array([-10.0]),
+        np.array([0.0]),
+        np.zeros(1),
+        np.array([5.0]),
+        np.zeros(1, dtype=int),
+        np.full(1, 4.8),
+        np.full(1, 2.0),
+    )
+    on_arc = (0.0, 15.0 - math.sqrt(15.0**2 - 10.0**2), 0.6, 0.0)
     assert ego_in_the_way(on_arc, 4.8, 2.0, turning, np.array([1 / 15.0]), 4.5, 1.0, 2.5)[0]
     assert not ego_in_the_way(on_arc, 4.8, 2.0, turning, np.zeros(1), 4.5, 1.0, 2.5)[0]
 
@@ -266,8 +277,15 @@ def test_with_a_lookahead_a_driver_brakes_for_an_ego_creeping_into_its_lane():
     from idc_control.situation import VehicleArrays
 
     # an eastbound driver at 6 m/s, 20 m back; the ego 5 m south of the lane's centre line, heading north
-    traffic = VehicleArrays(np.array([-20.0]), np.array([0.0]), np.zeros(1), np.array([6.0]), np.zeros(1, dtype=int),
-                            np.full(1, 4.8), np.full(1, 2.0))
+    traffic = VehicleArrays(
+        np.array([-20.0]),
+        np.array([0.0]),
+        np.zeros(1),
+        np.array([6.0]),
+        np.zeros(1, dtype=int),
+        np.full(1, 4.8),
+        np.full(1, 2.0),
+    )
     creeping = (0.0, -5.0, math.pi / 2, 2.0)  # 2 m/s: 0.7 m into the corridor (half width 1 + 2.4 + 0.3) in 1 s
     standing = (0.0, -5.0, math.pi / 2, 0.0)
     args = (4.8, 2.0, traffic, np.zeros(1), 4.5, 1.0, 2.5)

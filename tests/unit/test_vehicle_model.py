@@ -36,8 +36,15 @@ def test_steering_step_by_hand():
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.floats(-50, 50), min_size=2, max_size=2), st.floats(0.0, 15.0), st.floats(-2, 2),
-       st.floats(-math.pi, math.pi), st.floats(-1, 1), st.floats(-0.4, 0.4), st.floats(-3, 1.5))
+@given(
+    st.lists(st.floats(-50, 50), min_size=2, max_size=2),
+    st.floats(0.0, 15.0),
+    st.floats(-2, 2),
+    st.floats(-math.pi, math.pi),
+    st.floats(-1, 1),
+    st.floats(-0.4, 0.4),
+    st.floats(-3, 1.5),
+)
 def test_numpy_and_torch_agree(pos, v, vy, phi, w, delta, a):
     x = np.array([pos[0], pos[1], v, vy, phi, w])
     u = np.array([delta, a])
@@ -118,8 +125,7 @@ def test_own_route_braking_slows_only_the_egos_own_route_and_never_reverses():
     np.testing.assert_allclose(braked[0, own, 2], 5.0 - 0.25)
     np.testing.assert_allclose(braked[1, own, 2], 0.0)  # stops, does not reverse
     tarrays = arrays.to(lambda a: torch.as_tensor(a, dtype=torch.float64 if a.dtype.kind == "f" else torch.long))
-    tsit = Situation(*(torch.as_tensor(a) for a in (sit.ego, sit.others, sit.curvature, sit.path_index,
-                                                     sit.segment)))
+    tsit = Situation(*(torch.as_tensor(a) for a in (sit.ego, sit.others, sit.curvature, sit.path_index, sit.segment)))
     tb = SystemModel(ctx, tarrays, own_route_decel_mps2=2.5).step(tsit, torch.zeros(2, 2, dtype=torch.float64))
     np.testing.assert_allclose(tb.others.numpy(), braked, atol=1e-12)
 

@@ -29,10 +29,16 @@ def _by_ns(markers, ns):
 
 
 def _vehicles(**overrides) -> VehicleArrays:
-    base = dict(x=np.array([10.0, np.nan, -3.0]), y=np.array([-20.0, 0.0, 7.5]),
-                heading=np.array([math.pi / 2, 0.0, -2.5]), speed=np.array([4.25, 1.0, np.nan]),
-                route=np.array([0, 1, -1]), length=np.array([4.8, 4.8, 12.0]), width=np.array([2.0, 2.0, 2.5]),
-                ids=["1", "2", "3"])
+    base = dict(
+        x=np.array([10.0, np.nan, -3.0]),
+        y=np.array([-20.0, 0.0, 7.5]),
+        heading=np.array([math.pi / 2, 0.0, -2.5]),
+        speed=np.array([4.25, 1.0, np.nan]),
+        route=np.array([0, 1, -1]),
+        length=np.array([4.8, 4.8, 12.0]),
+        width=np.array([2.0, 2.0, 2.5]),
+        ids=["1", "2", "3"],
+    )
     base.update(overrides)
     return VehicleArrays(**base)
 
@@ -62,8 +68,11 @@ def test_vehicle_boxes_have_the_vehicles_pose_size_and_heading(crossroad):
 
 
 def test_a_vehicle_without_a_usable_size_or_heading_is_drawn_at_the_defaults():
-    v = _vehicles(length=np.array([0.0, 4.8, np.nan]), width=np.array([-1.0, 2.0, np.inf]),
-                  heading=np.array([np.nan, 0.0, np.inf]))
+    v = _vehicles(
+        length=np.array([0.0, 4.8, np.nan]),
+        width=np.array([-1.0, 2.0, np.inf]),
+        heading=np.array([np.nan, 0.0, np.inf]),
+    )
     boxes = _by_ns(viz.vehicle_markers(v, {}, S).markers, "vehicles")
     for b in boxes:
         assert (b.scale.x, b.scale.y) == (S.default_length_m, S.default_width_m)
@@ -185,7 +194,11 @@ def test_vehicle_points_are_float32_xyz_with_speed_as_intensity():
     msg = viz.vehicle_points(_vehicles(), S)
     assert msg.header.frame_id == "map"
     assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == [
-        ("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1), ("intensity", 12, 7, 1)]  # 7 = FLOAT32
+        ("x", 0, 7, 1),
+        ("y", 4, 7, 1),
+        ("z", 8, 7, 1),
+        ("intensity", 12, 7, 1),
+    ]  # 7 = FLOAT32
     assert (msg.height, msg.width, msg.point_step, msg.row_step) == (1, 2, 16, 32)
     assert not msg.is_bigendian
     pts = np.frombuffer(bytes(msg.data), dtype="<f4").reshape(-1, 4)
@@ -200,10 +213,12 @@ def test_message_definitions_decode_what_rclpy_serializes():
     from rclpy.serialization import serialize_message
 
     ego = np.array([3.0, -40.0, 6.0, 0.0, 1.5, 0.0])
-    cases = [(viz.vehicle_markers(_vehicles(), {0: "dl"}, S), lambda m: m.markers[1].scale.x, 4.8),
-             (viz.vehicle_points(_vehicles(), S), lambda m: m.point_step, 16),
-             (viz.ego_odometry(ego, S), lambda m: m.pose.pose.position.y, -40.0),
-             (viz.ego_pose(ego), lambda m: m.pose.position.x, 3.0)]
+    cases = [
+        (viz.vehicle_markers(_vehicles(), {0: "dl"}, S), lambda m: m.markers[1].scale.x, 4.8),
+        (viz.vehicle_points(_vehicles(), S), lambda m: m.point_step, 16),
+        (viz.ego_odometry(ego, S), lambda m: m.pose.pose.position.y, -40.0),
+        (viz.ego_pose(ego), lambda m: m.pose.position.x, 3.0),
+    ]
     for msg, read, expected in cases:
         name = type_name(msg)
         decoders = mcap_ros2.generate_dynamic(name, message_definition(name))
@@ -211,8 +226,10 @@ def test_message_definitions_decode_what_rclpy_serializes():
 
 
 def test_field_types_skip_constants_comments_and_primitives():
-    text = ("# a comment with geometry_msgs/Point\nint8 RED = 0\nuint8 GREEN=1\nstring<=8 name\n"
-            "geometry_msgs/Point[] points  # trailing\nColorRGBA[4] colors\nfloat64 x 0.5\nbuiltin_interfaces/Time t\n")
+    text = (
+        "# a comment with geometry_msgs/Point\nint8 RED = 0\nuint8 GREEN=1\nstring<=8 name\n"
+        "geometry_msgs/Point[] points  # trailing\nColorRGBA[4] colors\nfloat64 x 0.5\nbuiltin_interfaces/Time t\n"
+    )
     assert field_types(text, "std_msgs") == ["geometry_msgs/Point", "std_msgs/ColorRGBA", "builtin_interfaces/Time"]
     assert field_types("Header header\nPoint p\n", "geometry_msgs") == ["std_msgs/Header", "geometry_msgs/Point"]
 
@@ -251,8 +268,13 @@ def test_rviz_layout_draws_every_topic_in_the_map_frame(repo_root):
     assert set(shown) >= {f"/{t}" for t in viz.SHOWN}
     # the candidates are published once (latched): a volatile subscription would never see them
     assert shown["/idc/candidate_paths/markers"]["Topic"]["Durability Policy"] == "Transient Local"
-    klass = {"MarkerArray": "MarkerArray", "PointCloud2": "PointCloud2", "PoseStamped": "Pose",
-             "Odometry": "Odometry", "Path": "Path"}
+    klass = {
+        "MarkerArray": "MarkerArray",
+        "PointCloud2": "PointCloud2",
+        "PoseStamped": "Pose",
+        "Odometry": "Odometry",
+        "Path": "Path",
+    }
     for topic, kind in viz.SHOWN.items():
         assert shown[f"/{topic}"]["Class"] == f"rviz_default_plugins/{klass[kind.__name__]}", topic
     on = {t for t, d in shown.items() if d["Enabled"]}
