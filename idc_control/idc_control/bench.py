@@ -323,28 +323,25 @@ def time_tracker(
     }
     out.update(_quantile_stats("tracker_ms", times))
     out.update(_quantile_stats("tracker_cpu_ms", cpu))
+
+    def cycle_record(k: int) -> dict:
+        return {
+            "cycle": k,
+            "state": k % len(states),
+            "wall_ms": float(times[k] * 1e3),
+            "cpu_ms": float(cpu[k] * 1e3),
+            "shield": status[k],
+            "gc_inside": bool(gc_hit[k]),
+        }
+
     out.update(
         {
             "shield_status_counts": {str(k): int(c) for k, c in zip(names, counts)},
             "tracker_ms_by_shield": by_status,
             "states": len(states),
             "cycles": n,
-            "worst_cycle": {
-                "cycle": worst,
-                "state": worst % len(states),
-                "wall_ms": float(times[worst] * 1e3),
-                "cpu_ms": float(cpu[worst] * 1e3),
-                "shield": status[worst],
-                "gc_inside": bool(gc_hit[worst]),
-            },
-            "worst_cpu_cycle": {
-                "cycle": worst_cpu,
-                "state": worst_cpu % len(states),
-                "wall_ms": float(times[worst_cpu] * 1e3),
-                "cpu_ms": float(cpu[worst_cpu] * 1e3),
-                "shield": status[worst_cpu],
-                "gc_inside": bool(gc_hit[worst_cpu]),
-            },
+            "worst_cycle": cycle_record(worst),
+            "worst_cpu_cycle": cycle_record(worst_cpu),
             "gc_policy": "between cycles" if policy.settings.enabled else "automatic",
             "gc_collections_inside_cycles": policy.collections_in_cycle - gc0,
             "gc_collections_by_generation": [st["collections"] - c for st, c in zip(gc.get_stats(), stats0)],

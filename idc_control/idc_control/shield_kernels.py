@@ -479,53 +479,11 @@ def warm_up() -> None:
     ranges, signs = np.array([[0.0, 3.75], [0.0, 11.25]]), np.array([1.0, -1.0])
     is_safe(states, others, limit, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)))
     rollout_is_safe(x0, u, others, limit, p, 0.1, 1.4, dirs, stops, ranges, signs, 1.0, np.empty((1, 2, 2)), states)
-    stopping_tail_safe(
-        states[-1],
-        np.array([0.0, 0.0]),
-        others[0],
-        0.2,
-        limit,
-        p,
-        0.1,
-        -3.0,
-        1.4,
-        40,
-        2,
-        2.0,
-        0.7,
-        0.5,
-        3.0,
-        others,
-        2,
-        True,
-        NO_STOP_PATH,
-        np.full(1, CROSSING_COS),
-        np.zeros(1, dtype=np.bool_),
-    )
     path = (np.array([[0.0, 0.0], [0.0, 10.0]]), np.full(2, math.pi / 2), np.zeros(2), np.array([2.8, 1.0, 3.0, 0.4]))
-    stopping_tail_safe(
-        states[-1],
-        np.array([0.0, 0.0]),
-        others[0],
-        0.2,
-        limit,
-        p,
-        0.1,
-        -3.0,
-        1.4,
-        40,
-        2,
-        2.0,
-        0.7,
-        0.5,
-        3.0,
-        others,
-        2,
-        True,
-        path,
-        np.full(1, CROSSING_COS),
-        np.zeros(1, dtype=np.bool_),
-    )
+    cos_crossing, after_stop = np.full(1, CROSSING_COS), np.zeros(1, dtype=np.bool_)
+    for stop_path in (NO_STOP_PATH, path):  # both signatures: a stop that holds its angle, one along a path
+        args = (limit, p, 0.1, -3.0, 1.4, 40, 2, 2.0, 0.7, 0.5, 3.0, others, 2, True, stop_path)
+        stopping_tail_safe(states[-1], np.zeros(2), others[0], 0.2, *args, cos_crossing, after_stop)
     road_excess(x0, 1.4, dirs, stops, ranges, signs, 1.0)
     rows = 4 + 4 + 8
     linearize(
