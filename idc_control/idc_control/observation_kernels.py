@@ -328,7 +328,9 @@ class CandidateObserver:
         fill_slots(ego, *fields, *self._route, *self._area, self._placeholder, self._red, red, self.slots)
         if self._yields and not red:
             x, y, speed, heading, route = fields
-            self.zone = yield_conflict(self.ctx, ego, VehicleArrays(x, y, heading, speed, route), lights, self._arrays)
+            self.zone = yield_conflict(
+                self.ctx, ego, VehicleArrays(x, y, heading, speed, route), lights, self._arrays, segment
+            )
             if self.zone is not None:
                 self.wall = self.zone.wall
                 place_yield_wall(self.ctx, ego, self.slots, self.wall)

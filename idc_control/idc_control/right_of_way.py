@@ -124,8 +124,15 @@ def time_to_cover(distance: float, v0: float, accel: float, v_max: float) -> flo
     return t1 + (distance - d1) / v_max
 
 
-def nearest_candidate(ego: np.ndarray, paths: PathArrays) -> tuple[int, int]:
-    """The candidate path nearest to the ego's centre and its nearest point there: ``(k, point)``."""
+def nearest_candidate(ego: np.ndarray, paths: PathArrays, segments: np.ndarray | None = None) -> tuple[int, int]:
+    """The candidate path nearest to the ego's centre and its nearest point there: ``(k, point)``. With
+    ``segments`` (K,), the ego's nearest point per candidate as the caller found it (the tracker's segment walk),
+    only those K points are compared; without, every point of every candidate is searched."""
+    if segments is not None:
+        seg = np.minimum(np.asarray(segments, dtype=np.int64), np.asarray(paths.n_points) - 1)
+        pts = np.asarray(paths.xy)[np.arange(len(seg)), seg]
+        k = int(np.argmin((pts[:, 0] - ego[0]) ** 2 + (pts[:, 1] - ego[1]) ** 2))
+        return k, int(seg[k])
     xy = np.asarray(paths.xy)
     d2 = (xy[..., 0] - ego[0]) ** 2 + (xy[..., 1] - ego[1]) ** 2  # (K, N), padded points repeat the last
     k, seg = divmod(int(np.argmin(d2)), d2.shape[1])
@@ -133,11 +140,16 @@ def nearest_candidate(ego: np.ndarray, paths: PathArrays) -> tuple[int, int]:
 
 
 def yield_wall(
-    ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str], paths: PathArrays
+    ctx: TaskContext,
+    ego: np.ndarray,
+    vehicles: VehicleArrays,
+    lights: Mapping[str, str],
+    paths: PathArrays,
+    segments: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """The virtual stopped vehicle (4,) that holds the ego before a priority route's conflict strip, or None:
     the wall of :func:`yield_conflict`'s zone."""
-    zone = yield_conflict(ctx, ego, vehicles, lights, paths)
+    zone = yield_conflict(ctx, ego, vehicles, lights, paths, segments)
     return None if zone is None else zone.wall
 
 
@@ -172,7 +184,12 @@ def yield_barrier(ctx: TaskContext, paths: PathArrays, route_index: int) -> np.n
 
 
 def yield_conflict(
-    ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays, lights: Mapping[str, str], paths: PathArrays
+    ctx: TaskContext,
+    ego: np.ndarray,
+    vehicles: VehicleArrays,
+    lights: Mapping[str, str],
+    paths: PathArrays,
+    segments: np.ndarray | None = None,
 ) -> YieldZone | None:
     """The zone of the priority route whose conflict strip the ego must not enter now, or None.
 
@@ -184,11 +201,12 @@ def yield_conflict(
     edge) or its centre is that far in it, it is committed: no wall (it must not stop inside the strip).
     The strip and the wall are those of the candidate path nearest to the ego (:func:`nearest_candidate`): an ego
     on an outer candidate measured on path 0 would reach the strip's edge before path 0 says so.
+    ``segments`` (K,): the ego's nearest point per candidate, if the caller has them (else searched).
     """
     s = ctx.settings
     if not (s.yield_wall and ctx.spec.yield_to):
         return None
-    k, seg = nearest_candidate(ego, paths)
+    k, seg = nearest_candidate(ego, paths, segments)
     zones = yield_zones(ctx, paths, k)
     if not zones:
         return None

@@ -311,10 +311,12 @@ def build_situation(
     paths: PathArrays,
     path_index: int = 0,
     segment: int | None = None,
+    segments: np.ndarray | None = None,
 ) -> Situation:
     """Fill the slots from raw inputs (numpy, one instant). ``lights``: signal group -> red/yellow/green.
 
-    A missing light state for the ego's group counts as red (the safe reading).
+    A missing light state for the ego's group counts as red (the safe reading). ``segments`` (K,): the ego's
+    nearest point on every candidate, where the caller has them (the yield wall's candidate; else searched).
     """
     s = ctx.settings
     ego = np.asarray(ego, dtype=float)
@@ -353,7 +355,7 @@ def build_situation(
             c = lane.end + lane.direction * (0.5 * ctx.vehicle.length)
             others[slot + j] = (c[0], c[1], 0.0, lane.heading)
     else:
-        wall = yield_wall(ctx, ego, vehicles, lights, paths)
+        wall = yield_wall(ctx, ego, vehicles, lights, paths, segments)
         if wall is not None:
             place_yield_wall(ctx, ego, others, wall)
     seg = np.asarray([segment]) if segment is not None else None

@@ -47,7 +47,7 @@ SETUPS.update({(t, False, "ego"): _setup(t, False, "ego") for t in ("left", "str
 def reference_observation(ctx: TaskContext, arrays, ego, vehicles, lights, seg):
     """What the tracker computed before: build_situation on path 0, tiled over the candidates, encode."""
     k = arrays.table.shape[0]
-    base = build_situation(ctx, ego, vehicles, lights, arrays, 0, int(seg[0]))
+    base = build_situation(ctx, ego, vehicles, lights, arrays, 0, int(seg[0]), segments=seg)
     sit = Situation(
         np.tile(ego, (k, 1)), np.tile(base.others, (k, 1, 1)), np.tile(base.curvature, (k, 1)), np.arange(k), seg
     )

@@ -441,3 +441,23 @@ def test_crossing_on_red_flags_runners_and_cars_in_the_box_against_their_light(c
     assert crossing_on_red(ctx, veh.x, veh.y, veh.speed, veh.route, {}).tolist() == [True, False, True, False, True]
     unknown = np.array([-1, -1, -1, -1, -1])
     assert not crossing_on_red(ctx, veh.x, veh.y, veh.speed, unknown, lights).any()
+
+
+def test_nearest_candidate_from_the_caller_s_segments_agrees_with_the_search(crossroad):
+    """Given each candidate's nearest point (the tracker's segment walk), the K points decide; the same answer
+    as searching every point, without the search."""
+    from idc_control.right_of_way import nearest_candidate
+
+    ctx, arrays = _ctx(crossroad)
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        k0 = int(rng.integers(arrays.xy.shape[0]))
+        i = int(rng.integers(int(arrays.n_points[k0])))
+        ego = np.array([*(arrays.xy[k0, i] + rng.normal(0.0, 0.3, 2)), 5.0, 0.0, 0.0, 0.0])
+        segs = np.array(
+            [
+                int(np.argmin(((arrays.xy[k, : int(arrays.n_points[k])] - ego[:2]) ** 2).sum(-1)))
+                for k in range(arrays.xy.shape[0])
+            ]
+        )
+        assert nearest_candidate(ego, arrays, segs) == nearest_candidate(ego, arrays)
