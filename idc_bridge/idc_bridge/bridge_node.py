@@ -93,7 +93,7 @@ from .can_interface import (
     VehicleCanCodec,
     can_report,
 )
-from .command_gate import CommandGate, GateSettings
+from .command_gate import CommandGate, GateSettings, read_clock_pair
 from .engage import EngageArbiter, car_engage_signal
 from .fusion import EgoFusion, FusionSettings
 from .lockstep import LockStepLoop, LockStepSettings
@@ -532,7 +532,8 @@ class CarBridgeNode(BridgeBase):
 
         A failure here is counted by the sender (``producer_errors``) and sends nothing: the car's own
         command timeout brakes."""
-        clock = self.get_clock().now().nanoseconds * 1e-9
+        # ``now`` again, read beside the node clock: the thread may have waited since it took ``now``
+        now, clock = read_clock_pair(time.monotonic, lambda: self.get_clock().now().nanoseconds * 1e-9)
         engage = self.arbiter.update(car_engage_signal(self.receiver.snapshot(now)), now)
         with self._cmd_lock:
             cmd, self._new_cmd = self._new_cmd, None

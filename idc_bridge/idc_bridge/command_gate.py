@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,6 +110,29 @@ def _finite(*v) -> bool:
 
 def _clip(v: float, lo: float, hi: float) -> float:
     return min(max(v, lo), hi)
+
+
+def read_clock_pair(
+    steady: Callable[[], float], node: Callable[[], float], max_spread_s: float = 0.005, tries: int = 3
+) -> tuple[float, float]:
+    """``(steady, node)`` [s]: the two clocks read together, for the gate's ``now`` and ``clock``.
+
+    The node clock is read between two readings of the steady clock; a pair whose readings lie more than
+    ``max_spread_s`` apart (the thread waited for the GIL or was preempted) is read again, up to ``tries``
+    times, and the tightest pair is kept, with the steady time at the middle. Reading them apart would let
+    such a wait read to the gate as the node clock jumping ahead of ``now``."""
+    best: tuple[float, float, float] | None = None
+    for _ in range(max(1, tries)):
+        t0 = steady()
+        clock = node()
+        t1 = steady()
+        spread = t1 - t0
+        if best is None or spread < best[0]:
+            best = (spread, 0.5 * (t0 + t1), clock)
+        if spread <= max_spread_s:
+            break
+    assert best is not None
+    return best[1], best[2]
 
 
 class CommandGate:

@@ -259,7 +259,7 @@ def test_second_process_cannot_engage_nor_drive_with_1970_commands(rig):
         rig.car.set_driver_engage(True)
         assert _wait_for(lambda: rig.engage_states[-1]["state"] == "ENGAGED", 10.0), rig.engage_states[-1]
         assert _wait_for(lambda: rig.count("gate.stale_stamp") > 5, 10.0), rig.diags[-1:]
-        assert "1970" in rig.bridge.gate.last_refusal
+        assert _wait_for(lambda: "1970" in (rig.bridge.gate.last_refusal or ""), 10.0), rig.bridge.gate.last_refusal
         # the gate brakes ("no command since engage") or, where the engagement has dropped again, is off: either
         # way no 1970 command reaches the car
         gate = rig.bridge.gate

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings as hsettings, strategies as st
 
-from idc_bridge.command_gate import CommandGate, GateSettings
+from idc_bridge.command_gate import CommandGate, GateSettings, read_clock_pair
 
 S = GateSettings()
 DT = 0.02
@@ -325,3 +325,24 @@ def test_car_engage_switch_decides_ros_only_requests():
     for value in ("false", "true", 1, None):
         assert not a.request(value) and not step(on, 3).engaged
     assert a.refused["request_type"] == 4 and "must be a bool" in a.last_refusal
+
+
+def test_clock_pair_rereads_when_the_thread_waited_between_the_readings():
+    """A 0.6 s wait between the steady and the node clock reading reads to the gate as the node clock jumping
+    0.6 s ahead; the pair is read again and the tight reading kept, and the gate goes on."""
+    steady = iter([0.64, 1.24, 1.24, 1.241]).__next__  # first pair 0.6 s apart, the second 1 ms
+    node = iter([91.24, 91.2405]).__next__
+    now, clock = read_clock_pair(steady, node)
+    assert now == pytest.approx(1.2405) and clock == pytest.approx(91.2405)
+    for (t, c), stops in (((now, clock), False), ((0.64, 91.24), True)):  # the pair; the naive reading
+        g = engaged_gate()
+        outs = [g.update(DT * k, (0.0, 1.0), True, clock=90.0 + DT * k, stamp=90.0 + DT * k) for k in range(1, 32)]
+        assert not outs[-1].brake_request  # last: now 0.62 s, node clock 90.62 s
+        out = g.update(t, (0.0, 1.0), True, clock=c, stamp=c)
+        assert out.brake_request is stops and ("jumped" in out.reason) is stops, out
+
+
+def test_clock_pair_keeps_the_tightest_of_its_tries():
+    steady = iter([0.0, 1.0, 2.0, 2.2, 3.0, 3.5]).__next__
+    node = iter([5.0, 6.0, 7.0]).__next__
+    assert read_clock_pair(steady, node, max_spread_s=0.01, tries=3) == (pytest.approx(2.1), 6.0)
