@@ -152,6 +152,22 @@ def overlapping(
     return np.flatnonzero((vehicle_distances(ego, others, s) < distance_m).any(-1))
 
 
+@nb.njit(cache=True)
+def first_overlap(ego, x, y, heading, offset, distance):
+    """Index of the first vehicle whose circles (two per vehicle, ``offset`` [m] fore and aft of the centre on
+    its heading, as the constraints place them) come closer than ``distance`` [m] to the ego's; -1 if none."""
+    ce, se = math.cos(ego[4]), math.sin(ego[4])
+    for m in range(x.shape[0]):
+        co, so = math.cos(heading[m]), math.sin(heading[m])
+        for i in (-1.0, 1.0):
+            ex, ey = ego[0] + i * offset * ce, ego[1] + i * offset * se
+            for j in (-1.0, 1.0):
+                dx, dy = x[m] + j * offset * co - ex, y[m] + j * offset * so - ey
+                if dx * dx + dy * dy < distance * distance:
+                    return m
+    return -1
+
+
 # Compiled (numba) twins for the shield, one ego state at a time (tested against the functions above).
 
 

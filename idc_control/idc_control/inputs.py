@@ -23,11 +23,12 @@ from __future__ import annotations
 import math
 from typing import Mapping
 
+import numba as nb
 import numpy as np
 
 from idc_planning.scenario import wrap_angle
 
-from .situation import VehicleArrays
+from .situation import VehicleArrays, vehicle_fields
 
 MAX_SPEED_MPS = 100.0  # speeds beyond this [m/s] are not a measurement
 LIGHT_VALUES = frozenset(("red", "yellow", "green"))
@@ -110,6 +111,21 @@ def clean_vehicles(
     )
 
 
+@nb.njit(cache=True)
+def all_valid(x, y, speed, heading, route, n_routes, max_distance):
+    """Whether every vehicle is as the rules of this module want it: finite, within ``max_distance`` [m] of the
+    origin, below its speed limit, heading in (-pi, pi], route in [-1, ``n_routes``) (the allocation-free fast
+    path; where it fails, :func:`idc_control.inputs.clean_vehicles` reads the fields)."""
+    for i in range(x.shape[0]):
+        if not (math.isfinite(x[i]) and math.isfinite(y[i]) and math.isfinite(heading[i]) and math.isfinite(speed[i])):
+            return False
+        if abs(x[i]) > max_distance or abs(y[i]) > max_distance or abs(speed[i]) > 100.0:
+            return False
+        if heading[i] <= -math.pi or heading[i] > math.pi or route[i] < -1 or route[i] >= n_routes:
+            return False
+    return True
+
+
 #: a track that moved less than this [m] since the last cycle gives no heading estimate
 MIN_TRACK_MOTION_M = 0.05
 
@@ -172,8 +188,6 @@ def read_vehicles(
     """``v`` checked (:func:`check_vehicles`) and read by the rules of this module: ``v`` itself where every
     field is valid, else :func:`clean_vehicles` of it (``last``, ``dt``: the previous cycle's vehicles, for
     estimating bad speeds and headings from the tracks' motion)."""
-    from .observation_kernels import all_valid, vehicle_fields
-
     check_vehicles(v)
     if all_valid(*vehicle_fields(v), n_routes, float(max_distance)):
         return v

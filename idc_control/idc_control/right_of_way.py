@@ -7,8 +7,8 @@ the shield and the judges apply them.
   of the ego's own route like a stopped leader (:func:`place_yield_wall`). It is the paper's red-light device
   applied to the give-way rule: the networks stop for it as for the car ahead; the shield keeps clear of it, of
   every candidate's wall and of a chain of virtual cars in the priority lane (:func:`yield_barrier`).
-* The red-light wall (:func:`red_wall_active`): while the ego's light is red (or yellow and it can still stop),
-  virtual stopped vehicles stand on its stop line.
+* The red-light wall (:func:`red_wall_active`, compiled twin :func:`red_wall_active_kernel`): while the ego's
+  light is red (or yellow and it can still stop), virtual stopped vehicles stand on its stop line.
 * Cars that go on against their light (:func:`crossing_on_red`): the shield keeps a standing ego out of their
   path.
 """
@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Mapping
 
+import numba as nb
 import numpy as np
 
 from idc_planning.path import PathArrays
@@ -298,3 +299,22 @@ def red_wall_active(ctx: TaskContext, ego: np.ndarray, light: str) -> bool:
         v = max(float(ego[2]), 0.0)
         return front_gap >= v * v / (2.0 * ctx.settings.yellow_decel_mps2)
     return True  # red, or a value that is no light state
+
+
+#: light state of the ego's signal group -> code the kernels read (anything else: red, 0)
+LIGHT_CODE = {"red": 0, "yellow": 1, "green": 2}
+
+
+@nb.njit(cache=True)
+def red_wall_active_kernel(ego, d_out, stop_line, half_length, yellow_decel, light):
+    """:func:`red_wall_active` compiled, with the light as a code (:data:`LIGHT_CODE`; any
+    other: red)."""
+    front_gap = (ego[0] * d_out[0] + ego[1] * d_out[1]) - stop_line - half_length
+    if front_gap < -0.5:
+        return False
+    if light == 2:
+        return False
+    if light == 1:
+        v = max(ego[2], 0.0)
+        return front_gap >= v * v / (2.0 * yellow_decel)
+    return True  # red, or any other code

@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Literal, Mapping
 
+import numba as nb
 import numpy as np
 
 from idc_planning.path import PathArrays, nearest_in_window
@@ -292,6 +293,29 @@ class VehicleArrays:
         return cls(z, z, z, z, np.zeros(0, dtype=int), z, z, [])
 
 
+#: ``x, y, speed, heading`` (N,) float64 and ``route`` (N,) int64 of the other vehicles (:func:`vehicle_fields`)
+VehicleFields = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def contiguous_f64(a) -> np.ndarray:
+    """``a`` as a C-contiguous float64 array (the compiled kernels' layout)."""
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def vehicle_fields(v: VehicleArrays) -> VehicleFields:
+    """``x, y, speed, heading`` (float64) and ``route`` (int64) of ``v`` as the compiled kernels take them."""
+    route = np.asarray(v.route)
+    if route.dtype.kind == "f":  # a non-finite route index is "unknown" (-1); idc_control.inputs counts it
+        route = np.where(np.isfinite(route), route, -1.0)
+    return (
+        contiguous_f64(v.x),
+        contiguous_f64(v.y),
+        contiguous_f64(v.speed),
+        contiguous_f64(v.heading),
+        np.ascontiguousarray(route, dtype=np.int64),
+    )
+
+
 @dataclass
 class Situation:
     """Batched (or single) situation. Leading dims ``...`` are the batch."""
@@ -367,6 +391,77 @@ def build_situation(
     return Situation(ego, others, ctx.slots.curvature.copy(), pi[0], np.asarray(seg).reshape(())[()])
 
 
+@nb.njit(cache=True)
+def fill_slots(
+    ego,
+    x,
+    y,
+    speed,
+    heading,
+    route,
+    d_in,
+    stop_in,
+    d_out,
+    stop_out,
+    group,
+    count,
+    offset,
+    before_m,
+    after_m,
+    leaders_only,
+    own_route,
+    placeholder,
+    red_rows,
+    red_active,
+    out,
+):
+    """The slots of :func:`build_situation` into ``out`` (M, 4), compiled (the tracker's twin, tested equal).
+
+    Per interested group the vehicles of its route inside the relevant area (``before_m`` upstream of the
+    entry stop line, ``after_m`` past the exit line [m]), nearest to the ego first (ties: input order, as a
+    stable sort), the rest of the group's slots at their ``placeholder`` (M, 4); then the red-light rows
+    (``red_rows``, used while ``red_active``; else their placeholders).
+    """
+    out[:, :] = placeholder
+    n = x.shape[0]
+    n_routes = group.shape[0]
+    n_groups = count.shape[0]
+    cand_group = np.full(n, -1, dtype=np.int64)
+    dist = np.empty(n)
+    ce, se = math.cos(ego[4]), math.sin(ego[4])
+    for i in range(n):
+        r = route[i]
+        if r < 0 or r >= n_routes:
+            continue
+        g = group[r]
+        if g < 0:
+            continue
+        before = x[i] * d_in[r, 0] + y[i] * d_in[r, 1] - stop_in[r]
+        after = x[i] * d_out[r, 0] + y[i] * d_out[r, 1] - stop_out[r]
+        if not (before <= before_m and after <= after_m):
+            continue
+        if leaders_only and r == own_route and not ((x[i] - ego[0]) * ce + (y[i] - ego[1]) * se > 0.0):
+            continue
+        cand_group[i] = g
+        dist[i] = math.hypot(x[i] - ego[0], y[i] - ego[1])
+    for g in range(n_groups):
+        for rank in range(count[g]):  # selection: the nearest not yet taken, the lowest index on ties
+            best = -1
+            for i in range(n):
+                if cand_group[i] == g and (best < 0 or dist[i] < dist[best]):
+                    best = i
+            if best < 0:
+                break
+            cand_group[best] = -1
+            s = offset[g] + rank
+            out[s, 0], out[s, 1], out[s, 2], out[s, 3] = x[best], y[best], speed[best], heading[best]
+    if red_active:
+        m0 = out.shape[0] - red_rows.shape[0]
+        for j in range(red_rows.shape[0]):
+            for f in range(4):
+                out[m0 + j, f] = red_rows[j, f]
+
+
 FOLLOWER_CONE_RAD = math.pi / 4  # nearby_vehicles: heading cone of a follower [rad]
 FOLLOWER_LATERAL_M = 1.5  # nearby_vehicles: lateral reach of a follower from the ego's axis [m]
 
@@ -402,6 +497,29 @@ def nearby_vehicles(
     curv = np.where(known, ctx.route_curvature[np.where(known, route, 0)], 0.0)
     others = np.stack([x[idx], y[idx], np.asarray(vehicles.speed, float)[idx], heading[idx]], -1)
     return others, curv
+
+
+@nb.njit(cache=True)
+def nearby_slots(
+    ego, x, y, speed, heading, route, route_curvature, radius_m, follower_lateral_m, cos_cone, out, curvature, source
+):
+    """:func:`nearby_vehicles` compiled, into ``out`` (>= N, 4) and ``curvature`` (>= N,), the
+    vehicle index of each row into ``source`` (>= N,); returns how many rows it filled."""
+    c, s = math.cos(ego[4]), math.sin(ego[4])
+    n_routes = route_curvature.shape[0]
+    r2 = radius_m * radius_m
+    row = 0
+    for i in range(x.shape[0]):
+        dx, dy = x[i] - ego[0], y[i] - ego[1]
+        behind = dx * c + dy * s < 0.0 and abs(dy * c - dx * s) < follower_lateral_m
+        same_way = math.cos(heading[i] - ego[4]) > cos_cone
+        if dx * dx + dy * dy <= r2 and not (behind and same_way):
+            out[row, 0], out[row, 1], out[row, 2], out[row, 3] = x[i], y[i], speed[i], heading[i]
+            r = route[i]
+            curvature[row] = route_curvature[r] if 0 <= r < n_routes else 0.0
+            source[row] = i
+            row += 1
+    return row
 
 
 def queue_ahead(ctx: TaskContext, ego: np.ndarray, vehicles: VehicleArrays) -> int:

@@ -3,7 +3,7 @@
 :meth:`Tracker.step` is the whole 10 Hz computation on plain numpy inputs; the ROS node only converts
 messages and calls it. Every candidate's observation is the training encoder's
 (:func:`~idc_control.situation.build_situation` + :func:`~idc_control.encoder.encode`), computed in one
-compiled call (:class:`~idc_control.observation_kernels.CandidateObserver`, tested equal), the critic values
+compiled call (:class:`~idc_control.encoder.CandidateObserver`, tested equal), the critic values
 them in one batch, the lowest value wins
 (with a switching hysteresis), the actor acts on it, an optional lateral acceleration governor
 (:mod:`~idc_control.lateral_governor`) may soften the action, and the QP shield makes it safe. The
@@ -26,9 +26,9 @@ from idc_planning.path import Path, PathArrays, stack_paths
 from idc_planning.scenario import wrap_angle
 from idc_planning.settings import from_mapping, setting
 
-from . import observation_kernels as obs_kernels
 from .checkpoint import Policy, checked_policy, read_checkpoint
-from .constraints import ConstraintSettings, RoadBounds
+from .constraints import ConstraintSettings, RoadBounds, first_overlap
+from .encoder import CandidateObserver, advance_segments
 from .inputs import TrackMemory, check_vehicles, clean_lights, read_vehicles
 from .lateral_governor import (
     GovernorSettings,
@@ -39,7 +39,16 @@ from .lateral_governor import (
     speed_ceiling,
 )
 from .shield import SafetyShield, ShieldResult, ShieldSettings, Status
-from .situation import FOLLOWER_CONE_RAD, FOLLOWER_LATERAL_M, EncoderSettings, TaskContext, VehicleArrays
+from .situation import (
+    FOLLOWER_CONE_RAD,
+    FOLLOWER_LATERAL_M,
+    EncoderSettings,
+    TaskContext,
+    VehicleArrays,
+    VehicleFields,
+    nearby_slots,
+    vehicle_fields,
+)
 from .right_of_way import crossing_on_red, yield_barrier
 from .vehicle import ActionScaling
 
@@ -157,7 +166,7 @@ class Tracker:
         )
         self.paths: list[Path] = []
         self.arrays: PathArrays | None = None
-        self.observer: obs_kernels.CandidateObserver | None = None
+        self.observer: CandidateObserver | None = None
         self.segments: np.ndarray | None = None
         self.ceilings: list[np.ndarray] = []
         self.curvatures: list[np.ndarray] = []
@@ -182,7 +191,7 @@ class Tracker:
         """New candidate paths (e.g. from ``/idc/candidate_paths``); resets the path selection."""
         self.paths = list(paths)
         self.arrays = stack_paths(self.paths) if self.paths else None
-        self.observer = obs_kernels.CandidateObserver(self.ctx, self.arrays) if self.arrays is not None else None
+        self.observer = CandidateObserver(self.ctx, self.arrays) if self.arrays is not None else None
         governor = self.settings.governor
         on = governor.enabled_for(self.ctx.task)
         self.ceilings = [speed_ceiling(p, governor) for p in self.paths] if on else []
@@ -235,7 +244,7 @@ class Tracker:
         return None
 
     def _shield_vehicles(
-        self, ego: np.ndarray, fields: obs_kernels.VehicleFields, lights: Mapping[str, str]
+        self, ego: np.ndarray, fields: VehicleFields, lights: Mapping[str, str]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Slots (M, 4), curvatures (M,) [1/m] and crossing-on-red flags (M,) (:func:`crossing_on_red`) of what
         the shield checks: the red-light virtual vehicles and either every nearby real vehicle
@@ -249,7 +258,7 @@ class Tracker:
             n_red = obs.slots.shape[0] - n
             others, curv = np.empty((len(fields[0]) + n_red, 4)), np.empty(len(fields[0]) + n_red)
             source = np.empty(len(fields[0]), dtype=np.int64)
-            m = obs_kernels.nearby_slots(
+            m = nearby_slots(
                 ego,
                 *fields,
                 self.ctx.route_curvature,
@@ -277,7 +286,7 @@ class Tracker:
             )
         return others, curv, on_red
 
-    def _current_observer(self) -> obs_kernels.CandidateObserver:
+    def _current_observer(self) -> CandidateObserver:
         """The observer of the current candidates (there is one from a :meth:`set_candidates` with paths)."""
         if self.observer is None:
             raise RuntimeError("no candidate paths: the tracker observes after set_candidates with paths")
@@ -291,9 +300,7 @@ class Tracker:
         if self.segments is None:
             self.segments = np.array([int(p.nearest_segment(ego_xy[None])[0]) for p in self.paths], dtype=np.int64)
         else:  # advance_segment(..., iterations=2, max_step=400) of every path, compiled
-            obs_kernels.advance_segments(
-                float(ego_xy[0]), float(ego_xy[1]), self.segments, self._current_observer().table, 2, 400
-            )
+            advance_segments(float(ego_xy[0]), float(ego_xy[1]), self.segments, self._current_observer().table, 2, 400)
         return self.segments
 
     def _path_errors(self, obs: np.ndarray, j: int) -> tuple[float, float]:
@@ -364,9 +371,9 @@ class Tracker:
             ),
             events,
         )
-        fields = obs_kernels.vehicle_fields(vehicles)
+        fields = vehicle_fields(vehicles)
         c = self.settings.constraints
-        hit = obs_kernels.first_overlap(ego, fields[0], fields[1], fields[3], c.circle_offset_m, c.collision_distance_m)
+        hit = first_overlap(ego, fields[0], fields[1], fields[3], c.circle_offset_m, c.collision_distance_m)
         if hit >= 0:
             events["overlap"] = 1
             who = vehicles.ids[hit] if len(vehicles.ids) else f"#{hit}"

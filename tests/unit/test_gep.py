@@ -295,7 +295,7 @@ def test_checkpoint_round_trip_and_refusal(scenario, tmp_path):
 def test_tracker_shield_keeps_clear_of_the_yield_wall(scenario, tmp_path):
     """A left-turn tracker trained with walls, waiting before the oncoming lane with a car coming: the wall is
     one of the vehicles its shield checks; with the oncoming car gone, it is not."""
-    from idc_control import observation_kernels as ok
+    from idc_control.situation import vehicle_fields
     from idc_control.situation import VehicleArrays
     from idc_control.right_of_way import yield_zones
     from idc_control.tracker import load_tracker
@@ -320,10 +320,10 @@ def test_tracker_shield_keeps_clear_of_the_yield_wall(scenario, tmp_path):
     )
     lights = {"ns": "green"}
     tracker.step(ego, oncoming, lights)
-    others, _, _ = tracker._shield_vehicles(ego, ok.vehicle_fields(oncoming), lights)
+    others, _, _ = tracker._shield_vehicles(ego, vehicle_fields(oncoming), lights)
     assert np.all(np.isclose(others, z.wall), axis=-1).any()
     tracker.step(ego, VehicleArrays.empty(), lights)
-    others, _, _ = tracker._shield_vehicles(ego, ok.vehicle_fields(VehicleArrays.empty()), lights)
+    others, _, _ = tracker._shield_vehicles(ego, vehicle_fields(VehicleArrays.empty()), lights)
     assert not np.all(np.isclose(others, z.wall), axis=-1).any()
 
 

@@ -5,9 +5,11 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from idc_control.inputs import TrackMemory, check_vehicles, clean_lights, clean_vehicles
-from idc_control.situation import VehicleArrays
+from idc_control.inputs import TrackMemory, all_valid, check_vehicles, clean_lights, clean_vehicles
+from idc_control.situation import VehicleArrays, vehicle_fields
 from idc_control.tracker import load_tracker, load_tracker_settings
 from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
@@ -219,3 +221,17 @@ def test_a_moving_track_with_a_nan_speed_gets_the_speed_of_its_motion():
     # without the last cycle: standing, the ego's heading
     out = clean_vehicles(now, 0.3, 2000.0, 4, {})
     assert out.speed.tolist() == [0.0, 0.0, 0.0] and out.heading[1] == 0.3
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([0.0, 1e4, -3e3, math.nan, math.inf, 5.0]), st.integers(0, 3)), max_size=6))
+def test_compiled_validity_check_agrees_with_the_input_rules(bad):
+    """The allocation-free fast path says "valid" exactly when no input rule of idc_control.inputs applies."""
+    n = 6
+    f = [np.full(n, 1.0) for _ in range(4)]  # x, y, speed, heading
+    for value, field in bad:
+        f[field][len(bad) % n] = value
+    v = VehicleArrays(f[0], f[1], f[3], f[2], np.zeros(n, dtype=np.int64))
+    counts: dict = {}
+    clean_vehicles(v, 0.0, 2000.0, 4, counts)
+    assert all_valid(*vehicle_fields(v), 4, 2000.0) == (not counts)

@@ -5,19 +5,35 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from idc_control.situation import EncoderSettings, TaskContext, VehicleArrays, build_situation, queue_ahead
+from idc_control.situation import (
+    FOLLOWER_CONE_RAD,
+    FOLLOWER_LATERAL_M,
+    EncoderSettings,
+    TaskContext,
+    VehicleArrays,
+    build_situation,
+    nearby_slots,
+    nearby_vehicles,
+    queue_ahead,
+    vehicle_fields,
+)
 from idc_control.right_of_way import yield_zones
 from idc_control.encoder import encode
 from idc_planning.path import stack_paths
 from idc_planning.planner import pregenerated_paths
 from idc_planning.resources import resolve_config
 from idc_planning.scenario import load_scenario
+from traffic_strategies import ego_st, vehicle_arrays, vehicle_st
+
+SC = load_scenario(resolve_config("crossroad"))
 
 
 @pytest.fixture(scope="module")
 def crossroad():
-    return load_scenario(resolve_config("crossroad"))
+    return SC
 
 
 def _ctx(sc, task="left"):
@@ -461,3 +477,27 @@ def test_nearest_candidate_from_the_caller_s_segments_agrees_with_the_search(cro
             ]
         )
         assert nearest_candidate(ego, arrays, segs) == nearest_candidate(ego, arrays)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(ego_st, st.lists(vehicle_st, max_size=40), st.floats(5.0, 60.0))
+def test_compiled_shield_selection_equals_nearby_vehicles(ego, rows, radius):
+    ctx = TaskContext(SC, "left", EncoderSettings())
+    ego, v = np.array(ego), vehicle_arrays(rows)
+    want, want_curv = nearby_vehicles(ctx, ego, v, radius)
+    out, curv, src = np.empty((len(v), 4)), np.empty(len(v)), np.empty(len(v), dtype=np.int64)
+    m = nearby_slots(
+        ego,
+        *vehicle_fields(v),
+        ctx.route_curvature,
+        radius,
+        FOLLOWER_LATERAL_M,
+        math.cos(FOLLOWER_CONE_RAD),
+        out,
+        curv,
+        src,
+    )
+    np.testing.assert_array_equal(out[:m], want)
+    fields = vehicle_fields(v)
+    np.testing.assert_array_equal(np.stack([fields[0], fields[1], fields[2], fields[3]], -1)[src[:m]], want)
+    np.testing.assert_array_equal(curv[:m], want_curv)
