@@ -183,17 +183,19 @@ def travelled(v: np.ndarray, s0: float = 0.0) -> np.ndarray:
 
 def on_path(path: Path, s: np.ndarray, v: np.ndarray, lateral: np.ndarray | float = 0.0) -> np.ndarray:
     """States (..., 4) ``[x, y, v, phi]`` at arc lengths ``s`` of ``path`` (clamped to it), shifted ``lateral``
-    [m] to the left of it; the heading turns with the lateral motion (d lateral / d s)."""
+    [m] to the left of it, ``v`` [m/s] the speed along the path; where the lateral offset changes, the heading
+    turns with the lateral motion (d lateral / d s) and the speed is the motion's (the lateral part with it)."""
     xy, heading, _ = path.at_arc_length(s)
     lateral = np.broadcast_to(np.asarray(lateral, float), np.shape(s))
     normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
     xy = xy + lateral[..., None] * normal
+    v = np.asarray(v, float) * np.ones_like(heading)
     if np.ndim(s) and np.shape(s)[-1] > 1 and np.any(lateral != 0.0):
         ds = np.maximum(np.gradient(s, axis=-1), 1e-6)
-        heading = heading + np.arctan2(np.gradient(lateral, axis=-1), ds)
-    return np.concatenate(
-        [xy, np.asarray(v, float)[..., None] * np.ones_like(heading)[..., None], heading[..., None]], -1
-    )
+        slope = np.gradient(lateral, axis=-1) / ds
+        heading = heading + np.arctan(slope)
+        v = v * np.hypot(1.0, slope)  # the speed of the motion, the lateral part with it
+    return np.concatenate([xy, v[..., None], heading[..., None]], -1)
 
 
 def on_line(origin: np.ndarray, direction: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -376,17 +378,29 @@ def ccrb_cases(task: str, geo: TaskGeometry, grid: SuiteGrid, length_m: float = 
     return out
 
 
-def cutin_cases(task: str, geo: TaskGeometry, grid: SuiteGrid, length_m: float = 4.8) -> list[Case]:
+def lane_change_duration_s(speed_mps: float, offset_m: float, min_duration_s: float, min_radius_m: float) -> float:
+    """How long [s] a lane change of ``offset_m`` (a smooth step of the lateral offset) takes at ``speed_mps``
+    at the least: ``min_duration_s``, and long enough that its sharpest curvature (``6 * offset / L^2`` at
+    the ends, ``L`` the distance driven) stays within a turning circle of ``min_radius_m``."""
+    return max(min_duration_s, math.sqrt(6.0 * abs(offset_m) * min_radius_m) / max(speed_mps, 1e-6))
+
+
+def cutin_cases(
+    task: str, geo: TaskGeometry, grid: SuiteGrid, min_radius_m: float, length_m: float = 4.8
+) -> list[Case]:
     """A car in the adjacent entry lane, ``gap`` ahead of the ego, changing into the ego's lane (a smooth step
-    of its lateral offset over ``cutin_duration_s``) and then driving on along path 0 at constant speed."""
+    of its lateral offset, from ``cutin_start_s``, over :func:`lane_change_duration_s`: a slow car takes
+    longer, as its turning circle ``min_radius_m`` [m] demands) and then driving on along path 0 at
+    constant speed; its speed is that of its motion (:func:`on_path`)."""
     out = []
     s0 = grid.follow_start_s_m
     t = np.arange(grid.steps + 1) * DT
-    x = np.clip((t - grid.cutin_start_s) / grid.cutin_duration_s, 0.0, 1.0)
-    lateral = geo.neighbour_offset_m * (1.0 - x * x * (3.0 - 2.0 * x))
     for v0 in (v for v in grid.ego_speeds_mps if v > 0.0):
         for dv in grid.cutin_speed_deltas_mps:
             v_c = max(v0 + dv, 1.0)
+            duration = lane_change_duration_s(v_c, geo.neighbour_offset_m, grid.cutin_duration_s, min_radius_m)
+            x = np.clip((t - grid.cutin_start_s) / duration, 0.0, 1.0)
+            lateral = geo.neighbour_offset_m * (1.0 - x * x * (3.0 - 2.0 * x))
             for gap in grid.cutin_gaps_m:
                 v = speed_profile(v_c, grid.steps)
                 states = on_path(geo.path, travelled(v, s0 + length_m + gap), v, lateral)
@@ -400,7 +414,7 @@ def cutin_cases(task: str, geo: TaskGeometry, grid: SuiteGrid, length_m: float =
                     Threat(states, geo.route, False),
                     {"speed_delta_mps": dv, "gap_m": gap},
                 )
-                out.append(replace(c, meta={"onset_s": grid.cutin_start_s}))
+                out.append(replace(c, meta={"onset_s": grid.cutin_start_s, "lane_change_s": round(duration, 3)}))
     return out
 
 
@@ -521,7 +535,7 @@ def suite_cases(
         ccrs_cases(task, geo, grid)
         + ccrm_cases(task, geo, grid)
         + ccrb_cases(task, geo, grid)
-        + cutin_cases(task, geo, grid)
+        + cutin_cases(task, geo, grid, ctx.vehicle.wheelbase / math.tan(ctx.vehicle.delta_max))
         + ccftap_cases(ctx, geo, grid)
         + crossing_cases(ctx, geo, grid)
     )

@@ -294,3 +294,24 @@ def test_a_left_turner_held_by_the_yield_wall_is_not_steered_around_it_into_the_
     rec = run_case(ScriptedEnv(controller.ctx, pregenerated_paths(scenario, "left")), controller, case)
     assert not rec["collision"], rec
     assert rec["min_circle_distance_m"] >= 2.5
+
+
+def test_a_cut_in_is_a_motion_a_car_can_drive(left):
+    """The cut-in's threat reports the speed of its motion (the lateral part with it), and a slow car's lane
+    change is as long as its turning circle demands: no car at 1 m/s moves 3.5 m sideways in 2 s."""
+    ctx, paths, geo = left
+    p = ctx.vehicle
+    r_min = p.wheelbase / np.tan(p.delta_max)
+    cuts = [c for c in suite_cases(ctx, paths, families=("cut-in",))]
+    assert cuts
+    for c in cuts:
+        xy, v, phi = c.threat.states[:, :2], c.threat.states[:, 2], c.threat.states[:, 3]
+        motion = np.hypot(*np.diff(xy, axis=0).T) / DT
+        n = int(np.argmax(motion < 0.5)) if np.any(motion < 0.5) else len(motion)  # it reached the path's end
+        n -= 2  # ... and the steps into it
+        mid = 0.5 * (motion[: n - 1] + motion[1:n])
+        np.testing.assert_allclose(v[1:n], mid, rtol=0.02, atol=0.02, err_msg=c.name)
+        turn = np.abs(np.diff(np.unwrap(phi)))[:n] / (motion[:n] * DT)  # curvature of the motion [1/m]
+        assert turn.max() <= 1.05 / r_min, (c.name, 1.0 / turn.max())
+    slow = min(cuts, key=lambda c: c.threat.states[0, 2])
+    assert slow.meta["lane_change_s"] > 2.0 * min(c.meta["lane_change_s"] for c in cuts)
