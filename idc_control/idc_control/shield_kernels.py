@@ -112,6 +112,9 @@ CROSSING_COS = -0.1  # cos of the largest heading difference of a car that cross
 #: ... for a car that no yield wall gives way to: only a car within about 30 degrees of head-on counts as
 #: oncoming (it keeps to its own lane); one that comes in from the side (a red-light runner) is checked
 SIDE_CROSSING_COS = -0.87
+#: a car that drives on counts as beside the ego, not behind it, up to this far behind its centre [m] (a car
+#: length): one alongside that merges into the ego's path meets the ego's side when the ego stops
+ALONGSIDE_M = 4.8
 
 
 @nb.njit(cache=True)
@@ -249,7 +252,9 @@ def stopping_tail_safe(
     speed, turning in the junction) from now, step ``n_end`` being the horizon's end; every moving vehicle ahead
     that does not come towards the ego (the cosine of its heading difference to the ego's above
     ``cos_crossing[m]`` (M,), at any lateral offset: a car merging into or crossing its path, not oncoming
-    traffic, :data:`CROSSING_COS` or :data:`SIDE_CROSSING_COS`) must not come closer than ``limit`` under it either,
+    traffic, :data:`CROSSING_COS` or :data:`SIDE_CROSSING_COS`; and, if flagged in ``after_stop``, behind the ego
+    too: a car that goes on against its light does not keep a follower's distance from an ego that merged ahead
+    of it) must not come closer than ``limit`` under it either,
     over the steps ``others_on`` covers until the ego stands (a car that drives on into a standing ego is not checked
     after that: the condition is about the ego's own stop, and checking it would stop the ego for every car
     that will cross its path), except a car flagged in ``after_stop`` (M,) (one that goes on against its red
@@ -280,7 +285,8 @@ def stopping_tail_safe(
             any_leader = True
         if k_on > 0 and others_now[m, 2] >= standing_mps:
             ex, ey = others_on[n_end, m, 0] - x_end[0], others_on[n_end, m, 1] - x_end[1]
-            if c0 * ex + s0 * ey > 0.0 and math.cos(others_on[n_end, m, 3] - x_end[4]) > cos_crossing[m]:
+            ahead = c0 * ex + s0 * ey > -ALONGSIDE_M
+            if (ahead or after_stop[m]) and math.cos(others_on[n_end, m, 3] - x_end[4]) > cos_crossing[m]:
                 driving_on[m] = True
                 any_leader = True
     after = np.zeros(m_count, dtype=np.bool_)

@@ -340,6 +340,20 @@ def test_a_standing_ego_stays_out_of_the_path_of_a_car_that_goes_on_against_its_
         SHIELD.solve(x0, u, pred, after_stop=np.array([True, False]))
 
 
+def test_the_ego_does_not_merge_ahead_of_a_car_that_goes_on_against_its_red_light():
+    """The ego turns into a lane (y = 4, heading east) across which it would, after 1 s at full throttle and
+    braking, stand; a car 20 m back in that lane comes on at 8 m/s against its light. At the horizon's end the
+    car is behind the ego (the ego merged ahead of it), so the condition took it for a follower and passed;
+    flagged by ``after_stop``, it is checked wherever it is: the shield brakes before the lane."""
+    x0 = np.array([0.0, -6.0, 5.0, 0.0, math.pi / 4, 0.0])
+    runner = np.array([[-20.0, 4.0, 8.0, 0.0]])
+    pred = SHIELD.predict_others(runner, np.zeros(1), SC, SHIELD.prediction_steps)
+    u = np.array([0.0, 1.5])
+    assert SHIELD.solve(x0, u, pred).status == "pass"  # unflagged: the car behind keeps its distance
+    r = SHIELD.solve(x0, u, pred, after_stop=np.array([True]))
+    assert r.status != "pass" and r.u[1] < 0.0, r
+
+
 def test_stopping_condition_checks_the_stop_along_the_path_not_a_swerve():
     # with the wheels turned hard left, braking from 9 m/s would curve away from the car standing ahead; the
     # controlled stop follows the lane (delta_stop 0), and that stop must be possible: the shield brakes
