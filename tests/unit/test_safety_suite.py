@@ -296,6 +296,24 @@ def test_a_left_turner_held_by_the_yield_wall_is_not_steered_around_it_into_the_
     assert rec["min_circle_distance_m"] >= 2.5
 
 
+def test_the_ego_does_not_drive_alongside_a_car_that_merges_into_its_lane():
+    """Cut-in: a car at 1 m/s, 6 m ahead in the next lane, changes into the ego's lane over 12 s; the ego at
+    2 m/s. Beside the car at the horizon's end, the car was taken for a follower, the ego drew level with it and
+    was hit on its side; it must stay behind it."""
+    from idc_training.evaluate import make_controller
+    from idc_training.safety import ScriptedEnv, build_cases, default_tracker_params, run_case
+    from idc_training.safety_cases import SuiteGrid
+
+    grid = replace(SuiteGrid(), ego_speeds_mps=(2.0,), cutin_speed_deltas_mps=(-2.0,), cutin_gaps_m=(6.0,))
+    cases, _ = build_cases(SCENARIO, ["left"], grid, families=("cut-in",))
+    case = next(c for c in cases if c.degradation == "none")
+    scenario = load_scenario(resolve_config(SCENARIO))
+    controller = make_controller("idc", scenario, "left", None, default_tracker_params())
+    assert case.meta["lane_change_s"] > 10.0
+    rec = run_case(ScriptedEnv(controller.ctx, pregenerated_paths(scenario, "left")), controller, case)
+    assert not rec["collision"], rec
+
+
 def test_a_cut_in_is_a_motion_a_car_can_drive(left):
     """The cut-in's threat reports the speed of its motion (the lateral part with it), and a slow car's lane
     change is as long as its turning circle demands: no car at 1 m/s moves 3.5 m sideways in 2 s."""
