@@ -252,9 +252,9 @@ def stopping_tail_safe(
     speed, turning in the junction) from now, step ``n_end`` being the horizon's end; every moving vehicle ahead
     that does not come towards the ego (the cosine of its heading difference to the ego's above
     ``cos_crossing[m]`` (M,), at any lateral offset: a car merging into or crossing its path, not oncoming
-    traffic, :data:`CROSSING_COS` or :data:`SIDE_CROSSING_COS`; and, if flagged in ``after_stop``, behind the ego
-    too: a car that goes on against its light does not keep a follower's distance from an ego that merged ahead
-    of it) must not come closer than ``limit`` under it either,
+    traffic, :data:`CROSSING_COS` or :data:`SIDE_CROSSING_COS`; ahead or beside the ego, up to
+    :data:`ALONGSIDE_M` behind its centre: one alongside that merges into its path meets its side) must not come
+    closer than ``limit`` under it either,
     over the steps ``others_on`` covers until the ego stands (a car that drives on into a standing ego is not checked
     after that: the condition is about the ego's own stop, and checking it would stop the ego for every car
     that will cross its path), except a car flagged in ``after_stop`` (M,) (one that goes on against its red
@@ -286,7 +286,7 @@ def stopping_tail_safe(
         if k_on > 0 and others_now[m, 2] >= standing_mps:
             ex, ey = others_on[n_end, m, 0] - x_end[0], others_on[n_end, m, 1] - x_end[1]
             ahead = c0 * ex + s0 * ey > -ALONGSIDE_M
-            if (ahead or after_stop[m]) and math.cos(others_on[n_end, m, 3] - x_end[4]) > cos_crossing[m]:
+            if ahead and math.cos(others_on[n_end, m, 3] - x_end[4]) > cos_crossing[m]:
                 driving_on[m] = True
                 any_leader = True
     after = np.zeros(m_count, dtype=np.bool_)

@@ -340,18 +340,20 @@ def test_a_standing_ego_stays_out_of_the_path_of_a_car_that_goes_on_against_its_
         SHIELD.solve(x0, u, pred, after_stop=np.array([True, False]))
 
 
-def test_the_ego_does_not_merge_ahead_of_a_car_that_goes_on_against_its_red_light():
-    """The ego turns into a lane (y = 4, heading east) across which it would, after 1 s at full throttle and
-    braking, stand; a car 20 m back in that lane comes on at 8 m/s against its light. At the horizon's end the
-    car is behind the ego (the ego merged ahead of it), so the condition took it for a follower and passed;
-    flagged by ``after_stop``, it is checked wherever it is: the shield brakes before the lane."""
-    x0 = np.array([0.0, -6.0, 5.0, 0.0, math.pi / 4, 0.0])
-    runner = np.array([[-20.0, 4.0, 8.0, 0.0]])
-    pred = SHIELD.predict_others(runner, np.zeros(1), SC, SHIELD.prediction_steps)
-    u = np.array([0.0, 1.5])
-    assert SHIELD.solve(x0, u, pred).status == "pass"  # unflagged: the car behind keeps its distance
-    r = SHIELD.solve(x0, u, pred, after_stop=np.array([True]))
+def test_stopping_condition_covers_a_car_alongside_that_merges_into_the_ego_lane():
+    """A car 4 m ahead (centres) in the next lane at 1 m/s, turned 16 degrees into the ego's lane; the ego at
+    5 m/s asks for full throttle. After the horizon the ego is beside the car, its centre ahead of the car's:
+    taken for a follower, the car was not checked, and the ego that stops there has the car in its side. Beside
+    the ego (up to ``ALONGSIDE_M`` behind its centre) it is checked: the shield brakes behind it."""
+    x0 = np.array([1.875, -60.0, 5.0, 0.0, math.pi / 2, 0.0])
+    car = np.array([[5.625, -56.0, 1.0, math.pi / 2 + math.radians(16.0)]])
+    pred = SHIELD.predict_others(car, np.zeros(1), SC, SHIELD.prediction_steps)
+    r = SHIELD.solve(x0, np.array([0.0, 1.5]), pred)
     assert r.status != "pass" and r.u[1] < 0.0, r
+    # the same car driving straight on in its own lane is no threat
+    along = np.array([[5.625, -56.0, 1.0, math.pi / 2]])
+    r = SHIELD.solve(x0, np.array([0.0, 1.5]), SHIELD.predict_others(along, np.zeros(1), SC, SHIELD.prediction_steps))
+    assert r.status == "pass", r
 
 
 def test_stopping_condition_checks_the_stop_along_the_path_not_a_swerve():
