@@ -260,11 +260,15 @@ def test_second_process_cannot_engage_nor_drive_with_1970_commands(rig):
         assert _wait_for(lambda: rig.engage_states[-1]["state"] == "ENGAGED", 10.0), rig.engage_states[-1]
         assert _wait_for(lambda: rig.count("gate.stale_stamp") > 5, 10.0), rig.diags[-1:]
         assert _wait_for(lambda: "1970" in (rig.bridge.gate.last_refusal or ""), 10.0), rig.bridge.gate.last_refusal
-        # the gate brakes ("no command since engage") or, where the engagement has dropped again, is off: either
-        # way no 1970 command reaches the car
+        # the gate brakes ("no command since engage"; on a loaded machine the rig's /clock may also stall and jump,
+        # a time fault that stops the gate too) or, where the engagement has dropped again, is off: either way
+        # no 1970 command reaches the car
         gate = rig.bridge.gate
         assert _wait_for(lambda: gate.last.brake_request or not gate.last.enable, 10.0), gate.last
-        assert gate.last.reason in ("no command since engage", "disengaged") or not gate.last.enable, gate.last
+        assert gate.last.state in ("STOPPING", "DISENGAGED"), gate.last
+        assert gate.last.reason in ("no command since engage", "disengaged") or gate.last.reason.startswith(
+            "node clock"
+        ), gate.last
         assert rig.car.state()[2] < 0.02 and abs(rig.car.car.delta) < 1e-9  # it never moved, never steered
     finally:
         rig.car.set_driver_engage(False)
