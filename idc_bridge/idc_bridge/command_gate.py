@@ -14,6 +14,8 @@ Inputs are checked, and every refusal is counted by kind in ``refused`` (``last_
 
 * ``engaged`` must be a ``bool`` (numpy's included): anything else (the string ``"false"``, 1, None) is
   refused and counts as NOT engaged;
+* ``now``, ``clock``, the command, its ``stamp`` and the measured angle must be real numbers: anything else (the
+  string ``"12.5"``, a bool, a list) counts as non-finite, never as the number it spells;
 * a command's ``stamp`` (its header stamp [s], when given) is compared with the clock it refers to (``clock``
   when given, else ``now``): older than ``max_command_age_s`` or ahead by more than ``max_command_lead_s``,
   or non-finite, and the command is refused (dropped: the command timeout then stops the car);
@@ -42,6 +44,7 @@ import math
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
+from numbers import Real
 
 import numpy as np
 
@@ -102,8 +105,10 @@ class GateOutput:
 
 
 def _finite(*v) -> bool:
+    """Whether every value is a finite real number: a string such as ``"12.5"`` or a bool is not one (they are
+    malformed input, never read as numbers)."""
     try:
-        return all(math.isfinite(float(x)) for x in v)
+        return all(isinstance(x, Real) and not isinstance(x, (bool, np.bool_)) and math.isfinite(x) for x in v)
     except (TypeError, ValueError, OverflowError):
         return False
 

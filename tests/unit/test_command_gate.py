@@ -346,3 +346,22 @@ def test_clock_pair_keeps_the_tightest_of_its_tries():
     steady = iter([0.0, 1.0, 2.0, 2.2, 3.0, 3.5]).__next__
     node = iter([5.0, 6.0, 7.0]).__next__
     assert read_clock_pair(steady, node, max_spread_s=0.01, tries=3) == (pytest.approx(2.1), 6.0)
+
+
+def test_numbers_spelled_as_strings_are_malformed_not_numbers():
+    """A ``now`` of "12.5" read as 12.5 s was a 16 s jump of the gate's clock; a command ("0.1", "1.0") was
+    followed. Neither is a number: the clock is broken (the gate stops, braking at its fault step) and the
+    command non-finite (the gate stops)."""
+    g = engaged_gate()
+    out, t = run(g, DT, 0.5, (0.0, 1.0))
+    assert out[-1].state == "ENGAGED"
+    o = g.update("12.5", (0.0, 1.0), True)
+    assert o.state == "STOPPING" and "non-finite clock" in o.reason and o.a >= out[-1].a - S.max_jerk_mps3 * 0.1
+    g2 = engaged_gate()
+    out, t = run(g2, DT, 0.5, (0.0, 1.0))
+    o = g2.update(t, ("0.1", "1.0"), True)
+    assert o.state == "STOPPING" and "non-finite command" in o.reason
+    for bad in (True, [1.0], None, "nan"):
+        g3 = engaged_gate()
+        out, t = run(g3, DT, 0.5, (0.0, 1.0))
+        assert g3.update(t, (bad, 1.0), True).state == "STOPPING", bad
