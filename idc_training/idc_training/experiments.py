@@ -789,7 +789,9 @@ def run_exp3(args: argparse.Namespace) -> dict:
     env = EnvSettings(warm_up_s=args.warm_up, max_episode_steps=args.max_steps, flow_scale=args.flow_scale)
     settings = replace(MultiEgoSettings(), env=env, plot_episode=args.plot_episode)
     egos = list(parse_names(args.egos, "--egos")) if args.egos else None
-    return run_multi_ego(args.scenario, egos, args.episodes, args.seed, Path(args.out), settings)
+    return run_multi_ego(
+        args.scenario, egos, args.episodes, args.seed, Path(args.out), settings, tracker_params=args.tracker_params
+    )
 
 
 def add_exp3_arguments(p: argparse.ArgumentParser) -> None:
@@ -812,6 +814,11 @@ def add_exp3_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--flow-scale", type=float, default=1.0, help="factor on the scenario's flows")
     p.add_argument("--plot-episode", type=int, default=0, help="episode drawn to trajectories.png")
+    p.add_argument(
+        "--tracker-params",
+        default=None,
+        help="tracker parameter file (e.g. config/tracker.yaml) every ego's tracker uses (default: built-in)",
+    )
     p.add_argument("--scenario", default=DEFAULT_SCENARIO)
     p.add_argument("--out", required=True, help="output folder")
 

@@ -73,7 +73,7 @@ from idc_bridge.episode_log import EpisodeLog
 from idc_bridge.sumo_sim import SumoSim, light_names
 from idc_control.constraints import ConstraintSettings, overlapping
 from idc_control.situation import VehicleArrays
-from idc_control.tracker import Tracker, load_tracker
+from idc_control.tracker import Tracker, TrackerSettings, load_tracker, load_tracker_settings
 from idc_control.vehicle import ego_step
 from idc_planning.scenario import Scenario, wrap_angle
 from idc_planning.settings import setting
@@ -406,9 +406,15 @@ def _trained_arm(scenario: Scenario, task: str) -> str:
 
 
 def make_egos(
-    scenario: Scenario, specs: Sequence[EgoSpec], sim: SumoSim, settings: MultiEgoSettings, seed: int
+    scenario: Scenario,
+    specs: Sequence[EgoSpec],
+    sim: SumoSim,
+    settings: MultiEgoSettings,
+    seed: int,
+    tracker_settings: TrackerSettings = TrackerSettings(),
 ) -> list[_Ego]:
-    """Tracker, task frame and environment (sharing ``sim``) per ego; refuses a rotation that is not a symmetry."""
+    """Tracker (with ``tracker_settings``), task frame and environment (sharing ``sim``) per ego; refuses a
+    rotation that is not a symmetry."""
     from idc_control.checkpoint import shipped_model
     from idc_planning.planner import pregenerated_paths
 
@@ -417,7 +423,7 @@ def make_egos(
         trained = _trained_arm(scenario, sp.task)
         frame = TaskFrame(scenario, trained, sp.arm or trained)
         ckpt = sp.checkpoint or str(shipped_model(sp.task))
-        tracker = load_tracker(ckpt, scenario, sp.task)
+        tracker = load_tracker(ckpt, scenario, sp.task, tracker_settings)
         view = EgoView(sim, frame, "ego_" + label.replace(".", "_").replace("#", "_"))
         env = SamplingEnv(
             tracker.ctx,
@@ -562,10 +568,13 @@ def run_multi_ego(
     settings: MultiEgoSettings = MultiEgoSettings(),
     cache_dir: str | Path | None = None,
     progress: bool = True,
+    tracker_params: str | Path | None = None,
 ) -> dict:
     """Exp. 3: ``episodes`` episodes of all egos at once in one SUMO (libsumo: one per process).
 
     ``tasks_or_egos``: ``'<arm>.<task>'`` strings, tasks, or :class:`EgoSpec`; None: ``settings.egos``.
+    ``tracker_params``: a tracker parameter file (``config/tracker.yaml``) every ego's tracker uses (None: the
+    built-in settings, as ``evaluate``).
     Writes ``out_dir/summary.json`` (:func:`aggregate_multi` + the set-up), ``out_dir/episodes.jsonl`` and
     ``out_dir/trajectories.png`` (episode ``settings.plot_episode``); returns the summary.
     """
@@ -580,12 +589,13 @@ def run_multi_ego(
         raise ValueError(f"need at least one ego and one episode, got {len(specs)} and {episodes}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    tracker_settings = load_tracker_settings(tracker_params) if tracker_params else TrackerSettings()
     t0 = time.perf_counter()
     sim = SumoSim(scenario, seed=seed, cache_dir=cache_dir, flow_scale=settings.env.flow_scale)
     records: list[dict] = []
     plotted = min(settings.plot_episode, episodes - 1)
     try:
-        egos = make_egos(scenario, specs, sim, settings, seed)
+        egos = make_egos(scenario, specs, sim, settings, seed, tracker_settings)
         sim.warm_up(settings.env.warm_up_s)
         for ep in range(episodes):
             recs = run_episode_multi(egos, ep)
@@ -611,6 +621,7 @@ def run_multi_ego(
             "rotation_deg": {e.label: 90 * e.frame.k for e in egos},
             "checkpoints": {e.label: e.spec.checkpoint or f"config/models/{e.spec.task}.pt" for e in egos},
             "settings": to_mapping(settings),
+            "tracker_params": None if tracker_params is None else str(tracker_params),
             "sumo_events": sumo_events,
             "plot": str(plot),
             "plotted_episode": plotted,

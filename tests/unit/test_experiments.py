@@ -257,3 +257,20 @@ def test_argument_parsing():
         parse_names("left,up", "--tasks", ("left", "straight", "right"))
     with pytest.raises(ValueError, match="repeated"):
         parse_names("idc,idc", "--controllers")
+
+
+def test_exp3_reads_its_tracker_parameters_and_refuses_a_bad_key_before_sumo_starts(tmp_path):
+    """``experiment exp3 --tracker-params F``: the egos' trackers use F (as ``evaluate``'s); a bad key in F is
+    refused by name before any SUMO runs (nothing is written)."""
+    import argparse
+
+    from idc_training.experiments import add_exp3_arguments, run_exp3
+
+    p = argparse.ArgumentParser()
+    add_exp3_arguments(p)
+    bad = tmp_path / "tracker.yaml"
+    bad.write_text("/**:\n  ros__parameters:\n    shield:\n      stepz: 3\n")
+    args = p.parse_args(["--episodes", "1", "--tracker-params", str(bad), "--out", str(tmp_path / "x3")])
+    with pytest.raises(ValueError, match="shield.stepz: unknown key"):
+        run_exp3(args)
+    assert not (tmp_path / "x3" / "summary.json").exists()
