@@ -49,7 +49,7 @@
       lateral_accel_mps2: 2.0      # curve speed <= sqrt(this / curvature), v^2 tan(delta) / L <= this [m/s^2]; 0 = off
       decel_mps2: 2.0              # the curve limit is approached braking at most this hard [m/s^2]
       preview_s: 1.0               # the limit is read this far ahead (at the present speed) [s]
-      tasks: [straight, right]     # tasks whose policy was validated with the governor (left: docs/models/left.md)
+      tasks: [left, straight, right]  # tasks whose policy was validated with the governor (docs/models/)
     constraints:
       circle_offset_m: 1.4
       veh_safe_distance_m: 3.5

@@ -9,8 +9,8 @@ chosen path (braked into at ``decel_mps2``), and otherwise leaves the actor's co
 traffic, and the safety shield after it, are untouched. The steering is held to the steady-state kinematic
 bound v^2 tan(delta) / L <= a_lat, but never below what it takes to follow the chosen path's curvature here and
 steer back onto the path (a pure-pursuit arc), since a bound of the path's curvature alone would take away
-the correction of a lateral error. On by default at 2 m/s^2 for the straight and right tasks
-(:attr:`GovernorSettings.tasks`); ``lateral_accel_mps2 = 0`` turns it off. Why these defaults:
+the correction of a lateral error. On by default at 2 m/s^2 for every task (:attr:`GovernorSettings.tasks`);
+``lateral_accel_mps2 = 0`` turns it off. Why these defaults:
 docs/DESIGN_CHOICES.md.
 """
 
@@ -53,9 +53,9 @@ class GovernorSettings:
     )
 
     tasks: tuple[str, ...] = setting(
-        ("straight", "right"),
+        ("left", "straight", "right"),
         doc="tasks the governor acts on (with lateral_accel_mps2 > 0): those whose policy was validated with it "
-        "(left: docs/models/left.md)",
+        "(docs/models/)",
     )
 
     def enabled_for(self, task: str) -> bool:
