@@ -369,19 +369,29 @@ def test_realtime_planner_does_not_plan_from_a_stale_or_future_ego_stamp(ros):
     assert len(paths.wait_for(1)) >= 1  # fresh ego states: the realtime planner replans
     for offset_ns, expected in ((-3600 * 10**9, "s old (timeout 1.000 s)"), (3600 * 10**9, "s ahead of the clock")):
         refused = planner.refused["stamp_ego"]
+        start = len(diags.messages)  # only this offset's diagnostics (a fresh state may arrive late, and be refused)
         deadline = time.monotonic() + 10.0
         while planner.refused["stamp_ego"] == refused and time.monotonic() < deadline:
             publish_for(0.1, offset_ns)
         assert planner.refused["stamp_ego"] > refused
-        publish_for(1.5, offset_ns)
-        errors = [
-            m
-            for m in diags.messages
-            if m.status[0].name.endswith(": planner")
-            and m.status[0].level == DiagnosticStatus.ERROR
-            and expected in m.status[0].message
+
+        def refusals(expected: str = expected, start: int = start) -> list:
+            return [
+                m
+                for m in list(diags.messages)[start:]
+                if m.status[0].name.endswith(": planner")
+                and m.status[0].level == DiagnosticStatus.ERROR
+                and expected in m.status[0].message
+            ]
+
+        deadline = time.monotonic() + 10.0  # the refusal's diagnostics may lag on a loaded host
+        while not refusals() and time.monotonic() < deadline:
+            publish_for(0.2, offset_ns)
+        publish_for(0.5, offset_ns)
+        errors = refusals()
+        assert errors and errors[0].status[0].message.startswith("refused: ego stamp "), [
+            m.status[0].message for m in diags.messages[-5:]
         ]
-        assert errors and errors[0].status[0].message.startswith("refused: ego stamp ")
         # by the planner's clock, nothing was published after it refused the first of those ego states
         # (the stamps, not arrival counts: deliveries can lag on a loaded host)
         t_refused = stamp_of(errors[0])
