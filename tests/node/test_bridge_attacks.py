@@ -142,8 +142,10 @@ class Rig:
             P("can.interface", value="virtual"),
             P("can.channel", value=self.channel),
             P("use_sim_time", value=use_sim_time),
-            # generous: this test process runs the bridge, the car and the "tracker" under one GIL
+            # generous: this test process runs the bridge, the car and the "tracker" under one GIL, and its car
+            # thread can miss its frames for half a second (the engage switch must then be flipped again)
             P("gate.command_timeout_s", value=1.0),
+            P("mapping.timeout_factor", value=20.0),
         ]
         overrides += [P(f"gate.{k}", value=v) for k, v in gate.items()]
         self.io = rclpy.create_node("io", context=self.ctx, namespace=self.ns)
