@@ -115,11 +115,11 @@ def clean_vehicles(
 def all_valid(x, y, speed, heading, route, n_routes, max_distance):
     """Whether every vehicle is as the rules of this module want it: finite, within ``max_distance`` [m] of the
     origin, below its speed limit, heading in (-pi, pi], route in [-1, ``n_routes``) (the allocation-free fast
-    path; where it fails, :func:`idc_control.inputs.clean_vehicles` reads the fields)."""
+    path; where it fails, :func:`clean_vehicles` reads the fields)."""
     for i in range(x.shape[0]):
         if not (math.isfinite(x[i]) and math.isfinite(y[i]) and math.isfinite(heading[i]) and math.isfinite(speed[i])):
             return False
-        if abs(x[i]) > max_distance or abs(y[i]) > max_distance or abs(speed[i]) > 100.0:
+        if abs(x[i]) > max_distance or abs(y[i]) > max_distance or abs(speed[i]) > MAX_SPEED_MPS:
             return False
         if heading[i] <= -math.pi or heading[i] > math.pi or route[i] < -1 or route[i] >= n_routes:
             return False

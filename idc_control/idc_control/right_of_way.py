@@ -307,8 +307,7 @@ LIGHT_CODE = {"red": 0, "yellow": 1, "green": 2}
 
 @nb.njit(cache=True)
 def red_wall_active_kernel(ego, d_out, stop_line, half_length, yellow_decel, light):
-    """:func:`red_wall_active` compiled, with the light as a code (:data:`LIGHT_CODE`; any
-    other: red)."""
+    """:func:`red_wall_active` compiled, with the light as a code (:data:`LIGHT_CODE`; any other: red)."""
     front_gap = (ego[0] * d_out[0] + ego[1] * d_out[1]) - stop_line - half_length
     if front_gap < -0.5:
         return False

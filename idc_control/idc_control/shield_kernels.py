@@ -285,8 +285,8 @@ def stopping_tail_safe(
             any_leader = True
         if k_on > 0 and others_now[m, 2] >= standing_mps:
             ex, ey = others_on[n_end, m, 0] - x_end[0], others_on[n_end, m, 1] - x_end[1]
-            ahead = c0 * ex + s0 * ey > -ALONGSIDE_M
-            if ahead and math.cos(others_on[n_end, m, 3] - x_end[4]) > cos_crossing[m]:
+            not_behind = c0 * ex + s0 * ey > -ALONGSIDE_M
+            if not_behind and math.cos(others_on[n_end, m, 3] - x_end[4]) > cos_crossing[m]:
                 driving_on[m] = True
                 any_leader = True
     after = np.zeros(m_count, dtype=np.bool_)

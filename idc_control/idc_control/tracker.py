@@ -129,8 +129,11 @@ def load_tracker_settings(path) -> TrackerSettings:
     """The :class:`TrackerSettings` in a tracker parameter file (``config/tracker.yaml``: the ``ros__parameters``
     of its ``/**`` or ``tracker`` sections, see :func:`~idc_planning.settings.node_parameters`, or a bare
     mapping), validated; the node's own parameters are skipped, any other unknown key is an error naming the
-    file and key. Lets an evaluation run what the car runs."""
+    file and key. Lets an evaluation run what the car runs. ``path`` None (or empty): the built-in settings."""
     from idc_planning.settings import load_yaml, node_parameters
+
+    if not path:
+        return TrackerSettings()
 
     data = node_parameters(load_yaml(path) or {}, "tracker", source=str(path))
     if not isinstance(data, Mapping):

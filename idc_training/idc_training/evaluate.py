@@ -142,11 +142,11 @@ def make_controller(kind: str, scenario, task: str, checkpoint: str | None, trac
     from dataclasses import replace
 
     from idc_control.lateral_governor import GovernorSettings
-    from idc_control.tracker import TrackerSettings, load_tracker, load_tracker_settings
+    from idc_control.tracker import load_tracker, load_tracker_settings
 
     ckpt = controller_checkpoint(kind, task, checkpoint)
     if kind in ("idc", "idc-noshield"):
-        settings = load_tracker_settings(tracker_params) if tracker_params else TrackerSettings()
+        settings = load_tracker_settings(tracker_params)
         if kind == "idc-noshield":
             settings = replace(settings, shield_enabled=False, governor=GovernorSettings(lateral_accel_mps2=0.0))
         return load_tracker(ckpt, scenario, task, settings)

@@ -589,7 +589,7 @@ def run_multi_ego(
         raise ValueError(f"need at least one ego and one episode, got {len(specs)} and {episodes}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    tracker_settings = load_tracker_settings(tracker_params) if tracker_params else TrackerSettings()
+    tracker_settings = load_tracker_settings(tracker_params)
     t0 = time.perf_counter()
     sim = SumoSim(scenario, seed=seed, cache_dir=cache_dir, flow_scale=settings.env.flow_scale)
     records: list[dict] = []

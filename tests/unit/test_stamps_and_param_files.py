@@ -39,7 +39,10 @@ def test_shipped_files_use_the_wildcard_and_load(repo_root):
 
     for name in ("tracker.yaml", "planner.yaml"):
         assert list(load_yaml(repo_root / "config" / name)) == ["/**"], name
-    assert isinstance(load_tracker_settings(repo_root / "config" / "tracker.yaml"), TrackerSettings)
+    shipped = load_tracker_settings(repo_root / "config" / "tracker.yaml")
+    # no file means the built-in settings, and they are the shipped file's: evaluate and exp3 without
+    # --tracker-params run what the car runs
+    assert load_tracker_settings(None) == TrackerSettings() == shipped
 
 
 def test_tracker_loader_reads_the_wildcard_section(tmp_path):
