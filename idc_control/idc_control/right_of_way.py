@@ -52,7 +52,7 @@ def yield_zones(ctx: TaskContext, paths: PathArrays, k: int = 0) -> list[YieldZo
     """The task's :class:`YieldZone` per ``yield_to`` route on candidate path ``k`` of ``paths`` (numpy), cached
     per arrays and path."""
     key = (id(paths.xy), k)
-    cache = ctx.__dict__.setdefault("_yield_zones", {})
+    cache = ctx.path_memo
     if key in cache:
         return cache[key][1]
     zones = []
@@ -162,7 +162,7 @@ def yield_barrier(ctx: TaskContext, paths: PathArrays, route_index: int) -> np.n
     ``2 * circle_offset_m`` apart. One wall point alone can be steered around, into the lane; the chain cannot:
     the ego's circles keep the shield's distance from the chain's."""
     key = ("barrier", id(paths.xy), route_index)
-    cache = ctx.__dict__.setdefault("_yield_zones", {})
+    cache = ctx.path_memo
     if key in cache:
         return cache[key][1]
     zones = [
@@ -252,13 +252,7 @@ def crossing_on_red(
     n_routes = len(rt.stop_in)
     known = (route >= 0) & (route < n_routes)
     r = np.where(known, route, 0)
-    groups = ctx.__dict__.get("_route_signal_groups")
-    if groups is None:
-        by_index = {
-            sr.index: ctx.scenario.signal_group_of(sr.from_arm, sr.movement) for sr in ctx.scenario.routes.values()
-        }
-        groups = ctx.__dict__["_route_signal_groups"] = tuple(by_index[i] for i in range(n_routes))
-    green = np.array([lights.get(g, "red") == "green" for g in groups], dtype=bool)  # per route (R,)
+    green = np.array([lights.get(g, "red") == "green" for g in ctx.route_signal_groups], dtype=bool)  # (R,)
     x, y = np.asarray(x, float), np.asarray(y, float)
     before = x * rt.d_in[r, 0] + y * rt.d_in[r, 1] - rt.stop_in[r]  # > 0: upstream of its stop line
     after = x * rt.d_out[r, 0] + y * rt.d_out[r, 1] - rt.stop_out[r]  # > 0: out past its exit line

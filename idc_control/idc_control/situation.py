@@ -195,6 +195,12 @@ class TaskContext:
         self.n_interested = len(routes) - settings.red_light_vehicles
         self.layout = self._layout()
         self.route_table = _RouteTable.build(scenario, spec.interested)
+        by_index = {r.index: scenario.signal_group_of(r.from_arm, r.movement) for r in scenario.routes.values()}
+        #: the signal group of each route, by route index
+        self.route_signal_groups = tuple(by_index[i] for i in range(len(by_index)))
+        #: per candidate set, what :mod:`idc_control.right_of_way` derives from its geometry once (yield zones,
+        #: barriers), keyed by the arrays' id and holding the arrays, so that a freed id cannot be reused
+        self.path_memo: dict = {}
 
     def _layout(self) -> ObservationLayout:
         s = self.settings
