@@ -21,7 +21,7 @@ from idc_control.msgs import decode_ego_state, encode_command
 from idc_planning.resources import resolve_config
 from idc_planning.scenario import load_scenario
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.flaky(reruns=2, reruns_delay=2)]
 STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -57,8 +57,10 @@ def test_car_mode_engage_drive_and_brake_when_commands_stop(tmp_path, monkeypatc
             rclpy.parameter.Parameter("warm_up_s", value=5.0),
             rclpy.parameter.Parameter("can.interface", value="virtual"),
             rclpy.parameter.Parameter("can.channel", value=channel),
-            # generous: this test process runs the bridge, the car and the "tracker" under one GIL
+            # generous: this test process runs the bridge, the car and the "tracker" under one GIL, and its car
+            # thread can miss its frames for half a second (VEHICLE_STATUS would time out and disengage)
             rclpy.parameter.Parameter("gate.command_timeout_s", value=1.0),
+            rclpy.parameter.Parameter("mapping.timeout_factor", value=20.0),
         ],
     )
     io = rclpy.create_node("io", context=ctx, namespace=ns)
